@@ -1,0 +1,1 @@
+"""plen_driver."""
