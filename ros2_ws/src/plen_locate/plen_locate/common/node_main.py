@@ -1,0 +1,32 @@
+"""The one `main()` shape of every plen node."""
+from __future__ import annotations
+
+import sys
+from typing import Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+
+def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
+    """Initialise rclpy, build the node, spin it until Ctrl-C or shutdown, then clean up.
+
+    ``make_node`` is called after ``rclpy.init``; a `ValueError` or `OSError` it raises (bad
+    parameters, unreadable calibration) is printed as one line and gives exit status 2.
+    """
+    rclpy.init(args=sys.argv if args is None else args)
+    node = None
+    try:
+        node = make_node()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, OSError) as error:
+        print(f"{type(error).__name__}: {error}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
