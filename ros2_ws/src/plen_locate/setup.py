@@ -6,6 +6,7 @@ package_name = "plen_locate"
 
 # Each line is one executable: ros2 run plen_locate <name>
 console_scripts = [
+    "design = plen_locate.design:main",
 ]
 
 setup(
