@@ -9,6 +9,7 @@ console_scripts = [
     "replay_node = plen_driver.replay_node:main",
     "record = plen_driver.record:main",
     "demo = plen_driver.demo:main",
+    "frame_sink = plen_driver.frame_sink:main",
 ]
 
 setup(
@@ -18,7 +19,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,

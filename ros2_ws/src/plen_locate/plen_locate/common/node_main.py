@@ -30,3 +30,20 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> in
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+class PlenNode(Node):
+    """A Node whose `close` (release files, stop threads, print a summary) runs exactly once.
+
+    rclpy destroys a node both when its context shuts down and when `run_node` ends; nodes put
+    their clean-up in `close` rather than overriding `destroy_node`.
+    """
+
+    def destroy_node(self) -> None:
+        if not getattr(self, "_plen_closed", False):
+            self._plen_closed = True
+            self.close()
+        super().destroy_node()
+
+    def close(self) -> None:
+        """Release what the node holds; called once, before the node is destroyed."""

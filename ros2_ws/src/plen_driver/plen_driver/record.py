@@ -1,0 +1,108 @@
+"""record: writes chosen topics to a rosbag2 recording with rosbags (ros2 bag is not on PyPI).
+
+Messages are written as received (serialized CDR, log time = receive time in ns). The
+recording is split into segments of ``max_segment_mb`` or ``max_segment_s``; each closed segment
+is a complete bag, SIGINT/SIGTERM close the open one cleanly, and a kill -9 loses at most the
+open segment. Topics that do not exist yet are subscribed once they appear.
+"""
+from __future__ import annotations
+
+import importlib
+from collections import Counter
+from dataclasses import dataclass
+
+
+from plen_locate.bags import SegmentedBagWriter
+from plen_locate.common.diagnostics import StageDiagnostics
+from plen_locate.common.node_main import PlenNode, run_node
+from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.qos import data_qos
+
+PARAMS = (
+    ParamSpec("topics", ["/plen/image_raw", "/plen/particles", "/plen/tracks"],
+              "Topics to record (absolute names).", read_only=True),
+    ParamSpec("output", "", "Recording directory to create (segments are bags inside it).", read_only=True),
+    ParamSpec("storage", "mcap", "Bag storage format.", choices=("mcap", "sqlite3"), read_only=True),
+    ParamSpec("max_segment_mb", 512.0, "Start a new segment after this many MB (0 = no size limit).",
+              minimum=0.0, read_only=True),
+    ParamSpec("max_segment_s", 0.0, "Start a new segment after this many seconds (0 = no time limit).",
+              minimum=0.0, read_only=True),
+    ParamSpec("qos_depth", 100, "Subscription queue depth (reliable).", minimum=1, maximum=100000, read_only=True),
+)
+
+
+@dataclass
+class RecordConfig:
+    topics: list[str]
+    output: str
+    storage: str = "mcap"
+    max_segment_mb: float = 512.0
+    max_segment_s: float = 0.0
+    qos_depth: int = 100
+
+
+def message_class(type_name: str):
+    """The Python class of 'pkg/msg/Type'."""
+    package, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{package}.{kind}"), name)
+
+
+class RecordNode(PlenNode):
+    """Subscribes the configured topics raw and writes them to a segmented recording."""
+
+    def __init__(self):
+        super().__init__("record")
+        self.writer: SegmentedBagWriter | None = None
+        self.config = RecordConfig(**declare_parameters(self, PARAMS))
+        for name in unknown_overrides(self, PARAMS):
+            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
+        self.add_on_set_parameters_callback(validator(PARAMS))
+        if not self.config.output:
+            raise ValueError("parameter 'output' is empty: give the recording directory to create")
+        self.writer = SegmentedBagWriter(self.config.output, self.config.storage,
+                                         max_segment_bytes=int(self.config.max_segment_mb * 1e6),
+                                         max_segment_s=self.config.max_segment_s)
+        self.diagnostics = StageDiagnostics(self)
+        self.message_counts: Counter[str] = Counter()
+        self._subscriptions_by_topic = {}
+        self._discovery_timer = self.create_timer(0.2, self._subscribe_new_topics)
+        self.get_logger().info(f"recording {self.config.topics} into {self.config.output}")
+
+    def _subscribe_new_topics(self) -> None:
+        for topic, types in self.get_topic_names_and_types():
+            if topic not in self.config.topics or topic in self._subscriptions_by_topic:
+                continue
+            type_name = types[0]
+            try:
+                self.writer.add_topic(topic, type_name)
+                cls = message_class(type_name)
+            except (ValueError, ImportError, AttributeError) as error:
+                self.get_logger().error(f"cannot record {topic} ({type_name}): {error}")
+                self.diagnostics.skip("unknown_type")
+                self._subscriptions_by_topic[topic] = None
+                continue
+            self._subscriptions_by_topic[topic] = self.create_subscription(
+                cls, topic, lambda data, topic=topic: self._write(topic, data), data_qos(self.config.qos_depth), raw=True)
+            self.get_logger().info(f"recording {topic} ({type_name})")
+
+    def _write(self, topic: str, data: bytes) -> None:
+        self.diagnostics.frame_in()
+        self.writer.write(topic, self.get_clock().now().nanoseconds, data)
+        self.message_counts[topic] += 1
+        self.diagnostics.frame_out(0.0)
+        self.diagnostics.set(f"messages.{topic}", self.message_counts[topic])
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.get_logger().info(
+                f"recording closed: {dict(self.message_counts)} in {self.writer.segments_closed} segment(s)")
+            self.writer = None
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(RecordNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,186 @@
+"""replay_node: publishes recorded frames (image files or a rosbag2 bag) as sensor_msgs/Image.
+
+Frames keep their recorded stamps (bags) or get ``start + index / fps`` (image files). With
+reliable QoS the node waits until ``wait_for_subscribers`` subscribers are matched and, at
+``rate`` 0 (as fast as possible), waits for each frame to be acknowledged before the next, so
+that replay drops nothing. Unreadable frames are logged, counted (``/diagnostics``) and skipped.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import rclpy
+from rclpy.duration import Duration
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import Image
+
+from plen_driver.sources import SourceFrame, bag_frames, image_file_frames, is_bag, list_image_files
+from plen_locate.bags import BagError
+from plen_locate.common.diagnostics import StageDiagnostics
+from plen_locate.common.images import array_to_image
+from plen_locate.common.node_main import PlenNode, run_node
+from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.qos import data_qos
+
+NS_PER_S = 1_000_000_000
+
+PARAMS = (
+    ParamSpec("source", "", "Image directory, image file, or rosbag2 bag (directory or .mcap/.db3) to replay.",
+              read_only=True),
+    ParamSpec("bag_topic", "/plen/image_raw", "Image topic to read from a bag.", read_only=True),
+    ParamSpec("topic", "/plen/image_raw", "Topic the frames are published on.", read_only=True),
+    ParamSpec("frame_id", "", "frame_id of published frames; empty keeps the bag's, or plen_camera_optical "
+              "for image files.", read_only=True),
+    ParamSpec("fps", 10.0, "Frame rate of image files (Hz): sets their stamps and the replay timing.",
+              minimum=0.001, maximum=100000.0),
+    ParamSpec("rate", 1.0, "Replay speed relative to the recorded timing; 0 = as fast as the subscribers "
+              "acknowledge.", minimum=0.0, maximum=1000.0),
+    ParamSpec("loop", False, "Start again from the first frame after the last (stamps keep increasing)."),
+    ParamSpec("start_offset_s", 0.0, "Skip the frames of the first seconds of the recording.", minimum=0.0),
+    ParamSpec("wait_for_subscribers", 1, "Subscribers to wait for before the first frame.", minimum=0, maximum=1000),
+    ParamSpec("qos_depth", 20, "Publisher queue depth (reliable, keep-last); at rate 0 at most half of it is "
+              "unacknowledged at any time.", minimum=2, maximum=10000,
+              read_only=True),
+    ParamSpec("shutdown_when_done", True, "End the process after the last frame was acknowledged."),
+)
+
+
+@dataclass
+class ReplayConfig:
+    source: str
+    bag_topic: str = "/plen/image_raw"
+    topic: str = "/plen/image_raw"
+    frame_id: str = ""
+    fps: float = 10.0
+    rate: float = 1.0
+    loop: bool = False
+    start_offset_s: float = 0.0
+    wait_for_subscribers: int = 1
+    qos_depth: int = 20
+    shutdown_when_done: bool = True
+
+
+class ReplayNode(PlenNode):
+    """Publishes a recording's frames on ``config.topic``; the work runs in its own thread."""
+
+    def __init__(self, qos: QoSProfile | None = None):
+        super().__init__("replay_node")
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.config = ReplayConfig(**declare_parameters(self, PARAMS))
+        for name in unknown_overrides(self, PARAMS):
+            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
+        self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
+        if not self.config.source:
+            raise ValueError("parameter 'source' is empty: give an image directory or a bag")
+        self.diagnostics = StageDiagnostics(self, expected_rate_hz=0.0)
+        self.publisher = self.create_publisher(Image, self.config.topic, qos or data_qos(self.config.qos_depth))
+        self.frames_published = 0
+        self.done = threading.Event()
+        self._thread = threading.Thread(target=self._replay, name="replay", daemon=True)
+        self._thread.start()
+
+    def _apply(self, changed: dict) -> str | None:
+        for name, value in changed.items():
+            setattr(self.config, name, value)
+        return None
+
+    def _frames(self):
+        source = self.config.source
+        if is_bag(source):
+            return bag_frames(source, self.config.bag_topic)
+        return image_file_frames(list_image_files(source), self.config.fps)
+
+    def _wait_for_subscribers(self) -> bool:
+        wanted = self.config.wait_for_subscribers
+        if wanted:
+            self.get_logger().info(f"waiting for {wanted} subscriber(s) on {self.config.topic}")
+        while not self._stop.is_set() and self.publisher.get_subscription_count() < wanted:
+            time.sleep(0.02)
+        return not self._stop.is_set()
+
+    def _replay(self) -> None:
+        try:
+            if not self._wait_for_subscribers():
+                return
+            stamp_shift_ns = 0
+            while not self._stop.is_set():
+                span = self._replay_once(stamp_shift_ns)
+                if not self.config.loop or span is None:
+                    break
+                # the next pass continues one frame period after this one, so stamps keep increasing
+                first, last, period = span
+                stamp_shift_ns += last - first + period
+            self.publisher.wait_for_all_acked(Duration(seconds=5))
+            self.get_logger().info(
+                f"replay finished: {self.frames_published} frames published, "
+                f"{sum(self.diagnostics.skipped.values())} skipped")
+        except (BagError, FileNotFoundError, ValueError) as error:
+            self.diagnostics.error = str(error)
+            self.diagnostics.skip("source_error")
+            self.get_logger().error(f"replay stopped: {error}")
+        finally:
+            self.diagnostics.publish()
+            self.done.set()
+            if self.config.shutdown_when_done and not self._stop.is_set():
+                self.context.try_shutdown()
+
+    def _replay_once(self, stamp_shift_ns: int) -> tuple[int, int, int] | None:
+        """Publish every frame once; returns (first, last recorded stamp, last period), None if none."""
+        first_stamp = None
+        wall_start = None
+        last_stamp = None
+        period_ns = round(NS_PER_S / self.config.fps)
+        for frame in self._frames():
+            if self._stop.is_set():
+                break
+            if first_stamp is None:
+                first_stamp = frame.stamp_ns
+            if frame.stamp_ns - first_stamp < self.config.start_offset_s * NS_PER_S:
+                continue
+            if wall_start is None:
+                wall_start = (time.monotonic(), frame.stamp_ns)
+            if last_stamp is not None and frame.stamp_ns > last_stamp:
+                period_ns = frame.stamp_ns - last_stamp
+            last_stamp = frame.stamp_ns
+            self.diagnostics.frame_in()
+            if frame.pixels is None:
+                self.diagnostics.skip("unreadable_frame")
+                self.get_logger().error(f"skipping frame {frame.index}: {frame.error}")
+                continue
+            self._pace(wall_start, frame)
+            started = time.perf_counter()
+            frame_id = self.config.frame_id or frame.frame_id or "plen_camera_optical"
+            self.publisher.publish(array_to_image(frame.pixels, frame.stamp_ns + stamp_shift_ns, frame_id))
+            if self.config.rate == 0 and (self.frames_published + 1) % max(1, self.config.qos_depth // 2) == 0:
+                # flow control: never more than half the queue unacknowledged, so keep-last drops nothing
+                self.publisher.wait_for_all_acked(Duration(seconds=5))
+            self.frames_published += 1
+            self.diagnostics.frame_out(time.perf_counter() - started)
+        return None if last_stamp is None else (first_stamp, last_stamp, period_ns)
+
+    def _pace(self, wall_start: tuple[float, int], frame: SourceFrame) -> None:
+        if self.config.rate <= 0:
+            return
+        due = wall_start[0] + (frame.stamp_ns - wall_start[1]) / NS_PER_S / self.config.rate
+        while not self._stop.is_set():
+            wait = due - time.monotonic()
+            if wait <= 0:
+                return
+            time.sleep(min(wait, 0.05))
+
+    def close(self) -> None:
+        self._stop.set()
+        # context shutdown (which the replay thread itself triggers when done) destroys the node
+        if self._thread is not None and threading.current_thread() is not self._thread:
+            self._thread.join(timeout=2.0)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(ReplayNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

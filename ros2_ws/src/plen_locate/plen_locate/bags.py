@@ -1,0 +1,230 @@
+"""rosbag2 bags through rosbags: one typestore with plen_msgs, readers and segmented writers.
+
+No rclpy here: the offline tools and the recorder share this module. Bags are MCAP by default,
+sqlite3 on request; both are read. A rosbags writer that is never closed leaves no readable bag
+(its metadata is written on close), so `SegmentedBagWriter` splits a recording into segments
+that each close on their own: a killed recorder loses at most the open segment.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.interfaces import Connection
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys.store import Typestore
+
+STORAGE_PLUGINS = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+PLEN_MSG_TYPES = ("FrameInfo", "Track", "TrackArray")  # Track before TrackArray: it is used there
+
+
+class BagError(RuntimeError):
+    """A bag that cannot be opened or read; the message names the path and the cause."""
+
+
+def plen_msgs_dir() -> Path:
+    """The directory of plen_msgs' .msg files: installed share directory, else the source tree."""
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+        try:
+            return Path(get_package_share_directory("plen_msgs")) / "msg"
+        except PackageNotFoundError:
+            pass
+    except ImportError:
+        pass
+    return Path(__file__).resolve().parents[2] / "plen_msgs" / "msg"
+
+
+def typestore() -> Typestore:
+    """Typestore of ROS 2 Kilted with the plen_msgs types registered from their .msg files."""
+    store = get_typestore(Stores.ROS2_KILTED)
+    msg_dir = plen_msgs_dir()
+    types = {}
+    for name in PLEN_MSG_TYPES:
+        types.update(get_types_from_msg((msg_dir / f"{name}.msg").read_text(), f"plen_msgs/msg/{name}"))
+    store.register(types)
+    return store
+
+
+@dataclass(frozen=True)
+class BagMessage:
+    """One message read from a bag: topic, type name, log time (ns), raw CDR bytes."""
+
+    topic: str
+    msgtype: str
+    log_time_ns: int
+    rawdata: bytes
+
+
+def bag_paths(path: str | os.PathLike) -> list[Path]:
+    """The bag directories of a recording: the bag itself, or the segments under a split recording."""
+    path = Path(path)
+    if (path / "metadata.yaml").is_file() or path.suffix in (".mcap", ".db3"):
+        return [path]
+    segments = sorted(p for p in path.glob("*") if (p / "metadata.yaml").is_file())
+    if not segments:
+        raise BagError(f"{path}: no rosbag2 bag (no metadata.yaml) here or in its segment folders")
+    return segments
+
+
+def read_messages(path: str | os.PathLike, topics: Sequence[str] | None = None) -> Iterator[BagMessage]:
+    """Yield the messages of a bag (or of every segment of a split recording) in log-time order.
+
+    Raises `BagError` naming the bag for a missing, empty, truncated or corrupt file.
+    """
+    for bag in bag_paths(path):
+        try:
+            with AnyReader([bag], default_typestore=typestore()) as reader:
+                connections = [c for c in reader.connections if topics is None or c.topic in topics]
+                for connection, log_time, rawdata in reader.messages(connections=connections):
+                    yield BagMessage(connection.topic, connection.msgtype, int(log_time), bytes(rawdata))
+        except (AnyReaderError, OSError, ValueError, KeyError, IndexError) as error:
+            raise BagError(f"{bag}: cannot read bag: {error}") from error
+        except Exception as error:  # noqa: BLE001 - storage plugins raise their own errors on corrupt files
+            raise BagError(f"{bag}: cannot read bag ({type(error).__name__}): {error}") from error
+
+
+def topic_types(path: str | os.PathLike) -> dict[str, str]:
+    """Topic name -> message type of a bag (first segment of a split recording)."""
+    bag = bag_paths(path)[0]
+    try:
+        with AnyReader([bag], default_typestore=typestore()) as reader:
+            return {c.topic: c.msgtype for c in reader.connections}
+    except Exception as error:  # noqa: BLE001
+        raise BagError(f"{bag}: cannot read bag: {error}") from error
+
+
+class SegmentedBagWriter:
+    """Writes raw CDR messages into a recording split in segments by size or duration.
+
+    Parameters
+    ----------
+    directory : path
+        Created; segments are ``<directory>/<prefix>_NNNN`` bag directories.
+    storage : {'mcap', 'sqlite3'}
+    max_segment_bytes : int
+        Start a new segment once this many payload bytes were written to the open one (0: no limit).
+    max_segment_s : float
+        Start a new segment after this many seconds of log time (0: no limit).
+    """
+
+    def __init__(self, directory: str | os.PathLike, storage: str = "mcap", max_segment_bytes: int = 0,
+                 max_segment_s: float = 0.0, prefix: str = "segment"):
+        if storage not in STORAGE_PLUGINS:
+            raise ValueError(f"storage '{storage}' is not one of {sorted(STORAGE_PLUGINS)}")
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=False)
+        self.storage = storage
+        self.max_segment_bytes = int(max_segment_bytes)
+        self.max_segment_ns = int(max_segment_s * 1e9)
+        self.prefix = prefix
+        self.store = typestore()
+        self._topics: dict[str, str] = {}
+        self._writer: Writer | None = None
+        self._connections: dict[str, Connection] = {}
+        self._segment_bytes = 0
+        self._segment_start_ns: int | None = None
+        self.segments_closed = 0
+        self.messages_written = 0
+
+    def add_topic(self, topic: str, msgtype: str) -> None:
+        """Declare a topic before writing to it (type names like 'sensor_msgs/msg/Image')."""
+        if msgtype not in self.store.types:
+            raise ValueError(f"topic {topic}: type {msgtype} is not known to the typestore")
+        self._topics[topic] = msgtype
+        if self._writer is not None:
+            self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=self.store)
+
+    def _open_segment(self) -> None:
+        path = self.directory / f"{self.prefix}_{self.segments_closed:04d}"
+        self._writer = Writer(path, version=9, storage_plugin=STORAGE_PLUGINS[self.storage])
+        self._writer.open()
+        self._connections = {t: self._writer.add_connection(t, m, typestore=self.store) for t, m in self._topics.items()}
+        self._segment_bytes = 0
+        self._segment_start_ns = None
+
+    def _close_segment(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+            self.segments_closed += 1
+
+    def write(self, topic: str, log_time_ns: int, rawdata: bytes | memoryview) -> None:
+        """Write one serialized message; rolls over to a new segment when a limit is reached."""
+        if topic not in self._topics:
+            raise KeyError(f"topic {topic} was not added")
+        if self._writer is not None and (
+            (self.max_segment_bytes and self._segment_bytes >= self.max_segment_bytes)
+            or (self.max_segment_ns and self._segment_start_ns is not None
+                and log_time_ns - self._segment_start_ns >= self.max_segment_ns)):
+            self._close_segment()
+        if self._writer is None:
+            self._open_segment()
+        if self._segment_start_ns is None:
+            self._segment_start_ns = log_time_ns
+        self._writer.write(self._connections[topic], int(log_time_ns), rawdata)
+        self._segment_bytes += len(rawdata)
+        self.messages_written += 1
+
+    def write_message(self, topic: str, log_time_ns: int, message: object) -> None:
+        """Serialize a rosbags message object of the topic's type and write it."""
+        self.write(topic, log_time_ns, self.store.serialize_cdr(message, self._topics[topic]))
+
+    def close(self) -> None:
+        """Close the open segment; the recording is then complete."""
+        self._close_segment()
+
+    def __enter__(self) -> "SegmentedBagWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_bag(path: str | os.PathLike, topics: dict[str, str], messages: Iterator[tuple[str, int, object]],
+              storage: str = "mcap") -> int:
+    """Write one unsegmented bag at ``path`` from (topic, log_time_ns, rosbags message) tuples.
+
+    Returns the number of messages written. The writer is closed even when ``messages`` raises.
+    """
+    store = typestore()
+    count = 0
+    writer = Writer(Path(path), version=9, storage_plugin=STORAGE_PLUGINS[storage])
+    writer.open()
+    try:
+        connections = {t: writer.add_connection(t, m, typestore=store) for t, m in topics.items()}
+        for topic, log_time_ns, message in messages:
+            writer.write(connections[topic], int(log_time_ns), store.serialize_cdr(message, topics[topic]))
+            count += 1
+    finally:
+        writer.close()
+    return count
+
+
+def now_ns() -> int:
+    """Wall-clock time in integer nanoseconds (log time of live recordings)."""
+    return time.time_ns()
+
+
+def image_bag_message(store: Typestore, pixels, stamp_ns: int, frame_id: str) -> object:
+    """A rosbags sensor_msgs/msg/Image of a mono8/mono16 (height, width) array (little-endian)."""
+    import numpy as np
+
+    pixels = np.ascontiguousarray(pixels)
+    encodings = {np.dtype(np.uint8): "mono8", np.dtype(np.uint16): "mono16"}
+    if pixels.ndim != 2 or pixels.dtype not in encodings:
+        raise ValueError(f"expected a 2-D uint8 or uint16 array, got {pixels.dtype} {pixels.shape}")
+    image_type = store.types["sensor_msgs/msg/Image"]
+    header_type = store.types["std_msgs/msg/Header"]
+    time_type = store.types["builtin_interfaces/msg/Time"]
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return image_type(
+        header=header_type(stamp=time_type(sec=sec, nanosec=nanosec), frame_id=frame_id),
+        height=pixels.shape[0], width=pixels.shape[1], encoding=encodings[pixels.dtype], is_bigendian=0,
+        step=pixels.shape[1] * pixels.itemsize,
+        data=pixels.astype(pixels.dtype.newbyteorder("<"), copy=False).reshape(-1).view(np.uint8))
