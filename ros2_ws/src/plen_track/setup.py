@@ -6,6 +6,8 @@ package_name = "plen_track"
 
 # Each line is one executable: ros2 run plen_track <name>
 console_scripts = [
+    "track = plen_track.track_cli:main",
+    "tracker_node = plen_track.tracker_node:main",
 ]
 
 setup(

@@ -1,0 +1,135 @@
+"""Post-processing (plen_track.postprocess): breaking, linkage, smoothing, on known trajectories."""
+import numpy as np
+import pytest
+
+from plen_track.postprocess import (PostprocessConfig, accelerations, break_tracks, link_segments, postprocess,
+                                    smooth_tracks)
+from plen_track.tables import RawTracks
+
+NOISE_MM = np.array([0.02, 0.02, 0.4])
+
+
+def _parabola(frames, x0, v, a):
+    f = np.asarray(frames, dtype=float)[:, None]
+    return x0 + v * f + 0.5 * a * f * f
+
+
+def _table(tracks):
+    """RawTracks from [(track_id, frames, xyz)]; detection = running row number."""
+    ids = np.concatenate([np.full(len(fr), tid) for tid, fr, _ in tracks])
+    frames = np.concatenate([np.asarray(fr) for _, fr, _ in tracks])
+    xyz = np.concatenate([xyz for _, _, xyz in tracks])
+    return RawTracks(ids.astype(np.int64), frames.astype(np.int64), xyz, np.arange(len(ids))).sorted()
+
+
+def test_breaking_removes_an_injected_spike_and_nothing_else():
+    rng = np.random.default_rng(11)
+    frames = np.arange(30)
+    xyz = _parabola(frames, np.array([1.0, 2.0, 3.0]), np.array([0.4, -0.2, 0.1]), np.array([0.01, 0.0, 0.0]))
+    xyz += rng.normal(size=xyz.shape) * NOISE_MM
+    spiked = xyz.copy()
+    spiked[12] += [2.5, 0.0, 0.0]
+    other = _parabola(frames, np.array([20.0, 0.0, 0.0]), np.array([0.3, 0.1, 0.0]), np.zeros(3))
+    raw = _table([(0, frames, spiked), (1, frames, other)])
+    broken, removed, splits = break_tracks(raw, threshold_mm_per_frame2=2.0, z_weight=0.22)
+    assert removed == 1 and splits == 1
+    assert 12 not in broken.detection[broken.track_id != broken.track_id[-1]]   # the spike row is gone
+    kept_frames = broken.frame[broken.detection < 30]
+    np.testing.assert_array_equal(np.sort(kept_frames), np.r_[0:12, 13:30])
+    # the clean track is untouched and the spiked one became two segments
+    assert len(np.unique(broken.track_id)) == 3
+    assert accelerations(broken.frame, broken.xyz_mm, broken.track_id, 0.22).max() < 2.0
+    # same noise without the spike: nothing happens
+    clean, removed, splits = break_tracks(_table([(0, frames, xyz)]), 2.0, 0.22)
+    assert removed == 0 and splits == 0 and len(clean) == 30
+
+
+def test_breaking_cases_of_table_4():
+    frames = np.arange(12)
+    line = _parabola(frames, np.zeros(3), np.array([0.5, 0.0, 0.0]), np.zeros(3))
+    # wrong link: the track jumps to another particle 3 mm away at frame 6 -> split between 5 and 6
+    jumped = line.copy()
+    jumped[6:] += [0.0, 3.0, 0.0]
+    broken, removed, splits = break_tracks(_table([(0, frames, jumped)]), 2.0, 0.22)
+    assert removed == 0 and splits == 1
+    seg_frames = [broken.frame[broken.track_id == t].tolist() for t in np.unique(broken.track_id)]
+    assert sorted(seg_frames) == [list(range(6)), list(range(6, 12))]
+    # case 2: a bad first point is removed
+    first_bad = line.copy()
+    first_bad[0] += [0.0, 0.0, 30.0]
+    broken, removed, _ = break_tracks(_table([(0, frames, first_bad)]), 2.0, 0.22)
+    assert removed == 1 and broken.frame.min() == 1 and len(np.unique(broken.track_id)) == 1
+    # case 1: a 3-point track with a bad acceleration is removed entirely
+    three = line[:3].copy()
+    three[1] += [0.0, 4.0, 0.0]
+    broken, removed, _ = break_tracks(_table([(0, frames[:3], three)]), 2.0, 0.22)
+    assert removed == 3 and len(broken) == 0
+
+
+def test_linkage_bridges_an_injected_gap_and_leaves_raw_empty():
+    rng = np.random.default_rng(12)
+    frames = np.arange(40)
+    xyz = _parabola(frames, np.array([0.0, 0.0, 10.0]), np.array([0.45, 0.1, -0.05]), np.array([0.0, 0.004, 0.0]))
+    noisy = xyz + rng.normal(size=xyz.shape) * NOISE_MM
+    keep = (frames < 18) | (frames > 20)                     # frames 18-20 lost: m = 4
+    # a second particle nearby, moving the other way, must not be linked in
+    other = _parabola(frames, np.array([9.0, 1.5, 10.0]), np.array([-0.45, 0.0, 0.0]), np.zeros(3))
+    raw = _table([(5, frames[keep & (frames < 18)], noisy[keep & (frames < 18)]),
+                  (9, frames[frames > 20], noisy[frames > 20]),
+                  (7, frames, other)])
+    config = PostprocessConfig()
+    linked, links = link_segments(raw, config)
+    assert links == 1
+    assert len(np.unique(linked.track_id)) == 2
+    ids_of_split_particle = np.unique(linked.track_id[np.isin(linked.detection, raw.detection[raw.track_id != 7])])
+    assert ids_of_split_particle.tolist() == [5]            # the later segment took the earlier id
+    assert np.unique(linked.track_id[np.isin(linked.detection, raw.detection[raw.track_id == 7])]).tolist() == [7]
+    smoothed = smooth_tracks(linked, 10, 5)
+    track = smoothed.track_id == smoothed.track_id[np.flatnonzero(smoothed.frame == 19)[0]]
+    bridged = track & np.isin(smoothed.frame, [18, 19, 20])
+    assert bridged.sum() == 3
+    assert np.isnan(smoothed.xyz_raw_mm[bridged]).all() and (smoothed.detection[bridged] == -1).all()
+    # smoothed position on the bridged frames close to the truth (in-plane)
+    np.testing.assert_allclose(smoothed.xyz_mm[bridged][:, :2], xyz[18:21, :2], atol=0.05)
+    # without linkage the gap stays
+    unlinked, n = link_segments(raw, PostprocessConfig(link_max_gap_frames=3))
+    assert n == 0 and len(np.unique(unlinked.track_id)) == 3
+
+
+def test_smoothing_gives_exact_kinematics_of_a_parabola():
+    frames = np.arange(3, 33)
+    v, a = np.array([0.3, -0.2, 0.1]), np.array([0.02, 0.01, -0.03])
+    xyz = _parabola(frames, np.array([1.0, 2.0, 30.0]), v, a)
+    smoothed = smooth_tracks(_table([(0, frames, xyz)]), half_window_frames=6)
+    np.testing.assert_array_equal(smoothed.frame, frames)
+    np.testing.assert_allclose(smoothed.xyz_mm, xyz, atol=1e-9)
+    np.testing.assert_allclose(smoothed.velocity_mm_per_frame, v + a * frames[:, None], atol=1e-9)
+    np.testing.assert_allclose(smoothed.acceleration_mm_per_frame2, np.broadcast_to(a, xyz.shape), atol=1e-9)
+
+
+def test_smoothing_reduces_the_error_of_a_noisy_trajectory():
+    rng = np.random.default_rng(13)
+    frames = np.arange(120)
+    v, a = np.array([0.3, 0.1, 0.05]), np.array([0.0, 0.002, 0.0])
+    truth = _parabola(frames, np.zeros(3), v, a)
+    noisy = truth + rng.normal(size=truth.shape) * NOISE_MM
+    smoothed = smooth_tracks(_table([(0, frames, noisy)]), half_window_frames=10)
+    raw_error = np.abs(noisy - truth)
+    smooth_error = np.abs(smoothed.xyz_mm - truth)
+    assert (np.sqrt((smooth_error ** 2).mean(0)) < 0.45 * np.sqrt((raw_error ** 2).mean(0))).all()
+    raw_velocity_error = np.abs(np.diff(noisy, axis=0) - np.diff(truth, axis=0))
+    smooth_velocity_error = np.abs(smoothed.velocity_mm_per_frame - (v + a * frames[:, None]))
+    ratio = np.percentile(raw_velocity_error, 95, axis=0) / np.percentile(smooth_velocity_error, 95, axis=0)
+    assert (ratio > 5).all()
+
+
+def test_short_tracks_dropped_and_postprocess_counts():
+    frames = np.arange(4)
+    short = _parabola(frames, np.zeros(3), np.array([0.3, 0, 0]), np.zeros(3))
+    long_frames = np.arange(10)
+    long = _parabola(long_frames, np.array([0.0, 10.0, 0.0]), np.array([0.3, 0, 0]), np.zeros(3))
+    tracks, stats = postprocess(_table([(0, frames, short), (1, long_frames, long)]))
+    assert stats.tracks_out == 1 and stats.tracks_dropped_short == 1 and len(tracks) == 10
+    assert stats.points_in == 14 and stats.points_out == 10 and stats.bridged_points == 0
+    with pytest.raises(ValueError, match="smoothing_half_window_frames"):
+        PostprocessConfig(smoothing_half_window_frames=1)
