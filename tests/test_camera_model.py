@@ -114,8 +114,10 @@ def test_nearest_lens_matches_brute_force(name):
     points = rng.uniform(-30, 2078, size=(4000, 2))
     ij, centres = mla.nearest_lens(points)
     table = mla.lenses(2048, 2048, margin_px=-60)  # a ring of lenses beyond the sensor, for edge points
-    d = np.linalg.norm(points[:, None, :] - table.centres_px[None, :, :], axis=2)
-    best = np.argmin(d, axis=1)
+    best = np.concatenate([
+        np.argmin(np.sum((chunk[:, None, :] - table.centres_px[None, :, :]) ** 2, axis=2), axis=1)
+        for chunk in np.array_split(points, 40)
+    ])
     np.testing.assert_array_equal(ij, table.ij[best])
     np.testing.assert_allclose(centres, table.centres_px[best], atol=1e-9)
     # points on (numerically) Voronoi edges are still assigned to a nearest lens
