@@ -204,6 +204,13 @@ class Tracker:
         self._prev_tree: cKDTree | None = None
         self._prev_stamp = 0
 
+    def reconfigure(self, config: TrackerConfig) -> None:
+        """Use new parameters from the next frame on (tracks are kept). ``fit_points_max`` sizes
+        the stored history and cannot change; raises ValueError if it does."""
+        if config.fit_points_max != self._history:
+            raise ValueError(f"fit_points_max cannot change while tracking ({self._history} -> {config.fit_points_max})")
+        self.config = config
+
     @property
     def frame_index(self) -> int | None:
         """Index of the last frame processed (None before the first)."""

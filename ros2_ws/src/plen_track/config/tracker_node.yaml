@@ -1,0 +1,22 @@
+# Defaults of tracker_node (plen_track/tracker_node.py PARAMS; tracker values from the thesis, Appendix C.2).
+# Radii in mm, z_weight dimensionless (A_z), periods in s. Scale the radii to your particle spacing and motion.
+tracker_node:
+  ros__parameters:
+    search_radius_mm: 1.2
+    neighbourhood_radius_mm: 3.0
+    trust_radius_mm: 0.3
+    prediction_radius_mm: 1.0
+    z_weight: 0.05
+    fit_points_max: 10
+    fit_order: 2
+    min_frames_for_prediction: 4
+    max_prediction_frames: 3
+    min_neighbour_matches: 1
+    continue_failed_predictions: true
+    frame_period_s: 0.0
+    reorder_depth_frames: 4
+    reorder_max_wait_s: 0.5
+    marker_history_frames: 20
+    marker_speed_max_m_per_s: 0.05
+    marker_line_width_m: 0.0002
+    qos_depth: 10

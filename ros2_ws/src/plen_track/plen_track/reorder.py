@@ -1,0 +1,126 @@
+"""Putting frames back in stamp order before tracking (no rclpy).
+
+Several locator processes (shards) publish the particle clouds of successive frames; they can
+arrive out of order. `ReorderBuffer` holds up to ``depth_frames`` frames and releases them in
+stamp order, each with the frame index the tracker should use: frames lost on the way (a stamp
+gap of k expected periods) advance the index by k, so the tracker's predictions skip them
+instead of treating the next frame as adjacent. A frame older than one already released is
+*late*: it is refused and counted, never merged into the stream.
+"""
+from __future__ import annotations
+
+import heapq
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ReleasedFrame:
+    """A frame leaving the buffer: its tracker frame index, stamp, payload and the number of
+    frames missing between it and the previous released frame."""
+
+    frame_index: int
+    stamp_ns: int
+    item: Any
+    missing_before: int
+
+
+class ReorderBuffer:
+    """Bounded stamp-order buffer.
+
+    Parameters
+    ----------
+    depth_frames : int
+        Frames held back at most (0: release at once, no reordering).
+    max_wait_s : float
+        A frame is released after waiting this long (arrival clock) even if the buffer is not
+        full, so the last frames of a stream do not stay stuck.
+    frame_period_s : float
+        Expected frame period; 0 estimates it as the median of recent stamp differences.
+    """
+
+    def __init__(self, depth_frames: int = 4, max_wait_s: float = 0.5, frame_period_s: float = 0.0):
+        if depth_frames < 0:
+            raise ValueError(f"depth_frames must be >= 0, got {depth_frames}")
+        if not max_wait_s >= 0:
+            raise ValueError(f"max_wait_s must be >= 0, got {max_wait_s}")
+        if not frame_period_s >= 0:
+            raise ValueError(f"frame_period_s must be >= 0, got {frame_period_s}")
+        self.depth_frames = int(depth_frames)
+        self.max_wait_s = float(max_wait_s)
+        self.frame_period_s = float(frame_period_s)
+        self._heap: list[tuple[int, int, float, Any]] = []
+        self._pending_stamps: set[int] = set()
+        self._arrivals = 0
+        self._last_stamp: int | None = None
+        self._last_index = -1
+        self._diffs: deque[int] = deque(maxlen=32)
+        self.late_frames = 0
+        self.duplicate_frames = 0
+        self.missing_frames = 0
+        self.reordered_frames = 0
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+    @property
+    def period_s(self) -> float:
+        """The configured frame period, else the estimate from stamps (0 while unknown)."""
+        if self.frame_period_s > 0:
+            return self.frame_period_s
+        if not self._diffs:
+            return 0.0
+        return float(np.median(self._diffs)) * 1e-9
+
+    def push(self, stamp_ns: int, item: Any, now_s: float) -> tuple[str, list[ReleasedFrame]]:
+        """Add a frame; returns its status (``"ok"``, ``"late"``, ``"duplicate"``) and the frames
+        released now, in stamp order. Late and duplicate frames are dropped (and counted)."""
+        stamp_ns = int(stamp_ns)
+        if self._last_stamp is not None and stamp_ns < self._last_stamp:
+            self.late_frames += 1
+            return "late", self.due(now_s)
+        if stamp_ns in self._pending_stamps or stamp_ns == self._last_stamp:
+            self.duplicate_frames += 1
+            return "duplicate", self.due(now_s)
+        if self._heap and stamp_ns < max(s for s, *_ in self._heap):
+            self.reordered_frames += 1
+        heapq.heappush(self._heap, (stamp_ns, self._arrivals, now_s, item))
+        self._arrivals += 1
+        self._pending_stamps.add(stamp_ns)
+        released = []
+        while len(self._heap) > self.depth_frames:
+            released.append(self._pop())
+        released.extend(self.due(now_s))
+        return "ok", released
+
+    def due(self, now_s: float) -> list[ReleasedFrame]:
+        """Release the frames that have waited ``max_wait_s`` (and all older ones)."""
+        released = []
+        while self._heap:
+            oldest_arrival = min(arrival for _, _, arrival, _ in self._heap)
+            if now_s - oldest_arrival < self.max_wait_s:
+                break
+            released.append(self._pop())
+        return released
+
+    def drain(self) -> list[ReleasedFrame]:
+        """Release everything held, in stamp order."""
+        return [self._pop() for _ in range(len(self._heap))]
+
+    def _pop(self) -> ReleasedFrame:
+        stamp_ns, _, _, item = heapq.heappop(self._heap)
+        self._pending_stamps.discard(stamp_ns)
+        steps = 1
+        if self._last_stamp is not None:
+            diff = stamp_ns - self._last_stamp
+            period = self.period_s
+            if period > 0:
+                steps = max(1, int(round(diff * 1e-9 / period)))
+            self._diffs.append(diff)
+        index = self._last_index + steps if self._last_stamp is not None else 0
+        self.missing_frames += steps - 1
+        self._last_stamp, self._last_index = stamp_ns, index
+        return ReleasedFrame(frame_index=index, stamp_ns=stamp_ns, item=item, missing_before=steps - 1)

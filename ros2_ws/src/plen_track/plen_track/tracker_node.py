@@ -1,0 +1,277 @@
+"""tracker_node: live particle tracking of the locator's clouds.
+
+Subscribes ``/plen/particles`` (sensor_msgs/PointCloud2, x y z float32 in metres, camera optical
+frame), puts frames back in stamp order (`plen_track.reorder.ReorderBuffer`), runs the streaming
+`plen_track.tracker.Tracker` (in mm and frames) and publishes, every frame,
+
+- ``/plen/tracks`` plen_msgs/TrackArray (SI: m, m/s, m/s^2; velocities converted with the
+  frame period, configured or estimated from the stamps),
+- ``/plen/track_markers`` visualization_msgs/MarkerArray: DELETEALL, then one LINE_STRIP per
+  track over its recent positions, coloured by speed (only while someone subscribes).
+
+Malformed clouds (missing x/y/z, unreadable layout) are logged, counted on /diagnostics and
+skipped; NaN rows are dropped and counted; a cloud with zero points is a frame without
+particles. Late frames (older than one already tracked) and duplicates are counted and dropped;
+stamp gaps are counted and passed to the tracker as skipped frame indices.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from geometry_msgs.msg import Point, Vector3
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import ColorRGBA, Header
+from visualization_msgs.msg import Marker, MarkerArray
+
+from plen_locate.common.clouds import CloudFormatError, cloud_to_array
+from plen_locate.common.diagnostics import StageDiagnostics
+from plen_locate.common.node_main import PlenNode, run_node
+from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.qos import data_qos
+from plen_locate.common.stamps import ns_to_stamp, stamp_to_ns
+from plen_msgs.msg import Track, TrackArray
+from plen_track.reorder import ReleasedFrame, ReorderBuffer
+from plen_track.tracker import Tracker, TrackerConfig, TrackState
+
+PARTICLES_TOPIC = "/plen/particles"
+TRACKS_TOPIC = "/plen/tracks"
+MARKERS_TOPIC = "/plen/track_markers"
+MM_PER_M = 1000.0
+
+_TRACKER_DEFAULTS = TrackerConfig()
+_TRACKER_PARAMS = (
+    ParamSpec("search_radius_mm", _TRACKER_DEFAULTS.search_radius_mm,
+              "r_T (eq. 25/29): largest z-weighted two-frame displacement, mm.", minimum=1e-6, maximum=1e4),
+    ParamSpec("neighbourhood_radius_mm", _TRACKER_DEFAULTS.neighbourhood_radius_mm,
+              "r_n (eq. 24): neighbourhood of the two-frame vote, mm (plain 3-D distance).", minimum=1e-6, maximum=1e4),
+    ParamSpec("trust_radius_mm", _TRACKER_DEFAULTS.trust_radius_mm,
+              "r_q (eq. 28): z-weighted tolerance of a neighbour's carried position, mm.", minimum=1e-6, maximum=1e4),
+    ParamSpec("prediction_radius_mm", _TRACKER_DEFAULTS.prediction_radius_mm,
+              "r_p (eq. 31): z-weighted acceptance radius around the polynomial prediction, mm.",
+              minimum=1e-6, maximum=1e4),
+    ParamSpec("z_weight", _TRACKER_DEFAULTS.z_weight,
+              "A_z: factor on z differences in all distances (z noise is ~20x the in-plane noise).",
+              minimum=1e-6, maximum=100.0),
+    ParamSpec("fit_points_max", _TRACKER_DEFAULTS.fit_points_max,
+              "Most recent points per prediction fit.", minimum=2, maximum=1000, read_only=True),
+    ParamSpec("fit_order", _TRACKER_DEFAULTS.fit_order, "Degree of the prediction polynomial.", minimum=1, maximum=3),
+    ParamSpec("min_frames_for_prediction", _TRACKER_DEFAULTS.min_frames_for_prediction,
+              "Measured points after which a track is continued by prediction.", minimum=2, maximum=1000),
+    ParamSpec("max_prediction_frames", _TRACKER_DEFAULTS.max_prediction_frames,
+              "Largest m in the search at t+m; a predicted track unmatched this long ends.", minimum=1, maximum=100),
+    ParamSpec("min_neighbour_matches", _TRACKER_DEFAULTS.min_neighbour_matches,
+              "Neighbours that must confirm a two-frame displacement, else nearest neighbour decides.",
+              minimum=1, maximum=100000),
+    ParamSpec("continue_failed_predictions", _TRACKER_DEFAULTS.continue_failed_predictions,
+              "Let the two-frame methods continue a predicted track whose prediction found nothing."),
+)
+PARAMS = _TRACKER_PARAMS + (
+    ParamSpec("frame_period_s", 0.0, "Expected frame period, s; 0 estimates it from the stamps. Sets the "
+              "m/s conversion and how stamp gaps count as lost frames.", minimum=0.0, maximum=3600.0),
+    ParamSpec("reorder_depth_frames", 4, "Frames held back to restore stamp order across locator shards "
+              "(latency in frames); 0 = no reordering.", minimum=0, maximum=1000, read_only=True),
+    ParamSpec("reorder_max_wait_s", 0.5, "A held frame is tracked after waiting this long even if the "
+              "reorder buffer is not full.", minimum=0.0, maximum=60.0),
+    ParamSpec("marker_history_frames", 20, "Positions per track line in the markers.", minimum=2, maximum=10000),
+    ParamSpec("marker_speed_max_m_per_s", 0.05, "Speed drawn red (0 blue) in the markers.",
+              minimum=1e-9, maximum=1e6),
+    ParamSpec("marker_line_width_m", 0.0002, "Width of the marker lines, m.", minimum=1e-9, maximum=10.0),
+    ParamSpec("qos_depth", 10, "Queue depth of the subscription and publishers (reliable, keep-last).",
+              minimum=1, maximum=10000, read_only=True),
+)
+_TRACKER_NAMES = tuple(spec.name for spec in _TRACKER_PARAMS)
+
+
+@dataclass(frozen=True)
+class TrackerNodeConfig:
+    """Everything the node is built from (the ROS parameters of `PARAMS`)."""
+
+    tracker: TrackerConfig = TrackerConfig()
+    frame_period_s: float = 0.0
+    reorder_depth_frames: int = 4
+    reorder_max_wait_s: float = 0.5
+    marker_history_frames: int = 20
+    marker_speed_max_m_per_s: float = 0.05
+    marker_line_width_m: float = 0.0002
+    qos_depth: int = 10
+
+    @staticmethod
+    def from_parameters(values: dict) -> "TrackerNodeConfig":
+        tracker = TrackerConfig(**{name: values[name] for name in _TRACKER_NAMES})
+        rest = {f.name: values[f.name] for f in dataclasses.fields(TrackerNodeConfig) if f.name != "tracker"}
+        return TrackerNodeConfig(tracker=tracker, **rest)
+
+
+def speed_colour(fraction: float) -> ColorRGBA:
+    """Blue (0) -> green (0.5) -> red (1) for a speed as a fraction of the scale's top."""
+    f = float(np.clip(fraction, 0.0, 1.0))
+    return ColorRGBA(r=max(0.0, 2 * f - 1), g=1.0 - abs(2 * f - 1), b=max(0.0, 1 - 2 * f), a=1.0)
+
+
+class TrackerNode(PlenNode):
+    """Thin ROS shell around `Tracker`; see the module docstring."""
+
+    def __init__(self, qos: QoSProfile | None = None):
+        super().__init__("tracker_node")
+        values = declare_parameters(self, PARAMS)
+        for name in unknown_overrides(self, PARAMS):
+            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
+        self.config = TrackerNodeConfig.from_parameters(values)
+        self._values = dict(values)
+        self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
+        self.tracker = Tracker(self.config.tracker)
+        self.reorder = ReorderBuffer(self.config.reorder_depth_frames, self.config.reorder_max_wait_s,
+                                     self.config.frame_period_s)
+        qos = qos or data_qos(self.config.qos_depth)
+        expected_rate = 1.0 / self.config.frame_period_s if self.config.frame_period_s > 0 else 0.0
+        self.diagnostics = StageDiagnostics(self, expected_rate_hz=expected_rate)
+        self.tracks_publisher = self.create_publisher(TrackArray, TRACKS_TOPIC, qos)
+        self.markers_publisher = self.create_publisher(MarkerArray, MARKERS_TOPIC, qos)
+        self.subscription = self.create_subscription(PointCloud2, PARTICLES_TOPIC, self._on_cloud, qos)
+        self._flush_timer = self.create_timer(max(0.01, self.config.reorder_max_wait_s / 2), self._flush)
+        self._lines: dict[int, deque] = {}
+        self._frame_id = "plen_camera_optical"
+        self.nan_rows_dropped = 0
+        self.empty_clouds = 0
+        self.frames_tracked = 0
+        self.get_logger().info(f"tracking {PARTICLES_TOPIC} -> {TRACKS_TOPIC}, {MARKERS_TOPIC} "
+                               f"({self.config.tracker})")
+
+    # ------------------------------------------------------------------ parameters
+    def _apply(self, changed: dict) -> str | None:
+        values = {**self._values, **changed}
+        try:
+            config = TrackerNodeConfig.from_parameters(values)
+        except ValueError as error:
+            return str(error)
+        try:
+            self.tracker.reconfigure(config.tracker)
+        except ValueError as error:
+            return str(error)
+        self._values = values
+        self.config = config
+        self.reorder.frame_period_s = config.frame_period_s
+        self.reorder.max_wait_s = config.reorder_max_wait_s
+        self.diagnostics.expected_rate_hz = 1.0 / config.frame_period_s if config.frame_period_s > 0 else 0.0
+        return None
+
+    # ------------------------------------------------------------------ input
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        self.diagnostics.frame_in()
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        try:
+            points = cloud_to_array(msg, ("x", "y", "z"))
+        except CloudFormatError as error:
+            self.diagnostics.skip(error.kind)
+            self.get_logger().warning(f"skipped cloud of stamp {stamp_ns} ns: {error}", throttle_duration_sec=2.0)
+            return
+        xyz_mm = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64) * MM_PER_M
+        finite = np.isfinite(xyz_mm).all(axis=1)
+        n_bad = int((~finite).sum())
+        if n_bad:
+            self.nan_rows_dropped += n_bad
+            self.diagnostics.skip("nan_rows", n_bad)
+            self.get_logger().warning(f"cloud of stamp {stamp_ns} ns: dropped {n_bad} of {len(xyz_mm)} points "
+                                      "with NaN/inf coordinates", throttle_duration_sec=2.0)
+            xyz_mm = xyz_mm[finite]
+        if len(points) == 0:
+            self.empty_clouds += 1
+            self.diagnostics.set("empty_clouds", self.empty_clouds)
+        if msg.header.frame_id:
+            self._frame_id = msg.header.frame_id
+        status, released = self.reorder.push(stamp_ns, xyz_mm, time.monotonic())
+        if status != "ok":
+            self.diagnostics.skip(f"{status}_frames")
+            self.get_logger().warning(f"{status} cloud of stamp {stamp_ns} ns dropped (the tracker is already "
+                                      "past it; raise reorder_depth_frames for more locator shards)",
+                                      throttle_duration_sec=2.0)
+        self._track(released)
+
+    def _flush(self) -> None:
+        self._track(self.reorder.due(time.monotonic()))
+
+    # ------------------------------------------------------------------ tracking and output
+    def _track(self, frames: list[ReleasedFrame]) -> None:
+        for frame in frames:
+            t0 = time.perf_counter()
+            if frame.missing_before:
+                self.diagnostics.skip("gap_frames", frame.missing_before)
+                self.get_logger().warning(f"{frame.missing_before} frame(s) missing before stamp {frame.stamp_ns} ns "
+                                          f"(period {self.reorder.period_s * 1e3:.3f} ms)", throttle_duration_sec=2.0)
+            result = self.tracker.next_frame(frame.item, frame.stamp_ns, frame.frame_index)
+            self.frames_tracked += 1
+            self.tracks_publisher.publish(self._track_array(result))
+            if self.markers_publisher.get_subscription_count() > 0:
+                self.markers_publisher.publish(self._markers(result))
+            else:
+                self._update_lines(result)
+            self.diagnostics.set("tracks", int((result.state != TrackState.ENDED).sum()))
+            self.diagnostics.set("frame_period_ms", self.reorder.period_s * 1e3)
+            self.diagnostics.set("reordered_frames", self.reorder.reordered_frames)
+            self.diagnostics.frame_out(time.perf_counter() - t0)
+
+    def _header(self, stamp_ns: int) -> Header:
+        return Header(stamp=ns_to_stamp(stamp_ns), frame_id=self._frame_id)
+
+    def _track_array(self, result) -> TrackArray:
+        period = self.reorder.period_s
+        per_s = 1.0 / period if period > 0 else 0.0
+        position = (result.position_mm / MM_PER_M).tolist()
+        velocity = (result.velocity_mm_per_frame * (per_s / MM_PER_M)).tolist()
+        acceleration = (result.acceleration_mm_per_frame2 * (per_s * per_s / MM_PER_M)).tolist()
+        tracks = [Track(id=int(i), position=Point(x=p[0], y=p[1], z=p[2]), velocity=Vector3(x=v[0], y=v[1], z=v[2]),
+                        acceleration=Vector3(x=a[0], y=a[1], z=a[2]), n_frames=int(n), first_stamp_ns=int(s),
+                        state=int(st))
+                  for i, p, v, a, n, s, st in zip(result.track_id.tolist(), position, velocity, acceleration,
+                                                  result.n_frames.tolist(), result.first_stamp_ns.tolist(),
+                                                  result.state.tolist())]
+        return TrackArray(header=self._header(result.stamp_ns), frame_index=int(result.frame_index), tracks=tracks)
+
+    def _update_lines(self, result) -> None:
+        alive = result.state != TrackState.ENDED
+        history = self.config.marker_history_frames
+        lines = {}
+        for track_id, p in zip(result.track_id[alive].tolist(), (result.position_mm[alive] / MM_PER_M).tolist()):
+            line = self._lines.get(track_id)
+            if line is None or line.maxlen != history:
+                line = deque(line or (), maxlen=history)
+            line.append(p)
+            lines[track_id] = line
+        self._lines = lines
+
+    def _markers(self, result) -> MarkerArray:
+        self._update_lines(result)
+        header = self._header(result.stamp_ns)
+        markers = [Marker(header=header, ns="plen_tracks", action=Marker.DELETEALL)]
+        period = self.reorder.period_s
+        speed = np.linalg.norm(result.velocity_mm_per_frame, axis=1) / MM_PER_M / period if period > 0 else \
+            np.zeros(len(result.track_id))
+        speed_of = dict(zip(result.track_id.tolist(), speed.tolist()))
+        width = self.config.marker_line_width_m
+        top = self.config.marker_speed_max_m_per_s
+        for track_id, line in self._lines.items():
+            if len(line) < 2:
+                continue
+            marker = Marker(header=header, ns="plen_tracks", id=track_id % 2**31, type=Marker.LINE_STRIP,
+                            action=Marker.ADD, color=speed_colour(speed_of.get(track_id, 0.0) / top))
+            marker.scale.x = width
+            marker.pose.orientation.w = 1.0
+            marker.points = [Point(x=x, y=y, z=z) for x, y, z in line]
+            markers.append(marker)
+        return MarkerArray(markers=markers)
+
+    def close(self) -> None:
+        # frames still held are not tracked any more: the graph is shutting down
+        self.get_logger().info(
+            f"tracked {self.frames_tracked} frames ({len(self.reorder)} still buffered at shutdown); "
+            f"skipped: {dict(self.diagnostics.skipped)}; NaN rows dropped {self.nan_rows_dropped}; "
+            f"empty clouds {self.empty_clouds}")
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(TrackerNode, args)

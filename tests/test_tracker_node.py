@@ -1,0 +1,143 @@
+"""tracker_node as its own process over DDS: tracks against identities, malformed clouds skipped."""
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import spin_until
+
+PERIOD_S = 0.01
+N_PARTICLES = 40
+N_FRAMES = 30
+VELOCITY_MM = np.array([0.4, -0.15, 0.05])        # mm/frame
+MISSING_Z, NAN_ROWS, EMPTY = 12, 15, 20            # frames sent malformed / with 5 NaN rows / empty
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cloud(xyz_m, stamp_ns, fields=("x", "y", "z")):
+    from plen_locate.common.clouds import array_to_cloud
+
+    points = np.zeros(len(xyz_m), dtype=[(f, np.float32) for f in fields] + [("intensity", np.float32)])
+    for axis, name in enumerate(("x", "y", "z")):
+        if name in fields:
+            points[name] = xyz_m[:, axis]
+    return array_to_cloud(points, stamp_ns, "plen_camera_optical")
+
+
+def test_tracker_node_tracks_identities_and_skips_malformed_clouds(nodes, rclpy_context):
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import PointCloud2
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from plen_locate.common.qos import data_qos, diagnostics_qos
+    from plen_msgs.msg import Track, TrackArray
+
+    proc = nodes.start("plen_track", "tracker_node", ros_args=(
+        "--params-file", str(REPO / "ros2_ws/src/plen_track/config/tracker_node.yaml"),
+        "-p", f"frame_period_s:={PERIOD_S}", "-p", "search_radius_mm:=1.0", "-p", "trust_radius_mm:=0.15",
+        "-p", "prediction_radius_mm:=0.2", "-p", "neighbourhood_radius_mm:=4.0", "-p", "reorder_depth_frames:=3",
+        "-p", "reorder_max_wait_s:=0.3"))
+    node = rclpy.create_node("feeder", context=rclpy_context)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    publisher = node.create_publisher(PointCloud2, "/plen/particles", data_qos(50))
+    arrays, markers, diagnostics = [], [], []
+    node.create_subscription(TrackArray, "/plen/tracks", arrays.append, data_qos(100))
+    node.create_subscription(MarkerArray, "/plen/track_markers", markers.append, data_qos(100))
+    node.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, diagnostics_qos())
+    assert spin_until(node, lambda: publisher.get_subscription_count() > 0, 30.0, executor), nodes.log_of(proc)
+    time.sleep(0.5)   # let the node's publishers match our subscriptions too
+    executor.spin_once(timeout_sec=0.1)
+
+    rng = np.random.default_rng(31)
+    start_mm = rng.uniform([-10, -10, 290], [10, 10, 310], (N_PARTICLES, 3))
+    sent = {}                                          # stamp -> (ids, xyz_m as float32)
+    order = list(range(N_FRAMES))
+    order[5], order[6] = order[6], order[5]            # out of order (two locator shards)
+    order[17], order[18] = order[18], order[17]
+    stamp0 = 1_700_000_000_000_000_000
+    for k in order:
+        stamp = stamp0 + int(round(k * PERIOD_S * 1e9))
+        ids = rng.permutation(N_PARTICLES)
+        xyz_mm = start_mm[ids] + VELOCITY_MM * k + rng.normal(size=(N_PARTICLES, 3)) * [0.02, 0.02, 0.4]
+        xyz_m = (xyz_mm / 1000.0).astype(np.float32)
+        if k == MISSING_Z:
+            msg = _cloud(xyz_m, stamp, fields=("x", "y"))
+        elif k == EMPTY:
+            msg = _cloud(np.zeros((0, 3)), stamp)
+            ids, xyz_m = ids[:0], xyz_m[:0]
+        else:
+            if k == NAN_ROWS:
+                xyz_m[:5, 1] = np.nan
+            msg = _cloud(xyz_m, stamp)
+        sent[stamp] = (ids, xyz_m.astype(np.float64))
+        publisher.publish(msg)
+        spin_until(node, lambda: False, 0.03, executor)
+        if k == 25:   # a frame from long ago: late, must be dropped and counted
+            publisher.publish(_cloud(xyz_m, stamp0 + int(3 * PERIOD_S * 1e9)))
+    assert spin_until(node, lambda: len(arrays) >= N_FRAMES - 1, 20.0, executor), nodes.log_of(proc)
+    spin_until(node, lambda: False, 1.5, executor)     # diagnostics of the last frames
+
+    assert proc.poll() is None, nodes.log_of(proc)     # survived every bad cloud
+    stamps = [a.header.stamp.sec * 1_000_000_000 + a.header.stamp.nanosec for a in arrays]
+    assert stamps == sorted(stamps) and len(stamps) == N_FRAMES - 1       # reordered, missing-z frame skipped
+    assert all(a.header.frame_id == "plen_camera_optical" for a in arrays)
+    # frame indices: the frame lost to the missing z field leaves a gap in the index
+    indices = [a.frame_index for a in arrays]
+    assert indices == [k for k in range(N_FRAMES) if k != MISSING_Z]
+
+    # identities: each published measured position is one of the points sent in that frame
+    identity_of_track: dict[int, set] = {}
+    velocity_error = []
+    for array, stamp in zip(arrays, stamps):
+        ids, xyz_m = sent[stamp]
+        for track in array.tracks:
+            if track.state not in (Track.STATE_TENTATIVE, Track.STATE_PREDICTED):
+                continue
+            p = np.array([track.position.x, track.position.y, track.position.z])
+            valid = np.isfinite(xyz_m).all(axis=1)
+            d = np.linalg.norm(xyz_m[valid] - p, axis=1)
+            assert d.min() < 1e-9
+            identity_of_track.setdefault(track.id, set()).add(int(ids[valid][np.argmin(d)]))
+            if track.state == Track.STATE_PREDICTED:
+                v = np.array([track.velocity.x, track.velocity.y])
+                velocity_error.append(np.abs(v - VELOCITY_MM[:2] / 1000 / PERIOD_S).max())
+    pure = sum(len(s) == 1 for s in identity_of_track.values())
+    assert pure / len(identity_of_track) >= 0.97
+    # m/s from the mm/frame fit and the period (true in-plane speed 0.043 m/s)
+    assert np.median(velocity_error) < 0.0015
+    # the empty frame: tracks coast through it (predicted positions, no measurement)
+    empty = arrays[indices.index(EMPTY)]
+    assert sum(t.state == Track.STATE_COASTING for t in empty.tracks) >= 0.9 * N_PARTICLES
+    last = arrays[-1]
+    assert sum(t.state == Track.STATE_PREDICTED for t in last.tracks) >= 0.9 * N_PARTICLES
+
+    assert markers and markers[-1].markers[0].action == Marker.DELETEALL
+    strips = [m for m in markers[-1].markers[1:] if m.type == Marker.LINE_STRIP]
+    assert len(strips) >= 0.9 * N_PARTICLES and all(len(m.points) >= 2 for m in strips)
+
+    status = [s for d in diagnostics for s in d.status if s.name.endswith("tracker_node")][-1]
+    values = {kv.key: kv.value for kv in status.values}
+    assert values.get("skipped.missing_field") == "1"
+    assert values.get("skipped.nan_rows") == "5"
+    assert values.get("skipped.late_frames") == "1"
+    assert values.get("skipped.gap_frames") == "1"
+    assert values.get("empty_clouds") == "1"
+    node.destroy_node()
+
+
+def test_tracker_node_yaml_matches_declared_parameters():
+    from plen_track.tracker_node import PARAMS
+
+    text = yaml.safe_load((REPO / "ros2_ws/src/plen_track/config/tracker_node.yaml").read_text())
+    assert text == {"tracker_node": {"ros__parameters": {p.name: p.default for p in PARAMS}}}
+
+
+def test_tracker_node_refuses_bad_parameter(nodes):
+    proc = nodes.start("plen_track", "tracker_node", ros_args=("-p", "fit_points_max:=3"))
+    assert proc.wait(30) == 2
+    assert "fit_points_max" in nodes.log_of(proc)
