@@ -10,6 +10,7 @@ console_scripts = [
     "record = plen_driver.record:main",
     "demo = plen_driver.demo:main",
     "frame_sink = plen_driver.frame_sink:main",
+    "simulate = plen_driver.simulate:main",
 ]
 
 setup(
