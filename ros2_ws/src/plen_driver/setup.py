@@ -10,6 +10,7 @@ console_scripts = [
     "record = plen_driver.record:main",
     "demo = plen_driver.demo:main",
     "frame_sink = plen_driver.frame_sink:main",
+    "camera_node = plen_driver.camera_node:main",
     "simulate = plen_driver.simulate:main",
 ]
 
