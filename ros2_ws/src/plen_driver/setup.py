@@ -11,6 +11,7 @@ console_scripts = [
     "demo = plen_driver.demo:main",
     "frame_sink = plen_driver.frame_sink:main",
     "camera_node = plen_driver.camera_node:main",
+    "monitor = plen_driver.monitor:main",
     "simulate = plen_driver.simulate:main",
 ]
 
