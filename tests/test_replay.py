@@ -156,3 +156,40 @@ def test_ros2_run_resolves_our_executables_through_the_ament_index():
     result = subprocess.run([executable("plen_driver", "replay_node")],
                             capture_output=True, text=True, timeout=30)
     assert result.returncode == 2 and "parameter 'source' is empty" in result.stderr
+
+
+@pytest.mark.parametrize("flow_control", [True, False])
+def test_flow_control_keeps_a_slow_consumer_lossless(nodes, tmp_path, rclpy_context, flow_control):
+    """A consumer with a 2-deep queue that needs 30 ms per frame loses frames unless replay waits for it."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Header
+
+    from conftest import spin_until
+    from plen_locate.common.qos import data_qos
+
+    frames = make_frames(40, (256, 256), np.uint8)
+    stamps = write_image_bag(tmp_path / "bag", frames)
+    consumer = Node("slow_consumer", context=rclpy_context)
+    done_publisher = consumer.create_publisher(Header, "/plen/done", data_qos(10))
+    seen = []
+
+    def on_frame(msg):
+        time.sleep(0.03)
+        seen.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+        done_publisher.publish(msg.header)
+
+    consumer.create_subscription(Image, TOPIC, on_frame, data_qos(2))
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(consumer)
+    flow = ("-p", "flow_control_topic:=/plen/done", "-p", "max_in_flight:=2") if flow_control else ()
+    replay = nodes.start("plen_driver", "replay_node", ros_args=(
+        "-p", f"source:={tmp_path / 'bag'}", "-p", "rate:=0.0", *flow))
+    assert spin_until(consumer, lambda: replay.poll() is not None, 60, executor), nodes.log_of(replay)
+    spin_until(consumer, lambda: False, 1.0, executor)  # what is still queued
+    if flow_control:
+        assert seen == stamps, f"{len(seen)} of {len(stamps)} frames, log: {nodes.log_of(replay)}"
+    else:
+        assert len(seen) < len(stamps), "without flow control this consumer is expected to lose frames"
+    consumer.destroy_node()

@@ -7,6 +7,7 @@ that replay drops nothing. Unreadable frames are logged, counted (``/diagnostics
 """
 from __future__ import annotations
 
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -44,6 +45,13 @@ PARAMS = (
               "unacknowledged at any time.", minimum=2, maximum=10000,
               read_only=True),
     ParamSpec("shutdown_when_done", True, "End the process after the last frame was acknowledged."),
+    ParamSpec("flow_control_topic", "", "End-to-end flow control: a downstream topic whose messages carry the "
+              "frames' stamps (e.g. /plen/tracks); at most max_in_flight frames are published ahead of it. "
+              "Empty = off.", read_only=True),
+    ParamSpec("max_in_flight", 4, "Frames published but not yet seen on flow_control_topic.", minimum=1,
+              maximum=10000),
+    ParamSpec("flow_control_timeout_s", 10.0, "A frame not seen downstream after this long is counted as "
+              "'downstream_timeout' and no longer waited for.", minimum=0.1, maximum=3600.0),
 )
 
 
@@ -60,6 +68,9 @@ class ReplayConfig:
     wait_for_subscribers: int = 1
     qos_depth: int = 20
     shutdown_when_done: bool = True
+    flow_control_topic: str = ""
+    max_in_flight: int = 4
+    flow_control_timeout_s: float = 10.0
 
 
 class ReplayNode(PlenNode):
@@ -78,6 +89,7 @@ class ReplayNode(PlenNode):
         self.diagnostics = StageDiagnostics(self, expected_rate_hz=0.0)
         self.publisher = self.create_publisher(Image, self.config.topic, qos or data_qos(self.config.qos_depth))
         self.frames_published = 0
+        self.flow = DownstreamFlow(self, self.config) if self.config.flow_control_topic else None
         self.done = threading.Event()
         self._thread = threading.Thread(target=self._replay, name="replay", daemon=True)
         self._thread.start()
@@ -114,6 +126,8 @@ class ReplayNode(PlenNode):
                 first, last, period = span
                 stamp_shift_ns += last - first + period
             self.publisher.wait_for_all_acked(Duration(seconds=5))
+            if self.flow is not None:
+                self.flow.drain(self._stop)
             self.get_logger().info(
                 f"replay finished: {self.frames_published} frames published, "
                 f"{sum(self.diagnostics.skipped.values())} skipped")
@@ -151,8 +165,12 @@ class ReplayNode(PlenNode):
                 self.get_logger().error(f"skipping frame {frame.index}: {frame.error}")
                 continue
             self._pace(wall_start, frame)
+            if self.flow is not None and not self.flow.wait_for_room(self._stop):
+                break
             started = time.perf_counter()
             frame_id = self.config.frame_id or frame.frame_id or "plen_camera_optical"
+            if self.flow is not None:
+                self.flow.sent(frame.stamp_ns + stamp_shift_ns)
             self.publisher.publish(array_to_image(frame.pixels, frame.stamp_ns + stamp_shift_ns, frame_id))
             if self.config.rate == 0 and (self.frames_published + 1) % max(1, self.config.qos_depth // 2) == 0:
                 # flow control: never more than half the queue unacknowledged, so keep-last drops nothing
@@ -176,6 +194,74 @@ class ReplayNode(PlenNode):
         # context shutdown (which the replay thread itself triggers when done) destroys the node
         if self._thread is not None and threading.current_thread() is not self._thread:
             self._thread.join(timeout=2.0)
+
+
+class DownstreamFlow:
+    """Keeps replay at most ``max_in_flight`` frames ahead of a downstream topic.
+
+    Every message on the flow-control topic starts with a std_msgs/Header (PointCloud2,
+    TrackArray, Image...): only its stamp is read from the serialized bytes, so any such type
+    works. Frames never seen downstream (skipped by a stage) stop being waited for after
+    ``flow_control_timeout_s`` and are counted as ``downstream_timeout``.
+    """
+
+    def __init__(self, node: "ReplayNode", config: ReplayConfig):
+        self.node = node
+        self.config = config
+        self.pending: dict[int, float] = {}
+        self.condition = threading.Condition()
+        self.subscription = None
+        self.seen = 0
+        node.create_timer(0.2, self._subscribe_when_published)
+
+    def _subscribe_when_published(self) -> None:
+        if self.subscription is not None:
+            return
+        for topic, types in self.node.get_topic_names_and_types():
+            if topic == self.config.flow_control_topic:
+                from plen_driver.record import message_class
+                self.subscription = self.node.create_subscription(
+                    message_class(types[0]), topic, self._on_downstream, data_qos(100), raw=True)
+                self.node.get_logger().info(f"flow control on {topic} ({types[0]}), "
+                                            f"{self.config.max_in_flight} frames in flight")
+
+    def _on_downstream(self, data: bytes) -> None:
+        order = "<" if data[1] == 1 else ">"  # CDR encapsulation: 0x0001 little-endian
+        sec, nanosec = struct.unpack_from(order + "iI", data, 4)
+        with self.condition:
+            if self.pending.pop(sec * NS_PER_S + nanosec, None) is not None:
+                self.seen += 1
+            self.condition.notify_all()
+
+    def sent(self, stamp_ns: int) -> None:
+        with self.condition:
+            self.pending[stamp_ns] = time.monotonic()
+
+    def _expire(self) -> None:
+        limit = time.monotonic() - self.config.flow_control_timeout_s
+        for stamp, sent_at in list(self.pending.items()):
+            if sent_at < limit:
+                del self.pending[stamp]
+                self.node.diagnostics.skip("downstream_timeout")
+                self.node.get_logger().warning(f"frame {stamp} not seen on {self.config.flow_control_topic} "
+                                               f"after {self.config.flow_control_timeout_s} s")
+
+    def wait_for_room(self, stop: threading.Event) -> bool:
+        """Block until fewer than max_in_flight frames are pending (or the subscription exists)."""
+        with self.condition:
+            while not stop.is_set():
+                self._expire()
+                if self.subscription is not None and len(self.pending) < self.config.max_in_flight:
+                    return True
+                self.condition.wait(0.1)
+        return False
+
+    def drain(self, stop: threading.Event) -> None:
+        """Wait until every published frame was seen downstream or timed out."""
+        with self.condition:
+            while self.pending and not stop.is_set():
+                self._expire()
+                self.condition.wait(0.1)
 
 
 def main(args: list[str] | None = None) -> int:
