@@ -1,0 +1,298 @@
+"""2D particle-image location in a raw plenoptic frame (thesis 3.1 and 3.3.2-3.3.3).
+
+The steps, each vectorised over the whole frame or over all peaks at once:
+
+1. `WhiteCorrection`: divide the raw frame by the white image, so that intensities are fractions
+   of the white level at each pixel (removes the micro-lens vignetting that pulls centroids
+   towards the micro-image centre, 3.3.2); pixels where the white image is darker than
+   ``white_floor`` of its bright level (gaps between micro-images) are set to 0.
+2. `bandpass`: subtract the boxcar mean of eq. (13) (half width ``w``), clip at 0, and zero
+   everything at or below ``noise_threshold`` (the `bpass` step of the thesis without its
+   Gaussian, which it did not use either).
+3. `find_peaks`: local maxima above ``peak_threshold``, each the brightest pixel in its
+   (2h+1) x (2h+1) neighbourhood (a `cv2.dilate` comparison), away from the frame edge.
+4. `centroids`: intensity-weighted centroid, eq. (15)-(16), of the band-passed image in a
+   circular window of radius ``r'`` around each peak; optionally repeated with a soft-edged
+   window centred on the previous estimate (reduces the pull towards the peak pixel).
+
+Image coordinates follow plen's convention: x_px is the column, y_px the row, pixel centres at
+integer coordinates; arrays are indexed [row, col]. Intensities are fractions of the sensor's
+full scale divided by the normalised white image ("fraction of the white level").
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+#: percentile of the white image that defines its bright level (robust to hot pixels)
+WHITE_REFERENCE_PERCENTILE = 99.5
+
+
+def full_scale_of(dtype: np.dtype, bit_depth: int | None = None) -> float:
+    """Largest pixel value of a frame: ``2**bit_depth - 1``, else the integer dtype's maximum.
+
+    Float frames are taken as already scaled to [0, 1] (full scale 1).
+    """
+    if bit_depth:
+        return float(2 ** int(bit_depth) - 1)
+    dtype = np.dtype(dtype)
+    if np.issubdtype(dtype, np.integer):
+        return float(np.iinfo(dtype).max)
+    return 1.0
+
+
+#: percentile of the white image taken as the sensor's dark level (pixels between micro-images)
+WHITE_DARK_PERCENTILE = 1.0
+
+
+class WhiteCorrection:
+    """Per-pixel gain and offset that turn a raw frame into fractions of the white level.
+
+    ``corrected = (raw - dark) / (white - dark) * (white_ref - dark) / full_scale``: the dark
+    (black) level is removed from frame and white image alike before dividing; without that,
+    the dark offset divided by the dim rim of each micro-image becomes a bright ring of false
+    peaks.
+
+    Parameters
+    ----------
+    white : (H, W) array
+        Averaged white image (any dtype), [row=y, col=x].
+    white_floor : float
+        Pixels whose white signal (above dark) is below this fraction of the white image's
+        bright level get gain 0 (they lie between micro-images, or in their dark rim).
+    full_scale : float
+        Pixel value of a saturated frame pixel (255 for mono8, 65535 for mono16, 4095 for 12 bit).
+    usable_mask : (H, W) bool array, optional
+        Further pixels to ignore (False), e.g. those outside each lens's usable radius.
+    dark_level : float, optional
+        Dark level in the frame's pixel values; by default the `WHITE_DARK_PERCENTILE`
+        percentile of the white image (its gaps between micro-images), which assumes frame and
+        white image share the sensor's black level (same gain and black-level settings).
+    """
+
+    def __init__(self, white: np.ndarray, white_floor: float, full_scale: float,
+                 usable_mask: np.ndarray | None = None, dark_level: float | None = None):
+        white = np.asarray(white, dtype=np.float64)
+        if white.ndim != 2:
+            raise ValueError(f"white image must be 2-D, got shape {white.shape}")
+        if not np.all(np.isfinite(white)):
+            raise ValueError("white image holds non-finite values")
+        dark = float(np.percentile(white, WHITE_DARK_PERCENTILE)) if dark_level is None else float(dark_level)
+        signal = white - dark
+        reference = float(np.percentile(signal, WHITE_REFERENCE_PERCENTILE))
+        if reference <= 0:
+            raise ValueError("white image is black (its bright level does not exceed its dark level)")
+        normalised = signal / reference
+        valid = normalised >= max(white_floor, 1e-6)
+        if usable_mask is not None:
+            valid &= usable_mask
+        gain = np.zeros(white.shape, dtype=np.float64)
+        gain[valid] = 1.0 / (normalised[valid] * full_scale)
+        self.gain = gain.astype(np.float32)
+        self.offset = (gain * dark).astype(np.float32)
+        self.dark_level = dark
+        self.white_reference = reference
+        self.shape = white.shape
+
+    def scaled(self, factor: float) -> "WhiteCorrection":
+        """The same correction with gain and offset divided by ``factor`` (another full scale)."""
+        other = object.__new__(WhiteCorrection)
+        other.gain = (self.gain / np.float32(factor)).astype(np.float32)
+        other.offset = (self.offset / np.float32(factor)).astype(np.float32)
+        other.dark_level = self.dark_level
+        other.white_reference = self.white_reference
+        other.shape = self.shape
+        return other
+
+    def __call__(self, raw: np.ndarray) -> np.ndarray:
+        """The white-corrected frame as float32 (H, W)."""
+        if raw.shape != self.shape:
+            raise ValueError(f"frame is {raw.shape[1]}x{raw.shape[0]} px, white image {self.shape[1]}x{self.shape[0]} px")
+        if raw.dtype not in (np.uint8, np.uint16, np.float32):
+            raw = raw.astype(np.float32)
+        corrected = cv2.multiply(raw, self.gain, dtype=cv2.CV_32F)
+        return cv2.subtract(corrected, self.offset, dst=corrected)
+
+
+def bandpass(image: np.ndarray, half_width_px: int, noise_threshold: float) -> np.ndarray:
+    """Eq. (13) background removal: ``max(A - A_w, 0)``, zeroed where not above ``noise_threshold``.
+
+    Parameters
+    ----------
+    image : (H, W) float32
+    half_width_px : int
+        w of eq. (13); the boxcar is (2w+1) x (2w+1) px, larger than a particle image.
+    noise_threshold : float
+        Values at or below it (same units as ``image``) become 0.
+    """
+    size = 2 * int(half_width_px) + 1
+    background = cv2.boxFilter(image, -1, (size, size), borderType=cv2.BORDER_REFLECT)
+    result = cv2.subtract(image, background)
+    cv2.threshold(result, max(float(noise_threshold), 0.0), 0.0, cv2.THRESH_TOZERO, dst=result)
+    return result
+
+
+def find_peaks(image: np.ndarray, peak_threshold: float, half_width_px: int, edge_px: int) -> np.ndarray:
+    """Pixel-accurate local maxima (thesis 3.1.2).
+
+    A peak is a pixel above ``peak_threshold`` that equals the maximum of its
+    (2h+1) x (2h+1) neighbourhood; peaks within ``edge_px`` of the frame edge are dropped.
+
+    Returns
+    -------
+    (K, 2) int64 [x, y], sorted by row then column.
+    """
+    size = 2 * int(half_width_px) + 1
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (size, size))
+    dilated = cv2.dilate(image, kernel)
+    mask = cv2.compare(image, dilated, cv2.CMP_EQ)
+    strong = cv2.compare(image, float(peak_threshold), cv2.CMP_GT)
+    cv2.bitwise_and(mask, strong, dst=mask)
+    e = int(edge_px)
+    if e > 0:
+        mask[:e] = 0
+        mask[-e:] = 0
+        mask[:, :e] = 0
+        mask[:, -e:] = 0
+    points = cv2.findNonZero(mask)
+    if points is None:
+        return np.zeros((0, 2), dtype=np.int64)
+    return points.reshape(-1, 2).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class Centroids:
+    """Sub-pixel particle-image centroids.
+
+    Attributes
+    ----------
+    xy_px : (K, 2) float64 [x, y]
+    mass : (K,) float64
+        Sum of the band-passed intensity in the (final) window (fraction of white level x px).
+    size_px : (K,) float64
+        RMS radius of the intensity in the window about the centroid, px.
+    cut : (K,) bool
+        The window reached the micro-image aperture (only with aperture information).
+    kept_fraction : (K,) float64
+        Mass inside the aperture-symmetric window over the mass of the full window (1 for
+        images clear of the aperture border).
+    """
+
+    xy_px: np.ndarray
+    mass: np.ndarray
+    size_px: np.ndarray
+    cut: np.ndarray
+    kept_fraction: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.xy_px.shape[0])
+
+    def subset(self, keep: np.ndarray) -> "Centroids":
+        """The centroids selected by a boolean mask or index array."""
+        return Centroids(self.xy_px[keep], self.mass[keep], self.size_px[keep], self.cut[keep],
+                         self.kept_fraction[keep])
+
+
+class CentroidWindow:
+    """Intensity-weighted centroids (eq. 15-16) in a circular window, vectorised over all peaks.
+
+    Parameters
+    ----------
+    radius_px : float
+        r' of thesis 3.1.3: slightly larger than the particle image radius.
+    refine_iterations : int
+        Extra passes with a soft-edged window (weight falls linearly from 1 to 0 over the pixel
+        at the window edge) centred on the previous sub-pixel estimate; 0 is the thesis's
+        single pass centred on the peak pixel.
+
+    Notes
+    -----
+    Images cut by the micro-image border (the thesis's main error, 3.3.2): when lens centres
+    and the aperture radius are given, each pixel near the border is weighted by the smaller
+    of two fractions: of its own area inside the aperture and of its mirror image (through the
+    current centroid estimate) inside the aperture. The weighted region is then centrally
+    symmetric about the estimate, also at sub-pixel level, so the centroid of a symmetric spot
+    converges to its true centre instead of being pulled towards the lens centre; the cost is
+    the noise of the fewer pixels used (``kept_fraction``). The frame must keep the partly
+    covered rim pixels (aperture radius + 0.5 px). This needs refine iterations.
+    """
+
+    def __init__(self, radius_px: float, refine_iterations: int = 1):
+        self.radius_px = float(radius_px)
+        self.refine_iterations = int(refine_iterations)
+        # the soft window reaches half a pixel further than the hard one
+        reach = int(np.ceil(self.radius_px + (1.0 if self.refine_iterations else 0.0)))
+        dy, dx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
+        self.reach_px = reach
+        self.dx = dx.ravel().astype(np.float32)
+        self.dy = dy.ravel().astype(np.float32)
+        self.hard = ((self.dx ** 2 + self.dy ** 2) <= self.radius_px ** 2 + 1e-6).astype(np.float32)
+
+    def __call__(self, image: np.ndarray, peaks_xy: np.ndarray, lens_centres_px: np.ndarray | None = None,
+                 aperture_radius_px: float | None = None) -> Centroids:
+        """Centroids of ``peaks_xy`` ((K, 2) int [x, y], at least ``reach_px`` from the edge).
+
+        Parameters
+        ----------
+        image : (H, W) float32
+            Band-passed frame.
+        peaks_xy : (K, 2) int
+        lens_centres_px : (K, 2) float, optional
+            Centre of the micro-lens of each peak.
+        aperture_radius_px : float, optional
+            Radius of the usable micro-image; with ``lens_centres_px`` enables the
+            aperture-symmetric window for peaks near the border.
+        """
+        height, width = image.shape
+        n = peaks_xy.shape[0]
+        if n == 0:
+            z = np.zeros(0)
+            return Centroids(np.zeros((0, 2)), z, z, np.zeros(0, bool), z)
+        offsets = (self.dy.astype(np.int64) * width + self.dx.astype(np.int64))
+        base = peaks_xy[:, 1].astype(np.int64) * width + peaks_xy[:, 0]
+        values = image.ravel()[base[:, None] + offsets[None, :]]          # (K, P) float32
+        weights = values * self.hard
+        mass = weights.sum(axis=1)
+        safe = np.where(mass > 0, mass, 1.0)
+        ox = weights @ self.dx / safe
+        oy = weights @ self.dy / safe
+        near = np.zeros(n, dtype=bool)
+        cut = np.zeros(n, dtype=bool)
+        if lens_centres_px is not None and aperture_radius_px is not None:
+            # peak position relative to its lens centre
+            rx = (peaks_xy[:, 0] - lens_centres_px[:, 0]).astype(np.float32)
+            ry = (peaks_xy[:, 1] - lens_centres_px[:, 1]).astype(np.float32)
+            distance = np.hypot(rx, ry)
+            near = distance + self.reach_px * np.float32(1.5) > aperture_radius_px
+            cut = distance + self.radius_px > aperture_radius_px
+            rows = np.flatnonzero(near)
+            # pixel positions relative to the lens centre, for the rows near the border
+            px = rx[rows, None] + self.dx[None, :]
+            py = ry[rows, None] + self.dy[None, :]
+            # fraction of each pixel inside the aperture (linear across the rim pixel)
+            edge = np.float32(aperture_radius_px + 0.5)
+            coverage = np.clip(edge - np.sqrt(px * px + py * py), 0.0, 1.0)
+        iterations = max(self.refine_iterations, 2 if near.any() else 0)
+        kept = np.ones(n, dtype=np.float32)
+        for _ in range(iterations):
+            dist = np.sqrt((self.dx[None, :] - ox[:, None]) ** 2 + (self.dy[None, :] - oy[:, None]) ** 2)
+            window = np.clip(np.float32(self.radius_px + 0.5) - dist, 0.0, 1.0)
+            weights = window * values
+            if near.any():
+                # mirror of each pixel through the current estimate, relative to the lens centre
+                mx = 2.0 * (rx[rows] + ox[rows])[:, None] - px
+                my = 2.0 * (ry[rows] + oy[rows])[:, None] - py
+                symmetric = np.minimum(coverage, np.clip(edge - np.sqrt(mx * mx + my * my), 0.0, 1.0))
+                full = weights[rows].sum(axis=1)
+                weights[rows] *= symmetric
+                kept[rows] = weights[rows].sum(axis=1) / np.where(full > 0, full, 1.0)
+            mass = weights.sum(axis=1)
+            safe = np.where(mass > 0, mass, 1.0)
+            ox = weights @ self.dx / safe
+            oy = weights @ self.dy / safe
+        spread = weights @ (self.dx ** 2 + self.dy ** 2) / safe - (ox ** 2 + oy ** 2)
+        size = np.sqrt(np.maximum(spread, 0.0))
+        xy = np.column_stack([peaks_xy[:, 0] + ox.astype(np.float64), peaks_xy[:, 1] + oy.astype(np.float64)])
+        return Centroids(xy, mass.astype(np.float64), size.astype(np.float64), cut, kept.astype(np.float64))

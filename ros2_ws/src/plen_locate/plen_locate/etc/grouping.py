@@ -1,0 +1,223 @@
+"""Epipolar grouping, the ETC triangle criterion and the relative-residual filter (thesis 3.3.4-3.3.6).
+
+For a virtual point p at virtual depth v, its image in the lens centred at c is
+``x = c + (p - c) / v``, so for two lenses i, j the disparity of its images is
+``x_j - x_i = (1 - 1/v) (E_j - E_i)``: parallel to the baseline (the epipolar constraint, L_e
+of eq. 17 measures the deviation) with an along-baseline length fixed by v (used here for the
+valid depth range and for the consistency of the three edges of a triangle).
+
+All steps work on every particle image at once: images are sorted by lens, candidate pairs
+are generated for the six same-type neighbour lenses with index arithmetic, and the best
+candidate per (image, direction) is chosen by one lexsort. Links are kept only when mutual
+(each image is the other's best in that lens), which makes the ETC triangles of the lattice
+enumerable from a single vertex: triangle (L, L+n_k, L+n_{k+1}) for k in {0, 1} visits every
+lens triangle exactly once.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph
+
+
+@dataclass(frozen=True)
+class EpipolarLinks:
+    """The best mutual epipolar partner of every particle image in each of the six directions.
+
+    Attributes
+    ----------
+    partner : (K, 6) int64
+        Image index of the partner in the neighbour lens of direction k, -1 where none.
+    distance_px : (K, 6) float64
+        L_e of eq. (17) of that link (NaN where none).
+    disparity_px : (K, 6) float64
+        Along-baseline disparity of that link, ``(x_q - x_p) . e_k`` with e_k the unit baseline.
+    """
+
+    partner: np.ndarray
+    distance_px: np.ndarray
+    disparity_px: np.ndarray
+
+
+def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolerance_px: float,
+                   virtual_depth_min: float, virtual_depth_max: float) -> EpipolarLinks:
+    """Link each particle image to its best mutual partner in each same-type neighbour lens.
+
+    Parameters
+    ----------
+    xy_px : (K, 2) float64 [x, y]
+        Particle-image centroids.
+    lens : (K,) int64
+        Lens table index of each image (all valid, >= 0).
+    graph : LensGraph
+    tolerance_px : float
+        Largest L_e (eq. 17) of a link.
+    virtual_depth_min, virtual_depth_max : float
+        The implied virtual depth ``1 / (1 - s)``, ``s = disparity / baseline``, must lie in this
+        range (widened by the tolerance).
+
+    Notes
+    -----
+    With offsets ``o = x - c`` from the lens centres and the unit baseline e_k of direction k,
+    L_e of a pair is ``|t_q - t_p|`` with ``t = o x e_k`` (the offsets' component across the
+    baseline) and the along-baseline disparity is ``|E_k| + (o_q - o_p) . e_k``. Sorting the
+    images by (lens, t) turns the candidate search into two `searchsorted` calls per direction;
+    only the three forward directions are searched, each pair serving both of its ends.
+    """
+    k_images = xy_px.shape[0]
+    partner = np.full((k_images, N_DIRECTIONS), -1, dtype=np.int64)
+    distance = np.full((k_images, N_DIRECTIONS), np.nan)
+    disparity = np.full((k_images, N_DIRECTIONS), np.nan)
+    if k_images == 0:
+        return EpipolarLinks(partner, distance, disparity)
+    offset_x = xy_px[:, 0] - graph.centres_x[lens]
+    offset_y = xy_px[:, 1] - graph.centres_y[lens]
+    # lens blocks of the sort key must not overlap: |t| never exceeds a lens pitch
+    block = 4.0 * float(np.hypot(*graph.direction_vectors_px[0])) + 4.0 * tolerance_px
+    images = np.arange(k_images)
+    for k in range(3):
+        length = float(np.hypot(*graph.direction_vectors_px[k]))
+        ex, ey = graph.direction_vectors_px[k] / length
+        t = offset_x * ey - offset_y * ex
+        a = offset_x * ex + offset_y * ey
+        key = lens * block + t
+        order = np.argsort(key)
+        sorted_key = key[order]
+        neighbour = graph.neighbours[lens, k]
+        has = neighbour >= 0
+        p_all = images[has]
+        centre_key = neighbour[has] * block + t[has]
+        lo = np.searchsorted(sorted_key, centre_key - tolerance_px, side="left")
+        hi = np.searchsorted(sorted_key, centre_key + tolerance_px, side="right")
+        n = hi - lo
+        total = int(n.sum())
+        if total == 0:
+            continue
+        p = np.repeat(p_all, n)
+        first = np.cumsum(n) - n
+        q = order[np.repeat(lo - first, n) + np.arange(total)]
+        le = np.abs(t[q] - t[p])
+        along = length + a[q] - a[p]
+        ok = ((along >= (1.0 - 1.0 / virtual_depth_min) * length - tolerance_px)
+              & (along <= (1.0 - 1.0 / virtual_depth_max) * length + tolerance_px))
+        p, q, le, along = p[ok], q[ok], le[ok], along[ok]
+        if p.size == 0:
+            continue
+        # p is ascending: the best candidate of each p is the minimum of its run
+        run_start = np.flatnonzero(np.concatenate([[True], p[1:] != p[:-1]]))
+        run_min = np.minimum.reduceat(le, run_start)
+        forward = le == np.repeat(run_min, np.diff(np.append(run_start, le.size)))
+        best_of_q = np.full(k_images, np.inf)
+        np.minimum.at(best_of_q, q, le)
+        backward = le == best_of_q[q]
+        mutual = forward & backward
+        p, q, le, along = p[mutual], q[mutual], le[mutual], along[mutual]
+        back = k + 3
+        partner[p, k], partner[q, back] = q, p
+        distance[p, k], distance[q, back] = le, le
+        disparity[p, k], disparity[q, back] = along, along
+    return EpipolarLinks(partner, distance, disparity)
+
+
+@dataclass(frozen=True)
+class EtcGroups:
+    """Particle images grouped by the ETC criterion, one group per (particle, lens type).
+
+    Attributes
+    ----------
+    image : (M,) int64
+        Index of each member image in the input arrays (images in no triangle are absent).
+    group : (M,) int64
+        Group label 0..n_groups-1 of each member.
+    mean_distance_px : (M,) float64
+        Mean L_e over the member's links that lie in accepted triangles (eq. 18's L_e,i).
+    n_groups : int
+    n_triangles : int
+    """
+
+    image: np.ndarray
+    group: np.ndarray
+    mean_distance_px: np.ndarray
+    n_groups: int
+    n_triangles: int
+
+
+def etc_groups(links: EpipolarLinks, disparity_tolerance_px: float, error_filter_epsilon: float,
+               error_filter_floor_px: float, min_views: int) -> EtcGroups:
+    """Find the ETC triangles, join triangles sharing an image, apply eq. (18).
+
+    Parameters
+    ----------
+    links : EpipolarLinks
+    disparity_tolerance_px : float
+        Largest spread (max - min) of the along-baseline disparities of a triangle's three
+        edges (0: not checked).
+    error_filter_epsilon : float
+        Drop members whose mean L_e exceeds epsilon times the group mean (0: off).
+    error_filter_floor_px : float
+        Members with mean L_e below this are kept regardless of eq. (18).
+    min_views : int
+        Groups with fewer members after the filter are dropped.
+    """
+    partner, distance, disparity = links.partner, links.distance_px, links.disparity_px
+    k_images = partner.shape[0]
+    tri_p, tri_q, tri_r = [], [], []
+    tri_le = []
+    for k in (0, 1):
+        p = np.nonzero((partner[:, k] >= 0) & (partner[:, k + 1] >= 0))[0]
+        q = partner[p, k]
+        r = partner[p, k + 1]
+        closed = partner[q, k + 2] == r
+        p, q, r = p[closed], q[closed], r[closed]
+        if disparity_tolerance_px > 0:
+            d = np.stack([disparity[p, k], disparity[p, k + 1], disparity[q, k + 2]], axis=1)
+            consistent = d.max(axis=1) - d.min(axis=1) <= disparity_tolerance_px
+            p, q, r = p[consistent], q[consistent], r[consistent]
+        tri_p.append(p)
+        tri_q.append(q)
+        tri_r.append(r)
+        tri_le.append(np.stack([distance[p, k], distance[p, k + 1], distance[q, k + 2]], axis=1))
+    p = np.concatenate(tri_p)
+    q = np.concatenate(tri_q)
+    r = np.concatenate(tri_r)
+    le = np.concatenate(tri_le)
+    n_triangles = int(p.size)
+    empty = EtcGroups(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), 0, n_triangles)
+    if n_triangles == 0:
+        return empty
+
+    # unique links inside accepted triangles, and each member's mean L_e over them
+    a = np.concatenate([p, p, q])
+    b = np.concatenate([q, r, r])
+    edge_le = np.concatenate([le[:, 0], le[:, 1], le[:, 2]])
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    key = lo * k_images + hi
+    key, first = np.unique(key, return_index=True)
+    lo, hi, edge_le = lo[first], hi[first], edge_le[first]
+    degree = np.bincount(lo, minlength=k_images) + np.bincount(hi, minlength=k_images)
+    le_sum = np.bincount(lo, edge_le, minlength=k_images) + np.bincount(hi, edge_le, minlength=k_images)
+
+    graph = coo_matrix((np.ones(lo.size), (lo, hi)), shape=(k_images, k_images))
+    _, label = connected_components(graph, directed=False)
+    member = np.nonzero(degree > 0)[0]
+    mean_le = le_sum[member] / degree[member]
+    group = label[member]
+
+    if error_filter_epsilon > 0:
+        _, group = np.unique(group, return_inverse=True)
+        n = np.bincount(group)
+        group_mean = np.bincount(group, mean_le) / n
+        relative = mean_le / np.where(group_mean[group] > 0, group_mean[group], 1.0)
+        keep = (relative <= error_filter_epsilon) | (mean_le <= error_filter_floor_px)
+        member, mean_le, group = member[keep], mean_le[keep], group[keep]
+
+    _, group = np.unique(group, return_inverse=True)
+    size = np.bincount(group)
+    big = size[group] >= min_views
+    member, mean_le, group = member[big], mean_le[big], group[big]
+    uniq, group = np.unique(group, return_inverse=True)
+    return EtcGroups(member, group.astype(np.int64), mean_le, int(uniq.size), n_triangles)

@@ -1,0 +1,332 @@
+"""`EtcLocator`: raw plenoptic frame -> particle table, by the thesis's ETC method (3.3, 3.5).
+
+Built once from a calibration, a white image and an `EtcConfig` (lens tables, gain map and
+window offsets are precomputed); then `locate` takes one frame at a time. Every stage works on
+all pixels or all particle images at once; `last_timing_ms` holds the time of each stage of
+the last call and `last_counts` how many items survived each stage.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from plen_locate.etc.completion import complete, distinct_points
+from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
+from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, bandpass, find_peaks, full_scale_of
+from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
+from plen_locate.etc.lenses import LensGraph
+from plen_locate.etc.merge import Clusters, choose, cluster_estimates, weighted_mean
+from plen_locate.etc.triangulation import triangulate
+from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
+
+#: names of the stages in `EtcLocator.last_timing_ms`, in pipeline order
+STAGES = ("white", "bandpass", "peaks", "lenses", "centroids", "grouping", "triangulation", "merge")
+
+
+@dataclass(frozen=True)
+class ParticleImages:
+    """The particle images (2D centroids) of one frame that lie in a usable micro-image.
+
+    Attributes
+    ----------
+    xy_px : (K, 2) float64 [x, y]
+    mass : (K,) float64
+    lens : (K,) int64
+        Index into the locator's `LensGraph`.
+    cut : (K,) bool
+        The image reaches the usable micro-image border (see `BorderMode`).
+    """
+
+    xy_px: np.ndarray
+    mass: np.ndarray
+    lens: np.ndarray
+    cut: np.ndarray
+
+
+@dataclass(frozen=True)
+class TypeEstimates:
+    """One triangulated estimate per ETC group (per particle and lens type), before the merge.
+
+    Attributes
+    ----------
+    xy_px : (G, 2), virtual_depth : (G,), lens_type : (G,) int64, n_views : (G,) int64,
+    residual_px : (G,), intensity : (G,), xyz_mm : (G, 3) (NaN without a metric model),
+    source : (G,) int64 index of the group each estimate was solved from
+    """
+
+    xy_px: np.ndarray
+    virtual_depth: np.ndarray
+    lens_type: np.ndarray
+    n_views: np.ndarray
+    residual_px: np.ndarray
+    intensity: np.ndarray
+    xyz_mm: np.ndarray
+    source: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.lens_type.shape[0])
+
+    def subset(self, rows: np.ndarray) -> "TypeEstimates":
+        """The estimates at ``rows`` (their ``source`` indices are kept)."""
+        return TypeEstimates(*(getattr(self, f)[rows] for f in self.__dataclass_fields__))
+
+    def with_metric(self, xyz_mm: np.ndarray) -> "TypeEstimates":
+        """The same estimates with object-space positions."""
+        return TypeEstimates(self.xy_px, self.virtual_depth, self.lens_type, self.n_views, self.residual_px,
+                             self.intensity, xyz_mm, self.source)
+
+
+class EtcLocator:
+    """The ETC particle locator of one camera.
+
+    Parameters
+    ----------
+    calibration : plen_locate.calibration.Calibration
+        Needs the ``microlens`` section; with ``metric`` the table carries x_mm, y_mm, z_mm.
+    white : (H, W) array
+        Averaged white image of the same camera set-up, [row=y, col=x].
+    config : EtcConfig, optional
+
+    Raises
+    ------
+    ValueError
+        No micro-lens calibration, or a white image whose size differs from the sensor's.
+    """
+
+    def __init__(self, calibration, white: np.ndarray, config: EtcConfig | None = None):
+        if calibration.microlens is None:
+            raise ValueError("the calibration has no microlens section: run calibrate_mla first")
+        self.calibration = calibration
+        self.config = config or EtcConfig()
+        self.width_px = int(calibration.sensor.width_px)
+        self.height_px = int(calibration.sensor.height_px)
+        white = np.asarray(white)
+        if white.shape != (self.height_px, self.width_px):
+            raise ValueError(f"white image is {white.shape[1]}x{white.shape[0]} px, the calibration's sensor "
+                             f"{self.width_px}x{self.height_px} px")
+        self.microlens = calibration.microlens
+        self.metric = calibration.metric
+        self.graph = LensGraph(self.microlens, self.width_px, self.height_px)
+        self.usable_radius_px = float(self.config.usable_radius_px or self.microlens.radius_px)
+        # partly covered rim pixels stay: the white division restores them, the centroid weights them
+        mask = self.graph.disk_mask(self.width_px, self.height_px, self.usable_radius_px + 0.5)
+        self._white_unit = WhiteCorrection(white, self.config.white_floor, 1.0, usable_mask=mask)
+        self._gains: dict[float, WhiteCorrection] = {}
+        self.window = CentroidWindow(self.config.centroid_radius_px, self.config.centroid_refine_iterations)
+        self.edge_px = max(self.window.reach_px, self.config.peak_half_width_px) + 1
+        self.last_timing_ms: dict[str, float] = {}
+        self.last_counts: dict[str, int] = {}
+        self.last_images: ParticleImages | None = None
+        self.last_estimates: TypeEstimates | None = None
+
+    # ---- stages ---------------------------------------------------------------------------
+    def _correction(self, dtype: np.dtype) -> WhiteCorrection:
+        full_scale = full_scale_of(dtype, self.config.bit_depth or None)
+        correction = self._gains.get(full_scale)
+        if correction is None:
+            correction = self._gains[full_scale] = self._white_unit.scaled(full_scale)
+        return correction
+
+    def particle_images(self, frame: np.ndarray) -> ParticleImages:
+        """2D stages: white correction, band-pass, peaks, centroids, lens assignment."""
+        cfg = self.config
+        clock = _Clock(self.last_timing_ms)
+        frame = np.asarray(frame)
+        if frame.shape != (self.height_px, self.width_px):
+            raise ValueError(f"frame is {frame.shape[1]}x{frame.shape[0]} px, the calibration expects "
+                             f"{self.width_px}x{self.height_px} px")
+        corrected = self._correction(frame.dtype)(frame)
+        clock.lap("white")
+        filtered = bandpass(corrected, cfg.background_half_width_px, cfg.noise_threshold)
+        clock.lap("bandpass")
+        peaks = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px)
+        clock.lap("peaks")
+        peak_lens = self.graph.assign(peaks.astype(np.float64))
+        on_table = peak_lens >= 0
+        peaks, peak_lens = peaks[on_table], peak_lens[on_table]
+        centres = self.graph.centres_px[peak_lens]
+        clock.lap("lenses")
+        if cfg.border_mode is BorderMode.SYMMETRIC:
+            centroids = self.window(filtered, peaks, centres, self.usable_radius_px)
+        else:
+            centroids = self.window(filtered, peaks)
+        lens = peak_lens
+        offset = centroids.xy_px - centres
+        distance = np.hypot(offset[:, 0], offset[:, 1])
+        ok = (distance <= self.usable_radius_px) & (centroids.mass > 0)
+        if cfg.border_mode is BorderMode.SYMMETRIC:
+            cut = centroids.cut
+            ok &= centroids.kept_fraction >= cfg.border_min_kept_fraction
+        else:
+            cut = distance + cfg.particle_radius_px > self.usable_radius_px
+        if cfg.border_mode is BorderMode.REJECT:
+            ok &= ~cut
+        images = ParticleImages(centroids.xy_px[ok], centroids.mass[ok], lens[ok], cut[ok])
+        clock.lap("centroids")
+        self.last_counts.update(peaks=int(peaks.shape[0]), images=int(ok.sum()), cut=int(images.cut.sum()))
+        return images
+
+    def type_estimates(self, images: ParticleImages) -> TypeEstimates:
+        """3D stages: epipolar links, ETC groups, eq. (18), robust triangulation, metric."""
+        cfg = self.config
+        clock = _Clock(self.last_timing_ms, start=time.perf_counter())
+        links = epipolar_links(images.xy_px, images.lens, self.graph, cfg.epipolar_tolerance_px,
+                               cfg.virtual_depth_min, cfg.virtual_depth_max)
+        groups = etc_groups(links, cfg.disparity_tolerance_px, cfg.error_filter_epsilon,
+                            cfg.error_filter_floor_px, cfg.min_views)
+        clock.lap("grouping")
+        estimates = self._triangulate(images, groups)
+        clock.lap("triangulation")
+        self.last_counts.update(triangles=groups.n_triangles, groups=groups.n_groups, estimates=len(estimates))
+        return estimates
+
+    def _triangulate(self, images: ParticleImages, groups: EtcGroups) -> TypeEstimates:
+        cfg = self.config
+        seeds = self._solve(images, groups.image, groups.group, groups.n_groups)
+        if cfg.completion and len(seeds):
+            keep = distinct_points(seeds.xy_px, seeds.virtual_depth, seeds.lens_type, seeds.n_views,
+                                   cfg.completion_tolerance_px, cfg.completion_tolerance_px / 10.0)
+            seeds = seeds.subset(keep)
+            radius = cfg.completion_radius_px or self.usable_radius_px
+            for _ in range(cfg.completion_rounds):
+                completion = complete(self.graph, seeds.xy_px, seeds.virtual_depth, seeds.lens_type,
+                                      images.xy_px, images.lens, radius, cfg.completion_tolerance_px)
+                solved = self._solve(images, completion.image, completion.group, len(seeds))
+                expected = completion.expected[solved.source]
+                support = solved.n_views / np.maximum(expected, 1)
+                seeds = solved
+            estimates = seeds.subset(np.flatnonzero(support >= cfg.min_support))
+        else:
+            estimates = seeds
+        if self.metric is not None and len(estimates):
+            x_mm, y_mm, z_mm = self.metric.image_to_object(estimates.xy_px[:, 0], estimates.xy_px[:, 1],
+                                                           estimates.virtual_depth, estimates.lens_type)
+            estimates = estimates.with_metric(np.column_stack([x_mm, y_mm, z_mm]))
+        return estimates
+
+    def _solve(self, images: ParticleImages, member: np.ndarray, group: np.ndarray, n_groups: int) -> TypeEstimates:
+        """Robust triangulation of groups of particle images (one lens type per group)."""
+        cfg = self.config
+        xy = images.xy_px[member]
+        lens = images.lens[member]
+        centres = self.graph.centres_px[lens]
+        cut = images.cut[member]
+        weight = np.ones(member.size)
+        if cfg.border_mode is BorderMode.EXCLUDE:
+            weight[cut] = 0.0
+        elif cfg.border_mode is BorderMode.WEIGHT:
+            weight[cut] = cfg.border_weight
+        base = weight
+        solution = triangulate(group, n_groups, xy, centres, base)
+        # one view per lens: the best fitting one
+        residual = np.where(np.isfinite(solution.residual_px), solution.residual_px, np.inf)
+        order = np.lexsort((residual, lens, group))
+        same = (group[order][1:] == group[order][:-1]) & (lens[order][1:] == lens[order][:-1])
+        base = base.copy()
+        base[order[1:][same]] = 0.0
+        # iteratively reweighted least squares with Cauchy weights: contaminated views fade out
+        scale = cfg.robust_scale_px
+        weight = base
+        for _ in range(cfg.robust_iterations):
+            solution = triangulate(group, n_groups, xy, centres, weight)
+            residual = np.where(np.isfinite(solution.residual_px), solution.residual_px, np.inf)
+            weight = base / (1.0 + (residual / scale) ** 2)
+        residual = np.where(np.isfinite(solution.residual_px), solution.residual_px, np.inf)
+        weight = np.where(residual > cfg.outlier_residual_px, 0.0, weight)
+        solution = triangulate(group, n_groups, xy, centres, weight)
+        v = solution.virtual_depth
+        good = (solution.n_views >= cfg.min_views) & np.isfinite(v) \
+            & (v >= cfg.virtual_depth_min) & (v <= cfg.virtual_depth_max)
+        used = weight > 0
+        n_used = np.bincount(group, used.astype(np.float64), minlength=n_groups)
+        intensity = np.bincount(group, np.where(used, images.mass[member], 0.0), minlength=n_groups) \
+            / np.maximum(n_used, 1)
+        lens_type = np.zeros(n_groups, dtype=np.int64)
+        lens_type[group] = self.graph.types[lens]
+        keep = np.flatnonzero(good)
+        return TypeEstimates(solution.xy_px[keep], v[keep], lens_type[keep], solution.n_views[keep],
+                             solution.rms_px[keep], intensity[keep], np.full((keep.size, 3), np.nan), keep)
+
+    def merge(self, estimates: TypeEstimates) -> np.ndarray:
+        """Thesis 3.5: one row per particle (see `plen_locate.particles`)."""
+        cfg = self.config
+        n = len(estimates)
+        rule = cfg.best_estimate
+        if rule is BestEstimate.NONE or n == 0:
+            return _table(estimates, np.arange(n))
+        if self.metric is not None:
+            clusters = cluster_estimates(estimates.xyz_mm, estimates.lens_type, cfg.merge_xy_mm, cfg.merge_z_mm)
+        else:
+            position = np.column_stack([estimates.xy_px, estimates.virtual_depth])
+            clusters = cluster_estimates(position, estimates.lens_type, cfg.merge_xy_px, cfg.merge_virtual_depth)
+        if rule is BestEstimate.MEAN:
+            return _mean_table(estimates, clusters)
+        return _table(estimates, choose(clusters, rule, estimates.residual_px, estimates.intensity))
+
+    def locate(self, frame: np.ndarray) -> np.ndarray:
+        """Particle table (`plen_locate.particles.PARTICLE_TABLE_DTYPE`) of one raw frame.
+
+        Parameters
+        ----------
+        frame : (H, W) uint8 / uint16 array (or float in [0, 1]), [row=y, col=x]
+
+        Raises
+        ------
+        ValueError
+            A frame whose size differs from the calibration's sensor.
+        """
+        self.last_timing_ms = {}
+        self.last_counts = {}
+        images = self.particle_images(frame)
+        estimates = self.type_estimates(images)
+        start = time.perf_counter()
+        table = self.merge(estimates)
+        self.last_timing_ms["merge"] = 1e3 * (time.perf_counter() - start)
+        self.last_counts["particles"] = int(table.shape[0])
+        self.last_images = images
+        self.last_estimates = estimates
+        return table
+
+
+def _table(estimates: TypeEstimates, rows: np.ndarray) -> np.ndarray:
+    table = empty_particle_table(rows.size)
+    table["x_mm"], table["y_mm"], table["z_mm"] = estimates.xyz_mm[rows].T
+    table["x_px"], table["y_px"] = estimates.xy_px[rows].T
+    table["virtual_depth"] = estimates.virtual_depth[rows]
+    table["lens_type"] = estimates.lens_type[rows]
+    table["n_views"] = np.minimum(estimates.n_views[rows], np.iinfo(np.uint16).max)
+    table["residual_px"] = estimates.residual_px[rows]
+    table["intensity"] = estimates.intensity[rows]
+    return table
+
+
+def _mean_table(estimates: TypeEstimates, clusters: Clusters) -> np.ndarray:
+    values = np.column_stack([estimates.xyz_mm, estimates.xy_px, estimates.virtual_depth, estimates.residual_px,
+                              estimates.intensity])
+    mean = weighted_mean(clusters, values, estimates.residual_px)
+    size = np.bincount(clusters.label, minlength=clusters.n_clusters)
+    table = empty_particle_table(clusters.n_clusters)
+    for k, name in enumerate(("x_mm", "y_mm", "z_mm", "x_px", "y_px", "virtual_depth", "residual_px", "intensity")):
+        table[name] = mean[:, k]
+    lens_type = np.full(clusters.n_clusters, MERGED_LENS_TYPE, dtype=np.int64)
+    alone = np.flatnonzero(size[clusters.label] == 1)
+    lens_type[clusters.label[alone]] = estimates.lens_type[alone]
+    table["lens_type"] = lens_type
+    views = np.bincount(clusters.label, estimates.n_views.astype(np.float64), minlength=clusters.n_clusters)
+    table["n_views"] = np.minimum(views, np.iinfo(np.uint16).max).astype(np.uint16)
+    return table
+
+
+class _Clock:
+    """Adds the seconds since the last lap to a stage's entry (ms)."""
+
+    def __init__(self, timing: dict[str, float], start: float | None = None):
+        self.timing = timing
+        self.last = time.perf_counter() if start is None else start
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.timing[stage] = self.timing.get(stage, 0.0) + 1e3 * (now - self.last)
+        self.last = now
