@@ -166,6 +166,8 @@ class AdvectedFlow(Flow):
         Log-normal sigma of the per-particle brightness (illumination, scattering).
     substeps : int
         RK4 steps per frame.
+    history : int
+        Frames kept in memory (and checkpoint interval).
     """
 
     def __init__(self, volume_mm, n_particles: int, seed: int, diameter_range_mm=(0.05, 0.05),
@@ -345,8 +347,7 @@ class VortexRingFlow(AdvectedFlow):
     Notes
     -----
     The ring translates at the field's own velocity at its core centre-line (for the
-    regularised kernel ~ Gamma / (4 pi R) (ln(8 R / a) - 1/2)), integrated with the
-    particles.
+    Rosenhead-Moore kernel and a thin core, Gamma / (4 pi R) (ln(8 R / a) - 1)).
     """
 
     name = "vortex_ring"
@@ -355,7 +356,7 @@ class VortexRingFlow(AdvectedFlow):
                  core_radius_mm: float | None = None, circulation_mm2_per_frame: float | None = None,
                  start_centre_mm=None, viscosity_mm2_per_frame: float = 0.0, translation_fraction: float = 1.0 / 300,
                  diameter_range_mm=(0.5, 0.6), brightness_spread: float = 0.2, substeps: int = 4,
-                 n_nodes: int = 128):
+                 n_nodes: int = 128, history: int = 256):
         volume = _volume(volume_mm)
         extent = float(np.min(volume[:, 1] - volume[:, 0]))
         self.ring_radius_mm = float(ring_radius_mm) if ring_radius_mm else 0.2 * extent
@@ -369,8 +370,7 @@ class VortexRingFlow(AdvectedFlow):
         if start_centre_mm is None:
             start_centre_mm = [volume[0, 0] + 0.25 * (volume[0, 1] - volume[0, 0]), volume[1].mean(), volume[2].mean()]
         self.start_centre_mm = np.asarray(start_centre_mm, dtype=np.float64).reshape(3)
-        self._centres = {0: self.start_centre_mm.copy()}
-        super().__init__(volume, n_particles, seed, diameter_range_mm, brightness_spread, substeps)
+        super().__init__(volume, n_particles, seed, diameter_range_mm, brightness_spread, substeps, history)
 
     def core_mm(self, t_frames: float) -> float:
         """Core size a(t) (mm)."""
@@ -478,7 +478,7 @@ class DropletFlow(AdvectedFlow):
     def __init__(self, volume_mm, n_particles: int = 1000, seed: int = 0, droplet_radius_mm: float | None = None,
                  rise_speed_mm_per_frame: float | None = None, viscosity_ratio: float = 0.04,
                  start_centre_mm=None, diameter_range_mm=(0.04, 0.04), brightness_spread: float = 0.2,
-                 substeps: int = 4):
+                 substeps: int = 4, history: int = 256):
         volume = _volume(volume_mm)
         size = volume[:, 1] - volume[:, 0]
         self.droplet_radius_mm = float(droplet_radius_mm) if droplet_radius_mm else 0.25 * size[1]
@@ -492,7 +492,7 @@ class DropletFlow(AdvectedFlow):
             start_centre_mm = [volume[0, 1] + self.droplet_radius_mm, volume[1].mean() - 0.5 * size[1] / 6.0,
                                volume[2, 0] - self.droplet_radius_mm / 3.0]
         self.start_centre_mm = np.asarray(start_centre_mm, dtype=np.float64).reshape(3)
-        super().__init__(volume, n_particles, seed, diameter_range_mm, brightness_spread, substeps)
+        super().__init__(volume, n_particles, seed, diameter_range_mm, brightness_spread, substeps, history)
 
     def centre_mm(self, t_frames: float) -> np.ndarray:
         """Droplet centre (mm) at time t (frames)."""
@@ -512,6 +512,7 @@ FLOW_NAMES = ("fixed_field_y", "fixed_field_z", "vortex_ring", "droplet")
 
 #: the thesis's fixed-field test was sized for a 60 mm volume; other volumes scale its numbers
 _THESIS_FIXED_FIELD_EXTENT_MM = 60.0
+_THESIS_DOT_SPACING_MM = 5.927
 
 
 def make_flow(name: str, volume_mm, *, n_particles: int = 1000, seed: int = 0, n_frames: int = 101,
@@ -534,9 +535,9 @@ def make_flow(name: str, volume_mm, *, n_particles: int = 1000, seed: int = 0, n
 
     Notes
     -----
-    Fixed field (thesis 5.1): dot pitch = x extent / 10.12 (5.927 mm in 60 mm), dot
-    diameter = pitch / 20, steps 0.5 mm in y or 0.1 mm towards the camera for a 60 mm
-    volume, scaled with the volume's x extent otherwise. ``fixed_field_y`` stands at mid
+    Fixed field (thesis 5.1): dot pitch 5.927 mm, dot diameter = pitch / 20, steps 0.5 mm
+    in y or 0.1 mm towards the camera, for a 60 mm wide volume; all scaled with the
+    volume's x extent otherwise (0.59 mm pitch in the 6 mm micro volume). ``fixed_field_y`` stands at mid
     depth; ``fixed_field_z`` starts 2 % of the depth in front of the far face.
     """
     volume = _volume(volume_mm)
@@ -545,7 +546,7 @@ def make_flow(name: str, volume_mm, *, n_particles: int = 1000, seed: int = 0, n
     if name in ("fixed_field_y", "fixed_field_z"):
         size = volume[:, 1] - volume[:, 0]
         scale = size[0] / _THESIS_FIXED_FIELD_EXTENT_MM
-        spacing = overrides.pop("spacing_mm", size[0] / 10.12)
+        spacing = overrides.pop("spacing_mm", _THESIS_DOT_SPACING_MM * scale)
         dot = overrides.pop("dot_diameter_mm", spacing / 20.0)
         if name == "fixed_field_y":
             step = np.asarray(overrides.pop("step_mm", (0.0, 0.5 * scale, 0.0)), dtype=np.float64)

@@ -33,6 +33,7 @@ integer coordinates, arrays indexed [row=y, col=x]; electrons (e-) inside, DN ou
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
@@ -462,6 +463,53 @@ def _spot_profile(r, rho, sigma):
     return np.where(small, gauss, disc)
 
 
+@functools.lru_cache(maxsize=4)
+def _lens_maps_cached(key, centres_bytes: bytes, types_bytes: bytes):
+    centres = np.frombuffer(centres_bytes, dtype=np.float64).reshape(-1, 2)
+    types = np.frombuffer(types_bytes, dtype=np.int8)
+    (_, _, _, radius, width, height, vignetting_strength, cos4, image_distance_mm, principal_point,
+     pixel_size_mm) = key
+    # Stamp every lens's disc (plus the anti-aliased rim) on its pixel window; where two
+    # windows meet (radius close to pitch / 2) the nearer centre owns the pixel.
+    half = int(np.ceil(radius)) + 1
+    offsets = np.arange(-half, half + 1)
+    ox, oy = (g.ravel() for g in np.meshgrid(offsets, offsets))
+    base = np.rint(centres).astype(np.int64)
+    px = base[:, 0, None] + ox[None, :]
+    py = base[:, 1, None] + oy[None, :]
+    distance = np.hypot(px - centres[:, 0, None], py - centres[:, 1, None])
+    keep = (px >= 0) & (px < width) & (py >= 0) & (py < height) & (distance < radius + 0.5)
+    lens_of = np.broadcast_to(np.arange(centres.shape[0])[:, None], px.shape)[keep]
+    flat = (py * width + px)[keep]
+    distance = distance[keep]
+    nearest = np.full(height * width, np.inf)
+    np.minimum.at(nearest, flat, distance)
+    win = distance <= nearest[flat]
+    owner = np.full(height * width, -1, dtype=np.int32)
+    owner[flat[win]] = lens_of[win]
+    aperture = np.zeros(height * width, dtype=np.float32)
+    aperture[flat[win]] = np.clip(radius - distance[win] + 0.5, 0.0, 1.0)
+    radial = np.zeros(height * width, dtype=np.float32)
+    radial[flat[win]] = np.minimum(distance[win] / radius, 1.0)
+    lens_type = np.where(owner >= 0, types[np.maximum(owner, 0)], 0)
+    strength = np.asarray(vignetting_strength, dtype=np.float32)[lens_type]
+    vignetting = (1.0 - strength * radial**2).astype(np.float32)
+    if cos4:
+        gx, gy = np.meshgrid(np.arange(width) - principal_point[0], np.arange(height) - principal_point[1])
+        tan2 = (np.hypot(gx, gy).ravel() * pixel_size_mm / image_distance_mm) ** 2
+        vignetting *= (1.0 / (1.0 + tan2) ** 2).astype(np.float32)
+    transmission = (aperture * vignetting).astype(np.float32)
+    for array in (owner, aperture, transmission):
+        array.flags.writeable = False
+    return owner, aperture, transmission
+
+
+def _lens_maps(key, centres: np.ndarray, types: np.ndarray):
+    """Per-pixel owner / aperture / transmission maps, cached per lattice and sensor (read-only)."""
+    return _lens_maps_cached(key, np.ascontiguousarray(centres, dtype=np.float64).tobytes(),
+                             np.ascontiguousarray(types, dtype=np.int8).tobytes())
+
+
 class SyntheticCamera:
     """A synthetic R5: renders raw frames and white images with exact ground truth.
 
@@ -477,7 +525,8 @@ class SyntheticCamera:
     Notes
     -----
     Construction precomputes, for every pixel, the lens that owns it, the aperture
-    coverage (anti-aliased disc edge) and the vignetting (about 1 s, 50 MB for 2048^2).
+    coverage (anti-aliased disc edge) and the vignetting (about 1 s, 50 MB for 2048^2;
+    cached for the last four lattices, read-only).
     Requires ``radius_px <= pitch / 2`` (non-overlapping micro-images, thesis Fig. 2).
     """
 
@@ -536,8 +585,7 @@ class SyntheticCamera:
 
     # ---- precomputed per-pixel maps -----------------------------------------------------
     def _build_lens_maps(self) -> None:
-        width, height, radius = self.width_px, self.height_px, self.radius_px
-        table = self.microlens.lenses(width, height, margin_px=-(radius + 1.0))
+        table = self.microlens.lenses(self.width_px, self.height_px, margin_px=-(self.radius_px + 1.0))
         self.lens_ij = table.ij
         self.lens_centres_px = table.centres_px
         self.lens_types = table.types
@@ -546,41 +594,12 @@ class SyntheticCamera:
         self._lens_index = np.full((int(span[0]), int(span[1])), -1, dtype=np.int64)
         local = table.ij - self._ij_lo
         self._lens_index[local[:, 0], local[:, 1]] = np.arange(len(table))
-
-        # Stamp every lens's disc (plus the anti-aliased rim) on its pixel window; where two
-        # windows meet (radius close to pitch / 2) the nearer centre owns the pixel.
-        half = int(np.ceil(radius)) + 1
-        offsets = np.arange(-half, half + 1)
-        ox, oy = (g.ravel() for g in np.meshgrid(offsets, offsets))
-        base = np.rint(self.lens_centres_px).astype(np.int64)
-        px = base[:, 0, None] + ox[None, :]
-        py = base[:, 1, None] + oy[None, :]
-        distance = np.hypot(px - self.lens_centres_px[:, 0, None], py - self.lens_centres_px[:, 1, None])
-        keep = (px >= 0) & (px < width) & (py >= 0) & (py < height) & (distance < radius + 0.5)
-        lens_of = np.broadcast_to(np.arange(len(table))[:, None], px.shape)[keep]
-        flat = (py * width + px)[keep]
-        distance = distance[keep]
-        nearest = np.full(height * width, np.inf)
-        np.minimum.at(nearest, flat, distance)
-        win = distance <= nearest[flat]
-        owner = np.full(height * width, -1, dtype=np.int32)
-        owner[flat[win]] = lens_of[win]
-        aperture = np.zeros(height * width, dtype=np.float32)
-        aperture[flat[win]] = np.clip(radius - distance[win] + 0.5, 0.0, 1.0)
-        radial = np.zeros(height * width, dtype=np.float32)
-        radial[flat[win]] = np.minimum(distance[win] / radius, 1.0)
-        xs = np.arange(width, dtype=np.float64)
-        types = np.where(owner >= 0, self.lens_types[np.maximum(owner, 0)], 0)
-        strength = np.asarray(self.optics.lens_vignetting, dtype=np.float32)[types]
-        vignetting = (1.0 - strength * radial**2).astype(np.float32)
-        if self.optics.main_lens_cos4:
-            centre = self.metric.principal_point_px
-            gx, gy = np.meshgrid(xs - centre[0], np.arange(height) - centre[1])
-            tan2 = (np.hypot(gx, gy).ravel() * self.metric.pixel_size_mm / self.metric.main_lens_image_distance_mm) ** 2
-            vignetting *= (1.0 / (1.0 + tan2) ** 2).astype(np.float32)
-        self.owner = owner  # flat (H*W,) lens index per pixel, -1 in the gaps
-        self.aperture = aperture  # flat (H*W,) aperture coverage in [0, 1]
-        self.transmission = (aperture * vignetting).astype(np.float32)  # flat: what a white field gives
+        key = (tuple(self.microlens.origin_px), tuple(self.microlens.a1_px), tuple(self.microlens.a2_px),
+               self.radius_px, self.width_px, self.height_px, self.optics.lens_vignetting,
+               self.optics.main_lens_cos4, float(self.metric.main_lens_image_distance_mm),
+               tuple(self.metric.principal_point_px), float(self.metric.pixel_size_mm))
+        # flat (H*W,) maps: owning lens (-1 in the gaps), aperture coverage, white-field response
+        self.owner, self.aperture, self.transmission = _lens_maps(key, table.centres_px, table.types)
 
     def _lookup_lens(self, ij) -> np.ndarray:
         local = np.asarray(ij, dtype=np.int64) - self._ij_lo
