@@ -100,3 +100,24 @@ def test_cloud_errors_and_empty():
     assert error.value.kind == "buffer"
     empty = cloud_to_array(array_to_cloud(np.zeros(0, PARTICLE_DTYPE), 0, "f"))
     assert empty.shape == (0,) and set(PARTICLE_DTYPE.names) <= set(empty.dtype.names)
+
+
+def test_depth_map_32fc1_round_trip_and_big_endian():
+    from plen_locate.common.images import DEPTH_ENCODINGS
+
+    depth = RNG.uniform(1.5, 12.0, size=(9, 11)).astype(np.float32)
+    depth[0, :3] = 0.0  # no depth
+    depth[1, 0] = np.nan
+    msg = array_to_image(depth, 42, "plen_camera_optical")
+    assert msg.encoding == "32FC1" and msg.step == 11 * 4
+    back = image_to_array(msg, encodings=DEPTH_ENCODINGS)
+    assert back.dtype == np.float32 and np.array_equal(back, depth, equal_nan=True)
+    big = _image(depth.astype(">f4").tobytes(), 9, 11, 44, "32FC1", big=1)
+    assert np.array_equal(image_to_array(big, encodings=DEPTH_ENCODINGS), depth, equal_nan=True)
+    # raw-frame callers keep refusing depth maps, depth callers refuse raw frames
+    with pytest.raises(ImageFormatError, match="32FC1") as error:
+        image_to_array(msg)
+    assert error.value.kind == "encoding"
+    with pytest.raises(ImageFormatError, match="mono8") as error:
+        image_to_array(array_to_image(np.zeros((4, 6), np.uint8), 0, "f"), encodings=DEPTH_ENCODINGS)
+    assert error.value.kind == "encoding"

@@ -1,4 +1,4 @@
-"""sensor_msgs/Image <-> numpy for the raw frames plen handles (mono8, mono16).
+"""sensor_msgs/Image <-> numpy for the raw frames plen handles (mono8, mono16) and depth maps (32FC1).
 
 `array_to_image` fills ``msg.data`` through ``array.array('B').frombytes``: assigning a numpy
 array to ``msg.data`` makes rclpy copy it element by element (about 220 ms for 4 MB, against
@@ -14,8 +14,10 @@ from sensor_msgs.msg import Image
 
 from plen_locate.common.stamps import ns_to_stamp
 
-#: encodings plen accepts, with their numpy dtype (native order; byte order from the message)
+#: encodings plen accepts as raw frames, with their numpy dtype (native order; byte order from the message)
 ENCODINGS = {"mono8": np.dtype(np.uint8), "mono16": np.dtype(np.uint16)}
+#: encodings of depth maps (refocus inputs: one float32 virtual depth per pixel)
+DEPTH_ENCODINGS = {"32FC1": np.dtype(np.float32)}
 
 
 class ImageFormatError(ValueError):
@@ -29,17 +31,19 @@ class ImageFormatError(ValueError):
         self.kind = kind
 
 
-def image_to_array(msg: Image, expected_shape: tuple[int, int] | None = None) -> np.ndarray:
-    """Return the pixels of a mono8/mono16 image as an (height, width) array [row=y, col=x].
+def image_to_array(msg: Image, expected_shape: tuple[int, int] | None = None,
+                   encodings: dict[str, np.dtype] = ENCODINGS) -> np.ndarray:
+    """Return the pixels of a one-channel image as an (height, width) array [row=y, col=x].
 
     The array is a view on the message buffer where the layout allows (read-only); copy it
-    before writing. Raises `ImageFormatError` for an unsupported encoding, a buffer shorter
-    than ``step * height``, a step shorter than a row, or a size other than ``expected_shape``
+    before writing. Raises `ImageFormatError` for an encoding not in ``encodings`` (raw frames
+    by default; pass `DEPTH_ENCODINGS` for 32FC1 depth maps), a buffer shorter than
+    ``step * height``, a step shorter than a row, or a size other than ``expected_shape``
     (height, width) when that is given.
     """
-    dtype = ENCODINGS.get(msg.encoding)
+    dtype = encodings.get(msg.encoding)
     if dtype is None:
-        raise ImageFormatError("encoding", f"encoding '{msg.encoding}' is not one of {sorted(ENCODINGS)}")
+        raise ImageFormatError("encoding", f"encoding '{msg.encoding}' is not one of {sorted(encodings)}")
     height, width, step = int(msg.height), int(msg.width), int(msg.step)
     if expected_shape is not None and (height, width) != tuple(expected_shape):
         raise ImageFormatError(
@@ -59,7 +63,7 @@ def image_to_array(msg: Image, expected_shape: tuple[int, int] | None = None) ->
 
 
 def array_to_image(pixels: np.ndarray, stamp_ns: int, frame_id: str) -> Image:
-    """Return a mono8 (uint8) or mono16 (uint16) array of shape (height, width) as an Image.
+    """Return a mono8 (uint8), mono16 (uint16) or 32FC1 (float32) array (height, width) as an Image.
 
     The message is little-endian (``is_bigendian = 0``) with ``step = width * bytes per pixel``.
     """
@@ -70,8 +74,10 @@ def array_to_image(pixels: np.ndarray, stamp_ns: int, frame_id: str) -> Image:
         encoding = "mono8"
     elif pixels.dtype == np.uint16:
         encoding = "mono16"
+    elif pixels.dtype == np.float32:
+        encoding = "32FC1"
     else:
-        raise ValueError(f"expected uint8 or uint16 pixels, got {pixels.dtype}")
+        raise ValueError(f"expected uint8, uint16 or float32 pixels, got {pixels.dtype}")
     little = np.ascontiguousarray(pixels, dtype=pixels.dtype.newbyteorder("<"))
     msg = Image()
     msg.header.stamp = ns_to_stamp(stamp_ns)
