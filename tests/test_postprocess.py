@@ -5,6 +5,7 @@ import pytest
 from plen_track.postprocess import (PostprocessConfig, accelerations, break_tracks, link_segments, postprocess,
                                     smooth_tracks)
 from plen_track.tables import RawTracks
+from plen_track.tracks_io import write_tracks_csv
 
 NOISE_MM = np.array([0.02, 0.02, 0.4])
 
@@ -66,7 +67,7 @@ def test_breaking_cases_of_table_4():
     assert removed == 3 and len(broken) == 0
 
 
-def test_linkage_bridges_an_injected_gap_and_leaves_raw_empty():
+def test_linkage_bridges_an_injected_gap_and_leaves_raw_empty(tmp_path):
     rng = np.random.default_rng(12)
     frames = np.arange(40)
     xyz = _parabola(frames, np.array([0.0, 0.0, 10.0]), np.array([0.45, 0.1, -0.05]), np.array([0.0, 0.004, 0.0]))
@@ -89,6 +90,10 @@ def test_linkage_bridges_an_injected_gap_and_leaves_raw_empty():
     bridged = track & np.isin(smoothed.frame, [18, 19, 20])
     assert bridged.sum() == 3
     assert np.isnan(smoothed.xyz_raw_mm[bridged]).all() and (smoothed.detection[bridged] == -1).all()
+    write_tracks_csv(smoothed, tmp_path / "tracks.csv")
+    rows = [line.split(",") for line in (tmp_path / "tracks.csv").read_text().splitlines()[1:]]
+    empty_raw = sorted(int(r[1]) for r in rows if r[5:8] == ["", "", ""])
+    assert empty_raw == [18, 19, 20]
     # smoothed position on the bridged frames close to the truth (in-plane)
     np.testing.assert_allclose(smoothed.xyz_mm[bridged][:, :2], xyz[18:21, :2], atol=0.05)
     # without linkage the gap stays

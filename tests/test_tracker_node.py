@@ -141,3 +141,30 @@ def test_tracker_node_refuses_bad_parameter(nodes):
     proc = nodes.start("plen_track", "tracker_node", ros_args=("-p", "fit_points_max:=3"))
     assert proc.wait(30) == 2
     assert "fit_points_max" in nodes.log_of(proc)
+
+
+def test_reorder_buffer_orders_counts_late_duplicates_and_gaps():
+    from plen_track.reorder import ReorderBuffer
+
+    ms = 1_000_000
+    buffer = ReorderBuffer(depth_frames=2, max_wait_s=1.0, frame_period_s=0.010)
+    released = []
+    for stamp in (0, 20, 10, 30):                      # 10 arrives after 20 (another shard)
+        status, out = buffer.push(stamp * ms, f"f{stamp}", now_s=0.0)
+        assert status == "ok"
+        released += out
+    assert [r.item for r in released] == ["f0", "f10"]
+    assert buffer.push(5 * ms, "late", now_s=0.0)[0] == "late"          # older than a released frame
+    assert buffer.push(30 * ms, "again", now_s=0.0)[0] == "duplicate"   # same stamp still held
+    status, out = buffer.push(60 * ms, "f60", now_s=0.0)                # 40 and 50 never come
+    released += out + buffer.drain()
+    assert [(r.item, r.frame_index, r.missing_before) for r in released] == [
+        ("f0", 0, 0), ("f10", 1, 0), ("f20", 2, 0), ("f30", 3, 0), ("f60", 6, 2)]
+    assert (buffer.late_frames, buffer.duplicate_frames, buffer.missing_frames, buffer.reordered_frames) == (1, 1, 2, 1)
+    # a held frame is released once it has waited max_wait_s, without more input
+    status, out = buffer.push(70 * ms, "f70", now_s=10.0)
+    assert out == [] and buffer.due(10.5) == [] and [r.item for r in buffer.due(11.0)] == ["f70"]
+    # without a configured period it is estimated from the stamps
+    estimating = ReorderBuffer(depth_frames=0, max_wait_s=1.0)
+    indices = [estimating.push(s * ms, s, 0.0)[1][0].frame_index for s in (0, 10, 20, 30, 50)]
+    assert indices == [0, 1, 2, 3, 5] and abs(estimating.period_s - 0.010) < 1e-12

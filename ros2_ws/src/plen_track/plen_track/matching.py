@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from plen_track.tables import segment_starts
+
 
 def z_weighted(xyz_mm: np.ndarray, z_weight: float) -> np.ndarray:
     """Return positions with z multiplied by ``z_weight`` (A_z of eq. 31), as a new array.
@@ -40,24 +42,33 @@ def greedy_one_to_one(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> n
     rows = np.asarray(rows, dtype=np.int64)
     cols = np.asarray(cols, dtype=np.int64)
     cost = np.asarray(cost, dtype=np.float64)
-    order = np.lexsort((cols, rows, cost))
-    remaining = order
-    accepted = []
-    while remaining.size:
-        r, c = rows[remaining], cols[remaining]
-        # first occurrence in cost order = cheapest pair of that row / column
-        _, first_r = np.unique(r, return_index=True)
-        _, first_c = np.unique(c, return_index=True)
-        best_of_row = np.zeros(remaining.size, dtype=bool)
-        best_of_row[first_r] = True
-        best_of_col = np.zeros(remaining.size, dtype=bool)
-        best_of_col[first_c] = True
-        take = best_of_row & best_of_col
-        chosen = remaining[take]
-        accepted.append(chosen)
-        used_r = np.isin(r, rows[chosen])
-        used_c = np.isin(c, cols[chosen])
-        remaining = remaining[~(used_r | used_c)]
-    if not accepted:
+    if rows.size == 0:
         return np.zeros(0, dtype=np.int64)
+    # a row none of whose columns appears in another row's pairs competes with nobody: its
+    # cheapest pair is what the greedy would take (the common case: one track, own candidates)
+    n_r, n_c = int(rows.max()) + 1, int(cols.max()) + 1
+    shared_col = np.bincount(cols, minlength=n_c)[cols] > 1
+    row_shares = np.bincount(rows, weights=shared_col, minlength=n_r) > 0
+    free_pair = np.flatnonzero(~row_shares[rows])
+    by_row = free_pair[np.lexsort((cols[free_pair], cost[free_pair], rows[free_pair]))]
+    accepted = [by_row[segment_starts(rows[by_row])]]
+    contested = np.flatnonzero(row_shares[rows])
+    order = contested[np.lexsort((cols[contested], rows[contested], cost[contested]))]
+    r_all, c_all = rows[order], cols[order]
+    remaining = np.arange(order.size)
+    while remaining.size:
+        r, c = r_all[remaining], c_all[remaining]
+        rank = np.arange(remaining.size)
+        # rank (in cost order) of the cheapest remaining pair of each row and each column
+        best_r = np.full(n_r, remaining.size)
+        np.minimum.at(best_r, r, rank)
+        best_c = np.full(n_c, remaining.size)
+        np.minimum.at(best_c, c, rank)
+        take = (best_r[r] == rank) & (best_c[c] == rank)
+        accepted.append(order[remaining[take]])
+        used_r = np.zeros(n_r, dtype=bool)
+        used_r[r[take]] = True
+        used_c = np.zeros(n_c, dtype=bool)
+        used_c[c[take]] = True
+        remaining = remaining[~(used_r[r] | used_c[c])]
     return np.concatenate(accepted)

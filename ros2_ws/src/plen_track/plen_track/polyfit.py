@@ -20,8 +20,8 @@ def fit_polynomials(t: np.ndarray, y: np.ndarray, valid: np.ndarray, order: int)
         Sample times of each series, in frames, best centred near where the fit is evaluated
         (the normal equations use powers up to ``t**(2*order)``).
     y : (n, H, d) float
-        Sample values (e.g. ``d = 3`` for x, y, z in mm). Values where ``valid`` is false are
-        ignored (they may be NaN).
+        Sample values (e.g. ``d = 3`` for x, y, z in mm). Values where ``valid`` is false get
+        weight 0; they must be finite (fill them, e.g. with 0).
     valid : (n, H) bool
         Which samples belong to each series.
     order : int
@@ -40,16 +40,17 @@ def fit_polynomials(t: np.ndarray, y: np.ndarray, valid: np.ndarray, order: int)
     n_coef = order + 1
     if n == 0:
         return np.zeros((0, n_coef, y.shape[-1]))
-    # powers[n, h, k] = w t^k for k = 0 .. 2*order (w = 0 masks invalid samples)
-    powers = np.empty((n, n_samples, 2 * order + 1))
-    powers[..., 0] = valid
+    # powers[n, k, h] = w t^k for k = 0 .. 2*order (w = 0 masks invalid samples); the sample
+    # axis last keeps the sums and the batched product contiguous
+    powers = np.empty((n, 2 * order + 1, n_samples))
+    powers[:, 0] = valid
     tw = np.where(valid, t, 0.0)
     for k in range(1, 2 * order + 1):
-        np.multiply(powers[..., k - 1], tw, out=powers[..., k])
-    moments = powers.sum(axis=1)                                     # sum_h w t^k
+        np.multiply(powers[:, k - 1], tw, out=powers[:, k])
+    moments = powers.sum(axis=2)                                     # sum_h w t^k
     idx = np.arange(n_coef)
     normal = moments[:, idx[:, None] + idx[None, :]]                 # (n, c, c) Hankel
-    rhs = np.matmul(powers[..., :n_coef].transpose(0, 2, 1), np.where(valid[..., None], y, 0.0))
+    rhs = np.matmul(powers[:, :n_coef], y)                           # invalid samples weigh 0
     enough = valid.sum(axis=1) >= n_coef
     normal[~enough] = np.eye(n_coef)
     coeffs = _solve_small(normal, rhs)

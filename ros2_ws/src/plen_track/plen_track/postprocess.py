@@ -377,7 +377,7 @@ def smooth_tracks(raw: RawTracks, half_window_frames: int = 10, min_track_frames
         nb = np.clip(nb, 0, n_slots - 1)
         valid = inside & measured[nb]
         t = np.broadcast_to(offsets.astype(np.float64), nb.shape)
-        y = raw_xyz[nb]
+        y = np.where(valid[..., None], raw_xyz[nb], 0.0)
         count = valid.sum(axis=1)
         for order, sel in ((2, count >= 3), (1, count == 2), (0, count == 1)):
             rows = np.flatnonzero(sel)

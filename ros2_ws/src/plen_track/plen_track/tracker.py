@@ -297,7 +297,7 @@ class Tracker:
                                     & (since <= cfg.max_prediction_frames))
         if predicting.size and n_particles:
             predicted = self._fit(predicting, frame, cfg.fit_order)[:, 0]
-            k = min(4, n_particles)
+            k = min(3, n_particles)
             dist, idx = tree_w.query(z_weighted(predicted, cfg.z_weight), k=k,
                                      distance_upper_bound=cfg.prediction_radius_mm)
             dist, idx = dist.reshape(len(predicting), k), idx.reshape(len(predicting), k)

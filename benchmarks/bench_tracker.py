@@ -1,0 +1,247 @@
+"""Tracker accuracy and speed on synthetic flows with identities, side by side with trackpy.
+
+    ./plen run plen_track track --help      # (the CLI this measures the core of)
+    eval "$(./plen env 2>/dev/null)"; OMP_NUM_THREADS=1 python benchmarks/bench_tracker.py
+
+Flows (plen_locate.synth.flows, all in the 60 mm cube of the "vortex" preset, thesis Table 10):
+
+- ``fixed_field``: the ch. 5 dot target stepping 0.5 mm/frame in y, its pitch set so that about
+  N dots are in view (dots leave and enter across the y faces);
+- ``vortex_ring``: particles advected by a translating vortex ring (ch. 7), ring speed
+  0.4 mm/frame so that the fastest particles (near the core) move 1.15 mm/frame, about the
+  thesis's search radius r_T = 1.2 mm;
+- ``droplet``: particles around a rising Hadamard-Rybczynski droplet (ch. 6), scaled to the
+  same volume so that all flows share one noise model; rise speed 1.4 mm/frame (fastest
+  particles ~1.05 mm/frame).
+
+Noise: what the locator gives, in-plane sigma 0.02 mm and z sigma 0.4 mm (x20). The ratio is the
+thesis's "out-of-plane uncertainty being roughly 20 times larger" (sec. 5.4; Table 7 smoothed:
+0.34 mm out-of-plane vs 0.017 mm in-plane); 0.4 mm is also the z sigma of the calibration
+residuals in sec. 5.2 (95 % within (-0.77, 0.80) mm). ``--noise thesis_raw`` uses the raw
+spread of Table 7 instead: 95 % of one-frame displacements within +-0.18 mm (x) and +-4.47 mm
+(z), i.e. a position sigma of 0.18 / (1.96 sqrt 2) = 0.065 mm in-plane and 1.6 mm in z.
+
+Measures (all against the flows' identities and exact velocities):
+
+- links ok: fraction of links (consecutive points of one track) joining the same particle;
+  "live" = the streaming Tracker's tracks, "post" = after breaking/linkage/smoothing
+  (measured points only), "trackpy" = trackpy.link on the same detections;
+- yield: fraction of ground-truth particle-frames (detections) on a kept track (>= 5 points)
+  whose majority identity is theirs;
+- length: mean measured points per kept track / mean frames per particle in the ground truth;
+- v95 raw / smooth: 95 % half-width (half the 2.5..97.5 percentile range) of the velocity
+  error in mm/frame, per axis x/y/z: raw = one-frame displacement of correct links minus the
+  true displacement; smooth = eq. 37 velocity at measured points of correct tracks minus the
+  flow's exact velocity; ratio = raw / smooth;
+- ms/frame: median wall time of one `Tracker.next_frame` (plus the table bookkeeping of
+  `track_table`) on one core; trackpy's is its total link time / frames.
+
+trackpy.link runs on the same detections with z scaled by A_z (= z_weight), so that its
+spherical search range is the tracker's ellipsoid, search_range = the tracker's r_T, and
+memory = 3 when detections are missed (``--dropout``), else 0.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import warnings
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from plen_locate.presets import get_preset  # noqa: E402
+from plen_locate.synth.flows import make_flow  # noqa: E402
+from plen_track.postprocess import PostprocessConfig, postprocess  # noqa: E402
+from plen_track.tables import segment_starts  # noqa: E402
+from plen_track.tracker import Tracker, TrackerConfig, track_table  # noqa: E402
+
+# the fastest particles move about r_T = 1.2 mm (the thesis's search radius) per frame
+FLOW_SPEED = {"vortex_ring": {"translation_fraction": 1 / 150},      # ring 0.4, peak 1.15 mm/frame
+              "droplet": {"rise_speed_mm_per_frame": 1.4}}          # peak ~1.05 mm/frame
+NOISE = {"locator": (0.02, 0.4), "thesis_raw": (0.065, 1.6)}
+MIN_TRACK = 5
+
+
+def ground_truth(flow_name: str, n_particles: int, n_frames: int, seed: int, volume: np.ndarray):
+    """Per detection: frame, id, true xyz, exact velocity (mm/frame)."""
+    if flow_name == "fixed_field":
+        extent = volume[:2, 1] - volume[:2, 0]
+        spacing = float(np.sqrt(extent.prod() / n_particles))
+        flow = make_flow("fixed_field_y", volume, n_frames=n_frames, spacing_mm=spacing, dot_diameter_mm=spacing / 20)
+    else:
+        flow = make_flow(flow_name, volume, n_particles=n_particles, seed=seed, **FLOW_SPEED[flow_name])
+    frames, ids, xyz, vel = [], [], [], []
+    for k in range(n_frames):
+        i, p = flow.positions(k)
+        i2, v = flow.velocity(k)
+        assert np.array_equal(i, i2)
+        inside = np.all((p >= volume[:, 0]) & (p <= volume[:, 1]), axis=1)
+        frames.append(np.full(inside.sum(), k))
+        ids.append(i[inside])
+        xyz.append(p[inside])
+        vel.append(v[inside])
+    return np.concatenate(frames), np.concatenate(ids), np.concatenate(xyz), np.concatenate(vel)
+
+
+def link_fraction(track_id, frame, truth):
+    """Correct links / links over consecutive rows of tracks sorted by (track, frame)."""
+    order = np.lexsort((frame, track_id))
+    t, g = track_id[order], truth[order]
+    same = t[1:] == t[:-1]
+    return float((g[1:][same] == g[:-1][same]).mean()) if same.any() else float("nan"), int(same.sum())
+
+
+def majority_ok(track_id, truth):
+    """Per row: does the row's identity equal the majority identity of its track?"""
+    order = np.lexsort((truth, track_id))
+    t, g = track_id[order], truth[order]
+    runs = segment_starts(t * (int(g.max()) + 1) + g)            # runs of (track, identity)
+    run_len = np.diff(np.r_[runs, len(t)])
+    run_track = t[runs]
+    best = {}
+    for tr, length, gid in zip(run_track.tolist(), run_len.tolist(), g[runs].tolist()):
+        if length > best.get(tr, (0, -1))[0]:
+            best[tr] = (length, gid)
+    majority = np.array([best[tr][1] for tr in t.tolist()])
+    ok = np.empty(len(t), dtype=bool)
+    ok[order] = majority == g
+    return ok
+
+
+def half_width_95(err):
+    lo, hi = np.percentile(err, [2.5, 97.5], axis=0)
+    return (hi - lo) / 2
+
+
+def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, rng):
+    volume = np.asarray(get_preset("vortex").volume_mm, dtype=np.float64)
+    frame, gid, true_xyz, true_vel = ground_truth(flow_name, n_particles, args.frames, args.seed, volume)
+    order = np.lexsort((rng.random(len(frame)), frame))          # shuffled within each frame
+    frame, gid, true_xyz, true_vel = frame[order], gid[order], true_xyz[order], true_vel[order]
+    if args.dropout > 0:                                         # detections the locator missed
+        seen = rng.random(len(frame)) >= args.dropout
+        frame, gid, true_xyz, true_vel = frame[seen], gid[seen], true_xyz[seen], true_vel[seen]
+    meas = true_xyz + rng.normal(size=true_xyz.shape) * [noise[0], noise[0], noise[1]]
+
+    raw = track_table(frame, meas, tracker_config)
+    # speed: the live tracker alone, frame by frame, repeated (the machine is shared)
+    bounds = np.searchsorted(frame, np.arange(args.frames + 1))
+    per_frame = [meas[bounds[k]:bounds[k + 1]] for k in range(args.frames)]
+    ms = []
+    for _ in range(args.timing_repeats):
+        tracker = Tracker(tracker_config)
+        for k, xyz in enumerate(per_frame):
+            t0 = time.perf_counter()
+            tracker.next_frame(xyz, k, k)
+            if k >= 4:                                            # after the start-up frames
+                ms.append((time.perf_counter() - t0) * 1e3)
+    t0 = time.perf_counter()
+    tracks, stats = postprocess(raw, post_config)
+    post_s = time.perf_counter() - t0
+
+    _, per_id = np.unique(gid, return_counts=True)
+    row = {"flow": flow_name, "N": n_particles, "n_per_frame": len(frame) / args.frames,
+           "gt_len": per_id.mean(), "ms": float(np.median(ms)), "post_s": post_s}
+    row["live_ok"], row["live_links"] = link_fraction(raw.track_id, raw.frame, gid[raw.detection])
+    measured = tracks.detection >= 0
+    det = tracks.detection[measured]
+    row["post_ok"], _ = link_fraction(tracks.track_id[measured], tracks.frame[measured], gid[det])
+    ok = majority_ok(tracks.track_id[measured], gid[det])
+    row["yield"] = ok.sum() / len(frame)
+    row["length"] = np.bincount(tracks.track_id[measured]).mean() if measured.any() else 0.0
+
+    # velocity errors, raw: one-frame displacements of correct live links
+    r_order = np.lexsort((raw.frame, raw.track_id))
+    rt, rf, rx, rd = raw.track_id[r_order], raw.frame[r_order], raw.xyz_mm[r_order], raw.detection[r_order]
+    step = (rt[1:] == rt[:-1]) & (rf[1:] - rf[:-1] == 1) & (gid[rd[1:]] == gid[rd[:-1]])
+    raw_err = (rx[1:] - rx[:-1])[step] - (true_xyz[rd[1:]] - true_xyz[rd[:-1]])[step]
+    smooth_err = tracks.velocity_mm_per_frame[measured][ok] - true_vel[det][ok]
+    row["v95_raw"] = half_width_95(raw_err)
+    row["v95_smooth"] = half_width_95(smooth_err)
+
+    if not args.no_trackpy:
+        import pandas as pd
+        import trackpy as tp
+
+        tp.quiet()
+        # memory bridges missed detections, but without prediction it also joins a vanished
+        # particle to a newcomer; it only helps when detections are missed
+        tp_memory = 3 if args.dropout > 0 else 0
+        df = pd.DataFrame({"x": meas[:, 0], "y": meas[:, 1], "zw": meas[:, 2] * tracker_config.z_weight,
+                           "frame": frame, "gid": gid})
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            linked = tp.link(df, tracker_config.search_radius_mm, pos_columns=["x", "y", "zw"], memory=tp_memory,
+                             adaptive_stop=0.05 * tracker_config.search_radius_mm, adaptive_step=0.9)
+        row["tp_ms"] = (time.perf_counter() - t0) * 1e3 / args.frames
+        particle = linked["particle"].to_numpy()
+        tp_frame, tp_gid = linked["frame"].to_numpy(), linked["gid"].to_numpy()
+        row["tp_ok"], _ = link_fraction(particle, tp_frame, tp_gid)
+        counts = np.bincount(particle)
+        kept = counts[particle] >= MIN_TRACK
+        tp_ok_rows = majority_ok(particle[kept], tp_gid[kept])
+        row["tp_yield"] = tp_ok_rows.sum() / len(frame)
+        row["tp_length"] = counts[counts >= MIN_TRACK].mean()
+    row["stats"] = stats
+    return row
+
+
+def fmt3(v):
+    return "/".join(f"{x:.3f}" for x in v)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--frames", type=int, default=100)
+    parser.add_argument("--densities", default="250,1000,4000")
+    parser.add_argument("--flows", default="fixed_field,vortex_ring,droplet")
+    parser.add_argument("--noise", choices=sorted(NOISE), default="locator")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--no-trackpy", action="store_true")
+    parser.add_argument("--dropout", type=float, default=0.0, help="fraction of detections missed at random")
+    parser.add_argument("--timing-repeats", type=int, default=3)
+    parser.add_argument("--tracker", default="", help="TrackerConfig overrides, e.g. prediction_radius_mm=0.3,z_weight=0.05")
+    parser.add_argument("--post", default="", help="PostprocessConfig overrides")
+    args = parser.parse_args(argv)
+
+    def overrides(text, cls):
+        base = cls()
+        out = {}
+        for item in filter(None, text.split(",")):
+            key, value = item.split("=")
+            out[key] = type(getattr(base, key))(value) if not isinstance(getattr(base, key), bool) else value == "True"
+        return cls(**out)
+
+    tracker_config = overrides(args.tracker, TrackerConfig)
+    post_config = overrides(args.post, PostprocessConfig)
+    noise = NOISE[args.noise]
+    print(f"# {args.frames} frames, noise sigma {noise[0]} mm in-plane / {noise[1]} mm z ({args.noise}), "
+          f"{100 * args.dropout:g} % detections missed, seed {args.seed}")
+    print(f"# {tracker_config}")
+    print(f"# {post_config}")
+    header = ("flow", "N", "N/frame", "live ok", "post ok", "tp ok", "yield", "tp yield", "length", "tp len", "GT len",
+              "v95 raw x/y/z", "v95 smooth x/y/z", "ratio x/y/z", "ms/frame", "tp ms/fr", "post s")
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    rng = np.random.default_rng(args.seed)
+    for flow_name in args.flows.split(","):
+        for n in (int(d) for d in args.densities.split(",")):
+            r = run_case(flow_name, n, args, tracker_config, post_config, noise, rng)
+            ratio = r["v95_raw"] / r["v95_smooth"]
+            cells = (flow_name, n, f"{r['n_per_frame']:.0f}", f"{100 * r['live_ok']:.2f}", f"{100 * r['post_ok']:.2f}",
+                     f"{100 * r.get('tp_ok', np.nan):.2f}", f"{100 * r['yield']:.1f}",
+                     f"{100 * r.get('tp_yield', np.nan):.1f}", f"{r['length']:.1f}", f"{r.get('tp_length', np.nan):.1f}",
+                     f"{r['gt_len']:.1f}", fmt3(r["v95_raw"]), fmt3(r["v95_smooth"]),
+                     "/".join(f"{x:.1f}" for x in ratio), f"{r['ms']:.2f}", f"{r.get('tp_ms', np.nan):.1f}",
+                     f"{r['post_s']:.2f}")
+            print("| " + " | ".join(str(c) for c in cells) + " |", flush=True)
+            print(f"#   {r['stats']}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
