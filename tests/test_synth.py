@@ -139,7 +139,7 @@ def test_projection_outside_a_lens_leaves_it_dark_and_border_cuts_are_flagged():
             _, total = measured_centroid(signal, camera, centre)
             # light arriving in the lens relative to the unclipped spot's flux (no vignetting here)
             unclipped = sel.flux_e[row] / sel.visible_fraction[row]
-            assert total / unclipped == pytest.approx(sel.visible_fraction[row], rel=1e-9)
+            assert total / unclipped == pytest.approx(sel.visible_fraction[row], rel=1e-6)
             found, _ = measured_centroid(signal, camera, centre)
             true_r = np.hypot(sel.x_px[row] - centre[0], sel.y_px[row] - centre[1])
             if is_cut:
@@ -232,7 +232,7 @@ def test_light_is_shared_between_the_lenses_that_see_a_particle():
         xyz = object_point_at(plain, 1000.0, 1030.0, v, 1)
         signal, micro = plain.signal_e(plain.image_points(Particles([0], [xyz], 0.1)))
         assert signal.sum() / plain.optics.particle_flux_e == pytest.approx(1.0, rel=0.08)
-        assert signal.sum() == pytest.approx(micro.flux_e.sum(), rel=1e-9)
+        assert signal.sum() == pytest.approx(micro.flux_e.sum(), rel=1e-6)
         # every lens of a type gets the same share; the sliver images outside get the rest of theirs
         whole = micro.select(~micro.cut)
         expected = plain.optics.particle_flux_e * plain.cell_area_px2 / np.pi

@@ -13,6 +13,7 @@ console_scripts = [
     "camera_node = plen_driver.camera_node:main",
     "monitor = plen_driver.monitor:main",
     "simulate = plen_driver.simulate:main",
+    "sim_node = plen_driver.sim_node:main",
 ]
 
 setup(

@@ -453,14 +453,19 @@ def _spot_profile(r, rho, sigma):
 
     ``erf((rho - r)/(sqrt2 s)) + erf((rho + r)/(sqrt2 s))`` is flat inside a wide disc
     and tends to a Gaussian of sigma s as rho -> 0 (there it is replaced by the limit to
-    avoid 0/0 after normalisation).
+    avoid 0/0 after normalisation). Keeps the dtype of ``r`` (float32 for stamps).
     """
-    small = rho < 0.05 * sigma
-    a = _SQRT2 * sigma
+    r = np.asarray(r)
+    rho = np.asarray(rho, dtype=r.dtype)
+    scale = r.dtype.type(1.0 / (_SQRT2 * sigma))
     with np.errstate(invalid="ignore"):
-        disc = erf((rho - r) / a) + erf((rho + r) / a)
-    gauss = np.exp(-0.5 * (r / sigma) ** 2)
-    return np.where(small, gauss, disc)
+        out = erf((rho - r) * scale)
+        out += erf((rho + r) * scale)
+    small = rho < 0.05 * sigma
+    if np.any(small):
+        gauss = np.exp(r.dtype.type(-0.5 / sigma**2) * r * r)
+        out = np.where(small, gauss, out)
+    return out
 
 
 @functools.lru_cache(maxsize=4)
@@ -667,6 +672,7 @@ class SyntheticCamera:
         half = np.ceil(rho + 4.0 * sigma).astype(np.int64)
         visible = np.zeros(particle.shape[0])
         centroid = np.zeros((particle.shape[0], 2))
+        lit_pixels, lit_values = [], []
         for h in np.unique(half):
             rows = np.flatnonzero(half == h)
             offsets = np.arange(-h, h + 1)
@@ -674,7 +680,10 @@ class SyntheticCamera:
             per_batch = max(1, _BATCH_ELEMENTS // ox.size)
             for start in range(0, rows.size, per_batch):
                 sel = rows[start:start + per_batch]
-                self._stamp(image, sel, lens, x, rho, flux, ox, oy, visible, centroid)
+                pixels, values = self._stamp(sel, lens, x, rho, flux, ox, oy, visible, centroid)
+                lit_pixels.append(pixels)
+                lit_values.append(values)
+        image += np.bincount(np.concatenate(lit_pixels), weights=np.concatenate(lit_values), minlength=image.size)
         lens_centres = self.lens_centres_px[lens]
         offset = x - lens_centres
         inside = np.einsum("ij,ij->i", offset, offset) <= self.radius_px**2
@@ -732,28 +741,32 @@ class SyntheticCamera:
         order = np.lexsort((lens, particle))
         return particle[order], lens[order], x[order], rho[order], defocus[order], flux[order]
 
-    def _stamp(self, image, sel, lens, x, rho, flux, ox, oy, visible, centroid) -> None:
+    def _stamp(self, sel, lens, x, rho, flux, ox, oy, visible, centroid):
+        """Spots of the pairs ``sel`` on their pixel windows; returns (flat pixel index, e-) of lit pixels."""
         width, height = self.width_px, self.height_px
         xs = x[sel]
         base = np.rint(xs).astype(np.int64)
+        # float32 offsets from the exact image position: half the memory traffic, ~1e-5 px resolution
+        dx = (base[:, 0] - xs[:, 0]).astype(np.float32)[:, None] + ox.astype(np.float32)[None, :]
+        dy = (base[:, 1] - xs[:, 1]).astype(np.float32)[:, None] + oy.astype(np.float32)[None, :]
+        r = np.sqrt(dx * dx + dy * dy)
+        profile = _spot_profile(r, rho[sel, None].astype(np.float32), np.float32(self.spot_sigma_px))
+        norm = profile.sum(axis=1, dtype=np.float64)
         px = base[:, 0, None] + ox[None, :]
         py = base[:, 1, None] + oy[None, :]
-        r = np.hypot(px - xs[:, 0, None], py - xs[:, 1, None])
-        profile = _spot_profile(r, rho[sel, None], self.spot_sigma_px)
-        norm = profile.sum(axis=1)
         on_sensor = (px >= 0) & (px < width) & (py >= 0) & (py < height)
         flat = np.where(on_sensor, py * width + px, 0)
         own = on_sensor & (self.owner[flat] == lens[sel, None])
-        aperture = np.where(own, self.aperture[flat], 0.0)
-        transmission = np.where(own, self.transmission[flat], 0.0)
-        visible[sel] = (profile * aperture).sum(axis=1) / norm
-        weight = profile * transmission * (flux[sel] / norm)[:, None]
-        total = weight.sum(axis=1)
+        visible[sel] = np.sum(profile * np.where(own, self.aperture[flat], np.float32(0)), axis=1,
+                              dtype=np.float64) / norm
+        weight = profile * np.where(own, self.transmission[flat], np.float32(0))
+        weight *= (flux[sel] / norm).astype(np.float32)[:, None]
+        total = weight.sum(axis=1, dtype=np.float64)
         with np.errstate(invalid="ignore", divide="ignore"):
-            centroid[sel, 0] = (weight * px).sum(axis=1) / total
-            centroid[sel, 1] = (weight * py).sum(axis=1) / total
+            centroid[sel, 0] = xs[:, 0] + np.sum(weight * dx, axis=1, dtype=np.float64) / total
+            centroid[sel, 1] = xs[:, 1] + np.sum(weight * dy, axis=1, dtype=np.float64) / total
         hit = weight > 0.0
-        image += np.bincount(flat[hit], weights=weight[hit], minlength=image.size)
+        return flat[hit], weight[hit]
 
     # ---- sensor ---------------------------------------------------------------------------
     def background_e(self) -> np.ndarray:

@@ -1,0 +1,188 @@
+"""sim_node: publishes synthetic R5 frames live, with their exact ground truth.
+
+Frames (sensor_msgs/Image, mono8 or mono16) go out on ``/plen/image_raw`` at ``fps``; the
+truth of each frame goes out with the same header on ``/plen/ground_truth`` as a
+sensor_msgs/PointCloud2: one point per particle, ``x, y, z`` (float32, metres, camera optical
+frame), ``particle_id`` (uint32), ``vx, vy, vz`` (float32, m/s), ``virtual_depth`` (float32,
+lens type 1) and ``n_views`` (uint16, micro-images that see it). Stamps are acquisition times:
+the first frame's wall-clock time plus k / fps. The rendering core is
+`plen_locate.synth.recording.Simulator`: the same preset, flow and seed give the same frames
+as ``simulate``.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from rclpy.duration import Duration
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import Image, PointCloud2
+
+from plen_locate.common.clouds import array_to_cloud
+from plen_locate.common.diagnostics import StageDiagnostics
+from plen_locate.common.images import array_to_image
+from plen_locate.common.node_main import PlenNode, run_node
+from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.qos import data_qos
+from plen_locate.presets import PRESETS
+from plen_locate.synth.flows import FLOW_NAMES
+from plen_locate.synth.recording import SimulatedFrame, Simulator
+
+NS_PER_S = 1_000_000_000
+
+#: the fields of /plen/ground_truth
+TRUTH_DTYPE = np.dtype([
+    ("x", np.float32), ("y", np.float32), ("z", np.float32), ("particle_id", np.uint32),
+    ("vx", np.float32), ("vy", np.float32), ("vz", np.float32),
+    ("virtual_depth", np.float32), ("n_views", np.uint16),
+])
+
+PARAMS = (
+    ParamSpec("preset", "macro_f2.4", "Camera preset (plen_locate.presets).", choices=tuple(sorted(PRESETS)),
+              read_only=True),
+    ParamSpec("flow", "vortex_ring", "Flow seen by the camera, sized for the preset volume.", choices=FLOW_NAMES,
+              read_only=True),
+    ParamSpec("particles", 1000, "Particles of the advected flows (the fixed-field target has its own dots).",
+              minimum=0, maximum=100000, read_only=True),
+    ParamSpec("fps", 5.0, "Frame rate (Hz): stamps advance by 1/fps; frames are published at this rate when "
+              "rendering keeps up (late frames are counted).", minimum=0.01, maximum=1000.0),
+    ParamSpec("frames", 0, "Frames to publish, then stop (0 = endless).", minimum=0, read_only=True),
+    ParamSpec("seed", 0, "Random seed: same seed, same frames.", minimum=0, maximum=2**31 - 1, read_only=True),
+    ParamSpec("frame_id", "plen_camera_optical", "frame_id of the frames and the truth cloud.", read_only=True),
+    ParamSpec("bit_depth", 8, "8 (mono8) or 16 (mono16).", minimum=8, maximum=16, read_only=True),
+    ParamSpec("image_topic", "/plen/image_raw", "Topic of the frames.", read_only=True),
+    ParamSpec("truth_topic", "/plen/ground_truth", "Topic of the ground-truth clouds.", read_only=True),
+    ParamSpec("qos_depth", 10, "Publisher queue depth (reliable, keep-last).", minimum=1, maximum=10000,
+              read_only=True),
+    ParamSpec("wait_for_subscribers", 0, "Image subscribers to wait for before the first frame.", minimum=0,
+              maximum=1000, read_only=True),
+    ParamSpec("shutdown_when_done", True, "End the process after the last frame (frames > 0)."),
+)
+
+
+@dataclass
+class SimConfig:
+    preset: str = "macro_f2.4"
+    flow: str = "vortex_ring"
+    particles: int = 1000
+    fps: float = 5.0
+    frames: int = 0
+    seed: int = 0
+    frame_id: str = "plen_camera_optical"
+    bit_depth: int = 8
+    image_topic: str = "/plen/image_raw"
+    truth_topic: str = "/plen/ground_truth"
+    qos_depth: int = 10
+    wait_for_subscribers: int = 0
+    shutdown_when_done: bool = True
+
+
+def truth_points(frame: SimulatedFrame, fps: float) -> np.ndarray:
+    """The ground-truth cloud of a frame as a structured array (SI units, optical frame)."""
+    truth = frame.truth
+    points = np.zeros(len(truth), dtype=TRUTH_DTYPE)
+    points["x"], points["y"], points["z"] = (truth.xyz_mm[:, k] / 1000.0 for k in range(3))
+    points["particle_id"] = truth.particle_id
+    velocity = frame.velocity_mm_per_frame * fps / 1000.0
+    points["vx"], points["vy"], points["vz"] = (velocity[:, k] for k in range(3))
+    points["virtual_depth"] = np.nan_to_num(truth.virtual_depth[:, 1], nan=0.0)
+    points["n_views"] = np.minimum(truth.n_views.sum(axis=1), np.iinfo(np.uint16).max)
+    return points
+
+
+class SimNode(PlenNode):
+    """Renders frames of a flow in a worker thread and publishes them with their truth."""
+
+    def __init__(self, qos: QoSProfile | None = None):
+        super().__init__("sim_node")
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.config = SimConfig(**declare_parameters(self, PARAMS))
+        for name in unknown_overrides(self, PARAMS):
+            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
+        self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
+        if self.config.bit_depth not in (8, 16):
+            raise ValueError(f"parameter 'bit_depth' must be 8 or 16, got {self.config.bit_depth}")
+        qos = qos or data_qos(self.config.qos_depth)
+        self.simulator = Simulator(self.config.preset, self.config.flow, self.config.particles, self.config.seed,
+                                   n_frames=self.config.frames or 101, fps=self.config.fps,
+                                   bit_depth=self.config.bit_depth)
+        self.diagnostics = StageDiagnostics(self, expected_rate_hz=self.config.fps)
+        self.image_publisher = self.create_publisher(Image, self.config.image_topic, qos)
+        self.truth_publisher = self.create_publisher(PointCloud2, self.config.truth_topic, qos)
+        self.frames_published = 0
+        self.done = threading.Event()
+        self.get_logger().info(f"{self.config.flow} seen by {self.config.preset}: {self.config.particles} particles, "
+                               f"{self.config.fps:g} fps, {self.config.frames or 'endless'} frames")
+        self._thread = threading.Thread(target=self._run, name="sim", daemon=True)
+        self._thread.start()
+
+    def _apply(self, changed: dict) -> str | None:
+        for name, value in changed.items():
+            setattr(self.config, name, value)
+        if "fps" in changed:
+            self.diagnostics.expected_rate_hz = float(changed["fps"])
+        return None
+
+    def _run(self) -> None:
+        try:
+            wanted = self.config.wait_for_subscribers
+            while not self._stop.is_set() and self.image_publisher.get_subscription_count() < wanted:
+                time.sleep(0.02)
+            start_ns = self.get_clock().now().nanoseconds
+            wall_start = time.monotonic()
+            elapsed_ns = 0  # stamp offset of frame k: sum of the periods so far (fps may change)
+            k = 0
+            while not self._stop.is_set() and (self.config.frames == 0 or k < self.config.frames):
+                fps = self.config.fps
+                due = wall_start + elapsed_ns / NS_PER_S
+                self._sleep_until(due)
+                if self._stop.is_set():
+                    break
+                started = time.perf_counter()
+                self.diagnostics.frame_in()
+                stamp_ns = start_ns + elapsed_ns
+                frame = self.simulator.frame(k)
+                header_id = self.config.frame_id
+                self.image_publisher.publish(array_to_image(frame.image, stamp_ns, header_id))
+                self.truth_publisher.publish(array_to_cloud(truth_points(frame, fps), stamp_ns, header_id))
+                self.frames_published += 1
+                if time.monotonic() > due + 1.0 / fps:
+                    self.diagnostics.skip("late_frame")  # rendering slower than the frame rate
+                self.diagnostics.set("particles", len(frame.truth))
+                self.diagnostics.frame_out(time.perf_counter() - started)
+                elapsed_ns += round(NS_PER_S / fps)
+                k += 1
+            self.image_publisher.wait_for_all_acked(Duration(seconds=5))
+            self.truth_publisher.wait_for_all_acked(Duration(seconds=5))
+            self.get_logger().info(f"simulation finished: {self.frames_published} frames published")
+        except (ValueError, ArithmeticError) as error:
+            self.diagnostics.error = str(error)
+            self.get_logger().error(f"simulation stopped: {error}")
+        finally:
+            self.diagnostics.publish()
+            self.done.set()
+            if self.config.frames and self.config.shutdown_when_done and not self._stop.is_set():
+                self.context.try_shutdown()
+
+    def _sleep_until(self, due: float) -> None:
+        while not self._stop.is_set():
+            wait = due - time.monotonic()
+            if wait <= 0:
+                return
+            time.sleep(min(wait, 0.05))
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None and threading.current_thread() is not self._thread:
+            self._thread.join(timeout=5.0)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(SimNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
