@@ -196,3 +196,18 @@ def test_every_flow_fits_every_preset_volume(preset_name):
         assert np.all((d >= min(preset.particle_diameters_mm) - 1e-12) | name.startswith("fixed"))
     with pytest.raises(KeyError, match="known flows"):
         make_flow("tornado", preset.volume_mm)
+
+
+def test_viscous_ring_core_grows_and_the_ring_slows_down():
+    volume = ((-30, 30), (-30, 30), (820, 880))
+    ring = VortexRingFlow(volume, n_particles=50, seed=1, viscosity_mm2_per_frame=0.05)
+    assert ring.core_mm(100.0) == pytest.approx(np.sqrt(3.0**2 + 4 * 0.05 * 100.0))
+    speeds = [ring.ring_speed(t) for t in (0.0, 50.0, 100.0)]
+    assert speeds[0] > speeds[1] > speeds[2] > 0
+    # the centre advances at the ring speed (central differences, also across whole frames)
+    for t in (0.3, 10.0, 57.5):
+        rate = (ring.centre_mm(t + 1e-3)[0] - ring.centre_mm(t - 1e-3)[0]) / 2e-3
+        assert rate == pytest.approx(ring.ring_speed(t), rel=1e-6)
+    travel = ring.centre_mm(80.0)[0] - ring.start_centre_mm[0]
+    ts = np.linspace(0, 80, 8001)
+    assert travel == pytest.approx(np.trapezoid([ring.ring_speed(t) for t in ts], ts), rel=1e-6)

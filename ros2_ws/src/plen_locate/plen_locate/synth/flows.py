@@ -370,6 +370,7 @@ class VortexRingFlow(AdvectedFlow):
         if start_centre_mm is None:
             start_centre_mm = [volume[0, 0] + 0.25 * (volume[0, 1] - volume[0, 0]), volume[1].mean(), volume[2].mean()]
         self.start_centre_mm = np.asarray(start_centre_mm, dtype=np.float64).reshape(3)
+        self._travel = {0: 0.0}  # ring travel (mm) at whole frames, filled as time advances
         super().__init__(volume, n_particles, seed, diameter_range_mm, brightness_spread, substeps, history)
 
     def core_mm(self, t_frames: float) -> float:
@@ -388,12 +389,20 @@ class VortexRingFlow(AdvectedFlow):
         """Ring centre (mm) at time t (frames): x advances by the integrated ring speed."""
         if self.viscosity == 0.0:
             return self.start_centre_mm + np.array([self.ring_speed(0.0) * t_frames, 0.0, 0.0])
-        # a(t) changes slowly: Simpson's rule on the speed is exact to ~1e-9 mm here
-        ts = np.linspace(0.0, t_frames, 2 * max(2, int(np.ceil(t_frames))) + 1)
-        speeds = np.array([self.ring_speed(t) for t in ts])
-        h = ts[1] - ts[0] if ts.size > 1 else 0.0
-        travel = h / 3.0 * (speeds[0] + speeds[-1] + 4.0 * speeds[1:-1:2].sum() + 2.0 * speeds[2:-1:2].sum())
+        whole = int(np.floor(max(t_frames, 0.0)))
+        last = max(k for k in self._travel if k <= whole) if self._travel else 0
+        for k in range(last, whole):
+            self._travel[k + 1] = self._travel[k] + self._travel_between(float(k), float(k + 1))
+        travel = self._travel[whole] + self._travel_between(float(whole), float(t_frames))
         return self.start_centre_mm + np.array([travel, 0.0, 0.0])
+
+    def _travel_between(self, t0: float, t1: float) -> float:
+        """Distance the ring moves from t0 to t1 (Simpson's rule on 4 panels; a(t) varies slowly)."""
+        if t1 <= t0:
+            return 0.0
+        ts = np.linspace(t0, t1, 5)
+        speeds = np.array([self.ring_speed(t) for t in ts])
+        return float((t1 - t0) / 12.0 * (speeds[0] + 4 * speeds[1] + 2 * speeds[2] + 4 * speeds[3] + speeds[4]))
 
     def field(self, xyz_mm: np.ndarray, t_frames: float) -> np.ndarray:
         return vortex_ring_velocity(xyz_mm, self.centre_mm(t_frames), self.ring_radius_mm, self.core_mm(t_frames),
