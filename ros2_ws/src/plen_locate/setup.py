@@ -7,6 +7,9 @@ package_name = "plen_locate"
 # Each line is one executable: ros2 run plen_locate <name>
 console_scripts = [
     "design = plen_locate.design:main",
+    "calibrate_mla = plen_locate.calibrate_mla_cli:main",
+    "locate = plen_locate.locate_cli:main",
+    "etc_node = plen_locate.etc_node:main",
 ]
 
 setup(

@@ -60,7 +60,8 @@ class EtcConfig:
     white_floor : float
         Pixels darker than this fraction of the white image's bright level are ignored (0-1).
     background_half_width_px : int
-        w of eq. (13): the boxcar background is (2w+1)^2 px (thesis psize 5).
+        w of eq. (13): the boxcar background is (2w+1)^2 px (thesis psize 5; 3 suits the
+        synthetic R5, whose defocused images of other particles underlie the sharp ones).
     noise_threshold : float
         Band-passed values at or below it are zeroed (thesis bpass threshold).
     peak_threshold : float
@@ -125,12 +126,12 @@ class EtcConfig:
 
     bit_depth: int = 0
     white_floor: float = 0.2
-    background_half_width_px: int = 5
+    background_half_width_px: int = 3
     noise_threshold: float = 0.0
     peak_threshold: float = 0.02
-    peak_half_width_px: int = 2
-    centroid_radius_px: float = 3.0
-    centroid_refine_iterations: int = 1
+    peak_half_width_px: int = 1
+    centroid_radius_px: float = 2.5
+    centroid_refine_iterations: int = 2
     usable_radius_px: float = 0.0
     epipolar_tolerance_px: float = 0.5
     disparity_tolerance_px: float = 1.0
@@ -143,7 +144,7 @@ class EtcConfig:
     robust_scale_px: float = 0.1
     outlier_residual_px: float = 0.3
     completion: bool = True
-    completion_rounds: int = 2
+    completion_rounds: int = 1
     completion_tolerance_px: float = 0.5
     completion_radius_px: float = 0.0
     min_support: float = 0.5
@@ -219,3 +220,47 @@ CONFIG_RANGES: dict[str, tuple[float, float]] = {
     "merge_xy_px": (0.0, 100.0),
     "merge_virtual_depth": (0.0, 100.0),
 }
+
+
+#: parameters of etc_node that are not EtcConfig settings (the node's own)
+NODE_ONLY_PARAMETERS = ("calibration_file", "white_images", "input_topic", "output_topic", "shard_index",
+                        "shard_count", "shard_period_s", "qos_depth", "expected_rate_hz")
+
+
+def config_from_mapping(values: dict, source: str = "settings") -> EtcConfig:
+    """EtcConfig from a mapping of setting names to values; unknown names raise ValueError.
+
+    Integers are accepted for float settings; enums by their string value.
+    """
+    known = {f.name: f for f in fields(EtcConfig)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ValueError(f"{source}: unknown ETC setting(s) {unknown}; known: {sorted(known)}")
+    defaults = EtcConfig()
+    converted = {}
+    for name, value in values.items():
+        default = getattr(defaults, name)
+        if isinstance(default, enum.Enum):
+            try:
+                converted[name] = type(default)(value)
+            except ValueError as error:
+                raise ValueError(f"{source}: {name} = {value!r} is not one of "
+                                 f"{[m.value for m in type(default)]}") from error
+        elif isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ValueError(f"{source}: {name} must be true or false, got {value!r}")
+            converted[name] = value
+        elif isinstance(default, int):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{source}: {name} must be an integer, got {value!r}")
+            converted[name] = value
+        elif isinstance(default, float):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{source}: {name} must be a number, got {value!r}")
+            converted[name] = float(value)
+        else:
+            converted[name] = value
+    try:
+        return EtcConfig(**converted)
+    except ValueError as error:
+        raise ValueError(f"{source}: {error}") from error

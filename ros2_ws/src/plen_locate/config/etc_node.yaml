@@ -1,0 +1,45 @@
+# Defaults of etc_node; every parameter is described by `ros2 param describe /etc_node NAME`.
+etc_node:
+  ros__parameters:
+    calibration_file: ''
+    white_images: ''
+    input_topic: /plen/image_raw
+    output_topic: /plen/particles
+    shard_index: 0
+    shard_count: 1
+    shard_period_s: 0.0
+    qos_depth: 10
+    expected_rate_hz: 0.0
+    bit_depth: 0
+    white_floor: 0.2
+    background_half_width_px: 3
+    noise_threshold: 0.0
+    peak_threshold: 0.02
+    peak_half_width_px: 1
+    centroid_radius_px: 2.5
+    centroid_refine_iterations: 2
+    usable_radius_px: 0.0
+    epipolar_tolerance_px: 0.5
+    disparity_tolerance_px: 1.0
+    virtual_depth_min: 2.0
+    virtual_depth_max: 12.0
+    error_filter_epsilon: 0.0
+    error_filter_floor_px: 0.1
+    min_views: 3
+    robust_iterations: 4
+    robust_scale_px: 0.1
+    outlier_residual_px: 0.3
+    completion: true
+    completion_rounds: 1
+    completion_tolerance_px: 0.5
+    completion_radius_px: 0.0
+    min_support: 0.5
+    border_mode: symmetric
+    border_particle_radius_px: 0.0
+    border_weight: 0.1
+    border_min_kept_fraction: 0.3
+    best_estimate: residual
+    merge_xy_mm: 0.5
+    merge_z_mm: 3.0
+    merge_xy_px: 2.0
+    merge_virtual_depth: 1.0

@@ -1,0 +1,86 @@
+"""calibrate_mla: fit the micro-lens lattice to white images and write the microlens section.
+
+    calibrate_mla WHITE [WHITE ...] -o camera.yaml [--overlay overlay.png]
+
+The white images (PNG/TIFF, 8 or 16 bit, one channel) are averaged; the fit is
+`plen_locate.mla_calibration.calibrate_mla`. An existing calibration file keeps its other
+sections (sensor, metric, extra keys); a new one gets the sensor of the images' size and
+``--pixel-size-mm``. Prints the residual percentiles (thesis 5.2: 95 % under 0.133 px) and the
+lattice vectors. Exit status 0 on success, 2 for unusable input (one message naming it).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from plen_locate.calibration import CalibrationError, SensorSpec, load_calibration, update_calibration
+from plen_locate.mla_calibration import TYPE_PHASES, MlaCalibrationError, average_white, calibrate_mla, overlay_image
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="calibrate_mla", description=__doc__.split("\n\n")[0])
+    parser.add_argument("white", nargs="+", type=Path, help="white (flat-field) images, averaged")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="calibration YAML to write or update")
+    parser.add_argument("--overlay", type=Path, help="write a PNG of the white image with lens centres coloured by type")
+    parser.add_argument("--radius", type=float, help="usable micro-image radius in px (default: measured)")
+    parser.add_argument("--pitch", type=float, help="nearest-neighbour lens distance in px, if known (default: measured)")
+    parser.add_argument("--type-phase", choices=TYPE_PHASES, default="auto",
+                        help="auto: type 0 = strongest vignetting fall-off (shortest focal length); "
+                             "centre: type 0 at the lens nearest the sensor centre, type 1 at origin + a1")
+    parser.add_argument("--pixel-size-mm", type=float, default=0.0055,
+                        help="pixel pitch for a new calibration file (default 0.0055, the R5)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from plen_driver.sources import read_image_file
+
+    try:
+        images = [read_image_file(path) for path in args.white]
+    except (ValueError, OSError) as error:
+        print(f"calibrate_mla: {error}", file=sys.stderr)
+        return 2
+    try:
+        if args.output.exists():
+            load_calibration(args.output)  # a broken file is reported before any work
+        fit = calibrate_mla(images, radius_px=args.radius, type_phase=args.type_phase, pitch_px=args.pitch)
+        height, width = images[0].shape
+        sensor = None if args.output.exists() else SensorSpec(width, height, args.pixel_size_mm)
+        if sensor is None:
+            existing = load_calibration(args.output).sensor
+            if (existing.width_px, existing.height_px) != (width, height):
+                raise CalibrationError(f"{args.output}: sensor is {existing.width_px}x{existing.height_px} px, "
+                                       f"the white images {width}x{height} px")
+        report = fit.report()
+        report["white_images"] = [str(p) for p in args.white]
+        update_calibration(args.output, sensor=sensor, microlens=fit.microlens, extra={"microlens_fit": report})
+    except (MlaCalibrationError, CalibrationError, ValueError) as error:
+        print(f"calibrate_mla: {error}", file=sys.stderr)
+        return 2
+    m = fit.microlens
+    p = fit.residual_percentiles()
+    print(f"calibrate_mla: {report['lenses_fitted']} lenses fitted ({report['lenses_rejected']} rejected), "
+          f"residual p50 {p[50.0]:.4f} px, p95 {p[95.0]:.4f} px, p99 {p[99.0]:.4f} px")
+    print(f"  origin (type 0) {np.round(m.origin_px, 4).tolist()} px, a1 {np.round(m.a1_px, 4).tolist()} px, "
+          f"a2 {np.round(m.a2_px, 4).tolist()} px, usable radius {m.radius_px:.3f} px")
+    s1, s2 = m.same_type_vectors()
+    print(f"  same-type neighbour vectors {np.round(s1, 3).tolist()} and {np.round(s2, 3).tolist()} px")
+    print(f"  rim/centre brightness by type {report['type_falloff_rim_to_centre']} ({fit.type_phase})")
+    print(f"  wrote {args.output}")
+    if args.overlay:
+        import cv2
+
+        args.overlay.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(args.overlay), overlay_image(average_white(images), m)):
+            print(f"calibrate_mla: cannot write {args.overlay}", file=sys.stderr)
+            return 2
+        print(f"  wrote {args.overlay}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

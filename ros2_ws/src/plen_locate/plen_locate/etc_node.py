@@ -1,0 +1,265 @@
+"""etc_node: live ETC particle location of raw plenoptic frames.
+
+Subscribes ``/plen/image_raw`` (sensor_msgs/Image, mono8 or mono16), runs
+`plen_locate.etc.EtcLocator` on every frame of its shard and publishes
+``/plen/particles`` (sensor_msgs/PointCloud2) with the frame's header: fields x, y, z
+(float32, metres, camera optical frame ``plen_camera_optical``: z forward, x right, y down;
+NaN without a metric calibration, then ``is_dense`` is false), intensity, residual_px,
+virtual_depth (float32), lens_type (uint8; 255 = merged from several lens types), n_views
+(uint8, clipped at 255) — `plen_locate.common.clouds.PARTICLE_DTYPE`.
+
+Sharding (scale-out over several etc_node processes on one topic): a node processes a frame
+only when the frame's shard equals ``shard_index``. The shard is computed from the header
+stamp alone, so nodes started at different times, or that missed frames, never disagree:
+with ``shard_period_s`` > 0 (the camera's frame period) it is
+``round(stamp / shard_period_s) mod shard_count`` (exact round-robin for stamps on a regular
+grid); with 0 it is a 64-bit mix of the stamp's nanoseconds mod ``shard_count`` (balanced on
+average, any stamps).
+
+A frame of the wrong size or encoding, or with a short buffer, is logged once per kind,
+counted on /diagnostics (``skipped.<kind>``) and skipped; the node keeps running. Every ETC
+threshold is a parameter (see `PARAMS`, `config/etc_node.yaml`); changing one rebuilds the
+locator (about a second).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, fields
+
+import numpy as np
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import Image, PointCloud2
+
+from plen_locate.calibration import load_calibration
+from plen_locate.common.clouds import PARTICLE_DTYPE, array_to_cloud
+from plen_locate.common.diagnostics import StageDiagnostics
+from plen_locate.common.images import ImageFormatError, image_to_array
+from plen_locate.common.node_main import PlenNode, run_node
+from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.qos import data_qos
+from plen_locate.common.stamps import stamp_to_ns
+from plen_locate.etc.config import CONFIG_RANGES, NODE_ONLY_PARAMETERS, BestEstimate, BorderMode, EtcConfig, \
+    config_from_mapping
+from plen_locate.etc.locator import EtcLocator
+
+IMAGE_TOPIC = "/plen/image_raw"
+PARTICLES_TOPIC = "/plen/particles"
+M_PER_MM = 1e-3
+
+_DEFAULTS = EtcConfig()
+_DESCRIPTIONS = {
+    "bit_depth": "Bits per pixel of the frames' data (0: 8 for mono8, 16 for mono16).",
+    "white_floor": "Pixels darker than this fraction of the white image's bright level are ignored.",
+    "background_half_width_px": "w of eq. (13): boxcar background of (2w+1)^2 px.",
+    "noise_threshold": "Band-passed values at or below it are zeroed (fraction of the white level).",
+    "peak_threshold": "Minimum band-passed peak of a particle image (fraction of the white level).",
+    "peak_half_width_px": "A peak is the brightest pixel of its (2h+1)^2 neighbourhood.",
+    "centroid_radius_px": "r' of the circular centroid window, eq. (15)-(16), px.",
+    "centroid_refine_iterations": "Soft-window centroid passes after the first (0: thesis single pass).",
+    "usable_radius_px": "Usable micro-image radius, px (0: the calibration's radius_px).",
+    "epipolar_tolerance_px": "L_e of eq. (17): largest distance from the epipolar line, px.",
+    "disparity_tolerance_px": "Largest spread of the three along-baseline disparities of an ETC triangle, px (0: off).",
+    "virtual_depth_min": "Smallest valid virtual depth.",
+    "virtual_depth_max": "Largest valid virtual depth.",
+    "error_filter_epsilon": "epsilon of eq. (18): relative L_e above which an image leaves its group (0: off).",
+    "error_filter_floor_px": "Images with mean L_e below this are never dropped by eq. (18), px.",
+    "min_views": "Fewest particle images per triangulated estimate.",
+    "robust_iterations": "Reweighted least-squares passes of the triangulation (Cauchy weights).",
+    "robust_scale_px": "Residual scale of the Cauchy weights, px.",
+    "outlier_residual_px": "Views with a larger triangulation residual are dropped, px.",
+    "completion": "Complete ETC groups with the images at their predicted positions in all lenses of the type.",
+    "completion_rounds": "Completion and re-triangulation passes.",
+    "completion_tolerance_px": "Largest distance between a predicted and a found particle image, px.",
+    "completion_radius_px": "Predictions farther from their lens centre are not used, px (0: usable radius).",
+    "min_support": "Estimates found in less than this fraction of the lenses that should see them are dropped.",
+    "border_mode": "Handling of particle images cut by the micro-image border.",
+    "border_particle_radius_px": "Particle-image radius of the cut test, px (0: centroid_radius_px).",
+    "border_weight": "Triangulation weight of cut images with border_mode weight.",
+    "border_min_kept_fraction": "With border_mode symmetric: least fraction of window mass an image must keep.",
+    "best_estimate": "How the per-lens-type estimates of a particle become one (thesis 3.5).",
+    "merge_xy_mm": "In-plane half-axis of the same-particle ellipsoid, mm (with a metric calibration).",
+    "merge_z_mm": "Depth half-axis of the same-particle ellipsoid, mm (with a metric calibration).",
+    "merge_xy_px": "In-plane half-axis of the same-particle ellipsoid, px (without a metric calibration).",
+    "merge_virtual_depth": "Depth half-axis of the same-particle ellipsoid in virtual depth (without metric).",
+}
+_CHOICES = {"border_mode": tuple(m.value for m in BorderMode), "best_estimate": tuple(m.value for m in BestEstimate)}
+
+
+def _etc_spec(name: str) -> ParamSpec:
+    default = getattr(_DEFAULTS, name)
+    if name in _CHOICES:
+        return ParamSpec(name, default.value, _DESCRIPTIONS[name], choices=_CHOICES[name])
+    low, high = CONFIG_RANGES.get(name, (None, None))
+    return ParamSpec(name, default, _DESCRIPTIONS[name], minimum=low, maximum=high)
+
+
+ETC_PARAMS = tuple(_etc_spec(f.name) for f in fields(EtcConfig))
+NODE_PARAMS = (
+    ParamSpec("calibration_file", "", "Calibration YAML (needs the microlens section; metric for x, y, z).",
+              read_only=True),
+    ParamSpec("white_images", "", "White image file(s) of the set-up, comma-separated (averaged).", read_only=True),
+    ParamSpec("input_topic", IMAGE_TOPIC, "Raw frames (sensor_msgs/Image mono8/mono16).", read_only=True),
+    ParamSpec("output_topic", PARTICLES_TOPIC, "Particle clouds (sensor_msgs/PointCloud2).", read_only=True),
+    ParamSpec("shard_index", 0, "Shard of frames this node processes, 0..shard_count-1.", minimum=0, maximum=1023),
+    ParamSpec("shard_count", 1, "Number of etc_node shards sharing the input topic.", minimum=1, maximum=1024),
+    ParamSpec("shard_period_s", 0.0, "Frame period for round-robin sharding by stamp, s (0: stamp hash).",
+              minimum=0.0, maximum=3600.0),
+    ParamSpec("qos_depth", 10, "Queue depth of subscription and publisher (reliable, keep-last).",
+              minimum=1, maximum=10000, read_only=True),
+    ParamSpec("expected_rate_hz", 0.0, "Frame rate the node should keep up with, for /diagnostics (0: no check).",
+              minimum=0.0, maximum=100000.0),
+)
+PARAMS = NODE_PARAMS + ETC_PARAMS
+if {spec.name for spec in NODE_PARAMS} != set(NODE_ONLY_PARAMETERS):  # settings files rely on the list
+    raise ImportError("etc_node: NODE_PARAMS and etc.config.NODE_ONLY_PARAMETERS differ")
+
+
+def shard_of(stamp_ns: int, shard_count: int, shard_period_s: float = 0.0) -> int:
+    """The shard (0..shard_count-1) of a frame, from its stamp alone (see the module docstring)."""
+    if shard_count <= 1:
+        return 0
+    if shard_period_s > 0:
+        return int(round(stamp_ns / (shard_period_s * 1e9))) % shard_count
+    # splitmix64 finaliser: neighbouring stamps land on unrelated shards
+    z = (int(stamp_ns) + 0x9E3779B97F4A7C15) & 0xFFFFFFFFFFFFFFFF
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
+    z ^= z >> 31
+    return z % shard_count
+
+
+@dataclass(frozen=True)
+class EtcNodeConfig:
+    """Everything the node is built from (the ROS parameters of `PARAMS`)."""
+
+    calibration_file: str
+    white_images: tuple[str, ...]
+    etc: EtcConfig = EtcConfig()
+    input_topic: str = IMAGE_TOPIC
+    output_topic: str = PARTICLES_TOPIC
+    shard_index: int = 0
+    shard_count: int = 1
+    shard_period_s: float = 0.0
+    qos_depth: int = 10
+    expected_rate_hz: float = 0.0
+
+    @staticmethod
+    def from_parameters(values: dict) -> "EtcNodeConfig":
+        """Config from parameter values; ValueError for a bad combination."""
+        if not values["calibration_file"]:
+            raise ValueError("parameter calibration_file is required")
+        whites = tuple(p.strip() for p in str(values["white_images"]).split(",") if p.strip())
+        if not whites:
+            raise ValueError("parameter white_images is required (comma-separated image files)")
+        if values["shard_index"] >= values["shard_count"]:
+            raise ValueError(f"shard_index {values['shard_index']} must be below shard_count {values['shard_count']}")
+        etc = config_from_mapping({spec.name: values[spec.name] for spec in ETC_PARAMS}, source="etc_node parameters")
+        rest = {f.name: values[f.name] for f in fields(EtcNodeConfig)
+                if f.name not in ("calibration_file", "white_images", "etc")}
+        return EtcNodeConfig(calibration_file=str(values["calibration_file"]), white_images=whites, etc=etc, **rest)
+
+
+def table_to_points(table: np.ndarray) -> np.ndarray:
+    """Particle table (mm) -> `PARTICLE_DTYPE` points (x, y, z in metres)."""
+    points = np.zeros(table.shape[0], dtype=PARTICLE_DTYPE)
+    points["x"] = table["x_mm"] * M_PER_MM
+    points["y"] = table["y_mm"] * M_PER_MM
+    points["z"] = table["z_mm"] * M_PER_MM
+    points["intensity"] = table["intensity"]
+    points["residual_px"] = table["residual_px"]
+    points["virtual_depth"] = table["virtual_depth"]
+    points["lens_type"] = table["lens_type"]
+    points["n_views"] = np.minimum(table["n_views"], np.iinfo(np.uint8).max)
+    return points
+
+
+class EtcNode(PlenNode):
+    """Thin ROS shell around `EtcLocator`; see the module docstring."""
+
+    def __init__(self, qos: QoSProfile | None = None):
+        super().__init__("etc_node")
+        values = declare_parameters(self, PARAMS)
+        for name in unknown_overrides(self, PARAMS):
+            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
+        self.config = EtcNodeConfig.from_parameters(values)
+        self._values = dict(values)
+        self.calibration = load_calibration(self.config.calibration_file)
+        from plen_locate.etc.method import load_white
+
+        self.white = load_white(self.config.white_images)
+        self.locator = EtcLocator(self.calibration, self.white, self.config.etc)
+        self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
+        self.expected_shape = (self.calibration.sensor.height_px, self.calibration.sensor.width_px)
+        qos = qos or data_qos(self.config.qos_depth)
+        self.diagnostics = StageDiagnostics(self, expected_rate_hz=self.config.expected_rate_hz)
+        self.publisher = self.create_publisher(PointCloud2, self.config.output_topic, qos)
+        self.subscription = self.create_subscription(Image, self.config.input_topic, self._on_image, qos)
+        self._reported_kinds: set[str] = set()
+        self.frames_located = 0
+        self.frames_other_shard = 0
+        metric = "metric" if self.calibration.metric is not None else "no metric calibration: x, y, z are NaN"
+        self.get_logger().info(f"locating {self.config.input_topic} -> {self.config.output_topic} "
+                               f"(shard {self.config.shard_index}/{self.config.shard_count}, {metric})")
+
+    # ------------------------------------------------------------------ parameters
+    def _apply(self, changed: dict) -> str | None:
+        values = {**self._values, **changed}
+        try:
+            config = EtcNodeConfig.from_parameters(values)
+        except ValueError as error:
+            return str(error)
+        if config.etc != self.config.etc:
+            try:
+                self.locator = EtcLocator(self.calibration, self.white, config.etc)
+            except ValueError as error:
+                return str(error)
+        self._values = values
+        self.config = config
+        self.diagnostics.expected_rate_hz = config.expected_rate_hz
+        return None
+
+    # ------------------------------------------------------------------ frames
+    def _on_image(self, msg: Image) -> None:
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        if shard_of(stamp_ns, self.config.shard_count, self.config.shard_period_s) != self.config.shard_index:
+            self.frames_other_shard += 1
+            return
+        self.diagnostics.frame_in()
+        start = time.perf_counter()
+        try:
+            pixels = image_to_array(msg, self.expected_shape)
+        except ImageFormatError as error:
+            self._skip(error.kind, f"frame of stamp {stamp_ns} ns skipped: {error}")
+            return
+        try:
+            table = self.locator.locate(pixels)
+        except ValueError as error:
+            self._skip("locate", f"frame of stamp {stamp_ns} ns skipped: {error}")
+            return
+        points = table_to_points(table)
+        cloud = array_to_cloud(points, stamp_ns, msg.header.frame_id)
+        cloud.header = msg.header
+        cloud.is_dense = bool(np.isfinite(table["z_mm"]).all())
+        self.publisher.publish(cloud)
+        self.frames_located += 1
+        self.diagnostics.frame_out(time.perf_counter() - start)
+        self.diagnostics.set("particles", int(table.shape[0]))
+        for stage, ms in self.locator.last_timing_ms.items():
+            self.diagnostics.set(f"stage_ms.{stage}", round(ms, 2))
+
+    def _skip(self, kind: str, message: str) -> None:
+        self.diagnostics.skip(kind)
+        if kind not in self._reported_kinds:
+            self._reported_kinds.add(kind)
+            self.get_logger().error(message + " (further frames of this kind are counted on /diagnostics, "
+                                    "not logged)")
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(EtcNode, args)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

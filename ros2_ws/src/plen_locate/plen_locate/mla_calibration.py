@@ -1,0 +1,434 @@
+"""Micro-lens calibration from white images (thesis 3.3.1): lattice, lens types, usable radius.
+
+Steps, all vectorised over the ~9000 micro-images of an R5 frame:
+
+1. Average the white images; remove the dark level (the darkest percentile: gaps between
+   micro-images).
+2. Micro-image centres: local maxima of the smoothed white image, refined by an
+   intensity-weighted centroid in a soft-edged circular window of radius half the pitch,
+   re-centred on the running estimate (`plen_locate.etc.detection.CentroidWindow`), so the
+   whole vignetted disc and its rim take part and no neighbour does. Micro-images cut by the sensor edge are left out.
+3. Lattice vectors: nearest-neighbour displacements (k-d tree) give the pitch and, through the
+   circular mean of six times their angle, the lattice orientation, so any rotation works
+   (f/2.4 columns vertical, f/26 columns horizontal). They are refined by least squares on
+   all displacements.
+4. Integer indices by rounding lattice coordinates about a seed lens at the sensor centre,
+   then the linear least-squares fit of (origin, a1, a2) over all lenses, with outliers
+   (residual above ``outlier_px``) dropped and indices re-assigned until stable.
+5. Lens types: the lenses fall into three classes (i + 2 j) mod 3. Lens types differ in
+   their vignetting (thesis 3.3.2: shorter focal length, stronger fall-off towards the rim),
+   so by default the class with the strongest fall-off is type 0 (the far-field lenses of
+   the metric model, shortest focal length), the weakest type 2; origin and the order of
+   (a1, a2) are chosen to give these types. ``type_phase='centre'`` instead assumes type 0 at
+   the lens nearest the sensor centre and type 1 at origin + a1 (for images whose classes do
+   not differ measurably).
+6. Usable radius: where the mean radial profile of the micro-images falls to half its centre
+   value (the aperture rim).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import maximum_filter, uniform_filter
+from scipy.spatial import cKDTree
+
+from plen_locate.camera import N_LENS_TYPES, MicroLensArray
+from plen_locate.etc.detection import CentroidWindow
+
+#: percentile of the white image taken as the dark level
+DARK_PERCENTILE = 1.0
+#: percentile of the white image taken as its bright level
+BRIGHT_PERCENTILE = 99.5
+#: the centroid window radius as a fraction of the lattice pitch: half the pitch holds the
+#: whole disc (its rim gives the centroid its restoring force) and none of the neighbours'
+WINDOW_FRACTION_OF_PITCH = 0.5
+#: the radial profile's level, relative to the centre, that marks the aperture rim
+RIM_LEVEL = 0.5
+
+TYPE_PHASES = ("auto", "centre")
+
+
+class MlaCalibrationError(ValueError):
+    """White images from which no micro-lens lattice can be fitted (the message says why)."""
+
+
+@dataclass(frozen=True)
+class MlaFit:
+    """Result of `calibrate_mla`.
+
+    Attributes
+    ----------
+    microlens : MicroLensArray
+        Fitted lattice (origin at a type-0 lens near the sensor centre) and usable radius.
+    centres_px : (N, 2) float64
+        Measured micro-image centres [x, y] used in the fit.
+    ij : (N, 2) int64
+        Their lattice indices in ``microlens``.
+    residual_px : (N,) float64
+        Distance between each measured centre and its fitted lattice position.
+    falloff : (3,) float64
+        Rim-to-centre brightness ratio of each lens type (lower: stronger vignetting).
+    type_phase : str
+        How the types were assigned ('auto' from the fall-off, or 'centre').
+    n_rejected : int
+        Detected centres left out as outliers.
+    """
+
+    microlens: MicroLensArray
+    centres_px: np.ndarray
+    ij: np.ndarray
+    residual_px: np.ndarray
+    falloff: np.ndarray
+    type_phase: str
+    n_rejected: int
+
+    def residual_percentiles(self, percentiles=(50.0, 95.0, 99.0)) -> dict[float, float]:
+        """Percentiles of the fit residuals (px), e.g. {95.0: 0.01}."""
+        return {float(p): float(np.percentile(self.residual_px, p)) for p in percentiles}
+
+    def report(self) -> dict:
+        """Plain values for the calibration file's extra section and for printing."""
+        a1, a2 = self.microlens.a1_px, self.microlens.a2_px
+        return {
+            "lenses_fitted": int(self.centres_px.shape[0]),
+            "lenses_rejected": int(self.n_rejected),
+            "residual_px_percentiles": {f"p{int(p)}": round(v, 5) for p, v in self.residual_percentiles().items()},
+            "same_type_vectors_px": [[round(float(c), 4) for c in row] for row in self.microlens.same_type_vectors()],
+            "nearest_neighbour_vectors_px": [[round(float(c), 4) for c in a1], [round(float(c), 4) for c in a2]],
+            "type_falloff_rim_to_centre": [round(float(f), 4) for f in self.falloff],
+            "type_phase": self.type_phase,
+        }
+
+
+def average_white(images) -> np.ndarray:
+    """Mean of equally sized 2-D white images as float64 [row=y, col=x]."""
+    images = list(images)
+    if not images:
+        raise MlaCalibrationError("no white images given")
+    shape = np.shape(images[0])
+    total = np.zeros(shape, dtype=np.float64)
+    for k, image in enumerate(images):
+        image = np.asarray(image)
+        if image.ndim != 2:
+            raise MlaCalibrationError(f"white image {k} is not a single-channel image (shape {image.shape})")
+        if image.shape != shape:
+            raise MlaCalibrationError(f"white image {k} is {image.shape[1]}x{image.shape[0]} px, "
+                                      f"the first {shape[1]}x{shape[0]} px")
+        total += image
+    return total / len(images)
+
+
+def _estimate_pitch(signal: np.ndarray) -> float:
+    """Lattice pitch (px) from the autocorrelation of the white image's central part."""
+    h, w = signal.shape
+    size = min(512, h, w)
+    y0, x0 = (h - size) // 2, (w - size) // 2
+    patch = signal[y0:y0 + size, x0:x0 + size]
+    patch = patch - patch.mean()
+    spectrum = np.fft.rfft2(patch)
+    correlation = np.fft.irfft2(np.abs(spectrum) ** 2, s=patch.shape)
+    correlation = np.fft.fftshift(correlation)
+    cy, cx = size // 2, size // 2
+    yy, xx = np.mgrid[:size, :size]
+    radius = np.hypot(xx - cx, yy - cy)
+    # the first ring of neighbours: the highest correlation beyond the central peak's fall-off
+    central = correlation[cy, cx]
+    profile_r = np.arange(2, size // 4)
+    ring = np.array([correlation[(radius >= r - 0.5) & (radius < r + 0.5)].max() for r in profile_r])
+    # skip the central lobe (until the ring maximum drops below half the centre), then take the
+    # first local maximum of the ring profile: the nearest neighbours
+    start = int(np.argmax(ring < 0.5 * central))
+    peak_r = 0
+    for k in range(max(start, 1), ring.size - 1):
+        if ring[k] >= ring[k - 1] and ring[k] >= ring[k + 1] and ring[k] > 0.3 * central:
+            peak_r = int(profile_r[k])
+            break
+    if peak_r < 3:
+        raise MlaCalibrationError("no periodic micro-lens structure found in the white image")
+    return float(peak_r)
+
+
+def micro_image_centres(white: np.ndarray, pitch_px: float | None = None) -> tuple[np.ndarray, float]:
+    """Sub-pixel centres of the micro-images of a (dark-subtracted) white image.
+
+    Parameters
+    ----------
+    white : (H, W) float64
+        White image with the dark level removed.
+    pitch_px : float, optional
+        Lattice pitch (nearest-neighbour distance); estimated from the autocorrelation if
+        not given.
+
+    Returns
+    -------
+    centres : (N, 2) float64 [x, y]
+    pitch_px : float
+    """
+    if pitch_px is None:
+        pitch_px = _estimate_pitch(white)
+    h, w = white.shape
+    smooth = uniform_filter(white, size=max(3, int(round(pitch_px / 3.0))) | 1)
+    neighbourhood = max(3, int(round(0.6 * pitch_px)) | 1)
+    bright = float(np.percentile(smooth, BRIGHT_PERCENTILE))
+    peaks = (smooth == maximum_filter(smooth, size=neighbourhood)) & (smooth > 0.3 * bright)
+    window = CentroidWindow(WINDOW_FRACTION_OF_PITCH * pitch_px, refine_iterations=6)
+    edge = window.reach_px + 1
+    ys, xs = np.nonzero(peaks)
+    inside = (xs >= edge) & (xs < w - edge) & (ys >= edge) & (ys < h - edge)
+    xy = np.column_stack([xs[inside], ys[inside]]).astype(np.int64)
+    if xy.shape[0] < 10:
+        raise MlaCalibrationError(f"found only {xy.shape[0]} micro-images in the white image")
+    image = np.clip(white, 0.0, None).astype(np.float32)
+    result = window(image, xy)
+    # one more pass from the rounded result, so that the window is centred on the lens
+    result = window(image, np.rint(result.xy_px).astype(np.int64))
+    centres = result.xy_px[result.mass > 0]
+    # a plateau can give two maxima for one lens: keep one centre per lens
+    tree = cKDTree(centres)
+    pairs = tree.query_pairs(0.3 * pitch_px, output_type="ndarray")
+    drop = np.zeros(centres.shape[0], dtype=bool)
+    drop[pairs[:, 1]] = True
+    return centres[~drop], float(pitch_px)
+
+
+def lattice_vectors(centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-neighbour lattice vectors (a1, a2), 60 degrees apart, from the centres alone.
+
+    The six nearest neighbours of every centre vote for the orientation (circular mean of
+    six times their angle); the vectors are then refined by least squares over all
+    neighbour displacements, each assigned to its integer lattice step.
+    """
+    tree = cKDTree(centres)
+    distance, index = tree.query(centres, k=7)
+    displacement = centres[index[:, 1:]] - centres[:, None, :]          # (N, 6, 2)
+    pitch = float(np.median(distance[:, 1:]))
+    near = np.abs(distance[:, 1:] - pitch) < 0.2 * pitch
+    d = displacement[near]
+    angle = np.arctan2(d[:, 1], d[:, 0])
+    theta = np.angle(np.mean(np.exp(6j * angle))) / 6.0
+    a1 = pitch * np.array([np.cos(theta), np.sin(theta)])
+    a2 = pitch * np.array([np.cos(theta + np.pi / 3), np.sin(theta + np.pi / 3)])
+    for _ in range(3):
+        basis = np.column_stack([a1, a2])
+        steps = np.rint(np.linalg.solve(basis, d.T).T)
+        good = np.abs(steps).sum(axis=1) > 0
+        solution, *_ = np.linalg.lstsq(steps[good], d[good], rcond=None)
+        a1, a2 = solution[0], solution[1]
+    return a1, a2
+
+
+def fit_lattice(centres: np.ndarray, origin: np.ndarray, a1: np.ndarray, a2: np.ndarray, outlier_px: float,
+                rounds: int = 5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Assign integer indices and fit (origin, a1, a2) by linear least squares, robustly.
+
+    Returns
+    -------
+    origin, a1, a2 : (2,) float64
+    ij : (N, 2) int64 indices of all centres (about the given origin)
+    used : (N,) bool
+        Centres inside the outlier limit (and unique per index) that the fit used.
+    """
+    used = np.ones(centres.shape[0], dtype=bool)
+    ij = np.zeros((centres.shape[0], 2), dtype=np.int64)
+    for _ in range(rounds):
+        basis = np.column_stack([a1, a2])
+        ij = np.rint(np.linalg.solve(basis, (centres - origin).T).T).astype(np.int64)
+        predicted = origin + ij @ basis.T
+        residual = np.hypot(*(centres - predicted).T)
+        used = residual <= outlier_px
+        # two centres on one index: keep the nearer
+        key = ij[:, 0] * 1_000_003 + ij[:, 1]
+        order = np.lexsort((residual, key))
+        first = np.ones(order.size, dtype=bool)
+        first[1:] = key[order][1:] != key[order][:-1]
+        unique = np.zeros(order.size, dtype=bool)
+        unique[order[first]] = True
+        used &= unique
+        if used.sum() < 3:
+            raise MlaCalibrationError("the lattice fit kept fewer than 3 micro-lenses")
+        design = np.column_stack([np.ones(used.sum()), ij[used].astype(np.float64)])
+        solution, *_ = np.linalg.lstsq(design, centres[used], rcond=None)
+        new_origin, new_a1, new_a2 = solution
+        converged = np.allclose([new_origin, new_a1, new_a2], [origin, a1, a2], atol=1e-9, rtol=0)
+        origin, a1, a2 = new_origin, new_a1, new_a2
+        if converged:
+            break
+    return origin, a1, a2, ij, used
+
+
+def radial_profile(white: np.ndarray, centres: np.ndarray, max_radius_px: float, bin_px: float = 0.25):
+    """Mean white level against distance from the nearest given centre.
+
+    Returns
+    -------
+    radius_px : (B,) bin centres; level : (B,) mean white value; per_lens : callable
+    """
+    reach = int(np.ceil(max_radius_px))
+    dy, dx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
+    dx, dy = dx.ravel(), dy.ravel()
+    base = np.rint(centres).astype(np.int64)
+    px = base[:, :1] + dx[None, :]
+    py = base[:, 1:] + dy[None, :]
+    h, w = white.shape
+    on = (px >= 0) & (px < w) & (py >= 0) & (py < h)
+    r = np.hypot(px - centres[:, :1], py - centres[:, 1:])
+    values = white[np.clip(py, 0, h - 1), np.clip(px, 0, w - 1)]
+    keep = on & (r <= max_radius_px)
+    bins = np.floor(r[keep] / bin_px).astype(np.int64)
+    total = np.bincount(bins, values[keep])
+    count = np.bincount(bins)
+    radius = (np.arange(total.size) + 0.5) * bin_px
+    with np.errstate(invalid="ignore", divide="ignore"):
+        level = total / count
+    return radius[count > 0], level[count > 0], (r, values, on)
+
+
+def usable_radius(white: np.ndarray, centres: np.ndarray, pitch_px: float) -> float:
+    """Radius (px) at which the mean micro-image profile falls to `RIM_LEVEL` of its centre."""
+    radius, level, _ = radial_profile(white, centres, 0.5 * pitch_px + 2.0)
+    centre_level = float(np.mean(level[radius < 0.2 * pitch_px]))
+    below = np.flatnonzero((level < RIM_LEVEL * centre_level) & (radius > 0.25 * pitch_px))
+    if below.size == 0:
+        return float(0.5 * pitch_px)
+    k = int(below[0])
+    if k == 0:
+        return float(radius[0])
+    # linear interpolation between the last bin above and the first below
+    r0, r1, l0, l1 = radius[k - 1], radius[k], level[k - 1], level[k]
+    target = RIM_LEVEL * centre_level
+    return float(r0 + (l0 - target) * (r1 - r0) / (l0 - l1))
+
+
+def lens_falloff(white: np.ndarray, centres: np.ndarray, radius_px: float) -> np.ndarray:
+    """Rim-to-centre brightness ratio of each lens (N,) (lower: stronger vignetting).
+
+    The rim is the annulus 0.55-0.8 of the usable radius, the centre the disc within 0.3 of it.
+    """
+    _, _, (r, values, on) = radial_profile(white, centres, radius_px)
+    centre = on & (r <= 0.3 * radius_px)
+    rim = on & (r >= 0.55 * radius_px) & (r <= 0.8 * radius_px)
+    centre_mean = (values * centre).sum(axis=1) / np.maximum(centre.sum(axis=1), 1)
+    rim_mean = (values * rim).sum(axis=1) / np.maximum(rim.sum(axis=1), 1)
+    return rim_mean / np.where(centre_mean > 0, centre_mean, np.nan)
+
+
+def calibrate_mla(white_images, radius_px: float | None = None, type_phase: str = "auto",
+                  pitch_px: float | None = None, dark_level: float | None = None,
+                  outlier_px: float | None = None) -> MlaFit:
+    """Fit the micro-lens lattice, lens types and usable radius to white images.
+
+    Parameters
+    ----------
+    white_images : iterable of (H, W) arrays
+        White (flat-field) images of one set-up; they are averaged.
+    radius_px : float, optional
+        Usable micro-image radius to store; measured from the profile when not given.
+    type_phase : {'auto', 'centre'}
+        'auto': type 0 is the class with the strongest vignetting fall-off, type 2 the weakest
+        (thesis 3.3.2); 'centre': type 0 at the lens nearest the sensor centre, type 1 at
+        origin + a1 (an assumption, for images whose lens classes look alike).
+    pitch_px : float, optional
+        Nearest-neighbour lens distance, if known (else from the autocorrelation).
+    dark_level : float, optional
+        Dark level of the white images (else their `DARK_PERCENTILE` percentile).
+    outlier_px : float, optional
+        Centres farther than this from the fitted lattice are left out (default 0.1 pitch).
+
+    Raises
+    ------
+    MlaCalibrationError
+        No lattice can be found, or an unknown ``type_phase``.
+    """
+    if type_phase not in TYPE_PHASES:
+        raise MlaCalibrationError(f"type_phase '{type_phase}' is not one of {list(TYPE_PHASES)}")
+    white = average_white(white_images)
+    dark = float(np.percentile(white, DARK_PERCENTILE)) if dark_level is None else float(dark_level)
+    signal = white - dark
+    if float(np.percentile(signal, BRIGHT_PERCENTILE)) <= 0:
+        raise MlaCalibrationError("the white image is black: nothing brighter than its dark level")
+    centres, pitch = micro_image_centres(signal, pitch_px)
+    a1, a2 = lattice_vectors(centres)
+    h, w = signal.shape
+    sensor_centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    seed = centres[int(np.argmin(np.hypot(*(centres - sensor_centre).T)))]
+    limit = float(outlier_px) if outlier_px is not None else 0.1 * pitch
+    origin, a1, a2, ij, used = fit_lattice(centres, seed, a1, a2, limit)
+    centres_used = centres[used]
+    ij_used = ij[used]
+    radius = float(radius_px) if radius_px is not None else usable_radius(signal, origin + ij_used @ np.column_stack([a1, a2]).T, pitch)
+
+    classes = np.mod(ij_used[:, 0] + 2 * ij_used[:, 1], N_LENS_TYPES)
+    fitted = origin + ij_used @ np.column_stack([a1, a2]).T
+    per_lens = lens_falloff(signal, fitted, radius)
+    falloff = np.array([np.nanmedian(per_lens[classes == k]) for k in range(N_LENS_TYPES)])
+    if type_phase == "auto":
+        order = np.argsort(falloff)            # strongest fall-off (lowest rim/centre) first
+        class_of_type0, class_of_type1 = int(order[0]), int(order[1])
+    else:
+        class_of_type0, class_of_type1 = 0, 1
+    # move the origin onto a lens of the type-0 class, then order (a1, a2) for type 1 at origin + a1
+    shift = np.array([class_of_type0, 0])
+    origin = origin + shift @ np.column_stack([a1, a2]).T
+    ij_used = ij_used - shift
+    if np.mod(class_of_type1 - class_of_type0, N_LENS_TYPES) == 2:
+        a1, a2 = a2, a1
+        ij_used = ij_used[:, ::-1]
+    origin, a1, a2, ij_used = _canonical(origin, a1, a2, ij_used, sensor_centre)
+    types = np.mod(ij_used[:, 0] + 2 * ij_used[:, 1], N_LENS_TYPES)
+    falloff_by_type = np.array([np.nanmedian(per_lens[types == t]) for t in range(N_LENS_TYPES)])
+    microlens = MicroLensArray(origin, a1, a2, radius)
+    predicted = origin + ij_used @ np.column_stack([a1, a2]).T
+    residual = np.hypot(*(centres_used - predicted).T)
+    return MlaFit(microlens, centres_used, ij_used, residual, falloff_by_type, type_phase,
+                  int(centres.shape[0] - centres_used.shape[0]))
+
+
+def _per_lens_falloff(signal: np.ndarray, centres: np.ndarray, radius: float) -> np.ndarray:
+    _, _, (r, values, on) = radial_profile(signal, centres, radius)
+    centre = on & (r <= 0.3 * radius)
+    rim = on & (r >= 0.55 * radius) & (r <= 0.8 * radius)
+    centre_mean = (values * centre).sum(axis=1) / np.maximum(centre.sum(axis=1), 1)
+    rim_mean = (values * rim).sum(axis=1) / np.maximum(rim.sum(axis=1), 1)
+    return rim_mean / np.where(centre_mean > 0, centre_mean, np.nan)
+
+
+def _canonical(origin, a1, a2, ij, sensor_centre):
+    """Among the three type-preserving choices of (a1, a2) (rotations by 120 degrees), the one
+    whose a1 points closest to +x; the origin moved to the type-0 lens nearest the sensor centre."""
+    best = None
+    for _ in range(3):
+        angle = abs(np.arctan2(a1[1], a1[0]))
+        if best is None or angle < best[0] - 1e-9:
+            best = (angle, a1.copy(), a2.copy(), ij.copy())
+        # rotate by 120 degrees: a1' = a2 - a1, a2' = -a1; index (i, j) -> (i', j') = (j, -i - j)
+        a1, a2 = a2 - a1, -a1
+        ij = np.column_stack([ij[:, 1], -ij[:, 0] - ij[:, 1]])
+    _, a1, a2, ij = best
+    basis = np.column_stack([a1, a2])
+    # type-0 lens nearest the sensor centre: lattice coordinates rounded to the type-0 sublattice
+    target = np.linalg.solve(basis, sensor_centre - origin)
+    base = np.floor(target).astype(np.int64)
+    candidates = np.array([(base[0] + di, base[1] + dj) for di in range(-3, 5) for dj in range(-3, 5)])
+    candidates = candidates[np.mod(candidates[:, 0] + 2 * candidates[:, 1], N_LENS_TYPES) == 0]
+    positions = origin + candidates @ basis.T
+    step = candidates[int(np.argmin(np.hypot(*(positions - sensor_centre).T)))]
+    return origin + step @ basis.T, a1, a2, ij - step
+
+
+def overlay_image(white: np.ndarray, microlens: MicroLensArray) -> np.ndarray:
+    """BGR uint8 picture of the white image with the fitted lens centres coloured by type.
+
+    Type 0 red, type 1 green, type 2 blue (as in thesis Fig. 16b).
+    """
+    import cv2
+
+    h, w = white.shape
+    low, high = np.percentile(white, [1.0, 99.5])
+    grey = np.clip((white - low) / max(high - low, 1e-12) * 255.0, 0, 255).astype(np.uint8)
+    picture = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+    table = microlens.lenses(w, h)
+    colours = {0: (0, 0, 255), 1: (0, 200, 0), 2: (255, 64, 0)}
+    for (x, y), t in zip(table.centres_px, table.types):
+        cv2.drawMarker(picture, (int(round(x)), int(round(y))), colours[int(t)], cv2.MARKER_CROSS, 5, 1)
+    return picture

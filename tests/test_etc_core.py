@@ -1,0 +1,203 @@
+"""ETC locator core against ground truth: centroids, grouping and triangulation, metric output."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from etc_synthetic import particles_in_view, small_setup
+from scipy.special import erf
+
+from plen_locate.etc import BorderMode, EtcConfig, EtcLocator, ParticleImages
+from plen_locate.etc.config import config_from_mapping
+from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, bandpass, find_peaks
+from plen_locate.etc.grouping import epipolar_links, etc_groups
+from plen_locate.etc.lenses import LensGraph
+from plen_locate.etc.triangulation import triangulate
+from plen_locate.evaluation import match_to_truth
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return small_setup("macro_f2.4")
+
+
+@pytest.fixture(scope="module")
+def rendered(setup):
+    rng = np.random.default_rng(11)
+    white = setup.camera.render_white(rng)
+    particles = particles_in_view(setup, 25, rng)
+    image, truth = setup.camera.render(particles, rng)
+    return white, image, truth
+
+
+def _spot(shape, centre, sigma=0.7, rho=0.6):
+    yy, xx = np.mgrid[:shape[0], :shape[1]]
+    r = np.hypot(xx - centre[0], yy - centre[1])
+    return erf((rho - r) / (np.sqrt(2) * sigma)) + erf((rho + r) / (np.sqrt(2) * sigma))
+
+
+# ---- 2D stages ---------------------------------------------------------------------------------
+def test_centroids_of_isolated_spots_within_a_few_hundredths_of_a_pixel():
+    rng = np.random.default_rng(1)
+    centres = np.column_stack([np.arange(20, 480, 23.0) + rng.uniform(-0.5, 0.5, 20),
+                               rng.uniform(20, 80, 20)])
+    image = sum(_spot((100, 500), c) for c in centres) * 0.3 + 0.02
+    image = (image + rng.normal(0, 0.003, image.shape)).astype(np.float32)
+    filtered = bandpass(image, 3, 0.0)
+    peaks = find_peaks(filtered, 0.05, 1, 6)
+    assert len(peaks) == len(centres)
+    result = CentroidWindow(2.5, 2)(filtered, peaks)
+    order = np.argsort(result.xy_px[:, 0])
+    error = result.xy_px[order] - centres
+    assert np.abs(error).max() < 0.05
+    assert np.abs(error).max() > 0  # noise is there: the check could fail
+
+
+def test_aperture_symmetric_window_removes_the_pull_of_the_lens_border():
+    rng = np.random.default_rng(2)
+    lens_centre, radius = np.array([32.3, 31.8]), 11.05
+    yy, xx = np.mgrid[:64, :64]
+    coverage = np.clip(radius + 0.5 - np.hypot(xx - lens_centre[0], yy - lens_centre[1]), 0, 1)
+    plain_error, symmetric_error = [], []
+    window = CentroidWindow(2.5, 4)
+    for _ in range(60):
+        angle, distance = rng.uniform(0, 2 * np.pi), rng.uniform(9.5, 10.6)
+        true = lens_centre + distance * np.array([np.cos(angle), np.sin(angle)])
+        image = (_spot((64, 64), true) * (coverage > 0.2)).astype(np.float32)
+        peak = np.rint(true).astype(np.int64)[None, :]
+        outward = (true - lens_centre) / distance
+        plain_error.append((window(image, peak).xy_px[0] - true) @ outward)
+        symmetric = window(image, peak, lens_centre[None, :], radius)
+        symmetric_error.append((symmetric.xy_px[0] - true) @ outward)
+    # the plain centroid is pulled towards the lens centre; the symmetric one much less
+    assert np.mean(plain_error) < -0.05
+    assert abs(np.mean(symmetric_error)) < 0.4 * abs(np.mean(plain_error))
+    assert np.percentile(np.abs(symmetric_error), 95) < 0.6 * np.percentile(np.abs(plain_error), 95)
+
+
+def test_white_correction_removes_dark_level_and_vignetting():
+    white = np.full((8, 8), 10.0)
+    white[2:6, 2:6] = 10.0 + 200.0 * np.linspace(0.5, 1.0, 4)[None, :]
+    correction = WhiteCorrection(white, white_floor=0.2, full_scale=255.0)
+    frame = 10.0 + 0.5 * (white - 10.0)  # half the white signal everywhere, same dark level
+    corrected = correction(frame.astype(np.float32))
+    inside = corrected[2:6, 2:6]
+    assert np.allclose(inside, inside[0, 0], rtol=1e-5)
+    assert corrected[0, 0] == 0.0  # gaps between micro-images are masked
+
+
+# ---- 3D stages on exact micro-image positions ---------------------------------------------------
+def test_triangulate_is_exact_for_noise_free_views():
+    rng = np.random.default_rng(4)
+    n_groups, views = 50, 6
+    p = rng.uniform(100, 400, (n_groups, 2))
+    v = rng.uniform(2.5, 10.0, n_groups)
+    centres = p[:, None, :] + rng.uniform(-30, 30, (n_groups, views, 2))
+    x = centres + (p[:, None, :] - centres) / v[:, None, None]
+    group = np.repeat(np.arange(n_groups), views)
+    result = triangulate(group, n_groups, x.reshape(-1, 2), centres.reshape(-1, 2))
+    assert np.allclose(result.xy_px, p, atol=1e-8)
+    assert np.allclose(result.virtual_depth, v, rtol=1e-10)
+    assert result.residual_px.max() < 1e-8
+    assert (result.n_views == views).all()
+
+
+def test_grouping_and_triangulation_exact_on_true_micro_image_positions(setup, rendered):
+    _, _, truth = rendered
+    micro = truth.micro_images
+    white, _, _ = rendered
+    locator = EtcLocator(setup.calibration, white, EtcConfig(border_mode=BorderMode.OFF))
+    lens = locator.graph.index_of(micro.lens_ij)
+    keep = micro.inside & (lens >= 0)
+    images = ParticleImages(np.column_stack([micro.x_px, micro.y_px])[keep], np.ones(keep.sum()), lens[keep],
+                            np.zeros(keep.sum(), bool))
+    estimates = locator.type_estimates(images)
+    assert len(estimates) > 0.8 * len(truth) * 2  # most particles, in at least two lens types
+    # every estimate is one true particle's exact virtual point of its lens type
+    for row in range(len(estimates)):
+        t = estimates.lens_type[row]
+        distance = np.hypot(truth.x_px[:, t] - estimates.xy_px[row, 0], truth.y_px[:, t] - estimates.xy_px[row, 1])
+        k = int(np.nanargmin(distance))
+        assert distance[k] < 1e-6
+        assert estimates.virtual_depth[row] == pytest.approx(truth.virtual_depth[k, t], rel=1e-8)
+        assert estimates.residual_px[row] < 1e-6
+
+
+def test_epipolar_links_are_mutual_and_within_tolerance(setup, rendered):
+    _, _, truth = rendered
+    micro = truth.micro_images
+    graph = LensGraph(setup.calibration.microlens, setup.size_px, setup.size_px)
+    lens = graph.index_of(micro.lens_ij)
+    keep = micro.inside & (lens >= 0)
+    xy = np.column_stack([micro.x_px, micro.y_px])[keep] + np.random.default_rng(5).normal(0, 0.05, (keep.sum(), 2))
+    links = epipolar_links(xy, lens[keep], graph, 0.3, 2.0, 12.0)
+    rows, dirs = np.nonzero(links.partner >= 0)
+    assert rows.size > 0
+    partner = links.partner[rows, dirs]
+    assert (links.partner[partner, (dirs + 3) % 6] == rows).all()
+    assert np.nanmax(links.distance_px) <= 0.3
+    # links join images of the same particle
+    same = micro.particle_id[keep][rows] == micro.particle_id[keep][partner]
+    assert same.mean() > 0.98
+    groups = etc_groups(links, 1.0, 0.0, 0.1, 3)
+    assert groups.n_groups > 0 and groups.image.size >= 3 * groups.n_groups
+
+
+# ---- whole locator on a rendered frame ------------------------------------------------------------
+def test_metric_particles_against_ground_truth(setup, rendered):
+    white, image, truth = rendered
+    locator = EtcLocator(setup.calibration, white)
+    table = locator.locate(image)
+    detected = np.column_stack([table["x_mm"], table["y_mm"], table["z_mm"]])
+    match = match_to_truth(detected, truth.xyz_mm, 0.5, 3.0)
+    assert len(match.truth) >= 0.75 * len(truth)
+    assert len(match.detected) >= 0.9 * len(table)
+    error = detected[match.detected] - truth.xyz_mm[match.truth]
+    half_width = np.percentile(np.abs(error), 95, axis=0)
+    assert half_width[0] < 0.1 and half_width[1] < 0.1
+    assert half_width[2] < 1.5
+    assert set(np.unique(table["lens_type"])) <= {0, 1, 2}
+    assert (table["n_views"] >= 3).all()
+    assert set(locator.last_timing_ms) >= {"white", "bandpass", "peaks", "centroids", "grouping", "triangulation"}
+
+
+def test_without_metric_calibration_the_metric_columns_are_nan(setup, rendered):
+    white, image, truth = rendered
+    calibration = type(setup.calibration)(setup.calibration.sensor, setup.calibration.microlens, None)
+    table = EtcLocator(calibration, white).locate(image)
+    assert len(table) > 0.8 * len(truth)
+    assert np.isnan(table["z_mm"]).all()
+    # the image-space columns are the same as with the metric model: mapped through it, they match
+    x_mm, y_mm, z_mm = setup.calibration.metric.image_to_object(table["x_px"], table["y_px"], table["virtual_depth"],
+                                                                 table["lens_type"].astype(np.int64))
+    match = match_to_truth(np.column_stack([x_mm, y_mm, z_mm]), truth.xyz_mm, 0.5, 3.0)
+    assert len(match.truth) >= 0.75 * len(truth)
+
+
+def test_border_handling_changes_the_result(setup, rendered):
+    white, image, truth = rendered
+    results = {}
+    for mode in (BorderMode.OFF, BorderMode.SYMMETRIC, BorderMode.EXCLUDE):
+        table = EtcLocator(setup.calibration, white, EtcConfig(border_mode=mode)).locate(image)
+        detected = np.column_stack([table["x_mm"], table["y_mm"], table["z_mm"]])
+        match = match_to_truth(detected, truth.xyz_mm, 0.5, 3.0)
+        results[mode] = (len(table), len(match.detected))
+    assert results[BorderMode.OFF] != results[BorderMode.EXCLUDE]
+
+
+def test_wrong_frame_size_is_refused_with_both_sizes(setup, rendered):
+    white, _, _ = rendered
+    locator = EtcLocator(setup.calibration, white)
+    with pytest.raises(ValueError, match="256x256.*512x512"):
+        locator.locate(np.zeros((256, 256), np.uint8))
+
+
+def test_config_validation_names_the_setting():
+    with pytest.raises(ValueError, match="epipolar_tolerance_px"):
+        EtcConfig(epipolar_tolerance_px=-1.0)
+    with pytest.raises(ValueError, match="virtual_depth_min"):
+        EtcConfig(virtual_depth_min=8.0, virtual_depth_max=4.0)
+    with pytest.raises(ValueError, match="unknown ETC setting"):
+        config_from_mapping({"peak_treshold": 0.1})
+    with pytest.raises(ValueError, match="border_mode"):
+        config_from_mapping({"border_mode": "sometimes"})
+    assert config_from_mapping({"peak_threshold": 1, "border_mode": "off"}).border_mode is BorderMode.OFF

@@ -1,0 +1,111 @@
+"""calibrate_mla against synthetic white images of known lattices (thesis 3.3.1)."""
+from __future__ import annotations
+
+import subprocess
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+from conftest import executable
+from etc_synthetic import small_setup
+
+from plen_locate.calibration import load_calibration, save_calibration
+from plen_locate.camera import MicroLensArray
+from plen_locate.mla_calibration import MlaCalibrationError, calibrate_mla
+from plen_locate.synth.render import SyntheticCamera
+
+
+def _whites(camera: SyntheticCamera, n: int, seed: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [camera.render_white(rng) for _ in range(n)]
+
+
+def _centre_and_type_errors(fitted: MicroLensArray, true: MicroLensArray, size_px: int):
+    table = true.lenses(size_px, size_px, margin_px=15)
+    ij, centres = fitted.nearest_lens(table.centres_px)
+    distance = np.hypot(*(centres - table.centres_px).T)
+    types = fitted.lens_type(ij[:, 0], ij[:, 1])
+    return distance.max(), np.mean(types == table.types)
+
+
+def _rotated(microlens: MicroLensArray, degrees: float) -> MicroLensArray:
+    a = np.radians(degrees)
+    rotation = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    return MicroLensArray(microlens.origin_px, rotation @ microlens.a1_px, rotation @ microlens.a2_px,
+                          microlens.radius_px)
+
+
+@pytest.mark.parametrize("preset", ["macro_f2.4", "micro_f26"])
+def test_recovers_the_preset_lattices_and_types(preset):
+    setup = small_setup(preset, size_px=512)
+    fit = calibrate_mla(_whites(setup.camera, 3, seed=1))
+    worst, types_right = _centre_and_type_errors(fit.microlens, setup.calibration.microlens, 512)
+    assert worst < 0.05
+    assert types_right == 1.0
+    assert fit.residual_percentiles()[95.0] < 0.133  # the thesis's 95 % bound
+    assert fit.microlens.radius_px == pytest.approx(setup.calibration.microlens.radius_px, abs=0.5)
+    # the same-type vectors of the thesis's camera (pitch sqrt(3) * 23.26 px)
+    lengths = np.linalg.norm(fit.microlens.same_type_vectors(), axis=1)
+    true_lengths = np.linalg.norm(setup.calibration.microlens.same_type_vectors(), axis=1)
+    assert lengths == pytest.approx(true_lengths, abs=0.01)
+
+
+def test_any_lattice_rotation():
+    setup = small_setup("macro_f2.4", size_px=512)
+    true = _rotated(setup.calibration.microlens, 17.0)
+    camera = SyntheticCamera(true, setup.calibration.metric)
+    fit = calibrate_mla(_whites(camera, 2, seed=2))
+    worst, types_right = _centre_and_type_errors(fit.microlens, true, 512)
+    assert worst < 0.05 and types_right == 1.0
+
+
+def test_centre_phase_puts_type_0_at_the_central_lens():
+    setup = small_setup("macro_f2.4", size_px=512)
+    fit = calibrate_mla(_whites(setup.camera, 2, seed=3), type_phase="centre")
+    centre = np.array([255.5, 255.5])
+    table = fit.microlens.lenses(512, 512)
+    nearest = np.argmin(np.hypot(*(table.centres_px - centre).T))
+    assert table.types[nearest] == 0
+    assert np.allclose(fit.microlens.origin_px, table.centres_px[nearest])
+
+
+def test_a_black_image_is_refused():
+    with pytest.raises(MlaCalibrationError, match="black"):
+        calibrate_mla([np.full((256, 256), 7, np.uint8)])
+
+
+def test_cli_writes_the_microlens_section_and_keeps_the_metric_one(tmp_path):
+    setup = small_setup("micro_f26", size_px=512)
+    whites = _whites(setup.camera, 2, seed=4)
+    paths = []
+    for k, white in enumerate(whites):
+        paths.append(tmp_path / f"white{k}.png")
+        cv2.imwrite(str(paths[-1]), white)
+    calibration_path = tmp_path / "camera.yaml"
+    save_calibration(type(setup.calibration)(setup.calibration.sensor, None, setup.calibration.metric,
+                                             {"note": "kept"}), calibration_path)
+    overlay = tmp_path / "overlay.png"
+    result = subprocess.run([executable("plen_locate", "calibrate_mla"), *map(str, paths), "-o", str(calibration_path),
+                             "--overlay", str(overlay)], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "p95" in result.stdout and "same-type neighbour vectors" in result.stdout
+    written = load_calibration(calibration_path)
+    assert written.metric == setup.calibration.metric
+    worst, types_right = _centre_and_type_errors(written.microlens, setup.calibration.microlens, 512)
+    assert worst < 0.05 and types_right == 1.0
+    document = yaml.safe_load(calibration_path.read_text())
+    assert document["note"] == "kept"
+    assert document["microlens_fit"]["residual_px_percentiles"]["p95"] < 0.133
+    picture = cv2.imread(str(overlay))
+    assert picture.shape == (512, 512, 3)
+
+
+def test_cli_names_an_unreadable_white_image(tmp_path):
+    bad = tmp_path / "white.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    result = subprocess.run([executable("plen_locate", "calibrate_mla"), str(bad), "-o", str(tmp_path / "c.yaml")],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert str(bad) in result.stderr
+    assert not (tmp_path / "c.yaml").exists()
