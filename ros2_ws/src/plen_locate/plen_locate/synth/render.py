@@ -482,7 +482,9 @@ def _lens_maps_cached(key, centres_bytes: bytes, types_bytes: bytes):
     base = np.rint(centres).astype(np.int64)
     px = base[:, 0, None] + ox[None, :]
     py = base[:, 1, None] + oy[None, :]
-    distance = np.hypot(px - centres[:, 0, None], py - centres[:, 1, None])
+    dx = (base[:, 0] - centres[:, 0])[:, None] + ox[None, :]
+    dy = (base[:, 1] - centres[:, 1])[:, None] + oy[None, :]
+    distance = np.sqrt(dx * dx + dy * dy)
     keep = (px >= 0) & (px < width) & (py >= 0) & (py < height) & (distance < radius + 0.5)
     lens_of = np.broadcast_to(np.arange(centres.shape[0])[:, None], px.shape)[keep]
     flat = (py * width + px)[keep]
