@@ -43,3 +43,16 @@ def test_non_finite_rows_never_match():
     truth = np.array([[0, 0, 0], [np.nan, 0, 0]], float)
     m = match_to_truth(np.array([[np.nan, 0, 0], [0, 0, 0.1]]), truth, 0.1, 1.0)
     assert m.detected.tolist() == [1] and m.truth.tolist() == [0]
+
+
+def test_uncounted_true_particles_are_no_ghosts_and_not_in_the_located_fraction():
+    from plen_locate.evaluation import locatable
+
+    truth = np.array([[0, 0, 0], [5, 0, 0], [10, 0, 0]], float)
+    views = np.array([[5, 2, 0], [1, 2, 2], [0, 0, 3]])
+    counted = locatable(views)
+    assert counted.tolist() == [True, False, True]
+    score = LocationScore(0.1, 1.0)
+    score.add(np.array([[0, 0, 0], [5, 0, 0], [30, 0, 0]], float), truth, counted)
+    assert score.n_truth == 2 and score.n_matched == 1 and score.located_fraction == 0.5
+    assert abs(score.ghost_fraction - 1 / 3) < 1e-12  # only the detection at x=30 is a ghost

@@ -88,6 +88,16 @@ def _assign(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray, n_rows: int, n
     return np.concatenate(out_rows).astype(np.int64), np.concatenate(out_cols).astype(np.int64)
 
 
+def locatable(n_views_per_type: np.ndarray, min_views: int = 3) -> np.ndarray:
+    """True particles a raw-image locator can find: imaged by >= ``min_views`` micro-images of one lens type.
+
+    ``n_views_per_type`` is (N, 3): the synthetic camera's count of micro-images per lens type in
+    which the particle is visible. Three views of one type are the fewest that form an ETC
+    triangle (thesis 3.3.5).
+    """
+    return (np.asarray(n_views_per_type) >= min_views).any(axis=1)
+
+
 @dataclass
 class LocationScore:
     """Accumulated scores over frames (add frames with `add`)."""
@@ -97,14 +107,24 @@ class LocationScore:
     n_truth: int = 0
     n_detected: int = 0
     n_matched: int = 0
+    n_matched_any: int = 0
     errors_mm: list = field(default_factory=list)
 
-    def add(self, detected_xyz_mm: np.ndarray, truth_xyz_mm: np.ndarray) -> Matching:
-        """Score one frame; returns its matching."""
+    def add(self, detected_xyz_mm: np.ndarray, truth_xyz_mm: np.ndarray,
+            counted: np.ndarray | None = None) -> Matching:
+        """Score one frame; returns its matching.
+
+        ``counted`` (bool per true particle) says which true particles a locator should find
+        (e.g. those imaged often enough); all true particles take part in the matching, so a
+        detection of an uncounted particle is no ghost, but only counted ones enter the
+        located fraction.
+        """
         matching = match_to_truth(detected_xyz_mm, truth_xyz_mm, self.tolerance_xy_mm, self.tolerance_z_mm)
-        self.n_truth += matching.n_truth
+        counted = np.ones(matching.n_truth, bool) if counted is None else np.asarray(counted, bool)
+        self.n_truth += int(counted.sum())
         self.n_detected += matching.n_detected
-        self.n_matched += len(matching.truth)
+        self.n_matched += int(counted[matching.truth].sum())
+        self.n_matched_any += len(matching.truth)
         self.errors_mm.append(np.asarray(detected_xyz_mm, float).reshape(-1, 3)[matching.detected]
                               - np.asarray(truth_xyz_mm, float).reshape(-1, 3)[matching.truth])
         return matching
@@ -115,7 +135,7 @@ class LocationScore:
 
     @property
     def ghost_fraction(self) -> float:
-        return (self.n_detected - self.n_matched) / self.n_detected if self.n_detected else float("nan")
+        return (self.n_detected - self.n_matched_any) / self.n_detected if self.n_detected else float("nan")
 
     def errors(self) -> np.ndarray:
         return np.concatenate(self.errors_mm) if self.errors_mm else np.zeros((0, 3))

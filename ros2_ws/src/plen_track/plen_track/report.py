@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plen_locate.evaluation import LocationScore
+from plen_locate.evaluation import LocationScore, locatable
 from plen_track.plots import plot_track_views, plot_velocity_histograms
 from plen_track.postprocess import PostprocessConfig, postprocess
 from plen_track.tables import RawTracks, SmoothedTracks
@@ -75,12 +75,14 @@ def analyse(particles: FrameParticles, truth: dict[str, np.ndarray] | None = Non
     truth_xyz = np.stack([truth["x_mm"], truth["y_mm"], truth["z_mm"]], 1)
     truth_velocity = np.stack([truth["u_mm_per_frame"], truth["v_mm_per_frame"], truth["w_mm_per_frame"]], 1)
     score = LocationScore(tolerance_xy_mm, tolerance_z_mm)
+    views = [truth[f"n_views_t{t}"] for t in range(3) if f"n_views_t{t}" in truth]
+    counted = locatable(np.stack(views, 1)) if views else np.ones(len(truth_xyz), bool)
     truth_row_of_detection = np.full(len(particles.frame), -1, np.int64)
     for f in range(n_frames):
         rows = np.flatnonzero(particles.frame == f)
         stamp = int(particles.stamp_ns[rows[0]]) if rows.size else None
         truth_rows = rows_of_stamp.get(stamp, np.zeros(0, np.int64)) if stamp is not None else np.zeros(0, np.int64)
-        matching = score.add(particles.xyz_mm[rows], truth_xyz[truth_rows])
+        matching = score.add(particles.xyz_mm[rows], truth_xyz[truth_rows], counted[truth_rows])
         truth_row_of_detection[rows[matching.detected]] = truth_rows[matching.truth]
     results.location = score
     truth_id = np.where(truth_row_of_detection >= 0, truth["particle_id"][np.maximum(truth_row_of_detection, 0)], -1)
@@ -145,7 +147,8 @@ def summary_lines(results: RunResults) -> list[str]:
         loc = results.location
         hw = loc.half_width_95_mm()
         lines += [
-            f"located {100 * loc.located_fraction:.1f} % of {loc.n_truth} true particle images, "
+            f"located {100 * loc.located_fraction:.1f} % of {loc.n_truth} true particles imaged by >= 3 micro-images "
+            "of a lens type, "
             f"ghosts {100 * loc.ghost_fraction:.1f} % of {loc.n_detected} detections "
             f"(match within {loc.tolerance_xy_mm} mm in x/y, {loc.tolerance_z_mm} mm in z)",
             f"position error 95 % half-width: x {hw[0]:.3f} mm, y {hw[1]:.3f} mm, z {hw[2]:.3f} mm",
