@@ -1,26 +1,33 @@
-"""demo: the newcomer's first run.
+"""demo: the live plen graph end to end on a built-in synthetic recording.
 
-Until the live graph (locator, tracker) is in place this replays a small generated recording
-into a subscriber process over DDS and prints what arrived, so that a fresh install shows the
-transport works end to end. The recording is generated once and cached.
+Runs, as separate processes over DDS: replay_node -> etc_node (x shards) -> tracker_node, and
+the recorder writing raw frames, particles and tracks to one bag. Replay is flow-controlled by
+/plen/tracks, so no frame is lost however slow a stage is. At the end it prints a summary
+(frames in and out at every stage, particles per frame, tracks, throughput, camera-to-tracks
+latency, accuracy against the recording's ground truth) and writes track views and velocity
+histograms as PNG.
+
+The built-in recording (vortex ring, f/2.4 preset) is generated once and cached in
+$PLEN_CACHE_DIR (./plen sets it to .cache/). With ``--source`` it runs on your own bag or image
+directory and calibration instead (accuracy needs ``--truth``).
 """
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
 import os
+import shutil
+import signal
+import struct
 import subprocess
 import sys
-import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from plen_locate.bags import image_bag_message, read_messages, typestore, write_bag
-
-TOPIC = "/plen/image_raw"
+NS_PER_S = 1_000_000_000
+IMAGE_TOPIC, PARTICLES_TOPIC, TRACKS_TOPIC = "/plen/image_raw", "/plen/particles", "/plen/tracks"
 
 
 def cache_dir() -> Path:
@@ -35,74 +42,227 @@ def executable(package: str, name: str) -> str:
     return str(Path(get_package_prefix(package)) / "lib" / package / name)
 
 
-def blob_frames(n_frames: int, size_px: int, n_blobs: int, seed: int):
-    """Frames of Gaussian blobs drifting across a dark mono8 image (a stand-in recording)."""
-    rng = np.random.default_rng(seed)
-    start = rng.uniform(0, size_px, size=(n_blobs, 2))
-    velocity = rng.normal(0, 2.0, size=(n_blobs, 2))
-    yy, xx = np.mgrid[0:size_px, 0:size_px]
-    for k in range(n_frames):
-        frame = rng.normal(8.0, 2.0, size=(size_px, size_px))
-        centres = (start + k * velocity) % size_px
-        for cx, cy in centres:
-            x0, x1 = int(max(cx - 6, 0)), int(min(cx + 7, size_px))
-            y0, y1 = int(max(cy - 6, 0)), int(min(cy + 7, size_px))
-            frame[y0:y1, x0:x1] += 200 * np.exp(-((xx[y0:y1, x0:x1] - cx) ** 2 + (yy[y0:y1, x0:x1] - cy) ** 2) / 4.0)
-        yield np.clip(frame, 0, 255).astype(np.uint8)
+def ensure_recording(args) -> Path:
+    """The cached synthetic recording for these options (generated on first use)."""
+    from plen_locate.synth.recording import RecordingConfig, write_recording
 
-
-def ensure_recording(n_frames: int, size_px: int, seed: int) -> Path:
-    path = cache_dir() / f"demo_blobs_{n_frames}x{size_px}_{seed}"
-    if (path / "metadata.yaml").is_file():
+    name = f"demo_{args.flow}_{args.preset}_{args.particles}p_{args.frames}f_{args.fps:g}fps_seed{args.seed}"
+    path = cache_dir() / name
+    if (path / "recording.yaml").is_file():
         return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    store = typestore()
-    partial = Path(tempfile.mkdtemp(dir=path.parent)) / "bag"
-    period_ns = 10_000_000
-    write_bag(partial, {TOPIC: "sensor_msgs/msg/Image"}, (
-        (TOPIC, i * period_ns, image_bag_message(store, f, 1_000_000_000 + i * period_ns, "plen_camera_optical"))
-        for i, f in enumerate(blob_frames(n_frames, size_px, 200, seed))))
+    partial = path.with_name(path.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    config = RecordingConfig(preset=args.preset, flow=args.flow, n_particles=args.particles, n_frames=args.frames,
+                             fps=args.fps, seed=args.seed, fmt="mcap", bit_depth=8)
+    started = time.monotonic()
+
+    def progress(done: int, total: int) -> None:
+        if done == total or done % 10 == 0:
+            print(f"\rdemo: generating the recording (once): {done}/{total} frames, "
+                  f"{time.monotonic() - started:.0f} s", end="", file=sys.stderr, flush=True)
+
+    write_recording(partial, config, progress=progress)
+    print(file=sys.stderr)
     partial.rename(path)
-    partial.parent.rmdir()
     return path
 
 
+def header_stamp_ns(data: bytes) -> int:
+    """Stamp of a serialized message that starts with std_msgs/Header (CDR, either byte order)."""
+    order = "<" if data[1] == 1 else ">"
+    sec, nanosec = struct.unpack_from(order + "iI", data, 4)
+    return sec * NS_PER_S + nanosec
+
+
+@dataclass
+class Probe:
+    """What the demo process sees on the topics: arrival times by stamp, last diagnostics."""
+
+    image_arrival: dict[int, float] = field(default_factory=dict)
+    tracks_arrival: dict[int, float] = field(default_factory=dict)
+    particles_seen: int = 0
+    diagnostics: dict[str, dict[str, str]] = field(default_factory=dict)
+
+
+def start_probe(probe: Probe):
+    """A node in this process that fills ``probe``; returns (node, executor)."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from plen_msgs.msg import TrackArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image, PointCloud2
+
+    from plen_locate.common.qos import data_qos, diagnostics_qos
+
+    rclpy.init()
+    node = Node("demo_probe")
+
+    def on_image(data: bytes) -> None:
+        probe.image_arrival.setdefault(header_stamp_ns(data), time.monotonic())
+
+    def on_tracks(data: bytes) -> None:
+        probe.tracks_arrival.setdefault(header_stamp_ns(data), time.monotonic())
+
+    def on_particles(_data: bytes) -> None:
+        probe.particles_seen += 1
+
+    def on_diagnostics(msg) -> None:
+        for status in msg.status:
+            probe.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
+
+    node.create_subscription(Image, IMAGE_TOPIC, on_image, data_qos(50), raw=True)
+    node.create_subscription(TrackArray, TRACKS_TOPIC, on_tracks, data_qos(100), raw=True)
+    node.create_subscription(PointCloud2, PARTICLES_TOPIC, on_particles, data_qos(100), raw=True)
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, diagnostics_qos())
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    return node, executor
+
+
+def spin_for(executor, seconds: float, until=lambda: False) -> bool:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if until():
+            return True
+        executor.spin_once(timeout_sec=0.05)
+    return until()
+
+
+class Graph:
+    """The node processes of one run, logs in the results directory."""
+
+    def __init__(self, results: Path, env: dict[str, str]):
+        self.results, self.env = results, env
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, package: str, exe: str, **params) -> None:
+        cmd = [executable(package, exe), "--ros-args", "-r", f"__node:={name}"]
+        for key, value in params.items():
+            if isinstance(value, bool):
+                value = str(value).lower()
+            cmd += ["-p", f"{key}:={value}"]
+        log = (self.results / "logs" / f"{name}.log").open("wb")
+        self.procs[name] = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT,
+                                            start_new_session=True)
+
+    def alive(self, name: str) -> bool:
+        return self.procs[name].poll() is None
+
+    def stop(self, name: str, timeout_s: float = 15.0) -> int:
+        proc = self.procs[name]
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        return proc.returncode
+
+    def stop_all(self) -> None:
+        for name in list(self.procs):
+            self.stop(name)
+
+
+def percentile_ms(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q) * 1e3) if values else float("nan")
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--frames", type=int, default=60, help="frames in the generated recording")
-    parser.add_argument("--size-px", type=int, default=1024, help="frame width and height in pixels")
+    parser = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=int, default=300, help="frames of the built-in recording")
+    parser.add_argument("--particles", type=int, default=400, help="particles of the built-in recording")
+    parser.add_argument("--fps", type=float, default=30.0, help="frame rate of the built-in recording (Hz)")
+    parser.add_argument("--flow", default="vortex_ring", help="flow of the built-in recording")
+    parser.add_argument("--preset", default="macro_f2.4", help="camera preset of the built-in recording")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--source", help="replay this bag or image directory instead of the generated one")
+    parser.add_argument("--shards", type=int, default=1, help="etc_node processes sharing the frames")
+    parser.add_argument("--source", type=Path, help="your own bag or image directory instead")
+    parser.add_argument("--calibration", type=Path, help="calibration file for --source")
+    parser.add_argument("--white", type=Path, help="white image for --source")
+    parser.add_argument("--truth", type=Path, help="ground_truth.csv for --source (accuracy)")
+    parser.add_argument("-o", "--output", type=Path, default=Path("results") / "demo", help="results directory")
+    parser.add_argument("--timeout-s", type=float, default=600.0, help="give up after this long")
     args = parser.parse_args(argv)
 
-    source = Path(args.source) if args.source else ensure_recording(args.frames, args.size_px, args.seed)
-    expected = None
-    if not args.source:
-        expected = [hashlib.sha256(np.frombuffer(typestore().deserialize_cdr(m.rawdata, m.msgtype).data,
-                                                 np.uint8).tobytes()).hexdigest() for m in read_messages(source, [TOPIC])]
+    if args.source:
+        if not (args.calibration and args.white):
+            parser.error("--source needs --calibration and --white")
+        source, calibration, white, truth = args.source, args.calibration, args.white, args.truth
+        fps = args.fps
+    else:
+        recording = ensure_recording(args)
+        source, calibration = recording / "bag", recording / "calibration.yaml"
+        white, truth, fps = recording / "white.png", recording / "ground_truth.csv", args.fps
+    results = args.output
+    if results.exists():
+        shutil.rmtree(results)
+    (results / "logs").mkdir(parents=True)
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    with tempfile.TemporaryDirectory() as tmp:
-        log = Path(tmp) / "sink.jsonl"
+    os.environ.update(env)
+
+    probe = Probe()
+    node, executor = start_probe(probe)
+    graph = Graph(results, env)
+    bag_dir = results / "recording"
+    n_frames = None
+    started = None
+    try:
+        graph.start("record", "plen_driver", "record", output=str(bag_dir),
+                    topics=f"[{IMAGE_TOPIC},{PARTICLES_TOPIC},{TRACKS_TOPIC}]", max_segment_mb=256.0)
+        graph.start("tracker_node", "plen_track", "tracker_node", frame_period_s=1.0 / fps)
+        for index in range(args.shards):
+            graph.start(f"etc_node_{index}", "plen_locate", "etc_node", calibration_file=str(calibration),
+                        white_images=str(white), shard_index=index, shard_count=args.shards,
+                        shard_period_s=1.0 / fps, qos_depth=max(10, 4 * args.shards))
+        spin_for(executor, 3.0)  # discovery, and the locators load their calibration
+        graph.start("replay_node", "plen_driver", "replay_node", source=str(source), rate=0.0,
+                    wait_for_subscribers=args.shards + 2, flow_control_topic=TRACKS_TOPIC,
+                    max_in_flight=2 * args.shards + 2, flow_control_timeout_s=30.0)
         started = time.monotonic()
-        sink = subprocess.Popen([executable("plen_driver", "frame_sink"), "--ros-args", "-p", f"log:={log}",
-                                 "-p", "idle_timeout_s:=5.0"] + (["-p", f"expect:={len(expected)}"] if expected else []),
-                                env=env, stdout=subprocess.PIPE, text=True)
-        replay = subprocess.run([executable("plen_driver", "replay_node"), "--ros-args", "-p", f"source:={source}",
-                                 "-p", "rate:=0.0"], env=env, capture_output=True, text=True)
-        out, _ = sink.communicate(timeout=60)
-        elapsed = time.monotonic() - started
-        frames = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
-    print(f"demo: replayed {source}")
-    print(out.strip())
-    if replay.returncode != 0:
-        print(replay.stderr, file=sys.stderr)
-    if expected is not None:
-        identical = [f["sha256"] for f in frames] == expected
-        print(f"demo: {len(frames)}/{len(expected)} frames arrived, byte-identical and in order: {identical}; "
-              f"{elapsed:.1f} s in all")
-        return 0 if identical else 1
-    return 0 if frames else 1
+        print(f"demo: running the graph on {source} ({args.shards} locator process(es)); logs in {results / 'logs'}")
+        last_report = 0.0
+        while graph.alive("replay_node") and time.monotonic() - started < args.timeout_s:
+            spin_for(executor, 0.5)
+            for name in graph.procs:
+                if name != "replay_node" and not graph.alive(name):
+                    raise RuntimeError(f"{name} stopped; see {results / 'logs' / (name + '.log')}")
+            if time.monotonic() - last_report > 5:
+                last_report = time.monotonic()
+                print(f"demo: {len(probe.image_arrival)} frames replayed, {len(probe.tracks_arrival)} tracked",
+                      flush=True)
+        n_frames = len(probe.image_arrival)
+        spin_for(executor, 10.0, until=lambda: len(probe.tracks_arrival) >= n_frames)
+        elapsed = max(probe.tracks_arrival.values(), default=time.monotonic()) - started
+        spin_for(executor, 2.0)  # the last diagnostics and the recorder's queue
+    finally:
+        for name in [n for n in graph.procs if n != "record"]:
+            graph.stop(name)
+        if "record" in graph.procs:
+            graph.stop("record")
+        node.destroy_node()
+        import rclpy
+        rclpy.try_shutdown()
+    if n_frames is None:
+        return 1
+    from plen_driver.demo_report import write_report
+
+    latencies = [probe.tracks_arrival[s] - probe.image_arrival[s] for s in probe.tracks_arrival
+                 if s in probe.image_arrival]
+    live = {
+        "frames_replayed": n_frames,
+        "frames_tracked": len(probe.tracks_arrival),
+        "particle_clouds": probe.particles_seen,
+        "elapsed_s": elapsed,
+        "throughput_fps": len(probe.tracks_arrival) / elapsed if elapsed > 0 else float("nan"),
+        "latency_p50_ms": percentile_ms(latencies, 50),
+        "latency_p99_ms": percentile_ms(latencies, 99),
+        "diagnostics": probe.diagnostics,
+    }
+    return write_report(results, bag_dir, live, truth, fps)
 
 
 if __name__ == "__main__":

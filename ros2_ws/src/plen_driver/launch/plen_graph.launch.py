@@ -1,0 +1,64 @@
+"""The live plen graph for a full ROS 2 install: source -> etc_node x N -> tracker_node (+ recorder).
+
+    ros2 launch plen_driver plen_graph.launch.py source:=/data/run42 calibration:=camera.yaml \
+        white:=white.png shards:=2 record:=/data/run42_results
+
+``source`` is a bag or image directory for replay_node, or ``camera`` for camera_node (then
+``cti_path``). Every node reads its defaults from its package's config/<node>.yaml, the same
+files the nodes declare; the arguments here override a few of them.
+"""
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+
+def config(package: str, node: str) -> str:
+    return os.path.join(get_package_share_directory(package), "config", f"{node}.yaml")
+
+
+def graph(context):
+    arg = lambda name: LaunchConfiguration(name).perform(context)  # noqa: E731
+    shards = int(arg("shards"))
+    fastdds = os.path.join(get_package_share_directory("plen_driver"), "config", "fastdds_large_frames.xml")
+    env = {"FASTDDS_DEFAULT_PROFILES_FILE": os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE", fastdds)}
+    actions = []
+    if arg("source") == "camera":
+        actions.append(Node(package="plen_driver", executable="camera_node", name="camera_node",
+                            parameters=[config("plen_driver", "camera_node"), {"cti_path": arg("cti_path")}],
+                            additional_env=env))
+    else:
+        actions.append(Node(package="plen_driver", executable="replay_node", name="replay_node",
+                            parameters=[config("plen_driver", "replay_node"),
+                                        {"source": arg("source"), "rate": float(arg("rate")),
+                                         "wait_for_subscribers": shards, "shutdown_when_done": False}],
+                            additional_env=env))
+    for index in range(shards):
+        actions.append(Node(package="plen_locate", executable="etc_node", name=f"etc_node_{index}",
+                            parameters=[config("plen_locate", "etc_node"),
+                                        {"calibration_file": arg("calibration"), "white_images": arg("white"),
+                                         "shard_index": index, "shard_count": shards}],
+                            additional_env=env))
+    actions.append(Node(package="plen_track", executable="tracker_node", name="tracker_node",
+                        parameters=[config("plen_track", "tracker_node")], additional_env=env))
+    if arg("record"):
+        actions.append(Node(package="plen_driver", executable="record", name="record",
+                            parameters=[config("plen_driver", "record"), {"output": arg("record")}],
+                            additional_env=env))
+    return actions
+
+
+def generate_launch_description():
+    return LaunchDescription([
+        DeclareLaunchArgument("source", description="bag or image directory to replay, or 'camera'"),
+        DeclareLaunchArgument("calibration", description="calibration file (YAML)"),
+        DeclareLaunchArgument("white", description="white image of the micro-lens array"),
+        DeclareLaunchArgument("shards", default_value="1", description="etc_node processes sharing the frames"),
+        DeclareLaunchArgument("rate", default_value="1.0", description="replay speed (0 = as fast as possible)"),
+        DeclareLaunchArgument("cti_path", default_value="", description="GenTL producer for source:=camera"),
+        DeclareLaunchArgument("record", default_value="", description="recording directory (empty = none)"),
+        OpaqueFunction(function=graph),
+    ])
