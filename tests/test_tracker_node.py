@@ -168,3 +168,32 @@ def test_reorder_buffer_orders_counts_late_duplicates_and_gaps():
     estimating = ReorderBuffer(depth_frames=0, max_wait_s=1.0)
     indices = [estimating.push(s * ms, s, 0.0)[1][0].frame_index for s in (0, 10, 20, 30, 50)]
     assert indices == [0, 1, 2, 3, 5] and abs(estimating.period_s - 0.010) < 1e-12
+
+
+@pytest.mark.parametrize("n_tracks, frame_id", [(0, "plen_camera_optical"), (1, "a"), (6, "ab"), (9, "")])
+def test_track_array_cdr_equals_rclpy_serialisation(n_tracks, frame_id):
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import Point, Vector3
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Header
+
+    from plen_msgs.msg import Track, TrackArray
+    from plen_track.track_cdr import serialize_track_array
+
+    rng = np.random.default_rng(41 + n_tracks)
+    ids, fs = rng.integers(0, 2**62, n_tracks), rng.integers(-2**62, 2**62, n_tracks)
+    p, v, a = (rng.normal(size=(n_tracks, 3)) for _ in range(3))
+    nf, st = rng.integers(0, 2**32, n_tracks), rng.integers(0, 4, n_tracks)
+    ours = serialize_track_array(1_700_000_000, 123_456_789, frame_id, 987, ids, p, v, a, nf, fs, st)
+    msg = TrackArray(header=Header(stamp=Time(sec=1_700_000_000, nanosec=123_456_789), frame_id=frame_id),
+                     frame_index=987, tracks=[
+                         Track(id=int(ids[i]), position=Point(x=p[i, 0], y=p[i, 1], z=p[i, 2]),
+                               velocity=Vector3(x=v[i, 0], y=v[i, 1], z=v[i, 2]),
+                               acceleration=Vector3(x=a[i, 0], y=a[i, 1], z=a[i, 2]), n_frames=int(nf[i]),
+                               first_stamp_ns=int(fs[i]), state=int(st[i])) for i in range(n_tracks)])
+    assert deserialize_message(ours, TrackArray) == msg
+    reference = serialize_message(msg)
+    assert len(reference) == len(ours)
+    # equal except in alignment padding (rmw leaves it uninitialised)
+    same = np.frombuffer(reference, np.uint8) == np.frombuffer(ours, np.uint8)
+    assert same.mean() > 0.9

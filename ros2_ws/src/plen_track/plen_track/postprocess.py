@@ -24,8 +24,6 @@ from plen_track.matching import greedy_one_to_one, z_weighted
 from plen_track.polyfit import evaluate, fit_polynomials
 from plen_track.tables import RawTracks, SmoothedTracks, segment_starts
 
-_SQRT_ZDT = float(np.sqrt(0.05))
-
 
 @dataclass(frozen=True)
 class PostprocessConfig:
@@ -37,8 +35,10 @@ class PostprocessConfig:
         a_T of eq. 32. Appendix B.1/C.2 ``art = 2`` ("acceleration rejection threshold in
         mm/frame^2").
     acceleration_z_weight : float
-        Factor on the z component of the acceleration in eq. 32. E.4 weights the squared
-        z component by ``zaf = 0.05`` (B.1), i.e. the z component by sqrt(0.05) ~ 0.22.
+        Factor on the z component of the acceleration in eq. 32: B.1 ``zaf = 0.05``, applied
+        here to the z difference like A_z in eq. 31 (E.4 multiplies the *squared* z term by
+        zaf, i.e. 0.22 on the difference; at the thesis's raw noise, Table 7, that lets z
+        noise exceed a_T at ~2 % of the points and break most tracks, see bench_tracker).
     link_max_gap_frames : int
         Largest m (frames from a segment's end to the next one's start); sec. 4.3.2
         "m = 1...5", B.1/C.2 ``fp = 5``.
@@ -49,8 +49,8 @@ class PostprocessConfig:
         r_v: z-weighted difference between the predicted velocity and the later segment's first
         displacement. E.5 uses ``vrange = range`` = 1.
     link_z_weight : float
-        Factor on z differences in the linkage; E.5 weights squared z differences by
-        ``lzdt = 0.05`` (B.1), i.e. sqrt(0.05) on the differences.
+        Factor on z differences in the linkage: B.1 ``lzdt = 0.05``, applied to the difference
+        as above (E.5 applies it to the squared difference).
     smoothing_half_window_frames : int
         m of eq. 36: measured points within +-m frames enter each fit. C.2
         ``smoothstrength = 10`` (B.1: 16; "generally want at least 5 and not more than 20").
@@ -61,11 +61,11 @@ class PostprocessConfig:
     """
 
     acceleration_threshold_mm_per_frame2: float = 2.0
-    acceleration_z_weight: float = _SQRT_ZDT
+    acceleration_z_weight: float = 0.05
     link_max_gap_frames: int = 5
     link_position_radius_mm: float = 1.0
     link_velocity_radius_mm_per_frame: float = 1.0
-    link_z_weight: float = _SQRT_ZDT
+    link_z_weight: float = 0.05
     smoothing_half_window_frames: int = 10
     min_track_frames: int = 5
     max_iterations: int = 200

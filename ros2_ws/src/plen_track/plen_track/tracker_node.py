@@ -7,7 +7,8 @@ frame), puts frames back in stamp order (`plen_track.reorder.ReorderBuffer`), ru
 - ``/plen/tracks`` plen_msgs/TrackArray (SI: m, m/s, m/s^2; velocities converted with the
   frame period, configured or estimated from the stamps),
 - ``/plen/track_markers`` visualization_msgs/MarkerArray: DELETEALL, then one LINE_STRIP per
-  track over its recent positions, coloured by speed (only while someone subscribes).
+  live track over its recent positions, coloured by speed (only while someone subscribes, at
+  most every ``marker_period_s``).
 
 Malformed clouds (missing x/y/z, unreadable layout) are logged, counted on /diagnostics and
 skipped; NaN rows are dropped and counted; a cloud with zero points is a frame without
@@ -22,7 +23,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from geometry_msgs.msg import Point, Vector3
+from geometry_msgs.msg import Point
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import ColorRGBA, Header
@@ -34,8 +35,9 @@ from plen_locate.common.node_main import PlenNode, run_node
 from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import ns_to_stamp, stamp_to_ns
-from plen_msgs.msg import Track, TrackArray
+from plen_msgs.msg import TrackArray
 from plen_track.reorder import ReleasedFrame, ReorderBuffer
+from plen_track.track_cdr import serialize_track_array
 from plen_track.tracker import Tracker, TrackerConfig, TrackState
 
 PARTICLES_TOPIC = "/plen/particles"
@@ -77,6 +79,8 @@ PARAMS = _TRACKER_PARAMS + (
               "(latency in frames); 0 = no reordering.", minimum=0, maximum=1000, read_only=True),
     ParamSpec("reorder_max_wait_s", 0.5, "A held frame is tracked after waiting this long even if the "
               "reorder buffer is not full.", minimum=0.0, maximum=60.0),
+    ParamSpec("marker_period_s", 0.2, "Least time between two MarkerArrays (building ~1000 line strips takes "
+              "tens of ms in Python); 0 = every frame.", minimum=0.0, maximum=3600.0),
     ParamSpec("marker_history_frames", 20, "Positions per track line in the markers.", minimum=2, maximum=10000),
     ParamSpec("marker_speed_max_m_per_s", 0.05, "Speed drawn red (0 blue) in the markers.",
               minimum=1e-9, maximum=1e6),
@@ -95,6 +99,7 @@ class TrackerNodeConfig:
     frame_period_s: float = 0.0
     reorder_depth_frames: int = 4
     reorder_max_wait_s: float = 0.5
+    marker_period_s: float = 0.2
     marker_history_frames: int = 20
     marker_speed_max_m_per_s: float = 0.05
     marker_line_width_m: float = 0.0002
@@ -135,6 +140,7 @@ class TrackerNode(PlenNode):
         self.subscription = self.create_subscription(PointCloud2, PARTICLES_TOPIC, self._on_cloud, qos)
         self._flush_timer = self.create_timer(max(0.01, self.config.reorder_max_wait_s / 2), self._flush)
         self._lines: dict[int, deque] = {}
+        self._last_markers_s = -float("inf")
         self._frame_id = "plen_camera_optical"
         self.nan_rows_dropped = 0
         self.empty_clouds = 0
@@ -206,10 +212,12 @@ class TrackerNode(PlenNode):
             result = self.tracker.next_frame(frame.item, frame.stamp_ns, frame.frame_index)
             self.frames_tracked += 1
             self.tracks_publisher.publish(self._track_array(result))
-            if self.markers_publisher.get_subscription_count() > 0:
+            self._update_lines(result)
+            now = time.monotonic()
+            if (self.markers_publisher.get_subscription_count() > 0
+                    and now - self._last_markers_s >= self.config.marker_period_s):
+                self._last_markers_s = now
                 self.markers_publisher.publish(self._markers(result))
-            else:
-                self._update_lines(result)
             self.diagnostics.set("tracks", int((result.state != TrackState.ENDED).sum()))
             self.diagnostics.set("frame_period_ms", self.reorder.period_s * 1e3)
             self.diagnostics.set("reordered_frames", self.reorder.reordered_frames)
@@ -218,19 +226,16 @@ class TrackerNode(PlenNode):
     def _header(self, stamp_ns: int) -> Header:
         return Header(stamp=ns_to_stamp(stamp_ns), frame_id=self._frame_id)
 
-    def _track_array(self, result) -> TrackArray:
+    def _track_array(self, result) -> bytes:
+        """The TrackArray of a frame, serialised (see `plen_track.track_cdr`), in SI units."""
         period = self.reorder.period_s
         per_s = 1.0 / period if period > 0 else 0.0
-        position = (result.position_mm / MM_PER_M).tolist()
-        velocity = (result.velocity_mm_per_frame * (per_s / MM_PER_M)).tolist()
-        acceleration = (result.acceleration_mm_per_frame2 * (per_s * per_s / MM_PER_M)).tolist()
-        tracks = [Track(id=int(i), position=Point(x=p[0], y=p[1], z=p[2]), velocity=Vector3(x=v[0], y=v[1], z=v[2]),
-                        acceleration=Vector3(x=a[0], y=a[1], z=a[2]), n_frames=int(n), first_stamp_ns=int(s),
-                        state=int(st))
-                  for i, p, v, a, n, s, st in zip(result.track_id.tolist(), position, velocity, acceleration,
-                                                  result.n_frames.tolist(), result.first_stamp_ns.tolist(),
-                                                  result.state.tolist())]
-        return TrackArray(header=self._header(result.stamp_ns), frame_index=int(result.frame_index), tracks=tracks)
+        stamp = ns_to_stamp(result.stamp_ns)
+        return serialize_track_array(
+            stamp.sec, stamp.nanosec, self._frame_id, int(result.frame_index), result.track_id,
+            result.position_mm / MM_PER_M, result.velocity_mm_per_frame * (per_s / MM_PER_M),
+            result.acceleration_mm_per_frame2 * (per_s * per_s / MM_PER_M), result.n_frames,
+            result.first_stamp_ns, result.state)
 
     def _update_lines(self, result) -> None:
         alive = result.state != TrackState.ENDED
@@ -245,7 +250,6 @@ class TrackerNode(PlenNode):
         self._lines = lines
 
     def _markers(self, result) -> MarkerArray:
-        self._update_lines(result)
         header = self._header(result.stamp_ns)
         markers = [Marker(header=header, ns="plen_tracks", action=Marker.DELETEALL)]
         period = self.reorder.period_s
