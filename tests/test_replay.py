@@ -193,3 +193,12 @@ def test_flow_control_keeps_a_slow_consumer_lossless(nodes, tmp_path, rclpy_cont
     else:
         assert len(seen) < len(stamps), "without flow control this consumer is expected to lose frames"
     consumer.destroy_node()
+
+
+def test_repeat_passes_continue_the_stamps(nodes, tmp_path):
+    frames = make_frames(5, (32, 32), np.uint8)
+    stamps = write_image_bag(tmp_path / "bag", frames, period_ns=10_000_000)
+    received, replay_log, _ = run_replay(nodes, tmp_path / "bag", 15, tmp_path, "-p", "rate:=0.0", "-p", "repeat:=3")
+    got = [r["stamp_ns"] for r in received]
+    assert got == [stamps[0] + 10_000_000 * k for k in range(15)], replay_log
+    assert [r["sha256"] for r in received] == [digest(f) for f in frames] * 3

@@ -7,7 +7,7 @@ replay_node:
     frame_id: ''
     fps: 10.0
     rate: 1.0
-    loop: false
+    repeat: 1
     start_offset_s: 0.0
     wait_for_subscribers: 1
     qos_depth: 20

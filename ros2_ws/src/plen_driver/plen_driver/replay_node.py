@@ -38,7 +38,8 @@ PARAMS = (
               minimum=0.001, maximum=100000.0),
     ParamSpec("rate", 1.0, "Replay speed relative to the recorded timing; 0 = as fast as the subscribers "
               "acknowledge.", minimum=0.0, maximum=1000.0),
-    ParamSpec("loop", False, "Start again from the first frame after the last (stamps keep increasing)."),
+    ParamSpec("repeat", 1, "Passes over the recording (0 = endless); later passes keep increasing stamps.",
+              minimum=0),
     ParamSpec("start_offset_s", 0.0, "Skip the frames of the first seconds of the recording.", minimum=0.0),
     ParamSpec("wait_for_subscribers", 1, "Subscribers to wait for before the first frame.", minimum=0, maximum=1000),
     ParamSpec("qos_depth", 20, "Publisher queue depth (reliable, keep-last); at rate 0 at most half of it is "
@@ -63,7 +64,7 @@ class ReplayConfig:
     frame_id: str = ""
     fps: float = 10.0
     rate: float = 1.0
-    loop: bool = False
+    repeat: int = 1
     start_offset_s: float = 0.0
     wait_for_subscribers: int = 1
     qos_depth: int = 20
@@ -118,9 +119,11 @@ class ReplayNode(PlenNode):
             if not self._wait_for_subscribers():
                 return
             stamp_shift_ns = 0
+            passes = 0
             while not self._stop.is_set():
                 span = self._replay_once(stamp_shift_ns)
-                if not self.config.loop or span is None:
+                passes += 1
+                if span is None or (self.config.repeat and passes >= self.config.repeat):
                     break
                 # the next pass continues one frame period after this one, so stamps keep increasing
                 first, last, period = span
