@@ -14,8 +14,8 @@ Time is counted in frames: a flow's velocities are displacements per frame.
   (gravity along +x).
 
 Advected particles are integrated with classical RK4 in sub-steps; a particle that leaves
-the volume is replaced by a new one, uniformly placed in the volume, under a NEW id (ids
-are never reused).
+the volume is replaced under a NEW id (ids are never reused) by one entering with the fluid
+where the flow enters the volume (inflow-flux weighted), so the seeding density stays uniform.
 """
 from __future__ import annotations
 
@@ -245,11 +245,50 @@ class AdvectedFlow(Flow):
         ids = state.ids.copy()
         next_id = state.next_id
         if left.size:
-            new_ids, new_xyz = self._new_particles(next_id, left.size)
+            new_ids, _ = self._new_particles(next_id, left.size)
             ids[left] = new_ids
-            xyz[left] = new_xyz
+            xyz[left] = self._inflow_positions(left.size, t)
             next_id += left.size
         return _State(state.frame + 1, ids, xyz, next_id, self._rng.bit_generator.state)
+
+    def _inflow_positions(self, count: int, t_frames: float) -> np.ndarray:
+        """Where fresh fluid brings new particles in: on the faces, weighted by the inflow flux.
+
+        Seeding fluid uniformly keeps a uniform density only if replacements enter where fluid
+        enters (placing them anywhere would leave voids where unseeded fluid flows in). Face
+        points are drawn by area, accepted with probability u_in / max(u_in) (rejection
+        sampling of the inflow flux density) and moved inwards by u_in * xi frames, xi ~ U(0, 1)
+        (they entered at a random moment of the last frame). Falls back to uniform positions in
+        the volume where nothing flows in.
+        """
+        lo, hi = self.volume_mm[:, 0], self.volume_mm[:, 1]
+        size = hi - lo
+        areas = np.array([size[1] * size[2], size[0] * size[2], size[0] * size[1]])
+        chosen: list[np.ndarray] = []
+        needed = count
+        for _ in range(50):
+            m = max(256, 8 * needed)
+            axis = self._rng.choice(3, size=m, p=areas / areas.sum())
+            high_face = self._rng.random(m) < 0.5
+            points = lo + size * self._rng.random((m, 3))
+            rows = np.arange(m)
+            points[rows, axis] = np.where(high_face, hi[axis], lo[axis])
+            inward = np.where(high_face, -1.0, 1.0)
+            u = self.field(points, t_frames)
+            u_in = np.maximum(u[rows, axis] * inward, 0.0)
+            top = float(u_in.max())
+            if top <= 0.0:
+                break
+            accept = self._rng.random(m) * top < u_in
+            points = points + u[:] * self._rng.random(m)[:, None]
+            points = np.clip(points, lo, hi)
+            chosen.append(points[accept][:needed])
+            needed -= chosen[-1].shape[0]
+            if needed <= 0:
+                break
+        if needed > 0:
+            chosen.append(lo + size * self._rng.random((needed, 3)))
+        return np.concatenate(chosen)[:count]
 
     def _state(self, frame_index: int) -> _State:
         k = _check_frame(frame_index)
@@ -313,11 +352,12 @@ def vortex_ring_velocity(xyz_mm, centre_mm, radius_mm: float, core_mm: float, ci
     phi = (np.arange(half) + 0.5) * (np.pi / half)
     cos = np.cos(phi)[None, :]
     radius = float(radius_mm)
-    d = axial**2 + rho**2 + radius**2 - 2.0 * radius * rho * cos + float(core_mm) ** 2
-    kernel = d ** -1.5
+    rho_cos = rho * cos
+    d = (axial**2 + rho**2 + radius**2 + float(core_mm) ** 2) - (2.0 * radius) * rho_cos
+    kernel = 1.0 / (d * np.sqrt(d))  # d^(-3/2); pow is several times slower
     weight = circulation_mm2 / (4.0 * np.pi) * radius * (np.pi / half) * 2.0
-    u_axial = weight * np.sum((radius - rho * cos) * kernel, axis=1)
-    u_radial = weight * axial[:, 0] * np.sum(cos * kernel, axis=1)
+    u_axial = weight * (radius * kernel.sum(axis=1) - np.einsum("nk,nk->n", rho_cos, kernel))
+    u_radial = weight * axial[:, 0] * (kernel @ np.cos(phi))
     out = np.zeros_like(rel)
     out[:, 0] = u_axial
     on_axis = rho[:, 0] == 0.0
