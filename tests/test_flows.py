@@ -211,3 +211,23 @@ def test_viscous_ring_core_grows_and_the_ring_slows_down():
     travel = ring.centre_mm(80.0)[0] - ring.start_centre_mm[0]
     ts = np.linspace(0, 80, 8001)
     assert travel == pytest.approx(np.trapezoid([ring.ring_speed(t) for t in ts], ts), rel=1e-6)
+
+
+def test_replacements_enter_with_the_fluid_and_keep_the_seeding_uniform():
+    flow = DropletFlow(SMALL_VOLUME, n_particles=2000, seed=6)
+    ids0, _ = flow.positions(0)
+    ids, xyz = flow.positions(120)
+    assert np.setdiff1d(ids, ids0).size > 200  # many particles were replaced
+    counts, _ = np.histogramdd(xyz, bins=(4, 4, 2), range=SMALL_VOLUME)
+    # Poisson counts of a uniform density: mean 62.5, sd 7.9; a void (unseeded inflow) would be far below
+    assert counts.min() > 0.55 * counts.mean()
+    chi2 = ((counts - counts.mean()) ** 2 / counts.mean()).sum()
+    assert chi2 < 70  # 31 degrees of freedom: p < 1e-4 above 70
+    # particles new in this frame entered through a face during the last frame: within one step of it
+    previous, _ = flow.positions(119)
+    new = ~np.isin(ids, previous)
+    assert new.sum() > 0
+    volume = np.array(SMALL_VOLUME)
+    to_face = np.min(np.minimum(xyz[new] - volume[:, 0], volume[:, 1] - xyz[new]), axis=1)
+    _, u = flow.velocity(120)
+    assert np.all(to_face <= np.linalg.norm(u, axis=1).max() + 1e-12)
