@@ -14,7 +14,7 @@ etc_node:
     white_floor: 0.2
     background_half_width_px: 3
     noise_threshold: 0.0
-    peak_threshold: 0.02
+    peak_threshold: 0.05
     peak_half_width_px: 1
     centroid_radius_px: 2.5
     centroid_refine_iterations: 2
@@ -33,7 +33,7 @@ etc_node:
     completion_rounds: 1
     completion_tolerance_px: 0.5
     completion_radius_px: 0.0
-    min_support: 0.5
+    min_support: 0.3
     border_mode: symmetric
     border_particle_radius_px: 0.0
     border_weight: 0.1
@@ -43,3 +43,5 @@ etc_node:
     merge_z_mm: 3.0
     merge_xy_px: 2.0
     merge_virtual_depth: 1.0
+    unconfirmed_min_support: 0.5
+    unconfirmed_max_residual_px: 0.09

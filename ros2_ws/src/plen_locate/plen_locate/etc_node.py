@@ -81,6 +81,8 @@ _DESCRIPTIONS = {
     "merge_z_mm": "Depth half-axis of the same-particle ellipsoid, mm (with a metric calibration).",
     "merge_xy_px": "In-plane half-axis of the same-particle ellipsoid, px (without a metric calibration).",
     "merge_virtual_depth": "Depth half-axis of the same-particle ellipsoid in virtual depth (without metric).",
+    "unconfirmed_min_support": "Least support of an estimate that no other lens type confirms.",
+    "unconfirmed_max_residual_px": "Largest RMS residual of an estimate that no other lens type confirms, px.",
 }
 _CHOICES = {"border_mode": tuple(m.value for m in BorderMode), "best_estimate": tuple(m.value for m in BestEstimate)}
 

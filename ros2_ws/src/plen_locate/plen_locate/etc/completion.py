@@ -30,13 +30,17 @@ class Completion:
     distance_px : (M,) float64
         Distance between the image and its prediction.
     expected : (G,) int64
-        Lenses in which each group's point is predicted inside the prediction radius.
+        Lenses in which each group's point is predicted well inside the micro-image (within
+        ``support_radius_px`` of the centre, where a particle image is whole).
+    found : (G,) int64
+        Of those, the lenses in which a particle image joined the group.
     """
 
     image: np.ndarray
     group: np.ndarray
     distance_px: np.ndarray
     expected: np.ndarray
+    found: np.ndarray
 
 
 def predicted_views(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.ndarray,
@@ -83,7 +87,8 @@ def predicted_views(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarr
 
 
 def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.ndarray,
-             image_xy_px: np.ndarray, image_lens: np.ndarray, radius_px: float, tolerance_px: float) -> Completion:
+             image_xy_px: np.ndarray, image_lens: np.ndarray, radius_px: float, tolerance_px: float,
+             support_radius_px: float | None = None) -> Completion:
     """Gather, for each point, the particle images at its predicted positions.
 
     Parameters
@@ -97,11 +102,18 @@ def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, len
         Predictions farther than this from their lens centre are not used.
     tolerance_px : float
         Largest distance between a prediction and the image that joins the group.
+    support_radius_px : float, optional
+        Radius of the interior where `Completion.expected` and `Completion.found` are counted
+        (default ``radius_px``).
     """
     n_groups = xy_px.shape[0]
     group, lens, predicted = predicted_views(graph, xy_px, virtual_depth, lens_type, radius_px)
-    expected = np.bincount(group, minlength=n_groups).astype(np.int64)
-    empty = Completion(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), expected)
+    support_radius = radius_px if support_radius_px is None else support_radius_px
+    offset = predicted - graph.centres_px[lens]
+    interior = offset[:, 0] ** 2 + offset[:, 1] ** 2 <= support_radius ** 2
+    expected = np.bincount(group[interior], minlength=n_groups).astype(np.int64)
+    empty = Completion(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), expected,
+                       np.zeros(n_groups, np.int64))
     k_images = image_xy_px.shape[0]
     if group.size == 0 or k_images == 0:
         return empty
@@ -132,7 +144,8 @@ def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, len
     pair, image, distance = pair[unique_image], image[unique_image], distance[unique_image]
     _, unique_pair = np.unique(pair, return_index=True)
     pair, image, distance = pair[unique_pair], image[unique_pair], distance[unique_pair]
-    return Completion(image, group[pair], distance, expected)
+    found = np.bincount(group[pair[interior[pair]]], minlength=n_groups).astype(np.int64)
+    return Completion(image, group[pair], distance, expected, found)
 
 
 def distinct_points(xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.ndarray, n_views: np.ndarray,

@@ -65,7 +65,8 @@ class EtcConfig:
     noise_threshold : float
         Band-passed values at or below it are zeroed (thesis bpass threshold).
     peak_threshold : float
-        Minimum band-passed peak value of a particle image (thesis 0.02 of full scale).
+        Minimum band-passed peak value of a particle image (thesis 0.02 of full scale; 0.05
+        halves the ghosts on the synthetic R5 at no cost in located particles).
     peak_half_width_px : int
         A peak is the brightest pixel of its (2h+1)^2 neighbourhood.
     centroid_radius_px : float
@@ -122,13 +123,16 @@ class EtcConfig:
         particle (thesis xyrt, zrt), with a metric calibration.
     merge_xy_px, merge_virtual_depth : float
         The same in image space, without a metric calibration.
+    unconfirmed_min_support, unconfirmed_max_residual_px : float
+        An estimate that no other lens type confirms (no estimate of another type within the
+        merge ellipsoid) is kept only with at least this support and at most this RMS residual.
     """
 
     bit_depth: int = 0
     white_floor: float = 0.2
     background_half_width_px: int = 3
     noise_threshold: float = 0.0
-    peak_threshold: float = 0.02
+    peak_threshold: float = 0.05
     peak_half_width_px: int = 1
     centroid_radius_px: float = 2.5
     centroid_refine_iterations: int = 2
@@ -147,7 +151,7 @@ class EtcConfig:
     completion_rounds: int = 1
     completion_tolerance_px: float = 0.5
     completion_radius_px: float = 0.0
-    min_support: float = 0.5
+    min_support: float = 0.3
     border_mode: BorderMode = BorderMode.SYMMETRIC
     border_particle_radius_px: float = 0.0
     border_weight: float = 0.1
@@ -157,6 +161,8 @@ class EtcConfig:
     merge_z_mm: float = 3.0
     merge_xy_px: float = 2.0
     merge_virtual_depth: float = 1.0
+    unconfirmed_min_support: float = 0.5
+    unconfirmed_max_residual_px: float = 0.09
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "border_mode", BorderMode(self.border_mode))
@@ -219,6 +225,8 @@ CONFIG_RANGES: dict[str, tuple[float, float]] = {
     "merge_z_mm": (0.0, 1000.0),
     "merge_xy_px": (0.0, 100.0),
     "merge_virtual_depth": (0.0, 100.0),
+    "unconfirmed_min_support": (0.0, 1.0),
+    "unconfirmed_max_residual_px": (0.0, 10.0),
 }
 
 

@@ -222,12 +222,15 @@ class CentroidWindow:
     def __init__(self, radius_px: float, refine_iterations: int = 1):
         self.radius_px = float(radius_px)
         self.refine_iterations = int(refine_iterations)
-        # the soft window reaches half a pixel further than the hard one
-        reach = int(np.ceil(self.radius_px + (1.0 if self.refine_iterations else 0.0)))
+        # the soft window reaches half a pixel beyond the hard one, around an estimate that is
+        # at most half a pixel from the peak pixel: offsets up to radius + 1 are all it needs
+        extent = self.radius_px + (1.0 if self.refine_iterations else 0.0)
+        reach = int(np.ceil(extent))
         dy, dx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
+        keep = (dx ** 2 + dy ** 2) <= extent ** 2 + 1e-6
         self.reach_px = reach
-        self.dx = dx.ravel().astype(np.float32)
-        self.dy = dy.ravel().astype(np.float32)
+        self.dx = dx[keep].astype(np.float32)
+        self.dy = dy[keep].astype(np.float32)
         self.hard = ((self.dx ** 2 + self.dy ** 2) <= self.radius_px ** 2 + 1e-6).astype(np.float32)
 
     def __call__(self, image: np.ndarray, peaks_xy: np.ndarray, lens_centres_px: np.ndarray | None = None,
@@ -250,49 +253,82 @@ class CentroidWindow:
         if n == 0:
             z = np.zeros(0)
             return Centroids(np.zeros((0, 2)), z, z, np.zeros(0, bool), z)
+        f32 = np.float32
+        aperture = lens_centres_px is not None and aperture_radius_px is not None
+        if aperture:
+            # peak position relative to its lens centre; rows near the border first, so that
+            # they are one contiguous slice below
+            rx = (peaks_xy[:, 0] - lens_centres_px[:, 0]).astype(f32)
+            ry = (peaks_xy[:, 1] - lens_centres_px[:, 1]).astype(f32)
+            distance = np.hypot(rx, ry)
+            near = distance + f32(self.radius_px + 1.5) > aperture_radius_px
+            order = np.argsort(~near, kind="stable")
+            peaks_xy, rx, ry, distance = peaks_xy[order], rx[order], ry[order], distance[order]
+            n_near = int(near.sum())
+            cut = distance + self.radius_px > aperture_radius_px
+        else:
+            order, n_near = None, 0
+            cut = np.zeros(n, dtype=bool)
         offsets = (self.dy.astype(np.int64) * width + self.dx.astype(np.int64))
         base = peaks_xy[:, 1].astype(np.int64) * width + peaks_xy[:, 0]
-        values = image.ravel()[base[:, None] + offsets[None, :]]          # (K, P) float32
+        values = np.take(image.ravel(), base[:, None] + offsets[None, :])   # (K, P) float32
         weights = values * self.hard
-        mass = weights.sum(axis=1)
-        safe = np.where(mass > 0, mass, 1.0)
-        ox = weights @ self.dx / safe
-        oy = weights @ self.dy / safe
-        near = np.zeros(n, dtype=bool)
-        cut = np.zeros(n, dtype=bool)
-        if lens_centres_px is not None and aperture_radius_px is not None:
-            # peak position relative to its lens centre
-            rx = (peaks_xy[:, 0] - lens_centres_px[:, 0]).astype(np.float32)
-            ry = (peaks_xy[:, 1] - lens_centres_px[:, 1]).astype(np.float32)
-            distance = np.hypot(rx, ry)
-            near = distance + self.reach_px * np.float32(1.5) > aperture_radius_px
-            cut = distance + self.radius_px > aperture_radius_px
-            rows = np.flatnonzero(near)
-            # pixel positions relative to the lens centre, for the rows near the border
-            px = rx[rows, None] + self.dx[None, :]
-            py = ry[rows, None] + self.dy[None, :]
+        ox, oy, mass = self._moments(weights)
+        kept = np.ones(n, dtype=f32)
+        if n_near:
+            edge = f32(aperture_radius_px + 0.5)
+            near_x = rx[:n_near, None] + self.dx[None, :]
+            near_y = ry[:n_near, None] + self.dy[None, :]
             # fraction of each pixel inside the aperture (linear across the rim pixel)
-            edge = np.float32(aperture_radius_px + 0.5)
-            coverage = np.clip(edge - np.sqrt(px * px + py * py), 0.0, 1.0)
-        iterations = max(self.refine_iterations, 2 if near.any() else 0)
-        kept = np.ones(n, dtype=np.float32)
-        for _ in range(iterations):
-            dist = np.sqrt((self.dx[None, :] - ox[:, None]) ** 2 + (self.dy[None, :] - oy[:, None]) ** 2)
-            window = np.clip(np.float32(self.radius_px + 0.5) - dist, 0.0, 1.0)
-            weights = window * values
-            if near.any():
-                # mirror of each pixel through the current estimate, relative to the lens centre
-                mx = 2.0 * (rx[rows] + ox[rows])[:, None] - px
-                my = 2.0 * (ry[rows] + oy[rows])[:, None] - py
-                symmetric = np.minimum(coverage, np.clip(edge - np.sqrt(mx * mx + my * my), 0.0, 1.0))
-                full = weights[rows].sum(axis=1)
-                weights[rows] *= symmetric
-                kept[rows] = weights[rows].sum(axis=1) / np.where(full > 0, full, 1.0)
-            mass = weights.sum(axis=1)
-            safe = np.where(mass > 0, mass, 1.0)
-            ox = weights @ self.dx / safe
-            oy = weights @ self.dy / safe
+            coverage = np.clip(edge - np.sqrt(near_x * near_x + near_y * near_y), 0.0, 1.0)
+        window = np.empty_like(values)
+        scratch = np.empty_like(values)
+        for iteration in range(max(self.refine_iterations, 2 if n_near else 0)):
+            # rows clear of the border are done after the configured passes; the others need
+            # two for the symmetric window to settle
+            rows = n if iteration < self.refine_iterations else n_near
+            w, t = window[:rows], scratch[:rows]
+            np.subtract(self.dx[None, :], ox[:rows, None], out=w)
+            np.multiply(w, w, out=w)
+            np.subtract(self.dy[None, :], oy[:rows, None], out=t)
+            np.multiply(t, t, out=t)
+            np.add(w, t, out=w)
+            np.sqrt(w, out=w)
+            np.subtract(f32(self.radius_px + 0.5), w, out=w)
+            np.clip(w, 0.0, 1.0, out=w)
+            np.multiply(w, values[:rows], out=w)
+            if n_near:
+                # mirror of each pixel through the current estimate, relative to the lens centre:
+                # 2 (r + o) - (r + d) = r + 2 o - d
+                wn = w[:n_near]
+                full = wn.sum(axis=1)
+                mx = (rx[:n_near] + 2 * ox[:n_near])[:, None] - self.dx[None, :]
+                my = (ry[:n_near] + 2 * oy[:n_near])[:, None] - self.dy[None, :]
+                np.multiply(mx, mx, out=mx)
+                np.multiply(my, my, out=my)
+                np.add(mx, my, out=mx)
+                np.sqrt(mx, out=mx)
+                np.subtract(edge, mx, out=mx)
+                np.clip(mx, 0.0, 1.0, out=mx)
+                np.minimum(mx, coverage, out=mx)
+                np.multiply(wn, mx, out=wn)
+                kept[:n_near] = wn.sum(axis=1) / np.where(full > 0, full, 1.0)
+            ox_new, oy_new, mass_new = self._moments(w)
+            ox[:rows], oy[:rows], mass[:rows] = ox_new, oy_new, mass_new
+            weights = window if rows == n else weights
+            if rows < n:
+                weights[:rows] = w
+        safe = np.where(mass > 0, mass, 1.0)
         spread = weights @ (self.dx ** 2 + self.dy ** 2) / safe - (ox ** 2 + oy ** 2)
         size = np.sqrt(np.maximum(spread, 0.0))
         xy = np.column_stack([peaks_xy[:, 0] + ox.astype(np.float64), peaks_xy[:, 1] + oy.astype(np.float64)])
-        return Centroids(xy, mass.astype(np.float64), size.astype(np.float64), cut, kept.astype(np.float64))
+        result = Centroids(xy, mass.astype(np.float64), size.astype(np.float64), cut, kept.astype(np.float64))
+        if order is not None:
+            result = result.subset(np.argsort(order))
+        return result
+
+    def _moments(self, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """First moments (offsets from the peak pixel) and mass of weighted window rows."""
+        mass = weights.sum(axis=1)
+        safe = np.where(mass > 0, mass, 1.0)
+        return weights @ self.dx / safe, weights @ self.dy / safe, mass

@@ -65,18 +65,33 @@ class LensGraph:
         ij, _ = self.microlens.nearest_lens(np.asarray(xy_px, dtype=np.float64))
         return self.index_of(ij)
 
-    def disk_mask(self, width_px: int, height_px: int, radius_px: float) -> np.ndarray:
-        """(H, W) bool: pixels whose centre lies within ``radius_px`` of a lens centre."""
-        mask = np.zeros(height_px * width_px, dtype=bool)
+    def pixel_owner(self, width_px: int, height_px: int, radius_px: float) -> np.ndarray:
+        """(H, W) int32: table index of the lens whose micro-image holds each pixel, -1 for none.
+
+        A pixel belongs to the nearest lens centre when its centre lies within ``radius_px`` of
+        it (discs of neighbouring lenses cannot overlap unless ``radius_px`` exceeds half the
+        pitch; then the nearer centre wins).
+        """
+        best = np.full(height_px * width_px, np.inf)
+        owner = np.full(height_px * width_px, -1, dtype=np.int32)
         reach = int(np.ceil(radius_px))
         dy, dx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
         dx, dy = dx.ravel(), dy.ravel()
         for chunk in np.array_split(np.arange(self.n_lenses), max(1, self.n_lenses // 2000)):
             centres = self.centres_px[chunk]
-            base = np.round(centres).astype(np.int64)
+            base = np.rint(centres).astype(np.int64)
             px = base[:, :1] + dx[None, :]
             py = base[:, 1:] + dy[None, :]
-            inside = ((px - centres[:, :1]) ** 2 + (py - centres[:, 1:]) ** 2 <= radius_px ** 2)
-            inside &= (px >= 0) & (px < width_px) & (py >= 0) & (py < height_px)
-            mask[(py * width_px + px)[inside]] = True
-        return mask.reshape(height_px, width_px)
+            d2 = (px - centres[:, :1]) ** 2 + (py - centres[:, 1:]) ** 2
+            inside = (d2 <= radius_px ** 2) & (px >= 0) & (px < width_px) & (py >= 0) & (py < height_px)
+            flat = (py * width_px + px)[inside]
+            distance = d2[inside]
+            lens = np.broadcast_to(chunk[:, None], inside.shape)[inside]
+            np.minimum.at(best, flat, distance)
+            win = distance <= best[flat]
+            owner[flat[win]] = lens[win]
+        return owner.reshape(height_px, width_px)
+
+    def disk_mask(self, width_px: int, height_px: int, radius_px: float) -> np.ndarray:
+        """(H, W) bool: pixels whose centre lies within ``radius_px`` of a lens centre."""
+        return self.pixel_owner(width_px, height_px, radius_px) >= 0

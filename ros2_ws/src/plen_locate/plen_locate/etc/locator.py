@@ -8,7 +8,7 @@ the last call and `last_counts` how many items survived each stage.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -53,7 +53,9 @@ class TypeEstimates:
     ----------
     xy_px : (G, 2), virtual_depth : (G,), lens_type : (G,) int64, n_views : (G,) int64,
     residual_px : (G,), intensity : (G,), xyz_mm : (G, 3) (NaN without a metric model),
-    source : (G,) int64 index of the group each estimate was solved from
+    source : (G,) int64 index of the group each estimate was solved from,
+    n_expected : (G,) int64 lenses that should see the whole particle image (after completion;
+    else n_views), n_found : (G,) int64 of those, the ones where it was found
     """
 
     xy_px: np.ndarray
@@ -64,6 +66,13 @@ class TypeEstimates:
     intensity: np.ndarray
     xyz_mm: np.ndarray
     source: np.ndarray
+    n_expected: np.ndarray
+    n_found: np.ndarray
+
+    @property
+    def support(self) -> np.ndarray:
+        """Fraction of the lenses that should show the whole particle image in which it was found."""
+        return np.where(self.n_expected > 0, self.n_found / np.maximum(self.n_expected, 1), 1.0)
 
     def __len__(self) -> int:
         return int(self.lens_type.shape[0])
@@ -75,7 +84,7 @@ class TypeEstimates:
     def with_metric(self, xyz_mm: np.ndarray) -> "TypeEstimates":
         """The same estimates with object-space positions."""
         return TypeEstimates(self.xy_px, self.virtual_depth, self.lens_type, self.n_views, self.residual_px,
-                             self.intensity, xyz_mm, self.source)
+                             self.intensity, xyz_mm, self.source, self.n_expected, self.n_found)
 
 
 class EtcLocator:
@@ -111,8 +120,8 @@ class EtcLocator:
         self.graph = LensGraph(self.microlens, self.width_px, self.height_px)
         self.usable_radius_px = float(self.config.usable_radius_px or self.microlens.radius_px)
         # partly covered rim pixels stay: the white division restores them, the centroid weights them
-        mask = self.graph.disk_mask(self.width_px, self.height_px, self.usable_radius_px + 0.5)
-        self._white_unit = WhiteCorrection(white, self.config.white_floor, 1.0, usable_mask=mask)
+        self.pixel_lens = self.graph.pixel_owner(self.width_px, self.height_px, self.usable_radius_px + 0.5)
+        self._white_unit = WhiteCorrection(white, self.config.white_floor, 1.0, usable_mask=self.pixel_lens >= 0)
         self._gains: dict[float, WhiteCorrection] = {}
         self.window = CentroidWindow(self.config.centroid_radius_px, self.config.centroid_refine_iterations)
         self.edge_px = max(self.window.reach_px, self.config.peak_half_width_px) + 1
@@ -143,7 +152,8 @@ class EtcLocator:
         clock.lap("bandpass")
         peaks = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px)
         clock.lap("peaks")
-        peak_lens = self.graph.assign(peaks.astype(np.float64))
+        # peaks lie where the gain is positive, i.e. inside a micro-image: its lens owns the pixel
+        peak_lens = self.pixel_lens[peaks[:, 1], peaks[:, 0]].astype(np.int64)
         on_table = peak_lens >= 0
         peaks, peak_lens = peaks[on_table], peak_lens[on_table]
         centres = self.graph.centres_px[peak_lens]
@@ -192,12 +202,12 @@ class EtcLocator:
             radius = cfg.completion_radius_px or self.usable_radius_px
             for _ in range(cfg.completion_rounds):
                 completion = complete(self.graph, seeds.xy_px, seeds.virtual_depth, seeds.lens_type,
-                                      images.xy_px, images.lens, radius, cfg.completion_tolerance_px)
+                                      images.xy_px, images.lens, radius, cfg.completion_tolerance_px,
+                                      support_radius_px=max(radius - cfg.particle_radius_px, 0.0))
                 solved = self._solve(images, completion.image, completion.group, len(seeds))
-                expected = completion.expected[solved.source]
-                support = solved.n_views / np.maximum(expected, 1)
-                seeds = solved
-            estimates = seeds.subset(np.flatnonzero(support >= cfg.min_support))
+                seeds = replace(solved, n_expected=completion.expected[solved.source],
+                                n_found=completion.found[solved.source])
+            estimates = seeds.subset(np.flatnonzero(seeds.support >= cfg.min_support))
         else:
             estimates = seeds
         if self.metric is not None and len(estimates):
@@ -247,20 +257,37 @@ class EtcLocator:
         lens_type[group] = self.graph.types[lens]
         keep = np.flatnonzero(good)
         return TypeEstimates(solution.xy_px[keep], v[keep], lens_type[keep], solution.n_views[keep],
-                             solution.rms_px[keep], intensity[keep], np.full((keep.size, 3), np.nan), keep)
+                             solution.rms_px[keep], intensity[keep], np.full((keep.size, 3), np.nan), keep,
+                             solution.n_views[keep], solution.n_views[keep])
 
     def merge(self, estimates: TypeEstimates) -> np.ndarray:
-        """Thesis 3.5: one row per particle (see `plen_locate.particles`)."""
+        """Thesis 3.5: one row per particle (see `plen_locate.particles`).
+
+        Estimates of one lens type that no other type confirms (clusters of one) are kept only
+        when their support and residual pass the stricter ``unconfirmed_*`` limits: chance
+        alignments of unrelated particle images are seldom consistent in two lens types.
+        """
         cfg = self.config
         n = len(estimates)
-        rule = cfg.best_estimate
-        if rule is BestEstimate.NONE or n == 0:
-            return _table(estimates, np.arange(n))
+        if n == 0:
+            return _table(estimates, np.arange(0))
         if self.metric is not None:
             clusters = cluster_estimates(estimates.xyz_mm, estimates.lens_type, cfg.merge_xy_mm, cfg.merge_z_mm)
         else:
             position = np.column_stack([estimates.xy_px, estimates.virtual_depth])
             clusters = cluster_estimates(position, estimates.lens_type, cfg.merge_xy_px, cfg.merge_virtual_depth)
+        alone = np.bincount(clusters.label, minlength=clusters.n_clusters)[clusters.label] == 1
+        doubtful = alone & ((estimates.support < cfg.unconfirmed_min_support)
+                            | (estimates.residual_px > cfg.unconfirmed_max_residual_px))
+        if doubtful.any():
+            keep = np.flatnonzero(~doubtful)
+            estimates = estimates.subset(keep)
+            _, label = np.unique(clusters.label[keep], return_inverse=True)
+            clusters = Clusters(label, int(label.max()) + 1 if label.size else 0)
+        self.last_counts["unconfirmed_dropped"] = int(doubtful.sum())
+        rule = cfg.best_estimate
+        if rule is BestEstimate.NONE:
+            return _table(estimates, np.arange(len(estimates)))
         if rule is BestEstimate.MEAN:
             return _mean_table(estimates, clusters)
         return _table(estimates, choose(clusters, rule, estimates.residual_px, estimates.intensity))

@@ -1,0 +1,161 @@
+"""ETC locator accuracy against the synthetic R5 (f/2.4 preset, thesis Table 6 optics).
+
+    eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_etc_accuracy.py [--densities 250 1000 4000] [--frames 2]
+
+Frames: the `macro_f2.4` preset camera (85 mm, T_L 624.82 mm, B_i of Table 6), its lens types
+focused at the preset's design depths (`CameraPreset.best_focus_virtual_depth`, equal-blur
+bands over v = 2..9.35), shot and read noise, 8-bit output. Particles (0.296 mm, the preset's
+dots) uniformly in the preset's 60 x 60 x 60 mm volume, kept where they image onto the sensor
+(type-0 virtual point at least 20 px inside, v >= 2).
+
+Scoring (`plen_locate.evaluation`): one-to-one matching of located and true particles inside an
+ellipsoid of 0.5 mm in-plane and 3 mm in depth (Hungarian per candidate component); located =
+matched / true particles, ghosts = unmatched / located particles, errors = 95 % half-widths of
+|located - true| per axis over the matched pairs. "locatable" counts only particles seen in at
+least 3 micro-images of one lens type (the fewest an ETC triangle needs).
+
+Tables: per density with the default configuration; at 1000 particles per frame the border
+handling modes (the thesis's main error) and the best-estimate rules; at 1000 the located
+fraction and errors by virtual depth.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from plen_locate.etc import BestEstimate, BorderMode, EtcConfig, EtcLocator
+from plen_locate.evaluation import LocationScore, locatable
+from plen_locate.presets import get_preset
+from plen_locate.synth.render import OpticsParams, Particles, SyntheticCamera
+
+TOLERANCE_XY_MM = 0.5
+TOLERANCE_Z_MM = 3.0
+DEPTH_BINS = ((2.0, 3.0), (3.0, 4.0), (4.0, 5.0), (5.0, 6.0), (6.0, 7.0), (7.0, 8.0), (8.0, 10.0))
+
+
+def camera_and_preset():
+    preset = get_preset("macro_f2.4")
+    camera = SyntheticCamera.from_preset("macro_f2.4",
+                                         optics=OpticsParams(best_virtual_depth=preset.best_focus_virtual_depth))
+    return camera, preset
+
+
+def particles_in_view(camera, preset, n, rng, margin_px=20.0):
+    volume = np.asarray(preset.volume_mm, dtype=np.float64)
+    chosen = []
+    while sum(len(c) for c in chosen) < n:
+        xyz = rng.uniform(volume[:, 0], volume[:, 1], (4 * n, 3))
+        x, y, v = camera.metric.object_to_image(xyz[:, 0], xyz[:, 1], xyz[:, 2], 0)
+        size = camera.metric.sensor_width_px
+        ok = (x >= margin_px) & (x <= size - 1 - margin_px) & (y >= margin_px) & (y <= size - 1 - margin_px) & (v >= 2)
+        chosen.append(xyz[ok])
+    xyz = np.concatenate(chosen)[:n]
+    return Particles(np.arange(n), xyz, np.full(n, preset.particle_diameters_mm[0]))
+
+
+def render_frames(camera, preset, n_particles, n_frames, seed):
+    rng = np.random.default_rng(seed)
+    frames = []
+    for k in range(n_frames):
+        frames.append(camera.render(particles_in_view(camera, preset, n_particles, rng), rng, frame_index=k))
+    return frames
+
+
+def score(locator, frames):
+    all_particles = LocationScore(TOLERANCE_XY_MM, TOLERANCE_Z_MM)
+    seen = LocationScore(TOLERANCE_XY_MM, TOLERANCE_Z_MM)
+    matchings = []
+    cpu = []
+    for image, truth in frames:
+        start = time.process_time()
+        table = locator.locate(image)
+        cpu.append(time.process_time() - start)
+        xyz = np.column_stack([table["x_mm"], table["y_mm"], table["z_mm"]])
+        matchings.append((all_particles.add(xyz, truth.xyz_mm), xyz, truth))
+        seen.add(xyz, truth.xyz_mm, counted=locatable(truth.n_views))
+    return all_particles, seen, matchings, float(np.median(cpu))
+
+
+def header():
+    return (f"{'config':<28} {'truth':>6} {'found':>6} {'located':>8} {'loc.(seen)':>10} {'ghosts':>7} "
+            f"{'X95 mm':>7} {'Y95 mm':>7} {'Z95 mm':>7} {'cpu s':>6}")
+
+
+def line(label, all_particles, seen, cpu_s):
+    r = all_particles.row()
+    return (f"{label:<28} {r['truth']:>6d} {r['detected']:>6d} {r['located']:>8.3f} {seen.located_fraction:>10.3f} "
+            f"{r['ghosts']:>7.3f} {r['x95_mm']:>7.3f} {r['y95_mm']:>7.3f} {r['z95_mm']:>7.3f} {cpu_s:>6.2f}")
+
+
+def by_depth(matchings):
+    print(f"\n{'v (truth, type mean)':<22} {'truth':>6} {'located':>8} {'X95 mm':>7} {'Y95 mm':>7} {'Z95 mm':>7}")
+    for low, high in DEPTH_BINS:
+        n_truth = n_found = 0
+        errors = []
+        for matching, xyz, truth in matchings:
+            v = np.nanmean(truth.virtual_depth, axis=1)
+            in_bin = (v >= low) & (v < high)
+            n_truth += int(in_bin.sum())
+            found = in_bin[matching.truth]
+            n_found += int(found.sum())
+            errors.append(xyz[matching.detected[found]] - truth.xyz_mm[matching.truth[found]])
+        errors = np.concatenate(errors)
+        hw = np.percentile(np.abs(errors), 95, axis=0) if len(errors) else np.full(3, np.nan)
+        located = n_found / n_truth if n_truth else float("nan")
+        print(f"{f'{low:.0f}-{high:.0f}':<22} {n_truth:>6d} {located:>8.3f} {hw[0]:>7.3f} {hw[1]:>7.3f} {hw[2]:>7.3f}")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--densities", type=int, nargs="+", default=[250, 1000, 4000])
+    parser.add_argument("--frames", type=int, default=2, help="frames per density")
+    parser.add_argument("--seed", type=int, default=2024)
+    args = parser.parse_args(argv)
+    camera, preset = camera_and_preset()
+    white = camera.render_white(np.random.default_rng(args.seed), level=0.7)
+    calibration = preset.calibration
+    default = EtcConfig()
+    print(f"bench_etc_accuracy: macro_f2.4, focus depths {np.round(preset.best_focus_virtual_depth, 2).tolist()}, "
+          f"{args.frames} frame(s) per density, tolerance {TOLERANCE_XY_MM} mm / {TOLERANCE_Z_MM} mm")
+    print(header())
+    frames_by_density = {}
+    locator = EtcLocator(calibration, white, default)
+    for n in args.densities:
+        frames = render_frames(camera, preset, n, args.frames, args.seed + n)
+        frames_by_density[n] = frames
+        all_particles, seen, matchings, cpu = score(locator, frames)
+        print(line(f"{n} particles/frame", all_particles, seen, cpu))
+    if 1000 in frames_by_density:
+        frames = frames_by_density[1000]
+        print("\n1000 particles/frame, border handling (cut particle images):")
+        print(header())
+        for mode in BorderMode:
+            config = default.with_updates(border_mode=mode)
+            all_particles, seen, matchings, cpu = score(EtcLocator(calibration, white, config), frames)
+            label = f"border {mode.value}" + (" (default)" if mode is default.border_mode else "")
+            print(line(label, all_particles, seen, cpu))
+        print("\n1000 particles/frame, best-estimate rule (thesis 3.5):")
+        print(header())
+        for rule in BestEstimate:
+            config = default.with_updates(best_estimate=rule)
+            all_particles, seen, matchings, cpu = score(EtcLocator(calibration, white, config), frames)
+            label = f"best {rule.value}" + (" (default)" if rule is default.best_estimate else "")
+            print(line(label, all_particles, seen, cpu))
+        print("\n1000 particles/frame, thesis-like settings vs default:")
+        print(header())
+        thesis = default.with_updates(border_mode=BorderMode.OFF, completion=False, robust_iterations=0,
+                                      outlier_residual_px=10.0, error_filter_epsilon=1.5, peak_threshold=0.02,
+                                      background_half_width_px=5, centroid_radius_px=2.5,
+                                      centroid_refine_iterations=0, peak_half_width_px=3, min_support=0.0,
+                                      disparity_tolerance_px=0.0)
+        for label, config in (("thesis-like (3.3, eq. 18)", thesis), ("default", default)):
+            all_particles, seen, matchings, cpu = score(EtcLocator(calibration, white, config), frames)
+            print(line(label, all_particles, seen, cpu))
+        _, _, matchings, _ = score(locator, frames)
+        by_depth(matchings)
+
+
+if __name__ == "__main__":
+    main()
