@@ -1,0 +1,392 @@
+"""Matching particle images between same-type neighbour micro-images by cross-correlation.
+
+A virtual point p at virtual depth v appears in the lens centred at c at ``x = c + (p - c) / v``,
+so its images in two lenses of one type a baseline b apart are displaced by
+``d = b (1 - 1/v)``: along the baseline (the epipolar line) by an amount that gives the depth,
+``v = 1 / (1 - |d| / |b|)``. This module measures d by normalised cross-correlation of small
+patches around particle images (Perwass and Wietzke's approach, thesis reference 27) instead of
+differencing 2D centroids (the thesis's chapter 8 proposal):
+
+* Candidates: every particle image (integer peak) in the neighbour lens within a tolerance of
+  the epipolar line and inside the depth range.
+* Score: the correlation of the (2r+1)^2 template around the first image with the window
+  around the candidate at the 3 x 3 integer shifts about their peak displacement, each
+  restricted to the pixels that lie inside *both* micro-images' apertures. A particle cut by
+  the aperture border is compared only on its visible part, so the best shift is not pulled
+  towards the lens centre the way a centroid is.
+* Sub-pixel: three-point Gaussian fit (parabola where a value is not positive) across and
+  along the best shift; a best shift on the 3 x 3 border moves the window once and repeats.
+* Confidence: the correlation peak value; links keep only mutual best candidates.
+
+All pairs of a frame are scored at once in chunks ((pairs, 9, P) float32 arrays).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plen_locate.etc.lenses import LensGraph
+
+__all__ = ["CorrelationLinks", "PatchCorrelator", "candidate_pairs", "correlate_candidates", "lens_owner_map",
+           "lens_type_map", "mutual_best", "virtual_depth_of"]
+
+#: pairs scored per chunk (bounds the temporaries to ~50 MB at r = 3)
+_CHUNK_PAIRS = 16384
+
+
+def lens_owner_map(graph: LensGraph, width_px: int, height_px: int, radius_px: float) -> np.ndarray:
+    """(H, W) int32: the lens (index into ``graph``) whose usable disc holds each pixel, -1 elsewhere.
+
+    A pixel belongs to a lens when its centre lies within ``radius_px`` of the lens centre;
+    where two discs would meet (radius near half the pitch) the nearer centre wins.
+    """
+    owner = np.full(height_px * width_px, -1, dtype=np.int32)
+    nearest = np.full(height_px * width_px, np.inf, dtype=np.float32)
+    reach = int(np.ceil(radius_px))
+    dy, dx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
+    dx, dy = dx.ravel(), dy.ravel()
+    for chunk in np.array_split(np.arange(graph.n_lenses), max(1, graph.n_lenses // 2000)):
+        centres = graph.centres_px[chunk]
+        base = np.rint(centres).astype(np.int64)
+        px = base[:, :1] + dx[None, :]
+        py = base[:, 1:] + dy[None, :]
+        distance = np.hypot(px - centres[:, :1], py - centres[:, 1:]).astype(np.float32)
+        inside = (distance <= radius_px) & (px >= 0) & (px < width_px) & (py >= 0) & (py < height_px)
+        flat = (py * width_px + px)[inside]
+        lens = np.broadcast_to(chunk[:, None], px.shape)[inside]
+        distance = distance[inside]
+        closer = distance < nearest[flat]
+        owner[flat[closer]] = lens[closer]
+        nearest[flat[closer]] = distance[closer]
+    return owner.reshape(height_px, width_px)
+
+
+def virtual_depth_of(along_px, baseline_px):
+    """v = 1 / (1 - d / b) from the along-baseline displacement d of a baseline b (px)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return 1.0 / (1.0 - np.asarray(along_px, dtype=np.float64) / np.asarray(baseline_px, dtype=np.float64))
+
+
+@dataclass(frozen=True)
+class CorrelationLinks:
+    """Scored pairs of particle images in same-type neighbour lenses.
+
+    Attributes
+    ----------
+    first, second : (M,) int64
+        Image indices; ``second`` lies in the neighbour of ``first``'s lens in ``direction``.
+    direction : (M,) int64
+        Forward direction 0..2 of `LensGraph` (the pair seen from ``second`` is direction + 3).
+    displacement_px : (M, 2) float64
+        Sub-pixel ``x_second - x_first`` [x, y] from the correlation peak.
+    along_px, across_px : (M,) float64
+        Its components along the baseline (the disparity) and across it (epipolar residual).
+    baseline_px : (M,) float64
+        Length of the baseline.
+    correlation : (M,) float64
+        Normalised cross-correlation at the peak (confidence, <= 1).
+    sharpness : (M,) float64
+        How much the correlation falls one pixel away from the peak (the smaller of the drops
+        across x and y, each ``c0 - (c- + c+) / 2``): near 0 for flat or blurred patches,
+        whose displacement the correlation cannot fix.
+    overlap_px : (M,) int64
+        Pixels compared (inside both apertures) at the peak.
+    """
+
+    first: np.ndarray
+    second: np.ndarray
+    direction: np.ndarray
+    displacement_px: np.ndarray
+    along_px: np.ndarray
+    across_px: np.ndarray
+    baseline_px: np.ndarray
+    correlation: np.ndarray
+    sharpness: np.ndarray
+    overlap_px: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.first.shape[0])
+
+    def subset(self, rows) -> "CorrelationLinks":
+        return CorrelationLinks(*(getattr(self, f)[rows] for f in self.__dataclass_fields__))
+
+    @property
+    def virtual_depth(self) -> np.ndarray:
+        """Depth of each pair, ``1 / (1 - along / baseline)``."""
+        return virtual_depth_of(self.along_px, self.baseline_px)
+
+
+def candidate_pairs(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolerance_px: float,
+                    virtual_depth_min: float, virtual_depth_max: float):
+    """Pairs (first, second, direction) of images near each other's epipolar line.
+
+    ``second`` lies in the forward neighbour (direction 0..2) of ``first``'s lens, within
+    ``tolerance_px`` of the epipolar line through ``first`` and with an along-baseline
+    displacement that gives a depth in the range (widened by the tolerance).
+    """
+    k_images = xy_px.shape[0]
+    empty = (np.zeros(0, np.int64),) * 3
+    if k_images == 0:
+        return empty
+    order = np.argsort(lens, kind="stable")
+    count = np.bincount(lens, minlength=graph.n_lenses)
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    xy = np.asarray(xy_px, dtype=np.float64)
+    firsts, seconds, directions = [], [], []
+    for k in range(3):
+        vector = graph.direction_vectors_px[k]
+        length = float(np.hypot(*vector))
+        ex, ey = vector / length
+        neighbour = graph.neighbours[lens, k]
+        has = np.flatnonzero(neighbour >= 0)
+        n = count[neighbour[has]]
+        total = int(n.sum())
+        if total == 0:
+            continue
+        first = np.repeat(has, n)
+        begin = np.cumsum(n) - n
+        second = order[np.repeat(start[neighbour[has]] - begin, n) + np.arange(total)]
+        dx = xy[second, 0] - xy[first, 0]
+        dy = xy[second, 1] - xy[first, 1]
+        along = dx * ex + dy * ey
+        across = dx * ey - dy * ex
+        ok = ((np.abs(across) <= tolerance_px)
+              & (along >= (1.0 - 1.0 / virtual_depth_min) * length - tolerance_px)
+              & (along <= (1.0 - 1.0 / virtual_depth_max) * length + tolerance_px))
+        firsts.append(first[ok])
+        seconds.append(second[ok])
+        directions.append(np.full(int(ok.sum()), k, dtype=np.int64))
+    if not firsts:
+        return empty
+    return np.concatenate(firsts), np.concatenate(seconds), np.concatenate(directions)
+
+
+def _three_point(minus, centre, plus):
+    """Sub-pixel offset of a peak from three samples: Gaussian fit, parabola where one is <= 0."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        positive = (minus > 0) & (centre > 0) & (plus > 0)
+        lm, lc, lp = (np.log(np.where(positive, a, 1.0)) for a in (minus, centre, plus))
+        gauss = (lm - lp) / (2.0 * (lm - 2.0 * lc + lp))
+        parabola = (minus - plus) / (2.0 * (minus - 2.0 * centre + plus))
+        offset = np.where(positive, gauss, parabola)
+    return np.clip(np.nan_to_num(offset), -0.5, 0.5)
+
+
+#: the shifts scored around a window centre: (dx, dy) of the centre and its four neighbours
+CROSS_SHIFTS = np.array([(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)], dtype=np.int64)
+
+
+def lens_type_map(owner: np.ndarray, lens_types: np.ndarray) -> np.ndarray:
+    """(H, W) int8: lens type of the usable aperture holding each pixel, -1 outside all apertures."""
+    owner = np.asarray(owner)
+    types = np.where(owner >= 0, np.asarray(lens_types, dtype=np.int8)[np.maximum(owner, 0)], -1)
+    return types.astype(np.int8)
+
+
+class PatchCorrelator:
+    """Masked normalised cross-correlation of patches of one image, batched over pairs.
+
+    Parameters
+    ----------
+    image : (H, W) float32
+        White-corrected frame.
+    type_map : (H, W) int8
+        `lens_type_map`: the lens type of the aperture each pixel lies in, -1 outside.
+    patch_radius_px : int
+        The template is (2r+1)^2 pixels.
+
+    Notes
+    -----
+    A patch around a particle image in a lens of type t is masked to the pixels of type-t
+    apertures: a patch reaches at most into the adjacent micro-images, which are always of
+    another type (same-type lenses are sqrt(3) pitches apart), so this is the lens's own
+    aperture. Value and type travel packed in one complex64 per pixel (one gather per patch).
+    Each pair is scored at the five shifts of `CROSS_SHIFTS` (what the three-point sub-pixel
+    fits need); the (2r+3)^2 window is gathered once and the five shifted sub-windows are taken
+    from it with one precomputed index table, so every product is over contiguous memory.
+    """
+
+    def __init__(self, image: np.ndarray, type_map: np.ndarray, patch_radius_px: int,
+                 packed: np.ndarray | None = None):
+        self.height, self.width = image.shape
+        if packed is None or packed.size != image.size:
+            packed = np.empty(image.size, dtype=np.complex64)
+            packed.imag = np.asarray(type_map, dtype=np.float32).reshape(-1) + 1.0
+        packed.real = np.asarray(image, dtype=np.float32).reshape(-1)
+        self.packed = packed
+        r = int(patch_radius_px)
+        self.r = r
+        side, big = 2 * r + 1, 2 * r + 3
+        dy, dx = np.mgrid[-r:r + 1, -r:r + 1]
+        self.template_offsets = (dy * self.width + dx).ravel()
+        ey, ex = np.mgrid[-r - 1:r + 2, -r - 1:r + 2]
+        self.window_offsets = (ey * self.width + ex).ravel()
+        yy, xx = np.mgrid[0:side, 0:side]
+        self.shift_index = np.concatenate([((yy + 1 + sy) * big + (xx + 1 + sx)).ravel()
+                                           for sx, sy in CROSS_SHIFTS])
+        self.n_pixels = side * side
+        self.margin = r + 5  # windows (rounded guide, moved twice) stay on the sensor this far from the edge
+
+    @staticmethod
+    def packed_types(type_map: np.ndarray) -> np.ndarray:
+        """A reusable packed buffer with the type map already in place (pass as ``packed``)."""
+        packed = np.zeros(np.size(type_map), dtype=np.complex64)
+        packed.imag = np.asarray(type_map, dtype=np.float32).reshape(-1) + 1.0
+        return packed
+
+    def _gather(self, base: np.ndarray, offsets: np.ndarray, lens_type: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pixels = self.packed[base[:, None] + offsets[None, :]]
+        mask = (pixels.imag == (lens_type[:, None] + 1).astype(np.float32)).astype(np.float32)
+        return pixels.real * mask, mask
+
+    def templates(self, peaks_xy: np.ndarray, lens_type: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Masked template values (K, P) and masks (K, P) float32 of every image."""
+        base = peaks_xy[:, 1].astype(np.int64) * self.width + peaks_xy[:, 0]
+        return self._gather(base, self.template_offsets, lens_type)
+
+    def score(self, template: np.ndarray, template_mask: np.ndarray, centre_xy: np.ndarray,
+              lens_type: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Correlation (M, 5) and overlap (M, 5) of templates with windows at `CROSS_SHIFTS`.
+
+        ``centre_xy`` (M, 2) int is the window centre (the candidate's position for shift 0).
+        """
+        m = centre_xy.shape[0]
+        base = centre_xy[:, 1].astype(np.int64) * self.width + centre_xy[:, 0]
+        window, window_mask = self._gather(base, self.window_offsets, lens_type)
+        shape = (m, CROSS_SHIFTS.shape[0], self.n_pixels)
+        shifted = np.take(window, self.shift_index, axis=1).reshape(shape)
+        shifted_mask = np.take(window_mask, self.shift_index, axis=1).reshape(shape)
+        numerator = np.einsum("mp,msp->ms", template, shifted)
+        template_energy = np.einsum("mp,msp->ms", template * template, shifted_mask)
+        np.square(shifted, out=shifted)
+        window_energy = np.einsum("mp,msp->ms", template_mask, shifted)
+        overlap = np.einsum("mp,msp->ms", template_mask, shifted_mask)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            correlation = numerator / np.sqrt(template_energy * window_energy)
+        return np.where(np.isfinite(correlation), correlation, -1.0), overlap
+
+
+def correlate_candidates(image: np.ndarray, type_map: np.ndarray, peaks_xy: np.ndarray, lens: np.ndarray,
+                         graph: LensGraph, patch_radius_px: int, tolerance_px: float, virtual_depth_min: float,
+                         virtual_depth_max: float, packed: np.ndarray | None = None,
+                         guide_xy_px: np.ndarray | None = None, min_correlation: float = -1.0) -> CorrelationLinks:
+    """Score every candidate pair of particle images by masked cross-correlation.
+
+    Parameters
+    ----------
+    image : (H, W) float32
+        White-corrected frame.
+    type_map : (H, W) int8
+        `lens_type_map` of the usable apertures.
+    peaks_xy : (K, 2) int
+        Integer particle-image positions [x, y] (template centres), at least
+        ``patch_radius_px + 5`` from the edge.
+    lens : (K,) int64
+        Their lenses (index into ``graph``, all >= 0).
+    graph : LensGraph
+    patch_radius_px : int
+    tolerance_px : float
+        Candidates' largest distance from the epipolar line (integer positions).
+    virtual_depth_min, virtual_depth_max : float
+    packed : complex64 buffer, optional
+        `PatchCorrelator.packed_types` of ``type_map``, reused between frames.
+    guide_xy_px : (K, 2) float, optional
+        Sub-pixel positions (e.g. small-window centroids) of the images: candidates are chosen
+        with them and the first window sits at their rounded displacement, which spares most
+        pairs a second scoring pass.
+    min_correlation : float
+        Pairs whose best correlation is below it are not re-scored around a better shift
+        (they are rejected by `mutual_best` anyway).
+
+    Returns
+    -------
+    CorrelationLinks
+        Every candidate with its sub-pixel displacement and score (unfiltered; see `mutual_best`).
+    """
+    peaks_xy = np.asarray(peaks_xy, dtype=np.int64).reshape(-1, 2)
+    lens = np.asarray(lens, dtype=np.int64)
+    guide = peaks_xy.astype(np.float64) if guide_xy_px is None else np.asarray(guide_xy_px, dtype=np.float64)
+    first, second, direction = candidate_pairs(guide, lens, graph, tolerance_px, virtual_depth_min,
+                                               virtual_depth_max)
+    m = first.size
+    correlator = PatchCorrelator(image, type_map, patch_radius_px, packed)
+    image_type = graph.types[lens]
+    templates, template_masks = correlator.templates(peaks_xy, image_type)
+    shift = np.zeros((m, 2), dtype=np.int64)
+    correlation = np.full(m, -1.0)
+    sharpness = np.zeros(m)
+    overlap = np.zeros(m, dtype=np.int64)
+    offset = np.zeros((m, 2))
+    centre = peaks_xy[first] + np.rint(guide[second] - guide[first]).astype(np.int64)
+    pending = np.arange(m)
+    for attempt in range(3):
+        moved = []
+        for chunk in np.array_split(pending, max(1, int(np.ceil(pending.size / _CHUNK_PAIRS)))):
+            if chunk.size == 0:
+                continue
+            c, o = correlator.score(templates[first[chunk]], template_masks[first[chunk]],
+                                    centre[chunk] + shift[chunk], image_type[second[chunk]])
+            best = np.argmax(c, axis=1)
+            rows = np.arange(chunk.size)
+            correlation[chunk] = c[rows, best]
+            overlap[chunk] = o[rows, best].astype(np.int64)
+            at_centre = best == 0
+            r = rows[at_centre]
+            offset[chunk[at_centre], 0] = _three_point(c[r, 1], c[r, 0], c[r, 2])
+            offset[chunk[at_centre], 1] = _three_point(c[r, 3], c[r, 0], c[r, 4])
+            sharpness[chunk[at_centre]] = np.minimum(c[r, 0] - 0.5 * (c[r, 1] + c[r, 2]),
+                                                     c[r, 0] - 0.5 * (c[r, 3] + c[r, 4]))
+            if attempt < 2:
+                # a neighbour of the centre correlates better: centre the window there, look again
+                # (pairs that correlate poorly even at their best shift are not followed further)
+                moving = ~at_centre & (correlation[chunk] >= min_correlation)
+                shift[chunk[moving]] += CROSS_SHIFTS[best[moving]]
+                moved.append(chunk[moving])
+            else:
+                correlation[chunk[~at_centre]] = -1.0  # no peak within reach
+        pending = np.concatenate(moved) if moved else pending[:0]
+        if pending.size == 0:
+            break
+    displacement = (centre + shift - peaks_xy[first]).astype(np.float64) + offset
+    vectors = graph.direction_vectors_px[direction]
+    length = np.hypot(vectors[:, 0], vectors[:, 1])
+    ex, ey = vectors[:, 0] / np.maximum(length, 1e-12), vectors[:, 1] / np.maximum(length, 1e-12)
+    along = displacement[:, 0] * ex + displacement[:, 1] * ey
+    across = displacement[:, 0] * ey - displacement[:, 1] * ex
+    return CorrelationLinks(first, second, direction, displacement, along, across, length, correlation, sharpness,
+                            overlap)
+
+
+def mutual_best(links: CorrelationLinks, n_images: int, min_correlation: float, tolerance_px: float,
+                min_overlap_px: int, virtual_depth_min: float, virtual_depth_max: float,
+                min_sharpness: float = 0.0) -> CorrelationLinks:
+    """Accepted links: good enough, and each image's best partner in that direction both ways.
+
+    A link is accepted when its correlation is at least ``min_correlation`` and its peak at
+    least ``min_sharpness`` sharp, it compared at least ``min_overlap_px`` pixels, its sub-pixel
+    displacement lies within ``tolerance_px`` of the epipolar line and gives a depth in range,
+    and no other accepted candidate of either image in the same direction correlates better.
+    """
+    v = links.virtual_depth
+    ok = ((links.correlation >= min_correlation) & (links.sharpness >= min_sharpness)
+          & (links.overlap_px >= min_overlap_px)
+          & (np.abs(links.across_px) <= tolerance_px) & np.isfinite(v)
+          & (v >= virtual_depth_min) & (v <= virtual_depth_max))
+    good = links.subset(np.flatnonzero(ok))
+    if len(good) == 0:
+        return good
+    score = good.correlation
+    key_first = good.first * 3 + good.direction
+    key_second = good.second * 3 + good.direction
+    best_first = np.full(n_images * 3, -np.inf)
+    np.maximum.at(best_first, key_first, score)
+    best_second = np.full(n_images * 3, -np.inf)
+    np.maximum.at(best_second, key_second, score)
+    keep = (score == best_first[key_first]) & (score == best_second[key_second])
+    good = good.subset(np.flatnonzero(keep))
+    # exact ties would give an image two partners in one direction: keep the first
+    _, unique = np.unique(good.first * 3 + good.direction, return_index=True)
+    good = good.subset(np.sort(unique))
+    _, unique = np.unique(good.second * 3 + good.direction, return_index=True)
+    return good.subset(np.sort(unique))

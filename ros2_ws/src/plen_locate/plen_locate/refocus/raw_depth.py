@@ -1,0 +1,399 @@
+"""plen's own refocusing: virtual-depth maps and a total-focus image from one raw frame.
+
+What RxLive does for the thesis's refocus method (3.2), after Perwass and Wietzke (thesis
+reference 27), restricted to what a particle field has: signal only at particle images.
+
+1. White correction (`plen_locate.etc.detection.WhiteCorrection`), band-pass and local maxima
+   (`bandpass`, `find_peaks`): the particle images of the frame, each in its micro-image.
+2. Depth by correlation (`correlation`): every particle image against the particle images of
+   its six same-type neighbour lenses near its epipolar lines; masked normalised
+   cross-correlation, sub-pixel peak, mutual best links; a link of displacement d over
+   baseline b gives ``v = 1 / (1 - d / b)``. Each particle image's depth is the mean of its
+   links that agree with their median (a confidence-weighted vote).
+3. Depth maps, one per lens type: each particle image with a depth writes it into a disc
+   around its virtual point ``p = c + v (x - c)``; a pixel holds the weighted mean of the
+   depths written there, 0 where none was (RxLive's "no depth").
+4. Total focus: each such disc is rendered by projecting the micro-image back to the depth the
+   map holds there: output pixel u samples the white-corrected frame at ``c + (u - c) / v``
+   (bilinear, inside the aperture). Pixels average their samples, divided by
+   ``max(views, min_render_weight)`` so that a lone wrong match renders dim; black elsewhere.
+
+The outputs are on the sensor grid (output scale 1) and feed `RefocusLocator` unchanged.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from plen_locate.camera import N_LENS_TYPES
+from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, bandpass, find_peaks, full_scale_of
+from plen_locate.etc.lenses import LensGraph
+from plen_locate.refocus.association import disc_offsets
+from plen_locate.refocus.config import RawDepthConfig
+from plen_locate.refocus.correlation import (CorrelationLinks, PatchCorrelator, correlate_candidates,
+                                             lens_owner_map, lens_type_map, mutual_best)
+
+__all__ = ["ImageDepths", "LinkGroups", "RawDepthEstimator", "RefocusInputs", "image_depths", "link_groups"]
+
+
+@dataclass(frozen=True)
+class RefocusInputs:
+    """What a refocusing package gives the refocus locator, made here from a raw frame.
+
+    Attributes
+    ----------
+    total_focus : (H, W) float32
+        Total-focus image in fractions of the white level, 0 where nothing was rendered.
+    depth_maps : (3, H, W) float32
+        Virtual depth per lens type, 0 = no depth.
+    weight_maps : (3, H, W) float32
+        Relative inverse variance of each depth (0 = none): what `RefocusLocator` weights the
+        lens types by instead of their sample counts.
+    """
+
+    total_focus: np.ndarray
+    depth_maps: np.ndarray
+    weight_maps: np.ndarray
+
+
+@dataclass(frozen=True)
+class ImageDepths:
+    """Depth of each particle image from its accepted links.
+
+    Attributes
+    ----------
+    virtual_depth : (K,) float64
+        NaN where fewer than ``min_links`` links agree.
+    n_links : (K,) int64
+        Links used.
+    confidence : (K,) float64
+        Mean correlation of those links (0 without).
+    """
+
+    virtual_depth: np.ndarray
+    n_links: np.ndarray
+    confidence: np.ndarray
+
+
+def image_depths(links: CorrelationLinks, n_images: int, agreement: float, min_links: int) -> ImageDepths:
+    """Per-image depth: mean of the image's links within ``agreement`` (relative) of their median."""
+    v_link = links.virtual_depth
+    image = np.concatenate([links.first, links.second])
+    v = np.concatenate([v_link, v_link])
+    score = np.concatenate([links.correlation, links.correlation])
+    depth = np.full(n_images, np.nan)
+    n_links = np.zeros(n_images, dtype=np.int64)
+    confidence = np.zeros(n_images)
+    if image.size == 0:
+        return ImageDepths(depth, n_links, confidence)
+    order = np.lexsort((v, image))
+    image, v, score = image[order], v[order], score[order]
+    count = np.bincount(image, minlength=n_images)
+    start = np.cumsum(count) - count
+    lo = start + (count - 1) // 2
+    hi = start + count // 2
+    has = count > 0
+    median = np.full(n_images, np.nan)
+    median[has] = 0.5 * (v[lo[has]] + v[hi[has]])
+    agree = np.abs(v - median[image]) <= agreement * median[image]
+    n_links = np.bincount(image[agree], minlength=n_images)
+    total = np.bincount(image[agree], v[agree], minlength=n_images)
+    confidence_sum = np.bincount(image[agree], score[agree], minlength=n_images)
+    good = n_links >= max(1, int(min_links))
+    depth[good] = total[good] / n_links[good]
+    confidence[good] = confidence_sum[good] / n_links[good]
+    n_links[~good] = 0
+    return ImageDepths(depth, n_links.astype(np.int64), confidence)
+
+
+class RawDepthEstimator:
+    """Depth maps and total focus of raw frames of one camera.
+
+    Parameters
+    ----------
+    calibration : plen_locate.calibration.Calibration
+        Needs the ``microlens`` section.
+    white : (H, W) array
+        Averaged white image of the same set-up.
+    config : RawDepthConfig, optional
+
+    Raises
+    ------
+    ValueError
+        No micro-lens calibration, or a white image whose size differs from the sensor's.
+    """
+
+    def __init__(self, calibration, white: np.ndarray, config: RawDepthConfig | None = None):
+        if calibration.microlens is None:
+            raise ValueError("the calibration has no microlens section: run calibrate_mla first")
+        self.config = cfg = config or RawDepthConfig()
+        self.microlens = calibration.microlens
+        self.width_px = int(calibration.sensor.width_px)
+        self.height_px = int(calibration.sensor.height_px)
+        white = np.asarray(white)
+        if white.shape != (self.height_px, self.width_px):
+            raise ValueError(f"white image is {white.shape[1]}x{white.shape[0]} px, the calibration's sensor "
+                             f"{self.width_px}x{self.height_px} px")
+        self.graph = LensGraph(self.microlens, self.width_px, self.height_px)
+        self.usable_radius_px = float(cfg.usable_radius_px or self.microlens.radius_px)
+        self.owner = lens_owner_map(self.graph, self.width_px, self.height_px, self.usable_radius_px)
+        self.type_map = lens_type_map(self.owner, self.graph.types)
+        self._packed = PatchCorrelator.packed_types(self.type_map)
+        self._white_unit = WhiteCorrection(white, cfg.white_floor, 1.0, usable_mask=self.owner >= 0)
+        self._corrections: dict[float, WhiteCorrection] = {}
+        self.centroid = CentroidWindow(1.5, 0)
+        self.edge_px = max(int(cfg.patch_radius_px) + 5, cfg.peak_half_width_px + 1, self.centroid.reach_px + 1)
+        self._render_dx, self._render_dy = disc_offsets(cfg.render_radius_px)
+        self._depth_dx, self._depth_dy = disc_offsets(cfg.depth_radius_px)
+        self.last_timing_ms: dict[str, float] = {}
+        self.last_counts: dict[str, int] = {}
+        self.last_links: CorrelationLinks | None = None
+        self.last_groups: LinkGroups | None = None
+        self.last_group_xy_px: np.ndarray | None = None
+
+    def _correction(self, dtype) -> WhiteCorrection:
+        full_scale = full_scale_of(dtype, self.config.bit_depth or None)
+        correction = self._corrections.get(full_scale)
+        if correction is None:
+            correction = self._corrections[full_scale] = self._white_unit.scaled(full_scale)
+        return correction
+
+    def estimate(self, frame: np.ndarray) -> RefocusInputs:
+        """Depth maps and total focus of one raw frame.
+
+        Parameters
+        ----------
+        frame : (H, W) uint8/uint16, [row=y, col=x]
+
+        Raises
+        ------
+        ValueError
+            A frame whose size differs from the calibration's sensor.
+        """
+        cfg = self.config
+        frame = np.asarray(frame)
+        if frame.shape != (self.height_px, self.width_px):
+            raise ValueError(f"frame is {frame.shape[1]}x{frame.shape[0]} px, the calibration expects "
+                             f"{self.width_px}x{self.height_px} px")
+        timing: dict[str, float] = {}
+        clock = time.perf_counter()
+
+        def lap(stage: str) -> None:
+            nonlocal clock
+            now = time.perf_counter()
+            timing[stage] = 1e3 * (now - clock)
+            clock = now
+
+        corrected = self._correction(frame.dtype)(frame)
+        filtered = bandpass(corrected, cfg.background_half_width_px, 0.0)
+        peaks = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px)
+        lens = self.owner[peaks[:, 1], peaks[:, 0]].astype(np.int64)
+        inside = lens >= 0
+        peaks, lens = peaks[inside], lens[inside]
+        xy = self.centroid(filtered, peaks).xy_px
+        lap("images")
+        links = correlate_candidates(corrected, self.type_map, peaks, lens, self.graph, cfg.patch_radius_px,
+                                     cfg.epipolar_tolerance_px, cfg.virtual_depth_min, cfg.virtual_depth_max,
+                                     packed=self._packed, guide_xy_px=xy, min_correlation=cfg.min_correlation)
+        links = mutual_best(links, peaks.shape[0], cfg.min_correlation, cfg.match_tolerance_px, cfg.min_overlap_px,
+                            cfg.virtual_depth_min, cfg.virtual_depth_max, cfg.min_sharpness)
+        lap("correlation")
+        centres = self.graph.centres_px[lens]
+        groups = link_groups(links, xy, centres, cfg.link_agreement, cfg.position_tolerance_px, cfg.min_views)
+        group_xy = _group_virtual_points(groups, xy, centres)
+        lap("groups")
+        group_types = self.graph.types[lens[groups.first_image]]
+        depth_maps, weight_maps = self._depth_maps(group_xy, groups.virtual_depth, groups.confidence, group_types)
+        lap("depth_maps")
+        total_focus = self._render(corrected, groups, group_xy, centres)
+        lap("render")
+        self.last_timing_ms = timing
+        self.last_counts = {"images": int(peaks.shape[0]), "links": len(links), "groups": groups.n_groups,
+                            "grouped_images": int(groups.image.size)}
+        self.last_links = links
+        self.last_groups = groups
+        self.last_group_xy_px = group_xy
+        return RefocusInputs(total_focus, depth_maps, weight_maps)
+
+    # ---- outputs --------------------------------------------------------------------------
+    def _discs(self, virtual_xy: np.ndarray, dx: np.ndarray, dy: np.ndarray):
+        """Flat output pixels (V, P) of a disc around each point, and whether they are on the sensor."""
+        base = np.rint(virtual_xy).astype(np.int64)
+        px = base[:, :1] + dx[None, :]
+        py = base[:, 1:] + dy[None, :]
+        on = (px >= 0) & (px < self.width_px) & (py >= 0) & (py < self.height_px)
+        return px, py, on
+
+    def _depth_maps(self, group_xy, v, confidence, types):
+        """One disc of each group's depth in its type's map; where discs overlap the nearer wins.
+
+        Returns the depth maps and weight maps holding the winning group's confidence.
+        """
+        n_pixels = self.width_px * self.height_px
+        px, py, on = self._discs(group_xy, self._depth_dx, self._depth_dy)
+        flat = (types.astype(np.int64)[:, None] * n_pixels + py * self.width_px + px)[on]
+        value = np.broadcast_to(v.astype(np.float32)[:, None], on.shape)[on]
+        depth = np.zeros(N_LENS_TYPES * n_pixels, dtype=np.float32)
+        np.maximum.at(depth, flat, value)
+        weight = np.zeros(N_LENS_TYPES * n_pixels, dtype=np.float32)
+        wins = value == depth[flat]
+        weight[flat[wins]] = np.broadcast_to(confidence.astype(np.float32)[:, None], on.shape)[on][wins]
+        shape = (N_LENS_TYPES, self.height_px, self.width_px)
+        return depth.reshape(shape), weight.reshape(shape)
+
+    def _render(self, corrected, groups: "LinkGroups", group_xy, centres):
+        """Project every grouped micro-image to its group's depth; groups' discs overlap by maximum.
+
+        Each group's micro-images are sampled at ``c + (u - c) / v`` for the output pixels u of
+        its disc and averaged (divided by ``max(views, min_render_weight)``); where discs of
+        different groups overlap the brighter rendering is kept.
+        """
+        n_pixels = self.width_px * self.height_px
+        focus = np.zeros(n_pixels, dtype=np.float32)
+        if groups.image.size == 0:
+            return focus.reshape(self.height_px, self.width_px)
+        order = np.argsort(groups.group, kind="stable")
+        image, group = groups.image[order], groups.group[order]
+        c = centres[image].astype(np.float32)
+        inverse = (1.0 / groups.virtual_depth[group]).astype(np.float32)[:, None]
+        base = np.rint(group_xy).astype(np.int32)
+        # sample position relative to the lens centre: (u - c) / v, u = base + offset
+        relative = base[group].astype(np.float32) - c
+        rx = (relative[:, :1] + self._render_dx.astype(np.float32)[None, :]) * inverse
+        ry = (relative[:, 1:] + self._render_dy.astype(np.float32)[None, :]) * inverse
+        limit = np.float32(self.usable_radius_px - 0.5)  # bilinear samples stay inside the aperture
+        inside = (rx * rx + ry * ry <= limit * limit).astype(np.float32)
+        rx += c[:, :1]
+        ry += c[:, 1:]
+        samples = cv2.remap(corrected, rx, ry, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        samples *= inside
+        starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
+        total = np.add.reduceat(samples, starts, axis=0)
+        views = np.add.reduceat(inside, starts, axis=0)
+        value = total / np.maximum(views, np.float32(max(self.config.min_render_weight, 1.0)))
+        rendered = group[starts]
+        px = base[rendered, :1] + self._render_dx.astype(np.int32)[None, :]
+        py = base[rendered, 1:] + self._render_dy.astype(np.int32)[None, :]
+        on = (px >= 0) & (px < self.width_px) & (py >= 0) & (py < self.height_px) & (views > 0)
+        np.maximum.at(focus, (py * np.int32(self.width_px) + px)[on], value[on])
+        return focus.reshape(self.height_px, self.width_px)
+
+
+@dataclass(frozen=True)
+class LinkGroups:
+    """Particle images joined by consistent links: one group per (particle, lens type).
+
+    Attributes
+    ----------
+    image : (M,) int64
+        Member images (index into the frame's particle images).
+    group : (M,) int64
+        Group of each member, 0..n_groups-1.
+    virtual_depth : (G,) float64
+        Depth of the group: the mean of its consistent links' 1/v, each weighted by its
+        correlation peak's squared sharpness (a peak's position error scales with 1 / sharpness).
+    confidence : (G,) float64
+        Inverse variance of that depth up to a common factor: sum of the weights / v^4
+        (``sigma_v = v^2 sigma_d / b``).
+    n_views : (G,) int64
+        Members of each group.
+    n_links : (G,) int64
+    first_image : (G,) int64
+        One member of each group (its lens gives the group's type).
+    n_groups : int
+    """
+
+    image: np.ndarray
+    group: np.ndarray
+    virtual_depth: np.ndarray
+    confidence: np.ndarray
+    n_views: np.ndarray
+    n_links: np.ndarray
+    first_image: np.ndarray
+    n_groups: int
+
+
+def link_groups(links: CorrelationLinks, xy_px: np.ndarray, centres_px: np.ndarray, agreement: float,
+                position_tolerance_px: float, min_views: int) -> LinkGroups:
+    """Join particle images through the links that agree with both of their images.
+
+    Each image's depth v_i is first voted by its own links (`image_depths`) and gives the image's
+    virtual point ``p_i = c_i + v_i (x_i - c_i)``. A link is consistent when its depth lies
+    within ``agreement`` (relative) of both images' depths and the two virtual points lie within
+    ``v * position_tolerance_px`` of each other (the tolerance of a micro-image position, scaled
+    to the virtual image): a link that paired images of two different particles fails one of
+    the two. Connected components of the consistent links with at least ``min_views`` images are
+    the groups.
+
+    Parameters
+    ----------
+    links : CorrelationLinks
+    xy_px : (K, 2) float
+        Sub-pixel positions of all particle images.
+    centres_px : (K, 2) float
+        Centre of each image's micro-lens.
+    agreement, position_tolerance_px : float
+    min_views : int
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n_images = xy_px.shape[0]
+    empty = LinkGroups(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0, np.int64),
+                       np.zeros(0, np.int64), np.zeros(0, np.int64), 0)
+    if len(links) == 0:
+        return empty
+    depths = image_depths(links, n_images, agreement, 1)
+    v_image = depths.virtual_depth
+    with np.errstate(invalid="ignore"):
+        points = centres_px + v_image[:, None] * (xy_px - centres_px)
+        v = links.virtual_depth
+        apart = np.hypot(*(points[links.first] - points[links.second]).T)
+        consistent = ((np.abs(v - v_image[links.first]) <= agreement * v)
+                      & (np.abs(v - v_image[links.second]) <= agreement * v)
+                      & (apart <= v * position_tolerance_px))
+    a, b, v = links.first[consistent], links.second[consistent], v[consistent]
+    # a correlation peak's position error scales with 1 / its curvature: weights 1 / sigma_d^2
+    score = np.maximum(links.sharpness[consistent], 1e-3) ** 2
+    if a.size == 0:
+        return empty
+    graph = coo_matrix((np.ones(a.size), (a, b)), shape=(n_images, n_images))
+    _, label = connected_components(graph, directed=False)
+    member = np.unique(np.concatenate([a, b]))
+    size = np.bincount(label[member], minlength=n_images)
+    member = member[size[label[member]] >= min_views]
+    if member.size == 0:
+        return empty
+    kept_labels, group = np.unique(label[member], return_inverse=True)
+    n_groups = kept_labels.size
+    remap = np.full(n_images, -1, dtype=np.int64)
+    remap[kept_labels] = np.arange(n_groups)
+    link_group = remap[label[a]]
+    keep = link_group >= 0
+    link_group, v, score = link_group[keep], v[keep], score[keep]
+    # weighted mean of the links' u = 1/v (the disparity is linear in u: d = b (1 - u))
+    weight_sum = np.bincount(link_group, score, minlength=n_groups)
+    depth = weight_sum / np.bincount(link_group, score / v, minlength=n_groups)
+    n_links = np.bincount(link_group, minlength=n_groups)
+    # inverse variance of v: sigma_v = v^2 sigma_d / b, sigma_d^2 ~ 1 / sum of weights
+    confidence = weight_sum / depth**4
+    n_views = np.bincount(group, minlength=n_groups)
+    first_image = np.full(n_groups, -1, dtype=np.int64)
+    first_image[group[::-1]] = member[::-1]
+    return LinkGroups(member, group.astype(np.int64), depth, confidence, n_views.astype(np.int64),
+                      n_links.astype(np.int64), first_image, int(n_groups))
+
+
+def _group_virtual_points(groups: LinkGroups, xy: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Mean virtual point ``c + v (x - c)`` of each group's images at the group's depth."""
+    if groups.n_groups == 0:
+        return np.zeros((0, 2))
+    v = groups.virtual_depth[groups.group]
+    c = centres[groups.image]
+    points = c + v[:, None] * (xy[groups.image] - c)
+    count = np.maximum(groups.n_views, 1)
+    return np.column_stack([np.bincount(groups.group, points[:, k], minlength=groups.n_groups) / count
+                            for k in range(2)])
