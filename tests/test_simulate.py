@@ -26,26 +26,34 @@ def files_of(directory: Path) -> dict[str, bytes]:
     return {str(p.relative_to(directory)): p.read_bytes() for p in sorted(directory.rglob("*")) if p.is_file()}
 
 
-@pytest.mark.parametrize("preset", sorted(PRESETS))
-def test_every_flow_of_every_preset_is_written(tmp_path, preset):
-    for flow in FLOW_NAMES:
-        out = tmp_path / flow
-        assert run(out, "--preset", preset, "--flow", flow, "--particles", "40", "--frames", "1",
-                   "--seed", "3") == 0
-        frame = cv2.imread(str(out / "frames" / "000000.png"), cv2.IMREAD_UNCHANGED)
-        white = cv2.imread(str(out / "white.png"), cv2.IMREAD_UNCHANGED)
-        assert frame.shape == white.shape == (2048, 2048) and frame.dtype == np.uint8
-        assert white.mean() > 5 * frame.mean()
-        assert load_calibration(out / "calibration.yaml").microlens == get_preset(preset).calibration.microlens
-        truth = read_ground_truth_csv(out / "ground_truth.csv")
-        expected = make_flow(flow, get_preset(preset).volume_mm, n_particles=40, seed=3, n_frames=1,
-                             particle_diameters_mm=get_preset(preset).particle_diameters_mm)
-        ids, xyz = expected.positions(0)
-        np.testing.assert_array_equal(truth["particle_id"], ids)
-        np.testing.assert_allclose(np.column_stack([truth["x_mm"], truth["y_mm"], truth["z_mm"]]), xyz, atol=1e-6)
-        assert (out / "recording.yaml").is_file()
-        # some particles are in view: their virtual depths are finite and micro-images were counted
-        assert np.nansum(truth["n_views_t1"]) > 0
+# every flow and every preset, each flow with two presets (rendering does not depend on the flow;
+# every flow x preset volume is checked at the flow level in test_flows)
+PAIRS = [("macro_f2.4", "fixed_field_y"), ("vortex", "fixed_field_z"), ("vortex", "vortex_ring"),
+         ("micro_f26", "vortex_ring"), ("micro_f26", "droplet"), ("macro_f2.4", "droplet")]
+
+
+def test_pairs_cover_every_flow_and_preset():
+    assert {p for p, _ in PAIRS} == set(PRESETS) and {f for _, f in PAIRS} == set(FLOW_NAMES)
+
+
+@pytest.mark.parametrize("preset, flow", PAIRS)
+def test_flow_and_preset_are_written_with_one_command(tmp_path, preset, flow):
+    out = tmp_path / flow
+    assert run(out, "--preset", preset, "--flow", flow, "--particles", "40", "--frames", "1", "--seed", "3") == 0
+    frame = cv2.imread(str(out / "frames" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    white = cv2.imread(str(out / "white.png"), cv2.IMREAD_UNCHANGED)
+    assert frame.shape == white.shape == (2048, 2048) and frame.dtype == np.uint8
+    assert white.mean() > 5 * frame.mean()
+    assert load_calibration(out / "calibration.yaml").microlens == get_preset(preset).calibration.microlens
+    truth = read_ground_truth_csv(out / "ground_truth.csv")
+    expected = make_flow(flow, get_preset(preset).volume_mm, n_particles=40, seed=3, n_frames=1,
+                         particle_diameters_mm=get_preset(preset).particle_diameters_mm)
+    ids, xyz = expected.positions(0)
+    np.testing.assert_array_equal(truth["particle_id"], ids)
+    np.testing.assert_allclose(np.column_stack([truth["x_mm"], truth["y_mm"], truth["z_mm"]]), xyz, atol=1e-6)
+    assert (out / "recording.yaml").is_file()
+    # some particles are in view: micro-images were counted for them
+    assert np.sum(truth["n_views_t1"]) > 0
 
 
 def read_bag(path: Path):
