@@ -10,6 +10,7 @@ console_scripts = [
     "calibrate_mla = plen_locate.calibrate_mla_cli:main",
     "locate = plen_locate.locate_cli:main",
     "etc_node = plen_locate.etc_node:main",
+    "refocus_node = plen_locate.refocus_node:main",
 ]
 
 setup(
