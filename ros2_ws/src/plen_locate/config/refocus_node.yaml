@@ -1,0 +1,36 @@
+# Defaults of refocus_node (plen_locate/refocus_node.py PARAMS; RefocusConfig documents every setting).
+# Radii in total-focus pixels, thresholds as fractions of full scale, times in s.
+refocus_node:
+  ros__parameters:
+    calibration_file: ''
+    focus_topic: /plen/refocus/focus
+    depth_far_topic: /plen/refocus/depth_far
+    depth_mid_topic: /plen/refocus/depth_mid
+    depth_near_topic: /plen/refocus/depth_near
+    output_topic: /plen/particles
+    lens_type_of_far_mid_near:
+    - 0
+    - 1
+    - 2
+    pairing_timeout_s: 2.0
+    max_pending_sets: 16
+    shard_index: 0
+    shard_count: 1
+    shard_period_s: 0.0
+    qos_depth: 10
+    expected_rate_hz: 0.0
+    output_scale: 0.0
+    bit_depth: 0
+    background_half_width_px: 11
+    noise_filter_px: 1.0
+    noise_threshold: 0.0
+    peak_threshold: 0.06
+    peak_half_width_px: 8
+    centroid_radius_px: 8.0
+    centroid_refine_iterations: 1
+    depth_radius_px: 8.0
+    min_depth_samples: 8
+    outlier_sigma: 2.0
+    max_rejection_iterations: 20
+    virtual_depth_min: 1.0
+    virtual_depth_max: 100.0

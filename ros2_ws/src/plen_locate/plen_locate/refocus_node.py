@@ -1,0 +1,308 @@
+"""refocus_node: live particle location from RxLive-style refocus outputs (thesis 3.2).
+
+Subscribes four sensor_msgs/Image topics that a refocusing package (RxLive, or replay_node in
+``refocus_set`` mode) publishes per frame with one header stamp:
+
+* ``/plen/refocus/focus``: the total-focus image, mono8 or mono16;
+* ``/plen/refocus/depth_far``, ``depth_mid``, ``depth_near``: the virtual-depth maps of the
+  far-, mid- and near-field lenses, 32FC1, 0 = no depth (lens types 0, 1, 2 by default:
+  ``lens_type_of_far_mid_near``).
+
+The four images are paired by header stamp. A set is located as soon as it is complete
+(`plen_locate.refocus.RefocusLocator`) and published on ``/plen/particles`` as PointCloud2 with
+the focus image's header and the fields of `plen_locate.common.clouds.PARTICLE_DTYPE` (x, y, z
+in metres in the camera optical frame, as etc_node publishes them).
+
+Bad input is refused and counted on /diagnostics (``skipped.<kind>``), and the node keeps
+running: a set still missing an image ``pairing_timeout_s`` after its first one arrived
+(``incomplete_set``; also when more than ``max_pending_sets`` sets wait), an image of the wrong
+encoding or with a short buffer (``encoding``, ``buffer``), a depth map whose size differs from
+its focus image (``size_mismatch``), a focus image that is not the sensor at one scale
+(``scale``), an image for a stamp already located or given up (``late_image``), a second image
+for the same slot of a set (``duplicate_image``). The first refusal of each kind is logged with
+its reason, later ones are counted only.
+
+Sharding as etc_node: a node takes the sets whose stamp falls in its ``shard_index``.
+"""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import Image, PointCloud2
+
+from plen_locate.calibration import load_calibration
+from plen_locate.common.clouds import array_to_cloud
+from plen_locate.common.diagnostics import StageDiagnostics
+from plen_locate.common.images import DEPTH_ENCODINGS, ENCODINGS, ImageFormatError, image_to_array
+from plen_locate.common.node_main import PlenNode, run_node
+from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.qos import data_qos
+from plen_locate.common.stamps import stamp_to_ns
+from plen_locate.etc_node import shard_of, table_to_points
+from plen_locate.refocus.config import (DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR, REFOCUS_CONFIG_RANGES, RefocusConfig,
+                                        check_lens_type_mapping, config_from_mapping)
+from plen_locate.refocus.locator import RefocusInputError, RefocusLocator
+
+FOCUS_TOPIC = "/plen/refocus/focus"
+DEPTH_TOPICS = ("/plen/refocus/depth_far", "/plen/refocus/depth_mid", "/plen/refocus/depth_near")
+PARTICLES_TOPIC = "/plen/particles"
+#: slot names of a set, in subscription order
+SLOTS = ("focus", "depth_far", "depth_mid", "depth_near")
+#: stamps remembered after their set was located or given up (late images of them are refused)
+FINISHED_MEMORY = 256
+
+_DEFAULTS = RefocusConfig()
+_DESCRIPTIONS = {
+    "output_scale": "Total-focus pixels per sensor pixel (0: inferred from the image size).",
+    "bit_depth": "Significant bits of the total-focus image (0: 8 for mono8, 16 for mono16).",
+    "background_half_width_px": "w of eq. (13) on the focus image: boxcar of (2w+1)^2 px, wider than a particle.",
+    "noise_filter_px": "lambda_n of eq. (14): Gaussian noise filter before the band-pass, px (0: off).",
+    "noise_threshold": "Band-passed values at or below it are zeroed (fraction of full scale).",
+    "peak_threshold": "Minimum band-passed peak of a particle (fraction of full scale).",
+    "peak_half_width_px": "A particle is the brightest pixel of its (2h+1)^2 neighbourhood.",
+    "centroid_radius_px": "r' of the circular centroid window, eq. (15)-(16), px.",
+    "centroid_refine_iterations": "Soft-window centroid passes after the first (0: thesis single pass).",
+    "depth_radius_px": "Radius of the circle of depth samples around each particle, px.",
+    "min_depth_samples": "Fewest surviving samples for a map's depth to count (thesis drt).",
+    "outlier_sigma": "Samples beyond this many standard deviations from the median are rejected (repeatedly).",
+    "max_rejection_iterations": "Bound on the rejection passes.",
+    "virtual_depth_min": "Depth samples below this are not depths.",
+    "virtual_depth_max": "Depth samples above this are not depths.",
+}
+
+
+def _refocus_spec(name: str) -> ParamSpec:
+    low, high = REFOCUS_CONFIG_RANGES.get(name, (None, None))
+    return ParamSpec(name, getattr(_DEFAULTS, name), _DESCRIPTIONS[name], minimum=low, maximum=high)
+
+
+REFOCUS_PARAMS = tuple(_refocus_spec(f.name) for f in fields(RefocusConfig))
+NODE_PARAMS = (
+    ParamSpec("calibration_file", "", "Calibration YAML (sensor size; metric for x, y, z; microlens for "
+              "residual_px).", read_only=True),
+    ParamSpec("focus_topic", FOCUS_TOPIC, "Total-focus images (sensor_msgs/Image mono8/mono16).", read_only=True),
+    ParamSpec("depth_far_topic", DEPTH_TOPICS[0], "Far-field lenses' virtual depth (32FC1).", read_only=True),
+    ParamSpec("depth_mid_topic", DEPTH_TOPICS[1], "Mid-field lenses' virtual depth (32FC1).", read_only=True),
+    ParamSpec("depth_near_topic", DEPTH_TOPICS[2], "Near-field lenses' virtual depth (32FC1).", read_only=True),
+    ParamSpec("output_topic", PARTICLES_TOPIC, "Particle clouds (sensor_msgs/PointCloud2).", read_only=True),
+    ParamSpec("lens_type_of_far_mid_near", list(DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR),
+              "Lens type (0, 1, 2) of the far, mid and near depth maps.", read_only=True),
+    ParamSpec("pairing_timeout_s", 2.0, "A set still missing an image this long after its first image is "
+              "refused as incomplete, s.", minimum=0.01, maximum=3600.0),
+    ParamSpec("max_pending_sets", 16, "Sets waiting for their other images; beyond, the oldest is refused.",
+              minimum=1, maximum=10000),
+    ParamSpec("shard_index", 0, "Shard of sets this node processes, 0..shard_count-1.", minimum=0, maximum=1023),
+    ParamSpec("shard_count", 1, "Number of refocus_node shards sharing the input topics.", minimum=1, maximum=1024),
+    ParamSpec("shard_period_s", 0.0, "Frame period for round-robin sharding by stamp, s (0: stamp hash).",
+              minimum=0.0, maximum=3600.0),
+    ParamSpec("qos_depth", 10, "Queue depth of subscriptions and publisher (reliable, keep-last).",
+              minimum=1, maximum=10000, read_only=True),
+    ParamSpec("expected_rate_hz", 0.0, "Set rate the node should keep up with, for /diagnostics (0: no check).",
+              minimum=0.0, maximum=100000.0),
+)
+PARAMS = NODE_PARAMS + REFOCUS_PARAMS
+_NODE_NAMES = tuple(spec.name for spec in NODE_PARAMS)
+
+
+@dataclass(frozen=True)
+class RefocusNodeConfig:
+    """Everything the node is built from (the ROS parameters of `PARAMS`)."""
+
+    calibration_file: str
+    refocus: RefocusConfig = RefocusConfig()
+    focus_topic: str = FOCUS_TOPIC
+    depth_far_topic: str = DEPTH_TOPICS[0]
+    depth_mid_topic: str = DEPTH_TOPICS[1]
+    depth_near_topic: str = DEPTH_TOPICS[2]
+    output_topic: str = PARTICLES_TOPIC
+    lens_type_of_far_mid_near: tuple[int, int, int] = DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR
+    pairing_timeout_s: float = 2.0
+    max_pending_sets: int = 16
+    shard_index: int = 0
+    shard_count: int = 1
+    shard_period_s: float = 0.0
+    qos_depth: int = 10
+    expected_rate_hz: float = 0.0
+
+    @staticmethod
+    def from_parameters(values: dict) -> "RefocusNodeConfig":
+        """Config from parameter values; ValueError for a bad value or combination."""
+        if not values["calibration_file"]:
+            raise ValueError("parameter calibration_file is required")
+        if values["shard_index"] >= values["shard_count"]:
+            raise ValueError(f"shard_index {values['shard_index']} must be below shard_count {values['shard_count']}")
+        refocus = config_from_mapping(RefocusConfig, {spec.name: values[spec.name] for spec in REFOCUS_PARAMS},
+                                      source="refocus_node parameters")
+        rest = {name: values[name] for name in _NODE_NAMES if name not in ("calibration_file",)}
+        rest["lens_type_of_far_mid_near"] = check_lens_type_mapping(rest["lens_type_of_far_mid_near"])
+        return RefocusNodeConfig(calibration_file=str(values["calibration_file"]), refocus=refocus, **rest)
+
+    @property
+    def topics(self) -> tuple[str, str, str, str]:
+        """Topics of the four slots (`SLOTS` order)."""
+        return self.focus_topic, self.depth_far_topic, self.depth_mid_topic, self.depth_near_topic
+
+
+@dataclass
+class PendingSet:
+    """The images of one stamp received so far (decoded arrays, or the reason one was unusable)."""
+
+    first_arrival_s: float
+    header: object = None
+    images: dict = field(default_factory=dict)
+    errors: list = field(default_factory=list)
+
+    def missing(self) -> list[str]:
+        return [slot for slot in SLOTS if slot not in self.images]
+
+
+class RefocusNode(PlenNode):
+    """Thin ROS shell around `RefocusLocator`; see the module docstring."""
+
+    def __init__(self, qos: QoSProfile | None = None):
+        super().__init__("refocus_node")
+        values = declare_parameters(self, PARAMS)
+        for name in unknown_overrides(self, PARAMS):
+            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
+        self.config = RefocusNodeConfig.from_parameters(values)
+        self._values = dict(values)
+        self.calibration = load_calibration(self.config.calibration_file)
+        self.locator = RefocusLocator(self.calibration, self.config.refocus)
+        self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
+        qos = qos or data_qos(self.config.qos_depth)
+        self.diagnostics = StageDiagnostics(self, expected_rate_hz=self.config.expected_rate_hz)
+        self.publisher = self.create_publisher(PointCloud2, self.config.output_topic, qos)
+        # slot -> lens type of the map it carries (focus: None)
+        far_mid_near = self.config.lens_type_of_far_mid_near
+        self._slot_type = {"focus": None, "depth_far": far_mid_near[0], "depth_mid": far_mid_near[1],
+                           "depth_near": far_mid_near[2]}
+        self.subscriptions_by_slot = {
+            slot: self.create_subscription(Image, topic, lambda msg, s=slot: self._on_image(s, msg), qos)
+            for slot, topic in zip(SLOTS, self.config.topics)}
+        self.pending: OrderedDict[int, PendingSet] = OrderedDict()
+        self._finished: deque[int] = deque(maxlen=FINISHED_MEMORY)
+        self._finished_set: set[int] = set()
+        self._reported_kinds: set[str] = set()
+        self.sets_located = 0
+        self.refusals = 0
+        self.images_other_shard = 0
+        self._timer = self.create_timer(min(0.1, self.config.pairing_timeout_s / 2), self._expire)
+        metric = "metric" if self.calibration.metric is not None else "no metric calibration: x, y, z are NaN"
+        self.get_logger().info(f"locating {', '.join(self.config.topics)} -> {self.config.output_topic} "
+                               f"(shard {self.config.shard_index}/{self.config.shard_count}, {metric})")
+
+    # ------------------------------------------------------------------ parameters
+    def _apply(self, changed: dict) -> str | None:
+        values = {**self._values, **changed}
+        try:
+            config = RefocusNodeConfig.from_parameters(values)
+        except ValueError as error:
+            return str(error)
+        if config.refocus != self.config.refocus:
+            self.locator = RefocusLocator(self.calibration, config.refocus)
+        self._values = values
+        self.config = config
+        self.diagnostics.expected_rate_hz = config.expected_rate_hz
+        return None
+
+    # ------------------------------------------------------------------ pairing
+    def _on_image(self, slot: str, msg: Image) -> None:
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        if shard_of(stamp_ns, self.config.shard_count, self.config.shard_period_s) != self.config.shard_index:
+            self.images_other_shard += 1
+            return
+        if stamp_ns in self._finished_set:
+            self._refuse("late_image", f"{slot} image of stamp {stamp_ns} ns arrived after its set was located or "
+                                       "given up; dropped")
+            return
+        pending = self.pending.get(stamp_ns)
+        if pending is None:
+            pending = self.pending[stamp_ns] = PendingSet(time.monotonic())
+            self.diagnostics.frame_in()
+        if slot in pending.images:
+            self._refuse("duplicate_image", f"second {slot} image for stamp {stamp_ns} ns; the first is kept")
+            return
+        encodings = ENCODINGS if slot == "focus" else DEPTH_ENCODINGS
+        try:
+            pending.images[slot] = np.array(image_to_array(msg, encodings=encodings))
+        except ImageFormatError as error:
+            pending.images[slot] = None
+            pending.errors.append((error.kind, f"{slot} image: {error}"))
+        if slot == "focus":
+            pending.header = msg.header
+        if not pending.missing():
+            del self.pending[stamp_ns]
+            self._finish(stamp_ns)
+            self._locate(stamp_ns, pending)
+        while len(self.pending) > self.config.max_pending_sets:
+            oldest, stale = self.pending.popitem(last=False)
+            self._finish(oldest)
+            self._refuse("incomplete_set", f"set of stamp {oldest} ns given up (more than "
+                                           f"{self.config.max_pending_sets} sets pending): missing "
+                                           f"{', '.join(stale.missing())}")
+
+    def _expire(self) -> None:
+        limit = time.monotonic() - self.config.pairing_timeout_s
+        for stamp_ns in [s for s, p in self.pending.items() if p.first_arrival_s < limit]:
+            stale = self.pending.pop(stamp_ns)
+            self._finish(stamp_ns)
+            self._refuse("incomplete_set", f"set of stamp {stamp_ns} ns incomplete after "
+                                           f"{self.config.pairing_timeout_s} s: missing {', '.join(stale.missing())}")
+
+    def _finish(self, stamp_ns: int) -> None:
+        if len(self._finished) == self._finished.maxlen:
+            self._finished_set.discard(self._finished[0])
+        self._finished.append(stamp_ns)
+        self._finished_set.add(stamp_ns)
+
+    # ------------------------------------------------------------------ location
+    def _locate(self, stamp_ns: int, pending: PendingSet) -> None:
+        if pending.errors:
+            kind, reason = pending.errors[0]
+            self._refuse(kind, f"set of stamp {stamp_ns} ns refused: {reason}")
+            return
+        start = time.perf_counter()
+        maps = [None] * 3
+        for slot, lens_type in self._slot_type.items():
+            if lens_type is not None:
+                maps[lens_type] = pending.images[slot]
+        try:
+            table = self.locator.locate(pending.images["focus"], maps)
+        except RefocusInputError as error:
+            self._refuse(error.kind, f"set of stamp {stamp_ns} ns refused: {error}")
+            return
+        invalid = self.locator.last_counts.get("invalid_depth_samples", 0)
+        if invalid:
+            self.diagnostics.skip("invalid_depth_samples", invalid)
+        cloud = array_to_cloud(table_to_points(table), stamp_ns, pending.header.frame_id)
+        cloud.header = pending.header
+        cloud.is_dense = bool(np.isfinite(table["z_mm"]).all())
+        self.publisher.publish(cloud)
+        self.sets_located += 1
+        self.diagnostics.frame_out(time.perf_counter() - start)
+        self.diagnostics.set("particles", int(table.shape[0]))
+        self.diagnostics.set("pending_sets", len(self.pending))
+        for stage, ms in self.locator.last_timing_ms.items():
+            self.diagnostics.set(f"stage_ms.{stage}", round(ms, 2))
+
+    def _refuse(self, kind: str, message: str) -> None:
+        self.refusals += 1
+        self.diagnostics.skip(kind)
+        if kind not in self._reported_kinds:
+            self._reported_kinds.add(kind)
+            self.get_logger().error(message + " (further refusals of this kind are counted on /diagnostics, "
+                                    "not logged)")
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(RefocusNode, args)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

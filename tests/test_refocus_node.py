@@ -1,0 +1,100 @@
+"""refocus_node as its own process over DDS: a published set located against ground truth, bad sets refused."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from conftest import spin_until
+from etc_synthetic import particles_in_view, small_setup
+
+from plen_locate.calibration import save_calibration
+from plen_locate.evaluation import match_to_truth
+from plen_locate.synth.rxlive import refocus_outputs
+
+REPO = Path(__file__).resolve().parents[1]
+STAMP0 = 1_700_000_000_000_000_000
+PERIOD_NS = 50_000_000
+TOPICS = ("/plen/refocus/focus", "/plen/refocus/depth_far", "/plen/refocus/depth_mid", "/plen/refocus/depth_near")
+
+
+def _diagnostic_values(arrays, name_part: str) -> dict:
+    values = {}
+    for array in arrays:
+        for status in array.status:
+            if name_part in status.name:
+                values = {kv.key: kv.value for kv in status.values}
+    return values
+
+
+def test_refocus_node_locates_a_published_set_and_refuses_bad_ones(nodes, rclpy_context, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import Image, PointCloud2
+
+    import rclpy
+    from plen_locate.common.clouds import cloud_to_array
+    from plen_locate.common.images import array_to_image
+    from plen_locate.common.qos import data_qos, diagnostics_qos
+
+    setup = small_setup("macro_f2.4", size_px=512)
+    rng = np.random.default_rng(77)
+    calibration = tmp_path / "camera.yaml"
+    save_calibration(setup.calibration, calibration)
+    sets = []
+    for k in range(2):
+        _, truth = setup.camera.render(particles_in_view(setup, 20, rng), rng, frame_index=k)
+        sets.append((refocus_outputs(setup.camera, truth, rng), truth))
+
+    proc = nodes.start("plen_locate", "refocus_node", ros_args=(
+        "--params-file", str(REPO / "ros2_ws/src/plen_locate/config/refocus_node.yaml"),
+        "-p", f"calibration_file:={calibration}", "-p", "pairing_timeout_s:=1.0"))
+    node = rclpy.create_node("refocus_feeder", context=rclpy_context)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    publishers = [node.create_publisher(Image, topic, data_qos(10)) for topic in TOPICS]
+    clouds, diagnostics = [], []
+    node.create_subscription(PointCloud2, "/plen/particles", clouds.append, data_qos(20))
+    node.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, diagnostics_qos())
+    assert spin_until(node, lambda: all(p.get_subscription_count() > 0 for p in publishers), 30.0, executor), \
+        nodes.log_of(proc)
+    time.sleep(0.5)
+
+    def send(k, images):
+        for publisher, image in zip(publishers, images):
+            if image is not None:
+                publisher.publish(array_to_image(image, STAMP0 + k * PERIOD_NS, "plen_camera_optical"))
+        spin_until(node, lambda: False, 0.3, executor)
+
+    def images_of(refocus):
+        return [refocus.total_focus] + [refocus.depth_maps[t] for t in range(3)]
+
+    good, other = images_of(sets[0][0]), images_of(sets[1][0])
+    send(0, good)
+    send(1, [other[0], other[1], np.zeros((256, 256), np.float32), other[3]])   # depth map of the wrong size
+    send(2, [other[0], other[1], None, other[3]])                                # a map never arrives
+    send(3, other)
+    assert spin_until(node, lambda: len(clouds) >= 2, 30.0, executor), nodes.log_of(proc)
+    spin_until(node, lambda: False, 2.5, executor)  # the pairing timeout and a diagnostics period
+    assert proc.poll() is None, nodes.log_of(proc)
+
+    stamps = [c.header.stamp.sec * 1_000_000_000 + c.header.stamp.nanosec for c in clouds]
+    assert stamps == [STAMP0, STAMP0 + 3 * PERIOD_NS]
+    names = {f.name for f in clouds[0].fields}
+    assert {"x", "y", "z", "intensity", "residual_px", "virtual_depth", "lens_type", "n_views"} <= names
+    for cloud, (refocus, truth) in zip(clouds, sets):
+        points = cloud_to_array(cloud)
+        xyz_mm = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64) * 1000.0
+        match = match_to_truth(xyz_mm, truth.xyz_mm, 0.5, 3.0)
+        with_depth = refocus.truth.has_depth.any(axis=1)
+        assert len(match.truth) >= 0.8 * with_depth.sum(), (len(match.truth), with_depth.sum())
+        error = xyz_mm[match.detected] - truth.xyz_mm[match.truth]
+        assert np.percentile(np.abs(error[:, 2]), 95) < 1.5
+        assert np.percentile(np.abs(error[:, :2]), 95) < 0.1
+
+    values = _diagnostic_values(diagnostics, "refocus_node")
+    assert values.get("skipped.size_mismatch") == "1", values
+    assert values.get("skipped.incomplete_set") == "1", values
+    assert values.get("frames_out") == "2", values
+    log = nodes.log_of(proc)
+    assert "256x256" in log and "missing depth_mid" in log, log
