@@ -33,8 +33,9 @@ Measures (all against the flows' identities and exact velocities):
   error in mm/frame, per axis x/y/z: raw = one-frame displacement of correct links minus the
   true displacement; smooth = eq. 37 velocity at measured points of correct tracks minus the
   flow's exact velocity; ratio = raw / smooth;
-- ms/frame: median wall time of one `Tracker.next_frame` (plus the table bookkeeping of
-  `track_table`) on one core; trackpy's is its total link time / frames.
+- ms/frame, cpu ms/fr: median wall and thread-CPU time of one `Tracker.next_frame` (frames 4
+  on, ``--timing-repeats`` runs; single-threaded, so CPU time is what one core needs even on a
+  loaded machine); trackpy's is its total link wall time / frames.
 
 trackpy.link runs on the same detections with z scaled by A_z (= z_weight), so that its
 spherical search range is the tracker's ellipsoid, search_range = the tracker's r_T, and
@@ -126,26 +127,31 @@ def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, r
         seen = rng.random(len(frame)) >= args.dropout
         frame, gid, true_xyz, true_vel = frame[seen], gid[seen], true_xyz[seen], true_vel[seen]
     meas = true_xyz + rng.normal(size=true_xyz.shape) * [noise[0], noise[0], noise[1]]
+    if args.z_outliers > 0:                                      # wrong depths (locator ghosts)
+        bad = rng.random(len(frame)) < args.z_outliers
+        meas[bad, 2] += rng.uniform(-args.z_outlier_mm, args.z_outlier_mm, int(bad.sum()))
 
     raw = track_table(frame, meas, tracker_config)
     # speed: the live tracker alone, frame by frame, repeated (the machine is shared)
     bounds = np.searchsorted(frame, np.arange(args.frames + 1))
     per_frame = [meas[bounds[k]:bounds[k + 1]] for k in range(args.frames)]
-    ms = []
+    ms, cpu_ms = [], []
     for _ in range(args.timing_repeats):
         tracker = Tracker(tracker_config)
         for k, xyz in enumerate(per_frame):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             tracker.next_frame(xyz, k, k)
             if k >= 4:                                            # after the start-up frames
                 ms.append((time.perf_counter() - t0) * 1e3)
+                cpu_ms.append((time.thread_time() - c0) * 1e3)
     t0 = time.perf_counter()
     tracks, stats = postprocess(raw, post_config)
     post_s = time.perf_counter() - t0
 
     _, per_id = np.unique(gid, return_counts=True)
     row = {"flow": flow_name, "N": n_particles, "n_per_frame": len(frame) / args.frames,
-           "gt_len": per_id.mean(), "ms": float(np.median(ms)), "post_s": post_s}
+           "gt_len": per_id.mean(), "ms": float(np.median(ms)),
+           "cpu_ms": float(np.median(cpu_ms)), "post_s": post_s}
     row["live_ok"], row["live_links"] = link_fraction(raw.track_id, raw.frame, gid[raw.detection])
     measured = tracks.detection >= 0
     det = tracks.detection[measured]
@@ -205,6 +211,9 @@ def main(argv=None):
     parser.add_argument("--no-trackpy", action="store_true")
     parser.add_argument("--dropout", type=float, default=0.0, help="fraction of detections missed at random")
     parser.add_argument("--timing-repeats", type=int, default=3)
+    parser.add_argument("--z-outliers", type=float, default=0.0,
+                        help="fraction of detections whose z is off by up to --z-outlier-mm (uniform)")
+    parser.add_argument("--z-outlier-mm", type=float, default=10.0)
     parser.add_argument("--tracker", default="", help="TrackerConfig overrides, e.g. prediction_radius_mm=0.3,z_weight=0.05")
     parser.add_argument("--post", default="", help="PostprocessConfig overrides")
     args = parser.parse_args(argv)
@@ -221,23 +230,25 @@ def main(argv=None):
     post_config = overrides(args.post, PostprocessConfig)
     noise = NOISE[args.noise]
     print(f"# {args.frames} frames, noise sigma {noise[0]} mm in-plane / {noise[1]} mm z ({args.noise}), "
-          f"{100 * args.dropout:g} % detections missed, seed {args.seed}")
+          f"{100 * args.dropout:g} % detections missed, {100 * args.z_outliers:g} % z outliers "
+          f"(+-{args.z_outlier_mm:g} mm), seed {args.seed}")
     print(f"# {tracker_config}")
     print(f"# {post_config}")
     header = ("flow", "N", "N/frame", "live ok", "post ok", "tp ok", "yield", "tp yield", "length", "tp len", "GT len",
-              "v95 raw x/y/z", "v95 smooth x/y/z", "ratio x/y/z", "ms/frame", "tp ms/fr", "post s")
+              "v95 raw x/y/z", "v95 smooth x/y/z", "ratio x/y/z", "ms/frame", "cpu ms/fr", "tp ms/fr", "post s")
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
-    rng = np.random.default_rng(args.seed)
     for flow_name in args.flows.split(","):
         for n in (int(d) for d in args.densities.split(",")):
+            # one stream per case: a row does not depend on which other rows ran
+            rng = np.random.default_rng([args.seed, sum(map(ord, flow_name)), n])
             r = run_case(flow_name, n, args, tracker_config, post_config, noise, rng)
             ratio = r["v95_raw"] / r["v95_smooth"]
             cells = (flow_name, n, f"{r['n_per_frame']:.0f}", f"{100 * r['live_ok']:.2f}", f"{100 * r['post_ok']:.2f}",
                      f"{100 * r.get('tp_ok', np.nan):.2f}", f"{100 * r['yield']:.1f}",
                      f"{100 * r.get('tp_yield', np.nan):.1f}", f"{r['length']:.1f}", f"{r.get('tp_length', np.nan):.1f}",
                      f"{r['gt_len']:.1f}", fmt3(r["v95_raw"]), fmt3(r["v95_smooth"]),
-                     "/".join(f"{x:.1f}" for x in ratio), f"{r['ms']:.2f}", f"{r.get('tp_ms', np.nan):.1f}",
+                     "/".join(f"{x:.1f}" for x in ratio), f"{r['ms']:.2f}", f"{r['cpu_ms']:.2f}", f"{r.get('tp_ms', np.nan):.1f}",
                      f"{r['post_s']:.2f}")
             print("| " + " | ".join(str(c) for c in cells) + " |", flush=True)
             print(f"#   {r['stats']}", file=sys.stderr)

@@ -138,3 +138,22 @@ def test_short_tracks_dropped_and_postprocess_counts():
     assert stats.points_in == 14 and stats.points_out == 10 and stats.bridged_points == 0
     with pytest.raises(ValueError, match="smoothing_half_window_frames"):
         PostprocessConfig(smoothing_half_window_frames=1)
+
+
+def test_smoothing_outlier_rejection_in_z():
+    rng = np.random.default_rng(14)
+    frames = np.arange(80)
+    truth = _parabola(frames, np.array([0.0, 0.0, 50.0]), np.array([0.3, 0.1, 0.05]), np.zeros(3))
+    noisy = truth + rng.normal(size=truth.shape) * NOISE_MM
+    ghosts = rng.choice(80, 6, replace=False)
+    noisy[ghosts, 2] += rng.choice([-8.0, 8.0], 6)          # wrong depths of the locator
+    raw = _table([(0, frames, noisy)])
+    plain = smooth_tracks(raw, 10)
+    robust = smooth_tracks(raw, 10, outlier_sigma=4.0)
+    error = lambda s: np.sqrt(((s.xyz_mm[:, 2] - truth[:, 2]) ** 2).mean())
+    assert error(robust) < 0.5 * error(plain)
+    np.testing.assert_array_equal(robust.xyz_raw_mm, plain.xyz_raw_mm)   # raw values are kept
+    # without outliers the rejection changes little
+    clean = _table([(0, frames, truth + rng.normal(size=truth.shape) * NOISE_MM)])
+    ratio = error(smooth_tracks(clean, 10, outlier_sigma=4.0)) / error(smooth_tracks(clean, 10))
+    assert 0.8 < ratio < 1.2

@@ -54,6 +54,10 @@ class PostprocessConfig:
     smoothing_half_window_frames : int
         m of eq. 36: measured points within +-m frames enter each fit. C.2
         ``smoothstrength = 10`` (B.1: 16; "generally want at least 5 and not more than 20").
+    smoothing_outlier_sigma : float
+        0 (the thesis): every measured point enters the smoothing fits. > 0: points whose z
+        residual exceeds this many robust standard deviations are left out of a second fit
+        (gross z errors of the locator, which the A_z-weighted breaking test does not see).
     min_track_frames : int
         Measured points a track needs to be smoothed and kept; sec. 4.3.3 "tracks of l >= 5".
     max_iterations : int
@@ -67,6 +71,7 @@ class PostprocessConfig:
     link_velocity_radius_mm_per_frame: float = 1.0
     link_z_weight: float = 0.05
     smoothing_half_window_frames: int = 10
+    smoothing_outlier_sigma: float = 0.0
     min_track_frames: int = 5
     max_iterations: int = 200
 
@@ -81,6 +86,9 @@ class PostprocessConfig:
         if self.smoothing_half_window_frames < 2:
             raise ValueError("PostprocessConfig.smoothing_half_window_frames must be >= 2 (a quadratic needs "
                              f"3 points), got {self.smoothing_half_window_frames}")
+        if not (np.isfinite(self.smoothing_outlier_sigma) and self.smoothing_outlier_sigma >= 0):
+            raise ValueError("PostprocessConfig.smoothing_outlier_sigma must be >= 0 (0 = off), "
+                             f"got {self.smoothing_outlier_sigma!r}")
         if self.min_track_frames < 3:
             raise ValueError(f"PostprocessConfig.min_track_frames must be >= 3, got {self.min_track_frames}")
         if self.max_iterations < 1:
@@ -324,7 +332,8 @@ def link_segments(raw: RawTracks, config: PostprocessConfig) -> tuple[RawTracks,
     return RawTracks(labels[order], frame[order], xyz[order], raw.detection[order]), total_links
 
 
-def smooth_tracks(raw: RawTracks, half_window_frames: int = 10, min_track_frames: int = 5) -> SmoothedTracks:
+def smooth_tracks(raw: RawTracks, half_window_frames: int = 10, min_track_frames: int = 5,
+                  outlier_sigma: float = 0.0) -> SmoothedTracks:
     """Moving second-order polynomial smoothing (eq. 36-38) at every frame of every track.
 
     At each frame t from a track's first to its last frame (frames bridged by linkage
@@ -334,6 +343,12 @@ def smooth_tracks(raw: RawTracks, half_window_frames: int = 10, min_track_frames
     where fewer than 3 points are in the window a line (2 points) or the value (1 point) is
     used. Tracks with fewer than ``min_track_frames`` measured points are dropped. Output track
     ids are renumbered 0.. in order of first frame.
+
+    ``outlier_sigma > 0`` (not in the thesis) refits once without the measured points whose z
+    residual from the first fit exceeds that many robust standard deviations (1.4826 x median
+    absolute deviation over all points); their raw values stay in ``xyz_raw_mm``. Only z is
+    tested: in-plane residuals are dominated by the window's curvature bias on fast curved
+    paths, not by locator errors.
     """
     raw = raw.sorted()
     starts, lengths, seg = _segments(raw.track_id)
@@ -365,32 +380,46 @@ def smooth_tracks(raw: RawTracks, half_window_frames: int = 10, min_track_frames
     slot_lo = slot_offset[slot_track]
     slot_hi = slot_lo + span[slot_track]
 
-    position = np.full((n_slots, 3), np.nan)
-    velocity = np.full((n_slots, 3), np.nan)
-    acceleration = np.zeros((n_slots, 3))
     offsets = np.arange(-half_window_frames, half_window_frames + 1)
-    chunk = max(1, 400_000 // len(offsets))
-    for c0 in range(0, n_slots, chunk):
-        s = np.arange(c0, min(n_slots, c0 + chunk))
-        nb = s[:, None] + offsets[None, :]
-        inside = (nb >= slot_lo[s, None]) & (nb < slot_hi[s, None])
-        nb = np.clip(nb, 0, n_slots - 1)
-        valid = inside & measured[nb]
-        t = np.broadcast_to(offsets.astype(np.float64), nb.shape)
-        y = np.where(valid[..., None], raw_xyz[nb], 0.0)
-        count = valid.sum(axis=1)
-        for order, sel in ((2, count >= 3), (1, count == 2), (0, count == 1)):
-            rows = np.flatnonzero(sel)
-            if rows.size == 0:
-                continue
-            coeffs = fit_polynomials(t[rows], y[rows], valid[rows], order)
-            position[s[rows]] = coeffs[:, 0]
-            if order >= 1:
-                velocity[s[rows]] = coeffs[:, 1]
-            else:
-                velocity[s[rows]] = 0.0
-            if order == 2:
-                acceleration[s[rows]] = 2.0 * coeffs[:, 2]
+
+    def windowed_fits(used: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        position = np.full((n_slots, 3), np.nan)
+        velocity = np.full((n_slots, 3), np.nan)
+        acceleration = np.zeros((n_slots, 3))
+        chunk = max(1, 400_000 // len(offsets))
+        for c0 in range(0, n_slots, chunk):
+            s = np.arange(c0, min(n_slots, c0 + chunk))
+            nb = s[:, None] + offsets[None, :]
+            inside = (nb >= slot_lo[s, None]) & (nb < slot_hi[s, None])
+            nb = np.clip(nb, 0, n_slots - 1)
+            valid = inside & used[nb]
+            t = np.broadcast_to(offsets.astype(np.float64), nb.shape)
+            y = np.where(valid[..., None], raw_xyz[nb], 0.0)
+            count = valid.sum(axis=1)
+            for order, sel in ((2, count >= 3), (1, count == 2), (0, count == 1)):
+                rows = np.flatnonzero(sel)
+                if rows.size == 0:
+                    continue
+                coeffs = fit_polynomials(t[rows], y[rows], valid[rows], order)
+                position[s[rows]] = coeffs[:, 0]
+                velocity[s[rows]] = coeffs[:, 1] if order >= 1 else 0.0
+                if order == 2:
+                    acceleration[s[rows]] = 2.0 * coeffs[:, 2]
+        return position, velocity, acceleration
+
+    position, velocity, acceleration = windowed_fits(measured)
+    if outlier_sigma > 0:
+        # one pass of rejection in z, where the locator's gross errors are: points farther from
+        # their own fit than outlier_sigma robust standard deviations (over all points) are
+        # left out of a second fit; slots whose window would then be empty keep the first fit
+        residual = (raw_xyz[:, 2] - position[:, 2])[measured]
+        spread = 1.4826 * np.median(np.abs(residual - np.median(residual)))
+        outlier = np.zeros(n_slots, dtype=bool)
+        outlier[measured] = np.abs(residual) > outlier_sigma * max(spread, 1e-12)
+        if outlier.any():
+            refit = windowed_fits(measured & ~outlier)
+            ok = np.isfinite(refit[0][:, 0])
+            position[ok], velocity[ok], acceleration[ok] = refit[0][ok], refit[1][ok], refit[2][ok]
     return SmoothedTracks(track_id=rank[slot_track], frame=slot_frame.astype(np.int64), xyz_mm=position,
                           xyz_raw_mm=raw_xyz, velocity_mm_per_frame=velocity,
                           acceleration_mm_per_frame2=acceleration, detection=detection)
@@ -402,7 +431,8 @@ def postprocess(raw: RawTracks, config: PostprocessConfig | None = None) -> tupl
     broken, removed, splits = break_tracks(raw, config.acceleration_threshold_mm_per_frame2,
                                            config.acceleration_z_weight, config.max_iterations)
     linked, links = link_segments(broken, config)
-    smoothed = smooth_tracks(linked, config.smoothing_half_window_frames, config.min_track_frames)
+    smoothed = smooth_tracks(linked, config.smoothing_half_window_frames, config.min_track_frames,
+                             config.smoothing_outlier_sigma)
     n_linked_tracks = len(segment_starts(linked.track_id))
     n_out = len(segment_starts(smoothed.track_id))
     stats = PostprocessStats(points_in=len(raw), points_removed_by_breaking=removed, splits=splits, links=links,
