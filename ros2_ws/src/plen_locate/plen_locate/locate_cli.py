@@ -53,10 +53,13 @@ def build_parser(methods) -> argparse.ArgumentParser:
 
 
 def frames_of(args) -> Iterator:
-    """SourceFrame items of the input (files or bag), in input order."""
+    """SourceFrame items of the input (files or bag, or the method's own reader), in input order."""
     from plen_driver.sources import bag_frames, image_file_frames
 
-    if args.bag is not None:
+    read_frames = available_methods()[args.method].read_frames
+    if read_frames is not None:
+        yield from read_frames(args)
+    elif args.bag is not None:
         yield from bag_frames(args.bag, args.topic)
     else:
         yield from image_file_frames(list(args.frames), args.fps)

@@ -14,12 +14,13 @@ from __future__ import annotations
 import argparse
 import importlib
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Callable, Iterator, Protocol
 
 import numpy as np
 
 #: modules that each define ``METHOD``; the first is the default
-METHOD_MODULES = ["plen_locate.etc.method"]
+METHOD_MODULES = ["plen_locate.etc.method", "plen_locate.refocus.method_etc_correlation",
+                  "plen_locate.refocus.method_refocus", "plen_locate.refocus.method_refocus_raw"]
 
 
 class FrameLocator(Protocol):
@@ -42,12 +43,17 @@ class LocateMethod:
         Adds the method's own options (prefix them with the method name where they could clash).
     build : callable(args, calibration) -> FrameLocator
         Makes a locator; raise ValueError/OSError with a message naming the bad input.
+    read_frames : callable(args) -> iterator of plen_driver.sources.SourceFrame, optional
+        The method's own input reader, for inputs that are not raw frames (e.g. RxLive export
+        sets): ``pixels`` of each item is what the method's ``locate`` takes. None: the FRAME
+        files or ``--bag`` as raw frames.
     """
 
     name: str
     summary: str
     add_arguments: Callable[[argparse._ArgumentGroup], None]
     build: Callable[[argparse.Namespace, object], FrameLocator]
+    read_frames: Callable[[argparse.Namespace], Iterator] | None = None
 
 
 def available_methods() -> dict[str, LocateMethod]:

@@ -32,11 +32,12 @@ from plen_locate.camera import N_LENS_TYPES
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, bandpass, find_peaks, full_scale_of
 from plen_locate.etc.lenses import LensGraph
 from plen_locate.refocus.association import disc_offsets
-from plen_locate.refocus.config import RawDepthConfig
+from plen_locate.refocus.config import RawDepthConfig, RefocusConfig
 from plen_locate.refocus.correlation import (CorrelationLinks, PatchCorrelator, correlate_candidates,
                                              lens_owner_map, lens_type_map, mutual_best)
 
-__all__ = ["ImageDepths", "LinkGroups", "RawDepthEstimator", "RefocusInputs", "image_depths", "link_groups"]
+__all__ = ["ImageDepths", "LinkGroups", "RawDepthEstimator", "RawRefocusLocator", "RefocusInputs", "image_depths",
+           "link_groups"]
 
 
 @dataclass(frozen=True)
@@ -397,3 +398,34 @@ def _group_virtual_points(groups: LinkGroups, xy: np.ndarray, centres: np.ndarra
     count = np.maximum(groups.n_views, 1)
     return np.column_stack([np.bincount(groups.group, points[:, k], minlength=groups.n_groups) / count
                             for k in range(2)])
+
+
+class RawRefocusLocator:
+    """Raw frame -> particle table: `RawDepthEstimator` then `RefocusLocator` (``locate --method refocus-raw``).
+
+    Parameters
+    ----------
+    calibration, white
+        As for `RawDepthEstimator`.
+    raw : RawDepthConfig, optional
+    refocus : RefocusConfig, optional
+        Settings of the locator on the estimated total focus (output scale 1, sensor pixels).
+    """
+
+    def __init__(self, calibration, white: np.ndarray, raw: RawDepthConfig | None = None,
+                 refocus: RefocusConfig | None = None):
+        from plen_locate.refocus.locator import RefocusLocator
+
+        self.estimator = RawDepthEstimator(calibration, white, raw)
+        self.locator = RefocusLocator(calibration, refocus)
+        self.last_inputs: RefocusInputs | None = None
+        self.last_timing_ms: dict[str, float] = {}
+
+    def locate(self, frame: np.ndarray) -> np.ndarray:
+        """Particle table of one raw frame (ValueError for a frame of the wrong size)."""
+        inputs = self.estimator.estimate(frame)
+        table = self.locator.locate(inputs.total_focus, inputs.depth_maps, inputs.weight_maps)
+        self.last_inputs = inputs
+        self.last_timing_ms = {**{f"depth.{k}": v for k, v in self.estimator.last_timing_ms.items()},
+                               **{f"locate.{k}": v for k, v in self.locator.last_timing_ms.items()}}
+        return table
