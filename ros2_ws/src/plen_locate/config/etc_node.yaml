@@ -17,7 +17,7 @@ etc_node:
     peak_threshold: 0.05
     peak_half_width_px: 1
     centroid_radius_px: 2.5
-    centroid_refine_iterations: 2
+    centroid_refine_iterations: 1
     usable_radius_px: 0.0
     epipolar_tolerance_px: 0.5
     disparity_tolerance_px: 1.0
@@ -26,7 +26,7 @@ etc_node:
     error_filter_epsilon: 0.0
     error_filter_floor_px: 0.1
     min_views: 3
-    robust_iterations: 4
+    robust_iterations: 3
     robust_scale_px: 0.1
     outlier_residual_px: 0.3
     completion: true

@@ -56,33 +56,42 @@ def predicted_views(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarr
     if n == 0:
         return empty
     microlens = graph.microlens
-    inverse = np.linalg.inv(microlens.basis)
-    lattice = (xy_px - microlens.origin_px) @ inverse.T
+    basis = np.asarray(microlens.basis, dtype=np.float64)
+    lattice = (xy_px - microlens.origin_px) @ np.linalg.inv(basis).T
     centre_ij = np.rint(lattice).astype(np.int64)
     step = min(np.linalg.norm(microlens.a1_px), np.linalg.norm(microlens.a2_px))
-    # a lattice box of half width m holds every lens within m * step * sqrt(3)/2 of the centre
-    half = np.ceil(virtual_depth * radius_px / (step * np.sqrt(3.0) / 2.0)).astype(np.int64) + 1
+    # lens centres within v R of p: lattice offsets from the rounded centre within v R + one step
+    reach = virtual_depth * radius_px + step
+    half = np.ceil(reach / (step * np.sqrt(3.0) / 2.0)).astype(np.int64)
+    residue = np.mod(lens_type - (centre_ij[:, 0] + 2 * centre_ij[:, 1]), 3)
     groups, lenses, positions = [], [], []
     for m in np.unique(half):
-        members = np.flatnonzero(half == m)
         steps = np.arange(-m, m + 1)
         di, dj = (g.ravel() for g in np.meshgrid(steps, steps))
-        cand_i = centre_ij[members, 0, None] + di[None, :]
-        cand_j = centre_ij[members, 1, None] + dj[None, :]
-        same = np.mod(cand_i + 2 * cand_j, 3) == lens_type[members, None]
-        row, col = np.nonzero(same)
-        lens = graph.index_of(np.column_stack([cand_i[row, col], cand_j[row, col]]))
-        group = members[row]
-        on = lens >= 0
-        group, lens = group[on], lens[on]
-        cx, cy = graph.centres_x[lens], graph.centres_y[lens]
-        v = virtual_depth[group]
-        ox = (xy_px[group, 0] - cx) / v
-        oy = (xy_px[group, 1] - cy) / v
-        inside = ox * ox + oy * oy <= radius_px * radius_px
-        groups.append(group[inside])
-        lenses.append(lens[inside])
-        positions.append(np.column_stack([cx[inside] + ox[inside], cy[inside] + oy[inside]]))
+        vectors = np.column_stack([di, dj]) @ basis.T
+        length = np.hypot(vectors[:, 0], vectors[:, 1])
+        for r in range(3):
+            members = np.flatnonzero((half == m) & (residue == r))
+            if members.size == 0:
+                continue
+            # offsets that reach the lens type of these members and lie within the largest reach
+            usable = (np.mod(di + 2 * dj, 3) == r) & (length <= reach[members].max())
+            cand_i = centre_ij[members, 0, None] + di[usable][None, :]
+            cand_j = centre_ij[members, 1, None] + dj[usable][None, :]
+            lens = graph.index_of(np.column_stack([cand_i.ravel(), cand_j.ravel()]))
+            group = np.repeat(members, int(usable.sum()))
+            on = lens >= 0
+            group, lens = group[on], lens[on]
+            cx, cy = graph.centres_x[lens], graph.centres_y[lens]
+            v = virtual_depth[group]
+            ox = (xy_px[group, 0] - cx) / v
+            oy = (xy_px[group, 1] - cy) / v
+            inside = ox * ox + oy * oy <= radius_px * radius_px
+            groups.append(group[inside])
+            lenses.append(lens[inside])
+            positions.append(np.column_stack([cx[inside] + ox[inside], cy[inside] + oy[inside]]))
+    if not groups:
+        return empty
     return np.concatenate(groups), np.concatenate(lenses), np.concatenate(positions)
 
 

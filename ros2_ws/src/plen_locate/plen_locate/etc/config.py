@@ -135,7 +135,7 @@ class EtcConfig:
     peak_threshold: float = 0.05
     peak_half_width_px: int = 1
     centroid_radius_px: float = 2.5
-    centroid_refine_iterations: int = 2
+    centroid_refine_iterations: int = 1
     usable_radius_px: float = 0.0
     epipolar_tolerance_px: float = 0.5
     disparity_tolerance_px: float = 1.0
@@ -144,7 +144,7 @@ class EtcConfig:
     error_filter_epsilon: float = 0.0
     error_filter_floor_px: float = 0.1
     min_views: int = 3
-    robust_iterations: int = 4
+    robust_iterations: int = 3
     robust_scale_px: float = 0.1
     outlier_residual_px: float = 0.3
     completion: bool = True

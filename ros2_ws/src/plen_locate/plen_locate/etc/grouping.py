@@ -64,9 +64,10 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
     -----
     With offsets ``o = x - c`` from the lens centres and the unit baseline e_k of direction k,
     L_e of a pair is ``|t_q - t_p|`` with ``t = o x e_k`` (the offsets' component across the
-    baseline) and the along-baseline disparity is ``|E_k| + (o_q - o_p) . e_k``. Sorting the
-    images by (lens, t) turns the candidate search into two `searchsorted` calls per direction;
-    only the three forward directions are searched, each pair serving both of its ends.
+    baseline) and the along-baseline disparity is ``|E_k| + (o_q - o_p) . e_k``. Images are
+    grouped by lens once (a counting sort); the candidates of each image are all images of
+    the neighbour lens (a few at most), expanded with index arithmetic. Only the three forward
+    directions are searched, each pair serving both of its ends.
     """
     k_images = xy_px.shape[0]
     partner = np.full((k_images, N_DIRECTIONS), -1, dtype=np.int64)
@@ -76,33 +77,26 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
         return EpipolarLinks(partner, distance, disparity)
     offset_x = xy_px[:, 0] - graph.centres_x[lens]
     offset_y = xy_px[:, 1] - graph.centres_y[lens]
-    # lens blocks of the sort key must not overlap: |t| never exceeds a lens pitch
-    block = 4.0 * float(np.hypot(*graph.direction_vectors_px[0])) + 4.0 * tolerance_px
-    images = np.arange(k_images)
+    order = np.argsort(lens, kind="stable")
+    count = np.bincount(lens, minlength=graph.n_lenses)
+    start = np.cumsum(count) - count
     for k in range(3):
         length = float(np.hypot(*graph.direction_vectors_px[k]))
         ex, ey = graph.direction_vectors_px[k] / length
         t = offset_x * ey - offset_y * ex
         a = offset_x * ex + offset_y * ey
-        key = lens * block + t
-        order = np.argsort(key)
-        sorted_key = key[order]
         neighbour = graph.neighbours[lens, k]
-        has = neighbour >= 0
-        p_all = images[has]
-        centre_key = neighbour[has] * block + t[has]
-        lo = np.searchsorted(sorted_key, centre_key - tolerance_px, side="left")
-        hi = np.searchsorted(sorted_key, centre_key + tolerance_px, side="right")
-        n = hi - lo
+        n = np.where(neighbour >= 0, count[np.maximum(neighbour, 0)], 0)
         total = int(n.sum())
         if total == 0:
             continue
-        p = np.repeat(p_all, n)
+        p = np.repeat(np.arange(k_images), n)
         first = np.cumsum(n) - n
-        q = order[np.repeat(lo - first, n) + np.arange(total)]
+        q = order[np.repeat(start[np.maximum(neighbour, 0)] - first, n) + np.arange(total)]
         le = np.abs(t[q] - t[p])
         along = length + a[q] - a[p]
-        ok = ((along >= (1.0 - 1.0 / virtual_depth_min) * length - tolerance_px)
+        ok = ((le <= tolerance_px)
+              & (along >= (1.0 - 1.0 / virtual_depth_min) * length - tolerance_px)
               & (along <= (1.0 - 1.0 / virtual_depth_max) * length + tolerance_px))
         p, q, le, along = p[ok], q[ok], le[ok], along[ok]
         if p.size == 0:

@@ -194,7 +194,9 @@ class EtcLocator:
 
     def _triangulate(self, images: ParticleImages, groups: EtcGroups) -> TypeEstimates:
         cfg = self.config
-        seeds = self._solve(images, groups.image, groups.group, groups.n_groups)
+        # seeds only need to be good enough to predict their views: one reweighting pass
+        seeds = self._solve(images, groups.image, groups.group, groups.n_groups,
+                            robust_iterations=min(cfg.robust_iterations, 1))
         if cfg.completion and len(seeds):
             keep = distinct_points(seeds.xy_px, seeds.virtual_depth, seeds.lens_type, seeds.n_views,
                                    cfg.completion_tolerance_px, cfg.completion_tolerance_px / 10.0)
@@ -204,7 +206,8 @@ class EtcLocator:
                 completion = complete(self.graph, seeds.xy_px, seeds.virtual_depth, seeds.lens_type,
                                       images.xy_px, images.lens, radius, cfg.completion_tolerance_px,
                                       support_radius_px=max(radius - cfg.particle_radius_px, 0.0))
-                solved = self._solve(images, completion.image, completion.group, len(seeds))
+                solved = self._solve(images, completion.image, completion.group, len(seeds),
+                                     robust_iterations=cfg.robust_iterations)
                 seeds = replace(solved, n_expected=completion.expected[solved.source],
                                 n_found=completion.found[solved.source])
             estimates = seeds.subset(np.flatnonzero(seeds.support >= cfg.min_support))
@@ -216,7 +219,8 @@ class EtcLocator:
             estimates = estimates.with_metric(np.column_stack([x_mm, y_mm, z_mm]))
         return estimates
 
-    def _solve(self, images: ParticleImages, member: np.ndarray, group: np.ndarray, n_groups: int) -> TypeEstimates:
+    def _solve(self, images: ParticleImages, member: np.ndarray, group: np.ndarray, n_groups: int,
+               robust_iterations: int) -> TypeEstimates:
         """Robust triangulation of groups of particle images (one lens type per group)."""
         cfg = self.config
         xy = images.xy_px[member]
@@ -228,22 +232,18 @@ class EtcLocator:
             weight[cut] = 0.0
         elif cfg.border_mode is BorderMode.WEIGHT:
             weight[cut] = cfg.border_weight
-        base = weight
-        solution = triangulate(group, n_groups, xy, centres, base)
-        # one view per lens: the best fitting one
+        solution = triangulate(group, n_groups, xy, centres, weight)
+        # one view per lens (the best fitting one), then iteratively reweighted least squares
+        # with Cauchy weights: views spoilt by overlapping particle images fade out
         residual = np.where(np.isfinite(solution.residual_px), solution.residual_px, np.inf)
-        order = np.lexsort((residual, lens, group))
-        same = (group[order][1:] == group[order][:-1]) & (lens[order][1:] == lens[order][:-1])
-        base = base.copy()
-        base[order[1:][same]] = 0.0
-        # iteratively reweighted least squares with Cauchy weights: contaminated views fade out
-        scale = cfg.robust_scale_px
-        weight = base
-        for _ in range(cfg.robust_iterations):
+        key = group * self.graph.n_lenses + lens
+        order = np.lexsort((residual, key))
+        base = weight.copy()
+        base[order[1:][key[order][1:] == key[order][:-1]]] = 0.0
+        for _ in range(max(robust_iterations, 1)):
+            weight = base / (1.0 + (residual / cfg.robust_scale_px) ** 2) if robust_iterations else base
             solution = triangulate(group, n_groups, xy, centres, weight)
             residual = np.where(np.isfinite(solution.residual_px), solution.residual_px, np.inf)
-            weight = base / (1.0 + (residual / scale) ** 2)
-        residual = np.where(np.isfinite(solution.residual_px), solution.residual_px, np.inf)
         weight = np.where(residual > cfg.outlier_residual_px, 0.0, weight)
         solution = triangulate(group, n_groups, xy, centres, weight)
         v = solution.virtual_depth

@@ -1,0 +1,94 @@
+"""ETC locator speed: median ms per 2048 x 2048 frame at 1000 particles on one core, by stage.
+
+    eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_etc_speed.py [--particles 1000] [--repeats 7]
+
+One thread everywhere (OpenCV, BLAS); the frame is the synthetic R5 of bench_etc_accuracy
+(macro_f2.4, 8 bit). Each stage's wall time comes from `EtcLocator.last_timing_ms`; the CPU
+time of the whole call from `time.process_time` (less sensitive to other processes on a
+shared machine). Side by side: trackpy.locate on the same (white-corrected) frame, the 2D stage
+only (band-pass, peaks, centroids), with a feature size matching the ETC centroid window.
+"""
+from __future__ import annotations
+
+import os
+
+for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_etc_accuracy import camera_and_preset, particles_in_view  # noqa: E402
+
+from plen_locate.etc import STAGES, EtcConfig, EtcLocator  # noqa: E402
+
+TWO_D_STAGES = ("white", "bandpass", "peaks", "lenses", "centroids")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--particles", type=int, default=1000)
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--no-trackpy", action="store_true")
+    args = parser.parse_args(argv)
+    cv2.setNumThreads(1)
+    camera, preset = camera_and_preset()
+    rng = np.random.default_rng(7)
+    white = camera.render_white(rng, level=0.7)
+    image, truth = camera.render(particles_in_view(camera, preset, args.particles, rng), rng)
+    locator = EtcLocator(preset.calibration, white, EtcConfig())
+    locator.locate(image)  # warm-up (allocations, caches)
+    stage_ms, wall_ms, cpu_ms = [], [], []
+    for _ in range(args.repeats):
+        start_wall, start_cpu = time.perf_counter(), time.process_time()
+        table = locator.locate(image)
+        wall_ms.append(1e3 * (time.perf_counter() - start_wall))
+        cpu_ms.append(1e3 * (time.process_time() - start_cpu))
+        stage_ms.append([locator.last_timing_ms.get(s, 0.0) for s in STAGES])
+    stage_ms = np.median(np.array(stage_ms), axis=0)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"bench_etc_speed: {args.particles} particles, 2048x2048 mono8, one thread, {args.repeats} runs, "
+          f"load average {load:.1f} on {os.cpu_count()} CPUs")
+    print(f"counts: {locator.last_counts}")
+    print(f"{'stage':<16} {'median ms':>10}")
+    for stage, ms in zip(STAGES, stage_ms):
+        print(f"{stage:<16} {ms:>10.1f}")
+    two_d = sum(ms for stage, ms in zip(STAGES, stage_ms) if stage in TWO_D_STAGES)
+    print(f"{'2D stages':<16} {two_d:>10.1f}")
+    print(f"{'total (wall)':<16} {np.median(wall_ms):>10.1f}   (min {np.min(wall_ms):.1f})")
+    print(f"{'total (cpu)':<16} {np.median(cpu_ms):>10.1f}   (min {np.min(cpu_ms):.1f})")
+    print(f"{'target':<16} {20.0:>10.1f}")
+    print(f"particles located: {len(table)} of {len(truth)}")
+    if args.no_trackpy:
+        return
+    import logging
+
+    import trackpy
+
+    trackpy.quiet()
+    logging.getLogger("trackpy").setLevel(logging.ERROR)
+    corrected = locator._correction(image.dtype)(image)  # the same input the ETC 2D stage sees
+    diameter = 2 * int(np.ceil(locator.config.centroid_radius_px)) + 1
+    kwargs = dict(diameter=diameter, minmass=0, separation=locator.config.peak_half_width_px + 1,
+                  threshold=locator.config.noise_threshold, preprocess=True, engine="auto")
+    trackpy.locate(corrected, **kwargs)  # warm-up (numba compilation if available)
+    times, n_found = [], 0
+    for _ in range(max(3, args.repeats // 2)):
+        start = time.perf_counter()
+        found = trackpy.locate(corrected, **kwargs)
+        times.append(1e3 * (time.perf_counter() - start))
+        n_found = len(found)
+    print(f"\n2D stage side by side ({'same frame'}):")
+    print(f"{'locator':<34} {'median ms':>10} {'features':>9}")
+    print(f"{'ETC 2D stages (white..centroids)':<34} {two_d:>10.1f} {locator.last_counts.get('images', 0):>9d}")
+    print(f"{'trackpy.locate diameter=' + str(diameter):<34} {np.median(times):>10.1f} {n_found:>9d}")
+
+
+if __name__ == "__main__":
+    main()
