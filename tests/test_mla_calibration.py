@@ -12,7 +12,7 @@ from etc_synthetic import small_setup
 
 from plen_locate.calibration import load_calibration, save_calibration
 from plen_locate.camera import MicroLensArray
-from plen_locate.mla_calibration import MlaCalibrationError, calibrate_mla
+from plen_locate.mla_calibration import MlaCalibrationError, calibrate_mla, thesis_same_type_vectors
 from plen_locate.synth.render import SyntheticCamera
 
 
@@ -45,10 +45,9 @@ def test_recovers_the_preset_lattices_and_types(preset):
     assert types_right == 1.0
     assert fit.residual_percentiles()[95.0] < 0.133  # the thesis's 95 % bound
     assert fit.microlens.radius_px == pytest.approx(setup.calibration.microlens.radius_px, abs=0.5)
-    # the same-type vectors of the thesis's camera (pitch sqrt(3) * 23.26 px)
-    lengths = np.linalg.norm(fit.microlens.same_type_vectors(), axis=1)
-    true_lengths = np.linalg.norm(setup.calibration.microlens.same_type_vectors(), axis=1)
-    assert lengths == pytest.approx(true_lengths, abs=0.01)
+    # the same-type vectors as the thesis quotes them (5.2: (40.28, -0.003), (20.14, 34.88); 6.2 for f/26)
+    expected = {"macro_f2.4": [[40.28, -0.003], [20.14, 34.88]], "micro_f26": [[0.011, 40.73], [35.26, 20.35]]}
+    assert np.abs(thesis_same_type_vectors(fit.microlens) - np.array(expected[preset])).max() < 0.01
 
 
 def test_any_lattice_rotation():

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from plen_locate.calibration import CalibrationError, SensorSpec, load_calibration, update_calibration
-from plen_locate.mla_calibration import TYPE_PHASES, MlaCalibrationError, average_white, calibrate_mla, overlay_image
+from plen_locate.mla_calibration import (TYPE_PHASES, MlaCalibrationError, average_white, calibrate_mla,
+                                         overlay_image, thesis_same_type_vectors)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,8 +68,9 @@ def main(argv: list[str] | None = None) -> int:
           f"residual p50 {p[50.0]:.4f} px, p95 {p[95.0]:.4f} px, p99 {p[99.0]:.4f} px")
     print(f"  origin (type 0) {np.round(m.origin_px, 4).tolist()} px, a1 {np.round(m.a1_px, 4).tolist()} px, "
           f"a2 {np.round(m.a2_px, 4).tolist()} px, usable radius {m.radius_px:.3f} px")
-    s1, s2 = m.same_type_vectors()
-    print(f"  same-type neighbour vectors {np.round(s1, 3).tolist()} and {np.round(s2, 3).tolist()} px")
+    s1, s2 = thesis_same_type_vectors(m)
+    print(f"  same-type neighbour vectors {np.round(s1, 3).tolist()} and {np.round(s2, 3).tolist()} px "
+          "(thesis R5 f/2.4: (40.28, -0.003) and (20.14, 34.88))")
     print(f"  rim/centre brightness by type {report['type_falloff_rim_to_centre']} ({fit.type_phase})")
     print(f"  wrote {args.output}")
     if args.overlay:

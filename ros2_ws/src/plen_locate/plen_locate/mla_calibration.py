@@ -94,11 +94,30 @@ class MlaFit:
             "lenses_fitted": int(self.centres_px.shape[0]),
             "lenses_rejected": int(self.n_rejected),
             "residual_px_percentiles": {f"p{int(p)}": round(v, 5) for p, v in self.residual_percentiles().items()},
-            "same_type_vectors_px": [[round(float(c), 4) for c in row] for row in self.microlens.same_type_vectors()],
+            "same_type_vectors_px": [[round(float(c), 4) for c in row] for row in thesis_same_type_vectors(self.microlens)],
             "nearest_neighbour_vectors_px": [[round(float(c), 4) for c in a1], [round(float(c), 4) for c in a2]],
             "type_falloff_rim_to_centre": [round(float(f), 4) for f in self.falloff],
             "type_phase": self.type_phase,
         }
+
+
+def thesis_same_type_vectors(microlens: MicroLensArray) -> np.ndarray:
+    """The two same-type neighbour vectors in the thesis's way of quoting them (5.2, 6.2), (2, 2).
+
+    First the one closest to an image axis, signed so that its larger component is positive
+    (f/2.4: (40.28, -0.003); f/26: (0.011, 40.73)); then its neighbour 60 degrees away with
+    both components non-negative ((20.14, 34.88); (35.26, 20.35)).
+    """
+    a1, a2 = np.asarray(microlens.a1_px), np.asarray(microlens.a2_px)
+    base = np.array([a1 + a2, 2 * a1 - a2, a1 - 2 * a2])
+    six = np.concatenate([base, -base])
+    tilt = np.minimum(np.abs(six[:, 0]), np.abs(six[:, 1])) / np.linalg.norm(six, axis=1)
+    candidates = six[tilt <= tilt.min() + 1e-12]
+    first = candidates[np.argmax(np.max(candidates, axis=1))]
+    angle = np.degrees(np.arctan2(six[:, 1], six[:, 0]) - np.arctan2(first[1], first[0]))
+    sixty = six[np.abs(np.abs((angle + 180.0) % 360.0 - 180.0) - 60.0) < 1.0]
+    second = sixty[np.argmax(np.minimum(sixty[:, 0], sixty[:, 1]))]
+    return np.array([first, second])
 
 
 def average_white(images) -> np.ndarray:
