@@ -6,6 +6,7 @@ package_name = "plen_track"
 
 # Each line is one executable: ros2 run plen_track <name>
 console_scripts = [
+    "process = plen_track.process_cli:main",
     "track = plen_track.track_cli:main",
     "tracker_node = plen_track.tracker_node:main",
 ]

@@ -1,0 +1,38 @@
+"""process: locate + track + figures offline over a simulate recording, scored against its truth."""
+import subprocess
+
+import pytest
+
+from conftest import executable
+
+
+@pytest.fixture(scope="module")
+def small_recording(tmp_path_factory):
+    from plen_locate.synth.recording import RecordingConfig, write_recording
+
+    path = tmp_path_factory.mktemp("process") / "rec"
+    write_recording(path, RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=150, n_frames=12,
+                                          fps=30.0, seed=4, fmt="mcap"))
+    return path
+
+
+def test_process_a_recording(small_recording, tmp_path):
+    out = tmp_path / "results"
+    result = subprocess.run([executable("plen_track", "process"), str(small_recording), "-o", str(out), "--jobs", "2",
+                             "--fps", "30", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    for name in ("particles.csv", "tracks.csv", "tracks_raw.png", "tracks_smoothed.png", "velocity_raw.png",
+                 "velocity_smoothed.png", "summary.txt"):
+        assert (out / name).is_file(), name
+    summary = (out / "summary.txt").read_text()
+    located = float(summary.split("located ")[2].split(" %")[0])
+    assert located > 70.0, summary
+    assert "correct links" in summary
+    header = (out / "tracks.csv").read_text().splitlines()[0]
+    assert header.startswith("track_id,frame,x_mm,y_mm,z_mm,x_raw_mm")
+
+
+def test_process_needs_a_calibration(tmp_path):
+    result = subprocess.run([executable("plen_track", "process"), str(tmp_path), "-o", str(tmp_path / "o")],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "--calibration and --white are needed" in result.stderr
