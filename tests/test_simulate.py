@@ -132,3 +132,14 @@ def test_console_script_and_bad_arguments(tmp_path):
     unknown = subprocess.run([exe, "--flow", "tornado", "-o", str(tmp_path / "x")], capture_output=True, text=True,
                              timeout=60)
     assert unknown.returncode == 2 and "tornado" in unknown.stderr
+
+
+def test_parallel_rendering_gives_the_same_bytes(tmp_path):
+    from plen_locate.synth.recording import RecordingConfig, write_recording
+
+    config = RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=30, n_frames=4, fps=30.0, seed=9,
+                             fmt="png")
+    write_recording(tmp_path / "one", config, jobs=1)
+    write_recording(tmp_path / "two", config, jobs=2)
+    for name in ["ground_truth.csv", "white.png"] + [f"frames/{k:06d}.png" for k in range(4)]:
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name

@@ -61,7 +61,7 @@ def ensure_recording(args) -> Path:
             print(f"\rdemo: generating the recording (once): {done}/{total} frames, "
                   f"{time.monotonic() - started:.0f} s", end="", file=sys.stderr, flush=True)
 
-    write_recording(partial, config, progress=progress)
+    write_recording(partial, config, progress=progress, jobs=os.cpu_count() or 1)
     print(file=sys.stderr)
     partial.rename(path)
     return path

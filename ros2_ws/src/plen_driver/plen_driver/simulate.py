@@ -29,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--start-ns", type=int, default=0, help="stamp of frame 0 (ns)")
     parser.add_argument("--npz", action="store_true", help="also write ground_truth.npz with every micro-image")
     parser.add_argument("-o", "--output", required=True, help="output directory (created)")
+    parser.add_argument("--jobs", type=int, default=1, help="render in this many processes (same bytes)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     return parser
 
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\rsimulate: frame {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
     try:
-        summary = write_recording(args.output, config, progress)
+        summary = write_recording(args.output, config, progress, jobs=args.jobs)
     except (OSError, ValueError, KeyError) as error:
         print(f"simulate: {error}", file=sys.stderr)
         return 1

@@ -152,6 +152,7 @@ class Simulator:
             raise ValueError(f"bit depth must be 8 or 16, got {bit_depth}")
         if not fps > 0:
             raise ValueError(f"fps must be > 0, got {fps}")
+        self._arguments = (preset, flow, n_particles, seed, n_frames, fps, bit_depth, start_ns, optics, sensor)
         self.seed = int(seed)
         self.fps = float(fps)
         self.bit_depth = int(bit_depth)
@@ -170,14 +171,42 @@ class Simulator:
         image, truth = self.camera.render(particles, rng, self.bit_depth, k, self.stamp_ns(k))
         return SimulatedFrame(k, self.stamp_ns(k), image, truth, velocity)
 
-    def frames(self, n_frames: int) -> Iterator[SimulatedFrame]:
-        """Frames 0 .. n_frames-1 in order."""
-        for k in range(int(n_frames)):
-            yield self.frame(k)
+    def frames(self, n_frames: int, jobs: int = 1) -> Iterator[SimulatedFrame]:
+        """Frames 0 .. n_frames-1 in order, rendered in ``jobs`` processes (same bytes for any ``jobs``)."""
+        if jobs <= 1:
+            for k in range(int(n_frames)):
+                yield self.frame(k)
+            return
+        from concurrent.futures import ProcessPoolExecutor
+
+        window = 2 * jobs  # bounded: frames are 4 MB each
+        with ProcessPoolExecutor(max_workers=jobs, initializer=_init_render_worker, initargs=(self._arguments,)) as pool:
+            pending = []
+            for k in range(int(n_frames)):
+                pending.append(pool.submit(_render_in_worker, k))
+                if len(pending) >= window:
+                    yield pending.pop(0).result()
+            for future in pending:
+                yield future.result()
 
     def white(self) -> np.ndarray:
         """The white (flat-field) image at the recording's bit depth."""
         return self.camera.render_white(np.random.default_rng([self.seed, 2]), bit_depth=self.bit_depth)
+
+
+_WORKER_SIMULATOR: Simulator | None = None
+
+
+def _init_render_worker(arguments: tuple) -> None:
+    global _WORKER_SIMULATOR
+    import cv2
+
+    cv2.setNumThreads(1)  # the processes are the parallelism
+    _WORKER_SIMULATOR = Simulator(*arguments)
+
+
+def _render_in_worker(frame_index: int) -> SimulatedFrame:
+    return _WORKER_SIMULATOR.frame(frame_index)
 
 
 @dataclass(frozen=True)
@@ -243,7 +272,7 @@ def _micro_table(frames: list[int], tables: list[MicroImages]) -> dict[str, np.n
 
 
 def write_recording(directory, config: RecordingConfig,
-                    progress: Callable[[int, int], None] | None = None) -> RecordingSummary:
+                    progress: Callable[[int, int], None] | None = None, jobs: int = 1) -> RecordingSummary:
     """Simulate and write a recording (layout in the module docstring).
 
     Parameters
@@ -252,6 +281,8 @@ def write_recording(directory, config: RecordingConfig,
         Created if missing; must not already hold frames or a bag.
     config : RecordingConfig
     progress : callable(done, total), optional
+    jobs : int
+        Render in this many processes; the recording is the same for any value.
 
     Returns
     -------
@@ -279,7 +310,7 @@ def write_recording(directory, config: RecordingConfig,
 
     def frames() -> Iterator[SimulatedFrame]:
         nonlocal rows_written
-        for frame in simulator.frames(config.n_frames):
+        for frame in simulator.frames(config.n_frames, jobs):
             for cells in _truth_rows(frame):
                 writer.writerow(cells)
                 rows_written += 1
