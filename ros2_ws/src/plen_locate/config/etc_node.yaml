@@ -18,6 +18,8 @@ etc_node:
     peak_half_width_px: 1
     centroid_radius_px: 2.5
     centroid_refine_iterations: 1
+    crowded_radius_px: 1.8
+    crowded_tolerance_px: 0.2
     usable_radius_px: 0.0
     epipolar_tolerance_px: 0.5
     disparity_tolerance_px: 1.0

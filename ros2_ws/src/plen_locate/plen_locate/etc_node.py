@@ -56,6 +56,8 @@ _DESCRIPTIONS = {
     "peak_half_width_px": "A peak is the brightest pixel of its (2h+1)^2 neighbourhood.",
     "centroid_radius_px": "r' of the circular centroid window, eq. (15)-(16), px.",
     "centroid_refine_iterations": "Soft-window centroid passes after the first (0: thesis single pass).",
+    "crowded_radius_px": "Radius of a second, smaller centroid window for crowded particle images, px (0: off).",
+    "crowded_tolerance_px": "Small-window centroid used where it differs from the full window's by more, px.",
     "usable_radius_px": "Usable micro-image radius, px (0: the calibration's radius_px).",
     "epipolar_tolerance_px": "L_e of eq. (17): largest distance from the epipolar line, px.",
     "disparity_tolerance_px": "Largest spread of the three along-baseline disparities of an ETC triangle, px (0: off).",

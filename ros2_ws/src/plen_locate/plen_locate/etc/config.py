@@ -73,6 +73,11 @@ class EtcConfig:
         r' of the circular centroid window, eq. (15)-(16).
     centroid_refine_iterations : int
         Extra soft-window passes centred on the previous estimate (0: thesis single pass).
+    crowded_radius_px : float
+        Radius of a second, smaller centroid window (0: off); where its centroid differs from
+        the full window's by more than ``crowded_tolerance_px`` (a neighbouring particle image
+        inside the window), the small window's centroid is used.
+    crowded_tolerance_px : float
     usable_radius_px : float
         Micro-image radius used (0: the calibration's ``radius_px``); pixels and particle
         images outside it are ignored.
@@ -136,6 +141,8 @@ class EtcConfig:
     peak_half_width_px: int = 1
     centroid_radius_px: float = 2.5
     centroid_refine_iterations: int = 1
+    crowded_radius_px: float = 1.8
+    crowded_tolerance_px: float = 0.2
     usable_radius_px: float = 0.0
     epipolar_tolerance_px: float = 0.5
     disparity_tolerance_px: float = 1.0
@@ -203,6 +210,8 @@ CONFIG_RANGES: dict[str, tuple[float, float]] = {
     "peak_half_width_px": (1, 10),
     "centroid_radius_px": (1.0, 10.0),
     "centroid_refine_iterations": (0, 5),
+    "crowded_radius_px": (0.0, 10.0),
+    "crowded_tolerance_px": (0.0, 5.0),
     "usable_radius_px": (0.0, 100.0),
     "epipolar_tolerance_px": (0.01, 5.0),
     "disparity_tolerance_px": (0.0, 20.0),

@@ -194,6 +194,13 @@ class Centroids:
         return Centroids(self.xy_px[keep], self.mass[keep], self.size_px[keep], self.cut[keep],
                          self.kept_fraction[keep])
 
+    def replace_rows(self, rows: np.ndarray, other: "Centroids") -> "Centroids":
+        """These centroids with the rows selected by ``rows`` (bool mask) taken from ``other``."""
+        pick = np.asarray(rows, dtype=bool)
+        return Centroids(np.where(pick[:, None], other.xy_px, self.xy_px), np.where(pick, other.mass, self.mass),
+                         np.where(pick, other.size_px, self.size_px), np.where(pick, other.cut, self.cut),
+                         np.where(pick, other.kept_fraction, self.kept_fraction))
+
 
 class CentroidWindow:
     """Intensity-weighted centroids (eq. 15-16) in a circular window, vectorised over all peaks.

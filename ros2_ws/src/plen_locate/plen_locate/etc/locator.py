@@ -124,6 +124,8 @@ class EtcLocator:
         self._white_unit = WhiteCorrection(white, self.config.white_floor, 1.0, usable_mask=self.pixel_lens >= 0)
         self._gains: dict[float, WhiteCorrection] = {}
         self.window = CentroidWindow(self.config.centroid_radius_px, self.config.centroid_refine_iterations)
+        self.inner_window = (CentroidWindow(self.config.crowded_radius_px, self.config.centroid_refine_iterations)
+                             if self.config.crowded_radius_px else None)
         self.edge_px = max(self.window.reach_px, self.config.peak_half_width_px) + 1
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
@@ -158,10 +160,15 @@ class EtcLocator:
         peaks, peak_lens = peaks[on_table], peak_lens[on_table]
         centres = self.graph.centres_px[peak_lens]
         clock.lap("lenses")
-        if cfg.border_mode is BorderMode.SYMMETRIC:
-            centroids = self.window(filtered, peaks, centres, self.usable_radius_px)
-        else:
-            centroids = self.window(filtered, peaks)
+        aperture = (centres, self.usable_radius_px) if cfg.border_mode is BorderMode.SYMMETRIC else (None, None)
+        centroids = self.window(filtered, peaks, *aperture)
+        if self.inner_window is not None:
+            # a neighbouring particle image inside the window pulls the centroid: where the small
+            # window's centroid disagrees with the full one, the small one is the better estimate
+            inner = self.inner_window(filtered, peaks, *aperture)
+            crowded = np.hypot(*(inner.xy_px - centroids.xy_px).T) > cfg.crowded_tolerance_px
+            centroids = centroids.replace_rows(crowded, inner)
+            self.last_counts["crowded"] = int(crowded.sum())
         lens = peak_lens
         offset = centroids.xy_px - centres
         distance = np.hypot(offset[:, 0], offset[:, 1])
