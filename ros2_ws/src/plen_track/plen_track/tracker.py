@@ -270,7 +270,7 @@ class Tracker:
         FrameResult
         """
         cfg = self.config
-        xyz = np.asarray(xyz_mm, dtype=np.float64)
+        xyz = np.array(xyz_mm, dtype=np.float64)      # a copy: kept as the previous frame
         if xyz.size == 0:
             xyz = np.zeros((0, 3))
         if xyz.ndim != 2 or xyz.shape[1] != 3:
