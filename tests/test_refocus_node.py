@@ -98,3 +98,47 @@ def test_refocus_node_locates_a_published_set_and_refuses_bad_ones(nodes, rclpy_
     assert values.get("frames_out") == "2", values
     log = nodes.log_of(proc)
     assert "256x256" in log and "missing depth_mid" in log, log
+
+
+def test_replay_node_publishes_refocus_sets_that_refocus_node_locates(nodes, rclpy_context, tmp_path):
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import PointCloud2
+
+    import rclpy
+    from plen_locate.common.clouds import cloud_to_array
+    from plen_locate.common.qos import data_qos
+    from plen_locate.refocus.rxlive_io import write_rxlive_set
+
+    setup = small_setup("macro_f2.4", size_px=512)
+    rng = np.random.default_rng(78)
+    calibration = tmp_path / "camera.yaml"
+    save_calibration(setup.calibration, calibration)
+    truths = []
+    for k in range(3):
+        _, truth = setup.camera.render(particles_in_view(setup, 15, rng), rng, frame_index=k)
+        refocus = refocus_outputs(setup.camera, truth, rng)
+        write_rxlive_set(tmp_path / "exports", f"Image_{k:04d}", refocus.total_focus, refocus.depth_maps)
+        truths.append((truth, refocus.truth.has_depth.any(axis=1)))
+    (tmp_path / "exports" / "Image_0003_Focus_Depth.png").write_bytes(b"")  # an unreadable set is skipped
+
+    node = rclpy.create_node("refocus_sink", context=rclpy_context)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    clouds = []
+    node.create_subscription(PointCloud2, "/plen/particles", clouds.append, data_qos(20))
+    locator = nodes.start("plen_locate", "refocus_node", ros_args=("-p", f"calibration_file:={calibration}"))
+    # the clouds go out as soon as a set is complete: the locator must know this subscriber first
+    assert spin_until(node, lambda: node.count_publishers("/plen/particles") > 0, 30.0, executor), \
+        nodes.log_of(locator)
+    spin_until(node, lambda: False, 1.0, executor)
+    replay = nodes.start("plen_driver", "replay_node", ros_args=(
+        "-p", f"source:={tmp_path / 'exports'}", "-p", "mode:=refocus_set", "-p", "rate:=0.0", "-p", "fps:=20.0"))
+    assert spin_until(node, lambda: len(clouds) >= 3, 60.0, executor), nodes.log_of(replay) + nodes.log_of(locator)
+    assert replay.wait(30) == 0, nodes.log_of(replay)
+    assert "Image_0003_Focus_Depth.png" in nodes.log_of(replay)
+    stamps = [c.header.stamp.sec * 1_000_000_000 + c.header.stamp.nanosec for c in clouds]
+    assert stamps == [0, 50_000_000, 100_000_000]
+    for cloud, (truth, with_depth) in zip(clouds, truths):
+        points = cloud_to_array(cloud)
+        xyz_mm = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64) * 1000.0
+        assert len(match_to_truth(xyz_mm, truth.xyz_mm, 0.5, 3.0).truth) >= 0.8 * with_depth.sum()

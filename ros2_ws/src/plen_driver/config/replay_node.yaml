@@ -15,3 +15,6 @@ replay_node:
     flow_control_topic: ''
     max_in_flight: 4
     flow_control_timeout_s: 10.0
+    mode: frames
+    refocus_topic_prefix: /plen/refocus
+    refocus_byte_order: little

@@ -1,6 +1,11 @@
 """replay_node: publishes recorded frames (image files or a rosbag2 bag) as sensor_msgs/Image.
 
 Frames keep their recorded stamps (bags) or get ``start + index / fps`` (image files). With
+``mode`` ``refocus_set`` the source is a directory of RxLive export sets
+(`plen_locate.refocus.rxlive_io`: ``<name>_Focus_Depth`` and ``_Depth_Far|Mid|Near`` files) and
+each set goes out as four images with one stamp: the total focus (mono8/mono16) on
+``<refocus_topic_prefix>/focus`` and the three depth maps (32FC1) on ``.../depth_far``,
+``.../depth_mid``, ``.../depth_near``, what refocus_node subscribes. With
 reliable QoS the node waits until ``wait_for_subscribers`` subscribers are matched and, at
 ``rate`` 0 (as fast as possible), waits for each frame to be acknowledged before the next, so
 that replay drops nothing. Unreadable frames are logged, counted (``/diagnostics``) and skipped.
@@ -28,8 +33,8 @@ from plen_locate.common.qos import data_qos
 NS_PER_S = 1_000_000_000
 
 PARAMS = (
-    ParamSpec("source", "", "Image directory, image file, or rosbag2 bag (directory or .mcap/.db3) to replay.",
-              read_only=True),
+    ParamSpec("source", "", "Image directory, image file, or rosbag2 bag (directory or .mcap/.db3) to replay "
+              "(mode refocus_set: a directory of RxLive export sets).", read_only=True),
     ParamSpec("bag_topic", "/plen/image_raw", "Image topic to read from a bag.", read_only=True),
     ParamSpec("topic", "/plen/image_raw", "Topic the frames are published on.", read_only=True),
     ParamSpec("frame_id", "", "frame_id of published frames; empty keeps the bag's, or plen_camera_optical "
@@ -53,7 +58,16 @@ PARAMS = (
               maximum=10000),
     ParamSpec("flow_control_timeout_s", 10.0, "A frame not seen downstream after this long is counted as "
               "'downstream_timeout' and no longer waited for.", minimum=0.1, maximum=3600.0),
+    ParamSpec("mode", "frames", "frames: raw frames from image files or a bag; refocus_set: a directory of RxLive "
+              "export sets, each published as focus + three depth maps with one stamp.",
+              choices=("frames", "refocus_set"), read_only=True),
+    ParamSpec("refocus_topic_prefix", "/plen/refocus", "refocus_set mode: the four topics are <prefix>/focus, "
+              "<prefix>/depth_far, <prefix>/depth_mid, <prefix>/depth_near (topic is not used).", read_only=True),
+    ParamSpec("refocus_byte_order", "little", "refocus_set mode: byte order of the float32 depth in the RGBA "
+              "channels (little: R holds the least significant byte).", choices=("little", "big"), read_only=True),
 )
+#: topic suffixes of a refocus set, in the order of `refocus_set_frames` pixels
+REFOCUS_SLOTS = ("focus", "depth_far", "depth_mid", "depth_near")
 
 
 @dataclass
@@ -72,6 +86,27 @@ class ReplayConfig:
     flow_control_topic: str = ""
     max_in_flight: int = 4
     flow_control_timeout_s: float = 10.0
+    mode: str = "frames"
+    refocus_topic_prefix: str = "/plen/refocus"
+    refocus_byte_order: str = "little"
+
+
+def refocus_set_frames(directory: str, fps: float, byte_order: str = "little"):
+    """SourceFrame items of a directory of RxLive export sets, stamped ``index / fps``.
+
+    ``pixels`` is (focus, far, mid, near): the total focus and the depth maps of the
+    ``_Depth_Far``, ``_Depth_Mid``, ``_Depth_Near`` files, as read; an unreadable set has
+    ``pixels`` None and ``error`` naming the file.
+    """
+    from plen_locate.refocus.rxlive_io import RxLiveFormatError, find_rxlive_sets, read_rxlive_set
+
+    for index, name in enumerate(find_rxlive_sets(directory)):
+        stamp_ns = round(index * NS_PER_S / fps)
+        try:
+            export = read_rxlive_set(directory, name, byte_order)  # maps 0, 1, 2 = Far, Mid, Near files
+            yield SourceFrame(index, stamp_ns, (export.focus, *export.depth_maps), name)
+        except (RxLiveFormatError, OSError) as error:
+            yield SourceFrame(index, stamp_ns, None, name, error=str(error))
 
 
 class ReplayNode(PlenNode):
@@ -88,7 +123,14 @@ class ReplayNode(PlenNode):
         if not self.config.source:
             raise ValueError("parameter 'source' is empty: give an image directory or a bag")
         self.diagnostics = StageDiagnostics(self, expected_rate_hz=0.0)
-        self.publisher = self.create_publisher(Image, self.config.topic, qos or data_qos(self.config.qos_depth))
+        qos = qos or data_qos(self.config.qos_depth)
+        self.depth_publishers = []
+        if self.config.mode == "refocus_set":
+            prefix = self.config.refocus_topic_prefix.rstrip("/")
+            self.publisher = self.create_publisher(Image, f"{prefix}/{REFOCUS_SLOTS[0]}", qos)
+            self.depth_publishers = [self.create_publisher(Image, f"{prefix}/{slot}", qos) for slot in REFOCUS_SLOTS[1:]]
+        else:
+            self.publisher = self.create_publisher(Image, self.config.topic, qos)
         self.frames_published = 0
         self.flow = DownstreamFlow(self, self.config) if self.config.flow_control_topic else None
         self.done = threading.Event()
@@ -102,6 +144,8 @@ class ReplayNode(PlenNode):
 
     def _frames(self):
         source = self.config.source
+        if self.config.mode == "refocus_set":
+            return refocus_set_frames(source, self.config.fps, self.config.refocus_byte_order)
         if is_bag(source):
             return bag_frames(source, self.config.bag_topic)
         return image_file_frames(list_image_files(source), self.config.fps)
@@ -109,8 +153,9 @@ class ReplayNode(PlenNode):
     def _wait_for_subscribers(self) -> bool:
         wanted = self.config.wait_for_subscribers
         if wanted:
-            self.get_logger().info(f"waiting for {wanted} subscriber(s) on {self.config.topic}")
-        while not self._stop.is_set() and self.publisher.get_subscription_count() < wanted:
+            self.get_logger().info(f"waiting for {wanted} subscriber(s) on "
+                                   f"{', '.join(p.topic_name for p in self._image_publishers())}")
+        while not self._stop.is_set() and min(p.get_subscription_count() for p in self._image_publishers()) < wanted:
             time.sleep(0.02)
         return not self._stop.is_set()
 
@@ -128,7 +173,7 @@ class ReplayNode(PlenNode):
                 # the next pass continues one frame period after this one, so stamps keep increasing
                 first, last, period = span
                 stamp_shift_ns += last - first + period
-            self.publisher.wait_for_all_acked(Duration(seconds=5))
+            self._wait_for_acks()
             if self.flow is not None:
                 self.flow.drain(self._stop)
             self.get_logger().info(
@@ -174,13 +219,29 @@ class ReplayNode(PlenNode):
             frame_id = self.config.frame_id or frame.frame_id or "plen_camera_optical"
             if self.flow is not None:
                 self.flow.sent(frame.stamp_ns + stamp_shift_ns)
-            self.publisher.publish(array_to_image(frame.pixels, frame.stamp_ns + stamp_shift_ns, frame_id))
+            self._publish(frame.pixels, frame.stamp_ns + stamp_shift_ns, frame_id)
             if self.config.rate == 0 and (self.frames_published + 1) % max(1, self.config.qos_depth // 2) == 0:
                 # flow control: never more than half the queue unacknowledged, so keep-last drops nothing
-                self.publisher.wait_for_all_acked(Duration(seconds=5))
+                self._wait_for_acks()
             self.frames_published += 1
             self.diagnostics.frame_out(time.perf_counter() - started)
         return None if last_stamp is None else (first_stamp, last_stamp, period_ns)
+
+    def _image_publishers(self) -> list:
+        return [self.publisher, *self.depth_publishers]
+
+    def _publish(self, pixels, stamp_ns: int, frame_id: str) -> None:
+        """One frame, or a refocus set's depth maps and then its focus image, all with one stamp."""
+        if self.depth_publishers:
+            focus, *maps = pixels
+            for publisher, depth in zip(self.depth_publishers, maps):
+                publisher.publish(array_to_image(depth, stamp_ns, frame_id))
+            pixels = focus
+        self.publisher.publish(array_to_image(pixels, stamp_ns, frame_id))
+
+    def _wait_for_acks(self) -> None:
+        for publisher in self._image_publishers():
+            publisher.wait_for_all_acked(Duration(seconds=5))
 
     def _pace(self, wall_start: tuple[float, int], frame: SourceFrame) -> None:
         if self.config.rate <= 0:
