@@ -40,7 +40,7 @@ etc_node:
     border_particle_radius_px: 0.0
     border_weight: 0.1
     border_min_kept_fraction: 0.3
-    best_estimate: residual
+    best_estimate: intensity
     merge_xy_mm: 0.5
     merge_z_mm: 3.0
     merge_xy_px: 2.0

@@ -163,7 +163,7 @@ class EtcConfig:
     border_particle_radius_px: float = 0.0
     border_weight: float = 0.1
     border_min_kept_fraction: float = 0.3
-    best_estimate: BestEstimate = BestEstimate.RESIDUAL
+    best_estimate: BestEstimate = BestEstimate.INTENSITY
     merge_xy_mm: float = 0.5
     merge_z_mm: float = 3.0
     merge_xy_px: float = 2.0
