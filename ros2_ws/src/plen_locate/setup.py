@@ -11,6 +11,7 @@ console_scripts = [
     "locate = plen_locate.locate_cli:main",
     "etc_node = plen_locate.etc_node:main",
     "refocus_node = plen_locate.refocus_node:main",
+    "calibrate_metric = plen_locate.calibrate_metric_cli:main",
 ]
 
 setup(

@@ -1299,10 +1299,10 @@ def plot_detected_vs_model(result: MetricCalibrationResult, path, which: Sequenc
         ax.set_xlabel("x [mm]")
         ax.set_ylabel("y [mm]")
         ax.set_title(f"{target.source} (tilt {result.poses[k].tilt_deg:.1f} deg): in-plane view", fontsize=9)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper right", framealpha=0.9)
         ax3 = fig.add_subplot(len(which), 2, 2 * row + 2, projection="3d")
-        ax3.scatter(target.model_mm[:, 0], target.model_mm[:, 2], target.model_mm[:, 1], c="b", s=12,
-                    depthshade=False, label="model")
+        ax3.scatter(target.model_mm[:, 0], target.model_mm[:, 2], target.model_mm[:, 1], facecolors="none",
+                    edgecolors="b", s=30, depthshade=False, label="model")
         ax3.scatter(target.detected_mm[:, 0], target.detected_mm[:, 2], target.detected_mm[:, 1], c="r", s=5,
                     depthshade=False, label="detected")
         ax3.set_xlabel("x [mm]")

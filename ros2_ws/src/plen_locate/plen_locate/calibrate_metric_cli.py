@@ -1,0 +1,191 @@
+"""``calibrate_metric``: metric calibration (thesis 3.4) from raw images of a dot target.
+
+    calibrate_metric --calibration camera.yaml --white white.png --spacing-mm 5.927 \\
+        --focal-length-mm 85 target_*.png -o camera.yaml
+
+Each target image is located with the ETC core (per lens type, image space), its dots are
+indexed on the grid and the model is fitted (`plen_locate.metric_calibration`).  The metric
+section and a ``metric_report`` key (parameters with standard errors, 95 % residual
+intervals per image and overall, warnings, skipped images) are written into the output
+calibration file; the microlens section and other keys are kept.  Residual histograms and
+detected-vs-model views (thesis Figures 30-31) are written as PNGs next to it.
+
+A target image that cannot be read, is blank or shows too few dots on the grid is skipped
+with a message naming the file; the fit runs on the rest (exit status 2 when fewer than
+``--min-targets`` remain).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import sys
+from pathlib import Path
+
+from .calibration import Calibration, CalibrationError, load_calibration, save_calibration, update_calibration
+from .metric_calibration import (INTRINSIC_NAMES, LOSSES, METHODS, FitOptions, IndexedTarget, TargetError,
+                                 TargetPoints, calibrate_metric, index_target, plot_detected_vs_model,
+                                 plot_residual_histograms)
+
+def expand_targets(names: list[str]) -> list[Path]:
+    """Target files in the order given; a directory stands for its PNG/TIFF files in natural order."""
+    from plen_driver.sources import list_image_files
+
+    paths: list[Path] = []
+    for name in names:
+        path = Path(name)
+        paths += list_image_files(path) if path.is_dir() else [path]
+    return paths
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="calibrate_metric",
+        description="Metric calibration (thesis 3.4, eq. 19-23) from raw plenoptic images of a planar dot "
+                    "target: fits T_L, B_0..B_2, x0, y0, k1, k2, d1, d2, dD and one pose per image.")
+    parser.add_argument("targets", nargs="+", metavar="TARGET",
+                        help="raw target images (PNG/TIFF, one channel, 8/16 bit) or directories of them; "
+                             "at least 8 poses covering the volume are recommended")
+    parser.add_argument("--calibration", required=True, help="calibration file with the microlens section")
+    parser.add_argument("--white", required=True, help="white (flat-field) image of the same set-up")
+    parser.add_argument("--spacing-mm", type=float, required=True, help="dot spacing of the target (mm)")
+    parser.add_argument("--focal-length-mm", type=float, required=True, help="main lens focal length f_L (mm)")
+    parser.add_argument("-o", "--output", required=True,
+                        help="calibration file to write (may be --calibration itself: only metric and "
+                             "metric_report are replaced)")
+    parser.add_argument("--out-of-plane-downweight", type=float, default=3.0,
+                        help="divide the z residual by this (thesis 2-4; default 3)")
+    parser.add_argument("--loss", choices=LOSSES, default="linear",
+                        help="least-squares loss; a robust one (soft_l1, huber, cauchy, arctan) limits the pull "
+                             "of mislocated dots (default linear, as the thesis)")
+    parser.add_argument("--f-scale-mm", type=float, help="residual scale of a robust loss (default: from the data)")
+    parser.add_argument("--method", choices=METHODS, default="lm",
+                        help="least-squares method of the linear stages (default lm: Levenberg-Marquardt)")
+    parser.add_argument("--fix", default="", help=f"comma-separated parameters to hold at their start values "
+                                                  f"({', '.join(INTRINSIC_NAMES)})")
+    parser.add_argument("--no-noise-weighting", action="store_true",
+                        help="weight every dot alike (the thesis) instead of by the scatter of its lens type "
+                             "and virtual depth")
+    parser.add_argument("--start", choices=("targets", "calibration"), default="targets",
+                        help="start values: estimated from the targets (default) or the input file's metric section")
+    parser.add_argument("--min-dots", type=int, default=12, help="fewest dots on the grid for an image to be used")
+    parser.add_argument("--min-targets", type=int, default=3, help="fewest usable images")
+    parser.add_argument("--plots", metavar="DIR",
+                        help="directory for the residual plots (default: next to the output file)")
+    parser.add_argument("--no-plots", action="store_true", help="write no plots")
+    return parser
+
+
+def _fail(message: str) -> int:
+    print(f"calibrate_metric: {message}", file=sys.stderr)
+    return 2
+
+
+def locate_targets(locator, paths: list[Path], min_dots: int) -> tuple[list[IndexedTarget], list[dict]]:
+    """Locate and index every target image; the unusable ones are reported, not raised."""
+    from plen_driver.sources import read_image_file
+
+    used, skipped = [], []
+    for path in paths:
+        try:
+            frame = read_image_file(path)
+            try:
+                table = locator.locate(frame)
+            except ValueError as error:
+                raise ValueError(f"{path}: {error}") from None
+            used.append(index_target(TargetPoints.from_particle_table(table, str(path)), min_dots=min_dots))
+            target = used[-1]
+            print(f"{path}: {target.n_dots} dots on the grid, {len(target)} detections used, "
+                  f"{target.n_ignored} ignored", file=sys.stderr)
+        except (ValueError, TargetError, OSError) as error:
+            reason = str(error)
+            print(f"calibrate_metric: skipping {reason}", file=sys.stderr)
+            skipped.append({"source": str(path), "reason": reason})
+    return used, skipped
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from plen_driver.sources import read_image_file
+
+    from .etc import BestEstimate, EtcConfig, EtcLocator
+
+    try:
+        calibration = load_calibration(args.calibration)
+    except CalibrationError as error:
+        return _fail(str(error))
+    if calibration.microlens is None:
+        return _fail(f"{args.calibration}: no microlens section (run calibrate_mla first)")
+    fixed = tuple(name.strip() for name in args.fix.split(",") if name.strip())
+    try:
+        options = FitOptions(out_of_plane_downweight=args.out_of_plane_downweight, loss=args.loss,
+                             f_scale_mm=args.f_scale_mm, method=args.method, fixed=fixed,
+                             noise_weighting=not args.no_noise_weighting, min_targets=args.min_targets)
+    except ValueError as error:
+        return _fail(str(error))
+    if not (args.spacing_mm > 0 and args.focal_length_mm > 0):
+        return _fail("--spacing-mm and --focal-length-mm must be positive")
+    start = None
+    if args.start == "calibration":
+        if calibration.metric is None:
+            return _fail(f"{args.calibration}: --start calibration needs a metric section")
+        start = calibration.metric
+    try:
+        white = read_image_file(args.white)
+    except (ValueError, OSError) as error:
+        return _fail(str(error))
+    try:
+        # per-type estimates, unmerged: each lens type measures its own virtual depth
+        locator = EtcLocator(Calibration(calibration.sensor, calibration.microlens), white,
+                             EtcConfig(best_estimate=BestEstimate.NONE))
+    except ValueError as error:
+        return _fail(f"{args.white}: {error}")
+
+    try:
+        paths = expand_targets(args.targets)
+    except FileNotFoundError as error:
+        return _fail(str(error))
+    targets, skipped = locate_targets(locator, paths, args.min_dots)
+    if skipped:
+        print(f"calibrate_metric: skipped {len(skipped)} of {len(paths)} target image(s)", file=sys.stderr)
+    if len(targets) < options.min_targets:
+        return _fail(f"only {len(targets)} usable target image(s) of {len(paths)}, need at least "
+                     f"{options.min_targets}")
+    try:
+        result = calibrate_metric(targets, args.spacing_mm, args.focal_length_mm, calibration.sensor,
+                                  start=start, options=options)
+    except ValueError as error:
+        return _fail(str(error))
+
+    output = Path(args.output)
+    plots = []
+    if not args.no_plots:
+        plot_dir = Path(args.plots) if args.plots else output.parent
+        plot_dir.mkdir(parents=True, exist_ok=True)
+        histogram = plot_dir / f"{output.stem}_metric_residuals.png"
+        views = plot_dir / f"{output.stem}_metric_points.png"
+        plot_residual_histograms(result, histogram)
+        plot_detected_vs_model(result, views)
+        plots = [str(histogram), str(views)]
+    report = result.report()
+    report.update(skipped=skipped, plots=plots, created_utc=datetime.datetime.now(datetime.timezone.utc)
+                  .isoformat(timespec="seconds"), white=str(args.white))
+    try:
+        if output.exists() and output.resolve() == Path(args.calibration).resolve():
+            update_calibration(output, metric=result.model, extra={"metric_report": report})
+        else:
+            extra = {**calibration.extra, "metric_report": report}
+            save_calibration(Calibration(calibration.sensor, calibration.microlens, result.model, extra), output)
+    except (CalibrationError, OSError, ValueError) as error:
+        return _fail(f"cannot write {output}: {error}")
+
+    print(result.format_report())
+    if not result.success:
+        print(f"calibrate_metric: warning: the fit did not converge ({result.message})", file=sys.stderr)
+    for warning in result.warnings:
+        print(f"calibrate_metric: warning: {warning}", file=sys.stderr)
+    print(f"calibrate_metric: wrote {output}" + (f" and {', '.join(plots)}" if plots else ""), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
