@@ -22,7 +22,7 @@ def core_modules() -> list[str]:
 
 def test_core_modules_import_with_rclpy_unavailable():
     modules = core_modules()
-    assert {"plen_locate.camera", "plen_track.tracker", "plen_driver.sources"} <= set(modules)
+    assert {"plen_locate.camera", "plen_track.tracker", "plen_locate.sources"} <= set(modules)
     code = "import importlib\n" + "".join(f"importlib.import_module({m!r})\n" for m in modules)
     result = run_python_without_rclpy(code)
     assert result.returncode == 0, result.stderr[-3000:]

@@ -22,7 +22,7 @@ from rclpy.duration import Duration
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
-from plen_driver.sources import SourceFrame, bag_frames, image_file_frames, is_bag, list_image_files
+from plen_locate.sources import SourceFrame, bag_frames, image_file_frames, is_bag, list_image_files
 from plen_locate.bags import BagError
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image

@@ -28,7 +28,7 @@ from .metric_calibration import (INTRINSIC_NAMES, LOSSES, METHODS, FitOptions, I
 
 def expand_targets(names: list[str]) -> list[Path]:
     """Target files in the order given; a directory stands for its PNG/TIFF files in natural order."""
-    from plen_driver.sources import list_image_files
+    from plen_locate.sources import list_image_files
 
     paths: list[Path] = []
     for name in names:
@@ -82,7 +82,7 @@ def _fail(message: str) -> int:
 
 def locate_targets(locator, paths: list[Path], min_dots: int) -> tuple[list[IndexedTarget], list[dict]]:
     """Locate and index every target image; the unusable ones are reported, not raised."""
-    from plen_driver.sources import read_image_file
+    from plen_locate.sources import read_image_file
 
     used, skipped = [], []
     for path in paths:
@@ -105,7 +105,7 @@ def locate_targets(locator, paths: list[Path], min_dots: int) -> tuple[list[Inde
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from plen_driver.sources import read_image_file
+    from plen_locate.sources import read_image_file
 
     from .etc import BestEstimate, EtcConfig, EtcLocator
 

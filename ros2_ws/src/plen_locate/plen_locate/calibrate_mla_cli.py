@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from plen_driver.sources import read_image_file
+    from plen_locate.sources import read_image_file
 
     try:
         images = [read_image_file(path) for path in args.white]

@@ -54,7 +54,7 @@ def build_parser(methods) -> argparse.ArgumentParser:
 
 def frames_of(args) -> Iterator:
     """SourceFrame items of the input (files or bag, or the method's own reader), in input order."""
-    from plen_driver.sources import bag_frames, image_file_frames
+    from plen_locate.sources import bag_frames, image_file_frames
 
     read_frames = available_methods()[args.method].read_frames
     if read_frames is not None:

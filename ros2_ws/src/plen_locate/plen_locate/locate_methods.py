@@ -43,7 +43,7 @@ class LocateMethod:
         Adds the method's own options (prefix them with the method name where they could clash).
     build : callable(args, calibration) -> FrameLocator
         Makes a locator; raise ValueError/OSError with a message naming the bad input.
-    read_frames : callable(args) -> iterator of plen_driver.sources.SourceFrame, optional
+    read_frames : callable(args) -> iterator of plen_locate.sources.SourceFrame, optional
         The method's own input reader, for inputs that are not raw frames (e.g. RxLive export
         sets): ``pixels`` of each item is what the method's ``locate`` takes. None: the FRAME
         files or ``--bag`` as raw frames.

@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     truth_path = args.truth or defaults.get("truth")
     if calibration is None or white is None:
         parser.error("--calibration and --white are needed (or give a simulate recording directory)")
-    from plen_driver.sources import is_bag, list_image_files
+    from plen_locate.sources import is_bag, list_image_files
     from plen_locate import locate_cli
 
     source = defaults.get("bag") or defaults.get("frames") or args.source

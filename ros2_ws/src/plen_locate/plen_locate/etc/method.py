@@ -22,7 +22,7 @@ def _add_arguments(group: argparse._ArgumentGroup) -> None:
 
 def load_white(paths) -> "np.ndarray":
     """The average of the white image files (PNG/TIFF, one channel, 8/16 bit)."""
-    from plen_driver.sources import read_image_file
+    from plen_locate.sources import read_image_file
     from plen_locate.mla_calibration import average_white
 
     return average_white(read_image_file(path) for path in paths)

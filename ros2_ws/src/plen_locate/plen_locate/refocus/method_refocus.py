@@ -55,7 +55,7 @@ def set_names(frames: list[Path]) -> list[tuple[Path, str]]:
 
 def read_frames(args):
     """SourceFrame items whose ``pixels`` is the `RxLiveSet` (None with ``error`` when unreadable)."""
-    from plen_driver.sources import SourceFrame
+    from plen_locate.sources import SourceFrame
 
     if args.bag is not None:
         raise ValueError("--method refocus reads RxLive export files, not --bag")
