@@ -84,6 +84,8 @@ INTRINSIC_UNITS = ("mm", "mm", "mm", "mm", "mm", "mm", "1/mm^2", "1/mm^4", "1/mm
 _FIRST_STAGE = ("focus_distance_mm", "B0", "B1", "B2", "k1", "d1")
 LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
 METHODS = ("trf", "lm")
+#: Smallest standard deviation of (v - 2) over a lens type's dots for its B_i to get its own start value.
+MIN_START_DEPTH_SPREAD = 0.2
 #: Fewest images the thesis used; fewer draws a coverage warning.
 RECOMMENDED_TARGETS = 8
 _FD_STEP = 1e-3  # central-difference step in scaled parameter units
@@ -436,35 +438,47 @@ def estimate_start_model(targets: Sequence[IndexedTarget], spacing_mm: float, fo
         If the virtual depths do not vary enough across the targets to separate B_L from
         the B_i (tilt the target or move it in depth).
     """
-    rows, values = [], []
+    depth_offset, types, image_distance = [], [], []
     for target in targets:
         magnification = _local_magnification(target, spacing_mm, sensor.pixel_size_mm)
         ok = np.isfinite(magnification)
-        p = target.points
-        design = np.zeros((int(ok.sum()), 1 + N_LENS_TYPES))
-        design[:, 0] = 1.0
-        design[np.arange(design.shape[0]), 1 + p.lens_type[ok]] = p.virtual_depth[ok] - 2.0
-        rows.append(design)
-        values.append(focal_length_mm * (1.0 + magnification[ok]))
-    design = np.concatenate(rows) if rows else np.zeros((0, 1 + N_LENS_TYPES))
-    image_distance = np.concatenate(values) if values else np.zeros(0)
-    present = [t for t in range(N_LENS_TYPES) if np.any(design[:, 1 + t] != 0.0)]
-    if not present:
-        raise ValueError("cannot estimate start values: no dot has grid neighbours in both directions")
-    columns = [0] + [1 + t for t in present]
+        depth_offset.append(target.points.virtual_depth[ok] - 2.0)
+        types.append(target.points.lens_type[ok])
+        image_distance.append(focal_length_mm * (1.0 + magnification[ok]))
+    depth_offset, types, image_distance = (np.concatenate(a) if a else np.zeros(0)
+                                           for a in (depth_offset, types, image_distance))
+    # a lens type whose dots hardly vary in depth cannot tell its B_i from B_L: it starts at the others' mean
+    present = [t for t in range(N_LENS_TYPES)
+               if np.count_nonzero(types == t) >= 3 and np.std(depth_offset[types == t]) >= MIN_START_DEPTH_SPREAD]
+    use = np.isin(types, present)
+    design = np.zeros((int(use.sum()), 1 + len(present)))
+    design[:, 0] = 1.0
+    for column, t in enumerate(present, start=1):
+        design[:, column] = np.where(types[use] == t, depth_offset[use], 0.0)
+    image_distance = image_distance[use]
     keep = np.ones(design.shape[0], dtype=bool)
-    for _ in range(2):
-        a = design[keep][:, columns]
+    separable = bool(present)
+    for _ in range(2 if separable else 0):
+        a = design[keep]
         norms = np.linalg.norm(a, axis=0)
-        solution, _, rank, singular = np.linalg.lstsq(a / norms, image_distance[keep], rcond=None)
-        if rank < len(columns) or singular[-1] < 1e-6 * singular[0]:
-            raise ValueError(
-                "cannot estimate start values: the dots' virtual depths do not vary enough to separate the "
-                "main-lens image distance from the micro-lens distances (use tilted targets at several depths)")
+        solution, _, rank, _ = np.linalg.lstsq(a / norms, image_distance[keep], rcond=None)
         solution = solution / norms
-        residual = image_distance - design[:, columns] @ solution
+        residual = image_distance - design @ solution
+        dof = int(keep.sum()) - design.shape[1]
+        if rank < design.shape[1] or dof < 1:
+            separable = False
+            break
+        # relative standard errors of B_L and the B_i
+        variance = float(np.sum(residual[keep] ** 2)) / dof
+        covariance = np.linalg.pinv(a.T @ a) / np.outer(norms, norms) * variance
+        relative = np.sqrt(np.maximum(np.diag(covariance), 0.0)) / np.abs(solution)
+        separable = bool(relative[0] < 0.02 and np.all(relative[1:] < 0.2))
         sigma = 1.4826 * np.median(np.abs(residual[keep] - np.median(residual[keep])))
         keep = np.abs(residual) <= 4.0 * max(sigma, 1e-12)
+    if not separable:
+        raise ValueError(
+            "cannot estimate start values: the dots' virtual depths do not vary enough to separate the "
+            "main-lens image distance from the micro-lens distances (use tilted targets at several depths)")
     image_distance_tcp = float(solution[0])
     distances = np.full(N_LENS_TYPES, np.nan)
     distances[present] = solution[1:]

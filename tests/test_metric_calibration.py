@@ -1,0 +1,192 @@
+"""Metric calibration core (thesis 3.4) against ground truth: exact synthetic dots with noise."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from plen_locate.camera import MetricModel
+from plen_locate.metric_calibration import (INTRINSIC_NAMES, FitOptions, TargetError, TargetPoints,
+                                            calibrate_metric, estimate_start_model, index_dot_grid, index_target,
+                                            plan_target_poses, plot_detected_vs_model, plot_residual_histograms,
+                                            simulate_target_points)
+from plen_locate.presets import get_preset
+
+SPACING_MM = {"macro_f2.4": 5.927, "micro_f26": 0.677}
+
+
+def _targets(preset_name, n_poses, seed, sigma_xy_px=0.3, sigma_v_relative=0.01, grid=(11, 11), max_tilt_deg=30.0):
+    preset = get_preset(preset_name)
+    rng = np.random.default_rng(seed)
+    targets = []
+    for k, (rotation, translation) in enumerate(plan_target_poses(preset.volume_mm, n_poses, max_tilt_deg, rng)):
+        points, _ = simulate_target_points(preset.metric, rotation, translation, SPACING_MM[preset_name], grid, rng,
+                                           sigma_xy_px, sigma_v_relative, (2.0, preset.max_virtual_depth),
+                                           source=f"pose{k}")
+        targets.append(index_target(points))
+    return preset, targets
+
+
+def _relative_errors(result, truth: MetricModel):
+    t_l = result.model.focus_distance_mm / truth.focus_distance_mm - 1.0
+    b = result.model.mla_sensor_distance_mm / truth.mla_sensor_distance_mm - 1.0
+    return t_l, b
+
+
+@pytest.mark.parametrize("preset_name", ["macro_f2.4", "micro_f26"])
+def test_recovers_known_parameters_from_noisy_dots(preset_name):
+    preset, targets = _targets(preset_name, 8, seed=3)
+    truth = preset.metric
+    result = calibrate_metric(targets, SPACING_MM[preset_name], truth.focal_length_mm, preset.calibration.sensor)
+    assert result.success
+    t_l, b = _relative_errors(result, truth)
+    assert abs(t_l) < 0.002 and np.all(np.abs(b) < 0.005), (t_l, b)
+    # the standard errors describe the actual errors
+    se = result.standard_errors
+    assert abs(result.model.focus_distance_mm - truth.focus_distance_mm) < 4 * se["focus_distance_mm"]
+    for i in range(3):
+        assert abs(result.model.mla_sensor_distance_mm[i] - truth.mla_sensor_distance_mm[i]) < 4 * se[f"B{i}"]
+    assert result.model.magnifying_conjugate == truth.magnifying_conjugate
+    # the fitted model maps points like the true one (in-plane to a few um, depth to a fraction of its noise)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(100, 1948, 200)
+    y = rng.uniform(100, 1948, 200)
+    v = rng.uniform(3.0, 7.0, 200)
+    types = rng.integers(0, 3, 200)
+    fitted = np.column_stack(result.model.image_to_object(x, y, v, types))
+    expected = np.column_stack(truth.image_to_object(x, y, v, types))
+    z_sigma = np.std(result.residual_mm[:, 2])
+    assert np.median(np.abs(fitted - expected)[:, 2]) < 0.2 * z_sigma
+    interval = result.residual_interval95_mm()
+    for axis in "xyz":
+        lo, hi = interval[axis]
+        assert lo < 0 < hi
+    assert result.warnings == []
+
+
+def test_noise_free_dots_give_the_true_model_exactly():
+    preset, targets = _targets("micro_f26", 6, seed=1, sigma_xy_px=0.0, sigma_v_relative=0.0)
+    truth = preset.metric
+    result = calibrate_metric(targets, SPACING_MM["micro_f26"], truth.focal_length_mm, preset.calibration.sensor)
+    fitted = dict(zip(INTRINSIC_NAMES, (result.model.focus_distance_mm, *result.model.mla_sensor_distance_mm)))
+    assert fitted["focus_distance_mm"] == pytest.approx(truth.focus_distance_mm, rel=1e-8)
+    np.testing.assert_allclose(result.model.mla_sensor_distance_mm, truth.mla_sensor_distance_mm, rtol=1e-8)
+    for name in ("x0_mm", "y0_mm", "k1", "k2", "d1", "d2", "dD"):
+        assert getattr(result.model, name) == pytest.approx(getattr(truth, name), rel=1e-5, abs=1e-9), name
+    assert np.max(np.abs(result.residual_mm)) < 1e-8
+
+
+def test_start_values_come_from_the_targets_alone():
+    preset, targets = _targets("macro_f2.4", 8, seed=5)
+    truth = preset.metric
+    start = estimate_start_model(targets, SPACING_MM["macro_f2.4"], truth.focal_length_mm, preset.calibration.sensor)
+    assert start.focus_distance_mm == pytest.approx(truth.focus_distance_mm, rel=0.01)
+    np.testing.assert_allclose(start.mla_sensor_distance_mm, truth.mla_sensor_distance_mm, rtol=0.05)
+    assert start.k1 == 0.0 and start.d1 == 0.0
+    # dots all at one virtual depth cannot separate B_L from the B_i
+    flat = []
+    for target in targets[:3]:
+        p = target.points
+        v = np.full(len(p), 4.0) + np.random.default_rng(0).normal(0, 0.01, len(p))
+        flat.append(replace(target, points=TargetPoints(p.x_px, p.y_px, v, p.lens_type, p.source)))
+    with pytest.raises(ValueError, match="do not vary enough"):
+        estimate_start_model(flat, SPACING_MM["macro_f2.4"], truth.focal_length_mm, preset.calibration.sensor)
+
+
+def test_standard_errors_shrink_with_more_poses():
+    preset, few = _targets("macro_f2.4", 4, seed=11)
+    _, many = _targets("macro_f2.4", 12, seed=11)
+    sensor, f = preset.calibration.sensor, preset.metric.focal_length_mm
+    se_few = calibrate_metric(few, SPACING_MM["macro_f2.4"], f, sensor).standard_errors
+    se_many = calibrate_metric(many, SPACING_MM["macro_f2.4"], f, sensor).standard_errors
+    for name in ("focus_distance_mm", "B0", "B1", "B2", "k1"):
+        assert se_many[name] < 0.8 * se_few[name], name
+
+
+def _perspective_image(ab, rng, spacing_px=120.0):
+    """Image of target points (a, b) of a tilted square grid (a homography) with 0.3 px jitter."""
+    h = np.array([[spacing_px * np.cos(0.2), -spacing_px * np.sin(0.2) * 0.85, 1000.0],
+                  [spacing_px * np.sin(0.2), spacing_px * np.cos(0.2) * 0.85, 1010.0],
+                  [2e-3, 1e-2, 1.0]])
+    projected = np.column_stack([ab, np.ones(len(ab))]) @ h.T
+    return projected[:, :2] / projected[:, 2:] + rng.normal(0, 0.3, (len(ab), 2))
+
+
+def _consistent_lattice(found_ab, true_ab):
+    """found = M true + c with M one of the 8 signed permutations."""
+    for m in (np.array(m) for m in ([[1, 0], [0, 1]], [[0, 1], [1, 0]])):
+        for signs in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+            mm = m * np.array(signs)[:, None]
+            offset = found_ab - true_ab @ mm.T
+            if np.all(offset == offset[0]):
+                return True
+    return False
+
+
+def test_grid_indexing_ignores_points_off_the_grid():
+    rng = np.random.default_rng(2)
+    a, b = np.meshgrid(np.arange(9) - 4, np.arange(9) - 4, indexing="ij")
+    grid_ab = np.column_stack([a.ravel(), b.ravel()])
+    grid_ab = np.delete(grid_ab, [5, 23, 40, 41, 66], axis=0)  # holes: undetected dots
+    grid_xy = _perspective_image(grid_ab, rng)
+    # clutter between grid points (half a step along a row, a column, a diagonal) and far away
+    half = grid_ab[::6] + np.array([[0.5, 0.0], [0.0, 0.5], [0.5, 0.5]])[np.arange(len(grid_ab[::6])) % 3]
+    far = _perspective_image(np.array([[-9.0, 0.0], [0.0, 11.0], [12.0, 12.0], [-10.0, -10.0]]), rng)
+    points = np.concatenate([grid_xy, _perspective_image(half, rng), far])
+    order = rng.permutation(len(points))
+    found_ab, on_grid = index_dot_grid(points[order])
+    is_grid = order < len(grid_xy)
+    np.testing.assert_array_equal(on_grid, is_grid)
+    assert _consistent_lattice(found_ab[on_grid], grid_ab[order[on_grid]])
+
+
+def test_index_target_merges_lens_types_and_names_bad_images():
+    preset = get_preset("macro_f2.4")
+    rng = np.random.default_rng(4)
+    rotation, translation = plan_target_poses(preset.volume_mm, 3, 25.0)[1]
+    points, true_ab = simulate_target_points(preset.metric, rotation, translation, 5.927, (9, 9), rng, source="img7")
+    target = index_target(points)
+    # one dot index per dot, shared by its lens types; the lattice is the true one
+    assert target.n_dots == len(np.unique(true_ab, axis=0))
+    assert len(target) == len(points) and target.n_ignored == 0
+    assert _consistent_lattice(target.grid_ab, true_ab)
+    with pytest.raises(TargetError, match="img7: no dots"):
+        index_target(TargetPoints(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, int), "img7"))
+    few = points.subset(np.flatnonzero(np.isin(true_ab, [[0, 0], [1, 0], [0, 1]]).all(axis=1)))
+    with pytest.raises(TargetError, match="img7: only"):
+        index_target(few)
+
+
+def test_robust_loss_resists_mislocated_dots():
+    preset, targets = _targets("macro_f2.4", 8, seed=8)
+    rng = np.random.default_rng(9)
+    corrupted = []
+    for target in targets:
+        p = target.points
+        v = p.virtual_depth.copy()
+        bad = rng.random(v.size) < 0.03
+        v[bad] *= rng.choice([0.85, 1.2], bad.sum())
+        corrupted.append(replace(target, points=TargetPoints(p.x_px, p.y_px, v, p.lens_type, p.source)))
+    truth, sensor = preset.metric, preset.calibration.sensor
+    robust = calibrate_metric(corrupted, 5.927, 85.0, sensor, options=FitOptions(loss="soft_l1"))
+    t_l, b = _relative_errors(robust, truth)
+    assert abs(t_l) < 0.002 and np.all(np.abs(b) < 0.005), (t_l, b)
+
+
+def test_fixed_parameters_and_coverage_warnings(tmp_path):
+    preset, targets = _targets("macro_f2.4", 4, seed=6, max_tilt_deg=3.0)
+    result = calibrate_metric(targets, 5.927, 85.0, preset.calibration.sensor,
+                              options=FitOptions(fixed=("k2", "d2"), method="trf"))
+    assert result.standard_errors["k2"] is None and result.model.k2 == 0.0 and result.model.d2 == 0.0
+    assert result.standard_errors["k1"] > 0
+    text = " ".join(result.warnings)
+    assert "only 4 target image(s)" in text and "tilted" in text
+    report = result.report()
+    assert report["parameters"]["k2"]["standard_error"] is None
+    assert len(report["targets"]) == 4 and report["targets"][0]["source"] == "pose0"
+    plot_residual_histograms(result, tmp_path / "h.png")
+    plot_detected_vs_model(result, tmp_path / "v.png")
+    assert (tmp_path / "h.png").stat().st_size > 10_000 and (tmp_path / "v.png").stat().st_size > 10_000
+    with pytest.raises(ValueError, match="unknown parameter"):
+        FitOptions(fixed=("T_L",))
+    with pytest.raises(ValueError, match="need at least 2"):
+        calibrate_metric(targets[:1], 5.927, 85.0, preset.calibration.sensor)
