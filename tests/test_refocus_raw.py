@@ -101,6 +101,16 @@ def test_depth_maps_and_total_focus_against_truth(scene):
         "images", "correlation", "groups", "depth_maps", "render"}
 
 
+def test_reused_outputs_equal_fresh_ones(scene):
+    setup, white, frames = scene
+    fresh = RawDepthEstimator(setup.calibration, white)
+    reused = RawDepthEstimator(setup.calibration, white, reuse_outputs=True)
+    reused.estimate(frames[0][0])  # leaves its writes behind, which the next frame must clear
+    a, b = fresh.estimate(frames[1][0]), reused.estimate(frames[1][0])
+    for name in ("total_focus", "depth_maps", "weight_maps"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
 def _score(table, truth):
     xyz = np.column_stack([table["x_mm"], table["y_mm"], table["z_mm"]])
     match = match_to_truth(xyz, truth.xyz_mm, 0.5, 3.0)

@@ -190,7 +190,7 @@ class RawDepthConfig:
     peak_threshold: float = 0.02
     peak_half_width_px: int = 2
     patch_radius_px: int = 2
-    epipolar_tolerance_px: float = 1.5
+    epipolar_tolerance_px: float = 1.0
     match_tolerance_px: float = 0.6
     min_correlation: float = 0.8
     min_sharpness: float = 0.04
@@ -279,11 +279,12 @@ class CorrelationEtcConfig:
         return replace(self, **changes)
 
 
-def config_from_mapping(cls, values: dict, source: str = "settings"):
+def config_from_mapping(cls, values: dict, source: str = "settings", base=None):
     """A `RefocusConfig`, `RawDepthConfig` or `CorrelationEtcConfig` from a name -> value mapping.
 
-    Unknown names and values of the wrong type raise ValueError naming ``source``; integers are
-    accepted for float settings.
+    The values replace those of ``base`` (default: the class's defaults). Unknown names and
+    values of the wrong type raise ValueError naming ``source``; integers are accepted for
+    float settings.
     """
     known = {f.name: f for f in fields(cls)}
     unknown = sorted(set(values) - set(known))
@@ -301,6 +302,13 @@ def config_from_mapping(cls, values: dict, source: str = "settings"):
             raise ValueError(f"{source}: {name} must be a number, got {value!r}")
         converted[name] = float(value) if isinstance(default, float) else value
     try:
-        return cls(**converted)
+        return replace(base, **converted) if base is not None else cls(**converted)
     except ValueError as error:
         raise ValueError(f"{source}: {error}") from None
+
+
+#: `RefocusConfig` of the refocus locator on plen's own depth maps (`RawRefocusLocator`): each
+#: group of micro-images writes its depth into a whole disc of `RawDepthConfig.depth_radius_px`
+#: (8 px: 201 pixels), so a particle's depth must hold at least 60 % of its circle of samples;
+#: a circle that catches only the rim of a disc is a wrong depth or a ghost.
+RAW_REFOCUS_CONFIG = RefocusConfig(min_depth_samples=120)

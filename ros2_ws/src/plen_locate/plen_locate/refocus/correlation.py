@@ -14,8 +14,8 @@ differencing 2D centroids (the thesis's chapter 8 proposal):
   restricted to the pixels that lie inside *both* micro-images' apertures. A particle cut by
   the aperture border is compared only on its visible part, so the best shift is not pulled
   towards the lens centre the way a centroid is.
-* Sub-pixel: three-point Gaussian fit (parabola where a value is not positive) across and
-  along the best shift; a best shift on the 3 x 3 border moves the window once and repeats.
+* Sub-pixel: 2D Gaussian fit (least-squares quadratic in the log) to the 3 x 3 correlation
+  values (`peak_of_grid`); a peak nearer another shift moves the grid there once and refits.
 * Confidence: the correlation peak value; links keep only mutual best candidates.
 
 All pairs of a frame are scored at once in chunks ((pairs, 9, P) float32 arrays).
@@ -162,19 +162,33 @@ def candidate_pairs(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, toler
     return np.concatenate(firsts), np.concatenate(seconds), np.concatenate(directions)
 
 
-def _three_point(minus, centre, plus):
-    """Sub-pixel offset of a peak from three samples: Gaussian fit, parabola where one is <= 0."""
+#: the shifts scored around a window centre, (dx, dy) row by row
+GRID_SHIFTS = np.array([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], dtype=np.int64)
+#: index of the zero shift and of its four neighbours in `GRID_SHIFTS`
+_CENTRE, _LEFT, _RIGHT, _UP, _DOWN = 4, 3, 5, 1, 7
+# least-squares fit of z = a + b x + c y + d x^2 + e x y + f y^2 to the nine grid values
+_QUADRATIC_FIT = np.linalg.pinv(np.column_stack([np.ones(9), GRID_SHIFTS[:, 0], GRID_SHIFTS[:, 1],
+                                                 GRID_SHIFTS[:, 0] ** 2, GRID_SHIFTS[:, 0] * GRID_SHIFTS[:, 1],
+                                                 GRID_SHIFTS[:, 1] ** 2]).astype(np.float64))
+
+
+def peak_of_grid(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel peak of correlation values on the 3 x 3 grid of shifts, by a 2D Gaussian fit.
+
+    ``values`` (M, 9) in `GRID_SHIFTS` order. The logarithm of the values (a Gaussian peak is
+    a quadratic in it) is fitted by least squares with a full quadratic, whose stationary
+    point is the peak; where a value is not positive the values themselves are fitted. Returns
+    the offsets (M, 2) [dx, dy] from the grid centre and whether the fit has a maximum (M,).
+    """
+    positive = np.all(values > 1e-3, axis=1)
+    z = np.where(positive[:, None], np.log(np.maximum(values, 1e-3)), values)
+    _, b, c, d, e, f = (_QUADRATIC_FIT @ z.T)
+    det = 4.0 * d * f - e * e
     with np.errstate(divide="ignore", invalid="ignore"):
-        positive = (minus > 0) & (centre > 0) & (plus > 0)
-        lm, lc, lp = (np.log(np.where(positive, a, 1.0)) for a in (minus, centre, plus))
-        gauss = (lm - lp) / (2.0 * (lm - 2.0 * lc + lp))
-        parabola = (minus - plus) / (2.0 * (minus - 2.0 * centre + plus))
-        offset = np.where(positive, gauss, parabola)
-    return np.clip(np.nan_to_num(offset), -0.5, 0.5)
-
-
-#: the shifts scored around a window centre: (dx, dy) of the centre and its four neighbours
-CROSS_SHIFTS = np.array([(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)], dtype=np.int64)
+        dx = (e * c - 2.0 * f * b) / det
+        dy = (e * b - 2.0 * d * c) / det
+    maximum = (d < 0) & (det > 0) & np.isfinite(dx) & np.isfinite(dy)
+    return np.column_stack([np.where(maximum, dx, 0.0), np.where(maximum, dy, 0.0)]), maximum
 
 
 def lens_type_map(owner: np.ndarray, lens_types: np.ndarray) -> np.ndarray:
@@ -202,9 +216,9 @@ class PatchCorrelator:
     apertures: a patch reaches at most into the adjacent micro-images, which are always of
     another type (same-type lenses are sqrt(3) pitches apart), so this is the lens's own
     aperture. Value and type travel packed in one complex64 per pixel (one gather per patch).
-    Each pair is scored at the five shifts of `CROSS_SHIFTS` (what the three-point sub-pixel
-    fits need); the (2r+3)^2 window is gathered once and the five shifted sub-windows are taken
-    from it with one precomputed index table, so every product is over contiguous memory.
+    Each pair is scored at the nine shifts of `GRID_SHIFTS` (what the 2D sub-pixel fit
+    needs); the (2r+3)^2 window is gathered once and the shifted sub-windows are taken from it
+    with one precomputed index table, so every product is over contiguous memory.
     """
 
     def __init__(self, image: np.ndarray, type_map: np.ndarray, patch_radius_px: int,
@@ -224,9 +238,9 @@ class PatchCorrelator:
         self.window_offsets = (ey * self.width + ex).ravel()
         yy, xx = np.mgrid[0:side, 0:side]
         self.shift_index = np.concatenate([((yy + 1 + sy) * big + (xx + 1 + sx)).ravel()
-                                           for sx, sy in CROSS_SHIFTS])
+                                           for sx, sy in GRID_SHIFTS])
         self.n_pixels = side * side
-        self.margin = r + 5  # windows (rounded guide, moved twice) stay on the sensor this far from the edge
+        self.margin = r + 4  # windows (rounded guide, moved once) stay on the sensor this far from the edge
 
     @staticmethod
     def packed_types(type_map: np.ndarray) -> np.ndarray:
@@ -246,24 +260,26 @@ class PatchCorrelator:
         return self._gather(base, self.template_offsets, lens_type)
 
     def score(self, template: np.ndarray, template_mask: np.ndarray, centre_xy: np.ndarray,
-              lens_type: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Correlation (M, 5) and overlap (M, 5) of templates with windows at `CROSS_SHIFTS`.
+              lens_type: np.ndarray, template_energy: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Correlation (M, 9) at `GRID_SHIFTS` and overlap (M,) at the centre of templates with windows.
 
-        ``centre_xy`` (M, 2) int is the window centre (the candidate's position for shift 0).
+        ``centre_xy`` (M, 2) int is the window centre (the candidate's position for shift 0);
+        ``template_energy`` the squared template values (computed when not given).
         """
         m = centre_xy.shape[0]
         base = centre_xy[:, 1].astype(np.int64) * self.width + centre_xy[:, 0]
         window, window_mask = self._gather(base, self.window_offsets, lens_type)
-        shape = (m, CROSS_SHIFTS.shape[0], self.n_pixels)
+        shape = (m, GRID_SHIFTS.shape[0], self.n_pixels)
         shifted = np.take(window, self.shift_index, axis=1).reshape(shape)
         shifted_mask = np.take(window_mask, self.shift_index, axis=1).reshape(shape)
+        squared = template * template if template_energy is None else template_energy
         numerator = np.einsum("mp,msp->ms", template, shifted)
-        template_energy = np.einsum("mp,msp->ms", template * template, shifted_mask)
+        template_part = np.einsum("mp,msp->ms", squared, shifted_mask)
         np.square(shifted, out=shifted)
-        window_energy = np.einsum("mp,msp->ms", template_mask, shifted)
-        overlap = np.einsum("mp,msp->ms", template_mask, shifted_mask)
+        window_part = np.einsum("mp,msp->ms", template_mask, shifted)
+        overlap = np.einsum("mp,mp->m", template_mask, shifted_mask[:, _CENTRE])
         with np.errstate(invalid="ignore", divide="ignore"):
-            correlation = numerator / np.sqrt(template_energy * window_energy)
+            correlation = numerator / np.sqrt(template_part * window_part)
         return np.where(np.isfinite(correlation), correlation, -1.0), overlap
 
 
@@ -313,6 +329,7 @@ def correlate_candidates(image: np.ndarray, type_map: np.ndarray, peaks_xy: np.n
     correlator = PatchCorrelator(image, type_map, patch_radius_px, packed)
     image_type = graph.types[lens]
     templates, template_masks = correlator.templates(peaks_xy, image_type)
+    energies = templates * templates
     shift = np.zeros((m, 2), dtype=np.int64)
     correlation = np.full(m, -1.0)
     sharpness = np.zeros(m)
@@ -320,31 +337,32 @@ def correlate_candidates(image: np.ndarray, type_map: np.ndarray, peaks_xy: np.n
     offset = np.zeros((m, 2))
     centre = peaks_xy[first] + np.rint(guide[second] - guide[first]).astype(np.int64)
     pending = np.arange(m)
-    for attempt in range(3):
+    for attempt in range(2):
         moved = []
         for chunk in np.array_split(pending, max(1, int(np.ceil(pending.size / _CHUNK_PAIRS)))):
             if chunk.size == 0:
                 continue
-            c, o = correlator.score(templates[first[chunk]], template_masks[first[chunk]],
-                                    centre[chunk] + shift[chunk], image_type[second[chunk]])
-            best = np.argmax(c, axis=1)
-            rows = np.arange(chunk.size)
-            correlation[chunk] = c[rows, best]
-            overlap[chunk] = o[rows, best].astype(np.int64)
-            at_centre = best == 0
-            r = rows[at_centre]
-            offset[chunk[at_centre], 0] = _three_point(c[r, 1], c[r, 0], c[r, 2])
-            offset[chunk[at_centre], 1] = _three_point(c[r, 3], c[r, 0], c[r, 4])
-            sharpness[chunk[at_centre]] = np.minimum(c[r, 0] - 0.5 * (c[r, 1] + c[r, 2]),
-                                                     c[r, 0] - 0.5 * (c[r, 3] + c[r, 4]))
-            if attempt < 2:
-                # a neighbour of the centre correlates better: centre the window there, look again
-                # (pairs that correlate poorly even at their best shift are not followed further)
-                moving = ~at_centre & (correlation[chunk] >= min_correlation)
-                shift[chunk[moving]] += CROSS_SHIFTS[best[moving]]
+            rows = first[chunk]
+            c, o = correlator.score(templates[rows], template_masks[rows], centre[chunk] + shift[chunk],
+                                    image_type[second[chunk]], energies[rows])
+            peak, has_peak = peak_of_grid(c)
+            correlation[chunk] = c[:, _CENTRE]
+            overlap[chunk] = o.astype(np.int64)
+            offset[chunk] = peak
+            sharpness[chunk] = np.minimum(c[:, _CENTRE] - 0.5 * (c[:, _LEFT] + c[:, _RIGHT]),
+                                          c[:, _CENTRE] - 0.5 * (c[:, _UP] + c[:, _DOWN]))
+            far = ~has_peak | (np.abs(peak).max(axis=1) > 0.6)
+            if attempt == 0:
+                # the peak lies nearer another shift: centre the grid there and fit again
+                # (pairs that correlate poorly everywhere are not followed further)
+                moving = far & (c.max(axis=1) >= min_correlation)
+                step = np.where(has_peak[:, None], np.clip(np.rint(peak), -1, 1),
+                                GRID_SHIFTS[np.argmax(c, axis=1)]).astype(np.int64)
+                shift[chunk[moving]] += step[moving]
                 moved.append(chunk[moving])
             else:
-                correlation[chunk[~at_centre]] = -1.0  # no peak within reach
+                # still no peak near the grid centre: none within reach
+                correlation[chunk[~has_peak | (np.abs(peak).max(axis=1) > 1.0)]] = -1.0
         pending = np.concatenate(moved) if moved else pending[:0]
         if pending.size == 0:
             break

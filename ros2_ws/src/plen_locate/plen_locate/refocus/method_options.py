@@ -17,9 +17,9 @@ def settings(items: list[str], option: str) -> dict:
     return values
 
 
-def config_of(cls, items: list[str], option: str):
-    """A settings dataclass from ``option`` items (unknown names and bad values raise ValueError)."""
-    return config_from_mapping(cls, settings(items, option), source=option)
+def config_of(cls, items: list[str], option: str, base=None):
+    """A settings dataclass from ``option`` items over ``base`` (unknown names and bad values raise ValueError)."""
+    return config_from_mapping(cls, settings(items, option), source=option, base=base)
 
 
 def add_refocus_settings(group, option: str = "--refocus-set") -> None:

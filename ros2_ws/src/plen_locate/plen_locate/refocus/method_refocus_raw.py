@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 
 from plen_locate.locate_methods import LocateMethod
-from plen_locate.refocus.config import RawDepthConfig, RefocusConfig
+from plen_locate.refocus.config import RAW_REFOCUS_CONFIG, RawDepthConfig, RefocusConfig
 from plen_locate.refocus.method_options import config_of
 from plen_locate.refocus.raw_depth import RawRefocusLocator
 
@@ -26,7 +26,7 @@ def _build(args: argparse.Namespace, calibration) -> RawRefocusLocator:
     if not args.white:
         raise ValueError("--method refocus-raw needs --white WHITE (repeat for several white images)")
     raw = config_of(RawDepthConfig, args.raw_depth_set, "--raw-depth-set")
-    refocus = config_of(RefocusConfig, args.refocus_set, "--refocus-set")
+    refocus = config_of(RefocusConfig, args.refocus_set, "--refocus-set", base=RAW_REFOCUS_CONFIG)
     return RawRefocusLocator(calibration, load_white(args.white), raw, refocus)
 
 

@@ -32,7 +32,7 @@ from plen_locate.camera import N_LENS_TYPES
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, bandpass, find_peaks, full_scale_of
 from plen_locate.etc.lenses import LensGraph
 from plen_locate.refocus.association import disc_offsets
-from plen_locate.refocus.config import RawDepthConfig, RefocusConfig
+from plen_locate.refocus.config import RAW_REFOCUS_CONFIG, RawDepthConfig, RefocusConfig
 from plen_locate.refocus.correlation import (CorrelationLinks, PatchCorrelator, correlate_candidates,
                                              lens_owner_map, lens_type_map, mutual_best)
 
@@ -120,6 +120,10 @@ class RawDepthEstimator:
     white : (H, W) array
         Averaged white image of the same set-up.
     config : RawDepthConfig, optional
+    reuse_outputs : bool
+        Write every frame's outputs into the same arrays, clearing only what the previous frame
+        wrote (saves the page faults of ~100 MB of fresh memory per frame); the returned
+        `RefocusInputs` are then valid only until the next `estimate` call.
 
     Raises
     ------
@@ -127,7 +131,8 @@ class RawDepthEstimator:
         No micro-lens calibration, or a white image whose size differs from the sensor's.
     """
 
-    def __init__(self, calibration, white: np.ndarray, config: RawDepthConfig | None = None):
+    def __init__(self, calibration, white: np.ndarray, config: RawDepthConfig | None = None,
+                 reuse_outputs: bool = False):
         if calibration.microlens is None:
             raise ValueError("the calibration has no microlens section: run calibrate_mla first")
         self.config = cfg = config or RawDepthConfig()
@@ -149,6 +154,8 @@ class RawDepthEstimator:
         self.edge_px = max(int(cfg.patch_radius_px) + 5, cfg.peak_half_width_px + 1, self.centroid.reach_px + 1)
         self._render_dx, self._render_dy = disc_offsets(cfg.render_radius_px)
         self._depth_dx, self._depth_dy = disc_offsets(cfg.depth_radius_px)
+        self.reuse_outputs = bool(reuse_outputs)
+        self._outputs: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_links: CorrelationLinks | None = None
@@ -220,6 +227,18 @@ class RawDepthEstimator:
         return RefocusInputs(total_focus, depth_maps, weight_maps)
 
     # ---- outputs --------------------------------------------------------------------------
+    def _output(self, name: str, size: int, written: np.ndarray) -> np.ndarray:
+        """A zeroed flat float32 output of ``size``; reused outputs clear only their last writes."""
+        if not self.reuse_outputs:
+            return np.zeros(size, dtype=np.float32)
+        array, previous = self._outputs.get(name, (None, None))
+        if array is None or array.size != size:
+            array = np.zeros(size, dtype=np.float32)
+        else:
+            array[previous] = 0.0
+        self._outputs[name] = (array, written)
+        return array
+
     def _discs(self, virtual_xy: np.ndarray, dx: np.ndarray, dy: np.ndarray):
         """Flat output pixels (V, P) of a disc around each point, and whether they are on the sensor."""
         base = np.rint(virtual_xy).astype(np.int64)
@@ -237,9 +256,9 @@ class RawDepthEstimator:
         px, py, on = self._discs(group_xy, self._depth_dx, self._depth_dy)
         flat = (types.astype(np.int64)[:, None] * n_pixels + py * self.width_px + px)[on]
         value = np.broadcast_to(v.astype(np.float32)[:, None], on.shape)[on]
-        depth = np.zeros(N_LENS_TYPES * n_pixels, dtype=np.float32)
+        depth = self._output("depth", N_LENS_TYPES * n_pixels, flat)
         np.maximum.at(depth, flat, value)
-        weight = np.zeros(N_LENS_TYPES * n_pixels, dtype=np.float32)
+        weight = self._output("weight", N_LENS_TYPES * n_pixels, flat)
         wins = value == depth[flat]
         weight[flat[wins]] = np.broadcast_to(confidence.astype(np.float32)[:, None], on.shape)[on][wins]
         shape = (N_LENS_TYPES, self.height_px, self.width_px)
@@ -253,9 +272,8 @@ class RawDepthEstimator:
         different groups overlap the brighter rendering is kept.
         """
         n_pixels = self.width_px * self.height_px
-        focus = np.zeros(n_pixels, dtype=np.float32)
         if groups.image.size == 0:
-            return focus.reshape(self.height_px, self.width_px)
+            return self._output("focus", n_pixels, np.zeros(0, np.int64)).reshape(self.height_px, self.width_px)
         order = np.argsort(groups.group, kind="stable")
         image, group = groups.image[order], groups.group[order]
         c = centres[image].astype(np.float32)
@@ -279,7 +297,9 @@ class RawDepthEstimator:
         px = base[rendered, :1] + self._render_dx.astype(np.int32)[None, :]
         py = base[rendered, 1:] + self._render_dy.astype(np.int32)[None, :]
         on = (px >= 0) & (px < self.width_px) & (py >= 0) & (py < self.height_px) & (views > 0)
-        np.maximum.at(focus, (py * np.int32(self.width_px) + px)[on], value[on])
+        flat = (py * np.int32(self.width_px) + px)[on]
+        focus = self._output("focus", n_pixels, flat)
+        np.maximum.at(focus, flat, value[on])
         return focus.reshape(self.height_px, self.width_px)
 
 
@@ -409,16 +429,17 @@ class RawRefocusLocator:
         As for `RawDepthEstimator`.
     raw : RawDepthConfig, optional
     refocus : RefocusConfig, optional
-        Settings of the locator on the estimated total focus (output scale 1, sensor pixels).
+        Settings of the locator on the estimated total focus (output scale 1, sensor pixels);
+        default `RAW_REFOCUS_CONFIG`.
     """
 
     def __init__(self, calibration, white: np.ndarray, raw: RawDepthConfig | None = None,
                  refocus: RefocusConfig | None = None):
         from plen_locate.refocus.locator import RefocusLocator
 
-        self.estimator = RawDepthEstimator(calibration, white, raw)
-        self.locator = RefocusLocator(calibration, refocus)
-        self.last_inputs: RefocusInputs | None = None
+        self.estimator = RawDepthEstimator(calibration, white, raw, reuse_outputs=True)
+        self.locator = RefocusLocator(calibration, refocus or RAW_REFOCUS_CONFIG)
+        self.last_inputs: RefocusInputs | None = None  # valid until the next frame
         self.last_timing_ms: dict[str, float] = {}
 
     def locate(self, frame: np.ndarray) -> np.ndarray:
