@@ -1,0 +1,118 @@
+"""The live graph as processes: throughput with 1 and 2 locators, and a soak for memory growth.
+
+    eval "$(./plen env 2>/dev/null)"
+    python benchmarks/bench_graph.py scale [--particles 1000] [--frames 30] [--repeat 4]
+    python benchmarks/bench_graph.py soak [--total 5000]
+
+scale: replay (rate 0, flow-controlled by /plen/tracks) -> etc_node x N -> tracker_node on a
+synthetic recording; frames/s from the first to the last TrackArray, and frames lost.
+soak: the same graph with one locator over ``--total`` frames (a short recording replayed in
+passes); resident memory (RSS) of every process sampled each second; growth = last minute's
+median minus the median of the minute after warm-up.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from plen_driver.demo import Graph, Probe, spin_for, start_probe
+
+TRACKS = "/plen/tracks"
+
+
+def make_recording(path: Path, particles: int, frames: int) -> Path:
+    from plen_locate.synth.recording import RecordingConfig, write_recording
+
+    if not (path / "recording.yaml").exists():
+        write_recording(path, RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=particles,
+                                              n_frames=frames, fps=30.0, seed=5, fmt="mcap"), jobs=os.cpu_count())
+    return path
+
+
+def rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as status:
+        for line in status:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_rss: bool = False):
+    probe = Probe()
+    node, executor = start_probe(probe)
+    graph = Graph(results, dict(os.environ))
+    rss: dict[str, list[tuple[float, float]]] = {}
+    try:
+        graph.start("tracker_node", "plen_track", "tracker_node", frame_period_s=1 / 30)
+        for i in range(shards):
+            graph.start(f"etc_node_{i}", "plen_locate", "etc_node", calibration_file=str(recording / "calibration.yaml"),
+                        white_images=str(recording / "white.png"), shard_index=i, shard_count=shards,
+                        shard_period_s=1 / 30, qos_depth=max(10, 4 * shards))
+        spin_for(executor, 3.0)
+        graph.start("replay_node", "plen_driver", "replay_node", source=str(recording / "bag"), rate=0.0,
+                    repeat=repeat, wait_for_subscribers=shards + 1, flow_control_topic=TRACKS,
+                    max_in_flight=2 * shards + 2, flow_control_timeout_s=30.0)
+        started = time.monotonic()
+        next_sample = started
+        while graph.alive("replay_node"):
+            spin_for(executor, 0.2)
+            if sample_rss and time.monotonic() >= next_sample:
+                next_sample += 1.0
+                for name, proc in graph.procs.items():
+                    if proc.poll() is None:
+                        rss.setdefault(name, []).append((time.monotonic() - started, rss_mb(proc.pid)))
+        spin_for(executor, 5.0, until=lambda: len(probe.tracks_arrival) >= len(probe.image_arrival))
+    finally:
+        graph.stop_all()
+        node.destroy_node()
+        import rclpy
+        rclpy.try_shutdown()
+    arrivals = sorted(probe.tracks_arrival.values())
+    fps = (len(arrivals) - 1) / (arrivals[-1] - arrivals[0]) if len(arrivals) > 1 else float("nan")
+    return len(probe.image_arrival), len(probe.tracks_arrival), fps, rss
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("mode", choices=("scale", "soak"))
+    parser.add_argument("--particles", type=int, default=1000)
+    parser.add_argument("--frames", type=int, default=30, help="frames of the recording")
+    parser.add_argument("--repeat", type=int, default=4, help="passes over it (scale)")
+    parser.add_argument("--total", type=int, default=5000, help="frames through the graph (soak)")
+    parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "plen_bench_graph")
+    args = parser.parse_args()
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.mode == "scale":
+            recording = make_recording(args.cache / f"rec_{args.particles}p_{args.frames}f", args.particles,
+                                       args.frames)
+            print(f"graph throughput, {args.particles} particles/frame, {args.frames * args.repeat} frames, "
+                  f"2048x2048 mono8, {os.cpu_count()} cores")
+            print("| locator processes | frames in | frames tracked | frames/s |")
+            print("| ---: | ---: | ---: | ---: |")
+            for shards in (1, 2):
+                results = Path(tmp) / f"s{shards}"
+                (results / "logs").mkdir(parents=True)
+                sent, tracked, fps, _ = run_graph(recording, shards, args.repeat, results)
+                print(f"| {shards} | {sent} | {tracked} | {fps:.2f} |", flush=True)
+        else:
+            recording = make_recording(args.cache / "rec_soak_100p_20f", 100, 20)
+            results = Path(tmp) / "soak"
+            (results / "logs").mkdir(parents=True)
+            sent, tracked, fps, rss = run_graph(recording, 1, args.total // 20, results, sample_rss=True)
+            print(f"soak: {sent} frames replayed, {tracked} tracked, {fps:.1f} frames/s")
+            print("| process | RSS after warm-up (MB) | RSS at the end (MB) | growth (MB) |")
+            print("| --- | ---: | ---: | ---: |")
+            for name, samples in sorted(rss.items()):
+                values = [v for t, v in samples]
+                early = statistics.median(values[10:70] or values)
+                late = statistics.median(values[-60:])
+                print(f"| {name} | {early:.1f} | {late:.1f} | {late - early:+.1f} |")
+
+
+if __name__ == "__main__":
+    main()
