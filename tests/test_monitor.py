@@ -11,7 +11,7 @@ from test_replay import write_image_bag
 
 def status(frames_in: int, frames_out: int, level=DiagnosticStatus.OK, message="ok"):
     values = {"frames_in": frames_in, "frames_out": frames_out, "skipped_total": 0, "input_rate_hz": "30.00",
-              "expected_rate_hz": "30.00", "processing_ms_median": "12.00", "particles_per_frame": 998}
+              "expected_rate_hz": "30.00", "processing_ms_median": "12.00", "particles": 998}
     return DiagnosticStatus(name="/etc_node", level=level, message=message,
                             values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
 
@@ -22,7 +22,7 @@ def test_growing_backlog_warns_and_a_steady_one_does_not():
     lines = warnings({"/etc_node": steady, "/tracker_node": behind})
     assert lines == ["WARNING /tracker_node is falling behind: backlog 5 -> 40 frames"]
     line = format_line("/etc_node", steady, now_s=1.0)
-    assert "OK" in line and "frames 100/100" in line and "particles_per_frame 998" in line
+    assert "OK" in line and "frames 100/100" in line and "particles 998" in line
     assert "STALE" in format_line("/etc_node", steady, now_s=10.0)
     warn = StageState(status(10, 10, DiagnosticStatus.WARN, "skipped 3 since last report"), 0.0)
     assert warnings({"/etc_node": warn}) == ["WARNING /etc_node: skipped 3 since last report"]

@@ -21,7 +21,7 @@ from plen_locate.common.diagnostics import DIAGNOSTICS_TOPIC
 from plen_locate.common.qos import diagnostics_qos
 
 LEVELS = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
-SHOWN_VALUES = ("particles_per_frame", "active_tracks", "queue_depth", "reorder_depth")
+SHOWN_VALUES = ("particles", "tracks", "pending_sets", "reordered_frames", "reconnects")
 
 
 @dataclass
