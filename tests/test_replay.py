@@ -202,3 +202,21 @@ def test_repeat_passes_continue_the_stamps(nodes, tmp_path):
     got = [r["stamp_ns"] for r in received]
     assert got == [stamps[0] + 10_000_000 * k for k in range(15)], replay_log
     assert [r["sha256"] for r in received] == [digest(f) for f in frames] * 3
+
+
+def test_bag_with_a_missing_or_foreign_topic_is_named_and_counted(nodes, tmp_path):
+    from plen_locate.bags import write_bag
+
+    store = typestore()
+    string = store.types["std_msgs/msg/String"]
+    write_bag(tmp_path / "foreign", {TOPIC: "std_msgs/msg/String", "/other": "std_msgs/msg/String"},
+              ((TOPIC if i % 2 else "/other", i, string(data=f"not a frame {i}")) for i in range(6)))
+    replay = nodes.start("plen_driver", "replay_node", ros_args=(
+        "-p", f"source:={tmp_path / 'foreign'}", "-p", "wait_for_subscribers:=0"))
+    assert replay.wait(30) == 0
+    log = nodes.log_of(replay)
+    assert log.count("is not sensor_msgs/msg/Image") == 3 and "0 frames published, 3 skipped" in log, log
+    replay = nodes.start("plen_driver", "replay_node", ros_args=(
+        "-p", f"source:={tmp_path / 'foreign'}", "-p", "bag_topic:=/plen/missing", "-p", "wait_for_subscribers:=0"))
+    assert replay.wait(30) == 0
+    assert "no messages on topic /plen/missing" in nodes.log_of(replay)

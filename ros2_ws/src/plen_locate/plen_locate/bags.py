@@ -81,6 +81,8 @@ def read_messages(path: str | os.PathLike, topics: Sequence[str] | None = None) 
         try:
             with AnyReader([bag], default_typestore=typestore()) as reader:
                 connections = [c for c in reader.connections if topics is None or c.topic in topics]
+                if not connections:  # rosbags reads every connection when given none
+                    continue
                 for connection, log_time, rawdata in reader.messages(connections=connections):
                     yield BagMessage(connection.topic, connection.msgtype, int(log_time), bytes(rawdata))
         except (AnyReaderError, OSError, ValueError, KeyError, IndexError) as error:
