@@ -16,8 +16,9 @@ Methods:
   outliers and ghost depths), thesis 3.2;
 * ``refocus-raw``: `RawRefocusLocator`, the refocus locator on plen's own depth maps and total
   focus estimated from the raw frame.
-The large particles use larger image-space radii for the refocus methods (`LARGE`); the ETC
-methods keep their defaults.
+The large particles use larger image-space radii for the refocus methods (`LARGE`, and for
+refocus-raw a 7 x 7 correlation template and a lower total-focus peak threshold, since its
+renderings of large particles are dimmer); the ETC methods keep their defaults.
 
 Scoring (`plen_locate.evaluation`, as bench_etc_accuracy): one-to-one matching inside 0.5 mm
 in-plane and 3 mm in depth; located = matched / true particles in view; "seen" counts only
@@ -108,7 +109,7 @@ def main(argv=None):
     rxlive = {False: RefocusLocator(calibration, RefocusConfig()), True: RefocusLocator(calibration, RefocusConfig(**LARGE))}
     raw = {False: RawRefocusLocator(calibration, white),
            True: RawRefocusLocator(calibration, white, LARGE_RAW,
-                                   RAW_REFOCUS_CONFIG.with_updates(**LARGE, min_depth_samples=270))}
+                                   RAW_REFOCUS_CONFIG.with_updates(**LARGE, min_depth_samples=270, peak_threshold=0.02))}
 
     def methods(large: bool):
         """Name -> locate(frame) of every method; a frame is (raw image, truth, RxLive-style outputs)."""
@@ -133,7 +134,7 @@ def main(argv=None):
                 print(line(name, n, size, all_particles, seen, cpu))
     print("\nRawDepthEstimator.estimate per 2048 x 2048 frame (1x particles), CPU ms, median over frames "
           "(after one warm-up frame):")
-    estimator = RawDepthEstimator(calibration, white)
+    estimator = RawDepthEstimator(calibration, white, reuse_outputs=True)
     for n in args.densities:
         frames = frames_by_case[(n, "1x")]
         estimator.estimate(frames[0][0])
