@@ -20,7 +20,7 @@ from plen_driver.camera import PIXEL_FORMATS, Acquirer, CameraError, CameraStrea
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
 from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import ns_to_stamp
 
@@ -48,8 +48,6 @@ class CameraNode(PlenNode):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.settings = declare_parameters(self, PARAMS)
-        for name in unknown_overrides(self, PARAMS):
-            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
         self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
         s = self.settings
         acquirer = acquirer or HarvesterAcquirer(s["cti_path"], s["serial_number"], s["exposure_us"],

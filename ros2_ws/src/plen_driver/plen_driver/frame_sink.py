@@ -14,7 +14,7 @@ from sensor_msgs.msg import Image
 
 from plen_locate.common.images import ImageFormatError, image_to_array
 from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import stamp_to_ns
 
@@ -36,8 +36,6 @@ class FrameSink(PlenNode):
         self._log = None
         self.settings: dict = {}
         self.settings = declare_parameters(self, PARAMS)
-        for name in unknown_overrides(self, PARAMS):
-            self.get_logger().error(f"unknown parameter '{name}' ignored")
         self.add_on_set_parameters_callback(validator(PARAMS))
         self.received = 0
         self.bad = 0

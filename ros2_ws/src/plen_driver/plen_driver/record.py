@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from plen_locate.bags import SegmentedBagWriter
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 
 PARAMS = (
@@ -54,8 +54,6 @@ class RecordNode(PlenNode):
         super().__init__("record")
         self.writer: SegmentedBagWriter | None = None
         self.config = RecordConfig(**declare_parameters(self, PARAMS))
-        for name in unknown_overrides(self, PARAMS):
-            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
         self.add_on_set_parameters_callback(validator(PARAMS))
         if not self.config.output:
             raise ValueError("parameter 'output' is empty: give the recording directory to create")

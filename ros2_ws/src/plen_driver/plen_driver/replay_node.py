@@ -27,7 +27,7 @@ from plen_locate.bags import BagError
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
 from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 
 NS_PER_S = 1_000_000_000
@@ -117,8 +117,6 @@ class ReplayNode(PlenNode):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.config = ReplayConfig(**declare_parameters(self, PARAMS))
-        for name in unknown_overrides(self, PARAMS):
-            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
         self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
         if not self.config.source:
             raise ValueError("parameter 'source' is empty: give an image directory or a bag")

@@ -24,7 +24,7 @@ from plen_locate.common.clouds import array_to_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
 from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.presets import PRESETS
 from plen_locate.synth.flows import FLOW_NAMES
@@ -100,8 +100,6 @@ class SimNode(PlenNode):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.config = SimConfig(**declare_parameters(self, PARAMS))
-        for name in unknown_overrides(self, PARAMS):
-            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
         self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
         if self.config.bit_depth not in (8, 16):
             raise ValueError(f"parameter 'bit_depth' must be 8 or 16, got {self.config.bit_depth}")

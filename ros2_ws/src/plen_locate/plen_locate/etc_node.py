@@ -35,7 +35,7 @@ from plen_locate.common.clouds import PARTICLE_DTYPE, array_to_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import ImageFormatError, image_to_array
 from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import stamp_to_ns
 from plen_locate.etc.config import CONFIG_RANGES, NODE_ONLY_PARAMETERS, BestEstimate, BorderMode, EtcConfig, \
@@ -183,8 +183,6 @@ class EtcNode(PlenNode):
     def __init__(self, qos: QoSProfile | None = None):
         super().__init__("etc_node")
         values = declare_parameters(self, PARAMS)
-        for name in unknown_overrides(self, PARAMS):
-            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
         self.config = EtcNodeConfig.from_parameters(values)
         self._values = dict(values)
         self.calibration = load_calibration(self.config.calibration_file)

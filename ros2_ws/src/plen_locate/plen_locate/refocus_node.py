@@ -39,7 +39,7 @@ from plen_locate.common.clouds import array_to_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import DEPTH_ENCODINGS, ENCODINGS, ImageFormatError, image_to_array
 from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import stamp_to_ns
 from plen_locate.etc_node import shard_of, table_to_points
@@ -166,8 +166,6 @@ class RefocusNode(PlenNode):
     def __init__(self, qos: QoSProfile | None = None):
         super().__init__("refocus_node")
         values = declare_parameters(self, PARAMS)
-        for name in unknown_overrides(self, PARAMS):
-            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
         self.config = RefocusNodeConfig.from_parameters(values)
         self._values = dict(values)
         self.calibration = load_calibration(self.config.calibration_file)

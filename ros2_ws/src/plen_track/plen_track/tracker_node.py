@@ -32,7 +32,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from plen_locate.common.clouds import CloudFormatError, cloud_to_array
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, unknown_overrides, validator
+from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import ns_to_stamp, stamp_to_ns
 from plen_msgs.msg import TrackArray
@@ -124,8 +124,6 @@ class TrackerNode(PlenNode):
     def __init__(self, qos: QoSProfile | None = None):
         super().__init__("tracker_node")
         values = declare_parameters(self, PARAMS)
-        for name in unknown_overrides(self, PARAMS):
-            self.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(p.name for p in PARAMS)})")
         self.config = TrackerNodeConfig.from_parameters(values)
         self._values = dict(values)
         self.add_on_set_parameters_callback(validator(PARAMS, self._apply))

@@ -57,8 +57,12 @@ class ParamSpec:
 def declare_parameters(node: Node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
     """Declare every spec on ``node`` and return the values in effect (overrides applied).
 
-    Raises `ValueError` for an override outside its choices (ranges and types rclpy checks).
+    Overrides naming a parameter the node does not have are logged as one error each (they are
+    most likely misspelt). Raises `ValueError` for an override outside its choices (ranges and
+    types rclpy checks).
     """
+    for name in unknown_overrides(node, specs):
+        node.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(s.name for s in specs)})")
     values = {}
     for spec in specs:
         value = node.declare_parameter(spec.name, spec.default, spec.descriptor()).value
