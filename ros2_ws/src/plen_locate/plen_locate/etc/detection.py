@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from plen_locate.etc.kernels import centroid_kernel
+
 #: percentile of the white image that defines its bright level (robust to hot pixels)
 WHITE_REFERENCE_PERCENTILE = 99.5
 
@@ -239,6 +241,9 @@ class CentroidWindow:
         self.dx = dx[keep].astype(np.float32)
         self.dy = dy[keep].astype(np.float32)
         self.hard = ((self.dx ** 2 + self.dy ** 2) <= self.radius_px ** 2 + 1e-6).astype(np.float32)
+        self._dx = self.dx.astype(np.float64)
+        self._dy = self.dy.astype(np.float64)
+        self._hard = self.hard.astype(np.float64)
 
     def __call__(self, image: np.ndarray, peaks_xy: np.ndarray, lens_centres_px: np.ndarray | None = None,
                  aperture_radius_px: float | None = None) -> Centroids:
@@ -256,86 +261,30 @@ class CentroidWindow:
             aperture-symmetric window for peaks near the border.
         """
         height, width = image.shape
+        peaks_xy = np.asarray(peaks_xy, dtype=np.int64).reshape(-1, 2)
         n = peaks_xy.shape[0]
         if n == 0:
             z = np.zeros(0)
             return Centroids(np.zeros((0, 2)), z, z, np.zeros(0, bool), z)
-        f32 = np.float32
+        reach = self.reach_px
+        if (peaks_xy.min(axis=0) < reach).any() or peaks_xy[:, 0].max() >= width - reach \
+                or peaks_xy[:, 1].max() >= height - reach:
+            raise ValueError(f"CentroidWindow: peaks must lie at least {reach} px inside the "
+                             f"{width}x{height} px image")
+        if image.dtype not in (np.float32, np.float64):
+            image = image.astype(np.float32)
         aperture = lens_centres_px is not None and aperture_radius_px is not None
         if aperture:
-            # peak position relative to its lens centre; rows near the border first, so that
-            # they are one contiguous slice below
-            rx = (peaks_xy[:, 0] - lens_centres_px[:, 0]).astype(f32)
-            ry = (peaks_xy[:, 1] - lens_centres_px[:, 1]).astype(f32)
-            distance = np.hypot(rx, ry)
-            near = distance + f32(self.radius_px + 1.5) > aperture_radius_px
-            order = np.argsort(~near, kind="stable")
-            peaks_xy, rx, ry, distance = peaks_xy[order], rx[order], ry[order], distance[order]
-            n_near = int(near.sum())
-            cut = distance + self.radius_px > aperture_radius_px
+            centres = np.asarray(lens_centres_px, dtype=np.float64)
+            rel_x = np.ascontiguousarray(peaks_xy[:, 0] - centres[:, 0])
+            rel_y = np.ascontiguousarray(peaks_xy[:, 1] - centres[:, 1])
         else:
-            order, n_near = None, 0
-            cut = np.zeros(n, dtype=bool)
-        offsets = (self.dy.astype(np.int64) * width + self.dx.astype(np.int64))
-        base = peaks_xy[:, 1].astype(np.int64) * width + peaks_xy[:, 0]
-        values = np.take(image.ravel(), base[:, None] + offsets[None, :])   # (K, P) float32
-        weights = values * self.hard
-        ox, oy, mass = self._moments(weights)
-        kept = np.ones(n, dtype=f32)
-        if n_near:
-            edge = f32(aperture_radius_px + 0.5)
-            near_x = rx[:n_near, None] + self.dx[None, :]
-            near_y = ry[:n_near, None] + self.dy[None, :]
-            # fraction of each pixel inside the aperture (linear across the rim pixel)
-            coverage = np.clip(edge - np.sqrt(near_x * near_x + near_y * near_y), 0.0, 1.0)
-        window = np.empty_like(values)
-        scratch = np.empty_like(values)
-        for iteration in range(max(self.refine_iterations, 2 if n_near else 0)):
-            # rows clear of the border are done after the configured passes; the others need
-            # two for the symmetric window to settle
-            rows = n if iteration < self.refine_iterations else n_near
-            w, t = window[:rows], scratch[:rows]
-            np.subtract(self.dx[None, :], ox[:rows, None], out=w)
-            np.multiply(w, w, out=w)
-            np.subtract(self.dy[None, :], oy[:rows, None], out=t)
-            np.multiply(t, t, out=t)
-            np.add(w, t, out=w)
-            np.sqrt(w, out=w)
-            np.subtract(f32(self.radius_px + 0.5), w, out=w)
-            np.clip(w, 0.0, 1.0, out=w)
-            np.multiply(w, values[:rows], out=w)
-            if n_near:
-                # mirror of each pixel through the current estimate, relative to the lens centre:
-                # 2 (r + o) - (r + d) = r + 2 o - d
-                wn = w[:n_near]
-                full = wn.sum(axis=1)
-                mx = (rx[:n_near] + 2 * ox[:n_near])[:, None] - self.dx[None, :]
-                my = (ry[:n_near] + 2 * oy[:n_near])[:, None] - self.dy[None, :]
-                np.multiply(mx, mx, out=mx)
-                np.multiply(my, my, out=my)
-                np.add(mx, my, out=mx)
-                np.sqrt(mx, out=mx)
-                np.subtract(edge, mx, out=mx)
-                np.clip(mx, 0.0, 1.0, out=mx)
-                np.minimum(mx, coverage, out=mx)
-                np.multiply(wn, mx, out=wn)
-                kept[:n_near] = wn.sum(axis=1) / np.where(full > 0, full, 1.0)
-            ox_new, oy_new, mass_new = self._moments(w)
-            ox[:rows], oy[:rows], mass[:rows] = ox_new, oy_new, mass_new
-            weights = window if rows == n else weights
-            if rows < n:
-                weights[:rows] = w
-        safe = np.where(mass > 0, mass, 1.0)
-        spread = weights @ (self.dx ** 2 + self.dy ** 2) / safe - (ox ** 2 + oy ** 2)
-        size = np.sqrt(np.maximum(spread, 0.0))
-        xy = np.column_stack([peaks_xy[:, 0] + ox.astype(np.float64), peaks_xy[:, 1] + oy.astype(np.float64)])
-        result = Centroids(xy, mass.astype(np.float64), size.astype(np.float64), cut, kept.astype(np.float64))
-        if order is not None:
-            result = result.subset(np.argsort(order))
-        return result
-
-    def _moments(self, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """First moments (offsets from the peak pixel) and mass of weighted window rows."""
-        mass = weights.sum(axis=1)
-        safe = np.where(mass > 0, mass, 1.0)
-        return weights @ self.dx / safe, weights @ self.dy / safe, mass
+            rel_x = rel_y = np.zeros(n)
+        x, y = np.empty(n), np.empty(n)
+        mass, size, kept = np.empty(n), np.empty(n), np.empty(n)
+        cut = np.empty(n, dtype=bool)
+        centroid_kernel(np.ascontiguousarray(image).reshape(-1), width, np.ascontiguousarray(peaks_xy[:, 0]),
+                        np.ascontiguousarray(peaks_xy[:, 1]), rel_x, rel_y, self._dx, self._dy, self._hard,
+                        self.radius_px, self.refine_iterations, aperture,
+                        float(aperture_radius_px) if aperture else 0.0, x, y, mass, size, cut, kept)
+        return Centroids(np.column_stack([x, y]), mass, size, cut, kept)

@@ -6,9 +6,9 @@ For a virtual point p at virtual depth v, its image in the lens centred at c is
 of eq. 17 measures the deviation) with an along-baseline length fixed by v (used here for the
 valid depth range and for the consistency of the three edges of a triangle).
 
-All steps work on every particle image at once: images are sorted by lens, candidate pairs
-are generated for the six same-type neighbour lenses with index arithmetic, and the best
-candidate per (image, direction) is chosen by one lexsort. Links are kept only when mutual
+Images are sorted by lens once; a compiled loop (`kernels.epipolar_kernel`) visits, for every
+image and each forward direction, the images of the same-type neighbour lens and keeps the
+best candidate per (image, direction). Links are kept only when mutual
 (each image is the other's best in that lens), which makes the ETC triangles of the lattice
 enumerable from a single vertex: triangle (L, L+n_k, L+n_{k+1}) for k in {0, 1} visits every
 lens triangle exactly once.
@@ -21,6 +21,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from plen_locate.etc.kernels import epipolar_kernel
 from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph
 
 
@@ -66,7 +67,7 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
     L_e of a pair is ``|t_q - t_p|`` with ``t = o x e_k`` (the offsets' component across the
     baseline) and the along-baseline disparity is ``|E_k| + (o_q - o_p) . e_k``. Images are
     grouped by lens once (a counting sort); the candidates of each image are all images of
-    the neighbour lens (a few at most), expanded with index arithmetic. Only the three forward
+    the neighbour lens (a few at most), visited in a compiled loop. Only the three forward
     directions are searched, each pair serving both of its ends.
     """
     k_images = xy_px.shape[0]
@@ -75,45 +76,16 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
     disparity = np.full((k_images, N_DIRECTIONS), np.nan)
     if k_images == 0:
         return EpipolarLinks(partner, distance, disparity)
+    lens = np.ascontiguousarray(lens, dtype=np.int64)
     offset_x = xy_px[:, 0] - graph.centres_x[lens]
     offset_y = xy_px[:, 1] - graph.centres_y[lens]
     order = np.argsort(lens, kind="stable")
     count = np.bincount(lens, minlength=graph.n_lenses)
     start = np.cumsum(count) - count
-    for k in range(3):
-        length = float(np.hypot(*graph.direction_vectors_px[k]))
-        ex, ey = graph.direction_vectors_px[k] / length
-        t = offset_x * ey - offset_y * ex
-        a = offset_x * ex + offset_y * ey
-        neighbour = graph.neighbours[lens, k]
-        n = np.where(neighbour >= 0, count[np.maximum(neighbour, 0)], 0)
-        total = int(n.sum())
-        if total == 0:
-            continue
-        p = np.repeat(np.arange(k_images), n)
-        first = np.cumsum(n) - n
-        q = order[np.repeat(start[np.maximum(neighbour, 0)] - first, n) + np.arange(total)]
-        le = np.abs(t[q] - t[p])
-        along = length + a[q] - a[p]
-        ok = ((le <= tolerance_px)
-              & (along >= (1.0 - 1.0 / virtual_depth_min) * length - tolerance_px)
-              & (along <= (1.0 - 1.0 / virtual_depth_max) * length + tolerance_px))
-        p, q, le, along = p[ok], q[ok], le[ok], along[ok]
-        if p.size == 0:
-            continue
-        # p is ascending: the best candidate of each p is the minimum of its run
-        run_start = np.flatnonzero(np.concatenate([[True], p[1:] != p[:-1]]))
-        run_min = np.minimum.reduceat(le, run_start)
-        forward = le == np.repeat(run_min, np.diff(np.append(run_start, le.size)))
-        best_of_q = np.full(k_images, np.inf)
-        np.minimum.at(best_of_q, q, le)
-        backward = le == best_of_q[q]
-        mutual = forward & backward
-        p, q, le, along = p[mutual], q[mutual], le[mutual], along[mutual]
-        back = k + 3
-        partner[p, k], partner[q, back] = q, p
-        distance[p, k], distance[q, back] = le, le
-        disparity[p, k], disparity[q, back] = along, along
+    vectors = np.asarray(graph.direction_vectors_px, dtype=np.float64)
+    epipolar_kernel(offset_x, offset_y, lens, order, start, count, np.ascontiguousarray(graph.neighbours),
+                    np.ascontiguousarray(vectors[:3, 0]), np.ascontiguousarray(vectors[:3, 1]), float(tolerance_px),
+                    float(virtual_depth_min), float(virtual_depth_max), partner, distance, disparity)
     return EpipolarLinks(partner, distance, disparity)
 
 

@@ -15,6 +15,7 @@ import numpy as np
 from plen_locate.etc.completion import complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, bandpass, find_peaks, full_scale_of
+from plen_locate.etc.kernels import warm_up
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
 from plen_locate.etc.lenses import LensGraph
 from plen_locate.etc.merge import Clusters, choose, cluster_estimates, weighted_mean
@@ -127,6 +128,8 @@ class EtcLocator:
         self.inner_window = (CentroidWindow(self.config.crowded_radius_px, self.config.centroid_refine_iterations)
                              if self.config.crowded_radius_px else None)
         self.edge_px = max(self.window.reach_px, self.config.peak_half_width_px) + 1
+        # compile (or load the cached) kernels now, not on the first frame
+        warm_up()
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_images: ParticleImages | None = None

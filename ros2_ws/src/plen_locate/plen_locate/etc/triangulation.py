@@ -3,7 +3,7 @@
 The image of a virtual point p (pixels) at virtual depth v in the lens centred at c is
 ``x = c + (p - c) / v``. With ``u = 1/v`` and ``q = p u`` this is linear in (q, u):
 ``x - c = q - u c``, so the least-squares fit of the image-space residuals is a linear problem,
-solved here for all groups at once. Centring each group's lens centres on their weighted mean
+solved here for all groups at once (one compiled pass over the views, `kernels`). Centring each group's lens centres on their weighted mean
 makes its 3x3 normal matrix diagonal, so the solution is a handful of bincounts:
 
     u = -sum w (d . b) / sum w |d|^2,   q' = sum w b / sum w,   p = q'/u + c_mean,
@@ -16,6 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from plen_locate.etc.kernels import triangulate_kernel
 
 
 @dataclass(frozen=True)
@@ -59,26 +61,15 @@ def triangulate(group: np.ndarray, n_groups: int, xy_px: np.ndarray, centres_px:
     weight : (M,) float64, optional
         Non-negative weight of each view (1 by default; 0 leaves a view out).
     """
+    group = np.ascontiguousarray(group, dtype=np.int64)
     m = group.size
-    w = np.ones(m) if weight is None else np.asarray(weight, dtype=np.float64)
-    sw = np.bincount(group, w, minlength=n_groups)
-    safe_sw = np.where(sw > 0, sw, 1.0)
-    c_mean = np.stack([np.bincount(group, w * centres_px[:, 0], minlength=n_groups),
-                       np.bincount(group, w * centres_px[:, 1], minlength=n_groups)], axis=1) / safe_sw[:, None]
-    d = centres_px - c_mean[group]
-    b = xy_px - centres_px
-    dd = np.bincount(group, w * (d[:, 0] ** 2 + d[:, 1] ** 2), minlength=n_groups)
-    db = np.bincount(group, w * (d[:, 0] * b[:, 0] + d[:, 1] * b[:, 1]), minlength=n_groups)
-    qx = np.bincount(group, w * b[:, 0], minlength=n_groups) / safe_sw
-    qy = np.bincount(group, w * b[:, 1], minlength=n_groups) / safe_sw
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.where(dd > 0, -db / dd, np.nan)
-        good = np.isfinite(u) & (u > 0)
-        u = np.where(good, u, np.nan)
-        p = np.stack([qx / u, qy / u], axis=1) + c_mean
-        v = 1.0 / u
-    predicted = np.stack([qx, qy], axis=1)[group] - u[group, None] * d
-    residual = np.hypot(*(b - predicted).T)
-    rms = np.sqrt(np.bincount(group, w * residual ** 2, minlength=n_groups) / safe_sw)
-    n_views = np.bincount(group, (w > 0).astype(np.float64), minlength=n_groups).astype(np.int64)
-    return Triangulation(p, v, residual, rms, n_views)
+    w = np.ones(m) if weight is None else np.ascontiguousarray(weight, dtype=np.float64)
+    xy_px = np.asarray(xy_px, dtype=np.float64)
+    centres_px = np.asarray(centres_px, dtype=np.float64)
+    p_x, p_y, v, rms = (np.empty(n_groups) for _ in range(4))
+    n_views = np.empty(n_groups, dtype=np.int64)
+    residual = np.empty(m)
+    triangulate_kernel(group, int(n_groups), np.ascontiguousarray(xy_px[:, 0]), np.ascontiguousarray(xy_px[:, 1]),
+                       np.ascontiguousarray(centres_px[:, 0]), np.ascontiguousarray(centres_px[:, 1]), w,
+                       p_x, p_y, v, residual, rms, n_views)
+    return Triangulation(np.column_stack([p_x, p_y]), v, residual, rms, n_views)

@@ -1,0 +1,244 @@
+"""Compiled (numba) loops of the ETC locator: the per-peak and per-view work numpy cannot batch well.
+
+Each kernel is a plain loop over peaks, views or images that does what the numpy formulation
+did with (K, P) temporaries, gathers and bincounts, in one pass and without allocations per
+item. They are private to `plen_locate.etc`; the public functions (`CentroidWindow`,
+`triangulate`, `epipolar_links`) keep their signatures and results. ``cache=True`` stores the
+compiled code next to this file (``__pycache__``); `warm_up` compiles or loads every kernel so
+that a locator pays it when it is built, not on its first frame.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+# fastmath: lets the per-pixel min/max/sqrt loops vectorise (all values are finite)
+@njit(cache=True, nogil=True, fastmath=True)
+def centroid_kernel(flat, width, peaks_x, peaks_y, rel_x, rel_y, dx, dy, hard, radius_px, refine_iterations,
+                    use_aperture, aperture_radius_px, out_x, out_y, out_mass, out_size, out_cut, out_kept):
+    """Eq. (15)-(16) centroids with the soft refine window and the aperture-symmetric weights.
+
+    ``flat``: the band-passed image, raveled (row-major), ``width`` px wide. See `plen_locate.etc.detection.CentroidWindow` for the method. ``rel_x/rel_y``: peak pixel
+    minus its lens centre (used only with ``use_aperture``). Outputs are written in place:
+    centroid [x, y] in px, mass, RMS size px, cut flag and kept fraction.
+    """
+    n = peaks_x.size
+    p = dx.size
+    step = np.empty(p, np.int64)
+    for j in range(p):
+        step[j] = int(dy[j]) * width + int(dx[j])
+    values = np.empty(p, np.float64)
+    weights = np.empty(p, np.float64)
+    coverage = np.empty(p, np.float64)
+    soft_edge = radius_px + 0.5
+    rim = aperture_radius_px + 0.5
+    r2 = np.empty(p, np.float64)
+    for j in range(p):
+        r2[j] = dx[j] * dx[j] + dy[j] * dy[j]
+    for k in range(n):
+        x0 = peaks_x[k]
+        y0 = peaks_y[k]
+        s = 0.0
+        sx = 0.0
+        sy = 0.0
+        base = y0 * width + x0
+        for j in range(p):
+            value = np.float64(flat[base + step[j]])
+            values[j] = value
+            w = value * hard[j]
+            weights[j] = w
+            s += w
+            sx += w * dx[j]
+            sy += w * dy[j]
+        safe = s if s > 0 else 1.0
+        ox = sx / safe
+        oy = sy / safe
+        mass = s
+        near = False
+        cut = False
+        if use_aperture:
+            distance = math.hypot(rel_x[k], rel_y[k])
+            near = distance + radius_px + 1.5 > aperture_radius_px
+            cut = distance + radius_px > aperture_radius_px
+            if near:
+                for j in range(p):
+                    ex = rel_x[k] + dx[j]
+                    ey = rel_y[k] + dy[j]
+                    coverage[j] = min(max(rim - math.sqrt(ex * ex + ey * ey), 0.0), 1.0)
+        iterations = refine_iterations
+        if near and iterations < 2:
+            # the symmetric window needs two passes to settle
+            iterations = 2
+        kept = 1.0
+        for _ in range(iterations):
+            full = 0.0
+            for j in range(p):
+                ex = dx[j] - ox
+                ey = dy[j] - oy
+                w = min(max(soft_edge - math.sqrt(ex * ex + ey * ey), 0.0), 1.0) * values[j]
+                weights[j] = w
+                full += w
+            if near:
+                # mirror of each pixel through the current estimate, relative to the lens centre
+                mx = rel_x[k] + 2.0 * ox
+                my = rel_y[k] + 2.0 * oy
+                for j in range(p):
+                    ex = mx - dx[j]
+                    ey = my - dy[j]
+                    mirror = min(max(rim - math.sqrt(ex * ex + ey * ey), 0.0), 1.0)
+                    weights[j] *= min(mirror, coverage[j])
+            s = 0.0
+            sx = 0.0
+            sy = 0.0
+            for j in range(p):
+                w = weights[j]
+                s += w
+                sx += w * dx[j]
+                sy += w * dy[j]
+            if near:
+                kept = s / (full if full > 0 else 1.0)
+            safe = s if s > 0 else 1.0
+            ox = sx / safe
+            oy = sy / safe
+            mass = s
+        safe = mass if mass > 0 else 1.0
+        second = 0.0
+        for j in range(p):
+            second += weights[j] * r2[j]
+        spread = second / safe - (ox * ox + oy * oy)
+        out_x[k] = x0 + ox
+        out_y[k] = y0 + oy
+        out_mass[k] = mass
+        out_size[k] = math.sqrt(spread) if spread > 0 else 0.0
+        out_cut[k] = cut
+        out_kept[k] = kept
+
+
+@njit(cache=True, nogil=True)
+def triangulate_kernel(group, n_groups, x, y, cx, cy, w, p_x, p_y, v, residual, rms, n_views):
+    """Weighted image-space least squares of every group (see `plen_locate.etc.triangulation`)."""
+    m = group.size
+    sw = np.zeros(n_groups)
+    mean_x = np.zeros(n_groups)
+    mean_y = np.zeros(n_groups)
+    for i in range(m):
+        g = group[i]
+        sw[g] += w[i]
+        mean_x[g] += w[i] * cx[i]
+        mean_y[g] += w[i] * cy[i]
+    for g in range(n_groups):
+        safe = sw[g] if sw[g] > 0 else 1.0
+        mean_x[g] /= safe
+        mean_y[g] /= safe
+    dd = np.zeros(n_groups)
+    db = np.zeros(n_groups)
+    qx = np.zeros(n_groups)
+    qy = np.zeros(n_groups)
+    count = np.zeros(n_groups, np.int64)
+    for i in range(m):
+        g = group[i]
+        ddx = cx[i] - mean_x[g]
+        ddy = cy[i] - mean_y[g]
+        bx = x[i] - cx[i]
+        by = y[i] - cy[i]
+        dd[g] += w[i] * (ddx * ddx + ddy * ddy)
+        db[g] += w[i] * (ddx * bx + ddy * by)
+        qx[g] += w[i] * bx
+        qy[g] += w[i] * by
+        if w[i] > 0:
+            count[g] += 1
+    u = np.empty(n_groups)
+    for g in range(n_groups):
+        safe = sw[g] if sw[g] > 0 else 1.0
+        qx[g] /= safe
+        qy[g] /= safe
+        ug = -db[g] / dd[g] if dd[g] > 0 else np.nan
+        if not ug > 0:
+            ug = np.nan
+        u[g] = ug
+        p_x[g] = qx[g] / ug + mean_x[g]
+        p_y[g] = qy[g] / ug + mean_y[g]
+        v[g] = 1.0 / ug
+        n_views[g] = count[g]
+    square = np.zeros(n_groups)
+    for i in range(m):
+        g = group[i]
+        ex = (x[i] - cx[i]) - (qx[g] - u[g] * (cx[i] - mean_x[g]))
+        ey = (y[i] - cy[i]) - (qy[g] - u[g] * (cy[i] - mean_y[g]))
+        r = math.hypot(ex, ey)
+        residual[i] = r
+        square[g] += w[i] * r * r
+    for g in range(n_groups):
+        safe = sw[g] if sw[g] > 0 else 1.0
+        rms[g] = math.sqrt(square[g] / safe)
+
+
+@njit(cache=True, nogil=True)
+def epipolar_kernel(offset_x, offset_y, lens, order, start, count, neighbours, direction_x, direction_y,
+                    tolerance_px, depth_min, depth_max, partner, distance, disparity):
+    """Best mutual epipolar partners in the three forward directions (see `epipolar_links`).
+
+    ``order``: image indices sorted by lens; ``start``/``count``: each lens's run in it.
+    Writes ``partner``, ``distance`` and ``disparity`` ((K, 6), pre-filled with -1 / NaN).
+    """
+    k_images = lens.size
+    best_p = np.empty(k_images)
+    best_q = np.empty(k_images)
+    t = np.empty(k_images)
+    a = np.empty(k_images)
+    for k in range(3):
+        length = math.hypot(direction_x[k], direction_y[k])
+        ex = direction_x[k] / length
+        ey = direction_y[k] / length
+        low = (1.0 - 1.0 / depth_min) * length - tolerance_px
+        high = (1.0 - 1.0 / depth_max) * length + tolerance_px
+        for i in range(k_images):
+            t[i] = offset_x[i] * ey - offset_y[i] * ex
+            a[i] = offset_x[i] * ex + offset_y[i] * ey
+            best_p[i] = np.inf
+            best_q[i] = np.inf
+        for pass_ in range(2):
+            for i in range(k_images):
+                nb = neighbours[lens[i], k]
+                if nb < 0:
+                    continue
+                for s in range(start[nb], start[nb] + count[nb]):
+                    q = order[s]
+                    le = abs(t[q] - t[i])
+                    along = length + a[q] - a[i]
+                    if le > tolerance_px or along < low or along > high:
+                        continue
+                    if pass_ == 0:
+                        if le < best_p[i]:
+                            best_p[i] = le
+                        if le < best_q[q]:
+                            best_q[q] = le
+                    elif le == best_p[i] and le == best_q[q]:
+                        partner[i, k] = q
+                        partner[q, k + 3] = i
+                        distance[i, k] = le
+                        distance[q, k + 3] = le
+                        disparity[i, k] = along
+                        disparity[q, k + 3] = along
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel for the argument types the locator uses."""
+    image = np.zeros(256, np.float32)
+    one_i = np.array([8], np.int64)
+    one_f = np.zeros(1)
+    dx = np.array([0.0, 1.0], np.float32)
+    f = np.zeros(1)
+    centroid_kernel(image, 16, one_i, one_i, one_f, one_f, dx, dx, dx, 1.0, 1, True, 5.0,
+                    f.copy(), f.copy(), f.copy(), f.copy(), np.zeros(1, np.bool_), f.copy())
+    group = np.zeros(3, np.int64)
+    xy = np.arange(3.0)
+    out = [np.zeros(1) for _ in range(5)]
+    triangulate_kernel(group, 1, xy, xy, xy, xy, np.ones(3), *out, np.zeros(1, np.int64))
+    lens = np.zeros(1, np.int64)
+    epipolar_kernel(one_f, one_f, lens, lens, lens, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
+                    np.ones(3), np.ones(3), 0.5, 2.0, 12.0, np.full((1, 6), -1, np.int64),
+                    np.zeros((1, 6)), np.zeros((1, 6)))
