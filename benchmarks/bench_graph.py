@@ -19,7 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from plen_driver.demo import Graph, Probe, spin_for, start_probe
+from plen_driver.demo import Probe, spin_for, start_probe
+from plen_driver.processes import NodeProcesses
 
 TRACKS = "/plen/tracks"
 
@@ -44,25 +45,25 @@ def rss_mb(pid: int) -> float:
 def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_rss: bool = False):
     probe = Probe()
     node, executor = start_probe(probe)
-    graph = Graph(results, dict(os.environ))
+    graph = NodeProcesses(dict(os.environ), results / "logs")
     rss: dict[str, list[tuple[float, float]]] = {}
     try:
-        graph.start("tracker_node", "plen_track", "tracker_node", frame_period_s=1 / 30)
+        graph.start("plen_track", "tracker_node", params=dict(frame_period_s=1 / 30))
         for i in range(shards):
-            graph.start(f"etc_node_{i}", "plen_locate", "etc_node", calibration_file=str(recording / "calibration.yaml"),
-                        white_images=str(recording / "white.png"), shard_index=i, shard_count=shards,
-                        shard_period_s=1 / 30, qos_depth=max(10, 4 * shards))
+            graph.start("plen_locate", "etc_node", name=f"etc_node_{i}", params=dict(
+                calibration_file=str(recording / "calibration.yaml"), white_images=str(recording / "white.png"),
+                shard_index=i, shard_count=shards, shard_period_s=1 / 30, qos_depth=max(10, 4 * shards)))
         spin_for(executor, 3.0)
-        graph.start("replay_node", "plen_driver", "replay_node", source=str(recording / "bag"), rate=0.0,
-                    repeat=repeat, wait_for_subscribers=shards + 1, flow_control_topic=TRACKS,
-                    max_in_flight=2 * shards + 2, flow_control_timeout_s=30.0)
+        replay = graph.start("plen_driver", "replay_node", params=dict(
+            source=str(recording / "bag"), rate=0.0, repeat=repeat, wait_for_subscribers=shards + 1,
+            flow_control_topic=TRACKS, max_in_flight=2 * shards + 2, flow_control_timeout_s=30.0))
         started = time.monotonic()
         next_sample = started
-        while graph.alive("replay_node"):
+        while replay.poll() is None:
             spin_for(executor, 0.2)
             if sample_rss and time.monotonic() >= next_sample:
                 next_sample += 1.0
-                for name, proc in graph.procs.items():
+                for name, proc, _ in graph.procs:
                     if proc.poll() is None:
                         rss.setdefault(name, []).append((time.monotonic() - started, rss_mb(proc.pid)))
         spin_for(executor, 5.0, until=lambda: len(probe.tracks_arrival) >= len(probe.image_arrival))

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -11,56 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from plen_driver.processes import NodeProcesses, executable  # noqa: F401 - executable re-exported to the tests
+
 REPO = Path(__file__).resolve().parents[1]
-
-
-def executable(package: str, name: str) -> str:
-    """The file `ros2 run package name` starts: <prefix>/lib/<package>/<name> from the ament index."""
-    from ament_index_python.packages import get_package_prefix
-
-    path = Path(get_package_prefix(package)) / "lib" / package / name
-    assert os.access(path, os.X_OK), f"{path} is not an executable"
-    return str(path)
-
-
-class NodeProcesses:
-    """Starts node processes in one test's ROS domain and stops them all at teardown."""
-
-    def __init__(self, env: dict[str, str], log_dir: Path):
-        self.env = env
-        self.log_dir = log_dir
-        self._procs: list[tuple[subprocess.Popen, Path]] = []
-
-    def start(self, package: str, name: str, *args: str, ros_args: tuple[str, ...] = ()) -> subprocess.Popen:
-        log = self.log_dir / f"{name}-{len(self._procs)}.log"
-        cmd = [executable(package, name), *args]
-        if ros_args:
-            cmd += ["--ros-args", *ros_args]
-        proc = subprocess.Popen(cmd, env=self.env, stdout=log.open("wb"), stderr=subprocess.STDOUT,
-                                start_new_session=True)
-        self._procs.append((proc, log))
-        return proc
-
-    def log_of(self, proc: subprocess.Popen) -> str:
-        for p, log in self._procs:
-            if p is proc:
-                return log.read_text(errors="replace")
-        raise KeyError(proc)
-
-    def stop(self, proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
-        """SIGINT, as Ctrl-C would, then SIGKILL if it does not end in time; returns the exit code."""
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
-        return proc.returncode
-
-    def stop_all(self) -> None:
-        for proc, _ in self._procs:
-            self.stop(proc)
 
 
 def _domain_for(nodeid: str) -> int:

@@ -83,7 +83,7 @@ def test_a_thousand_frames_reach_the_tracker_exactly_once(nodes, recording, rclp
     _, replay = start_graph(nodes, recording, repeat=50, counter=counter)
     assert counter.spin_until(lambda: replay.poll() is not None, 240), nodes.log_of(replay)[-2000:]
     counter.spin_until(lambda: len(counter.tracks) >= 1000 and "/tracker_node" in counter.diagnostics, 10)
-    logs = "\n".join(nodes.log_of(p)[-1500:] for p, _ in nodes._procs)
+    logs = "\n".join(nodes.log_of(p)[-1500:] for _, p, _ in nodes.procs)
     assert len(counter.particles) == 1000 and set(counter.particles.values()) == {1}, logs
     assert len(counter.tracks) == 1000 and set(counter.tracks.values()) == {1}
     assert counter.tracks.keys() == counter.particles.keys()
@@ -111,7 +111,7 @@ def test_locator_and_tracker_restarts_are_survived_and_reported(nodes, recording
     assert counter.spin_until(
         lambda: int(counter.diagnostics.get("/tracker_node", {}).get("skipped.gap_frames", 0)) > 0, 10), \
         counter.diagnostics.get("/tracker_node")
-    tracker = [p for p in nodes._procs if "tracker_node" in p[1].name][0][0]
+    tracker = nodes.named("tracker_node")
     tracker.send_signal(signal.SIGKILL)
     tracker.wait(10)
     after_locator = len(counter.tracks)

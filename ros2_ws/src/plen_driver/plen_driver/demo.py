@@ -16,15 +16,15 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import signal
 import struct
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from plen_driver.processes import NodeProcesses
 
 NS_PER_S = 1_000_000_000
 IMAGE_TOPIC, PARTICLES_TOPIC, TRACKS_TOPIC = "/plen/image_raw", "/plen/particles", "/plen/tracks"
@@ -33,13 +33,6 @@ IMAGE_TOPIC, PARTICLES_TOPIC, TRACKS_TOPIC = "/plen/image_raw", "/plen/particles
 def cache_dir() -> Path:
     """Where generated recordings are kept: $PLEN_CACHE_DIR, else ~/.cache/plen."""
     return Path(os.environ.get("PLEN_CACHE_DIR", Path.home() / ".cache" / "plen"))
-
-
-def executable(package: str, name: str) -> str:
-    """The file `ros2 run package name` would start."""
-    from ament_index_python.packages import get_package_prefix
-
-    return str(Path(get_package_prefix(package)) / "lib" / package / name)
 
 
 def ensure_recording(args) -> Path:
@@ -129,42 +122,6 @@ def spin_for(executor, seconds: float, until=lambda: False) -> bool:
     return until()
 
 
-class Graph:
-    """The node processes of one run, logs in the results directory."""
-
-    def __init__(self, results: Path, env: dict[str, str]):
-        self.results, self.env = results, env
-        self.procs: dict[str, subprocess.Popen] = {}
-
-    def start(self, name: str, package: str, exe: str, **params) -> None:
-        cmd = [executable(package, exe), "--ros-args", "-r", f"__node:={name}"]
-        for key, value in params.items():
-            if isinstance(value, bool):
-                value = str(value).lower()
-            cmd += ["-p", f"{key}:={value}"]
-        log = (self.results / "logs" / f"{name}.log").open("wb")
-        self.procs[name] = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT,
-                                            start_new_session=True)
-
-    def alive(self, name: str) -> bool:
-        return self.procs[name].poll() is None
-
-    def stop(self, name: str, timeout_s: float = 15.0) -> int:
-        proc = self.procs[name]
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
-        return proc.returncode
-
-    def stop_all(self) -> None:
-        for name in list(self.procs):
-            self.stop(name)
-
-
 def percentile_ms(values: list[float], q: float) -> float:
     return float(np.percentile(values, q) * 1e3) if values else float("nan")
 
@@ -206,30 +163,30 @@ def main(argv: list[str] | None = None) -> int:
 
     probe = Probe()
     node, executor = start_probe(probe)
-    graph = Graph(results, env)
+    graph = NodeProcesses(env, results / "logs")
     bag_dir = results / "recording"
     n_frames = None
     started = None
     try:
-        graph.start("record", "plen_driver", "record", output=str(bag_dir),
-                    topics=f"[{IMAGE_TOPIC},{PARTICLES_TOPIC},{TRACKS_TOPIC}]", max_segment_mb=256.0)
-        graph.start("tracker_node", "plen_track", "tracker_node", frame_period_s=1.0 / fps)
+        graph.start("plen_driver", "record", name="record", params=dict(
+            output=str(bag_dir), topics=f"[{IMAGE_TOPIC},{PARTICLES_TOPIC},{TRACKS_TOPIC}]", max_segment_mb=256.0))
+        graph.start("plen_track", "tracker_node", name="tracker_node", params=dict(frame_period_s=1.0 / fps))
         for index in range(args.shards):
-            graph.start(f"etc_node_{index}", "plen_locate", "etc_node", calibration_file=str(calibration),
-                        white_images=str(white), shard_index=index, shard_count=args.shards,
-                        shard_period_s=1.0 / fps, qos_depth=max(10, 4 * args.shards))
+            graph.start("plen_locate", "etc_node", name=f"etc_node_{index}", params=dict(
+                calibration_file=str(calibration), white_images=str(white), shard_index=index,
+                shard_count=args.shards, shard_period_s=1.0 / fps, qos_depth=max(10, 4 * args.shards)))
         spin_for(executor, 3.0)  # discovery, and the locators load their calibration
-        graph.start("replay_node", "plen_driver", "replay_node", source=str(source), rate=0.0,
-                    wait_for_subscribers=args.shards + 2, flow_control_topic=TRACKS_TOPIC,
-                    max_in_flight=2 * args.shards + 2, flow_control_timeout_s=30.0)
+        replay = graph.start("plen_driver", "replay_node", name="replay_node", params=dict(
+            source=str(source), rate=0.0, wait_for_subscribers=args.shards + 2, flow_control_topic=TRACKS_TOPIC,
+            max_in_flight=2 * args.shards + 2, flow_control_timeout_s=30.0))
         started = time.monotonic()
         print(f"demo: running the graph on {source} ({args.shards} locator process(es)); logs in {results / 'logs'}")
         last_report = 0.0
-        while graph.alive("replay_node") and time.monotonic() - started < args.timeout_s:
+        while replay.poll() is None and time.monotonic() - started < args.timeout_s:
             spin_for(executor, 0.5)
-            for name in graph.procs:
-                if name != "replay_node" and not graph.alive(name):
-                    raise RuntimeError(f"{name} stopped; see {results / 'logs' / (name + '.log')}")
+            for name, proc, log in graph.procs:
+                if proc is not replay and proc.poll() is not None:
+                    raise RuntimeError(f"{name} stopped; see {log}")
             if time.monotonic() - last_report > 5:
                 last_report = time.monotonic()
                 print(f"demo: {len(probe.image_arrival)} frames replayed, {len(probe.tracks_arrival)} tracked",
@@ -239,10 +196,7 @@ def main(argv: list[str] | None = None) -> int:
         elapsed = max(probe.tracks_arrival.values(), default=time.monotonic()) - started
         spin_for(executor, 2.0)  # the last diagnostics and the recorder's queue
     finally:
-        for name in [n for n in graph.procs if n != "record"]:
-            graph.stop(name)
-        if "record" in graph.procs:
-            graph.stop("record")
+        graph.stop_all(last="record")  # the recorder last, so that it writes everything
         node.destroy_node()
         import rclpy
         rclpy.try_shutdown()
