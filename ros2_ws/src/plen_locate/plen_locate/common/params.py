@@ -114,3 +114,19 @@ def yaml_defaults(node_name: str, specs: Sequence[ParamSpec]) -> str:
     import yaml
 
     return yaml.safe_dump({node_name: {"ros__parameters": {s.name: s.default for s in specs}}}, sort_keys=False)
+
+
+def markdown_table(specs: Sequence[ParamSpec]) -> str:
+    """The README's parameter table of a node: name, default, range or choices, description."""
+    rows = ["| parameter | default | range | description |", "| --- | --- | --- | --- |"]
+    for spec in specs:
+        if spec.choices:
+            bounds = " / ".join(spec.choices)
+        elif spec.minimum is not None or spec.maximum is not None:
+            bounds = f"{'' if spec.minimum is None else spec.minimum} .. {'' if spec.maximum is None else spec.maximum}"
+        else:
+            bounds = ""
+        default = "''" if spec.default == "" else spec.default
+        text = spec.description.replace("|", "\\|") + (" (read-only)" if spec.read_only else "")
+        rows.append(f"| `{spec.name}` | `{default}` | {bounds} | {text} |")
+    return "\n".join(rows)
