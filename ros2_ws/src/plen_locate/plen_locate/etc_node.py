@@ -196,7 +196,6 @@ class EtcNode(PlenNode):
         self.diagnostics = StageDiagnostics(self, expected_rate_hz=self.config.expected_rate_hz)
         self.publisher = self.create_publisher(PointCloud2, self.config.output_topic, qos)
         self.subscription = self.create_subscription(Image, self.config.input_topic, self._on_image, qos)
-        self._reported_kinds: set[str] = set()
         self.frames_located = 0
         self.frames_other_shard = 0
         metric = "metric" if self.calibration.metric is not None else "no metric calibration: x, y, z are NaN"
@@ -250,11 +249,7 @@ class EtcNode(PlenNode):
             self.diagnostics.set(f"stage_ms.{stage}", round(ms, 2))
 
     def _skip(self, kind: str, message: str) -> None:
-        self.diagnostics.skip(kind)
-        if kind not in self._reported_kinds:
-            self._reported_kinds.add(kind)
-            self.get_logger().error(message + " (further frames of this kind are counted on /diagnostics, "
-                                    "not logged)")
+        self.diagnostics.skip(kind, message=message)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -184,7 +184,6 @@ class RefocusNode(PlenNode):
         self.pending: OrderedDict[int, PendingSet] = OrderedDict()
         self._finished: deque[int] = deque(maxlen=FINISHED_MEMORY)
         self._finished_set: set[int] = set()
-        self._reported_kinds: set[str] = set()
         self.sets_located = 0
         self.refusals = 0
         self.images_other_shard = 0
@@ -289,11 +288,7 @@ class RefocusNode(PlenNode):
 
     def _refuse(self, kind: str, message: str) -> None:
         self.refusals += 1
-        self.diagnostics.skip(kind)
-        if kind not in self._reported_kinds:
-            self._reported_kinds.add(kind)
-            self.get_logger().error(message + " (further refusals of this kind are counted on /diagnostics, "
-                                    "not logged)")
+        self.diagnostics.skip(kind, message=message)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -60,8 +60,15 @@ class StageDiagnostics:
         self.frames_out += 1
         self._processing_s.append(processing_s)
 
-    def skip(self, reason: str, n: int = 1) -> None:
-        """Count ``n`` frames (or items) skipped for ``reason`` (a short stable key)."""
+    def skip(self, reason: str, n: int = 1, message: str | None = None) -> None:
+        """Count ``n`` frames (or items) skipped for ``reason`` (a short stable key).
+
+        ``message`` is logged as an error the first time a reason occurs; later ones are only
+        counted, so that a stream of bad frames cannot flood the log.
+        """
+        if message is not None and reason not in self.skipped:
+            self._node.get_logger().error(message + " (further ones are counted on /diagnostics as "
+                                          f"skipped.{reason}, not logged)")
         self.skipped[reason] += n
 
     def set(self, key: str, value: object) -> None:
