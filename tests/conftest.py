@@ -69,3 +69,13 @@ def run_python_without_rclpy(code: str) -> subprocess.CompletedProcess:
     """Run ``code`` in a fresh interpreter in which importing rclpy fails."""
     prelude = "import sys\nsys.modules['rclpy'] = None\n"
     return subprocess.run([sys.executable, "-c", prelude + code], capture_output=True, text=True, timeout=120)
+
+
+def diagnostic_values(arrays, name_part: str) -> dict:
+    """The key/values of the last /diagnostics status whose name contains ``name_part``."""
+    values = {}
+    for array in arrays:
+        for status in array.status:
+            if name_part in status.name:
+                values = {kv.key: kv.value for kv in status.values}
+    return values

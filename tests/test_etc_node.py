@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import spin_until
+from conftest import spin_until, diagnostic_values
 from etc_synthetic import particles_in_view, small_setup
 
 from plen_locate.calibration import save_calibration
@@ -17,14 +17,6 @@ REPO = Path(__file__).resolve().parents[1]
 STAMP0 = 1_700_000_000_000_000_000
 PERIOD_NS = 50_000_000
 
-
-def _diagnostic_values(arrays, name_part: str) -> dict:
-    values = {}
-    for array in arrays:
-        for status in array.status:
-            if name_part in status.name:
-                values = {kv.key: kv.value for kv in status.values}
-    return values
 
 
 def test_etc_node_clouds_match_truth_and_bad_frames_are_counted(nodes, rclpy_context, tmp_path):
@@ -91,7 +83,7 @@ def test_etc_node_clouds_match_truth_and_bad_frames_are_counted(nodes, rclpy_con
         assert np.percentile(np.abs(error[:, :2]), 95) < 0.15
         assert set(np.unique(points["lens_type"])) <= {0, 1, 2, 255}
 
-    values = _diagnostic_values(diagnostics, "etc_node")
+    values = diagnostic_values(diagnostics, "etc_node")
     assert values.get("skipped.size") == "2", values
     assert values.get("skipped.encoding") == "1", values
     assert values.get("frames_out") == "3", values

@@ -5,7 +5,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from conftest import spin_until
+from conftest import spin_until, diagnostic_values
 from etc_synthetic import particles_in_view, small_setup
 
 from plen_locate.calibration import save_calibration
@@ -17,14 +17,6 @@ STAMP0 = 1_700_000_000_000_000_000
 PERIOD_NS = 50_000_000
 TOPICS = ("/plen/refocus/focus", "/plen/refocus/depth_far", "/plen/refocus/depth_mid", "/plen/refocus/depth_near")
 
-
-def _diagnostic_values(arrays, name_part: str) -> dict:
-    values = {}
-    for array in arrays:
-        for status in array.status:
-            if name_part in status.name:
-                values = {kv.key: kv.value for kv in status.values}
-    return values
 
 
 def test_refocus_node_locates_a_published_set_and_refuses_bad_ones(nodes, rclpy_context, tmp_path):
@@ -92,7 +84,7 @@ def test_refocus_node_locates_a_published_set_and_refuses_bad_ones(nodes, rclpy_
         assert np.percentile(np.abs(error[:, 2]), 95) < 1.5
         assert np.percentile(np.abs(error[:, :2]), 95) < 0.1
 
-    values = _diagnostic_values(diagnostics, "refocus_node")
+    values = diagnostic_values(diagnostics, "refocus_node")
     assert values.get("skipped.size_mismatch") == "1", values
     assert values.get("skipped.incomplete_set") == "1", values
     assert values.get("frames_out") == "2", values
