@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plen_locate.etc.kernels import match_predictions_kernel, predicted_views_kernel
 from plen_locate.etc.lenses import LensGraph
 
 
@@ -52,47 +53,26 @@ def predicted_views(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarr
     group : (P,) int64, lens : (P,) int64, x_px : (P, 2) float64 predicted image positions.
     """
     n = xy_px.shape[0]
-    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
     if n == 0:
-        return empty
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2))
     microlens = graph.microlens
-    basis = np.asarray(microlens.basis, dtype=np.float64)
-    lattice = (xy_px - microlens.origin_px) @ np.linalg.inv(basis).T
-    centre_ij = np.rint(lattice).astype(np.int64)
-    step = min(np.linalg.norm(microlens.a1_px), np.linalg.norm(microlens.a2_px))
-    # lens centres within v R of p: lattice offsets from the rounded centre within v R + one step
-    reach = virtual_depth * radius_px + step
-    half = np.ceil(reach / (step * np.sqrt(3.0) / 2.0)).astype(np.int64)
-    residue = np.mod(lens_type - (centre_ij[:, 0] + 2 * centre_ij[:, 1]), 3)
-    groups, lenses, positions = [], [], []
-    for m in np.unique(half):
-        steps = np.arange(-m, m + 1)
-        di, dj = (g.ravel() for g in np.meshgrid(steps, steps))
-        vectors = np.column_stack([di, dj]) @ basis.T
-        length = np.hypot(vectors[:, 0], vectors[:, 1])
-        for r in range(3):
-            members = np.flatnonzero((half == m) & (residue == r))
-            if members.size == 0:
-                continue
-            # offsets that reach the lens type of these members and lie within the largest reach
-            usable = (np.mod(di + 2 * dj, 3) == r) & (length <= reach[members].max())
-            cand_i = centre_ij[members, 0, None] + di[usable][None, :]
-            cand_j = centre_ij[members, 1, None] + dj[usable][None, :]
-            lens = graph.index_of(np.column_stack([cand_i.ravel(), cand_j.ravel()]))
-            group = np.repeat(members, int(usable.sum()))
-            on = lens >= 0
-            group, lens = group[on], lens[on]
-            cx, cy = graph.centres_x[lens], graph.centres_y[lens]
-            v = virtual_depth[group]
-            ox = (xy_px[group, 0] - cx) / v
-            oy = (xy_px[group, 1] - cy) / v
-            inside = ox * ox + oy * oy <= radius_px * radius_px
-            groups.append(group[inside])
-            lenses.append(lens[inside])
-            positions.append(np.column_stack([cx[inside] + ox[inside], cy[inside] + oy[inside]]))
-    if not groups:
-        return empty
-    return np.concatenate(groups), np.concatenate(lenses), np.concatenate(positions)
+    basis = np.ascontiguousarray(microlens.basis, dtype=np.float64)
+    inverse = np.ascontiguousarray(np.linalg.inv(basis))
+    step = float(min(np.linalg.norm(microlens.a1_px), np.linalg.norm(microlens.a2_px)))
+    origin = np.asarray(microlens.origin_px, dtype=np.float64)
+    px = np.ascontiguousarray(xy_px[:, 0], dtype=np.float64)
+    py = np.ascontiguousarray(xy_px[:, 1], dtype=np.float64)
+    v = np.ascontiguousarray(virtual_depth, dtype=np.float64)
+    types = np.ascontiguousarray(lens_type, dtype=np.int64)
+    lookup, ij_min = graph.lattice_lookup
+    args = (px, py, v, types, float(origin[0]), float(origin[1]), inverse, basis, step, float(radius_px),
+            lookup, int(ij_min[0]), int(ij_min[1]), graph.centres_x, graph.centres_y)
+    none_i, none_f = np.zeros(0, np.int64), np.zeros(0)
+    total = predicted_views_kernel(*args, False, none_i, none_i, none_f, none_f)
+    group, lens = np.empty(total, np.int64), np.empty(total, np.int64)
+    x, y = np.empty(total), np.empty(total)
+    predicted_views_kernel(*args, True, group, lens, x, y)
+    return group, lens, np.column_stack([x, y])
 
 
 def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.ndarray,
@@ -126,33 +106,19 @@ def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, len
     k_images = image_xy_px.shape[0]
     if group.size == 0 or k_images == 0:
         return empty
+    image_lens = np.ascontiguousarray(image_lens, dtype=np.int64)
     order = np.argsort(image_lens, kind="stable")
     count = np.bincount(image_lens, minlength=graph.n_lenses)
-    start = np.concatenate([[0], np.cumsum(count)[:-1]])
-    n = count[lens]
-    total = int(n.sum())
-    if total == 0:
+    start = np.cumsum(count) - count
+    capacity = int(count[lens].sum())
+    if capacity == 0:
         return empty
-    pair = np.repeat(np.arange(group.size), n)
-    first = np.cumsum(n) - n
-    image = order[np.repeat(start[lens] - first, n) + np.arange(total)]
-    dx = image_xy_px[image, 0] - predicted[pair, 0]
-    dy = image_xy_px[image, 1] - predicted[pair, 1]
-    distance = np.hypot(dx, dy)
-    close = distance <= tolerance_px
-    pair, image, distance = pair[close], image[close], distance[close]
-    # each image to its nearest prediction, each prediction to its nearest image
-    best_of_image = np.full(k_images, np.inf)
-    np.minimum.at(best_of_image, image, distance)
-    best_of_pair = np.full(group.size, np.inf)
-    np.minimum.at(best_of_pair, pair, distance)
-    keep = (distance == best_of_image[image]) & (distance == best_of_pair[pair])
-    pair, image, distance = pair[keep], image[keep], distance[keep]
-    # exact ties would let an image or a prediction count twice; keep the first of each
-    _, unique_image = np.unique(image, return_index=True)
-    pair, image, distance = pair[unique_image], image[unique_image], distance[unique_image]
-    _, unique_pair = np.unique(pair, return_index=True)
-    pair, image, distance = pair[unique_pair], image[unique_pair], distance[unique_pair]
+    pair, image, distance = np.empty(capacity, np.int64), np.empty(capacity, np.int64), np.empty(capacity)
+    n = match_predictions_kernel(np.ascontiguousarray(predicted[:, 0]), np.ascontiguousarray(predicted[:, 1]), lens,
+                                 np.ascontiguousarray(image_xy_px[:, 0], dtype=np.float64),
+                                 np.ascontiguousarray(image_xy_px[:, 1], dtype=np.float64), order, start, count,
+                                 float(tolerance_px), pair, image, distance)
+    pair, image, distance = pair[:n], image[:n], distance[:n]
     found = np.bincount(group[pair[interior[pair]]], minlength=n_groups).astype(np.int64)
     return Completion(image, group[pair], distance, expected, found)
 

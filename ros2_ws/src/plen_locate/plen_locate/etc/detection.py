@@ -108,32 +108,41 @@ class WhiteCorrection:
         other.shape = self.shape
         return other
 
-    def __call__(self, raw: np.ndarray) -> np.ndarray:
-        """The white-corrected frame as float32 (H, W)."""
+    def __call__(self, raw: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The white-corrected frame as float32 (H, W), into ``out`` when given (reused buffer)."""
         if raw.shape != self.shape:
             raise ValueError(f"frame is {raw.shape[1]}x{raw.shape[0]} px, white image {self.shape[1]}x{self.shape[0]} px")
         if raw.dtype not in (np.uint8, np.uint16, np.float32):
             raw = raw.astype(np.float32)
-        corrected = cv2.multiply(raw, self.gain, dtype=cv2.CV_32F)
-        return cv2.subtract(corrected, self.offset, dst=corrected)
+        if out is None or out.shape != self.shape or out.dtype != np.float32:
+            out = np.empty(self.shape, dtype=np.float32)
+        cv2.multiply(raw, self.gain, dst=out, dtype=cv2.CV_32F)
+        return cv2.subtract(out, self.offset, dst=out)
 
 
-def bandpass(image: np.ndarray, half_width_px: int, noise_threshold: float) -> np.ndarray:
+def bandpass(image: np.ndarray, half_width_px: int, noise_threshold: float,
+             out: np.ndarray | None = None) -> np.ndarray:
     """Eq. (13) background removal: ``max(A - A_w, 0)``, zeroed where not above ``noise_threshold``.
 
     Parameters
     ----------
     image : (H, W) float32
     half_width_px : int
-        w of eq. (13); the boxcar is (2w+1) x (2w+1) px, larger than a particle image.
+        w of eq. (13); the boxcar is (2w+1) x (2w+1) px, larger than a particle image
+        (reflected at the image border).
     noise_threshold : float
         Values at or below it (same units as ``image``) become 0.
+    out : (H, W) float32, optional
+        Buffer for the result (reused between frames), same shape and dtype as ``image``.
     """
+    threshold = max(float(noise_threshold), 0.0)
+    if out is None or out.shape != image.shape or out.dtype != image.dtype or out is image:
+        out = np.empty_like(image)
     size = 2 * int(half_width_px) + 1
-    background = cv2.boxFilter(image, -1, (size, size), borderType=cv2.BORDER_REFLECT)
-    result = cv2.subtract(image, background)
-    cv2.threshold(result, max(float(noise_threshold), 0.0), 0.0, cv2.THRESH_TOZERO, dst=result)
-    return result
+    cv2.boxFilter(image, -1, (size, size), dst=out, borderType=cv2.BORDER_REFLECT)
+    cv2.subtract(image, out, dst=out)
+    cv2.threshold(out, threshold, 0.0, cv2.THRESH_TOZERO, dst=out)
+    return out
 
 
 def find_peaks(image: np.ndarray, peak_threshold: float, half_width_px: int, edge_px: int) -> np.ndarray:

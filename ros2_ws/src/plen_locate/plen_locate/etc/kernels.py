@@ -225,6 +225,96 @@ def epipolar_kernel(offset_x, offset_y, lens, order, start, count, neighbours, d
                         disparity[q, k + 3] = along
 
 
+@njit(cache=True, nogil=True)
+def predicted_views_kernel(px, py, v, lens_type, origin_x, origin_y, inverse_basis, basis, step_px, radius_px,
+                           lookup, i_min, j_min, centres_x, centres_y, fill, out_group, out_lens, out_x, out_y):
+    """(point, lens) pairs whose micro-image shows the point within ``radius_px`` of its centre.
+
+    For each point: lattice offsets around its nearest lens, of its lens type and within
+    ``v R + step`` of that lens; ``x = c + (p - c) / v`` kept where ``|x - c| <= R``. With
+    ``fill`` False only counts; else also writes the outputs. Returns the number of pairs.
+    """
+    n = 0
+    r2 = radius_px * radius_px
+    row_px = step_px * math.sqrt(3.0) / 2.0
+    for g in range(px.size):
+        lx = px[g] - origin_x
+        ly = py[g] - origin_y
+        ci = int(np.rint(inverse_basis[0, 0] * lx + inverse_basis[0, 1] * ly))
+        cj = int(np.rint(inverse_basis[1, 0] * lx + inverse_basis[1, 1] * ly))
+        reach = v[g] * radius_px + step_px
+        half = int(math.ceil(reach / row_px))
+        residue = (lens_type[g] - (ci + 2 * cj)) % 3
+        for dj in range(-half, half + 1):
+            for di in range(-half, half + 1):
+                if (di + 2 * dj) % 3 != residue:
+                    continue
+                vx = basis[0, 0] * di + basis[0, 1] * dj
+                vy = basis[1, 0] * di + basis[1, 1] * dj
+                if vx * vx + vy * vy > reach * reach:
+                    continue
+                ri = ci + di - i_min
+                rj = cj + dj - j_min
+                if ri < 0 or rj < 0 or ri >= lookup.shape[0] or rj >= lookup.shape[1]:
+                    continue
+                lens = lookup[ri, rj]
+                if lens < 0:
+                    continue
+                ox = (px[g] - centres_x[lens]) / v[g]
+                oy = (py[g] - centres_y[lens]) / v[g]
+                if ox * ox + oy * oy > r2:
+                    continue
+                if fill:
+                    out_group[n] = g
+                    out_lens[n] = lens
+                    out_x[n] = centres_x[lens] + ox
+                    out_y[n] = centres_y[lens] + oy
+                n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def match_predictions_kernel(pred_x, pred_y, pred_lens, image_x, image_y, order, start, count, tolerance_px,
+                             out_pair, out_image, out_distance):
+    """Each prediction to its nearest image in its lens and vice versa, within ``tolerance_px``.
+
+    A pair is kept when each is the other's nearest; exact ties keep the first per image and
+    then the first per prediction. Outputs (capacity: the number of candidate pairs) are in
+    prediction order; returns how many were written.
+    """
+    n_pred = pred_x.size
+    k_images = image_x.size
+    best_image = np.full(k_images, np.inf)
+    best_pred = np.full(n_pred, np.inf)
+    for a in range(n_pred):
+        lens = pred_lens[a]
+        for s in range(start[lens], start[lens] + count[lens]):
+            i = order[s]
+            d = math.hypot(image_x[i] - pred_x[a], image_y[i] - pred_y[a])
+            if d <= tolerance_px:
+                if d < best_image[i]:
+                    best_image[i] = d
+                if d < best_pred[a]:
+                    best_pred[a] = d
+    image_taken = np.zeros(k_images, np.bool_)
+    n = 0
+    for a in range(n_pred):
+        if not best_pred[a] < np.inf:
+            continue
+        lens = pred_lens[a]
+        for s in range(start[lens], start[lens] + count[lens]):
+            i = order[s]
+            d = math.hypot(image_x[i] - pred_x[a], image_y[i] - pred_y[a])
+            if d <= tolerance_px and d == best_image[i] and d == best_pred[a] and not image_taken[i]:
+                image_taken[i] = True
+                out_pair[n] = a
+                out_image[n] = i
+                out_distance[n] = d
+                n += 1
+                break
+    return n
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the locator uses."""
     image = np.zeros(256, np.float32)
@@ -238,6 +328,14 @@ def warm_up() -> None:
     xy = np.arange(3.0)
     out = [np.zeros(1) for _ in range(5)]
     triangulate_kernel(group, 1, xy, xy, xy, xy, np.ones(3), *out, np.zeros(1, np.int64))
+    eye = np.eye(2)
+    lookup = np.zeros((3, 3), np.int64)
+    index = np.zeros(1, np.int64)
+    for fill in (False, True):
+        predicted_views_kernel(one_f, one_f, np.full(1, 3.0), index, 0.0, 0.0, eye, eye, 1.0, 1.0, lookup, 0, 0,
+                               one_f, one_f, fill, index.copy(), index.copy(), one_f.copy(), one_f.copy())
+    match_predictions_kernel(one_f, one_f, index, one_f, one_f, index, index, np.ones(1, np.int64), 0.5,
+                             index.copy(), index.copy(), one_f.copy())
     lens = np.zeros(1, np.int64)
     epipolar_kernel(one_f, one_f, lens, lens, lens, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
                     np.ones(3), np.ones(3), 0.5, 2.0, 12.0, np.full((1, 6), -1, np.int64),

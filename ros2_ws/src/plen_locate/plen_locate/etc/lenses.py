@@ -46,6 +46,11 @@ class LensGraph:
         self.neighbours = np.stack([self.index_of(self.ij + step) for step in self.direction_steps], axis=1)
 
     @property
+    def lattice_lookup(self) -> tuple[np.ndarray, np.ndarray]:
+        """(table, ij_min): ``table[i - i_min, j - j_min]`` is the index of lens (i, j), -1 off-sensor."""
+        return self._lookup, self._ij_min
+
+    @property
     def n_lenses(self) -> int:
         return int(self.centres_px.shape[0])
 

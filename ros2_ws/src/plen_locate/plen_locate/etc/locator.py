@@ -130,6 +130,9 @@ class EtcLocator:
         self.edge_px = max(self.window.reach_px, self.config.peak_half_width_px) + 1
         # compile (or load the cached) kernels now, not on the first frame
         warm_up()
+        # full-frame buffers reused by every frame (nothing returned refers to them)
+        self._corrected = np.empty((self.height_px, self.width_px), dtype=np.float32)
+        self._filtered = np.empty((self.height_px, self.width_px), dtype=np.float32)
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_images: ParticleImages | None = None
@@ -151,9 +154,9 @@ class EtcLocator:
         if frame.shape != (self.height_px, self.width_px):
             raise ValueError(f"frame is {frame.shape[1]}x{frame.shape[0]} px, the calibration expects "
                              f"{self.width_px}x{self.height_px} px")
-        corrected = self._correction(frame.dtype)(frame)
+        corrected = self._correction(frame.dtype)(frame, out=self._corrected)
         clock.lap("white")
-        filtered = bandpass(corrected, cfg.background_half_width_px, cfg.noise_threshold)
+        filtered = bandpass(corrected, cfg.background_half_width_px, cfg.noise_threshold, out=self._filtered)
         clock.lap("bandpass")
         peaks = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px)
         clock.lap("peaks")
