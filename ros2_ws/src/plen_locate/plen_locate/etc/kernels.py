@@ -315,12 +315,74 @@ def match_predictions_kernel(pred_x, pred_y, pred_lens, image_x, image_y, order,
     return n
 
 
+@njit(cache=True, nogil=True)
+def _finite_or_inf(residual):
+    for i in range(residual.size):
+        if not math.isfinite(residual[i]):
+            residual[i] = np.inf
+
+
+@njit(cache=True, nogil=True)
+def robust_solve_kernel(group, n_groups, x, y, cx, cy, lens, n_lenses, weight, robust_iterations, robust_scale_px,
+                        outlier_residual_px, p_x, p_y, v, residual, rms, n_views):
+    """Robust triangulation of groups (see `EtcLocator._solve`); ``weight`` is updated in place.
+
+    One view per (group, lens): the best fitting of the first solve; then Cauchy-reweighted
+    passes (``robust_iterations``; 0: plain weights), then views with a residual above
+    ``outlier_residual_px`` get weight 0 and the groups are solved once more.
+    """
+    m = group.size
+    triangulate_kernel(group, n_groups, x, y, cx, cy, weight, p_x, p_y, v, residual, rms, n_views)
+    _finite_or_inf(residual)
+    # members of each group (counting sort), then the lowest-residual view of each lens in it
+    count = np.zeros(n_groups + 1, np.int64)
+    for i in range(m):
+        count[group[i] + 1] += 1
+    for g in range(n_groups):
+        count[g + 1] += count[g]
+    members = np.empty(m, np.int64)
+    fill = count[:-1].copy()
+    for i in range(m):
+        members[fill[group[i]]] = i
+        fill[group[i]] += 1
+    best = np.full(n_lenses, -1, np.int64)
+    stamp = np.full(n_lenses, -1, np.int64)
+    base = weight.copy()
+    for g in range(n_groups):
+        for s in range(count[g], count[g + 1]):
+            i = members[s]
+            lens_i = lens[i]
+            if stamp[lens_i] != g:
+                stamp[lens_i] = g
+                best[lens_i] = i
+                continue
+            j = best[lens_i]
+            if residual[i] < residual[j]:
+                base[j] = 0.0
+                best[lens_i] = i
+            else:
+                base[i] = 0.0
+    for _ in range(max(robust_iterations, 1)):
+        for i in range(m):
+            if robust_iterations:
+                r = residual[i] / robust_scale_px
+                weight[i] = base[i] / (1.0 + r * r)
+            else:
+                weight[i] = base[i]
+        triangulate_kernel(group, n_groups, x, y, cx, cy, weight, p_x, p_y, v, residual, rms, n_views)
+        _finite_or_inf(residual)
+    for i in range(m):
+        if residual[i] > outlier_residual_px:
+            weight[i] = 0.0
+    triangulate_kernel(group, n_groups, x, y, cx, cy, weight, p_x, p_y, v, residual, rms, n_views)
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the locator uses."""
     image = np.zeros(256, np.float32)
     one_i = np.array([8], np.int64)
     one_f = np.zeros(1)
-    dx = np.array([0.0, 1.0], np.float32)
+    dx = np.array([0.0, 1.0])
     f = np.zeros(1)
     centroid_kernel(image, 16, one_i, one_i, one_f, one_f, dx, dx, dx, 1.0, 1, True, 5.0,
                     f.copy(), f.copy(), f.copy(), f.copy(), np.zeros(1, np.bool_), f.copy())
@@ -328,6 +390,8 @@ def warm_up() -> None:
     xy = np.arange(3.0)
     out = [np.zeros(1) for _ in range(5)]
     triangulate_kernel(group, 1, xy, xy, xy, xy, np.ones(3), *out, np.zeros(1, np.int64))
+    robust_solve_kernel(group, 1, xy, xy, xy, xy, group, 1, np.ones(3), 3, 0.1, 0.3, *out[:3],
+                        np.zeros(3), out[4], np.zeros(1, np.int64))
     eye = np.eye(2)
     lookup = np.zeros((3, 3), np.int64)
     index = np.zeros(1, np.int64)

@@ -15,11 +15,11 @@ import numpy as np
 from plen_locate.etc.completion import complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, bandpass, find_peaks, full_scale_of
-from plen_locate.etc.kernels import warm_up
+from plen_locate.etc.kernels import robust_solve_kernel, warm_up
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
 from plen_locate.etc.lenses import LensGraph
 from plen_locate.etc.merge import Clusters, choose, cluster_estimates, weighted_mean
-from plen_locate.etc.triangulation import triangulate
+from plen_locate.etc.triangulation import Triangulation
 from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
 
 #: names of the stages in `EtcLocator.last_timing_ms`, in pipeline order
@@ -245,20 +245,18 @@ class EtcLocator:
             weight[cut] = 0.0
         elif cfg.border_mode is BorderMode.WEIGHT:
             weight[cut] = cfg.border_weight
-        solution = triangulate(group, n_groups, xy, centres, weight)
         # one view per lens (the best fitting one), then iteratively reweighted least squares
         # with Cauchy weights: views spoilt by overlapping particle images fade out
-        residual = np.where(np.isfinite(solution.residual_px), solution.residual_px, np.inf)
-        key = group * self.graph.n_lenses + lens
-        order = np.lexsort((residual, key))
-        base = weight.copy()
-        base[order[1:][key[order][1:] == key[order][:-1]]] = 0.0
-        for _ in range(max(robust_iterations, 1)):
-            weight = base / (1.0 + (residual / cfg.robust_scale_px) ** 2) if robust_iterations else base
-            solution = triangulate(group, n_groups, xy, centres, weight)
-            residual = np.where(np.isfinite(solution.residual_px), solution.residual_px, np.inf)
-        weight = np.where(residual > cfg.outlier_residual_px, 0.0, weight)
-        solution = triangulate(group, n_groups, xy, centres, weight)
+        p_x, p_y, v, rms = (np.empty(n_groups) for _ in range(4))
+        n_views = np.empty(n_groups, dtype=np.int64)
+        residual = np.empty(member.size)
+        robust_solve_kernel(np.ascontiguousarray(group, dtype=np.int64), int(n_groups),
+                            np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]),
+                            np.ascontiguousarray(centres[:, 0]), np.ascontiguousarray(centres[:, 1]),
+                            np.ascontiguousarray(lens, dtype=np.int64), self.graph.n_lenses, weight,
+                            int(robust_iterations), float(cfg.robust_scale_px), float(cfg.outlier_residual_px),
+                            p_x, p_y, v, residual, rms, n_views)
+        solution = Triangulation(np.column_stack([p_x, p_y]), v, residual, rms, n_views)
         v = solution.virtual_depth
         good = (solution.n_views >= cfg.min_views) & np.isfinite(v) \
             & (v >= cfg.virtual_depth_min) & (v <= cfg.virtual_depth_max)
