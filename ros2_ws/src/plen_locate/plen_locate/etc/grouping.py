@@ -18,10 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-
-from plen_locate.etc.kernels import epipolar_kernel
+from plen_locate.etc.kernels import epipolar_kernel, etc_triangles_kernel
 from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph
 
 
@@ -129,49 +126,19 @@ def etc_groups(links: EpipolarLinks, disparity_tolerance_px: float, error_filter
     min_views : int
         Groups with fewer members after the filter are dropped.
     """
-    partner, distance, disparity = links.partner, links.distance_px, links.disparity_px
+    partner = np.ascontiguousarray(links.partner, dtype=np.int64)
     k_images = partner.shape[0]
-    tri_p, tri_q, tri_r = [], [], []
-    tri_le = []
-    for k in (0, 1):
-        p = np.nonzero((partner[:, k] >= 0) & (partner[:, k + 1] >= 0))[0]
-        q = partner[p, k]
-        r = partner[p, k + 1]
-        closed = partner[q, k + 2] == r
-        p, q, r = p[closed], q[closed], r[closed]
-        if disparity_tolerance_px > 0:
-            d = np.stack([disparity[p, k], disparity[p, k + 1], disparity[q, k + 2]], axis=1)
-            consistent = d.max(axis=1) - d.min(axis=1) <= disparity_tolerance_px
-            p, q, r = p[consistent], q[consistent], r[consistent]
-        tri_p.append(p)
-        tri_q.append(q)
-        tri_r.append(r)
-        tri_le.append(np.stack([distance[p, k], distance[p, k + 1], distance[q, k + 2]], axis=1))
-    p = np.concatenate(tri_p)
-    q = np.concatenate(tri_q)
-    r = np.concatenate(tri_r)
-    le = np.concatenate(tri_le)
-    n_triangles = int(p.size)
-    empty = EtcGroups(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), 0, n_triangles)
+    root = np.empty(k_images, np.int64)
+    le_sum = np.empty(k_images)
+    degree = np.empty(k_images, np.int64)
+    n_triangles = etc_triangles_kernel(partner, np.ascontiguousarray(links.distance_px, dtype=np.float64),
+                                       np.ascontiguousarray(links.disparity_px, dtype=np.float64),
+                                       float(disparity_tolerance_px), root, le_sum, degree)
     if n_triangles == 0:
-        return empty
-
-    # unique links inside accepted triangles, and each member's mean L_e over them
-    a = np.concatenate([p, p, q])
-    b = np.concatenate([q, r, r])
-    edge_le = np.concatenate([le[:, 0], le[:, 1], le[:, 2]])
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    key = lo * k_images + hi
-    key, first = np.unique(key, return_index=True)
-    lo, hi, edge_le = lo[first], hi[first], edge_le[first]
-    degree = np.bincount(lo, minlength=k_images) + np.bincount(hi, minlength=k_images)
-    le_sum = np.bincount(lo, edge_le, minlength=k_images) + np.bincount(hi, edge_le, minlength=k_images)
-
-    graph = coo_matrix((np.ones(lo.size), (lo, hi)), shape=(k_images, k_images))
-    _, label = connected_components(graph, directed=False)
-    member = np.nonzero(degree > 0)[0]
+        return EtcGroups(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), 0, n_triangles)
+    member = np.flatnonzero(degree > 0)
     mean_le = le_sum[member] / degree[member]
-    group = label[member]
+    group = root[member]
 
     if error_filter_epsilon > 0:
         _, group = np.unique(group, return_inverse=True)

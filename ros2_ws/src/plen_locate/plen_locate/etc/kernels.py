@@ -377,6 +377,73 @@ def robust_solve_kernel(group, n_groups, x, y, cx, cy, lens, n_lenses, weight, r
     triangulate_kernel(group, n_groups, x, y, cx, cy, weight, p_x, p_y, v, residual, rms, n_views)
 
 
+@njit(cache=True, nogil=True)
+def _root(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@njit(cache=True, nogil=True)
+def etc_triangles_kernel(partner, distance, disparity, disparity_tolerance_px, root, le_sum, degree):
+    """ETC triangles of mutual links, joined into components (see `grouping.etc_groups`).
+
+    Triangle (p, partner[p, k], partner[p, k + 1]) for k in {0, 1}, closed when
+    ``partner[q, k + 2] == r``, with the spread of its three along-baseline disparities at most
+    ``disparity_tolerance_px`` (0: not checked). Each link of an accepted triangle counts once
+    in ``degree`` and ``le_sum`` (its L_e); ``root`` gets the smallest image index of each
+    image's component (images in no triangle are their own root). Returns the triangle count.
+    """
+    k_images = partner.shape[0]
+    used = np.zeros((k_images, 3), np.bool_)
+    for i in range(k_images):
+        root[i] = i
+        le_sum[i] = 0.0
+        degree[i] = 0
+    n_triangles = 0
+    for k in range(2):
+        for p in range(k_images):
+            q = partner[p, k]
+            r = partner[p, k + 1]
+            if q < 0 or r < 0 or partner[q, k + 2] != r:
+                continue
+            if disparity_tolerance_px > 0:
+                d0 = disparity[p, k]
+                d1 = disparity[p, k + 1]
+                d2 = disparity[q, k + 2]
+                if max(d0, max(d1, d2)) - min(d0, min(d1, d2)) > disparity_tolerance_px:
+                    continue
+            n_triangles += 1
+            for e in range(3):
+                if e == 0:
+                    a, b, direction = p, q, k
+                elif e == 1:
+                    a, b, direction = p, r, k + 1
+                else:
+                    a, b, direction = q, r, k + 2
+                le = distance[a, direction]
+                # one entry per undirected link: from its end whose direction is forward
+                if direction >= 3:
+                    a, b, direction = b, a, direction - 3
+                if used[a, direction]:
+                    continue
+                used[a, direction] = True
+                degree[a] += 1
+                degree[b] += 1
+                le_sum[a] += le
+                le_sum[b] += le
+                ra = _root(root, a)
+                rb = _root(root, b)
+                if ra < rb:
+                    root[rb] = ra
+                elif rb < ra:
+                    root[ra] = rb
+    for i in range(k_images):
+        root[i] = _root(root, i)
+    return n_triangles
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the locator uses."""
     image = np.zeros(256, np.float32)
@@ -400,6 +467,8 @@ def warm_up() -> None:
                                one_f, one_f, fill, index.copy(), index.copy(), one_f.copy(), one_f.copy())
     match_predictions_kernel(one_f, one_f, index, one_f, one_f, index, index, np.ones(1, np.int64), 0.5,
                              index.copy(), index.copy(), one_f.copy())
+    etc_triangles_kernel(np.full((1, 6), -1, np.int64), np.zeros((1, 6)), np.zeros((1, 6)), 1.0,
+                         np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64))
     lens = np.zeros(1, np.int64)
     epipolar_kernel(one_f, one_f, lens, lens, lens, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
                     np.ones(3), np.ones(3), 0.5, 2.0, 12.0, np.full((1, 6), -1, np.int64),
