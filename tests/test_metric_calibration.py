@@ -14,7 +14,9 @@ from plen_locate.presets import get_preset
 SPACING_MM = {"macro_f2.4": 5.927, "micro_f26": 0.677}
 
 
-def _targets(preset_name, n_poses, seed, sigma_xy_px=0.3, sigma_v_relative=0.01, grid=(11, 11), max_tilt_deg=30.0):
+def _targets(preset_name, n_poses, seed, sigma_xy_px=0.2, sigma_v_relative=0.005, grid=(11, 11), max_tilt_deg=30.0):
+    """Exact dots of planned poses with noise; the default noise is about what the ETC locator gives
+    on rendered targets for lens types near their focus (0.1-0.2 px, 0.3-0.5 % of v)."""
     preset = get_preset(preset_name)
     rng = np.random.default_rng(seed)
     targets = []
@@ -93,11 +95,12 @@ def test_start_values_come_from_the_targets_alone():
 
 
 def test_standard_errors_shrink_with_more_poses():
-    preset, few = _targets("macro_f2.4", 4, seed=11)
-    _, many = _targets("macro_f2.4", 12, seed=11)
+    preset, few = _targets("macro_f2.4", 4, seed=11, grid=(9, 9))
+    _, many = _targets("macro_f2.4", 12, seed=11, grid=(9, 9))
     sensor, f = preset.calibration.sensor, preset.metric.focal_length_mm
-    se_few = calibrate_metric(few, SPACING_MM["macro_f2.4"], f, sensor).standard_errors
-    se_many = calibrate_metric(many, SPACING_MM["macro_f2.4"], f, sensor).standard_errors
+    plain = FitOptions(loss="linear", noise_weighting=False)
+    se_few = calibrate_metric(few, SPACING_MM["macro_f2.4"], f, sensor, options=plain).standard_errors
+    se_many = calibrate_metric(many, SPACING_MM["macro_f2.4"], f, sensor, options=plain).standard_errors
     for name in ("focus_distance_mm", "B0", "B1", "B2", "k1"):
         assert se_many[name] < 0.8 * se_few[name], name
 
@@ -175,7 +178,7 @@ def test_robust_loss_resists_mislocated_dots():
 def test_fixed_parameters_and_coverage_warnings(tmp_path):
     preset, targets = _targets("macro_f2.4", 4, seed=6, max_tilt_deg=3.0)
     result = calibrate_metric(targets, 5.927, 85.0, preset.calibration.sensor,
-                              options=FitOptions(fixed=("k2", "d2"), method="trf"))
+                              options=FitOptions(fixed=("k2", "d2"), method="trf", loss="linear"))
     assert result.standard_errors["k2"] is None and result.model.k2 == 0.0 and result.model.d2 == 0.0
     assert result.standard_errors["k1"] > 0
     text = " ".join(result.warnings)

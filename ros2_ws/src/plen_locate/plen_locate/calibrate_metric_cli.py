@@ -22,7 +22,7 @@ import sys
 from pathlib import Path
 
 from .calibration import Calibration, CalibrationError, load_calibration, save_calibration, update_calibration
-from .metric_calibration import (INTRINSIC_NAMES, LOSSES, METHODS, FitOptions, IndexedTarget, TargetError,
+from .metric_calibration import (INTRINSIC_NAMES, LOSSES, METHODS, RESIDUALS, FitOptions, IndexedTarget, TargetError,
                                  TargetPoints, calibrate_metric, index_target, plot_detected_vs_model,
                                  plot_residual_histograms)
 
@@ -54,14 +54,17 @@ def build_parser() -> argparse.ArgumentParser:
                              "metric_report are replaced)")
     parser.add_argument("--out-of-plane-downweight", type=float, default=3.0,
                         help="divide the z residual by this (thesis 2-4; default 3)")
-    parser.add_argument("--loss", choices=LOSSES, default="linear",
-                        help="least-squares loss; a robust one (soft_l1, huber, cauchy, arctan) limits the pull "
-                             "of mislocated dots (default linear, as the thesis)")
+    parser.add_argument("--loss", choices=LOSSES, default="soft_l1",
+                        help="least-squares loss: a robust one (default soft_l1; huber, cauchy, arctan) limits the "
+                             "pull of mislocated dots; linear is the thesis's plain least squares")
     parser.add_argument("--f-scale-mm", type=float, help="residual scale of a robust loss (default: from the data)")
     parser.add_argument("--method", choices=METHODS, default="lm",
                         help="least-squares method of the linear stages (default lm: Levenberg-Marquardt)")
     parser.add_argument("--fix", default="", help=f"comma-separated parameters to hold at their start values "
                                                   f"({', '.join(INTRINSIC_NAMES)})")
+    parser.add_argument("--residual", choices=RESIDUALS, default="image",
+                        help="image: image-space errors each scaled to object mm (default); object: their full "
+                             "image-to-object mapping, as the thesis's object-space distances")
     parser.add_argument("--no-noise-weighting", action="store_true",
                         help="weight every dot alike (the thesis) instead of by the scatter of its lens type "
                              "and virtual depth")
@@ -119,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         options = FitOptions(out_of_plane_downweight=args.out_of_plane_downweight, loss=args.loss,
                              f_scale_mm=args.f_scale_mm, method=args.method, fixed=fixed,
-                             noise_weighting=not args.no_noise_weighting, min_targets=args.min_targets)
+                             noise_weighting=not args.no_noise_weighting, residual=args.residual,
+                             min_targets=args.min_targets)
     except ValueError as error:
         return _fail(str(error))
     if not (args.spacing_mm > 0 and args.focal_length_mm > 0):

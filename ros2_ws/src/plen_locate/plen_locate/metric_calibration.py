@@ -15,14 +15,27 @@ Then :func:`calibrate_metric` fits the model's T_L, B_0..B_2, x0, y0, k1, k2, d1
 
 Residual space
 --------------
-Object space, as the thesis: each detection is mapped through the model under test
-(`MetricModel.image_to_object`, closed form) and compared with its grid point moved by the
-image's pose, ``r = (X - P_x, Y - P_y, (Z - P_z) / w)`` mm in the camera optical frame.
-The out-of-plane component is divided by ``w = out_of_plane_downweight`` (default 3; the
-thesis used 2-4) because virtual depth is measured far less precisely than the lateral
-position.  Object space is where the instrument's results live, so the reported residuals
-(95 % intervals in mm) are directly what a user's particle positions are worth; it also
-needs no inversion of the distortion model inside the fit.
+The measurement errors live in image space (x_px, y_px, v), so that is where the residual is
+formed: each dot's grid point, moved by its image's pose, is projected into image space
+through the model under test (`MetricModel.object_to_image`) and subtracted from the
+detection.  Each component is then scaled to object-space millimetres by the local
+derivative of the model at the detection (mm per px in x and y, mm of Z per unit of v), and
+the depth component is divided by ``w = out_of_plane_downweight`` (default 3; the thesis
+used 2-4):
+
+    r = (dX/dx (x - x_model), dY/dy (y - y_model), dZ/dv (v - v_model) / w)   [mm]
+
+so the residuals read like the thesis's object-space distances and ``w`` keeps its meaning.
+Two reasons not to do what the thesis did, mapping the detections to object space and
+subtracting the posed grid: (1) the noise of v then sits inside the model's nonlinear
+argument and biases the fit (errors in variables: 1 % noise in v shrinks the fitted B_i by
+about 1 % on the f/2.4 preset); (2) the noise of v, mapped to object space, leaks into X and
+Y (the lateral magnification changes with depth) and drowns the precise lateral positions
+that fix T_L.  ``FitOptions(residual="object")`` keeps the full local mapping (point (2)
+as the thesis; point (1) is avoided either way).  The reported residuals and their 95 %
+intervals are the thesis's: detections mapped through the fitted model minus the posed grid.
+By default each dot is further weighted by the scatter of its lens type and depth
+(``noise_weighting``), and a soft-L1 robust loss limits the pull of mislocated dots.
 
 Start values need no hand tuning: the local magnification of the dot grid at each dot,
 ``M = z'' / Z`` (sensor mm per target mm), gives the image distance ``z'' = f (1 + M)``
@@ -82,8 +95,9 @@ INTRINSIC_UNITS = ("mm", "mm", "mm", "mm", "mm", "mm", "1/mm^2", "1/mm^4", "1/mm
 # The first stage fits the parameters whose Jacobian columns are non-zero at the start
 # (no distortion): x0, y0 and dD only act through k1, k2, d1, d2.
 _FIRST_STAGE = ("focus_distance_mm", "B0", "B1", "B2", "k1", "d1")
-LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
+LOSSES = ("soft_l1", "linear", "huber", "cauchy", "arctan")
 METHODS = ("trf", "lm")
+RESIDUALS = ("image", "object")
 #: Smallest standard deviation of (v - 2) over a lens type's dots for its B_i to get its own start value.
 MIN_START_DEPTH_SPREAD = 0.2
 #: Fewest images the thesis used; fewer draws a coverage warning.
@@ -533,8 +547,9 @@ class FitOptions:
     ----------
     out_of_plane_downweight : float
         The z residual is divided by this (thesis: 2-4).
-    loss : {"linear", "soft_l1", "huber", "cauchy", "arctan"}
-        ``least_squares`` loss; a robust one limits the pull of mislocated dots.
+    loss : {"soft_l1", "linear", "huber", "cauchy", "arctan"}
+        ``least_squares`` loss; a robust one (default soft_l1) limits the pull of
+        mislocated dots; "linear" is the thesis's plain least squares.
     f_scale_mm : float or None
         Residual scale of a robust loss (weighted mm); None: 2.5 x the robust sigma of the
         weighted residuals after a linear fit.
@@ -543,6 +558,9 @@ class FitOptions:
         for the linear-loss stages; a robust-loss stage always runs ``trf`` (LM has no loss).
     fixed : tuple of str
         Names from `INTRINSIC_NAMES` held at their start values.
+    residual : {"image", "object"}
+        "image" (default): image-space errors each scaled to object mm; "object": the full
+        local image-to-object mapping of the errors (module doc, "Residual space").
     noise_weighting : bool
         After the unweighted fit, weight each detection by the inverse of the robust residual
         scatter of its lens type and virtual-depth bin, and fit again (`_noise_weights`).
@@ -554,11 +572,12 @@ class FitOptions:
     """
 
     out_of_plane_downweight: float = 3.0
-    loss: str = "linear"
+    loss: str = "soft_l1"
     f_scale_mm: float | None = None
     method: str = "lm"
     fixed: tuple[str, ...] = ()
     noise_weighting: bool = True
+    residual: str = "image"
     max_nfev: int = 200
     min_targets: int = 2
 
@@ -569,6 +588,8 @@ class FitOptions:
             raise ValueError(f"loss must be one of {', '.join(LOSSES)}, got {self.loss!r}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.residual not in RESIDUALS:
+            raise ValueError(f"residual must be one of {', '.join(RESIDUALS)}, got {self.residual!r}")
         if self.f_scale_mm is not None and not self.f_scale_mm > 0:
             raise ValueError(f"f_scale_mm must be positive, got {self.f_scale_mm}")
         fixed = tuple(self.fixed)
@@ -638,14 +659,11 @@ def _object_jacobian(model: MetricModel, x_px, y_px, v, lens_type) -> np.ndarray
 class _Problem:
     """Stacked observations, the parameter vector and the residuals of one fit (internal).
 
-    Residual of detection n: ``W J_n (m_n - m_model_n)``: m = (x_px, y_px, v) measured,
+    Residual of detection n: ``W_n J_n (m_n - m_model_n)``: m = (x_px, y_px, v) measured,
     m_model the image of its grid point under the current pose and model
-    (`MetricModel.object_to_image`), J_n = d(object) / d(image) at m_n (fixed during a
-    stage), W = diag(1, 1, 1 / out_of_plane_downweight).  To first order this is the thesis's
-    object-space distance between detected and model point, in mm; unlike mapping the
-    detections themselves it keeps the measurement noise out of the model's nonlinear
-    argument, which would bias the fit (the noise in v "dilutes" the depth slope B_i: about
-    -1 % in B_i for 1 % noise in v on the f/2.4 preset).
+    (`MetricModel.object_to_image`), J_n = d(object) / d(image) at m_n, its diagonal only
+    when ``decoupled`` (fixed during a stage), W_n = diag(1, 1, 1 / out_of_plane_downweight)
+    times the noise weights.  See the module doc, "Residual space".
 
     Parameter vector q (scaled, 0 at the start): the free fit-space intrinsics, then per
     image a small rotation (applied on the left of the start rotation) and the target
@@ -659,7 +677,8 @@ class _Problem:
     ANCHOR_TYPE = 1
 
     def __init__(self, targets: Sequence[IndexedTarget], spacing_mm: float, start: MetricModel,
-                 poses: list[tuple[np.ndarray, np.ndarray]], free: Sequence[str], downweight: float):
+                 poses: list[tuple[np.ndarray, np.ndarray]], free: Sequence[str], downweight: float,
+                 decoupled: bool = True):
         self.template = start
         self.observed = np.column_stack([np.concatenate([t.points.x_px for t in targets]),
                                          np.concatenate([t.points.y_px for t in targets]),
@@ -678,7 +697,8 @@ class _Problem:
         self.anchor0 = np.column_stack(start.object_to_image(*translation.T, self.ANCHOR_TYPE))
         self.rotation_scale = 1e-3  # rad
         self.anchor_scale = np.array([0.1, 0.1, 1e-3])  # px, px, virtual depth
-        self.point_weights = np.ones(self.n_points)
+        self.point_weights = np.ones((self.n_points, 3))
+        self.decoupled = decoupled
         self._set_free(free)
         self._linearise(start)
 
@@ -689,12 +709,14 @@ class _Problem:
 
     def _linearise(self, model: MetricModel) -> None:
         jac = _object_jacobian(model, *self.observed.T, self.types)
-        self.to_object = jac * self.weights[None, :, None] * self.point_weights[:, None, None]
+        if self.decoupled:
+            jac = jac * np.eye(3)[None]
+        self.to_object = jac * (self.weights[None, :] * self.point_weights)[:, :, None]
 
     def reweighted(self, q: np.ndarray, point_weights: np.ndarray) -> "_Problem":
-        """The problem at ``q`` with per-detection weights (multiplying its residuals)."""
+        """The problem at ``q`` with per-detection, per-component weights (N, 3) on its residuals."""
         other = self.with_start(q, [INTRINSIC_NAMES[i] for i in self.free])
-        other.to_object = other.to_object * (point_weights / self.point_weights)[:, None, None]
+        other.to_object = other.to_object * (point_weights / self.point_weights)[:, :, None]
         other.point_weights = point_weights.copy()
         return other
 
@@ -951,7 +973,9 @@ class MetricCalibrationResult:
             })
         z_by_type = {f"type{t}": float(np.median(r[types == t, 2])) for t in range(N_LENS_TYPES) if np.any(types == t)}
         return {
-            "method": "thesis 3.4: dot-target images, object-space residuals, LM/TRF least squares",
+            "method": "thesis 3.4: dot-target images, model eq. 19-23, least squares over intrinsics and poses",
+            "residual": self.options.residual,
+            "noise_weighting": bool(self.options.noise_weighting),
             "focal_length_mm": float(self.model.focal_length_mm),
             "spacing_mm": float(self.spacing_mm),
             "out_of_plane_downweight": float(self.options.out_of_plane_downweight),
@@ -1027,27 +1051,34 @@ def coverage_warnings(poses: Sequence[TargetPose], targets: Sequence[IndexedTarg
 
 def _noise_weights(residual: np.ndarray, point_weights: np.ndarray, types: np.ndarray, v: np.ndarray,
                    min_group: int = 15) -> np.ndarray:
-    """Per-detection weights sigma_all / sigma_group from the residuals of a fit.
+    """Per-detection weights (N, 3) sigma_all / sigma_group from the residuals of a fit.
 
     Groups are lens type x unit bins of virtual depth: the locator's precision depends
     strongly on both (a lens type far from its focus, or a depth seen by few lenses, gives
-    much noisier dots).  sigma is 1.4826 x the median absolute weighted residual (robust to
-    the outliers it is meant to tame); groups with fewer than ``min_group`` detections take
-    their lens type's value.  Weights are clipped to [0.05, 3].
+    much noisier dots).  sigma is 1.4826 x the median absolute residual (robust to the
+    outliers it is meant to tame), separately for the in-plane (x, y pooled) and the depth
+    component, each against that component's overall sigma, so the balance between in-plane
+    and depth residuals stays the one set by ``out_of_plane_downweight``.  Groups with fewer
+    than ``min_group`` detections take their lens type's value.  Weights are clipped to
+    [0.05, 3].
     """
-    unweighted = np.abs(residual.reshape(-1, 3)) / point_weights[:, None]
-    overall = 1.4826 * float(np.median(unweighted))
-    sigma = np.full(types.shape[0], overall)
+    unweighted = np.abs(residual.reshape(-1, 3)) / point_weights
+    weights = np.ones_like(unweighted)
     depth_bin = np.floor(v).astype(np.int64)
-    for t in np.unique(types):
-        of_type = types == t
-        if np.count_nonzero(of_type) >= min_group:
-            sigma[of_type] = 1.4826 * float(np.median(unweighted[of_type]))
-        for b in np.unique(depth_bin[of_type]):
-            group = of_type & (depth_bin == b)
-            if np.count_nonzero(group) >= min_group:
-                sigma[group] = 1.4826 * float(np.median(unweighted[group]))
-    return np.clip(overall / np.maximum(sigma, 1e-12), 0.05, 3.0)
+    for columns in ((0, 1), (2,)):
+        values = unweighted[:, columns]
+        overall = 1.4826 * float(np.median(values))
+        sigma = np.full(types.shape[0], overall)
+        for t in np.unique(types):
+            of_type = types == t
+            if np.count_nonzero(of_type) >= min_group:
+                sigma[of_type] = 1.4826 * float(np.median(values[of_type]))
+            for b in np.unique(depth_bin[of_type]):
+                group = of_type & (depth_bin == b)
+                if np.count_nonzero(group) >= min_group:
+                    sigma[group] = 1.4826 * float(np.median(values[group]))
+        weights[:, columns] = np.clip(overall / np.maximum(sigma, 1e-12), 0.05, 3.0)[:, None]
+    return weights
 
 
 def _covariance(jac: np.ndarray, sigma2: float) -> np.ndarray:
@@ -1116,7 +1147,7 @@ def calibrate_metric(targets: Sequence[IndexedTarget], spacing_mm: float, focal_
     downweight = options.out_of_plane_downweight
     free_all = [name for name in INTRINSIC_NAMES if name not in options.fixed]
     first = [name for name in _FIRST_STAGE if name in free_all]
-    problem = _Problem(targets, spacing_mm, start, poses, first, downweight)
+    problem = _Problem(targets, spacing_mm, start, poses, first, downweight, options.residual == "image")
     n_residuals = 3 * problem.n_points
     if n_residuals <= problem.n_free + 6 * problem.n_images:
         raise ValueError(f"{problem.n_points} dot detections are too few for {len(free_all)} parameters and "

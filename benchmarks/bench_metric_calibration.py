@@ -1,0 +1,275 @@
+"""Metric calibration (thesis 3.4) against the synthetic camera's ground truth.
+
+Four measurements, for the f/2.4 (thesis Table 6) and f/26 (Table 9) presets, 8 target poses
+each (tilts up to 30 degrees, depths over the volume, `plan_target_poses`):
+
+A. exact image-space dots (`MetricModel.object_to_image`) plus Gaussian noise, at two levels:
+   "etc" 0.2 px in x, y and 0.5 % of v (what the ETC locator gives on rendered targets for a
+   lens type near its focus) and "2x" 0.3 px, 1 %: recovered T_L and B_i, residual 95 %
+   intervals, fit time;
+B. rendered dot targets (`SyntheticCamera.render_dot_target`) located by the ETC core, the
+   whole `calibrate_metric` pipeline;
+C. end to end: a particle field rendered and located with the calibration of B and with the
+   true parameters; the Z error of each (the calibration must be within 20 % of the truth's);
+D. the fixed-field test of thesis chapter 5: a frontal target traversed in 0.5 mm steps in y,
+   then in steps towards the camera (0.5 mm, as Table 8 expects, and the traverse's 0.1 mm),
+   located with both calibrations; median measured step per direction.
+
+    eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_metric_calibration.py [--seeds 3] [--quick]
+
+Every number comes from one run; medians over seeds where there are several.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from plen_locate.calibration import Calibration
+from plen_locate.etc import BestEstimate, EtcConfig, EtcLocator
+from plen_locate.metric_calibration import (FitOptions, TargetError, TargetPoints, calibrate_metric, index_target,
+                                            plan_target_poses, simulate_target_points)
+from plen_locate.presets import get_preset
+from plen_locate.synth.render import Particles, Pose, SyntheticCamera
+
+SPACING_MM = {"macro_f2.4": 5.927, "micro_f26": 0.677}
+THESIS_95_MM = {"macro_f2.4": {"x": (-0.18, 0.18), "y": (-0.17, 0.16), "z": (-0.77, 0.80)},
+                "micro_f26": {"x": (-0.040, 0.043), "y": (-0.043, 0.044), "z": (-0.043, 0.038)}}
+N_POSES = 8
+
+
+def relative_errors_pct(model, truth):
+    t_l = 100.0 * (model.focus_distance_mm / truth.focus_distance_mm - 1.0)
+    b = 100.0 * (model.mla_sensor_distance_mm / truth.mla_sensor_distance_mm - 1.0)
+    return t_l, b
+
+
+def interval_text(interval):
+    return "/".join(f"({lo:+.3f},{hi:+.3f})" for lo, hi in (interval[a] for a in "xyz"))
+
+
+# ---- A: exact dots + noise --------------------------------------------------------------------
+NOISE_LEVELS = {"etc": (0.2, 0.005), "2x": (0.3, 0.01)}
+
+
+def exact_dots(preset_name: str, seed: int, options: FitOptions, noise: str = "etc"):
+    preset = get_preset(preset_name)
+    rng = np.random.default_rng(seed)
+    targets = []
+    for k, (rotation, translation) in enumerate(plan_target_poses(preset.volume_mm, N_POSES, 30.0, rng)):
+        points, _ = simulate_target_points(preset.metric, rotation, translation, SPACING_MM[preset_name], (13, 13),
+                                           rng, *NOISE_LEVELS[noise], (2.0, preset.max_virtual_depth),
+                                           source=f"pose{k}")
+        targets.append(index_target(points))
+    start = time.perf_counter()
+    result = calibrate_metric(targets, SPACING_MM[preset_name], preset.metric.focal_length_mm,
+                              preset.calibration.sensor, options=options)
+    return result, time.perf_counter() - start
+
+
+# ---- B: rendered targets + ETC ------------------------------------------------------------------
+class RenderedSession:
+    """One synthetic camera of a preset with its white image and a per-type ETC locator."""
+
+    def __init__(self, preset_name: str, seed: int):
+        self.preset_name = preset_name
+        self.preset = get_preset(preset_name)
+        self.camera = SyntheticCamera.from_preset(preset_name)
+        self.rng = np.random.default_rng(seed)
+        self.white = self.camera.render_white(self.rng)
+        image_only = Calibration(self.preset.calibration.sensor, self.preset.calibration.microlens)
+        self.per_type = EtcLocator(image_only, self.white, EtcConfig(best_estimate=BestEstimate.NONE))
+
+    def calibrate(self, options: FitOptions):
+        spacing = SPACING_MM[self.preset_name]
+        targets, skipped = [], []
+        for k, (rotation, translation) in enumerate(plan_target_poses(self.preset.volume_mm, N_POSES, 30.0,
+                                                                      self.rng)):
+            image = self.camera.render_dot_target(Pose(rotation, translation), spacing, spacing / 20, self.rng,
+                                                  grid_shape=(13, 13)).image
+            try:
+                targets.append(index_target(TargetPoints.from_particle_table(self.per_type.locate(image),
+                                                                             f"pose{k}")))
+            except TargetError as error:
+                skipped.append(str(error))
+        start = time.perf_counter()
+        result = calibrate_metric(targets, spacing, self.preset.metric.focal_length_mm,
+                                  self.preset.calibration.sensor, options=options)
+        return result, time.perf_counter() - start, skipped
+
+    def locators(self, fitted_model):
+        """Default-config ETC locators with the true and with the fitted metric model."""
+        cal = self.preset.calibration
+        return {name: EtcLocator(Calibration(cal.sensor, cal.microlens, model), self.white)
+                for name, model in (("true", cal.metric), ("fitted", fitted_model))}
+
+
+def match_to_truth(table, truth_xy_px, radius_px=2.0):
+    """Index of the true particle each located one belongs to (-1: none within radius), nearest first."""
+    from scipy.spatial import cKDTree
+
+    ok = np.all(np.isfinite(truth_xy_px), axis=1)
+    tree = cKDTree(truth_xy_px[ok])
+    distance, index = tree.query(np.column_stack([table["x_px"], table["y_px"]]), distance_upper_bound=radius_px)
+    found = np.isfinite(distance)
+    out = np.full(len(table), -1)
+    out[found] = np.flatnonzero(ok)[index[found]]
+    # one located particle per true one: the nearest
+    order = np.argsort(np.where(found, distance, np.inf))
+    seen = set()
+    for row in order:
+        if out[row] >= 0:
+            if out[row] in seen:
+                out[row] = -1
+            else:
+                seen.add(out[row])
+    return out
+
+
+def end_to_end(session: RenderedSession, fitted_model, n_particles: int = 600, n_frames: int = 3):
+    """Z error of located particles with the true and the fitted model, same frames."""
+    preset = session.preset
+    (x_lo, x_hi), (y_lo, y_hi), (z_lo, z_hi) = preset.volume_mm
+    depth = z_hi - z_lo
+    locators = session.locators(fitted_model)
+    errors = {name: [] for name in locators}
+    located = {name: 0 for name in locators}
+    total = 0
+    for _ in range(n_frames):
+        xyz = np.column_stack([session.rng.uniform(0.85 * x_lo, 0.85 * x_hi, n_particles),
+                               session.rng.uniform(0.85 * y_lo, 0.85 * y_hi, n_particles),
+                               session.rng.uniform(z_lo, z_hi - 0.2 * depth, n_particles)])
+        rendered = session.camera.render(Particles(np.arange(n_particles), xyz, preset.particle_diameters_mm[0]),
+                                         session.rng)
+        truth_xy = np.column_stack([rendered.truth.x_px[:, 1], rendered.truth.y_px[:, 1]])
+        total += n_particles
+        for name, locator in locators.items():
+            table = locator.locate(rendered.image)
+            match = match_to_truth(table, truth_xy)
+            ok = match >= 0
+            located[name] += int(ok.sum())
+            errors[name].append(table["z_mm"][ok] - rendered.truth.xyz_mm[match[ok], 2])
+    out = {}
+    for name in locators:
+        e = np.concatenate(errors[name])
+        # RMS without the worst 1 % (mismatched ghosts would dominate it)
+        core = np.abs(e) <= np.percentile(np.abs(e), 99)
+        out[name] = {"median_abs": float(np.median(np.abs(e))), "p95_abs": float(np.percentile(np.abs(e), 95)),
+                     "rms99": float(np.sqrt(np.mean(e[core] ** 2))), "bias": float(np.median(e)),
+                     "located": located[name] / total}
+    return out
+
+
+def fixed_field(session: RenderedSession, fitted_model, n_y_steps: int, n_z_steps: int):
+    """Thesis ch. 5 traverse: median measured steps (mm) per series and calibration."""
+    preset, spacing = session.preset, SPACING_MM[session.preset_name]
+    z_lo, z_hi = preset.volume_mm[2]
+    z0 = z_hi - 0.55 * (z_hi - z_lo)
+    series = {
+        "y 0.5": [np.array([0.0, -0.25 * n_y_steps + 0.5 * k, z0]) for k in range(n_y_steps + 1)],
+        "z 0.5": [np.array([0.0, 0.0, z0 + 0.25 * n_z_steps - 0.5 * k]) for k in range(n_z_steps + 1)],
+        "z 0.1": [np.array([0.0, 0.0, z0 + 0.05 * n_z_steps - 0.1 * k]) for k in range(n_z_steps + 1)],
+    }
+    if session.preset_name == "micro_f26":  # a 5 x 5 x 2 mm view: steps of 0.05 mm
+        series = {"y 0.05": [np.array([0.0, -0.025 * n_y_steps + 0.05 * k, z0]) for k in range(n_y_steps + 1)],
+                  "z 0.05": [np.array([0.0, 0.0, z0 + 0.025 * n_z_steps - 0.05 * k]) for k in range(n_z_steps + 1)]}
+    locators = session.locators(fitted_model)
+    out = {}
+    for label, positions in series.items():
+        axis = 1 if label.startswith("y") else 2
+        nominal = float(label.split()[1]) * (1 if axis == 1 else -1)
+        steps = {name: [] for name in locators}
+        previous = {name: None for name in locators}
+        for position in positions:
+            target = session.camera.render_dot_target(Pose(np.eye(3), position), spacing, spacing / 20, session.rng,
+                                                      grid_shape=(13, 13))
+            truth_xy = np.column_stack([target.truth.x_px[:, 1], target.truth.y_px[:, 1]])
+            for name, locator in locators.items():
+                table = locator.locate(target.image)
+                match = match_to_truth(table, truth_xy, radius_px=3.0)
+                xyz = np.full((len(truth_xy), 3), np.nan)
+                ok = match >= 0
+                xyz[match[ok]] = np.column_stack([table["x_mm"], table["y_mm"], table["z_mm"]])[ok]
+                if previous[name] is not None:
+                    step = xyz[:, axis] - previous[name][:, axis]
+                    steps[name].append(step[np.isfinite(step)])
+                previous[name] = xyz
+        for name in locators:
+            s = np.concatenate(steps[name])
+            median = float(np.median(s))
+            # standard error of the median from the scatter of the steps
+            se = 1.2533 * 1.4826 * float(np.median(np.abs(s - median))) / np.sqrt(s.size)
+            out[(label, name)] = (median, se, abs(nominal), s.size)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, default=3, help="independent repetitions of A and B")
+    parser.add_argument("--presets", nargs="+", default=list(SPACING_MM))
+    parser.add_argument("--loss", default=FitOptions().loss)
+    parser.add_argument("--quick", action="store_true", help="fewer frames in C and D")
+    args = parser.parse_args()
+    options = FitOptions(loss=args.loss)
+    n_y, n_z = (10, 20) if args.quick else (20, 40)
+
+    print(f"A. exact dots + noise ({', '.join(f'{k}: {a} px, {100 * b:g} % v' for k, (a, b) in NOISE_LEVELS.items())})"
+          f", {N_POSES} poses, {args.seeds} seeds, loss {args.loss}")
+    print(f"{'preset':<11s}{'noise':>6s}{'seed':>5s}{'T_L err %':>11s}{'B0 %':>8s}{'B1 %':>8s}{'B2 %':>8s}"
+          f"{'fit s':>7s}  95% residual x / y / z [mm]")
+    for preset_name in args.presets:
+        for noise in NOISE_LEVELS:
+            rows = []
+            for seed in range(args.seeds):
+                result, seconds = exact_dots(preset_name, seed, options, noise)
+                t_l, b = relative_errors_pct(result.model, get_preset(preset_name).metric)
+                rows.append([t_l, *b, seconds])
+                print(f"{preset_name:<11s}{noise:>6s}{seed:>5d}{t_l:>+11.4f}{b[0]:>+8.3f}{b[1]:>+8.3f}{b[2]:>+8.3f}"
+                      f"{seconds:>7.2f}  {interval_text(result.residual_interval95_mm())}")
+            worst = np.max(np.abs(rows), axis=0)
+            print(f"{preset_name:<11s}{noise:>6s}{'max':>5s}{worst[0]:>11.4f}{worst[1]:>8.3f}{worst[2]:>8.3f}"
+                  f"{worst[3]:>8.3f}{np.median(np.array(rows)[:, 4]):>7.2f}  (max |error|, median fit time)")
+
+    print(f"\nB. rendered targets + ETC locator, {N_POSES} poses, {args.seeds} seeds  "
+          f"(thesis lab 95%: macro x/y +-0.18, z +-0.8 mm; micro +-0.04 mm)")
+    print(f"{'preset':<11s}{'seed':>5s}{'used':>5s}{'T_L err %':>11s}{'B0 %':>8s}{'B1 %':>8s}{'B2 %':>8s}"
+          f"{'fit s':>7s}  95% residual x / y / z [mm]")
+    sessions = {}
+    for preset_name in args.presets:
+        for seed in range(args.seeds):
+            session = RenderedSession(preset_name, 100 + seed)
+            result, seconds, skipped = session.calibrate(options)
+            if seed == 0:
+                sessions[preset_name] = (session, result)
+            t_l, b = relative_errors_pct(result.model, session.preset.metric)
+            print(f"{preset_name:<11s}{seed:>5d}{len(result.targets):>5d}{t_l:>+11.4f}{b[0]:>+8.3f}{b[1]:>+8.3f}"
+                  f"{b[2]:>+8.3f}{seconds:>7.2f}  {interval_text(result.residual_interval95_mm())}")
+            z_by_type = result.report()["residual_median_z_by_lens_type_mm"]
+            print(f"{'':<16s}median z residual by lens type [mm]: "
+                  + ", ".join(f"{k} {v:+.4f}" for k, v in z_by_type.items())
+                  + (f"; skipped: {'; '.join(skipped)}" if skipped else ""))
+
+    print("\nC. end to end: particle field located with the fitted vs the true metric model (seed 0 of B)")
+    print(f"{'preset':<11s}{'model':>8s}{'located':>9s}{'median |dZ|':>13s}{'rms99 dZ':>10s}{'p95 |dZ|':>10s}"
+          f"{'median dZ':>11s}  ratio median / rms99 / p95")
+    for preset_name, (session, result) in sessions.items():
+        errors = end_to_end(session, result.model, n_frames=2 if args.quick else 4)
+        for name in ("true", "fitted"):
+            e, t = errors[name], errors["true"]
+            ratios = " / ".join(f"{e[k] / t[k]:.3f}" for k in ("median_abs", "rms99", "p95_abs"))
+            print(f"{preset_name:<11s}{name:>8s}{e['located']:>9.3f}{e['median_abs']:>13.4f}{e['rms99']:>10.4f}"
+                  f"{e['p95_abs']:>10.4f}{e['bias']:>+11.4f}  {ratios}")
+
+    print(f"\nD. fixed-field traverse (thesis ch. 5): {n_y} steps in y, {n_z} towards the camera; median step [mm]"
+          " (thesis: 0.464 for 0.5 in y, 0.347 for 0.5 in z)")
+    print(f"{'preset':<11s}{'series':>8s}{'model':>8s}{'median':>10s}{'+-se':>8s}{'error %':>9s}{'steps':>7s}")
+    for preset_name, (session, result) in sessions.items():
+        for (label, name), (median, se, nominal, n) in fixed_field(session, result.model, n_y, n_z).items():
+            value = abs(median)
+            print(f"{preset_name:<11s}{label:>8s}{name:>8s}{value:>10.4f}{se:>8.4f}"
+                  f"{100 * (value / nominal - 1):>+9.2f}{n:>7d}")
+
+
+if __name__ == "__main__":
+    main()
