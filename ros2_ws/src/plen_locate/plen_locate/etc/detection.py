@@ -252,7 +252,6 @@ class CentroidWindow:
         self.hard = ((self.dx ** 2 + self.dy ** 2) <= self.radius_px ** 2 + 1e-6).astype(np.float32)
         self._dx = self.dx.astype(np.float64)
         self._dy = self.dy.astype(np.float64)
-        self._hard = self.hard.astype(np.float64)
 
     def __call__(self, image: np.ndarray, peaks_xy: np.ndarray, lens_centres_px: np.ndarray | None = None,
                  aperture_radius_px: float | None = None) -> Centroids:
@@ -269,31 +268,58 @@ class CentroidWindow:
             Radius of the usable micro-image; with ``lens_centres_px`` enables the
             aperture-symmetric window for peaks near the border.
         """
-        height, width = image.shape
-        peaks_xy = np.asarray(peaks_xy, dtype=np.int64).reshape(-1, 2)
-        n = peaks_xy.shape[0]
-        if n == 0:
-            z = np.zeros(0)
-            return Centroids(np.zeros((0, 2)), z, z, np.zeros(0, bool), z)
-        reach = self.reach_px
-        if (peaks_xy.min(axis=0) < reach).any() or peaks_xy[:, 0].max() >= width - reach \
-                or peaks_xy[:, 1].max() >= height - reach:
-            raise ValueError(f"CentroidWindow: peaks must lie at least {reach} px inside the "
-                             f"{width}x{height} px image")
-        if image.dtype not in (np.float32, np.float64):
-            image = image.astype(np.float32)
-        aperture = lens_centres_px is not None and aperture_radius_px is not None
-        if aperture:
-            centres = np.asarray(lens_centres_px, dtype=np.float64)
-            rel_x = np.ascontiguousarray(peaks_xy[:, 0] - centres[:, 0])
-            rel_y = np.ascontiguousarray(peaks_xy[:, 1] - centres[:, 1])
-        else:
-            rel_x = rel_y = np.zeros(n)
-        x, y = np.empty(n), np.empty(n)
-        mass, size, kept = np.empty(n), np.empty(n), np.empty(n)
-        cut = np.empty(n, dtype=bool)
-        centroid_kernel(np.ascontiguousarray(image).reshape(-1), width, np.ascontiguousarray(peaks_xy[:, 0]),
-                        np.ascontiguousarray(peaks_xy[:, 1]), rel_x, rel_y, self._dx, self._dy, self._hard,
-                        self.radius_px, self.refine_iterations, aperture,
-                        float(aperture_radius_px) if aperture else 0.0, x, y, mass, size, cut, kept)
-        return Centroids(np.column_stack([x, y]), mass, size, cut, kept)
+        return centroids_in_windows((self,), image, peaks_xy, lens_centres_px, aperture_radius_px)[0]
+
+
+def centroids_in_windows(windows, image: np.ndarray, peaks_xy: np.ndarray, lens_centres_px: np.ndarray | None = None,
+                         aperture_radius_px: float | None = None) -> list[Centroids]:
+    """`CentroidWindow` centroids of the same peaks in several windows, from one gather of pixels.
+
+    Parameters
+    ----------
+    windows : sequence of CentroidWindow
+        With equal ``refine_iterations`` (each window's pixels are a subset of the largest's).
+    image, peaks_xy, lens_centres_px, aperture_radius_px
+        As for `CentroidWindow.__call__`.
+
+    Returns
+    -------
+    One `Centroids` per window, in the order given.
+    """
+    windows = tuple(windows)
+    if len({w.refine_iterations for w in windows}) != 1:
+        raise ValueError("centroids_in_windows: the windows must share refine_iterations")
+    largest = max(windows, key=lambda w: w.reach_px)
+    height, width = image.shape
+    peaks_xy = np.asarray(peaks_xy, dtype=np.int64).reshape(-1, 2)
+    n = peaks_xy.shape[0]
+    if n == 0:
+        z = np.zeros(0)
+        return [Centroids(np.zeros((0, 2)), z, z, np.zeros(0, bool), z) for _ in windows]
+    reach = largest.reach_px
+    if (peaks_xy.min(axis=0) < reach).any() or peaks_xy[:, 0].max() >= width - reach \
+            or peaks_xy[:, 1].max() >= height - reach:
+        raise ValueError(f"CentroidWindow: peaks must lie at least {reach} px inside the "
+                         f"{width}x{height} px image")
+    if image.dtype not in (np.float32, np.float64):
+        image = image.astype(np.float32)
+    aperture = lens_centres_px is not None and aperture_radius_px is not None
+    if aperture:
+        centres = np.asarray(lens_centres_px, dtype=np.float64)
+        rel_x = np.ascontiguousarray(peaks_xy[:, 0] - centres[:, 0])
+        rel_y = np.ascontiguousarray(peaks_xy[:, 1] - centres[:, 1])
+    else:
+        rel_x = rel_y = np.zeros(n)
+    dx, dy = largest._dx, largest._dy
+    table = np.zeros((len(windows), 2, dx.size))
+    for row, window in enumerate(windows):
+        own = np.isin(dx * 1000 + dy, window._dx * 1000 + window._dy)
+        table[row, 1] = own
+        table[row, 0] = own & ((dx ** 2 + dy ** 2) <= window.radius_px ** 2 + 1e-6)
+    x, y, mass, size, kept = (np.empty((len(windows), n)) for _ in range(5))
+    cut = np.empty((len(windows), n), dtype=bool)
+    centroid_kernel(np.ascontiguousarray(image).reshape(-1), width, np.ascontiguousarray(peaks_xy[:, 0]),
+                    np.ascontiguousarray(peaks_xy[:, 1]), rel_x, rel_y, dx, dy, table,
+                    np.array([w.radius_px for w in windows]), largest.refine_iterations, aperture,
+                    float(aperture_radius_px) if aperture else 0.0, x, y, mass, size, cut, kept)
+    return [Centroids(np.column_stack([x[w], y[w]]), mass[w], size[w], cut[w], kept[w]) for w in range(len(windows))]

@@ -15,106 +15,126 @@ import numpy as np
 from numba import njit
 
 
-# fastmath: lets the per-pixel min/max/sqrt loops vectorise (all values are finite)
-@njit(cache=True, nogil=True, fastmath=True)
-def centroid_kernel(flat, width, peaks_x, peaks_y, rel_x, rel_y, dx, dy, hard, radius_px, refine_iterations,
-                    use_aperture, aperture_radius_px, out_x, out_y, out_mass, out_size, out_cut, out_kept):
-    """Eq. (15)-(16) centroids with the soft refine window and the aperture-symmetric weights.
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _window_centroid(values, coverage, near, rel_x, rel_y, dx, dy, r2, hard, extent, radius_px,
+                     refine_iterations, rim, weights):
+    """One peak's centroid in one window (see `centroid_kernel`): (ox, oy, mass, size, kept).
 
-    ``flat``: the band-passed image, raveled (row-major), ``width`` px wide. See `plen_locate.etc.detection.CentroidWindow` for the method. ``rel_x/rel_y``: peak pixel
-    minus its lens centre (used only with ``use_aperture``). Outputs are written in place:
-    centroid [x, y] in px, mass, RMS size px, cut flag and kept fraction.
+    ``extent``: 1 for the window's own offsets, 0 for offsets of a larger window gathered with
+    the same ``values``.
     """
-    n = peaks_x.size
-    p = dx.size
-    step = np.empty(p, np.int64)
+    p = values.size
+    s = 0.0
+    sx = 0.0
+    sy = 0.0
     for j in range(p):
-        step[j] = int(dy[j]) * width + int(dx[j])
-    values = np.empty(p, np.float64)
-    weights = np.empty(p, np.float64)
-    coverage = np.empty(p, np.float64)
+        w = values[j] * hard[j]
+        weights[j] = w
+        s += w
+        sx += w * dx[j]
+        sy += w * dy[j]
+    safe = s if s > 0 else 1.0
+    ox = sx / safe
+    oy = sy / safe
+    mass = s
+    iterations = refine_iterations
+    if near and iterations < 2:
+        # the symmetric window needs two passes to settle
+        iterations = 2
     soft_edge = radius_px + 0.5
-    rim = aperture_radius_px + 0.5
-    r2 = np.empty(p, np.float64)
-    for j in range(p):
-        r2[j] = dx[j] * dx[j] + dy[j] * dy[j]
-    for k in range(n):
-        x0 = peaks_x[k]
-        y0 = peaks_y[k]
+    kept = 1.0
+    for _ in range(iterations):
+        full = 0.0
+        for j in range(p):
+            ex = dx[j] - ox
+            ey = dy[j] - oy
+            w = min(max(soft_edge - math.sqrt(ex * ex + ey * ey), 0.0), 1.0) * values[j] * extent[j]
+            weights[j] = w
+            full += w
+        if near:
+            # mirror of each pixel through the current estimate, relative to the lens centre
+            mx = rel_x + 2.0 * ox
+            my = rel_y + 2.0 * oy
+            for j in range(p):
+                ex = mx - dx[j]
+                ey = my - dy[j]
+                mirror = min(max(rim - math.sqrt(ex * ex + ey * ey), 0.0), 1.0)
+                weights[j] *= min(mirror, coverage[j])
         s = 0.0
         sx = 0.0
         sy = 0.0
-        base = y0 * width + x0
         for j in range(p):
-            value = np.float64(flat[base + step[j]])
-            values[j] = value
-            w = value * hard[j]
-            weights[j] = w
+            w = weights[j]
             s += w
             sx += w * dx[j]
             sy += w * dy[j]
+        if near:
+            kept = s / (full if full > 0 else 1.0)
         safe = s if s > 0 else 1.0
         ox = sx / safe
         oy = sy / safe
         mass = s
-        near = False
-        cut = False
-        if use_aperture:
-            distance = math.hypot(rel_x[k], rel_y[k])
-            near = distance + radius_px + 1.5 > aperture_radius_px
-            cut = distance + radius_px > aperture_radius_px
-            if near:
-                for j in range(p):
-                    ex = rel_x[k] + dx[j]
-                    ey = rel_y[k] + dy[j]
-                    coverage[j] = min(max(rim - math.sqrt(ex * ex + ey * ey), 0.0), 1.0)
-        iterations = refine_iterations
-        if near and iterations < 2:
-            # the symmetric window needs two passes to settle
-            iterations = 2
-        kept = 1.0
-        for _ in range(iterations):
-            full = 0.0
-            for j in range(p):
-                ex = dx[j] - ox
-                ey = dy[j] - oy
-                w = min(max(soft_edge - math.sqrt(ex * ex + ey * ey), 0.0), 1.0) * values[j]
-                weights[j] = w
-                full += w
-            if near:
-                # mirror of each pixel through the current estimate, relative to the lens centre
-                mx = rel_x[k] + 2.0 * ox
-                my = rel_y[k] + 2.0 * oy
-                for j in range(p):
-                    ex = mx - dx[j]
-                    ey = my - dy[j]
-                    mirror = min(max(rim - math.sqrt(ex * ex + ey * ey), 0.0), 1.0)
-                    weights[j] *= min(mirror, coverage[j])
-            s = 0.0
-            sx = 0.0
-            sy = 0.0
-            for j in range(p):
-                w = weights[j]
-                s += w
-                sx += w * dx[j]
-                sy += w * dy[j]
-            if near:
-                kept = s / (full if full > 0 else 1.0)
-            safe = s if s > 0 else 1.0
-            ox = sx / safe
-            oy = sy / safe
-            mass = s
-        safe = mass if mass > 0 else 1.0
-        second = 0.0
+    safe = mass if mass > 0 else 1.0
+    second = 0.0
+    for j in range(p):
+        second += weights[j] * r2[j]
+    spread = second / safe - (ox * ox + oy * oy)
+    return ox, oy, mass, (math.sqrt(spread) if spread > 0 else 0.0), kept
+
+
+# fastmath: lets the per-pixel min/max/sqrt loops vectorise (all values are finite)
+@njit(cache=True, nogil=True, fastmath=True)
+def centroid_kernel(flat, width, peaks_x, peaks_y, rel_x, rel_y, dx, dy, windows, radius_px, refine_iterations,
+                    use_aperture, aperture_radius_px, out_x, out_y, out_mass, out_size, out_cut, out_kept):
+    """Eq. (15)-(16) centroids with the soft refine window and the aperture-symmetric weights.
+
+    ``flat``: the band-passed image, raveled (row-major), ``width`` px wide; ``dx, dy``: the
+    pixel offsets of the largest window. Several windows share one gather: row ``w`` of
+    ``windows`` (W, 2, P) holds window w's hard weights and its own-offset mask, ``radius_px``
+    (W,) its radius. See `plen_locate.etc.detection.CentroidWindow` for the method.
+    ``rel_x/rel_y``: peak pixel minus its lens centre (used only with ``use_aperture``).
+    Outputs (W, K) are written in place: centroid [x, y] px, mass, RMS size px, cut flag, kept
+    fraction.
+    """
+    n = peaks_x.size
+    p = dx.size
+    n_windows = windows.shape[0]
+    step = np.empty(p, np.int64)
+    r2 = np.empty(p, np.float64)
+    for j in range(p):
+        step[j] = int(dy[j]) * width + int(dx[j])
+        r2[j] = dx[j] * dx[j] + dy[j] * dy[j]
+    values = np.empty(p, np.float64)
+    weights = np.empty(p, np.float64)
+    coverage = np.empty(p, np.float64)
+    rim = aperture_radius_px + 0.5
+    for k in range(n):
+        x0 = peaks_x[k]
+        y0 = peaks_y[k]
+        base = y0 * width + x0
         for j in range(p):
-            second += weights[j] * r2[j]
-        spread = second / safe - (ox * ox + oy * oy)
-        out_x[k] = x0 + ox
-        out_y[k] = y0 + oy
-        out_mass[k] = mass
-        out_size[k] = math.sqrt(spread) if spread > 0 else 0.0
-        out_cut[k] = cut
-        out_kept[k] = kept
+            values[j] = np.float64(flat[base + step[j]])
+        distance = math.hypot(rel_x[k], rel_y[k]) if use_aperture else 0.0
+        near_any = False
+        for w in range(n_windows):
+            if use_aperture and distance + radius_px[w] + 1.5 > aperture_radius_px:
+                near_any = True
+        if near_any:
+            for j in range(p):
+                ex = rel_x[k] + dx[j]
+                ey = rel_y[k] + dy[j]
+                coverage[j] = min(max(rim - math.sqrt(ex * ex + ey * ey), 0.0), 1.0)
+        for w in range(n_windows):
+            near = use_aperture and distance + radius_px[w] + 1.5 > aperture_radius_px
+            ox, oy, mass, size, kept = _window_centroid(values, coverage, near, rel_x[k], rel_y[k], dx, dy, r2,
+                                                        windows[w, 0], windows[w, 1], radius_px[w],
+                                                        refine_iterations, rim, weights)
+            out_x[w, k] = x0 + ox
+            out_y[w, k] = y0 + oy
+            out_mass[w, k] = mass
+            out_size[w, k] = size
+            out_cut[w, k] = use_aperture and distance + radius_px[w] > aperture_radius_px
+            out_kept[w, k] = kept
 
 
 @njit(cache=True, nogil=True)
@@ -451,8 +471,9 @@ def warm_up() -> None:
     one_f = np.zeros(1)
     dx = np.array([0.0, 1.0])
     f = np.zeros(1)
-    centroid_kernel(image, 16, one_i, one_i, one_f, one_f, dx, dx, dx, 1.0, 1, True, 5.0,
-                    f.copy(), f.copy(), f.copy(), f.copy(), np.zeros(1, np.bool_), f.copy())
+    out = [np.zeros((1, 1)) for _ in range(4)]
+    centroid_kernel(image, 16, one_i, one_i, one_f, one_f, dx, dx, np.ones((1, 2, 2)), np.ones(1), 1, True, 5.0,
+                    *out, np.zeros((1, 1), np.bool_), np.zeros((1, 1)))
     group = np.zeros(3, np.int64)
     xy = np.arange(3.0)
     out = [np.zeros(1) for _ in range(5)]

@@ -14,7 +14,8 @@ import numpy as np
 
 from plen_locate.etc.completion import complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
-from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, bandpass, find_peaks, full_scale_of
+from plen_locate.etc.detection import (CentroidWindow, WhiteCorrection, bandpass, centroids_in_windows, find_peaks,
+                                       full_scale_of)
 from plen_locate.etc.kernels import robust_solve_kernel, warm_up
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
 from plen_locate.etc.lenses import LensGraph
@@ -167,14 +168,15 @@ class EtcLocator:
         centres = self.graph.centres_px[peak_lens]
         clock.lap("lenses")
         aperture = (centres, self.usable_radius_px) if cfg.border_mode is BorderMode.SYMMETRIC else (None, None)
-        centroids = self.window(filtered, peaks, *aperture)
         if self.inner_window is not None:
             # a neighbouring particle image inside the window pulls the centroid: where the small
             # window's centroid disagrees with the full one, the small one is the better estimate
-            inner = self.inner_window(filtered, peaks, *aperture)
+            centroids, inner = centroids_in_windows((self.window, self.inner_window), filtered, peaks, *aperture)
             crowded = np.hypot(*(inner.xy_px - centroids.xy_px).T) > cfg.crowded_tolerance_px
             centroids = centroids.replace_rows(crowded, inner)
             self.last_counts["crowded"] = int(crowded.sum())
+        else:
+            centroids = self.window(filtered, peaks, *aperture)
         lens = peak_lens
         offset = centroids.xy_px - centres
         distance = np.hypot(offset[:, 0], offset[:, 1])
