@@ -464,6 +464,117 @@ def etc_triangles_kernel(partner, distance, disparity, disparity_tolerance_px, r
     return n_triangles
 
 
+@njit(cache=True, inline="always")
+def _reflect(index, n):
+    """OpenCV's BORDER_REFLECT index (``fedcba|abcdef``)."""
+    if index < 0:
+        return -index - 1
+    if index >= n:
+        return 2 * n - index - 1
+    return index
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_threshold, peak_half_width_px, edge_px,
+                 out, peaks):
+    """White correction, eq. (13) band-pass and peak detection in one pass over the frame.
+
+    ``corrected = raw * gain - offset`` (`detection.WhiteCorrection`), ``out = corrected -
+    boxcar mean`` over (2w+1)^2 px (reflected at the border like OpenCV's BORDER_REFLECT),
+    zeroed where not above ``noise_threshold`` (`detection.bandpass`); peaks: pixels of ``out``
+    above ``peak_threshold`` equal to the maximum of their (2h+1)^2 neighbourhood, at least
+    ``max(edge_px, h)`` from the border (`detection.find_peaks`). The corrected rows and
+    their horizontal sums live in rings of 2w+1 rows, so the frame is read once and ``out``
+    written once; each row's loops run over contiguous slices (they vectorise).
+    Writes [x, y] of the peaks (rows, then columns) into ``peaks`` while it has room and
+    returns their number (call again with a larger ``peaks`` when it exceeds its length).
+    """
+    height, width = raw.shape
+    w = half_width_px
+    size = 2 * w + 1
+    inner = width - 2 * w
+    scale = np.float32(1.0 / (size * size))
+    noise = np.float32(noise_threshold)
+    zero = np.float32(0.0)
+    corrected = np.zeros((size, width), np.float32)
+    sums = np.zeros((size, width), np.float32)
+    column = np.empty(width, np.float32)
+    h = peak_half_width_px
+    e = max(edge_px, h)
+    threshold = np.float32(peak_threshold)
+    capacity = peaks.shape[0]
+    n_peaks = 0
+    for y in range(-w, height):
+        ahead = y + w
+        if ahead < height:
+            slot = ahead % size
+            c = corrected[slot]
+            source = raw[ahead]
+            g = gain[ahead]
+            o = offset[ahead]
+            for x in range(width):
+                c[x] = np.float32(source[x]) * g[x] - o[x]
+            s = sums[slot]
+            middle = s[w:w + inner]
+            for x in range(inner):
+                middle[x] = zero
+            for i in range(size):
+                shifted = c[i:i + inner]
+                for x in range(inner):
+                    middle[x] += shifted[x]
+            for k in range(2 * w):
+                x = k if k < w else width - 2 * w + k
+                total = zero
+                for i in range(-w, w + 1):
+                    total += c[_reflect(x + i, width)]
+                s[x] = total
+        if y < 0:
+            continue
+        # rows y - w .. y + w: reflected indices stay inside that band, all in the rings
+        first = sums[_reflect(y - w, height) % size]
+        for x in range(width):
+            column[x] = first[x]
+        for i in range(-w + 1, w + 1):
+            other = sums[_reflect(y + i, height) % size]
+            for x in range(width):
+                column[x] += other[x]
+        c = corrected[y % size]
+        target = out[y]
+        for x in range(width):
+            value = c[x] - column[x] * scale
+            target[x] = value if value > noise else zero
+        # row y - h now has all its neighbour rows
+        yp = y - h
+        if yp < e or yp >= height - e:
+            continue
+        row = out[yp]
+        for x in range(e, width - e):
+            value = row[x]
+            if not value > threshold:
+                continue
+            # own row first: most candidates are the slopes of a particle image
+            peak = True
+            for xx in range(x - h, x + h + 1):
+                if row[xx] > value:
+                    peak = False
+                    break
+            if not peak:
+                continue
+            for yy in range(yp - h, yp + h + 1):
+                neighbour = out[yy]
+                for xx in range(x - h, x + h + 1):
+                    if neighbour[xx] > value:
+                        peak = False
+                if not peak:
+                    break
+            if peak:
+                if n_peaks < capacity:
+                    peaks[n_peaks, 0] = x
+                    peaks[n_peaks, 1] = yp
+                n_peaks += 1
+    return n_peaks
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the locator uses."""
     image = np.zeros(256, np.float32)
@@ -490,6 +601,10 @@ def warm_up() -> None:
                              index.copy(), index.copy(), one_f.copy())
     etc_triangles_kernel(np.full((1, 6), -1, np.int64), np.zeros((1, 6)), np.zeros((1, 6)), 1.0,
                          np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64))
+    for dtype in (np.uint8, np.uint16, np.float32):
+        raw = np.zeros((16, 16), dtype)
+        plane = np.zeros((16, 16), np.float32)
+        frame_kernel(raw, plane, plane, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), np.empty((4, 2), np.int64))
     lens = np.zeros(1, np.int64)
     epipolar_kernel(one_f, one_f, lens, lens, lens, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
                     np.ones(3), np.ones(3), 0.5, 2.0, 12.0, np.full((1, 6), -1, np.int64),

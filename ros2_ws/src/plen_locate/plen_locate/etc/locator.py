@@ -14,16 +14,17 @@ import numpy as np
 
 from plen_locate.etc.completion import complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
-from plen_locate.etc.detection import (CentroidWindow, WhiteCorrection, bandpass, centroids_in_windows, find_peaks,
-                                       full_scale_of)
-from plen_locate.etc.kernels import robust_solve_kernel, warm_up
+from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, centroids_in_windows, full_scale_of
+from plen_locate.etc.kernels import frame_kernel, robust_solve_kernel, warm_up
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
 from plen_locate.etc.lenses import LensGraph
 from plen_locate.etc.merge import Clusters, choose, cluster_estimates, weighted_mean
 from plen_locate.etc.triangulation import Triangulation
 from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
 
-#: names of the stages in `EtcLocator.last_timing_ms`, in pipeline order
+#: names of the stages in `EtcLocator.last_timing_ms`, in pipeline order. White correction,
+#: band-pass and peak detection are one pass over the frame (`kernels.frame_kernel`), timed as
+#: "bandpass"; "white" and "peaks" stay in the table (0 ms) for older readers of it.
 STAGES = ("white", "bandpass", "peaks", "lenses", "centroids", "grouping", "triangulation", "merge")
 
 
@@ -132,8 +133,9 @@ class EtcLocator:
         # compile (or load the cached) kernels now, not on the first frame
         warm_up()
         # full-frame buffers reused by every frame (nothing returned refers to them)
-        self._corrected = np.empty((self.height_px, self.width_px), dtype=np.float32)
-        self._filtered = np.empty((self.height_px, self.width_px), dtype=np.float32)
+        self._filtered = np.zeros((self.height_px, self.width_px), dtype=np.float32)
+        self._filtered.fill(0.0)  # touch the pages now, not on the first frame
+        self._peaks = np.empty((1 << 16, 2), dtype=np.int64)
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_images: ParticleImages | None = None
@@ -151,16 +153,26 @@ class EtcLocator:
         """2D stages: white correction, band-pass, peaks, centroids, lens assignment."""
         cfg = self.config
         clock = _Clock(self.last_timing_ms)
+        self.last_timing_ms.setdefault("white", 0.0)
+        self.last_timing_ms.setdefault("peaks", 0.0)
         frame = np.asarray(frame)
         if frame.shape != (self.height_px, self.width_px):
             raise ValueError(f"frame is {frame.shape[1]}x{frame.shape[0]} px, the calibration expects "
                              f"{self.width_px}x{self.height_px} px")
-        corrected = self._correction(frame.dtype)(frame, out=self._corrected)
-        clock.lap("white")
-        filtered = bandpass(corrected, cfg.background_half_width_px, cfg.noise_threshold, out=self._filtered)
+        if frame.dtype not in (np.uint8, np.uint16, np.float32):
+            frame = frame.astype(np.float32)
+        correction = self._correction(frame.dtype)
+        filtered = self._filtered
+        while True:
+            n_peaks = frame_kernel(np.ascontiguousarray(frame), correction.gain, correction.offset,
+                                   int(cfg.background_half_width_px), max(float(cfg.noise_threshold), 0.0),
+                                   float(cfg.peak_threshold), int(cfg.peak_half_width_px), int(self.edge_px),
+                                   filtered, self._peaks)
+            if n_peaks <= self._peaks.shape[0]:
+                break
+            self._peaks = np.empty((2 * n_peaks, 2), dtype=np.int64)
+        peaks = self._peaks[:n_peaks].copy()
         clock.lap("bandpass")
-        peaks = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px)
-        clock.lap("peaks")
         # peaks lie where the gain is positive, i.e. inside a micro-image: its lens owns the pixel
         peak_lens = self.pixel_lens[peaks[:, 1], peaks[:, 0]].astype(np.int64)
         on_table = peak_lens >= 0
