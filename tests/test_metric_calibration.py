@@ -75,6 +75,9 @@ def test_noise_free_dots_give_the_true_model_exactly():
     for name in ("x0_mm", "y0_mm", "k1", "k2", "d1", "d2", "dD"):
         assert getattr(result.model, name) == pytest.approx(getattr(truth, name), rel=1e-5, abs=1e-9), name
     assert np.max(np.abs(result.residual_mm)) < 1e-8
+    gain = 1.0 + truth.dD * truth.main_lens_image_distance_mm
+    assert result.petzval_combinations()["c1"] == pytest.approx(truth.d1 * gain, rel=1e-6)
+    assert result.petzval_combinations()["e_per_mm"] == pytest.approx(truth.dD / gain, rel=1e-6)
 
 
 def test_start_values_come_from_the_targets_alone():

@@ -443,8 +443,9 @@ def estimate_start_model(targets: Sequence[IndexedTarget], spacing_mm: float, fo
     Thin lens: the image distance of a dot is ``z'' = f (1 + M)`` with M its local lateral
     magnification; ``z'' = B_L + (v_i - 2) B_i`` (eq. 20c) is linear in B_L, B_0..B_2, solved
     by least squares over every detection (twice, the second time without points beyond
-    4 robust sigmas).  The design calculator then gives T_L and the model
-    (`DesignResult.metric_model`).
+    4 robust sigmas).  A lens type whose dots' v - 2 spread less than
+    `MIN_START_DEPTH_SPREAD` starts at the other types' mean B.  The design calculator then
+    gives T_L and the model (`DesignResult.metric_model`).
 
     Raises
     ------
@@ -989,9 +990,23 @@ class MetricCalibrationResult:
             "residual_95_mm": {axis: _rounded(v) for axis, v in self.residual_interval95_mm().items()},
             "residual_rms_mm": {axis: float(np.sqrt(np.mean(r[:, k] ** 2))) for k, axis in enumerate("xyz")},
             "residual_median_z_by_lens_type_mm": z_by_type,
+            "petzval_combinations": self.petzval_combinations(),
             "targets": per_target,
             "warnings": list(self.warnings),
         }
+
+    def petzval_combinations(self) -> dict[str, float]:
+        """The well-determined form of eq. 22c's Petzval term (see `_to_fit_space`).
+
+        ``(1 + dD z') (d1 r^2 + d2 r^4) = (1 + e (z' - B_L)) (c1 r^2 + c2 r^4)`` with
+        ``c_i = d_i (1 + dD B_L)`` and ``e = dD / (1 + dD B_L)``: where dD B_L >> 1 (the
+        thesis's macro set-up) d1 and dD are nearly degenerate and only c1, c2, e are fixed by
+        the data, so compare calibrations by these rather than by d1, d2, dD.
+        """
+        m = self.model
+        gain = 1.0 + m.dD * m.main_lens_image_distance_mm
+        return {"c1": float(m.d1 * gain), "c2": float(m.d2 * gain), "e_per_mm": float(m.dD / gain),
+                "z_ref_mm": float(m.main_lens_image_distance_mm)}
 
     def format_report(self) -> str:
         """Human-readable parameter and residual tables."""
