@@ -990,6 +990,9 @@ class MetricCalibrationResult:
             "residual_95_mm": {axis: _rounded(v) for axis, v in self.residual_interval95_mm().items()},
             "residual_rms_mm": {axis: float(np.sqrt(np.mean(r[:, k] ** 2))) for k, axis in enumerate("xyz")},
             "residual_median_z_by_lens_type_mm": z_by_type,
+            "residual_95_mm_by_lens_type": {
+                f"type{t}": {axis: _rounded(_interval95(r[types == t, k])) for k, axis in enumerate("xyz")}
+                for t in range(N_LENS_TYPES) if np.any(types == t)},
             "petzval_combinations": self.petzval_combinations(),
             "targets": per_target,
             "warnings": list(self.warnings),
