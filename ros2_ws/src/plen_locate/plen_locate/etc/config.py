@@ -125,7 +125,10 @@ class EtcConfig:
     best_estimate : BestEstimate
     merge_xy_mm, merge_z_mm : float
         Half-axes of the ellipsoid within which estimates of other lens types are the same
-        particle (thesis xyrt, zrt), with a metric calibration.
+        particle (thesis xyrt, zrt), with a metric calibration. 5 mm in depth (the thesis's
+        Matlab used 2): estimates of one particle from two lens types differ by up to a few mm
+        in z at f/2.4, and a looser axis turns duplicates into merges (ghosts 0.024 -> 0.015
+        at 1000 particles/frame, 0.045 -> 0.039 at 4000, located unchanged).
     merge_xy_px, merge_virtual_depth : float
         The same in image space, without a metric calibration.
     unconfirmed_min_support, unconfirmed_max_residual_px : float
@@ -165,7 +168,7 @@ class EtcConfig:
     border_min_kept_fraction: float = 0.3
     best_estimate: BestEstimate = BestEstimate.INTENSITY
     merge_xy_mm: float = 0.5
-    merge_z_mm: float = 3.0
+    merge_z_mm: float = 5.0
     merge_xy_px: float = 2.0
     merge_virtual_depth: float = 1.0
     unconfirmed_min_support: float = 0.5
