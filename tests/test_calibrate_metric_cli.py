@@ -101,11 +101,16 @@ def test_updates_the_input_file_in_place(session, tmp_path, capsys):
 
 def test_too_few_usable_targets_is_an_error(session, tmp_path, capsys):
     output = tmp_path / "out.yaml"
-    rc = main(_args(session, output, [*session["bad"], session["targets"][2]]))
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.zeros((480, 640), np.uint8))
+    rc = main(_args(session, output, [*session["bad"], small, session["targets"][2]]))
     err = capsys.readouterr().err
     assert rc == 2
-    assert "only 1 usable target image(s) of 4, need at least 3" in err
+    assert f"skipping {small}: frame is 640x480 px" in err
+    assert "only 1 usable target image(s) of 5, need at least 3" in err
     assert not output.exists()
+    rc = main(_args(session, output, session["targets"][:3]) + ["--start", "calibration"])
+    assert rc == 2 and "--start calibration needs a metric section" in capsys.readouterr().err
 
 
 def test_bad_calibration_and_white_are_named(session, tmp_path, capsys):

@@ -97,6 +97,18 @@ def test_start_values_come_from_the_targets_alone():
         estimate_start_model(flat, SPACING_MM["macro_f2.4"], truth.focal_length_mm, preset.calibration.sensor)
 
 
+def test_a_given_start_model_converges_to_the_same_solution():
+    preset, targets = _targets("micro_f26", 6, seed=12)
+    truth, sensor = preset.metric, preset.calibration.sensor
+    options = FitOptions(loss="linear")
+    default = calibrate_metric(targets, 0.677, truth.focal_length_mm, sensor, options=options)
+    off = replace(truth, focus_distance_mm=truth.focus_distance_mm * 1.02,
+                  mla_sensor_distance_mm=truth.mla_sensor_distance_mm * 0.95, k1=0.0, k2=0.0, d1=0.0, d2=0.0, dD=0.0)
+    given = calibrate_metric(targets, 0.677, truth.focal_length_mm, sensor, start=off, options=options)
+    assert given.model.focus_distance_mm == pytest.approx(default.model.focus_distance_mm, rel=1e-6)
+    np.testing.assert_allclose(given.model.mla_sensor_distance_mm, default.model.mla_sensor_distance_mm, rtol=1e-5)
+
+
 def test_standard_errors_shrink_with_more_poses():
     preset, few = _targets("macro_f2.4", 4, seed=11, grid=(9, 9))
     _, many = _targets("macro_f2.4", 12, seed=11, grid=(9, 9))
