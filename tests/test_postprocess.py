@@ -101,24 +101,26 @@ def test_linkage_bridges_an_injected_gap_and_leaves_raw_empty(tmp_path):
     assert n == 0 and len(np.unique(unlinked.track_id)) == 3
 
 
-def test_smoothing_gives_exact_kinematics_of_a_parabola():
+@pytest.mark.parametrize("window", ["fixed", "adaptive"])
+def test_smoothing_gives_exact_kinematics_of_a_parabola(window):
     frames = np.arange(3, 33)
     v, a = np.array([0.3, -0.2, 0.1]), np.array([0.02, 0.01, -0.03])
     xyz = _parabola(frames, np.array([1.0, 2.0, 30.0]), v, a)
-    smoothed = smooth_tracks(_table([(0, frames, xyz)]), half_window_frames=6)
+    smoothed = smooth_tracks(_table([(0, frames, xyz)]), half_window_frames=6, window=window)
     np.testing.assert_array_equal(smoothed.frame, frames)
     np.testing.assert_allclose(smoothed.xyz_mm, xyz, atol=1e-9)
     np.testing.assert_allclose(smoothed.velocity_mm_per_frame, v + a * frames[:, None], atol=1e-9)
     np.testing.assert_allclose(smoothed.acceleration_mm_per_frame2, np.broadcast_to(a, xyz.shape), atol=1e-9)
 
 
-def test_smoothing_reduces_the_error_of_a_noisy_trajectory():
+@pytest.mark.parametrize("window", ["fixed", "adaptive"])
+def test_smoothing_reduces_the_error_of_a_noisy_trajectory(window):
     rng = np.random.default_rng(13)
     frames = np.arange(120)
     v, a = np.array([0.3, 0.1, 0.05]), np.array([0.0, 0.002, 0.0])
     truth = _parabola(frames, np.zeros(3), v, a)
     noisy = truth + rng.normal(size=truth.shape) * NOISE_MM
-    smoothed = smooth_tracks(_table([(0, frames, noisy)]), half_window_frames=10)
+    smoothed = smooth_tracks(_table([(0, frames, noisy)]), half_window_frames=10, window=window)
     raw_error = np.abs(noisy - truth)
     smooth_error = np.abs(smoothed.xyz_mm - truth)
     assert (np.sqrt((smooth_error ** 2).mean(0)) < 0.45 * np.sqrt((raw_error ** 2).mean(0))).all()
@@ -148,12 +150,113 @@ def test_smoothing_outlier_rejection_in_z():
     ghosts = rng.choice(80, 6, replace=False)
     noisy[ghosts, 2] += rng.choice([-8.0, 8.0], 6)          # wrong depths of the locator
     raw = _table([(0, frames, noisy)])
-    plain = smooth_tracks(raw, 10)
-    robust = smooth_tracks(raw, 10, outlier_sigma=4.0)
+    plain = smooth_tracks(raw, 10, window="fixed")
+    robust = smooth_tracks(raw, 10, outlier_sigma=4.0, window="fixed")
     error = lambda s: np.sqrt(((s.xyz_mm[:, 2] - truth[:, 2]) ** 2).mean())
     assert error(robust) < 0.5 * error(plain)
     np.testing.assert_array_equal(robust.xyz_raw_mm, plain.xyz_raw_mm)   # raw values are kept
     # without outliers the rejection changes little
     clean = _table([(0, frames, truth + rng.normal(size=truth.shape) * NOISE_MM)])
-    ratio = error(smooth_tracks(clean, 10, outlier_sigma=4.0)) / error(smooth_tracks(clean, 10))
+    ratio = (error(smooth_tracks(clean, 10, outlier_sigma=4.0, window="fixed"))
+             / error(smooth_tracks(clean, 10, window="fixed")))
     assert 0.8 < ratio < 1.2
+    # the adaptive window rejects them as well
+    adaptive = smooth_tracks(raw, outlier_sigma=4.0, window="adaptive")
+    assert error(adaptive) < 0.5 * error(smooth_tracks(raw, window="adaptive"))
+
+
+def _circling(frames, radius_mm, rad_per_frame, z_speed_mm_per_frame=0.05):
+    """A particle on a helix around the z axis (vortex-core-like in-plane motion): xyz and exact velocity."""
+    phase = rad_per_frame * np.asarray(frames, dtype=float)
+    xyz = np.c_[radius_mm * np.cos(phase), radius_mm * np.sin(phase), 40.0 + z_speed_mm_per_frame * phase / rad_per_frame]
+    velocity = np.c_[-radius_mm * rad_per_frame * np.sin(phase), radius_mm * rad_per_frame * np.cos(phase),
+                     np.full(len(phase), z_speed_mm_per_frame)]
+    return xyz, velocity
+
+
+def _v95(error):
+    lo, hi = np.percentile(error, [2.5, 97.5], axis=0)
+    return (hi - lo) / 2
+
+
+def test_adaptive_window_follows_a_curved_noisy_track_better_than_the_fixed_one():
+    rng = np.random.default_rng(15)
+    frames = np.arange(100)
+    tracks, truth_velocity = [], []
+    # slow (0.1 mm/frame) to vortex-core fast (1 mm/frame at 0.3 rad/frame)
+    for k, (radius_mm, rad_per_frame) in enumerate(((10.0, 0.01), (5.0, 0.1), (3.33, 0.3))):
+        xyz, velocity = _circling(frames, radius_mm, rad_per_frame)
+        tracks.append((k, frames, xyz + rng.normal(size=xyz.shape) * NOISE_MM))
+        truth_velocity.append(velocity)
+    truth_velocity = np.concatenate(truth_velocity)
+    raw = _table(tracks)
+    fixed = smooth_tracks(raw, 10, window="fixed")
+    adaptive = smooth_tracks(raw, window="adaptive")
+    fixed_v95 = _v95(fixed.velocity_mm_per_frame - truth_velocity)
+    adaptive_v95 = _v95(adaptive.velocity_mm_per_frame - truth_velocity)
+    assert (adaptive_v95[:2] < 0.5 * fixed_v95[:2]).all()          # the fixed window's bias is gone in-plane
+    assert adaptive_v95[2] <= 1.05 * fixed_v95[2]                  # z (a straight line in z) not worse
+    # the fast track got short windows, the slow one long windows
+    from plen_track.adaptive_window import adaptive_quadratic_fits
+    slots = np.arange(len(raw))
+    lo, hi = (slots // 100) * 100, (slots // 100) * 100 + 100
+    *_, chosen, sigma = adaptive_quadratic_fits(raw.xyz_mm, np.ones(len(raw), bool), raw.track_id, lo, hi, 2, 20)
+    np.testing.assert_allclose(sigma, NOISE_MM, rtol=0.2)
+    interior = (slots % 100 >= 20) & (slots % 100 < 80)
+    slow, fast = np.median(chosen[interior & (slots < 100), :2]), np.median(chosen[interior & (slots >= 200), :2])
+    assert fast <= 6 and slow >= 12
+
+
+def test_adaptive_window_on_a_straight_line_is_no_worse_than_the_fixed_one():
+    rng = np.random.default_rng(16)
+    frames = np.arange(80)
+    v = np.array([0.5, -0.3, 0.1])
+    tracks, truth_velocity = [], []
+    for k in range(20):
+        xyz = _parabola(frames, np.array([k * 3.0, 0.0, 40.0]), v, np.zeros(3))
+        tracks.append((k, frames, xyz + rng.normal(size=xyz.shape) * NOISE_MM))
+        truth_velocity.append(np.broadcast_to(v, xyz.shape))
+    truth_velocity = np.concatenate(truth_velocity)
+    raw = _table(tracks)
+    fixed_v95 = _v95(smooth_tracks(raw, 10, window="fixed").velocity_mm_per_frame - truth_velocity)
+    adaptive_v95 = _v95(smooth_tracks(raw, window="adaptive").velocity_mm_per_frame - truth_velocity)
+    assert (adaptive_v95 <= fixed_v95).all()
+
+
+def test_adaptive_window_across_bridged_frames():
+    rng = np.random.default_rng(17)
+    frames = np.arange(60)
+    xyz, velocity = _circling(frames, 5.0, 0.1)
+    noisy = xyz + rng.normal(size=xyz.shape) * NOISE_MM
+    keep = (frames < 25) | (frames > 28)                    # frames 25-28 bridged by linkage
+    raw = _table([(3, frames[keep], noisy[keep])])
+    smoothed = smooth_tracks(raw, window="adaptive")
+    fixed = smooth_tracks(raw, 10, window="fixed")
+    np.testing.assert_array_equal(smoothed.frame, frames)
+    bridged = ~keep
+    assert (smoothed.detection[bridged] == -1).all() and np.isnan(smoothed.xyz_raw_mm[bridged]).all()
+    assert np.isfinite(smoothed.velocity_mm_per_frame).all() and np.isfinite(smoothed.xyz_mm).all()
+    # on the bridged frames position and in-plane velocity follow the circle, the velocity better
+    # than with the fixed window (whose +-10 frames cut across a sixth of the circle)
+    assert np.abs(smoothed.xyz_mm[bridged, :2] - xyz[bridged, :2]).max() < 0.1
+    velocity_error = np.abs(smoothed.velocity_mm_per_frame[bridged, :2] - velocity[bridged, :2]).max()
+    assert velocity_error < 0.02
+    assert velocity_error < 0.5 * np.abs(fixed.velocity_mm_per_frame[bridged, :2] - velocity[bridged, :2]).max()
+
+
+def test_adaptive_smoothing_config_and_chain():
+    with pytest.raises(ValueError, match="smoothing_window"):
+        PostprocessConfig(smoothing_window="gaussian")
+    with pytest.raises(ValueError, match="smoothing_min_half_window_frames"):
+        PostprocessConfig(smoothing_min_half_window_frames=8, smoothing_max_half_window_frames=5)
+    assert PostprocessConfig().smoothing_window == "adaptive"
+    rng = np.random.default_rng(18)
+    frames = np.arange(50)
+    xyz, _ = _circling(frames, 3.0, 0.2)
+    raw = _table([(0, frames, xyz + rng.normal(size=xyz.shape) * NOISE_MM)])
+    chained, _ = postprocess(raw, PostprocessConfig(smoothing_window="fixed", smoothing_half_window_frames=4))
+    direct = smooth_tracks(raw, 4, window="fixed")
+    np.testing.assert_allclose(chained.velocity_mm_per_frame, direct.velocity_mm_per_frame)
+    chained, _ = postprocess(raw, PostprocessConfig(smoothing_max_half_window_frames=12))
+    direct = smooth_tracks(raw, window="adaptive", max_half_window_frames=12)
+    np.testing.assert_allclose(chained.velocity_mm_per_frame, direct.velocity_mm_per_frame)

@@ -85,6 +85,39 @@ def _solve_small(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.solve(a, b)
 
 
+def inverse_normal_matrix(moments: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of each series' normal matrix from its moment sums.
+
+    Parameters
+    ----------
+    moments : (n, 2*order + 1) float
+        ``sum_h t_h**k`` over each series' samples, k = 0 .. 2*order (moment 0 = sample count).
+    order : int
+        Polynomial degree.
+
+    Returns
+    -------
+    inverse : (n, order + 1, order + 1) float64
+        ``(X'X)^-1``: the coefficients are ``inverse @ [sum t^k y]`` and, for unit noise, their
+        covariance; NaN where not ``ok``.
+    ok : (n,) bool
+        At least ``order + 1`` samples and a non-singular matrix.
+    """
+    moments = np.asarray(moments, dtype=np.float64)
+    n_coef = order + 1
+    idx = np.arange(n_coef)
+    normal = moments[:, idx[:, None] + idx[None, :]]
+    ok = moments[:, 0] >= n_coef
+    normal[~ok] = np.eye(n_coef)
+    if n_coef <= 3:
+        inverse = _solve_small(normal, np.broadcast_to(np.eye(n_coef), normal.shape).copy())
+    else:
+        inverse = np.linalg.inv(normal)
+    ok &= np.isfinite(inverse).all(axis=(1, 2))
+    inverse[~ok] = np.nan
+    return inverse, ok
+
+
 def derivatives_at_zero(coeffs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Value, first and second derivative at ``t = 0`` of polynomials from `fit_polynomials`.
 

@@ -8,7 +8,9 @@
    until no link is made.
 3. `smooth_tracks` (sec. 4.3.3, eq. 36-38): at every frame of a track (bridged frames included),
    a second-order polynomial over the measured points within +-m frames gives position,
-   velocity and acceleration; tracks with fewer than 5 measured points are dropped.
+   velocity and acceleration; tracks with fewer than 5 measured points are dropped. m is either
+   fixed (the thesis) or chosen per frame and axis by a bias-variance estimate
+   (`plen_track.adaptive_window`, the default).
 
 All three work on every track at once (array operations over the sorted point table, batched
 polynomial fits), not one track at a time. Positions mm, time frames.
@@ -20,9 +22,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from plen_track.adaptive_window import adaptive_quadratic_fits
 from plen_track.matching import greedy_one_to_one, z_weighted
 from plen_track.polyfit import evaluate, fit_polynomials
 from plen_track.tables import RawTracks, SmoothedTracks, segment_starts
+
+
+SMOOTHING_WINDOWS = ("adaptive", "fixed")
 
 
 @dataclass(frozen=True)
@@ -51,9 +57,21 @@ class PostprocessConfig:
     link_z_weight : float
         Factor on z differences in the linkage: B.1 ``lzdt = 0.05``, applied to the difference
         as above (E.5 applies it to the squared difference).
+    smoothing_window : str
+        ``'adaptive'`` (default): m of eq. 36 chosen per frame and axis, within
+        [``smoothing_min_half_window_frames``, ``smoothing_max_half_window_frames``], as the window
+        minimising an estimate of the velocity's mean squared error (`plen_track.adaptive_window`;
+        bench_tracker: at least as good as the fixed window on every flow and axis, 10-20x
+        instead of 3.5-13x at 1000 particles). ``'fixed'``: the thesis's one m for everything,
+        ``smoothing_half_window_frames``.
     smoothing_half_window_frames : int
-        m of eq. 36: measured points within +-m frames enter each fit. C.2
-        ``smoothstrength = 10`` (B.1: 16; "generally want at least 5 and not more than 20").
+        m of eq. 36 when ``smoothing_window='fixed'``: measured points within +-m frames enter
+        each fit. C.2 ``smoothstrength = 10`` (B.1: 16; "generally want at least 5 and not more
+        than 20").
+    smoothing_min_half_window_frames, smoothing_max_half_window_frames : int
+        Range of m for ``smoothing_window='adaptive'``: 2 (5 points, the shortest window a
+        quadratic's slope is over-determined in) and 20 (the thesis's upper bound). The largest
+        window also sets the pilot (cubic over +-max) that estimates the path's curvature change.
     smoothing_outlier_sigma : float
         0 (the thesis): every measured point enters the smoothing fits. > 0: points whose z
         residual exceeds this many robust standard deviations are left out of a second fit
@@ -70,7 +88,10 @@ class PostprocessConfig:
     link_position_radius_mm: float = 1.0
     link_velocity_radius_mm_per_frame: float = 1.0
     link_z_weight: float = 0.05
+    smoothing_window: str = "adaptive"
     smoothing_half_window_frames: int = 10
+    smoothing_min_half_window_frames: int = 2
+    smoothing_max_half_window_frames: int = 20
     smoothing_outlier_sigma: float = 0.0
     min_track_frames: int = 5
     max_iterations: int = 200
@@ -86,6 +107,13 @@ class PostprocessConfig:
         if self.smoothing_half_window_frames < 2:
             raise ValueError("PostprocessConfig.smoothing_half_window_frames must be >= 2 (a quadratic needs "
                              f"3 points), got {self.smoothing_half_window_frames}")
+        if self.smoothing_window not in SMOOTHING_WINDOWS:
+            raise ValueError(f"PostprocessConfig.smoothing_window must be one of {', '.join(SMOOTHING_WINDOWS)}, "
+                             f"got {self.smoothing_window!r}")
+        if not 2 <= self.smoothing_min_half_window_frames <= self.smoothing_max_half_window_frames:
+            raise ValueError("PostprocessConfig.smoothing_min_half_window_frames and "
+                             "smoothing_max_half_window_frames must satisfy 2 <= min <= max, got "
+                             f"{self.smoothing_min_half_window_frames} and {self.smoothing_max_half_window_frames}")
         if not (np.isfinite(self.smoothing_outlier_sigma) and self.smoothing_outlier_sigma >= 0):
             raise ValueError("PostprocessConfig.smoothing_outlier_sigma must be >= 0 (0 = off), "
                              f"got {self.smoothing_outlier_sigma!r}")
@@ -333,16 +361,26 @@ def link_segments(raw: RawTracks, config: PostprocessConfig) -> tuple[RawTracks,
 
 
 def smooth_tracks(raw: RawTracks, half_window_frames: int = 10, min_track_frames: int = 5,
-                  outlier_sigma: float = 0.0) -> SmoothedTracks:
+                  outlier_sigma: float = 0.0, window: str = "adaptive", min_half_window_frames: int = 2,
+                  max_half_window_frames: int = 20) -> SmoothedTracks:
     """Moving second-order polynomial smoothing (eq. 36-38) at every frame of every track.
 
     At each frame t from a track's first to its last frame (frames bridged by linkage
-    included), a quadratic in (frame - t) is fitted to the measured points within
-    +-``half_window_frames``; its value, slope and twice its curvature are position (mm),
-    velocity (mm/frame) and acceleration (mm/frame^2). Near the ends the window is one-sided;
-    where fewer than 3 points are in the window a line (2 points) or the value (1 point) is
-    used. Tracks with fewer than ``min_track_frames`` measured points are dropped. Output track
-    ids are renumbered 0.. in order of first frame.
+    included), a quadratic in (frame - t) is fitted to the measured points within +-m frames;
+    its value, slope and twice its curvature are position (mm), velocity (mm/frame) and
+    acceleration (mm/frame^2). Near the ends the window is one-sided. Tracks with fewer than
+    ``min_track_frames`` measured points are dropped. Output track ids are renumbered 0.. in
+    order of first frame.
+
+    ``window='fixed'`` (the thesis): m = ``half_window_frames`` everywhere; where fewer than 3
+    points are in the window a line (2 points) or the value (1 point) is used.
+    ``window='adaptive'``: m is chosen per frame and axis in [``min_half_window_frames``,
+    ``max_half_window_frames``] as the window with the smallest estimated mean squared error of
+    the velocity (noise variance from 4th differences of the measured points, bias from a cubic
+    pilot's third-order coefficient; `plen_track.adaptive_window`), so that strongly curved
+    paths get short windows and straight ones long windows; ``half_window_frames`` is unused.
+    Slots where no candidate window holds 3 points fall back to the fixed rule with
+    m = ``max_half_window_frames``.
 
     ``outlier_sigma > 0`` (not in the thesis) refits once without the measured points whose z
     residual from the first fit exceeds that many robust standard deviations (1.4826 x median
@@ -380,9 +418,12 @@ def smooth_tracks(raw: RawTracks, half_window_frames: int = 10, min_track_frames
     slot_lo = slot_offset[slot_track]
     slot_hi = slot_lo + span[slot_track]
 
-    offsets = np.arange(-half_window_frames, half_window_frames + 1)
+    if window not in SMOOTHING_WINDOWS:
+        raise ValueError(f"smooth_tracks: window must be one of {', '.join(SMOOTHING_WINDOWS)}, got {window!r}")
+    fixed_half_window = half_window_frames if window == "fixed" else max_half_window_frames
+    offsets = np.arange(-fixed_half_window, fixed_half_window + 1)
 
-    def windowed_fits(used: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def fixed_window_fits(used: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         position = np.full((n_slots, 3), np.nan)
         velocity = np.full((n_slots, 3), np.nan)
         acceleration = np.zeros((n_slots, 3))
@@ -405,6 +446,18 @@ def smooth_tracks(raw: RawTracks, half_window_frames: int = 10, min_track_frames
                 velocity[s[rows]] = coeffs[:, 1] if order >= 1 else 0.0
                 if order == 2:
                     acceleration[s[rows]] = 2.0 * coeffs[:, 2]
+        return position, velocity, acceleration
+
+    def windowed_fits(used: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if window == "fixed":
+            return fixed_window_fits(used)
+        position, velocity, acceleration, _, _ = adaptive_quadratic_fits(
+            raw_xyz, used, slot_track, slot_lo, slot_hi, min_half_window_frames, max_half_window_frames)
+        missing = np.isnan(position).any(axis=1)
+        if missing.any():
+            fallback = fixed_window_fits(used)
+            for mine, theirs in zip((position, velocity, acceleration), fallback):
+                mine[missing] = theirs[missing]
         return position, velocity, acceleration
 
     position, velocity, acceleration = windowed_fits(measured)
@@ -432,7 +485,8 @@ def postprocess(raw: RawTracks, config: PostprocessConfig | None = None) -> tupl
                                            config.acceleration_z_weight, config.max_iterations)
     linked, links = link_segments(broken, config)
     smoothed = smooth_tracks(linked, config.smoothing_half_window_frames, config.min_track_frames,
-                             config.smoothing_outlier_sigma)
+                             config.smoothing_outlier_sigma, config.smoothing_window,
+                             config.smoothing_min_half_window_frames, config.smoothing_max_half_window_frames)
     n_linked_tracks = len(segment_starts(linked.track_id))
     n_out = len(segment_starts(smoothed.track_id))
     stats = PostprocessStats(points_in=len(raw), points_removed_by_breaking=removed, splits=splits, links=links,

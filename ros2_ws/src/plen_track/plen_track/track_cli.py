@@ -33,6 +33,9 @@ def _add_config_options(parser: argparse.ArgumentParser, config_type: type) -> N
         if isinstance(default, bool):
             group.add_argument(_flag(field.name), dest=field.name, action=argparse.BooleanOptionalAction,
                                default=default, help=f"default: {default}")
+        elif isinstance(default, str):
+            group.add_argument(_flag(field.name), dest=field.name, default=default, metavar="STR",
+                               help=f"default: {default}")
         else:
             group.add_argument(_flag(field.name), dest=field.name, type=type(default), default=default,
                                metavar=type(default).__name__.upper(), help=f"default: {default:g}")

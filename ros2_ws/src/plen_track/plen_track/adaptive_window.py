@@ -1,0 +1,199 @@
+"""Adaptive half-window for the eq. 36-38 smoothing: a plug-in bias-variance choice per point and axis.
+
+The smoothing model stays the thesis's (sec. 4.3.3): at every frame t of a track a second-order
+polynomial is fitted to the measured points within +-m frames, and position, velocity and
+acceleration are its value, slope and twice its curvature. Only m changes: instead of one m for
+every track (eq. 36 with C.2's ``smoothstrength = 10``), each frame and axis gets the m in
+``[m_min, m_max]`` that minimises an estimate of the mean squared error of the *velocity*:
+
+    MSE(m) = beta^2 B(m)^2 + sigma^2 V(m)
+
+- ``V(m) = [S_m^-1]_11`` is the variance of the fitted slope per unit noise variance, with S_m the
+  normal matrix (moments sum d^k, d = frame offset) of the points actually in the window, so
+  one-sided windows at track ends and gaps are accounted for exactly;
+- ``B(m) = e_1' S_m^-1 [sum d^3, sum d^4, sum d^5]`` is the slope error of the quadratic fit per
+  unit third-order Taylor coefficient (beta = x'''/6), the leading bias of a local quadratic's
+  slope (exact for a cubic path, for symmetric and one-sided windows alike);
+- ``sigma`` is the measurement noise of the axis, estimated robustly from 4th-order differences
+  of consecutive measured points (the path contributes x'''' there, negligible against
+  sqrt(70) sigma), pooled over all tracks;
+- ``beta^2`` comes from a pilot: a cubic fit over the largest window +-m_max gives beta at each
+  frame; its square minus its noise variance (``sigma^2 [S^-1]_33``, so the estimate of beta^2 is
+  unbiased) is averaged over the frames within +-m_max of the track and clipped at 0.
+
+A straight or slowly curving path has beta ~ 0 and gets the largest window (lowest variance); a
+particle circling a vortex core at 0.3 rad/frame has a large x''' and gets a short one. The choice
+uses only the measured points. Everything is computed for all tracks at once from moment sums
+that grow by two samples per step in m (no per-track loop, no padded windows).
+"""
+from __future__ import annotations
+
+from math import comb
+
+import numpy as np
+
+from plen_track.polyfit import inverse_normal_matrix
+
+# 4th differences: the smallest order whose path term (x'''' ~ v w^4) stays far below the noise
+# even for the fastest curved tracks of the benchmark flows; their variance is C(8, 4) sigma^2
+_NOISE_DIFFERENCE_ORDER = 4
+_MIN_NOISE_SAMPLES = 8
+
+
+def noise_sigma_mm(values: np.ndarray, used: np.ndarray, slot_track: np.ndarray) -> np.ndarray:
+    """Robust per-axis measurement noise from 4th differences of consecutive measured points.
+
+    Parameters
+    ----------
+    values : (n, 3) float
+        Positions per slot (one slot per track and frame, tracks contiguous, frames consecutive), mm.
+    used : (n,) bool
+        Slots holding a measured point that may be used.
+    slot_track : (n,) int
+        Track of each slot.
+
+    Returns
+    -------
+    (3,) float
+        1.4826 x median absolute deviation of the differences / sqrt(70), mm. Where fewer than
+        8 differences exist (very short or gappy tracks), the spread of second differences
+        (/ sqrt 6) is used instead, and 0 if there are not even those.
+    """
+    n = len(values)
+    for order in (_NOISE_DIFFERENCE_ORDER, 2):
+        if n <= order:
+            continue
+        ok = slot_track[: n - order] == slot_track[order:]
+        for k in range(order + 1):
+            ok &= used[k: n - order + k]
+        if ok.sum() < _MIN_NOISE_SAMPLES:
+            continue
+        filled = np.where(used[:, None], values, 0.0)
+        diff = sum((-1) ** (order - k) * comb(order, k) * filled[k: n - order + k] for k in range(order + 1))[ok]
+        mad = np.median(np.abs(diff - np.median(diff, axis=0)), axis=0)
+        return 1.4826 * mad / np.sqrt(comb(2 * order, order))
+    return np.zeros(values.shape[1])
+
+
+def _moment_sums(values: np.ndarray, used: np.ndarray, slot_lo: np.ndarray, slot_hi: np.ndarray,
+                 slots: np.ndarray, half_window: int, n_moments: int, n_rhs: int):
+    """Yield (m, S, T) for m = 1 .. half_window: S (n_moments, k) = sum d^j and T (n_rhs, k, 3) =
+    sum d^j y over the used points of each slot's track within +-m frames (slots = the k slots)."""
+    n_total = len(values)
+    moments = np.zeros((n_moments, len(slots)))
+    rhs = np.zeros((n_rhs, len(slots), values.shape[1]))
+    centre = used[slots]
+    moments[0] += centre
+    rhs[0] += np.where(centre[:, None], values[slots], 0.0)
+    lo, hi = slot_lo[slots], slot_hi[slots]
+    for m in range(1, half_window + 1):
+        for d in (-m, m):
+            nb = slots + d
+            ok = (nb >= lo) & (nb < hi)
+            nb = np.clip(nb, 0, n_total - 1)
+            ok &= used[nb]
+            y = np.where(ok[:, None], values[nb], 0.0)
+            power = ok.astype(np.float64)            # d^j on the used neighbours, 0 elsewhere
+            for j in range(n_moments):
+                moments[j] += power
+                if j < n_rhs:
+                    rhs[j] += power[:, None] * y
+                power = power * d
+        yield m, moments, rhs
+
+
+def _track_box_mean(values: np.ndarray, valid: np.ndarray, slot_lo: np.ndarray, slot_hi: np.ndarray,
+                    half: int) -> np.ndarray:
+    """Mean of ``values`` (n, d) over the valid slots within +-half slots of each slot's track."""
+    n = len(values)
+    csum = np.zeros((n + 1, values.shape[1]))
+    csum[1:] = np.cumsum(np.where(valid[:, None], values, 0.0), axis=0)
+    ccount = np.zeros(n + 1)
+    ccount[1:] = np.cumsum(valid)
+    s = np.arange(n)
+    a = np.maximum(s - half, slot_lo)
+    b = np.minimum(s + half + 1, slot_hi)
+    count = ccount[b] - ccount[a]
+    total = csum[b] - csum[a]
+    return np.where(count[:, None] > 0, total / np.maximum(count, 1)[:, None], 0.0)
+
+
+def adaptive_quadratic_fits(values: np.ndarray, used: np.ndarray, slot_track: np.ndarray, slot_lo: np.ndarray,
+                            slot_hi: np.ndarray, min_half_window: int, max_half_window: int,
+                            chunk_slots: int = 200_000):
+    """Eq. 36-38 quadratic at every slot with a per-slot, per-axis half-window chosen by the plug-in MSE.
+
+    Parameters
+    ----------
+    values : (n, 3) float
+        Measured positions per slot (anything where not ``used``), mm. Slots are one per track and
+        frame, tracks contiguous, frames consecutive (bridged frames are slots without a point).
+    used : (n,) bool
+        Slots whose point enters the fits.
+    slot_track : (n,) int
+        Track of each slot.
+    slot_lo, slot_hi : (n,) int
+        First slot and one past the last slot of each slot's track.
+    min_half_window, max_half_window : int
+        Candidate half-windows m (frames), 2 <= min <= max.
+    chunk_slots : int
+        Slots processed at once (memory ~ 60 floats per slot).
+
+    Returns
+    -------
+    position_mm, velocity_mm_per_frame, acceleration_mm_per_frame2 : (n, 3) float
+        From the chosen window's quadratic; NaN where no candidate window holds 3 points.
+    half_window_frames : (n, 3) int
+        The chosen m per slot and axis (0 where none).
+    noise_sigma_mm : (3,) float
+        The noise estimate used.
+    """
+    n = len(values)
+    sigma = noise_sigma_mm(values, used, slot_track)
+    noise_var = sigma ** 2
+    position = np.full((n, 3), np.nan)
+    velocity = np.full((n, 3), np.nan)
+    acceleration = np.full((n, 3), np.nan)
+    chosen = np.zeros((n, 3), dtype=np.int64)
+    if n == 0:
+        return position, velocity, acceleration, chosen, sigma
+
+    # pilot: cubic over +-max_half_window, in u = d / max_half_window for a well-conditioned normal
+    # matrix; beta = c3 / max_half_window^3
+    beta_sq_raw = np.zeros((n, 3))
+    pilot_ok = np.zeros(n, dtype=bool)
+    scale = float(max_half_window)
+    for c0 in range(0, n, chunk_slots):
+        slots = np.arange(c0, min(n, c0 + chunk_slots))
+        *_, (_, moments, rhs) = _moment_sums(values, used, slot_lo, slot_hi, slots, max_half_window, 7, 4)
+        moments = moments / scale ** np.arange(7)[:, None]
+        rhs = rhs / scale ** np.arange(4)[:, None, None]
+        inverse, ok = inverse_normal_matrix(moments.T, 3)
+        cubic = np.einsum("nj,jnd->nd", inverse[:, 3, :], rhs) / scale ** 3
+        cubic_var = inverse[:, 3, 3] / scale ** 6
+        beta_sq_raw[slots] = np.where(ok[:, None], cubic ** 2 - cubic_var[:, None] * noise_var, 0.0)
+        pilot_ok[slots] = ok
+    beta_sq = np.maximum(_track_box_mean(beta_sq_raw, pilot_ok, slot_lo, slot_hi, max_half_window), 0.0)
+
+    for c0 in range(0, n, chunk_slots):
+        slots = np.arange(c0, min(n, c0 + chunk_slots))
+        best = np.full((len(slots), 3), np.inf)
+        for m, moments, rhs in _moment_sums(values, used, slot_lo, slot_hi, slots, max_half_window, 6, 3):
+            if m < min_half_window:
+                continue
+            inverse, ok = inverse_normal_matrix(moments[:5].T, 2)
+            slope_var = inverse[:, 1, 1]
+            bias_factor = np.einsum("nj,jn->n", inverse[:, 1, :], moments[3:6])
+            mse = beta_sq[slots] * bias_factor[:, None] ** 2 + slope_var[:, None] * noise_var
+            better = ok[:, None] & (mse < best)
+            if not better.any():
+                continue
+            coeffs = np.einsum("nij,jnd->nid", inverse, rhs)           # (k, 3 coefficients, 3 axes)
+            rows, axes = np.nonzero(better)
+            s = slots[rows]
+            position[s, axes] = coeffs[rows, 0, axes]
+            velocity[s, axes] = coeffs[rows, 1, axes]
+            acceleration[s, axes] = 2.0 * coeffs[rows, 2, axes]
+            chosen[s, axes] = m
+            best[better] = mse[better]
+    return position, velocity, acceleration, chosen, sigma
