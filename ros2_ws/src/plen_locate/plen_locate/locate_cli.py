@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import multiprocessing
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -147,7 +148,10 @@ def _results(args, locator):
         return
     window = 2 * args.jobs
     pending = []
-    with ProcessPoolExecutor(max_workers=args.jobs, initializer=_init_worker, initargs=(args,)) as pool:
+    # spawn, not fork: a forked child of a process with threads (DDS, OpenCV) can deadlock
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=args.jobs, mp_context=context, initializer=_init_worker,
+                             initargs=(args,)) as pool:
         for frame in frames_of(args):
             if frame.pixels is None:
                 pending.append((frame, frame.error))

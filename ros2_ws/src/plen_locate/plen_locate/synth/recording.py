@@ -177,10 +177,13 @@ class Simulator:
             for k in range(int(n_frames)):
                 yield self.frame(k)
             return
+        import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
         window = 2 * jobs  # bounded: frames are 4 MB each
-        with ProcessPoolExecutor(max_workers=jobs, initializer=_init_render_worker, initargs=(self._arguments,)) as pool:
+        # spawn, not fork: a forked child of a process with threads (DDS, OpenCV) can deadlock
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_init_render_worker, initargs=(self._arguments,)) as pool:
             pending = []
             for k in range(int(n_frames)):
                 pending.append(pool.submit(_render_in_worker, k))
