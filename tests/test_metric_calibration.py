@@ -167,6 +167,12 @@ def test_index_target_merges_lens_types_and_names_bad_images():
     assert target.n_dots == len(np.unique(true_ab, axis=0))
     assert len(target) == len(points) and target.n_ignored == 0
     assert _consistent_lattice(target.grid_ab, true_ab)
+    # a non-finite row and a merged estimate (lens type 255) are left out and counted
+    x, y, v, t = (np.append(a, extra) for a, extra in ((points.x_px, [1.0, 2.0]), (points.y_px, [np.nan, 3.0]),
+                                                        (points.virtual_depth, [4.0, 4.0]), (points.lens_type, [0, 255])))
+    with_invalid = TargetPoints(x, y, v, t, "img7")
+    assert with_invalid.n_invalid == 2 and len(with_invalid) == len(points)
+    assert index_target(with_invalid).n_ignored == 2
     with pytest.raises(TargetError, match="img7: no dots"):
         index_target(TargetPoints(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, int), "img7"))
     few = points.subset(np.flatnonzero(np.isin(true_ab, [[0, 0], [1, 0], [0, 1]]).all(axis=1)))

@@ -126,6 +126,9 @@ class TargetPoints:
         0, 1 or 2.
     source : str
         Where the detections come from (file name), used in messages.
+    n_invalid : int
+        Rows of the input left out for a non-finite value or a lens type outside 0..2
+        (e.g. merged estimates, lens type 255); set on construction.
     """
 
     x_px: np.ndarray
@@ -133,6 +136,7 @@ class TargetPoints:
     virtual_depth: np.ndarray
     lens_type: np.ndarray
     source: str = ""
+    n_invalid: int = field(default=0, compare=False)
 
     def __post_init__(self) -> None:
         x = np.asarray(self.x_px, dtype=np.float64).reshape(-1)
@@ -146,6 +150,7 @@ class TargetPoints:
         types = types.astype(np.int64)
         keep = np.isfinite(arrays[0]) & np.isfinite(arrays[1]) & np.isfinite(arrays[2]) \
             & (types >= 0) & (types < N_LENS_TYPES)
+        object.__setattr__(self, "n_invalid", int(keep.size - np.count_nonzero(keep)))
         object.__setattr__(self, "x_px", arrays[0][keep])
         object.__setattr__(self, "y_px", arrays[1][keep])
         object.__setattr__(self, "virtual_depth", arrays[2][keep])
@@ -185,8 +190,8 @@ class IndexedTarget:
     n_dots : int
         Dots indexed.
     n_ignored : int
-        Detections of the input that were not used (off the grid, or a second detection of
-        the same dot with the same lens type).
+        Detections of the input that were not used (off the grid, a second detection of the
+        same dot with the same lens type, or invalid rows: `TargetPoints.n_invalid`).
     spacing_px : float
         Median distance between neighbouring dots in the image (px).
     """
@@ -401,7 +406,8 @@ def index_target(points: TargetPoints, min_dots: int = 12, tolerance: float = 0.
                           f"3 x 3 dots, need at least {min_dots} (off-grid points or a wrong spacing?)")
     use = kept & on_grid[label]
     rows = np.flatnonzero(use)
-    return IndexedTarget(points.subset(rows), grid_ab[label[rows]], n_dots, len(points) - rows.size, spacing)
+    return IndexedTarget(points.subset(rows), grid_ab[label[rows]], n_dots,
+                         len(points) - rows.size + points.n_invalid, spacing)
 
 
 # ---------------------------------------------------------------------------------------------
