@@ -29,10 +29,15 @@ Measures (all against the flows' identities and exact velocities):
 - yield: fraction of ground-truth particle-frames (detections) on a kept track (>= 5 points)
   whose majority identity is theirs;
 - length: mean measured points per kept track / mean frames per particle in the ground truth;
-- v95 raw / smooth: 95 % half-width (half the 2.5..97.5 percentile range) of the velocity
-  error in mm/frame, per axis x/y/z: raw = one-frame displacement of correct links minus the
-  true displacement; smooth = eq. 37 velocity at measured points of correct tracks minus the
-  flow's exact velocity; ratio = raw / smooth;
+- v95 raw / fixed / adaptive: 95 % half-width (half the 2.5..97.5 percentile range) of the
+  velocity error in mm/frame, per axis x/y/z: raw = one-frame displacement of correct links
+  minus the true displacement; fixed / adaptive = eq. 37 velocity at measured points of correct
+  tracks minus the flow's exact velocity, with the thesis's fixed +-m window
+  (``smoothing_window='fixed'``, m = smoothing_half_window_frames) and with the per-frame,
+  per-axis adaptive window (``'adaptive'``, plen_track.adaptive_window); ratio = raw / smoothed
+  (the thesis's bar, ch. 5: more than an order of magnitude). The other post-processing columns
+  (post ok, yield, length) do not depend on the window;
+- post s fixed/adaptive: wall time of the whole post-processing with each window;
 - ms/frame, cpu ms/fr: median wall and thread-CPU time of one `Tracker.next_frame` (frames 4
   on, ``--timing-repeats`` runs; single-threaded, so CPU time is what one core needs even on a
   loaded machine); trackpy's is its total link wall time / frames.
@@ -44,6 +49,7 @@ memory = 3 when detections are missed (``--dropout``), else 0.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -56,7 +62,7 @@ import numpy as np  # noqa: E402
 
 from plen_locate.presets import get_preset  # noqa: E402
 from plen_locate.synth.flows import make_flow  # noqa: E402
-from plen_track.postprocess import PostprocessConfig, postprocess  # noqa: E402
+from plen_track.postprocess import SMOOTHING_WINDOWS, PostprocessConfig, postprocess  # noqa: E402
 from plen_track.tables import segment_starts  # noqa: E402
 from plen_track.tracker import Tracker, TrackerConfig, track_table  # noqa: E402
 
@@ -144,9 +150,12 @@ def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, r
             if k >= 4:                                            # after the start-up frames
                 ms.append((time.perf_counter() - t0) * 1e3)
                 cpu_ms.append((time.thread_time() - c0) * 1e3)
-    t0 = time.perf_counter()
-    tracks, stats = postprocess(raw, post_config)
-    post_s = time.perf_counter() - t0
+    smoothed, post_s = {}, {}
+    for window in SMOOTHING_WINDOWS:     # breaking and linkage are the same for both
+        t0 = time.perf_counter()
+        smoothed[window] = postprocess(raw, dataclasses.replace(post_config, smoothing_window=window))
+        post_s[window] = time.perf_counter() - t0
+    tracks, stats = smoothed[post_config.smoothing_window]
 
     _, per_id = np.unique(gid, return_counts=True)
     row = {"flow": flow_name, "N": n_particles, "n_per_frame": len(frame) / args.frames,
@@ -165,9 +174,12 @@ def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, r
     rt, rf, rx, rd = raw.track_id[r_order], raw.frame[r_order], raw.xyz_mm[r_order], raw.detection[r_order]
     step = (rt[1:] == rt[:-1]) & (rf[1:] - rf[:-1] == 1) & (gid[rd[1:]] == gid[rd[:-1]])
     raw_err = (rx[1:] - rx[:-1])[step] - (true_xyz[rd[1:]] - true_xyz[rd[:-1]])[step]
-    smooth_err = tracks.velocity_mm_per_frame[measured][ok] - true_vel[det][ok]
     row["v95_raw"] = half_width_95(raw_err)
-    row["v95_smooth"] = half_width_95(smooth_err)
+    for window, (window_tracks, _) in smoothed.items():
+        # same tracks and rows whatever the window: only the smoothed kinematics differ
+        assert np.array_equal(window_tracks.detection, tracks.detection)
+        smooth_err = window_tracks.velocity_mm_per_frame[measured][ok] - true_vel[det][ok]
+        row[f"v95_{window}"] = half_width_95(smooth_err)
 
     if not args.no_trackpy:
         import pandas as pd
@@ -199,6 +211,10 @@ def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, r
 
 def fmt3(v):
     return "/".join(f"{x:.3f}" for x in v)
+
+
+def fmt4(v):
+    return "/".join(f"{x:.4f}" for x in v)
 
 
 def main(argv=None):
@@ -235,7 +251,8 @@ def main(argv=None):
     print(f"# {tracker_config}")
     print(f"# {post_config}")
     header = ("flow", "N", "N/frame", "live ok", "post ok", "tp ok", "yield", "tp yield", "length", "tp len", "GT len",
-              "v95 raw x/y/z", "v95 smooth x/y/z", "ratio x/y/z", "ms/frame", "cpu ms/fr", "tp ms/fr", "post s")
+              "v95 raw x/y/z", "v95 fixed x/y/z", "ratio fixed", "v95 adaptive x/y/z", "ratio adaptive",
+              "ms/frame", "cpu ms/fr", "tp ms/fr", "post s fixed/adaptive")
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
     for flow_name in args.flows.split(","):
@@ -243,13 +260,15 @@ def main(argv=None):
             # one stream per case: a row does not depend on which other rows ran
             rng = np.random.default_rng([args.seed, sum(map(ord, flow_name)), n])
             r = run_case(flow_name, n, args, tracker_config, post_config, noise, rng)
-            ratio = r["v95_raw"] / r["v95_smooth"]
+            ratio = {window: r["v95_raw"] / r[f"v95_{window}"] for window in ("fixed", "adaptive")}
             cells = (flow_name, n, f"{r['n_per_frame']:.0f}", f"{100 * r['live_ok']:.2f}", f"{100 * r['post_ok']:.2f}",
                      f"{100 * r.get('tp_ok', np.nan):.2f}", f"{100 * r['yield']:.1f}",
                      f"{100 * r.get('tp_yield', np.nan):.1f}", f"{r['length']:.1f}", f"{r.get('tp_length', np.nan):.1f}",
-                     f"{r['gt_len']:.1f}", fmt3(r["v95_raw"]), fmt3(r["v95_smooth"]),
-                     "/".join(f"{x:.1f}" for x in ratio), f"{r['ms']:.2f}", f"{r['cpu_ms']:.2f}", f"{r.get('tp_ms', np.nan):.1f}",
-                     f"{r['post_s']:.2f}")
+                     f"{r['gt_len']:.1f}", fmt3(r["v95_raw"]),
+                     fmt4(r["v95_fixed"]), "/".join(f"{x:.1f}" for x in ratio["fixed"]),
+                     fmt4(r["v95_adaptive"]), "/".join(f"{x:.1f}" for x in ratio["adaptive"]),
+                     f"{r['ms']:.2f}", f"{r['cpu_ms']:.2f}", f"{r.get('tp_ms', np.nan):.1f}",
+                     f"{r['post_s']['fixed']:.2f}/{r['post_s']['adaptive']:.2f}")
             print("| " + " | ".join(str(c) for c in cells) + " |", flush=True)
             print(f"#   {r['stats']}", file=sys.stderr)
 

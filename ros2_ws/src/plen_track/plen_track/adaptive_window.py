@@ -169,7 +169,7 @@ def adaptive_quadratic_fits(values: np.ndarray, used: np.ndarray, slot_track: np
         moments = moments / scale ** np.arange(7)[:, None]
         rhs = rhs / scale ** np.arange(4)[:, None, None]
         inverse, ok = inverse_normal_matrix(moments.T, 3)
-        cubic = np.einsum("nj,jnd->nd", inverse[:, 3, :], rhs) / scale ** 3
+        cubic = sum(inverse[:, 3, j, None] * rhs[j] for j in range(4)) / scale ** 3
         cubic_var = inverse[:, 3, 3] / scale ** 6
         beta_sq_raw[slots] = np.where(ok[:, None], cubic ** 2 - cubic_var[:, None] * noise_var, 0.0)
         pilot_ok[slots] = ok
@@ -183,17 +183,19 @@ def adaptive_quadratic_fits(values: np.ndarray, used: np.ndarray, slot_track: np
                 continue
             inverse, ok = inverse_normal_matrix(moments[:5].T, 2)
             slope_var = inverse[:, 1, 1]
-            bias_factor = np.einsum("nj,jn->n", inverse[:, 1, :], moments[3:6])
+            bias_factor = (inverse[:, 1, 0] * moments[3] + inverse[:, 1, 1] * moments[4]
+                           + inverse[:, 1, 2] * moments[5])
             mse = beta_sq[slots] * bias_factor[:, None] ** 2 + slope_var[:, None] * noise_var
             better = ok[:, None] & (mse < best)
             if not better.any():
                 continue
-            coeffs = np.einsum("nij,jnd->nid", inverse, rhs)           # (k, 3 coefficients, 3 axes)
             rows, axes = np.nonzero(better)
             s = slots[rows]
-            position[s, axes] = coeffs[rows, 0, axes]
-            velocity[s, axes] = coeffs[rows, 1, axes]
-            acceleration[s, axes] = 2.0 * coeffs[rows, 2, axes]
+            coeffs = (inverse[rows, :, 0] * rhs[0, rows, axes, None] + inverse[rows, :, 1] * rhs[1, rows, axes, None]
+                      + inverse[rows, :, 2] * rhs[2, rows, axes, None])     # (k, 3 coefficients)
+            position[s, axes] = coeffs[:, 0]
+            velocity[s, axes] = coeffs[:, 1]
+            acceleration[s, axes] = 2.0 * coeffs[:, 2]
             chosen[s, axes] = m
             best[better] = mse[better]
     return position, velocity, acceleration, chosen, sigma

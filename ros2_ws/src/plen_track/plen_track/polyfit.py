@@ -109,13 +109,32 @@ def inverse_normal_matrix(moments: np.ndarray, order: int) -> tuple[np.ndarray, 
     normal = moments[:, idx[:, None] + idx[None, :]]
     ok = moments[:, 0] >= n_coef
     normal[~ok] = np.eye(n_coef)
-    if n_coef <= 3:
+    if n_coef == 3:
+        inverse = _symmetric_inverse_3(normal)
+    elif n_coef < 3:
         inverse = _solve_small(normal, np.broadcast_to(np.eye(n_coef), normal.shape).copy())
     else:
         inverse = np.linalg.inv(normal)
     ok &= np.isfinite(inverse).all(axis=(1, 2))
     inverse[~ok] = np.nan
     return inverse, ok
+
+
+def _symmetric_inverse_3(a: np.ndarray) -> np.ndarray:
+    """Batched inverse of symmetric (n, 3, 3) matrices by cofactors (inf/NaN where singular)."""
+    a00, a01, a02, a11, a12, a22 = a[:, 0, 0], a[:, 0, 1], a[:, 0, 2], a[:, 1, 1], a[:, 1, 2], a[:, 2, 2]
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_det = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+    out = np.empty_like(a)
+    for (i, j), cof in (((0, 0), c00), ((0, 1), c01), ((0, 2), c02), ((1, 1), c11), ((1, 2), c12), ((2, 2), c22)):
+        out[:, i, j] = out[:, j, i] = cof * inv_det
+    return out
 
 
 def derivatives_at_zero(coeffs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
