@@ -45,5 +45,5 @@ etc_node:
     merge_z_mm: 5.0
     merge_xy_px: 2.0
     merge_virtual_depth: 1.0
-    unconfirmed_min_support: 0.5
-    unconfirmed_max_residual_px: 0.09
+    unconfirmed_min_support: 0.4
+    unconfirmed_max_residual_px: 0.1

@@ -133,7 +133,9 @@ class EtcConfig:
         The same in image space, without a metric calibration.
     unconfirmed_min_support, unconfirmed_max_residual_px : float
         An estimate that no other lens type confirms (no estimate of another type within the
-        merge ellipsoid) is kept only with at least this support and at most this RMS residual.
+        merge ellipsoid) is kept only with at least this support and at most this RMS residual
+        (bright ones: see `plen_locate.etc.locator.UNCONFIRMED_BRIGHT_INTENSITY`). 0.4 and 0.1 px:
+        located (seen) 0.896 -> 0.905, ghosts 0.015 -> 0.017 at 1000 particles/frame.
     """
 
     bit_depth: int = 0
@@ -171,8 +173,8 @@ class EtcConfig:
     merge_z_mm: float = 5.0
     merge_xy_px: float = 2.0
     merge_virtual_depth: float = 1.0
-    unconfirmed_min_support: float = 0.5
-    unconfirmed_max_residual_px: float = 0.09
+    unconfirmed_min_support: float = 0.4
+    unconfirmed_max_residual_px: float = 0.1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "border_mode", BorderMode(self.border_mode))
