@@ -2,8 +2,10 @@
 
     eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_etc_speed.py [--particles 1000] [--repeats 7]
 
-One thread everywhere (OpenCV, BLAS); the frame is the synthetic R5 of bench_etc_accuracy
-(macro_f2.4, 8 bit). Each stage's wall time comes from `EtcLocator.last_timing_ms`; the CPU
+One thread everywhere (OpenCV, BLAS, numba); the frame is the synthetic R5 of bench_etc_accuracy
+(macro_f2.4, 8 bit). The numba kernels are compiled (or loaded from their cache) when the
+locator is built, outside the timed calls. White correction, band-pass and peaks are one pass
+over the frame, printed as one stage. Each stage's wall time comes from `EtcLocator.last_timing_ms`; the CPU
 time of the whole call from `time.process_time` (less sensitive to other processes on a
 shared machine). Side by side: trackpy.locate on the same (white-corrected) frame, the 2D stage
 only (band-pass, peaks, centroids), with a feature size matching the ETC centroid window.
@@ -57,8 +59,13 @@ def main(argv=None):
           f"load average {load:.1f} on {os.cpu_count()} CPUs")
     print(f"counts: {locator.last_counts}")
     print(f"{'stage':<16} {'median ms':>10}")
+    fused = {"white", "peaks"} if all(ms == 0.0 for stage, ms in zip(STAGES, stage_ms) if stage in ("white", "peaks")) \
+        else set()
     for stage, ms in zip(STAGES, stage_ms):
-        print(f"{stage:<16} {ms:>10.1f}")
+        if stage in fused:
+            continue
+        label = "white+bandpass+peaks" if fused and stage == "bandpass" else stage
+        print(f"{label:<20} {ms:>6.1f}")
     two_d = sum(ms for stage, ms in zip(STAGES, stage_ms) if stage in TWO_D_STAGES)
     print(f"{'2D stages':<16} {two_d:>10.1f}")
     print(f"{'total (wall)':<16} {np.median(wall_ms):>10.1f}   (min {np.min(wall_ms):.1f})")

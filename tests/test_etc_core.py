@@ -201,3 +201,44 @@ def test_config_validation_names_the_setting():
     with pytest.raises(ValueError, match="border_mode"):
         config_from_mapping({"border_mode": "sometimes"})
     assert config_from_mapping({"peak_threshold": 1, "border_mode": "off"}).border_mode is BorderMode.OFF
+
+
+# ---- compiled kernels against the OpenCV / single-window formulations -----------------------
+def test_fused_frame_pass_equals_white_bandpass_and_peaks(setup, rendered):
+    white, image, _ = rendered
+    locator = EtcLocator(setup.calibration, white, EtcConfig())
+    cfg = locator.config
+    corrected = locator._correction(image.dtype)(image)
+    filtered = bandpass(corrected, cfg.background_half_width_px, cfg.noise_threshold)
+    expected = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, locator.edge_px)
+    images = locator.particle_images(image)
+    assert locator.last_counts["peaks"] == len(expected) > 50
+    np.testing.assert_allclose(locator._filtered, filtered, atol=2e-6)
+    # every particle image sits on (one of) the OpenCV peaks it was found from
+    on_peak = np.abs(images.xy_px[:, None, :] - expected[None, :, :]).max(axis=2).min(axis=1)
+    assert np.all(on_peak <= locator.window.reach_px)
+
+
+def test_shared_gather_windows_equal_separate_windows():
+    rng = np.random.default_rng(5)
+    image = rng.random((64, 64)).astype(np.float32)
+    peaks = rng.integers(8, 56, (40, 2))
+    centres = peaks + rng.uniform(-9, 9, (40, 2))
+    outer, inner = CentroidWindow(2.5, 1), CentroidWindow(1.8, 1)
+    from plen_locate.etc.detection import centroids_in_windows
+
+    both = centroids_in_windows((outer, inner), image, peaks, centres, 10.0)
+    for window, shared in zip((outer, inner), both):
+        alone = window(image, peaks, centres, 10.0)
+        np.testing.assert_allclose(shared.xy_px, alone.xy_px, atol=1e-12)
+        np.testing.assert_allclose(shared.mass, alone.mass, atol=1e-12)
+        np.testing.assert_array_equal(shared.cut, alone.cut)
+    assert np.abs(both[0].xy_px - both[1].xy_px).max() > 0.01  # the windows do differ
+
+
+def test_kernels_refuse_out_of_range_indices():
+    xy = np.zeros((3, 2))
+    with pytest.raises(ValueError, match="group labels"):
+        triangulate(np.array([0, 1, 5]), 2, xy, xy)
+    with pytest.raises(ValueError, match="inside"):
+        CentroidWindow(2.5, 1)(np.zeros((20, 20), np.float32), np.array([[1, 10]]))

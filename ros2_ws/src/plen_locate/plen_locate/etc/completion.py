@@ -107,6 +107,8 @@ def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, len
     if group.size == 0 or k_images == 0:
         return empty
     image_lens = np.ascontiguousarray(image_lens, dtype=np.int64)
+    if image_lens.shape != (k_images,) or image_lens.min() < 0 or image_lens.max() >= graph.n_lenses:
+        raise ValueError(f"complete: need one lens index in [0, {graph.n_lenses}) per particle image")
     order = np.argsort(image_lens, kind="stable")
     count = np.bincount(image_lens, minlength=graph.n_lenses)
     start = np.cumsum(count) - count

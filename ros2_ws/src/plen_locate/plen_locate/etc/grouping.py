@@ -74,6 +74,8 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
     if k_images == 0:
         return EpipolarLinks(partner, distance, disparity)
     lens = np.ascontiguousarray(lens, dtype=np.int64)
+    if lens.shape != (k_images,) or lens.min() < 0 or lens.max() >= graph.n_lenses:
+        raise ValueError(f"epipolar_links: need one lens index in [0, {graph.n_lenses}) per image")
     offset_x = xy_px[:, 0] - graph.centres_x[lens]
     offset_y = xy_px[:, 1] - graph.centres_y[lens]
     order = np.argsort(lens, kind="stable")
@@ -128,6 +130,9 @@ def etc_groups(links: EpipolarLinks, disparity_tolerance_px: float, error_filter
     """
     partner = np.ascontiguousarray(links.partner, dtype=np.int64)
     k_images = partner.shape[0]
+    if partner.size and (partner.ndim != 2 or partner.shape[1] != N_DIRECTIONS or partner.min() < -1
+                         or partner.max() >= k_images):
+        raise ValueError(f"etc_groups: partner must be (K, {N_DIRECTIONS}) image indices in [-1, K)")
     root = np.empty(k_images, np.int64)
     le_sum = np.empty(k_images)
     degree = np.empty(k_images, np.int64)

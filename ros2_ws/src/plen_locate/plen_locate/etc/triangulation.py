@@ -63,6 +63,13 @@ def triangulate(group: np.ndarray, n_groups: int, xy_px: np.ndarray, centres_px:
     """
     group = np.ascontiguousarray(group, dtype=np.int64)
     m = group.size
+    # the compiled loop does not check indices: a bad label would write out of bounds
+    if m and (group.min() < 0 or group.max() >= n_groups):
+        raise ValueError(f"triangulate: group labels must lie in [0, {n_groups}), got "
+                         f"[{group.min()}, {group.max()}]")
+    if xy_px.shape[0] != m or centres_px.shape[0] != m or (weight is not None and np.size(weight) != m):
+        raise ValueError(f"triangulate: {m} group labels, {xy_px.shape[0]} positions, {centres_px.shape[0]} "
+                         f"centres, {np.size(weight) if weight is not None else m} weights")
     w = np.ones(m) if weight is None else np.ascontiguousarray(weight, dtype=np.float64)
     xy_px = np.asarray(xy_px, dtype=np.float64)
     centres_px = np.asarray(centres_px, dtype=np.float64)
