@@ -17,9 +17,12 @@ every track (eq. 36 with C.2's ``smoothstrength = 10``), each frame and axis get
 - ``sigma`` is the measurement noise of the axis, estimated robustly from 4th-order differences
   of consecutive measured points (the path contributes x'''' there, negligible against
   sqrt(70) sigma), pooled over all tracks;
-- ``beta^2`` comes from a pilot: a cubic fit over the largest window +-m_max gives beta at each
+- ``beta^2`` comes from pilots: a cubic fit over the largest window +-m_max gives beta at each
   frame; its square minus its noise variance (``sigma^2 [S^-1]_33``, so the estimate of beta^2 is
-  unbiased) is averaged over the frames within +-m_max of the track and clipped at 0.
+  unbiased) is averaged over the frames within +-m_max of the track and clipped at 0. Cubic
+  pilots over +-5, 8, 13 frames (for m_max = 20), averaged over their own +-p, raise it where
+  their estimate exceeds it by two standard errors: a particle that passes a vortex core bends
+  hard for a few frames only, which the +-20 average dilutes.
 
 A straight or slowly curving path has beta ~ 0 and gets the largest window (lowest variance); a
 particle circling a vortex core at 0.3 rad/frame has a large x''' and gets a short one. The choice
@@ -118,6 +121,63 @@ def _track_box_mean(values: np.ndarray, valid: np.ndarray, slot_lo: np.ndarray, 
     return np.where(count[:, None] > 0, total / np.maximum(count, 1)[:, None], 0.0)
 
 
+def pilot_half_windows(max_half_window: int) -> list[int]:
+    """Half-windows of the cubic pilots: 5 (11 points) growing by x1.6 up to ``max_half_window``."""
+    scales = []
+    p = 5
+    while p < max_half_window:
+        scales.append(p)
+        p = round(1.6 * p)
+    return scales + [max_half_window]
+
+
+def _curvature_change_sq(values: np.ndarray, used: np.ndarray, slot_lo: np.ndarray, slot_hi: np.ndarray,
+                         max_half_window: int, noise_var: np.ndarray, chunk_slots: int) -> np.ndarray:
+    """beta^2 = (third derivative / 6)^2 per slot and axis (mm^2/frame^6) from cubic pilots.
+
+    The pilot over +-max_half_window gives the estimate: its cubic coefficient squared minus its
+    noise variance, averaged over +-max_half_window frames of the track, clipped at 0. A path that
+    bends only for a few frames (a particle passing a vortex core) is averaged away there, so the
+    smaller pilots (`pilot_half_windows`) raise the estimate where their own average (over +-p)
+    exceeds it by two standard errors: only where a short pilot sees significantly more curvature
+    change, not wherever its larger noise happens to. The standard error counts the pilot values
+    within p frames as one sample (their windows overlap).
+    """
+    n = len(values)
+    scales = pilot_half_windows(max_half_window)
+    cubic = {p: np.zeros((n, 3)) for p in scales}
+    cubic_var = {p: np.zeros(n) for p in scales}
+    ok = {p: np.zeros(n, dtype=bool) for p in scales}
+    for c0 in range(0, n, chunk_slots):
+        slots = np.arange(c0, min(n, c0 + chunk_slots))
+        for m, moments, rhs in _moment_sums(values, used, slot_lo, slot_hi, slots, max_half_window, 7, 4):
+            if m not in cubic:
+                continue
+            # in u = d / m the normal matrix is well conditioned; beta = c3(u) / m^3
+            scale = float(m)
+            inverse, good = inverse_normal_matrix((moments / scale ** np.arange(7)[:, None]).T, 3)
+            rhs_u = rhs / scale ** np.arange(4)[:, None, None]
+            c3 = sum(inverse[:, 3, j, None] * rhs_u[j] for j in range(4)) / scale ** 3
+            cubic[m][slots] = np.where(good[:, None], c3, 0.0)
+            cubic_var[m][slots] = np.where(good, inverse[:, 3, 3], 0.0) / scale ** 6
+            ok[m][slots] = good
+    slot = np.arange(n)
+    beta_sq = np.zeros((n, 3))
+    for p in reversed(scales):
+        noise = cubic_var[p][:, None] * noise_var
+        box = max_half_window if p == max_half_window else p
+        mean = _track_box_mean(cubic[p] ** 2 - noise, ok[p], slot_lo, slot_hi, box)
+        if p == max_half_window:
+            beta_sq = np.maximum(mean, 0.0)
+            continue
+        mean_noise = _track_box_mean(noise, ok[p], slot_lo, slot_hi, box)
+        count = np.minimum(slot + box + 1, slot_hi) - np.maximum(slot - box, slot_lo)
+        independent = np.maximum(1.0, count / p)
+        stderr = np.sqrt((4.0 * np.maximum(mean, 0.0) * mean_noise + 2.0 * mean_noise ** 2) / independent[:, None])
+        beta_sq = np.maximum(beta_sq, mean - 2.0 * stderr)
+    return beta_sq
+
+
 def adaptive_quadratic_fits(values: np.ndarray, used: np.ndarray, slot_track: np.ndarray, slot_lo: np.ndarray,
                             slot_hi: np.ndarray, min_half_window: int, max_half_window: int,
                             chunk_slots: int = 200_000):
@@ -135,7 +195,8 @@ def adaptive_quadratic_fits(values: np.ndarray, used: np.ndarray, slot_track: np
     slot_lo, slot_hi : (n,) int
         First slot and one past the last slot of each slot's track.
     min_half_window, max_half_window : int
-        Candidate half-windows m (frames), 2 <= min <= max.
+        Candidate half-windows m (frames), 2 <= min <= max; a candidate must hold at least
+        2 min + 1 measured points (gaps and track ends make windows longer, not sparser).
     chunk_slots : int
         Slots processed at once (memory ~ 60 floats per slot).
 
@@ -158,22 +219,7 @@ def adaptive_quadratic_fits(values: np.ndarray, used: np.ndarray, slot_track: np
     if n == 0:
         return position, velocity, acceleration, chosen, sigma
 
-    # pilot: cubic over +-max_half_window, in u = d / max_half_window for a well-conditioned normal
-    # matrix; beta = c3 / max_half_window^3
-    beta_sq_raw = np.zeros((n, 3))
-    pilot_ok = np.zeros(n, dtype=bool)
-    scale = float(max_half_window)
-    for c0 in range(0, n, chunk_slots):
-        slots = np.arange(c0, min(n, c0 + chunk_slots))
-        *_, (_, moments, rhs) = _moment_sums(values, used, slot_lo, slot_hi, slots, max_half_window, 7, 4)
-        moments = moments / scale ** np.arange(7)[:, None]
-        rhs = rhs / scale ** np.arange(4)[:, None, None]
-        inverse, ok = inverse_normal_matrix(moments.T, 3)
-        cubic = sum(inverse[:, 3, j, None] * rhs[j] for j in range(4)) / scale ** 3
-        cubic_var = inverse[:, 3, 3] / scale ** 6
-        beta_sq_raw[slots] = np.where(ok[:, None], cubic ** 2 - cubic_var[:, None] * noise_var, 0.0)
-        pilot_ok[slots] = ok
-    beta_sq = np.maximum(_track_box_mean(beta_sq_raw, pilot_ok, slot_lo, slot_hi, max_half_window), 0.0)
+    beta_sq = _curvature_change_sq(values, used, slot_lo, slot_hi, max_half_window, noise_var, chunk_slots)
 
     for c0 in range(0, n, chunk_slots):
         slots = np.arange(c0, min(n, c0 + chunk_slots))
@@ -182,6 +228,9 @@ def adaptive_quadratic_fits(values: np.ndarray, used: np.ndarray, slot_track: np
             if m < min_half_window:
                 continue
             inverse, ok = inverse_normal_matrix(moments[:5].T, 2)
+            # as many points as the shortest full window: a window across a bridged gap that
+            # holds just 3 points would interpolate them, noise and all, into the gap's positions
+            ok &= moments[0] >= 2 * min_half_window + 1
             slope_var = inverse[:, 1, 1]
             bias_factor = (inverse[:, 1, 0] * moments[3] + inverse[:, 1, 1] * moments[4]
                            + inverse[:, 1, 2] * moments[5])
