@@ -69,7 +69,7 @@ def test_track_executable_runs_like_ros2_run(tmp_path):
     help_text = subprocess.run([executable("plen_track", "track"), "--help"], capture_output=True, text=True,
                                timeout=60).stdout
     for flag in ("--search-radius-mm", "--z-weight", "--acceleration-threshold-mm-per-frame2",
-                 "--smoothing-half-window-frames", "--link-max-gap-frames"):
+                 "--smoothing-half-window-frames", "--smoothing-window", "--link-max-gap-frames"):
         assert flag in help_text
 
 
@@ -96,6 +96,8 @@ def test_track_cli_missing_file_and_bad_parameter(tmp_path, capsys):
     _write_locate_csv(particles, n_particles=5, n_frames=3)
     assert main([str(particles), "-o", str(tmp_path / "t.csv"), "--z-weight", "-1"]) == 2
     assert "z_weight" in capsys.readouterr().err
+    assert main([str(particles), "-o", str(tmp_path / "t.csv"), "--smoothing-window", "gaussian"]) == 2
+    assert "smoothing_window must be one of adaptive, fixed" in capsys.readouterr().err
 
 
 def test_tracks_csv_round_trip(tmp_path):
