@@ -260,3 +260,16 @@ def test_adaptive_smoothing_config_and_chain():
     chained, _ = postprocess(raw, PostprocessConfig(smoothing_max_half_window_frames=12))
     direct = smooth_tracks(raw, window="adaptive", max_half_window_frames=12)
     np.testing.assert_allclose(chained.velocity_mm_per_frame, direct.velocity_mm_per_frame)
+
+
+def test_adaptive_window_on_a_sparse_track_falls_back_to_the_widest_fit():
+    # 6 points 6 frames apart (linkage gaps of 5): no +-20 window holds 5 of them at the ends,
+    # where the fixed rule over +-20 takes over; a parabola is still reproduced exactly
+    frames = np.arange(0, 31, 6)
+    v, a = np.array([0.3, -0.2, 0.1]), np.array([0.02, 0.01, -0.03])
+    xyz = _parabola(frames, np.array([1.0, 2.0, 30.0]), v, a)
+    smoothed = smooth_tracks(_table([(0, frames, xyz)]), window="adaptive")
+    every = np.arange(31)
+    np.testing.assert_array_equal(smoothed.frame, every)
+    np.testing.assert_allclose(smoothed.xyz_mm, _parabola(every, np.array([1.0, 2.0, 30.0]), v, a), atol=1e-8)
+    np.testing.assert_allclose(smoothed.velocity_mm_per_frame, v + a * every[:, None], atol=1e-8)

@@ -203,7 +203,7 @@ def adaptive_quadratic_fits(values: np.ndarray, used: np.ndarray, slot_track: np
     Returns
     -------
     position_mm, velocity_mm_per_frame, acceleration_mm_per_frame2 : (n, 3) float
-        From the chosen window's quadratic; NaN where no candidate window holds 3 points.
+        From the chosen window's quadratic; NaN where no candidate window holds 2 min + 1 points.
     half_window_frames : (n, 3) int
         The chosen m per slot and axis (0 where none).
     noise_sigma_mm : (3,) float

@@ -61,8 +61,8 @@ class PostprocessConfig:
         ``'adaptive'`` (default): m of eq. 36 chosen per frame and axis, within
         [``smoothing_min_half_window_frames``, ``smoothing_max_half_window_frames``], as the window
         minimising an estimate of the velocity's mean squared error (`plen_track.adaptive_window`;
-        bench_tracker: at least as good as the fixed window on every flow and axis, 10-20x
-        instead of 3.5-13x at 1000 particles). ``'fixed'``: the thesis's one m for everything,
+        bench_tracker: at least as good as the fixed window on every flow and axis, 10-23x
+        instead of 3.5-15x at 1000 particles). ``'fixed'``: the thesis's one m for everything,
         ``smoothing_half_window_frames``.
     smoothing_half_window_frames : int
         m of eq. 36 when ``smoothing_window='fixed'``: measured points within +-m frames enter
@@ -379,7 +379,7 @@ def smooth_tracks(raw: RawTracks, half_window_frames: int = 10, min_track_frames
     the velocity (noise variance from 4th differences of the measured points, bias from a cubic
     pilot's third-order coefficient; `plen_track.adaptive_window`), so that strongly curved
     paths get short windows and straight ones long windows; ``half_window_frames`` is unused.
-    Slots where no candidate window holds 3 points fall back to the fixed rule with
+    Slots where no candidate window holds 2 min + 1 points fall back to the fixed rule with
     m = ``max_half_window_frames``.
 
     ``outlier_sigma > 0`` (not in the thesis) refits once without the measured points whose z
