@@ -211,7 +211,9 @@ def adaptive_quadratic_fits(values: np.ndarray, used: np.ndarray, slot_track: np
     """
     n = len(values)
     sigma = noise_sigma_mm(values, used, slot_track)
-    noise_var = sigma ** 2
+    # a tiny floor: where the noise cannot be estimated (or the data are exact), the variance
+    # still breaks ties between windows of equal bias in favour of the longer one
+    noise_var = np.maximum(sigma ** 2, 1e-24)
     position = np.full((n, 3), np.nan)
     velocity = np.full((n, 3), np.nan)
     acceleration = np.full((n, 3), np.nan)
