@@ -26,7 +26,13 @@ every track (eq. 36 with C.2's ``smoothstrength = 10``), each frame and axis get
 
 A straight or slowly curving path has beta ~ 0 and gets the largest window (lowest variance); a
 particle circling a vortex core at 0.3 rad/frame has a large x''' and gets a short one. The choice
-uses only the measured points. Everything is computed for all tracks at once from moment sums
+uses only the measured points. A candidate window must hold 2 m_min + 1 measured points.
+
+Assumptions and limits: the noise is one sigma per axis for all tracks (a locator whose z noise
+grows strongly with depth would want a per-track or per-depth sigma); the window is chosen for
+the velocity, and position and acceleration come from the same polynomial (eq. 36-38), not from
+windows of their own; the bias model is the leading Taylor term, which understates the bias of
+long windows on paths turning by more than ~1 rad within the window. Everything is computed for all tracks at once from moment sums
 that grow by two samples per step in m (no per-track loop, no padded windows).
 """
 from __future__ import annotations
