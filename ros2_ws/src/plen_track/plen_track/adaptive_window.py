@@ -31,8 +31,9 @@ uses only the measured points. A candidate window must hold 2 m_min + 1 measured
 Assumptions and limits: the noise is one sigma per axis for all tracks (a locator whose z noise
 grows strongly with depth would want a per-track or per-depth sigma); the window is chosen for
 the velocity, and position and acceleration come from the same polynomial (eq. 36-38), not from
-windows of their own; the bias model is the leading Taylor term, which understates the bias of
-long windows on paths turning by more than ~1 rad within the window. Everything is computed for all tracks at once from moment sums
+windows of their own; the pilots see x''' over at least +-5 frames, which averages it down on
+paths turning by more than ~1 rad within that (particles next to a vortex core), so their
+windows come out somewhat too long (measured: about half the true beta at the worst points). Everything is computed for all tracks at once from moment sums
 that grow by two samples per step in m (no per-track loop, no padded windows).
 """
 from __future__ import annotations
