@@ -182,7 +182,7 @@ class ReplayNode(PlenNode):
             self.diagnostics.skip("source_error")
             self.get_logger().error(f"replay stopped: {error}")
         finally:
-            self.diagnostics.publish()
+            self.diagnostics.publish_final()
             self.done.set()
             if self.config.shutdown_when_done and not self._stop.is_set():
                 self.context.try_shutdown()

@@ -118,3 +118,10 @@ class StageDiagnostics:
         array_msg.header.stamp = self._node.get_clock().now().to_msg()
         array_msg.status = [self.status()]
         self._publisher.publish(array_msg)
+
+    def publish_final(self, timeout_s: float = 2.0) -> None:
+        """Publish the status and wait until subscribers have it: the last report of a node that ends."""
+        from rclpy.duration import Duration
+
+        self.publish()
+        self._publisher.wait_for_all_acked(Duration(seconds=timeout_s))
