@@ -91,7 +91,7 @@ def test_updates_the_input_file_in_place(session, tmp_path, capsys):
     calibration.write_text(session["calibration"].read_text())
     args = _args(session, calibration, session["targets"][:5])
     args[1] = str(calibration)
-    assert main(args + ["--loss", "soft_l1", "--no-plots"]) == 0, capsys.readouterr().err
+    assert main(args + ["--loss", "soft_l1", "--robust-scale", "2.5", "--no-plots"]) == 0, capsys.readouterr().err
     updated = load_calibration(calibration)
     assert updated.microlens == session["microlens"] and updated.metric is not None
     assert updated.extra["provenance"] == "calibrate_mla test"

@@ -116,8 +116,9 @@ def test_standard_errors_shrink_with_more_poses():
     plain = FitOptions(loss="linear", noise_weighting=False)
     se_few = calibrate_metric(few, SPACING_MM["macro_f2.4"], f, sensor, options=plain).standard_errors
     se_many = calibrate_metric(many, SPACING_MM["macro_f2.4"], f, sensor, options=plain).standard_errors
-    for name in ("focus_distance_mm", "B0", "B1", "B2", "k1"):
-        assert se_many[name] < 0.8 * se_few[name], name
+    # three times the dots: sqrt(3) ~ 1.7 times smaller errors for the depth-scale parameters
+    for name in ("focus_distance_mm", "B0", "B1", "B2", "x0_mm", "y0_mm"):
+        assert se_many[name] < 0.7 * se_few[name], name
 
 
 def _perspective_image(ab, rng, spacing_px=120.0):

@@ -54,10 +54,14 @@ def build_parser() -> argparse.ArgumentParser:
                              "metric_report are replaced)")
     parser.add_argument("--out-of-plane-downweight", type=float, default=3.0,
                         help="divide the z residual by this (thesis 2-4; default 3)")
-    parser.add_argument("--loss", choices=LOSSES, default="soft_l1",
-                        help="least-squares loss: a robust one (default soft_l1; huber, cauchy, arctan) limits the "
+    parser.add_argument("--loss", choices=LOSSES, default=FitOptions.loss,
+                        help="least-squares loss: a robust one (default cauchy; soft_l1, huber, arctan) limits the "
                              "pull of mislocated dots; linear is the thesis's plain least squares")
-    parser.add_argument("--f-scale-mm", type=float, help="residual scale of a robust loss (default: from the data)")
+    parser.add_argument("--robust-scale", type=float, default=FitOptions.robust_scale,
+                        help="scale of a robust loss in robust sigmas of the in-plane and the depth residuals "
+                             "(default 1)")
+    parser.add_argument("--f-scale-mm", type=float,
+                        help="scale of a robust loss in mm for all residuals (instead of --robust-scale)")
     parser.add_argument("--method", choices=METHODS, default="lm",
                         help="least-squares method of the linear stages (default lm: Levenberg-Marquardt)")
     parser.add_argument("--fix", default="", help=f"comma-separated parameters to hold at their start values "
@@ -121,8 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     fixed = tuple(name.strip() for name in args.fix.split(",") if name.strip())
     try:
         options = FitOptions(out_of_plane_downweight=args.out_of_plane_downweight, loss=args.loss,
-                             f_scale_mm=args.f_scale_mm, method=args.method, fixed=fixed,
-                             noise_weighting=not args.no_noise_weighting, residual=args.residual,
+                             f_scale_mm=args.f_scale_mm, robust_scale=args.robust_scale, method=args.method,
+                             fixed=fixed, noise_weighting=not args.no_noise_weighting, residual=args.residual,
                              min_targets=args.min_targets)
     except ValueError as error:
         return _fail(str(error))

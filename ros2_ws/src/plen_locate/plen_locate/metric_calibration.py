@@ -35,7 +35,7 @@ that fix T_L.  ``FitOptions(residual="object")`` keeps the full local mapping (p
 as the thesis; point (1) is avoided either way).  The reported residuals and their 95 %
 intervals are the thesis's: detections mapped through the fitted model minus the posed grid.
 By default each dot is further weighted by the scatter of its lens type and depth
-(``noise_weighting``), and a soft-L1 robust loss limits the pull of mislocated dots.
+(``noise_weighting``), and a Cauchy robust loss limits the pull of mislocated dots.
 
 Start values need no hand tuning: the local magnification of the dot grid at each dot,
 ``M = z'' / Z`` (sensor mm per target mm), gives the image distance ``z'' = f (1 + M)``
@@ -95,7 +95,7 @@ INTRINSIC_UNITS = ("mm", "mm", "mm", "mm", "mm", "mm", "1/mm^2", "1/mm^4", "1/mm
 # The first stage fits the parameters whose Jacobian columns are non-zero at the start
 # (no distortion): x0, y0 and dD only act through k1, k2, d1, d2.
 _FIRST_STAGE = ("focus_distance_mm", "B0", "B1", "B2", "k1", "d1")
-LOSSES = ("soft_l1", "linear", "huber", "cauchy", "arctan")
+LOSSES = ("cauchy", "soft_l1", "huber", "arctan", "linear")
 METHODS = ("trf", "lm")
 RESIDUALS = ("image", "object")
 #: Smallest standard deviation of (v - 2) over a lens type's dots for its B_i to get its own start value.
@@ -554,15 +554,23 @@ class FitOptions:
     ----------
     out_of_plane_downweight : float
         The z residual is divided by this (thesis: 2-4).
-    loss : {"soft_l1", "linear", "huber", "cauchy", "arctan"}
-        ``least_squares`` loss; a robust one (default soft_l1) limits the pull of
-        mislocated dots; "linear" is the thesis's plain least squares.
+    loss : {"cauchy", "soft_l1", "huber", "arctan", "linear"}
+        ``least_squares`` loss; a robust one (default cauchy) limits the pull of mislocated
+        dots; "linear" is the thesis's plain least squares.  On rendered targets the ETC
+        locator's depth residuals have a heavy, one-sided tail (dots seen by few lenses, or
+        by a lens type far from its focus); there the Cauchy loss at 1 robust sigma gave a
+        model 1.3-1.7 x closer to the truth than soft-L1 at 2.5 sigma
+        (benchmarks/bench_metric_calibration.py).
     f_scale_mm : float or None
-        Residual scale of a robust loss (weighted mm); None: 2.5 x the robust sigma of the
-        weighted residuals after a linear fit.
+        Residual scale of a robust loss (weighted mm) for every component; None:
+        ``robust_scale`` x the robust sigma of the in-plane and of the depth residuals of the
+        linear fit, each for its own components (`_component_scales`).
+    robust_scale : float
+        See ``f_scale_mm``.
     method : {"lm", "trf"}
         MINPACK's Levenberg-Marquardt ``lm`` (default) or trust-region reflective ``trf``
-        for the linear-loss stages; a robust-loss stage always runs ``trf`` (LM has no loss).
+        (slower: an SVD of the Jacobian in every step).  A robust loss runs as iteratively
+        reweighted fits with either (`_robust_fit`).
     fixed : tuple of str
         Names from `INTRINSIC_NAMES` held at their start values.
     residual : {"image", "object"}
@@ -579,7 +587,8 @@ class FitOptions:
     """
 
     out_of_plane_downweight: float = 3.0
-    loss: str = "soft_l1"
+    loss: str = "cauchy"
+    robust_scale: float = 1.0
     f_scale_mm: float | None = None
     method: str = "lm"
     fixed: tuple[str, ...] = ()
@@ -597,6 +606,8 @@ class FitOptions:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.residual not in RESIDUALS:
             raise ValueError(f"residual must be one of {', '.join(RESIDUALS)}, got {self.residual!r}")
+        if not (np.isfinite(self.robust_scale) and self.robust_scale > 0):
+            raise ValueError(f"robust_scale must be positive, got {self.robust_scale}")
         if self.f_scale_mm is not None and not self.f_scale_mm > 0:
             raise ValueError(f"f_scale_mm must be positive, got {self.f_scale_mm}")
         fixed = tuple(self.fixed)
@@ -910,8 +921,9 @@ class MetricCalibrationResult:
     start_model : MetricModel
     standard_errors : dict
         Name (`INTRINSIC_NAMES`) -> standard error in the parameter's unit, from the
-        Jacobian at the solution: sqrt(diag((J^T J)^-1) s^2), s^2 the weighted residual
-        variance (sum r^2 / (m - n)); None for fixed parameters.
+        Jacobian at the solution: (J^T J)^-1 scaled by the residual variance
+        sum r^2 / (m - n), taken separately for the in-plane and the depth residuals (and in
+        Huber's M-estimator form for a robust loss; `_covariance`); None for fixed parameters.
     correlation : (11, 11) ndarray
         Correlation matrix of the intrinsics (NaN rows for fixed ones).
     poses : list of TargetPose
@@ -987,6 +999,7 @@ class MetricCalibrationResult:
             "spacing_mm": float(self.spacing_mm),
             "out_of_plane_downweight": float(self.options.out_of_plane_downweight),
             "loss": self.options.loss,
+            "robust_scale": float(self.options.robust_scale),
             "fixed": list(self.options.fixed),
             "targets_used": len(self.targets),
             "points": self.n_points,
@@ -1105,21 +1118,95 @@ def _noise_weights(residual: np.ndarray, point_weights: np.ndarray, types: np.nd
     return weights
 
 
-def _covariance(jac: np.ndarray, sigma2: float) -> np.ndarray:
-    jtj = jac.T @ jac
-    norms = np.sqrt(np.diag(jtj))
+def _covariance(jac: np.ndarray, residual: np.ndarray, dof: int, loss: str,
+                scales: np.ndarray) -> tuple[np.ndarray, float]:
+    """Parameter covariance at the solution and the pooled residual variance s^2 (weighted mm^2).
+
+    Linear loss: ``(J^T J)^-1 s^2`` with s^2 = sum r^2 / (m - n) -- taken separately for the
+    in-plane and the depth residuals, whose scatter differs many times over, i.e.
+    ``A^-1 (sum_c s_c^2 J_c^T J_c) A^-1`` with A = J^T J (one class: the textbook formula).
+    Robust loss: Huber's M-estimator form of the same, with the influence psi = r rho' of each
+    residual for r and A = J^T diag(psi') J.
+    """
+    r = residual.reshape(-1, 3)
+    jac3 = jac.reshape(r.shape[0], 3, -1)
+    if loss == "linear":
+        psi, psi_slope = r, np.ones_like(r)
+    else:
+        z = (r / scales) ** 2
+        slope = _LOSS_SLOPE[loss](z)
+        psi, psi_slope = r * slope, slope + 2.0 * z * _LOSS_CURVATURE[loss](z)
+    inflate = r.size / max(dof, 1)
+    a = np.einsum("nci,nc,ncj->ij", jac3, psi_slope, jac3)
+    b = np.zeros_like(a)
+    for columns in ((0, 1), (2,)):
+        part = jac3[:, columns, :].reshape(-1, jac.shape[1])
+        s2 = float(np.mean(psi[:, columns] ** 2)) * inflate
+        b += s2 * part.T @ part
+    norms = np.sqrt(np.diag(a))
     norms[norms == 0] = 1.0
-    scaled = jtj / np.outer(norms, norms)
-    return np.linalg.pinv(scaled, rcond=1e-12, hermitian=True) / np.outer(norms, norms) * sigma2
+    a_inverse = np.linalg.pinv(a / np.outer(norms, norms), rcond=1e-12, hermitian=True) / np.outer(norms, norms)
+    return a_inverse @ b @ a_inverse, float(np.sum(psi**2)) / max(dof, 1)
 
 
-def _solve(problem: _Problem, options: FitOptions, loss: str, f_scale: float):
-    q0 = np.zeros(problem.n_parameters)
-    method = options.method if loss == "linear" else "trf"
-    kwargs = dict(jac=problem.jacobian, x_scale="jac", method=method, max_nfev=options.max_nfev)
-    if method == "trf":
-        kwargs.update(loss=loss, f_scale=f_scale)
-    return least_squares(problem.residual, q0, xtol=1e-12, ftol=1e-12, gtol=1e-10, **kwargs)
+def _solve(problem: _Problem, options: FitOptions):
+    return least_squares(problem.residual, np.zeros(problem.n_parameters), jac=problem.jacobian, x_scale="jac",
+                         method=options.method, max_nfev=options.max_nfev, xtol=1e-12, ftol=1e-12, gtol=1e-10)
+
+
+# rho'(z) of the robust losses, z = (r / scale)^2, as `scipy.optimize.least_squares` defines them
+_LOSS_SLOPE = {
+    "soft_l1": lambda z: 1.0 / np.sqrt(1.0 + z),
+    "huber": lambda z: np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0))),
+    "cauchy": lambda z: 1.0 / (1.0 + z),
+    "arctan": lambda z: 1.0 / (1.0 + z * z),
+}
+# rho''(z) of the same losses
+_LOSS_CURVATURE = {
+    "soft_l1": lambda z: -0.5 * (1.0 + z) ** -1.5,
+    "huber": lambda z: np.where(z <= 1.0, 0.0, -0.5 * np.maximum(z, 1.0) ** -1.5),
+    "cauchy": lambda z: -1.0 / (1.0 + z) ** 2,
+    "arctan": lambda z: -2.0 * z / (1.0 + z * z) ** 2,
+}
+_IRLS_ITERATIONS = 15
+
+
+def _component_scales(residual: np.ndarray, given_mm: float | None, multiple: float) -> np.ndarray:
+    """(3,) robust-loss scale per residual component: in-plane (x, y pooled) and depth.
+
+    The two are far apart (the depth residual, even divided by the down-weight, is many
+    times the in-plane one), so one scale would treat every depth residual as an outlier.
+    ``multiple`` x the robust sigma (1.4826 MAD) of each; ``given_mm`` applies to both.
+    """
+    if given_mm is not None:
+        return np.full(3, float(given_mm))
+    r = residual.reshape(-1, 3)
+    lateral = 1.4826 * float(np.median(np.abs(r[:, :2] - np.median(r[:, :2]))))
+    depth = 1.4826 * float(np.median(np.abs(r[:, 2] - np.median(r[:, 2]))))
+    return np.maximum(multiple * np.array([lateral, lateral, depth]), 1e-12)
+
+
+def _robust_fit(problem: _Problem, result, options: FitOptions, scales: np.ndarray):
+    """A robust loss by iteratively reweighted least squares (either method).
+
+    Each residual is weighted by sqrt(rho'((r / scale)^2)) from the last solution and the
+    fit is rerun (warm) until the weights settle; the fixed point is the M-estimate the
+    loss defines (what ``least_squares(loss=...)`` finds, but with a scale per residual
+    component and without TRF's SVD of the Jacobian in every step).
+    """
+    base = problem.point_weights.copy()
+    robust = np.ones_like(base)
+    nfev = 0
+    for _ in range(_IRLS_ITERATIONS):
+        plain = result.fun.reshape(-1, 3) / robust
+        updated = np.sqrt(_LOSS_SLOPE[options.loss]((plain / scales) ** 2))
+        if np.max(np.abs(updated - robust)) < 1e-3:
+            break
+        robust = updated
+        problem = problem.reweighted(result.x, base * robust)
+        result = _solve(problem, options)
+        nfev += result.nfev
+    return problem, result, nfev
 
 
 def calibrate_metric(targets: Sequence[IndexedTarget], spacing_mm: float, focal_length_mm: float,
@@ -1154,8 +1241,9 @@ def calibrate_metric(targets: Sequence[IndexedTarget], spacing_mm: float, focal_
     -----
     Two stages: first T_L, B_i, k1, d1 and the poses (the other parameters' Jacobian
     columns vanish while there is no distortion), then every parameter not in
-    ``options.fixed``.  With a robust loss, the second stage runs once with the linear
-    loss (to set ``f_scale``) and once with the robust loss.
+    ``options.fixed``; then, with ``noise_weighting``, once more with the noise weights;
+    with a robust loss, finally with that loss (its scales from the previous stage's
+    residuals unless ``f_scale_mm`` is given).
     """
     options = options or FitOptions()
     targets = list(targets)
@@ -1176,29 +1264,30 @@ def calibrate_metric(targets: Sequence[IndexedTarget], spacing_mm: float, focal_
     if n_residuals <= problem.n_free + 6 * problem.n_images:
         raise ValueError(f"{problem.n_points} dot detections are too few for {len(free_all)} parameters and "
                          f"{len(targets)} poses")
-    result = _solve(problem, options, "linear", 1.0)
+    result = _solve(problem, options)
     nfev = result.nfev
     problem = problem.with_start(result.x, free_all)
-    result = _solve(problem, options, "linear", 1.0)
+    result = _solve(problem, options)
     nfev += result.nfev
     if options.noise_weighting:
         weights = _noise_weights(result.fun, problem.point_weights, problem.types, problem.observed[:, 2])
         problem = problem.reweighted(result.x, weights)
-        result = _solve(problem, options, "linear", 1.0)
+        result = _solve(problem, options)
         nfev += result.nfev
+    noise_weights = problem.point_weights.copy()
+    scales = np.ones(3)
     if options.loss != "linear":
-        residual = result.fun
-        sigma = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
-        f_scale = options.f_scale_mm or max(2.5 * sigma, 1e-9)
-        problem = problem.with_start(result.x, free_all)
-        result = _solve(problem, options, options.loss, f_scale)
-        nfev += result.nfev
+        scales = _component_scales(result.fun, options.f_scale_mm, options.robust_scale)
+        problem, result, more = _robust_fit(problem, result, options, scales)
+        nfev += more
 
-    q = result.x
+    # the solution as the start of a problem without robust weights: residuals and Jacobian there
+    success, message = bool(result.success), str(result.message)
+    problem = problem.reweighted(result.x, noise_weights)
+    q = np.zeros(problem.n_parameters)
     model, rotation, translation = problem.state(q)
     dof = max(n_residuals - problem.n_parameters, 1)
-    sigma2 = 2.0 * float(result.cost) / dof
-    covariance_q = _covariance(np.asarray(result.jac), sigma2)
+    covariance_q, sigma2 = _covariance(problem.jacobian(q), problem.residual(q), dof, options.loss, scales)
     # reported parameters (physical intrinsics, pose rotation vectors and translations) from q
     reported_jacobian = np.zeros((len(INTRINSIC_NAMES) + 6 * problem.n_images, problem.n_parameters))
     for column in range(problem.n_parameters):
@@ -1232,7 +1321,7 @@ def calibrate_metric(targets: Sequence[IndexedTarget], spacing_mm: float, focal_
     return MetricCalibrationResult(
         model=model, start_model=start, standard_errors=standard_errors, correlation=correlation,
         poses=fitted_poses, targets=residuals, spacing_mm=float(spacing_mm), options=options,
-        success=bool(result.success), message=str(result.message), nfev=int(nfev),
+        success=success, message=message, nfev=int(nfev),
         residual_sigma_mm=math.sqrt(sigma2), warnings=coverage_warnings(fitted_poses, targets))
 
 
