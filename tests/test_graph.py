@@ -5,6 +5,7 @@ passes; replay is flow-controlled by /plen/tracks. Frames are counted at every s
 """
 from __future__ import annotations
 
+import re
 import signal
 import time
 from collections import Counter
@@ -24,6 +25,19 @@ def recording(tmp_path_factory):
     write_recording(path, RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=40, n_frames=20,
                                           fps=30.0, seed=3, fmt="mcap"))
     return path
+
+
+def replayed_stamps(recording, passes: int) -> list[int]:
+    """The stamps replay_node gives the recording's frames over ``passes`` passes."""
+    from plen_locate.bags import read_messages, typestore
+
+    store = typestore()
+    first = []
+    for message in read_messages(recording / "bag", ["/plen/image_raw"]):
+        stamp = store.deserialize_cdr(message.rawdata, message.msgtype).header.stamp
+        first.append(stamp.sec * 1_000_000_000 + stamp.nanosec)
+    shift = first[-1] - first[0] + (first[-1] - first[-2])
+    return [s + k * shift for k in range(passes) for s in first]
 
 
 def header_stamp(data: bytes) -> int:
@@ -120,8 +134,11 @@ def test_locator_and_tracker_restarts_are_survived_and_reported(nodes, recording
     assert counter.spin_until(lambda: replay.poll() is not None, 300)
     log = nodes.log_of(replay)
     assert replay.returncode == 0 and "replay finished: 200 frames published" in log
-    lost = 200 - len(counter.tracks)
-    assert lost > 0, "killing two stages must cost some frames"
-    # every frame that never came through is reported by replay, none silently
-    assert log.count("not seen on /plen/tracks") == lost, log[-3000:]
-    assert set(counter.tracks.values()) == {1}
+    sent = replayed_stamps(recording, passes=10)
+    missing = set(sent) - set(counter.tracks)
+    assert missing, "killing two stages must cost some frames"
+    # every frame that never came through is reported by replay, by stamp: none lost silently
+    reported = {int(s) for s in re.findall(r"frame (\d+) not seen on /plen/tracks", log)}
+    assert missing <= reported, (sorted(missing - reported), log[-3000:])
+    assert len(reported - missing) <= 3, "frames reported lost that arrived after the timeout"
+    assert set(counter.tracks.values()) == {1} and set(counter.tracks) <= set(sent)
