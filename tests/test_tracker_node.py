@@ -153,17 +153,21 @@ def test_reorder_buffer_orders_counts_late_duplicates_and_gaps():
         status, out = buffer.push(stamp * ms, f"f{stamp}", now_s=0.0)
         assert status == "ok"
         released += out
-    assert [r.item for r in released] == ["f0", "f10"]
+    # 0 is held (nothing to compare with) until the buffer overflows; then 10, 20, 30 each directly
+    # follow the last released frame and leave at once
+    assert [r.item for r in released] == ["f0", "f10", "f20", "f30"]
     assert buffer.push(5 * ms, "late", now_s=0.0)[0] == "late"          # older than a released frame
-    assert buffer.push(30 * ms, "again", now_s=0.0)[0] == "duplicate"   # same stamp still held
+    assert buffer.push(30 * ms, "again", now_s=0.0)[0] == "duplicate"   # same stamp as the last released
     status, out = buffer.push(60 * ms, "f60", now_s=0.0)                # 40 and 50 never come
     released += out + buffer.drain()
     assert [(r.item, r.frame_index, r.missing_before) for r in released] == [
         ("f0", 0, 0), ("f10", 1, 0), ("f20", 2, 0), ("f30", 3, 0), ("f60", 6, 2)]
     assert (buffer.late_frames, buffer.duplicate_frames, buffer.missing_frames, buffer.reordered_frames) == (1, 1, 2, 1)
-    # a held frame is released once it has waited max_wait_s, without more input
-    status, out = buffer.push(70 * ms, "f70", now_s=10.0)
-    assert out == [] and buffer.due(10.5) == [] and [r.item for r in buffer.due(11.0)] == ["f70"]
+    # a frame after a gap is held, and released once it has waited max_wait_s, without more input
+    status, out = buffer.push(90 * ms, "f90", now_s=10.0)
+    assert out == [] and buffer.due(10.5) == [] and [r.item for r in buffer.due(11.0)] == ["f90"]
+    # the direct successor of the last released frame is not held
+    assert [r.item for r in buffer.push(100 * ms, "f100", now_s=11.0)[1]] == ["f100"]
     # without a configured period it is estimated from the stamps
     estimating = ReorderBuffer(depth_frames=0, max_wait_s=1.0)
     indices = [estimating.push(s * ms, s, 0.0)[1][0].frame_index for s in (0, 10, 20, 30, 50)]

@@ -2,7 +2,7 @@
 
 Several locator processes (shards) publish the particle clouds of successive frames; they can
 arrive out of order. `ReorderBuffer` holds up to ``depth_frames`` frames and releases them in
-stamp order, each with the frame index the tracker should use: frames lost on the way (a stamp
+stamp order (a frame that directly follows the last released one leaves at once), each with the frame index the tracker should use: frames lost on the way (a stamp
 gap of k expected periods) advance the index by k, so the tracker's predictions skip them
 instead of treating the next frame as adjacent. A frame older than one already released is
 *late*: it is refused and counted, never merged into the stream.
@@ -91,10 +91,18 @@ class ReorderBuffer:
         self._arrivals += 1
         self._pending_stamps.add(stamp_ns)
         released = []
-        while len(self._heap) > self.depth_frames:
+        # the frame right after the last released one can never be overtaken: holding it back
+        # would only add latency (and stall a source that waits for the tracker's output)
+        while self._heap and (len(self._heap) > self.depth_frames or self._is_successor(self._heap[0][0])):
             released.append(self._pop())
         released.extend(self.due(now_s))
         return "ok", released
+
+    def _is_successor(self, stamp_ns: int) -> bool:
+        period = self.period_s
+        if self._last_stamp is None or period <= 0:
+            return False
+        return abs((stamp_ns - self._last_stamp) * 1e-9 - period) < 0.5 * period
 
     def due(self, now_s: float) -> list[ReleasedFrame]:
         """Release the frames that have waited ``max_wait_s`` (and all older ones)."""
