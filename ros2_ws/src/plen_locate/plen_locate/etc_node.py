@@ -26,12 +26,11 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, fields
 
-import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image, PointCloud2
 
 from plen_locate.calibration import load_calibration
-from plen_locate.common.clouds import PARTICLE_DTYPE, array_to_cloud
+from plen_locate.common.clouds import particle_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import ImageFormatError, image_to_array
 from plen_locate.common.node_main import PlenNode, run_node
@@ -44,7 +43,6 @@ from plen_locate.etc.locator import EtcLocator
 
 IMAGE_TOPIC = "/plen/image_raw"
 PARTICLES_TOPIC = "/plen/particles"
-M_PER_MM = 1e-3
 
 _DEFAULTS = EtcConfig()
 _DESCRIPTIONS = {
@@ -163,20 +161,6 @@ class EtcNodeConfig:
         return EtcNodeConfig(calibration_file=str(values["calibration_file"]), white_images=whites, etc=etc, **rest)
 
 
-def table_to_points(table: np.ndarray) -> np.ndarray:
-    """Particle table (mm) -> `PARTICLE_DTYPE` points (x, y, z in metres)."""
-    points = np.zeros(table.shape[0], dtype=PARTICLE_DTYPE)
-    points["x"] = table["x_mm"] * M_PER_MM
-    points["y"] = table["y_mm"] * M_PER_MM
-    points["z"] = table["z_mm"] * M_PER_MM
-    points["intensity"] = table["intensity"]
-    points["residual_px"] = table["residual_px"]
-    points["virtual_depth"] = table["virtual_depth"]
-    points["lens_type"] = table["lens_type"]
-    points["n_views"] = np.minimum(table["n_views"], np.iinfo(np.uint8).max)
-    return points
-
-
 class EtcNode(PlenNode):
     """Thin ROS shell around `EtcLocator`; see the module docstring."""
 
@@ -237,11 +221,7 @@ class EtcNode(PlenNode):
         except ValueError as error:
             self._skip("locate", f"frame of stamp {stamp_ns} ns skipped: {error}")
             return
-        points = table_to_points(table)
-        cloud = array_to_cloud(points, stamp_ns, msg.header.frame_id)
-        cloud.header = msg.header
-        cloud.is_dense = bool(np.isfinite(table["z_mm"]).all())
-        self.publisher.publish(cloud)
+        self.publisher.publish(particle_cloud(table, msg.header))
         self.frames_located += 1
         self.diagnostics.frame_out(time.perf_counter() - start)
         self.diagnostics.set("particles", int(table.shape[0]))

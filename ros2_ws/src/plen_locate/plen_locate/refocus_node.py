@@ -35,14 +35,14 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image, PointCloud2
 
 from plen_locate.calibration import load_calibration
-from plen_locate.common.clouds import array_to_cloud
+from plen_locate.common.clouds import particle_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import DEPTH_ENCODINGS, ENCODINGS, ImageFormatError, image_to_array
 from plen_locate.common.node_main import PlenNode, run_node
 from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import stamp_to_ns
-from plen_locate.etc_node import shard_of, table_to_points
+from plen_locate.etc_node import shard_of
 from plen_locate.refocus.config import (DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR, REFOCUS_CONFIG_RANGES, RefocusConfig,
                                         check_lens_type_mapping, config_from_mapping)
 from plen_locate.refocus.locator import RefocusInputError, RefocusLocator
@@ -275,10 +275,7 @@ class RefocusNode(PlenNode):
         invalid = self.locator.last_counts.get("invalid_depth_samples", 0)
         if invalid:
             self.diagnostics.skip("invalid_depth_samples", invalid)
-        cloud = array_to_cloud(table_to_points(table), stamp_ns, pending.header.frame_id)
-        cloud.header = pending.header
-        cloud.is_dense = bool(np.isfinite(table["z_mm"]).all())
-        self.publisher.publish(cloud)
+        self.publisher.publish(particle_cloud(table, pending.header))
         self.sets_located += 1
         self.diagnostics.frame_out(time.perf_counter() - start)
         self.diagnostics.set("particles", int(table.shape[0]))

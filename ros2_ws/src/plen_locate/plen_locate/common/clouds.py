@@ -110,3 +110,31 @@ def cloud_to_array(msg: PointCloud2, required_fields: tuple[str, ...] = ("x", "y
     for name in names:
         out[name] = points[name]
     return out
+
+
+M_PER_MM = 1e-3
+
+
+def table_to_points(table: np.ndarray) -> np.ndarray:
+    """A locator's particle table (`plen_locate.particles`, mm) as `PARTICLE_DTYPE` points (x, y, z in metres)."""
+    points = np.zeros(table.shape[0], dtype=PARTICLE_DTYPE)
+    points["x"] = table["x_mm"] * M_PER_MM
+    points["y"] = table["y_mm"] * M_PER_MM
+    points["z"] = table["z_mm"] * M_PER_MM
+    points["intensity"] = table["intensity"]
+    points["residual_px"] = table["residual_px"]
+    points["virtual_depth"] = table["virtual_depth"]
+    points["lens_type"] = table["lens_type"]
+    points["n_views"] = np.minimum(table["n_views"], np.iinfo(np.uint8).max)
+    return points
+
+
+def particle_cloud(table: np.ndarray, header) -> PointCloud2:
+    """The /plen/particles cloud of one frame: the table's particles under the frame's header.
+
+    ``is_dense`` is false when a position is NaN (a calibration without the metric section).
+    """
+    cloud = array_to_cloud(table_to_points(table), 0, header.frame_id)
+    cloud.header = header
+    cloud.is_dense = bool(np.isfinite(table["z_mm"]).all())
+    return cloud
