@@ -9,7 +9,6 @@ and the frames lost (published - received). Run it inside the workspace environm
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import subprocess
@@ -66,7 +65,7 @@ def main() -> None:
         make_bag(tmp / "bag", args.frames)
         print(f"replay of {args.frames} frames 2048x2048 mono8 ({args.frames * 4.19:.0f} MB) from MCAP into a "
               f"subscriber process, rate:=0.0, {args.runs} runs each")
-        print(f"| set-up | median frames/s | min | max | frames lost (all runs) |")
+        print("| set-up | median frames/s | min | max | frames lost (all runs) |")
         print("| --- | ---: | ---: | ---: | ---: |")
         for domain, (name, (extra, depth)) in enumerate(setups.items(), start=150):
             env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", **extra)

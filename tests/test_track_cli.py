@@ -1,7 +1,6 @@
 """`track` CLI and the track CSV: the offline chain on a locate-like CSV with known identities."""
 import csv
 import subprocess
-import sys
 
 import numpy as np
 import pytest

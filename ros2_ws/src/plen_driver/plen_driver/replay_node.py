@@ -17,7 +17,6 @@ import threading
 import time
 from dataclasses import dataclass
 
-import rclpy
 from rclpy.duration import Duration
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image

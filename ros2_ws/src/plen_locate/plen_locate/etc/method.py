@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from plen_locate.etc.config import EtcConfig, config_from_mapping
@@ -20,7 +21,7 @@ def _add_arguments(group: argparse._ArgumentGroup) -> None:
                        help="override one EtcConfig setting (repeatable), e.g. --set peak_threshold=0.03")
 
 
-def load_white(paths) -> "np.ndarray":
+def load_white(paths) -> np.ndarray:
     """The average of the white image files (PNG/TIFF, one channel, 8/16 bit)."""
     from plen_locate.sources import read_image_file
     from plen_locate.mla_calibration import average_white
