@@ -9,7 +9,6 @@ message saying which.
 """
 from __future__ import annotations
 
-import threading
 import time
 
 from plen_msgs.msg import FrameInfo
@@ -19,7 +18,7 @@ from sensor_msgs.msg import Image
 from plen_driver.camera import PIXEL_FORMATS, Acquirer, CameraError, CameraStream, HarvesterAcquirer
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
-from plen_locate.common.node_main import PlenNode, run_node
+from plen_locate.common.node_main import PlenNode, Worker, run_node
 from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import ns_to_stamp
@@ -45,8 +44,7 @@ class CameraNode(PlenNode):
 
     def __init__(self, acquirer: Acquirer | None = None, qos: QoSProfile | None = None, **node_kwargs):
         super().__init__("camera_node", **node_kwargs)
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self.worker = Worker(self._acquire, "acquire")
         self.settings = declare_parameters(self, PARAMS)
         self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
         s = self.settings
@@ -61,8 +59,7 @@ class CameraNode(PlenNode):
         qos = qos or data_qos(s["qos_depth"])
         self.image_publisher = self.create_publisher(Image, s["topic"], qos)
         self.info_publisher = self.create_publisher(FrameInfo, "/plen/frame_info", qos)
-        self._thread = threading.Thread(target=self._acquire, name="acquire", daemon=True)
-        self._thread.start()
+        self.worker.start()
 
     def _apply(self, changed: dict) -> None:
         self.stream.fetch_timeout_s = changed.get("fetch_timeout_s", self.stream.fetch_timeout_s)
@@ -72,7 +69,7 @@ class CameraNode(PlenNode):
     def _acquire(self) -> None:
         reported_error = ""
         reported_bad = 0
-        while not self._stop.is_set():
+        while not self.worker.stopping:
             frame = self.stream.next_frame()
             if self.stream.bad_buffers > reported_bad:
                 self.diagnostics.skip("bad_buffer", self.stream.bad_buffers - reported_bad)
@@ -104,9 +101,7 @@ class CameraNode(PlenNode):
             self.diagnostics.frame_out(time.perf_counter() - started)
 
     def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None and threading.current_thread() is not self._thread:
-            self._thread.join(timeout=2.0)
+        self.worker.stop()
         if hasattr(self, "stream"):
             self.stream.close()
 

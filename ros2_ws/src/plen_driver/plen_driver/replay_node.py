@@ -25,7 +25,7 @@ from plen_locate.sources import SourceFrame, bag_frames, image_file_frames, is_b
 from plen_locate.bags import BagError
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
-from plen_locate.common.node_main import PlenNode, run_node
+from plen_locate.common.node_main import PlenNode, Worker, run_node
 from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 
@@ -113,8 +113,7 @@ class ReplayNode(PlenNode):
 
     def __init__(self, qos: QoSProfile | None = None):
         super().__init__("replay_node")
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self.worker = Worker(self._replay, "replay")
         self.config = ReplayConfig(**declare_parameters(self, PARAMS))
         self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
         if not self.config.source:
@@ -131,8 +130,7 @@ class ReplayNode(PlenNode):
         self.frames_published = 0
         self.flow = DownstreamFlow(self, self.config) if self.config.flow_control_topic else None
         self.done = threading.Event()
-        self._thread = threading.Thread(target=self._replay, name="replay", daemon=True)
-        self._thread.start()
+        self.worker.start()
 
     def _apply(self, changed: dict) -> str | None:
         for name, value in changed.items():
@@ -152,9 +150,9 @@ class ReplayNode(PlenNode):
         if wanted:
             self.get_logger().info(f"waiting for {wanted} subscriber(s) on "
                                    f"{', '.join(p.topic_name for p in self._image_publishers())}")
-        while not self._stop.is_set() and min(p.get_subscription_count() for p in self._image_publishers()) < wanted:
+        while not self.worker.stopping and min(p.get_subscription_count() for p in self._image_publishers()) < wanted:
             time.sleep(0.02)
-        return not self._stop.is_set()
+        return not self.worker.stopping
 
     def _replay(self) -> None:
         try:
@@ -162,7 +160,7 @@ class ReplayNode(PlenNode):
                 return
             stamp_shift_ns = 0
             passes = 0
-            while not self._stop.is_set():
+            while not self.worker.stopping:
                 span = self._replay_once(stamp_shift_ns)
                 passes += 1
                 if span is None or (self.config.repeat and passes >= self.config.repeat):
@@ -172,7 +170,7 @@ class ReplayNode(PlenNode):
                 stamp_shift_ns += last - first + period
             self._wait_for_acks()
             if self.flow is not None:
-                self.flow.drain(self._stop)
+                self.flow.drain(self.worker.stop_event)
             self.get_logger().info(
                 f"replay finished: {self.frames_published} frames published, "
                 f"{sum(self.diagnostics.skipped.values())} skipped")
@@ -183,7 +181,7 @@ class ReplayNode(PlenNode):
         finally:
             self.diagnostics.publish_final()
             self.done.set()
-            if self.config.shutdown_when_done and not self._stop.is_set():
+            if self.config.shutdown_when_done and not self.worker.stopping:
                 self.context.try_shutdown()
 
     def _replay_once(self, stamp_shift_ns: int) -> tuple[int, int, int] | None:
@@ -193,7 +191,7 @@ class ReplayNode(PlenNode):
         last_stamp = None
         period_ns = round(NS_PER_S / self.config.fps)
         for frame in self._frames():
-            if self._stop.is_set():
+            if self.worker.stopping:
                 break
             if first_stamp is None:
                 first_stamp = frame.stamp_ns
@@ -210,7 +208,7 @@ class ReplayNode(PlenNode):
                 self.get_logger().error(f"skipping frame {frame.index}: {frame.error}")
                 continue
             self._pace(wall_start, frame)
-            if self.flow is not None and not self.flow.wait_for_room(self._stop):
+            if self.flow is not None and not self.flow.wait_for_room(self.worker.stop_event):
                 break
             started = time.perf_counter()
             frame_id = self.config.frame_id or frame.frame_id or "plen_camera_optical"
@@ -243,18 +241,10 @@ class ReplayNode(PlenNode):
     def _pace(self, wall_start: tuple[float, int], frame: SourceFrame) -> None:
         if self.config.rate <= 0:
             return
-        due = wall_start[0] + (frame.stamp_ns - wall_start[1]) / NS_PER_S / self.config.rate
-        while not self._stop.is_set():
-            wait = due - time.monotonic()
-            if wait <= 0:
-                return
-            time.sleep(min(wait, 0.05))
+        self.worker.sleep_until(wall_start[0] + (frame.stamp_ns - wall_start[1]) / NS_PER_S / self.config.rate)
 
     def close(self) -> None:
-        self._stop.set()
-        # context shutdown (which the replay thread itself triggers when done) destroys the node
-        if self._thread is not None and threading.current_thread() is not self._thread:
-            self._thread.join(timeout=2.0)
+        self.worker.stop()
 
 
 class DownstreamFlow:

@@ -23,7 +23,7 @@ from sensor_msgs.msg import Image, PointCloud2
 from plen_locate.common.clouds import array_to_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
-from plen_locate.common.node_main import PlenNode, run_node
+from plen_locate.common.node_main import PlenNode, Worker, run_node
 from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.presets import PRESETS
@@ -97,8 +97,7 @@ class SimNode(PlenNode):
 
     def __init__(self, qos: QoSProfile | None = None):
         super().__init__("sim_node")
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self.worker = Worker(self._run, "sim")
         self.config = SimConfig(**declare_parameters(self, PARAMS))
         self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
         if self.config.bit_depth not in (8, 16):
@@ -114,8 +113,7 @@ class SimNode(PlenNode):
         self.done = threading.Event()
         self.get_logger().info(f"{self.config.flow} seen by {self.config.preset}: {self.config.particles} particles, "
                                f"{self.config.fps:g} fps, {self.config.frames or 'endless'} frames")
-        self._thread = threading.Thread(target=self._run, name="sim", daemon=True)
-        self._thread.start()
+        self.worker.start()
 
     def _apply(self, changed: dict) -> str | None:
         for name, value in changed.items():
@@ -127,17 +125,17 @@ class SimNode(PlenNode):
     def _run(self) -> None:
         try:
             wanted = self.config.wait_for_subscribers
-            while not self._stop.is_set() and self.image_publisher.get_subscription_count() < wanted:
+            while not self.worker.stopping and self.image_publisher.get_subscription_count() < wanted:
                 time.sleep(0.02)
             start_ns = self.get_clock().now().nanoseconds
             wall_start = time.monotonic()
             elapsed_ns = 0  # stamp offset of frame k: sum of the periods so far (fps may change)
             k = 0
-            while not self._stop.is_set() and (self.config.frames == 0 or k < self.config.frames):
+            while not self.worker.stopping and (self.config.frames == 0 or k < self.config.frames):
                 fps = self.config.fps
                 due = wall_start + elapsed_ns / NS_PER_S
-                self._sleep_until(due)
-                if self._stop.is_set():
+                self.worker.sleep_until(due)
+                if self.worker.stopping:
                     break
                 started = time.perf_counter()
                 self.diagnostics.frame_in()
@@ -162,20 +160,11 @@ class SimNode(PlenNode):
         finally:
             self.diagnostics.publish()
             self.done.set()
-            if self.config.frames and self.config.shutdown_when_done and not self._stop.is_set():
+            if self.config.frames and self.config.shutdown_when_done and not self.worker.stopping:
                 self.context.try_shutdown()
 
-    def _sleep_until(self, due: float) -> None:
-        while not self._stop.is_set():
-            wait = due - time.monotonic()
-            if wait <= 0:
-                return
-            time.sleep(min(wait, 0.05))
-
     def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None and threading.current_thread() is not self._thread:
-            self._thread.join(timeout=5.0)
+        self.worker.stop(timeout_s=5.0)
 
 
 def main(args: list[str] | None = None) -> int:
