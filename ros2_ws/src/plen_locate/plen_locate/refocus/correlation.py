@@ -28,38 +28,11 @@ import numpy as np
 
 from plen_locate.etc.lenses import LensGraph
 
-__all__ = ["CorrelationLinks", "PatchCorrelator", "candidate_pairs", "correlate_candidates", "lens_owner_map",
+__all__ = ["CorrelationLinks", "PatchCorrelator", "candidate_pairs", "correlate_candidates",
            "lens_type_map", "mutual_best", "virtual_depth_of"]
 
 #: pairs scored per chunk (bounds the temporaries to ~50 MB at r = 3)
 _CHUNK_PAIRS = 16384
-
-
-def lens_owner_map(graph: LensGraph, width_px: int, height_px: int, radius_px: float) -> np.ndarray:
-    """(H, W) int32: the lens (index into ``graph``) whose usable disc holds each pixel, -1 elsewhere.
-
-    A pixel belongs to a lens when its centre lies within ``radius_px`` of the lens centre;
-    where two discs would meet (radius near half the pitch) the nearer centre wins.
-    """
-    owner = np.full(height_px * width_px, -1, dtype=np.int32)
-    nearest = np.full(height_px * width_px, np.inf, dtype=np.float32)
-    reach = int(np.ceil(radius_px))
-    dy, dx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
-    dx, dy = dx.ravel(), dy.ravel()
-    for chunk in np.array_split(np.arange(graph.n_lenses), max(1, graph.n_lenses // 2000)):
-        centres = graph.centres_px[chunk]
-        base = np.rint(centres).astype(np.int64)
-        px = base[:, :1] + dx[None, :]
-        py = base[:, 1:] + dy[None, :]
-        distance = np.hypot(px - centres[:, :1], py - centres[:, 1:]).astype(np.float32)
-        inside = (distance <= radius_px) & (px >= 0) & (px < width_px) & (py >= 0) & (py < height_px)
-        flat = (py * width_px + px)[inside]
-        lens = np.broadcast_to(chunk[:, None], px.shape)[inside]
-        distance = distance[inside]
-        closer = distance < nearest[flat]
-        owner[flat[closer]] = lens[closer]
-        nearest[flat[closer]] = distance[closer]
-    return owner.reshape(height_px, width_px)
 
 
 def virtual_depth_of(along_px, baseline_px):

@@ -32,7 +32,7 @@ from plen_locate.etc.lenses import N_DIRECTIONS
 from plen_locate.etc.locator import EtcLocator, ParticleImages, TypeEstimates
 from plen_locate.refocus.config import CorrelationEtcConfig
 from plen_locate.refocus.correlation import (CorrelationLinks, PatchCorrelator, correlate_candidates,
-                                             lens_owner_map, lens_type_map, mutual_best)
+                                             lens_type_map, mutual_best)
 
 __all__ = ["CorrelationEtcLocator", "refine_positions", "to_epipolar_links"]
 
@@ -112,7 +112,7 @@ class CorrelationEtcLocator(EtcLocator):
                  correlation: CorrelationEtcConfig | None = None):
         super().__init__(calibration, white, config)
         self.correlation = correlation or CorrelationEtcConfig()
-        owner = lens_owner_map(self.graph, self.width_px, self.height_px, self.usable_radius_px)
+        owner = self.graph.pixel_owner(self.width_px, self.height_px, self.usable_radius_px)
         self.type_map = lens_type_map(owner, self.graph.types)
         self._packed = PatchCorrelator.packed_types(self.type_map)
         self._corrected: np.ndarray | None = None

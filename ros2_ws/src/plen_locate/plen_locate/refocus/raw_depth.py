@@ -34,7 +34,7 @@ from plen_locate.etc.lenses import LensGraph
 from plen_locate.refocus.association import disc_offsets
 from plen_locate.refocus.config import RAW_REFOCUS_CONFIG, RawDepthConfig, RefocusConfig
 from plen_locate.refocus.correlation import (CorrelationLinks, PatchCorrelator, correlate_candidates,
-                                             lens_owner_map, lens_type_map, mutual_best)
+                                             lens_type_map, mutual_best)
 
 __all__ = ["ImageDepths", "LinkGroups", "RawDepthEstimator", "RawRefocusLocator", "RefocusInputs", "image_depths",
            "link_groups"]
@@ -145,7 +145,7 @@ class RawDepthEstimator:
                              f"{self.width_px}x{self.height_px} px")
         self.graph = LensGraph(self.microlens, self.width_px, self.height_px)
         self.usable_radius_px = float(cfg.usable_radius_px or self.microlens.radius_px)
-        self.owner = lens_owner_map(self.graph, self.width_px, self.height_px, self.usable_radius_px)
+        self.owner = self.graph.pixel_owner(self.width_px, self.height_px, self.usable_radius_px)
         self.type_map = lens_type_map(self.owner, self.graph.types)
         self._packed = PatchCorrelator.packed_types(self.type_map)
         self._white_unit = WhiteCorrection(white, cfg.white_floor, 1.0, usable_mask=self.owner >= 0)
