@@ -1,6 +1,7 @@
 """ETC locator core against ground truth: centroids, grouping and triangulation, metric output."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from etc_synthetic import particles_in_view, small_setup
@@ -217,6 +218,26 @@ def test_fused_frame_pass_equals_white_bandpass_and_peaks(setup, rendered):
     # every particle image sits on (one of) the OpenCV peaks it was found from
     on_peak = np.abs(images.xy_px[:, None, :] - expected[None, :, :]).max(axis=2).min(axis=1)
     assert np.all(on_peak <= locator.window.reach_px)
+
+
+@pytest.mark.parametrize("half_width_px, peak_half_width_px", [(1, 1), (3, 1), (4, 2), (7, 3), (15, 1)])
+def test_frame_kernel_equals_opencv_bandpass_and_peaks_for_any_window(half_width_px, peak_half_width_px):
+    from plen_locate.etc.kernels import frame_kernel
+
+    rng = np.random.default_rng(11)
+    raw = cv2.GaussianBlur(rng.integers(0, 256, (150, 211)).astype(np.float32), (0, 0), 1.2).astype(np.uint8)
+    gain = rng.uniform(0.5, 2.0, raw.shape).astype(np.float32) / 255
+    offset = (gain * 3.0).astype(np.float32)
+    corrected = cv2.subtract(cv2.multiply(raw, gain, dtype=cv2.CV_32F), offset)
+    expected_filtered = bandpass(corrected, half_width_px, 0.01)
+    edge_px = 5
+    expected_peaks = find_peaks(expected_filtered, 0.02, peak_half_width_px, edge_px)
+    filtered = np.empty_like(corrected)
+    peaks = np.empty((4096, 2), np.int64)
+    n = frame_kernel(raw, gain, offset, half_width_px, 0.01, 0.02, peak_half_width_px, edge_px, filtered, peaks)
+    np.testing.assert_allclose(filtered, expected_filtered, atol=2e-6)
+    assert n == len(expected_peaks) > 20
+    np.testing.assert_array_equal(peaks[:n], expected_peaks)
 
 
 def test_shared_gather_windows_equal_separate_windows():

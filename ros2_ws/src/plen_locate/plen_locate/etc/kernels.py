@@ -474,6 +474,33 @@ def _reflect(index, n):
     return index
 
 
+@njit(cache=True, inline="always", fastmath=True)
+def _pairs(source, target, half, n):
+    """``target[x] = source[x] + source[x + half]`` for x < n (separate arrays: it vectorises)."""
+    for x in range(n):
+        target[x] = source[x] + source[x + half]
+
+
+@njit(cache=True, fastmath=True)
+def _doubling_sums(p1, p2, p4, p8, p16, size):
+    """Sums of 2, 4, 8, 16 consecutive values of ``p1`` (those a run of ``size`` <= 31 needs)."""
+    width = p1.size
+    _pairs(p1, p2, 1, width - 1)
+    if size >= 4:
+        _pairs(p2, p4, 2, width - 3)
+    if size >= 8:
+        _pairs(p4, p8, 4, width - 7)
+    if size >= 16:
+        _pairs(p8, p16, 8, width - 15)
+
+
+@njit(cache=True, inline="always", fastmath=True)
+def _add_run(target, run, position, n):
+    """``target[x] += run[position + x]`` for x < n."""
+    for x in range(n):
+        target[x] += run[position + x]
+
+
 @njit(cache=True, nogil=True, fastmath=True)
 def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_threshold, peak_half_width_px, edge_px,
                  out, peaks):
@@ -483,95 +510,130 @@ def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_thresho
     boxcar mean`` over (2w+1)^2 px (reflected at the border like OpenCV's BORDER_REFLECT),
     zeroed where not above ``noise_threshold`` (`detection.bandpass`); peaks: pixels of ``out``
     above ``peak_threshold`` equal to the maximum of their (2h+1)^2 neighbourhood, at least
-    ``max(edge_px, h)`` from the border (`detection.find_peaks`). The corrected rows and
-    their horizontal sums live in rings of 2w+1 rows, so the frame is read once and ``out``
-    written once; each row's loops run over contiguous slices (they vectorise).
+    ``max(edge_px, h)`` from the border (`detection.find_peaks`).
+
+    The frame is read once and ``out`` written once: corrected rows live in a ring of 2w+2
+    rows; the boxcar's column sums slide down the frame (one row added, one dropped; summed
+    afresh every 64 rows and near the top and bottom, so float32 rounding cannot accumulate)
+    and its row sums are built from runs of 1, 2, 4, 8, 16 px (log2 passes, not 2w+1). Peak
+    candidates are first flagged per row with the row neighbours (vectorised), and only the
+    few flagged ones compared with the rows above and below.
     Writes [x, y] of the peaks (rows, then columns) into ``peaks`` while it has room and
     returns their number (call again with a larger ``peaks`` when it exceeds its length).
     """
     height, width = raw.shape
     w = half_width_px
     size = 2 * w + 1
+    ring = size + 1
     inner = width - 2 * w
     scale = np.float32(1.0 / (size * size))
     noise = np.float32(noise_threshold)
     zero = np.float32(0.0)
-    corrected = np.zeros((size, width), np.float32)
-    sums = np.zeros((size, width), np.float32)
-    column = np.empty(width, np.float32)
+    corrected = np.zeros((ring, width), np.float32)
+    vertical = np.zeros(width, np.float32)
+    box = np.empty(width, np.float32)
+    p2 = np.zeros(width, np.float32)
+    p4 = np.zeros(width, np.float32)
+    p8 = np.zeros(width, np.float32)
+    p16 = np.zeros(width, np.float32)
     h = peak_half_width_px
     e = max(edge_px, h)
+    span = width - 2 * e
+    words = (span + 7) // 8
+    flags = np.zeros(words * 8, np.uint8)
+    flag_words = flags.view(np.uint64)
     threshold = np.float32(peak_threshold)
     capacity = peaks.shape[0]
     n_peaks = 0
     for y in range(-w, height):
         ahead = y + w
         if ahead < height:
-            slot = ahead % size
-            c = corrected[slot]
+            c = corrected[ahead % ring]
             source = raw[ahead]
             g = gain[ahead]
             o = offset[ahead]
             for x in range(width):
                 c[x] = np.float32(source[x]) * g[x] - o[x]
-            s = sums[slot]
-            middle = s[w:w + inner]
-            for x in range(inner):
-                middle[x] = zero
-            for i in range(size):
-                shifted = c[i:i + inner]
-                for x in range(inner):
-                    middle[x] += shifted[x]
-            for k in range(2 * w):
-                x = k if k < w else width - 2 * w + k
-                total = zero
-                for i in range(-w, w + 1):
-                    total += c[_reflect(x + i, width)]
-                s[x] = total
         if y < 0:
             continue
-        # rows y - w .. y + w: reflected indices stay inside that band, all in the rings
-        first = sums[_reflect(y - w, height) % size]
-        for x in range(width):
-            column[x] = first[x]
-        for i in range(-w + 1, w + 1):
-            other = sums[_reflect(y + i, height) % size]
+        if y - w - 1 < 0 or y + w >= height or y % 64 == 0:
+            first = corrected[_reflect(y - w, height) % ring]
             for x in range(width):
-                column[x] += other[x]
-        c = corrected[y % size]
+                vertical[x] = first[x]
+            for i in range(-w + 1, w + 1):
+                other = corrected[_reflect(y + i, height) % ring]
+                for x in range(width):
+                    vertical[x] += other[x]
+        else:
+            new = corrected[(y + w) % ring]
+            old = corrected[(y - w - 1) % ring]
+            for x in range(width):
+                vertical[x] += new[x] - old[x]
+        _doubling_sums(vertical, p2, p4, p8, p16, size)
+        middle = box[w:w + inner]
+        for x in range(inner):
+            middle[x] = zero
+        position = 0
+        if size & 1:
+            _add_run(middle, vertical, position, inner)
+            position += 1
+        if size & 2:
+            _add_run(middle, p2, position, inner)
+            position += 2
+        if size & 4:
+            _add_run(middle, p4, position, inner)
+            position += 4
+        if size & 8:
+            _add_run(middle, p8, position, inner)
+            position += 8
+        if size & 16:
+            _add_run(middle, p16, position, inner)
+        for k in range(2 * w):
+            x = k if k < w else width - 2 * w + k
+            total = zero
+            for i in range(-w, w + 1):
+                total += vertical[_reflect(x + i, width)]
+            box[x] = total
+        c = corrected[y % ring]
         target = out[y]
         for x in range(width):
-            value = c[x] - column[x] * scale
+            value = c[x] - box[x] * scale
             target[x] = value if value > noise else zero
-        # row y - h now has all its neighbour rows
         yp = y - h
         if yp < e or yp >= height - e:
             continue
         row = out[yp]
-        for x in range(e, width - e):
-            value = row[x]
-            if not value > threshold:
+        centre = row[e:e + span]
+        for x in range(span):
+            flags[x] = centre[x] > threshold
+        for i in range(1, h + 1):
+            left = row[e - i:e - i + span]
+            right = row[e + i:e + i + span]
+            for x in range(span):
+                flags[x] &= (centre[x] >= left[x]) & (centre[x] >= right[x])
+        for word in range(words):
+            if flag_words[word] == 0:
                 continue
-            # own row first: most candidates are the slopes of a particle image
-            peak = True
-            for xx in range(x - h, x + h + 1):
-                if row[xx] > value:
-                    peak = False
-                    break
-            if not peak:
-                continue
-            for yy in range(yp - h, yp + h + 1):
-                neighbour = out[yy]
-                for xx in range(x - h, x + h + 1):
-                    if neighbour[xx] > value:
-                        peak = False
-                if not peak:
-                    break
-            if peak:
-                if n_peaks < capacity:
-                    peaks[n_peaks, 0] = x
-                    peaks[n_peaks, 1] = yp
-                n_peaks += 1
+            for x in range(word * 8, min(word * 8 + 8, span)):
+                if not flags[x]:
+                    continue
+                xx0 = x + e
+                value = row[xx0]
+                peak = True
+                for yy in range(yp - h, yp + h + 1):
+                    if yy == yp:
+                        continue
+                    neighbour = out[yy]
+                    for xx in range(xx0 - h, xx0 + h + 1):
+                        if neighbour[xx] > value:
+                            peak = False
+                    if not peak:
+                        break
+                if peak:
+                    if n_peaks < capacity:
+                        peaks[n_peaks, 0] = xx0
+                        peaks[n_peaks, 1] = yp
+                    n_peaks += 1
     return n_peaks
 
 
