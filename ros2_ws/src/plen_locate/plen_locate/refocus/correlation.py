@@ -18,7 +18,9 @@ differencing 2D centroids (the thesis's chapter 8 proposal):
   values (`peak_of_grid`); a peak nearer another shift moves the grid there once and refits.
 * Confidence: the correlation peak value; links keep only mutual best candidates.
 
-All pairs of a frame are scored at once in chunks ((pairs, 9, P) float32 arrays).
+The pairs of a frame are scored by a compiled loop (`plen_locate.refocus.kernels`), one pair
+at a time in float64; `PatchCorrelator` is the same scoring batched in numpy chunks ((pairs, 9,
+P) float32 arrays), kept as its reference (``correlate_candidates(..., compiled=False)``).
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plen_locate.etc.lenses import LensGraph
+from plen_locate.refocus.kernels import correlate_pairs_kernel
 
 __all__ = ["CorrelationLinks", "PatchCorrelator", "candidate_pairs", "correlate_candidates",
            "lens_type_map", "mutual_best", "virtual_depth_of"]
@@ -259,7 +262,8 @@ class PatchCorrelator:
 def correlate_candidates(image: np.ndarray, type_map: np.ndarray, peaks_xy: np.ndarray, lens: np.ndarray,
                          graph: LensGraph, patch_radius_px: int, tolerance_px: float, virtual_depth_min: float,
                          virtual_depth_max: float, packed: np.ndarray | None = None,
-                         guide_xy_px: np.ndarray | None = None, min_correlation: float = -1.0) -> CorrelationLinks:
+                         guide_xy_px: np.ndarray | None = None, min_correlation: float = -1.0,
+                         compiled: bool = True) -> CorrelationLinks:
     """Score every candidate pair of particle images by masked cross-correlation.
 
     Parameters
@@ -279,7 +283,7 @@ def correlate_candidates(image: np.ndarray, type_map: np.ndarray, peaks_xy: np.n
         Candidates' largest distance from the epipolar line (integer positions).
     virtual_depth_min, virtual_depth_max : float
     packed : complex64 buffer, optional
-        `PatchCorrelator.packed_types` of ``type_map``, reused between frames.
+        `PatchCorrelator.packed_types` of ``type_map``, reused between frames (numpy path only).
     guide_xy_px : (K, 2) float, optional
         Sub-pixel positions (e.g. small-window centroids) of the images: candidates are chosen
         with them and the first window sits at their rounded displacement, which spares most
@@ -287,6 +291,10 @@ def correlate_candidates(image: np.ndarray, type_map: np.ndarray, peaks_xy: np.n
     min_correlation : float
         Pairs whose best correlation is below it are not re-scored around a better shift
         (they are rejected by `mutual_best` anyway).
+    compiled : bool
+        Score with the compiled per-pair loop (`plen_locate.refocus.kernels`, float64 sums);
+        False: the batched numpy formulation (`PatchCorrelator`, float32), the reference the
+        tests compare the kernel with.
 
     Returns
     -------
@@ -299,17 +307,43 @@ def correlate_candidates(image: np.ndarray, type_map: np.ndarray, peaks_xy: np.n
     first, second, direction = candidate_pairs(guide, lens, graph, tolerance_px, virtual_depth_min,
                                                virtual_depth_max)
     m = first.size
-    correlator = PatchCorrelator(image, type_map, patch_radius_px, packed)
     image_type = graph.types[lens]
-    templates, template_masks = correlator.templates(peaks_xy, image_type)
-    energies = templates * templates
     shift = np.zeros((m, 2), dtype=np.int64)
     correlation = np.full(m, -1.0)
     sharpness = np.zeros(m)
     overlap = np.zeros(m, dtype=np.int64)
     offset = np.zeros((m, 2))
     centre = peaks_xy[first] + np.rint(guide[second] - guide[first]).astype(np.int64)
-    pending = np.arange(m)
+    if compiled:
+        height, width = image.shape
+        correlate_pairs_kernel(np.ascontiguousarray(image, dtype=np.float32).reshape(-1),
+                               np.ascontiguousarray(type_map, dtype=np.int8).reshape(-1), width, height,
+                               int(patch_radius_px), np.ascontiguousarray(peaks_xy[:, 0]),
+                               np.ascontiguousarray(peaks_xy[:, 1]), image_type.astype(np.int8), first, second,
+                               np.ascontiguousarray(centre[:, 0]), np.ascontiguousarray(centre[:, 1]),
+                               _QUADRATIC_FIT, float(min_correlation), shift, correlation, sharpness, overlap, offset)
+    else:
+        _score_pairs_numpy(PatchCorrelator(image, type_map, patch_radius_px, packed), peaks_xy, image_type, first,
+                           second, centre, min_correlation, shift, correlation, sharpness, overlap, offset)
+    displacement = (centre + shift - peaks_xy[first]).astype(np.float64) + offset
+    vectors = graph.direction_vectors_px[direction]
+    length = np.hypot(vectors[:, 0], vectors[:, 1])
+    ex, ey = vectors[:, 0] / np.maximum(length, 1e-12), vectors[:, 1] / np.maximum(length, 1e-12)
+    along = displacement[:, 0] * ex + displacement[:, 1] * ey
+    across = displacement[:, 0] * ey - displacement[:, 1] * ex
+    return CorrelationLinks(first, second, direction, displacement, along, across, length, correlation, sharpness,
+                            overlap)
+
+
+def _score_pairs_numpy(correlator: PatchCorrelator, peaks_xy, image_type, first, second, centre, min_correlation,
+                       shift, correlation, sharpness, overlap, offset) -> None:
+    """`correlate_candidates`'s scoring, batched in numpy chunks; fills the outputs in place.
+
+    The reference formulation of `plen_locate.refocus.kernels.correlate_pairs_kernel`.
+    """
+    templates, template_masks = correlator.templates(peaks_xy, image_type)
+    energies = templates * templates
+    pending = np.arange(first.size)
     for attempt in range(2):
         moved = []
         for chunk in np.array_split(pending, max(1, int(np.ceil(pending.size / _CHUNK_PAIRS)))):
@@ -338,15 +372,7 @@ def correlate_candidates(image: np.ndarray, type_map: np.ndarray, peaks_xy: np.n
                 correlation[chunk[~has_peak | (np.abs(peak).max(axis=1) > 1.0)]] = -1.0
         pending = np.concatenate(moved) if moved else pending[:0]
         if pending.size == 0:
-            break
-    displacement = (centre + shift - peaks_xy[first]).astype(np.float64) + offset
-    vectors = graph.direction_vectors_px[direction]
-    length = np.hypot(vectors[:, 0], vectors[:, 1])
-    ex, ey = vectors[:, 0] / np.maximum(length, 1e-12), vectors[:, 1] / np.maximum(length, 1e-12)
-    along = displacement[:, 0] * ex + displacement[:, 1] * ey
-    across = displacement[:, 0] * ey - displacement[:, 1] * ex
-    return CorrelationLinks(first, second, direction, displacement, along, across, length, correlation, sharpness,
-                            overlap)
+            return
 
 
 def mutual_best(links: CorrelationLinks, n_images: int, min_correlation: float, tolerance_px: float,

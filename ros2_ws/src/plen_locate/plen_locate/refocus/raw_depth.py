@@ -35,6 +35,7 @@ from plen_locate.refocus.association import disc_offsets
 from plen_locate.refocus.config import RAW_REFOCUS_CONFIG, RawDepthConfig, RefocusConfig
 from plen_locate.refocus.correlation import (CorrelationLinks, PatchCorrelator, correlate_candidates,
                                              lens_type_map, mutual_best)
+from plen_locate.refocus.kernels import depth_discs_kernel, render_kernel, warm_up
 
 __all__ = ["ImageDepths", "LinkGroups", "RawDepthEstimator", "RawRefocusLocator", "RefocusInputs", "image_depths",
            "link_groups"]
@@ -124,6 +125,10 @@ class RawDepthEstimator:
         Write every frame's outputs into the same arrays, clearing only what the previous frame
         wrote (saves the page faults of ~100 MB of fresh memory per frame); the returned
         `RefocusInputs` are then valid only until the next `estimate` call.
+    compiled : bool
+        Correlate, write the depth discs and render with the compiled loops of
+        `plen_locate.refocus.kernels` (compiled, or loaded from their cache, here); False: the
+        numpy formulations, the references the tests compare the kernels with.
 
     Raises
     ------
@@ -132,7 +137,7 @@ class RawDepthEstimator:
     """
 
     def __init__(self, calibration, white: np.ndarray, config: RawDepthConfig | None = None,
-                 reuse_outputs: bool = False):
+                 reuse_outputs: bool = False, compiled: bool = True):
         if calibration.microlens is None:
             raise ValueError("the calibration has no microlens section: run calibrate_mla first")
         self.config = cfg = config or RawDepthConfig()
@@ -155,7 +160,11 @@ class RawDepthEstimator:
         self._render_dx, self._render_dy = disc_offsets(cfg.render_radius_px)
         self._depth_dx, self._depth_dy = disc_offsets(cfg.depth_radius_px)
         self.reuse_outputs = bool(reuse_outputs)
-        self._outputs: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.compiled = bool(compiled)
+        if self.compiled:
+            warm_up()
+        self._outputs: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+        self._written = np.empty(1 << 16, dtype=np.int64)
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_links: CorrelationLinks | None = None
@@ -205,7 +214,8 @@ class RawDepthEstimator:
         lap("images")
         links = correlate_candidates(corrected, self.type_map, peaks, lens, self.graph, cfg.patch_radius_px,
                                      cfg.epipolar_tolerance_px, cfg.virtual_depth_min, cfg.virtual_depth_max,
-                                     packed=self._packed, guide_xy_px=xy, min_correlation=cfg.min_correlation)
+                                     packed=self._packed, guide_xy_px=xy, min_correlation=cfg.min_correlation,
+                                     compiled=self.compiled)
         links = mutual_best(links, peaks.shape[0], cfg.min_correlation, cfg.match_tolerance_px, cfg.min_overlap_px,
                             cfg.virtual_depth_min, cfg.virtual_depth_max, cfg.min_sharpness)
         lap("correlation")
@@ -227,17 +237,32 @@ class RawDepthEstimator:
         return RefocusInputs(total_focus, depth_maps, weight_maps)
 
     # ---- outputs --------------------------------------------------------------------------
-    def _output(self, name: str, size: int, written: np.ndarray) -> np.ndarray:
-        """A zeroed flat float32 output of ``size``; reused outputs clear only their last writes."""
+    def _output(self, name: str, size: int, written: np.ndarray | None = None) -> np.ndarray:
+        """A zeroed flat float32 output of ``size``; reused outputs clear only their last writes.
+
+        ``written``: the flat indices this frame writes, or None when the caller reports them
+        after writing (`_wrote`).
+        """
         if not self.reuse_outputs:
             return np.zeros(size, dtype=np.float32)
         array, previous = self._outputs.get(name, (None, None))
         if array is None or array.size != size:
             array = np.zeros(size, dtype=np.float32)
-        else:
+        elif previous is not None:
             array[previous] = 0.0
         self._outputs[name] = (array, written)
         return array
+
+    def _wrote(self, name: str, written: np.ndarray) -> None:
+        """Remember the flat indices an output got this frame (cleared on the next `_output`)."""
+        if self.reuse_outputs:
+            self._outputs[name] = (self._outputs[name][0], written)
+
+    def _scratch(self, size: int) -> np.ndarray:
+        """An int64 buffer of at least ``size`` for the flat indices a kernel writes."""
+        if self._written.size < size:
+            self._written = np.empty(max(size, 1), dtype=np.int64)
+        return self._written
 
     def _discs(self, virtual_xy: np.ndarray, dx: np.ndarray, dy: np.ndarray):
         """Flat output pixels (V, P) of a disc around each point, and whether they are on the sensor."""
@@ -253,6 +278,20 @@ class RawDepthEstimator:
         Returns the depth maps and weight maps holding the winning group's confidence.
         """
         n_pixels = self.width_px * self.height_px
+        shape = (N_LENS_TYPES, self.height_px, self.width_px)
+        if self.compiled:
+            depth = self._output("depth", N_LENS_TYPES * n_pixels)
+            weight = self._output("weight", N_LENS_TYPES * n_pixels)
+            base = np.rint(group_xy).astype(np.int64).reshape(-1, 2)
+            written = self._scratch(base.shape[0] * self._depth_dx.size)
+            count = depth_discs_kernel(np.ascontiguousarray(base[:, 0]), np.ascontiguousarray(base[:, 1]),
+                                       v.astype(np.float32), confidence.astype(np.float32), types.astype(np.int8),
+                                       self._depth_dx, self._depth_dy, self.width_px, self.height_px, depth, weight,
+                                       written)
+            flat = written[:count].copy()
+            self._wrote("depth", flat)
+            self._wrote("weight", flat)
+            return depth.reshape(shape), weight.reshape(shape)
         px, py, on = self._discs(group_xy, self._depth_dx, self._depth_dy)
         flat = (types.astype(np.int64)[:, None] * n_pixels + py * self.width_px + px)[on]
         value = np.broadcast_to(v.astype(np.float32)[:, None], on.shape)[on]
@@ -261,7 +300,6 @@ class RawDepthEstimator:
         weight = self._output("weight", N_LENS_TYPES * n_pixels, flat)
         wins = value == depth[flat]
         weight[flat[wins]] = np.broadcast_to(confidence.astype(np.float32)[:, None], on.shape)[on][wins]
-        shape = (N_LENS_TYPES, self.height_px, self.width_px)
         return depth.reshape(shape), weight.reshape(shape)
 
     def _render(self, corrected, groups: "LinkGroups", group_xy, centres):
@@ -277,6 +315,19 @@ class RawDepthEstimator:
         order = np.argsort(groups.group, kind="stable")
         image, group = groups.image[order], groups.group[order]
         c = centres[image].astype(np.float32)
+        if self.compiled:
+            focus = self._output("focus", n_pixels)
+            base = np.rint(group_xy).astype(np.int64)
+            starts = np.searchsorted(group, np.arange(groups.n_groups + 1))
+            written = self._scratch(groups.n_groups * self._render_dx.size)
+            count = render_kernel(np.ascontiguousarray(corrected, dtype=np.float32), self.width_px, self.height_px,
+                                  starts, np.ascontiguousarray(c[:, 0]), np.ascontiguousarray(c[:, 1]),
+                                  np.ascontiguousarray(base[:, 0]), np.ascontiguousarray(base[:, 1]),
+                                  (1.0 / groups.virtual_depth).astype(np.float32), self._render_dx, self._render_dy,
+                                  float(self.usable_radius_px - 0.5), float(max(self.config.min_render_weight, 1.0)),
+                                  focus, written)
+            self._wrote("focus", written[:count].copy())
+            return focus.reshape(self.height_px, self.width_px)
         inverse = (1.0 / groups.virtual_depth[group]).astype(np.float32)[:, None]
         base = np.rint(group_xy).astype(np.int32)
         # sample position relative to the lens centre: (u - c) / v, u = base + offset

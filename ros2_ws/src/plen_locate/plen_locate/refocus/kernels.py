@@ -1,0 +1,349 @@
+"""Compiled (numba) loops of the raw depth estimator: per-pair correlation, per-group depth discs and rendering.
+
+Each kernel is a plain loop over pairs or groups that does what the numpy formulation in
+`correlation` and `raw_depth` does with (pairs, 9, P) / (members, P) temporaries, gathers,
+``reduceat`` and ``maximum.at``, in one pass and without allocations per item. The numpy
+formulations stay as the references the tests compare these kernels with
+(``correlate_candidates(..., compiled=False)``, ``RawDepthEstimator(..., compiled=False)``).
+Single-threaded on purpose: the speed target is per core. ``cache=True`` stores the compiled
+code next to this file (``__pycache__``); `warm_up` compiles or loads every kernel so that an
+estimator pays it when it is built, not on its first frame.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+#: fast-math without 'nnan'/'ninf': the kernels test for non-finite ratios themselves
+_FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
+
+
+#: shifts reachable from the first grid (3 x 3 about 0, re-centred once by at most 1 px): -2..2
+_REACH = 2
+_SPAN = 2 * _REACH + 1
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, inline="always")
+def _gather(image, type_map, width, x0, y0, side, lens_type, values, mask, energy):
+    """The side x side pixels from (x0, y0) (top left) masked to apertures of ``lens_type``."""
+    for j in range(side):
+        row = (y0 + j) * width + x0
+        for i in range(side):
+            p = j * side + i
+            inside = 1.0 if type_map[row + i] == lens_type else 0.0
+            mask[p] = inside
+            values[p] = image[row + i] * inside
+            energy[p] = values[p] * values[p]
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, inline="always")
+def _ncc(numerator, template_part, window_part):
+    """Normalised cross-correlation from its three sums; -1 where it is not finite."""
+    denominator = template_part * window_part
+    if not denominator > 0.0:
+        return -1.0
+    c = numerator / math.sqrt(denominator)
+    return c if math.isfinite(c) else -1.0
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, inline="always")
+def _score_row(sx, sy, side, big, template, template_mask, template_energy, window, window_mask, window_energy,
+               scores, scored):
+    """Masked NCC at the shifts (sx, sy), (sx + 1, sy), (sx + 2, sy) (each -2..2) into ``scores``.
+
+    The three shifts read neighbouring window pixels, so they share the loads and their nine
+    sums run side by side.
+    """
+    n0 = n1 = n2 = 0.0
+    t0 = t1 = t2 = 0.0
+    w0 = w1 = w2 = 0.0
+    for j in range(side):
+        t_row = j * side
+        w_row = (j + sy + _REACH) * big + sx + _REACH
+        for i in range(side):
+            t = template[t_row + i]
+            te = template_energy[t_row + i]
+            tm = template_mask[t_row + i]
+            q = w_row + i
+            n0 += t * window[q]
+            n1 += t * window[q + 1]
+            n2 += t * window[q + 2]
+            t0 += te * window_mask[q]
+            t1 += te * window_mask[q + 1]
+            t2 += te * window_mask[q + 2]
+            w0 += tm * window_energy[q]
+            w1 += tm * window_energy[q + 1]
+            w2 += tm * window_energy[q + 2]
+    row = sy + _REACH
+    column = sx + _REACH
+    scores[row, column] = _ncc(n0, t0, w0)
+    scores[row, column + 1] = _ncc(n1, t1, w1)
+    scores[row, column + 2] = _ncc(n2, t2, w2)
+    scored[row, column] = scored[row, column + 1] = scored[row, column + 2] = True
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, inline="always")
+def _score_one(sx, sy, side, big, template, template_mask, template_energy, window, window_mask, window_energy,
+               scores, scored):
+    """Masked NCC at the one shift (sx, sy) (-2..2) into ``scores``."""
+    numerator = 0.0
+    template_part = 0.0
+    window_part = 0.0
+    for j in range(side):
+        t_row = j * side
+        w_row = (j + sy + _REACH) * big + sx + _REACH
+        for i in range(side):
+            numerator += template[t_row + i] * window[w_row + i]
+            template_part += template_energy[t_row + i] * window_mask[w_row + i]
+            window_part += template_mask[t_row + i] * window_energy[w_row + i]
+    scores[sy + _REACH, sx + _REACH] = _ncc(numerator, template_part, window_part)
+    scored[sy + _REACH, sx + _REACH] = True
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, inline="always")
+def _grid_peak(values, fit, z):
+    """`correlation.peak_of_grid` of one pair: (dx, dy, has_maximum) of the 2D Gaussian fit."""
+    positive = True
+    for s in range(9):
+        if not values[s] > 1e-3:
+            positive = False
+    for s in range(9):
+        z[s] = math.log(max(values[s], 1e-3)) if positive else values[s]
+    b = 0.0
+    c = 0.0
+    d = 0.0
+    e = 0.0
+    f = 0.0
+    for s in range(9):
+        b += fit[1, s] * z[s]
+        c += fit[2, s] * z[s]
+        d += fit[3, s] * z[s]
+        e += fit[4, s] * z[s]
+        f += fit[5, s] * z[s]
+    det = 4.0 * d * f - e * e
+    if not (d < 0.0 and det > 0.0):
+        return 0.0, 0.0, False
+    dx = (e * c - 2.0 * f * b) / det
+    dy = (e * b - 2.0 * d * c) / det
+    if not (math.isfinite(dx) and math.isfinite(dy)):
+        return 0.0, 0.0, False
+    return dx, dy, True
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def correlate_pairs_kernel(image, type_map, width, height, r, peaks_x, peaks_y, image_type, first, second,
+                           centre_x, centre_y, fit, min_correlation, out_shift, out_correlation, out_sharpness,
+                           out_overlap, out_offset):
+    """Score, fit and (once) re-centre every candidate pair: `correlation.correlate_candidates`'s loop.
+
+    ``image`` float32 and ``type_map`` int8 are raveled (row-major, ``width`` px wide);
+    ``peaks_x/y`` (K,) the template centres, ``image_type`` (K,) their lens types; ``first,
+    second`` (M,) the pairs, ``centre_x/y`` (M,) the first window centre of each; ``fit`` the
+    (6, 9) least-squares quadratic of `correlation.peak_of_grid`. Each pair's template is
+    correlated with the window at the nine shifts about the centre (each only over the pixels
+    inside both apertures). A pair whose fitted peak lies nearer another shift (or has no
+    maximum) is scored once more around the step towards it, unless its best correlation is
+    below ``min_correlation``; if the peak is then still more than a pixel off (or absent) its
+    correlation is -1. The window is gathered once with room for that step, and the shifts the
+    two grids share are scored once. A pair whose window is not on the sensor gets -1.
+    Outputs (written in place): the window shift (M, 2) int64, correlation at the final
+    centre, sharpness, overlap (M,) and the sub-pixel peak offset (M, 2) from the final centre.
+    """
+    side = 2 * r + 1
+    big = side + 2 * _REACH
+    window = np.empty(big * big, np.float64)
+    window_mask = np.empty(big * big, np.float64)
+    window_energy = np.empty(big * big, np.float64)
+    template = np.empty(side * side, np.float64)
+    template_mask = np.empty(side * side, np.float64)
+    template_energy = np.empty(side * side, np.float64)
+    scores = np.empty((_SPAN, _SPAN), np.float64)
+    scored = np.zeros((_SPAN, _SPAN), np.bool_)
+    values = np.empty(9, np.float64)
+    z = np.empty(9, np.float64)
+    halo = r + _REACH
+    for m in range(first.size):
+        a = first[m]
+        wx = centre_x[m]
+        wy = centre_y[m]
+        out_shift[m, 0] = 0
+        out_shift[m, 1] = 0
+        if wx - halo < 0 or wy - halo < 0 or wx + halo >= width or wy + halo >= height:
+            out_correlation[m] = -1.0
+            out_sharpness[m] = 0.0
+            out_overlap[m] = 0
+            out_offset[m, 0] = 0.0
+            out_offset[m, 1] = 0.0
+            continue
+        _gather(image, type_map, width, peaks_x[a] - r, peaks_y[a] - r, side, image_type[a] + 0, template,
+                template_mask, template_energy)
+        _gather(image, type_map, width, wx - halo, wy - halo, big, image_type[second[m]] + 0, window, window_mask,
+                window_energy)
+        scored[:, :] = False
+        shift_x = 0
+        shift_y = 0
+        for attempt in range(2):
+            for row in range(3):
+                sy = shift_y + row - 1
+                missing = 0
+                for column in range(3):
+                    if not scored[sy + _REACH, shift_x + column - 1 + _REACH]:
+                        missing += 1
+                if missing == 3:
+                    _score_row(shift_x - 1, sy, side, big, template, template_mask, template_energy, window,
+                               window_mask, window_energy, scores, scored)
+                elif missing > 0:
+                    for column in range(3):
+                        sx = shift_x + column - 1
+                        if not scored[sy + _REACH, sx + _REACH]:
+                            _score_one(sx, sy, side, big, template, template_mask, template_energy, window,
+                                       window_mask, window_energy, scores, scored)
+                for column in range(3):
+                    values[3 * row + column] = scores[sy + _REACH, shift_x + column - 1 + _REACH]
+            dx, dy, has_peak = _grid_peak(values, fit, z)
+            out_correlation[m] = values[4]
+            out_offset[m, 0] = dx
+            out_offset[m, 1] = dy
+            out_sharpness[m] = min(values[4] - 0.5 * (values[3] + values[5]), values[4] - 0.5 * (values[1] + values[7]))
+            if attempt == 1:
+                # still no peak near the grid centre: none within reach
+                if not has_peak or max(abs(dx), abs(dy)) > 1.0:
+                    out_correlation[m] = -1.0
+                break
+            far = not has_peak or max(abs(dx), abs(dy)) > 0.6
+            best = 0
+            for s in range(1, 9):
+                if values[s] > values[best]:
+                    best = s
+            # the peak lies nearer another shift: centre the grid there and fit again
+            # (pairs that correlate poorly everywhere are not followed further)
+            if not far or values[best] < min_correlation:
+                break
+            if has_peak:
+                shift_x += int(min(max(np.rint(dx), -1.0), 1.0))
+                shift_y += int(min(max(np.rint(dy), -1.0), 1.0))
+            else:
+                shift_x += best % 3 - 1
+                shift_y += best // 3 - 1
+        overlap = 0.0
+        for j in range(side):
+            w_row = (j + shift_y + _REACH) * big + shift_x + _REACH
+            for i in range(side):
+                overlap += template_mask[j * side + i] * window_mask[w_row + i]
+        out_overlap[m] = int(overlap + 0.5)
+        out_shift[m, 0] = shift_x
+        out_shift[m, 1] = shift_y
+
+
+@njit(cache=True, nogil=True)
+def depth_discs_kernel(base_x, base_y, value, confidence, types, dx, dy, width, height, depth, weight, written):
+    """Each group's depth into a disc of its type's map, the nearer (larger v) winning where discs overlap.
+
+    ``base_x/y`` (G,) int: rounded virtual points; ``value`` (G,) float32 depth, ``confidence``
+    (G,) float32; ``dx, dy`` the disc offsets; ``depth, weight`` flat (3 * H * W) float32
+    outputs, zero where not written. The weight of a pixel is the confidence of the group whose
+    depth it holds (of the last such group, as numpy's fancy assignment does). ``written``
+    receives the flat indices written; returns how many.
+    """
+    n_pixels = width * height
+    count = 0
+    for g in range(base_x.size):
+        offset = types[g] * n_pixels
+        for j in range(dx.size):
+            x = base_x[g] + dx[j]
+            y = base_y[g] + dy[j]
+            if x < 0 or x >= width or y < 0 or y >= height:
+                continue
+            flat = offset + y * width + x
+            if value[g] > depth[flat]:
+                depth[flat] = value[g]
+            written[count] = flat
+            count += 1
+    k = 0
+    for g in range(base_x.size):
+        offset = types[g] * n_pixels
+        for j in range(dx.size):
+            x = base_x[g] + dx[j]
+            y = base_y[g] + dy[j]
+            if x < 0 or x >= width or y < 0 or y >= height:
+                continue
+            flat = written[k]
+            k += 1
+            if value[g] == depth[flat]:
+                weight[flat] = confidence[g]
+    return count
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def render_kernel(image, width, height, starts, members_x, members_y, base_x, base_y, inverse, dx, dy, limit,
+                  min_weight, focus, written):
+    """Each group's micro-images projected onto its disc, averaged; groups overlap by maximum.
+
+    ``image`` (H, W) float32 white-corrected frame; group g's members are rows
+    ``starts[g]:starts[g + 1]`` of ``members_x/y`` (their lens centres, float32); ``base_x/y``
+    (G,) int its rounded virtual point, ``inverse`` (G,) float32 its 1 / v; ``dx, dy`` the disc
+    offsets. Output pixel u of a group samples each member at ``c + (u - c) / v`` (bilinear,
+    as cv2.remap's INTER_LINEAR, 0 off the sensor) where that lies within
+    ``limit`` of c; the mean over members is divided by ``max(views, min_weight)``. ``focus``
+    flat (H * W) float32, zero where not written; ``written`` receives the flat indices
+    written; returns how many.
+    """
+    count = 0
+    limit2 = np.float32(limit) * np.float32(limit)
+    for g in range(base_x.size):
+        inv = inverse[g]
+        for j in range(dx.size):
+            ux = base_x[g] + dx[j]
+            uy = base_y[g] + dy[j]
+            total = np.float32(0.0)
+            views = np.float32(0.0)
+            for k in range(starts[g], starts[g + 1]):
+                cx = members_x[k]
+                cy = members_y[k]
+                # float32 as the numpy reference: (u - c) / v relative to the lens centre
+                rx = (np.float32(base_x[g]) - cx + np.float32(dx[j])) * inv
+                ry = (np.float32(base_y[g]) - cy + np.float32(dy[j])) * inv
+                if rx * rx + ry * ry > limit2:
+                    continue
+                views += np.float32(1.0)
+                sx = rx + cx
+                sy = ry + cy
+                ix = int(math.floor(sx))
+                iy = int(math.floor(sy))
+                fx = sx - np.float32(ix)
+                fy = sy - np.float32(iy)
+                v00 = image[iy, ix] if 0 <= ix < width and 0 <= iy < height else np.float32(0.0)
+                v01 = image[iy, ix + 1] if 0 <= ix + 1 < width and 0 <= iy < height else np.float32(0.0)
+                v10 = image[iy + 1, ix] if 0 <= ix < width and 0 <= iy + 1 < height else np.float32(0.0)
+                v11 = image[iy + 1, ix + 1] if 0 <= ix + 1 < width and 0 <= iy + 1 < height else np.float32(0.0)
+                total += ((np.float32(1.0) - fy) * ((np.float32(1.0) - fx) * v00 + fx * v01)
+                          + fy * ((np.float32(1.0) - fx) * v10 + fx * v11))
+            if views <= 0.0 or ux < 0 or ux >= width or uy < 0 or uy >= height:
+                continue
+            value = total / max(views, np.float32(min_weight))
+            flat = uy * width + ux
+            if value > focus[flat]:
+                focus[flat] = value
+            written[count] = flat
+            count += 1
+    return count
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel for the argument types the estimator uses."""
+    width = height = 16
+    image = np.zeros(width * height, np.float32)
+    type_map = np.zeros(width * height, np.int8)
+    one = np.array([8], np.int64)
+    zero = np.zeros(1, np.int64)
+    correlate_pairs_kernel(image, type_map, width, height, 2, one, one, np.zeros(1, np.int8), zero, zero, one, one,
+                           np.zeros((6, 9)), 0.8, np.zeros((1, 2), np.int64), np.zeros(1), np.zeros(1),
+                           np.zeros(1, np.int64), np.zeros((1, 2)))
+    flat = np.zeros(3 * width * height, np.float32)
+    f32 = np.zeros(1, np.float32)
+    depth_discs_kernel(one, one, f32, f32, np.zeros(1, np.int8), zero, zero, width, height, flat, flat.copy(),
+                       np.zeros(1, np.int64))
+    render_kernel(image.reshape(height, width), width, height, np.array([0, 1], np.int64), f32 + 8, f32 + 8, one,
+                  one, f32 + 1, zero, zero, 5.0, 6.0, image.copy(), np.zeros(1, np.int64))
