@@ -134,13 +134,15 @@ def _grid_peak(values, fit, z):
 
 @njit(cache=True, nogil=True, fastmath=_FASTMATH)
 def correlate_pairs_kernel(image, type_map, width, height, r, peaks_x, peaks_y, image_type, first, second,
-                           centre_x, centre_y, fit, min_correlation, out_shift, out_correlation, out_sharpness,
-                           out_overlap, out_offset):
+                           centre_x, centre_y, order, fit, min_correlation, out_shift, out_correlation,
+                           out_sharpness, out_overlap, out_offset):
     """Score, fit and (once) re-centre every candidate pair: `correlation.correlate_candidates`'s loop.
 
     ``image`` float32 and ``type_map`` int8 are raveled (row-major, ``width`` px wide);
     ``peaks_x/y`` (K,) the template centres, ``image_type`` (K,) their lens types; ``first,
-    second`` (M,) the pairs, ``centre_x/y`` (M,) the first window centre of each; ``fit`` the
+    second`` (M,) the pairs, ``centre_x/y`` (M,) the first window centre of each; ``order``
+    (M,) the order to visit them in (by ``first``, in raster order of the images, keeps the
+    gathers cache-local and lets consecutive pairs share a template); ``fit`` the
     (6, 9) least-squares quadratic of `correlation.peak_of_grid`. Each pair's template is
     correlated with the window at the nine shifts about the centre (each only over the pixels
     inside both apertures). A pair whose fitted peak lies nearer another shift (or has no
@@ -164,7 +166,9 @@ def correlate_pairs_kernel(image, type_map, width, height, r, peaks_x, peaks_y, 
     values = np.empty(9, np.float64)
     z = np.empty(9, np.float64)
     halo = r + _REACH
-    for m in range(first.size):
+    previous = -1
+    for n in range(order.size):
+        m = order[n]
         a = first[m]
         wx = centre_x[m]
         wy = centre_y[m]
@@ -177,8 +181,10 @@ def correlate_pairs_kernel(image, type_map, width, height, r, peaks_x, peaks_y, 
             out_offset[m, 0] = 0.0
             out_offset[m, 1] = 0.0
             continue
-        _gather(image, type_map, width, peaks_x[a] - r, peaks_y[a] - r, side, image_type[a] + 0, template,
-                template_mask, template_energy)
+        if a != previous:
+            _gather(image, type_map, width, peaks_x[a] - r, peaks_y[a] - r, side, image_type[a] + 0, template,
+                    template_mask, template_energy)
+            previous = a
         _gather(image, type_map, width, wx - halo, wy - halo, big, image_type[second[m]] + 0, window, window_mask,
                 window_energy)
         scored[:, :] = False
@@ -244,35 +250,26 @@ def depth_discs_kernel(base_x, base_y, value, confidence, types, dx, dy, width, 
     ``base_x/y`` (G,) int: rounded virtual points; ``value`` (G,) float32 depth, ``confidence``
     (G,) float32; ``dx, dy`` the disc offsets; ``depth, weight`` flat (3 * H * W) float32
     outputs, zero where not written. The weight of a pixel is the confidence of the group whose
-    depth it holds (of the last such group, as numpy's fancy assignment does). ``written``
-    receives the flat indices written; returns how many.
+    depth it holds (of the last such group, as the numpy reference's fancy assignment). One
+    pass: a deeper value takes the pixel, an equal one only its weight. ``written`` receives
+    the flat indices written; returns how many.
     """
     n_pixels = width * height
     count = 0
     for g in range(base_x.size):
         offset = types[g] * n_pixels
+        v = value[g]
         for j in range(dx.size):
             x = base_x[g] + dx[j]
             y = base_y[g] + dy[j]
             if x < 0 or x >= width or y < 0 or y >= height:
                 continue
             flat = offset + y * width + x
-            if value[g] > depth[flat]:
-                depth[flat] = value[g]
+            if v >= depth[flat]:
+                depth[flat] = v
+                weight[flat] = confidence[g]
             written[count] = flat
             count += 1
-    k = 0
-    for g in range(base_x.size):
-        offset = types[g] * n_pixels
-        for j in range(dx.size):
-            x = base_x[g] + dx[j]
-            y = base_y[g] + dy[j]
-            if x < 0 or x >= width or y < 0 or y >= height:
-                continue
-            flat = written[k]
-            k += 1
-            if value[g] == depth[flat]:
-                weight[flat] = confidence[g]
     return count
 
 
@@ -284,45 +281,65 @@ def render_kernel(image, width, height, starts, members_x, members_y, base_x, ba
     ``image`` (H, W) float32 white-corrected frame; group g's members are rows
     ``starts[g]:starts[g + 1]`` of ``members_x/y`` (their lens centres, float32); ``base_x/y``
     (G,) int its rounded virtual point, ``inverse`` (G,) float32 its 1 / v; ``dx, dy`` the disc
-    offsets. Output pixel u of a group samples each member at ``c + (u - c) / v`` (bilinear,
-    as cv2.remap's INTER_LINEAR, 0 off the sensor) where that lies within
-    ``limit`` of c; the mean over members is divided by ``max(views, min_weight)``. ``focus``
-    flat (H * W) float32, zero where not written; ``written`` receives the flat indices
-    written; returns how many.
+    offsets. Output pixel u of a group samples each member at ``c + (u - c) / v`` (bilinear
+    as cv2.remap's INTER_LINEAR, 0 off the sensor) where that lies within ``limit`` of c; the
+    mean over members is divided by ``max(views, min_weight)``. ``focus`` flat (H * W)
+    float32, zero where not written; ``written`` receives the flat indices written; returns
+    how many.
     """
-    count = 0
+    n = dx.size
+    total = np.empty(n, np.float32)
+    views = np.empty(n, np.float32)
+    offset_x = dx.astype(np.float32)
+    offset_y = dy.astype(np.float32)
     limit2 = np.float32(limit) * np.float32(limit)
+    one = np.float32(1.0)
+    reach = limit + 2.0
+    count = 0
     for g in range(base_x.size):
         inv = inverse[g]
-        for j in range(dx.size):
-            ux = base_x[g] + dx[j]
-            uy = base_y[g] + dy[j]
-            total = np.float32(0.0)
-            views = np.float32(0.0)
-            for k in range(starts[g], starts[g + 1]):
-                cx = members_x[k]
-                cy = members_y[k]
-                # float32 as the numpy reference: (u - c) / v relative to the lens centre
-                rx = (np.float32(base_x[g]) - cx + np.float32(dx[j])) * inv
-                ry = (np.float32(base_y[g]) - cy + np.float32(dy[j])) * inv
+        total[:] = 0.0
+        views[:] = 0.0
+        for k in range(starts[g], starts[g + 1]):
+            cx = members_x[k]
+            cy = members_y[k]
+            # float32 as the numpy reference: (u - c) / v relative to the lens centre
+            relative_x = np.float32(base_x[g]) - cx
+            relative_y = np.float32(base_y[g]) - cy
+            on_sensor = cx - reach >= 0.0 and cy - reach >= 0.0 and cx + reach < width and cy + reach < height
+            for j in range(n):
+                rx = (relative_x + offset_x[j]) * inv
+                ry = (relative_y + offset_y[j]) * inv
                 if rx * rx + ry * ry > limit2:
                     continue
-                views += np.float32(1.0)
+                views[j] += one
                 sx = rx + cx
                 sy = ry + cy
                 ix = int(math.floor(sx))
                 iy = int(math.floor(sy))
                 fx = sx - np.float32(ix)
                 fy = sy - np.float32(iy)
-                v00 = image[iy, ix] if 0 <= ix < width and 0 <= iy < height else np.float32(0.0)
-                v01 = image[iy, ix + 1] if 0 <= ix + 1 < width and 0 <= iy < height else np.float32(0.0)
-                v10 = image[iy + 1, ix] if 0 <= ix < width and 0 <= iy + 1 < height else np.float32(0.0)
-                v11 = image[iy + 1, ix + 1] if 0 <= ix + 1 < width and 0 <= iy + 1 < height else np.float32(0.0)
-                total += ((np.float32(1.0) - fy) * ((np.float32(1.0) - fx) * v00 + fx * v01)
-                          + fy * ((np.float32(1.0) - fx) * v10 + fx * v11))
-            if views <= 0.0 or ux < 0 or ux >= width or uy < 0 or uy >= height:
+                if on_sensor:
+                    v00 = image[iy, ix]
+                    v01 = image[iy, ix + 1]
+                    v10 = image[iy + 1, ix]
+                    v11 = image[iy + 1, ix + 1]
+                else:
+                    inside_x0 = 0 <= ix < width
+                    inside_x1 = 0 <= ix + 1 < width
+                    inside_y0 = 0 <= iy < height
+                    inside_y1 = 0 <= iy + 1 < height
+                    v00 = image[iy, ix] if inside_x0 and inside_y0 else np.float32(0.0)
+                    v01 = image[iy, ix + 1] if inside_x1 and inside_y0 else np.float32(0.0)
+                    v10 = image[iy + 1, ix] if inside_x0 and inside_y1 else np.float32(0.0)
+                    v11 = image[iy + 1, ix + 1] if inside_x1 and inside_y1 else np.float32(0.0)
+                total[j] += (one - fy) * ((one - fx) * v00 + fx * v01) + fy * ((one - fx) * v10 + fx * v11)
+        for j in range(n):
+            ux = base_x[g] + dx[j]
+            uy = base_y[g] + dy[j]
+            if views[j] <= 0.0 or ux < 0 or ux >= width or uy < 0 or uy >= height:
                 continue
-            value = total / max(views, np.float32(min_weight))
+            value = total[j] / max(views[j], np.float32(min_weight))
             flat = uy * width + ux
             if value > focus[flat]:
                 focus[flat] = value
@@ -339,7 +356,7 @@ def warm_up() -> None:
     one = np.array([8], np.int64)
     zero = np.zeros(1, np.int64)
     correlate_pairs_kernel(image, type_map, width, height, 2, one, one, np.zeros(1, np.int8), zero, zero, one, one,
-                           np.zeros((6, 9)), 0.8, np.zeros((1, 2), np.int64), np.zeros(1), np.zeros(1),
+                           zero, np.zeros((6, 9)), 0.8, np.zeros((1, 2), np.int64), np.zeros(1), np.zeros(1),
                            np.zeros(1, np.int64), np.zeros((1, 2)))
     flat = np.zeros(3 * width * height, np.float32)
     f32 = np.zeros(1, np.float32)
