@@ -4,8 +4,9 @@
 
 One thread everywhere (OpenCV, BLAS, numba); the frame is the synthetic R5 of bench_etc_accuracy
 (macro_f2.4, 8 bit). The numba kernels are compiled (or loaded from their cache) when the
-locator is built, outside the timed calls. White correction, band-pass and peaks are one pass
-over the frame, printed as one stage. Each stage's wall time comes from `EtcLocator.last_timing_ms`; the CPU
+locator is built, outside the timed calls. White correction, band-pass, peaks, lens
+assignment and centroids are one pass over the frame, printed as one stage. Each stage's wall
+time comes from `EtcLocator.last_timing_ms`; the CPU
 time of the whole call from `time.process_time` (less sensitive to other processes on a
 shared machine). Side by side: trackpy.locate on the same (white-corrected) frame, the 2D stage
 only (band-pass, peaks, centroids), with a feature size matching the ETC centroid window.
@@ -30,7 +31,10 @@ from bench_etc_accuracy import camera_and_preset, particles_in_view  # noqa: E40
 
 from plen_locate.etc import STAGES, EtcConfig, EtcLocator  # noqa: E402
 
-TWO_D_STAGES = ("white", "bandpass", "peaks", "lenses", "centroids")
+TWO_D_STAGES = ("frame", "images")
+#: what each stage of `EtcLocator.last_timing_ms` covers
+STAGE_LABELS = {"frame": "frame pass (white, band-pass, peaks, lens, centroids)",
+                "images": "centroid window choice, micro-image checks"}
 
 
 def main(argv=None):
@@ -58,19 +62,16 @@ def main(argv=None):
     print(f"bench_etc_speed: {args.particles} particles, 2048x2048 mono8, one thread, {args.repeats} runs, "
           f"load average {load:.1f} on {os.cpu_count()} CPUs")
     print(f"counts: {locator.last_counts}")
-    print(f"{'stage':<16} {'median ms':>10}")
-    fused = {"white", "peaks"} if all(ms == 0.0 for stage, ms in zip(STAGES, stage_ms) if stage in ("white", "peaks")) \
-        else set()
-    for stage, ms in zip(STAGES, stage_ms):
-        if stage in fused:
-            continue
-        label = "white+bandpass+peaks" if fused and stage == "bandpass" else stage
-        print(f"{label:<20} {ms:>6.1f}")
+    rows = [(STAGE_LABELS.get(stage, stage), f"{ms:.1f}") for stage, ms in zip(STAGES, stage_ms)]
     two_d = sum(ms for stage, ms in zip(STAGES, stage_ms) if stage in TWO_D_STAGES)
-    print(f"{'2D stages':<16} {two_d:>10.1f}")
-    print(f"{'total (wall)':<16} {np.median(wall_ms):>10.1f}   (min {np.min(wall_ms):.1f})")
-    print(f"{'total (cpu)':<16} {np.median(cpu_ms):>10.1f}   (min {np.min(cpu_ms):.1f})")
-    print(f"{'target':<16} {20.0:>10.1f}")
+    rows += [("2D stages", f"{two_d:.1f}"),
+             ("total (wall)", f"{np.median(wall_ms):.1f} (min {np.min(wall_ms):.1f})"),
+             ("total (cpu)", f"{np.median(cpu_ms):.1f} (min {np.min(cpu_ms):.1f})"),
+             ("target", "20.0")]
+    width = max(len(label) for label, _ in rows)
+    print(f"{'stage':<{width}}  median ms")
+    for label, value in rows:
+        print(f"{label:<{width}}  {value:>9}")
     print(f"particles located: {len(table)} of {len(truth)}")
     if args.no_trackpy:
         return

@@ -7,7 +7,7 @@ import pytest
 from etc_synthetic import particles_in_view, small_setup
 from scipy.special import erf
 
-from plen_locate.etc import BorderMode, EtcConfig, EtcLocator, ParticleImages
+from plen_locate.etc import STAGES, BorderMode, EtcConfig, EtcLocator, ParticleImages
 from plen_locate.etc.config import config_from_mapping
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, bandpass, find_peaks
 from plen_locate.etc.grouping import epipolar_links, etc_groups
@@ -158,7 +158,7 @@ def test_metric_particles_against_ground_truth(setup, rendered):
     assert half_width[2] < 1.5
     assert set(np.unique(table["lens_type"])) <= {0, 1, 2}
     assert (table["n_views"] >= 3).all()
-    assert set(locator.last_timing_ms) >= {"white", "bandpass", "peaks", "centroids", "grouping", "triangulation"}
+    assert set(locator.last_timing_ms) == set(STAGES)
 
 
 def test_without_metric_calibration_the_metric_columns_are_nan(setup, rendered):
@@ -234,7 +234,11 @@ def test_frame_kernel_equals_opencv_bandpass_and_peaks_for_any_window(half_width
     expected_peaks = find_peaks(expected_filtered, 0.02, peak_half_width_px, edge_px)
     filtered = np.empty_like(corrected)
     peaks = np.empty((4096, 2), np.int64)
-    n = frame_kernel(raw, gain, offset, half_width_px, 0.01, 0.02, peak_half_width_px, edge_px, filtered, peaks)
+    no_windows = np.zeros((0, 2, 1)), np.zeros(0)
+    n = frame_kernel(raw, gain, offset, half_width_px, 0.01, 0.02, peak_half_width_px, edge_px, filtered, peaks,
+                     np.full(raw.shape, -1, np.int32), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1),
+                     *no_windows, 1, False, 0.0, np.empty(4096, np.int64), *(np.empty((0, 4096)) for _ in range(4)),
+                     np.empty((0, 4096), bool), np.empty((0, 4096)))
     np.testing.assert_allclose(filtered, expected_filtered, atol=2e-6)
     assert n == len(expected_peaks) > 20
     np.testing.assert_array_equal(peaks[:n], expected_peaks)

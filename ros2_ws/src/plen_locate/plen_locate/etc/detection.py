@@ -271,13 +271,65 @@ class CentroidWindow:
         return centroids_in_windows((self,), image, peaks_xy, lens_centres_px, aperture_radius_px)[0]
 
 
+@dataclass(frozen=True)
+class WindowSet:
+    """Several `CentroidWindow` s that share one gather of pixels (the kernels' window arguments).
+
+    Attributes
+    ----------
+    windows : tuple of CentroidWindow
+    dx, dy : (P,) float64
+        Pixel offsets of the largest window, px.
+    table : (W, 2, P) float64
+        Per window: its hard weights and its own-offset mask over the largest window's offsets.
+    radius_px : (W,) float64
+    refine_iterations : int
+    reach_px : int
+    """
+
+    windows: tuple
+    dx: np.ndarray
+    dy: np.ndarray
+    table: np.ndarray
+    radius_px: np.ndarray
+    refine_iterations: int
+    reach_px: int
+
+    @classmethod
+    def of(cls, windows) -> "WindowSet":
+        """The set of ``windows`` (they must share ``refine_iterations``)."""
+        windows = tuple(windows)
+        if len({w.refine_iterations for w in windows}) != 1:
+            raise ValueError("centroids_in_windows: the windows must share refine_iterations")
+        largest = max(windows, key=lambda w: w.reach_px)
+        # padded with zero-weight offsets (0, 0) to a multiple of 8, so that the kernels' loops
+        # over the offsets run in whole 8-wide vector steps, without a scalar remainder
+        padding = -largest._dx.size % 8
+        dx = np.concatenate([largest._dx, np.zeros(padding)])
+        dy = np.concatenate([largest._dy, np.zeros(padding)])
+        table = np.zeros((len(windows), 2, dx.size))
+        for row, window in enumerate(windows):
+            own = np.isin(dx * 1000 + dy, window._dx * 1000 + window._dy)
+            own[largest._dx.size:] = False
+            table[row, 1] = own
+            table[row, 0] = own & ((dx ** 2 + dy ** 2) <= window.radius_px ** 2 + 1e-6)
+        return cls(windows, dx, dy, table, np.array([w.radius_px for w in windows]), largest.refine_iterations,
+                   largest.reach_px)
+
+    def centroids(self, x: np.ndarray, y: np.ndarray, mass: np.ndarray, size: np.ndarray, cut: np.ndarray,
+                  kept: np.ndarray) -> list["Centroids"]:
+        """One `Centroids` per window from the kernels' (W, K) outputs."""
+        return [Centroids(np.column_stack([x[w], y[w]]), mass[w], size[w], cut[w], kept[w])
+                for w in range(len(self.windows))]
+
+
 def centroids_in_windows(windows, image: np.ndarray, peaks_xy: np.ndarray, lens_centres_px: np.ndarray | None = None,
                          aperture_radius_px: float | None = None) -> list[Centroids]:
     """`CentroidWindow` centroids of the same peaks in several windows, from one gather of pixels.
 
     Parameters
     ----------
-    windows : sequence of CentroidWindow
+    windows : sequence of CentroidWindow, or a WindowSet
         With equal ``refine_iterations`` (each window's pixels are a subset of the largest's).
     image, peaks_xy, lens_centres_px, aperture_radius_px
         As for `CentroidWindow.__call__`.
@@ -286,17 +338,15 @@ def centroids_in_windows(windows, image: np.ndarray, peaks_xy: np.ndarray, lens_
     -------
     One `Centroids` per window, in the order given.
     """
-    windows = tuple(windows)
-    if len({w.refine_iterations for w in windows}) != 1:
-        raise ValueError("centroids_in_windows: the windows must share refine_iterations")
-    largest = max(windows, key=lambda w: w.reach_px)
+    shared = windows if isinstance(windows, WindowSet) else WindowSet.of(windows)
     height, width = image.shape
     peaks_xy = np.asarray(peaks_xy, dtype=np.int64).reshape(-1, 2)
     n = peaks_xy.shape[0]
+    n_windows = len(shared.windows)
     if n == 0:
         z = np.zeros(0)
-        return [Centroids(np.zeros((0, 2)), z, z, np.zeros(0, bool), z) for _ in windows]
-    reach = largest.reach_px
+        return [Centroids(np.zeros((0, 2)), z, z, np.zeros(0, bool), z) for _ in range(n_windows)]
+    reach = shared.reach_px
     if (peaks_xy.min(axis=0) < reach).any() or peaks_xy[:, 0].max() >= width - reach \
             or peaks_xy[:, 1].max() >= height - reach:
         raise ValueError(f"CentroidWindow: peaks must lie at least {reach} px inside the "
@@ -310,16 +360,10 @@ def centroids_in_windows(windows, image: np.ndarray, peaks_xy: np.ndarray, lens_
         rel_y = np.ascontiguousarray(peaks_xy[:, 1] - centres[:, 1])
     else:
         rel_x = rel_y = np.zeros(n)
-    dx, dy = largest._dx, largest._dy
-    table = np.zeros((len(windows), 2, dx.size))
-    for row, window in enumerate(windows):
-        own = np.isin(dx * 1000 + dy, window._dx * 1000 + window._dy)
-        table[row, 1] = own
-        table[row, 0] = own & ((dx ** 2 + dy ** 2) <= window.radius_px ** 2 + 1e-6)
-    x, y, mass, size, kept = (np.empty((len(windows), n)) for _ in range(5))
-    cut = np.empty((len(windows), n), dtype=bool)
+    x, y, mass, size, kept = (np.empty((n_windows, n)) for _ in range(5))
+    cut = np.empty((n_windows, n), dtype=bool)
     centroid_kernel(np.ascontiguousarray(image).reshape(-1), width, np.ascontiguousarray(peaks_xy[:, 0]),
-                    np.ascontiguousarray(peaks_xy[:, 1]), rel_x, rel_y, dx, dy, table,
-                    np.array([w.radius_px for w in windows]), largest.refine_iterations, aperture,
+                    np.ascontiguousarray(peaks_xy[:, 1]), rel_x, rel_y, shared.dx, shared.dy, shared.table,
+                    shared.radius_px, shared.refine_iterations, aperture,
                     float(aperture_radius_px) if aperture else 0.0, x, y, mass, size, cut, kept)
-    return [Centroids(np.column_stack([x[w], y[w]]), mass[w], size[w], cut[w], kept[w]) for w in range(len(windows))]
+    return shared.centroids(x, y, mass, size, cut, kept)

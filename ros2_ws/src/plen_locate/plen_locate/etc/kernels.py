@@ -82,7 +82,54 @@ def _window_centroid(values, coverage, near, rel_x, rel_y, dx, dy, r2, hard, ext
     return ox, oy, mass, (math.sqrt(spread) if spread > 0 else 0.0), kept
 
 
+@njit(cache=True, nogil=True)
+def window_geometry(dx, dy, width):
+    """Flat-index steps, squared radii and reach (px) of window offsets ``dx, dy`` in a ``width`` px image."""
+    p = dx.size
+    step = np.empty(p, np.int64)
+    r2 = np.empty(p, np.float64)
+    reach = 0
+    for j in range(p):
+        step[j] = int(dy[j]) * width + int(dx[j])
+        r2[j] = dx[j] * dx[j] + dy[j] * dy[j]
+        reach = max(reach, abs(int(dx[j])), abs(int(dy[j])))
+    return step, r2, reach
+
+
 # fastmath: lets the per-pixel min/max/sqrt loops vectorise (all values are finite)
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _peak_centroids(flat, width, k, x0, y0, rel_x, rel_y, dx, dy, step, r2, windows, radius_px, refine_iterations,
+                    use_aperture, aperture_radius_px, values, weights, coverage, out_x, out_y, out_mass, out_size,
+                    out_cut, out_kept):
+    """Column ``k`` of the `centroid_kernel` outputs: the centroids of the peak at pixel (x0, y0)."""
+    p = dx.size
+    rim = aperture_radius_px + 0.5
+    base = y0 * width + x0
+    for j in range(p):
+        values[j] = np.float64(flat[base + step[j]])
+    distance = math.hypot(rel_x, rel_y) if use_aperture else 0.0
+    near_any = False
+    for w in range(windows.shape[0]):
+        if use_aperture and distance + radius_px[w] + 1.5 > aperture_radius_px:
+            near_any = True
+    if near_any:
+        for j in range(p):
+            ex = rel_x + dx[j]
+            ey = rel_y + dy[j]
+            coverage[j] = min(max(rim - math.sqrt(ex * ex + ey * ey), 0.0), 1.0)
+    for w in range(windows.shape[0]):
+        near = use_aperture and distance + radius_px[w] + 1.5 > aperture_radius_px
+        ox, oy, mass, size, kept = _window_centroid(values, coverage, near, rel_x, rel_y, dx, dy, r2,
+                                                    windows[w, 0], windows[w, 1], radius_px[w],
+                                                    refine_iterations, rim, weights)
+        out_x[w, k] = x0 + ox
+        out_y[w, k] = y0 + oy
+        out_mass[w, k] = mass
+        out_size[w, k] = size
+        out_cut[w, k] = use_aperture and distance + radius_px[w] > aperture_radius_px
+        out_kept[w, k] = kept
+
+
 @njit(cache=True, nogil=True, fastmath=True)
 def centroid_kernel(flat, width, peaks_x, peaks_y, rel_x, rel_y, dx, dy, windows, radius_px, refine_iterations,
                     use_aperture, aperture_radius_px, out_x, out_y, out_mass, out_size, out_cut, out_kept):
@@ -96,45 +143,15 @@ def centroid_kernel(flat, width, peaks_x, peaks_y, rel_x, rel_y, dx, dy, windows
     Outputs (W, K) are written in place: centroid [x, y] px, mass, RMS size px, cut flag, kept
     fraction.
     """
-    n = peaks_x.size
+    step, r2, _ = window_geometry(dx, dy, width)
     p = dx.size
-    n_windows = windows.shape[0]
-    step = np.empty(p, np.int64)
-    r2 = np.empty(p, np.float64)
-    for j in range(p):
-        step[j] = int(dy[j]) * width + int(dx[j])
-        r2[j] = dx[j] * dx[j] + dy[j] * dy[j]
     values = np.empty(p, np.float64)
     weights = np.empty(p, np.float64)
     coverage = np.empty(p, np.float64)
-    rim = aperture_radius_px + 0.5
-    for k in range(n):
-        x0 = peaks_x[k]
-        y0 = peaks_y[k]
-        base = y0 * width + x0
-        for j in range(p):
-            values[j] = np.float64(flat[base + step[j]])
-        distance = math.hypot(rel_x[k], rel_y[k]) if use_aperture else 0.0
-        near_any = False
-        for w in range(n_windows):
-            if use_aperture and distance + radius_px[w] + 1.5 > aperture_radius_px:
-                near_any = True
-        if near_any:
-            for j in range(p):
-                ex = rel_x[k] + dx[j]
-                ey = rel_y[k] + dy[j]
-                coverage[j] = min(max(rim - math.sqrt(ex * ex + ey * ey), 0.0), 1.0)
-        for w in range(n_windows):
-            near = use_aperture and distance + radius_px[w] + 1.5 > aperture_radius_px
-            ox, oy, mass, size, kept = _window_centroid(values, coverage, near, rel_x[k], rel_y[k], dx, dy, r2,
-                                                        windows[w, 0], windows[w, 1], radius_px[w],
-                                                        refine_iterations, rim, weights)
-            out_x[w, k] = x0 + ox
-            out_y[w, k] = y0 + oy
-            out_mass[w, k] = mass
-            out_size[w, k] = size
-            out_cut[w, k] = use_aperture and distance + radius_px[w] > aperture_radius_px
-            out_kept[w, k] = kept
+    for k in range(peaks_x.size):
+        _peak_centroids(flat, width, k, peaks_x[k], peaks_y[k], rel_x[k], rel_y[k], dx, dy, step, r2, windows,
+                        radius_px, refine_iterations, use_aperture, aperture_radius_px, values, weights, coverage,
+                        out_x, out_y, out_mass, out_size, out_cut, out_kept)
 
 
 @njit(cache=True, nogil=True)
@@ -503,7 +520,8 @@ def _add_run(target, run, position, n):
 
 @njit(cache=True, nogil=True, fastmath=True)
 def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_threshold, peak_half_width_px, edge_px,
-                 out, peaks):
+                 out, peaks, pixel_lens, centres_x, centres_y, dx, dy, windows, radius_px, refine_iterations,
+                 use_aperture, aperture_radius_px, out_lens, out_x, out_y, out_mass, out_size, out_cut, out_kept):
     """White correction, eq. (13) band-pass and peak detection in one pass over the frame.
 
     ``corrected = raw * gain - offset`` (`detection.WhiteCorrection`), ``out = corrected -
@@ -519,7 +537,14 @@ def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_thresho
     candidates are first flagged per row with the row neighbours (vectorised), and only the
     few flagged ones compared with the rows above and below.
     Writes [x, y] of the peaks (rows, then columns) into ``peaks`` while it has room and
-    returns their number (call again with a larger ``peaks`` when it exceeds its length).
+    returns their number (call again with larger outputs when it exceeds the length of ``peaks``).
+
+    Centroids (`centroid_kernel`, same window arguments) of each peak are taken as soon as the
+    rows its window covers are done, while they are still in the CPU cache (gathering them
+    from the finished frame later missed the cache for most peaks): ``out_lens[k]`` is the lens
+    owning the peak pixel in ``pixel_lens`` (-1: none, no centroid), the other outputs are
+    (W, capacity) like `centroid_kernel`'s, with ``rel`` = peak pixel minus that lens's centre
+    (``centres_x/centres_y``). ``windows`` with no rows: peaks only.
     """
     height, width = raw.shape
     w = half_width_px
@@ -545,6 +570,13 @@ def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_thresho
     threshold = np.float32(peak_threshold)
     capacity = peaks.shape[0]
     n_peaks = 0
+    step, r2, reach = window_geometry(dx, dy, width)
+    n_offsets = dx.size
+    values = np.empty(n_offsets, np.float64)
+    weights = np.empty(n_offsets, np.float64)
+    coverage = np.empty(n_offsets, np.float64)
+    flat = out.reshape(-1)
+    centroided = 0 if windows.shape[0] > 0 else capacity
     for y in range(-w, height):
         ahead = y + w
         if ahead < height:
@@ -634,7 +666,34 @@ def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_thresho
                         peaks[n_peaks, 0] = xx0
                         peaks[n_peaks, 1] = yp
                     n_peaks += 1
+        # rows up to y are final: the peaks whose window ends at or above row y
+        while centroided < min(n_peaks, capacity) and peaks[centroided, 1] + reach <= y:
+            _centroid_of_peak(flat, width, centroided, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2,
+                              windows, radius_px, refine_iterations, use_aperture, aperture_radius_px, values,
+                              weights, coverage, out_lens, out_x, out_y, out_mass, out_size, out_cut, out_kept)
+            centroided += 1
+    while centroided < min(n_peaks, capacity):
+        _centroid_of_peak(flat, width, centroided, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2,
+                          windows, radius_px, refine_iterations, use_aperture, aperture_radius_px, values,
+                          weights, coverage, out_lens, out_x, out_y, out_mass, out_size, out_cut, out_kept)
+        centroided += 1
     return n_peaks
+
+
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _centroid_of_peak(flat, width, k, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2, windows, radius_px,
+                      refine_iterations, use_aperture, aperture_radius_px, values, weights, coverage, out_lens,
+                      out_x, out_y, out_mass, out_size, out_cut, out_kept):
+    """`frame_kernel`'s centroids of peak ``k`` (in the lens that owns its pixel, if any)."""
+    x0 = peaks[k, 0]
+    y0 = peaks[k, 1]
+    lens = pixel_lens[y0, x0]
+    out_lens[k] = lens
+    if lens < 0:
+        return
+    _peak_centroids(flat, width, k, x0, y0, x0 - centres_x[lens], y0 - centres_y[lens], dx, dy, step, r2,
+                    windows, radius_px, refine_iterations, use_aperture, aperture_radius_px, values, weights,
+                    coverage, out_x, out_y, out_mass, out_size, out_cut, out_kept)
 
 
 def warm_up() -> None:
@@ -666,7 +725,10 @@ def warm_up() -> None:
     for dtype in (np.uint8, np.uint16, np.float32):
         raw = np.zeros((16, 16), dtype)
         plane = np.zeros((16, 16), np.float32)
-        frame_kernel(raw, plane, plane, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), np.empty((4, 2), np.int64))
+        frame_kernel(raw, plane, plane, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), np.empty((4, 2), np.int64),
+                     np.zeros((16, 16), np.int32), one_f, one_f, dx, dx, np.ones((1, 2, 2)), np.ones(1), 1, True,
+                     5.0, np.empty(4, np.int64), *(np.empty((1, 4)) for _ in range(4)), np.empty((1, 4), np.bool_),
+                     np.empty((1, 4)))
     lens = np.zeros(1, np.int64)
     epipolar_kernel(one_f, one_f, lens, lens, lens, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
                     np.ones(3), np.ones(3), 0.5, 2.0, 12.0, np.full((1, 6), -1, np.int64),

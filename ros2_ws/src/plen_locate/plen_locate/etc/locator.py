@@ -14,7 +14,7 @@ import numpy as np
 
 from plen_locate.etc.completion import complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
-from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, centroids_in_windows, full_scale_of
+from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet, full_scale_of
 from plen_locate.etc.kernels import frame_kernel, robust_solve_kernel, warm_up
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
 from plen_locate.etc.lenses import LensGraph
@@ -22,10 +22,11 @@ from plen_locate.etc.merge import Clusters, choose, cluster_estimates, weighted_
 from plen_locate.etc.triangulation import Triangulation
 from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
 
-#: names of the stages in `EtcLocator.last_timing_ms`, in pipeline order. White correction,
-#: band-pass and peak detection are one pass over the frame (`kernels.frame_kernel`), timed as
-#: "bandpass"; "white" and "peaks" stay in the table (0 ms) for older readers of it.
-STAGES = ("white", "bandpass", "peaks", "lenses", "centroids", "grouping", "triangulation", "merge")
+#: names of the stages in `EtcLocator.last_timing_ms`, in pipeline order: "frame" is the one
+#: compiled pass over the frame (`kernels.frame_kernel`: white correction, band-pass, peaks,
+#: lens of each peak and its centroids), "images" the choice between the two centroid windows
+#: and the micro-image checks of each particle image
+STAGES = ("frame", "images", "grouping", "triangulation", "merge")
 
 #: mean particle-image intensity (fraction of the white level x px, `ParticleImages.mass`) from
 #: which an unconfirmed estimate counts as bright; on the synthetic R5 at 1000 particles/frame the
@@ -137,17 +138,28 @@ class EtcLocator:
         self.window = CentroidWindow(self.config.centroid_radius_px, self.config.centroid_refine_iterations)
         self.inner_window = (CentroidWindow(self.config.crowded_radius_px, self.config.centroid_refine_iterations)
                              if self.config.crowded_radius_px else None)
-        self.edge_px = max(self.window.reach_px, self.config.peak_half_width_px) + 1
+        self.windows = WindowSet.of((self.window,) if self.inner_window is None else (self.window, self.inner_window))
+        self.edge_px = max(self.windows.reach_px, self.config.peak_half_width_px) + 1
+        self._centres_x = np.ascontiguousarray(self.graph.centres_px[:, 0])
+        self._centres_y = np.ascontiguousarray(self.graph.centres_px[:, 1])
         # compile (or load the cached) kernels now, not on the first frame
         warm_up()
         # full-frame buffers reused by every frame (nothing returned refers to them)
         self._filtered = np.zeros((self.height_px, self.width_px), dtype=np.float32)
         self._filtered.fill(0.0)  # touch the pages now, not on the first frame
-        self._peaks = np.empty((1 << 16, 2), dtype=np.int64)
+        self._allocate_peaks(1 << 16)
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_images: ParticleImages | None = None
         self.last_estimates: TypeEstimates | None = None
+
+    def _allocate_peaks(self, capacity: int) -> None:
+        """Per-peak output buffers of `kernels.frame_kernel` for up to ``capacity`` peaks."""
+        n_windows = len(self.windows.windows)
+        self._peaks = np.empty((capacity, 2), dtype=np.int64)
+        self._peak_lens = np.empty(capacity, dtype=np.int64)
+        self._peak_centroids = [np.empty((n_windows, capacity)) for _ in range(5)]
+        self._peak_cut = np.empty((n_windows, capacity), dtype=bool)
 
     # ---- stages ---------------------------------------------------------------------------
     def _correction(self, dtype: np.dtype) -> WhiteCorrection:
@@ -158,11 +170,9 @@ class EtcLocator:
         return correction
 
     def particle_images(self, frame: np.ndarray) -> ParticleImages:
-        """2D stages: white correction, band-pass, peaks, centroids, lens assignment."""
+        """2D stages: white correction, band-pass, peaks, lens assignment, centroids."""
         cfg = self.config
         clock = _Clock(self.last_timing_ms)
-        self.last_timing_ms.setdefault("white", 0.0)
-        self.last_timing_ms.setdefault("peaks", 0.0)
         frame = np.asarray(frame)
         if frame.shape != (self.height_px, self.width_px):
             raise ValueError(f"frame is {frame.shape[1]}x{frame.shape[0]} px, the calibration expects "
@@ -170,38 +180,38 @@ class EtcLocator:
         if frame.dtype not in (np.uint8, np.uint16, np.float32):
             frame = frame.astype(np.float32)
         correction = self._correction(frame.dtype)
-        filtered = self._filtered
+        windows = self.windows
+        symmetric = cfg.border_mode is BorderMode.SYMMETRIC
         while True:
+            x, y, mass, size, kept = self._peak_centroids
             n_peaks = frame_kernel(np.ascontiguousarray(frame), correction.gain, correction.offset,
                                    int(cfg.background_half_width_px), max(float(cfg.noise_threshold), 0.0),
                                    float(cfg.peak_threshold), int(cfg.peak_half_width_px), int(self.edge_px),
-                                   filtered, self._peaks)
+                                   self._filtered, self._peaks, self.pixel_lens, self._centres_x, self._centres_y,
+                                   windows.dx, windows.dy, windows.table, windows.radius_px,
+                                   windows.refine_iterations, symmetric, self.usable_radius_px if symmetric else 0.0,
+                                   self._peak_lens, x, y, mass, size, self._peak_cut, kept)
             if n_peaks <= self._peaks.shape[0]:
                 break
-            self._peaks = np.empty((2 * n_peaks, 2), dtype=np.int64)
-        peaks = self._peaks[:n_peaks].copy()
-        clock.lap("bandpass")
+            self._allocate_peaks(2 * n_peaks)
+        clock.lap("frame")
         # peaks lie where the gain is positive, i.e. inside a micro-image: its lens owns the pixel
-        peak_lens = self.pixel_lens[peaks[:, 1], peaks[:, 0]].astype(np.int64)
-        on_table = peak_lens >= 0
-        peaks, peak_lens = peaks[on_table], peak_lens[on_table]
-        centres = self.graph.centres_px[peak_lens]
-        clock.lap("lenses")
-        aperture = (centres, self.usable_radius_px) if cfg.border_mode is BorderMode.SYMMETRIC else (None, None)
+        lens = self._peak_lens[:n_peaks]
+        on_table = np.flatnonzero(lens >= 0)
+        lens = lens[on_table]
+        per_window = windows.centroids(*(a[:, on_table] for a in (x, y, mass, size, self._peak_cut, kept)))
+        centroids = per_window[0]
         if self.inner_window is not None:
             # a neighbouring particle image inside the window pulls the centroid: where the small
             # window's centroid disagrees with the full one, the small one is the better estimate
-            centroids, inner = centroids_in_windows((self.window, self.inner_window), filtered, peaks, *aperture)
+            inner = per_window[1]
             crowded = np.hypot(*(inner.xy_px - centroids.xy_px).T) > cfg.crowded_tolerance_px
             centroids = centroids.replace_rows(crowded, inner)
             self.last_counts["crowded"] = int(crowded.sum())
-        else:
-            centroids = self.window(filtered, peaks, *aperture)
-        lens = peak_lens
-        offset = centroids.xy_px - centres
+        offset = centroids.xy_px - self.graph.centres_px[lens]
         distance = np.hypot(offset[:, 0], offset[:, 1])
         ok = (distance <= self.usable_radius_px) & (centroids.mass > 0)
-        if cfg.border_mode is BorderMode.SYMMETRIC:
+        if symmetric:
             cut = centroids.cut
             ok &= centroids.kept_fraction >= cfg.border_min_kept_fraction
         else:
@@ -209,8 +219,8 @@ class EtcLocator:
         if cfg.border_mode is BorderMode.REJECT:
             ok &= ~cut
         images = ParticleImages(centroids.xy_px[ok], centroids.mass[ok], lens[ok], cut[ok])
-        clock.lap("centroids")
-        self.last_counts.update(peaks=int(peaks.shape[0]), images=int(ok.sum()), cut=int(images.cut.sum()))
+        clock.lap("images")
+        self.last_counts.update(peaks=int(on_table.size), images=int(ok.sum()), cut=int(images.cut.sum()))
         return images
 
     def type_estimates(self, images: ParticleImages) -> TypeEstimates:
