@@ -8,7 +8,7 @@ from etc_synthetic import particles_in_view, small_setup
 from plen_locate.etc.detection import bandpass, find_peaks
 from plen_locate.refocus.correlation import _QUADRATIC_FIT, correlate_candidates, mutual_best
 from plen_locate.refocus.kernels import correlate_pairs_kernel
-from plen_locate.refocus.raw_depth import RawDepthEstimator
+from plen_locate.refocus.raw_depth import RawDepthEstimator, image_depths
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +56,13 @@ def test_correlation_kernel_equals_numpy_reference(crowded_scene):
                 for links in (reference, compiled)]
     np.testing.assert_array_equal(accepted[0].first, accepted[1].first)
     np.testing.assert_array_equal(accepted[0].second, accepted[1].second)
+    # the per-image depth vote over the accepted links, with the agreement strict enough to drop some
+    for agreement, min_links in ((0.1, 1), (0.01, 2)):
+        voted = [image_depths(accepted[1], len(peaks), agreement, min_links, compiled=flag) for flag in (False, True)]
+        assert np.isfinite(voted[0].virtual_depth).sum() > 300 and np.isnan(voted[0].virtual_depth).sum() > 300
+        np.testing.assert_allclose(voted[1].virtual_depth, voted[0].virtual_depth, rtol=1e-12)
+        np.testing.assert_array_equal(voted[1].n_links, voted[0].n_links)
+        np.testing.assert_allclose(voted[1].confidence, voted[0].confidence, rtol=1e-12)
 
 
 def test_correlation_kernel_rejects_windows_off_the_sensor():

@@ -348,6 +348,69 @@ def render_kernel(image, width, height, starts, members_x, members_y, base_x, ba
     return count
 
 
+@njit(cache=True, nogil=True)
+def image_depths_kernel(first, second, virtual_depth, correlation, n_images, agreement, min_links, out_depth,
+                        out_n_links, out_confidence):
+    """`raw_depth.image_depths`: each image's mean link depth within ``agreement`` of their median.
+
+    ``first, second`` (L,) the links' images, ``virtual_depth, correlation`` (L,) their depth
+    and score. Each image's links are taken in the reference's order (the links as first
+    images, then as second ones), sorted stably by depth; outputs (n_images,) written in
+    place: depth (NaN where fewer than ``min_links`` agree), links used (0 there) and their
+    mean correlation (0 there).
+    """
+    count = np.zeros(n_images + 1, np.int64)
+    for l in range(first.size):
+        count[first[l] + 1] += 1
+        count[second[l] + 1] += 1
+    for i in range(n_images):
+        count[i + 1] += count[i]
+    fill = count[:n_images].copy()
+    v = np.empty(2 * first.size, np.float64)
+    score = np.empty(2 * first.size, np.float64)
+    for side in range(2):
+        images = first if side == 0 else second
+        for l in range(first.size):
+            k = fill[images[l]]
+            v[k] = virtual_depth[l]
+            score[k] = correlation[l]
+            fill[images[l]] = k + 1
+    needed = max(1, min_links)
+    for i in range(n_images):
+        lo = count[i]
+        hi = count[i + 1]
+        # stable insertion sort of the image's few links by depth
+        for k in range(lo + 1, hi):
+            key_v = v[k]
+            key_s = score[k]
+            q = k - 1
+            while q >= lo and v[q] > key_v:
+                v[q + 1] = v[q]
+                score[q + 1] = score[q]
+                q -= 1
+            v[q + 1] = key_v
+            score[q + 1] = key_s
+        out_depth[i] = np.nan
+        out_n_links[i] = 0
+        out_confidence[i] = 0.0
+        n = hi - lo
+        if n == 0:
+            continue
+        median = 0.5 * (v[lo + (n - 1) // 2] + v[lo + n // 2])
+        used = 0
+        total = 0.0
+        score_total = 0.0
+        for k in range(lo, hi):
+            if abs(v[k] - median) <= agreement * median:
+                used += 1
+                total += v[k]
+                score_total += score[k]
+        if used >= needed:
+            out_depth[i] = total / used
+            out_n_links[i] = used
+            out_confidence[i] = score_total / used
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the estimator uses."""
     width = height = 16
@@ -362,5 +425,7 @@ def warm_up() -> None:
     f32 = np.zeros(1, np.float32)
     depth_discs_kernel(one, one, f32, f32, np.zeros(1, np.int8), zero, zero, width, height, flat, flat.copy(),
                        np.zeros(1, np.int64))
+    f64 = np.ones(1)
+    image_depths_kernel(zero, zero, f64, f64, 1, 0.1, 1, f64.copy(), zero.copy(), f64.copy())
     render_kernel(image.reshape(height, width), width, height, np.array([0, 1], np.int64), f32 + 8, f32 + 8, one,
                   one, f32 + 1, zero, zero, 5.0, 6.0, image.copy(), np.zeros(1, np.int64))

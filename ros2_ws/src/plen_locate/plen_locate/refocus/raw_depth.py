@@ -35,7 +35,7 @@ from plen_locate.refocus.association import disc_offsets
 from plen_locate.refocus.config import RAW_REFOCUS_CONFIG, RawDepthConfig, RefocusConfig
 from plen_locate.refocus.correlation import (CorrelationLinks, PatchCorrelator, correlate_candidates,
                                              lens_type_map, mutual_best)
-from plen_locate.refocus.kernels import depth_discs_kernel, render_kernel, warm_up
+from plen_locate.refocus.kernels import depth_discs_kernel, image_depths_kernel, render_kernel, warm_up
 
 __all__ = ["ImageDepths", "LinkGroups", "RawDepthEstimator", "RawRefocusLocator", "RefocusInputs", "image_depths",
            "link_groups"]
@@ -80,8 +80,20 @@ class ImageDepths:
     confidence: np.ndarray
 
 
-def image_depths(links: CorrelationLinks, n_images: int, agreement: float, min_links: int) -> ImageDepths:
-    """Per-image depth: mean of the image's links within ``agreement`` (relative) of their median."""
+def image_depths(links: CorrelationLinks, n_images: int, agreement: float, min_links: int,
+                 compiled: bool = True) -> ImageDepths:
+    """Per-image depth: mean of the image's links within ``agreement`` (relative) of their median.
+
+    ``compiled``: one pass of `plen_locate.refocus.kernels.image_depths_kernel`; False: the
+    numpy formulation (sorts and bincounts), its reference.
+    """
+    if compiled:
+        depth = np.empty(n_images)
+        n_links = np.empty(n_images, dtype=np.int64)
+        confidence = np.empty(n_images)
+        image_depths_kernel(links.first, links.second, links.virtual_depth, links.correlation, int(n_images),
+                            float(agreement), int(min_links), depth, n_links, confidence)
+        return ImageDepths(depth, n_links, confidence)
     v_link = links.virtual_depth
     image = np.concatenate([links.first, links.second])
     v = np.concatenate([v_link, v_link])
@@ -126,7 +138,7 @@ class RawDepthEstimator:
         wrote (saves the page faults of ~100 MB of fresh memory per frame); the returned
         `RefocusInputs` are then valid only until the next `estimate` call.
     compiled : bool
-        Correlate, write the depth discs and render with the compiled loops of
+        Correlate, vote the images' depths, write the depth discs and render with the compiled loops of
         `plen_locate.refocus.kernels` (compiled, or loaded from their cache, here); False: the
         numpy formulations, the references the tests compare the kernels with.
 
@@ -220,7 +232,8 @@ class RawDepthEstimator:
                             cfg.virtual_depth_min, cfg.virtual_depth_max, cfg.min_sharpness)
         lap("correlation")
         centres = self.graph.centres_px[lens]
-        groups = link_groups(links, xy, centres, cfg.link_agreement, cfg.position_tolerance_px, cfg.min_views)
+        groups = link_groups(links, xy, centres, cfg.link_agreement, cfg.position_tolerance_px, cfg.min_views,
+                             self.compiled)
         group_xy = _group_virtual_points(groups, xy, centres)
         lap("groups")
         group_types = self.graph.types[lens[groups.first_image]]
@@ -389,7 +402,7 @@ class LinkGroups:
 
 
 def link_groups(links: CorrelationLinks, xy_px: np.ndarray, centres_px: np.ndarray, agreement: float,
-                position_tolerance_px: float, min_views: int) -> LinkGroups:
+                position_tolerance_px: float, min_views: int, compiled: bool = True) -> LinkGroups:
     """Join particle images through the links that agree with both of their images.
 
     Each image's depth v_i is first voted by its own links (`image_depths`) and gives the image's
@@ -409,6 +422,8 @@ def link_groups(links: CorrelationLinks, xy_px: np.ndarray, centres_px: np.ndarr
         Centre of each image's micro-lens.
     agreement, position_tolerance_px : float
     min_views : int
+    compiled : bool
+        Passed to `image_depths`.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -418,7 +433,7 @@ def link_groups(links: CorrelationLinks, xy_px: np.ndarray, centres_px: np.ndarr
                        np.zeros(0, np.int64), np.zeros(0, np.int64), 0)
     if len(links) == 0:
         return empty
-    depths = image_depths(links, n_images, agreement, 1)
+    depths = image_depths(links, n_images, agreement, 1, compiled)
     v_image = depths.virtual_depth
     with np.errstate(invalid="ignore"):
         points = centres_px + v_image[:, None] * (xy_px - centres_px)
