@@ -34,7 +34,7 @@ from plen_locate.etc import STAGES, EtcConfig, EtcLocator  # noqa: E402
 TWO_D_STAGES = ("frame", "images")
 #: what each stage of `EtcLocator.last_timing_ms` covers
 STAGE_LABELS = {"frame": "frame pass (white, band-pass, peaks, lens, centroids)",
-                "images": "centroid window choice, micro-image checks"}
+                "images": "micro-image checks of the centroids"}
 
 
 def main(argv=None):

@@ -521,7 +521,8 @@ def _add_run(target, run, position, n):
 @njit(cache=True, nogil=True, fastmath=True)
 def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_threshold, peak_half_width_px, edge_px,
                  out, peaks, pixel_lens, centres_x, centres_y, dx, dy, windows, radius_px, refine_iterations,
-                 use_aperture, aperture_radius_px, out_lens, out_x, out_y, out_mass, out_size, out_cut, out_kept):
+                 use_aperture, aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded, out_x, out_y,
+                 out_mass, out_size, out_cut, out_kept):
     """White correction, eq. (13) band-pass and peak detection in one pass over the frame.
 
     ``corrected = raw * gain - offset`` (`detection.WhiteCorrection`), ``out = corrected -
@@ -544,7 +545,10 @@ def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_thresho
     from the finished frame later missed the cache for most peaks): ``out_lens[k]`` is the lens
     owning the peak pixel in ``pixel_lens`` (-1: none, no centroid), the other outputs are
     (W, capacity) like `centroid_kernel`'s, with ``rel`` = peak pixel minus that lens's centre
-    (``centres_x/centres_y``). ``windows`` with no rows: peaks only.
+    (``centres_x/centres_y``). ``windows`` with no rows: peaks only. With two windows and
+    ``crowded_tolerance_px`` > 0, a peak whose second (smaller) window's centroid lies farther
+    than that from the first's is crowded (``out_crowded``): a neighbouring image pulls the large
+    window, so row 0 of the outputs then holds the small window's results too.
     """
     height, width = raw.shape
     w = half_width_px
@@ -669,31 +673,43 @@ def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_thresho
         # rows up to y are final: the peaks whose window ends at or above row y
         while centroided < min(n_peaks, capacity) and peaks[centroided, 1] + reach <= y:
             _centroid_of_peak(flat, width, centroided, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2,
-                              windows, radius_px, refine_iterations, use_aperture, aperture_radius_px, values,
-                              weights, coverage, out_lens, out_x, out_y, out_mass, out_size, out_cut, out_kept)
+                              windows, radius_px, refine_iterations, use_aperture, aperture_radius_px,
+                              crowded_tolerance_px, values, weights, coverage, out_lens, out_crowded, out_x, out_y,
+                              out_mass, out_size, out_cut, out_kept)
             centroided += 1
     while centroided < min(n_peaks, capacity):
         _centroid_of_peak(flat, width, centroided, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2,
-                          windows, radius_px, refine_iterations, use_aperture, aperture_radius_px, values,
-                          weights, coverage, out_lens, out_x, out_y, out_mass, out_size, out_cut, out_kept)
+                          windows, radius_px, refine_iterations, use_aperture, aperture_radius_px,
+                          crowded_tolerance_px, values, weights, coverage, out_lens, out_crowded, out_x, out_y,
+                          out_mass, out_size, out_cut, out_kept)
         centroided += 1
     return n_peaks
 
 
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _centroid_of_peak(flat, width, k, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2, windows, radius_px,
-                      refine_iterations, use_aperture, aperture_radius_px, values, weights, coverage, out_lens,
-                      out_x, out_y, out_mass, out_size, out_cut, out_kept):
+                      refine_iterations, use_aperture, aperture_radius_px, crowded_tolerance_px, values, weights,
+                      coverage, out_lens, out_crowded, out_x, out_y, out_mass, out_size, out_cut, out_kept):
     """`frame_kernel`'s centroids of peak ``k`` (in the lens that owns its pixel, if any)."""
     x0 = peaks[k, 0]
     y0 = peaks[k, 1]
     lens = pixel_lens[y0, x0]
     out_lens[k] = lens
+    out_crowded[k] = False
     if lens < 0:
         return
     _peak_centroids(flat, width, k, x0, y0, x0 - centres_x[lens], y0 - centres_y[lens], dx, dy, step, r2,
                     windows, radius_px, refine_iterations, use_aperture, aperture_radius_px, values, weights,
                     coverage, out_x, out_y, out_mass, out_size, out_cut, out_kept)
+    if windows.shape[0] > 1 and crowded_tolerance_px > 0 \
+            and math.hypot(out_x[1, k] - out_x[0, k], out_y[1, k] - out_y[0, k]) > crowded_tolerance_px:
+        out_crowded[k] = True
+        out_x[0, k] = out_x[1, k]
+        out_y[0, k] = out_y[1, k]
+        out_mass[0, k] = out_mass[1, k]
+        out_size[0, k] = out_size[1, k]
+        out_cut[0, k] = out_cut[1, k]
+        out_kept[0, k] = out_kept[1, k]
 
 
 def warm_up() -> None:
@@ -727,8 +743,8 @@ def warm_up() -> None:
         plane = np.zeros((16, 16), np.float32)
         frame_kernel(raw, plane, plane, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), np.empty((4, 2), np.int64),
                      np.zeros((16, 16), np.int32), one_f, one_f, dx, dx, np.ones((1, 2, 2)), np.ones(1), 1, True,
-                     5.0, np.empty(4, np.int64), *(np.empty((1, 4)) for _ in range(4)), np.empty((1, 4), np.bool_),
-                     np.empty((1, 4)))
+                     5.0, 0.2, np.empty(4, np.int64), np.empty(4, np.bool_), *(np.empty((1, 4)) for _ in range(4)),
+                     np.empty((1, 4), np.bool_), np.empty((1, 4)))
     lens = np.zeros(1, np.int64)
     epipolar_kernel(one_f, one_f, lens, lens, lens, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
                     np.ones(3), np.ones(3), 0.5, 2.0, 12.0, np.full((1, 6), -1, np.int64),

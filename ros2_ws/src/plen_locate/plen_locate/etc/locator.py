@@ -24,8 +24,8 @@ from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
 
 #: names of the stages in `EtcLocator.last_timing_ms`, in pipeline order: "frame" is the one
 #: compiled pass over the frame (`kernels.frame_kernel`: white correction, band-pass, peaks,
-#: lens of each peak and its centroids), "images" the choice between the two centroid windows
-#: and the micro-image checks of each particle image
+#: lens of each peak, its centroids and the choice between the two centroid windows), "images"
+#: the micro-image checks of each centroid
 STAGES = ("frame", "images", "grouping", "triangulation", "merge")
 
 #: mean particle-image intensity (fraction of the white level x px, `ParticleImages.mass`) from
@@ -158,6 +158,7 @@ class EtcLocator:
         n_windows = len(self.windows.windows)
         self._peaks = np.empty((capacity, 2), dtype=np.int64)
         self._peak_lens = np.empty(capacity, dtype=np.int64)
+        self._peak_crowded = np.empty(capacity, dtype=bool)
         self._peak_centroids = [np.empty((n_windows, capacity)) for _ in range(5)]
         self._peak_cut = np.empty((n_windows, capacity), dtype=bool)
 
@@ -182,6 +183,7 @@ class EtcLocator:
         correction = self._correction(frame.dtype)
         windows = self.windows
         symmetric = cfg.border_mode is BorderMode.SYMMETRIC
+        crowded_tolerance_px = float(cfg.crowded_tolerance_px) if self.inner_window is not None else 0.0
         while True:
             x, y, mass, size, kept = self._peak_centroids
             n_peaks = frame_kernel(np.ascontiguousarray(frame), correction.gain, correction.offset,
@@ -190,37 +192,33 @@ class EtcLocator:
                                    self._filtered, self._peaks, self.pixel_lens, self._centres_x, self._centres_y,
                                    windows.dx, windows.dy, windows.table, windows.radius_px,
                                    windows.refine_iterations, symmetric, self.usable_radius_px if symmetric else 0.0,
-                                   self._peak_lens, x, y, mass, size, self._peak_cut, kept)
+                                   crowded_tolerance_px, self._peak_lens, self._peak_crowded, x, y, mass, size,
+                                   self._peak_cut, kept)
             if n_peaks <= self._peaks.shape[0]:
                 break
             self._allocate_peaks(2 * n_peaks)
         clock.lap("frame")
+        # row 0 holds the chosen window's centroid (the small one where the peak is crowded)
+        x, y, mass, kept, cut = x[0, :n_peaks], y[0, :n_peaks], mass[0, :n_peaks], kept[0, :n_peaks], \
+            self._peak_cut[0, :n_peaks]
         # peaks lie where the gain is positive, i.e. inside a micro-image: its lens owns the pixel
         lens = self._peak_lens[:n_peaks]
-        on_table = np.flatnonzero(lens >= 0)
-        lens = lens[on_table]
-        per_window = windows.centroids(*(a[:, on_table] for a in (x, y, mass, size, self._peak_cut, kept)))
-        centroids = per_window[0]
-        if self.inner_window is not None:
-            # a neighbouring particle image inside the window pulls the centroid: where the small
-            # window's centroid disagrees with the full one, the small one is the better estimate
-            inner = per_window[1]
-            crowded = np.hypot(*(inner.xy_px - centroids.xy_px).T) > cfg.crowded_tolerance_px
-            centroids = centroids.replace_rows(crowded, inner)
-            self.last_counts["crowded"] = int(crowded.sum())
-        offset = centroids.xy_px - self.graph.centres_px[lens]
-        distance = np.hypot(offset[:, 0], offset[:, 1])
-        ok = (distance <= self.usable_radius_px) & (centroids.mass > 0)
+        on_table = lens >= 0
+        centres = self.graph.centres_px[np.where(on_table, lens, 0)]
+        distance = np.hypot(x - centres[:, 0], y - centres[:, 1])
+        ok = on_table & (distance <= self.usable_radius_px) & (mass > 0)
         if symmetric:
-            cut = centroids.cut
-            ok &= centroids.kept_fraction >= cfg.border_min_kept_fraction
+            ok &= kept >= cfg.border_min_kept_fraction
         else:
             cut = distance + cfg.particle_radius_px > self.usable_radius_px
         if cfg.border_mode is BorderMode.REJECT:
             ok &= ~cut
-        images = ParticleImages(centroids.xy_px[ok], centroids.mass[ok], lens[ok], cut[ok])
+        if self.inner_window is not None:
+            self.last_counts["crowded"] = int(np.count_nonzero(self._peak_crowded[:n_peaks] & on_table))
+        images = ParticleImages(np.column_stack([x[ok], y[ok]]), mass[ok], lens[ok], cut[ok])
         clock.lap("images")
-        self.last_counts.update(peaks=int(on_table.size), images=int(ok.sum()), cut=int(images.cut.sum()))
+        self.last_counts.update(peaks=int(np.count_nonzero(on_table)), images=int(ok.sum()),
+                                cut=int(images.cut.sum()))
         return images
 
     def type_estimates(self, images: ParticleImages) -> TypeEstimates:
