@@ -83,6 +83,8 @@ _DESCRIPTIONS = {
     "merge_virtual_depth": "Depth half-axis of the same-particle ellipsoid in virtual depth (without metric).",
     "unconfirmed_min_support": "Least support of an estimate that no other lens type confirms.",
     "unconfirmed_max_residual_px": "Largest RMS residual of an estimate that no other lens type confirms, px.",
+    "unconfirmed_bright_intensity": "Mean particle-image intensity from which an unconfirmed estimate is bright.",
+    "unconfirmed_bright_residual_factor": "Factor on unconfirmed_max_residual_px for bright unconfirmed estimates.",
 }
 _CHOICES = {"border_mode": tuple(m.value for m in BorderMode), "best_estimate": tuple(m.value for m in BestEstimate)}
 

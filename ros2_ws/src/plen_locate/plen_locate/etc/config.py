@@ -134,8 +134,17 @@ class EtcConfig:
     unconfirmed_min_support, unconfirmed_max_residual_px : float
         An estimate that no other lens type confirms (no estimate of another type within the
         merge ellipsoid) is kept only with at least this support and at most this RMS residual
-        (bright ones: see `plen_locate.etc.locator.UNCONFIRMED_BRIGHT_INTENSITY`). 0.4 and 0.1 px:
-        located (seen) 0.896 -> 0.905, ghosts 0.015 -> 0.017 at 1000 particles/frame.
+        (bright ones: ``unconfirmed_bright_residual_factor`` times it). 0.4 and 0.1 px: located
+        (seen) 0.896 -> 0.905, ghosts 0.015 -> 0.017 at 1000 particles/frame.
+    unconfirmed_bright_intensity : float
+        Mean particle-image intensity (fraction of the white level x px, `ParticleImages.mass`)
+        from which an unconfirmed estimate counts as bright: a focused particle's images are
+        seldom blends of faint defocused ones, which is what most unconfirmed ghosts are. On
+        the synthetic R5 at 1000 particles/frame the unconfirmed estimates with residuals of
+        0.09-0.2 px are real in 190 of 198 cases above 1.0, in 164 of 263 below (6 frames,
+        bench_etc_accuracy's camera).
+    unconfirmed_bright_residual_factor : float
+        Factor on ``unconfirmed_max_residual_px`` for bright unconfirmed estimates (1: none).
     """
 
     bit_depth: int = 0
@@ -175,6 +184,8 @@ class EtcConfig:
     merge_virtual_depth: float = 1.0
     unconfirmed_min_support: float = 0.4
     unconfirmed_max_residual_px: float = 0.1
+    unconfirmed_bright_intensity: float = 1.0
+    unconfirmed_bright_residual_factor: float = 2.2
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "border_mode", BorderMode(self.border_mode))
@@ -241,6 +252,8 @@ CONFIG_RANGES: dict[str, tuple[float, float]] = {
     "merge_virtual_depth": (0.0, 100.0),
     "unconfirmed_min_support": (0.0, 1.0),
     "unconfirmed_max_residual_px": (0.0, 10.0),
+    "unconfirmed_bright_intensity": (0.0, 1000.0),
+    "unconfirmed_bright_residual_factor": (1.0, 100.0),
 }
 
 

@@ -28,14 +28,6 @@ from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
 #: the micro-image checks of each centroid
 STAGES = ("frame", "images", "grouping", "triangulation", "merge")
 
-#: mean particle-image intensity (fraction of the white level x px, `ParticleImages.mass`) from
-#: which an unconfirmed estimate counts as bright; on the synthetic R5 at 1000 particles/frame the
-#: unconfirmed estimates with residuals of 0.09-0.2 px are real in 190 of 198 cases above it,
-#: in 164 of 263 below (6 frames, bench_etc_accuracy's camera)
-UNCONFIRMED_BRIGHT_INTENSITY = 1.0
-#: factor on ``unconfirmed_max_residual_px`` for bright unconfirmed estimates
-UNCONFIRMED_BRIGHT_RESIDUAL_FACTOR = 2.2
-
 
 @dataclass(frozen=True)
 class ParticleImages:
@@ -307,9 +299,9 @@ class EtcLocator:
         Estimates of one lens type that no other type confirms (clusters of one) are kept only
         when their support and residual pass the stricter ``unconfirmed_*`` limits: chance
         alignments of unrelated particle images are seldom consistent in two lens types. Bright
-        ones (mean particle-image intensity at least `UNCONFIRMED_BRIGHT_INTENSITY`) may have
-        `UNCONFIRMED_BRIGHT_RESIDUAL_FACTOR` times the residual: a focused particle's images are
-        seldom blends of faint defocused ones, which is what most unconfirmed ghosts are.
+        ones (mean particle-image intensity at least ``unconfirmed_bright_intensity``) may have
+        ``unconfirmed_bright_residual_factor`` times the residual: a focused particle's images
+        are seldom blends of faint defocused ones, which is what most unconfirmed ghosts are.
         """
         cfg = self.config
         n = len(estimates)
@@ -321,8 +313,8 @@ class EtcLocator:
             position = np.column_stack([estimates.xy_px, estimates.virtual_depth])
             clusters = cluster_estimates(position, estimates.lens_type, cfg.merge_xy_px, cfg.merge_virtual_depth)
         alone = np.bincount(clusters.label, minlength=clusters.n_clusters)[clusters.label] == 1
-        bright = estimates.intensity >= UNCONFIRMED_BRIGHT_INTENSITY
-        residual_limit = cfg.unconfirmed_max_residual_px * np.where(bright, UNCONFIRMED_BRIGHT_RESIDUAL_FACTOR, 1.0)
+        bright = estimates.intensity >= cfg.unconfirmed_bright_intensity
+        residual_limit = cfg.unconfirmed_max_residual_px * np.where(bright, cfg.unconfirmed_bright_residual_factor, 1.0)
         doubtful = alone & ((estimates.support < cfg.unconfirmed_min_support)
                             | (estimates.residual_px > residual_limit))
         if doubtful.any():
