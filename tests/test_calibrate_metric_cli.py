@@ -25,6 +25,7 @@ def session(tmp_path_factory):
     camera = SyntheticCamera.from_preset(PRESET)
     rng = np.random.default_rng(17)
     cv2.imwrite(str(root / "white.png"), camera.render_white(rng))
+    cv2.imwrite(str(root / "white_2.png"), camera.render_white(rng))
     targets = []
     for k, (rotation, translation) in enumerate(plan_target_poses(preset.volume_mm, 8, 30.0, rng)):
         path = root / f"target_{k}.png"
@@ -55,7 +56,9 @@ def test_calibrates_from_rendered_targets_skipping_bad_ones(session, tmp_path, c
     output = tmp_path / "calibrated.yaml"
     targets = [session["bad"][0], *session["targets"][:4], session["bad"][1], *session["targets"][4:],
                session["bad"][2]]
-    rc = main(_args(session, output, targets))
+    args = _args(session, output, targets)
+    args.insert(4, str(session["root"] / "white_2.png"))  # two white images, averaged
+    rc = main(args)
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     corrupt, blank, few = (str(p) for p in session["bad"])
@@ -69,13 +72,14 @@ def test_calibrates_from_rendered_targets_skipping_bad_ones(session, tmp_path, c
     assert calibration.extra["provenance"] == "calibrate_mla test"
     truth, fitted = session["truth"], calibration.metric
     assert fitted.focus_distance_mm == pytest.approx(truth.focus_distance_mm, rel=0.002)
-    # types 1 and 2 see the dots over the whole depth; type 0 (focused near v = 2) only at v < 5, where the
-    # ETC's v is biased by about +1 % near v = 3: B0 = (z' - B_L) / (v - 2) takes that bias 1 / (v - 2) fold
-    np.testing.assert_allclose(fitted.mla_sensor_distance_mm[1:], truth.mla_sensor_distance_mm[1:], rtol=0.01)
-    assert fitted.mla_sensor_distance_mm[0] == pytest.approx(truth.mla_sensor_distance_mm[0], rel=0.1)
+    # type 0 (focused near v = 2) sees the dots only at v = 3-4, where B0 = (z' - B_L) / (v - 2) takes any
+    # error of v 1 / (v - 2) fold; views near the micro-image rim (centroids pulled inwards) are left out
+    np.testing.assert_allclose(fitted.mla_sensor_distance_mm, truth.mla_sensor_distance_mm, rtol=0.01)
 
     report = calibration.extra["metric_report"]
     assert report["targets_used"] == 8
+    assert report["white"] == [str(session["root"] / n) for n in ("white.png", "white_2.png")]
+    assert report["rim_margin_px"] == pytest.approx(3.5)
     assert [s["source"] for s in report["skipped"]] == [corrupt, blank, few]
     assert all(s["reason"].startswith(s["source"] + ": ") for s in report["skipped"])
     assert report["parameters"]["focus_distance_mm"]["standard_error"] > 0
@@ -124,6 +128,15 @@ def test_bad_calibration_and_white_are_named(session, tmp_path, capsys):
     args[3] = str(session["bad"][0])
     assert main(args) == 2
     assert f"{session['bad'][0]}: not a readable" in capsys.readouterr().err
+    small = tmp_path / "small_white.png"
+    cv2.imwrite(str(small), np.zeros((480, 640), np.uint8))
+    args = _args(session, tmp_path / "o.yaml", session["targets"][:3])
+    args.insert(4, str(small))
+    assert main(args) == 2
+    assert f"{small}: white image is 640x480 px" in capsys.readouterr().err
+    args = _args(session, tmp_path / "o.yaml", session["targets"][:3]) + ["--rim-margin-px", "12"]
+    assert main(args) == 2
+    assert "--rim-margin-px: rim margin 12.0 px must be in [0, 11.05) px" in capsys.readouterr().err
 
 
 def test_executable_is_installed():

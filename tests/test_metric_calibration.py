@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from plen_locate.camera import MetricModel
-from plen_locate.metric_calibration import (INTRINSIC_NAMES, FitOptions, TargetError, TargetPoints,
-                                            calibrate_metric, estimate_start_model, index_dot_grid, index_target,
-                                            plan_target_poses, plot_detected_vs_model, plot_residual_histograms,
-                                            simulate_target_points)
+from plen_locate.metric_calibration import (DOT_CENTROID_RADIUS_PX, INTRINSIC_NAMES, FitOptions, TargetError,
+                                            TargetPoints, calibrate_metric, dot_target_etc_config,
+                                            estimate_start_model, index_dot_grid, index_target, plan_target_poses,
+                                            plot_detected_vs_model, plot_residual_histograms, simulate_target_points)
 from plen_locate.presets import get_preset
 
 SPACING_MM = {"macro_f2.4": 5.927, "micro_f26": 0.677}
@@ -215,3 +215,47 @@ def test_fixed_parameters_and_coverage_warnings(tmp_path):
         FitOptions(fixed=("T_L",))
     with pytest.raises(ValueError, match="need at least 2"):
         calibrate_metric(targets[:1], 5.927, 85.0, preset.calibration.sensor)
+
+
+def test_dot_target_config_uses_only_views_away_from_the_rim():
+    config = dot_target_etc_config(11.05)
+    assert config.best_estimate.value == "none" and config.centroid_radius_px == DOT_CENTROID_RADIUS_PX
+    assert config.completion and config.completion_radius_px == pytest.approx(11.05 - DOT_CENTROID_RADIUS_PX)
+    assert dot_target_etc_config(11.05, 2.0).completion_radius_px == pytest.approx(9.05)
+    wide = dot_target_etc_config(11.05, centroid_radius_px=4.0, min_views=3)
+    assert wide.completion_radius_px == pytest.approx(7.05) and wide.min_views == 3
+    with pytest.raises(ValueError, match=r"rim margin 11.05 px must be in \[0, 11.05\) px"):
+        dot_target_etc_config(11.05, 11.05)
+
+
+def test_dot_target_locator_measures_unbiased_virtual_depths():
+    """Rendered f/2.4 targets at the far end of the volume, where lens type 0 sees the dots at v = 3-4 with
+    only 2-4 views each, most of them cut by the micro-image rim: the located dots' v against the truth."""
+    from scipy.spatial import cKDTree
+
+    from plen_locate.calibration import Calibration
+    from plen_locate.etc import EtcLocator
+    from plen_locate.synth.render import Pose, SyntheticCamera
+
+    preset = get_preset("macro_f2.4")
+    camera = SyntheticCamera.from_preset("macro_f2.4")
+    rng = np.random.default_rng(21)
+    white = np.mean([camera.render_white(rng) for _ in range(4)], axis=0).astype(np.float32)
+    microlens = preset.calibration.microlens
+    locator = EtcLocator(Calibration(preset.calibration.sensor, microlens), white,
+                         dot_target_etc_config(microlens.radius_px))
+    errors = {t: [] for t in range(3)}
+    for rotation, translation in plan_target_poses(preset.volume_mm, 8, 30.0, rng)[:3]:
+        target = camera.render_dot_target(Pose(rotation, translation), 5.927, 5.927 / 20, rng, grid_shape=(13, 13))
+        table = locator.locate(target.image)
+        for t in range(3):
+            rows = table[table["lens_type"] == t]
+            distance, index = cKDTree(np.column_stack([target.truth.x_px[:, t], target.truth.y_px[:, t]])).query(
+                np.column_stack([rows["x_px"], rows["y_px"]]))
+            ok = distance < 1.0
+            errors[t].append(rows["virtual_depth"][ok] / target.truth.virtual_depth[index[ok], t] - 1.0)
+    for t in range(3):
+        e = np.concatenate(errors[t])
+        assert e.size >= 20, (t, e.size)
+        # the ETC defaults give type 0 here +1.7..+3 % (cut views); B0 needs a few 0.1 % at v = 3
+        assert abs(np.median(e)) < 0.002 and np.percentile(np.abs(e), 90) < 0.01, (t, np.median(e))

@@ -3,7 +3,8 @@
     calibrate_metric --calibration camera.yaml --white white.png --spacing-mm 5.927 \\
         --focal-length-mm 85 target_*.png -o camera.yaml
 
-Each target image is located with the ETC core (per lens type, image space), its dots are
+Each target image is located with the ETC core (per lens type, image space, each dot's
+virtual depth from its views away from the micro-image rim: `dot_target_etc_config`), its dots are
 indexed on the grid and the model is fitted (`plen_locate.metric_calibration`).  The metric
 section and a ``metric_report`` key (parameters with standard errors, 95 % residual
 intervals per image and overall, warnings, skipped images) are written into the output
@@ -23,8 +24,8 @@ from pathlib import Path
 
 from .calibration import Calibration, CalibrationError, load_calibration, save_calibration, update_calibration
 from .metric_calibration import (INTRINSIC_NAMES, LOSSES, METHODS, RESIDUALS, FitOptions, IndexedTarget, TargetError,
-                                 TargetPoints, calibrate_metric, index_target, plot_detected_vs_model,
-                                 plot_residual_histograms)
+                                 TargetPoints, DOT_CENTROID_RADIUS_PX, calibrate_metric, dot_target_etc_config,
+                                 index_target, plot_detected_vs_model, plot_residual_histograms)
 
 def expand_targets(names: list[str]) -> list[Path]:
     """Target files in the order given; a directory stands for its PNG/TIFF files in natural order."""
@@ -46,7 +47,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help="raw target images (PNG/TIFF, one channel, 8/16 bit) or directories of them; "
                              "at least 8 poses covering the volume are recommended")
     parser.add_argument("--calibration", required=True, help="calibration file with the microlens section")
-    parser.add_argument("--white", required=True, help="white (flat-field) image of the same set-up")
+    parser.add_argument("--white", required=True, nargs="+", metavar="WHITE",
+                        help="white (flat-field) image(s) of the same set-up; several are averaged (recommended: "
+                             "a single 8-bit white's noise biases the dots' virtual depths by ~0.1 %%)")
+    parser.add_argument("--rim-margin-px", type=float,
+                        help="views of a dot closer than this to the micro-image rim are not used for its "
+                             "virtual depth (default: the centroid window radius, "
+                             f"{DOT_CENTROID_RADIUS_PX} px; see metric_calibration.dot_target_etc_config)")
     parser.add_argument("--spacing-mm", type=float, required=True, help="dot spacing of the target (mm)")
     parser.add_argument("--focal-length-mm", type=float, required=True, help="main lens focal length f_L (mm)")
     parser.add_argument("-o", "--output", required=True,
@@ -87,6 +94,25 @@ def _fail(message: str) -> int:
     return 2
 
 
+def average_white(paths: list[str]):
+    """Mean of the white images (float32 [row=y, col=x]); ValueError naming a bad or mismatched file."""
+    import numpy as np
+
+    from plen_locate.sources import read_image_file
+
+    first = read_image_file(paths[0])
+    if len(paths) == 1:
+        return first
+    total = np.asarray(first, dtype=np.float64).copy()
+    for path in paths[1:]:
+        image = read_image_file(path)
+        if image.shape != first.shape:
+            raise ValueError(f"{path}: white image is {image.shape[1]}x{image.shape[0]} px, {paths[0]} "
+                             f"{first.shape[1]}x{first.shape[0]} px")
+        total += image
+    return (total / len(paths)).astype(np.float32)
+
+
 def locate_targets(locator, paths: list[Path], min_dots: int) -> tuple[list[IndexedTarget], list[dict]]:
     """Locate and index every target image; the unusable ones are reported, not raised."""
     from plen_locate.sources import read_image_file
@@ -112,9 +138,7 @@ def locate_targets(locator, paths: list[Path], min_dots: int) -> tuple[list[Inde
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from plen_locate.sources import read_image_file
-
-    from .etc import BestEstimate, EtcConfig, EtcLocator
+    from .etc import EtcLocator
 
     try:
         calibration = load_calibration(args.calibration)
@@ -138,15 +162,18 @@ def main(argv: list[str] | None = None) -> int:
             return _fail(f"{args.calibration}: --start calibration needs a metric section")
         start = calibration.metric
     try:
-        white = read_image_file(args.white)
+        white = average_white(args.white)
     except (ValueError, OSError) as error:
         return _fail(str(error))
     try:
-        # per-type estimates, unmerged: each lens type measures its own virtual depth
-        locator = EtcLocator(Calibration(calibration.sensor, calibration.microlens), white,
-                             EtcConfig(best_estimate=BestEstimate.NONE))
+        config = dot_target_etc_config(calibration.microlens.radius_px, args.rim_margin_px)
     except ValueError as error:
-        return _fail(f"{args.white}: {error}")
+        return _fail(f"--rim-margin-px: {error}")
+    try:
+        # per-type estimates, unmerged: each lens type measures its own virtual depth
+        locator = EtcLocator(Calibration(calibration.sensor, calibration.microlens), white, config)
+    except ValueError as error:
+        return _fail(f"{', '.join(args.white)}: {error}")
 
     try:
         paths = expand_targets(args.targets)
@@ -176,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         plots = [str(histogram), str(views)]
     report = result.report()
     report.update(skipped=skipped, plots=plots, created_utc=datetime.datetime.now(datetime.timezone.utc)
-                  .isoformat(timespec="seconds"), white=str(args.white))
+                  .isoformat(timespec="seconds"), white=args.white[0] if len(args.white) == 1 else list(args.white),
+                  rim_margin_px=float(locator.usable_radius_px - locator.config.completion_radius_px))
     try:
         if output.exists() and output.resolve() == Path(args.calibration).resolve():
             update_calibration(output, metric=result.model, extra={"metric_report": report})

@@ -68,6 +68,7 @@ from .camera import N_LENS_TYPES, MetricModel
 from .design import design_for_image_distance
 
 __all__ = [
+    "DOT_CENTROID_RADIUS_PX",
     "INTRINSIC_NAMES",
     "FitOptions",
     "IndexedTarget",
@@ -78,6 +79,7 @@ __all__ = [
     "TargetResiduals",
     "calibrate_metric",
     "coverage_warnings",
+    "dot_target_etc_config",
     "estimate_start_model",
     "estimate_start_poses",
     "index_dot_grid",
@@ -408,6 +410,67 @@ def index_target(points: TargetPoints, min_dots: int = 12, tolerance: float = 0.
     rows = np.flatnonzero(use)
     return IndexedTarget(points.subset(rows), grid_ab[label[rows]], n_dots,
                          len(points) - rows.size + points.n_invalid, spacing)
+
+
+# ---------------------------------------------------------------------------------------------
+# the locator of the dots
+# ---------------------------------------------------------------------------------------------
+#: Centroid window radius of the dot-target locator (px): a defocused dot image is 2-3 px in
+#: radius (f/2.4 type 0 near v = 3: 2.4 px), more than the particle locator's 2.5 px window holds.
+DOT_CENTROID_RADIUS_PX = 3.5
+
+
+def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None = None, **changes):
+    """`EtcConfig` of the ETC locator for dot-target images: per-type estimates, no view near the rim.
+
+    A dot's virtual depth is triangulated only from the micro-images in which its centroid
+    window lies wholly inside the usable micro-image: the ETC's completion stage gathers the
+    views at the positions predicted by each point, and ``completion_radius_px`` =
+    ``usable_radius_px - rim_margin_px`` keeps only those whose prediction is at least
+    ``rim_margin_px`` (default: the centroid window radius) from the rim.  Why: a dot image cut
+    by the hard micro-image border has its centroid pulled towards the lens centre (0.4-1.1 px
+    for the outer 20 % of the radius on the f/2.4 preset, even with the aperture-symmetric
+    window), which biases v upwards, and B_i = (z' - B_L) / (v - 2) magnifies that
+    1 / (v - 2) fold where the dots are seen at v = 3-4.  Measured on rendered f/2.4 targets
+    (8 poses), per lens type and unit v bin, the median v error of lens type 0 fell from
+    +1.7..+3 % (ETC defaults) to within 0.1 %, that of types 1 and 2 from +0.1..+0.4 % to
+    within 0.1 %; re-triangulating from the same centroids with a rim margin of 2-3.5 px gave
+    the same, with 0-1 px not (benchmarks/bench_metric_calibration.py, README).
+
+    The other settings suit dots (few, big, bright, well apart): the larger centroid window
+    `DOT_CENTROID_RADIUS_PX` and no small "crowded" window (for big dot images its switch adds
+    scatter, there are no neighbours to avoid), a 13 x 13 px background box (a 7 x 7 box sits
+    inside a big dot image), images near the rim dropped unless their aperture-symmetric
+    window keeps 70 % of its mass, two views suffice for an estimate (near v = 2-3 a dot has
+    only 2-4 views per lens type, and few of them away from the rim), two completion rounds
+    (the second predicts from the rim-free solution), and no merge of the lens types.
+
+    Parameters
+    ----------
+    usable_radius_px : float
+        The micro-image radius (`MicroLensArray.radius_px`).
+    rim_margin_px : float, optional
+        Distance from the rim within which views are not used (default: the centroid window radius).
+    **changes
+        Further `EtcConfig` settings (override the above).
+
+    Raises
+    ------
+    ValueError
+        A margin that leaves no usable part of the micro-image, or an invalid setting.
+    """
+    from .etc import BestEstimate, EtcConfig
+
+    window = float(changes.get("centroid_radius_px", DOT_CENTROID_RADIUS_PX))
+    margin = window if rim_margin_px is None else float(rim_margin_px)
+    radius = float(changes.get("usable_radius_px") or usable_radius_px)
+    if not (np.isfinite(margin) and 0.0 <= margin < radius):
+        raise ValueError(f"rim margin {margin} px must be in [0, {radius}) px (the usable micro-image radius)")
+    settings = dict(best_estimate=BestEstimate.NONE, centroid_radius_px=window, crowded_radius_px=0.0,
+                    background_half_width_px=6, border_min_kept_fraction=0.7, min_views=2, completion=True,
+                    completion_rounds=2, completion_radius_px=radius - margin)
+    settings.update(changes)
+    return EtcConfig(**settings)
 
 
 # ---------------------------------------------------------------------------------------------
