@@ -636,53 +636,57 @@ def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_thresho
             value = c[x] - box[x] * scale
             target[x] = value if value > noise else zero
         yp = y - h
-        if yp < e or yp >= height - e:
-            continue
-        row = out[yp]
-        centre = row[e:e + span]
-        for x in range(span):
-            flags[x] = centre[x] > threshold
-        for i in range(1, h + 1):
-            left = row[e - i:e - i + span]
-            right = row[e + i:e + i + span]
-            for x in range(span):
-                flags[x] &= (centre[x] >= left[x]) & (centre[x] >= right[x])
-        for word in range(words):
-            if flag_words[word] == 0:
-                continue
-            for x in range(word * 8, min(word * 8 + 8, span)):
-                if not flags[x]:
-                    continue
-                xx0 = x + e
-                value = row[xx0]
-                peak = True
-                for yy in range(yp - h, yp + h + 1):
-                    if yy == yp:
-                        continue
-                    neighbour = out[yy]
-                    for xx in range(xx0 - h, xx0 + h + 1):
-                        if neighbour[xx] > value:
-                            peak = False
-                    if not peak:
-                        break
-                if peak:
-                    if n_peaks < capacity:
-                        peaks[n_peaks, 0] = xx0
-                        peaks[n_peaks, 1] = yp
-                    n_peaks += 1
-        # rows up to y are final: the peaks whose window ends at or above row y
-        while centroided < min(n_peaks, capacity) and peaks[centroided, 1] + reach <= y:
+        if e <= yp < height - e:
+            n_peaks = _row_peaks(out, yp, h, e, threshold, flags, flag_words, peaks, n_peaks)
+        # rows up to y are final (all of them after the last): the peaks whose window they cover
+        done_row = y if y < height - 1 else height + reach
+        while centroided < min(n_peaks, capacity) and peaks[centroided, 1] + reach <= done_row:
             _centroid_of_peak(flat, width, centroided, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2,
                               windows, radius_px, refine_iterations, use_aperture, aperture_radius_px,
                               crowded_tolerance_px, values, weights, coverage, out_lens, out_crowded, out_x, out_y,
                               out_mass, out_size, out_cut, out_kept)
             centroided += 1
-    while centroided < min(n_peaks, capacity):
-        _centroid_of_peak(flat, width, centroided, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2,
-                          windows, radius_px, refine_iterations, use_aperture, aperture_radius_px,
-                          crowded_tolerance_px, values, weights, coverage, out_lens, out_crowded, out_x, out_y,
-                          out_mass, out_size, out_cut, out_kept)
-        centroided += 1
+    return n_peaks
+
+
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _row_peaks(out, yp, h, e, threshold, flags, flag_words, peaks, n_peaks):
+    """`frame_kernel`'s peaks of row ``yp`` (rows ``yp - h .. yp + h`` of ``out`` done): new count."""
+    width = out.shape[1]
+    span = width - 2 * e
+    capacity = peaks.shape[0]
+    row = out[yp]
+    centre = row[e:e + span]
+    for x in range(span):
+        flags[x] = centre[x] > threshold
+    for i in range(1, h + 1):
+        left = row[e - i:e - i + span]
+        right = row[e + i:e + i + span]
+        for x in range(span):
+            flags[x] &= (centre[x] >= left[x]) & (centre[x] >= right[x])
+    for word in range(flag_words.size):
+        if flag_words[word] == 0:
+            continue
+        for x in range(word * 8, min(word * 8 + 8, span)):
+            if not flags[x]:
+                continue
+            xx0 = x + e
+            value = row[xx0]
+            peak = True
+            for yy in range(yp - h, yp + h + 1):
+                if yy == yp:
+                    continue
+                neighbour = out[yy]
+                for xx in range(xx0 - h, xx0 + h + 1):
+                    if neighbour[xx] > value:
+                        peak = False
+                if not peak:
+                    break
+            if peak:
+                if n_peaks < capacity:
+                    peaks[n_peaks, 0] = xx0
+                    peaks[n_peaks, 1] = yp
+                n_peaks += 1
     return n_peaks
 
 
