@@ -42,7 +42,9 @@ def test_correlation_kernel_equals_numpy_reference(crowded_scene):
                                                 min_correlation=cfg.min_correlation, compiled=flag)
                            for flag in (False, True))
     assert len(reference) > 3000
-    np.testing.assert_array_equal(compiled.first, reference.first)
+    # the pairs themselves (candidate_pairs_kernel against the numpy search)
+    for field in ("first", "second", "direction"):
+        np.testing.assert_array_equal(getattr(compiled, field), getattr(reference, field))
     np.testing.assert_array_equal(compiled.overlap_px, reference.overlap_px)
     # float64 sums against float32 einsums
     np.testing.assert_allclose(compiled.correlation, reference.correlation, atol=1e-5)
@@ -52,10 +54,14 @@ def test_correlation_kernel_equals_numpy_reference(crowded_scene):
     np.testing.assert_allclose(compiled.sharpness[scored], reference.sharpness[scored], atol=1e-5)
     np.testing.assert_allclose(compiled.displacement_px[scored], reference.displacement_px[scored], atol=2e-3)
     accepted = [mutual_best(links, len(peaks), cfg.min_correlation, cfg.match_tolerance_px, cfg.min_overlap_px,
-                            cfg.virtual_depth_min, cfg.virtual_depth_max, cfg.min_sharpness)
-                for links in (reference, compiled)]
+                            cfg.virtual_depth_min, cfg.virtual_depth_max, cfg.min_sharpness, compiled=flag)
+                for links, flag in ((reference, False), (compiled, True), (reference, True))]
+    assert 1000 < len(accepted[0]) < 0.8 * len(reference)
     np.testing.assert_array_equal(accepted[0].first, accepted[1].first)
     np.testing.assert_array_equal(accepted[0].second, accepted[1].second)
+    # mutual_best_kernel on the same links: the same selection
+    for field in accepted[0].__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(accepted[2], field), getattr(accepted[0], field))
     # the per-image depth vote over the accepted links, with the agreement strict enough to drop some
     for agreement, min_links in ((0.1, 1), (0.01, 2)):
         voted = [image_depths(accepted[1], len(peaks), agreement, min_links, compiled=flag) for flag in (False, True)]

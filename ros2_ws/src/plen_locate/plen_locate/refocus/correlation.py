@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plen_locate.etc.lenses import LensGraph
-from plen_locate.refocus.kernels import correlate_pairs_kernel
+from plen_locate.refocus.kernels import candidate_pairs_kernel, correlate_pairs_kernel, mutual_best_kernel
 
 __all__ = ["CorrelationLinks", "PatchCorrelator", "candidate_pairs", "correlate_candidates",
            "lens_type_map", "mutual_best", "virtual_depth_of"]
@@ -94,12 +94,15 @@ class CorrelationLinks:
 
 
 def candidate_pairs(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolerance_px: float,
-                    virtual_depth_min: float, virtual_depth_max: float):
+                    virtual_depth_min: float, virtual_depth_max: float, compiled: bool = True):
     """Pairs (first, second, direction) of images near each other's epipolar line.
 
     ``second`` lies in the forward neighbour (direction 0..2) of ``first``'s lens, within
     ``tolerance_px`` of the epipolar line through ``first`` and with an along-baseline
-    displacement that gives a depth in the range (widened by the tolerance).
+    displacement that gives a depth in the range (widened by the tolerance). Ordered by
+    direction, then first, then second. ``compiled``: one pass of
+    `plen_locate.refocus.kernels.candidate_pairs_kernel`; False: the numpy formulation, its
+    reference.
     """
     k_images = xy_px.shape[0]
     empty = (np.zeros(0, np.int64),) * 3
@@ -109,6 +112,21 @@ def candidate_pairs(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, toler
     count = np.bincount(lens, minlength=graph.n_lenses)
     start = np.concatenate([[0], np.cumsum(count)[:-1]])
     xy = np.asarray(xy_px, dtype=np.float64)
+    if compiled:
+        vectors = graph.direction_vectors_px[:3]
+        length = np.array([float(np.hypot(*vector)) for vector in vectors])
+        unit = vectors / length[:, None]
+        along_min = (1.0 - 1.0 / virtual_depth_min) * length - tolerance_px
+        along_max = (1.0 - 1.0 / virtual_depth_max) * length + tolerance_px
+        lens = np.asarray(lens, dtype=np.int64)
+        arguments = (np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), lens, graph.neighbours, order,
+                     start, count, np.ascontiguousarray(unit[:, 0]), np.ascontiguousarray(unit[:, 1]), along_min,
+                     along_max, float(tolerance_px))
+        forward = graph.neighbours[lens, :3]
+        capacity = int(np.where(forward >= 0, count[np.maximum(forward, 0)], 0).sum()) + 1
+        pairs = tuple(np.empty(capacity, np.int64) for _ in range(3))
+        m = candidate_pairs_kernel(*arguments, *pairs)
+        return tuple(pair[:m].copy() for pair in pairs)
     firsts, seconds, directions = [], [], []
     for k in range(3):
         vector = graph.direction_vectors_px[k]
@@ -305,7 +323,7 @@ def correlate_candidates(image: np.ndarray, type_map: np.ndarray, peaks_xy: np.n
     lens = np.asarray(lens, dtype=np.int64)
     guide = peaks_xy.astype(np.float64) if guide_xy_px is None else np.asarray(guide_xy_px, dtype=np.float64)
     first, second, direction = candidate_pairs(guide, lens, graph, tolerance_px, virtual_depth_min,
-                                               virtual_depth_max)
+                                               virtual_depth_max, compiled)
     m = first.size
     image_type = graph.types[lens]
     shift = np.zeros((m, 2), dtype=np.int64)
@@ -377,15 +395,24 @@ def _score_pairs_numpy(correlator: PatchCorrelator, peaks_xy, image_type, first,
 
 def mutual_best(links: CorrelationLinks, n_images: int, min_correlation: float, tolerance_px: float,
                 min_overlap_px: int, virtual_depth_min: float, virtual_depth_max: float,
-                min_sharpness: float = 0.0) -> CorrelationLinks:
+                min_sharpness: float = 0.0, compiled: bool = True) -> CorrelationLinks:
     """Accepted links: good enough, and each image's best partner in that direction both ways.
 
     A link is accepted when its correlation is at least ``min_correlation`` and its peak at
     least ``min_sharpness`` sharp, it compared at least ``min_overlap_px`` pixels, its sub-pixel
     displacement lies within ``tolerance_px`` of the epipolar line and gives a depth in range,
     and no other accepted candidate of either image in the same direction correlates better.
+    ``compiled``: one pass of `plen_locate.refocus.kernels.mutual_best_kernel`; False: the
+    numpy formulation, its reference.
     """
     v = links.virtual_depth
+    if compiled:
+        keep = np.empty(len(links), np.int64)
+        n = mutual_best_kernel(links.first, links.second, links.direction, links.correlation, links.sharpness,
+                               links.overlap_px, links.across_px, v, int(n_images), float(min_correlation),
+                               float(min_sharpness), int(min_overlap_px), float(tolerance_px),
+                               float(virtual_depth_min), float(virtual_depth_max), keep)
+        return links.subset(keep[:n])
     ok = ((links.correlation >= min_correlation) & (links.sharpness >= min_sharpness)
           & (links.overlap_px >= min_overlap_px)
           & (np.abs(links.across_px) <= tolerance_px) & np.isfinite(v)

@@ -20,6 +20,83 @@ from numba import njit
 _FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
 
 
+@njit(cache=True, nogil=True)
+def candidate_pairs_kernel(x, y, lens, neighbours, order, start, count, ex, ey, along_min, along_max, tolerance_px,
+                           first, second, direction):
+    """`correlation.candidate_pairs`: images of each image's forward neighbour lens near its epipolar line.
+
+    ``x, y`` (K,) image positions, ``lens`` (K,) their lenses, ``neighbours`` (N, 6) the lens
+    graph; ``order, start, count``: the images of each lens (``order[start[l]:start[l] +
+    count[l]]``, by index); per direction k (0..2): the baseline's unit vector ``ex[k], ey[k]``
+    and the along-baseline range. Pairs come direction by direction, then by first and second
+    image, into the outputs, which must hold every image of every forward neighbour lens plus
+    one. Returns how many pairs.
+    """
+    n = 0
+    for k in range(3):
+        for i in range(x.size):
+            neighbour = neighbours[lens[i], k]
+            if neighbour < 0:
+                continue
+            for q in range(start[neighbour], start[neighbour] + count[neighbour]):
+                j = order[q]
+                dx = x[j] - x[i]
+                dy = y[j] - y[i]
+                along = dx * ex[k] + dy * ey[k]
+                across = dx * ey[k] - dy * ex[k]
+                # written unconditionally, kept by advancing n: no branch on the test
+                first[n] = i
+                second[n] = j
+                direction[n] = k
+                n += (abs(across) <= tolerance_px) & (along >= along_min[k]) & (along <= along_max[k])
+    return n
+
+
+@njit(cache=True, nogil=True)
+def mutual_best_kernel(first, second, direction, correlation, sharpness, overlap, across, virtual_depth, n_images,
+                       min_correlation, min_sharpness, min_overlap_px, tolerance_px, virtual_depth_min,
+                       virtual_depth_max, keep):
+    """`correlation.mutual_best`: the acceptable links that are both images' best in their direction.
+
+    Inputs (M,) the links' fields; ``keep`` (M,) receives the indices of the accepted links in
+    order; returns how many. Of exact ties the first link of an image (as first, then as
+    second image) wins, as in the numpy reference.
+    """
+    m = first.size
+    ok = np.empty(m, np.bool_)
+    best_first = np.full(3 * n_images, -np.inf)
+    best_second = np.full(3 * n_images, -np.inf)
+    for l in range(m):
+        v = virtual_depth[l]
+        ok[l] = (correlation[l] >= min_correlation and sharpness[l] >= min_sharpness and overlap[l] >= min_overlap_px
+                 and abs(across[l]) <= tolerance_px and math.isfinite(v) and v >= virtual_depth_min
+                 and v <= virtual_depth_max)
+        if ok[l]:
+            key_first = 3 * first[l] + direction[l]
+            key_second = 3 * second[l] + direction[l]
+            best_first[key_first] = max(best_first[key_first], correlation[l])
+            best_second[key_second] = max(best_second[key_second], correlation[l])
+    taken_first = np.zeros(3 * n_images, np.bool_)
+    n = 0
+    for l in range(m):
+        key_first = 3 * first[l] + direction[l]
+        if (ok[l] and correlation[l] == best_first[key_first]
+                and correlation[l] == best_second[3 * second[l] + direction[l]] and not taken_first[key_first]):
+            taken_first[key_first] = True
+            keep[n] = l
+            n += 1
+    taken_second = np.zeros(3 * n_images, np.bool_)
+    kept = 0
+    for q in range(n):
+        l = keep[q]
+        key_second = 3 * second[l] + direction[l]
+        if not taken_second[key_second]:
+            taken_second[key_second] = True
+            keep[kept] = l
+            kept += 1
+    return kept
+
+
 #: shifts reachable from the first grid (3 x 3 about 0, re-centred once by at most 1 px): -2..2
 _REACH = 2
 _SPAN = 2 * _REACH + 1
@@ -426,6 +503,9 @@ def warm_up() -> None:
     depth_discs_kernel(one, one, f32, f32, np.zeros(1, np.int8), zero, zero, width, height, flat, flat.copy(),
                        np.zeros(1, np.int64))
     f64 = np.ones(1)
+    mutual_best_kernel(zero, zero, zero, f64, f64, zero, f64, f64, 1, 0.8, 0.0, 0, 1.0, 1.6, 14.0, zero.copy())
+    candidate_pairs_kernel(f64, f64, zero, np.zeros((1, 6), np.int64), zero, zero, zero + 1, f64, f64, f64, f64, 1.0,
+                           np.zeros(2, np.int64), np.zeros(2, np.int64), np.zeros(2, np.int64))
     image_depths_kernel(zero, zero, f64, f64, 1, 0.1, 1, f64.copy(), zero.copy(), f64.copy())
     render_kernel(image.reshape(height, width), width, height, np.array([0, 1], np.int64), f32 + 8, f32 + 8, one,
                   one, f32 + 1, zero, zero, 5.0, 6.0, image.copy(), np.zeros(1, np.int64))

@@ -229,7 +229,7 @@ class RawDepthEstimator:
                                      packed=self._packed, guide_xy_px=xy, min_correlation=cfg.min_correlation,
                                      compiled=self.compiled)
         links = mutual_best(links, peaks.shape[0], cfg.min_correlation, cfg.match_tolerance_px, cfg.min_overlap_px,
-                            cfg.virtual_depth_min, cfg.virtual_depth_max, cfg.min_sharpness)
+                            cfg.virtual_depth_min, cfg.virtual_depth_max, cfg.min_sharpness, self.compiled)
         lap("correlation")
         centres = self.graph.centres_px[lens]
         groups = link_groups(links, xy, centres, cfg.link_agreement, cfg.position_tolerance_px, cfg.min_views,
