@@ -57,7 +57,7 @@ def test_calibrates_from_rendered_targets_skipping_bad_ones(session, tmp_path, c
     targets = [session["bad"][0], *session["targets"][:4], session["bad"][1], *session["targets"][4:],
                session["bad"][2]]
     args = _args(session, output, targets)
-    args.insert(4, str(session["root"] / "white_2.png"))  # two white images, averaged
+    args[4:4] = ["--white", str(session["root"] / "white_2.png")]  # two white images, averaged
     rc = main(args)
     captured = capsys.readouterr()
     assert rc == 0, captured.err
@@ -131,7 +131,7 @@ def test_bad_calibration_and_white_are_named(session, tmp_path, capsys):
     small = tmp_path / "small_white.png"
     cv2.imwrite(str(small), np.zeros((480, 640), np.uint8))
     args = _args(session, tmp_path / "o.yaml", session["targets"][:3])
-    args.insert(4, str(small))
+    args[4:4] = ["--white", str(small)]
     assert main(args) == 2
     assert f"{small}: white image is 640x480 px" in capsys.readouterr().err
     args = _args(session, tmp_path / "o.yaml", session["targets"][:3]) + ["--rim-margin-px", "12"]

@@ -47,9 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="raw target images (PNG/TIFF, one channel, 8/16 bit) or directories of them; "
                              "at least 8 poses covering the volume are recommended")
     parser.add_argument("--calibration", required=True, help="calibration file with the microlens section")
-    parser.add_argument("--white", required=True, nargs="+", metavar="WHITE",
-                        help="white (flat-field) image(s) of the same set-up; several are averaged (recommended: "
-                             "a single 8-bit white's noise biases the dots' virtual depths by ~0.1 %%)")
+    parser.add_argument("--white", required=True, action="append", metavar="WHITE",
+                        help="white (flat-field) image of the same set-up; repeat the option for several, which "
+                             "are averaged (recommended: one 8-bit white's noise biases the dots' virtual depths "
+                             "by ~0.1 %%)")
     parser.add_argument("--rim-margin-px", type=float,
                         help="views of a dot closer than this to the micro-image rim are not used for its "
                              "virtual depth (default: the centroid window radius, "
