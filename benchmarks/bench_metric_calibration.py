@@ -8,7 +8,9 @@ A. exact image-space dots (`MetricModel.object_to_image`) plus Gaussian noise, a
    lens type near its focus) and "2x" 0.3 px, 1 %: recovered T_L and B_i, residual 95 %
    intervals, fit time;
 B. rendered dot targets (`SyntheticCamera.render_dot_target`) located by the ETC core, the
-   whole `calibrate_metric` pipeline;
+   whole `calibrate_metric` pipeline (`dot_target_etc_config`: views near the micro-image rim
+   left out; white image the mean of `N_WHITE` frames); also the median virtual-depth error
+   of the located dots per lens type against the truth;
 C. end to end: a particle field rendered and located with the calibration of B and with the
    true parameters; the Z error of each (the calibration must be within 20 % of the truth's);
 D. the fixed-field test of thesis chapter 5: a frontal target traversed in 0.5 mm steps in y,
@@ -27,9 +29,10 @@ import time
 import numpy as np
 
 from plen_locate.calibration import Calibration
-from plen_locate.etc import BestEstimate, EtcConfig, EtcLocator
-from plen_locate.metric_calibration import (FitOptions, TargetError, TargetPoints, calibrate_metric, index_target,
-                                            plan_target_poses, simulate_target_points)
+from plen_locate.etc import EtcLocator
+from plen_locate.metric_calibration import (FitOptions, TargetError, TargetPoints, calibrate_metric,
+                                            dot_target_etc_config, index_target, plan_target_poses,
+                                            simulate_target_points)
 from plen_locate.presets import get_preset
 from plen_locate.synth.render import Particles, Pose, SyntheticCamera
 
@@ -37,6 +40,8 @@ SPACING_MM = {"macro_f2.4": 5.927, "micro_f26": 0.677}
 THESIS_95_MM = {"macro_f2.4": {"x": (-0.18, 0.18), "y": (-0.17, 0.16), "z": (-0.77, 0.80)},
                 "micro_f26": {"x": (-0.040, 0.043), "y": (-0.043, 0.044), "z": (-0.043, 0.038)}}
 N_POSES = 8
+#: white frames averaged into the white image (one 8-bit frame biases the dots' v by ~0.1 %, B_i by ~0.3 %)
+N_WHITE = 16
 
 
 def relative_errors_pct(model, truth):
@@ -77,22 +82,33 @@ class RenderedSession:
         self.preset = get_preset(preset_name)
         self.camera = SyntheticCamera.from_preset(preset_name)
         self.rng = np.random.default_rng(seed)
-        self.white = self.camera.render_white(self.rng)
-        image_only = Calibration(self.preset.calibration.sensor, self.preset.calibration.microlens)
-        self.per_type = EtcLocator(image_only, self.white, EtcConfig(best_estimate=BestEstimate.NONE))
+        # the mean of N_WHITE white frames, as a lab averages them (`calibrate_metric --white W1 W2 ...`)
+        self.white = np.mean([self.camera.render_white(self.rng) for _ in range(N_WHITE)], axis=0).astype(np.float32)
+        microlens = self.preset.calibration.microlens
+        image_only = Calibration(self.preset.calibration.sensor, microlens)
+        self.per_type = EtcLocator(image_only, self.white, dot_target_etc_config(microlens.radius_px))
 
     def calibrate(self, options: FitOptions):
         spacing = SPACING_MM[self.preset_name]
         targets, skipped = [], []
+        self.v_error_pct = {t: [] for t in range(3)}
         for k, (rotation, translation) in enumerate(plan_target_poses(self.preset.volume_mm, N_POSES, 30.0,
                                                                       self.rng)):
-            image = self.camera.render_dot_target(Pose(rotation, translation), spacing, spacing / 20, self.rng,
-                                                  grid_shape=(13, 13)).image
+            target = self.camera.render_dot_target(Pose(rotation, translation), spacing, spacing / 20, self.rng,
+                                                   grid_shape=(13, 13))
+            table = self.per_type.locate(target.image)
+            for t in range(3):
+                rows = table[table["lens_type"] == t]
+                truth_xy = np.column_stack([target.truth.x_px[:, t], target.truth.y_px[:, t]])
+                match = match_to_truth(rows, truth_xy)
+                ok = match >= 0
+                self.v_error_pct[t].append(100.0 * (rows["virtual_depth"][ok]
+                                                     / target.truth.virtual_depth[match[ok], t] - 1.0))
             try:
-                targets.append(index_target(TargetPoints.from_particle_table(self.per_type.locate(image),
-                                                                             f"pose{k}")))
+                targets.append(index_target(TargetPoints.from_particle_table(table, f"pose{k}")))
             except TargetError as error:
                 skipped.append(str(error))
+        self.v_error_pct = {t: np.concatenate(e) for t, e in self.v_error_pct.items()}
         start = time.perf_counter()
         result = calibrate_metric(targets, spacing, self.preset.metric.focal_length_mm,
                                   self.preset.calibration.sensor, options=options)
@@ -249,6 +265,9 @@ def main() -> None:
             print(f"{'':<16s}median z residual by lens type [mm]: "
                   + ", ".join(f"{k} {v:+.4f}" for k, v in z_by_type.items())
                   + (f"; skipped: {'; '.join(skipped)}" if skipped else ""))
+            print(f"{'':<16s}located dots' v error vs truth, median [%] (count): "
+                  + ", ".join(f"type{t} {np.median(e):+.3f} ({e.size})" if e.size else f"type{t} - (0)"
+                              for t, e in session.v_error_pct.items()))
 
     print("\nC. end to end: particle field located with the fitted vs the true metric model (seed 0 of B)")
     print(f"{'preset':<11s}{'model':>8s}{'located':>9s}{'median |dZ|':>13s}{'rms99 dZ':>10s}{'p95 |dZ|':>10s}"
