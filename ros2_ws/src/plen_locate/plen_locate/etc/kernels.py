@@ -220,46 +220,71 @@ def epipolar_kernel(offset_x, offset_y, lens, order, start, count, neighbours, d
 
     ``order``: image indices sorted by lens; ``start``/``count``: each lens's run in it.
     Writes ``partner``, ``distance`` and ``disparity`` ((K, 6), pre-filled with -1 / NaN).
+    Per direction one pass over all candidate pairs keeps each image's smallest L_e without
+    branches (most candidates fail the tolerance at random, which a branch mispredicts) and
+    lists the pairs that pass; the mutual-best test then runs over that list only.
     """
     k_images = lens.size
     best_p = np.empty(k_images)
     best_q = np.empty(k_images)
     t = np.empty(k_images)
     a = np.empty(k_images)
+    pair_i = np.empty(0, np.int64)
+    pair_q = np.empty(0, np.int64)
+    pair_le = np.empty(0)
+    pair_along = np.empty(0)
     for k in range(3):
         length = math.hypot(direction_x[k], direction_y[k])
         ex = direction_x[k] / length
         ey = direction_y[k] / length
         low = (1.0 - 1.0 / depth_min) * length - tolerance_px
         high = (1.0 - 1.0 / depth_max) * length + tolerance_px
+        candidates = 0
         for i in range(k_images):
             t[i] = offset_x[i] * ey - offset_y[i] * ex
             a[i] = offset_x[i] * ex + offset_y[i] * ey
             best_p[i] = np.inf
             best_q[i] = np.inf
-        for pass_ in range(2):
-            for i in range(k_images):
-                nb = neighbours[lens[i], k]
-                if nb < 0:
-                    continue
-                for s in range(start[nb], start[nb] + count[nb]):
-                    q = order[s]
-                    le = abs(t[q] - t[i])
-                    along = length + a[q] - a[i]
-                    if le > tolerance_px or along < low or along > high:
-                        continue
-                    if pass_ == 0:
-                        if le < best_p[i]:
-                            best_p[i] = le
-                        if le < best_q[q]:
-                            best_q[q] = le
-                    elif le == best_p[i] and le == best_q[q]:
-                        partner[i, k] = q
-                        partner[q, k + 3] = i
-                        distance[i, k] = le
-                        distance[q, k + 3] = le
-                        disparity[i, k] = along
-                        disparity[q, k + 3] = along
+            nb = neighbours[lens[i], k]
+            if nb >= 0:
+                candidates += count[nb]
+        if candidates > pair_i.size:
+            pair_i = np.empty(candidates, np.int64)
+            pair_q = np.empty(candidates, np.int64)
+            pair_le = np.empty(candidates)
+            pair_along = np.empty(candidates)
+        n = 0
+        for i in range(k_images):
+            nb = neighbours[lens[i], k]
+            if nb < 0:
+                continue
+            ti = t[i]
+            ai = a[i]
+            for s in range(start[nb], start[nb] + count[nb]):
+                q = order[s]
+                le = abs(t[q] - ti)
+                along = length + a[q] - ai
+                ok = (le <= tolerance_px) & (along >= low) & (along <= high)
+                # written always, kept (n advanced) only when it passes
+                pair_i[n] = i
+                pair_q[n] = q
+                pair_le[n] = le
+                pair_along[n] = along
+                n += ok
+                value = le if ok else np.inf
+                best_p[i] = min(best_p[i], value)
+                best_q[q] = min(best_q[q], value)
+        for c in range(n):
+            i = pair_i[c]
+            q = pair_q[c]
+            le = pair_le[c]
+            if le == best_p[i] and le == best_q[q]:
+                partner[i, k] = q
+                partner[q, k + 3] = i
+                distance[i, k] = le
+                distance[q, k + 3] = le
+                disparity[i, k] = pair_along[c]
+                disparity[q, k + 3] = pair_along[c]
 
 
 @njit(cache=True, nogil=True)
