@@ -8,7 +8,7 @@ from etc_synthetic import particles_in_view, small_setup
 from plen_locate.etc.detection import bandpass, find_peaks
 from plen_locate.refocus.correlation import _QUADRATIC_FIT, correlate_candidates, mutual_best
 from plen_locate.refocus.kernels import correlate_pairs_kernel
-from plen_locate.refocus.raw_depth import RawDepthEstimator, image_depths
+from plen_locate.refocus.raw_depth import RawDepthEstimator, image_depths, link_groups
 
 
 @pytest.fixture(scope="module")
@@ -69,6 +69,16 @@ def test_correlation_kernel_equals_numpy_reference(crowded_scene):
         np.testing.assert_allclose(voted[1].virtual_depth, voted[0].virtual_depth, rtol=1e-12)
         np.testing.assert_array_equal(voted[1].n_links, voted[0].n_links)
         np.testing.assert_allclose(voted[1].confidence, voted[0].confidence, rtol=1e-12)
+    # union-find components against scipy's, numbered alike
+    centres = estimator.graph.centres_px[lens]
+    for min_views in (2, 4):
+        grouped = [link_groups(accepted[1], xy, centres, cfg.link_agreement, cfg.position_tolerance_px, min_views,
+                               compiled=flag) for flag in (False, True)]
+        assert grouped[0].n_groups > 100 and grouped[1].n_groups == grouped[0].n_groups
+        for field in ("image", "group", "n_views", "n_links", "first_image"):
+            np.testing.assert_array_equal(getattr(grouped[1], field), getattr(grouped[0], field))
+        np.testing.assert_allclose(grouped[1].virtual_depth, grouped[0].virtual_depth, rtol=1e-12)
+        np.testing.assert_allclose(grouped[1].confidence, grouped[0].confidence, rtol=1e-10)
 
 
 def test_correlation_kernel_rejects_windows_off_the_sensor():

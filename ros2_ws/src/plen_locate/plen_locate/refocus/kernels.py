@@ -488,6 +488,49 @@ def image_depths_kernel(first, second, virtual_depth, correlation, n_images, agr
             out_confidence[i] = score_total / used
 
 
+@njit(cache=True, nogil=True)
+def _root(parent, node):
+    while parent[node] != node:
+        parent[node] = parent[parent[node]]  # path halving
+        node = parent[node]
+    return node
+
+
+@njit(cache=True, nogil=True)
+def link_components_kernel(first, second, min_views, group_of_image):
+    """Connected components of the links with at least ``min_views`` images, numbered as scipy's.
+
+    ``first, second`` (L,) the links' images; ``group_of_image`` (K,) receives each image's
+    group, -1 for images in no kept component. Groups are numbered in the order of their
+    smallest image (as `scipy.sparse.csgraph.connected_components` labels components).
+    Returns the number of groups.
+    """
+    n_images = group_of_image.size
+    parent = np.arange(n_images)
+    size = np.ones(n_images, np.int64)
+    for l in range(first.size):
+        a = _root(parent, first[l])
+        b = _root(parent, second[l])
+        if a == b:
+            continue
+        if size[a] < size[b]:
+            a, b = b, a
+        parent[b] = a
+        size[a] += size[b]
+    group_of_root = np.full(n_images, -1, np.int64)
+    n_groups = 0
+    for i in range(n_images):
+        root = _root(parent, i)
+        if size[root] < max(min_views, 2):
+            group_of_image[i] = -1
+            continue
+        if group_of_root[root] < 0:
+            group_of_root[root] = n_groups
+            n_groups += 1
+        group_of_image[i] = group_of_root[root]
+    return n_groups
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the estimator uses."""
     width = height = 16
@@ -503,6 +546,7 @@ def warm_up() -> None:
     depth_discs_kernel(one, one, f32, f32, np.zeros(1, np.int8), zero, zero, width, height, flat, flat.copy(),
                        np.zeros(1, np.int64))
     f64 = np.ones(1)
+    link_components_kernel(zero, zero, 2, zero.copy())
     mutual_best_kernel(zero, zero, zero, f64, f64, zero, f64, f64, 1, 0.8, 0.0, 0, 1.0, 1.6, 14.0, zero.copy())
     candidate_pairs_kernel(f64, f64, zero, np.zeros((1, 6), np.int64), zero, zero, zero + 1, f64, f64, f64, f64, 1.0,
                            np.zeros(2, np.int64), np.zeros(2, np.int64), np.zeros(2, np.int64))

@@ -35,7 +35,8 @@ from plen_locate.refocus.association import disc_offsets
 from plen_locate.refocus.config import RAW_REFOCUS_CONFIG, RawDepthConfig, RefocusConfig
 from plen_locate.refocus.correlation import (CorrelationLinks, PatchCorrelator, correlate_candidates,
                                              lens_type_map, mutual_best)
-from plen_locate.refocus.kernels import depth_discs_kernel, image_depths_kernel, render_kernel, warm_up
+from plen_locate.refocus.kernels import (depth_discs_kernel, image_depths_kernel, link_components_kernel,
+                                        render_kernel, warm_up)
 
 __all__ = ["ImageDepths", "LinkGroups", "RawDepthEstimator", "RawRefocusLocator", "RefocusInputs", "image_depths",
            "link_groups"]
@@ -423,7 +424,9 @@ def link_groups(links: CorrelationLinks, xy_px: np.ndarray, centres_px: np.ndarr
     agreement, position_tolerance_px : float
     min_views : int
     compiled : bool
-        Passed to `image_depths`.
+        Vote the images' depths and find the components with the compiled loops
+        (`image_depths`, `plen_locate.refocus.kernels.link_components_kernel`, union-find);
+        False: numpy and scipy's connected_components, their references.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -447,18 +450,27 @@ def link_groups(links: CorrelationLinks, xy_px: np.ndarray, centres_px: np.ndarr
     score = np.maximum(links.sharpness[consistent], 1e-3) ** 2
     if a.size == 0:
         return empty
-    graph = coo_matrix((np.ones(a.size), (a, b)), shape=(n_images, n_images))
-    _, label = connected_components(graph, directed=False)
-    member = np.unique(np.concatenate([a, b]))
-    size = np.bincount(label[member], minlength=n_images)
-    member = member[size[label[member]] >= min_views]
-    if member.size == 0:
-        return empty
-    kept_labels, group = np.unique(label[member], return_inverse=True)
-    n_groups = kept_labels.size
-    remap = np.full(n_images, -1, dtype=np.int64)
-    remap[kept_labels] = np.arange(n_groups)
-    link_group = remap[label[a]]
+    if compiled:
+        group_of_image = np.empty(n_images, dtype=np.int64)
+        n_groups = link_components_kernel(a, b, int(min_views), group_of_image)
+        if n_groups == 0:
+            return empty
+        member = np.flatnonzero(group_of_image >= 0)
+        group = group_of_image[member]
+        link_group = group_of_image[a]
+    else:
+        graph = coo_matrix((np.ones(a.size), (a, b)), shape=(n_images, n_images))
+        _, label = connected_components(graph, directed=False)
+        member = np.unique(np.concatenate([a, b]))
+        size = np.bincount(label[member], minlength=n_images)
+        member = member[size[label[member]] >= min_views]
+        if member.size == 0:
+            return empty
+        kept_labels, group = np.unique(label[member], return_inverse=True)
+        n_groups = kept_labels.size
+        remap = np.full(n_images, -1, dtype=np.int64)
+        remap[kept_labels] = np.arange(n_groups)
+        link_group = remap[label[a]]
     keep = link_group >= 0
     link_group, v, score = link_group[keep], v[keep], score[keep]
     # weighted mean of the links' u = 1/v (the disparity is linear in u: d = b (1 - u))
