@@ -363,15 +363,27 @@ def render_kernel(image, width, height, starts, members_x, members_y, base_x, ba
     mean over members is divided by ``max(views, min_weight)``. ``focus`` flat (H * W)
     float32, zero where not written; ``written`` receives the flat indices written; returns
     how many.
+
+    A sample's x depends only on the disc column and its y only on the row, so each member's
+    positions, pixel indices and bilinear fractions are computed once per column and row.
     """
     n = dx.size
+    reach = 0
+    for j in range(n):
+        reach = max(reach, abs(dx[j]), abs(dy[j]))
+    span = 2 * reach + 1
     total = np.empty(n, np.float32)
     views = np.empty(n, np.float32)
-    offset_x = dx.astype(np.float32)
-    offset_y = dy.astype(np.float32)
+    column_r = np.empty(span, np.float32)
+    column_i = np.empty(span, np.int64)
+    column_f = np.empty(span, np.float32)
+    row_r = np.empty(span, np.float32)
+    row_i = np.empty(span, np.int64)
+    row_f = np.empty(span, np.float32)
     limit2 = np.float32(limit) * np.float32(limit)
     one = np.float32(1.0)
-    reach = limit + 2.0
+    zero = np.float32(0.0)
+    margin = limit + 2.0
     count = 0
     for g in range(base_x.size):
         inv = inverse[g]
@@ -383,19 +395,31 @@ def render_kernel(image, width, height, starts, members_x, members_y, base_x, ba
             # float32 as the numpy reference: (u - c) / v relative to the lens centre
             relative_x = np.float32(base_x[g]) - cx
             relative_y = np.float32(base_y[g]) - cy
-            on_sensor = cx - reach >= 0.0 and cy - reach >= 0.0 and cx + reach < width and cy + reach < height
+            for q in range(span):
+                offset = np.float32(q - reach)
+                r = (relative_x + offset) * inv
+                column_r[q] = r
+                sample = r + cx
+                column_i[q] = int(math.floor(sample))
+                column_f[q] = sample - np.float32(column_i[q])
+                r = (relative_y + offset) * inv
+                row_r[q] = r
+                sample = r + cy
+                row_i[q] = int(math.floor(sample))
+                row_f[q] = sample - np.float32(row_i[q])
+            on_sensor = cx - margin >= 0.0 and cy - margin >= 0.0 and cx + margin < width and cy + margin < height
             for j in range(n):
-                rx = (relative_x + offset_x[j]) * inv
-                ry = (relative_y + offset_y[j]) * inv
+                column = dx[j] + reach
+                row = dy[j] + reach
+                rx = column_r[column]
+                ry = row_r[row]
                 if rx * rx + ry * ry > limit2:
                     continue
                 views[j] += one
-                sx = rx + cx
-                sy = ry + cy
-                ix = int(math.floor(sx))
-                iy = int(math.floor(sy))
-                fx = sx - np.float32(ix)
-                fy = sy - np.float32(iy)
+                ix = column_i[column]
+                iy = row_i[row]
+                fx = column_f[column]
+                fy = row_f[row]
                 if on_sensor:
                     v00 = image[iy, ix]
                     v01 = image[iy, ix + 1]
@@ -406,10 +430,10 @@ def render_kernel(image, width, height, starts, members_x, members_y, base_x, ba
                     inside_x1 = 0 <= ix + 1 < width
                     inside_y0 = 0 <= iy < height
                     inside_y1 = 0 <= iy + 1 < height
-                    v00 = image[iy, ix] if inside_x0 and inside_y0 else np.float32(0.0)
-                    v01 = image[iy, ix + 1] if inside_x1 and inside_y0 else np.float32(0.0)
-                    v10 = image[iy + 1, ix] if inside_x0 and inside_y1 else np.float32(0.0)
-                    v11 = image[iy + 1, ix + 1] if inside_x1 and inside_y1 else np.float32(0.0)
+                    v00 = image[iy, ix] if inside_x0 and inside_y0 else zero
+                    v01 = image[iy, ix + 1] if inside_x1 and inside_y0 else zero
+                    v10 = image[iy + 1, ix] if inside_x0 and inside_y1 else zero
+                    v11 = image[iy + 1, ix + 1] if inside_x1 and inside_y1 else zero
                 total[j] += (one - fy) * ((one - fx) * v00 + fx * v01) + fy * ((one - fx) * v10 + fx * v11)
         for j in range(n):
             ux = base_x[g] + dx[j]
