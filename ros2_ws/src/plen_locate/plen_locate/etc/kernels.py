@@ -348,16 +348,21 @@ def match_predictions_kernel(pred_x, pred_y, pred_lens, image_x, image_y, order,
     k_images = image_x.size
     best_image = np.full(k_images, np.inf)
     best_pred = np.full(n_pred, np.inf)
+    # branch-free minima: most candidates miss the tolerance at random
     for a in range(n_pred):
         lens = pred_lens[a]
+        px = pred_x[a]
+        py = pred_y[a]
+        best = np.inf
         for s in range(start[lens], start[lens] + count[lens]):
             i = order[s]
-            d = math.hypot(image_x[i] - pred_x[a], image_y[i] - pred_y[a])
-            if d <= tolerance_px:
-                if d < best_image[i]:
-                    best_image[i] = d
-                if d < best_pred[a]:
-                    best_pred[a] = d
+            ex = image_x[i] - px
+            ey = image_y[i] - py
+            d = math.sqrt(ex * ex + ey * ey)
+            value = d if d <= tolerance_px else np.inf
+            best_image[i] = min(best_image[i], value)
+            best = min(best, value)
+        best_pred[a] = best
     image_taken = np.zeros(k_images, np.bool_)
     n = 0
     for a in range(n_pred):
@@ -366,7 +371,9 @@ def match_predictions_kernel(pred_x, pred_y, pred_lens, image_x, image_y, order,
         lens = pred_lens[a]
         for s in range(start[lens], start[lens] + count[lens]):
             i = order[s]
-            d = math.hypot(image_x[i] - pred_x[a], image_y[i] - pred_y[a])
+            ex = image_x[i] - pred_x[a]
+            ey = image_y[i] - pred_y[a]
+            d = math.sqrt(ex * ex + ey * ey)
             if d <= tolerance_px and d == best_image[i] and d == best_pred[a] and not image_taken[i]:
                 image_taken[i] = True
                 out_pair[n] = a
