@@ -235,7 +235,7 @@ def test_frame_kernel_equals_opencv_bandpass_and_peaks_for_any_window(half_width
     filtered = np.empty_like(corrected)
     peaks = np.empty((4096, 2), np.int64)
     no_windows = np.zeros((0, 2, 1)), np.zeros(0)
-    n = frame_kernel(raw, gain, offset, half_width_px, 0.01, 0.02, peak_half_width_px, edge_px, filtered, peaks,
+    n = frame_kernel(raw, gain, 3.0, half_width_px, 0.01, 0.02, peak_half_width_px, edge_px, filtered, peaks,
                      np.full(raw.shape, -1, np.int32), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1),
                      *no_windows, 1, False, 0.0, 0.0, np.empty(4096, np.int64), np.empty(4096, bool),
                      *(np.empty((0, 4096)) for _ in range(4)),

@@ -551,13 +551,13 @@ def _add_run(target, run, position, n):
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_threshold, peak_half_width_px, edge_px,
+def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_threshold, peak_half_width_px, edge_px,
                  out, peaks, pixel_lens, centres_x, centres_y, dx, dy, windows, radius_px, refine_iterations,
                  use_aperture, aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded, out_x, out_y,
                  out_mass, out_size, out_cut, out_kept):
     """White correction, eq. (13) band-pass and peak detection in one pass over the frame.
 
-    ``corrected = raw * gain - offset`` (`detection.WhiteCorrection`), ``out = corrected -
+    ``corrected = (raw - dark_level) * gain`` (`detection.WhiteCorrection`), ``out = corrected -
     boxcar mean`` over (2w+1)^2 px (reflected at the border like OpenCV's BORDER_REFLECT),
     zeroed where not above ``noise_threshold`` (`detection.bandpass`); peaks: pixels of ``out``
     above ``peak_threshold`` equal to the maximum of their (2h+1)^2 neighbourhood, at least
@@ -590,6 +590,7 @@ def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_thresho
     scale = np.float32(1.0 / (size * size))
     noise = np.float32(noise_threshold)
     zero = np.float32(0.0)
+    dark = np.float32(dark_level)
     corrected = np.zeros((ring, width), np.float32)
     vertical = np.zeros(width, np.float32)
     box = np.empty(width, np.float32)
@@ -619,9 +620,8 @@ def frame_kernel(raw, gain, offset, half_width_px, noise_threshold, peak_thresho
             c = corrected[ahead % ring]
             source = raw[ahead]
             g = gain[ahead]
-            o = offset[ahead]
             for x in range(width):
-                c[x] = np.float32(source[x]) * g[x] - o[x]
+                c[x] = (np.float32(source[x]) - dark) * g[x]
         if y < 0:
             continue
         if y - w - 1 < 0 or y + w >= height or y % 64 == 0:
@@ -777,7 +777,7 @@ def warm_up() -> None:
     for dtype in (np.uint8, np.uint16, np.float32):
         raw = np.zeros((16, 16), dtype)
         plane = np.zeros((16, 16), np.float32)
-        frame_kernel(raw, plane, plane, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), np.empty((4, 2), np.int64),
+        frame_kernel(raw, plane, 0.0, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), np.empty((4, 2), np.int64),
                      np.zeros((16, 16), np.int32), one_f, one_f, dx, dx, np.ones((1, 2, 2)), np.ones(1), 1, True,
                      5.0, 0.2, np.empty(4, np.int64), np.empty(4, np.bool_), *(np.empty((1, 4)) for _ in range(4)),
                      np.empty((1, 4), np.bool_), np.empty((1, 4)))

@@ -178,7 +178,7 @@ class EtcLocator:
         crowded_tolerance_px = float(cfg.crowded_tolerance_px) if self.inner_window is not None else 0.0
         while True:
             x, y, mass, size, kept = self._peak_centroids
-            n_peaks = frame_kernel(np.ascontiguousarray(frame), correction.gain, correction.offset,
+            n_peaks = frame_kernel(np.ascontiguousarray(frame), correction.gain, correction.dark_level,
                                    int(cfg.background_half_width_px), max(float(cfg.noise_threshold), 0.0),
                                    float(cfg.peak_threshold), int(cfg.peak_half_width_px), int(self.edge_px),
                                    self._filtered, self._peaks, self.pixel_lens, self._centres_x, self._centres_y,
