@@ -1,6 +1,6 @@
 """Refocus methods against ETC on the same synthetic frames, and the speed of the raw depth estimator.
 
-    eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_refocus.py [--densities 250 1000] [--frames 2]
+    eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_refocus.py [--densities 250 1000] [--frames 2] [--speed-only]
 
 Frames: those of ``bench_etc_accuracy`` (the ``macro_f2.4`` preset camera, 85 mm, Table 6,
 lens types focused at the preset's design depths, shot and read noise, 8 bit; particles uniform
@@ -99,6 +99,8 @@ def main(argv=None):
     parser.add_argument("--densities", type=int, nargs="+", default=[250, 1000])
     parser.add_argument("--frames", type=int, default=2, help="frames per density and size")
     parser.add_argument("--seed", type=int, default=2024)
+    parser.add_argument("--speed-only", action="store_true",
+                        help="only the RawDepthEstimator speed table (1x particles), no accuracy table")
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)
     camera, preset = camera_and_preset()
@@ -123,12 +125,17 @@ def main(argv=None):
     print(f"bench_refocus: macro_f2.4, {args.frames} frame(s) per density and size, tolerance "
           f"{TOLERANCE_XY_MM} mm / {TOLERANCE_Z_MM} mm, particle diameters {preset.particle_diameters_mm[0]:.3f} mm (1x)"
           f" and {2 * preset.particle_diameters_mm[0]:.3f} mm (2x)")
-    print(HEADER)
+    if not args.speed_only:
+        print(HEADER)
     frames_by_case = {}
     for factor, size in ((1.0, "1x"), (2.0, "2x")):
         for n in args.densities:
+            if args.speed_only and factor > 1:
+                continue
             frames = render(camera, preset, n, args.frames, args.seed + n + int(100 * factor), factor)
             frames_by_case[(n, size)] = frames
+            if args.speed_only:
+                continue
             for name, locate in methods(factor > 1).items():
                 all_particles, seen, cpu = score(locate, frames)
                 print(line(name, n, size, all_particles, seen, cpu))
