@@ -33,6 +33,7 @@ from plen_locate.etc.locator import EtcLocator, ParticleImages, TypeEstimates
 from plen_locate.refocus.config import CorrelationEtcConfig
 from plen_locate.refocus.correlation import (CorrelationLinks, PatchCorrelator, correlate_candidates,
                                              lens_type_map, mutual_best)
+from plen_locate.refocus.kernels import warm_up
 
 __all__ = ["CorrelationEtcLocator", "refine_positions", "to_epipolar_links"]
 
@@ -115,6 +116,8 @@ class CorrelationEtcLocator(EtcLocator):
         owner = self.graph.pixel_owner(self.width_px, self.height_px, self.usable_radius_px)
         self.type_map = lens_type_map(owner, self.graph.types)
         self._packed = PatchCorrelator.packed_types(self.type_map)
+        # compile (or load the cached) correlation kernels now, not on the first frame
+        warm_up()
         self._corrected: np.ndarray | None = None
         self.last_links: CorrelationLinks | None = None
 
