@@ -259,3 +259,15 @@ def test_dot_target_locator_measures_unbiased_virtual_depths():
         assert e.size >= 20, (t, e.size)
         # the ETC defaults give type 0 here +1.7..+3 % (cut views); B0 needs a few 0.1 % at v = 3
         assert abs(np.median(e)) < 0.002 and np.percentile(np.abs(e), 90) < 0.01, (t, np.median(e))
+
+
+def test_a_wrongly_indexed_target_is_left_out_with_a_warning():
+    preset, targets = _targets("macro_f2.4", 8, seed=8)
+    # every dot of one image indexed at twice its grid position (every other dot missing, so the
+    # indexer's grid step was two dots)
+    wrong = replace(targets[3], grid_ab=targets[3].grid_ab * 2)
+    result = calibrate_metric([*targets[:3], wrong, *targets[4:]], 5.927, 85.0, preset.calibration.sensor)
+    assert [t.source for t in result.targets] == [t.source for k, t in enumerate(targets) if k != 3]
+    assert any(w.startswith("pose3: left out, its dots lie") for w in result.warnings)
+    t_l, b = _relative_errors(result, preset.metric)
+    assert abs(t_l) < 0.002 and np.all(np.abs(b) < 0.005), (t_l, b)

@@ -1181,6 +1181,32 @@ def _noise_weights(residual: np.ndarray, point_weights: np.ndarray, types: np.nd
     return weights
 
 
+#: A target whose dots lie this many times farther (median, in-plane) from the rigid start fit of
+#: its grid than the median target's is left out (and the fit rerun without it): on noisy exact
+#: dots correctly indexed targets differ by 0.1-1.6 x, one indexed at twice its grid positions
+#: (every other dot missing: the indexer took two dots for one step) by 100-200 x.
+OUTLYING_TARGET_FACTOR = 20.0
+
+
+def _outlying_targets(model: MetricModel, targets: Sequence[IndexedTarget], poses, spacing_mm: float
+                      ) -> dict[int, float]:
+    """{target index: ratio} of the targets whose dots, mapped through ``model``, lie
+    `OUTLYING_TARGET_FACTOR` times farther from their rigidly posed grid than the median target's
+    (median in-plane distance); empty with fewer than 3 targets."""
+    if len(targets) < 3:
+        return {}
+    level = np.zeros(len(targets))
+    for k, (target, (rotation, translation)) in enumerate(zip(targets, poses)):
+        p = target.points
+        detected = np.column_stack(model.image_to_object(p.x_px, p.y_px, p.virtual_depth, p.lens_type))
+        offset = detected - (_grid_points_mm(target.grid_ab, spacing_mm) @ rotation.T + translation)
+        level[k] = np.median(np.hypot(offset[:, 0], offset[:, 1])) if len(target) else 0.0
+    typical = float(np.median(level))
+    if not (np.isfinite(typical) and typical > 0):
+        return {}
+    return {int(k): float(level[k] / typical) for k in np.flatnonzero(level >= OUTLYING_TARGET_FACTOR * typical)}
+
+
 def _covariance(jac: np.ndarray, residual: np.ndarray, dof: int, loss: str,
                 scales: np.ndarray) -> tuple[np.ndarray, float]:
     """Parameter covariance at the solution and the pooled residual variance s^2 (weighted mm^2).
@@ -1306,7 +1332,10 @@ def calibrate_metric(targets: Sequence[IndexedTarget], spacing_mm: float, focal_
     columns vanish while there is no distortion), then every parameter not in
     ``options.fixed``; then, with ``noise_weighting``, once more with the noise weights;
     with a robust loss, finally with that loss (its scales from the previous stage's
-    residuals unless ``f_scale_mm`` is given).
+    residuals unless ``f_scale_mm`` is given).  Targets whose dots lie
+    `OUTLYING_TARGET_FACTOR` times farther from the rigid start fit of their grid than the
+    median target's (a wrongly indexed grid) are left out first, with a warning naming each
+    (as long as ``options.min_targets`` remain).
     """
     options = options or FitOptions()
     targets = list(targets)
@@ -1314,11 +1343,21 @@ def calibrate_metric(targets: Sequence[IndexedTarget], spacing_mm: float, focal_
         raise ValueError(f"{len(targets)} usable target image(s), need at least {options.min_targets}")
     if not spacing_mm > 0:
         raise ValueError(f"spacing_mm must be positive, got {spacing_mm}")
+    start_given = start
     if start is None:
         start = estimate_start_model(targets, spacing_mm, focal_length_mm, sensor)
     elif start.focal_length_mm != focal_length_mm:
         start = replace(start, focal_length_mm=float(focal_length_mm))
     poses = estimate_start_poses(start, targets, spacing_mm)
+    outlying = _outlying_targets(start, targets, poses, spacing_mm)
+    if outlying and len(targets) - len(outlying) >= options.min_targets:
+        kept = [target for k, target in enumerate(targets) if k not in outlying]
+        refit = calibrate_metric(kept, spacing_mm, focal_length_mm, sensor, start=start_given, options=options)
+        refit.warnings[:0] = [
+            f"{targets[k].source or f'target {k}'}: left out, its dots lie {ratio:.0f} x farther from a rigid "
+            f"fit of the grid than the other targets' (a grid indexed wrongly, e.g. every other dot missing?)"
+            for k, ratio in outlying.items()]
+        return refit
     downweight = options.out_of_plane_downweight
     free_all = [name for name in INTRINSIC_NAMES if name not in options.fixed]
     first = [name for name in _FIRST_STAGE if name in free_all]
