@@ -302,11 +302,13 @@ class WindowSet:
         if len({w.refine_iterations for w in windows}) != 1:
             raise ValueError("centroids_in_windows: the windows must share refine_iterations")
         largest = max(windows, key=lambda w: w.reach_px)
-        # padded with zero-weight offsets (0, 0) to a multiple of 8, so that the kernels' loops
-        # over the offsets run in whole 8-wide vector steps, without a scalar remainder
+        # sorted by radius, so that each window's own offsets lead (the kernels visit only
+        # those), and padded with zero-weight offsets (0, 0) to a multiple of 8, so that their
+        # loops run in whole 8-wide vector steps, without a scalar remainder
+        by_radius = np.argsort(largest._dx ** 2 + largest._dy ** 2, kind="stable")
         padding = -largest._dx.size % 8
-        dx = np.concatenate([largest._dx, np.zeros(padding)])
-        dy = np.concatenate([largest._dy, np.zeros(padding)])
+        dx = np.concatenate([largest._dx[by_radius], np.zeros(padding)])
+        dy = np.concatenate([largest._dy[by_radius], np.zeros(padding)])
         table = np.zeros((len(windows), 2, dx.size))
         for row, window in enumerate(windows):
             own = np.isin(dx * 1000 + dy, window._dx * 1000 + window._dy)

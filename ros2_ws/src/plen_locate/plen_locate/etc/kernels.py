@@ -17,13 +17,13 @@ from numba import njit
 
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _window_centroid(values, coverage, near, rel_x, rel_y, dx, dy, r2, hard, extent, radius_px,
-                     refine_iterations, rim, weights):
+                     refine_iterations, rim, weights, p):
     """One peak's centroid in one window (see `centroid_kernel`): (ox, oy, mass, size, kept).
 
     ``extent``: 1 for the window's own offsets, 0 for offsets of a larger window gathered with
-    the same ``values``.
+    the same ``values``. Only the first ``p`` offsets are visited: they hold the window's
+    own (the offsets are sorted by radius, see `own_counts`).
     """
-    p = values.size
     s = 0.0
     sx = 0.0
     sy = 0.0
@@ -83,6 +83,24 @@ def _window_centroid(values, coverage, near, rel_x, rel_y, dx, dy, r2, hard, ext
 
 
 @njit(cache=True, nogil=True)
+def own_counts(windows):
+    """Per window row of ``windows`` (W, 2, P): how many leading offsets hold all its own ones.
+
+    Rounded up to whole 8-wide vector steps (at most P); with offsets sorted by radius (as
+    `detection.WindowSet` makes them) a small window visits only its part of a larger one.
+    """
+    n_windows, _, p = windows.shape
+    counts = np.zeros(n_windows, np.int64)
+    for w in range(n_windows):
+        last = 0
+        for j in range(p):
+            if windows[w, 1, j] > 0:
+                last = j + 1
+        counts[w] = min(p, (last + 7) // 8 * 8)
+    return counts
+
+
+@njit(cache=True, nogil=True)
 def window_geometry(dx, dy, width):
     """Flat-index steps, squared radii and reach (px) of window offsets ``dx, dy`` in a ``width`` px image."""
     p = dx.size
@@ -98,9 +116,9 @@ def window_geometry(dx, dy, width):
 
 # fastmath: lets the per-pixel min/max/sqrt loops vectorise (all values are finite)
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _peak_centroids(flat, width, k, x0, y0, rel_x, rel_y, dx, dy, step, r2, windows, radius_px, refine_iterations,
-                    use_aperture, aperture_radius_px, values, weights, coverage, out_x, out_y, out_mass, out_size,
-                    out_cut, out_kept):
+def _peak_centroids(flat, width, k, x0, y0, rel_x, rel_y, dx, dy, step, r2, windows, counts, radius_px,
+                    refine_iterations, use_aperture, aperture_radius_px, values, weights, coverage, out_x, out_y,
+                    out_mass, out_size, out_cut, out_kept):
     """Column ``k`` of the `centroid_kernel` outputs: the centroids of the peak at pixel (x0, y0)."""
     p = dx.size
     rim = aperture_radius_px + 0.5
@@ -121,7 +139,7 @@ def _peak_centroids(flat, width, k, x0, y0, rel_x, rel_y, dx, dy, step, r2, wind
         near = use_aperture and distance + radius_px[w] + 1.5 > aperture_radius_px
         ox, oy, mass, size, kept = _window_centroid(values, coverage, near, rel_x, rel_y, dx, dy, r2,
                                                     windows[w, 0], windows[w, 1], radius_px[w],
-                                                    refine_iterations, rim, weights)
+                                                    refine_iterations, rim, weights, counts[w])
         out_x[w, k] = x0 + ox
         out_y[w, k] = y0 + oy
         out_mass[w, k] = mass
@@ -144,13 +162,14 @@ def centroid_kernel(flat, width, peaks_x, peaks_y, rel_x, rel_y, dx, dy, windows
     fraction.
     """
     step, r2, _ = window_geometry(dx, dy, width)
+    counts = own_counts(windows)
     p = dx.size
     values = np.empty(p, np.float64)
     weights = np.empty(p, np.float64)
     coverage = np.empty(p, np.float64)
     for k in range(peaks_x.size):
         _peak_centroids(flat, width, k, peaks_x[k], peaks_y[k], rel_x[k], rel_y[k], dx, dy, step, r2, windows,
-                        radius_px, refine_iterations, use_aperture, aperture_radius_px, values, weights, coverage,
+                        counts, radius_px, refine_iterations, use_aperture, aperture_radius_px, values, weights, coverage,
                         out_x, out_y, out_mass, out_size, out_cut, out_kept)
 
 
@@ -608,6 +627,7 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     capacity = peaks.shape[0]
     n_peaks = 0
     step, r2, reach = window_geometry(dx, dy, width)
+    counts = own_counts(windows)
     n_offsets = dx.size
     values = np.empty(n_offsets, np.float64)
     weights = np.empty(n_offsets, np.float64)
@@ -674,7 +694,7 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
         done_row = y if y < height - 1 else height + reach
         while centroided < min(n_peaks, capacity) and peaks[centroided, 1] + reach <= done_row:
             _centroid_of_peak(flat, width, centroided, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2,
-                              windows, radius_px, refine_iterations, use_aperture, aperture_radius_px,
+                              windows, counts, radius_px, refine_iterations, use_aperture, aperture_radius_px,
                               crowded_tolerance_px, values, weights, coverage, out_lens, out_crowded, out_x, out_y,
                               out_mass, out_size, out_cut, out_kept)
             centroided += 1
@@ -723,8 +743,8 @@ def _row_peaks(out, yp, h, e, threshold, flags, flag_words, peaks, n_peaks):
 
 
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _centroid_of_peak(flat, width, k, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2, windows, radius_px,
-                      refine_iterations, use_aperture, aperture_radius_px, crowded_tolerance_px, values, weights,
+def _centroid_of_peak(flat, width, k, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2, windows, counts,
+                      radius_px, refine_iterations, use_aperture, aperture_radius_px, crowded_tolerance_px, values, weights,
                       coverage, out_lens, out_crowded, out_x, out_y, out_mass, out_size, out_cut, out_kept):
     """`frame_kernel`'s centroids of peak ``k`` (in the lens that owns its pixel, if any)."""
     x0 = peaks[k, 0]
@@ -735,7 +755,7 @@ def _centroid_of_peak(flat, width, k, peaks, pixel_lens, centres_x, centres_y, d
     if lens < 0:
         return
     _peak_centroids(flat, width, k, x0, y0, x0 - centres_x[lens], y0 - centres_y[lens], dx, dy, step, r2,
-                    windows, radius_px, refine_iterations, use_aperture, aperture_radius_px, values, weights,
+                    windows, counts, radius_px, refine_iterations, use_aperture, aperture_radius_px, values, weights,
                     coverage, out_x, out_y, out_mass, out_size, out_cut, out_kept)
     if windows.shape[0] > 1 and crowded_tolerance_px > 0 \
             and math.hypot(out_x[1, k] - out_x[0, k], out_y[1, k] - out_y[0, k]) > crowded_tolerance_px:
