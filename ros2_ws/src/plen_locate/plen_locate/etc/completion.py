@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plen_locate.etc.kernels import match_predictions_kernel, predicted_views_kernel
-from plen_locate.etc.lenses import LensGraph
+from plen_locate.etc.lenses import LensGraph, LensRuns
 
 
 @dataclass(frozen=True)
@@ -77,7 +77,7 @@ def predicted_views(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarr
 
 def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.ndarray,
              image_xy_px: np.ndarray, image_lens: np.ndarray, radius_px: float, tolerance_px: float,
-             support_radius_px: float | None = None) -> Completion:
+             support_radius_px: float | None = None, image_runs: LensRuns | None = None) -> Completion:
     """Gather, for each point, the particle images at its predicted positions.
 
     Parameters
@@ -94,6 +94,8 @@ def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, len
     support_radius_px : float, optional
         Radius of the interior where `Completion.expected` and `Completion.found` are counted
         (default ``radius_px``).
+    image_runs : LensRuns, optional
+        ``LensRuns.of(image_lens, graph.n_lenses)`` when the caller has it already.
     """
     n_groups = xy_px.shape[0]
     group, lens, predicted = predicted_views(graph, xy_px, virtual_depth, lens_type, radius_px)
@@ -109,16 +111,15 @@ def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, len
     image_lens = np.ascontiguousarray(image_lens, dtype=np.int64)
     if image_lens.shape != (k_images,) or image_lens.min() < 0 or image_lens.max() >= graph.n_lenses:
         raise ValueError(f"complete: need one lens index in [0, {graph.n_lenses}) per particle image")
-    order = np.argsort(image_lens, kind="stable")
-    count = np.bincount(image_lens, minlength=graph.n_lenses)
-    start = np.cumsum(count) - count
-    capacity = int(count[lens].sum())
+    runs = image_runs or LensRuns.of(image_lens, graph.n_lenses)
+    capacity = int(runs.count[lens].sum())
     if capacity == 0:
         return empty
     pair, image, distance = np.empty(capacity, np.int64), np.empty(capacity, np.int64), np.empty(capacity)
     n = match_predictions_kernel(np.ascontiguousarray(predicted[:, 0]), np.ascontiguousarray(predicted[:, 1]), lens,
                                  np.ascontiguousarray(image_xy_px[:, 0], dtype=np.float64),
-                                 np.ascontiguousarray(image_xy_px[:, 1], dtype=np.float64), order, start, count,
+                                 np.ascontiguousarray(image_xy_px[:, 1], dtype=np.float64), runs.order, runs.start,
+                                 runs.count,
                                  float(tolerance_px), pair, image, distance)
     pair, image, distance = pair[:n], image[:n], distance[:n]
     found = np.bincount(group[pair[interior[pair]]], minlength=n_groups).astype(np.int64)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from plen_locate.etc.kernels import epipolar_kernel, etc_triangles_kernel
-from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph
+from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph, LensRuns
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,8 @@ class EpipolarLinks:
 
 
 def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolerance_px: float,
-                   virtual_depth_min: float, virtual_depth_max: float) -> EpipolarLinks:
+                   virtual_depth_min: float, virtual_depth_max: float,
+                   runs: LensRuns | None = None) -> EpipolarLinks:
     """Link each particle image to its best mutual partner in each same-type neighbour lens.
 
     Parameters
@@ -57,6 +58,8 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
     virtual_depth_min, virtual_depth_max : float
         The implied virtual depth ``1 / (1 - s)``, ``s = disparity / baseline``, must lie in this
         range (widened by the tolerance).
+    runs : LensRuns, optional
+        ``LensRuns.of(lens, graph.n_lenses)`` when the caller has it already.
 
     Notes
     -----
@@ -78,11 +81,10 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
         raise ValueError(f"epipolar_links: need one lens index in [0, {graph.n_lenses}) per image")
     offset_x = xy_px[:, 0] - graph.centres_x[lens]
     offset_y = xy_px[:, 1] - graph.centres_y[lens]
-    order = np.argsort(lens, kind="stable")
-    count = np.bincount(lens, minlength=graph.n_lenses)
-    start = np.cumsum(count) - count
+    runs = runs or LensRuns.of(lens, graph.n_lenses)
     vectors = np.asarray(graph.direction_vectors_px, dtype=np.float64)
-    epipolar_kernel(offset_x, offset_y, lens, order, start, count, np.ascontiguousarray(graph.neighbours),
+    epipolar_kernel(offset_x, offset_y, lens, runs.order, runs.start, runs.count,
+                    np.ascontiguousarray(graph.neighbours),
                     np.ascontiguousarray(vectors[:3, 0]), np.ascontiguousarray(vectors[:3, 1]), float(tolerance_px),
                     float(virtual_depth_min), float(virtual_depth_max), partner, distance, disparity)
     return EpipolarLinks(partner, distance, disparity)

@@ -1,10 +1,36 @@
 """Precomputed micro-lens tables for the ETC locator: index lookup and same-type neighbours."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 #: number of same-type neighbours of a lens in the hexagonal three-type array
 N_DIRECTIONS = 6
+
+
+@dataclass(frozen=True)
+class LensRuns:
+    """Items (particle images, predictions) grouped by lens: a counting sort.
+
+    Attributes
+    ----------
+    order : (K,) int64
+        Item indices sorted by lens (stable: items of one lens keep their order).
+    start, count : (L,) int64
+        Lens l's items are ``order[start[l]:start[l] + count[l]]``.
+    """
+
+    order: np.ndarray
+    start: np.ndarray
+    count: np.ndarray
+
+    @classmethod
+    def of(cls, lens: np.ndarray, n_lenses: int) -> "LensRuns":
+        """The runs of ``lens`` ((K,) lens index of each item, all in [0, n_lenses))."""
+        lens = np.asarray(lens, dtype=np.int64)
+        count = np.bincount(lens, minlength=n_lenses)
+        return cls(np.argsort(lens, kind="stable"), np.cumsum(count) - count, count)
 
 
 class LensGraph:

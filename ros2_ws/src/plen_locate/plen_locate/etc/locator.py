@@ -17,7 +17,7 @@ from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet, full_scale_of
 from plen_locate.etc.kernels import frame_kernel, robust_solve_kernel, warm_up
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
-from plen_locate.etc.lenses import LensGraph
+from plen_locate.etc.lenses import LensGraph, LensRuns
 from plen_locate.etc.merge import Clusters, choose, cluster_estimates, weighted_mean
 from plen_locate.etc.triangulation import Triangulation
 from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
@@ -217,18 +217,20 @@ class EtcLocator:
         """3D stages: epipolar links, ETC groups, eq. (18), robust triangulation, metric."""
         cfg = self.config
         clock = _Clock(self.last_timing_ms, start=time.perf_counter())
+        runs = LensRuns.of(images.lens, self.graph.n_lenses)
         links = epipolar_links(images.xy_px, images.lens, self.graph, cfg.epipolar_tolerance_px,
-                               cfg.virtual_depth_min, cfg.virtual_depth_max)
+                               cfg.virtual_depth_min, cfg.virtual_depth_max, runs=runs)
         groups = etc_groups(links, cfg.disparity_tolerance_px, cfg.error_filter_epsilon,
                             cfg.error_filter_floor_px, cfg.min_views)
         clock.lap("grouping")
-        estimates = self._triangulate(images, groups)
+        estimates = self._triangulate(images, groups, runs)
         clock.lap("triangulation")
         self.last_counts.update(triangles=groups.n_triangles, groups=groups.n_groups, estimates=len(estimates))
         return estimates
 
-    def _triangulate(self, images: ParticleImages, groups: EtcGroups) -> TypeEstimates:
+    def _triangulate(self, images: ParticleImages, groups: EtcGroups, runs: LensRuns | None = None) -> TypeEstimates:
         cfg = self.config
+        runs = runs or LensRuns.of(images.lens, self.graph.n_lenses)
         # seeds only need to be good enough to predict their views: one reweighting pass
         seeds = self._solve(images, groups.image, groups.group, groups.n_groups,
                             robust_iterations=min(cfg.robust_iterations, 1))
@@ -240,7 +242,7 @@ class EtcLocator:
             for _ in range(cfg.completion_rounds):
                 completion = complete(self.graph, seeds.xy_px, seeds.virtual_depth, seeds.lens_type,
                                       images.xy_px, images.lens, radius, cfg.completion_tolerance_px,
-                                      support_radius_px=max(radius - cfg.particle_radius_px, 0.0))
+                                      support_radius_px=max(radius - cfg.particle_radius_px, 0.0), image_runs=runs)
                 solved = self._solve(images, completion.image, completion.group, len(seeds),
                                      robust_iterations=cfg.robust_iterations)
                 seeds = replace(solved, n_expected=completion.expected[solved.source],
