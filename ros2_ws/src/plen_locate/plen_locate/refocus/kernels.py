@@ -1,10 +1,20 @@
-"""Compiled (numba) loops of the raw depth estimator: per-pair correlation, per-group depth discs and rendering.
+"""Compiled (numba) loops of the raw depth estimator and of the correlation links.
 
-Each kernel is a plain loop over pairs or groups that does what the numpy formulation in
-`correlation` and `raw_depth` does with (pairs, 9, P) / (members, P) temporaries, gathers,
-``reduceat`` and ``maximum.at``, in one pass and without allocations per item. The numpy
-formulations stay as the references the tests compare these kernels with
-(``correlate_candidates(..., compiled=False)``, ``RawDepthEstimator(..., compiled=False)``).
+* `candidate_pairs_kernel`, `correlate_pairs_kernel`, `mutual_best_kernel`: the candidate
+  search, masked cross-correlation with its sub-pixel fit and re-centring, and the mutual-best
+  selection of `correlation` (also used by `CorrelationEtcLocator`);
+* `image_depths_kernel`, `link_components_kernel`: the per-image depth vote and the link
+  groups of `raw_depth.link_groups`;
+* `depth_discs_kernel`, `render_kernel`: the depth maps and the total-focus rendering of
+  `RawDepthEstimator`.
+
+Each kernel is a plain loop over pairs, images or groups that does what the numpy formulation
+does with (pairs, 9, P) / (members, P) temporaries, sorts, gathers, ``reduceat`` and
+``maximum.at``, in one pass and without allocations per item. The numpy formulations stay as
+the references the tests compare these kernels with (``compiled=False`` of
+`correlation.candidate_pairs`, `correlation.correlate_candidates`, `correlation.mutual_best`,
+`raw_depth.image_depths`, `raw_depth.link_groups` and `RawDepthEstimator`); results agree to
+float rounding (the kernels sum in float64 where the numpy correlation uses float32).
 Single-threaded on purpose: the speed target is per core. ``cache=True`` stores the compiled
 code next to this file (``__pycache__``); `warm_up` compiles or loads every kernel so that an
 estimator pays it when it is built, not on its first frame.
