@@ -261,6 +261,7 @@ def main() -> None:
             t_l, b = relative_errors_pct(result.model, session.preset.metric)
             print(f"{preset_name:<11s}{seed:>5d}{len(result.targets):>5d}{t_l:>+11.4f}{b[0]:>+8.3f}{b[1]:>+8.3f}"
                   f"{b[2]:>+8.3f}{seconds:>7.2f}  {interval_text(result.residual_interval95_mm())}")
+            skipped += [w for w in result.warnings if ": left out" in w]
             z_by_type = result.report()["residual_median_z_by_lens_type_mm"]
             print(f"{'':<16s}median z residual by lens type [mm]: "
                   + ", ".join(f"{k} {v:+.4f}" for k, v in z_by_type.items())
