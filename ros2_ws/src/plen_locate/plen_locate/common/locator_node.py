@@ -1,0 +1,214 @@
+"""The shell shared by the particle-locator nodes (etc_node, refocus_node).
+
+A locator node declares its parameters once, builds a frozen `LocatorNodeConfig` from them, loads
+the calibration, builds its locator and publishes one particle cloud per located frame (or set of
+images) on ``/plen/particles`` (sensor_msgs/PointCloud2 with the fields of
+`plen_locate.common.clouds.PARTICLE_DTYPE`), counting frames, particles, stage timings and
+skipped input on /diagnostics. What stays with each node is its input: the topics it subscribes
+and how their messages become one call of its locator.
+
+Sharding (scale-out over several locator processes on the same inputs): a node processes a frame
+only when the frame's shard equals ``shard_index``. The shard is computed from the header stamp
+alone, so nodes started at different times, or that missed frames, never disagree: with
+``shard_period_s`` > 0 (the camera's frame period) it is
+``round(stamp / shard_period_s) mod shard_count`` (exact round-robin for stamps on a regular
+grid); with 0 it is a 64-bit mix of the stamp's nanoseconds mod ``shard_count`` (balanced on
+average, any stamps).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, fields
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import PointCloud2
+
+from plen_locate.calibration import load_calibration
+from plen_locate.common.clouds import particle_cloud
+from plen_locate.common.diagnostics import StageDiagnostics
+from plen_locate.common.node_main import PlenNode
+from plen_locate.common.params import ParamSpec, declare_parameters, validator
+from plen_locate.common.qos import data_qos
+
+PARTICLES_TOPIC = "/plen/particles"
+OUTPUT_TOPIC_PARAM = ParamSpec("output_topic", PARTICLES_TOPIC, "Particle clouds (sensor_msgs/PointCloud2).",
+                               read_only=True)
+
+
+def shard_of(stamp_ns: int, shard_count: int, shard_period_s: float = 0.0) -> int:
+    """The shard (0..shard_count-1) of a frame, from its stamp alone (see the module docstring)."""
+    if shard_count <= 1:
+        return 0
+    if shard_period_s > 0:
+        return int(round(stamp_ns / (shard_period_s * 1e9))) % shard_count
+    # splitmix64 finaliser: neighbouring stamps land on unrelated shards
+    z = (int(stamp_ns) + 0x9E3779B97F4A7C15) & 0xFFFFFFFFFFFFFFFF
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
+    z ^= z >> 31
+    return z % shard_count
+
+
+def stream_params(node_name: str, item: str, n_inputs: int) -> tuple[ParamSpec, ...]:
+    """The specs of how a locator node takes its stream: shard, queue depth, expected rate.
+
+    Parameters
+    ----------
+    node_name : str
+        The executable, as the shard count's description names it.
+    item : str
+        What one shard holds, singular: ``"frame"`` (one image) or ``"set"`` (images of one stamp).
+    n_inputs : int
+        Number of input topics (the descriptions say "topic"/"topics", "subscription(s)").
+    """
+    topics, subscriptions = ("topic", "subscription") if n_inputs == 1 else ("topics", "subscriptions")
+    return (
+        ParamSpec("shard_index", 0, f"Shard of {item}s this node processes, 0..shard_count-1.",
+                  minimum=0, maximum=1023),
+        ParamSpec("shard_count", 1, f"Number of {node_name} shards sharing the input {topics}.",
+                  minimum=1, maximum=1024),
+        ParamSpec("shard_period_s", 0.0, "Frame period for round-robin sharding by stamp, s (0: stamp hash).",
+                  minimum=0.0, maximum=3600.0),
+        ParamSpec("qos_depth", 10, f"Queue depth of {subscriptions} and publisher (reliable, keep-last).",
+                  minimum=1, maximum=10000, read_only=True),
+        ParamSpec("expected_rate_hz", 0.0, f"{item.capitalize()} rate the node should keep up with, for "
+                  "/diagnostics (0: no check).", minimum=0.0, maximum=100000.0),
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class LocatorNodeConfig:
+    """What every locator node is built from; a node's config adds its inputs and locator settings.
+
+    Subclasses define `from_parameters`, `input_topics` and `locator_settings`.
+    """
+
+    calibration_file: str
+    output_topic: str = PARTICLES_TOPIC
+    shard_index: int = 0
+    shard_count: int = 1
+    shard_period_s: float = 0.0
+    qos_depth: int = 10
+    expected_rate_hz: float = 0.0
+
+    @classmethod
+    def from_parameters(cls, values: Mapping[str, Any]) -> "LocatorNodeConfig":
+        """Config from parameter values; ValueError for a bad value or combination."""
+        raise NotImplementedError
+
+    @property
+    def input_topics(self) -> tuple[str, ...]:
+        """The topics the node subscribes (named in its start-up log line)."""
+        raise NotImplementedError
+
+    @property
+    def locator_settings(self) -> object:
+        """The part of the config the locator is built from (a change rebuilds the locator)."""
+        raise NotImplementedError
+
+    def takes(self, stamp_ns: int) -> bool:
+        """Whether the frame of this stamp falls in this node's shard."""
+        return shard_of(stamp_ns, self.shard_count, self.shard_period_s) == self.shard_index
+
+    @staticmethod
+    def require_calibration_file(values: Mapping[str, Any]) -> None:
+        if not values["calibration_file"]:
+            raise ValueError("parameter calibration_file is required")
+
+    @staticmethod
+    def check_shard(values: Mapping[str, Any]) -> None:
+        if values["shard_index"] >= values["shard_count"]:
+            raise ValueError(f"shard_index {values['shard_index']} must be below shard_count {values['shard_count']}")
+
+    @classmethod
+    def with_values(cls, values: Mapping[str, Any], **converted: Any) -> "LocatorNodeConfig":
+        """The config of ``cls``: ``converted`` fields as given, every other field the parameter value."""
+        return cls(**{f.name: values[f.name] for f in fields(cls) if f.name not in converted}, **converted)
+
+
+class LocatorNode(PlenNode):
+    """Thin ROS shell of a locator: parameters, calibration, locator, particle clouds, diagnostics.
+
+    The constructor declares ``params``, builds ``config_type.from_parameters`` of their values
+    (`config`), loads the calibration (`calibration`), builds `locator` with `make_locator`,
+    installs the parameter validator (a change of `LocatorNodeConfig.locator_settings` rebuilds the
+    locator), creates `diagnostics` and the cloud `publisher`, calls `start_inputs` with the data
+    QoS (``qos``, or reliable keep-last of ``qos_depth``) and logs what it locates.
+
+    Subclasses implement `make_locator` and `start_inputs`; their callbacks use `config.takes` for
+    the shard check, `publish_particles` for a located frame and `skip` for refused input.
+    """
+
+    def __init__(self, node_name: str, params: Sequence[ParamSpec], config_type: type[LocatorNodeConfig],
+                 qos: QoSProfile | None = None):
+        super().__init__(node_name)
+        self._config_type = config_type
+        values = declare_parameters(self, params)
+        self.config = config_type.from_parameters(values)
+        self._values = dict(values)
+        self.calibration = load_calibration(self.config.calibration_file)
+        self.locator = self.make_locator(self.config)
+        self.add_on_set_parameters_callback(validator(params, self._apply))
+        qos = qos or data_qos(self.config.qos_depth)
+        self.diagnostics = StageDiagnostics(self, expected_rate_hz=self.config.expected_rate_hz)
+        self.publisher = self.create_publisher(PointCloud2, self.config.output_topic, qos)
+        self.start_inputs(qos)
+        metric = "metric" if self.calibration.metric is not None else "no metric calibration: x, y, z are NaN"
+        self.get_logger().info(f"locating {', '.join(self.config.input_topics)} -> {self.config.output_topic} "
+                               f"(shard {self.config.shard_index}/{self.config.shard_count}, {metric})")
+
+    def make_locator(self, config: LocatorNodeConfig) -> Any:
+        """The locator for ``config`` (after `calibration` is loaded); ValueError for bad settings.
+
+        The locator has ``last_timing_ms`` (stage -> ms of the last call), reported by
+        `publish_particles`.
+        """
+        raise NotImplementedError
+
+    def start_inputs(self, qos: QoSProfile) -> None:
+        """Create the node's subscriptions, and the state their callbacks need, with ``qos``."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ parameters
+    def _apply(self, changed: dict) -> str | None:
+        values = {**self._values, **changed}
+        try:
+            config = self._config_type.from_parameters(values)
+            locator = (self.locator if config.locator_settings == self.config.locator_settings
+                       else self.make_locator(config))
+        except ValueError as error:
+            return str(error)
+        self._values = values
+        self.config = config
+        self.locator = locator
+        self.diagnostics.expected_rate_hz = config.expected_rate_hz
+        return None
+
+    # ------------------------------------------------------------------ output
+    def publish_particles(self, table: np.ndarray, header: object, start_s: float, **values: object) -> None:
+        """Publish the cloud of one located frame and report it on /diagnostics.
+
+        Parameters
+        ----------
+        table : np.ndarray
+            The locator's particle table (`plen_locate.common.clouds.particle_cloud` input).
+        header : std_msgs/Header
+            The frame's header (stamp and frame id of the cloud).
+        start_s : float
+            ``time.perf_counter()`` when the frame's processing began.
+        **values
+            Further /diagnostics values of the node (set after ``particles``).
+        """
+        self.publisher.publish(particle_cloud(table, header))
+        self.diagnostics.frame_out(time.perf_counter() - start_s)
+        self.diagnostics.set("particles", int(table.shape[0]))
+        for key, value in values.items():
+            self.diagnostics.set(key, value)
+        for stage, ms in self.locator.last_timing_ms.items():
+            self.diagnostics.set(f"stage_ms.{stage}", round(ms, 2))
+
+    def skip(self, kind: str, message: str) -> None:
+        """Count refused input under ``skipped.<kind>``; the first of each kind logs ``message``."""
+        self.diagnostics.skip(kind, message=message)
