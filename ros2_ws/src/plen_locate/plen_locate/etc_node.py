@@ -9,12 +9,8 @@ virtual_depth (float32), lens_type (uint8; 255 = merged from several lens types)
 (uint8, clipped at 255) — `plen_locate.common.clouds.PARTICLE_DTYPE`.
 
 Sharding (scale-out over several etc_node processes on one topic): a node processes a frame
-only when the frame's shard equals ``shard_index``. The shard is computed from the header
-stamp alone, so nodes started at different times, or that missed frames, never disagree:
-with ``shard_period_s`` > 0 (the camera's frame period) it is
-``round(stamp / shard_period_s) mod shard_count`` (exact round-robin for stamps on a regular
-grid); with 0 it is a 64-bit mix of the stamp's nanoseconds mod ``shard_count`` (balanced on
-average, any stamps).
+only when the frame's shard, computed from its header stamp alone, equals ``shard_index``
+(`shard_of`; the rule is in `plen_locate.common.locator_node`).
 
 A frame of the wrong size or encoding, or with a short buffer, is logged once per kind,
 counted on /diagnostics (``skipped.<kind>``) and skipped; the node keeps running. Every ETC
@@ -25,24 +21,26 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, fields
+from functools import cached_property
 
+import numpy as np
 from rclpy.qos import QoSProfile
-from sensor_msgs.msg import Image, PointCloud2
+from sensor_msgs.msg import Image
 
-from plen_locate.calibration import load_calibration
-from plen_locate.common.clouds import particle_cloud
-from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import ImageFormatError, image_to_array
-from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, validator
-from plen_locate.common.qos import data_qos
+from plen_locate.common.locator_node import OUTPUT_TOPIC_PARAM, PARTICLES_TOPIC, LocatorNode, LocatorNodeConfig, \
+    shard_of, stream_params
+from plen_locate.common.node_main import run_node
+from plen_locate.common.params import ParamSpec
 from plen_locate.common.stamps import stamp_to_ns
 from plen_locate.etc.config import CONFIG_RANGES, NODE_ONLY_PARAMETERS, BestEstimate, BorderMode, EtcConfig, \
     config_from_mapping
 from plen_locate.etc.locator import EtcLocator
 
 IMAGE_TOPIC = "/plen/image_raw"
-PARTICLES_TOPIC = "/plen/particles"
+#: the public names, with `shard_of` and `PARTICLES_TOPIC` (from the common shell, named here too)
+__all__ = ["IMAGE_TOPIC", "PARTICLES_TOPIC", "ETC_PARAMS", "NODE_PARAMS", "PARAMS", "shard_of", "EtcNodeConfig",
+           "EtcNode", "main"]
 
 _DEFAULTS = EtcConfig()
 _DESCRIPTIONS = {
@@ -103,112 +101,68 @@ NODE_PARAMS = (
               read_only=True),
     ParamSpec("white_images", "", "White image file(s) of the set-up, comma-separated (averaged).", read_only=True),
     ParamSpec("input_topic", IMAGE_TOPIC, "Raw frames (sensor_msgs/Image mono8/mono16).", read_only=True),
-    ParamSpec("output_topic", PARTICLES_TOPIC, "Particle clouds (sensor_msgs/PointCloud2).", read_only=True),
-    ParamSpec("shard_index", 0, "Shard of frames this node processes, 0..shard_count-1.", minimum=0, maximum=1023),
-    ParamSpec("shard_count", 1, "Number of etc_node shards sharing the input topic.", minimum=1, maximum=1024),
-    ParamSpec("shard_period_s", 0.0, "Frame period for round-robin sharding by stamp, s (0: stamp hash).",
-              minimum=0.0, maximum=3600.0),
-    ParamSpec("qos_depth", 10, "Queue depth of subscription and publisher (reliable, keep-last).",
-              minimum=1, maximum=10000, read_only=True),
-    ParamSpec("expected_rate_hz", 0.0, "Frame rate the node should keep up with, for /diagnostics (0: no check).",
-              minimum=0.0, maximum=100000.0),
+    OUTPUT_TOPIC_PARAM,
+    *stream_params("etc_node", "frame", n_inputs=1),
 )
 PARAMS = NODE_PARAMS + ETC_PARAMS
 if {spec.name for spec in NODE_PARAMS} != set(NODE_ONLY_PARAMETERS):  # settings files rely on the list
     raise ImportError("etc_node: NODE_PARAMS and etc.config.NODE_ONLY_PARAMETERS differ")
 
 
-def shard_of(stamp_ns: int, shard_count: int, shard_period_s: float = 0.0) -> int:
-    """The shard (0..shard_count-1) of a frame, from its stamp alone (see the module docstring)."""
-    if shard_count <= 1:
-        return 0
-    if shard_period_s > 0:
-        return int(round(stamp_ns / (shard_period_s * 1e9))) % shard_count
-    # splitmix64 finaliser: neighbouring stamps land on unrelated shards
-    z = (int(stamp_ns) + 0x9E3779B97F4A7C15) & 0xFFFFFFFFFFFFFFFF
-    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
-    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
-    z ^= z >> 31
-    return z % shard_count
-
-
-@dataclass(frozen=True)
-class EtcNodeConfig:
+@dataclass(frozen=True, kw_only=True)
+class EtcNodeConfig(LocatorNodeConfig):
     """Everything the node is built from (the ROS parameters of `PARAMS`)."""
 
-    calibration_file: str
     white_images: tuple[str, ...]
     etc: EtcConfig = EtcConfig()
     input_topic: str = IMAGE_TOPIC
-    output_topic: str = PARTICLES_TOPIC
-    shard_index: int = 0
-    shard_count: int = 1
-    shard_period_s: float = 0.0
-    qos_depth: int = 10
-    expected_rate_hz: float = 0.0
 
     @staticmethod
     def from_parameters(values: dict) -> "EtcNodeConfig":
         """Config from parameter values; ValueError for a bad combination."""
-        if not values["calibration_file"]:
-            raise ValueError("parameter calibration_file is required")
+        EtcNodeConfig.require_calibration_file(values)
         whites = tuple(p.strip() for p in str(values["white_images"]).split(",") if p.strip())
         if not whites:
             raise ValueError("parameter white_images is required (comma-separated image files)")
-        if values["shard_index"] >= values["shard_count"]:
-            raise ValueError(f"shard_index {values['shard_index']} must be below shard_count {values['shard_count']}")
+        EtcNodeConfig.check_shard(values)
         etc = config_from_mapping({spec.name: values[spec.name] for spec in ETC_PARAMS}, source="etc_node parameters")
-        rest = {f.name: values[f.name] for f in fields(EtcNodeConfig)
-                if f.name not in ("calibration_file", "white_images", "etc")}
-        return EtcNodeConfig(calibration_file=str(values["calibration_file"]), white_images=whites, etc=etc, **rest)
+        return EtcNodeConfig.with_values(values, white_images=whites, etc=etc)
+
+    @property
+    def input_topics(self) -> tuple[str]:
+        return (self.input_topic,)
+
+    @property
+    def locator_settings(self) -> EtcConfig:
+        return self.etc
 
 
-class EtcNode(PlenNode):
+class EtcNode(LocatorNode):
     """Thin ROS shell around `EtcLocator`; see the module docstring."""
 
     def __init__(self, qos: QoSProfile | None = None):
-        super().__init__("etc_node")
-        values = declare_parameters(self, PARAMS)
-        self.config = EtcNodeConfig.from_parameters(values)
-        self._values = dict(values)
-        self.calibration = load_calibration(self.config.calibration_file)
+        super().__init__("etc_node", PARAMS, EtcNodeConfig, qos)
+
+    @cached_property
+    def white(self) -> np.ndarray:
+        """The set-up's white image (read once: white_images is read-only)."""
         from plen_locate.etc.method import load_white
 
-        self.white = load_white(self.config.white_images)
-        self.locator = EtcLocator(self.calibration, self.white, self.config.etc)
-        self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
+        return load_white(self.config.white_images)
+
+    def make_locator(self, config: EtcNodeConfig) -> EtcLocator:
+        return EtcLocator(self.calibration, self.white, config.etc)
+
+    def start_inputs(self, qos: QoSProfile) -> None:
         self.expected_shape = (self.calibration.sensor.height_px, self.calibration.sensor.width_px)
-        qos = qos or data_qos(self.config.qos_depth)
-        self.diagnostics = StageDiagnostics(self, expected_rate_hz=self.config.expected_rate_hz)
-        self.publisher = self.create_publisher(PointCloud2, self.config.output_topic, qos)
-        self.subscription = self.create_subscription(Image, self.config.input_topic, self._on_image, qos)
         self.frames_located = 0
         self.frames_other_shard = 0
-        metric = "metric" if self.calibration.metric is not None else "no metric calibration: x, y, z are NaN"
-        self.get_logger().info(f"locating {self.config.input_topic} -> {self.config.output_topic} "
-                               f"(shard {self.config.shard_index}/{self.config.shard_count}, {metric})")
-
-    # ------------------------------------------------------------------ parameters
-    def _apply(self, changed: dict) -> str | None:
-        values = {**self._values, **changed}
-        try:
-            config = EtcNodeConfig.from_parameters(values)
-        except ValueError as error:
-            return str(error)
-        if config.etc != self.config.etc:
-            try:
-                self.locator = EtcLocator(self.calibration, self.white, config.etc)
-            except ValueError as error:
-                return str(error)
-        self._values = values
-        self.config = config
-        self.diagnostics.expected_rate_hz = config.expected_rate_hz
-        return None
+        self.subscription = self.create_subscription(Image, self.config.input_topic, self._on_image, qos)
 
     # ------------------------------------------------------------------ frames
     def _on_image(self, msg: Image) -> None:
         stamp_ns = stamp_to_ns(msg.header.stamp)
-        if shard_of(stamp_ns, self.config.shard_count, self.config.shard_period_s) != self.config.shard_index:
+        if not self.config.takes(stamp_ns):
             self.frames_other_shard += 1
             return
         self.diagnostics.frame_in()
@@ -216,22 +170,15 @@ class EtcNode(PlenNode):
         try:
             pixels = image_to_array(msg, self.expected_shape)
         except ImageFormatError as error:
-            self._skip(error.kind, f"frame of stamp {stamp_ns} ns skipped: {error}")
+            self.skip(error.kind, f"frame of stamp {stamp_ns} ns skipped: {error}")
             return
         try:
             table = self.locator.locate(pixels)
         except ValueError as error:
-            self._skip("locate", f"frame of stamp {stamp_ns} ns skipped: {error}")
+            self.skip("locate", f"frame of stamp {stamp_ns} ns skipped: {error}")
             return
-        self.publisher.publish(particle_cloud(table, msg.header))
+        self.publish_particles(table, msg.header, start)
         self.frames_located += 1
-        self.diagnostics.frame_out(time.perf_counter() - start)
-        self.diagnostics.set("particles", int(table.shape[0]))
-        for stage, ms in self.locator.last_timing_ms.items():
-            self.diagnostics.set(f"stage_ms.{stage}", round(ms, 2))
-
-    def _skip(self, kind: str, message: str) -> None:
-        self.diagnostics.skip(kind, message=message)
 
 
 def main(args: list[str] | None = None) -> int:
