@@ -22,7 +22,8 @@ its focus image (``size_mismatch``), a focus image that is not the sensor at one
 for the same slot of a set (``duplicate_image``). The first refusal of each kind is logged with
 its reason, later ones are counted only.
 
-Sharding as etc_node: a node takes the sets whose stamp falls in its ``shard_index``.
+Sharding as etc_node (`plen_locate.common.locator_node.shard_of`): a node takes the sets whose
+stamp falls in its ``shard_index``.
 """
 from __future__ import annotations
 
@@ -32,24 +33,19 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 from rclpy.qos import QoSProfile
-from sensor_msgs.msg import Image, PointCloud2
+from sensor_msgs.msg import Image
 
-from plen_locate.calibration import load_calibration
-from plen_locate.common.clouds import particle_cloud
-from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import DEPTH_ENCODINGS, ENCODINGS, ImageFormatError, image_to_array
-from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, validator
-from plen_locate.common.qos import data_qos
+from plen_locate.common.locator_node import OUTPUT_TOPIC_PARAM, LocatorNode, LocatorNodeConfig, stream_params
+from plen_locate.common.node_main import run_node
+from plen_locate.common.params import ParamSpec
 from plen_locate.common.stamps import stamp_to_ns
-from plen_locate.etc_node import shard_of
 from plen_locate.refocus.config import (DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR, REFOCUS_CONFIG_RANGES, RefocusConfig,
                                         check_lens_type_mapping, config_from_mapping)
 from plen_locate.refocus.locator import RefocusInputError, RefocusLocator
 
 FOCUS_TOPIC = "/plen/refocus/focus"
 DEPTH_TOPICS = ("/plen/refocus/depth_far", "/plen/refocus/depth_mid", "/plen/refocus/depth_near")
-PARTICLES_TOPIC = "/plen/particles"
 #: slot names of a set, in subscription order
 SLOTS = ("focus", "depth_far", "depth_mid", "depth_near")
 #: stamps remembered after their set was located or given up (late images of them are refused)
@@ -88,63 +84,53 @@ NODE_PARAMS = (
     ParamSpec("depth_far_topic", DEPTH_TOPICS[0], "Far-field lenses' virtual depth (32FC1).", read_only=True),
     ParamSpec("depth_mid_topic", DEPTH_TOPICS[1], "Mid-field lenses' virtual depth (32FC1).", read_only=True),
     ParamSpec("depth_near_topic", DEPTH_TOPICS[2], "Near-field lenses' virtual depth (32FC1).", read_only=True),
-    ParamSpec("output_topic", PARTICLES_TOPIC, "Particle clouds (sensor_msgs/PointCloud2).", read_only=True),
+    OUTPUT_TOPIC_PARAM,
     ParamSpec("lens_type_of_far_mid_near", list(DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR),
               "Lens type (0, 1, 2) of the far, mid and near depth maps.", read_only=True),
     ParamSpec("pairing_timeout_s", 2.0, "A set still missing an image this long after its first image is "
               "refused as incomplete, s.", minimum=0.01, maximum=3600.0),
     ParamSpec("max_pending_sets", 16, "Sets waiting for their other images; beyond, the oldest is refused.",
               minimum=1, maximum=10000),
-    ParamSpec("shard_index", 0, "Shard of sets this node processes, 0..shard_count-1.", minimum=0, maximum=1023),
-    ParamSpec("shard_count", 1, "Number of refocus_node shards sharing the input topics.", minimum=1, maximum=1024),
-    ParamSpec("shard_period_s", 0.0, "Frame period for round-robin sharding by stamp, s (0: stamp hash).",
-              minimum=0.0, maximum=3600.0),
-    ParamSpec("qos_depth", 10, "Queue depth of subscriptions and publisher (reliable, keep-last).",
-              minimum=1, maximum=10000, read_only=True),
-    ParamSpec("expected_rate_hz", 0.0, "Set rate the node should keep up with, for /diagnostics (0: no check).",
-              minimum=0.0, maximum=100000.0),
+    *stream_params("refocus_node", "set", n_inputs=len(SLOTS)),
 )
 PARAMS = NODE_PARAMS + REFOCUS_PARAMS
-_NODE_NAMES = tuple(spec.name for spec in NODE_PARAMS)
 
 
-@dataclass(frozen=True)
-class RefocusNodeConfig:
+@dataclass(frozen=True, kw_only=True)
+class RefocusNodeConfig(LocatorNodeConfig):
     """Everything the node is built from (the ROS parameters of `PARAMS`)."""
 
-    calibration_file: str
     refocus: RefocusConfig = RefocusConfig()
     focus_topic: str = FOCUS_TOPIC
     depth_far_topic: str = DEPTH_TOPICS[0]
     depth_mid_topic: str = DEPTH_TOPICS[1]
     depth_near_topic: str = DEPTH_TOPICS[2]
-    output_topic: str = PARTICLES_TOPIC
     lens_type_of_far_mid_near: tuple[int, int, int] = DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR
     pairing_timeout_s: float = 2.0
     max_pending_sets: int = 16
-    shard_index: int = 0
-    shard_count: int = 1
-    shard_period_s: float = 0.0
-    qos_depth: int = 10
-    expected_rate_hz: float = 0.0
 
     @staticmethod
     def from_parameters(values: dict) -> "RefocusNodeConfig":
         """Config from parameter values; ValueError for a bad value or combination."""
-        if not values["calibration_file"]:
-            raise ValueError("parameter calibration_file is required")
-        if values["shard_index"] >= values["shard_count"]:
-            raise ValueError(f"shard_index {values['shard_index']} must be below shard_count {values['shard_count']}")
+        RefocusNodeConfig.require_calibration_file(values)
+        RefocusNodeConfig.check_shard(values)
         refocus = config_from_mapping(RefocusConfig, {spec.name: values[spec.name] for spec in REFOCUS_PARAMS},
                                       source="refocus_node parameters")
-        rest = {name: values[name] for name in _NODE_NAMES if name not in ("calibration_file",)}
-        rest["lens_type_of_far_mid_near"] = check_lens_type_mapping(rest["lens_type_of_far_mid_near"])
-        return RefocusNodeConfig(calibration_file=str(values["calibration_file"]), refocus=refocus, **rest)
+        far_mid_near = check_lens_type_mapping(values["lens_type_of_far_mid_near"])
+        return RefocusNodeConfig.with_values(values, refocus=refocus, lens_type_of_far_mid_near=far_mid_near)
 
     @property
     def topics(self) -> tuple[str, str, str, str]:
         """Topics of the four slots (`SLOTS` order)."""
         return self.focus_topic, self.depth_far_topic, self.depth_mid_topic, self.depth_near_topic
+
+    @property
+    def input_topics(self) -> tuple[str, str, str, str]:
+        return self.topics
+
+    @property
+    def locator_settings(self) -> RefocusConfig:
+        return self.refocus
 
 
 @dataclass
@@ -160,56 +146,35 @@ class PendingSet:
         return [slot for slot in SLOTS if slot not in self.images]
 
 
-class RefocusNode(PlenNode):
+class RefocusNode(LocatorNode):
     """Thin ROS shell around `RefocusLocator`; see the module docstring."""
 
     def __init__(self, qos: QoSProfile | None = None):
-        super().__init__("refocus_node")
-        values = declare_parameters(self, PARAMS)
-        self.config = RefocusNodeConfig.from_parameters(values)
-        self._values = dict(values)
-        self.calibration = load_calibration(self.config.calibration_file)
-        self.locator = RefocusLocator(self.calibration, self.config.refocus)
-        self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
-        qos = qos or data_qos(self.config.qos_depth)
-        self.diagnostics = StageDiagnostics(self, expected_rate_hz=self.config.expected_rate_hz)
-        self.publisher = self.create_publisher(PointCloud2, self.config.output_topic, qos)
+        super().__init__("refocus_node", PARAMS, RefocusNodeConfig, qos)
+
+    def make_locator(self, config: RefocusNodeConfig) -> RefocusLocator:
+        return RefocusLocator(self.calibration, config.refocus)
+
+    def start_inputs(self, qos: QoSProfile) -> None:
         # slot -> lens type of the map it carries (focus: None)
         far_mid_near = self.config.lens_type_of_far_mid_near
         self._slot_type = {"focus": None, "depth_far": far_mid_near[0], "depth_mid": far_mid_near[1],
                            "depth_near": far_mid_near[2]}
-        self.subscriptions_by_slot = {
-            slot: self.create_subscription(Image, topic, lambda msg, s=slot: self._on_image(s, msg), qos)
-            for slot, topic in zip(SLOTS, self.config.topics)}
         self.pending: OrderedDict[int, PendingSet] = OrderedDict()
         self._finished: deque[int] = deque(maxlen=FINISHED_MEMORY)
         self._finished_set: set[int] = set()
         self.sets_located = 0
         self.refusals = 0
         self.images_other_shard = 0
+        self.subscriptions_by_slot = {
+            slot: self.create_subscription(Image, topic, lambda msg, s=slot: self._on_image(s, msg), qos)
+            for slot, topic in zip(SLOTS, self.config.topics)}
         self._timer = self.create_timer(min(0.1, self.config.pairing_timeout_s / 2), self._expire)
-        metric = "metric" if self.calibration.metric is not None else "no metric calibration: x, y, z are NaN"
-        self.get_logger().info(f"locating {', '.join(self.config.topics)} -> {self.config.output_topic} "
-                               f"(shard {self.config.shard_index}/{self.config.shard_count}, {metric})")
-
-    # ------------------------------------------------------------------ parameters
-    def _apply(self, changed: dict) -> str | None:
-        values = {**self._values, **changed}
-        try:
-            config = RefocusNodeConfig.from_parameters(values)
-        except ValueError as error:
-            return str(error)
-        if config.refocus != self.config.refocus:
-            self.locator = RefocusLocator(self.calibration, config.refocus)
-        self._values = values
-        self.config = config
-        self.diagnostics.expected_rate_hz = config.expected_rate_hz
-        return None
 
     # ------------------------------------------------------------------ pairing
     def _on_image(self, slot: str, msg: Image) -> None:
         stamp_ns = stamp_to_ns(msg.header.stamp)
-        if shard_of(stamp_ns, self.config.shard_count, self.config.shard_period_s) != self.config.shard_index:
+        if not self.config.takes(stamp_ns):
             self.images_other_shard += 1
             return
         if stamp_ns in self._finished_set:
@@ -275,17 +240,12 @@ class RefocusNode(PlenNode):
         invalid = self.locator.last_counts.get("invalid_depth_samples", 0)
         if invalid:
             self.diagnostics.skip("invalid_depth_samples", invalid)
-        self.publisher.publish(particle_cloud(table, pending.header))
+        self.publish_particles(table, pending.header, start, pending_sets=len(self.pending))
         self.sets_located += 1
-        self.diagnostics.frame_out(time.perf_counter() - start)
-        self.diagnostics.set("particles", int(table.shape[0]))
-        self.diagnostics.set("pending_sets", len(self.pending))
-        for stage, ms in self.locator.last_timing_ms.items():
-            self.diagnostics.set(f"stage_ms.{stage}", round(ms, 2))
 
     def _refuse(self, kind: str, message: str) -> None:
         self.refusals += 1
-        self.diagnostics.skip(kind, message=message)
+        self.skip(kind, message)
 
 
 def main(args: list[str] | None = None) -> int:
