@@ -590,6 +590,9 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     few flagged ones compared with the rows above and below.
     Writes [x, y] of the peaks (rows, then columns) into ``peaks`` while it has room and
     returns their number (call again with larger outputs when it exceeds the length of ``peaks``).
+    ``out`` (H, S) may have rows longer than the frame's (S >= W, C-contiguous): columns W.. are
+    not written; a stride that is not a power-of-two number of bytes keeps the rows of a
+    centroid window out of each other's cache sets.
 
     Centroids (`centroid_kernel`, same window arguments) of each peak are taken as soon as the
     rows its window covers are done, while they are still in the CPU cache (gathering them
@@ -610,7 +613,8 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     noise = np.float32(noise_threshold)
     zero = np.float32(0.0)
     dark = np.float32(dark_level)
-    corrected = np.zeros((ring, width), np.float32)
+    # ring rows one cache line longer than a frame row: rows 2^k bytes apart share cache sets
+    corrected = np.zeros((ring, width + 16), np.float32)
     vertical = np.zeros(width, np.float32)
     box = np.empty(width, np.float32)
     p2 = np.zeros(width, np.float32)
@@ -626,7 +630,8 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     threshold = np.float32(peak_threshold)
     capacity = peaks.shape[0]
     n_peaks = 0
-    step, r2, reach = window_geometry(dx, dy, width)
+    row_stride = out.shape[1]
+    step, r2, reach = window_geometry(dx, dy, row_stride)
     counts = own_counts(windows)
     n_offsets = dx.size
     values = np.empty(n_offsets, np.float64)
@@ -689,11 +694,11 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
             target[x] = value if value > noise else zero
         yp = y - h
         if e <= yp < height - e:
-            n_peaks = _row_peaks(out, yp, h, e, threshold, flags, flag_words, peaks, n_peaks)
+            n_peaks = _row_peaks(out, width, yp, h, e, threshold, flags, flag_words, peaks, n_peaks)
         # rows up to y are final (all of them after the last): the peaks whose window they cover
         done_row = y if y < height - 1 else height + reach
         while centroided < min(n_peaks, capacity) and peaks[centroided, 1] + reach <= done_row:
-            _centroid_of_peak(flat, width, centroided, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2,
+            _centroid_of_peak(flat, row_stride, centroided, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2,
                               windows, counts, radius_px, refine_iterations, use_aperture, aperture_radius_px,
                               crowded_tolerance_px, values, weights, coverage, out_lens, out_crowded, out_x, out_y,
                               out_mass, out_size, out_cut, out_kept)
@@ -702,9 +707,8 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
 
 
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _row_peaks(out, yp, h, e, threshold, flags, flag_words, peaks, n_peaks):
+def _row_peaks(out, width, yp, h, e, threshold, flags, flag_words, peaks, n_peaks):
     """`frame_kernel`'s peaks of row ``yp`` (rows ``yp - h .. yp + h`` of ``out`` done): new count."""
-    width = out.shape[1]
     span = width - 2 * e
     capacity = peaks.shape[0]
     row = out[yp]

@@ -137,8 +137,10 @@ class EtcLocator:
         # compile (or load the cached) kernels now, not on the first frame
         warm_up()
         # full-frame buffers reused by every frame (nothing returned refers to them)
-        self._filtered = np.zeros((self.height_px, self.width_px), dtype=np.float32)
-        self._filtered.fill(0.0)  # touch the pages now, not on the first frame
+        # rows one cache line longer than the frame's (see `kernels.frame_kernel`)
+        self._filtered_rows = np.zeros((self.height_px, self.width_px + 16), dtype=np.float32)
+        self._filtered_rows.fill(0.0)  # touch the pages now, not on the first frame
+        self._filtered = self._filtered_rows[:, :self.width_px]
         self._allocate_peaks(1 << 16)
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
@@ -181,7 +183,8 @@ class EtcLocator:
             n_peaks = frame_kernel(np.ascontiguousarray(frame), correction.gain, correction.dark_level,
                                    int(cfg.background_half_width_px), max(float(cfg.noise_threshold), 0.0),
                                    float(cfg.peak_threshold), int(cfg.peak_half_width_px), int(self.edge_px),
-                                   self._filtered, self._peaks, self.pixel_lens, self._centres_x, self._centres_y,
+                                   self._filtered_rows, self._peaks, self.pixel_lens, self._centres_x,
+                                   self._centres_y,
                                    windows.dx, windows.dy, windows.table, windows.radius_px,
                                    windows.refine_iterations, symmetric, self.usable_radius_px if symmetric else 0.0,
                                    crowded_tolerance_px, self._peak_lens, self._peak_crowded, x, y, mass, size,
