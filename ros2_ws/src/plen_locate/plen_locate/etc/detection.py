@@ -45,8 +45,22 @@ def full_scale_of(dtype: np.dtype, bit_depth: int | None = None) -> float:
     return 1.0
 
 
-#: percentile of the white image taken as the sensor's dark level (pixels between micro-images)
+#: percentile of the white image below which its pixels lie between micro-images (dark)
 WHITE_DARK_PERCENTILE = 1.0
+#: the dark level is the mean of the white image's pixels up to this fraction of its bright level
+#: above the `WHITE_DARK_PERCENTILE` percentile (the gaps between micro-images, with their noise).
+#: The percentile alone is biased low by the read noise, and in integer images by the rounding
+#: (synthetic R5, mono8: 4.0 DN for a 4.7 DN dark level); the rest of the dark level then
+#: stays in the frame, divided by the white it becomes a ramp rising towards every micro-image
+#: rim, which pulls centroids outwards (dot targets: v -0.1 %, B_i +0.3..0.7 %).
+WHITE_DARK_BAND = 0.02
+
+
+def _dark_level(white: np.ndarray) -> float:
+    """Mean of the dark pixels of a white image (see `WHITE_DARK_BAND`)."""
+    low, high = np.percentile(white, [WHITE_DARK_PERCENTILE, WHITE_REFERENCE_PERCENTILE])
+    dark = white[white <= low + WHITE_DARK_BAND * max(float(high - low), 0.0)]
+    return float(dark.mean()) if dark.size else float(low)
 
 
 class WhiteCorrection:
@@ -69,9 +83,9 @@ class WhiteCorrection:
     usable_mask : (H, W) bool array, optional
         Further pixels to ignore (False), e.g. those outside each lens's usable radius.
     dark_level : float, optional
-        Dark level in the frame's pixel values; by default the `WHITE_DARK_PERCENTILE`
-        percentile of the white image (its gaps between micro-images), which assumes frame and
-        white image share the sensor's black level (same gain and black-level settings).
+        Dark level in the frame's pixel values; by default the mean of the white image's
+        darkest pixels (its gaps between micro-images, `WHITE_DARK_BAND`), which assumes frame
+        and white image share the sensor's black level (same gain and black-level settings).
     """
 
     def __init__(self, white: np.ndarray, white_floor: float, full_scale: float,
@@ -81,7 +95,7 @@ class WhiteCorrection:
             raise ValueError(f"white image must be 2-D, got shape {white.shape}")
         if not np.all(np.isfinite(white)):
             raise ValueError("white image holds non-finite values")
-        dark = float(np.percentile(white, WHITE_DARK_PERCENTILE)) if dark_level is None else float(dark_level)
+        dark = _dark_level(white) if dark_level is None else float(dark_level)
         signal = white - dark
         reference = float(np.percentile(signal, WHITE_REFERENCE_PERCENTILE))
         if reference <= 0:
