@@ -214,7 +214,7 @@ def test_fused_frame_pass_equals_white_bandpass_and_peaks(setup, rendered):
     expected = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, locator.edge_px)
     images = locator.particle_images(image)
     assert locator.last_counts["peaks"] == len(expected) > 50
-    np.testing.assert_allclose(locator._filtered, filtered, atol=2e-6)
+    np.testing.assert_allclose(locator.frame_pass.filtered, filtered, atol=2e-6)
     # every particle image sits on (one of) the OpenCV peaks it was found from
     on_peak = np.abs(images.xy_px[:, None, :] - expected[None, :, :]).max(axis=2).min(axis=1)
     assert np.all(on_peak <= locator.window.reach_px)

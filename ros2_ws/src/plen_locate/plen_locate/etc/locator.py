@@ -14,8 +14,9 @@ import numpy as np
 
 from plen_locate.etc.completion import complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
-from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet, full_scale_of
-from plen_locate.etc.kernels import frame_kernel, robust_solve_kernel, warm_up
+from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
+from plen_locate.etc.frame_pass import FramePass
+from plen_locate.etc.kernels import robust_solve_kernel
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
 from plen_locate.etc.lenses import LensGraph, LensRuns
 from plen_locate.etc.merge import Clusters, choose, cluster_estimates, weighted_mean
@@ -125,79 +126,38 @@ class EtcLocator:
         self.usable_radius_px = float(self.config.usable_radius_px or self.microlens.radius_px)
         # partly covered rim pixels stay: the white division restores them, the centroid weights them
         self.pixel_lens = self.graph.pixel_owner(self.width_px, self.height_px, self.usable_radius_px + 0.5)
-        self._white_unit = WhiteCorrection(white, self.config.white_floor, 1.0, usable_mask=self.pixel_lens >= 0)
-        self._gains: dict[float, WhiteCorrection] = {}
-        self.window = CentroidWindow(self.config.centroid_radius_px, self.config.centroid_refine_iterations)
-        self.inner_window = (CentroidWindow(self.config.crowded_radius_px, self.config.centroid_refine_iterations)
-                             if self.config.crowded_radius_px else None)
+        cfg = self.config
+        self.window = CentroidWindow(cfg.centroid_radius_px, cfg.centroid_refine_iterations)
+        self.inner_window = (CentroidWindow(cfg.crowded_radius_px, cfg.centroid_refine_iterations)
+                             if cfg.crowded_radius_px else None)
         self.windows = WindowSet.of((self.window,) if self.inner_window is None else (self.window, self.inner_window))
-        self.edge_px = max(self.windows.reach_px, self.config.peak_half_width_px) + 1
-        self._centres_x = np.ascontiguousarray(self.graph.centres_px[:, 0])
-        self._centres_y = np.ascontiguousarray(self.graph.centres_px[:, 1])
-        # compile (or load the cached) kernels now, not on the first frame
-        warm_up()
-        # full-frame buffers reused by every frame (nothing returned refers to them)
-        # rows one cache line longer than the frame's (see `kernels.frame_kernel`)
-        self._filtered_rows = np.zeros((self.height_px, self.width_px + 16), dtype=np.float32)
-        self._filtered_rows.fill(0.0)  # touch the pages now, not on the first frame
-        self._filtered = self._filtered_rows[:, :self.width_px]
-        self._allocate_peaks(1 << 16)
+        self.edge_px = max(self.windows.reach_px, cfg.peak_half_width_px) + 1
+        symmetric = cfg.border_mode is BorderMode.SYMMETRIC
+        self.frame_pass = FramePass(
+            WhiteCorrection(white, cfg.white_floor, 1.0, usable_mask=self.pixel_lens >= 0), self.pixel_lens,
+            self.graph.centres_px, self.windows, cfg.background_half_width_px, cfg.noise_threshold,
+            cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px,
+            aperture_radius_px=self.usable_radius_px if symmetric else 0.0,
+            crowded_tolerance_px=cfg.crowded_tolerance_px, bit_depth=cfg.bit_depth)
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_images: ParticleImages | None = None
         self.last_estimates: TypeEstimates | None = None
 
-    def _allocate_peaks(self, capacity: int) -> None:
-        """Per-peak output buffers of `kernels.frame_kernel` for up to ``capacity`` peaks."""
-        n_windows = len(self.windows.windows)
-        self._peaks = np.empty((capacity, 2), dtype=np.int64)
-        self._peak_lens = np.empty(capacity, dtype=np.int64)
-        self._peak_crowded = np.empty(capacity, dtype=bool)
-        self._peak_centroids = [np.empty((n_windows, capacity)) for _ in range(5)]
-        self._peak_cut = np.empty((n_windows, capacity), dtype=bool)
-
     # ---- stages ---------------------------------------------------------------------------
     def _correction(self, dtype: np.dtype) -> WhiteCorrection:
-        full_scale = full_scale_of(dtype, self.config.bit_depth or None)
-        correction = self._gains.get(full_scale)
-        if correction is None:
-            correction = self._gains[full_scale] = self._white_unit.scaled(full_scale)
-        return correction
+        return self.frame_pass.correction(dtype)
 
     def particle_images(self, frame: np.ndarray) -> ParticleImages:
         """2D stages: white correction, band-pass, peaks, lens assignment, centroids."""
         cfg = self.config
         clock = _Clock(self.last_timing_ms)
-        frame = np.asarray(frame)
-        if frame.shape != (self.height_px, self.width_px):
-            raise ValueError(f"frame is {frame.shape[1]}x{frame.shape[0]} px, the calibration expects "
-                             f"{self.width_px}x{self.height_px} px")
-        if frame.dtype not in (np.uint8, np.uint16, np.float32):
-            frame = frame.astype(np.float32)
-        correction = self._correction(frame.dtype)
-        windows = self.windows
-        symmetric = cfg.border_mode is BorderMode.SYMMETRIC
-        crowded_tolerance_px = float(cfg.crowded_tolerance_px) if self.inner_window is not None else 0.0
-        while True:
-            x, y, mass, size, kept = self._peak_centroids
-            n_peaks = frame_kernel(np.ascontiguousarray(frame), correction.gain, correction.dark_level,
-                                   int(cfg.background_half_width_px), max(float(cfg.noise_threshold), 0.0),
-                                   float(cfg.peak_threshold), int(cfg.peak_half_width_px), int(self.edge_px),
-                                   self._filtered_rows, self._peaks, self.pixel_lens, self._centres_x,
-                                   self._centres_y,
-                                   windows.dx, windows.dy, windows.table, windows.radius_px,
-                                   windows.refine_iterations, symmetric, self.usable_radius_px if symmetric else 0.0,
-                                   crowded_tolerance_px, self._peak_lens, self._peak_crowded, x, y, mass, size,
-                                   self._peak_cut, kept)
-            if n_peaks <= self._peaks.shape[0]:
-                break
-            self._allocate_peaks(2 * n_peaks)
+        found = self.frame_pass(frame)
         clock.lap("frame")
-        # row 0 holds the chosen window's centroid (the small one where the peak is crowded)
-        x, y, mass, kept, cut = x[0, :n_peaks], y[0, :n_peaks], mass[0, :n_peaks], kept[0, :n_peaks], \
-            self._peak_cut[0, :n_peaks]
+        x, y, mass, kept, cut = found.x_px, found.y_px, found.mass, found.kept_fraction, found.cut
+        symmetric = cfg.border_mode is BorderMode.SYMMETRIC
         # peaks lie where the gain is positive, i.e. inside a micro-image: its lens owns the pixel
-        lens = self._peak_lens[:n_peaks]
+        lens = found.lens
         on_table = lens >= 0
         centres = self.graph.centres_px[np.where(on_table, lens, 0)]
         distance = np.hypot(x - centres[:, 0], y - centres[:, 1])
@@ -209,7 +169,7 @@ class EtcLocator:
         if cfg.border_mode is BorderMode.REJECT:
             ok &= ~cut
         if self.inner_window is not None:
-            self.last_counts["crowded"] = int(np.count_nonzero(self._peak_crowded[:n_peaks] & on_table))
+            self.last_counts["crowded"] = int(np.count_nonzero(found.crowded & on_table))
         images = ParticleImages(np.column_stack([x[ok], y[ok]]), mass[ok], lens[ok], cut[ok])
         clock.lap("images")
         self.last_counts.update(peaks=int(np.count_nonzero(on_table)), images=int(ok.sum()),

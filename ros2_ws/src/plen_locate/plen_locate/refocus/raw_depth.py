@@ -3,8 +3,9 @@
 What RxLive does for the thesis's refocus method (3.2), after Perwass and Wietzke (thesis
 reference 27), restricted to what a particle field has: signal only at particle images.
 
-1. White correction (`plen_locate.etc.detection.WhiteCorrection`), band-pass and local maxima
-   (`bandpass`, `find_peaks`): the particle images of the frame, each in its micro-image.
+1. White correction (`plen_locate.etc.detection.WhiteCorrection`), band-pass, local maxima and
+   centroids in the ETC's compiled pass (`plen_locate.etc.frame_pass.FramePass`): the particle
+   images of the frame, each in its micro-image.
 2. Depth by correlation (`correlation`): every particle image against the particle images of
    its six same-type neighbour lenses near its epipolar lines; masked normalised
    cross-correlation, sub-pixel peak, mutual best links; a link of displacement d over
@@ -29,7 +30,8 @@ import cv2
 import numpy as np
 
 from plen_locate.camera import N_LENS_TYPES
-from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, bandpass, find_peaks, full_scale_of
+from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
+from plen_locate.etc.frame_pass import FramePass
 from plen_locate.etc.lenses import LensGraph
 from plen_locate.refocus.association import disc_offsets
 from plen_locate.refocus.config import RAW_REFOCUS_CONFIG, RawDepthConfig, RefocusConfig
@@ -166,10 +168,13 @@ class RawDepthEstimator:
         self.owner = self.graph.pixel_owner(self.width_px, self.height_px, self.usable_radius_px)
         self.type_map = lens_type_map(self.owner, self.graph.types)
         self._packed = PatchCorrelator.packed_types(self.type_map)
-        self._white_unit = WhiteCorrection(white, cfg.white_floor, 1.0, usable_mask=self.owner >= 0)
-        self._corrections: dict[float, WhiteCorrection] = {}
         self.centroid = CentroidWindow(1.5, 0)
         self.edge_px = max(int(cfg.patch_radius_px) + 5, cfg.peak_half_width_px + 1, self.centroid.reach_px + 1)
+        # the ETC's 2D pass: band-pass (noise threshold 0), peaks, lens, one plain centroid window
+        self.frame_pass = FramePass(WhiteCorrection(white, cfg.white_floor, 1.0, usable_mask=self.owner >= 0),
+                                    self.owner, self.graph.centres_px, WindowSet.of((self.centroid,)),
+                                    cfg.background_half_width_px, 0.0, cfg.peak_threshold, cfg.peak_half_width_px,
+                                    self.edge_px, bit_depth=cfg.bit_depth)
         self._render_dx, self._render_dy = disc_offsets(cfg.render_radius_px)
         self._depth_dx, self._depth_dy = disc_offsets(cfg.depth_radius_px)
         self.reuse_outputs = bool(reuse_outputs)
@@ -185,11 +190,7 @@ class RawDepthEstimator:
         self.last_group_xy_px: np.ndarray | None = None
 
     def _correction(self, dtype) -> WhiteCorrection:
-        full_scale = full_scale_of(dtype, self.config.bit_depth or None)
-        correction = self._corrections.get(full_scale)
-        if correction is None:
-            correction = self._corrections[full_scale] = self._white_unit.scaled(full_scale)
-        return correction
+        return self.frame_pass.correction(dtype)
 
     def estimate(self, frame: np.ndarray) -> RefocusInputs:
         """Depth maps and total focus of one raw frame.
@@ -218,12 +219,10 @@ class RawDepthEstimator:
             clock = now
 
         corrected = self._correction(frame.dtype)(frame)
-        filtered = bandpass(corrected, cfg.background_half_width_px, 0.0)
-        peaks = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px)
-        lens = self.owner[peaks[:, 1], peaks[:, 0]].astype(np.int64)
-        inside = lens >= 0
-        peaks, lens = peaks[inside], lens[inside]
-        xy = self.centroid(filtered, peaks).xy_px
+        found = self.frame_pass(frame)
+        inside = found.lens >= 0
+        peaks, lens = found.peaks_xy[inside], found.lens[inside]
+        xy = np.column_stack([found.x_px[inside], found.y_px[inside]])
         lap("images")
         links = correlate_candidates(corrected, self.type_map, peaks, lens, self.graph, cfg.patch_radius_px,
                                      cfg.epipolar_tolerance_px, cfg.virtual_depth_min, cfg.virtual_depth_max,
