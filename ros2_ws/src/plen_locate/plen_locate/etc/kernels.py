@@ -621,6 +621,7 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     p4 = np.zeros(width, np.float32)
     p8 = np.zeros(width, np.float32)
     p16 = np.zeros(width, np.float32)
+    runs = (vertical, p2, p4, p8, p16)  # sums of runs of 1, 2, 4, 8, 16 px
     h = peak_half_width_px
     e = max(edge_px, h)
     span = width - 2 * e
@@ -667,20 +668,10 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
         for x in range(inner):
             middle[x] = zero
         position = 0
-        if size & 1:
-            _add_run(middle, vertical, position, inner)
-            position += 1
-        if size & 2:
-            _add_run(middle, p2, position, inner)
-            position += 2
-        if size & 4:
-            _add_run(middle, p4, position, inner)
-            position += 4
-        if size & 8:
-            _add_run(middle, p8, position, inner)
-            position += 8
-        if size & 16:
-            _add_run(middle, p16, position, inner)
+        for level in range(5):
+            if size & (1 << level):
+                _add_run(middle, runs[level], position, inner)
+                position += 1 << level
         for k in range(2 * w):
             x = k if k < w else width - 2 * w + k
             total = zero
