@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 from etc_synthetic import particles_in_view, small_setup
 
-from plen_locate.etc.detection import bandpass, find_peaks
 from plen_locate.refocus.correlation import _QUADRATIC_FIT, correlate_candidates, mutual_best
 from plen_locate.refocus.kernels import correlate_pairs_kernel
 from plen_locate.refocus.raw_depth import RawDepthEstimator, image_depths, link_groups
@@ -21,21 +20,11 @@ def crowded_scene():
     return setup, white, frames
 
 
-def _particle_images(estimator, image):
-    cfg = estimator.config
-    corrected = estimator._correction(image.dtype)(image)
-    filtered = bandpass(corrected, cfg.background_half_width_px, 0.0)
-    peaks = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, estimator.edge_px)
-    lens = estimator.owner[peaks[:, 1], peaks[:, 0]].astype(np.int64)
-    peaks, lens = peaks[lens >= 0], lens[lens >= 0]
-    return corrected, peaks, lens, estimator.centroid(filtered, peaks).xy_px
-
-
 def test_correlation_kernel_equals_numpy_reference(crowded_scene):
     setup, white, frames = crowded_scene
     estimator = RawDepthEstimator(setup.calibration, white)
     cfg = estimator.config
-    corrected, peaks, lens, xy = _particle_images(estimator, frames[0])
+    corrected, peaks, lens, xy = estimator.particle_images(frames[0])
     reference, compiled = (correlate_candidates(corrected, estimator.type_map, peaks, lens, estimator.graph,
                                                 cfg.patch_radius_px, cfg.epipolar_tolerance_px, cfg.virtual_depth_min,
                                                 cfg.virtual_depth_max, guide_xy_px=xy,

@@ -12,7 +12,7 @@ from etc_synthetic import particles_in_view, small_setup
 from scipy.spatial import cKDTree
 
 from plen_locate.calibration import save_calibration
-from plen_locate.etc.detection import bandpass, find_peaks
+from plen_locate.etc.detection import find_peaks
 from plen_locate.evaluation import locatable, match_to_truth
 from plen_locate.refocus import CorrelationEtcConfig, RawDepthConfig
 from plen_locate.refocus.correlation import correlate_candidates, mutual_best
@@ -33,15 +33,10 @@ def scene():
 
 def _images_with_truth(estimator, image, truth):
     """The estimator's particle images, and the truth micro-image each one shows (-1: none within 1.5 px)."""
-    cfg = estimator.config
-    corrected = estimator._correction(image.dtype)(image)
-    filtered = bandpass(corrected, cfg.background_half_width_px, 0.0)
-    peaks = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, estimator.edge_px)
-    lens = estimator.owner[peaks[:, 1], peaks[:, 0]].astype(np.int64)
-    peaks, lens = peaks[lens >= 0], lens[lens >= 0]
+    corrected, peaks, lens, xy = estimator.particle_images(image)
     micro = truth.micro_images
     distance, row = cKDTree(np.column_stack([micro.x_px, micro.y_px])).query(peaks.astype(float))
-    return corrected, peaks, lens, np.where(distance < 1.5, row, -1), estimator.centroid(filtered, peaks).xy_px
+    return corrected, peaks, lens, np.where(distance < 1.5, row, -1), xy
 
 
 def test_correlation_displacements_against_truth_and_cut_images(scene):

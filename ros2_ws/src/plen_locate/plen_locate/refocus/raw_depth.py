@@ -192,6 +192,26 @@ class RawDepthEstimator:
     def _correction(self, dtype) -> WhiteCorrection:
         return self.frame_pass.correction(dtype)
 
+    def particle_images(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Step 1 of the module docstring on one raw frame (of the sensor's size, [row=y, col=x]).
+
+        Returns
+        -------
+        corrected : (H, W) float32
+            The white-corrected frame (fractions of the white level).
+        peaks : (K, 2) int64 [x, y]
+            Peak pixels of the particle images that lie in a micro-image.
+        lens : (K,) int64
+            Lens (`LensGraph` index) of each.
+        xy_px : (K, 2) float64 [x, y]
+            Their centroids.
+        """
+        corrected = self._correction(frame.dtype)(frame)
+        found = self.frame_pass(frame)
+        inside = found.lens >= 0
+        peaks, lens = found.peaks_xy[inside], found.lens[inside]
+        return corrected, peaks, lens, np.column_stack([found.x_px[inside], found.y_px[inside]])
+
     def estimate(self, frame: np.ndarray) -> RefocusInputs:
         """Depth maps and total focus of one raw frame.
 
@@ -218,11 +238,7 @@ class RawDepthEstimator:
             timing[stage] = 1e3 * (now - clock)
             clock = now
 
-        corrected = self._correction(frame.dtype)(frame)
-        found = self.frame_pass(frame)
-        inside = found.lens >= 0
-        peaks, lens = found.peaks_xy[inside], found.lens[inside]
-        xy = np.column_stack([found.x_px[inside], found.y_px[inside]])
+        corrected, peaks, lens, xy = self.particle_images(frame)
         lap("images")
         links = correlate_candidates(corrected, self.type_map, peaks, lens, self.graph, cfg.patch_radius_px,
                                      cfg.epipolar_tolerance_px, cfg.virtual_depth_min, cfg.virtual_depth_max,
