@@ -190,14 +190,7 @@ class EtcConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "border_mode", BorderMode(self.border_mode))
         object.__setattr__(self, "best_estimate", BestEstimate(self.best_estimate))
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, float) and not math.isfinite(value):
-                raise ValueError(f"EtcConfig.{f.name} must be finite, got {value}")
-        for name, (low, high) in CONFIG_RANGES.items():
-            value = getattr(self, name)
-            if not low <= value <= high:
-                raise ValueError(f"EtcConfig.{name} = {value} is outside [{low}, {high}]")
+        check_ranges(self, CONFIG_RANGES)
         if self.virtual_depth_min >= self.virtual_depth_max:
             raise ValueError(f"EtcConfig: virtual_depth_min {self.virtual_depth_min} must be below "
                              f"virtual_depth_max {self.virtual_depth_max}")
@@ -214,6 +207,23 @@ class EtcConfig:
     def as_dict(self) -> dict[str, Any]:
         """Plain values (enums as their strings)."""
         return {k: (v.value if isinstance(v, enum.Enum) else v) for k, v in asdict(self).items()}
+
+
+def check_ranges(config, ranges: dict[str, tuple[float, float]]) -> None:
+    """ValueError naming the setting of a settings dataclass that is not finite or out of range.
+
+    Every float field must be finite; each field named in ``ranges`` must lie in its inclusive
+    (low, high). Shared by `EtcConfig` and the refocus package's settings.
+    """
+    name = type(config).__name__
+    for f in fields(config):
+        value = getattr(config, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{name}.{f.name} must be finite, got {value}")
+    for key, (low, high) in ranges.items():
+        value = getattr(config, key)
+        if not low <= value <= high:
+            raise ValueError(f"{name}.{key} = {value} is outside [{low}, {high}]")
 
 
 #: inclusive ranges of the numeric settings (also used for the node's parameter descriptors)

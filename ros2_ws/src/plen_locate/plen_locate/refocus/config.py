@@ -6,11 +6,11 @@ fractions of full scale (total-focus image) or of the white level (raw frames).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from plen_locate.camera import N_LENS_TYPES
+from plen_locate.etc.config import check_ranges
 
 #: lens type of the RxLive maps <name>_Depth_Far, _Depth_Mid, _Depth_Near (in that order).
 #: Appendix D of the thesis labels B1, B2, B3 far-, mid- and near-field lenses, and its
@@ -24,18 +24,6 @@ def check_lens_type_mapping(mapping) -> tuple[int, int, int]:
     if sorted(values) != list(range(N_LENS_TYPES)):
         raise ValueError(f"lens types of the far/mid/near depth maps must be a permutation of 0, 1, 2, got {list(mapping)}")
     return values
-
-
-def _check_ranges(obj, ranges: dict[str, tuple[float, float]]) -> None:
-    name = type(obj).__name__
-    for f in fields(obj):
-        value = getattr(obj, f.name)
-        if isinstance(value, float) and not math.isfinite(value):
-            raise ValueError(f"{name}.{f.name} must be finite, got {value}")
-    for key, (low, high) in ranges.items():
-        value = getattr(obj, key)
-        if not low <= value <= high:
-            raise ValueError(f"{name}.{key} = {value} is outside [{low}, {high}]")
 
 
 @dataclass(frozen=True)
@@ -99,7 +87,7 @@ class RefocusConfig:
     virtual_depth_max: float = 100.0
 
     def __post_init__(self) -> None:
-        _check_ranges(self, REFOCUS_CONFIG_RANGES)
+        check_ranges(self, REFOCUS_CONFIG_RANGES)
         if self.virtual_depth_min >= self.virtual_depth_max:
             raise ValueError(f"RefocusConfig: virtual_depth_min {self.virtual_depth_min} must be below "
                              f"virtual_depth_max {self.virtual_depth_max}")
@@ -205,7 +193,7 @@ class RawDepthConfig:
     min_render_weight: float = 6.0
 
     def __post_init__(self) -> None:
-        _check_ranges(self, RAW_DEPTH_CONFIG_RANGES)
+        check_ranges(self, RAW_DEPTH_CONFIG_RANGES)
         if self.virtual_depth_min >= self.virtual_depth_max:
             raise ValueError(f"RawDepthConfig: virtual_depth_min {self.virtual_depth_min} must be below "
                              f"virtual_depth_max {self.virtual_depth_max}")
@@ -270,7 +258,7 @@ class CorrelationEtcConfig:
     cut_centroid_sigma_px: float = 1.0
 
     def __post_init__(self) -> None:
-        _check_ranges(self, {**{k: RAW_DEPTH_CONFIG_RANGES[k] for k in (
+        check_ranges(self, {**{k: RAW_DEPTH_CONFIG_RANGES[k] for k in (
             "patch_radius_px", "epipolar_tolerance_px", "match_tolerance_px", "min_correlation", "min_sharpness",
             "min_overlap_px")}, "link_sigma_px": (1e-3, 10.0), "centroid_sigma_px": (1e-3, 10.0),
             "cut_centroid_sigma_px": (1e-3, 100.0)})
