@@ -11,10 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plen_locate.etc.detection import WhiteCorrection, WindowSet, full_scale_of
-from plen_locate.etc.kernels import frame_kernel, warm_up
-
-#: extra float32 columns of the band-passed rows (one cache line; see `kernels.frame_kernel`)
-ROW_PADDING = 16
+from plen_locate.etc.kernels import ROW_PADDING, frame_kernel, warm_up
 
 
 @dataclass(frozen=True)

@@ -542,6 +542,12 @@ def _reflect(index, n):
     return index
 
 
+#: extra float32 columns (one cache line) of full-width row buffers: rows a power-of-two number
+#: of bytes apart (2048 px x 4 B) share cache sets, so the rows of a centroid window, or of the
+#: frame kernel's ring, evicted each other
+ROW_PADDING = 16
+
+
 @njit(cache=True, inline="always", fastmath=True)
 def _pairs(source, target, half, n):
     """``target[x] = source[x] + source[x + half]`` for x < n (separate arrays: it vectorises)."""
@@ -613,8 +619,7 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     noise = np.float32(noise_threshold)
     zero = np.float32(0.0)
     dark = np.float32(dark_level)
-    # ring rows one cache line longer than a frame row: rows 2^k bytes apart share cache sets
-    corrected = np.zeros((ring, width + 16), np.float32)
+    corrected = np.zeros((ring, width + ROW_PADDING), np.float32)
     vertical = np.zeros(width, np.float32)
     box = np.empty(width, np.float32)
     p2 = np.zeros(width, np.float32)
