@@ -95,25 +95,6 @@ def _fail(message: str) -> int:
     return 2
 
 
-def average_white(paths: list[str]):
-    """Mean of the white images (float32 [row=y, col=x]); ValueError naming a bad or mismatched file."""
-    import numpy as np
-
-    from plen_locate.sources import read_image_file
-
-    first = read_image_file(paths[0])
-    if len(paths) == 1:
-        return first
-    total = np.asarray(first, dtype=np.float64).copy()
-    for path in paths[1:]:
-        image = read_image_file(path)
-        if image.shape != first.shape:
-            raise ValueError(f"{path}: white image is {image.shape[1]}x{image.shape[0]} px, {paths[0]} "
-                             f"{first.shape[1]}x{first.shape[0]} px")
-        total += image
-    return (total / len(paths)).astype(np.float32)
-
-
 def locate_targets(locator, paths: list[Path], min_dots: int) -> tuple[list[IndexedTarget], list[dict]]:
     """Locate and index every target image; the unusable ones are reported, not raised."""
     from plen_locate.sources import read_image_file
@@ -140,6 +121,7 @@ def locate_targets(locator, paths: list[Path], min_dots: int) -> tuple[list[Inde
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from .etc import EtcLocator
+    from .etc.method import load_white
 
     try:
         calibration = load_calibration(args.calibration)
@@ -163,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
             return _fail(f"{args.calibration}: --start calibration needs a metric section")
         start = calibration.metric
     try:
-        white = average_white(args.white)
+        white = load_white(args.white)
     except (ValueError, OSError) as error:
         return _fail(str(error))
     try:

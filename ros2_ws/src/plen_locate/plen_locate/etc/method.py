@@ -22,11 +22,21 @@ def _add_arguments(group: argparse._ArgumentGroup) -> None:
 
 
 def load_white(paths) -> np.ndarray:
-    """The average of the white image files (PNG/TIFF, one channel, 8/16 bit)."""
+    """The average of the white image files (PNG/TIFF, one channel, 8/16 bit), float64 [row=y, col=x].
+
+    Raises ValueError (or OSError) naming the file that cannot be read or whose size differs
+    from the first one's.
+    """
     from plen_locate.sources import read_image_file
     from plen_locate.mla_calibration import average_white
 
-    return average_white(read_image_file(path) for path in paths)
+    paths = [str(path) for path in paths]
+    images = [read_image_file(path) for path in paths]
+    for path, image in zip(paths[1:], images[1:]):
+        if image.shape != images[0].shape:
+            raise ValueError(f"{path}: white image is {image.shape[1]}x{image.shape[0]} px, {paths[0]} "
+                             f"{images[0].shape[1]}x{images[0].shape[0]} px")
+    return average_white(images)
 
 
 def config_from_args(args: argparse.Namespace) -> EtcConfig:
