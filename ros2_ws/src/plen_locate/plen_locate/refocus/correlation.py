@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plen_locate.etc.lenses import LensGraph
+from plen_locate.etc.lenses import LensGraph, LensRuns
 from plen_locate.refocus.kernels import candidate_pairs_kernel, correlate_pairs_kernel, mutual_best_kernel
 
 __all__ = ["CorrelationLinks", "PatchCorrelator", "candidate_pairs", "correlate_candidates",
@@ -108,9 +108,8 @@ def candidate_pairs(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, toler
     empty = (np.zeros(0, np.int64),) * 3
     if k_images == 0:
         return empty
-    order = np.argsort(lens, kind="stable")
-    count = np.bincount(lens, minlength=graph.n_lenses)
-    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    runs = LensRuns.of(lens, graph.n_lenses)
+    order, start, count = runs.order, runs.start, runs.count
     xy = np.asarray(xy_px, dtype=np.float64)
     if compiled:
         vectors = graph.direction_vectors_px[:3]
