@@ -235,11 +235,13 @@ def test_frame_kernel_equals_opencv_bandpass_and_peaks_for_any_window(half_width
     filtered = np.empty_like(corrected)
     peaks = np.empty((4096, 2), np.int64)
     no_windows = np.zeros((0, 2, 1)), np.zeros(0)
-    n = frame_kernel(raw, gain, 3.0, half_width_px, 0.01, 0.02, peak_half_width_px, edge_px, filtered, peaks,
+    kept = np.empty_like(corrected)
+    n = frame_kernel(raw, gain, 3.0, half_width_px, 0.01, 0.02, peak_half_width_px, edge_px, filtered, kept, peaks,
                      np.full(raw.shape, -1, np.int32), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1),
                      *no_windows, 1, False, 0.0, 0.0, np.empty(4096, np.int64), np.empty(4096, bool),
                      *(np.empty((0, 4096)) for _ in range(4)),
                      np.empty((0, 4096), bool), np.empty((0, 4096)))
+    np.testing.assert_allclose(kept, corrected, atol=1e-6)
     np.testing.assert_allclose(filtered, expected_filtered, atol=2e-6)
     assert n == len(expected_peaks) > 20
     np.testing.assert_array_equal(peaks[:n], expected_peaks)

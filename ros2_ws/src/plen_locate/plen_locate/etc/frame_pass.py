@@ -34,6 +34,8 @@ class FramePeaks:
         The window reached the micro-image aperture (only with an aperture radius).
     filtered : (H, W) float32
         The band-passed frame.
+    corrected : (H, W) float32 or None
+        The white-corrected frame (with ``keep_corrected``).
     """
 
     peaks_xy: np.ndarray
@@ -46,6 +48,7 @@ class FramePeaks:
     cut: np.ndarray
     kept_fraction: np.ndarray
     filtered: np.ndarray
+    corrected: np.ndarray | None
 
 
 class FramePass:
@@ -71,12 +74,14 @@ class FramePass:
         With two windows: take the second where the centroids differ by more (0: never).
     bit_depth : int
         Bits per pixel of integer frames (0: the dtype's).
+    keep_corrected : bool
+        Also keep the white-corrected frame (`FramePeaks.corrected`), written by the same pass.
     """
 
     def __init__(self, white_unit: WhiteCorrection, pixel_lens: np.ndarray, centres_px: np.ndarray,
                  windows: WindowSet, background_half_width_px: int, noise_threshold: float, peak_threshold: float,
                  peak_half_width_px: int, edge_px: int, aperture_radius_px: float = 0.0,
-                 crowded_tolerance_px: float = 0.0, bit_depth: int = 0):
+                 crowded_tolerance_px: float = 0.0, bit_depth: int = 0, keep_corrected: bool = False):
         self.white_unit = white_unit
         self.shape = tuple(white_unit.shape)
         if pixel_lens.shape != self.shape:
@@ -102,6 +107,7 @@ class FramePass:
         self._filtered_rows = np.zeros((height, width + ROW_PADDING), dtype=np.float32)
         self._filtered_rows.fill(0.0)  # touch the pages now, not on the first frame
         self.filtered = self._filtered_rows[:, :width]
+        self.corrected = np.zeros(self.shape if keep_corrected else (0, 0), dtype=np.float32)
         self._allocate(1 << 16)
 
     def _allocate(self, capacity: int) -> None:
@@ -134,7 +140,7 @@ class FramePass:
             x, y, mass, size, kept = self._centroids
             n = frame_kernel(np.ascontiguousarray(frame), correction.gain, correction.dark_level,
                              self.background_half_width_px, self.noise_threshold, self.peak_threshold,
-                             self.peak_half_width_px, self.edge_px, self._filtered_rows, self._peaks,
+                             self.peak_half_width_px, self.edge_px, self._filtered_rows, self.corrected, self._peaks,
                              self.pixel_lens, self.centres_x, self.centres_y, windows.dx, windows.dy, windows.table,
                              windows.radius_px, windows.refine_iterations, self.aperture_radius_px > 0,
                              self.aperture_radius_px, self.crowded_tolerance_px, self._lens, self._crowded, x, y,
@@ -144,4 +150,5 @@ class FramePass:
             self._allocate(2 * n)
         # row 0 holds the chosen window's centroid (the small one where the peak is crowded)
         return FramePeaks(self._peaks[:n], self._lens[:n], self._crowded[:n], x[0, :n], y[0, :n], mass[0, :n],
-                          size[0, :n], self._cut[0, :n], kept[0, :n], self.filtered)
+                          size[0, :n], self._cut[0, :n], kept[0, :n], self.filtered,
+                          self.corrected if self.corrected.size else None)

@@ -577,7 +577,8 @@ def _add_run(target, run, position, n):
 
 @njit(cache=True, nogil=True, fastmath=True)
 def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_threshold, peak_half_width_px, edge_px,
-                 out, peaks, pixel_lens, centres_x, centres_y, dx, dy, windows, radius_px, refine_iterations,
+                 out, corrected_out, peaks, pixel_lens, centres_x, centres_y, dx, dy, windows, radius_px,
+                 refine_iterations,
                  use_aperture, aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded, out_x, out_y,
                  out_mass, out_size, out_cut, out_kept):
     """White correction, eq. (13) band-pass and peak detection in one pass over the frame.
@@ -598,7 +599,8 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     returns their number (call again with larger outputs when it exceeds the length of ``peaks``).
     ``out`` (H, S) may have rows longer than the frame's (S >= W, C-contiguous): columns W.. are
     not written; a stride that is not a power-of-two number of bytes keeps the rows of a
-    centroid window out of each other's cache sets.
+    centroid window out of each other's cache sets. ``corrected_out`` (H, W) float32 receives
+    the white-corrected frame (locators that correlate micro-images need it); (0, 0): not kept.
 
     Centroids (`centroid_kernel`, same window arguments) of each peak are taken as soon as the
     rows its window covers are done, while they are still in the CPU cache (gathering them
@@ -619,6 +621,7 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     noise = np.float32(noise_threshold)
     zero = np.float32(0.0)
     dark = np.float32(dark_level)
+    keep_corrected = corrected_out.shape[0] > 0
     corrected = np.zeros((ring, width + ROW_PADDING), np.float32)
     vertical = np.zeros(width, np.float32)
     box = np.empty(width, np.float32)
@@ -653,6 +656,10 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
             g = gain[ahead]
             for x in range(width):
                 c[x] = (np.float32(source[x]) - dark) * g[x]
+            if keep_corrected:
+                kept_row = corrected_out[ahead]
+                for x in range(width):
+                    kept_row[x] = c[x]
         if y < 0:
             continue
         if y - w - 1 < 0 or y + w >= height or y % 64 == 0:
@@ -797,7 +804,7 @@ def warm_up() -> None:
     for dtype in (np.uint8, np.uint16, np.float32):
         raw = np.zeros((16, 16), dtype)
         plane = np.zeros((16, 16), np.float32)
-        frame_kernel(raw, plane, 0.0, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), np.empty((4, 2), np.int64),
+        frame_kernel(raw, plane, 0.0, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), plane, np.empty((4, 2), np.int64),
                      np.zeros((16, 16), np.int32), one_f, one_f, dx, dx, np.ones((1, 2, 2)), np.ones(1), 1, True,
                      5.0, 0.2, np.empty(4, np.int64), np.empty(4, np.bool_), *(np.empty((1, 4)) for _ in range(4)),
                      np.empty((1, 4), np.bool_), np.empty((1, 4)))

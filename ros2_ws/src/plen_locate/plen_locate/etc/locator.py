@@ -102,6 +102,9 @@ class EtcLocator:
     white : (H, W) array
         Averaged white image of the same camera set-up, [row=y, col=x].
     config : EtcConfig, optional
+    keep_corrected : bool
+        Keep each frame's white-corrected image in ``frame_pass.corrected`` (written by the same
+        pass; for subclasses that correlate micro-images).
 
     Raises
     ------
@@ -109,7 +112,8 @@ class EtcLocator:
         No micro-lens calibration, or a white image whose size differs from the sensor's.
     """
 
-    def __init__(self, calibration, white: np.ndarray, config: EtcConfig | None = None):
+    def __init__(self, calibration, white: np.ndarray, config: EtcConfig | None = None, *,
+                 keep_corrected: bool = False):
         if calibration.microlens is None:
             raise ValueError("the calibration has no microlens section: run calibrate_mla first")
         self.calibration = calibration
@@ -138,7 +142,7 @@ class EtcLocator:
             self.graph.centres_px, self.windows, cfg.background_half_width_px, cfg.noise_threshold,
             cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px,
             aperture_radius_px=self.usable_radius_px if symmetric else 0.0,
-            crowded_tolerance_px=cfg.crowded_tolerance_px, bit_depth=cfg.bit_depth)
+            crowded_tolerance_px=cfg.crowded_tolerance_px, bit_depth=cfg.bit_depth, keep_corrected=keep_corrected)
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_images: ParticleImages | None = None

@@ -111,20 +111,14 @@ class CorrelationEtcLocator(EtcLocator):
 
     def __init__(self, calibration, white: np.ndarray, config: EtcConfig | None = None,
                  correlation: CorrelationEtcConfig | None = None):
-        super().__init__(calibration, white, config)
+        super().__init__(calibration, white, config, keep_corrected=True)
         self.correlation = correlation or CorrelationEtcConfig()
         owner = self.graph.pixel_owner(self.width_px, self.height_px, self.usable_radius_px)
         self.type_map = lens_type_map(owner, self.graph.types)
         self._packed = PatchCorrelator.packed_types(self.type_map)
         # compile (or load the cached) correlation kernels now, not on the first frame
         warm_up()
-        self._corrected: np.ndarray | None = None
         self.last_links: CorrelationLinks | None = None
-
-    def particle_images(self, frame: np.ndarray) -> ParticleImages:
-        images = super().particle_images(frame)
-        self._corrected = self._correction(np.asarray(frame).dtype)(np.asarray(frame))
-        return images
 
     def type_estimates(self, images: ParticleImages) -> TypeEstimates:
         """Correlation links -> ETC triangles and eq. (18) -> refined positions -> triangulation."""
@@ -153,7 +147,8 @@ class CorrelationEtcLocator(EtcLocator):
         margin = int(corr.patch_radius_px) + 5
         inside = np.flatnonzero((peaks[:, 0] >= margin) & (peaks[:, 0] < self.width_px - margin)
                                 & (peaks[:, 1] >= margin) & (peaks[:, 1] < self.height_px - margin))
-        links = correlate_candidates(self._corrected, self.type_map, peaks[inside], images.lens[inside], self.graph,
+        # the white-corrected frame of the last particle_images call, kept by the frame pass
+        links = correlate_candidates(self.frame_pass.corrected, self.type_map, peaks[inside], images.lens[inside], self.graph,
                                      corr.patch_radius_px, corr.epipolar_tolerance_px, cfg.virtual_depth_min,
                                      cfg.virtual_depth_max, packed=self._packed, guide_xy_px=images.xy_px[inside],
                                      min_correlation=corr.min_correlation)

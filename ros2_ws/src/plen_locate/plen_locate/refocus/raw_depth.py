@@ -174,7 +174,7 @@ class RawDepthEstimator:
         self.frame_pass = FramePass(WhiteCorrection(white, cfg.white_floor, 1.0, usable_mask=self.owner >= 0),
                                     self.owner, self.graph.centres_px, WindowSet.of((self.centroid,)),
                                     cfg.background_half_width_px, 0.0, cfg.peak_threshold, cfg.peak_half_width_px,
-                                    self.edge_px, bit_depth=cfg.bit_depth)
+                                    self.edge_px, bit_depth=cfg.bit_depth, keep_corrected=True)
         self._render_dx, self._render_dy = disc_offsets(cfg.render_radius_px)
         self._depth_dx, self._depth_dy = disc_offsets(cfg.depth_radius_px)
         self.reuse_outputs = bool(reuse_outputs)
@@ -189,16 +189,14 @@ class RawDepthEstimator:
         self.last_groups: LinkGroups | None = None
         self.last_group_xy_px: np.ndarray | None = None
 
-    def _correction(self, dtype) -> WhiteCorrection:
-        return self.frame_pass.correction(dtype)
-
     def particle_images(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Step 1 of the module docstring on one raw frame (of the sensor's size, [row=y, col=x]).
 
         Returns
         -------
         corrected : (H, W) float32
-            The white-corrected frame (fractions of the white level).
+            The white-corrected frame (fractions of the white level; the frame pass's buffer,
+            valid until the next call).
         peaks : (K, 2) int64 [x, y]
             Peak pixels of the particle images that lie in a micro-image.
         lens : (K,) int64
@@ -206,11 +204,10 @@ class RawDepthEstimator:
         xy_px : (K, 2) float64 [x, y]
             Their centroids.
         """
-        corrected = self._correction(frame.dtype)(frame)
         found = self.frame_pass(frame)
         inside = found.lens >= 0
         peaks, lens = found.peaks_xy[inside], found.lens[inside]
-        return corrected, peaks, lens, np.column_stack([found.x_px[inside], found.y_px[inside]])
+        return found.corrected, peaks, lens, np.column_stack([found.x_px[inside], found.y_px[inside]])
 
     def estimate(self, frame: np.ndarray) -> RefocusInputs:
         """Depth maps and total focus of one raw frame.
