@@ -114,6 +114,15 @@ def window_geometry(dx, dy, width):
     return step, r2, reach
 
 
+@njit(cache=True, nogil=True)
+def _centroid_setup(dx, dy, windows, width):
+    """What `_peak_centroids` needs besides the peak: `window_geometry`, `own_counts` and the
+    three per-offset scratch arrays (values, weights, coverage)."""
+    step, r2, reach = window_geometry(dx, dy, width)
+    p = dx.size
+    return step, r2, reach, own_counts(windows), np.empty(p), np.empty(p), np.empty(p)
+
+
 # fastmath: lets the per-pixel min/max/sqrt loops vectorise (all values are finite)
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _peak_centroids(flat, width, k, x0, y0, rel_x, rel_y, dx, dy, step, r2, windows, counts, radius_px,
@@ -161,12 +170,7 @@ def centroid_kernel(flat, width, peaks_x, peaks_y, rel_x, rel_y, dx, dy, windows
     Outputs (W, K) are written in place: centroid [x, y] px, mass, RMS size px, cut flag, kept
     fraction.
     """
-    step, r2, _ = window_geometry(dx, dy, width)
-    counts = own_counts(windows)
-    p = dx.size
-    values = np.empty(p, np.float64)
-    weights = np.empty(p, np.float64)
-    coverage = np.empty(p, np.float64)
+    step, r2, _, counts, values, weights, coverage = _centroid_setup(dx, dy, windows, width)
     for k in range(peaks_x.size):
         _peak_centroids(flat, width, k, peaks_x[k], peaks_y[k], rel_x[k], rel_y[k], dx, dy, step, r2, windows,
                         counts, radius_px, refine_iterations, use_aperture, aperture_radius_px, values, weights, coverage,
@@ -640,12 +644,7 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     capacity = peaks.shape[0]
     n_peaks = 0
     row_stride = out.shape[1]
-    step, r2, reach = window_geometry(dx, dy, row_stride)
-    counts = own_counts(windows)
-    n_offsets = dx.size
-    values = np.empty(n_offsets, np.float64)
-    weights = np.empty(n_offsets, np.float64)
-    coverage = np.empty(n_offsets, np.float64)
+    step, r2, reach, counts, values, weights, coverage = _centroid_setup(dx, dy, windows, row_stride)
     flat = out.reshape(-1)
     centroided = 0 if windows.shape[0] > 0 else capacity
     for y in range(-w, height):
