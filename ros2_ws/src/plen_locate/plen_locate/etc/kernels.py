@@ -470,7 +470,8 @@ def robust_solve_kernel(group, n_groups, x, y, cx, cy, lens, n_lenses, weight, r
 
 
 @njit(cache=True, nogil=True)
-def _root(parent, i):
+def union_find_root(parent, i):
+    """Root of ``i`` in the union-find forest ``parent`` (halving the path on the way)."""
     while parent[i] != i:
         parent[i] = parent[parent[i]]
         i = parent[i]
@@ -525,14 +526,14 @@ def etc_triangles_kernel(partner, distance, disparity, disparity_tolerance_px, r
                 degree[b] += 1
                 le_sum[a] += le
                 le_sum[b] += le
-                ra = _root(root, a)
-                rb = _root(root, b)
+                ra = union_find_root(root, a)
+                rb = union_find_root(root, b)
                 if ra < rb:
                     root[rb] = ra
                 elif rb < ra:
                     root[ra] = rb
     for i in range(k_images):
-        root[i] = _root(root, i)
+        root[i] = union_find_root(root, i)
     return n_triangles
 
 

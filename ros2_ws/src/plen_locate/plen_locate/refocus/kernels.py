@@ -26,6 +26,8 @@ import math
 import numpy as np
 from numba import njit
 
+from plen_locate.etc.kernels import union_find_root
+
 #: fast-math without 'nnan'/'ninf': the kernels test for non-finite ratios themselves
 _FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
 
@@ -523,14 +525,6 @@ def image_depths_kernel(first, second, virtual_depth, correlation, n_images, agr
 
 
 @njit(cache=True, nogil=True)
-def _root(parent, node):
-    while parent[node] != node:
-        parent[node] = parent[parent[node]]  # path halving
-        node = parent[node]
-    return node
-
-
-@njit(cache=True, nogil=True)
 def link_components_kernel(first, second, min_views, group_of_image):
     """Connected components of the links with at least ``min_views`` images, numbered as scipy's.
 
@@ -543,8 +537,8 @@ def link_components_kernel(first, second, min_views, group_of_image):
     parent = np.arange(n_images)
     size = np.ones(n_images, np.int64)
     for l in range(first.size):
-        a = _root(parent, first[l])
-        b = _root(parent, second[l])
+        a = union_find_root(parent, first[l])
+        b = union_find_root(parent, second[l])
         if a == b:
             continue
         if size[a] < size[b]:
@@ -554,7 +548,7 @@ def link_components_kernel(first, second, min_views, group_of_image):
     group_of_root = np.full(n_images, -1, np.int64)
     n_groups = 0
     for i in range(n_images):
-        root = _root(parent, i)
+        root = union_find_root(parent, i)
         if size[root] < max(min_views, 2):
             group_of_image[i] = -1
             continue
