@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plen_locate.etc.kernels import match_predictions_kernel, predicted_views_kernel
+from plen_locate.etc.group_kernels import match_predictions_kernel, predicted_views_kernel
 from plen_locate.etc.lenses import LensGraph, LensRuns
 
 

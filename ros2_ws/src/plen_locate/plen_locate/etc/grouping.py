@@ -6,7 +6,7 @@ For a virtual point p at virtual depth v, its image in the lens centred at c is
 of eq. 17 measures the deviation) with an along-baseline length fixed by v (used here for the
 valid depth range and for the consistency of the three edges of a triangle).
 
-Images are sorted by lens once; a compiled loop (`kernels.epipolar_kernel`) visits, for every
+Images are sorted by lens once; a compiled loop (`group_kernels.epipolar_kernel`) visits, for every
 image and each forward direction, the images of the same-type neighbour lens and keeps the
 best candidate per (image, direction). Links are kept only when mutual
 (each image is the other's best in that lens), which makes the ETC triangles of the lattice
@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from plen_locate.etc.kernels import epipolar_kernel, etc_triangles_kernel
+from plen_locate.etc.group_kernels import epipolar_kernel, etc_triangles_kernel
 from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph, LensRuns
 
 

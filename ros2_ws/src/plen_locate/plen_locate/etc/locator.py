@@ -16,7 +16,8 @@ from plen_locate.etc.completion import complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
-from plen_locate.etc.kernels import robust_solve_kernel
+from plen_locate.etc import group_kernels
+from plen_locate.etc.group_kernels import robust_solve_kernel
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
 from plen_locate.etc.lenses import LensGraph, LensRuns
 from plen_locate.etc.merge import Clusters, choose, cluster_estimates, weighted_mean
@@ -143,6 +144,7 @@ class EtcLocator:
             cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px,
             aperture_radius_px=self.usable_radius_px if symmetric else 0.0,
             crowded_tolerance_px=cfg.crowded_tolerance_px, bit_depth=cfg.bit_depth, keep_corrected=keep_corrected)
+        group_kernels.warm_up()  # compile (or load) the 3D stages' kernels now, not on the first frame
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_images: ParticleImages | None = None

@@ -3,8 +3,9 @@
 The image of a virtual point p (pixels) at virtual depth v in the lens centred at c is
 ``x = c + (p - c) / v``. With ``u = 1/v`` and ``q = p u`` this is linear in (q, u):
 ``x - c = q - u c``, so the least-squares fit of the image-space residuals is a linear problem,
-solved here for all groups at once (one compiled pass over the views, `kernels`). Centring each group's lens centres on their weighted mean
-makes its 3x3 normal matrix diagonal, so the solution is a handful of bincounts:
+solved here for all groups at once (one compiled pass over the views, `group_kernels`).
+Centring each group's lens centres on their weighted mean makes its 3x3 normal matrix
+diagonal, so the solution is a handful of bincounts:
 
     u = -sum w (d . b) / sum w |d|^2,   q' = sum w b / sum w,   p = q'/u + c_mean,
 
@@ -17,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plen_locate.etc.kernels import triangulate_kernel
+from plen_locate.etc.group_kernels import triangulate_kernel
 
 
 @dataclass(frozen=True)
