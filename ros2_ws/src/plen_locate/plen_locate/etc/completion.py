@@ -14,7 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plen_locate.etc.group_kernels import match_predictions_kernel, predicted_views_kernel
+from plen_locate.etc.group_kernels import (distinct_points_kernel, match_predictions_kernel,
+                                          predicted_views_kernel)
+from plen_locate.etc.grouping import lens_runs
 from plen_locate.etc.lenses import LensGraph, LensRuns
 
 
@@ -111,7 +113,7 @@ def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, len
     image_lens = np.ascontiguousarray(image_lens, dtype=np.int64)
     if image_lens.shape != (k_images,) or image_lens.min() < 0 or image_lens.max() >= graph.n_lenses:
         raise ValueError(f"complete: need one lens index in [0, {graph.n_lenses}) per particle image")
-    runs = image_runs or LensRuns.of(image_lens, graph.n_lenses)
+    runs = image_runs or lens_runs(image_lens, graph.n_lenses)
     capacity = int(runs.count[lens].sum())
     if capacity == 0:
         return empty
@@ -127,23 +129,34 @@ def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, len
 
 
 def distinct_points(xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.ndarray, n_views: np.ndarray,
-                    xy_tolerance_px: float, depth_tolerance: float) -> np.ndarray:
+                    xy_tolerance_px: float, depth_tolerance: float, *, compiled: bool = True) -> np.ndarray:
     """Indices of the points to keep when several of one lens type describe the same point.
 
     Points of one type closer than ``xy_tolerance_px`` in-plane and ``depth_tolerance`` (relative)
     in virtual depth are one point (e.g. an ETC group split in two); of each such set the one
-    with the most views is kept.
+    with the most views is kept (ties: the lowest index). Returns the kept indices, ascending.
+    ``compiled=False``: the scipy formulation (k-d tree pairs, sparse connected components)
+    the tests compare the compiled sweep (`group_kernels.distinct_points_kernel`) with.
     """
+    n = xy_px.shape[0]
+    if n < 2:
+        return np.arange(n)
+    # scaled so that the tolerance ellipsoid is the unit ball
+    scaled_x = xy_px[:, 0] / xy_tolerance_px
+    scaled_y = xy_px[:, 1] / xy_tolerance_px
+    scaled_z = np.log(virtual_depth) / depth_tolerance
+    if compiled:
+        keep = np.empty(n, np.int64)
+        n_keep = distinct_points_kernel(np.ascontiguousarray(scaled_x), np.ascontiguousarray(scaled_y),
+                                        np.ascontiguousarray(scaled_z), np.ascontiguousarray(lens_type, dtype=np.int64),
+                                        np.ascontiguousarray(n_views, dtype=np.int64), keep)
+        return keep[:n_keep]
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    n = xy_px.shape[0]
-    if n < 2:
-        return np.arange(n)
-    # scaled so that the tolerance ellipsoid is the unit ball; types kept apart by a large offset
-    scaled = np.column_stack([xy_px / xy_tolerance_px, np.log(virtual_depth) / depth_tolerance,
-                              lens_type * 1e6])
+    # types kept apart by a large offset
+    scaled = np.column_stack([scaled_x, scaled_y, scaled_z, lens_type * 1e6])
     pairs = cKDTree(scaled).query_pairs(1.0, output_type="ndarray")
     if pairs.size == 0:
         return np.arange(n)

@@ -1,9 +1,13 @@
-"""Compiled (numba) loops of the ETC 3D stages: epipolar links, ETC triangles, triangulation, completion.
+"""Compiled (numba) loops of the ETC 3D stages: epipolar links, ETC triangles and groups, triangulation,
+completion, and the neighbour searches of `completion.distinct_points` and `merge.cluster_estimates`.
 
 Each kernel is a plain loop over images, views or groups that does what the numpy formulation
-did with (K, P) temporaries, gathers and bincounts, in one pass and without allocations per
-item. They are private to `plen_locate.etc`; the public functions (`triangulate`,
-`epipolar_links`, `etc_groups`, `complete`) keep their signatures and results. `warm_up`
+did with (K, P) temporaries, gathers, sorts and bincounts, in one pass and without allocations
+per item. They are private to `plen_locate.etc`; the public functions (`triangulate`,
+`epipolar_links`, `etc_groups`, `complete`, `distinct_points`, `cluster_estimates`) keep their
+signatures and results. On the locator's point sets (about a thousand estimates per frame)
+a sorted sweep with union-find is some ten times faster than building scipy k-d trees and a
+sparse graph (see `benchmarks/bench_etc_speed.py`, merge stage). `warm_up`
 compiles or loads every kernel (``cache=True``) so that a locator pays it when it is built.
 """
 from __future__ import annotations
@@ -65,7 +69,8 @@ def triangulate_kernel(group, n_groups, x, y, cx, cy, w, p_x, p_y, v, residual, 
         g = group[i]
         ex = (x[i] - cx[i]) - (qx[g] - u[g] * (cx[i] - mean_x[g]))
         ey = (y[i] - cy[i]) - (qy[g] - u[g] * (cy[i] - mean_y[g]))
-        r = math.hypot(ex, ey)
+        # sqrt, not hypot: libm hypot (overflow-safe) costs 25 times more, and these are pixels
+        r = math.sqrt(ex * ex + ey * ey)
         residual[i] = r
         square[g] += w[i] * r * r
     for g in range(n_groups):
@@ -78,13 +83,22 @@ def epipolar_kernel(offset_x, offset_y, lens, order, start, count, neighbours, d
                     tolerance_px, depth_min, depth_max, partner, distance, disparity):
     """Best mutual epipolar partners in the three forward directions (see `epipolar_links`).
 
-    ``order``: image indices sorted by lens; ``start``/``count``: each lens's run in it.
-    Writes ``partner``, ``distance`` and ``disparity`` ((K, 6), pre-filled with -1 / NaN).
-    Per direction one pass over all candidate pairs keeps each image's smallest L_e without
-    branches (most candidates fail the tolerance at random, which a branch mispredicts) and
-    lists the pairs that pass; the mutual-best test then runs over that list only.
+    ``order``: image indices sorted by lens (stable); ``start``/``count``: each lens's run in
+    it. Writes ``partner``, ``distance`` and ``disparity`` ((K, 6), pre-filled with -1 / NaN).
+    The images' offsets are gathered into lens order once, so that each lens's candidates
+    are contiguous. Per direction one pass over all (lens, neighbour lens) candidate pairs
+    keeps each image's smallest L_e without branches (most candidates fail the tolerance at
+    random, which a branch mispredicts) and lists the pairs that pass; the mutual-best test
+    then runs over that list only. Where one image has several equally good mutual partners
+    the last one in lens order wins (the lens's images in input order).
     """
     k_images = lens.size
+    n_lenses = start.size
+    sorted_x = np.empty(k_images)
+    sorted_y = np.empty(k_images)
+    for s in range(k_images):
+        sorted_x[s] = offset_x[order[s]]
+        sorted_y[s] = offset_y[order[s]]
     best_p = np.empty(k_images)
     best_q = np.empty(k_images)
     t = np.empty(k_images)
@@ -99,46 +113,51 @@ def epipolar_kernel(offset_x, offset_y, lens, order, start, count, neighbours, d
         ey = direction_y[k] / length
         low = (1.0 - 1.0 / depth_min) * length - tolerance_px
         high = (1.0 - 1.0 / depth_max) * length + tolerance_px
+        for s in range(k_images):
+            t[s] = sorted_x[s] * ey - sorted_y[s] * ex
+            a[s] = sorted_x[s] * ex + sorted_y[s] * ey
+            best_p[s] = np.inf
+            best_q[s] = np.inf
         candidates = 0
-        for i in range(k_images):
-            t[i] = offset_x[i] * ey - offset_y[i] * ex
-            a[i] = offset_x[i] * ex + offset_y[i] * ey
-            best_p[i] = np.inf
-            best_q[i] = np.inf
-            nb = neighbours[lens[i], k]
-            if nb >= 0:
-                candidates += count[nb]
+        for lens_p in range(n_lenses):
+            nb = neighbours[lens_p, k]
+            if count[lens_p] and nb >= 0:
+                candidates += count[lens_p] * count[nb]
         if candidates > pair_i.size:
             pair_i = np.empty(candidates, np.int64)
             pair_q = np.empty(candidates, np.int64)
             pair_le = np.empty(candidates)
             pair_along = np.empty(candidates)
         n = 0
-        for i in range(k_images):
-            nb = neighbours[lens[i], k]
-            if nb < 0:
+        for lens_p in range(n_lenses):
+            nb = neighbours[lens_p, k]
+            if count[lens_p] == 0 or nb < 0 or count[nb] == 0:
                 continue
-            ti = t[i]
-            ai = a[i]
-            for s in range(start[nb], start[nb] + count[nb]):
-                q = order[s]
-                le = abs(t[q] - ti)
-                along = length + a[q] - ai
-                ok = (le <= tolerance_px) & (along >= low) & (along <= high)
-                # written always, kept (n advanced) only when it passes
-                pair_i[n] = i
-                pair_q[n] = q
-                pair_le[n] = le
-                pair_along[n] = along
-                n += ok
-                value = le if ok else np.inf
-                best_p[i] = min(best_p[i], value)
-                best_q[q] = min(best_q[q], value)
+            for si in range(start[lens_p], start[lens_p] + count[lens_p]):
+                ti = t[si]
+                ai = a[si]
+                best = best_p[si]
+                for sq in range(start[nb], start[nb] + count[nb]):
+                    le = abs(t[sq] - ti)
+                    along = length + a[sq] - ai
+                    ok = (le <= tolerance_px) & (along >= low) & (along <= high)
+                    # written always, kept (n advanced) only when it passes
+                    pair_i[n] = si
+                    pair_q[n] = sq
+                    pair_le[n] = le
+                    pair_along[n] = along
+                    n += ok
+                    value = le if ok else np.inf
+                    best = min(best, value)
+                    best_q[sq] = min(best_q[sq], value)
+                best_p[si] = best
         for c in range(n):
-            i = pair_i[c]
-            q = pair_q[c]
+            si = pair_i[c]
+            sq = pair_q[c]
             le = pair_le[c]
-            if le == best_p[i] and le == best_q[q]:
+            if le == best_p[si] and le == best_q[sq]:
+                i = order[si]
+                q = order[sq]
                 partner[i, k] = q
                 partner[q, k + 3] = i
                 distance[i, k] = le
@@ -244,66 +263,173 @@ def match_predictions_kernel(pred_x, pred_y, pred_lens, image_x, image_y, order,
     return n
 
 
-@njit(cache=True, nogil=True)
-def _finite_or_inf(residual):
-    for i in range(residual.size):
+@njit(cache=True, nogil=True, inline="always")
+def _finite_or_inf(residual, n):
+    """Non-finite residuals ``[:n]`` become inf (a view that cannot be fitted weighs 0)."""
+    for i in range(n):
         if not math.isfinite(residual[i]):
             residual[i] = np.inf
 
 
-@njit(cache=True, nogil=True)
-def robust_solve_kernel(group, n_groups, x, y, cx, cy, lens, n_lenses, weight, robust_iterations, robust_scale_px,
-                        outlier_residual_px, p_x, p_y, v, residual, rms, n_views):
-    """Robust triangulation of groups (see `EtcLocator._solve`); ``weight`` is updated in place.
+@njit(cache=True, nogil=True, inline="always")
+def _triangulate_views(x, y, cx, cy, w, n, residual, solution):
+    """`triangulate_kernel` for one group's views ``[:n]`` (the same sums in the same order).
 
-    One view per (group, lens): the best fitting of the first solve; then Cauchy-reweighted
-    passes (``robust_iterations``; 0: plain weights), then views with a residual above
-    ``outlier_residual_px`` get weight 0 and the groups are solved once more.
+    Writes ``residual[:n]`` and ``solution`` = (p_x, p_y, v, rms, n_views).
     """
-    m = group.size
-    triangulate_kernel(group, n_groups, x, y, cx, cy, weight, p_x, p_y, v, residual, rms, n_views)
-    _finite_or_inf(residual)
-    # members of each group (counting sort), then the lowest-residual view of each lens in it
-    count = np.zeros(n_groups + 1, np.int64)
+    sw = 0.0
+    mean_x = 0.0
+    mean_y = 0.0
+    for i in range(n):
+        sw += w[i]
+        mean_x += w[i] * cx[i]
+        mean_y += w[i] * cy[i]
+    safe = sw if sw > 0 else 1.0
+    mean_x /= safe
+    mean_y /= safe
+    dd = 0.0
+    db = 0.0
+    qx = 0.0
+    qy = 0.0
+    count = 0
+    for i in range(n):
+        ddx = cx[i] - mean_x
+        ddy = cy[i] - mean_y
+        bx = x[i] - cx[i]
+        by = y[i] - cy[i]
+        dd += w[i] * (ddx * ddx + ddy * ddy)
+        db += w[i] * (ddx * bx + ddy * by)
+        qx += w[i] * bx
+        qy += w[i] * by
+        if w[i] > 0:
+            count += 1
+    qx /= safe
+    qy /= safe
+    u = -db / dd if dd > 0 else np.nan
+    if not u > 0:
+        u = np.nan
+    square = 0.0
+    for i in range(n):
+        ex = (x[i] - cx[i]) - (qx - u * (cx[i] - mean_x))
+        ey = (y[i] - cy[i]) - (qy - u * (cy[i] - mean_y))
+        r = math.sqrt(ex * ex + ey * ey)
+        residual[i] = r
+        square += w[i] * r * r
+    solution[0] = qx / u + mean_x
+    solution[1] = qy / u + mean_y
+    solution[2] = 1.0 / u
+    solution[3] = math.sqrt(square / safe)
+    solution[4] = count
+
+
+@njit(cache=True, nogil=True)
+def solve_groups_kernel(member, group, n_groups, image_x, image_y, image_mass, image_lens, image_cut, centres_x,
+                        centres_y, lens_types, n_lenses, weigh_cut, cut_weight, robust_iterations, robust_scale_px,
+                        outlier_residual_px, min_views, depth_min, depth_max,
+                        out_xy, out_v, out_type, out_views, out_rms, out_intensity, out_source):
+    """Robust triangulation of every group and the estimate of each good one (see `EtcLocator._solve`).
+
+    Views are the images ``member``, group ``group`` (labels in [0, n_groups)); a view weighs 1,
+    or ``cut_weight`` where ``weigh_cut`` and the image is cut. One view per (group, lens): the
+    best fitting of the first solve (ties: the first); then Cauchy-reweighted passes
+    (``robust_iterations``; 0: plain weights), then views with a residual above
+    ``outlier_residual_px`` get weight 0 and the group is solved once more. Each group is
+    solved on its own views gathered into contiguous scratch (members in their input order,
+    so every sum runs in the order of `triangulate_kernel`'s and gives the same bits). Groups
+    with at least ``min_views`` views and a finite v in [depth_min, depth_max] are written, in
+    group order, to the ``out_*`` arrays ((n_groups, ...) capacity): point, v, lens type (of
+    the last member), views used, weighted RMS residual, mean mass of the views used, group
+    index. Returns how many were written.
+    """
+    m = member.size
+    # members of each group (stable counting sort)
+    start = np.zeros(n_groups + 1, np.int64)
     for i in range(m):
-        count[group[i] + 1] += 1
+        start[group[i] + 1] += 1
+    largest = 0
     for g in range(n_groups):
-        count[g + 1] += count[g]
+        largest = max(largest, start[g + 1])
+        start[g + 1] += start[g]
     members = np.empty(m, np.int64)
-    fill = count[:-1].copy()
+    fill = start[:-1].copy()
     for i in range(m):
-        members[fill[group[i]]] = i
+        members[fill[group[i]]] = member[i]
         fill[group[i]] += 1
+    x = np.empty(largest)
+    y = np.empty(largest)
+    cx = np.empty(largest)
+    cy = np.empty(largest)
+    base = np.empty(largest)
+    weight = np.empty(largest)
+    residual = np.empty(largest)
+    lens = np.empty(largest, np.int64)
+    solution = np.empty(5)
     best = np.full(n_lenses, -1, np.int64)
     stamp = np.full(n_lenses, -1, np.int64)
-    base = weight.copy()
+    n_out = 0
     for g in range(n_groups):
-        for s in range(count[g], count[g + 1]):
-            i = members[s]
-            lens_i = lens[i]
-            if stamp[lens_i] != g:
-                stamp[lens_i] = g
-                best[lens_i] = i
+        n = start[g + 1] - start[g]
+        for s in range(n):
+            image = members[start[g] + s]
+            lens_s = image_lens[image]
+            lens[s] = lens_s
+            x[s] = image_x[image]
+            y[s] = image_y[image]
+            cx[s] = centres_x[lens_s]
+            cy[s] = centres_y[lens_s]
+            weight[s] = cut_weight if weigh_cut and image_cut[image] else 1.0
+            base[s] = weight[s]
+        _triangulate_views(x, y, cx, cy, weight, n, residual, solution)
+        _finite_or_inf(residual, n)
+        # one view per lens: the lowest residual of the first solve
+        for s in range(n):
+            lens_s = lens[s]
+            if stamp[lens_s] != g:
+                stamp[lens_s] = g
+                best[lens_s] = s
                 continue
-            j = best[lens_i]
-            if residual[i] < residual[j]:
+            j = best[lens_s]
+            if residual[s] < residual[j]:
                 base[j] = 0.0
-                best[lens_i] = i
+                best[lens_s] = s
             else:
-                base[i] = 0.0
-    for _ in range(max(robust_iterations, 1)):
-        for i in range(m):
-            if robust_iterations:
-                r = residual[i] / robust_scale_px
-                weight[i] = base[i] / (1.0 + r * r)
+                base[s] = 0.0
+        for _ in range(max(robust_iterations, 1)):
+            for s in range(n):
+                if robust_iterations:
+                    r = residual[s] / robust_scale_px
+                    weight[s] = base[s] / (1.0 + r * r)
+                else:
+                    weight[s] = base[s]
+            _triangulate_views(x, y, cx, cy, weight, n, residual, solution)
+            _finite_or_inf(residual, n)
+        for s in range(n):
+            if residual[s] > outlier_residual_px:
+                weight[s] = 0.0
+        _triangulate_views(x, y, cx, cy, weight, n, residual, solution)
+        v = solution[2]
+        n_views = int(solution[4])
+        if not (n_views >= min_views and math.isfinite(v) and v >= depth_min and v <= depth_max):
+            continue
+        used = 0.0
+        mass = 0.0
+        for s in range(n):
+            # the same sum as a bincount of the masses with 0 for the unused views
+            if weight[s] > 0:
+                used += 1.0
+                mass += image_mass[members[start[g] + s]]
             else:
-                weight[i] = base[i]
-        triangulate_kernel(group, n_groups, x, y, cx, cy, weight, p_x, p_y, v, residual, rms, n_views)
-        _finite_or_inf(residual)
-    for i in range(m):
-        if residual[i] > outlier_residual_px:
-            weight[i] = 0.0
-    triangulate_kernel(group, n_groups, x, y, cx, cy, weight, p_x, p_y, v, residual, rms, n_views)
+                mass += 0.0
+        out_xy[n_out, 0] = solution[0]
+        out_xy[n_out, 1] = solution[1]
+        out_v[n_out] = v
+        out_type[n_out] = lens_types[lens[n - 1]] if n else 0
+        out_views[n_out] = n_views
+        out_rms[n_out] = solution[3]
+        out_intensity[n_out] = mass / max(used, 1.0)
+        out_source[n_out] = g
+        n_out += 1
+    return n_out
 
 
 @njit(cache=True, nogil=True)
@@ -374,18 +500,191 @@ def etc_triangles_kernel(partner, distance, disparity, disparity_tolerance_px, r
     return n_triangles
 
 
+@njit(cache=True, nogil=True)
+def group_members_kernel(root, le_sum, degree, error_filter_epsilon, error_filter_floor_px, min_views,
+                         out_member, out_group, out_mean_le):
+    """The members of the ETC groups after eq. (18) and ``min_views`` (see `grouping.etc_groups`).
+
+    Images with ``degree > 0`` are members of the group of their ``root``; with
+    ``error_filter_epsilon > 0`` members whose mean L_e (``le_sum / degree``) exceeds epsilon
+    times their group's mean, and are above ``error_filter_floor_px``, leave it; groups left
+    with fewer than ``min_views`` members go. Survivors are written in image order to the
+    ``out_*`` arrays ((K,) capacity), groups labelled 0.. in the order of their roots (what
+    relabelling with ``np.unique`` after each step gives). Returns (members, groups).
+    """
+    k_images = root.size
+    size = np.zeros(k_images, np.int64)
+    keep = degree > 0
+    mean_le = np.zeros(k_images)
+    for i in range(k_images):
+        if keep[i]:
+            mean_le[i] = le_sum[i] / degree[i]
+            size[root[i]] += 1
+    if error_filter_epsilon > 0:
+        total = np.zeros(k_images)
+        for i in range(k_images):
+            if keep[i]:
+                total[root[i]] += mean_le[i]
+        for i in range(k_images):
+            if keep[i]:
+                group_mean = total[root[i]] / size[root[i]]
+                relative = mean_le[i] / (group_mean if group_mean > 0 else 1.0)
+                keep[i] = (relative <= error_filter_epsilon) | (mean_le[i] <= error_filter_floor_px)
+        size[:] = 0
+        for i in range(k_images):
+            if keep[i]:
+                size[root[i]] += 1
+    label = np.full(k_images, -1, np.int64)
+    n_groups = 0
+    for r in range(k_images):
+        if size[r] > 0 and size[r] >= min_views:
+            label[r] = n_groups
+            n_groups += 1
+    n = 0
+    for i in range(k_images):
+        if keep[i] and label[root[i]] >= 0:
+            out_member[n] = i
+            out_group[n] = label[root[i]]
+            out_mean_le[n] = mean_le[i]
+            n += 1
+    return n, n_groups
+
+
+@njit(cache=True, nogil=True)
+def lens_runs_kernel(lens, n_lenses, order, start, count):
+    """`LensRuns.of` as one counting sort: fills ``order`` (K,), ``start`` and ``count`` (n_lenses,)."""
+    for lens_index in range(n_lenses):
+        count[lens_index] = 0
+    for i in range(lens.size):
+        count[lens[i]] += 1
+    total = 0
+    for lens_index in range(n_lenses):
+        start[lens_index] = total
+        total += count[lens_index]
+    fill = start.copy()
+    for i in range(lens.size):
+        order[fill[lens[i]]] = i
+        fill[lens[i]] += 1
+
+
+@njit(cache=True, nogil=True)
+def _union_min(root, a, b):
+    """Join the components of ``a`` and ``b``; the smaller root stays the root."""
+    ra = union_find_root(root, a)
+    rb = union_find_root(root, b)
+    if ra < rb:
+        root[rb] = ra
+    elif rb < ra:
+        root[ra] = rb
+
+
+@njit(cache=True, nogil=True)
+def distinct_points_kernel(x, y, z, kind, n_views, keep):
+    """Points of one ``kind`` at distance <= 1 are one point: the one with most views stays.
+
+    Components of the graph of such pairs (see `completion.distinct_points`); of each, the
+    member with the most ``n_views`` (ties: the lowest index) is written to ``keep`` ((N,)
+    capacity), ascending; returns how many. A sweep over the points sorted by x visits only
+    the pairs with ``|dx| <= 1``; the distance is ``(dx^2 + dy^2) + dz^2`` compared with 1, as
+    `scipy.spatial.cKDTree.query_pairs` computes it.
+    """
+    n = x.size
+    root = np.arange(n)
+    order = np.argsort(x)
+    for a in range(n):
+        i = order[a]
+        for b in range(a + 1, n):
+            j = order[b]
+            dx = x[j] - x[i]
+            if dx > 1.0:
+                break
+            if kind[j] != kind[i]:
+                continue
+            dy = y[j] - y[i]
+            dz = z[j] - z[i]
+            if dx * dx + dy * dy + dz * dz <= 1.0:
+                _union_min(root, i, j)
+    best = np.arange(n)
+    for i in range(n):
+        r = union_find_root(root, i)
+        if n_views[i] > n_views[best[r]]:
+            best[r] = i
+    n_keep = 0
+    for i in range(n):
+        if root[i] == i:
+            keep[n_keep] = best[i]
+            n_keep += 1
+    keep[:n_keep].sort()
+    return n_keep
+
+
+@njit(cache=True, nogil=True)
+def mutual_nearest_components_kernel(x, y, z, code, n_codes, finite, label):
+    """Clusters of mutual-nearest points of different ``code`` closer than 1 (see `cluster_estimates`).
+
+    For each finite point and each other code: the nearest finite point of that code at
+    squared distance ``(dx^2 + dy^2) + dz^2 < 1`` (ties: the lowest index). Mutual nearest
+    pairs are linked; ``label`` ((N,) out) numbers the components 0.. in the order of their
+    smallest index (as `scipy.sparse.csgraph.connected_components` does). Returns the count.
+    """
+    n = x.size
+    nearest = np.full((n, n_codes), -1, np.int64)
+    best = np.empty(n_codes)
+    order = np.argsort(x)
+    for a in range(n):
+        i = order[a]
+        if not finite[i]:
+            continue
+        best[:] = np.inf
+        for direction in (-1, 1):
+            b = a + direction
+            while 0 <= b < n:
+                j = order[b]
+                b += direction
+                if not finite[j]:
+                    continue
+                dx = x[j] - x[i]
+                if abs(dx) >= 1.0:
+                    break
+                c = code[j]
+                if c == code[i]:
+                    continue
+                dy = y[j] - y[i]
+                dz = z[j] - z[i]
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < 1.0 and (d2 < best[c] or (d2 == best[c] and j < nearest[i, c])):
+                    best[c] = d2
+                    nearest[i, c] = j
+    root = np.arange(n)
+    for i in range(n):
+        for c in range(n_codes):
+            j = nearest[i, c]
+            if j > i and nearest[j, code[i]] == i:
+                _union_min(root, i, j)
+    n_labels = 0
+    for i in range(n):
+        r = union_find_root(root, i)
+        if r == i:
+            label[i] = n_labels
+            n_labels += 1
+        else:
+            label[i] = label[r]
+    return n_labels
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel of the 3D stages for the argument types the locator uses."""
     one_f = np.zeros(1)
     group = np.zeros(3, np.int64)
     xy = np.arange(3.0)
     out = [np.zeros(1) for _ in range(5)]
-    triangulate_kernel(group, 1, xy, xy, xy, xy, np.ones(3), *out, np.zeros(1, np.int64))
-    robust_solve_kernel(group, 1, xy, xy, xy, xy, group, 1, np.ones(3), 3, 0.1, 0.3, *out[:3],
-                        np.zeros(3), out[4], np.zeros(1, np.int64))
+    index = np.zeros(1, np.int64)
+    triangulate_kernel(group, 1, xy, xy, xy, xy, np.ones(3), *out, index.copy())
+    solve_groups_kernel(group, group, 1, xy, xy, xy, group, np.zeros(3, np.bool_), xy, xy, group, 3, True, 0.1, 3,
+                        0.1, 0.3, 3, 2.0, 12.0, np.zeros((1, 2)), one_f.copy(), index.copy(), index.copy(),
+                        one_f.copy(), one_f.copy(), index.copy())
     eye = np.eye(2)
     lookup = np.zeros((3, 3), np.int64)
-    index = np.zeros(1, np.int64)
     for fill in (False, True):
         predicted_views_kernel(one_f, one_f, np.full(1, 3.0), index, 0.0, 0.0, eye, eye, 1.0, 1.0, lookup, 0, 0,
                                one_f, one_f, fill, index.copy(), index.copy(), one_f.copy(), one_f.copy())
@@ -393,7 +692,10 @@ def warm_up() -> None:
                              index.copy(), index.copy(), one_f.copy())
     etc_triangles_kernel(np.full((1, 6), -1, np.int64), np.zeros((1, 6)), np.zeros((1, 6)), 1.0,
                          np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64))
-    lens = np.zeros(1, np.int64)
-    epipolar_kernel(one_f, one_f, lens, lens, lens, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
+    group_members_kernel(index, one_f, np.ones(1, np.int64), 0.0, 0.1, 3, index.copy(), index.copy(), one_f.copy())
+    lens_runs_kernel(index, 1, index.copy(), index.copy(), index.copy())
+    epipolar_kernel(one_f, one_f, index, index, index, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
                     np.ones(3), np.ones(3), 0.5, 2.0, 12.0, np.full((1, 6), -1, np.int64),
                     np.zeros((1, 6)), np.zeros((1, 6)))
+    distinct_points_kernel(xy, xy, xy, group, group, group.copy())
+    mutual_nearest_components_kernel(xy, xy, xy, group, 1, np.ones(3, np.bool_), group.copy())

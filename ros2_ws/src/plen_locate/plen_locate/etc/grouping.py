@@ -18,7 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from plen_locate.etc.group_kernels import epipolar_kernel, etc_triangles_kernel
+from plen_locate.etc.group_kernels import (epipolar_kernel, etc_triangles_kernel, group_members_kernel,
+                                          lens_runs_kernel)
 from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph, LensRuns
 
 
@@ -81,7 +82,7 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
         raise ValueError(f"epipolar_links: need one lens index in [0, {graph.n_lenses}) per image")
     offset_x = xy_px[:, 0] - graph.centres_x[lens]
     offset_y = xy_px[:, 1] - graph.centres_y[lens]
-    runs = runs or LensRuns.of(lens, graph.n_lenses)
+    runs = runs or lens_runs(lens, graph.n_lenses)
     vectors = np.asarray(graph.direction_vectors_px, dtype=np.float64)
     epipolar_kernel(offset_x, offset_y, lens, runs.order, runs.start, runs.count,
                     np.ascontiguousarray(graph.neighbours),
@@ -143,21 +144,22 @@ def etc_groups(links: EpipolarLinks, disparity_tolerance_px: float, error_filter
                                        float(disparity_tolerance_px), root, le_sum, degree)
     if n_triangles == 0:
         return EtcGroups(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), 0, n_triangles)
-    member = np.flatnonzero(degree > 0)
-    mean_le = le_sum[member] / degree[member]
-    group = root[member]
+    member, group, mean_le = np.empty(k_images, np.int64), np.empty(k_images, np.int64), np.empty(k_images)
+    n, n_groups = group_members_kernel(root, le_sum, degree, float(error_filter_epsilon), float(error_filter_floor_px),
+                                       int(min_views), member, group, mean_le)
+    return EtcGroups(member[:n], group[:n], mean_le[:n], int(n_groups), n_triangles)
 
-    if error_filter_epsilon > 0:
-        _, group = np.unique(group, return_inverse=True)
-        n = np.bincount(group)
-        group_mean = np.bincount(group, mean_le) / n
-        relative = mean_le / np.where(group_mean[group] > 0, group_mean[group], 1.0)
-        keep = (relative <= error_filter_epsilon) | (mean_le <= error_filter_floor_px)
-        member, mean_le, group = member[keep], mean_le[keep], group[keep]
 
-    _, group = np.unique(group, return_inverse=True)
-    size = np.bincount(group)
-    big = size[group] >= min_views
-    member, mean_le, group = member[big], mean_le[big], group[big]
-    uniq, group = np.unique(group, return_inverse=True)
-    return EtcGroups(member, group.astype(np.int64), mean_le, int(uniq.size), n_triangles)
+def lens_runs(lens: np.ndarray, n_lenses: int) -> LensRuns:
+    """``LensRuns.of(lens, n_lenses)`` (the same arrays) by a compiled counting sort.
+
+    Parameters
+    ----------
+    lens : (K,) int64
+        Lens index of each item, all in [0, n_lenses) (not checked).
+    n_lenses : int
+    """
+    lens = np.ascontiguousarray(lens, dtype=np.int64)
+    runs = LensRuns(np.empty(lens.size, np.int64), np.empty(n_lenses, np.int64), np.empty(n_lenses, np.int64))
+    lens_runs_kernel(lens, int(n_lenses), runs.order, runs.start, runs.count)
+    return runs

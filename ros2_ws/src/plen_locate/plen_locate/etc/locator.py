@@ -17,11 +17,10 @@ from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
 from plen_locate.etc import group_kernels
-from plen_locate.etc.group_kernels import robust_solve_kernel
-from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
+from plen_locate.etc.group_kernels import solve_groups_kernel
+from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups, lens_runs
 from plen_locate.etc.lenses import LensGraph, LensRuns
 from plen_locate.etc.merge import Clusters, choose, cluster_estimates, weighted_mean
-from plen_locate.etc.triangulation import Triangulation
 from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
 
 #: names of the stages in `EtcLocator.last_timing_ms`, in pipeline order: "frame" is the one
@@ -186,7 +185,7 @@ class EtcLocator:
         """3D stages: epipolar links, ETC groups, eq. (18), robust triangulation, metric."""
         cfg = self.config
         clock = _Clock(self.last_timing_ms, start=time.perf_counter())
-        runs = LensRuns.of(images.lens, self.graph.n_lenses)
+        runs = lens_runs(images.lens, self.graph.n_lenses)
         links = epipolar_links(images.xy_px, images.lens, self.graph, cfg.epipolar_tolerance_px,
                                cfg.virtual_depth_min, cfg.virtual_depth_max, runs=runs)
         groups = etc_groups(links, cfg.disparity_tolerance_px, cfg.error_filter_epsilon,
@@ -199,7 +198,7 @@ class EtcLocator:
 
     def _triangulate(self, images: ParticleImages, groups: EtcGroups, runs: LensRuns | None = None) -> TypeEstimates:
         cfg = self.config
-        runs = runs or LensRuns.of(images.lens, self.graph.n_lenses)
+        runs = runs or lens_runs(images.lens, self.graph.n_lenses)
         # seeds only need to be good enough to predict their views: one reweighting pass
         seeds = self._solve(images, groups.image, groups.group, groups.n_groups,
                             robust_iterations=min(cfg.robust_iterations, 1))
@@ -227,42 +226,31 @@ class EtcLocator:
 
     def _solve(self, images: ParticleImages, member: np.ndarray, group: np.ndarray, n_groups: int,
                robust_iterations: int) -> TypeEstimates:
-        """Robust triangulation of groups of particle images (one lens type per group)."""
+        """Robust triangulation of groups of particle images (one lens type per group).
+
+        One view per lens (the best fitting one), then iteratively reweighted least squares
+        with Cauchy weights: views spoilt by overlapping particle images fade out. Groups with
+        fewer than ``min_views`` views left or a virtual depth outside the range are dropped.
+        """
         cfg = self.config
-        xy = images.xy_px[member]
-        lens = images.lens[member]
-        centres = self.graph.centres_px[lens]
-        cut = images.cut[member]
-        weight = np.ones(member.size)
-        if cfg.border_mode is BorderMode.EXCLUDE:
-            weight[cut] = 0.0
-        elif cfg.border_mode is BorderMode.WEIGHT:
-            weight[cut] = cfg.border_weight
-        # one view per lens (the best fitting one), then iteratively reweighted least squares
-        # with Cauchy weights: views spoilt by overlapping particle images fade out
-        p_x, p_y, v, rms = (np.empty(n_groups) for _ in range(4))
-        n_views = np.empty(n_groups, dtype=np.int64)
-        residual = np.empty(member.size)
-        robust_solve_kernel(np.ascontiguousarray(group, dtype=np.int64), int(n_groups),
-                            np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]),
-                            np.ascontiguousarray(centres[:, 0]), np.ascontiguousarray(centres[:, 1]),
-                            np.ascontiguousarray(lens, dtype=np.int64), self.graph.n_lenses, weight,
-                            int(robust_iterations), float(cfg.robust_scale_px), float(cfg.outlier_residual_px),
-                            p_x, p_y, v, residual, rms, n_views)
-        solution = Triangulation(np.column_stack([p_x, p_y]), v, residual, rms, n_views)
-        v = solution.virtual_depth
-        good = (solution.n_views >= cfg.min_views) & np.isfinite(v) \
-            & (v >= cfg.virtual_depth_min) & (v <= cfg.virtual_depth_max)
-        used = weight > 0
-        n_used = np.bincount(group, used.astype(np.float64), minlength=n_groups)
-        intensity = np.bincount(group, np.where(used, images.mass[member], 0.0), minlength=n_groups) \
-            / np.maximum(n_used, 1)
-        lens_type = np.zeros(n_groups, dtype=np.int64)
-        lens_type[group] = self.graph.types[lens]
-        keep = np.flatnonzero(good)
-        return TypeEstimates(solution.xy_px[keep], v[keep], lens_type[keep], solution.n_views[keep],
-                             solution.rms_px[keep], intensity[keep], np.full((keep.size, 3), np.nan), keep,
-                             solution.n_views[keep], solution.n_views[keep])
+        n_groups = int(n_groups)
+        out_xy = np.empty((n_groups, 2))
+        out_v, out_rms, out_intensity = np.empty(n_groups), np.empty(n_groups), np.empty(n_groups)
+        out_type, out_views, out_source = (np.empty(n_groups, np.int64) for _ in range(3))
+        weigh_cut = cfg.border_mode in (BorderMode.EXCLUDE, BorderMode.WEIGHT)
+        cut_weight = 0.0 if cfg.border_mode is BorderMode.EXCLUDE else float(cfg.border_weight)
+        n = solve_groups_kernel(np.ascontiguousarray(member, dtype=np.int64), np.ascontiguousarray(group, dtype=np.int64),
+                                n_groups, np.ascontiguousarray(images.xy_px[:, 0]), np.ascontiguousarray(images.xy_px[:, 1]),
+                                np.ascontiguousarray(images.mass, dtype=np.float64),
+                                np.ascontiguousarray(images.lens, dtype=np.int64), np.ascontiguousarray(images.cut),
+                                self.graph.centres_x, self.graph.centres_y, self.graph.types, self.graph.n_lenses,
+                                weigh_cut, cut_weight, int(robust_iterations), float(cfg.robust_scale_px),
+                                float(cfg.outlier_residual_px), int(cfg.min_views), float(cfg.virtual_depth_min),
+                                float(cfg.virtual_depth_max), out_xy, out_v, out_type, out_views, out_rms,
+                                out_intensity, out_source)
+        n_views = out_views[:n]
+        return TypeEstimates(out_xy[:n], out_v[:n], out_type[:n], n_views, out_rms[:n], out_intensity[:n],
+                             np.full((n, 3), np.nan), out_source[:n], n_views.copy(), n_views.copy())
 
     def merge(self, estimates: TypeEstimates) -> np.ndarray:
         """Thesis 3.5: one row per particle (see `plen_locate.particles`).

@@ -10,11 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
-
 from plen_locate.etc.config import BestEstimate
+from plen_locate.etc.group_kernels import mutual_nearest_components_kernel
 
 #: residuals below this (px) count as this when weighting (a perfect fit is not infinitely good)
 RESIDUAL_FLOOR_PX = 0.01
@@ -29,7 +26,7 @@ class Clusters:
 
 
 def cluster_estimates(position: np.ndarray, lens_type: np.ndarray, xy_tolerance: float,
-                      z_tolerance: float) -> Clusters:
+                      z_tolerance: float, *, compiled: bool = True) -> Clusters:
     """Link mutual-nearest estimates of different types within the ellipsoid.
 
     Parameters
@@ -39,12 +36,32 @@ def cluster_estimates(position: np.ndarray, lens_type: np.ndarray, xy_tolerance:
     lens_type : (N,) int
     xy_tolerance, z_tolerance : float
         Ellipsoid half-axes in the units of ``position``; 0 disables merging.
+    compiled : bool
+        False: the scipy formulation (a k-d tree per type, sparse connected components) the
+        tests compare the compiled sweep (`group_kernels.mutual_nearest_components_kernel`) with.
+
+    Notes
+    -----
+    The nearest estimate of another type lies strictly inside the ellipsoid; of several
+    equally near ones the compiled sweep takes the lowest index. Clusters are numbered in the
+    order of their first estimate; estimates with a non-finite position stay alone.
     """
     n = position.shape[0]
     if n == 0 or xy_tolerance <= 0 or z_tolerance <= 0:
         return Clusters(np.arange(n), n)
     scaled = position / np.array([xy_tolerance, xy_tolerance, z_tolerance])
     finite = np.all(np.isfinite(scaled), axis=1)
+    if compiled:
+        types, code = np.unique(lens_type, return_inverse=True)
+        label = np.empty(n, np.int64)
+        n_clusters = mutual_nearest_components_kernel(
+            np.ascontiguousarray(scaled[:, 0]), np.ascontiguousarray(scaled[:, 1]), np.ascontiguousarray(scaled[:, 2]),
+            np.ascontiguousarray(code, dtype=np.int64), int(types.size), finite, label)
+        return Clusters(label, int(n_clusters))
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
     by_type = {t: np.flatnonzero((lens_type == t) & finite) for t in np.unique(lens_type)}
     trees = {t: cKDTree(scaled[idx]) for t, idx in by_type.items() if idx.size}
     rows, cols = [], []

@@ -1,0 +1,266 @@
+"""The compiled loops of the ETC 3D stages (plen_locate.etc.group_kernels) against independent references.
+
+Each reference is the numpy / scipy formulation the kernel replaced (k-d trees, sparse connected
+components, np.unique relabelling, stable argsort) or a brute-force loop, on seeded random
+data that exercises ties, boundaries and outliers.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from etc_synthetic import small_setup
+
+from plen_locate.etc.completion import distinct_points
+from plen_locate.etc.group_kernels import group_members_kernel, solve_groups_kernel
+from plen_locate.etc.grouping import EpipolarLinks, epipolar_links, etc_groups, lens_runs
+from plen_locate.etc.lenses import LensGraph, LensRuns
+from plen_locate.etc.merge import cluster_estimates
+from plen_locate.etc.triangulation import triangulate
+
+
+@pytest.fixture(scope="module")
+def graph():
+    setup = small_setup("macro_f2.4")
+    return LensGraph(setup.calibration.microlens, setup.size_px, setup.size_px)
+
+
+def test_lens_runs_equal_the_stable_argsort():
+    rng = np.random.default_rng(1)
+    lens = rng.integers(0, 300, 5000)
+    lens[:50] = 7  # a crowded lens: its items must keep their order
+    compiled, reference = lens_runs(lens, 320), LensRuns.of(lens, 320)
+    for field in ("order", "start", "count"):
+        np.testing.assert_array_equal(getattr(compiled, field), getattr(reference, field))
+
+
+# ---- epipolar links ----------------------------------------------------------------------------
+def _links_reference(xy, lens, graph, tolerance, depth_min, depth_max):
+    """All candidate pairs of each forward direction listed in Python; mutual minima of L_e."""
+    k_images = lens.size
+    partner = np.full((k_images, 6), -1)
+    distance = np.full((k_images, 6), np.nan)
+    disparity = np.full((k_images, 6), np.nan)
+    offset = xy - graph.centres_px[lens]
+    by_lens = {int(l): np.flatnonzero(lens == l) for l in np.unique(lens)}
+    for k in range(3):
+        vector = graph.direction_vectors_px[k]
+        length = float(np.hypot(*vector))
+        e = vector / length
+        t = offset[:, 0] * e[1] - offset[:, 1] * e[0]
+        a = offset[:, 0] * e[0] + offset[:, 1] * e[1]
+        low = (1 - 1 / depth_min) * length - tolerance
+        high = (1 - 1 / depth_max) * length + tolerance
+        pairs = [(i, q) for i in range(k_images) for q in by_lens.get(int(graph.neighbours[lens[i], k]), ())
+                 if graph.neighbours[lens[i], k] >= 0]
+        le = np.array([abs(t[q] - t[i]) for i, q in pairs])
+        along = np.array([length + a[q] - a[i] for i, q in pairs])
+        ok = (le <= tolerance) & (along >= low) & (along <= high)
+        best_i, best_q = np.full(k_images, np.inf), np.full(k_images, np.inf)
+        for (i, q), value in zip(pairs, np.where(ok, le, np.inf)):
+            best_i[i] = min(best_i[i], value)
+            best_q[q] = min(best_q[q], value)
+        for (i, q), d, s, good in zip(pairs, le, along, ok):
+            if good and d == best_i[i] and d == best_q[q]:
+                partner[i, k], partner[q, k + 3] = q, i
+                distance[i, k] = distance[q, k + 3] = d
+                disparity[i, k] = disparity[q, k + 3] = s
+    return partner, distance, disparity
+
+
+def test_epipolar_links_equal_brute_force_pairs(graph):
+    rng = np.random.default_rng(2)
+    # crowded lenses (up to ~8 images each) with random offsets: many candidates per lens pair
+    lens = rng.integers(0, graph.n_lenses, 6 * graph.n_lenses)
+    angle, radius = rng.uniform(0, 2 * np.pi, lens.size), 9.0 * np.sqrt(rng.uniform(0, 1, lens.size))
+    xy = graph.centres_px[lens] + radius[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
+    links = epipolar_links(xy, lens, graph, 0.5, 2.0, 12.0)
+    partner, distance, disparity = _links_reference(xy, lens, graph, 0.5, 2.0, 12.0)
+    assert (partner >= 0).sum() > 1000
+    np.testing.assert_array_equal(links.partner, partner)
+    np.testing.assert_allclose(links.distance_px, distance, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(links.disparity_px, disparity, rtol=0, atol=1e-12)
+
+
+# ---- ETC groups ----------------------------------------------------------------------------------
+def _members_reference(root, le_sum, degree, epsilon, floor, min_views):
+    """The np.unique relabelling after each filter step (the formulation the kernel replaced)."""
+    member = np.flatnonzero(degree > 0)
+    mean_le = le_sum[member] / degree[member]
+    group = root[member]
+    if epsilon > 0:
+        _, group = np.unique(group, return_inverse=True)
+        group_mean = np.bincount(group, mean_le) / np.bincount(group)
+        relative = mean_le / np.where(group_mean[group] > 0, group_mean[group], 1.0)
+        keep = (relative <= epsilon) | (mean_le <= floor)
+        member, mean_le, group = member[keep], mean_le[keep], group[keep]
+    _, group = np.unique(group, return_inverse=True)
+    big = np.bincount(group)[group] >= min_views
+    member, mean_le, group = member[big], mean_le[big], group[big]
+    uniq, group = np.unique(group, return_inverse=True)
+    return member, group, mean_le, uniq.size
+
+
+@pytest.mark.parametrize("epsilon", [0.0, 1.3])
+def test_group_members_equal_unique_relabelling(epsilon):
+    rng = np.random.default_rng(3)
+    k_images = 4000
+    component = rng.integers(0, 600, k_images)
+    first = np.full(600, k_images)
+    np.minimum.at(first, component, np.arange(k_images))
+    root = first[component]  # smallest index of each component, as the union-find leaves it
+    degree = np.where(rng.uniform(size=k_images) < 0.8, rng.integers(1, 5, k_images), 0)
+    le_sum = rng.exponential(0.15, k_images) * degree
+    out = [np.empty(k_images, np.int64), np.empty(k_images, np.int64), np.empty(k_images)]
+    n, n_groups = group_members_kernel(root, le_sum, degree, epsilon, 0.1, 5, *out)
+    member, group, mean_le, n_reference = _members_reference(root, le_sum, degree, epsilon, 0.1, 5)
+    assert 0 < n_reference < 600 and n_groups == n_reference
+    np.testing.assert_array_equal(out[0][:n], member)
+    np.testing.assert_array_equal(out[1][:n], group)
+    np.testing.assert_array_equal(out[2][:n], mean_le)
+
+
+def test_etc_groups_of_crossing_triangles_are_joined():
+    # two ETC triangles sharing image 2 -> one group of five images
+    partner = np.full((6, 6), -1)
+    distance = np.full((6, 6), np.nan)
+    for p, q, r in ((0, 1, 2), (2, 3, 4)):
+        partner[p, 0], partner[p, 1], partner[q, 2] = q, r, r
+        partner[q, 3], partner[r, 4], partner[r, 5] = p, p, q
+        distance[p, :2] = distance[q, 2:4] = distance[r, 4:] = 0.1
+    links = EpipolarLinks(partner, distance, np.zeros((6, 6)))
+    groups = etc_groups(links, 0.0, 0.0, 0.1, 3)
+    assert groups.n_triangles == 2 and groups.n_groups == 1
+    np.testing.assert_array_equal(groups.image, [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(groups.group, 0)
+    np.testing.assert_allclose(groups.mean_distance_px, 0.1)
+
+
+# ---- robust triangulation ------------------------------------------------------------------------
+def _solve_reference(member, group, n_groups, x, y, mass, lens, cut, centres, types, weigh_cut, cut_weight,
+                     iterations, scale, outlier, min_views, depth_min, depth_max):
+    """`triangulate` with numpy glue: best view per (group, lens), Cauchy passes, outliers, estimates."""
+    xy = np.column_stack([x[member], y[member]])
+    view_lens = lens[member]
+    at = centres[view_lens]
+    weight = np.ones(member.size)
+    if weigh_cut:
+        weight[cut[member]] = cut_weight
+
+    def solve(w):
+        solution = triangulate(group, n_groups, xy, at, w)
+        return solution, np.where(np.isfinite(solution.residual_px), solution.residual_px, np.inf)
+
+    _, residual = solve(weight)
+    order = np.lexsort((residual, view_lens, group))  # stable: ties keep the first view
+    head = np.ones(order.size, bool)
+    head[1:] = (group[order][1:] != group[order][:-1]) | (view_lens[order][1:] != view_lens[order][:-1])
+    base = np.zeros(member.size)
+    base[order[head]] = weight[order[head]]
+    for _ in range(max(iterations, 1)):
+        r = residual / scale
+        weight = base / (1.0 + r * r) if iterations else base
+        _, residual = solve(weight)
+    weight = np.where(residual > outlier, 0.0, weight)
+    solution, _ = solve(weight)
+    v = solution.virtual_depth
+    good = (solution.n_views >= min_views) & np.isfinite(v) & (v >= depth_min) & (v <= depth_max)
+    used = weight > 0
+    n_used = np.bincount(group, used.astype(float), minlength=n_groups)
+    intensity = np.bincount(group, np.where(used, mass[member], 0.0), minlength=n_groups) / np.maximum(n_used, 1)
+    lens_type = np.zeros(n_groups, np.int64)
+    lens_type[group] = types[view_lens]
+    keep = np.flatnonzero(good)
+    return (solution.xy_px[keep], v[keep], lens_type[keep], solution.n_views[keep], solution.rms_px[keep],
+            intensity[keep], keep)
+
+
+@pytest.mark.parametrize("weigh_cut, cut_weight, iterations", [(False, 1.0, 3), (True, 0.0, 1), (True, 0.1, 0)])
+def test_solve_groups_equals_triangulate_with_numpy_glue(graph, weigh_cut, cut_weight, iterations):
+    rng = np.random.default_rng(4)
+    n_groups = 300
+    point = rng.uniform(60, 450, (n_groups, 2))
+    depth = rng.uniform(1.5, 12.5, n_groups)  # some outside [2, 12]
+    views = []
+    for g in range(n_groups):
+        near = np.flatnonzero(np.hypot(*(graph.centres_px - point[g]).T) < depth[g] * 11.0)
+        chosen = rng.choice(near, min(near.size, rng.integers(1, 14)), replace=False)
+        if chosen.size > 2 and rng.uniform() < 0.3:
+            chosen = np.append(chosen, chosen[0])  # a second image in one lens
+        views += [(g, lens) for lens in chosen]
+    group, lens = np.array(views).T
+    c = graph.centres_px[lens]
+    xy = c + (point[group] - c) / depth[group][:, None] + rng.normal(0, 0.03, c.shape)
+    wild = rng.uniform(size=group.size) < 0.1
+    xy[wild] += rng.normal(0, 1.0, (wild.sum(), 2))
+    shuffle = rng.permutation(group.size)  # groups interleaved, as the ETC groups come
+    group, lens, xy = group[shuffle], lens[shuffle], xy[shuffle]
+    k_images = group.size + 50  # images in no group too
+    member = rng.permutation(k_images)[:group.size]
+    x, y, image_lens = np.zeros(k_images), np.zeros(k_images), np.zeros(k_images, np.int64)
+    x[member], y[member], image_lens[member] = xy[:, 0], xy[:, 1], lens
+    mass = rng.uniform(0.1, 2.0, k_images)
+    cut = rng.uniform(size=k_images) < 0.3
+    args = (iterations, 0.1, 0.3, 3, 2.0, 12.0)
+    out = [np.empty((n_groups, 2)), np.empty(n_groups), np.empty(n_groups, np.int64), np.empty(n_groups, np.int64),
+           np.empty(n_groups), np.empty(n_groups), np.empty(n_groups, np.int64)]
+    n = solve_groups_kernel(member, group, n_groups, x, y, mass, image_lens, cut, graph.centres_x, graph.centres_y,
+                            graph.types, graph.n_lenses, weigh_cut, cut_weight, *args, *out)
+    reference = _solve_reference(member, group, n_groups, x, y, mass, image_lens, cut, graph.centres_px,
+                                 graph.types, weigh_cut, cut_weight, *args)
+    assert 100 < n < n_groups
+    for compiled, expected in zip(out, reference):
+        np.testing.assert_array_equal(compiled[:n], expected)
+
+
+# ---- neighbour searches of the completion and the merge --------------------------------------------
+def _points_with_near_copies(rng, n, spread, other_kind=False, size=200.0):
+    """``n`` random points and near copies of a third of them (of the same or another kind)."""
+    xy = rng.uniform(0, size, (n, 2))
+    v = rng.uniform(2.0, 10.0, n)
+    kind = rng.integers(0, 3, n)
+    copy = rng.choice(n, n // 3, replace=False)
+    xy = np.concatenate([xy, xy[copy] + rng.normal(0, spread, (copy.size, 2))])
+    v = np.concatenate([v, v[copy] * np.exp(rng.normal(0, 0.02, copy.size))])
+    copy_kind = (kind[copy] + rng.integers(1, 3, copy.size)) % 3 if other_kind else kind[copy]
+    return xy, v, np.concatenate([kind, copy_kind])
+
+
+def test_distinct_points_equal_the_kd_tree_pairs():
+    rng = np.random.default_rng(5)
+    xy, v, kind = _points_with_near_copies(rng, 1500, 0.4)
+    n_views = rng.integers(3, 7, kind.size)  # many ties in the views of a set
+    compiled = distinct_points(xy, v, kind, n_views, 0.5, 0.05)
+    reference = distinct_points(xy, v, kind, n_views, 0.5, 0.05, compiled=False)
+    assert 1500 * 1.05 < compiled.size < kind.size
+    np.testing.assert_array_equal(compiled, reference)
+
+
+def test_distinct_points_pair_exactly_at_the_tolerance():
+    # scaled distances exactly 1 (on the k-d tree's inclusive boundary) and just above it
+    xy = np.array([[0.0, 0.0], [0.5, 0.0], [3.0, 0.0], [3.0, 0.5000001], [9.0, 9.0], [9.0, 9.0]])
+    v, kind, n_views = np.full(6, 4.0), np.array([0, 0, 1, 1, 2, 2]), np.array([3, 4, 5, 5, 6, 6])
+    for compiled in (True, False):
+        np.testing.assert_array_equal(distinct_points(xy, v, kind, n_views, 0.5, 0.05, compiled=compiled),
+                                      [1, 2, 3, 4])
+
+
+def test_cluster_estimates_equal_the_kd_tree_mutual_nearest():
+    rng = np.random.default_rng(6)
+    # crowded: many estimates have two or more candidates of another type, not all mutual
+    xy, v, kind = _points_with_near_copies(rng, 1500, 0.3, other_kind=True, size=40.0)
+    position = np.column_stack([xy, v])
+    position[rng.choice(kind.size, 20, replace=False), 2] = np.nan  # estimates without a metric position
+    compiled = cluster_estimates(position, kind, 0.5, 4.0)
+    reference = cluster_estimates(position, kind, 0.5, 4.0, compiled=False)
+    assert 1200 < compiled.n_clusters < 0.8 * kind.size
+    assert np.bincount(compiled.label).max() >= 3  # chains of links across three types
+    assert compiled.n_clusters == reference.n_clusters
+    np.testing.assert_array_equal(compiled.label, reference.label)
+
+
+def test_cluster_estimates_boundary_is_exclusive_like_the_kd_tree():
+    # types 0 and 1 exactly one half-axis apart (not linked), 1 and 2 just inside (linked)
+    position = np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.5, 0.0, 0.1999]])
+    for compiled in (True, False):
+        clusters = cluster_estimates(position, np.array([0, 1, 2]), 0.5, 0.2, compiled=compiled)
+        np.testing.assert_array_equal(clusters.label, [0, 1, 1])
