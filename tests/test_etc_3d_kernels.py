@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from etc_synthetic import small_setup
 
-from plen_locate.etc.completion import distinct_points
+from plen_locate.etc.completion import complete, distinct_points, predicted_views
 from plen_locate.etc.group_kernels import group_members_kernel, solve_groups_kernel
 from plen_locate.etc.grouping import EpipolarLinks, epipolar_links, etc_groups, lens_runs
 from plen_locate.etc.lenses import LensGraph, LensRuns
@@ -264,3 +264,53 @@ def test_cluster_estimates_boundary_is_exclusive_like_the_kd_tree():
     for compiled in (True, False):
         clusters = cluster_estimates(position, np.array([0, 1, 2]), 0.5, 0.2, compiled=compiled)
         np.testing.assert_array_equal(clusters.label, [0, 1, 1])
+
+
+# ---- guided completion ---------------------------------------------------------------------------
+def _random_points(graph, rng, n):
+    return rng.uniform(20, 490, (n, 2)), rng.uniform(2.0, 12.0, n), rng.integers(0, 3, n)
+
+
+def test_predicted_views_equal_all_lenses_of_the_type(graph):
+    rng = np.random.default_rng(7)
+    xy, v, kind = _random_points(graph, rng, 200)
+    group, lens, predicted = predicted_views(graph, xy, v, kind, 11.0)
+    assert (np.diff(group) >= 0).all()
+    rows = []
+    for g in range(xy.shape[0]):
+        same = np.flatnonzero(graph.types == kind[g])
+        ox = (xy[g, 0] - graph.centres_x[same]) / v[g]
+        oy = (xy[g, 1] - graph.centres_y[same]) / v[g]
+        inside = ox * ox + oy * oy <= 11.0 * 11.0
+        rows += [(g, l, graph.centres_x[l] + a, graph.centres_y[l] + b)
+                 for l, a, b in zip(same[inside], ox[inside], oy[inside])]
+    reference = np.array(rows)
+    assert reference.shape[0] > 10 * xy.shape[0]
+    by_lens = np.lexsort((lens, group))
+    np.testing.assert_array_equal(group[by_lens], reference[:, 0])
+    np.testing.assert_array_equal(lens[by_lens], reference[:, 1])
+    np.testing.assert_array_equal(predicted[by_lens], reference[:, 2:])
+
+
+def test_completion_counts_equal_its_predictions(graph):
+    rng = np.random.default_rng(8)
+    xy, v, kind = _random_points(graph, rng, 150)
+    group, lens, predicted = predicted_views(graph, xy, v, kind, 11.0)
+    # images at most predictions (some moved by more than the tolerance), and some clutter
+    take = rng.uniform(size=group.size) < 0.7
+    image_xy = predicted[take] + rng.normal(0, 0.25, (take.sum(), 2))
+    image_lens = lens[take]
+    clutter = rng.integers(0, graph.n_lenses, 400)
+    image_xy = np.concatenate([image_xy, graph.centres_px[clutter] + rng.uniform(-8, 8, (400, 2))])
+    image_lens = np.concatenate([image_lens, clutter])
+    result = complete(graph, xy, v, kind, image_xy, image_lens, 11.0, 0.5, support_radius_px=9.0)
+    offset = predicted - graph.centres_px[lens]
+    interior = offset[:, 0] ** 2 + offset[:, 1] ** 2 <= 9.0 ** 2
+    np.testing.assert_array_equal(result.expected, np.bincount(group[interior], minlength=xy.shape[0]))
+    # each member is the prediction of its group in its lens, within the tolerance, one per image
+    assert result.image.size > 0.5 * take.sum() and np.unique(result.image).size == result.image.size
+    prediction = {(g, l): row for row, (g, l) in enumerate(zip(group, lens))}
+    row = np.array([prediction[(g, l)] for g, l in zip(result.group, image_lens[result.image])])
+    np.testing.assert_allclose(result.distance_px, np.hypot(*(image_xy[result.image] - predicted[row]).T))
+    assert result.distance_px.max() <= 0.5
+    np.testing.assert_array_equal(result.found, np.bincount(result.group[interior[row]], minlength=xy.shape[0]))

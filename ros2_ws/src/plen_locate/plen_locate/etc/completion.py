@@ -54,27 +54,31 @@ def predicted_views(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarr
     -------
     group : (P,) int64, lens : (P,) int64, x_px : (P, 2) float64 predicted image positions.
     """
+    group, lens, x, y, _, _ = _predicted_views(graph, xy_px, virtual_depth, lens_type, radius_px, radius_px)
+    return group, lens, np.column_stack([x, y])
+
+
+def _predicted_views(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.ndarray,
+                     radius_px: float, support_radius_px: float):
+    """`predicted_views` as (group, lens, x, y, interior, expected): ``interior`` where the
+    prediction lies within ``support_radius_px`` of its lens centre, ``expected`` (G,) their count."""
     n = xy_px.shape[0]
     if n == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2))
+        none_i, none_f = np.zeros(0, np.int64), np.zeros(0)
+        return none_i, none_i.copy(), none_f, none_f.copy(), np.zeros(0, bool), none_i.copy()
     microlens = graph.microlens
     basis = np.ascontiguousarray(microlens.basis, dtype=np.float64)
     inverse = np.ascontiguousarray(np.linalg.inv(basis))
     step = float(min(np.linalg.norm(microlens.a1_px), np.linalg.norm(microlens.a2_px)))
     origin = np.asarray(microlens.origin_px, dtype=np.float64)
-    px = np.ascontiguousarray(xy_px[:, 0], dtype=np.float64)
-    py = np.ascontiguousarray(xy_px[:, 1], dtype=np.float64)
-    v = np.ascontiguousarray(virtual_depth, dtype=np.float64)
-    types = np.ascontiguousarray(lens_type, dtype=np.int64)
     lookup, ij_min = graph.lattice_lookup
-    args = (px, py, v, types, float(origin[0]), float(origin[1]), inverse, basis, step, float(radius_px),
-            lookup, int(ij_min[0]), int(ij_min[1]), graph.centres_x, graph.centres_y)
-    none_i, none_f = np.zeros(0, np.int64), np.zeros(0)
-    total = predicted_views_kernel(*args, False, none_i, none_i, none_f, none_f)
-    group, lens = np.empty(total, np.int64), np.empty(total, np.int64)
-    x, y = np.empty(total), np.empty(total)
-    predicted_views_kernel(*args, True, group, lens, x, y)
-    return group, lens, np.column_stack([x, y])
+    expected = np.empty(n, np.int64)
+    total, group, lens, x, y, interior = predicted_views_kernel(
+        np.ascontiguousarray(xy_px[:, 0], dtype=np.float64), np.ascontiguousarray(xy_px[:, 1], dtype=np.float64),
+        np.ascontiguousarray(virtual_depth, dtype=np.float64), np.ascontiguousarray(lens_type, dtype=np.int64),
+        float(origin[0]), float(origin[1]), inverse, basis, step, float(radius_px), lookup, int(ij_min[0]),
+        int(ij_min[1]), graph.centres_x, graph.centres_y, float(support_radius_px) ** 2, expected)
+    return group[:total], lens[:total], x[:total], y[:total], interior[:total], expected
 
 
 def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.ndarray,
@@ -100,11 +104,9 @@ def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, len
         ``LensRuns.of(image_lens, graph.n_lenses)`` when the caller has it already.
     """
     n_groups = xy_px.shape[0]
-    group, lens, predicted = predicted_views(graph, xy_px, virtual_depth, lens_type, radius_px)
     support_radius = radius_px if support_radius_px is None else support_radius_px
-    offset = predicted - graph.centres_px[lens]
-    interior = offset[:, 0] ** 2 + offset[:, 1] ** 2 <= support_radius ** 2
-    expected = np.bincount(group[interior], minlength=n_groups).astype(np.int64)
+    group, lens, x, y, interior, expected = _predicted_views(graph, xy_px, virtual_depth, lens_type, radius_px,
+                                                             support_radius)
     empty = Completion(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), expected,
                        np.zeros(n_groups, np.int64))
     k_images = image_xy_px.shape[0]
@@ -114,18 +116,13 @@ def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, len
     if image_lens.shape != (k_images,) or image_lens.min() < 0 or image_lens.max() >= graph.n_lenses:
         raise ValueError(f"complete: need one lens index in [0, {graph.n_lenses}) per particle image")
     runs = image_runs or lens_runs(image_lens, graph.n_lenses)
-    capacity = int(runs.count[lens].sum())
-    if capacity == 0:
-        return empty
-    pair, image, distance = np.empty(capacity, np.int64), np.empty(capacity, np.int64), np.empty(capacity)
-    n = match_predictions_kernel(np.ascontiguousarray(predicted[:, 0]), np.ascontiguousarray(predicted[:, 1]), lens,
-                                 np.ascontiguousarray(image_xy_px[:, 0], dtype=np.float64),
+    # each prediction takes one image at most
+    pair, image, distance = np.empty(group.size, np.int64), np.empty(group.size, np.int64), np.empty(group.size)
+    found = np.empty(n_groups, np.int64)
+    n = match_predictions_kernel(x, y, lens, group, interior, np.ascontiguousarray(image_xy_px[:, 0], dtype=np.float64),
                                  np.ascontiguousarray(image_xy_px[:, 1], dtype=np.float64), runs.order, runs.start,
-                                 runs.count,
-                                 float(tolerance_px), pair, image, distance)
-    pair, image, distance = pair[:n], image[:n], distance[:n]
-    found = np.bincount(group[pair[interior[pair]]], minlength=n_groups).astype(np.int64)
-    return Completion(image, group[pair], distance, expected, found)
+                                 runs.count, float(tolerance_px), pair, image, distance, found)
+    return Completion(image[:n], group[pair[:n]], distance[:n], expected, found)
 
 
 def distinct_points(xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.ndarray, n_views: np.ndarray,

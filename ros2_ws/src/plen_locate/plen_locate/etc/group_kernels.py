@@ -85,12 +85,13 @@ def epipolar_kernel(offset_x, offset_y, lens, order, start, count, neighbours, d
 
     ``order``: image indices sorted by lens (stable); ``start``/``count``: each lens's run in
     it. Writes ``partner``, ``distance`` and ``disparity`` ((K, 6), pre-filled with -1 / NaN).
-    The images' offsets are gathered into lens order once, so that each lens's candidates
-    are contiguous. Per direction one pass over all (lens, neighbour lens) candidate pairs
-    keeps each image's smallest L_e without branches (most candidates fail the tolerance at
-    random, which a branch mispredicts) and lists the pairs that pass; the mutual-best test
-    then runs over that list only. Where one image has several equally good mutual partners
-    the last one in lens order wins (the lens's images in input order).
+    The images' offsets are gathered into lens order once. In direction k a lens's images
+    meet only those of its neighbour lens n_k, and those meet no others in the opposite
+    direction, so each (lens, neighbour) block is finished on its own: a branch-free pass
+    over its candidate pairs keeps each image's smallest L_e (most candidates fail the
+    tolerance at random, which a branch mispredicts), a second links the mutual best. Where
+    one image has several equally good mutual partners the last one in lens order wins (a
+    lens's images in input order).
     """
     k_images = lens.size
     n_lenses = start.size
@@ -103,10 +104,6 @@ def epipolar_kernel(offset_x, offset_y, lens, order, start, count, neighbours, d
     best_q = np.empty(k_images)
     t = np.empty(k_images)
     a = np.empty(k_images)
-    pair_i = np.empty(0, np.int64)
-    pair_q = np.empty(0, np.int64)
-    pair_le = np.empty(0)
-    pair_along = np.empty(0)
     for k in range(3):
         length = math.hypot(direction_x[k], direction_y[k])
         ex = direction_x[k] / length
@@ -116,69 +113,83 @@ def epipolar_kernel(offset_x, offset_y, lens, order, start, count, neighbours, d
         for s in range(k_images):
             t[s] = sorted_x[s] * ey - sorted_y[s] * ex
             a[s] = sorted_x[s] * ex + sorted_y[s] * ey
-            best_p[s] = np.inf
-            best_q[s] = np.inf
-        candidates = 0
-        for lens_p in range(n_lenses):
-            nb = neighbours[lens_p, k]
-            if count[lens_p] and nb >= 0:
-                candidates += count[lens_p] * count[nb]
-        if candidates > pair_i.size:
-            pair_i = np.empty(candidates, np.int64)
-            pair_q = np.empty(candidates, np.int64)
-            pair_le = np.empty(candidates)
-            pair_along = np.empty(candidates)
-        n = 0
         for lens_p in range(n_lenses):
             nb = neighbours[lens_p, k]
             if count[lens_p] == 0 or nb < 0 or count[nb] == 0:
                 continue
-            for si in range(start[lens_p], start[lens_p] + count[lens_p]):
+            p_first, p_end = start[lens_p], start[lens_p] + count[lens_p]
+            q_first, q_end = start[nb], start[nb] + count[nb]
+            for sq in range(q_first, q_end):
+                best_q[sq] = np.inf
+            any_link = False
+            for si in range(p_first, p_end):
                 ti = t[si]
                 ai = a[si]
-                best = best_p[si]
-                for sq in range(start[nb], start[nb] + count[nb]):
+                best = np.inf
+                for sq in range(q_first, q_end):
                     le = abs(t[sq] - ti)
                     along = length + a[sq] - ai
                     ok = (le <= tolerance_px) & (along >= low) & (along <= high)
-                    # written always, kept (n advanced) only when it passes
-                    pair_i[n] = si
-                    pair_q[n] = sq
-                    pair_le[n] = le
-                    pair_along[n] = along
-                    n += ok
                     value = le if ok else np.inf
                     best = min(best, value)
                     best_q[sq] = min(best_q[sq], value)
                 best_p[si] = best
-        for c in range(n):
-            si = pair_i[c]
-            sq = pair_q[c]
-            le = pair_le[c]
-            if le == best_p[si] and le == best_q[sq]:
-                i = order[si]
-                q = order[sq]
-                partner[i, k] = q
-                partner[q, k + 3] = i
-                distance[i, k] = le
-                distance[q, k + 3] = le
-                disparity[i, k] = pair_along[c]
-                disparity[q, k + 3] = pair_along[c]
+                any_link |= best < np.inf
+            if not any_link:
+                continue
+            for si in range(p_first, p_end):
+                best = best_p[si]
+                if best == np.inf:
+                    continue
+                ti = t[si]
+                ai = a[si]
+                for sq in range(q_first, q_end):
+                    le = abs(t[sq] - ti)
+                    if le != best or le != best_q[sq]:
+                        continue
+                    along = length + a[sq] - ai
+                    if (le <= tolerance_px) & (along >= low) & (along <= high):
+                        i = order[si]
+                        q = order[sq]
+                        partner[i, k] = q
+                        partner[q, k + 3] = i
+                        distance[i, k] = le
+                        distance[q, k + 3] = le
+                        disparity[i, k] = along
+                        disparity[q, k + 3] = along
 
 
 @njit(cache=True, nogil=True)
 def predicted_views_kernel(px, py, v, lens_type, origin_x, origin_y, inverse_basis, basis, step_px, radius_px,
-                           lookup, i_min, j_min, centres_x, centres_y, fill, out_group, out_lens, out_x, out_y):
+                           lookup, i_min, j_min, centres_x, centres_y, support_squared_px2, expected):
     """(point, lens) pairs whose micro-image shows the point within ``radius_px`` of its centre.
 
     For each point: lattice offsets around its nearest lens, of its lens type and within
-    ``v R + step`` of that lens; ``x = c + (p - c) / v`` kept where ``|x - c| <= R``. With
-    ``fill`` False only counts; else also writes the outputs. Returns the number of pairs.
+    ``v R + step`` of that lens, row by row (``dj``) and along each row (``di``) ascending;
+    ``x = c + (p - c) / v`` kept where ``|x - c| <= R``. Each row visits only the ``di`` of
+    the point's lens type inside a slightly widened reach (the exact test decides).
+    ``expected`` ((G,) out) counts each point's predictions with ``|x - c|^2`` at most
+    ``support_squared_px2``. Returns (n, group, lens, x, y, interior): the pairs in ``[:n]``.
     """
-    n = 0
     r2 = radius_px * radius_px
     row_px = step_px * math.sqrt(3.0) / 2.0
+    # capacity: every lens of the point's type in its (2 half + 1)^2 square of offsets
+    capacity = 0
     for g in range(px.size):
+        side = 2 * int(math.ceil((v[g] * radius_px + step_px) / row_px)) + 1
+        capacity += side * (side // 3 + 1)
+    out_group = np.empty(capacity, np.int64)
+    out_lens = np.empty(capacity, np.int64)
+    out_x = np.empty(capacity)
+    out_y = np.empty(capacity)
+    out_interior = np.empty(capacity, np.bool_)
+    n = 0
+    # |B (di, dj)|^2 = a di^2 + 2 b dj di + c dj^2: the di range of each row
+    a = basis[0, 0] * basis[0, 0] + basis[1, 0] * basis[1, 0]
+    b = basis[0, 0] * basis[0, 1] + basis[1, 0] * basis[1, 1]
+    c = basis[0, 1] * basis[0, 1] + basis[1, 1] * basis[1, 1]
+    for g in range(px.size):
+        expected[g] = 0
         lx = px[g] - origin_x
         ly = py[g] - origin_y
         ci = int(np.rint(inverse_basis[0, 0] * lx + inverse_basis[0, 1] * ly))
@@ -186,10 +197,17 @@ def predicted_views_kernel(px, py, v, lens_type, origin_x, origin_y, inverse_bas
         reach = v[g] * radius_px + step_px
         half = int(math.ceil(reach / row_px))
         residue = (lens_type[g] - (ci + 2 * cj)) % 3
+        wide = (reach + 1.0) * (reach + 1.0)
         for dj in range(-half, half + 1):
-            for di in range(-half, half + 1):
-                if (di + 2 * dj) % 3 != residue:
-                    continue
+            centre = -b * dj / a
+            room = centre * centre - (c * dj * dj - wide) / a
+            if room < 0:
+                continue
+            room = math.sqrt(room)
+            low = max(-half, int(math.floor(centre - room)) - 1)
+            high = min(half, int(math.ceil(centre + room)) + 1)
+            low += (residue - 2 * dj - low) % 3
+            for di in range(low, high + 1, 3):
                 vx = basis[0, 0] * di + basis[0, 1] * dj
                 vy = basis[1, 0] * di + basis[1, 1] * dj
                 if vx * vx + vy * vy > reach * reach:
@@ -205,24 +223,33 @@ def predicted_views_kernel(px, py, v, lens_type, origin_x, origin_y, inverse_bas
                 oy = (py[g] - centres_y[lens]) / v[g]
                 if ox * ox + oy * oy > r2:
                     continue
-                if fill:
-                    out_group[n] = g
-                    out_lens[n] = lens
-                    out_x[n] = centres_x[lens] + ox
-                    out_y[n] = centres_y[lens] + oy
+                x = centres_x[lens] + ox
+                y = centres_y[lens] + oy
+                out_group[n] = g
+                out_lens[n] = lens
+                out_x[n] = x
+                out_y[n] = y
+                # from the rounded prediction, as |predicted - centre| was measured before
+                ex = x - centres_x[lens]
+                ey = y - centres_y[lens]
+                inside = ex * ex + ey * ey <= support_squared_px2
+                out_interior[n] = inside
+                expected[g] += inside
                 n += 1
-    return n
+    return n, out_group, out_lens, out_x, out_y, out_interior
 
 
 @njit(cache=True, nogil=True)
-def match_predictions_kernel(pred_x, pred_y, pred_lens, image_x, image_y, order, start, count, tolerance_px,
-                             out_pair, out_image, out_distance):
+def match_predictions_kernel(pred_x, pred_y, pred_lens, pred_group, pred_interior, image_x, image_y, order, start,
+                             count, tolerance_px, out_pair, out_image, out_distance, found):
     """Each prediction to its nearest image in its lens and vice versa, within ``tolerance_px``.
 
     A pair is kept when each is the other's nearest; exact ties keep the first per image and
-    then the first per prediction. Outputs (capacity: the number of candidate pairs) are in
-    prediction order; returns how many were written.
+    then the first per prediction. Outputs (capacity: the number of predictions) are in
+    prediction order; returns how many were written. ``found`` ((G,) out) counts the
+    matched predictions of each group ``pred_group`` that are ``pred_interior``.
     """
+    found[:] = 0
     n_pred = pred_x.size
     k_images = image_x.size
     best_image = np.full(k_images, np.inf)
@@ -259,6 +286,7 @@ def match_predictions_kernel(pred_x, pred_y, pred_lens, image_x, image_y, order,
                 out_image[n] = i
                 out_distance[n] = d
                 n += 1
+                found[pred_group[a]] += pred_interior[a]
                 break
     return n
 
@@ -685,11 +713,10 @@ def warm_up() -> None:
                         one_f.copy(), one_f.copy(), index.copy())
     eye = np.eye(2)
     lookup = np.zeros((3, 3), np.int64)
-    for fill in (False, True):
-        predicted_views_kernel(one_f, one_f, np.full(1, 3.0), index, 0.0, 0.0, eye, eye, 1.0, 1.0, lookup, 0, 0,
-                               one_f, one_f, fill, index.copy(), index.copy(), one_f.copy(), one_f.copy())
-    match_predictions_kernel(one_f, one_f, index, one_f, one_f, index, index, np.ones(1, np.int64), 0.5,
-                             index.copy(), index.copy(), one_f.copy())
+    predicted_views_kernel(one_f, one_f, np.full(1, 3.0), index, 0.0, 0.0, eye, eye, 1.0, 1.0, lookup, 0, 0,
+                           one_f, one_f, 1.0, index.copy())
+    match_predictions_kernel(one_f, one_f, index, index, np.ones(1, np.bool_), one_f, one_f, index, index,
+                             np.ones(1, np.int64), 0.5, index.copy(), index.copy(), one_f.copy(), index.copy())
     etc_triangles_kernel(np.full((1, 6), -1, np.int64), np.zeros((1, 6)), np.zeros((1, 6)), 1.0,
                          np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64))
     group_members_kernel(index, one_f, np.ones(1, np.int64), 0.0, 0.1, 3, index.copy(), index.copy(), one_f.copy())
