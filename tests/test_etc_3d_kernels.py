@@ -244,16 +244,20 @@ def test_distinct_points_pair_exactly_at_the_tolerance():
                                       [1, 2, 3, 4])
 
 
-def test_cluster_estimates_equal_the_kd_tree_mutual_nearest():
+@pytest.mark.parametrize("layout", ["square", "line"])
+def test_cluster_estimates_equal_the_kd_tree_mutual_nearest(layout):
     rng = np.random.default_rng(6)
     # crowded: many estimates have two or more candidates of another type, not all mutual
     xy, v, kind = _points_with_near_copies(rng, 1500, 0.3, other_kind=True, size=40.0)
+    if layout == "line":  # all on one long line: the grid must not grow with the line's length
+        xy = np.column_stack([np.zeros(kind.size), xy[:, 1] * 1e3 + xy[:, 0] * 1e-3])
     position = np.column_stack([xy, v])
     position[rng.choice(kind.size, 20, replace=False), 2] = np.nan  # estimates without a metric position
     compiled = cluster_estimates(position, kind, 0.5, 4.0)
     reference = cluster_estimates(position, kind, 0.5, 4.0, compiled=False)
-    assert 1200 < compiled.n_clusters < 0.8 * kind.size
-    assert np.bincount(compiled.label).max() >= 3  # chains of links across three types
+    if layout == "square":
+        assert 1200 < compiled.n_clusters < 0.8 * kind.size
+        assert np.bincount(compiled.label).max() >= 3  # chains of links across three types
     assert compiled.n_clusters == reference.n_clusters
     np.testing.assert_array_equal(compiled.label, reference.label)
 

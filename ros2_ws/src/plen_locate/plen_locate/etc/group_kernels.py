@@ -651,38 +651,63 @@ def mutual_nearest_components_kernel(x, y, z, code, n_codes, finite, label):
     """Clusters of mutual-nearest points of different ``code`` closer than 1 (see `cluster_estimates`).
 
     For each finite point and each other code: the nearest finite point of that code at
-    squared distance ``(dx^2 + dy^2) + dz^2 < 1`` (ties: the lowest index). Mutual nearest
-    pairs are linked; ``label`` ((N,) out) numbers the components 0.. in the order of their
-    smallest index (as `scipy.sparse.csgraph.connected_components` does). Returns the count.
+    squared distance ``(dx^2 + dy^2) + dz^2 < 1`` (ties: the lowest index), searched in the
+    3 x 3 cells around the point's cell of an (x, y) grid of cells at least 1 wide. Mutual
+    nearest pairs are linked; ``label`` ((N,) out) numbers the components 0.. in the order of
+    their smallest index (as `scipy.sparse.csgraph.connected_components` does). Returns the count.
     """
     n = x.size
     nearest = np.full((n, n_codes), -1, np.int64)
-    best = np.empty(n_codes)
-    order = np.argsort(x)
-    for a in range(n):
-        i = order[a]
-        if not finite[i]:
-            continue
-        best[:] = np.inf
-        for direction in (-1, 1):
-            b = a + direction
-            while 0 <= b < n:
-                j = order[b]
-                b += direction
-                if not finite[j]:
-                    continue
-                dx = x[j] - x[i]
-                if abs(dx) >= 1.0:
-                    break
-                c = code[j]
-                if c == code[i]:
-                    continue
-                dy = y[j] - y[i]
-                dz = z[j] - z[i]
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 < 1.0 and (d2 < best[c] or (d2 == best[c] and j < nearest[i, c])):
-                    best[c] = d2
-                    nearest[i, c] = j
+    x_min, x_max, y_min, y_max = np.inf, -np.inf, np.inf, -np.inf
+    n_finite = 0
+    for i in range(n):
+        if finite[i]:
+            x_min, x_max = min(x_min, x[i]), max(x_max, x[i])
+            y_min, y_max = min(y_min, y[i]), max(y_max, y[i])
+            n_finite += 1
+    if n_finite:
+        # about one point per cell (at most 3 N + 1 cells), never narrower than the unit radius
+        # (a hair wider, so that points closer than 1 are never two cells apart after rounding)
+        cell = max(1.000001, math.sqrt((x_max - x_min) * (y_max - y_min) / n_finite),
+                   max(x_max - x_min, y_max - y_min) / n_finite)
+        nx = int((x_max - x_min) / cell) + 1
+        ny = int((y_max - y_min) / cell) + 1
+        cell_of = np.empty(n, np.int64)
+        first = np.zeros(nx * ny + 1, np.int64)
+        for i in range(n):
+            if finite[i]:
+                cell_of[i] = int((y[i] - y_min) / cell) * nx + int((x[i] - x_min) / cell)
+                first[cell_of[i] + 1] += 1
+        for c in range(nx * ny):
+            first[c + 1] += first[c]
+        members = np.empty(n_finite, np.int64)
+        fill = first[:-1].copy()
+        for i in range(n):
+            if finite[i]:
+                members[fill[cell_of[i]]] = i
+                fill[cell_of[i]] += 1
+        best = np.empty(n_codes)
+        for i in range(n):
+            if not finite[i]:
+                continue
+            best[:] = np.inf
+            cx = cell_of[i] % nx
+            cy = cell_of[i] // nx
+            for gy in range(max(cy - 1, 0), min(cy + 2, ny)):
+                for gx in range(max(cx - 1, 0), min(cx + 2, nx)):
+                    c = gy * nx + gx
+                    for s in range(first[c], first[c + 1]):
+                        j = members[s]
+                        k = code[j]
+                        if k == code[i]:
+                            continue
+                        dx = x[j] - x[i]
+                        dy = y[j] - y[i]
+                        dz = z[j] - z[i]
+                        d2 = dx * dx + dy * dy + dz * dz
+                        if d2 < 1.0 and (d2 < best[k] or (d2 == best[k] and j < nearest[i, k])):
+                            best[k] = d2
+                            nearest[i, k] = j
     root = np.arange(n)
     for i in range(n):
         for c in range(n_codes):
@@ -698,6 +723,33 @@ def mutual_nearest_components_kernel(x, y, z, code, n_codes, finite, label):
         else:
             label[i] = label[r]
     return n_labels
+
+
+@njit(cache=True, nogil=True)
+def best_of_clusters_kernel(label, n_clusters, score, best):
+    """``best`` ((n_clusters,) out): the index of each cluster's lowest ``score`` (ties: the first)."""
+    best[:] = -1
+    for i in range(label.size):
+        c = label[i]
+        if best[c] < 0 or score[i] < score[best[c]]:
+            best[c] = i
+
+
+@njit(cache=True, nogil=True)
+def dense_labels_kernel(label, n_labels, out):
+    """``out``: ``label`` renumbered 0.. in the order of the labels present (``np.unique``'s
+    inverse for labels in [0, n_labels)); returns how many are present."""
+    rank = np.zeros(n_labels, np.int64)
+    for i in range(label.size):
+        rank[label[i]] = 1
+    n_present = 0
+    for c in range(n_labels):
+        present = rank[c]
+        rank[c] = n_present
+        n_present += present
+    for i in range(label.size):
+        out[i] = rank[label[i]]
+    return n_present
 
 
 def warm_up() -> None:
@@ -726,3 +778,5 @@ def warm_up() -> None:
                     np.zeros((1, 6)), np.zeros((1, 6)))
     distinct_points_kernel(xy, xy, xy, group, group, group.copy())
     mutual_nearest_components_kernel(xy, xy, xy, group, 1, np.ones(3, np.bool_), group.copy())
+    best_of_clusters_kernel(group, 1, xy, index.copy())
+    dense_labels_kernel(group, 1, group.copy())

@@ -279,8 +279,9 @@ class EtcLocator:
         if doubtful.any():
             keep = np.flatnonzero(~doubtful)
             estimates = estimates.subset(keep)
-            _, label = np.unique(clusters.label[keep], return_inverse=True)
-            clusters = Clusters(label, int(label.max()) + 1 if label.size else 0)
+            label = np.empty(keep.size, np.int64)
+            n_left = group_kernels.dense_labels_kernel(clusters.label[keep], clusters.n_clusters, label)
+            clusters = Clusters(label, int(n_left))
         self.last_counts["unconfirmed_dropped"] = int(doubtful.sum())
         rule = cfg.best_estimate
         if rule is BestEstimate.NONE:

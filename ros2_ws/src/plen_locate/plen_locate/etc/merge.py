@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from plen_locate.etc.config import BestEstimate
-from plen_locate.etc.group_kernels import mutual_nearest_components_kernel
+from plen_locate.etc.group_kernels import best_of_clusters_kernel, mutual_nearest_components_kernel
 
 #: residuals below this (px) count as this when weighting (a perfect fit is not infinitely good)
 RESIDUAL_FLOOR_PX = 0.01
@@ -88,13 +88,11 @@ def cluster_estimates(position: np.ndarray, lens_type: np.ndarray, xy_tolerance:
 
 def choose(clusters: Clusters, rule: BestEstimate, residual_px: np.ndarray, intensity: np.ndarray) -> np.ndarray:
     """Index of the winning estimate of each cluster under RESIDUAL or INTENSITY (ties: first)."""
-    label = clusters.label
     score = residual_px if rule is BestEstimate.RESIDUAL else -intensity
     score = np.where(np.isfinite(score), score, np.inf)
-    order = np.lexsort((score, label))
-    head = np.ones(order.size, dtype=bool)
-    head[1:] = label[order][1:] != label[order][:-1]
-    return order[head]
+    best = np.empty(clusters.n_clusters, np.int64)
+    best_of_clusters_kernel(np.ascontiguousarray(clusters.label, dtype=np.int64), clusters.n_clusters, score, best)
+    return best
 
 
 def weighted_mean(clusters: Clusters, values: np.ndarray, residual_px: np.ndarray) -> np.ndarray:
