@@ -79,78 +79,88 @@ def triangulate_kernel(group, n_groups, x, y, cx, cy, w, p_x, p_y, v, residual, 
 
 
 @njit(cache=True, nogil=True)
-def epipolar_kernel(offset_x, offset_y, lens, order, start, count, neighbours, direction_x, direction_y,
+def epipolar_kernel(x, y, lens, centres_x, centres_y, order, start, count, neighbours, direction_x, direction_y,
                     tolerance_px, depth_min, depth_max, partner, distance, disparity):
     """Best mutual epipolar partners in the three forward directions (see `epipolar_links`).
 
+    ``x``, ``y``: the images' centroids, ``lens`` their lens, ``centres_*`` the lens centres;
     ``order``: image indices sorted by lens (stable); ``start``/``count``: each lens's run in
     it. Writes ``partner``, ``distance`` and ``disparity`` ((K, 6), pre-filled with -1 / NaN).
-    The images' offsets are gathered into lens order once. In direction k a lens's images
-    meet only those of its neighbour lens n_k, and those meet no others in the opposite
-    direction, so each (lens, neighbour) block is finished on its own: a branch-free pass
-    over its candidate pairs keeps each image's smallest L_e (most candidates fail the
-    tolerance at random, which a branch mispredicts), a second links the mutual best. Where
-    one image has several equally good mutual partners the last one in lens order wins (a
-    lens's images in input order).
+    The images' offsets from their lens centre are gathered into lens order once. In
+    direction k a lens's images meet only those of its neighbour lens n_k, and those meet no
+    others in the opposite direction, so each (lens, neighbour) block is finished on its
+    own, in a few registers' worth of scratch: a branch-free pass over its candidate pairs
+    keeps each image's smallest L_e (most candidates fail the tolerance at random, which a
+    branch mispredicts), a second links the mutual best. Where one image has several equally
+    good mutual partners the last one in lens order wins (a lens's images in input order).
     """
     k_images = lens.size
     n_lenses = start.size
     sorted_x = np.empty(k_images)
     sorted_y = np.empty(k_images)
     for s in range(k_images):
-        sorted_x[s] = offset_x[order[s]]
-        sorted_y[s] = offset_y[order[s]]
-    best_p = np.empty(k_images)
-    best_q = np.empty(k_images)
-    t = np.empty(k_images)
-    a = np.empty(k_images)
+        i = order[s]
+        sorted_x[s] = x[i] - centres_x[lens[i]]
+        sorted_y[s] = y[i] - centres_y[lens[i]]
+    largest = 0
+    for lens_p in range(n_lenses):
+        largest = max(largest, count[lens_p])
+    t_p = np.empty(largest)
+    a_p = np.empty(largest)
+    t_q = np.empty(largest)
+    a_q = np.empty(largest)
+    best_p = np.empty(largest)
+    best_q = np.empty(largest)
     for k in range(3):
         length = math.hypot(direction_x[k], direction_y[k])
         ex = direction_x[k] / length
         ey = direction_y[k] / length
         low = (1.0 - 1.0 / depth_min) * length - tolerance_px
         high = (1.0 - 1.0 / depth_max) * length + tolerance_px
-        for s in range(k_images):
-            t[s] = sorted_x[s] * ey - sorted_y[s] * ex
-            a[s] = sorted_x[s] * ex + sorted_y[s] * ey
         for lens_p in range(n_lenses):
             nb = neighbours[lens_p, k]
             if count[lens_p] == 0 or nb < 0 or count[nb] == 0:
                 continue
-            p_first, p_end = start[lens_p], start[lens_p] + count[lens_p]
-            q_first, q_end = start[nb], start[nb] + count[nb]
-            for sq in range(q_first, q_end):
-                best_q[sq] = np.inf
+            n_p, p_first = count[lens_p], start[lens_p]
+            n_q, q_first = count[nb], start[nb]
+            # t: the offset across the baseline, a: along it
+            for c in range(n_p):
+                t_p[c] = sorted_x[p_first + c] * ey - sorted_y[p_first + c] * ex
+                a_p[c] = sorted_x[p_first + c] * ex + sorted_y[p_first + c] * ey
+            for c in range(n_q):
+                t_q[c] = sorted_x[q_first + c] * ey - sorted_y[q_first + c] * ex
+                a_q[c] = sorted_x[q_first + c] * ex + sorted_y[q_first + c] * ey
+                best_q[c] = np.inf
             any_link = False
-            for si in range(p_first, p_end):
-                ti = t[si]
-                ai = a[si]
+            for ci in range(n_p):
+                ti = t_p[ci]
+                ai = a_p[ci]
                 best = np.inf
-                for sq in range(q_first, q_end):
-                    le = abs(t[sq] - ti)
-                    along = length + a[sq] - ai
+                for cq in range(n_q):
+                    le = abs(t_q[cq] - ti)
+                    along = length + a_q[cq] - ai
                     ok = (le <= tolerance_px) & (along >= low) & (along <= high)
                     value = le if ok else np.inf
                     best = min(best, value)
-                    best_q[sq] = min(best_q[sq], value)
-                best_p[si] = best
+                    best_q[cq] = min(best_q[cq], value)
+                best_p[ci] = best
                 any_link |= best < np.inf
             if not any_link:
                 continue
-            for si in range(p_first, p_end):
-                best = best_p[si]
+            for ci in range(n_p):
+                best = best_p[ci]
                 if best == np.inf:
                     continue
-                ti = t[si]
-                ai = a[si]
-                for sq in range(q_first, q_end):
-                    le = abs(t[sq] - ti)
-                    if le != best or le != best_q[sq]:
+                ti = t_p[ci]
+                ai = a_p[ci]
+                for cq in range(n_q):
+                    le = abs(t_q[cq] - ti)
+                    if le != best or le != best_q[cq]:
                         continue
-                    along = length + a[sq] - ai
+                    along = length + a_q[cq] - ai
                     if (le <= tolerance_px) & (along >= low) & (along <= high):
-                        i = order[si]
-                        q = order[sq]
+                        i = order[p_first + ci]
+                        q = order[q_first + cq]
                         partner[i, k] = q
                         partner[q, k + 3] = i
                         distance[i, k] = le
@@ -773,7 +783,7 @@ def warm_up() -> None:
                          np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64))
     group_members_kernel(index, one_f, np.ones(1, np.int64), 0.0, 0.1, 3, index.copy(), index.copy(), one_f.copy())
     lens_runs_kernel(index, 1, index.copy(), index.copy(), index.copy())
-    epipolar_kernel(one_f, one_f, index, index, index, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
+    epipolar_kernel(one_f, one_f, index, one_f, one_f, index, index, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
                     np.ones(3), np.ones(3), 0.5, 2.0, 12.0, np.full((1, 6), -1, np.int64),
                     np.zeros((1, 6)), np.zeros((1, 6)))
     distinct_points_kernel(xy, xy, xy, group, group, group.copy())

@@ -80,11 +80,11 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
     lens = np.ascontiguousarray(lens, dtype=np.int64)
     if lens.shape != (k_images,) or lens.min() < 0 or lens.max() >= graph.n_lenses:
         raise ValueError(f"epipolar_links: need one lens index in [0, {graph.n_lenses}) per image")
-    offset_x = xy_px[:, 0] - graph.centres_x[lens]
-    offset_y = xy_px[:, 1] - graph.centres_y[lens]
     runs = runs or lens_runs(lens, graph.n_lenses)
     vectors = np.asarray(graph.direction_vectors_px, dtype=np.float64)
-    epipolar_kernel(offset_x, offset_y, lens, runs.order, runs.start, runs.count,
+    epipolar_kernel(np.ascontiguousarray(xy_px[:, 0], dtype=np.float64),
+                    np.ascontiguousarray(xy_px[:, 1], dtype=np.float64), lens, graph.centres_x, graph.centres_y,
+                    runs.order, runs.start, runs.count,
                     np.ascontiguousarray(graph.neighbours),
                     np.ascontiguousarray(vectors[:3, 0]), np.ascontiguousarray(vectors[:3, 1]), float(tolerance_px),
                     float(virtual_depth_min), float(virtual_depth_max), partner, distance, disparity)
