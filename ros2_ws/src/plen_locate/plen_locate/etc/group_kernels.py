@@ -441,10 +441,13 @@ def solve_groups_kernel(member, group, n_groups, image_x, image_y, image_mass, i
                     weight[s] = base[s]
             _triangulate_views(x, y, cx, cy, weight, n, residual, solution)
             _finite_or_inf(residual, n)
+        dropped = False
         for s in range(n):
-            if residual[s] > outlier_residual_px:
+            if residual[s] > outlier_residual_px and weight[s] != 0.0:
                 weight[s] = 0.0
-        _triangulate_views(x, y, cx, cy, weight, n, residual, solution)
+                dropped = True
+        if dropped:  # else the same weights: the last solve stands, bit for bit
+            _triangulate_views(x, y, cx, cy, weight, n, residual, solution)
         v = solution[2]
         n_views = int(solution[4])
         if not (n_views >= min_views and math.isfinite(v) and v >= depth_min and v <= depth_max):
