@@ -214,7 +214,11 @@ def test_fused_frame_pass_equals_white_bandpass_and_peaks(setup, rendered):
     expected = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, locator.edge_px)
     images = locator.particle_images(image)
     assert locator.last_counts["peaks"] == len(expected) > 50
-    np.testing.assert_allclose(locator.frame_pass.filtered, filtered, atol=2e-6)
+    # the pass itself keeps only a ring of band-passed rows; the whole frame on request
+    kept = np.full(image.shape, np.nan, np.float32)
+    assert locator.frame_pass(image).filtered is None
+    assert locator.frame_pass(image, filtered_out=kept).filtered is kept
+    np.testing.assert_allclose(kept, filtered, atol=2e-6)
     # every particle image sits on (one of) the OpenCV peaks it was found from
     on_peak = np.abs(images.xy_px[:, None, :] - expected[None, :, :]).max(axis=2).min(axis=1)
     assert np.all(on_peak <= locator.window.reach_px)
@@ -239,8 +243,7 @@ def test_frame_kernel_equals_opencv_bandpass_and_peaks_for_any_window(half_width
     n = frame_kernel(raw, gain, 3.0, half_width_px, 0.01, 0.02, peak_half_width_px, edge_px, filtered, kept, peaks,
                      np.full(raw.shape, -1, np.int32), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1),
                      *no_windows, 1, False, 0.0, 0.0, np.empty(4096, np.int64), np.empty(4096, bool),
-                     *(np.empty((0, 4096)) for _ in range(4)),
-                     np.empty((0, 4096), bool), np.empty((0, 4096)))
+                     np.empty((5, 0, 4096)), np.empty((0, 4096), bool))
     np.testing.assert_allclose(kept, corrected, atol=1e-6)
     np.testing.assert_allclose(filtered, expected_filtered, atol=2e-6)
     assert n == len(expected_peaks) > 20

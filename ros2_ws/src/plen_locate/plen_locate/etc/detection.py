@@ -332,9 +332,10 @@ class WindowSet:
         return cls(windows, dx, dy, table, np.array([w.radius_px for w in windows]), largest.refine_iterations,
                    largest.reach_px)
 
-    def centroids(self, x: np.ndarray, y: np.ndarray, mass: np.ndarray, size: np.ndarray, cut: np.ndarray,
-                  kept: np.ndarray) -> list["Centroids"]:
-        """One `Centroids` per window from the kernels' (W, K) outputs."""
+    def centroids(self, values: np.ndarray, cut: np.ndarray) -> list["Centroids"]:
+        """One `Centroids` per window from the kernels' outputs: ``values`` (5, W, K) (the
+        `kernels.CENTROID_VALUES`: x, y, mass, size, kept fraction) and ``cut`` (W, K)."""
+        x, y, mass, size, kept = values
         return [Centroids(np.column_stack([x[w], y[w]]), mass[w], size[w], cut[w], kept[w])
                 for w in range(len(self.windows))]
 
@@ -376,10 +377,10 @@ def centroids_in_windows(windows, image: np.ndarray, peaks_xy: np.ndarray, lens_
         rel_y = np.ascontiguousarray(peaks_xy[:, 1] - centres[:, 1])
     else:
         rel_x = rel_y = np.zeros(n)
-    x, y, mass, size, kept = (np.empty((n_windows, n)) for _ in range(5))
+    values = np.empty((5, n_windows, n))
     cut = np.empty((n_windows, n), dtype=bool)
     centroid_kernel(np.ascontiguousarray(image).reshape(-1), width, np.ascontiguousarray(peaks_xy[:, 0]),
                     np.ascontiguousarray(peaks_xy[:, 1]), rel_x, rel_y, shared.dx, shared.dy, shared.table,
                     shared.radius_px, shared.refine_iterations, aperture,
-                    float(aperture_radius_px) if aperture else 0.0, x, y, mass, size, cut, kept)
-    return shared.centroids(x, y, mass, size, cut, kept)
+                    float(aperture_radius_px) if aperture else 0.0, values, cut)
+    return shared.centroids(values, cut)

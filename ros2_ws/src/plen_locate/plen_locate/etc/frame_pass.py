@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plen_locate.etc.detection import WhiteCorrection, WindowSet, full_scale_of
-from plen_locate.etc.kernels import ROW_PADDING, frame_kernel, warm_up
+from plen_locate.etc.kernels import frame_kernel, warm_up
 
 
 @dataclass(frozen=True)
@@ -32,8 +32,8 @@ class FramePeaks:
         Centroid (of the chosen window), as in `detection.Centroids`.
     cut : (K,) bool
         The window reached the micro-image aperture (only with an aperture radius).
-    filtered : (H, W) float32
-        The band-passed frame.
+    filtered : (H, W) float32 or None
+        The band-passed frame, where the call asked for it (``filtered_out``).
     corrected : (H, W) float32 or None
         The white-corrected frame (with ``keep_corrected``).
     """
@@ -47,7 +47,7 @@ class FramePeaks:
     size_px: np.ndarray
     cut: np.ndarray
     kept_fraction: np.ndarray
-    filtered: np.ndarray
+    filtered: np.ndarray | None
     corrected: np.ndarray | None
 
 
@@ -103,10 +103,7 @@ class FramePass:
         self._corrections: dict[float, WhiteCorrection] = {}
         # compile (or load the cached) kernels now, not on the first frame
         warm_up()
-        height, width = self.shape
-        self._filtered_rows = np.zeros((height, width + ROW_PADDING), dtype=np.float32)
-        self._filtered_rows.fill(0.0)  # touch the pages now, not on the first frame
-        self.filtered = self._filtered_rows[:, :width]
+        self._not_kept = np.zeros((0, 0), dtype=np.float32)
         self.corrected = np.zeros(self.shape if keep_corrected else (0, 0), dtype=np.float32)
         self._allocate(1 << 16)
 
@@ -115,7 +112,7 @@ class FramePass:
         self._peaks = np.empty((capacity, 2), dtype=np.int64)
         self._lens = np.empty(capacity, dtype=np.int64)
         self._crowded = np.empty(capacity, dtype=bool)
-        self._centroids = [np.empty((n_windows, capacity)) for _ in range(5)]
+        self._centroids = np.empty((5, n_windows, capacity))  # kernels.CENTROID_VALUES
         self._cut = np.empty((n_windows, capacity), dtype=bool)
 
     def correction(self, dtype: np.dtype) -> WhiteCorrection:
@@ -126,12 +123,22 @@ class FramePass:
             correction = self._corrections[full_scale] = self.white_unit.scaled(full_scale)
         return correction
 
-    def __call__(self, frame: np.ndarray) -> FramePeaks:
-        """Peaks and centroids of one frame ((H, W) uint8 / uint16 / float32 in [0, 1], [row=y, col=x])."""
+    def __call__(self, frame: np.ndarray, filtered_out: np.ndarray | None = None) -> FramePeaks:
+        """Peaks and centroids of one frame ((H, W) uint8 / uint16 / float32 in [0, 1], [row=y, col=x]).
+
+        ``filtered_out``: an (H, W) C-contiguous float32 array to receive the band-passed frame
+        (the pass itself keeps only a few rows of it at a time).
+        """
         frame = np.asarray(frame)
         if frame.shape != self.shape:
             raise ValueError(f"frame is {frame.shape[1]}x{frame.shape[0]} px, the calibration expects "
                              f"{self.shape[1]}x{self.shape[0]} px")
+        if filtered_out is None:
+            filtered_out = self._not_kept
+        elif filtered_out.shape != self.shape or filtered_out.dtype != np.float32 \
+                or not filtered_out.flags.c_contiguous:
+            raise ValueError(f"filtered_out must be a C-contiguous float32 array of {self.shape}, "
+                             f"got {filtered_out.dtype} {filtered_out.shape}")
         if frame.dtype not in (np.uint8, np.uint16, np.float32):
             frame = frame.astype(np.float32)
         correction = self.correction(frame.dtype)
@@ -140,15 +147,16 @@ class FramePass:
             x, y, mass, size, kept = self._centroids
             n = frame_kernel(np.ascontiguousarray(frame), correction.gain, correction.dark_level,
                              self.background_half_width_px, self.noise_threshold, self.peak_threshold,
-                             self.peak_half_width_px, self.edge_px, self._filtered_rows, self.corrected, self._peaks,
+                             self.peak_half_width_px, self.edge_px, filtered_out, self.corrected, self._peaks,
                              self.pixel_lens, self.centres_x, self.centres_y, windows.dx, windows.dy, windows.table,
                              windows.radius_px, windows.refine_iterations, self.aperture_radius_px > 0,
-                             self.aperture_radius_px, self.crowded_tolerance_px, self._lens, self._crowded, x, y,
-                             mass, size, self._cut, kept)
+                             self.aperture_radius_px, self.crowded_tolerance_px, self._lens, self._crowded,
+                             self._centroids, self._cut)
             if n <= self._peaks.shape[0]:
                 break
             self._allocate(2 * n)
         # row 0 holds the chosen window's centroid (the small one where the peak is crowded)
         return FramePeaks(self._peaks[:n], self._lens[:n], self._crowded[:n], x[0, :n], y[0, :n], mass[0, :n],
-                          size[0, :n], self._cut[0, :n], kept[0, :n], self.filtered,
+                          size[0, :n], self._cut[0, :n], kept[0, :n],
+                          filtered_out if filtered_out.size else None,
                           self.corrected if self.corrected.size else None)

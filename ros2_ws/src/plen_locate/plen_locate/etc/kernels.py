@@ -15,73 +15,6 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _window_centroid(values, coverage, near, rel_x, rel_y, dx, dy, r2, hard, extent, radius_px,
-                     refine_iterations, rim, weights, p):
-    """One peak's centroid in one window (see `centroid_kernel`): (ox, oy, mass, size, kept).
-
-    ``extent``: 1 for the window's own offsets, 0 for offsets of a larger window gathered with
-    the same ``values``. Only the first ``p`` offsets are visited: they hold the window's
-    own (the offsets are sorted by radius, see `own_counts`).
-    """
-    s = 0.0
-    sx = 0.0
-    sy = 0.0
-    for j in range(p):
-        w = values[j] * hard[j]
-        weights[j] = w
-        s += w
-        sx += w * dx[j]
-        sy += w * dy[j]
-    safe = s if s > 0 else 1.0
-    ox = sx / safe
-    oy = sy / safe
-    mass = s
-    iterations = refine_iterations
-    if near and iterations < 2:
-        # the symmetric window needs two passes to settle
-        iterations = 2
-    soft_edge = radius_px + 0.5
-    kept = 1.0
-    for _ in range(iterations):
-        full = 0.0
-        for j in range(p):
-            ex = dx[j] - ox
-            ey = dy[j] - oy
-            w = min(max(soft_edge - math.sqrt(ex * ex + ey * ey), 0.0), 1.0) * values[j] * extent[j]
-            weights[j] = w
-            full += w
-        if near:
-            # mirror of each pixel through the current estimate, relative to the lens centre
-            mx = rel_x + 2.0 * ox
-            my = rel_y + 2.0 * oy
-            for j in range(p):
-                ex = mx - dx[j]
-                ey = my - dy[j]
-                mirror = min(max(rim - math.sqrt(ex * ex + ey * ey), 0.0), 1.0)
-                weights[j] *= min(mirror, coverage[j])
-        s = 0.0
-        sx = 0.0
-        sy = 0.0
-        for j in range(p):
-            w = weights[j]
-            s += w
-            sx += w * dx[j]
-            sy += w * dy[j]
-        if near:
-            kept = s / (full if full > 0 else 1.0)
-        safe = s if s > 0 else 1.0
-        ox = sx / safe
-        oy = sy / safe
-        mass = s
-    safe = mass if mass > 0 else 1.0
-    second = 0.0
-    for j in range(p):
-        second += weights[j] * r2[j]
-    spread = second / safe - (ox * ox + oy * oy)
-    return ox, oy, mass, (math.sqrt(spread) if spread > 0 else 0.0), kept
-
-
 @njit(cache=True, nogil=True)
 def own_counts(windows):
     """Per window row of ``windows`` (W, 2, P): how many leading offsets hold all its own ones.
@@ -102,10 +35,10 @@ def own_counts(windows):
 
 @njit(cache=True, nogil=True)
 def window_geometry(dx, dy, width):
-    """Flat-index steps, squared radii and reach (px) of window offsets ``dx, dy`` in a ``width`` px image."""
+    """Flat-index steps, squared radii (float32) and reach (px) of window offsets ``dx, dy`` in a ``width`` px image."""
     p = dx.size
     step = np.empty(p, np.int64)
-    r2 = np.empty(p, np.float64)
+    r2 = np.empty(p, np.float32)
     reach = 0
     for j in range(p):
         step[j] = int(dy[j]) * width + int(dx[j])
@@ -116,50 +49,127 @@ def window_geometry(dx, dy, width):
 
 @njit(cache=True, nogil=True)
 def _centroid_setup(dx, dy, windows, width):
-    """What `_peak_centroids` needs besides the peak: `window_geometry`, `own_counts` and the
-    three per-offset scratch arrays (values, weights, coverage)."""
+    """What `_peak_centroids` needs besides the peak: `window_geometry`, `own_counts`, float32
+    copies of the offsets and window weights, and the three per-offset scratch arrays (values,
+    weights, coverage)."""
     step, r2, reach = window_geometry(dx, dy, width)
     p = dx.size
-    return step, r2, reach, own_counts(windows), np.empty(p), np.empty(p), np.empty(p)
+    return (step, r2, reach, own_counts(windows), dx.astype(np.float32), dy.astype(np.float32),
+            windows.astype(np.float32), np.empty(p, np.float32), np.empty(p, np.float32), np.empty(p, np.float32))
 
 
-# fastmath: lets the per-pixel min/max/sqrt loops vectorise (all values are finite)
-@njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _peak_centroids(flat, width, k, x0, y0, rel_x, rel_y, dx, dy, step, r2, windows, counts, radius_px,
-                    refine_iterations, use_aperture, aperture_radius_px, values, weights, coverage, out_x, out_y,
-                    out_mass, out_size, out_cut, out_kept):
-    """Column ``k`` of the `centroid_kernel` outputs: the centroids of the peak at pixel (x0, y0)."""
+#: rows of the centroid kernels' value output (``out_values``, (5, W, K) float64)
+CENTROID_VALUES = ("x_px", "y_px", "mass", "size_px", "kept_fraction")
+
+
+# The per-peak functions are not inlined and take every array as an argument of its own (no
+# views, tuples or helper calls with array arguments inside): numba's reference counting of
+# array references that it cannot prove unneeded costs two atomic operations per reference
+# per peak, which measured more than the centroid arithmetic itself.
+# The arithmetic is float32 (the band-passed image's type): twice as many values per vector step
+# and per square root, the part of a centroid that costs; its rounding (1e-6 px) is far below
+# the centroids' noise. Constants are float32 too: a float64 one would promote it all.
+# fastmath: lets the per-pixel min/max/sqrt loops vectorise (all values are finite).
+@njit(cache=True, nogil=True, fastmath=True)
+def _peak_centroids(flat, base, k, x0, y0, rel_x, rel_y, step, r2, counts, dx, dy, windows, values, weights, coverage,
+                    radius_px, refine_iterations, use_aperture, aperture_radius_px, out_values, out_cut):
+    """Column ``k`` of the `centroid_kernel` outputs: the centroids of the peak at pixel (x0, y0).
+
+    ``base``: the flat index of that pixel in ``flat`` (``step`` holds the window's flat steps
+    from it). ``dx, dy``, ``r2``, ``windows`` and the scratch arrays ``values, weights,
+    coverage`` are float32 (`_centroid_setup`). Per window w (row of ``windows``: hard weights,
+    own-offset mask) only the first ``counts[w]`` offsets are visited: they hold the window's
+    own (the offsets are sorted by radius, see `own_counts`).
+    """
     p = dx.size
-    rim = aperture_radius_px + 0.5
-    base = y0 * width + x0
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    aperture = np.float32(aperture_radius_px)
+    rim = aperture + np.float32(0.5)
+    rx = np.float32(rel_x)
+    ry = np.float32(rel_y)
     for j in range(p):
-        values[j] = np.float64(flat[base + step[j]])
-    distance = math.hypot(rel_x, rel_y) if use_aperture else 0.0
+        values[j] = flat[base + step[j]]
+    distance = np.sqrt(rx * rx + ry * ry) if use_aperture else zero
     near_any = False
     for w in range(windows.shape[0]):
-        if use_aperture and distance + radius_px[w] + 1.5 > aperture_radius_px:
+        if use_aperture and distance + np.float32(radius_px[w] + 1.5) > aperture:
             near_any = True
     if near_any:
         for j in range(p):
-            ex = rel_x + dx[j]
-            ey = rel_y + dy[j]
-            coverage[j] = min(max(rim - math.sqrt(ex * ex + ey * ey), 0.0), 1.0)
+            ex = rx + dx[j]
+            ey = ry + dy[j]
+            coverage[j] = min(max(rim - np.sqrt(ex * ex + ey * ey), zero), one)
     for w in range(windows.shape[0]):
-        near = use_aperture and distance + radius_px[w] + 1.5 > aperture_radius_px
-        ox, oy, mass, size, kept = _window_centroid(values, coverage, near, rel_x, rel_y, dx, dy, r2,
-                                                    windows[w, 0], windows[w, 1], radius_px[w],
-                                                    refine_iterations, rim, weights, counts[w])
-        out_x[w, k] = x0 + ox
-        out_y[w, k] = y0 + oy
-        out_mass[w, k] = mass
-        out_size[w, k] = size
-        out_cut[w, k] = use_aperture and distance + radius_px[w] > aperture_radius_px
-        out_kept[w, k] = kept
+        radius = np.float32(radius_px[w])
+        near = use_aperture and distance + radius + np.float32(1.5) > aperture
+        n = counts[w]
+        s = zero
+        sx = zero
+        sy = zero
+        for j in range(n):
+            weight = values[j] * windows[w, 0, j]
+            weights[j] = weight
+            s += weight
+            sx += weight * dx[j]
+            sy += weight * dy[j]
+        safe = s if s > zero else one
+        ox = sx / safe
+        oy = sy / safe
+        mass = s
+        iterations = refine_iterations
+        if near and iterations < 2:
+            # the symmetric window needs two passes to settle
+            iterations = 2
+        soft_edge = radius + np.float32(0.5)
+        kept = one
+        for _ in range(iterations):
+            full = zero
+            for j in range(n):
+                ex = dx[j] - ox
+                ey = dy[j] - oy
+                weight = min(max(soft_edge - np.sqrt(ex * ex + ey * ey), zero), one) * values[j] * windows[w, 1, j]
+                weights[j] = weight
+                full += weight
+            if near:
+                # mirror of each pixel through the current estimate, relative to the lens centre
+                mx = rx + np.float32(2.0) * ox
+                my = ry + np.float32(2.0) * oy
+                for j in range(n):
+                    ex = mx - dx[j]
+                    ey = my - dy[j]
+                    mirror = min(max(rim - np.sqrt(ex * ex + ey * ey), zero), one)
+                    weights[j] *= min(mirror, coverage[j])
+            s = zero
+            sx = zero
+            sy = zero
+            for j in range(n):
+                weight = weights[j]
+                s += weight
+                sx += weight * dx[j]
+                sy += weight * dy[j]
+            if near:
+                kept = s / (full if full > zero else one)
+            safe = s if s > zero else one
+            ox = sx / safe
+            oy = sy / safe
+            mass = s
+        safe = mass if mass > zero else one
+        second = zero
+        for j in range(n):
+            second += weights[j] * r2[j]
+        spread = second / safe - (ox * ox + oy * oy)
+        out_values[0, w, k] = x0 + np.float64(ox)
+        out_values[1, w, k] = y0 + np.float64(oy)
+        out_values[2, w, k] = mass
+        out_values[3, w, k] = np.sqrt(spread) if spread > zero else zero
+        out_values[4, w, k] = kept
+        out_cut[w, k] = use_aperture and distance + radius > aperture
 
 
 @njit(cache=True, nogil=True, fastmath=True)
 def centroid_kernel(flat, width, peaks_x, peaks_y, rel_x, rel_y, dx, dy, windows, radius_px, refine_iterations,
-                    use_aperture, aperture_radius_px, out_x, out_y, out_mass, out_size, out_cut, out_kept):
+                    use_aperture, aperture_radius_px, out_values, out_cut):
     """Eq. (15)-(16) centroids with the soft refine window and the aperture-symmetric weights.
 
     ``flat``: the band-passed image, raveled (row-major), ``width`` px wide; ``dx, dy``: the
@@ -167,14 +177,14 @@ def centroid_kernel(flat, width, peaks_x, peaks_y, rel_x, rel_y, dx, dy, windows
     ``windows`` (W, 2, P) holds window w's hard weights and its own-offset mask, ``radius_px``
     (W,) its radius. See `plen_locate.etc.detection.CentroidWindow` for the method.
     ``rel_x/rel_y``: peak pixel minus its lens centre (used only with ``use_aperture``).
-    Outputs (W, K) are written in place: centroid [x, y] px, mass, RMS size px, cut flag, kept
-    fraction.
+    Outputs are written in place: ``out_values`` (5, W, K) float64, the `CENTROID_VALUES`
+    (centroid x, y px, mass, RMS size px, kept fraction), ``out_cut`` (W, K) the cut flag.
     """
-    step, r2, _, counts, values, weights, coverage = _centroid_setup(dx, dy, windows, width)
+    step, r2, _, counts, dx, dy, windows, values, weights, coverage = _centroid_setup(dx, dy, windows, width)
     for k in range(peaks_x.size):
-        _peak_centroids(flat, width, k, peaks_x[k], peaks_y[k], rel_x[k], rel_y[k], dx, dy, step, r2, windows,
-                        counts, radius_px, refine_iterations, use_aperture, aperture_radius_px, values, weights, coverage,
-                        out_x, out_y, out_mass, out_size, out_cut, out_kept)
+        _peak_centroids(flat, peaks_y[k] * width + peaks_x[k], k, peaks_x[k], peaks_y[k], rel_x[k], rel_y[k], step,
+                        r2, counts, dx, dy, windows, values, weights, coverage, radius_px, refine_iterations,
+                        use_aperture, aperture_radius_px, out_values, out_cut)
 
 
 @njit(cache=True, inline="always")
@@ -193,11 +203,33 @@ def _reflect(index, n):
 ROW_PADDING = 16
 
 
+@njit(cache=True)
+def band_ring_rows(reach_px, peak_half_width_px):
+    """Rows of `frame_kernel`'s ring of filtered rows: (ring, extension).
+
+    The ring (a power of two) holds more rows than a centroid window (2 reach + 1) or a peak
+    neighbourhood (2h + 1) spans, with room for the rows read while the next are written; the
+    ``extension`` rows after it repeat its first ones, so that a window's rows are consecutive.
+    """
+    span = 2 * max(reach_px, peak_half_width_px) + 2
+    ring = 16
+    while ring < span:
+        ring *= 2
+    return ring, 2 * reach_px + 1
+
+
+@njit(cache=True, inline="always", fastmath=True)
+def _copy_row(source, target, n):
+    for x in range(n):
+        target[x] = source[x]
+
+
 @njit(cache=True, inline="always", fastmath=True)
 def _pairs(source, target, half, n):
     """``target[x] = source[x] + source[x + half]`` for x < n (separate arrays: it vectorises)."""
+    shifted = source[half:half + n]  # see `_bandpass_row`: no ``x + half`` index in the loop
     for x in range(n):
-        target[x] = source[x] + source[x + half]
+        target[x] = source[x] + shifted[x]
 
 
 @njit(cache=True, fastmath=True)
@@ -214,54 +246,86 @@ def _doubling_sums(p1, p2, p4, p8, p16, size):
 
 
 @njit(cache=True, inline="always", fastmath=True)
-def _add_run(target, run, position, n):
-    """``target[x] += run[position + x]`` for x < n."""
-    for x in range(n):
-        target[x] += run[position + x]
+def _bandpass_row(corrected, vertical, p2, p4, p8, p16, size, w, scale, noise, target):
+    """``target[x] = corrected[x] - box mean`` (0 where not above ``noise``) for w <= x < width - w.
+
+    The box sum of ``size`` columns is that of at most five runs of 1, 2, 4, 8, 16 columns (the
+    bits of ``size``); each run's term enters with weight 1 or 0, so that one loop of fixed
+    shape does it whatever the size (a loop per run re-read and re-wrote the row five times).
+    """
+    inner = vertical.size - 2 * w
+    o1 = 0
+    o2 = o1 + (size & 1)
+    o4 = o2 + (size & 2)
+    o8 = o4 + (size & 4)
+    o16 = o8 + (size & 8)
+    m1 = np.float32(size & 1)
+    m2 = np.float32((size >> 1) & 1)
+    m4 = np.float32((size >> 2) & 1)
+    m8 = np.float32((size >> 3) & 1)
+    m16 = np.float32((size >> 4) & 1)
+    # an unused run may start past its array's end: read it at 0 (weight 0 anyway)
+    o2 = o2 if m2 > 0 else 0
+    o4 = o4 if m4 > 0 else 0
+    o8 = o8 if m8 > 0 else 0
+    o16 = o16 if m16 > 0 else 0
+    zero = np.float32(0.0)
+    # views indexed by the loop variable alone: an index ``x + offset`` may be negative for all
+    # numba knows, and its wrap-around test keeps LLVM from vectorising the loop
+    run1 = vertical[o1:o1 + inner]
+    run2 = p2[o2:o2 + inner]
+    run4 = p4[o4:o4 + inner]
+    run8 = p8[o8:o8 + inner]
+    run16 = p16[o16:o16 + inner]
+    centre = corrected[w:w + inner]
+    result = target[w:w + inner]
+    for x in range(inner):
+        total = m1 * run1[x] + m2 * run2[x] + m4 * run4[x] + m8 * run8[x] + m16 * run16[x]
+        value = centre[x] - total * scale
+        result[x] = value if value > noise else zero
 
 
 @njit(cache=True, nogil=True, fastmath=True)
 def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_threshold, peak_half_width_px, edge_px,
-                 out, corrected_out, peaks, pixel_lens, centres_x, centres_y, dx, dy, windows, radius_px,
-                 refine_iterations,
-                 use_aperture, aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded, out_x, out_y,
-                 out_mass, out_size, out_cut, out_kept):
+                 filtered_out, corrected_out, peaks, pixel_lens, centres_x, centres_y, dx, dy, windows, radius_px,
+                 refine_iterations, use_aperture, aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded,
+                 out_values, out_cut):
     """White correction, eq. (13) band-pass and peak detection in one pass over the frame.
 
-    ``corrected = (raw - dark_level) * gain`` (`detection.WhiteCorrection`), ``out = corrected -
-    boxcar mean`` over (2w+1)^2 px (reflected at the border like OpenCV's BORDER_REFLECT),
-    zeroed where not above ``noise_threshold`` (`detection.bandpass`); peaks: pixels of ``out``
-    above ``peak_threshold`` equal to the maximum of their (2h+1)^2 neighbourhood, at least
-    ``max(edge_px, h)`` from the border (`detection.find_peaks`).
+    ``corrected = (raw - dark_level) * gain`` (`detection.WhiteCorrection`), ``filtered =
+    corrected - boxcar mean`` over (2w+1)^2 px (reflected at the border like OpenCV's
+    BORDER_REFLECT), zeroed where not above ``noise_threshold`` (`detection.bandpass`); peaks:
+    pixels of ``filtered`` above ``peak_threshold`` equal to the maximum of their (2h+1)^2
+    neighbourhood, at least ``max(edge_px, h)`` from the border (`detection.find_peaks`).
 
-    The frame is read once and ``out`` written once: corrected rows live in a ring of 2w+2
-    rows; the boxcar's column sums slide down the frame (one row added, one dropped; summed
-    afresh every 64 rows and near the top and bottom, so float32 rounding cannot accumulate)
-    and its row sums are built from runs of 1, 2, 4, 8, 16 px (log2 passes, not 2w+1). Peak
-    candidates are first flagged per row with the row neighbours (vectorised), and only the
-    few flagged ones compared with the rows above and below.
+    The frame is read once; corrected rows live in a ring of 2w+2 rows, filtered rows in a ring
+    of `band_ring_rows` rows (the peaks' and centroids' reads stay in the CPU cache and TLB;
+    from a full 16 MB frame they missed both). The boxcar's column sums slide down the frame
+    (one row added, one dropped; summed afresh every 64 rows and near the top and bottom, so
+    float32 rounding cannot accumulate) and its row sums are built from runs of 1, 2, 4, 8,
+    16 px (log2 passes, not 2w+1), added in the loop that writes the filtered row. Peaks are
+    flagged per row by comparison with the per-column maxima of the rows around it
+    (`_row_peaks`, vectorised).
     Writes [x, y] of the peaks (rows, then columns) into ``peaks`` while it has room and
     returns their number (call again with larger outputs when it exceeds the length of ``peaks``).
-    ``out`` (H, S) may have rows longer than the frame's (S >= W, C-contiguous): columns W.. are
-    not written; a stride that is not a power-of-two number of bytes keeps the rows of a
-    centroid window out of each other's cache sets. ``corrected_out`` (H, W) float32 receives
-    the white-corrected frame (locators that correlate micro-images need it); (0, 0): not kept.
+    ``filtered_out`` (H, W) float32 receives the band-passed frame, ``corrected_out`` (H, W)
+    float32 the white-corrected one (locators that correlate micro-images need it); (0, 0):
+    not kept.
 
     Centroids (`centroid_kernel`, same window arguments) of each peak are taken as soon as the
     rows its window covers are done, while they are still in the CPU cache (gathering them
     from the finished frame later missed the cache for most peaks): ``out_lens[k]`` is the lens
-    owning the peak pixel in ``pixel_lens`` (-1: none, no centroid), the other outputs are
-    (W, capacity) like `centroid_kernel`'s, with ``rel`` = peak pixel minus that lens's centre
-    (``centres_x/centres_y``). ``windows`` with no rows: peaks only. With two windows and
+    owning the peak pixel in ``pixel_lens`` (-1: none, no centroid), ``out_values`` (5, W,
+    capacity) and ``out_cut`` (W, capacity) are like `centroid_kernel`'s, with ``rel`` = peak
+    pixel minus that lens's centre (``centres_x/centres_y``). ``windows`` with no rows: peaks only. With two windows and
     ``crowded_tolerance_px`` > 0, a peak whose second (smaller) window's centroid lies farther
     than that from the first's is crowded (``out_crowded``): a neighbouring image pulls the large
-    window, so row 0 of the outputs then holds the small window's results too.
+    window, so window 0 of the outputs then holds the small window's results too.
     """
     height, width = raw.shape
     w = half_width_px
     size = 2 * w + 1
     ring = size + 1
-    inner = width - 2 * w
     scale = np.float32(1.0 / (size * size))
     noise = np.float32(noise_threshold)
     zero = np.float32(0.0)
@@ -269,24 +333,28 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     keep_corrected = corrected_out.shape[0] > 0
     corrected = np.zeros((ring, width + ROW_PADDING), np.float32)
     vertical = np.zeros(width, np.float32)
-    box = np.empty(width, np.float32)
     p2 = np.zeros(width, np.float32)
     p4 = np.zeros(width, np.float32)
     p8 = np.zeros(width, np.float32)
     p16 = np.zeros(width, np.float32)
-    runs = (vertical, p2, p4, p8, p16)  # sums of runs of 1, 2, 4, 8, 16 px
     h = peak_half_width_px
     e = max(edge_px, h)
     span = width - 2 * e
     words = (span + 7) // 8
     flags = np.zeros(words * 8, np.uint8)
     flag_words = flags.view(np.uint64)
+    column_max = np.empty(width, np.float32)
     threshold = np.float32(peak_threshold)
     capacity = peaks.shape[0]
     n_peaks = 0
-    row_stride = out.shape[1]
-    step, r2, reach, counts, values, weights, coverage = _centroid_setup(dx, dy, windows, row_stride)
-    flat = out.reshape(-1)
+    row_stride = width + ROW_PADDING
+    step, r2, reach, counts, dx, dy, windows, values, weights, coverage = _centroid_setup(dx, dy, windows, row_stride)
+    ring_rows, extension = band_ring_rows(reach, h)
+    # row y at slot y % ring_rows; slots below `extension` also after the ring, so that the rows
+    # of any centroid window are consecutive slots
+    band = np.zeros((ring_rows + extension, row_stride), np.float32)
+    flat = band.reshape(-1)
+    keep_filtered = filtered_out.shape[0] > 0
     centroided = 0 if windows.shape[0] > 0 else capacity
     for y in range(-w, height):
         ahead = y + w
@@ -316,118 +384,120 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
             for x in range(width):
                 vertical[x] += new[x] - old[x]
         _doubling_sums(vertical, p2, p4, p8, p16, size)
-        middle = box[w:w + inner]
-        for x in range(inner):
-            middle[x] = zero
-        position = 0
-        for level in range(5):
-            if size & (1 << level):
-                _add_run(middle, runs[level], position, inner)
-                position += 1 << level
+        c = corrected[y % ring]
+        slot = y % ring_rows
+        target = band[slot]
+        _bandpass_row(c, vertical, p2, p4, p8, p16, size, w, scale, noise, target)
         for k in range(2 * w):
             x = k if k < w else width - 2 * w + k
             total = zero
             for i in range(-w, w + 1):
                 total += vertical[_reflect(x + i, width)]
-            box[x] = total
-        c = corrected[y % ring]
-        target = out[y]
-        for x in range(width):
-            value = c[x] - box[x] * scale
+            value = c[x] - total * scale
             target[x] = value if value > noise else zero
+        if slot < extension:
+            _copy_row(target, band[ring_rows + slot], width)
+        if keep_filtered:
+            _copy_row(target, filtered_out[y], width)
         yp = y - h
         if e <= yp < height - e:
-            n_peaks = _row_peaks(out, width, yp, h, e, threshold, flags, flag_words, peaks, n_peaks)
+            n_peaks = _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, flags, flag_words, peaks,
+                                 pixel_lens, out_lens, n_peaks)
         # rows up to y are final (all of them after the last): the peaks whose window they cover
         done_row = y if y < height - 1 else height + reach
         while centroided < min(n_peaks, capacity) and peaks[centroided, 1] + reach <= done_row:
-            _centroid_of_peak(flat, row_stride, centroided, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2,
-                              windows, counts, radius_px, refine_iterations, use_aperture, aperture_radius_px,
-                              crowded_tolerance_px, values, weights, coverage, out_lens, out_crowded, out_x, out_y,
-                              out_mass, out_size, out_cut, out_kept)
+            _centroid_of_peak(flat, row_stride, ring_rows, reach, centroided, peaks, centres_x, centres_y,
+                              step, r2, counts, dx, dy, windows, values, weights, coverage, radius_px,
+                              refine_iterations, use_aperture, aperture_radius_px, crowded_tolerance_px, out_lens,
+                              out_crowded, out_values, out_cut)
             centroided += 1
     return n_peaks
 
 
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _row_peaks(out, width, yp, h, e, threshold, flags, flag_words, peaks, n_peaks):
-    """`frame_kernel`'s peaks of row ``yp`` (rows ``yp - h .. yp + h`` of ``out`` done): new count."""
+def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, flags, flag_words, peaks, pixel_lens, out_lens,
+               n_peaks):
+    """`frame_kernel`'s peaks of row ``yp`` (rows ``yp - h .. yp + h`` of the ring ``band`` done): new count.
+
+    A peak is above ``threshold`` and at least every pixel of its (2h+1)^2 neighbourhood: the
+    maximum over the rows first (per column), then over the columns, all without branches;
+    only the few flagged pixels are visited one by one. Each peak's lens (``pixel_lens``) goes
+    to ``out_lens`` now, rows before its centroid needs it: the read (a cache miss in the
+    16 MB map, most of the time) then overlaps other work instead of stalling the centroid.
+    """
     span = width - 2 * e
     capacity = peaks.shape[0]
-    row = out[yp]
-    centre = row[e:e + span]
+    low = e - h
+    n = span + 2 * h
+    # views indexed by the loop variable alone (see `_bandpass_row`)
+    first = band[(yp - h) % ring_rows][low:low + n]
+    for x in range(n):
+        column_max[x] = first[x]
+    for yy in range(yp - h + 1, yp + h + 1):
+        row = band[yy % ring_rows][low:low + n]
+        for x in range(n):
+            column_max[x] = max(column_max[x], row[x])
+    centre = band[yp % ring_rows][e:e + span]
     for x in range(span):
         flags[x] = centre[x] > threshold
-    for i in range(1, h + 1):
-        left = row[e - i:e - i + span]
-        right = row[e + i:e + i + span]
+    for i in range(2 * h + 1):
+        around = column_max[i:i + span]
         for x in range(span):
-            flags[x] &= (centre[x] >= left[x]) & (centre[x] >= right[x])
+            flags[x] &= centre[x] >= around[x]
     for word in range(flag_words.size):
         if flag_words[word] == 0:
             continue
         for x in range(word * 8, min(word * 8 + 8, span)):
-            if not flags[x]:
-                continue
-            xx0 = x + e
-            value = row[xx0]
-            peak = True
-            for yy in range(yp - h, yp + h + 1):
-                if yy == yp:
-                    continue
-                neighbour = out[yy]
-                for xx in range(xx0 - h, xx0 + h + 1):
-                    if neighbour[xx] > value:
-                        peak = False
-                if not peak:
-                    break
-            if peak:
+            if flags[x]:
                 if n_peaks < capacity:
-                    peaks[n_peaks, 0] = xx0
+                    peaks[n_peaks, 0] = x + e
                     peaks[n_peaks, 1] = yp
+                    out_lens[n_peaks] = pixel_lens[yp, x + e]
                 n_peaks += 1
     return n_peaks
 
 
-@njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _centroid_of_peak(flat, width, k, peaks, pixel_lens, centres_x, centres_y, dx, dy, step, r2, windows, counts,
-                      radius_px, refine_iterations, use_aperture, aperture_radius_px, crowded_tolerance_px, values, weights,
-                      coverage, out_lens, out_crowded, out_x, out_y, out_mass, out_size, out_cut, out_kept):
-    """`frame_kernel`'s centroids of peak ``k`` (in the lens that owns its pixel, if any)."""
+@njit(cache=True, nogil=True, fastmath=True)
+def _centroid_of_peak(flat, row_stride, ring_rows, reach, k, peaks, centres_x, centres_y, step, r2, counts,
+                      dx, dy, windows, values, weights, coverage, radius_px, refine_iterations, use_aperture,
+                      aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded, out_values, out_cut):
+    """`frame_kernel`'s centroids of peak ``k`` (in the lens that owns its pixel, if any).
+
+    ``flat``: the ring of filtered rows, raveled; the window's top row is at slot
+    ``(y0 - reach) % ring_rows`` and its other rows follow it (see `band_ring_rows`).
+    Not inlined, for the reason given at `_peak_centroids`.
+    """
     x0 = peaks[k, 0]
     y0 = peaks[k, 1]
-    lens = pixel_lens[y0, x0]
-    out_lens[k] = lens
+    lens = out_lens[k]  # (`_row_peaks` looked it up)
     out_crowded[k] = False
     if lens < 0:
         return
-    _peak_centroids(flat, width, k, x0, y0, x0 - centres_x[lens], y0 - centres_y[lens], dx, dy, step, r2,
-                    windows, counts, radius_px, refine_iterations, use_aperture, aperture_radius_px, values, weights,
-                    coverage, out_x, out_y, out_mass, out_size, out_cut, out_kept)
+    base = ((y0 - reach) % ring_rows + reach) * row_stride + x0
+    _peak_centroids(flat, base, k, x0, y0, x0 - centres_x[lens], y0 - centres_y[lens], step, r2, counts, dx, dy,
+                    windows, values, weights, coverage, radius_px, refine_iterations, use_aperture, aperture_radius_px,
+                    out_values, out_cut)
     if windows.shape[0] > 1 and crowded_tolerance_px > 0 \
-            and math.hypot(out_x[1, k] - out_x[0, k], out_y[1, k] - out_y[0, k]) > crowded_tolerance_px:
+            and math.hypot(out_values[0, 1, k] - out_values[0, 0, k],
+                           out_values[1, 1, k] - out_values[1, 0, k]) > crowded_tolerance_px:
         out_crowded[k] = True
-        out_x[0, k] = out_x[1, k]
-        out_y[0, k] = out_y[1, k]
-        out_mass[0, k] = out_mass[1, k]
-        out_size[0, k] = out_size[1, k]
+        for field in range(out_values.shape[0]):
+            out_values[field, 0, k] = out_values[field, 1, k]
         out_cut[0, k] = out_cut[1, k]
-        out_kept[0, k] = out_kept[1, k]
 
 
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel of the frame pass for the argument types it uses."""
-    image = np.zeros(256, np.float32)
     one_i = np.array([8], np.int64)
     one_f = np.zeros(1)
     dx = np.array([0.0, 1.0])
-    out = [np.zeros((1, 1)) for _ in range(4)]
-    centroid_kernel(image, 16, one_i, one_i, one_f, one_f, dx, dx, np.ones((1, 2, 2)), np.ones(1), 1, True, 5.0,
-                    *out, np.zeros((1, 1), np.bool_), np.zeros((1, 1)))
+    for image_dtype in (np.float32, np.float64):
+        centroid_kernel(np.zeros(256, image_dtype), 16, one_i, one_i, one_f, one_f, dx, dx, np.ones((1, 2, 2)),
+                        np.ones(1), 1, True, 5.0, np.zeros((5, 1, 1)), np.zeros((1, 1), np.bool_))
     for dtype in (np.uint8, np.uint16, np.float32):
         raw = np.zeros((16, 16), dtype)
         plane = np.zeros((16, 16), np.float32)
         frame_kernel(raw, plane, 0.0, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), plane, np.empty((4, 2), np.int64),
                      np.zeros((16, 16), np.int32), one_f, one_f, dx, dx, np.ones((1, 2, 2)), np.ones(1), 1, True,
-                     5.0, 0.2, np.empty(4, np.int64), np.empty(4, np.bool_), *(np.empty((1, 4)) for _ in range(4)),
-                     np.empty((1, 4), np.bool_), np.empty((1, 4)))
+                     5.0, 0.2, np.empty(4, np.int64), np.empty(4, np.bool_), np.empty((5, 1, 4)),
+                     np.empty((1, 4), np.bool_))
