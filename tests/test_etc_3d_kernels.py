@@ -203,8 +203,8 @@ def test_solve_groups_equals_triangulate_with_numpy_glue(graph, weigh_cut, cut_w
     args = (iterations, 0.1, 0.3, 3, 2.0, 12.0)
     out = [np.empty((n_groups, 2)), np.empty(n_groups), np.empty(n_groups, np.int64), np.empty(n_groups, np.int64),
            np.empty(n_groups), np.empty(n_groups), np.empty(n_groups, np.int64)]
-    n = solve_groups_kernel(member, group, n_groups, x, y, mass, image_lens, cut, graph.centres_x, graph.centres_y,
-                            graph.types, graph.n_lenses, weigh_cut, cut_weight, *args, *out)
+    n = solve_groups_kernel(member, group, n_groups, np.column_stack([x, y]), mass, image_lens, cut, graph.centres_x,
+                            graph.centres_y, graph.types, graph.n_lenses, weigh_cut, cut_weight, *args, *out)
     reference = _solve_reference(member, group, n_groups, x, y, mass, image_lens, cut, graph.centres_px,
                                  graph.types, weigh_cut, cut_weight, *args)
     assert 100 < n < n_groups

@@ -119,9 +119,8 @@ def complete(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, len
     # each prediction takes one image at most
     pair, image, distance = np.empty(group.size, np.int64), np.empty(group.size, np.int64), np.empty(group.size)
     found = np.empty(n_groups, np.int64)
-    n = match_predictions_kernel(x, y, lens, group, interior, np.ascontiguousarray(image_xy_px[:, 0], dtype=np.float64),
-                                 np.ascontiguousarray(image_xy_px[:, 1], dtype=np.float64), runs.order, runs.start,
-                                 runs.count, float(tolerance_px), pair, image, distance, found)
+    n = match_predictions_kernel(x, y, lens, group, interior, np.ascontiguousarray(image_xy_px, dtype=np.float64),
+                                 runs.order, runs.start, runs.count, float(tolerance_px), pair, image, distance, found)
     return Completion(image[:n], group[pair[:n]], distance[:n], expected, found)
 
 

@@ -79,11 +79,11 @@ def triangulate_kernel(group, n_groups, x, y, cx, cy, w, p_x, p_y, v, residual, 
 
 
 @njit(cache=True, nogil=True)
-def epipolar_kernel(x, y, lens, centres_x, centres_y, order, start, count, neighbours, direction_x, direction_y,
+def epipolar_kernel(xy, lens, centres_x, centres_y, order, start, count, neighbours, direction_x, direction_y,
                     tolerance_px, depth_min, depth_max, partner, distance, disparity):
     """Best mutual epipolar partners in the three forward directions (see `epipolar_links`).
 
-    ``x``, ``y``: the images' centroids, ``lens`` their lens, ``centres_*`` the lens centres;
+    ``xy``: the images' centroids ((K, 2) [x, y]), ``lens`` their lens, ``centres_*`` the lens centres;
     ``order``: image indices sorted by lens (stable); ``start``/``count``: each lens's run in
     it. Writes ``partner``, ``distance`` and ``disparity`` ((K, 6), pre-filled with -1 / NaN).
     The images' offsets from their lens centre are gathered into lens order once. In
@@ -100,8 +100,8 @@ def epipolar_kernel(x, y, lens, centres_x, centres_y, order, start, count, neigh
     sorted_y = np.empty(k_images)
     for s in range(k_images):
         i = order[s]
-        sorted_x[s] = x[i] - centres_x[lens[i]]
-        sorted_y[s] = y[i] - centres_y[lens[i]]
+        sorted_x[s] = xy[i, 0] - centres_x[lens[i]]
+        sorted_y[s] = xy[i, 1] - centres_y[lens[i]]
     largest = 0
     for lens_p in range(n_lenses):
         largest = max(largest, count[lens_p])
@@ -250,18 +250,18 @@ def predicted_views_kernel(px, py, v, lens_type, origin_x, origin_y, inverse_bas
 
 
 @njit(cache=True, nogil=True)
-def match_predictions_kernel(pred_x, pred_y, pred_lens, pred_group, pred_interior, image_x, image_y, order, start,
-                             count, tolerance_px, out_pair, out_image, out_distance, found):
+def match_predictions_kernel(pred_x, pred_y, pred_lens, pred_group, pred_interior, image_xy, order, start, count,
+                             tolerance_px, out_pair, out_image, out_distance, found):
     """Each prediction to its nearest image in its lens and vice versa, within ``tolerance_px``.
 
     A pair is kept when each is the other's nearest; exact ties keep the first per image and
-    then the first per prediction. Outputs (capacity: the number of predictions) are in
+    then the first per prediction (``image_xy``: (K, 2) [x, y]). Outputs (capacity: the number of predictions) are in
     prediction order; returns how many were written. ``found`` ((G,) out) counts the
     matched predictions of each group ``pred_group`` that are ``pred_interior``.
     """
     found[:] = 0
     n_pred = pred_x.size
-    k_images = image_x.size
+    k_images = image_xy.shape[0]
     best_image = np.full(k_images, np.inf)
     best_pred = np.full(n_pred, np.inf)
     # branch-free minima: most candidates miss the tolerance at random
@@ -272,8 +272,8 @@ def match_predictions_kernel(pred_x, pred_y, pred_lens, pred_group, pred_interio
         best = np.inf
         for s in range(start[lens], start[lens] + count[lens]):
             i = order[s]
-            ex = image_x[i] - px
-            ey = image_y[i] - py
+            ex = image_xy[i, 0] - px
+            ey = image_xy[i, 1] - py
             d = math.sqrt(ex * ex + ey * ey)
             value = d if d <= tolerance_px else np.inf
             best_image[i] = min(best_image[i], value)
@@ -287,8 +287,8 @@ def match_predictions_kernel(pred_x, pred_y, pred_lens, pred_group, pred_interio
         lens = pred_lens[a]
         for s in range(start[lens], start[lens] + count[lens]):
             i = order[s]
-            ex = image_x[i] - pred_x[a]
-            ey = image_y[i] - pred_y[a]
+            ex = image_xy[i, 0] - pred_x[a]
+            ey = image_xy[i, 1] - pred_y[a]
             d = math.sqrt(ex * ex + ey * ey)
             if d <= tolerance_px and d == best_image[i] and d == best_pred[a] and not image_taken[i]:
                 image_taken[i] = True
@@ -361,13 +361,14 @@ def _triangulate_views(x, y, cx, cy, w, n, residual, solution):
 
 
 @njit(cache=True, nogil=True)
-def solve_groups_kernel(member, group, n_groups, image_x, image_y, image_mass, image_lens, image_cut, centres_x,
+def solve_groups_kernel(member, group, n_groups, image_xy, image_mass, image_lens, image_cut, centres_x,
                         centres_y, lens_types, n_lenses, weigh_cut, cut_weight, robust_iterations, robust_scale_px,
                         outlier_residual_px, min_views, depth_min, depth_max,
                         out_xy, out_v, out_type, out_views, out_rms, out_intensity, out_source):
     """Robust triangulation of every group and the estimate of each good one (see `EtcLocator._solve`).
 
-    Views are the images ``member``, group ``group`` (labels in [0, n_groups)); a view weighs 1,
+    Views are the images ``member`` (rows of ``image_xy``, (K, 2) [x, y]), group ``group``
+    (labels in [0, n_groups)); a view weighs 1,
     or ``cut_weight`` where ``weigh_cut`` and the image is cut. One view per (group, lens): the
     best fitting of the first solve (ties: the first); then Cauchy-reweighted passes
     (``robust_iterations``; 0: plain weights), then views with a residual above
@@ -411,8 +412,8 @@ def solve_groups_kernel(member, group, n_groups, image_x, image_y, image_mass, i
             image = members[start[g] + s]
             lens_s = image_lens[image]
             lens[s] = lens_s
-            x[s] = image_x[image]
-            y[s] = image_y[image]
+            x[s] = image_xy[image, 0]
+            y[s] = image_xy[image, 1]
             cx[s] = centres_x[lens_s]
             cy[s] = centres_y[lens_s]
             weight[s] = cut_weight if weigh_cut and image_cut[image] else 1.0
@@ -773,20 +774,20 @@ def warm_up() -> None:
     out = [np.zeros(1) for _ in range(5)]
     index = np.zeros(1, np.int64)
     triangulate_kernel(group, 1, xy, xy, xy, xy, np.ones(3), *out, index.copy())
-    solve_groups_kernel(group, group, 1, xy, xy, xy, group, np.zeros(3, np.bool_), xy, xy, group, 3, True, 0.1, 3,
+    solve_groups_kernel(group, group, 1, np.zeros((3, 2)), xy, group, np.zeros(3, np.bool_), xy, xy, group, 3, True, 0.1, 3,
                         0.1, 0.3, 3, 2.0, 12.0, np.zeros((1, 2)), one_f.copy(), index.copy(), index.copy(),
                         one_f.copy(), one_f.copy(), index.copy())
     eye = np.eye(2)
     lookup = np.zeros((3, 3), np.int64)
     predicted_views_kernel(one_f, one_f, np.full(1, 3.0), index, 0.0, 0.0, eye, eye, 1.0, 1.0, lookup, 0, 0,
                            one_f, one_f, 1.0, index.copy())
-    match_predictions_kernel(one_f, one_f, index, index, np.ones(1, np.bool_), one_f, one_f, index, index,
+    match_predictions_kernel(one_f, one_f, index, index, np.ones(1, np.bool_), np.zeros((1, 2)), index, index,
                              np.ones(1, np.int64), 0.5, index.copy(), index.copy(), one_f.copy(), index.copy())
     etc_triangles_kernel(np.full((1, 6), -1, np.int64), np.zeros((1, 6)), np.zeros((1, 6)), 1.0,
                          np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64))
     group_members_kernel(index, one_f, np.ones(1, np.int64), 0.0, 0.1, 3, index.copy(), index.copy(), one_f.copy())
     lens_runs_kernel(index, 1, index.copy(), index.copy(), index.copy())
-    epipolar_kernel(one_f, one_f, index, one_f, one_f, index, index, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
+    epipolar_kernel(np.zeros((1, 2)), index, one_f, one_f, index, index, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
                     np.ones(3), np.ones(3), 0.5, 2.0, 12.0, np.full((1, 6), -1, np.int64),
                     np.zeros((1, 6)), np.zeros((1, 6)))
     distinct_points_kernel(xy, xy, xy, group, group, group.copy())

@@ -82,8 +82,7 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
         raise ValueError(f"epipolar_links: need one lens index in [0, {graph.n_lenses}) per image")
     runs = runs or lens_runs(lens, graph.n_lenses)
     vectors = np.asarray(graph.direction_vectors_px, dtype=np.float64)
-    epipolar_kernel(np.ascontiguousarray(xy_px[:, 0], dtype=np.float64),
-                    np.ascontiguousarray(xy_px[:, 1], dtype=np.float64), lens, graph.centres_x, graph.centres_y,
+    epipolar_kernel(np.ascontiguousarray(xy_px, dtype=np.float64), lens, graph.centres_x, graph.centres_y,
                     runs.order, runs.start, runs.count,
                     np.ascontiguousarray(graph.neighbours),
                     np.ascontiguousarray(vectors[:3, 0]), np.ascontiguousarray(vectors[:3, 1]), float(tolerance_px),
