@@ -62,15 +62,16 @@ def _centroid_setup(dx, dy, windows, width):
 CENTROID_VALUES = ("x_px", "y_px", "mass", "size_px", "kept_fraction")
 
 
-# The per-peak functions are not inlined and take every array as an argument of its own (no
-# views, tuples or helper calls with array arguments inside): numba's reference counting of
-# array references that it cannot prove unneeded costs two atomic operations per reference
-# per peak, which measured more than the centroid arithmetic itself.
+# The per-peak functions are not inlined, take every array as an argument of its own (no views,
+# tuples or helper calls with array arguments inside) and are compiled without numba's
+# reference counting (``_nrt=False``, numba's own switch for functions that allocate nothing):
+# with it, every array argument cost two atomic operations per peak, about 15 % of the frame
+# pass (perf), more than the centroid arithmetic itself.
 # The arithmetic is float32 (the band-passed image's type): twice as many values per vector step
 # and per square root, the part of a centroid that costs; its rounding (1e-6 px) is far below
 # the centroids' noise. Constants are float32 too: a float64 one would promote it all.
 # fastmath: lets the per-pixel min/max/sqrt loops vectorise (all values are finite).
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
 def _peak_centroids(flat, base, k, x0, y0, rel_x, rel_y, step, r2, counts, dx, dy, windows, values, weights, coverage,
                     radius_px, refine_iterations, use_aperture, aperture_radius_px, out_values, out_cut):
     """Column ``k`` of the `centroid_kernel` outputs: the centroids of the peak at pixel (x0, y0).
@@ -457,7 +458,7 @@ def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, flags, f
     return n_peaks
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
 def _centroid_of_peak(flat, row_stride, ring_rows, reach, k, peaks, centres_x, centres_y, step, r2, counts,
                       dx, dy, windows, values, weights, coverage, radius_px, refine_iterations, use_aperture,
                       aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded, out_values, out_cut):
