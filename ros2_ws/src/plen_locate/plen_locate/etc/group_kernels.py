@@ -255,49 +255,84 @@ def match_predictions_kernel(pred_x, pred_y, pred_lens, pred_group, pred_interio
     """Each prediction to its nearest image in its lens and vice versa, within ``tolerance_px``.
 
     A pair is kept when each is the other's nearest; exact ties keep the first per image and
-    then the first per prediction (``image_xy``: (K, 2) [x, y]). Outputs (capacity: the number of predictions) are in
-    prediction order; returns how many were written. ``found`` ((G,) out) counts the
-    matched predictions of each group ``pred_group`` that are ``pred_interior``.
+    then the first per prediction (``image_xy``: (K, 2) [x, y]; ``order``/``start``/``count``:
+    the images' lens runs). Outputs (capacity: the number of predictions) are in prediction
+    order; returns how many were written. ``found`` ((G,) out) counts the matched
+    predictions of each group ``pred_group`` that are ``pred_interior``. Predictions and
+    images meet only within a lens, so the predictions are sorted by lens (stable) and each
+    lens is matched on its own, its images gathered once into scratch.
     """
     found[:] = 0
     n_pred = pred_x.size
-    k_images = image_xy.shape[0]
-    best_image = np.full(k_images, np.inf)
-    best_pred = np.full(n_pred, np.inf)
-    # branch-free minima: most candidates miss the tolerance at random
+    n_lenses = start.size
+    # predictions by lens (stable counting sort)
+    p_start = np.zeros(n_lenses + 1, np.int64)
     for a in range(n_pred):
-        lens = pred_lens[a]
-        px = pred_x[a]
-        py = pred_y[a]
-        best = np.inf
-        for s in range(start[lens], start[lens] + count[lens]):
-            i = order[s]
-            ex = image_xy[i, 0] - px
-            ey = image_xy[i, 1] - py
-            d = math.sqrt(ex * ex + ey * ey)
-            value = d if d <= tolerance_px else np.inf
-            best_image[i] = min(best_image[i], value)
-            best = min(best, value)
-        best_pred[a] = best
-    image_taken = np.zeros(k_images, np.bool_)
+        p_start[pred_lens[a] + 1] += 1
+    largest_p = 0
+    largest_i = 0
+    for lens in range(n_lenses):
+        largest_p = max(largest_p, p_start[lens + 1])
+        largest_i = max(largest_i, count[lens])
+        p_start[lens + 1] += p_start[lens]
+    by_lens = np.empty(n_pred, np.int64)
+    fill = p_start[:-1].copy()
+    for a in range(n_pred):
+        by_lens[fill[pred_lens[a]]] = a
+        fill[pred_lens[a]] += 1
+    matched = np.full(n_pred, -1, np.int64)
+    matched_distance = np.empty(n_pred)
+    image_x = np.empty(largest_i)
+    image_y = np.empty(largest_i)
+    best_image = np.empty(largest_i)
+    taken = np.empty(largest_i, np.bool_)
+    best_pred = np.empty(largest_p)
+    for lens in range(n_lenses):
+        n_images = count[lens]
+        if n_images == 0 or p_start[lens + 1] == p_start[lens]:
+            continue
+        first = start[lens]
+        for c in range(n_images):
+            i = order[first + c]
+            image_x[c] = image_xy[i, 0]
+            image_y[c] = image_xy[i, 1]
+            best_image[c] = np.inf
+            taken[c] = False
+        # branch-free minima: most candidates miss the tolerance at random
+        for j in range(p_start[lens + 1] - p_start[lens]):
+            a = by_lens[p_start[lens] + j]
+            px = pred_x[a]
+            py = pred_y[a]
+            best = np.inf
+            for c in range(n_images):
+                ex = image_x[c] - px
+                ey = image_y[c] - py
+                d = math.sqrt(ex * ex + ey * ey)
+                value = d if d <= tolerance_px else np.inf
+                best_image[c] = min(best_image[c], value)
+                best = min(best, value)
+            best_pred[j] = best
+        for j in range(p_start[lens + 1] - p_start[lens]):
+            if not best_pred[j] < np.inf:
+                continue
+            a = by_lens[p_start[lens] + j]
+            for c in range(n_images):
+                ex = image_x[c] - pred_x[a]
+                ey = image_y[c] - pred_y[a]
+                d = math.sqrt(ex * ex + ey * ey)
+                if d <= tolerance_px and d == best_image[c] and d == best_pred[j] and not taken[c]:
+                    taken[c] = True
+                    matched[a] = order[first + c]
+                    matched_distance[a] = d
+                    break
     n = 0
     for a in range(n_pred):
-        if not best_pred[a] < np.inf:
-            continue
-        lens = pred_lens[a]
-        for s in range(start[lens], start[lens] + count[lens]):
-            i = order[s]
-            ex = image_xy[i, 0] - pred_x[a]
-            ey = image_xy[i, 1] - pred_y[a]
-            d = math.sqrt(ex * ex + ey * ey)
-            if d <= tolerance_px and d == best_image[i] and d == best_pred[a] and not image_taken[i]:
-                image_taken[i] = True
-                out_pair[n] = a
-                out_image[n] = i
-                out_distance[n] = d
-                n += 1
-                found[pred_group[a]] += pred_interior[a]
-                break
+        if matched[a] >= 0:
+            out_pair[n] = a
+            out_image[n] = matched[a]
+            out_distance[n] = matched_distance[a]
+            found[pred_group[a]] += pred_interior[a]
+            n += 1
     return n
 
 
