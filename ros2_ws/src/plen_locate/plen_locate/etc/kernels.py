@@ -345,6 +345,7 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     flags = np.zeros(words * 8, np.uint8)
     flag_words = flags.view(np.uint64)
     column_max = np.empty(width, np.float32)
+    around_max = np.empty(width, np.float32)
     threshold = np.float32(peak_threshold)
     capacity = peaks.shape[0]
     n_peaks = 0
@@ -402,8 +403,8 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
             _copy_row(target, filtered_out[y], width)
         yp = y - h
         if e <= yp < height - e:
-            n_peaks = _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, flags, flag_words, peaks,
-                                 pixel_lens, out_lens, n_peaks)
+            n_peaks = _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, flags,
+                                 flag_words, peaks, pixel_lens, out_lens, n_peaks)
         # rows up to y are final (all of them after the last): the peaks whose window they cover
         done_row = y if y < height - 1 else height + reach
         while centroided < min(n_peaks, capacity) and peaks[centroided, 1] + reach <= done_row:
@@ -416,8 +417,8 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
 
 
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, flags, flag_words, peaks, pixel_lens, out_lens,
-               n_peaks):
+def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, flags, flag_words, peaks,
+               pixel_lens, out_lens, n_peaks):
     """`frame_kernel`'s peaks of row ``yp`` (rows ``yp - h .. yp + h`` of the ring ``band`` done): new count.
 
     A peak is above ``threshold`` and at least every pixel of its (2h+1)^2 neighbourhood: the
@@ -430,21 +431,27 @@ def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, flags, f
     capacity = peaks.shape[0]
     low = e - h
     n = span + 2 * h
-    # views indexed by the loop variable alone (see `_bandpass_row`)
+    # views indexed by the loop variable alone (see `_bandpass_row`); float32 maxima first, one
+    # pass writes the flags (byte-wise read-modify-write passes measured slower)
     first = band[(yp - h) % ring_rows][low:low + n]
+    second = band[(yp - h + 1) % ring_rows][low:low + n]
     for x in range(n):
-        column_max[x] = first[x]
-    for yy in range(yp - h + 1, yp + h + 1):
+        column_max[x] = max(first[x], second[x])
+    for yy in range(yp - h + 2, yp + h + 1):
         row = band[yy % ring_rows][low:low + n]
         for x in range(n):
             column_max[x] = max(column_max[x], row[x])
-    centre = band[yp % ring_rows][e:e + span]
+    left = column_max[0:span]
+    right = column_max[1:1 + span]
     for x in range(span):
-        flags[x] = centre[x] > threshold
-    for i in range(2 * h + 1):
+        around_max[x] = max(left[x], right[x])
+    for i in range(2, 2 * h + 1):
         around = column_max[i:i + span]
         for x in range(span):
-            flags[x] &= centre[x] >= around[x]
+            around_max[x] = max(around_max[x], around[x])
+    centre = band[yp % ring_rows][e:e + span]
+    for x in range(span):
+        flags[x] = (centre[x] > threshold) & (centre[x] >= around_max[x])
     for word in range(flag_words.size):
         if flag_words[word] == 0:
             continue
