@@ -201,15 +201,31 @@ def test_solve_groups_equals_triangulate_with_numpy_glue(graph, weigh_cut, cut_w
     mass = rng.uniform(0.1, 2.0, k_images)
     cut = rng.uniform(size=k_images) < 0.3
     args = (iterations, 0.1, 0.3, 3, 2.0, 12.0)
-    out = [np.empty((n_groups, 2)), np.empty(n_groups), np.empty(n_groups, np.int64), np.empty(n_groups, np.int64),
-           np.empty(n_groups), np.empty(n_groups), np.empty(n_groups, np.int64)]
-    n = solve_groups_kernel(member, group, n_groups, np.column_stack([x, y]), mass, image_lens, cut, graph.centres_x,
-                            graph.centres_y, graph.types, graph.n_lenses, weigh_cut, cut_weight, *args, *out)
-    reference = _solve_reference(member, group, n_groups, x, y, mass, image_lens, cut, graph.centres_px,
-                                 graph.types, weigh_cut, cut_weight, *args)
-    assert 100 < n < n_groups
-    for compiled, expected in zip(out, reference):
-        np.testing.assert_array_equal(compiled[:n], expected)
+    # the completion's counts of each group, and the support limit they imply
+    group_expected = rng.integers(0, 12, n_groups)
+    group_found = np.minimum(group_expected, rng.integers(0, 12, n_groups))
+    for counts, min_support in (((), -np.inf), ((group_expected, group_found), 0.3)):
+        out = [np.empty((n_groups, 2)), np.empty(n_groups), np.empty(n_groups, np.int64), np.empty(n_groups, np.int64),
+               np.empty(n_groups), np.empty(n_groups), np.empty(n_groups, np.int64), np.empty(n_groups, np.int64),
+               np.empty(n_groups, np.int64)]
+        expected_in, found_in = counts or (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        n = solve_groups_kernel(member, group, n_groups, np.column_stack([x, y]), mass, image_lens, cut,
+                                graph.centres_x, graph.centres_y, graph.types, graph.n_lenses, weigh_cut, cut_weight,
+                                *args, expected_in, found_in, min_support, *out)
+        reference = list(_solve_reference(member, group, n_groups, x, y, mass, image_lens, cut, graph.centres_px,
+                                          graph.types, weigh_cut, cut_weight, *args))
+        source = reference[-1]
+        if counts:
+            n_expected, n_found = group_expected[source], group_found[source]
+            support = np.where(n_expected > 0, n_found / np.maximum(n_expected, 1), 1.0)
+            supported = support >= min_support
+            assert 0 < supported.sum() < supported.size
+            reference = [column[supported] for column in reference] + [n_expected[supported], n_found[supported]]
+        else:
+            reference += [reference[3], reference[3]]  # without counts: the views used
+        assert 50 < n < n_groups and n == reference[0].shape[0]
+        for compiled, expected in zip(out, reference):
+            np.testing.assert_array_equal(compiled[:n], expected)
 
 
 # ---- neighbour searches of the completion and the merge --------------------------------------------

@@ -398,8 +398,9 @@ def _triangulate_views(x, y, cx, cy, w, n, residual, solution):
 @njit(cache=True, nogil=True)
 def solve_groups_kernel(member, group, n_groups, image_xy, image_mass, image_lens, image_cut, centres_x,
                         centres_y, lens_types, n_lenses, weigh_cut, cut_weight, robust_iterations, robust_scale_px,
-                        outlier_residual_px, min_views, depth_min, depth_max,
-                        out_xy, out_v, out_type, out_views, out_rms, out_intensity, out_source):
+                        outlier_residual_px, min_views, depth_min, depth_max, group_expected, group_found, min_support,
+                        out_xy, out_v, out_type, out_views, out_rms, out_intensity, out_source, out_expected,
+                        out_found):
     """Robust triangulation of every group and the estimate of each good one (see `EtcLocator._solve`).
 
     Views are the images ``member`` (rows of ``image_xy``, (K, 2) [x, y]), group ``group``
@@ -413,7 +414,10 @@ def solve_groups_kernel(member, group, n_groups, image_xy, image_mass, image_len
     with at least ``min_views`` views and a finite v in [depth_min, depth_max] are written, in
     group order, to the ``out_*`` arrays ((n_groups, ...) capacity): point, v, lens type (of
     the last member), views used, weighted RMS residual, mean mass of the views used, group
-    index. Returns how many were written.
+    index, and the group's ``group_expected`` / ``group_found`` lenses (the completion's
+    counts; with empty arrays both are the views used). With the counts, groups whose
+    support (found / expected, 1 where none are expected) is below ``min_support`` are not
+    written either. Returns how many were written.
     """
     m = member.size
     # members of each group (stable counting sort)
@@ -488,6 +492,14 @@ def solve_groups_kernel(member, group, n_groups, image_xy, image_mass, image_len
         n_views = int(solution[4])
         if not (n_views >= min_views and math.isfinite(v) and v >= depth_min and v <= depth_max):
             continue
+        n_expected = n_views
+        n_found = n_views
+        if group_expected.size:
+            n_expected = group_expected[g]
+            n_found = group_found[g]
+            support = n_found / max(n_expected, 1) if n_expected > 0 else 1.0
+            if not support >= min_support:
+                continue
         used = 0.0
         mass = 0.0
         for s in range(n):
@@ -505,6 +517,8 @@ def solve_groups_kernel(member, group, n_groups, image_xy, image_mass, image_len
         out_rms[n_out] = solution[3]
         out_intensity[n_out] = mass / max(used, 1.0)
         out_source[n_out] = g
+        out_expected[n_out] = n_expected
+        out_found[n_out] = n_found
         n_out += 1
     return n_out
 
@@ -810,8 +824,8 @@ def warm_up() -> None:
     index = np.zeros(1, np.int64)
     triangulate_kernel(group, 1, xy, xy, xy, xy, np.ones(3), *out, index.copy())
     solve_groups_kernel(group, group, 1, np.zeros((3, 2)), xy, group, np.zeros(3, np.bool_), xy, xy, group, 3, True, 0.1, 3,
-                        0.1, 0.3, 3, 2.0, 12.0, np.zeros((1, 2)), one_f.copy(), index.copy(), index.copy(),
-                        one_f.copy(), one_f.copy(), index.copy())
+                        0.1, 0.3, 3, 2.0, 12.0, index, index, 0.3, np.zeros((1, 2)), one_f.copy(), index.copy(),
+                        index.copy(), one_f.copy(), one_f.copy(), index.copy(), index.copy(), index.copy())
     eye = np.eye(2)
     lookup = np.zeros((3, 3), np.int64)
     predicted_views_kernel(one_f, one_f, np.full(1, 3.0), index, 0.0, 0.0, eye, eye, 1.0, 1.0, lookup, 0, 0,

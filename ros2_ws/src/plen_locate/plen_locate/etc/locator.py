@@ -8,11 +8,11 @@ the last call and `last_counts` how many items survived each stage.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from plen_locate.etc.completion import complete, distinct_points
+from plen_locate.etc.completion import Completion, complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
@@ -205,17 +205,19 @@ class EtcLocator:
         if cfg.completion and len(seeds):
             keep = distinct_points(seeds.xy_px, seeds.virtual_depth, seeds.lens_type, seeds.n_views,
                                    cfg.completion_tolerance_px, cfg.completion_tolerance_px / 10.0)
-            seeds = seeds.subset(keep)
+            xy, depth, kind = seeds.xy_px[keep], seeds.virtual_depth[keep], seeds.lens_type[keep]
             radius = cfg.completion_radius_px or self.usable_radius_px
-            for _ in range(cfg.completion_rounds):
-                completion = complete(self.graph, seeds.xy_px, seeds.virtual_depth, seeds.lens_type,
-                                      images.xy_px, images.lens, radius, cfg.completion_tolerance_px,
+            for round_index in range(cfg.completion_rounds):  # at least one (EtcConfig's range)
+                completion = complete(self.graph, xy, depth, kind, images.xy_px, images.lens, radius,
+                                      cfg.completion_tolerance_px,
                                       support_radius_px=max(radius - cfg.particle_radius_px, 0.0), image_runs=runs)
-                solved = self._solve(images, completion.image, completion.group, len(seeds),
-                                     robust_iterations=cfg.robust_iterations)
-                seeds = replace(solved, n_expected=completion.expected[solved.source],
-                                n_found=completion.found[solved.source])
-            estimates = seeds.subset(np.flatnonzero(seeds.support >= cfg.min_support))
+                # the support test only after the last round
+                last = round_index == cfg.completion_rounds - 1
+                seeds = self._solve(images, completion.image, completion.group, xy.shape[0],
+                                    robust_iterations=cfg.robust_iterations, completion=completion,
+                                    min_support=cfg.min_support if last else -np.inf)
+                xy, depth, kind = seeds.xy_px, seeds.virtual_depth, seeds.lens_type
+            estimates = seeds
         else:
             estimates = seeds
         if self.metric is not None and len(estimates):
@@ -225,18 +227,24 @@ class EtcLocator:
         return estimates
 
     def _solve(self, images: ParticleImages, member: np.ndarray, group: np.ndarray, n_groups: int,
-               robust_iterations: int) -> TypeEstimates:
+               robust_iterations: int, completion: Completion | None = None,
+               min_support: float = -np.inf) -> TypeEstimates:
         """Robust triangulation of groups of particle images (one lens type per group).
 
         One view per lens (the best fitting one), then iteratively reweighted least squares
         with Cauchy weights: views spoilt by overlapping particle images fade out. Groups with
         fewer than ``min_views`` views left or a virtual depth outside the range are dropped.
+        With the ``completion`` the groups came from, each estimate carries its expected and
+        found lenses, and groups with a support below ``min_support`` are dropped too.
         """
         cfg = self.config
         n_groups = int(n_groups)
         out_xy = np.empty((n_groups, 2))
         out_v, out_rms, out_intensity = np.empty(n_groups), np.empty(n_groups), np.empty(n_groups)
-        out_type, out_views, out_source = (np.empty(n_groups, np.int64) for _ in range(3))
+        out_type, out_views, out_source, out_expected, out_found = (np.empty(n_groups, np.int64) for _ in range(5))
+        no_counts = np.zeros(0, np.int64)
+        expected = no_counts if completion is None else np.ascontiguousarray(completion.expected, dtype=np.int64)
+        found = no_counts if completion is None else np.ascontiguousarray(completion.found, dtype=np.int64)
         weigh_cut = cfg.border_mode in (BorderMode.EXCLUDE, BorderMode.WEIGHT)
         cut_weight = 0.0 if cfg.border_mode is BorderMode.EXCLUDE else float(cfg.border_weight)
         n = solve_groups_kernel(np.ascontiguousarray(member, dtype=np.int64), np.ascontiguousarray(group, dtype=np.int64),
@@ -246,11 +254,10 @@ class EtcLocator:
                                 self.graph.centres_x, self.graph.centres_y, self.graph.types, self.graph.n_lenses,
                                 weigh_cut, cut_weight, int(robust_iterations), float(cfg.robust_scale_px),
                                 float(cfg.outlier_residual_px), int(cfg.min_views), float(cfg.virtual_depth_min),
-                                float(cfg.virtual_depth_max), out_xy, out_v, out_type, out_views, out_rms,
-                                out_intensity, out_source)
-        n_views = out_views[:n]
-        return TypeEstimates(out_xy[:n], out_v[:n], out_type[:n], n_views, out_rms[:n], out_intensity[:n],
-                             np.full((n, 3), np.nan), out_source[:n], n_views.copy(), n_views.copy())
+                                float(cfg.virtual_depth_max), expected, found, float(min_support), out_xy, out_v,
+                                out_type, out_views, out_rms, out_intensity, out_source, out_expected, out_found)
+        return TypeEstimates(out_xy[:n], out_v[:n], out_type[:n], out_views[:n], out_rms[:n], out_intensity[:n],
+                             np.full((n, 3), np.nan), out_source[:n], out_expected[:n], out_found[:n])
 
     def merge(self, estimates: TypeEstimates) -> np.ndarray:
         """Thesis 3.5: one row per particle (see `plen_locate.particles`).
