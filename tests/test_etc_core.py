@@ -261,8 +261,9 @@ def test_shared_gather_windows_equal_separate_windows():
     both = centroids_in_windows((outer, inner), image, peaks, centres, 10.0)
     for window, shared in zip((outer, inner), both):
         alone = window(image, peaks, centres, 10.0)
-        np.testing.assert_allclose(shared.xy_px, alone.xy_px, atol=1e-12)
-        np.testing.assert_allclose(shared.mass, alone.mass, atol=1e-12)
+        # float32 arithmetic (kernels): equal to its rounding, whatever order LLVM sums in
+        np.testing.assert_allclose(shared.xy_px, alone.xy_px, atol=1e-6)
+        np.testing.assert_allclose(shared.mass, alone.mass, rtol=1e-6)
         np.testing.assert_array_equal(shared.cut, alone.cut)
     assert np.abs(both[0].xy_px - both[1].xy_px).max() > 0.01  # the windows do differ
 
@@ -273,3 +274,38 @@ def test_kernels_refuse_out_of_range_indices():
         triangulate(np.array([0, 1, 5]), 2, xy, xy)
     with pytest.raises(ValueError, match="inside"):
         CentroidWindow(2.5, 1)(np.zeros((20, 20), np.float32), np.array([[1, 10]]))
+
+
+@pytest.mark.parametrize("symmetric, reject", [(True, False), (True, True), (False, False), (False, True)])
+def test_usable_images_kernel_equals_the_numpy_selection(symmetric, reject):
+    from plen_locate.etc.kernels import usable_images_kernel
+
+    rng = np.random.default_rng(21)
+    k, n_lenses, usable, min_kept, particle_radius = 5000, 40, 10.0, 0.3, 2.5
+    centres = rng.uniform(0, 500, (n_lenses, 2))
+    lens = rng.integers(-1, n_lenses, k)
+    xy = centres[np.maximum(lens, 0)] + rng.uniform(-12, 12, (k, 2))
+    mass = rng.uniform(-0.2, 2.0, k)
+    mass[rng.random(k) < 0.01] = np.nan
+    kept = rng.uniform(0, 1, k)
+    cut_in = rng.random(k) < 0.4
+    crowded = rng.random(k) < 0.3
+    out = np.empty((k, 2)), np.empty(k), np.empty(k, np.int64), np.empty(k, bool)
+    n, on_table, n_crowded = usable_images_kernel(
+        lens, xy[:, 0].copy(), xy[:, 1].copy(), mass, kept, cut_in, crowded, centres[:, 0].copy(),
+        centres[:, 1].copy(), usable, min_kept if symmetric else 0.0, -1.0 if symmetric else particle_radius, reject,
+        *out)
+    # the selection as the numpy formulation makes it
+    distance = np.hypot(*(xy - centres[np.maximum(lens, 0)]).T)
+    ok = (lens >= 0) & (distance <= usable) & (mass > 0)
+    cut = cut_in if symmetric else distance + particle_radius > usable
+    if symmetric:
+        ok &= kept >= min_kept
+    if reject:
+        ok &= ~cut
+    assert (on_table, n_crowded) == (np.count_nonzero(lens >= 0), np.count_nonzero(crowded & (lens >= 0)))
+    assert n == np.count_nonzero(ok) > 100
+    np.testing.assert_array_equal(out[0][:n], xy[ok])
+    np.testing.assert_array_equal(out[1][:n], mass[ok])
+    np.testing.assert_array_equal(out[2][:n], lens[ok])
+    np.testing.assert_array_equal(out[3][:n], cut[ok])

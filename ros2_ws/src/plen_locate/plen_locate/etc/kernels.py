@@ -494,6 +494,44 @@ def _centroid_of_peak(flat, row_stride, ring_rows, reach, k, peaks, centres_x, c
         out_cut[0, k] = out_cut[1, k]
 
 
+@njit(cache=True, nogil=True)
+def usable_images_kernel(lens, x, y, mass, kept, cut, crowded, centres_x, centres_y, usable_radius_px,
+                         min_kept_fraction, particle_radius_px, reject_cut, out_xy, out_mass, out_lens, out_cut):
+    """The frame pass's centroids that are usable particle images, compacted into the outputs.
+
+    A peak with a lens (``lens`` >= 0) is kept when its centroid lies within
+    ``usable_radius_px`` of the lens centre, its mass is positive and (``min_kept_fraction`` >
+    0) its aperture-symmetric window kept at least that fraction of the mass. Its cut flag is
+    ``cut`` (``particle_radius_px`` < 0), else ``distance + particle_radius_px > usable``;
+    ``reject_cut`` drops the cut ones. Returns (kept, peaks with a lens, crowded ones of
+    those). Outputs need room for every peak.
+    """
+    n = 0
+    on_table = 0
+    n_crowded = 0
+    for k in range(lens.size):
+        lens_k = lens[k]
+        if lens_k < 0:
+            continue
+        on_table += 1
+        n_crowded += crowded[k]
+        distance = math.hypot(x[k] - centres_x[lens_k], y[k] - centres_y[lens_k])
+        if not (distance <= usable_radius_px and mass[k] > 0):
+            continue
+        if min_kept_fraction > 0 and not kept[k] >= min_kept_fraction:
+            continue
+        cut_k = cut[k] if particle_radius_px < 0 else distance + particle_radius_px > usable_radius_px
+        if reject_cut and cut_k:
+            continue
+        out_xy[n, 0] = x[k]
+        out_xy[n, 1] = y[k]
+        out_mass[n] = mass[k]
+        out_lens[n] = lens_k
+        out_cut[n] = cut_k
+        n += 1
+    return n, on_table, n_crowded
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel of the frame pass for the argument types it uses."""
     one_i = np.array([8], np.int64)
@@ -509,3 +547,6 @@ def warm_up() -> None:
                      np.zeros((16, 16), np.int32), one_f, one_f, dx, dx, np.ones((1, 2, 2)), np.ones(1), 1, True,
                      5.0, 0.2, np.empty(4, np.int64), np.empty(4, np.bool_), np.empty((5, 1, 4)),
                      np.empty((1, 4), np.bool_))
+    flags = np.zeros(1, np.bool_)
+    usable_images_kernel(np.zeros(1, np.int64), one_f, one_f, one_f, one_f, flags, flags, one_f, one_f, 1.0, 0.3,
+                         -1.0, False, np.empty((1, 2)), np.empty(1), np.empty(1, np.int64), np.empty(1, np.bool_))

@@ -16,6 +16,7 @@ from plen_locate.etc.completion import Completion, complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
+from plen_locate.etc.kernels import usable_images_kernel
 from plen_locate.etc import group_kernels
 from plen_locate.etc.group_kernels import solve_groups_kernel
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups, lens_runs
@@ -159,26 +160,21 @@ class EtcLocator:
         clock = _Clock(self.last_timing_ms)
         found = self.frame_pass(frame)
         clock.lap("frame")
-        x, y, mass, kept, cut = found.x_px, found.y_px, found.mass, found.kept_fraction, found.cut
         symmetric = cfg.border_mode is BorderMode.SYMMETRIC
-        # peaks lie where the gain is positive, i.e. inside a micro-image: its lens owns the pixel
-        lens = found.lens
-        on_table = lens >= 0
-        centres = self.graph.centres_px[np.where(on_table, lens, 0)]
-        distance = np.hypot(x - centres[:, 0], y - centres[:, 1])
-        ok = on_table & (distance <= self.usable_radius_px) & (mass > 0)
-        if symmetric:
-            ok &= kept >= cfg.border_min_kept_fraction
-        else:
-            cut = distance + cfg.particle_radius_px > self.usable_radius_px
-        if cfg.border_mode is BorderMode.REJECT:
-            ok &= ~cut
+        # peaks lie where the gain is positive, i.e. inside a micro-image: its lens owns the pixel;
+        # without the symmetric window, "cut" is the particle radius reaching the usable rim
+        k = found.lens.size
+        xy, mass, lens, cut = np.empty((k, 2)), np.empty(k), np.empty(k, np.int64), np.empty(k, bool)
+        n, on_table, crowded = usable_images_kernel(
+            found.lens, found.x_px, found.y_px, found.mass, found.kept_fraction, found.cut, found.crowded,
+            self.graph.centres_x, self.graph.centres_y, self.usable_radius_px,
+            cfg.border_min_kept_fraction if symmetric else 0.0, -1.0 if symmetric else cfg.particle_radius_px,
+            cfg.border_mode is BorderMode.REJECT, xy, mass, lens, cut)
         if self.inner_window is not None:
-            self.last_counts["crowded"] = int(np.count_nonzero(found.crowded & on_table))
-        images = ParticleImages(np.column_stack([x[ok], y[ok]]), mass[ok], lens[ok], cut[ok])
+            self.last_counts["crowded"] = int(crowded)
+        images = ParticleImages(xy[:n], mass[:n], lens[:n], cut[:n])
         clock.lap("images")
-        self.last_counts.update(peaks=int(np.count_nonzero(on_table)), images=int(ok.sum()),
-                                cut=int(images.cut.sum()))
+        self.last_counts.update(peaks=int(on_table), images=int(n), cut=int(np.count_nonzero(images.cut)))
         return images
 
     def type_estimates(self, images: ParticleImages) -> TypeEstimates:
