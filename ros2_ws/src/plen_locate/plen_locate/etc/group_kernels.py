@@ -710,16 +710,31 @@ def distinct_points_kernel(x, y, z, kind, n_views, keep):
 
 
 @njit(cache=True, nogil=True)
-def mutual_nearest_components_kernel(x, y, z, code, n_codes, finite, label):
-    """Clusters of mutual-nearest points of different ``code`` closer than 1 (see `cluster_estimates`).
+def mutual_nearest_components_kernel(position, xy_tolerance, z_tolerance, lens_type, label):
+    """Clusters of mutual-nearest estimates of different types in the ellipsoid (see `cluster_estimates`).
 
-    For each finite point and each other code: the nearest finite point of that code at
+    ``position`` (N, 3) is scaled by the half-axes (``xy_tolerance``, ``xy_tolerance``,
+    ``z_tolerance``) to the unit ball; rows with a non-finite scaled coordinate take no part.
+    For each finite point and each other type: the nearest finite point of that type at
     squared distance ``(dx^2 + dy^2) + dz^2 < 1`` (ties: the lowest index), searched in the
     3 x 3 cells around the point's cell of an (x, y) grid of cells at least 1 wide. Mutual
     nearest pairs are linked; ``label`` ((N,) out) numbers the components 0.. in the order of
     their smallest index (as `scipy.sparse.csgraph.connected_components` does). Returns the count.
     """
-    n = x.size
+    n = position.shape[0]
+    x = np.empty(n)
+    y = np.empty(n)
+    z = np.empty(n)
+    finite = np.empty(n, np.bool_)
+    for i in range(n):
+        x[i] = position[i, 0] / xy_tolerance
+        y[i] = position[i, 1] / xy_tolerance
+        z[i] = position[i, 2] / z_tolerance
+        finite[i] = math.isfinite(x[i]) and math.isfinite(y[i]) and math.isfinite(z[i])
+    # each type's rank among the types present
+    types = np.unique(lens_type)
+    n_codes = types.size
+    code = np.searchsorted(types, lens_type)
     nearest = np.full((n, n_codes), -1, np.int64)
     x_min, x_max, y_min, y_max = np.inf, -np.inf, np.inf, -np.inf
     n_finite = 0
@@ -840,6 +855,6 @@ def warm_up() -> None:
                     np.ones(3), np.ones(3), 0.5, 2.0, 12.0, np.full((1, 6), -1, np.int64),
                     np.zeros((1, 6)), np.zeros((1, 6)))
     distinct_points_kernel(xy, xy, xy, group, group, group.copy())
-    mutual_nearest_components_kernel(xy, xy, xy, group, 1, np.ones(3, np.bool_), group.copy())
+    mutual_nearest_components_kernel(np.zeros((3, 3)), 0.5, 5.0, group, group.copy())
     best_of_clusters_kernel(group, 1, xy, index.copy())
     dense_labels_kernel(group, 1, group.copy())

@@ -49,15 +49,14 @@ def cluster_estimates(position: np.ndarray, lens_type: np.ndarray, xy_tolerance:
     n = position.shape[0]
     if n == 0 or xy_tolerance <= 0 or z_tolerance <= 0:
         return Clusters(np.arange(n), n)
+    if compiled:
+        label = np.empty(n, np.int64)
+        n_clusters = mutual_nearest_components_kernel(np.ascontiguousarray(position, dtype=np.float64),
+                                                      float(xy_tolerance), float(z_tolerance),
+                                                      np.ascontiguousarray(lens_type, dtype=np.int64), label)
+        return Clusters(label, int(n_clusters))
     scaled = position / np.array([xy_tolerance, xy_tolerance, z_tolerance])
     finite = np.all(np.isfinite(scaled), axis=1)
-    if compiled:
-        types, code = np.unique(lens_type, return_inverse=True)
-        label = np.empty(n, np.int64)
-        n_clusters = mutual_nearest_components_kernel(
-            np.ascontiguousarray(scaled[:, 0]), np.ascontiguousarray(scaled[:, 1]), np.ascontiguousarray(scaled[:, 2]),
-            np.ascontiguousarray(code, dtype=np.int64), int(types.size), finite, label)
-        return Clusters(label, int(n_clusters))
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
