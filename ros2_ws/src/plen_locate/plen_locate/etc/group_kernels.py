@@ -198,6 +198,8 @@ def predicted_views_kernel(px, py, v, lens_type, origin_x, origin_y, inverse_bas
     a = basis[0, 0] * basis[0, 0] + basis[1, 0] * basis[1, 0]
     b = basis[0, 0] * basis[0, 1] + basis[1, 0] * basis[1, 1]
     c = basis[0, 1] * basis[0, 1] + basis[1, 1] * basis[1, 1]
+    inverse_a = 1.0 / a
+    b_over_a = b / a
     for g in range(px.size):
         expected[g] = 0
         lx = px[g] - origin_x
@@ -209,13 +211,14 @@ def predicted_views_kernel(px, py, v, lens_type, origin_x, origin_y, inverse_bas
         residue = (lens_type[g] - (ci + 2 * cj)) % 3
         wide = (reach + 1.0) * (reach + 1.0)
         for dj in range(-half, half + 1):
-            centre = -b * dj / a
-            room = centre * centre - (c * dj * dj - wide) / a
+            centre = -b_over_a * dj
+            room = centre * centre - (c * dj * dj - wide) * inverse_a
             if room < 0:
                 continue
             room = math.sqrt(room)
-            low = max(-half, int(math.floor(centre - room)) - 1)
-            high = min(half, int(math.ceil(centre + room)) + 1)
+            # the margins cover the rounding: the exact tests below decide
+            low = max(-half, int(centre - room) - 2)
+            high = min(half, int(centre + room) + 2)
             low += (residue - 2 * dj - low) % 3
             for di in range(low, high + 1, 3):
                 vx = basis[0, 0] * di + basis[0, 1] * dj
