@@ -241,13 +241,28 @@ def test_frame_kernel_equals_opencv_bandpass_and_peaks_for_any_window(half_width
     no_windows = np.zeros((0, 2, 1)), np.zeros(0)
     kept = np.empty_like(corrected)
     n = frame_kernel(raw, gain, 3.0, half_width_px, 0.01, 0.02, peak_half_width_px, edge_px, filtered, kept, peaks,
-                     np.full(raw.shape, -1, np.int32), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1),
+                     np.zeros(raw.shape[0], np.int64), np.full(raw.shape[0], -1, np.int64),
+                     np.arange(raw.shape[0] + 1, dtype=np.int64), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1),
                      *no_windows, 1, False, 0.0, 0.0, np.empty(4096, np.int64), np.empty(4096, bool),
                      np.empty((5, 0, 4096)), np.empty((0, 4096), bool))
     np.testing.assert_allclose(kept, corrected, atol=1e-6)
     np.testing.assert_allclose(filtered, expected_filtered, atol=2e-6)
     assert n == len(expected_peaks) > 20
     np.testing.assert_array_equal(peaks[:n], expected_peaks)
+
+
+def test_lens_row_runs_describe_the_lens_map_and_give_each_peak_its_lens(setup, rendered):
+    from plen_locate.etc.frame_pass import LensRowRuns
+
+    white, image, _ = rendered
+    locator = EtcLocator(setup.calibration, white, EtcConfig())
+    runs = locator.frame_pass.lens_runs
+    np.testing.assert_array_equal(runs.to_map(locator.width_px), locator.pixel_lens)
+    assert runs.lens.size > 2 * locator.graph.n_lenses  # a run per disc and gap, not a run per row
+    found = locator.frame_pass(image)
+    np.testing.assert_array_equal(found.lens, locator.pixel_lens[found.peaks_xy[:, 1], found.peaks_xy[:, 0]])
+    tiny = np.array([[-1, -1, 3, 3], [5, -1, -1, 7]])
+    np.testing.assert_array_equal(LensRowRuns.of(tiny).to_map(4), tiny)
 
 
 def test_shared_gather_windows_equal_separate_windows():

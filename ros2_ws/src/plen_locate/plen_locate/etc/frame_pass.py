@@ -15,6 +15,38 @@ from plen_locate.etc.kernels import frame_kernel, warm_up
 
 
 @dataclass(frozen=True)
+class LensRowRuns:
+    """A lens map ((H, W), lens of each pixel, -1 for none) as runs of equal values along each row.
+
+    Run i covers columns ``start_px[i]`` up to the next run's start (or the row's end) of its
+    row, with value ``lens[i]``; row y's runs are ``row_first_run[y] .. row_first_run[y + 1] - 1``.
+    `kernels.frame_kernel` walks a row's runs alongside its peaks, reading them in order.
+    """
+
+    start_px: np.ndarray
+    lens: np.ndarray
+    row_first_run: np.ndarray
+
+    @classmethod
+    def of(cls, pixel_lens: np.ndarray) -> "LensRowRuns":
+        """The runs of ``pixel_lens`` (H, W)."""
+        pixel_lens = np.asarray(pixel_lens)
+        height = pixel_lens.shape[0]
+        change = np.ones(pixel_lens.shape, dtype=bool)
+        change[:, 1:] = pixel_lens[:, 1:] != pixel_lens[:, :-1]
+        rows, cols = np.nonzero(change)
+        row_first_run = np.zeros(height + 1, dtype=np.int64)
+        np.cumsum(np.bincount(rows, minlength=height), out=row_first_run[1:])
+        return cls(cols.astype(np.int64), pixel_lens[rows, cols].astype(np.int64), row_first_run)
+
+    def to_map(self, width_px: int) -> np.ndarray:
+        """The (H, W) map the runs describe."""
+        end = np.append(self.start_px[1:], width_px)
+        end[self.row_first_run[1:] - 1] = width_px  # each row's last run reaches its end
+        return np.repeat(self.lens, end - self.start_px).reshape(-1, width_px)
+
+
+@dataclass(frozen=True)
 class FramePeaks:
     """The peaks of one frame and their centroids; views into `FramePass` buffers.
 
@@ -88,7 +120,7 @@ class FramePass:
             raise ValueError(f"FramePass: pixel_lens is {pixel_lens.shape}, the white image {self.shape}")
         if edge_px <= windows.reach_px:
             raise ValueError(f"FramePass: edge_px {edge_px} must exceed the windows' reach {windows.reach_px} px")
-        self.pixel_lens = np.ascontiguousarray(pixel_lens)
+        self.lens_runs = LensRowRuns.of(pixel_lens)
         self.centres_x = np.ascontiguousarray(centres_px[:, 0], dtype=np.float64)
         self.centres_y = np.ascontiguousarray(centres_px[:, 1], dtype=np.float64)
         self.windows = windows
@@ -148,7 +180,8 @@ class FramePass:
             n = frame_kernel(np.ascontiguousarray(frame), correction.gain, correction.dark_level,
                              self.background_half_width_px, self.noise_threshold, self.peak_threshold,
                              self.peak_half_width_px, self.edge_px, filtered_out, self.corrected, self._peaks,
-                             self.pixel_lens, self.centres_x, self.centres_y, windows.dx, windows.dy, windows.table,
+                             self.lens_runs.start_px, self.lens_runs.lens, self.lens_runs.row_first_run,
+                             self.centres_x, self.centres_y, windows.dx, windows.dy, windows.table,
                              windows.radius_px, windows.refine_iterations, self.aperture_radius_px > 0,
                              self.aperture_radius_px, self.crowded_tolerance_px, self._lens, self._crowded,
                              self._centroids, self._cut)

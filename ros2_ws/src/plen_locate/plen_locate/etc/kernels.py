@@ -280,15 +280,25 @@ def _bandpass_row(corrected, vertical, p2, p4, p8, p16, size, w, scale, noise, t
     run16 = p16[o16:o16 + inner]
     centre = corrected[w:w + inner]
     result = target[w:w + inner]
-    for x in range(inner):
-        total = m1 * run1[x] + m2 * run2[x] + m4 * run4[x] + m8 * run8[x] + m16 * run16[x]
-        value = centre[x] - total * scale
-        result[x] = value if value > noise else zero
+    # the runs of 8 and 16 only where the size needs them (the default 7 px box does not)
+    if size < 8:
+        for x in range(inner):
+            value = centre[x] - (m1 * run1[x] + m2 * run2[x] + m4 * run4[x]) * scale
+            result[x] = value if value > noise else zero
+    elif size < 16:
+        for x in range(inner):
+            value = centre[x] - (m1 * run1[x] + m2 * run2[x] + m4 * run4[x] + m8 * run8[x]) * scale
+            result[x] = value if value > noise else zero
+    else:
+        for x in range(inner):
+            value = centre[x] - (m1 * run1[x] + m2 * run2[x] + m4 * run4[x] + m8 * run8[x] + m16 * run16[x]) * scale
+            result[x] = value if value > noise else zero
 
 
 @njit(cache=True, nogil=True, fastmath=True)
 def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_threshold, peak_half_width_px, edge_px,
-                 filtered_out, corrected_out, peaks, pixel_lens, centres_x, centres_y, dx, dy, windows, radius_px,
+                 filtered_out, corrected_out, peaks, run_start_px, run_lens, row_first_run, centres_x, centres_y, dx,
+                 dy, windows, radius_px,
                  refine_iterations, use_aperture, aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded,
                  out_values, out_cut):
     """White correction, eq. (13) band-pass and peak detection in one pass over the frame.
@@ -316,7 +326,8 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     Centroids (`centroid_kernel`, same window arguments) of each peak are taken as soon as the
     rows its window covers are done, while they are still in the CPU cache (gathering them
     from the finished frame later missed the cache for most peaks): ``out_lens[k]`` is the lens
-    owning the peak pixel in ``pixel_lens`` (-1: none, no centroid), ``out_values`` (5, W,
+    owning the peak pixel (-1: none, no centroid) in the lens map given as runs of equal values
+    along each row (`frame_pass.LensRowRuns`: ``run_start_px``, ``run_lens``, ``row_first_run``), ``out_values`` (5, W,
     capacity) and ``out_cut`` (W, capacity) are like `centroid_kernel`'s, with ``rel`` = peak
     pixel minus that lens's centre (``centres_x/centres_y``). ``windows`` with no rows: peaks only. With two windows and
     ``crowded_tolerance_px`` > 0, a peak whose second (smaller) window's centroid lies farther
@@ -360,19 +371,29 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     centroided = 0 if windows.shape[0] > 0 else capacity
     for y in range(-w, height):
         ahead = y + w
+        # column sums of row y: those of row y - 1 plus the row corrected now (row y + w) minus
+        # row y - w - 1, in the loop that corrects it; summed afresh where that is not possible
+        sliding = not (y - w - 1 < 0 or y + w >= height or y % 64 == 0)
         if ahead < height:
             c = corrected[ahead % ring]
             source = raw[ahead]
             g = gain[ahead]
-            for x in range(width):
-                c[x] = (np.float32(source[x]) - dark) * g[x]
+            if sliding:
+                old = corrected[(y - w - 1) % ring]
+                for x in range(width):
+                    value = (np.float32(source[x]) - dark) * g[x]
+                    c[x] = value
+                    vertical[x] += value - old[x]
+            else:
+                for x in range(width):
+                    c[x] = (np.float32(source[x]) - dark) * g[x]
             if keep_corrected:
                 kept_row = corrected_out[ahead]
                 for x in range(width):
                     kept_row[x] = c[x]
         if y < 0:
             continue
-        if y - w - 1 < 0 or y + w >= height or y % 64 == 0:
+        if not sliding:
             first = corrected[_reflect(y - w, height) % ring]
             for x in range(width):
                 vertical[x] = first[x]
@@ -380,11 +401,6 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
                 other = corrected[_reflect(y + i, height) % ring]
                 for x in range(width):
                     vertical[x] += other[x]
-        else:
-            new = corrected[(y + w) % ring]
-            old = corrected[(y - w - 1) % ring]
-            for x in range(width):
-                vertical[x] += new[x] - old[x]
         _doubling_sums(vertical, p2, p4, p8, p16, size)
         c = corrected[y % ring]
         slot = y % ring_rows
@@ -404,7 +420,7 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
         yp = y - h
         if e <= yp < height - e:
             n_peaks = _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, flags,
-                                 flag_words, peaks, pixel_lens, out_lens, n_peaks)
+                                 flag_words, peaks, run_start_px, run_lens, row_first_run, out_lens, n_peaks)
         # rows up to y are final (all of them after the last): the peaks whose window they cover
         done_row = y if y < height - 1 else height + reach
         while centroided < min(n_peaks, capacity) and peaks[centroided, 1] + reach <= done_row:
@@ -418,14 +434,14 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
 
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, flags, flag_words, peaks,
-               pixel_lens, out_lens, n_peaks):
+               run_start_px, run_lens, row_first_run, out_lens, n_peaks):
     """`frame_kernel`'s peaks of row ``yp`` (rows ``yp - h .. yp + h`` of the ring ``band`` done): new count.
 
     A peak is above ``threshold`` and at least every pixel of its (2h+1)^2 neighbourhood: the
     maximum over the rows first (per column), then over the columns, all without branches;
-    only the few flagged pixels are visited one by one. Each peak's lens (``pixel_lens``) goes
-    to ``out_lens`` now, rows before its centroid needs it: the read (a cache miss in the
-    16 MB map, most of the time) then overlaps other work instead of stalling the centroid.
+    only the few flagged pixels are visited one by one. Each peak's lens goes to ``out_lens``,
+    from the row's runs of the lens map walked left to right with the peaks (sequential reads;
+    looking it up in a 16 MB (H, W) map missed the cache for most peaks, ~12 % of the pass).
     """
     span = width - 2 * e
     capacity = peaks.shape[0]
@@ -452,6 +468,8 @@ def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_m
     centre = band[yp % ring_rows][e:e + span]
     for x in range(span):
         flags[x] = (centre[x] > threshold) & (centre[x] >= around_max[x])
+    run = row_first_run[yp]
+    last_run = row_first_run[yp + 1] - 1
     for word in range(flag_words.size):
         if flag_words[word] == 0:
             continue
@@ -460,7 +478,9 @@ def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_m
                 if n_peaks < capacity:
                     peaks[n_peaks, 0] = x + e
                     peaks[n_peaks, 1] = yp
-                    out_lens[n_peaks] = pixel_lens[yp, x + e]
+                    while run < last_run and run_start_px[run + 1] <= x + e:
+                        run += 1
+                    out_lens[n_peaks] = run_lens[run]
                 n_peaks += 1
     return n_peaks
 
@@ -544,7 +564,8 @@ def warm_up() -> None:
         raw = np.zeros((16, 16), dtype)
         plane = np.zeros((16, 16), np.float32)
         frame_kernel(raw, plane, 0.0, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), plane, np.empty((4, 2), np.int64),
-                     np.zeros((16, 16), np.int32), one_f, one_f, dx, dx, np.ones((1, 2, 2)), np.ones(1), 1, True,
+                     np.zeros(16, np.int64), np.full(16, -1, np.int64), np.arange(17, dtype=np.int64), one_f, one_f, dx,
+                     dx, np.ones((1, 2, 2)), np.ones(1), 1, True,
                      5.0, 0.2, np.empty(4, np.int64), np.empty(4, np.bool_), np.empty((5, 1, 4)),
                      np.empty((1, 4), np.bool_))
     flags = np.zeros(1, np.bool_)
