@@ -9,7 +9,7 @@ from scipy.special import erf
 
 from plen_locate.etc import STAGES, BorderMode, EtcConfig, EtcLocator, ParticleImages
 from plen_locate.etc.config import config_from_mapping
-from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, bandpass, find_peaks
+from plen_locate.etc.detection import GAIN_CODE_MAX, CentroidWindow, WhiteCorrection, bandpass, find_peaks
 from plen_locate.etc.grouping import epipolar_links, etc_groups
 from plen_locate.etc.lenses import LensGraph
 from plen_locate.etc.triangulation import triangulate
@@ -82,7 +82,8 @@ def test_white_correction_removes_dark_level_and_vignetting():
     frame = 10.0 + 0.5 * (white - 10.0)  # half the white signal everywhere, same dark level
     corrected = correction(frame.astype(np.float32))
     inside = corrected[2:6, 2:6]
-    assert np.allclose(inside, inside[0, 0], rtol=1e-5)
+    # to the rounding of the gain's 16-bit codes (half a step: 1 part in 65535 of the largest gain)
+    assert np.allclose(inside, inside[0, 0], rtol=2.0 / GAIN_CODE_MAX)
     assert corrected[0, 0] == 0.0  # gaps between micro-images are masked
 
 
@@ -240,7 +241,7 @@ def test_frame_kernel_equals_opencv_bandpass_and_peaks_for_any_window(half_width
     peaks = np.empty((4096, 2), np.int64)
     no_windows = np.zeros((0, 2, 1)), np.zeros(0)
     kept = np.empty_like(corrected)
-    n = frame_kernel(raw, gain, 3.0, half_width_px, 0.01, 0.02, peak_half_width_px, edge_px, filtered, kept, peaks,
+    n = frame_kernel(raw, gain, 1.0, 3.0, half_width_px, 0.01, 0.02, peak_half_width_px, edge_px, filtered, kept, peaks,
                      np.zeros(raw.shape[0], np.int64), np.full(raw.shape[0], -1, np.int64),
                      np.arange(raw.shape[0] + 1, dtype=np.int64), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1),
                      *no_windows, 1, False, 0.0, 0.0, np.empty(4096, np.int64), np.empty(4096, bool),

@@ -45,6 +45,11 @@ def full_scale_of(dtype: np.dtype, bit_depth: int | None = None) -> float:
     return 1.0
 
 
+#: the gain is stored as 16-bit codes times one step (`WhiteCorrection.gain_code`): the frame
+#: pass reads half the bytes per pixel (its white correction was bound by reading the gain);
+#: the codes' rounding changes a gain by at most 1 part in 1e4 of the largest
+GAIN_CODE_MAX = 65535
+
 #: percentile of the white image below which its pixels lie between micro-images (dark)
 WHITE_DARK_PERCENTILE = 1.0
 #: the dark level is the mean of the white image's pixels up to this fraction of its bright level
@@ -86,6 +91,15 @@ class WhiteCorrection:
         Dark level in the frame's pixel values; by default the mean of the white image's
         darkest pixels (its gaps between micro-images, `WHITE_DARK_BAND`), which assumes frame
         and white image share the sensor's black level (same gain and black-level settings).
+
+    Attributes
+    ----------
+    gain : (H, W) float32
+        ``gain_code * gain_step``, exactly (float32 product): the gain used.
+    gain_code : (H, W) uint16, gain_step : float32
+        The gain as 16-bit codes (`GAIN_CODE_MAX` for the largest) and their step.
+    offset : (H, W) float32
+        ``gain * dark_level``.
     """
 
     def __init__(self, white: np.ndarray, white_floor: float, full_scale: float,
@@ -106,20 +120,27 @@ class WhiteCorrection:
             valid &= usable_mask
         gain = np.zeros(white.shape, dtype=np.float64)
         gain[valid] = 1.0 / (normalised[valid] * full_scale)
-        self.gain = gain.astype(np.float32)
-        self.offset = (gain * dark).astype(np.float32)
+        largest = float(gain.max())
+        step = largest / GAIN_CODE_MAX if largest > 0 else 1.0
+        self.gain_code = np.rint(gain / step).astype(np.uint16)
         self.dark_level = dark
         self.white_reference = reference
         self.shape = white.shape
+        self._set_step(np.float32(step))
+
+    def _set_step(self, step: np.float32) -> None:
+        self.gain_step = np.float32(step)
+        self.gain = self.gain_code.astype(np.float32) * self.gain_step
+        self.offset = (self.gain.astype(np.float64) * self.dark_level).astype(np.float32)
 
     def scaled(self, factor: float) -> "WhiteCorrection":
         """The same correction with gain and offset divided by ``factor`` (another full scale)."""
         other = object.__new__(WhiteCorrection)
-        other.gain = (self.gain / np.float32(factor)).astype(np.float32)
-        other.offset = (self.offset / np.float32(factor)).astype(np.float32)
+        other.gain_code = self.gain_code
         other.dark_level = self.dark_level
         other.white_reference = self.white_reference
         other.shape = self.shape
+        other._set_step(np.float32(self.gain_step / np.float32(factor)))
         return other
 
     def __call__(self, raw: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:

@@ -177,7 +177,8 @@ class FramePass:
         windows = self.windows
         while True:
             x, y, mass, size, kept = self._centroids
-            n = frame_kernel(np.ascontiguousarray(frame), correction.gain, correction.dark_level,
+            n = frame_kernel(np.ascontiguousarray(frame), correction.gain_code, float(correction.gain_step),
+                             correction.dark_level,
                              self.background_half_width_px, self.noise_threshold, self.peak_threshold,
                              self.peak_half_width_px, self.edge_px, filtered_out, self.corrected, self._peaks,
                              self.lens_runs.start_px, self.lens_runs.lens, self.lens_runs.row_first_run,

@@ -296,14 +296,15 @@ def _bandpass_row(corrected, vertical, p2, p4, p8, p16, size, w, scale, noise, t
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_threshold, peak_half_width_px, edge_px,
+def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshold, peak_threshold, peak_half_width_px, edge_px,
                  filtered_out, corrected_out, peaks, run_start_px, run_lens, row_first_run, centres_x, centres_y, dx,
                  dy, windows, radius_px,
                  refine_iterations, use_aperture, aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded,
                  out_values, out_cut):
     """White correction, eq. (13) band-pass and peak detection in one pass over the frame.
 
-    ``corrected = (raw - dark_level) * gain`` (`detection.WhiteCorrection`), ``filtered =
+    ``corrected = (raw - dark_level) * (gain * gain_step)`` (`detection.WhiteCorrection`: its
+    16-bit ``gain_code``; a float32 gain with step 1 works too), ``filtered =
     corrected - boxcar mean`` over (2w+1)^2 px (reflected at the border like OpenCV's
     BORDER_REFLECT), zeroed where not above ``noise_threshold`` (`detection.bandpass`); peaks:
     pixels of ``filtered`` above ``peak_threshold`` equal to the maximum of their (2h+1)^2
@@ -342,6 +343,7 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
     noise = np.float32(noise_threshold)
     zero = np.float32(0.0)
     dark = np.float32(dark_level)
+    step_of_gain = np.float32(gain_step)
     keep_corrected = corrected_out.shape[0] > 0
     corrected = np.zeros((ring, width + ROW_PADDING), np.float32)
     vertical = np.zeros(width, np.float32)
@@ -381,12 +383,12 @@ def frame_kernel(raw, gain, dark_level, half_width_px, noise_threshold, peak_thr
             if sliding:
                 old = corrected[(y - w - 1) % ring]
                 for x in range(width):
-                    value = (np.float32(source[x]) - dark) * g[x]
+                    value = (np.float32(source[x]) - dark) * (np.float32(g[x]) * step_of_gain)
                     c[x] = value
                     vertical[x] += value - old[x]
             else:
                 for x in range(width):
-                    c[x] = (np.float32(source[x]) - dark) * g[x]
+                    c[x] = (np.float32(source[x]) - dark) * (np.float32(g[x]) * step_of_gain)
             if keep_corrected:
                 kept_row = corrected_out[ahead]
                 for x in range(width):
@@ -563,9 +565,9 @@ def warm_up() -> None:
     for dtype in (np.uint8, np.uint16, np.float32):
         raw = np.zeros((16, 16), dtype)
         plane = np.zeros((16, 16), np.float32)
-        frame_kernel(raw, plane, 0.0, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), plane, np.empty((4, 2), np.int64),
-                     np.zeros(16, np.int64), np.full(16, -1, np.int64), np.arange(17, dtype=np.int64), one_f, one_f, dx,
-                     dx, np.ones((1, 2, 2)), np.ones(1), 1, True,
+        frame_kernel(raw, np.zeros((16, 16), np.uint16), 1.0, 0.0, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), plane,
+                     np.empty((4, 2), np.int64), np.zeros(16, np.int64), np.full(16, -1, np.int64),
+                     np.arange(17, dtype=np.int64), one_f, one_f, dx, dx, np.ones((1, 2, 2)), np.ones(1), 1, True,
                      5.0, 0.2, np.empty(4, np.int64), np.empty(4, np.bool_), np.empty((5, 1, 4)),
                      np.empty((1, 4), np.bool_))
     flags = np.zeros(1, np.bool_)
