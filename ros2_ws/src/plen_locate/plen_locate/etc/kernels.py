@@ -62,8 +62,8 @@ def _centroid_setup(dx, dy, windows, width):
 CENTROID_VALUES = ("x_px", "y_px", "mass", "size_px", "kept_fraction")
 
 
-# The per-peak functions are not inlined, take every array as an argument of its own (no views,
-# tuples or helper calls with array arguments inside) and are compiled without numba's
+# The per-peak function is not inlined, takes every array as an argument of its own (no views,
+# tuples or helper calls with array arguments inside) and is compiled without numba's
 # reference counting (``_nrt=False``, numba's own switch for functions that allocate nothing):
 # with it, every array argument cost two atomic operations per peak, about 15 % of the frame
 # pass (perf), more than the centroid arithmetic itself.
@@ -73,14 +73,18 @@ CENTROID_VALUES = ("x_px", "y_px", "mass", "size_px", "kept_fraction")
 # fastmath: lets the per-pixel min/max/sqrt loops vectorise (all values are finite).
 @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
 def _peak_centroids(flat, base, k, x0, y0, rel_x, rel_y, step, r2, counts, dx, dy, windows, values, weights, coverage,
-                    radius_px, refine_iterations, use_aperture, aperture_radius_px, out_values, out_cut):
+                    radius_px, refine_iterations, use_aperture, aperture_radius_px, crowded_tolerance_px, out_values,
+                    out_cut, out_crowded):
     """Column ``k`` of the `centroid_kernel` outputs: the centroids of the peak at pixel (x0, y0).
 
     ``base``: the flat index of that pixel in ``flat`` (``step`` holds the window's flat steps
     from it). ``dx, dy``, ``r2``, ``windows`` and the scratch arrays ``values, weights,
     coverage`` are float32 (`_centroid_setup`). Per window w (row of ``windows``: hard weights,
     own-offset mask) only the first ``counts[w]`` offsets are visited: they hold the window's
-    own (the offsets are sorted by radius, see `own_counts`).
+    own (the offsets are sorted by radius, see `own_counts`). With two windows and
+    ``crowded_tolerance_px`` > 0, a peak whose second (smaller) window's centroid lies farther
+    than that from the first's is crowded (``out_crowded[k]``, else not written): a
+    neighbouring image pulls the large window, so window 0 then holds the small one's results.
     """
     p = dx.size
     zero = np.float32(0.0)
@@ -166,6 +170,15 @@ def _peak_centroids(flat, base, k, x0, y0, rel_x, rel_y, step, r2, counts, dx, d
         out_values[3, w, k] = np.sqrt(spread) if spread > zero else zero
         out_values[4, w, k] = kept
         out_cut[w, k] = use_aperture and distance + radius > aperture
+    if windows.shape[0] > 1 and crowded_tolerance_px > 0:
+        ex = out_values[0, 1, k] - out_values[0, 0, k]
+        ey = out_values[1, 1, k] - out_values[1, 0, k]
+        crowded = ex * ex + ey * ey > crowded_tolerance_px * crowded_tolerance_px
+        out_crowded[k] = crowded
+        if crowded:
+            for field in range(out_values.shape[0]):
+                out_values[field, 0, k] = out_values[field, 1, k]
+            out_cut[0, k] = out_cut[1, k]
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -182,10 +195,11 @@ def centroid_kernel(flat, width, peaks_x, peaks_y, rel_x, rel_y, dx, dy, windows
     (centroid x, y px, mass, RMS size px, kept fraction), ``out_cut`` (W, K) the cut flag.
     """
     step, r2, _, counts, dx, dy, windows, values, weights, coverage = _centroid_setup(dx, dy, windows, width)
+    no_choice = np.zeros(0, np.bool_)
     for k in range(peaks_x.size):
         _peak_centroids(flat, peaks_y[k] * width + peaks_x[k], k, peaks_x[k], peaks_y[k], rel_x[k], rel_y[k], step,
                         r2, counts, dx, dy, windows, values, weights, coverage, radius_px, refine_iterations,
-                        use_aperture, aperture_radius_px, out_values, out_cut)
+                        use_aperture, aperture_radius_px, 0.0, out_values, out_cut, no_choice)
 
 
 @njit(cache=True, inline="always")
@@ -426,11 +440,19 @@ def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshol
         # rows up to y are final (all of them after the last): the peaks whose window they cover
         done_row = y if y < height - 1 else height + reach
         while centroided < min(n_peaks, capacity) and peaks[centroided, 1] + reach <= done_row:
-            _centroid_of_peak(flat, row_stride, ring_rows, reach, centroided, peaks, centres_x, centres_y,
-                              step, r2, counts, dx, dy, windows, values, weights, coverage, radius_px,
-                              refine_iterations, use_aperture, aperture_radius_px, crowded_tolerance_px, out_lens,
-                              out_crowded, out_values, out_cut)
+            k = centroided
             centroided += 1
+            lens = out_lens[k]  # (`_row_peaks` looked it up)
+            out_crowded[k] = False
+            if lens < 0:
+                continue
+            x0 = peaks[k, 0]
+            y0 = peaks[k, 1]
+            # the window's top row is at slot (y0 - reach) % ring_rows, its other rows follow it
+            base = ((y0 - reach) % ring_rows + reach) * row_stride + x0
+            _peak_centroids(flat, base, k, x0, y0, x0 - centres_x[lens], y0 - centres_y[lens], step, r2, counts, dx,
+                            dy, windows, values, weights, coverage, radius_px, refine_iterations, use_aperture,
+                            aperture_radius_px, crowded_tolerance_px, out_values, out_cut, out_crowded)
     return n_peaks
 
 
@@ -485,35 +507,6 @@ def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_m
                     out_lens[n_peaks] = run_lens[run]
                 n_peaks += 1
     return n_peaks
-
-
-@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-def _centroid_of_peak(flat, row_stride, ring_rows, reach, k, peaks, centres_x, centres_y, step, r2, counts,
-                      dx, dy, windows, values, weights, coverage, radius_px, refine_iterations, use_aperture,
-                      aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded, out_values, out_cut):
-    """`frame_kernel`'s centroids of peak ``k`` (in the lens that owns its pixel, if any).
-
-    ``flat``: the ring of filtered rows, raveled; the window's top row is at slot
-    ``(y0 - reach) % ring_rows`` and its other rows follow it (see `band_ring_rows`).
-    Not inlined, for the reason given at `_peak_centroids`.
-    """
-    x0 = peaks[k, 0]
-    y0 = peaks[k, 1]
-    lens = out_lens[k]  # (`_row_peaks` looked it up)
-    out_crowded[k] = False
-    if lens < 0:
-        return
-    base = ((y0 - reach) % ring_rows + reach) * row_stride + x0
-    _peak_centroids(flat, base, k, x0, y0, x0 - centres_x[lens], y0 - centres_y[lens], step, r2, counts, dx, dy,
-                    windows, values, weights, coverage, radius_px, refine_iterations, use_aperture, aperture_radius_px,
-                    out_values, out_cut)
-    if windows.shape[0] > 1 and crowded_tolerance_px > 0 \
-            and math.hypot(out_values[0, 1, k] - out_values[0, 0, k],
-                           out_values[1, 1, k] - out_values[1, 0, k]) > crowded_tolerance_px:
-        out_crowded[k] = True
-        for field in range(out_values.shape[0]):
-            out_values[field, 0, k] = out_values[field, 1, k]
-        out_cut[0, k] = out_cut[1, k]
 
 
 @njit(cache=True, nogil=True)
