@@ -530,7 +530,9 @@ def usable_images_kernel(lens, x, y, mass, kept, cut, crowded, centres_x, centre
             continue
         on_table += 1
         n_crowded += crowded[k]
-        distance = math.hypot(x[k] - centres_x[lens_k], y[k] - centres_y[lens_k])
+        ex = x[k] - centres_x[lens_k]
+        ey = y[k] - centres_y[lens_k]
+        distance = math.sqrt(ex * ex + ey * ey)  # (libm's hypot: a call per peak)
         if not (distance <= usable_radius_px and mass[k] > 0):
             continue
         if min_kept_fraction > 0 and not kept[k] >= min_kept_fraction:
