@@ -841,8 +841,8 @@ def warm_up() -> None:
     out = [np.zeros(1) for _ in range(5)]
     index = np.zeros(1, np.int64)
     triangulate_kernel(group, 1, xy, xy, xy, xy, np.ones(3), *out, index.copy())
-    solve_groups_kernel(group, group, 1, np.zeros((3, 2)), xy, group, np.zeros(3, np.bool_), xy, xy, group, 3, True, 0.1, 3,
-                        0.1, 0.3, 3, 2.0, 12.0, index, index, 0.3, np.zeros((1, 2)), one_f.copy(), index.copy(),
+    solve_groups_kernel(group, group, 1, np.zeros((3, 2)), xy, group, np.zeros(3, np.bool_), xy, xy, group, 3, True,
+                        0.1, 3, 0.1, 0.3, 3, 2.0, 12.0, index, index, 0.3, np.zeros((1, 2)), one_f.copy(), index.copy(),
                         index.copy(), one_f.copy(), one_f.copy(), index.copy(), index.copy(), index.copy())
     eye = np.eye(2)
     lookup = np.zeros((3, 3), np.int64)
@@ -854,9 +854,9 @@ def warm_up() -> None:
                          np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64))
     group_members_kernel(index, one_f, np.ones(1, np.int64), 0.0, 0.1, 3, index.copy(), index.copy(), one_f.copy())
     lens_runs_kernel(index, 1, index.copy(), index.copy(), index.copy())
-    epipolar_kernel(np.zeros((1, 2)), index, one_f, one_f, index, index, np.ones(1, np.int64), np.full((1, 6), -1, np.int64),
-                    np.ones(3), np.ones(3), 0.5, 2.0, 12.0, np.full((1, 6), -1, np.int64),
-                    np.zeros((1, 6)), np.zeros((1, 6)))
+    epipolar_kernel(np.zeros((1, 2)), index, one_f, one_f, index, index, np.ones(1, np.int64),
+                    np.full((1, 6), -1, np.int64), np.ones(3), np.ones(3), 0.5, 2.0, 12.0,
+                    np.full((1, 6), -1, np.int64), np.zeros((1, 6)), np.zeros((1, 6)))
     distinct_points_kernel(xy, xy, xy, group, group, group.copy())
     mutual_nearest_components_kernel(np.zeros((3, 3)), 0.5, 5.0, group, group.copy())
     best_of_clusters_kernel(group, 1, xy, index.copy())

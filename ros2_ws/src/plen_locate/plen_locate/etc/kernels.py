@@ -310,11 +310,10 @@ def _bandpass_row(corrected, vertical, p2, p4, p8, p16, size, w, scale, noise, t
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshold, peak_threshold, peak_half_width_px, edge_px,
-                 filtered_out, corrected_out, peaks, run_start_px, run_lens, row_first_run, centres_x, centres_y, dx,
-                 dy, windows, radius_px,
-                 refine_iterations, use_aperture, aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded,
-                 out_values, out_cut):
+def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshold, peak_threshold,
+                 peak_half_width_px, edge_px, filtered_out, corrected_out, peaks, run_start_px, run_lens,
+                 row_first_run, centres_x, centres_y, dx, dy, windows, radius_px, refine_iterations, use_aperture,
+                 aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded, out_values, out_cut):
     """White correction, eq. (13) band-pass and peak detection in one pass over the frame.
 
     ``corrected = (raw - dark_level) * (gain * gain_step)`` (`detection.WhiteCorrection`: its
@@ -342,12 +341,10 @@ def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshol
     rows its window covers are done, while they are still in the CPU cache (gathering them
     from the finished frame later missed the cache for most peaks): ``out_lens[k]`` is the lens
     owning the peak pixel (-1: none, no centroid) in the lens map given as runs of equal values
-    along each row (`frame_pass.LensRowRuns`: ``run_start_px``, ``run_lens``, ``row_first_run``), ``out_values`` (5, W,
-    capacity) and ``out_cut`` (W, capacity) are like `centroid_kernel`'s, with ``rel`` = peak
-    pixel minus that lens's centre (``centres_x/centres_y``). ``windows`` with no rows: peaks only. With two windows and
-    ``crowded_tolerance_px`` > 0, a peak whose second (smaller) window's centroid lies farther
-    than that from the first's is crowded (``out_crowded``): a neighbouring image pulls the large
-    window, so window 0 of the outputs then holds the small window's results too.
+    along each row (`frame_pass.LensRowRuns`: ``run_start_px``, ``run_lens``, ``row_first_run``);
+    ``out_values`` (5, W, capacity), ``out_cut`` (W, capacity) and ``out_crowded`` are as in
+    `_peak_centroids`, with ``rel`` = peak pixel minus that lens's centre (``centres_x``,
+    ``centres_y``). ``windows`` with no rows: peaks only.
     """
     height, width = raw.shape
     w = half_width_px

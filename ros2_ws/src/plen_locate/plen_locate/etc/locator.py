@@ -243,8 +243,9 @@ class EtcLocator:
         found = no_counts if completion is None else np.ascontiguousarray(completion.found, dtype=np.int64)
         weigh_cut = cfg.border_mode in (BorderMode.EXCLUDE, BorderMode.WEIGHT)
         cut_weight = 0.0 if cfg.border_mode is BorderMode.EXCLUDE else float(cfg.border_weight)
-        n = solve_groups_kernel(np.ascontiguousarray(member, dtype=np.int64), np.ascontiguousarray(group, dtype=np.int64),
-                                n_groups, np.ascontiguousarray(images.xy_px, dtype=np.float64),
+        n = solve_groups_kernel(np.ascontiguousarray(member, dtype=np.int64),
+                                np.ascontiguousarray(group, dtype=np.int64), n_groups,
+                                np.ascontiguousarray(images.xy_px, dtype=np.float64),
                                 np.ascontiguousarray(images.mass, dtype=np.float64),
                                 np.ascontiguousarray(images.lens, dtype=np.int64), np.ascontiguousarray(images.cut),
                                 self.graph.centres_x, self.graph.centres_y, self.graph.types, self.graph.n_lenses,
