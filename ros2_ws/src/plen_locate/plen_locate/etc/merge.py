@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from plen_locate.etc.config import BestEstimate
 from plen_locate.etc.group_kernels import best_of_clusters_kernel, mutual_nearest_components_kernel
 
