@@ -31,6 +31,14 @@ def test_lens_runs_equal_the_stable_argsort():
     compiled, reference = lens_runs(lens, 320), LensRuns.of(lens, 320)
     for field in ("order", "start", "count"):
         np.testing.assert_array_equal(getattr(compiled, field), getattr(reference, field))
+    # negative keys are left out; the rest keep their stable order
+    from plen_locate.etc.group_kernels import counting_sort
+
+    keys = np.where(rng.random(lens.size) < 0.2, -1, lens)
+    order, first = counting_sort(keys, 320)
+    kept = np.flatnonzero(keys >= 0)
+    np.testing.assert_array_equal(order, kept[np.argsort(keys[kept], kind="stable")])
+    np.testing.assert_array_equal(np.diff(first), np.bincount(keys[kept], minlength=320))
 
 
 # ---- epipolar links ----------------------------------------------------------------------------

@@ -268,21 +268,11 @@ def match_predictions_kernel(pred_x, pred_y, pred_lens, pred_group, pred_interio
     found[:] = 0
     n_pred = pred_x.size
     n_lenses = start.size
-    # predictions by lens (stable counting sort)
-    p_start = np.zeros(n_lenses + 1, np.int64)
-    for a in range(n_pred):
-        p_start[pred_lens[a] + 1] += 1
-    largest_p = 0
+    by_lens, p_start = counting_sort(pred_lens, n_lenses)
+    largest_p = longest_run(p_start)
     largest_i = 0
     for lens in range(n_lenses):
-        largest_p = max(largest_p, p_start[lens + 1])
         largest_i = max(largest_i, count[lens])
-        p_start[lens + 1] += p_start[lens]
-    by_lens = np.empty(n_pred, np.int64)
-    fill = p_start[:-1].copy()
-    for a in range(n_pred):
-        by_lens[fill[pred_lens[a]]] = a
-        fill[pred_lens[a]] += 1
     matched = np.full(n_pred, -1, np.int64)
     matched_distance = np.empty(n_pred)
     image_x = np.empty(largest_i)
@@ -422,20 +412,9 @@ def solve_groups_kernel(member, group, n_groups, image_xy, image_mass, image_len
     support (found / expected, 1 where none are expected) is below ``min_support`` are not
     written either. Returns how many were written.
     """
-    m = member.size
-    # members of each group (stable counting sort)
-    start = np.zeros(n_groups + 1, np.int64)
-    for i in range(m):
-        start[group[i] + 1] += 1
-    largest = 0
-    for g in range(n_groups):
-        largest = max(largest, start[g + 1])
-        start[g + 1] += start[g]
-    members = np.empty(m, np.int64)
-    fill = start[:-1].copy()
-    for i in range(m):
-        members[fill[group[i]]] = member[i]
-        fill[group[i]] += 1
+    by_group, start = counting_sort(group, n_groups)
+    members = member[by_group]
+    largest = longest_run(start)
     x = np.empty(largest)
     y = np.empty(largest)
     cx = np.empty(largest)
@@ -645,20 +624,35 @@ def group_members_kernel(root, le_sum, degree, error_filter_epsilon, error_filte
 
 
 @njit(cache=True, nogil=True)
-def lens_runs_kernel(lens, n_lenses, order, start, count):
-    """`LensRuns.of` as one counting sort: fills ``order`` (K,), ``start`` and ``count`` (n_lenses,)."""
-    for lens_index in range(n_lenses):
-        count[lens_index] = 0
-    for i in range(lens.size):
-        count[lens[i]] += 1
-    total = 0
-    for lens_index in range(n_lenses):
-        start[lens_index] = total
-        total += count[lens_index]
-    fill = start.copy()
-    for i in range(lens.size):
-        order[fill[lens[i]]] = i
-        fill[lens[i]] += 1
+def counting_sort(keys, n_keys):
+    """Stable counting sort of ``keys`` (K,) int64 in [0, n_keys); negative keys are left out.
+
+    Returns ``order``, the indices of the kept items by key (in input order within a key), and
+    ``first`` (n_keys + 1,): key k's items are ``order[first[k]:first[k + 1]]``.
+    """
+    first = np.zeros(n_keys + 1, np.int64)
+    for i in range(keys.size):
+        if keys[i] >= 0:
+            first[keys[i] + 1] += 1
+    for k in range(n_keys):
+        first[k + 1] += first[k]
+    order = np.empty(first[n_keys], np.int64)
+    fill = first[:-1].copy()
+    for i in range(keys.size):
+        k = keys[i]
+        if k >= 0:
+            order[fill[k]] = i
+            fill[k] += 1
+    return order, first
+
+
+@njit(cache=True, nogil=True)
+def longest_run(first):
+    """The most items of one key in a `counting_sort` (0 for none)."""
+    longest = 0
+    for k in range(first.size - 1):
+        longest = max(longest, first[k + 1] - first[k])
+    return longest
 
 
 @njit(cache=True, nogil=True)
@@ -753,20 +747,11 @@ def mutual_nearest_components_kernel(position, xy_tolerance, z_tolerance, lens_t
                    max(x_max - x_min, y_max - y_min) / n_finite)
         nx = int((x_max - x_min) / cell) + 1
         ny = int((y_max - y_min) / cell) + 1
-        cell_of = np.empty(n, np.int64)
-        first = np.zeros(nx * ny + 1, np.int64)
+        cell_of = np.full(n, -1, np.int64)  # -1: not finite, in no cell
         for i in range(n):
             if finite[i]:
                 cell_of[i] = int((y[i] - y_min) / cell) * nx + int((x[i] - x_min) / cell)
-                first[cell_of[i] + 1] += 1
-        for c in range(nx * ny):
-            first[c + 1] += first[c]
-        members = np.empty(n_finite, np.int64)
-        fill = first[:-1].copy()
-        for i in range(n):
-            if finite[i]:
-                members[fill[cell_of[i]]] = i
-                fill[cell_of[i]] += 1
+        members, first = counting_sort(cell_of, nx * ny)
         best = np.empty(n_codes)
         for i in range(n):
             if not finite[i]:
@@ -853,7 +838,7 @@ def warm_up() -> None:
     etc_triangles_kernel(np.full((1, 6), -1, np.int64), np.zeros((1, 6)), np.zeros((1, 6)), 1.0,
                          np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64))
     group_members_kernel(index, one_f, np.ones(1, np.int64), 0.0, 0.1, 3, index.copy(), index.copy(), one_f.copy())
-    lens_runs_kernel(index, 1, index.copy(), index.copy(), index.copy())
+    counting_sort(index, 1)
     epipolar_kernel(np.zeros((1, 2)), index, one_f, one_f, index, index, np.ones(1, np.int64),
                     np.full((1, 6), -1, np.int64), np.ones(3), np.ones(3), 0.5, 2.0, 12.0,
                     np.full((1, 6), -1, np.int64), np.zeros((1, 6)), np.zeros((1, 6)))

@@ -18,8 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from plen_locate.etc.group_kernels import (epipolar_kernel, etc_triangles_kernel, group_members_kernel,
-                                          lens_runs_kernel)
+
+from plen_locate.etc.group_kernels import counting_sort, epipolar_kernel, etc_triangles_kernel, group_members_kernel
 from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph, LensRuns
 
 
@@ -158,7 +158,5 @@ def lens_runs(lens: np.ndarray, n_lenses: int) -> LensRuns:
         Lens index of each item, all in [0, n_lenses) (not checked).
     n_lenses : int
     """
-    lens = np.ascontiguousarray(lens, dtype=np.int64)
-    runs = LensRuns(np.empty(lens.size, np.int64), np.empty(n_lenses, np.int64), np.empty(n_lenses, np.int64))
-    lens_runs_kernel(lens, int(n_lenses), runs.order, runs.start, runs.count)
-    return runs
+    order, first = counting_sort(np.ascontiguousarray(lens, dtype=np.int64), int(n_lenses))
+    return LensRuns(order, first[:-1], np.diff(first))
