@@ -294,19 +294,9 @@ def _bandpass_row(corrected, vertical, p2, p4, p8, p16, size, w, scale, noise, t
     run16 = p16[o16:o16 + inner]
     centre = corrected[w:w + inner]
     result = target[w:w + inner]
-    # the runs of 8 and 16 only where the size needs them (the default 7 px box does not)
-    if size < 8:
-        for x in range(inner):
-            value = centre[x] - (m1 * run1[x] + m2 * run2[x] + m4 * run4[x]) * scale
-            result[x] = value if value > noise else zero
-    elif size < 16:
-        for x in range(inner):
-            value = centre[x] - (m1 * run1[x] + m2 * run2[x] + m4 * run4[x] + m8 * run8[x]) * scale
-            result[x] = value if value > noise else zero
-    else:
-        for x in range(inner):
-            value = centre[x] - (m1 * run1[x] + m2 * run2[x] + m4 * run4[x] + m8 * run8[x] + m16 * run16[x]) * scale
-            result[x] = value if value > noise else zero
+    for x in range(inner):
+        value = centre[x] - (m1 * run1[x] + m2 * run2[x] + m4 * run4[x] + m8 * run8[x] + m16 * run16[x]) * scale
+        result[x] = value if value > noise else zero
 
 
 @njit(cache=True, nogil=True, fastmath=True)
