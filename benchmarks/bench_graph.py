@@ -26,7 +26,7 @@ TRACKS = "/plen/tracks"
 
 
 def make_recording(path: Path, particles: int, frames: int) -> Path:
-    from plen_locate.synth.recording import RecordingConfig, write_recording
+    from plen_driver.synth.recording import RecordingConfig, write_recording
 
     if not (path / "recording.yaml").exists():
         write_recording(path, RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=particles,

@@ -34,7 +34,7 @@ from plen_locate.metric_calibration import (FitOptions, TargetError, TargetPoint
                                             dot_target_etc_config, index_target, plan_target_poses,
                                             simulate_target_points)
 from plen_locate.presets import get_preset
-from plen_locate.synth.render import Particles, Pose, SyntheticCamera
+from plen_driver.synth.render import Particles, Pose, SyntheticCamera
 
 SPACING_MM = {"macro_f2.4": 5.927, "micro_f26": 0.677}
 THESIS_95_MM = {"macro_f2.4": {"x": (-0.18, 0.18), "y": (-0.17, 0.16), "z": (-0.77, 0.80)},

@@ -3,7 +3,7 @@
     ./plen run plen_track track --help      # (the CLI this measures the core of)
     eval "$(./plen env 2>/dev/null)"; OMP_NUM_THREADS=1 python benchmarks/bench_tracker.py
 
-Flows (plen_locate.synth.flows, all in the 60 mm cube of the "vortex" preset, thesis Table 10):
+Flows (plen_driver.synth.flows, all in the 60 mm cube of the "vortex" preset, thesis Table 10):
 
 - ``fixed_field``: the ch. 5 dot target stepping 0.5 mm/frame in y, its pitch set so that about
   N dots are in view (dots leave and enter across the y faces);
@@ -61,7 +61,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from plen_locate.presets import get_preset  # noqa: E402
-from plen_locate.synth.flows import make_flow  # noqa: E402
+from plen_driver.synth.flows import make_flow  # noqa: E402
 from plen_track.postprocess import SMOOTHING_WINDOWS, PostprocessConfig, postprocess  # noqa: E402
 from plen_track.tables import segment_starts  # noqa: E402
 from plen_track.tracker import Tracker, TrackerConfig, track_table  # noqa: E402

@@ -13,7 +13,7 @@ import numpy as np
 from plen_locate.calibration import Calibration, SensorSpec
 from plen_locate.camera import MicroLensArray
 from plen_locate.presets import get_preset
-from plen_locate.synth.render import OpticsParams, Particles, SyntheticCamera
+from plen_driver.synth.render import OpticsParams, Particles, SyntheticCamera
 
 
 @dataclasses.dataclass(frozen=True)

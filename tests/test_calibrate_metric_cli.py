@@ -10,7 +10,7 @@ from plen_locate.calibrate_metric_cli import main
 from plen_locate.calibration import Calibration, load_calibration, save_calibration
 from plen_locate.metric_calibration import plan_target_poses
 from plen_locate.presets import get_preset
-from plen_locate.synth.render import Pose, SyntheticCamera
+from plen_driver.synth.render import Pose, SyntheticCamera
 
 PRESET = "macro_f2.4"
 SPACING_MM = 5.927

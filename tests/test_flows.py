@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from plen_locate.presets import get_preset
-from plen_locate.synth.flows import (FLOW_NAMES, DropletFlow, FixedFieldFlow, VortexRingFlow,
+from plen_driver.synth.flows import (FLOW_NAMES, DropletFlow, FixedFieldFlow, VortexRingFlow,
                                      hadamard_rybczynski_velocity, make_flow, vortex_ring_velocity)
 
 SMALL_VOLUME = ((-3.0, 3.0), (-3.0, 3.0), (150.0, 152.0))

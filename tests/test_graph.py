@@ -19,7 +19,7 @@ PARTICLES, TRACKS = "/plen/particles", "/plen/tracks"
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    from plen_locate.synth.recording import RecordingConfig, write_recording
+    from plen_driver.synth.recording import RecordingConfig, write_recording
 
     path = tmp_path_factory.mktemp("graph") / "rec"
     write_recording(path, RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=40, n_frames=20,

@@ -235,7 +235,7 @@ def test_dot_target_locator_measures_unbiased_virtual_depths():
 
     from plen_locate.calibration import Calibration
     from plen_locate.etc import EtcLocator
-    from plen_locate.synth.render import Pose, SyntheticCamera
+    from plen_driver.synth.render import Pose, SyntheticCamera
 
     preset = get_preset("macro_f2.4")
     camera = SyntheticCamera.from_preset("macro_f2.4")

@@ -13,7 +13,7 @@ from etc_synthetic import small_setup
 from plen_locate.calibration import load_calibration, save_calibration
 from plen_locate.camera import MicroLensArray
 from plen_locate.mla_calibration import MlaCalibrationError, calibrate_mla, thesis_same_type_vectors
-from plen_locate.synth.render import SyntheticCamera
+from plen_driver.synth.render import SyntheticCamera
 
 
 def _whites(camera: SyntheticCamera, n: int, seed: int) -> list[np.ndarray]:

@@ -8,7 +8,7 @@ from conftest import executable
 
 @pytest.fixture(scope="module")
 def small_recording(tmp_path_factory):
-    from plen_locate.synth.recording import RecordingConfig, write_recording
+    from plen_driver.synth.recording import RecordingConfig, write_recording
 
     path = tmp_path_factory.mktemp("process") / "rec"
     write_recording(path, RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=150, n_frames=12,

@@ -11,7 +11,7 @@ from plen_locate.refocus import RefocusConfig, RefocusInputError, RefocusLocator
 from plen_locate.refocus.association import associate_depths, robust_median
 from plen_locate.refocus.rxlive_io import (RxLiveFormatError, decode_depth, encode_depth, find_rxlive_sets,
                                            read_depth_file, read_rxlive_set, write_rxlive_set)
-from plen_locate.synth.rxlive import RefocusParams, refocus_outputs
+from plen_driver.synth.rxlive import RefocusParams, refocus_outputs
 
 
 @pytest.fixture(scope="module")

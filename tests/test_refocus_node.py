@@ -10,7 +10,7 @@ from etc_synthetic import particles_in_view, small_setup
 
 from plen_locate.calibration import save_calibration
 from plen_locate.evaluation import match_to_truth
-from plen_locate.synth.rxlive import refocus_outputs
+from plen_driver.synth.rxlive import refocus_outputs
 
 REPO = Path(__file__).resolve().parents[1]
 STAMP0 = 1_700_000_000_000_000_000

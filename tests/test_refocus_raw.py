@@ -19,7 +19,7 @@ from plen_locate.refocus.correlation import correlate_candidates, mutual_best
 from plen_locate.refocus.etc_correlation import CorrelationEtcLocator
 from plen_locate.refocus.raw_depth import RawDepthEstimator, RawRefocusLocator
 from plen_locate.refocus.rxlive_io import write_rxlive_set
-from plen_locate.synth.rxlive import refocus_outputs
+from plen_driver.synth.rxlive import refocus_outputs
 
 
 @pytest.fixture(scope="module")

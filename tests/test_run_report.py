@@ -2,7 +2,7 @@
 import numpy as np
 
 from plen_locate.presets import get_preset
-from plen_locate.synth.flows import make_flow
+from plen_driver.synth.flows import make_flow
 from plen_track.report import FrameParticles, analyse, summary_lines, write_figures
 
 RNG = np.random.default_rng(5)

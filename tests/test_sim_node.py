@@ -9,8 +9,8 @@ from plen_locate.common.images import image_to_array
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import stamp_to_ns
 from plen_locate.presets import get_preset
-from plen_locate.synth.flows import make_flow
-from plen_locate.synth.recording import Simulator
+from plen_driver.synth.flows import make_flow
+from plen_driver.synth.recording import Simulator
 
 
 def test_sim_node_publishes_frames_and_matching_truth(nodes, rclpy_context):

@@ -14,8 +14,8 @@ from conftest import executable
 from plen_driver import simulate
 from plen_locate.calibration import load_calibration
 from plen_locate.presets import PRESETS, get_preset
-from plen_locate.synth.flows import FLOW_NAMES, make_flow
-from plen_locate.synth.recording import GROUND_TRUTH_COLUMNS, read_ground_truth_csv
+from plen_driver.synth.flows import FLOW_NAMES, make_flow
+from plen_locate.ground_truth import GROUND_TRUTH_COLUMNS, read_ground_truth_csv
 
 
 def run(out: Path, *args: str) -> int:
@@ -135,7 +135,7 @@ def test_console_script_and_bad_arguments(tmp_path):
 
 
 def test_parallel_rendering_gives_the_same_bytes(tmp_path):
-    from plen_locate.synth.recording import RecordingConfig, write_recording
+    from plen_driver.synth.recording import RecordingConfig, write_recording
 
     config = RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=30, n_frames=4, fps=30.0, seed=9,
                              fmt="png")

@@ -7,8 +7,8 @@ import pytest
 
 from plen_locate.camera import N_LENS_TYPES, project_to_lenses, visible
 from plen_locate.presets import get_preset
-from plen_locate.synth.render import OpticsParams, Particles, Pose, SensorParams, SyntheticCamera
-from plen_locate.synth.rxlive import RefocusParams, refocus_outputs, sensor_to_output_px
+from plen_driver.synth.render import OpticsParams, Particles, Pose, SensorParams, SyntheticCamera
+from plen_driver.synth.rxlive import RefocusParams, refocus_outputs, sensor_to_output_px
 
 
 @pytest.fixture(scope="module")

@@ -37,7 +37,7 @@ def cache_dir() -> Path:
 
 def ensure_recording(args) -> Path:
     """The cached synthetic recording for these options (generated on first use)."""
-    from plen_locate.synth.recording import RecordingConfig, write_recording
+    from plen_driver.synth.recording import RecordingConfig, write_recording
 
     name = f"demo_{args.flow}_{args.preset}_{args.particles}p_{args.frames}f_{args.fps:g}fps_seed{args.seed}"
     path = cache_dir() / name

@@ -31,7 +31,7 @@ def particles_from_recording(bag: Path) -> tuple[FrameParticles, dict[str, int]]
 
 def write_report(results_dir: Path, bag: Path, live: dict, truth_csv: Path | None, fps: float) -> int:
     """Print the summary, write summary.yaml and the PNGs; exit status 0 when every frame came through."""
-    from plen_locate.synth.recording import read_ground_truth_csv
+    from plen_locate.ground_truth import read_ground_truth_csv
 
     particles, counts = particles_from_recording(bag)
     truth = read_ground_truth_csv(truth_csv) if truth_csv and Path(truth_csv).exists() else None

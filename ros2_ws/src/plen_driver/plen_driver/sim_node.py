@@ -6,7 +6,7 @@ sensor_msgs/PointCloud2: one point per particle, ``x, y, z`` (float32, metres, c
 frame), ``particle_id`` (uint32), ``vx, vy, vz`` (float32, m/s), ``virtual_depth`` (float32,
 lens type 1) and ``n_views`` (uint16, micro-images that see it). Stamps are acquisition times:
 the first frame's wall-clock time plus k / fps. The rendering core is
-`plen_locate.synth.recording.Simulator`: the same preset, flow and seed give the same frames
+`plen_driver.synth.recording.Simulator`: the same preset, flow and seed give the same frames
 as ``simulate``.
 """
 from __future__ import annotations
@@ -27,8 +27,8 @@ from plen_locate.common.node_main import PlenNode, Worker, run_node
 from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.presets import PRESETS
-from plen_locate.synth.flows import FLOW_NAMES
-from plen_locate.synth.recording import SimulatedFrame, Simulator
+from plen_driver.synth.flows import FLOW_NAMES
+from plen_driver.synth.recording import SimulatedFrame, Simulator
 
 NS_PER_S = 1_000_000_000
 

@@ -1,6 +1,6 @@
 """simulate: write a synthetic R5 recording (frames or a bag, white image, calibration, truth).
 
-A thin command line over `plen_locate.synth.recording`; see there for the layout. Example::
+A thin command line over `plen_driver.synth.recording`; see there for the layout. Example::
 
     simulate --preset vortex --flow vortex_ring --particles 1000 --frames 50 --fps 20 \\
              --format mcap -o results/vortex_sim
@@ -12,8 +12,8 @@ import sys
 import time
 
 from plen_locate.presets import PRESETS
-from plen_locate.synth.flows import FLOW_NAMES
-from plen_locate.synth.recording import FORMATS, RecordingConfig, write_recording
+from plen_driver.synth.flows import FLOW_NAMES
+from plen_driver.synth.recording import FORMATS, RecordingConfig, write_recording
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     particles = FrameParticles(table.frame, table.stamp_ns, table.xyz_mm)
     truth = None
     if truth_path is not None:
-        from plen_locate.synth.recording import read_ground_truth_csv
+        from plen_locate.ground_truth import read_ground_truth_csv
         truth = read_ground_truth_csv(truth_path)
     results = analyse(particles, truth)
     write_tracks_csv(results.smoothed, args.output / "tracks.csv")

@@ -30,7 +30,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from plen_locate.camera import N_LENS_TYPES
-from plen_locate.synth.render import FrameTruth, Particles, SyntheticCamera, _spot_profile
+from plen_driver.synth.render import FrameTruth, Particles, SyntheticCamera, _spot_profile
 
 __all__ = ["Ghosts", "RefocusFrame", "RefocusParams", "RefocusTruth", "refocus_outputs", "sensor_to_output_px"]
 

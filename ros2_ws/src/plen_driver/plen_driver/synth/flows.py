@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plen_locate.synth.render import Particles, Pose, dot_grid
+from plen_driver.synth.render import Particles, Pose, dot_grid
 
 __all__ = [
     "DropletFlow",

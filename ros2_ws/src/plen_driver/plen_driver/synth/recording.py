@@ -27,18 +27,17 @@ import yaml
 
 from plen_locate.calibration import save_calibration
 from plen_locate.camera import N_LENS_TYPES
+from plen_locate.ground_truth import GROUND_TRUTH_COLUMNS
 from plen_locate.presets import get_preset
-from plen_locate.synth.flows import FLOW_NAMES, Flow, make_flow
-from plen_locate.synth.render import FrameTruth, MicroImages, OpticsParams, SensorParams, SyntheticCamera
+from plen_driver.synth.flows import FLOW_NAMES, Flow, make_flow
+from plen_driver.synth.render import FrameTruth, MicroImages, OpticsParams, SensorParams, SyntheticCamera
 
 __all__ = [
     "FORMATS",
-    "GROUND_TRUTH_COLUMNS",
     "RecordingConfig",
     "RecordingSummary",
     "SimulatedFrame",
     "Simulator",
-    "read_ground_truth_csv",
     "write_recording",
 ]
 
@@ -46,13 +45,6 @@ NS_PER_S = 1_000_000_000
 FORMATS = ("png", "tiff", "mcap", "sqlite3")
 IMAGE_TOPIC = "/plen/image_raw"
 FRAME_ID = "plen_camera_optical"
-
-GROUND_TRUTH_COLUMNS = (
-    ["frame", "stamp_ns", "particle_id", "x_mm", "y_mm", "z_mm", "diameter_mm",
-     "u_mm_per_frame", "v_mm_per_frame", "w_mm_per_frame"]
-    + [f"{name}_t{t}" for t in range(N_LENS_TYPES) for name in ("x_px", "y_px", "virtual_depth", "n_views")]
-)
-
 
 @dataclass(frozen=True)
 class RecordingConfig:
@@ -240,29 +232,6 @@ def _truth_rows(frame: SimulatedFrame) -> Iterator[list[str]]:
             cells += [num(truth.x_px[row, t], 4), num(truth.y_px[row, t], 4), num(truth.virtual_depth[row, t], 6),
                       str(int(truth.n_views[row, t]))]
         yield cells
-
-
-def read_ground_truth_csv(path) -> dict[str, np.ndarray]:
-    """Columns of a ground_truth.csv as arrays (empty cells -> NaN); raises ValueError naming the file."""
-    path = Path(path)
-    with open(path, newline="") as stream:
-        reader = csv.reader(stream)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise ValueError(f"{path}: empty ground-truth file") from None
-        if header != GROUND_TRUTH_COLUMNS:
-            raise ValueError(f"{path}: not a plen ground-truth CSV (header {header[:4]}...)")
-        rows = list(reader)
-    integer = {"frame", "stamp_ns", "particle_id"} | {f"n_views_t{t}" for t in range(N_LENS_TYPES)}
-    columns = {}
-    for index, name in enumerate(header):
-        values = [r[index] for r in rows]
-        if name in integer:
-            columns[name] = np.array([int(v) for v in values], dtype=np.int64)
-        else:
-            columns[name] = np.array([float(v) if v else np.nan for v in values], dtype=np.float64)
-    return columns
 
 
 def _micro_table(frames: list[int], tables: list[MicroImages]) -> dict[str, np.ndarray]:
