@@ -1,4 +1,4 @@
-"""The compiled loops of the ETC 3D stages (plen_locate.etc.group_kernels) against independent references.
+"""The compiled loops of the ETC 3D steps (in grouping, completion, triangulation, merge) against independent references.
 
 Each reference is the numpy / scipy formulation the kernel replaced (k-d trees, sparse connected
 components, np.unique relabelling, stable argsort) or a brute-force loop, on seeded random
@@ -11,11 +11,10 @@ import pytest
 from etc_synthetic import small_setup
 
 from plen_locate.etc.completion import complete, distinct_points, predicted_views
-from plen_locate.etc.group_kernels import group_members_kernel, solve_groups_kernel
-from plen_locate.etc.grouping import EpipolarLinks, epipolar_links, etc_groups, lens_runs
-from plen_locate.etc.lenses import LensGraph, LensRuns
+from plen_locate.etc.grouping import EpipolarLinks, epipolar_links, etc_groups, group_members_kernel
+from plen_locate.etc.lenses import LensGraph, LensRuns, lens_runs
 from plen_locate.etc.merge import cluster_estimates
-from plen_locate.etc.triangulation import triangulate
+from plen_locate.etc.triangulation import solve_groups_kernel, triangulate
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +31,7 @@ def test_lens_runs_equal_the_stable_argsort():
     for field in ("order", "start", "count"):
         np.testing.assert_array_equal(getattr(compiled, field), getattr(reference, field))
     # negative keys are left out; the rest keep their stable order
-    from plen_locate.etc.group_kernels import counting_sort
+    from plen_locate.etc._shared_kernels import counting_sort
 
     keys = np.where(rng.random(lens.size) < 0.2, -1, lens)
     order, first = counting_sort(keys, 320)

@@ -227,7 +227,7 @@ def test_fused_frame_pass_equals_white_bandpass_and_peaks(setup, rendered):
 
 @pytest.mark.parametrize("half_width_px, peak_half_width_px", [(1, 1), (3, 1), (4, 2), (7, 3), (15, 1)])
 def test_frame_kernel_equals_opencv_bandpass_and_peaks_for_any_window(half_width_px, peak_half_width_px):
-    from plen_locate.etc.kernels import frame_kernel
+    from plen_locate.etc.frame_pass import frame_kernel
 
     rng = np.random.default_rng(11)
     raw = cv2.GaussianBlur(rng.integers(0, 256, (150, 211)).astype(np.float32), (0, 0), 1.2).astype(np.uint8)
@@ -294,7 +294,7 @@ def test_kernels_refuse_out_of_range_indices():
 
 @pytest.mark.parametrize("symmetric, reject", [(True, False), (True, True), (False, False), (False, True)])
 def test_usable_images_kernel_equals_the_numpy_selection(symmetric, reject):
-    from plen_locate.etc.kernels import usable_images_kernel
+    from plen_locate.etc.lenses import usable_images_kernel
 
     rng = np.random.default_rng(21)
     k, n_lenses, usable, min_kept, particle_radius = 5000, 40, 10.0, 0.3, 2.5

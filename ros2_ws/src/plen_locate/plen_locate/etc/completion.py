@@ -10,14 +10,14 @@ alignment of unrelated images in few (`Completion.expected`).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from plen_locate.etc.group_kernels import (distinct_points_kernel, match_predictions_kernel,
-                                          predicted_views_kernel)
-from plen_locate.etc.grouping import lens_runs
-from plen_locate.etc.lenses import LensGraph, LensRuns
+from plen_locate.etc._shared_kernels import counting_sort, longest_run, union_find_root, union_min
+from plen_locate.etc.lenses import LensGraph, LensRuns, lens_runs
 
 
 @dataclass(frozen=True)
@@ -132,7 +132,7 @@ def distinct_points(xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.
     in virtual depth are one point (e.g. an ETC group split in two); of each such set the one
     with the most views is kept (ties: the lowest index). Returns the kept indices, ascending.
     ``compiled=False``: the scipy formulation (k-d tree pairs, sparse connected components)
-    the tests compare the compiled sweep (`group_kernels.distinct_points_kernel`) with.
+    the tests compare the compiled sweep (`distinct_points_kernel`) with.
     """
     n = xy_px.shape[0]
     if n < 2:
@@ -162,3 +162,219 @@ def distinct_points(xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.
     head = np.ones(n, dtype=bool)
     head[1:] = label[order][1:] != label[order][:-1]
     return np.sort(order[head])
+
+
+# ---- compiled kernels of this step ---------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def predicted_views_kernel(px, py, v, lens_type, origin_x, origin_y, inverse_basis, basis, step_px, radius_px,
+                           lookup, i_min, j_min, centres_x, centres_y, support_squared_px2, expected):
+    """(point, lens) pairs whose micro-image shows the point within ``radius_px`` of its centre.
+
+    For each point: lattice offsets around its nearest lens, of its lens type and within
+    ``v R + step`` of that lens, row by row (``dj``) and along each row (``di``) ascending;
+    ``x = c + (p - c) / v`` kept where ``|x - c| <= R``. Each row visits only the ``di`` of
+    the point's lens type inside a slightly widened reach (the exact test decides).
+    ``expected`` ((G,) out) counts each point's predictions with ``|x - c|^2`` at most
+    ``support_squared_px2``. Returns (n, group, lens, x, y, interior): the pairs in ``[:n]``.
+    """
+    r2 = radius_px * radius_px
+    row_px = step_px * math.sqrt(3.0) / 2.0
+    # capacity: every lens of the point's type in its (2 half + 1)^2 square of offsets
+    capacity = 0
+    for g in range(px.size):
+        side = 2 * int(math.ceil((v[g] * radius_px + step_px) / row_px)) + 1
+        capacity += side * (side // 3 + 1)
+    out_group = np.empty(capacity, np.int64)
+    out_lens = np.empty(capacity, np.int64)
+    out_x = np.empty(capacity)
+    out_y = np.empty(capacity)
+    out_interior = np.empty(capacity, np.bool_)
+    n = 0
+    # |B (di, dj)|^2 = a di^2 + 2 b dj di + c dj^2: the di range of each row
+    a = basis[0, 0] * basis[0, 0] + basis[1, 0] * basis[1, 0]
+    b = basis[0, 0] * basis[0, 1] + basis[1, 0] * basis[1, 1]
+    c = basis[0, 1] * basis[0, 1] + basis[1, 1] * basis[1, 1]
+    inverse_a = 1.0 / a
+    b_over_a = b / a
+    for g in range(px.size):
+        expected[g] = 0
+        lx = px[g] - origin_x
+        ly = py[g] - origin_y
+        ci = int(np.rint(inverse_basis[0, 0] * lx + inverse_basis[0, 1] * ly))
+        cj = int(np.rint(inverse_basis[1, 0] * lx + inverse_basis[1, 1] * ly))
+        reach = v[g] * radius_px + step_px
+        half = int(math.ceil(reach / row_px))
+        residue = (lens_type[g] - (ci + 2 * cj)) % 3
+        wide = (reach + 1.0) * (reach + 1.0)
+        for dj in range(-half, half + 1):
+            centre = -b_over_a * dj
+            room = centre * centre - (c * dj * dj - wide) * inverse_a
+            if room < 0:
+                continue
+            room = math.sqrt(room)
+            # the margins cover the rounding: the exact tests below decide
+            low = max(-half, int(centre - room) - 2)
+            high = min(half, int(centre + room) + 2)
+            low += (residue - 2 * dj - low) % 3
+            for di in range(low, high + 1, 3):
+                vx = basis[0, 0] * di + basis[0, 1] * dj
+                vy = basis[1, 0] * di + basis[1, 1] * dj
+                if vx * vx + vy * vy > reach * reach:
+                    continue
+                ri = ci + di - i_min
+                rj = cj + dj - j_min
+                if ri < 0 or rj < 0 or ri >= lookup.shape[0] or rj >= lookup.shape[1]:
+                    continue
+                lens = lookup[ri, rj]
+                if lens < 0:
+                    continue
+                ox = (px[g] - centres_x[lens]) / v[g]
+                oy = (py[g] - centres_y[lens]) / v[g]
+                if ox * ox + oy * oy > r2:
+                    continue
+                x = centres_x[lens] + ox
+                y = centres_y[lens] + oy
+                out_group[n] = g
+                out_lens[n] = lens
+                out_x[n] = x
+                out_y[n] = y
+                # from the rounded prediction, as |predicted - centre| was measured before
+                ex = x - centres_x[lens]
+                ey = y - centres_y[lens]
+                inside = ex * ex + ey * ey <= support_squared_px2
+                out_interior[n] = inside
+                expected[g] += inside
+                n += 1
+    return n, out_group, out_lens, out_x, out_y, out_interior
+
+
+@njit(cache=True, nogil=True)
+def match_predictions_kernel(pred_x, pred_y, pred_lens, pred_group, pred_interior, image_xy, order, start, count,
+                             tolerance_px, out_pair, out_image, out_distance, found):
+    """Each prediction to its nearest image in its lens and vice versa, within ``tolerance_px``.
+
+    A pair is kept when each is the other's nearest; exact ties keep the first per image and
+    then the first per prediction (``image_xy``: (K, 2) [x, y]; ``order``/``start``/``count``:
+    the images' lens runs). Outputs (capacity: the number of predictions) are in prediction
+    order; returns how many were written. ``found`` ((G,) out) counts the matched
+    predictions of each group ``pred_group`` that are ``pred_interior``. Predictions and
+    images meet only within a lens, so the predictions are sorted by lens (stable) and each
+    lens is matched on its own, its images gathered once into scratch.
+    """
+    found[:] = 0
+    n_pred = pred_x.size
+    n_lenses = start.size
+    by_lens, p_start = counting_sort(pred_lens, n_lenses)
+    largest_p = longest_run(p_start)
+    largest_i = 0
+    for lens in range(n_lenses):
+        largest_i = max(largest_i, count[lens])
+    matched = np.full(n_pred, -1, np.int64)
+    matched_distance = np.empty(n_pred)
+    image_x = np.empty(largest_i)
+    image_y = np.empty(largest_i)
+    best_image = np.empty(largest_i)
+    taken = np.empty(largest_i, np.bool_)
+    best_pred = np.empty(largest_p)
+    for lens in range(n_lenses):
+        n_images = count[lens]
+        if n_images == 0 or p_start[lens + 1] == p_start[lens]:
+            continue
+        first = start[lens]
+        for c in range(n_images):
+            i = order[first + c]
+            image_x[c] = image_xy[i, 0]
+            image_y[c] = image_xy[i, 1]
+            best_image[c] = np.inf
+            taken[c] = False
+        # branch-free minima: most candidates miss the tolerance at random
+        for j in range(p_start[lens + 1] - p_start[lens]):
+            a = by_lens[p_start[lens] + j]
+            px = pred_x[a]
+            py = pred_y[a]
+            best = np.inf
+            for c in range(n_images):
+                ex = image_x[c] - px
+                ey = image_y[c] - py
+                d = math.sqrt(ex * ex + ey * ey)
+                value = d if d <= tolerance_px else np.inf
+                best_image[c] = min(best_image[c], value)
+                best = min(best, value)
+            best_pred[j] = best
+        for j in range(p_start[lens + 1] - p_start[lens]):
+            if not best_pred[j] < np.inf:
+                continue
+            a = by_lens[p_start[lens] + j]
+            for c in range(n_images):
+                ex = image_x[c] - pred_x[a]
+                ey = image_y[c] - pred_y[a]
+                d = math.sqrt(ex * ex + ey * ey)
+                if d <= tolerance_px and d == best_image[c] and d == best_pred[j] and not taken[c]:
+                    taken[c] = True
+                    matched[a] = order[first + c]
+                    matched_distance[a] = d
+                    break
+    n = 0
+    for a in range(n_pred):
+        if matched[a] >= 0:
+            out_pair[n] = a
+            out_image[n] = matched[a]
+            out_distance[n] = matched_distance[a]
+            found[pred_group[a]] += pred_interior[a]
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def distinct_points_kernel(x, y, z, kind, n_views, keep):
+    """Points of one ``kind`` at distance <= 1 are one point: the one with most views stays.
+
+    Components of the graph of such pairs (see `completion.distinct_points`); of each, the
+    member with the most ``n_views`` (ties: the lowest index) is written to ``keep`` ((N,)
+    capacity), ascending; returns how many. A sweep over the points sorted by x visits only
+    the pairs with ``|dx| <= 1``; the distance is ``(dx^2 + dy^2) + dz^2`` compared with 1, as
+    `scipy.spatial.cKDTree.query_pairs` computes it.
+    """
+    n = x.size
+    root = np.arange(n)
+    order = np.argsort(x)
+    for a in range(n):
+        i = order[a]
+        for b in range(a + 1, n):
+            j = order[b]
+            dx = x[j] - x[i]
+            if dx > 1.0:
+                break
+            if kind[j] != kind[i]:
+                continue
+            dy = y[j] - y[i]
+            dz = z[j] - z[i]
+            if dx * dx + dy * dy + dz * dz <= 1.0:
+                union_min(root, i, j)
+    best = np.arange(n)
+    for i in range(n):
+        r = union_find_root(root, i)
+        if n_views[i] > n_views[best[r]]:
+            best[r] = i
+    n_keep = 0
+    for i in range(n):
+        if root[i] == i:
+            keep[n_keep] = best[i]
+            n_keep += 1
+    keep[:n_keep].sort()
+    return n_keep
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) this step's kernels for the argument types the locator uses."""
+    one_f = np.zeros(1)
+    index = np.zeros(1, np.int64)
+    group = np.zeros(3, np.int64)
+    xy = np.arange(3.0)
+    eye = np.eye(2)
+    lookup = np.zeros((3, 3), np.int64)
+    predicted_views_kernel(one_f, one_f, np.full(1, 3.0), index, 0.0, 0.0, eye, eye, 1.0, 1.0, lookup, 0, 0,
+                           one_f, one_f, 1.0, index.copy())
+    match_predictions_kernel(one_f, one_f, index, index, np.ones(1, np.bool_), np.zeros((1, 2)), index, index,
+                             np.ones(1, np.int64), 0.5, index.copy(), index.copy(), one_f.copy(), index.copy())
+    distinct_points_kernel(xy, xy, xy, group, group, group.copy())

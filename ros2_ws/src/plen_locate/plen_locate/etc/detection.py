@@ -25,8 +25,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
-from plen_locate.etc.kernels import centroid_kernel
+from numba import njit
 
 #: percentile of the white image that defines its bright level (robust to hot pixels)
 WHITE_REFERENCE_PERCENTILE = 99.5
@@ -355,7 +354,7 @@ class WindowSet:
 
     def centroids(self, values: np.ndarray, cut: np.ndarray) -> list["Centroids"]:
         """One `Centroids` per window from the kernels' outputs: ``values`` (5, W, K) (the
-        `kernels.CENTROID_VALUES`: x, y, mass, size, kept fraction) and ``cut`` (W, K)."""
+        `CENTROID_VALUES`: x, y, mass, size, kept fraction) and ``cut`` (W, K)."""
         x, y, mass, size, kept = values
         return [Centroids(np.column_stack([x[w], y[w]]), mass[w], size[w], cut[w], kept[w])
                 for w in range(len(self.windows))]
@@ -405,3 +404,191 @@ def centroids_in_windows(windows, image: np.ndarray, peaks_xy: np.ndarray, lens_
                     shared.radius_px, shared.refine_iterations, aperture,
                     float(aperture_radius_px) if aperture else 0.0, values, cut)
     return shared.centroids(values, cut)
+
+
+# ---- compiled centroids (also run inside `frame_pass.frame_kernel`) ------------------------------
+@njit(cache=True, nogil=True)
+def own_counts(windows):
+    """Per window row of ``windows`` (W, 2, P): how many leading offsets hold all its own ones.
+
+    Rounded up to whole 8-wide vector steps (at most P); with offsets sorted by radius (as
+    `detection.WindowSet` makes them) a small window visits only its part of a larger one.
+    """
+    n_windows, _, p = windows.shape
+    counts = np.zeros(n_windows, np.int64)
+    for w in range(n_windows):
+        last = 0
+        for j in range(p):
+            if windows[w, 1, j] > 0:
+                last = j + 1
+        counts[w] = min(p, (last + 7) // 8 * 8)
+    return counts
+
+
+@njit(cache=True, nogil=True)
+def window_geometry(dx, dy, width):
+    """Flat-index steps, squared radii (float32) and reach (px) of window offsets ``dx, dy`` in a ``width`` px image."""
+    p = dx.size
+    step = np.empty(p, np.int64)
+    r2 = np.empty(p, np.float32)
+    reach = 0
+    for j in range(p):
+        step[j] = int(dy[j]) * width + int(dx[j])
+        r2[j] = dx[j] * dx[j] + dy[j] * dy[j]
+        reach = max(reach, abs(int(dx[j])), abs(int(dy[j])))
+    return step, r2, reach
+
+
+@njit(cache=True, nogil=True)
+def _centroid_setup(dx, dy, windows, width):
+    """What `_peak_centroids` needs besides the peak: `window_geometry`, `own_counts`, float32
+    copies of the offsets and window weights, and the three per-offset scratch arrays (values,
+    weights, coverage)."""
+    step, r2, reach = window_geometry(dx, dy, width)
+    p = dx.size
+    return (step, r2, reach, own_counts(windows), dx.astype(np.float32), dy.astype(np.float32),
+            windows.astype(np.float32), np.empty(p, np.float32), np.empty(p, np.float32), np.empty(p, np.float32))
+
+
+#: rows of the centroid kernels' value output (``out_values``, (5, W, K) float64)
+CENTROID_VALUES = ("x_px", "y_px", "mass", "size_px", "kept_fraction")
+
+
+# The per-peak function is not inlined, takes every array as an argument of its own (no views,
+# tuples or helper calls with array arguments inside) and is compiled without numba's
+# reference counting (``_nrt=False``, numba's own switch for functions that allocate nothing):
+# with it, every array argument costs two atomic operations per peak, more than the centroid
+# arithmetic itself.
+# The arithmetic is float32 (the band-passed image's type): twice as many values per vector step
+# and per square root, the part of a centroid that costs; its rounding (1e-6 px) is far below
+# the centroids' noise. Constants are float32 too: a float64 one would promote it all.
+# fastmath: lets the per-pixel min/max/sqrt loops vectorise (all values are finite).
+@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
+def _peak_centroids(flat, base, k, x0, y0, rel_x, rel_y, step, r2, counts, dx, dy, windows, values, weights, coverage,
+                    radius_px, refine_iterations, use_aperture, aperture_radius_px, crowded_tolerance_px, out_values,
+                    out_cut, out_crowded):
+    """Column ``k`` of the `centroid_kernel` outputs: the centroids of the peak at pixel (x0, y0).
+
+    ``base``: the flat index of that pixel in ``flat`` (``step`` holds the window's flat steps
+    from it). ``dx, dy``, ``r2``, ``windows`` and the scratch arrays ``values, weights,
+    coverage`` are float32 (`_centroid_setup`). Per window w (row of ``windows``: hard weights,
+    own-offset mask) only the first ``counts[w]`` offsets are visited: they hold the window's
+    own (the offsets are sorted by radius, see `own_counts`). With two windows and
+    ``crowded_tolerance_px`` > 0, a peak whose second (smaller) window's centroid lies farther
+    than that from the first's is crowded (``out_crowded[k]``, else not written): a
+    neighbouring image pulls the large window, so window 0 then holds the small one's results.
+    """
+    p = dx.size
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    aperture = np.float32(aperture_radius_px)
+    rim = aperture + np.float32(0.5)
+    rx = np.float32(rel_x)
+    ry = np.float32(rel_y)
+    for j in range(p):
+        values[j] = flat[base + step[j]]
+    distance = np.sqrt(rx * rx + ry * ry) if use_aperture else zero
+    near_any = False
+    for w in range(windows.shape[0]):
+        if use_aperture and distance + np.float32(radius_px[w] + 1.5) > aperture:
+            near_any = True
+    if near_any:
+        for j in range(p):
+            ex = rx + dx[j]
+            ey = ry + dy[j]
+            coverage[j] = min(max(rim - np.sqrt(ex * ex + ey * ey), zero), one)
+    for w in range(windows.shape[0]):
+        radius = np.float32(radius_px[w])
+        near = use_aperture and distance + radius + np.float32(1.5) > aperture
+        n = counts[w]
+        s = zero
+        sx = zero
+        sy = zero
+        for j in range(n):
+            weight = values[j] * windows[w, 0, j]
+            weights[j] = weight
+            s += weight
+            sx += weight * dx[j]
+            sy += weight * dy[j]
+        safe = s if s > zero else one
+        ox = sx / safe
+        oy = sy / safe
+        mass = s
+        iterations = refine_iterations
+        if near and iterations < 2:
+            # the symmetric window needs two passes to settle
+            iterations = 2
+        soft_edge = radius + np.float32(0.5)
+        kept = one
+        for _ in range(iterations):
+            full = zero
+            for j in range(n):
+                ex = dx[j] - ox
+                ey = dy[j] - oy
+                weight = min(max(soft_edge - np.sqrt(ex * ex + ey * ey), zero), one) * values[j] * windows[w, 1, j]
+                weights[j] = weight
+                full += weight
+            if near:
+                # mirror of each pixel through the current estimate, relative to the lens centre
+                mx = rx + np.float32(2.0) * ox
+                my = ry + np.float32(2.0) * oy
+                for j in range(n):
+                    ex = mx - dx[j]
+                    ey = my - dy[j]
+                    mirror = min(max(rim - np.sqrt(ex * ex + ey * ey), zero), one)
+                    weights[j] *= min(mirror, coverage[j])
+            s = zero
+            sx = zero
+            sy = zero
+            for j in range(n):
+                weight = weights[j]
+                s += weight
+                sx += weight * dx[j]
+                sy += weight * dy[j]
+            if near:
+                kept = s / (full if full > zero else one)
+            safe = s if s > zero else one
+            ox = sx / safe
+            oy = sy / safe
+            mass = s
+        safe = mass if mass > zero else one
+        second = zero
+        for j in range(n):
+            second += weights[j] * r2[j]
+        spread = second / safe - (ox * ox + oy * oy)
+        out_values[0, w, k] = x0 + np.float64(ox)
+        out_values[1, w, k] = y0 + np.float64(oy)
+        out_values[2, w, k] = mass
+        out_values[3, w, k] = np.sqrt(spread) if spread > zero else zero
+        out_values[4, w, k] = kept
+        out_cut[w, k] = use_aperture and distance + radius > aperture
+    if windows.shape[0] > 1 and crowded_tolerance_px > 0:
+        ex = out_values[0, 1, k] - out_values[0, 0, k]
+        ey = out_values[1, 1, k] - out_values[1, 0, k]
+        crowded = ex * ex + ey * ey > crowded_tolerance_px * crowded_tolerance_px
+        out_crowded[k] = crowded
+        if crowded:
+            for field in range(out_values.shape[0]):
+                out_values[field, 0, k] = out_values[field, 1, k]
+            out_cut[0, k] = out_cut[1, k]
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def centroid_kernel(flat, width, peaks_x, peaks_y, rel_x, rel_y, dx, dy, windows, radius_px, refine_iterations,
+                    use_aperture, aperture_radius_px, out_values, out_cut):
+    """Eq. (15)-(16) centroids with the soft refine window and the aperture-symmetric weights.
+
+    ``flat``: the band-passed image, raveled (row-major), ``width`` px wide; ``dx, dy``: the
+    pixel offsets of the largest window. Several windows share one gather: row ``w`` of
+    ``windows`` (W, 2, P) holds window w's hard weights and its own-offset mask, ``radius_px``
+    (W,) its radius. See `plen_locate.etc.detection.CentroidWindow` for the method.
+    ``rel_x/rel_y``: peak pixel minus its lens centre (used only with ``use_aperture``).
+    Outputs are written in place: ``out_values`` (5, W, K) float64, the `CENTROID_VALUES`
+    (centroid x, y px, mass, RMS size px, kept fraction), ``out_cut`` (W, K) the cut flag.
+    """
+    step, r2, _, counts, dx, dy, windows, values, weights, coverage = _centroid_setup(dx, dy, windows, width)
+    no_choice = np.zeros(0, np.bool_)
+    for k in range(peaks_x.size):
+        _peak_centroids(flat, peaks_y[k] * width + peaks_x[k], k, peaks_x[k], peaks_y[k], rel_x[k], rel_y[k], step,
+                        r2, counts, dx, dy, windows, values, weights, coverage, radius_px, refine_iterations,
+                        use_aperture, aperture_radius_px, 0.0, out_values, out_cut, no_choice)

@@ -1,7 +1,7 @@
 """`FramePass`: the one compiled pass over a raw frame that every raw-frame locator starts with.
 
 White correction, eq. (13) band-pass, peaks, the lens of each peak and its centroids in one or
-two windows (`kernels.frame_kernel`), with the buffers it writes into kept between frames.
+two windows (`frame_kernel`), with the buffers it writes into kept between frames.
 Used by `plen_locate.etc.EtcLocator` and the refocus package's raw depth estimator.
 """
 from __future__ import annotations
@@ -9,9 +9,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from plen_locate.etc.detection import WhiteCorrection, WindowSet, full_scale_of
-from plen_locate.etc.kernels import frame_kernel, warm_up
+from plen_locate.etc.detection import (
+    WhiteCorrection,
+    WindowSet,
+    _centroid_setup,
+    _peak_centroids,
+    centroid_kernel,
+    full_scale_of,
+)
 
 
 @dataclass(frozen=True)
@@ -20,7 +27,7 @@ class LensRowRuns:
 
     Run i covers columns ``start_px[i]`` up to the next run's start (or the row's end) of its
     row, with value ``lens[i]``; row y's runs are ``row_first_run[y] .. row_first_run[y + 1] - 1``.
-    `kernels.frame_kernel` walks a row's runs alongside its peaks, reading them in order.
+    `frame_kernel` walks a row's runs alongside its peaks, reading them in order.
     """
 
     start_px: np.ndarray
@@ -59,7 +66,7 @@ class FramePeaks:
     lens : (K,) int64
         Lens (`LensGraph` index) owning each peak pixel, -1 for none (no centroid then).
     crowded : (K,) bool
-        The second (smaller) window's centroid was taken (see `kernels.frame_kernel`).
+        The second (smaller) window's centroid was taken (see `frame_kernel`).
     x_px, y_px, mass, size_px, kept_fraction : (K,) float64
         Centroid (of the chosen window), as in `detection.Centroids`.
     cut : (K,) bool
@@ -144,7 +151,7 @@ class FramePass:
         self._peaks = np.empty((capacity, 2), dtype=np.int64)
         self._lens = np.empty(capacity, dtype=np.int64)
         self._crowded = np.empty(capacity, dtype=bool)
-        self._centroids = np.empty((5, n_windows, capacity))  # kernels.CENTROID_VALUES
+        self._centroids = np.empty((5, n_windows, capacity))  # detection.CENTROID_VALUES
         self._cut = np.empty((n_windows, capacity), dtype=bool)
 
     def correction(self, dtype: np.dtype) -> WhiteCorrection:
@@ -194,3 +201,316 @@ class FramePass:
                           size[0, :n], self._cut[0, :n], kept[0, :n],
                           filtered_out if filtered_out.size else None,
                           self.corrected if self.corrected.size else None)
+
+
+# ---- the compiled frame pass: one plain loop over the rows, no full-frame temporaries ------------
+@njit(cache=True, inline="always")
+def _reflect(index, n):
+    """OpenCV's BORDER_REFLECT index (``fedcba|abcdef``)."""
+    if index < 0:
+        return -index - 1
+    if index >= n:
+        return 2 * n - index - 1
+    return index
+
+
+#: extra float32 columns (one cache line) of full-width row buffers: rows a power-of-two number
+#: of bytes apart (2048 px x 4 B) share cache sets, so the rows of a centroid window, or of the
+#: frame kernel's ring, evicted each other
+ROW_PADDING = 16
+
+
+@njit(cache=True)
+def band_ring_rows(reach_px, peak_half_width_px):
+    """Rows of `frame_kernel`'s ring of filtered rows: (ring, extension).
+
+    The ring (a power of two) holds more rows than a centroid window (2 reach + 1) or a peak
+    neighbourhood (2h + 1) spans, with room for the rows read while the next are written; the
+    ``extension`` rows after it repeat its first ones, so that a window's rows are consecutive.
+    """
+    span = 2 * max(reach_px, peak_half_width_px) + 2
+    ring = 16
+    while ring < span:
+        ring *= 2
+    return ring, 2 * reach_px + 1
+
+
+@njit(cache=True, inline="always", fastmath=True)
+def _copy_row(source, target, n):
+    for x in range(n):
+        target[x] = source[x]
+
+
+@njit(cache=True, inline="always", fastmath=True)
+def _pairs(source, target, half, n):
+    """``target[x] = source[x] + source[x + half]`` for x < n (separate arrays: it vectorises)."""
+    shifted = source[half:half + n]  # see `_bandpass_row`: no ``x + half`` index in the loop
+    for x in range(n):
+        target[x] = source[x] + shifted[x]
+
+
+@njit(cache=True, fastmath=True)
+def _doubling_sums(p1, p2, p4, p8, p16, size):
+    """Sums of 2, 4, 8, 16 consecutive values of ``p1`` (those a run of ``size`` <= 31 needs)."""
+    width = p1.size
+    _pairs(p1, p2, 1, width - 1)
+    if size >= 4:
+        _pairs(p2, p4, 2, width - 3)
+    if size >= 8:
+        _pairs(p4, p8, 4, width - 7)
+    if size >= 16:
+        _pairs(p8, p16, 8, width - 15)
+
+
+@njit(cache=True, inline="always", fastmath=True)
+def _bandpass_row(corrected, vertical, p2, p4, p8, p16, size, w, scale, noise, target):
+    """``target[x] = corrected[x] - box mean`` (0 where not above ``noise``) for w <= x < width - w.
+
+    The box sum of ``size`` columns is that of at most five runs of 1, 2, 4, 8, 16 columns (the
+    bits of ``size``); each run's term enters with weight 1 or 0, so that one loop of fixed
+    shape does it whatever the size (a loop per run re-read and re-wrote the row five times).
+    """
+    inner = vertical.size - 2 * w
+    o1 = 0
+    o2 = o1 + (size & 1)
+    o4 = o2 + (size & 2)
+    o8 = o4 + (size & 4)
+    o16 = o8 + (size & 8)
+    m1 = np.float32(size & 1)
+    m2 = np.float32((size >> 1) & 1)
+    m4 = np.float32((size >> 2) & 1)
+    m8 = np.float32((size >> 3) & 1)
+    m16 = np.float32((size >> 4) & 1)
+    # an unused run may start past its array's end: read it at 0 (weight 0 anyway)
+    o2 = o2 if m2 > 0 else 0
+    o4 = o4 if m4 > 0 else 0
+    o8 = o8 if m8 > 0 else 0
+    o16 = o16 if m16 > 0 else 0
+    zero = np.float32(0.0)
+    # views indexed by the loop variable alone: an index ``x + offset`` may be negative for all
+    # numba knows, and its wrap-around test keeps LLVM from vectorising the loop
+    run1 = vertical[o1:o1 + inner]
+    run2 = p2[o2:o2 + inner]
+    run4 = p4[o4:o4 + inner]
+    run8 = p8[o8:o8 + inner]
+    run16 = p16[o16:o16 + inner]
+    centre = corrected[w:w + inner]
+    result = target[w:w + inner]
+    for x in range(inner):
+        value = centre[x] - (m1 * run1[x] + m2 * run2[x] + m4 * run4[x] + m8 * run8[x] + m16 * run16[x]) * scale
+        result[x] = value if value > noise else zero
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshold, peak_threshold,
+                 peak_half_width_px, edge_px, filtered_out, corrected_out, peaks, run_start_px, run_lens,
+                 row_first_run, centres_x, centres_y, dx, dy, windows, radius_px, refine_iterations, use_aperture,
+                 aperture_radius_px, crowded_tolerance_px, out_lens, out_crowded, out_values, out_cut):
+    """White correction, eq. (13) band-pass and peak detection in one pass over the frame.
+
+    ``corrected = (raw - dark_level) * (gain * gain_step)`` (`detection.WhiteCorrection`: its
+    16-bit ``gain_code``; a float32 gain with step 1 works too), ``filtered =
+    corrected - boxcar mean`` over (2w+1)^2 px (reflected at the border like OpenCV's
+    BORDER_REFLECT), zeroed where not above ``noise_threshold`` (`detection.bandpass`); peaks:
+    pixels of ``filtered`` above ``peak_threshold`` equal to the maximum of their (2h+1)^2
+    neighbourhood, at least ``max(edge_px, h)`` from the border (`detection.find_peaks`).
+
+    The frame is read once; corrected rows live in a ring of 2w+2 rows, filtered rows in a ring
+    of `band_ring_rows` rows (so that the peaks' and centroids' reads stay in the CPU cache and
+    TLB instead of going to a full frame). The boxcar's column sums slide down the frame
+    (one row added, one dropped; summed afresh every 64 rows and near the top and bottom, so
+    float32 rounding cannot accumulate) and its row sums are built from runs of 1, 2, 4, 8,
+    16 px (log2 passes, not 2w+1), added in the loop that writes the filtered row. Peaks are
+    flagged per row by comparison with the per-column maxima of the rows around it
+    (`_row_peaks`, vectorised).
+    Writes [x, y] of the peaks (rows, then columns) into ``peaks`` while it has room and
+    returns their number (call again with larger outputs when it exceeds the length of ``peaks``).
+    ``filtered_out`` (H, W) float32 receives the band-passed frame, ``corrected_out`` (H, W)
+    float32 the white-corrected one (locators that correlate micro-images need it); (0, 0):
+    not kept.
+
+    Centroids (`centroid_kernel`, same window arguments) of each peak are taken as soon as the
+    rows its window covers are done, while they are still in the CPU cache (gathering them
+    from the finished frame later missed the cache for most peaks): ``out_lens[k]`` is the lens
+    owning the peak pixel (-1: none, no centroid) in the lens map given as runs of equal values
+    along each row (`frame_pass.LensRowRuns`: ``run_start_px``, ``run_lens``, ``row_first_run``);
+    ``out_values`` (5, W, capacity), ``out_cut`` (W, capacity) and ``out_crowded`` are as in
+    `_peak_centroids`, with ``rel`` = peak pixel minus that lens's centre (``centres_x``,
+    ``centres_y``). ``windows`` with no rows: peaks only.
+    """
+    height, width = raw.shape
+    w = half_width_px
+    size = 2 * w + 1
+    ring = size + 1
+    scale = np.float32(1.0 / (size * size))
+    noise = np.float32(noise_threshold)
+    zero = np.float32(0.0)
+    dark = np.float32(dark_level)
+    step_of_gain = np.float32(gain_step)
+    keep_corrected = corrected_out.shape[0] > 0
+    corrected = np.zeros((ring, width + ROW_PADDING), np.float32)
+    vertical = np.zeros(width, np.float32)
+    p2 = np.zeros(width, np.float32)
+    p4 = np.zeros(width, np.float32)
+    p8 = np.zeros(width, np.float32)
+    p16 = np.zeros(width, np.float32)
+    h = peak_half_width_px
+    e = max(edge_px, h)
+    span = width - 2 * e
+    words = (span + 7) // 8
+    flags = np.zeros(words * 8, np.uint8)
+    flag_words = flags.view(np.uint64)
+    column_max = np.empty(width, np.float32)
+    around_max = np.empty(width, np.float32)
+    threshold = np.float32(peak_threshold)
+    capacity = peaks.shape[0]
+    n_peaks = 0
+    row_stride = width + ROW_PADDING
+    step, r2, reach, counts, dx, dy, windows, values, weights, coverage = _centroid_setup(dx, dy, windows, row_stride)
+    ring_rows, extension = band_ring_rows(reach, h)
+    # row y at slot y % ring_rows; slots below `extension` also after the ring, so that the rows
+    # of any centroid window are consecutive slots
+    band = np.zeros((ring_rows + extension, row_stride), np.float32)
+    flat = band.reshape(-1)
+    keep_filtered = filtered_out.shape[0] > 0
+    centroided = 0 if windows.shape[0] > 0 else capacity
+    for y in range(-w, height):
+        ahead = y + w
+        # column sums of row y: those of row y - 1 plus the row corrected now (row y + w) minus
+        # row y - w - 1, in the loop that corrects it; summed afresh where that is not possible
+        sliding = not (y - w - 1 < 0 or y + w >= height or y % 64 == 0)
+        if ahead < height:
+            c = corrected[ahead % ring]
+            source = raw[ahead]
+            g = gain[ahead]
+            if sliding:
+                old = corrected[(y - w - 1) % ring]
+                for x in range(width):
+                    value = (np.float32(source[x]) - dark) * (np.float32(g[x]) * step_of_gain)
+                    c[x] = value
+                    vertical[x] += value - old[x]
+            else:
+                for x in range(width):
+                    c[x] = (np.float32(source[x]) - dark) * (np.float32(g[x]) * step_of_gain)
+            if keep_corrected:
+                kept_row = corrected_out[ahead]
+                for x in range(width):
+                    kept_row[x] = c[x]
+        if y < 0:
+            continue
+        if not sliding:
+            first = corrected[_reflect(y - w, height) % ring]
+            for x in range(width):
+                vertical[x] = first[x]
+            for i in range(-w + 1, w + 1):
+                other = corrected[_reflect(y + i, height) % ring]
+                for x in range(width):
+                    vertical[x] += other[x]
+        _doubling_sums(vertical, p2, p4, p8, p16, size)
+        c = corrected[y % ring]
+        slot = y % ring_rows
+        target = band[slot]
+        _bandpass_row(c, vertical, p2, p4, p8, p16, size, w, scale, noise, target)
+        for k in range(2 * w):
+            x = k if k < w else width - 2 * w + k
+            total = zero
+            for i in range(-w, w + 1):
+                total += vertical[_reflect(x + i, width)]
+            value = c[x] - total * scale
+            target[x] = value if value > noise else zero
+        if slot < extension:
+            _copy_row(target, band[ring_rows + slot], width)
+        if keep_filtered:
+            _copy_row(target, filtered_out[y], width)
+        yp = y - h
+        if e <= yp < height - e:
+            n_peaks = _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, flags,
+                                 flag_words, peaks, run_start_px, run_lens, row_first_run, out_lens, n_peaks)
+        # rows up to y are final (all of them after the last): the peaks whose window they cover
+        done_row = y if y < height - 1 else height + reach
+        while centroided < min(n_peaks, capacity) and peaks[centroided, 1] + reach <= done_row:
+            k = centroided
+            centroided += 1
+            lens = out_lens[k]  # (`_row_peaks` looked it up)
+            out_crowded[k] = False
+            if lens < 0:
+                continue
+            x0 = peaks[k, 0]
+            y0 = peaks[k, 1]
+            # the window's top row is at slot (y0 - reach) % ring_rows, its other rows follow it
+            base = ((y0 - reach) % ring_rows + reach) * row_stride + x0
+            _peak_centroids(flat, base, k, x0, y0, x0 - centres_x[lens], y0 - centres_y[lens], step, r2, counts, dx,
+                            dy, windows, values, weights, coverage, radius_px, refine_iterations, use_aperture,
+                            aperture_radius_px, crowded_tolerance_px, out_values, out_cut, out_crowded)
+    return n_peaks
+
+
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, flags, flag_words, peaks,
+               run_start_px, run_lens, row_first_run, out_lens, n_peaks):
+    """`frame_kernel`'s peaks of row ``yp`` (rows ``yp - h .. yp + h`` of the ring ``band`` done): new count.
+
+    A peak is above ``threshold`` and at least every pixel of its (2h+1)^2 neighbourhood: the
+    maximum over the rows first (per column), then over the columns, all without branches;
+    only the few flagged pixels are visited one by one. Each peak's lens goes to ``out_lens``,
+    from the row's runs of the lens map walked left to right with the peaks (sequential reads,
+    not a lookup per peak in the (H, W) map).
+    """
+    span = width - 2 * e
+    capacity = peaks.shape[0]
+    low = e - h
+    n = span + 2 * h
+    # views indexed by the loop variable alone (see `_bandpass_row`); float32 maxima first, one
+    # pass writes the flags (byte-wise read-modify-write passes measured slower)
+    first = band[(yp - h) % ring_rows][low:low + n]
+    second = band[(yp - h + 1) % ring_rows][low:low + n]
+    for x in range(n):
+        column_max[x] = max(first[x], second[x])
+    for yy in range(yp - h + 2, yp + h + 1):
+        row = band[yy % ring_rows][low:low + n]
+        for x in range(n):
+            column_max[x] = max(column_max[x], row[x])
+    left = column_max[0:span]
+    right = column_max[1:1 + span]
+    for x in range(span):
+        around_max[x] = max(left[x], right[x])
+    for i in range(2, 2 * h + 1):
+        around = column_max[i:i + span]
+        for x in range(span):
+            around_max[x] = max(around_max[x], around[x])
+    centre = band[yp % ring_rows][e:e + span]
+    for x in range(span):
+        flags[x] = (centre[x] > threshold) & (centre[x] >= around_max[x])
+    run = row_first_run[yp]
+    last_run = row_first_run[yp + 1] - 1
+    for word in range(flag_words.size):
+        if flag_words[word] == 0:
+            continue
+        for x in range(word * 8, min(word * 8 + 8, span)):
+            if flags[x]:
+                if n_peaks < capacity:
+                    peaks[n_peaks, 0] = x + e
+                    peaks[n_peaks, 1] = yp
+                    while run < last_run and run_start_px[run + 1] <= x + e:
+                        run += 1
+                    out_lens[n_peaks] = run_lens[run]
+                n_peaks += 1
+    return n_peaks
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the frame pass's kernels for the argument types it uses."""
+    one_i = np.array([8], np.int64)
+    one_f = np.zeros(1)
+    dx = np.array([0.0, 1.0])
+    for image_dtype in (np.float32, np.float64):
+        centroid_kernel(np.zeros(256, image_dtype), 16, one_i, one_i, one_f, one_f, dx, dx, np.ones((1, 2, 2)),
+                        np.ones(1), 1, True, 5.0, np.zeros((5, 1, 1)), np.zeros((1, 1), np.bool_))
+    for dtype in (np.uint8, np.uint16, np.float32):
+        raw = np.zeros((16, 16), dtype)
+        plane = np.zeros((16, 16), np.float32)
+        frame_kernel(raw, np.zeros((16, 16), np.uint16), 1.0, 0.0, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), plane,
+                     np.empty((4, 2), np.int64), np.zeros(16, np.int64), np.full(16, -1, np.int64),
+                     np.arange(17, dtype=np.int64), one_f, one_f, dx, dx, np.ones((1, 2, 2)), np.ones(1), 1, True,
+                     5.0, 0.2, np.empty(4, np.int64), np.empty(4, np.bool_), np.empty((5, 1, 4)),
+                     np.empty((1, 4), np.bool_))

@@ -6,7 +6,7 @@ For a virtual point p at virtual depth v, its image in the lens centred at c is
 of eq. 17 measures the deviation) with an along-baseline length fixed by v (used here for the
 valid depth range and for the consistency of the three edges of a triangle).
 
-Images are sorted by lens once; a compiled loop (`group_kernels.epipolar_kernel`) visits, for every
+Images are sorted by lens once; a compiled loop (`epipolar_kernel`, below) visits, for every
 image and each forward direction, the images of the same-type neighbour lens and keeps the
 best candidate per (image, direction). Links are kept only when mutual
 (each image is the other's best in that lens), which makes the ETC triangles of the lattice
@@ -15,12 +15,14 @@ lens triangle exactly once.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from plen_locate.etc.group_kernels import counting_sort, epipolar_kernel, etc_triangles_kernel, group_members_kernel
-from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph, LensRuns
+from plen_locate.etc._shared_kernels import union_find_root
+from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph, LensRuns, lens_runs
 
 
 @dataclass(frozen=True)
@@ -149,14 +151,214 @@ def etc_groups(links: EpipolarLinks, disparity_tolerance_px: float, error_filter
     return EtcGroups(member[:n], group[:n], mean_le[:n], int(n_groups), n_triangles)
 
 
-def lens_runs(lens: np.ndarray, n_lenses: int) -> LensRuns:
-    """``LensRuns.of(lens, n_lenses)`` (the same arrays) by a compiled counting sort.
+# ---- compiled kernels of this step ---------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def epipolar_kernel(xy, lens, centres_x, centres_y, order, start, count, neighbours, direction_x, direction_y,
+                    tolerance_px, depth_min, depth_max, partner, distance, disparity):
+    """Best mutual epipolar partners in the three forward directions (see `epipolar_links`).
 
-    Parameters
-    ----------
-    lens : (K,) int64
-        Lens index of each item, all in [0, n_lenses) (not checked).
-    n_lenses : int
+    ``xy``: the images' centroids ((K, 2) [x, y]), ``lens`` their lens, ``centres_*`` the lens centres;
+    ``order``: image indices sorted by lens (stable); ``start``/``count``: each lens's run in
+    it. Writes ``partner``, ``distance`` and ``disparity`` ((K, 6), pre-filled with -1 / NaN).
+    The images' offsets from their lens centre are gathered into lens order once. In
+    direction k a lens's images meet only those of its neighbour lens n_k, and those meet no
+    others in the opposite direction, so each (lens, neighbour) block is finished on its
+    own, in a few registers' worth of scratch: a branch-free pass over its candidate pairs
+    keeps each image's smallest L_e (most candidates fail the tolerance at random, which a
+    branch mispredicts), a second links the mutual best. Where one image has several equally
+    good mutual partners the last one in lens order wins (a lens's images in input order).
     """
-    order, first = counting_sort(np.ascontiguousarray(lens, dtype=np.int64), int(n_lenses))
-    return LensRuns(order, first[:-1], np.diff(first))
+    k_images = lens.size
+    n_lenses = start.size
+    sorted_x = np.empty(k_images)
+    sorted_y = np.empty(k_images)
+    for s in range(k_images):
+        i = order[s]
+        sorted_x[s] = xy[i, 0] - centres_x[lens[i]]
+        sorted_y[s] = xy[i, 1] - centres_y[lens[i]]
+    largest = 0
+    for lens_p in range(n_lenses):
+        largest = max(largest, count[lens_p])
+    t_p = np.empty(largest)
+    a_p = np.empty(largest)
+    t_q = np.empty(largest)
+    a_q = np.empty(largest)
+    best_p = np.empty(largest)
+    best_q = np.empty(largest)
+    for k in range(3):
+        length = math.hypot(direction_x[k], direction_y[k])
+        ex = direction_x[k] / length
+        ey = direction_y[k] / length
+        low = (1.0 - 1.0 / depth_min) * length - tolerance_px
+        high = (1.0 - 1.0 / depth_max) * length + tolerance_px
+        for lens_p in range(n_lenses):
+            nb = neighbours[lens_p, k]
+            if count[lens_p] == 0 or nb < 0 or count[nb] == 0:
+                continue
+            n_p, p_first = count[lens_p], start[lens_p]
+            n_q, q_first = count[nb], start[nb]
+            # t: the offset across the baseline, a: along it
+            for c in range(n_p):
+                t_p[c] = sorted_x[p_first + c] * ey - sorted_y[p_first + c] * ex
+                a_p[c] = sorted_x[p_first + c] * ex + sorted_y[p_first + c] * ey
+            for c in range(n_q):
+                t_q[c] = sorted_x[q_first + c] * ey - sorted_y[q_first + c] * ex
+                a_q[c] = sorted_x[q_first + c] * ex + sorted_y[q_first + c] * ey
+                best_q[c] = np.inf
+            any_link = False
+            for ci in range(n_p):
+                ti = t_p[ci]
+                ai = a_p[ci]
+                best = np.inf
+                for cq in range(n_q):
+                    le = abs(t_q[cq] - ti)
+                    along = length + a_q[cq] - ai
+                    ok = (le <= tolerance_px) & (along >= low) & (along <= high)
+                    value = le if ok else np.inf
+                    best = min(best, value)
+                    best_q[cq] = min(best_q[cq], value)
+                best_p[ci] = best
+                any_link |= best < np.inf
+            if not any_link:
+                continue
+            for ci in range(n_p):
+                best = best_p[ci]
+                if best == np.inf:
+                    continue
+                ti = t_p[ci]
+                ai = a_p[ci]
+                for cq in range(n_q):
+                    le = abs(t_q[cq] - ti)
+                    if le != best or le != best_q[cq]:
+                        continue
+                    along = length + a_q[cq] - ai
+                    if (le <= tolerance_px) & (along >= low) & (along <= high):
+                        i = order[p_first + ci]
+                        q = order[q_first + cq]
+                        partner[i, k] = q
+                        partner[q, k + 3] = i
+                        distance[i, k] = le
+                        distance[q, k + 3] = le
+                        disparity[i, k] = along
+                        disparity[q, k + 3] = along
+
+
+@njit(cache=True, nogil=True)
+def etc_triangles_kernel(partner, distance, disparity, disparity_tolerance_px, root, le_sum, degree):
+    """ETC triangles of mutual links, joined into components (see `grouping.etc_groups`).
+
+    Triangle (p, partner[p, k], partner[p, k + 1]) for k in {0, 1}, closed when
+    ``partner[q, k + 2] == r``, with the spread of its three along-baseline disparities at most
+    ``disparity_tolerance_px`` (0: not checked). Each link of an accepted triangle counts once
+    in ``degree`` and ``le_sum`` (its L_e); ``root`` gets the smallest image index of each
+    image's component (images in no triangle are their own root). Returns the triangle count.
+    """
+    k_images = partner.shape[0]
+    used = np.zeros((k_images, 3), np.bool_)
+    for i in range(k_images):
+        root[i] = i
+        le_sum[i] = 0.0
+        degree[i] = 0
+    n_triangles = 0
+    for k in range(2):
+        for p in range(k_images):
+            q = partner[p, k]
+            r = partner[p, k + 1]
+            if q < 0 or r < 0 or partner[q, k + 2] != r:
+                continue
+            if disparity_tolerance_px > 0:
+                d0 = disparity[p, k]
+                d1 = disparity[p, k + 1]
+                d2 = disparity[q, k + 2]
+                if max(d0, max(d1, d2)) - min(d0, min(d1, d2)) > disparity_tolerance_px:
+                    continue
+            n_triangles += 1
+            for e in range(3):
+                if e == 0:
+                    a, b, direction = p, q, k
+                elif e == 1:
+                    a, b, direction = p, r, k + 1
+                else:
+                    a, b, direction = q, r, k + 2
+                le = distance[a, direction]
+                # one entry per undirected link: from its end whose direction is forward
+                if direction >= 3:
+                    a, b, direction = b, a, direction - 3
+                if used[a, direction]:
+                    continue
+                used[a, direction] = True
+                degree[a] += 1
+                degree[b] += 1
+                le_sum[a] += le
+                le_sum[b] += le
+                ra = union_find_root(root, a)
+                rb = union_find_root(root, b)
+                if ra < rb:
+                    root[rb] = ra
+                elif rb < ra:
+                    root[ra] = rb
+    for i in range(k_images):
+        root[i] = union_find_root(root, i)
+    return n_triangles
+
+
+@njit(cache=True, nogil=True)
+def group_members_kernel(root, le_sum, degree, error_filter_epsilon, error_filter_floor_px, min_views,
+                         out_member, out_group, out_mean_le):
+    """The members of the ETC groups after eq. (18) and ``min_views`` (see `grouping.etc_groups`).
+
+    Images with ``degree > 0`` are members of the group of their ``root``; with
+    ``error_filter_epsilon > 0`` members whose mean L_e (``le_sum / degree``) exceeds epsilon
+    times their group's mean, and are above ``error_filter_floor_px``, leave it; groups left
+    with fewer than ``min_views`` members go. Survivors are written in image order to the
+    ``out_*`` arrays ((K,) capacity), groups labelled 0.. in the order of their roots (what
+    relabelling with ``np.unique`` after each step gives). Returns (members, groups).
+    """
+    k_images = root.size
+    size = np.zeros(k_images, np.int64)
+    keep = degree > 0
+    mean_le = np.zeros(k_images)
+    for i in range(k_images):
+        if keep[i]:
+            mean_le[i] = le_sum[i] / degree[i]
+            size[root[i]] += 1
+    if error_filter_epsilon > 0:
+        total = np.zeros(k_images)
+        for i in range(k_images):
+            if keep[i]:
+                total[root[i]] += mean_le[i]
+        for i in range(k_images):
+            if keep[i]:
+                group_mean = total[root[i]] / size[root[i]]
+                relative = mean_le[i] / (group_mean if group_mean > 0 else 1.0)
+                keep[i] = (relative <= error_filter_epsilon) | (mean_le[i] <= error_filter_floor_px)
+        size[:] = 0
+        for i in range(k_images):
+            if keep[i]:
+                size[root[i]] += 1
+    label = np.full(k_images, -1, np.int64)
+    n_groups = 0
+    for r in range(k_images):
+        if size[r] > 0 and size[r] >= min_views:
+            label[r] = n_groups
+            n_groups += 1
+    n = 0
+    for i in range(k_images):
+        if keep[i] and label[root[i]] >= 0:
+            out_member[n] = i
+            out_group[n] = label[root[i]]
+            out_mean_le[n] = mean_le[i]
+            n += 1
+    return n, n_groups
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) this step's kernels for the argument types the locator uses."""
+    one_f = np.zeros(1)
+    index = np.zeros(1, np.int64)
+    epipolar_kernel(np.zeros((1, 2)), index, one_f, one_f, index, index, np.ones(1, np.int64),
+                    np.full((1, 6), -1, np.int64), np.ones(3), np.ones(3), 0.5, 2.0, 12.0,
+                    np.full((1, 6), -1, np.int64), np.zeros((1, 6)), np.zeros((1, 6)))
+    etc_triangles_kernel(np.full((1, 6), -1, np.int64), np.zeros((1, 6)), np.zeros((1, 6)), 1.0,
+                         np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64))
+    group_members_kernel(index, one_f, np.ones(1, np.int64), 0.0, 0.1, 3, index.copy(), index.copy(), one_f.copy())

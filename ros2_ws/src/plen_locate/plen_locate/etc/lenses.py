@@ -1,9 +1,13 @@
 """Precomputed micro-lens tables for the ETC locator: index lookup and same-type neighbours."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
+
+from plen_locate.etc._shared_kernels import counting_sort
 
 #: number of same-type neighbours of a lens in the hexagonal three-type array
 N_DIRECTIONS = 6
@@ -126,3 +130,65 @@ class LensGraph:
     def disk_mask(self, width_px: int, height_px: int, radius_px: float) -> np.ndarray:
         """(H, W) bool: pixels whose centre lies within ``radius_px`` of a lens centre."""
         return self.pixel_owner(width_px, height_px, radius_px) >= 0
+
+
+def lens_runs(lens: np.ndarray, n_lenses: int) -> LensRuns:
+    """``LensRuns.of(lens, n_lenses)`` (the same arrays) by a compiled counting sort.
+
+    Parameters
+    ----------
+    lens : (K,) int64
+        Lens index of each item, all in [0, n_lenses) (not checked).
+    n_lenses : int
+    """
+    order, first = counting_sort(np.ascontiguousarray(lens, dtype=np.int64), int(n_lenses))
+    return LensRuns(order, first[:-1], np.diff(first))
+
+
+@njit(cache=True, nogil=True)
+def usable_images_kernel(lens, x, y, mass, kept, cut, crowded, centres_x, centres_y, usable_radius_px,
+                         min_kept_fraction, particle_radius_px, reject_cut, out_xy, out_mass, out_lens, out_cut):
+    """The frame pass's centroids that are usable particle images, compacted into the outputs.
+
+    A peak with a lens (``lens`` >= 0) is kept when its centroid lies within
+    ``usable_radius_px`` of the lens centre, its mass is positive and (``min_kept_fraction`` >
+    0) its aperture-symmetric window kept at least that fraction of the mass. Its cut flag is
+    ``cut`` (``particle_radius_px`` < 0), else ``distance + particle_radius_px > usable``;
+    ``reject_cut`` drops the cut ones. Returns (kept, peaks with a lens, crowded ones of
+    those). Outputs need room for every peak.
+    """
+    n = 0
+    on_table = 0
+    n_crowded = 0
+    for k in range(lens.size):
+        lens_k = lens[k]
+        if lens_k < 0:
+            continue
+        on_table += 1
+        n_crowded += crowded[k]
+        ex = x[k] - centres_x[lens_k]
+        ey = y[k] - centres_y[lens_k]
+        distance = math.sqrt(ex * ex + ey * ey)  # (libm's hypot: a call per peak)
+        if not (distance <= usable_radius_px and mass[k] > 0):
+            continue
+        if min_kept_fraction > 0 and not kept[k] >= min_kept_fraction:
+            continue
+        cut_k = cut[k] if particle_radius_px < 0 else distance + particle_radius_px > usable_radius_px
+        if reject_cut and cut_k:
+            continue
+        out_xy[n, 0] = x[k]
+        out_xy[n, 1] = y[k]
+        out_mass[n] = mass[k]
+        out_lens[n] = lens_k
+        out_cut[n] = cut_k
+        n += 1
+    return n, on_table, n_crowded
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) this step's kernels: `lens_runs`' counting sort, `usable_images_kernel`."""
+    counting_sort(np.zeros(1, np.int64), 1)
+    one_f = np.zeros(1)
+    flags = np.zeros(1, np.bool_)
+    usable_images_kernel(np.zeros(1, np.int64), one_f, one_f, one_f, one_f, flags, flags, one_f, one_f, 1.0, 0.3,
+                         -1.0, False, np.empty((1, 2)), np.empty(1), np.empty(1, np.int64), np.empty(1, np.bool_))

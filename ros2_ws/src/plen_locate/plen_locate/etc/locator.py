@@ -12,20 +12,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plen_locate.etc import completion as completion_step
+from plen_locate.etc import grouping, lenses, merge, triangulation
 from plen_locate.etc.completion import Completion, complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
-from plen_locate.etc.kernels import usable_images_kernel
-from plen_locate.etc import group_kernels
-from plen_locate.etc.group_kernels import solve_groups_kernel
-from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups, lens_runs
-from plen_locate.etc.lenses import LensGraph, LensRuns
-from plen_locate.etc.merge import Clusters, choose, cluster_estimates, weighted_mean
+from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
+from plen_locate.etc.lenses import LensGraph, LensRuns, lens_runs, usable_images_kernel
+from plen_locate.etc.merge import Clusters, choose, cluster_estimates, dense_labels_kernel, weighted_mean
+from plen_locate.etc.triangulation import TypeEstimates, solve_groups
 from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
 
 #: names of the stages in `EtcLocator.last_timing_ms`, in pipeline order: "frame" is the one
-#: compiled pass over the frame (`kernels.frame_kernel`: white correction, band-pass, peaks,
+#: compiled pass over the frame (`frame_pass.frame_kernel`: white correction, band-pass, peaks,
 #: lens of each peak, its centroids and the choice between the two centroid windows), "images"
 #: the micro-image checks of each centroid
 STAGES = ("frame", "images", "grouping", "triangulation", "merge")
@@ -49,48 +49,6 @@ class ParticleImages:
     mass: np.ndarray
     lens: np.ndarray
     cut: np.ndarray
-
-
-@dataclass(frozen=True)
-class TypeEstimates:
-    """One triangulated estimate per ETC group (per particle and lens type), before the merge.
-
-    Attributes
-    ----------
-    xy_px : (G, 2), virtual_depth : (G,), lens_type : (G,) int64, n_views : (G,) int64,
-    residual_px : (G,), intensity : (G,), xyz_mm : (G, 3) (NaN without a metric model),
-    source : (G,) int64 index of the group each estimate was solved from,
-    n_expected : (G,) int64 lenses that should see the whole particle image (after completion;
-    else n_views), n_found : (G,) int64 of those, the ones where it was found
-    """
-
-    xy_px: np.ndarray
-    virtual_depth: np.ndarray
-    lens_type: np.ndarray
-    n_views: np.ndarray
-    residual_px: np.ndarray
-    intensity: np.ndarray
-    xyz_mm: np.ndarray
-    source: np.ndarray
-    n_expected: np.ndarray
-    n_found: np.ndarray
-
-    @property
-    def support(self) -> np.ndarray:
-        """Fraction of the lenses that should show the whole particle image in which it was found."""
-        return np.where(self.n_expected > 0, self.n_found / np.maximum(self.n_expected, 1), 1.0)
-
-    def __len__(self) -> int:
-        return int(self.lens_type.shape[0])
-
-    def subset(self, rows: np.ndarray) -> "TypeEstimates":
-        """The estimates at ``rows`` (their ``source`` indices are kept)."""
-        return TypeEstimates(*(getattr(self, f)[rows] for f in self.__dataclass_fields__))
-
-    def with_metric(self, xyz_mm: np.ndarray) -> "TypeEstimates":
-        """The same estimates with object-space positions."""
-        return TypeEstimates(self.xy_px, self.virtual_depth, self.lens_type, self.n_views, self.residual_px,
-                             self.intensity, xyz_mm, self.source, self.n_expected, self.n_found)
 
 
 class EtcLocator:
@@ -144,7 +102,9 @@ class EtcLocator:
             cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px,
             aperture_radius_px=self.usable_radius_px if symmetric else 0.0,
             crowded_tolerance_px=cfg.crowded_tolerance_px, bit_depth=cfg.bit_depth, keep_corrected=keep_corrected)
-        group_kernels.warm_up()  # compile (or load) the 3D stages' kernels now, not on the first frame
+        # compile (or load) the 3D steps' kernels now, not on the first frame
+        for step in (lenses, grouping, completion_step, triangulation, merge):
+            step.warm_up()
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_images: ParticleImages | None = None
@@ -225,36 +185,17 @@ class EtcLocator:
     def _solve(self, images: ParticleImages, member: np.ndarray, group: np.ndarray, n_groups: int,
                robust_iterations: int, completion: Completion | None = None,
                min_support: float = -np.inf) -> TypeEstimates:
-        """Robust triangulation of groups of particle images (one lens type per group).
-
-        One view per lens (the best fitting one), then iteratively reweighted least squares
-        with Cauchy weights: views spoilt by overlapping particle images fade out. Groups with
-        fewer than ``min_views`` views left or a virtual depth outside the range are dropped.
-        With the ``completion`` the groups came from, each estimate carries its expected and
-        found lenses, and groups with a support below ``min_support`` are dropped too.
-        """
+        """`triangulation.solve_groups` of groups of particle images with this locator's settings."""
         cfg = self.config
-        n_groups = int(n_groups)
-        out_xy = np.empty((n_groups, 2))
-        out_v, out_rms, out_intensity = np.empty(n_groups), np.empty(n_groups), np.empty(n_groups)
-        out_type, out_views, out_source, out_expected, out_found = (np.empty(n_groups, np.int64) for _ in range(5))
-        no_counts = np.zeros(0, np.int64)
-        expected = no_counts if completion is None else np.ascontiguousarray(completion.expected, dtype=np.int64)
-        found = no_counts if completion is None else np.ascontiguousarray(completion.found, dtype=np.int64)
         weigh_cut = cfg.border_mode in (BorderMode.EXCLUDE, BorderMode.WEIGHT)
         cut_weight = 0.0 if cfg.border_mode is BorderMode.EXCLUDE else float(cfg.border_weight)
-        n = solve_groups_kernel(np.ascontiguousarray(member, dtype=np.int64),
-                                np.ascontiguousarray(group, dtype=np.int64), n_groups,
-                                np.ascontiguousarray(images.xy_px, dtype=np.float64),
-                                np.ascontiguousarray(images.mass, dtype=np.float64),
-                                np.ascontiguousarray(images.lens, dtype=np.int64), np.ascontiguousarray(images.cut),
-                                self.graph.centres_x, self.graph.centres_y, self.graph.types, self.graph.n_lenses,
-                                weigh_cut, cut_weight, int(robust_iterations), float(cfg.robust_scale_px),
-                                float(cfg.outlier_residual_px), int(cfg.min_views), float(cfg.virtual_depth_min),
-                                float(cfg.virtual_depth_max), expected, found, float(min_support), out_xy, out_v,
-                                out_type, out_views, out_rms, out_intensity, out_source, out_expected, out_found)
-        return TypeEstimates(out_xy[:n], out_v[:n], out_type[:n], out_views[:n], out_rms[:n], out_intensity[:n],
-                             np.full((n, 3), np.nan), out_source[:n], out_expected[:n], out_found[:n])
+        return solve_groups(self.graph, images.xy_px, images.mass, images.lens, images.cut, member, group, n_groups,
+                            cut_weight=cut_weight if weigh_cut else None, robust_iterations=robust_iterations,
+                            robust_scale_px=cfg.robust_scale_px, outlier_residual_px=cfg.outlier_residual_px,
+                            min_views=cfg.min_views, virtual_depth_min=cfg.virtual_depth_min,
+                            virtual_depth_max=cfg.virtual_depth_max,
+                            counts=None if completion is None else (completion.expected, completion.found),
+                            min_support=min_support)
 
     def merge(self, estimates: TypeEstimates) -> np.ndarray:
         """Thesis 3.5: one row per particle (see `plen_locate.particles`).
@@ -284,7 +225,7 @@ class EtcLocator:
             keep = np.flatnonzero(~doubtful)
             estimates = estimates.subset(keep)
             label = np.empty(keep.size, np.int64)
-            n_left = group_kernels.dense_labels_kernel(clusters.label[keep], clusters.n_clusters, label)
+            n_left = dense_labels_kernel(clusters.label[keep], clusters.n_clusters, label)
             clusters = Clusters(label, int(n_left))
         self.last_counts["unconfirmed_dropped"] = int(doubtful.sum())
         rule = cfg.best_estimate

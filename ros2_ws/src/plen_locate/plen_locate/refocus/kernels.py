@@ -26,7 +26,7 @@ import math
 import numpy as np
 from numba import njit
 
-from plen_locate.etc.group_kernels import union_find_root
+from plen_locate.etc._shared_kernels import union_find_root
 
 #: fast-math without 'nnan'/'ninf': the kernels test for non-finite ratios themselves
 _FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
