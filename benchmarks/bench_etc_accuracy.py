@@ -28,7 +28,8 @@ import numpy as np
 from plen_locate.etc import BestEstimate, BorderMode, EtcConfig, EtcLocator
 from plen_locate.evaluation import LocationScore, locatable
 from plen_locate.presets import get_preset
-from plen_driver.synth.render import OpticsParams, Particles, SyntheticCamera
+from plen_driver.synth.render import OpticsParams, SyntheticCamera
+from plen_driver.synth.truth import Particles
 
 TOLERANCE_XY_MM = 0.5
 TOLERANCE_Z_MM = 3.0

@@ -30,11 +30,14 @@ import numpy as np
 
 from plen_locate.calibration import Calibration
 from plen_locate.etc import EtcLocator
-from plen_locate.metric_calibration import (FitOptions, TargetError, TargetPoints, calibrate_metric,
-                                            dot_target_etc_config, index_target, plan_target_poses,
-                                            simulate_target_points)
+from plen_driver.synth.targets import plan_target_poses, simulate_target_points
+from plen_locate.metric_calibration.calibrate import calibrate_metric
+from plen_locate.metric_calibration.fit import FitOptions
+from plen_locate.metric_calibration.targets import TargetError, TargetPoints, dot_target_etc_config, index_target
 from plen_locate.presets import get_preset
-from plen_driver.synth.render import Particles, Pose, SyntheticCamera
+from plen_driver.synth.render import SyntheticCamera
+from plen_driver.synth.targets import Pose
+from plen_driver.synth.truth import Particles
 
 SPACING_MM = {"macro_f2.4": 5.927, "micro_f26": 0.677}
 THESIS_95_MM = {"macro_f2.4": {"x": (-0.18, 0.18), "y": (-0.17, 0.16), "z": (-0.77, 0.80)},

@@ -48,7 +48,7 @@ from plen_locate.refocus import RawDepthConfig, RefocusConfig, RefocusLocator  #
 from plen_locate.refocus.config import RAW_REFOCUS_CONFIG  # noqa: E402
 from plen_locate.refocus.etc_correlation import CorrelationEtcLocator  # noqa: E402
 from plen_locate.refocus.raw_depth import RawDepthEstimator, RawRefocusLocator  # noqa: E402
-from plen_driver.synth.render import Particles  # noqa: E402
+from plen_driver.synth.truth import Particles  # noqa: E402
 from plen_driver.synth.rxlive import refocus_outputs  # noqa: E402
 
 #: radii for particles of twice the diameter (their total-focus images are about twice as wide)

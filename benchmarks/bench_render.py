@@ -20,7 +20,8 @@ for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 from plen_locate.presets import get_preset  # noqa: E402
-from plen_driver.synth.render import Particles, SyntheticCamera  # noqa: E402
+from plen_driver.synth.render import SyntheticCamera  # noqa: E402
+from plen_driver.synth.truth import Particles  # noqa: E402
 
 
 def main() -> None:

@@ -13,7 +13,8 @@ import numpy as np
 from plen_locate.calibration import Calibration, SensorSpec
 from plen_locate.camera import MicroLensArray
 from plen_locate.presets import get_preset
-from plen_driver.synth.render import OpticsParams, Particles, SyntheticCamera
+from plen_driver.synth.render import OpticsParams, SyntheticCamera
+from plen_driver.synth.truth import Particles
 
 
 @dataclasses.dataclass(frozen=True)

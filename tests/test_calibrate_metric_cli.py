@@ -8,9 +8,10 @@ import pytest
 from conftest import executable
 from plen_locate.calibrate_metric_cli import main
 from plen_locate.calibration import Calibration, load_calibration, save_calibration
-from plen_locate.metric_calibration import plan_target_poses
+from plen_driver.synth.targets import plan_target_poses
 from plen_locate.presets import get_preset
-from plen_driver.synth.render import Pose, SyntheticCamera
+from plen_driver.synth.render import SyntheticCamera
+from plen_driver.synth.targets import Pose
 
 PRESET = "macro_f2.4"
 SPACING_MM = 5.927

@@ -5,10 +5,13 @@ import numpy as np
 import pytest
 
 from plen_locate.camera import MetricModel
-from plen_locate.metric_calibration import (DOT_CENTROID_RADIUS_PX, INTRINSIC_NAMES, FitOptions, TargetError,
-                                            TargetPoints, calibrate_metric, dot_target_etc_config,
-                                            estimate_start_model, index_dot_grid, index_target, plan_target_poses,
-                                            plot_detected_vs_model, plot_residual_histograms, simulate_target_points)
+from plen_driver.synth.targets import plan_target_poses, simulate_target_points
+from plen_locate.metric_calibration.calibrate import calibrate_metric
+from plen_locate.metric_calibration.fit import INTRINSIC_NAMES, FitOptions
+from plen_locate.metric_calibration.plots import plot_detected_vs_model, plot_residual_histograms
+from plen_locate.metric_calibration.start import estimate_start_model
+from plen_locate.metric_calibration.targets import (DOT_CENTROID_RADIUS_PX, TargetError, TargetPoints,
+                                                    dot_target_etc_config, index_dot_grid, index_target)
 from plen_locate.presets import get_preset
 
 SPACING_MM = {"macro_f2.4": 5.927, "micro_f26": 0.677}
@@ -235,7 +238,8 @@ def test_dot_target_locator_measures_unbiased_virtual_depths():
 
     from plen_locate.calibration import Calibration
     from plen_locate.etc import EtcLocator
-    from plen_driver.synth.render import Pose, SyntheticCamera
+    from plen_driver.synth.render import SyntheticCamera
+    from plen_driver.synth.targets import Pose
 
     preset = get_preset("macro_f2.4")
     camera = SyntheticCamera.from_preset("macro_f2.4")

@@ -7,7 +7,9 @@ import pytest
 
 from plen_locate.camera import N_LENS_TYPES, project_to_lenses, visible
 from plen_locate.presets import get_preset
-from plen_driver.synth.render import OpticsParams, Particles, Pose, SensorParams, SyntheticCamera
+from plen_driver.synth.render import OpticsParams, SensorParams, SyntheticCamera
+from plen_driver.synth.targets import Pose
+from plen_driver.synth.truth import Particles
 from plen_driver.synth.rxlive import RefocusParams, refocus_outputs, sensor_to_output_px
 
 

@@ -23,9 +23,11 @@ import sys
 from pathlib import Path
 
 from .calibration import Calibration, CalibrationError, load_calibration, save_calibration, update_calibration
-from .metric_calibration import (INTRINSIC_NAMES, LOSSES, METHODS, RESIDUALS, FitOptions, IndexedTarget, TargetError,
-                                 TargetPoints, DOT_CENTROID_RADIUS_PX, calibrate_metric, dot_target_etc_config,
-                                 index_target, plot_detected_vs_model, plot_residual_histograms)
+from plen_locate.metric_calibration.calibrate import calibrate_metric
+from plen_locate.metric_calibration.fit import INTRINSIC_NAMES, LOSSES, METHODS, RESIDUALS, FitOptions
+from plen_locate.metric_calibration.plots import plot_detected_vs_model, plot_residual_histograms
+from plen_locate.metric_calibration.targets import (DOT_CENTROID_RADIUS_PX, IndexedTarget, TargetError, TargetPoints,
+                                                    dot_target_etc_config, index_target)
 
 def expand_targets(names: list[str]) -> list[Path]:
     """Target files in the order given; a directory stands for its PNG/TIFF files in natural order."""
@@ -54,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--rim-margin-px", type=float,
                         help="views of a dot closer than this to the micro-image rim are not used for its "
                              "virtual depth (default: the centroid window radius, "
-                             f"{DOT_CENTROID_RADIUS_PX} px; see metric_calibration.dot_target_etc_config)")
+                             f"{DOT_CENTROID_RADIUS_PX} px; see metric_calibration.targets.dot_target_etc_config)")
     parser.add_argument("--spacing-mm", type=float, required=True, help="dot spacing of the target (mm)")
     parser.add_argument("--focal-length-mm", type=float, required=True, help="main lens focal length f_L (mm)")
     parser.add_argument("-o", "--output", required=True,

@@ -24,7 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plen_driver.synth.render import Particles, Pose, dot_grid
+from plen_driver.synth.targets import Pose, dot_grid
+from plen_driver.synth.truth import Particles
 
 __all__ = [
     "DropletFlow",
@@ -75,7 +76,7 @@ class Flow(ABC):
         """Relative brightness of particles by id."""
 
     def particles(self, frame_index: int) -> Particles:
-        """The frame's particles as `render.Particles` (ids, mm, diameters, brightness)."""
+        """The frame's particles as `truth.Particles` (ids, mm, diameters, brightness)."""
         ids, xyz = self.positions(frame_index)
         return Particles(ids, xyz, self.diameter_mm(ids), self.brightness(ids))
 

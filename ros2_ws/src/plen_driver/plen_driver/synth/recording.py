@@ -25,12 +25,13 @@ import cv2
 import numpy as np
 import yaml
 
+from plen_driver.synth.flows import FLOW_NAMES, Flow, make_flow
+from plen_driver.synth.render import OpticsParams, SensorParams, SyntheticCamera
+from plen_driver.synth.truth import FrameTruth, MicroImages
 from plen_locate.calibration import save_calibration
 from plen_locate.camera import N_LENS_TYPES
 from plen_locate.ground_truth import GROUND_TRUTH_COLUMNS
 from plen_locate.presets import get_preset
-from plen_driver.synth.flows import FLOW_NAMES, Flow, make_flow
-from plen_driver.synth.render import FrameTruth, MicroImages, OpticsParams, SensorParams, SyntheticCamera
 
 __all__ = [
     "FORMATS",

@@ -28,34 +28,29 @@ Image formation (numpy/scipy only; every accuracy figure of plen is measured aga
 Stamps are evaluated only on the pixels they touch, vectorised over all (particle, lens)
 pairs and accumulated with one `np.bincount`; no full-frame convolution.
 
+Particles and the truth of a frame are in `truth`, target poses and dot grids in `targets`.
+
 Conventions: image space x_px (right, columns), y_px (down, rows), pixel centres at
 integer coordinates, arrays indexed [row=y, col=x]; electrons (e-) inside, DN outside.
 """
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field, replace
-from typing import NamedTuple
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.special import erf
 
+from plen_driver.synth.targets import DotTarget, Pose, dot_grid
+from plen_driver.synth.truth import FrameTruth, ImagePoints, MicroImages, Particles, Rendered, _empty_micro_images
 from plen_locate.camera import N_LENS_TYPES, MetricModel, MicroLensArray
 from plen_locate.presets import F24_MAX_VIRTUAL_DEPTH as DEFAULT_MAX_VIRTUAL_DEPTH
 from plen_locate.presets import equal_blur_focus_depths
 
 __all__ = [
-    "DotTarget",
-    "FrameTruth",
-    "ImagePoints",
-    "MicroImages",
     "OpticsParams",
-    "Particles",
-    "Pose",
-    "Rendered",
     "SensorParams",
     "SyntheticCamera",
-    "dot_grid",
 ]
 
 _SQRT2 = np.sqrt(2.0)
@@ -170,279 +165,6 @@ def _max_dn(bit_depth: int) -> int:
     if bit_depth not in (8, 16):
         raise ValueError(f"bit_depth must be 8 or 16, got {bit_depth}")
     return (1 << bit_depth) - 1
-
-
-# --------------------------------------------------------------------------------------------
-# inputs and ground truth
-# --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Particles:
-    """Particles in object space.
-
-    Attributes
-    ----------
-    ids : (N,) int64
-        Particle identities (never reused by the flows).
-    xyz_mm : (N, 3) float64
-        Centres in the camera optical frame (mm; z forward from the main lens).
-    diameter_mm : (N,) float64
-        Physical diameters (mm).
-    brightness : (N,) float64
-        Relative scattered light (1 = `OpticsParams.particle_flux_e`).
-    """
-
-    ids: np.ndarray
-    xyz_mm: np.ndarray
-    diameter_mm: np.ndarray
-    brightness: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
-        n = ids.shape[0]
-        xyz = np.asarray(self.xyz_mm, dtype=np.float64).reshape(n, 3) if n else np.zeros((0, 3))
-        diameter = np.broadcast_to(np.asarray(self.diameter_mm, dtype=np.float64), (n,)).copy()
-        brightness = (np.ones(n) if self.brightness is None
-                      else np.broadcast_to(np.asarray(self.brightness, dtype=np.float64), (n,)).copy())
-        if not np.all(np.isfinite(xyz)):
-            raise ValueError("particle positions xyz_mm must be finite")
-        if np.any(~np.isfinite(diameter) | (diameter < 0)):
-            raise ValueError("particle diameters must be finite and >= 0")
-        if np.any(~np.isfinite(brightness) | (brightness < 0)):
-            raise ValueError("particle brightness must be finite and >= 0")
-        object.__setattr__(self, "ids", ids)
-        object.__setattr__(self, "xyz_mm", xyz)
-        object.__setattr__(self, "diameter_mm", diameter)
-        object.__setattr__(self, "brightness", brightness)
-
-    def __len__(self) -> int:
-        return int(self.ids.shape[0])
-
-
-@dataclass(frozen=True)
-class ImagePoints:
-    """Particles in image space, one row per particle, one column per lens type.
-
-    Attributes
-    ----------
-    x_px, y_px : (N, 3) float64
-        Virtual point position on the sensor grid for lens type 0, 1, 2.
-    virtual_depth : (N, 3) float64
-        Virtual depth v for each type (NaN where the model has no image).
-    radius_px : (N, 3) float64
-        Radius of the particle's (virtual) main-lens image, px; a micro-image shows it
-        divided by v.
-    flux_e : (N,) float64
-        Electrons from the particle over all micro-images.
-    """
-
-    x_px: np.ndarray
-    y_px: np.ndarray
-    virtual_depth: np.ndarray
-    radius_px: np.ndarray
-    flux_e: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.flux_e.shape[0])
-
-
-@dataclass(frozen=True)
-class MicroImages:
-    """Micro-images that receive light, one row per (particle, lens) pair (struct of arrays).
-
-    Attributes
-    ----------
-    particle_index : (M,) int64
-        Row of the particle in the frame's truth arrays.
-    particle_id : (M,) int64
-    lens_ij : (M, 2) int64
-        Lattice index (i, j) of the lens.
-    lens_type : (M,) int8
-    lens_centre_px : (M, 2) float64
-        Micro-image centre [x_px, y_px].
-    x_px, y_px : (M,) float64
-        Exact image of the particle centre, ``c + (p - c) / v``.
-    inside : (M,) bool
-        The particle centre's image lies inside the micro-image (``|x - c| <= R``): the
-        lenses that see the point. Rows with ``inside`` False are slivers of particles
-        centred just outside the aperture.
-    cut : (M,) bool
-        Less than `OpticsParams.cut_threshold` of the spot lies inside the aperture and on
-        the sensor: the centroid of what is visible is biased towards the lens centre.
-    visible_fraction : (M,) float64
-        Fraction of the spot's light inside the aperture and on the sensor.
-    centroid_px : (M, 2) float64
-        Intensity centroid of the noise-free rendered (masked, vignetted) spot.
-    flux_e : (M,) float64
-        Electrons arriving in this micro-image (after aperture, before vignetting).
-    spot_radius_px : (M,) float64
-        Disc radius rho of the spot (particle image and defocus), px.
-    spot_sigma_px : (M,) float64
-        Gaussian edge sigma (diffraction, pixel, aberration), px.
-    defocus_radius_px : (M,) float64
-        Defocus blur radius of the lens type at this depth, px.
-    """
-
-    particle_index: np.ndarray
-    particle_id: np.ndarray
-    lens_ij: np.ndarray
-    lens_type: np.ndarray
-    lens_centre_px: np.ndarray
-    x_px: np.ndarray
-    y_px: np.ndarray
-    inside: np.ndarray
-    cut: np.ndarray
-    visible_fraction: np.ndarray
-    centroid_px: np.ndarray
-    flux_e: np.ndarray
-    spot_radius_px: np.ndarray
-    spot_sigma_px: np.ndarray
-    defocus_radius_px: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.particle_index.shape[0])
-
-    def select(self, mask) -> "MicroImages":
-        """The rows where ``mask`` (bool (M,) or index array) holds."""
-        return MicroImages(**{name: getattr(self, name)[mask] for name in self.__dataclass_fields__})
-
-    @staticmethod
-    def concatenate(parts: list["MicroImages"]) -> "MicroImages":
-        """Rows of several tables in order."""
-        if not parts:
-            return _empty_micro_images()
-        return MicroImages(**{name: np.concatenate([getattr(p, name) for p in parts])
-                              for name in MicroImages.__dataclass_fields__})
-
-
-def _empty_micro_images() -> MicroImages:
-    f = np.zeros(0)
-    return MicroImages(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2), np.int64),
-                       np.zeros(0, np.int8), np.zeros((0, 2)), f, f, np.zeros(0, bool), np.zeros(0, bool),
-                       f, np.zeros((0, 2)), f, f, f, f)
-
-
-@dataclass(frozen=True)
-class FrameTruth:
-    """Exact ground truth of one rendered frame.
-
-    Attributes
-    ----------
-    frame_index : int
-    stamp_ns : int
-        Acquisition time (integer ns).
-    particle_id : (N,) int64
-    xyz_mm : (N, 3) float64
-        Object-space centres (mm, camera optical frame).
-    diameter_mm : (N,) float64
-    x_px, y_px, virtual_depth : (N, 3) float64
-        Per-type image-space point (columns: lens type 0, 1, 2).
-    n_views : (N, 3) int64
-        Number of micro-images per type that see the particle centre (``inside``).
-    micro_images : MicroImages
-        Every micro-image of every particle.
-    """
-
-    frame_index: int
-    stamp_ns: int
-    particle_id: np.ndarray
-    xyz_mm: np.ndarray
-    diameter_mm: np.ndarray
-    x_px: np.ndarray
-    y_px: np.ndarray
-    virtual_depth: np.ndarray
-    n_views: np.ndarray
-    micro_images: MicroImages = field(repr=False)
-
-    def __len__(self) -> int:
-        return int(self.particle_id.shape[0])
-
-    def micro_images_of(self, particle_id: int) -> MicroImages:
-        """The micro-images of one particle (by id)."""
-        return self.micro_images.select(self.micro_images.particle_id == int(particle_id))
-
-
-class Rendered(NamedTuple):
-    """A rendered frame: pixels (uint8/uint16 [row=y, col=x]) and its ground truth."""
-
-    image: np.ndarray
-    truth: FrameTruth
-
-
-@dataclass(frozen=True)
-class Pose:
-    """Rigid pose of a target in the camera optical frame: ``x_cam = R @ x_target + t``.
-
-    Attributes
-    ----------
-    rotation : (3, 3) float64
-        Rotation matrix (target axes in camera coordinates).
-    translation_mm : (3,) float64
-        Target origin in the camera optical frame (mm).
-    """
-
-    rotation: np.ndarray
-    translation_mm: np.ndarray
-
-    def __post_init__(self) -> None:
-        rotation = np.asarray(self.rotation, dtype=np.float64).reshape(3, 3)
-        if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-9) or np.linalg.det(rotation) < 0:
-            raise ValueError("Pose.rotation must be a proper rotation matrix")
-        object.__setattr__(self, "rotation", rotation)
-        object.__setattr__(self, "translation_mm", np.asarray(self.translation_mm, dtype=np.float64).reshape(3))
-
-    @classmethod
-    def from_euler_deg(cls, rx_deg: float, ry_deg: float, rz_deg: float, translation_mm) -> "Pose":
-        """Pose from extrinsic x, y, z rotations (degrees) and a translation (mm)."""
-        from scipy.spatial.transform import Rotation
-
-        return cls(Rotation.from_euler("xyz", [rx_deg, ry_deg, rz_deg], degrees=True).as_matrix(), translation_mm)
-
-    @classmethod
-    def from_rotvec(cls, rotvec_rad, translation_mm) -> "Pose":
-        """Pose from a rotation vector (radians) and a translation (mm)."""
-        from scipy.spatial.transform import Rotation
-
-        return cls(Rotation.from_rotvec(rotvec_rad).as_matrix(), translation_mm)
-
-    def apply(self, points_target_mm) -> np.ndarray:
-        """Target-frame points (..., 3) mm -> camera optical frame (..., 3) mm."""
-        return np.asarray(points_target_mm, dtype=np.float64) @ self.rotation.T + self.translation_mm
-
-
-def dot_grid(spacing_mm: float, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Dot centres of a planar target, centred on its origin.
-
-    Returns
-    -------
-    grid_ij : (N, 2) int64
-        (column, row) index of each dot.
-    target_mm : (N, 3) float64
-        Dot centre in the target frame (x along columns, y along rows, z = 0), mm.
-    """
-    rows, cols = int(shape[0]), int(shape[1])
-    if rows <= 0 or cols <= 0 or not spacing_mm > 0:
-        raise ValueError(f"dot grid needs positive shape and spacing, got {shape}, {spacing_mm} mm")
-    jj, ii = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
-    grid_ij = np.column_stack([ii.ravel(), jj.ravel()]).astype(np.int64)
-    target = np.zeros((grid_ij.shape[0], 3))
-    target[:, 0] = (grid_ij[:, 0] - (cols - 1) / 2.0) * spacing_mm
-    target[:, 1] = (grid_ij[:, 1] - (rows - 1) / 2.0) * spacing_mm
-    return grid_ij, target
-
-
-class DotTarget(NamedTuple):
-    """A rendered dot calibration target.
-
-    ``image`` (uint), ``truth`` (per dot: object mm, per-type x, y, v, micro-images; the
-    dot's grid index is ``grid_ij[truth.particle_id]``), ``grid_ij`` (N, 2) (column, row),
-    ``target_mm`` (N, 3) dot centres in the target frame, ``pose`` the pose used.
-    """
-
-    image: np.ndarray
-    truth: FrameTruth
-    grid_ij: np.ndarray
-    target_mm: np.ndarray
-    pose: Pose
 
 
 # --------------------------------------------------------------------------------------------

@@ -29,8 +29,9 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from plen_driver.synth.render import SyntheticCamera, _spot_profile
+from plen_driver.synth.truth import FrameTruth, Particles
 from plen_locate.camera import N_LENS_TYPES
-from plen_driver.synth.render import FrameTruth, Particles, SyntheticCamera, _spot_profile
 
 __all__ = ["Ghosts", "RefocusFrame", "RefocusParams", "RefocusTruth", "refocus_outputs", "sensor_to_output_px"]
 
