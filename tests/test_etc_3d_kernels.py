@@ -143,6 +143,28 @@ def test_etc_groups_of_crossing_triangles_are_joined():
 
 
 # ---- robust triangulation ------------------------------------------------------------------------
+def test_triangulate_equals_the_bincount_reference(graph):
+    rng = np.random.default_rng(6)
+    n_groups = 400
+    point = rng.uniform(60, 450, (n_groups, 2))
+    depth = rng.uniform(2.0, 12.0, n_groups)
+    group = rng.integers(0, n_groups, 4000)
+    lens = rng.integers(0, graph.n_lenses, group.size)
+    lens[group < 5] = 0  # groups whose views all lie in one lens: dd = 0, no solution
+    centres = graph.centres_px[lens]
+    xy = centres + (point[group] - centres) / depth[group][:, None] + rng.normal(0, 0.05, centres.shape)
+    weight = np.where(rng.uniform(size=group.size) < 0.2, 0.0, rng.uniform(0.1, 1.0, group.size))
+    weight[group == 7] = 0.0  # a group without weight
+    compiled = triangulate(group, n_groups, xy, centres, weight)
+    reference = triangulate(group, n_groups, xy, centres, weight, compiled=False)
+    assert np.isnan(compiled.virtual_depth[:5]).all() and np.isfinite(compiled.virtual_depth[10:]).mean() > 0.9
+    np.testing.assert_array_equal(compiled.n_views, reference.n_views)
+    for name in ("xy_px", "virtual_depth", "residual_px", "rms_px"):
+        np.testing.assert_allclose(getattr(compiled, name), getattr(reference, name), rtol=1e-9, atol=1e-9)
+    good = np.isfinite(compiled.virtual_depth) & (compiled.n_views >= 3)
+    assert np.median(np.abs(compiled.virtual_depth[good] - depth[good]) / depth[good]) < 0.05
+
+
 def _solve_reference(member, group, n_groups, x, y, mass, lens, cut, centres, types, weigh_cut, cut_weight,
                      iterations, scale, outlier, min_views, depth_min, depth_max):
     """`triangulate` with numpy glue: best view per (group, lens), Cauchy passes, outliers, estimates."""

@@ -11,6 +11,11 @@ diagonal, so the solution is a handful of bincounts:
 
 with ``d = c - c_mean`` and ``b = x - c``. (The thesis minimised point-to-ray distances with
 Levenberg-Marquardt; this is the exact image-space least-squares solution of the same model.)
+``triangulate(..., compiled=False)`` computes exactly these bincounts.
+
+The locator runs `solve_groups`: one view per lens, Cauchy-reweighted passes and an outlier cut,
+each pass this same solve on one group's views (`solve_groups_kernel`); it returns the
+`TypeEstimates` the merge works on.
 """
 from __future__ import annotations
 
@@ -92,7 +97,7 @@ class Triangulation:
 
 
 def triangulate(group: np.ndarray, n_groups: int, xy_px: np.ndarray, centres_px: np.ndarray,
-                weight: np.ndarray | None = None) -> Triangulation:
+                weight: np.ndarray | None = None, *, compiled: bool = True) -> Triangulation:
     """Least-squares virtual point of each group.
 
     Parameters
@@ -106,6 +111,9 @@ def triangulate(group: np.ndarray, n_groups: int, xy_px: np.ndarray, centres_px:
         Centre of each view's micro-lens.
     weight : (M,) float64, optional
         Non-negative weight of each view (1 by default; 0 leaves a view out).
+    compiled : bool
+        False: the bincount formulation of the module docstring, which the tests compare the
+        compiled pass (`triangulate_kernel`) with.
     """
     group = np.ascontiguousarray(group, dtype=np.int64)
     m = group.size
@@ -119,6 +127,8 @@ def triangulate(group: np.ndarray, n_groups: int, xy_px: np.ndarray, centres_px:
     w = np.ones(m) if weight is None else np.ascontiguousarray(weight, dtype=np.float64)
     xy_px = np.asarray(xy_px, dtype=np.float64)
     centres_px = np.asarray(centres_px, dtype=np.float64)
+    if not compiled:
+        return _triangulate_reference(group, int(n_groups), xy_px, centres_px, w)
     p_x, p_y, v, rms = (np.empty(n_groups) for _ in range(4))
     n_views = np.empty(n_groups, dtype=np.int64)
     residual = np.empty(m)
@@ -126,6 +136,32 @@ def triangulate(group: np.ndarray, n_groups: int, xy_px: np.ndarray, centres_px:
                        np.ascontiguousarray(centres_px[:, 0]), np.ascontiguousarray(centres_px[:, 1]), w,
                        p_x, p_y, v, residual, rms, n_views)
     return Triangulation(np.column_stack([p_x, p_y]), v, residual, rms, n_views)
+
+def _triangulate_reference(group: np.ndarray, n_groups: int, xy_px: np.ndarray, centres_px: np.ndarray,
+                           w: np.ndarray) -> Triangulation:
+    """`triangulate` as bincounts over the views (the closed form of the module docstring)."""
+    def total(values):
+        return np.bincount(group, values, minlength=n_groups)
+
+    sw = total(w)
+    safe = np.where(sw > 0, sw, 1.0)
+    mean = np.column_stack([total(w * centres_px[:, 0]), total(w * centres_px[:, 1])]) / safe[:, None]
+    d = centres_px - mean[group]
+    b = xy_px - centres_px
+    dd = total(w * (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]))
+    db = total(w * (d[:, 0] * b[:, 0] + d[:, 1] * b[:, 1]))
+    q = np.column_stack([total(w * b[:, 0]), total(w * b[:, 1])]) / safe[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(dd > 0, -db / np.where(dd > 0, dd, 1.0), np.nan)
+        u = np.where(u > 0, u, np.nan)
+        point = q / u[:, None] + mean
+        error = b - (q[group] - u[group, None] * d)
+        residual = np.sqrt(error[:, 0] ** 2 + error[:, 1] ** 2)
+        rms = np.sqrt(total(w * residual * residual) / safe)
+        v = 1.0 / u
+    n_views = total((w > 0).astype(np.float64)).astype(np.int64)
+    return Triangulation(point, v, residual, rms, n_views)
+
 
 
 def solve_groups(graph: LensGraph, image_xy_px: np.ndarray, image_mass: np.ndarray, image_lens: np.ndarray,
