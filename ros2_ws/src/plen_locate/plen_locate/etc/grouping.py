@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from plen_locate.etc._shared_kernels import union_find_root
+from plen_locate.etc._shared_kernels import union_find_root, union_min
 from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph, LensRuns, lens_runs
 
 
@@ -291,12 +291,7 @@ def etc_triangles_kernel(partner, distance, disparity, disparity_tolerance_px, r
                 degree[b] += 1
                 le_sum[a] += le
                 le_sum[b] += le
-                ra = union_find_root(root, a)
-                rb = union_find_root(root, b)
-                if ra < rb:
-                    root[rb] = ra
-                elif rb < ra:
-                    root[ra] = rb
+                union_min(root, a, b)
     for i in range(k_images):
         root[i] = union_find_root(root, i)
     return n_triangles
