@@ -41,39 +41,6 @@ def test_lens_runs_equal_the_stable_argsort():
 
 
 # ---- epipolar links ----------------------------------------------------------------------------
-def _links_reference(xy, lens, graph, tolerance, depth_min, depth_max):
-    """All candidate pairs of each forward direction listed in Python; mutual minima of L_e."""
-    k_images = lens.size
-    partner = np.full((k_images, 6), -1)
-    distance = np.full((k_images, 6), np.nan)
-    disparity = np.full((k_images, 6), np.nan)
-    offset = xy - graph.centres_px[lens]
-    by_lens = {int(l): np.flatnonzero(lens == l) for l in np.unique(lens)}
-    for k in range(3):
-        vector = graph.direction_vectors_px[k]
-        length = float(np.hypot(*vector))
-        e = vector / length
-        t = offset[:, 0] * e[1] - offset[:, 1] * e[0]
-        a = offset[:, 0] * e[0] + offset[:, 1] * e[1]
-        low = (1 - 1 / depth_min) * length - tolerance
-        high = (1 - 1 / depth_max) * length + tolerance
-        pairs = [(i, q) for i in range(k_images) for q in by_lens.get(int(graph.neighbours[lens[i], k]), ())
-                 if graph.neighbours[lens[i], k] >= 0]
-        le = np.array([abs(t[q] - t[i]) for i, q in pairs])
-        along = np.array([length + a[q] - a[i] for i, q in pairs])
-        ok = (le <= tolerance) & (along >= low) & (along <= high)
-        best_i, best_q = np.full(k_images, np.inf), np.full(k_images, np.inf)
-        for (i, q), value in zip(pairs, np.where(ok, le, np.inf)):
-            best_i[i] = min(best_i[i], value)
-            best_q[q] = min(best_q[q], value)
-        for (i, q), d, s, good in zip(pairs, le, along, ok):
-            if good and d == best_i[i] and d == best_q[q]:
-                partner[i, k], partner[q, k + 3] = q, i
-                distance[i, k] = distance[q, k + 3] = d
-                disparity[i, k] = disparity[q, k + 3] = s
-    return partner, distance, disparity
-
-
 def test_epipolar_links_equal_brute_force_pairs(graph):
     rng = np.random.default_rng(2)
     # crowded lenses (up to ~8 images each) with random offsets: many candidates per lens pair
@@ -81,7 +48,8 @@ def test_epipolar_links_equal_brute_force_pairs(graph):
     angle, radius = rng.uniform(0, 2 * np.pi, lens.size), 9.0 * np.sqrt(rng.uniform(0, 1, lens.size))
     xy = graph.centres_px[lens] + radius[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
     links = epipolar_links(xy, lens, graph, 0.5, 2.0, 12.0)
-    partner, distance, disparity = _links_reference(xy, lens, graph, 0.5, 2.0, 12.0)
+    reference = epipolar_links(xy, lens, graph, 0.5, 2.0, 12.0, compiled=False)
+    partner, distance, disparity = reference.partner, reference.distance_px, reference.disparity_px
     assert (partner >= 0).sum() > 1000
     np.testing.assert_array_equal(links.partner, partner)
     np.testing.assert_allclose(links.distance_px, distance, rtol=0, atol=1e-12)

@@ -294,7 +294,7 @@ def test_kernels_refuse_out_of_range_indices():
 
 @pytest.mark.parametrize("symmetric, reject", [(True, False), (True, True), (False, False), (False, True)])
 def test_usable_images_kernel_equals_the_numpy_selection(symmetric, reject):
-    from plen_locate.etc.lenses import usable_images_kernel
+    from plen_locate.etc.lenses import usable_images_kernel, usable_images_reference
 
     rng = np.random.default_rng(21)
     k, n_lenses, usable, min_kept, particle_radius = 5000, 40, 10.0, 0.3, 2.5
@@ -312,16 +312,10 @@ def test_usable_images_kernel_equals_the_numpy_selection(symmetric, reject):
         centres[:, 1].copy(), usable, min_kept if symmetric else 0.0, -1.0 if symmetric else particle_radius, reject,
         *out)
     # the selection as the numpy formulation makes it
-    distance = np.hypot(*(xy - centres[np.maximum(lens, 0)]).T)
-    ok = (lens >= 0) & (distance <= usable) & (mass > 0)
-    cut = cut_in if symmetric else distance + particle_radius > usable
-    if symmetric:
-        ok &= kept >= min_kept
-    if reject:
-        ok &= ~cut
-    assert (on_table, n_crowded) == (np.count_nonzero(lens >= 0), np.count_nonzero(crowded & (lens >= 0)))
-    assert n == np.count_nonzero(ok) > 100
-    np.testing.assert_array_equal(out[0][:n], xy[ok])
-    np.testing.assert_array_equal(out[1][:n], mass[ok])
-    np.testing.assert_array_equal(out[2][:n], lens[ok])
-    np.testing.assert_array_equal(out[3][:n], cut[ok])
+    reference = usable_images_reference(
+        lens, xy[:, 0].copy(), xy[:, 1].copy(), mass, kept, cut_in, crowded, centres[:, 0].copy(),
+        centres[:, 1].copy(), usable, min_kept if symmetric else 0.0, -1.0 if symmetric else particle_radius, reject)
+    assert (on_table, n_crowded) == reference[4:]
+    assert n == reference[0].shape[0] > 100
+    for compiled, expected in zip(out, reference[:4]):
+        np.testing.assert_array_equal(compiled[:n], expected)

@@ -46,7 +46,7 @@ class EpipolarLinks:
 
 def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolerance_px: float,
                    virtual_depth_min: float, virtual_depth_max: float,
-                   runs: LensRuns | None = None) -> EpipolarLinks:
+                   runs: LensRuns | None = None, *, compiled: bool = True) -> EpipolarLinks:
     """Link each particle image to its best mutual partner in each same-type neighbour lens.
 
     Parameters
@@ -63,6 +63,9 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
         range (widened by the tolerance).
     runs : LensRuns, optional
         ``LensRuns.of(lens, graph.n_lenses)`` when the caller has it already.
+    compiled : bool
+        False: every candidate pair listed in Python and the mutual minima taken from those
+        lists, the reference the tests compare `epipolar_kernel` with.
 
     Notes
     -----
@@ -82,6 +85,10 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
     lens = np.ascontiguousarray(lens, dtype=np.int64)
     if lens.shape != (k_images,) or lens.min() < 0 or lens.max() >= graph.n_lenses:
         raise ValueError(f"epipolar_links: need one lens index in [0, {graph.n_lenses}) per image")
+    if not compiled:
+        _links_reference(np.asarray(xy_px, dtype=np.float64), lens, graph, float(tolerance_px),
+                         float(virtual_depth_min), float(virtual_depth_max), partner, distance, disparity)
+        return EpipolarLinks(partner, distance, disparity)
     runs = runs or lens_runs(lens, graph.n_lenses)
     vectors = np.asarray(graph.direction_vectors_px, dtype=np.float64)
     epipolar_kernel(np.ascontiguousarray(xy_px, dtype=np.float64), lens, graph.centres_x, graph.centres_y,
@@ -90,6 +97,35 @@ def epipolar_links(xy_px: np.ndarray, lens: np.ndarray, graph: LensGraph, tolera
                     np.ascontiguousarray(vectors[:3, 0]), np.ascontiguousarray(vectors[:3, 1]), float(tolerance_px),
                     float(virtual_depth_min), float(virtual_depth_max), partner, distance, disparity)
     return EpipolarLinks(partner, distance, disparity)
+
+def _links_reference(xy, lens, graph, tolerance, depth_min, depth_max, partner, distance, disparity):
+    """`epipolar_links` pair by pair: all candidates of each forward direction, mutual minima of L_e."""
+    k_images = lens.size
+    offset = xy - graph.centres_px[lens]
+    by_lens = {int(lens_l): np.flatnonzero(lens == lens_l) for lens_l in np.unique(lens)}
+    for k in range(3):
+        vector = graph.direction_vectors_px[k]
+        length = float(np.hypot(*vector))
+        e = vector / length
+        t = offset[:, 0] * e[1] - offset[:, 1] * e[0]
+        a = offset[:, 0] * e[0] + offset[:, 1] * e[1]
+        low = (1 - 1 / depth_min) * length - tolerance
+        high = (1 - 1 / depth_max) * length + tolerance
+        pairs = [(i, q) for i in range(k_images) for q in by_lens.get(int(graph.neighbours[lens[i], k]), ())
+                 if graph.neighbours[lens[i], k] >= 0]
+        le = np.array([abs(t[q] - t[i]) for i, q in pairs])
+        along = np.array([length + a[q] - a[i] for i, q in pairs])
+        ok = (le <= tolerance) & (along >= low) & (along <= high)
+        best_i, best_q = np.full(k_images, np.inf), np.full(k_images, np.inf)
+        for (i, q), value in zip(pairs, np.where(ok, le, np.inf)):
+            best_i[i] = min(best_i[i], value)
+            best_q[q] = min(best_q[q], value)
+        for (i, q), d, s, good in zip(pairs, le, along, ok):
+            if good and d == best_i[i] and d == best_q[q]:
+                partner[i, k], partner[q, k + 3] = q, i
+                distance[i, k] = distance[q, k + 3] = d
+                disparity[i, k] = disparity[q, k + 3] = s
+
 
 
 @dataclass(frozen=True)

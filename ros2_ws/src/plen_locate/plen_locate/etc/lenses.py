@@ -185,6 +185,22 @@ def usable_images_kernel(lens, x, y, mass, kept, cut, crowded, centres_x, centre
     return n, on_table, n_crowded
 
 
+def usable_images_reference(lens, x, y, mass, kept, cut, crowded, centres_x, centres_y, usable_radius_px,
+                            min_kept_fraction, particle_radius_px, reject_cut):
+    """`usable_images_kernel`'s selection as numpy masks: (xy (n, 2), mass, lens, cut, peaks with a lens, crowded)."""
+    on_table = lens >= 0
+    safe = np.maximum(lens, 0)
+    distance = np.hypot(x - centres_x[safe], y - centres_y[safe])
+    ok = on_table & (distance <= usable_radius_px) & (mass > 0)
+    if min_kept_fraction > 0:
+        ok &= kept >= min_kept_fraction
+    is_cut = cut if particle_radius_px < 0 else distance + particle_radius_px > usable_radius_px
+    if reject_cut:
+        ok &= ~is_cut
+    return (np.column_stack([x[ok], y[ok]]), mass[ok], lens[ok], is_cut[ok], int(np.count_nonzero(on_table)),
+            int(np.count_nonzero(crowded & on_table)))
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) this step's kernels: `lens_runs`' counting sort, `usable_images_kernel`."""
     counting_sort(np.zeros(1, np.int64), 1)
