@@ -1,8 +1,8 @@
-"""The compiled loops of the ETC 3D steps (in grouping, completion, triangulation, merge) against independent references.
+"""The compiled loops of the ETC 3D steps (grouping, completion, triangulation, merge) against their references.
 
-Each reference is the numpy / scipy formulation the kernel replaced (k-d trees, sparse connected
-components, np.unique relabelling, stable argsort) or a brute-force loop, on seeded random
-data that exercises ties, boundaries and outliers.
+Each reference (in the module of its step, or here) is the numpy / scipy formulation the kernel
+replaced (k-d trees, sparse connected components, np.unique relabelling, stable argsort) or a
+brute-force loop, on seeded random data that exercises ties, boundaries and outliers.
 """
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ import pytest
 from etc_synthetic import small_setup
 
 from plen_locate.etc.completion import complete, distinct_points, predicted_views
-from plen_locate.etc.grouping import EpipolarLinks, epipolar_links, etc_groups, group_members_kernel
+from plen_locate.etc.grouping import (EpipolarLinks, epipolar_links, etc_groups, group_members_kernel,
+                                     group_members_reference)
 from plen_locate.etc.lenses import LensGraph, LensRuns, lens_runs
 from plen_locate.etc.merge import cluster_estimates
 from plen_locate.etc.triangulation import solve_groups_kernel, triangulate
@@ -57,24 +58,6 @@ def test_epipolar_links_equal_brute_force_pairs(graph):
 
 
 # ---- ETC groups ----------------------------------------------------------------------------------
-def _members_reference(root, le_sum, degree, epsilon, floor, min_views):
-    """The np.unique relabelling after each filter step (the formulation the kernel replaced)."""
-    member = np.flatnonzero(degree > 0)
-    mean_le = le_sum[member] / degree[member]
-    group = root[member]
-    if epsilon > 0:
-        _, group = np.unique(group, return_inverse=True)
-        group_mean = np.bincount(group, mean_le) / np.bincount(group)
-        relative = mean_le / np.where(group_mean[group] > 0, group_mean[group], 1.0)
-        keep = (relative <= epsilon) | (mean_le <= floor)
-        member, mean_le, group = member[keep], mean_le[keep], group[keep]
-    _, group = np.unique(group, return_inverse=True)
-    big = np.bincount(group)[group] >= min_views
-    member, mean_le, group = member[big], mean_le[big], group[big]
-    uniq, group = np.unique(group, return_inverse=True)
-    return member, group, mean_le, uniq.size
-
-
 @pytest.mark.parametrize("epsilon", [0.0, 1.3])
 def test_group_members_equal_unique_relabelling(epsilon):
     rng = np.random.default_rng(3)
@@ -87,7 +70,7 @@ def test_group_members_equal_unique_relabelling(epsilon):
     le_sum = rng.exponential(0.15, k_images) * degree
     out = [np.empty(k_images, np.int64), np.empty(k_images, np.int64), np.empty(k_images)]
     n, n_groups = group_members_kernel(root, le_sum, degree, epsilon, 0.1, 5, *out)
-    member, group, mean_le, n_reference = _members_reference(root, le_sum, degree, epsilon, 0.1, 5)
+    member, group, mean_le, n_reference = group_members_reference(root, le_sum, degree, epsilon, 0.1, 5)
     assert 0 < n_reference < 600 and n_groups == n_reference
     np.testing.assert_array_equal(out[0][:n], member)
     np.testing.assert_array_equal(out[1][:n], group)
@@ -293,20 +276,12 @@ def test_predicted_views_equal_all_lenses_of_the_type(graph):
     xy, v, kind = _random_points(graph, rng, 200)
     group, lens, predicted = predicted_views(graph, xy, v, kind, 11.0)
     assert (np.diff(group) >= 0).all()
-    rows = []
-    for g in range(xy.shape[0]):
-        same = np.flatnonzero(graph.types == kind[g])
-        ox = (xy[g, 0] - graph.centres_x[same]) / v[g]
-        oy = (xy[g, 1] - graph.centres_y[same]) / v[g]
-        inside = ox * ox + oy * oy <= 11.0 * 11.0
-        rows += [(g, l, graph.centres_x[l] + a, graph.centres_y[l] + b)
-                 for l, a, b in zip(same[inside], ox[inside], oy[inside])]
-    reference = np.array(rows)
-    assert reference.shape[0] > 10 * xy.shape[0]
+    ref_group, ref_lens, ref_predicted = predicted_views(graph, xy, v, kind, 11.0, compiled=False)
+    assert ref_group.size > 10 * xy.shape[0]
     by_lens = np.lexsort((lens, group))
-    np.testing.assert_array_equal(group[by_lens], reference[:, 0])
-    np.testing.assert_array_equal(lens[by_lens], reference[:, 1])
-    np.testing.assert_array_equal(predicted[by_lens], reference[:, 2:])
+    np.testing.assert_array_equal(group[by_lens], ref_group)
+    np.testing.assert_array_equal(lens[by_lens], ref_lens)
+    np.testing.assert_array_equal(predicted[by_lens], ref_predicted)
 
 
 def test_completion_counts_equal_its_predictions(graph):

@@ -47,15 +47,36 @@ class Completion:
 
 
 def predicted_views(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.ndarray,
-                    radius_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    radius_px: float, *, compiled: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All (group, lens) pairs whose micro-image shows the group's point within ``radius_px``.
+
+    ``compiled=False``: every lens of the point's type tried in turn, the reference the tests
+    compare the lattice walk of `predicted_views_kernel` with (its pairs come by group, then lens).
 
     Returns
     -------
     group : (P,) int64, lens : (P,) int64, x_px : (P, 2) float64 predicted image positions.
     """
+    if not compiled:
+        return _predicted_views_reference(graph, xy_px, virtual_depth, lens_type, radius_px)
     group, lens, x, y, _, _ = _predicted_views(graph, xy_px, virtual_depth, lens_type, radius_px, radius_px)
     return group, lens, np.column_stack([x, y])
+
+
+def _predicted_views_reference(graph: LensGraph, xy_px, virtual_depth, lens_type, radius_px: float):
+    groups, lenses, points = [], [], []
+    for g in range(xy_px.shape[0]):
+        same = np.flatnonzero(graph.types == lens_type[g])
+        ox = (xy_px[g, 0] - graph.centres_x[same]) / virtual_depth[g]
+        oy = (xy_px[g, 1] - graph.centres_y[same]) / virtual_depth[g]
+        inside = ox * ox + oy * oy <= radius_px * radius_px
+        groups.append(np.full(np.count_nonzero(inside), g, np.int64))
+        lenses.append(same[inside])
+        points.append(np.column_stack([graph.centres_x[same[inside]] + ox[inside],
+                                       graph.centres_y[same[inside]] + oy[inside]]))
+    if not groups:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2))
+    return np.concatenate(groups), np.concatenate(lenses).astype(np.int64), np.concatenate(points)
 
 
 def _predicted_views(graph: LensGraph, xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.ndarray,

@@ -383,6 +383,24 @@ def group_members_kernel(root, le_sum, degree, error_filter_epsilon, error_filte
     return n, n_groups
 
 
+def group_members_reference(root, le_sum, degree, epsilon, floor, min_views):
+    """`group_members_kernel` as np.unique relabelling after each filter step: (member, group, mean L_e, groups)."""
+    member = np.flatnonzero(degree > 0)
+    mean_le = le_sum[member] / degree[member]
+    group = root[member]
+    if epsilon > 0:
+        _, group = np.unique(group, return_inverse=True)
+        group_mean = np.bincount(group, mean_le) / np.bincount(group)
+        relative = mean_le / np.where(group_mean[group] > 0, group_mean[group], 1.0)
+        keep = (relative <= epsilon) | (mean_le <= floor)
+        member, mean_le, group = member[keep], mean_le[keep], group[keep]
+    _, group = np.unique(group, return_inverse=True)
+    big = np.bincount(group)[group] >= min_views
+    member, mean_le, group = member[big], mean_le[big], group[big]
+    uniq, group = np.unique(group, return_inverse=True)
+    return member, group, mean_le, uniq.size
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) this step's kernels for the argument types the locator uses."""
     one_f = np.zeros(1)
