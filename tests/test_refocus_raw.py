@@ -184,4 +184,5 @@ def test_locate_cli_runs_the_refocus_methods(scene, tmp_path):
                              "--white", str(tmp_path / "white.png"), "--raw-depth-set", "patch_radius=3",
                              str(raw_files[0]), "-o", str(tmp_path / "x.csv")], capture_output=True, text=True,
                             timeout=120)
-    assert result.returncode == 2 and "unknown RawDepthConfig setting(s) ['patch_radius']" in result.stderr
+    assert result.returncode == 2
+    assert "unknown RawDepthConfig setting 'patch_radius' (did you mean patch_radius_px?)" in result.stderr

@@ -125,7 +125,7 @@ def test_console_script_and_bad_arguments(tmp_path):
     assert truth["diameter_mm"][0] == pytest.approx(5.927 / 20, abs=1e-6)
     bad = subprocess.run([exe, "--frames", "0", "-o", str(tmp_path / "bad")], capture_output=True, text=True,
                          timeout=60)
-    assert bad.returncode == 2 and "frames must be >= 1" in bad.stderr
+    assert bad.returncode == 2 and "n_frames: 0 must be >= 1" in bad.stderr
     again = subprocess.run([exe, "--frames", "1", "-q", "-o", str(tmp_path / "ok")], capture_output=True, text=True,
                            timeout=120)
     assert again.returncode == 1 and "already exists" in again.stderr

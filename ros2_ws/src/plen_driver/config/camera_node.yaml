@@ -1,4 +1,5 @@
-# Defaults of camera_node; every parameter is described by `ros2 param describe /camera_node NAME`.
+# Defaults of camera_node, generated from its declared settings (tests/generate_settings_files.py);
+# `ros2 param describe /camera_node NAME` describes each.
 camera_node:
   ros__parameters:
     cti_path: ''

@@ -1,4 +1,5 @@
-# Defaults of record; every parameter is described by `ros2 param describe /record NAME`.
+# Defaults of record, generated from its declared settings (tests/generate_settings_files.py);
+# `ros2 param describe /record NAME` describes each.
 record:
   ros__parameters:
     topics:

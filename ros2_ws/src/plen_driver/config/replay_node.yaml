@@ -1,4 +1,5 @@
-# Defaults of replay_node; every parameter is described by `ros2 param describe /replay_node NAME`.
+# Defaults of replay_node, generated from its declared settings (tests/generate_settings_files.py);
+# `ros2 param describe /replay_node NAME` describes each.
 replay_node:
   ros__parameters:
     source: ''

@@ -1,4 +1,5 @@
-# Defaults of sim_node; every parameter is described by `ros2 param describe /sim_node NAME`.
+# Defaults of sim_node, generated from its declared settings (tests/generate_settings_files.py);
+# `ros2 param describe /sim_node NAME` describes each.
 sim_node:
   ros__parameters:
     preset: macro_f2.4

@@ -11,34 +11,32 @@ import importlib
 from collections import Counter
 from dataclasses import dataclass
 
-
 from plen_locate.bags import SegmentedBagWriter
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, validator
+from plen_locate.common.params import declare_parameters, validator
 from plen_locate.common.qos import data_qos
-
-PARAMS = (
-    ParamSpec("topics", ["/plen/image_raw", "/plen/particles", "/plen/tracks"],
-              "Topics to record (absolute names).", read_only=True),
-    ParamSpec("output", "", "Recording directory to create (segments are bags inside it).", read_only=True),
-    ParamSpec("storage", "mcap", "Bag storage format.", choices=("mcap", "sqlite3"), read_only=True),
-    ParamSpec("max_segment_mb", 512.0, "Start a new segment after this many MB (0 = no size limit).",
-              minimum=0.0, read_only=True),
-    ParamSpec("max_segment_s", 0.0, "Start a new segment after this many seconds (0 = no time limit).",
-              minimum=0.0, read_only=True),
-    ParamSpec("qos_depth", 100, "Subscription queue depth (reliable).", minimum=1, maximum=100000, read_only=True),
-)
-
+from plen_locate.settings import check_settings, setting, settings_of
 
 @dataclass
 class RecordConfig:
-    topics: list[str]
-    output: str
-    storage: str = "mcap"
-    max_segment_mb: float = 512.0
-    max_segment_s: float = 0.0
-    qos_depth: int = 100
+    """Everything record is built from, each setting declared once (its ROS parameters)."""
+
+    topics: tuple[str, ...] = setting(["/plen/image_raw", "/plen/particles", "/plen/tracks"],
+                                      "Topics to record (absolute names).", read_only=True)
+    output: str = setting("", "Recording directory to create (segments are bags inside it).", read_only=True)
+    storage: str = setting("mcap", "Bag storage format.", choices=("mcap", "sqlite3"), read_only=True)
+    max_segment_mb: float = setting(512.0, "Start a new segment after this many MB (0 = no size limit).",
+                                    minimum=0.0, read_only=True)
+    max_segment_s: float = setting(0.0, "Start a new segment after this many seconds (0 = no time limit).",
+                                   minimum=0.0, read_only=True)
+    qos_depth: int = setting(100, "Subscription queue depth (reliable).", minimum=1, maximum=100000, read_only=True)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+
+
+PARAMS = settings_of(RecordConfig)
 
 
 def message_class(type_name: str):

@@ -26,68 +26,59 @@ from plen_locate.bags import BagError
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
 from plen_locate.common.node_main import PlenNode, Worker, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, validator
+from plen_locate.common.params import declare_parameters, validator
 from plen_locate.common.qos import data_qos
+from plen_locate.settings import check_settings, setting, settings_of
 
 NS_PER_S = 1_000_000_000
 
-PARAMS = (
-    ParamSpec("source", "", "Image directory, image file, or rosbag2 bag (directory or .mcap/.db3) to replay "
-              "(mode refocus_set: a directory of RxLive export sets).", read_only=True),
-    ParamSpec("bag_topic", "/plen/image_raw", "Image topic to read from a bag.", read_only=True),
-    ParamSpec("topic", "/plen/image_raw", "Topic the frames are published on.", read_only=True),
-    ParamSpec("frame_id", "", "frame_id of published frames; empty keeps the bag's, or plen_camera_optical "
-              "for image files.", read_only=True),
-    ParamSpec("fps", 10.0, "Frame rate of image files (Hz): sets their stamps and the replay timing.",
-              minimum=0.001, maximum=100000.0),
-    ParamSpec("rate", 1.0, "Replay speed relative to the recorded timing; 0 = as fast as the subscribers "
-              "acknowledge.", minimum=0.0, maximum=1000.0),
-    ParamSpec("repeat", 1, "Passes over the recording (0 = endless); later passes keep increasing stamps.",
-              minimum=0),
-    ParamSpec("start_offset_s", 0.0, "Skip the frames of the first seconds of the recording.", minimum=0.0),
-    ParamSpec("wait_for_subscribers", 1, "Subscribers to wait for before the first frame.", minimum=0, maximum=1000),
-    ParamSpec("qos_depth", 20, "Publisher queue depth (reliable, keep-last); at rate 0 at most half of it is "
-              "unacknowledged at any time.", minimum=2, maximum=10000,
-              read_only=True),
-    ParamSpec("shutdown_when_done", True, "End the process after the last frame was acknowledged."),
-    ParamSpec("flow_control_topic", "", "End-to-end flow control: a downstream topic whose messages carry the "
-              "frames' stamps (e.g. /plen/tracks); at most max_in_flight frames are published ahead of it. "
-              "Empty = off.", read_only=True),
-    ParamSpec("max_in_flight", 4, "Frames published but not yet seen on flow_control_topic.", minimum=1,
-              maximum=10000),
-    ParamSpec("flow_control_timeout_s", 10.0, "A frame not seen downstream after this long is counted as "
-              "'downstream_timeout' and no longer waited for.", minimum=0.1, maximum=3600.0),
-    ParamSpec("mode", "frames", "frames: raw frames from image files or a bag; refocus_set: a directory of RxLive "
-              "export sets, each published as focus + three depth maps with one stamp.",
-              choices=("frames", "refocus_set"), read_only=True),
-    ParamSpec("refocus_topic_prefix", "/plen/refocus", "refocus_set mode: the four topics are <prefix>/focus, "
-              "<prefix>/depth_far, <prefix>/depth_mid, <prefix>/depth_near (topic is not used).", read_only=True),
-    ParamSpec("refocus_byte_order", "little", "refocus_set mode: byte order of the float32 depth in the RGBA "
-              "channels (little: R holds the least significant byte).", choices=("little", "big"), read_only=True),
-)
-#: topic suffixes of a refocus set, in the order of `refocus_set_frames` pixels
-REFOCUS_SLOTS = ("focus", "depth_far", "depth_mid", "depth_near")
-
-
 @dataclass
 class ReplayConfig:
-    source: str
-    bag_topic: str = "/plen/image_raw"
-    topic: str = "/plen/image_raw"
-    frame_id: str = ""
-    fps: float = 10.0
-    rate: float = 1.0
-    repeat: int = 1
-    start_offset_s: float = 0.0
-    wait_for_subscribers: int = 1
-    qos_depth: int = 20
-    shutdown_when_done: bool = True
-    flow_control_topic: str = ""
-    max_in_flight: int = 4
-    flow_control_timeout_s: float = 10.0
-    mode: str = "frames"
-    refocus_topic_prefix: str = "/plen/refocus"
-    refocus_byte_order: str = "little"
+    """Everything replay_node is built from, each setting declared once (its ROS parameters)."""
+
+    source: str = setting("", "Image directory, image file, or rosbag2 bag (directory or .mcap/.db3) to replay "
+                          "(mode refocus_set: a directory of RxLive export sets).", read_only=True)
+    bag_topic: str = setting("/plen/image_raw", "Image topic to read from a bag.", read_only=True)
+    topic: str = setting("/plen/image_raw", "Topic the frames are published on.", read_only=True)
+    frame_id: str = setting("", "frame_id of published frames; empty keeps the bag's, or plen_camera_optical for "
+                            "image files.", read_only=True)
+    fps: float = setting(10.0, "Frame rate of image files: sets their stamps and the replay timing.",
+                         minimum=0.001, maximum=100000.0, unit="Hz")
+    rate: float = setting(1.0, "Replay speed relative to the recorded timing; 0 = as fast as the subscribers "
+                          "acknowledge.", minimum=0.0, maximum=1000.0)
+    repeat: int = setting(1, "Passes over the recording (0 = endless); later passes keep increasing stamps.",
+                          minimum=0)
+    start_offset_s: float = setting(0.0, "Skip the frames of the first seconds of the recording.", minimum=0.0)
+    wait_for_subscribers: int = setting(1, "Subscribers to wait for before the first frame.", minimum=0,
+                                        maximum=1000)
+    qos_depth: int = setting(20, "Publisher queue depth (reliable, keep-last); at rate 0 at most half of it is "
+                             "unacknowledged at any time.", minimum=2, maximum=10000, read_only=True)
+    shutdown_when_done: bool = setting(True, "End the process after the last frame was acknowledged.")
+    flow_control_topic: str = setting("", "End-to-end flow control: a downstream topic whose messages carry the "
+                                      "frames' stamps (e.g. /plen/tracks); at most max_in_flight frames are "
+                                      "published ahead of it. Empty = off.", read_only=True)
+    max_in_flight: int = setting(4, "Frames published but not yet seen on flow_control_topic.", minimum=1,
+                                 maximum=10000)
+    flow_control_timeout_s: float = setting(10.0, "A frame not seen downstream after this long is counted as "
+                                            "'downstream_timeout' and no longer waited for.", minimum=0.1,
+                                            maximum=3600.0)
+    mode: str = setting("frames", "frames: raw frames from image files or a bag; refocus_set: a directory of RxLive "
+                        "export sets, each published as focus + three depth maps with one stamp.",
+                        choices=("frames", "refocus_set"), read_only=True)
+    refocus_topic_prefix: str = setting("/plen/refocus", "refocus_set mode: the four topics are <prefix>/focus, "
+                                        "<prefix>/depth_far, <prefix>/depth_mid, <prefix>/depth_near (topic is not "
+                                        "used).", read_only=True)
+    refocus_byte_order: str = setting("little", "refocus_set mode: byte order of the float32 depth in the RGBA "
+                                      "channels (little: R holds the least significant byte).",
+                                      choices=("little", "big"), read_only=True)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+
+
+PARAMS = settings_of(ReplayConfig)
+#: topic suffixes of a refocus set, in the order of `refocus_set_frames` pixels
+REFOCUS_SLOTS = ("focus", "depth_far", "depth_mid", "depth_near")
 
 
 def refocus_set_frames(directory: str, fps: float, byte_order: str = "little"):

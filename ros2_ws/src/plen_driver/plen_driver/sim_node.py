@@ -24,9 +24,10 @@ from plen_locate.common.clouds import array_to_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
 from plen_locate.common.node_main import PlenNode, Worker, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, validator
+from plen_locate.common.params import declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.presets import PRESETS
+from plen_locate.settings import check_settings, setting, settings_of
 from plen_locate.synth.flows import FLOW_NAMES
 from plen_locate.synth.recording import SimulatedFrame, Simulator
 
@@ -39,44 +40,35 @@ TRUTH_DTYPE = np.dtype([
     ("virtual_depth", np.float32), ("n_views", np.uint16),
 ])
 
-PARAMS = (
-    ParamSpec("preset", "macro_f2.4", "Camera preset (plen_locate.presets).", choices=tuple(sorted(PRESETS)),
-              read_only=True),
-    ParamSpec("flow", "vortex_ring", "Flow seen by the camera, sized for the preset volume.", choices=FLOW_NAMES,
-              read_only=True),
-    ParamSpec("particles", 1000, "Particles of the advected flows (the fixed-field target has its own dots).",
-              minimum=0, maximum=100000, read_only=True),
-    ParamSpec("fps", 5.0, "Frame rate (Hz): stamps advance by 1/fps; frames are published at this rate when "
-              "rendering keeps up (late frames are counted).", minimum=0.01, maximum=1000.0),
-    ParamSpec("frames", 0, "Frames to publish, then stop (0 = endless).", minimum=0, read_only=True),
-    ParamSpec("seed", 0, "Random seed: same seed, same frames.", minimum=0, maximum=2**31 - 1, read_only=True),
-    ParamSpec("frame_id", "plen_camera_optical", "frame_id of the frames and the truth cloud.", read_only=True),
-    ParamSpec("bit_depth", 8, "8 (mono8) or 16 (mono16).", minimum=8, maximum=16, read_only=True),
-    ParamSpec("image_topic", "/plen/image_raw", "Topic of the frames.", read_only=True),
-    ParamSpec("truth_topic", "/plen/ground_truth", "Topic of the ground-truth clouds.", read_only=True),
-    ParamSpec("qos_depth", 10, "Publisher queue depth (reliable, keep-last).", minimum=1, maximum=10000,
-              read_only=True),
-    ParamSpec("wait_for_subscribers", 0, "Image subscribers to wait for before the first frame.", minimum=0,
-              maximum=1000, read_only=True),
-    ParamSpec("shutdown_when_done", True, "End the process after the last frame (frames > 0)."),
-)
-
-
 @dataclass
 class SimConfig:
-    preset: str = "macro_f2.4"
-    flow: str = "vortex_ring"
-    particles: int = 1000
-    fps: float = 5.0
-    frames: int = 0
-    seed: int = 0
-    frame_id: str = "plen_camera_optical"
-    bit_depth: int = 8
-    image_topic: str = "/plen/image_raw"
-    truth_topic: str = "/plen/ground_truth"
-    qos_depth: int = 10
-    wait_for_subscribers: int = 0
-    shutdown_when_done: bool = True
+    """Everything sim_node is built from, each setting declared once (its ROS parameters)."""
+
+    preset: str = setting("macro_f2.4", "Camera preset (plen_locate.presets).", choices=tuple(sorted(PRESETS)),
+                          read_only=True)
+    flow: str = setting("vortex_ring", "Flow seen by the camera, sized for the preset volume.", choices=FLOW_NAMES,
+                        read_only=True)
+    particles: int = setting(1000, "Particles of the advected flows (the fixed-field target has its own dots).",
+                             minimum=0, maximum=100000, read_only=True)
+    fps: float = setting(5.0, "Frame rate: stamps advance by 1/fps; frames are published at this rate when "
+                         "rendering keeps up (late frames are counted).", minimum=0.01, maximum=1000.0, unit="Hz")
+    frames: int = setting(0, "Frames to publish, then stop (0 = endless).", minimum=0, read_only=True)
+    seed: int = setting(0, "Random seed: same seed, same frames.", minimum=0, maximum=2**31 - 1, read_only=True)
+    frame_id: str = setting("plen_camera_optical", "frame_id of the frames and the truth cloud.", read_only=True)
+    bit_depth: int = setting(8, "8 (mono8) or 16 (mono16).", minimum=8, maximum=16, read_only=True)
+    image_topic: str = setting("/plen/image_raw", "Topic of the frames.", read_only=True)
+    truth_topic: str = setting("/plen/ground_truth", "Topic of the ground-truth clouds.", read_only=True)
+    qos_depth: int = setting(10, "Publisher queue depth (reliable, keep-last).", minimum=1, maximum=10000,
+                             read_only=True)
+    wait_for_subscribers: int = setting(0, "Image subscribers to wait for before the first frame.", minimum=0,
+                                        maximum=1000, read_only=True)
+    shutdown_when_done: bool = setting(True, "End the process after the last frame (frames > 0).")
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+
+
+PARAMS = settings_of(SimConfig)
 
 
 def truth_points(frame: SimulatedFrame, fps: float) -> np.ndarray:

@@ -1,15 +1,16 @@
-# Defaults of etc_node; every parameter is described by `ros2 param describe /etc_node NAME`.
+# Defaults of etc_node, generated from its declared settings (tests/generate_settings_files.py);
+# `ros2 param describe /etc_node NAME` describes each.
 etc_node:
   ros__parameters:
     calibration_file: ''
-    white_images: ''
-    input_topic: /plen/image_raw
     output_topic: /plen/particles
     shard_index: 0
     shard_count: 1
     shard_period_s: 0.0
     qos_depth: 10
     expected_rate_hz: 0.0
+    input_topic: /plen/image_raw
+    white_images: ''
     bit_depth: 0
     white_floor: 0.2
     background_half_width_px: 3

@@ -20,7 +20,7 @@ locator (about a second).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
@@ -28,13 +28,12 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
 from plen_locate.common.images import ImageFormatError, image_to_array
-from plen_locate.common.locator_node import OUTPUT_TOPIC_PARAM, PARTICLES_TOPIC, LocatorNode, LocatorNodeConfig, \
-    shard_of, stream_params
+from plen_locate.common.locator_node import PARTICLES_TOPIC, LocatorNode, LocatorNodeConfig, shard_of
 from plen_locate.common.node_main import run_node
 from plen_locate.common.params import ParamSpec
 from plen_locate.common.stamps import stamp_to_ns
-from plen_locate.etc.config import CONFIG_RANGES, NODE_ONLY_PARAMETERS, BestEstimate, BorderMode, EtcConfig, \
-    config_from_mapping
+from plen_locate.settings import setting, settings_of
+from plen_locate.etc.config import NODE_ONLY_PARAMETERS, EtcConfig, config_from_mapping
 from plen_locate.etc.locator import EtcLocator
 
 IMAGE_TOPIC = "/plen/image_raw"
@@ -42,80 +41,20 @@ IMAGE_TOPIC = "/plen/image_raw"
 __all__ = ["IMAGE_TOPIC", "PARTICLES_TOPIC", "ETC_PARAMS", "NODE_PARAMS", "PARAMS", "shard_of", "EtcNodeConfig",
            "EtcNode", "main"]
 
-_DEFAULTS = EtcConfig()
-_DESCRIPTIONS = {
-    "bit_depth": "Bits per pixel of the frames' data (0: 8 for mono8, 16 for mono16).",
-    "white_floor": "Pixels darker than this fraction of the white image's bright level are ignored.",
-    "background_half_width_px": "w of eq. (13): boxcar background of (2w+1)^2 px.",
-    "noise_threshold": "Band-passed values at or below it are zeroed (fraction of the white level).",
-    "peak_threshold": "Minimum band-passed peak of a particle image (fraction of the white level).",
-    "peak_half_width_px": "A peak is the brightest pixel of its (2h+1)^2 neighbourhood.",
-    "centroid_radius_px": "r' of the circular centroid window, eq. (15)-(16), px.",
-    "centroid_refine_iterations": "Soft-window centroid passes after the first (0: thesis single pass).",
-    "crowded_radius_px": "Radius of a second, smaller centroid window for crowded particle images, px (0: off).",
-    "crowded_tolerance_px": "Small-window centroid used where it differs from the full window's by more, px.",
-    "usable_radius_px": "Usable micro-image radius, px (0: the calibration's radius_px).",
-    "epipolar_tolerance_px": "L_e of eq. (17): largest distance from the epipolar line, px.",
-    "disparity_tolerance_px": "Largest spread of the three along-baseline disparities of an ETC triangle, px (0: off).",
-    "virtual_depth_min": "Smallest valid virtual depth.",
-    "virtual_depth_max": "Largest valid virtual depth.",
-    "error_filter_epsilon": "epsilon of eq. (18): relative L_e above which an image leaves its group (0: off).",
-    "error_filter_floor_px": "Images with mean L_e below this are never dropped by eq. (18), px.",
-    "min_views": "Fewest particle images per triangulated estimate.",
-    "robust_iterations": "Reweighted least-squares passes of the triangulation (Cauchy weights).",
-    "robust_scale_px": "Residual scale of the Cauchy weights, px.",
-    "outlier_residual_px": "Views with a larger triangulation residual are dropped, px.",
-    "completion": "Complete ETC groups with the images at their predicted positions in all lenses of the type.",
-    "completion_rounds": "Completion and re-triangulation passes.",
-    "completion_tolerance_px": "Largest distance between a predicted and a found particle image, px.",
-    "completion_radius_px": "Predictions farther from their lens centre are not used, px (0: usable radius).",
-    "min_support": "Estimates found in less than this fraction of the lenses that should see them are dropped.",
-    "border_mode": "Handling of particle images cut by the micro-image border.",
-    "border_particle_radius_px": "Particle-image radius of the cut test, px (0: centroid_radius_px).",
-    "border_weight": "Triangulation weight of cut images with border_mode weight.",
-    "border_min_kept_fraction": "With border_mode symmetric: least fraction of window mass an image must keep.",
-    "best_estimate": "How the per-lens-type estimates of a particle become one (thesis 3.5).",
-    "merge_xy_mm": "In-plane half-axis of the same-particle ellipsoid, mm (with a metric calibration).",
-    "merge_z_mm": "Depth half-axis of the same-particle ellipsoid, mm (with a metric calibration).",
-    "merge_xy_px": "In-plane half-axis of the same-particle ellipsoid, px (without a metric calibration).",
-    "merge_virtual_depth": "Depth half-axis of the same-particle ellipsoid in virtual depth (without metric).",
-    "unconfirmed_min_support": "Least support of an estimate that no other lens type confirms.",
-    "unconfirmed_max_residual_px": "Largest RMS residual of an estimate that no other lens type confirms, px.",
-    "unconfirmed_bright_intensity": "Mean particle-image intensity from which an unconfirmed estimate is bright.",
-    "unconfirmed_bright_residual_factor": "Factor on unconfirmed_max_residual_px for bright unconfirmed estimates.",
-}
-_CHOICES = {"border_mode": tuple(m.value for m in BorderMode), "best_estimate": tuple(m.value for m in BestEstimate)}
-
-
-def _etc_spec(name: str) -> ParamSpec:
-    default = getattr(_DEFAULTS, name)
-    if name in _CHOICES:
-        return ParamSpec(name, default.value, _DESCRIPTIONS[name], choices=_CHOICES[name])
-    low, high = CONFIG_RANGES.get(name, (None, None))
-    return ParamSpec(name, default, _DESCRIPTIONS[name], minimum=low, maximum=high)
-
-
-ETC_PARAMS = tuple(_etc_spec(f.name) for f in fields(EtcConfig))
-NODE_PARAMS = (
-    ParamSpec("calibration_file", "", "Calibration YAML (needs the microlens section; metric for x, y, z).",
-              read_only=True),
-    ParamSpec("white_images", "", "White image file(s) of the set-up, comma-separated (averaged).", read_only=True),
-    ParamSpec("input_topic", IMAGE_TOPIC, "Raw frames (sensor_msgs/Image mono8/mono16).", read_only=True),
-    OUTPUT_TOPIC_PARAM,
-    *stream_params("etc_node", "frame", n_inputs=1),
-)
-PARAMS = NODE_PARAMS + ETC_PARAMS
-if {spec.name for spec in NODE_PARAMS} != set(NODE_ONLY_PARAMETERS):  # settings files rely on the list
-    raise ImportError("etc_node: NODE_PARAMS and etc.config.NODE_ONLY_PARAMETERS differ")
+ETC_PARAMS = settings_of(EtcConfig)
+WHITE_IMAGES_PARAM = ParamSpec("white_images", "", "White image file(s) of the set-up, comma-separated "
+                               "(averaged).", read_only=True)
 
 
 @dataclass(frozen=True, kw_only=True)
 class EtcNodeConfig(LocatorNodeConfig):
     """Everything the node is built from (the ROS parameters of `PARAMS`)."""
 
-    white_images: tuple[str, ...]
+    calibration_file: str = setting("", "Calibration YAML (needs the microlens section; metric for x, y, z).",
+                                    read_only=True)
+    input_topic: str = setting(IMAGE_TOPIC, "Raw frames (sensor_msgs/Image mono8/mono16).", read_only=True)
+    white_images: tuple[str, ...] = ()
     etc: EtcConfig = EtcConfig()
-    input_topic: str = IMAGE_TOPIC
 
     @staticmethod
     def from_parameters(values: dict) -> "EtcNodeConfig":
@@ -135,6 +74,12 @@ class EtcNodeConfig(LocatorNodeConfig):
     @property
     def locator_settings(self) -> EtcConfig:
         return self.etc
+
+
+NODE_PARAMS = (*settings_of(EtcNodeConfig), WHITE_IMAGES_PARAM)
+PARAMS = NODE_PARAMS + ETC_PARAMS
+if {spec.name for spec in NODE_PARAMS} != set(NODE_ONLY_PARAMETERS):  # settings files rely on the list
+    raise ImportError("etc_node: NODE_PARAMS and etc.config.NODE_ONLY_PARAMETERS differ")
 
 
 class EtcNode(LocatorNode):

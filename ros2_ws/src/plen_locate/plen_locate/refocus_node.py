@@ -29,19 +29,19 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict, deque
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
 from plen_locate.common.images import DEPTH_ENCODINGS, ENCODINGS, ImageFormatError, image_to_array
-from plen_locate.common.locator_node import OUTPUT_TOPIC_PARAM, LocatorNode, LocatorNodeConfig, stream_params
+from plen_locate.common.locator_node import LocatorNode, LocatorNodeConfig
 from plen_locate.common.node_main import run_node
-from plen_locate.common.params import ParamSpec
 from plen_locate.common.stamps import stamp_to_ns
-from plen_locate.refocus.config import (DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR, REFOCUS_CONFIG_RANGES, RefocusConfig,
-                                        check_lens_type_mapping, config_from_mapping)
+from plen_locate.settings import setting, settings_of
+from plen_locate.refocus.config import (DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR, RefocusConfig, check_lens_type_mapping,
+                                        config_from_mapping)
 from plen_locate.refocus.locator import RefocusInputError, RefocusLocator
 
 FOCUS_TOPIC = "/plen/refocus/focus"
@@ -51,63 +51,27 @@ SLOTS = ("focus", "depth_far", "depth_mid", "depth_near")
 #: stamps remembered after their set was located or given up (late images of them are refused)
 FINISHED_MEMORY = 256
 
-_DEFAULTS = RefocusConfig()
-_DESCRIPTIONS = {
-    "output_scale": "Total-focus pixels per sensor pixel (0: inferred from the image size).",
-    "bit_depth": "Significant bits of the total-focus image (0: 8 for mono8, 16 for mono16).",
-    "background_half_width_px": "w of eq. (13) on the focus image: boxcar of (2w+1)^2 px, wider than a particle.",
-    "noise_filter_px": "lambda_n of eq. (14): Gaussian noise filter before the band-pass, px (0: off).",
-    "noise_threshold": "Band-passed values at or below it are zeroed (fraction of full scale).",
-    "peak_threshold": "Minimum band-passed peak of a particle (fraction of full scale).",
-    "peak_half_width_px": "A particle is the brightest pixel of its (2h+1)^2 neighbourhood.",
-    "centroid_radius_px": "r' of the circular centroid window, eq. (15)-(16), px.",
-    "centroid_refine_iterations": "Soft-window centroid passes after the first (0: thesis single pass).",
-    "depth_radius_px": "Radius of the circle of depth samples around each particle, px.",
-    "min_depth_samples": "Fewest surviving samples for a map's depth to count (thesis drt).",
-    "outlier_sigma": "Samples beyond this many standard deviations from the median are rejected (repeatedly).",
-    "max_rejection_iterations": "Bound on the rejection passes.",
-    "virtual_depth_min": "Depth samples below this are not depths.",
-    "virtual_depth_max": "Depth samples above this are not depths.",
-}
-
-
-def _refocus_spec(name: str) -> ParamSpec:
-    low, high = REFOCUS_CONFIG_RANGES.get(name, (None, None))
-    return ParamSpec(name, getattr(_DEFAULTS, name), _DESCRIPTIONS[name], minimum=low, maximum=high)
-
-
-REFOCUS_PARAMS = tuple(_refocus_spec(f.name) for f in fields(RefocusConfig))
-NODE_PARAMS = (
-    ParamSpec("calibration_file", "", "Calibration YAML (sensor size; metric for x, y, z; microlens for "
-              "residual_px).", read_only=True),
-    ParamSpec("focus_topic", FOCUS_TOPIC, "Total-focus images (sensor_msgs/Image mono8/mono16).", read_only=True),
-    ParamSpec("depth_far_topic", DEPTH_TOPICS[0], "Far-field lenses' virtual depth (32FC1).", read_only=True),
-    ParamSpec("depth_mid_topic", DEPTH_TOPICS[1], "Mid-field lenses' virtual depth (32FC1).", read_only=True),
-    ParamSpec("depth_near_topic", DEPTH_TOPICS[2], "Near-field lenses' virtual depth (32FC1).", read_only=True),
-    OUTPUT_TOPIC_PARAM,
-    ParamSpec("lens_type_of_far_mid_near", list(DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR),
-              "Lens type (0, 1, 2) of the far, mid and near depth maps.", read_only=True),
-    ParamSpec("pairing_timeout_s", 2.0, "A set still missing an image this long after its first image is "
-              "refused as incomplete, s.", minimum=0.01, maximum=3600.0),
-    ParamSpec("max_pending_sets", 16, "Sets waiting for their other images; beyond, the oldest is refused.",
-              minimum=1, maximum=10000),
-    *stream_params("refocus_node", "set", n_inputs=len(SLOTS)),
-)
-PARAMS = NODE_PARAMS + REFOCUS_PARAMS
+REFOCUS_PARAMS = settings_of(RefocusConfig)
 
 
 @dataclass(frozen=True, kw_only=True)
 class RefocusNodeConfig(LocatorNodeConfig):
     """Everything the node is built from (the ROS parameters of `PARAMS`)."""
 
+    calibration_file: str = setting("", "Calibration YAML (sensor size; metric for x, y, z; microlens for "
+                                    "residual_px).", read_only=True)
+    focus_topic: str = setting(FOCUS_TOPIC, "Total-focus images (sensor_msgs/Image mono8/mono16).", read_only=True)
+    depth_far_topic: str = setting(DEPTH_TOPICS[0], "Far-field lenses' virtual depth (32FC1).", read_only=True)
+    depth_mid_topic: str = setting(DEPTH_TOPICS[1], "Mid-field lenses' virtual depth (32FC1).", read_only=True)
+    depth_near_topic: str = setting(DEPTH_TOPICS[2], "Near-field lenses' virtual depth (32FC1).", read_only=True)
+    lens_type_of_far_mid_near: tuple[int, int, int] = setting(
+        list(DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR), "Lens type (0, 1, 2) of the far, mid and near depth maps.",
+        read_only=True)
+    pairing_timeout_s: float = setting(2.0, "A set still missing an image this long after its first image is "
+                                       "refused as incomplete.", minimum=0.01, maximum=3600.0)
+    max_pending_sets: int = setting(16, "Sets waiting for their other images; beyond, the oldest is refused.",
+                                    minimum=1, maximum=10000)
     refocus: RefocusConfig = RefocusConfig()
-    focus_topic: str = FOCUS_TOPIC
-    depth_far_topic: str = DEPTH_TOPICS[0]
-    depth_mid_topic: str = DEPTH_TOPICS[1]
-    depth_near_topic: str = DEPTH_TOPICS[2]
-    lens_type_of_far_mid_near: tuple[int, int, int] = DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR
-    pairing_timeout_s: float = 2.0
-    max_pending_sets: int = 16
 
     @staticmethod
     def from_parameters(values: dict) -> "RefocusNodeConfig":
@@ -131,6 +95,10 @@ class RefocusNodeConfig(LocatorNodeConfig):
     @property
     def locator_settings(self) -> RefocusConfig:
         return self.refocus
+
+
+NODE_PARAMS = settings_of(RefocusNodeConfig)
+PARAMS = NODE_PARAMS + REFOCUS_PARAMS
 
 
 @dataclass

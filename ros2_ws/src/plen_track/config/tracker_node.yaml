@@ -1,5 +1,7 @@
-# Defaults of tracker_node (plen_track/tracker_node.py PARAMS; tracker values from the thesis, Appendix C.2).
-# Radii in mm, z_weight dimensionless (A_z), periods in s. Scale the radii to your particle spacing and motion.
+# Defaults of tracker_node, generated from its declared settings (tests/generate_settings_files.py);
+# `ros2 param describe /tracker_node NAME` describes each.
+# Tracker values from the thesis, Appendix C.2. Radii in mm, z_weight dimensionless (A_z), periods in s.
+# Scale the radii to your particle spacing and motion.
 tracker_node:
   ros__parameters:
     search_radius_mm: 1.2

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from plen_locate.settings import check_settings, setting
 from plen_track.adaptive_window import adaptive_quadratic_fits
 from plen_track.matching import greedy_one_to_one, z_weighted
 from plen_track.polyfit import evaluate, fit_polynomials
@@ -82,45 +83,37 @@ class PostprocessConfig:
         Safety bound on the break and link iterations.
     """
 
-    acceleration_threshold_mm_per_frame2: float = 2.0
-    acceleration_z_weight: float = 0.05
-    link_max_gap_frames: int = 5
-    link_position_radius_mm: float = 1.0
-    link_velocity_radius_mm_per_frame: float = 1.0
-    link_z_weight: float = 0.05
-    smoothing_window: str = "adaptive"
-    smoothing_half_window_frames: int = 10
-    smoothing_min_half_window_frames: int = 2
-    smoothing_max_half_window_frames: int = 20
-    smoothing_outlier_sigma: float = 0.0
-    min_track_frames: int = 5
-    max_iterations: int = 200
+    acceleration_threshold_mm_per_frame2: float = setting(2.0, "a_T of eq. 32: accelerations above it break a "
+                                                          "track.", minimum=0.0, exclusive_minimum=True)
+    acceleration_z_weight: float = setting(0.05, "Factor on the z component of the acceleration in eq. 32.",
+                                           minimum=0.0, exclusive_minimum=True)
+    link_max_gap_frames: int = setting(5, "Largest gap m from a segment's end to the next one's start.", minimum=0)
+    link_position_radius_mm: float = setting(1.0, "r_p of the linkage: z-weighted distance between the predicted "
+                                             "and the actual start (grows as m^(1/8)).", minimum=0.0,
+                                             exclusive_minimum=True)
+    link_velocity_radius_mm_per_frame: float = setting(1.0, "r_v: z-weighted difference between the predicted "
+                                                       "velocity and the later segment's first displacement.",
+                                                       minimum=0.0, exclusive_minimum=True)
+    link_z_weight: float = setting(0.05, "Factor on z differences in the linkage.", minimum=0.0,
+                                   exclusive_minimum=True)
+    smoothing_window: str = setting("adaptive", "adaptive: m of eq. 36 per frame and axis; fixed: the thesis's one "
+                                    "m, smoothing_half_window_frames.", choices=SMOOTHING_WINDOWS)
+    smoothing_half_window_frames: int = setting(10, "m of eq. 36 with smoothing_window fixed (a quadratic needs 3 "
+                                                "points).", minimum=2)
+    smoothing_min_half_window_frames: int = setting(2, "Smallest m with smoothing_window adaptive.", minimum=2)
+    smoothing_max_half_window_frames: int = setting(20, "Largest m with smoothing_window adaptive (also the "
+                                                    "pilot fit's).", minimum=2)
+    smoothing_outlier_sigma: float = setting(0.0, "Points whose z residual exceeds this many robust standard "
+                                             "deviations leave a second smoothing fit (0: off).", minimum=0.0)
+    min_track_frames: int = setting(5, "Measured points a track needs to be smoothed and kept.", minimum=3)
+    max_iterations: int = setting(200, "Safety bound on the break and link iterations.", minimum=1)
 
     def __post_init__(self):
-        for name in ("acceleration_threshold_mm_per_frame2", "acceleration_z_weight", "link_position_radius_mm",
-                     "link_velocity_radius_mm_per_frame", "link_z_weight"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"PostprocessConfig.{name} must be a finite number > 0, got {value!r}")
-        if self.link_max_gap_frames < 0:
-            raise ValueError(f"PostprocessConfig.link_max_gap_frames must be >= 0, got {self.link_max_gap_frames}")
-        if self.smoothing_half_window_frames < 2:
-            raise ValueError("PostprocessConfig.smoothing_half_window_frames must be >= 2 (a quadratic needs "
-                             f"3 points), got {self.smoothing_half_window_frames}")
-        if self.smoothing_window not in SMOOTHING_WINDOWS:
-            raise ValueError(f"PostprocessConfig.smoothing_window must be one of {', '.join(SMOOTHING_WINDOWS)}, "
-                             f"got {self.smoothing_window!r}")
-        if not 2 <= self.smoothing_min_half_window_frames <= self.smoothing_max_half_window_frames:
+        check_settings(self)
+        if self.smoothing_min_half_window_frames > self.smoothing_max_half_window_frames:
             raise ValueError("PostprocessConfig.smoothing_min_half_window_frames and "
                              "smoothing_max_half_window_frames must satisfy 2 <= min <= max, got "
                              f"{self.smoothing_min_half_window_frames} and {self.smoothing_max_half_window_frames}")
-        if not (np.isfinite(self.smoothing_outlier_sigma) and self.smoothing_outlier_sigma >= 0):
-            raise ValueError("PostprocessConfig.smoothing_outlier_sigma must be >= 0 (0 = off), "
-                             f"got {self.smoothing_outlier_sigma!r}")
-        if self.min_track_frames < 3:
-            raise ValueError(f"PostprocessConfig.min_track_frames must be >= 3, got {self.min_track_frames}")
-        if self.max_iterations < 1:
-            raise ValueError(f"PostprocessConfig.max_iterations must be >= 1, got {self.max_iterations}")
 
 
 @dataclass(frozen=True)

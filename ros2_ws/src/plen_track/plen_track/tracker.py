@@ -31,6 +31,7 @@ from enum import IntEnum
 from typing import Callable, Iterable
 
 import numpy as np
+from plen_locate.settings import check_settings, setting
 from scipy.spatial import cKDTree
 
 from plen_track.matching import greedy_one_to_one, z_weighted
@@ -98,36 +99,36 @@ class TrackerConfig:
         extends the track).
     """
 
-    search_radius_mm: float = 1.2
-    neighbourhood_radius_mm: float = 3.0
-    trust_radius_mm: float = 0.3
-    prediction_radius_mm: float = 1.0
-    z_weight: float = 0.05
-    fit_points_max: int = 10
-    fit_order: int = 2
-    min_frames_for_prediction: int = 4
-    max_prediction_frames: int = 3
-    min_neighbour_matches: int = 1
-    continue_failed_predictions: bool = True
+    search_radius_mm: float = setting(1.2, "r_T (eq. 25/29): largest z-weighted two-frame displacement.",
+                                      minimum=1e-6, maximum=1e4)
+    neighbourhood_radius_mm: float = setting(3.0, "r_n (eq. 24): neighbourhood of the two-frame vote (plain 3-D "
+                                             "distance).", minimum=1e-6, maximum=1e4)
+    trust_radius_mm: float = setting(0.3, "r_q (eq. 28): z-weighted tolerance of a neighbour's carried position.",
+                                     minimum=1e-6, maximum=1e4)
+    prediction_radius_mm: float = setting(1.0, "r_p (eq. 31): z-weighted acceptance radius around the polynomial "
+                                          "prediction.", minimum=1e-6, maximum=1e4)
+    z_weight: float = setting(0.05, "A_z: factor on z differences in all distances (z noise is ~20x the in-plane "
+                              "noise).", minimum=1e-6, maximum=100.0)
+    fit_points_max: int = setting(10, "Most recent points per prediction fit.", minimum=2, maximum=1000,
+                                  read_only=True)
+    fit_order: int = setting(2, "Degree of the prediction polynomial.", minimum=1, maximum=3)
+    min_frames_for_prediction: int = setting(4, "Measured points after which a track is continued by prediction.",
+                                             minimum=2, maximum=1000)
+    max_prediction_frames: int = setting(3, "Largest m in the search at t+m; a predicted track unmatched this long "
+                                         "ends.", minimum=1, maximum=100)
+    min_neighbour_matches: int = setting(1, "Neighbours that must confirm a two-frame displacement, else nearest "
+                                         "neighbour decides.", minimum=1, maximum=100000)
+    continue_failed_predictions: bool = setting(True, "Let the two-frame methods continue a predicted track whose "
+                                                "prediction found nothing.")
 
     def __post_init__(self):
-        for name in ("search_radius_mm", "neighbourhood_radius_mm", "trust_radius_mm",
-                     "prediction_radius_mm", "z_weight"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"TrackerConfig.{name} must be a finite number > 0, got {value!r}")
-        if not 1 <= self.fit_order <= 3:
-            raise ValueError(f"TrackerConfig.fit_order must be 1..3, got {self.fit_order}")
+        check_settings(self)
         if self.min_frames_for_prediction < max(2, self.fit_order + 1):
             raise ValueError("TrackerConfig.min_frames_for_prediction must be >= max(2, fit_order + 1), "
                              f"got {self.min_frames_for_prediction}")
         if self.fit_points_max < self.min_frames_for_prediction:
             raise ValueError("TrackerConfig.fit_points_max must be >= min_frames_for_prediction, "
                              f"got {self.fit_points_max}")
-        if self.max_prediction_frames < 1:
-            raise ValueError(f"TrackerConfig.max_prediction_frames must be >= 1, got {self.max_prediction_frames}")
-        if self.min_neighbour_matches < 1:
-            raise ValueError(f"TrackerConfig.min_neighbour_matches must be >= 1, got {self.min_neighbour_matches}")
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,6 @@ stamp gaps are counted and passed to the tracker as skipped frame indices.
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -32,9 +31,10 @@ from visualization_msgs.msg import Marker, MarkerArray
 from plen_locate.common.clouds import CloudFormatError, cloud_to_array
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, validator
+from plen_locate.common.params import declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import ns_to_stamp, stamp_to_ns
+from plen_locate.settings import check_settings, config_from_mapping, setting, settings_of
 from plen_msgs.msg import TrackArray
 from plen_track.reorder import ReleasedFrame, ReorderBuffer
 from plen_track.track_cdr import serialize_track_array
@@ -45,71 +45,40 @@ TRACKS_TOPIC = "/plen/tracks"
 MARKERS_TOPIC = "/plen/track_markers"
 MM_PER_M = 1000.0
 
-_TRACKER_DEFAULTS = TrackerConfig()
-_TRACKER_PARAMS = (
-    ParamSpec("search_radius_mm", _TRACKER_DEFAULTS.search_radius_mm,
-              "r_T (eq. 25/29): largest z-weighted two-frame displacement, mm.", minimum=1e-6, maximum=1e4),
-    ParamSpec("neighbourhood_radius_mm", _TRACKER_DEFAULTS.neighbourhood_radius_mm,
-              "r_n (eq. 24): neighbourhood of the two-frame vote, mm (plain 3-D distance).", minimum=1e-6, maximum=1e4),
-    ParamSpec("trust_radius_mm", _TRACKER_DEFAULTS.trust_radius_mm,
-              "r_q (eq. 28): z-weighted tolerance of a neighbour's carried position, mm.", minimum=1e-6, maximum=1e4),
-    ParamSpec("prediction_radius_mm", _TRACKER_DEFAULTS.prediction_radius_mm,
-              "r_p (eq. 31): z-weighted acceptance radius around the polynomial prediction, mm.",
-              minimum=1e-6, maximum=1e4),
-    ParamSpec("z_weight", _TRACKER_DEFAULTS.z_weight,
-              "A_z: factor on z differences in all distances (z noise is ~20x the in-plane noise).",
-              minimum=1e-6, maximum=100.0),
-    ParamSpec("fit_points_max", _TRACKER_DEFAULTS.fit_points_max,
-              "Most recent points per prediction fit.", minimum=2, maximum=1000, read_only=True),
-    ParamSpec("fit_order", _TRACKER_DEFAULTS.fit_order, "Degree of the prediction polynomial.", minimum=1, maximum=3),
-    ParamSpec("min_frames_for_prediction", _TRACKER_DEFAULTS.min_frames_for_prediction,
-              "Measured points after which a track is continued by prediction.", minimum=2, maximum=1000),
-    ParamSpec("max_prediction_frames", _TRACKER_DEFAULTS.max_prediction_frames,
-              "Largest m in the search at t+m; a predicted track unmatched this long ends.", minimum=1, maximum=100),
-    ParamSpec("min_neighbour_matches", _TRACKER_DEFAULTS.min_neighbour_matches,
-              "Neighbours that must confirm a two-frame displacement, else nearest neighbour decides.",
-              minimum=1, maximum=100000),
-    ParamSpec("continue_failed_predictions", _TRACKER_DEFAULTS.continue_failed_predictions,
-              "Let the two-frame methods continue a predicted track whose prediction found nothing."),
-)
-PARAMS = _TRACKER_PARAMS + (
-    ParamSpec("frame_period_s", 0.0, "Expected frame period, s; 0 estimates it from the stamps. Sets the "
-              "m/s conversion and how stamp gaps count as lost frames.", minimum=0.0, maximum=3600.0),
-    ParamSpec("reorder_depth_frames", 4, "Frames held back to restore stamp order across locator shards "
-              "(latency in frames); 0 = no reordering.", minimum=0, maximum=1000, read_only=True),
-    ParamSpec("reorder_max_wait_s", 0.5, "A held frame is tracked after waiting this long even if the "
-              "reorder buffer is not full.", minimum=0.0, maximum=60.0),
-    ParamSpec("marker_period_s", 0.2, "Least time between two MarkerArrays (building ~1000 line strips takes "
-              "tens of ms in Python); 0 = every frame.", minimum=0.0, maximum=3600.0),
-    ParamSpec("marker_history_frames", 20, "Positions per track line in the markers.", minimum=2, maximum=10000),
-    ParamSpec("marker_speed_max_m_per_s", 0.05, "Speed drawn red (0 blue) in the markers.",
-              minimum=1e-9, maximum=1e6),
-    ParamSpec("marker_line_width_m", 0.0002, "Width of the marker lines, m.", minimum=1e-9, maximum=10.0),
-    ParamSpec("qos_depth", 10, "Queue depth of the subscription and publishers (reliable, keep-last).",
-              minimum=1, maximum=10000, read_only=True),
-)
-_TRACKER_NAMES = tuple(spec.name for spec in _TRACKER_PARAMS)
-
-
 @dataclass(frozen=True)
 class TrackerNodeConfig:
-    """Everything the node is built from (the ROS parameters of `PARAMS`)."""
+    """Everything the node is built from: the `TrackerConfig` and the node's own settings."""
 
     tracker: TrackerConfig = TrackerConfig()
-    frame_period_s: float = 0.0
-    reorder_depth_frames: int = 4
-    reorder_max_wait_s: float = 0.5
-    marker_period_s: float = 0.2
-    marker_history_frames: int = 20
-    marker_speed_max_m_per_s: float = 0.05
-    marker_line_width_m: float = 0.0002
-    qos_depth: int = 10
+    frame_period_s: float = setting(0.0, "Expected frame period; 0 estimates it from the stamps. Sets the m/s "
+                                    "conversion and how stamp gaps count as lost frames.", minimum=0.0, maximum=3600.0)
+    reorder_depth_frames: int = setting(4, "Frames held back to restore stamp order across locator shards (latency "
+                                        "in frames); 0 = no reordering.", minimum=0, maximum=1000, read_only=True)
+    reorder_max_wait_s: float = setting(0.5, "A held frame is tracked after waiting this long even if the reorder "
+                                        "buffer is not full.", minimum=0.0, maximum=60.0)
+    marker_period_s: float = setting(0.2, "Least time between two MarkerArrays (building ~1000 line strips takes "
+                                     "tens of ms in Python); 0 = every frame.", minimum=0.0, maximum=3600.0)
+    marker_history_frames: int = setting(20, "Positions per track line in the markers.", minimum=2, maximum=10000)
+    marker_speed_max_m_per_s: float = setting(0.05, "Speed drawn red (0 blue) in the markers.",
+                                              minimum=1e-9, maximum=1e6)
+    marker_line_width_m: float = setting(0.0002, "Width of the marker lines.", minimum=1e-9, maximum=10.0)
+    qos_depth: int = setting(10, "Queue depth of the subscription and publishers (reliable, keep-last).",
+                             minimum=1, maximum=10000, read_only=True)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
 
     @staticmethod
     def from_parameters(values: dict) -> "TrackerNodeConfig":
-        tracker = TrackerConfig(**{name: values[name] for name in _TRACKER_NAMES})
-        rest = {f.name: values[f.name] for f in dataclasses.fields(TrackerNodeConfig) if f.name != "tracker"}
-        return TrackerNodeConfig(tracker=tracker, **rest)
+        """Config from parameter values (`PARAMS`); ValueError for a bad value or combination."""
+        tracker = config_from_mapping(TrackerConfig, {s.name: values[s.name] for s in _TRACKER_PARAMS},
+                                      "tracker_node parameters")
+        return TrackerNodeConfig(tracker=tracker, **{s.name: values[s.name] for s in _NODE_PARAMS})
+
+
+_TRACKER_PARAMS = settings_of(TrackerConfig)
+_NODE_PARAMS = settings_of(TrackerNodeConfig)
+PARAMS = _TRACKER_PARAMS + _NODE_PARAMS
 
 
 def speed_colour(fraction: float) -> ColorRGBA:

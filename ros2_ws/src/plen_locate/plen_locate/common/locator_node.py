@@ -29,14 +29,11 @@ from plen_locate.calibration import load_calibration
 from plen_locate.common.clouds import particle_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.node_main import PlenNode
-from plen_locate.common.params import ParamSpec, declare_parameters, validator
+from plen_locate.common.params import ParamSpec, declare_parameters, misspelt_parameters, validator, with_guesses
 from plen_locate.common.qos import data_qos
+from plen_locate.settings import setting
 
 PARTICLES_TOPIC = "/plen/particles"
-OUTPUT_TOPIC_PARAM = ParamSpec("output_topic", PARTICLES_TOPIC, "Particle clouds (sensor_msgs/PointCloud2).",
-                               read_only=True)
-
-
 def shard_of(stamp_ns: int, shard_count: int, shard_period_s: float = 0.0) -> int:
     """The shard (0..shard_count-1) of a frame, from its stamp alone (see the module docstring)."""
     if shard_count <= 1:
@@ -51,47 +48,26 @@ def shard_of(stamp_ns: int, shard_count: int, shard_period_s: float = 0.0) -> in
     return z % shard_count
 
 
-def stream_params(node_name: str, item: str, n_inputs: int) -> tuple[ParamSpec, ...]:
-    """The specs of how a locator node takes its stream: shard, queue depth, expected rate.
-
-    Parameters
-    ----------
-    node_name : str
-        The executable, as the shard count's description names it.
-    item : str
-        What one shard holds, singular: ``"frame"`` (one image) or ``"set"`` (images of one stamp).
-    n_inputs : int
-        Number of input topics (the descriptions say "topic"/"topics", "subscription(s)").
-    """
-    topics, subscriptions = ("topic", "subscription") if n_inputs == 1 else ("topics", "subscriptions")
-    return (
-        ParamSpec("shard_index", 0, f"Shard of {item}s this node processes, 0..shard_count-1.",
-                  minimum=0, maximum=1023),
-        ParamSpec("shard_count", 1, f"Number of {node_name} shards sharing the input {topics}.",
-                  minimum=1, maximum=1024),
-        ParamSpec("shard_period_s", 0.0, "Frame period for round-robin sharding by stamp, s (0: stamp hash).",
-                  minimum=0.0, maximum=3600.0),
-        ParamSpec("qos_depth", 10, f"Queue depth of {subscriptions} and publisher (reliable, keep-last).",
-                  minimum=1, maximum=10000, read_only=True),
-        ParamSpec("expected_rate_hz", 0.0, f"{item.capitalize()} rate the node should keep up with, for "
-                  "/diagnostics (0: no check).", minimum=0.0, maximum=100000.0),
-    )
-
-
 @dataclass(frozen=True, kw_only=True)
 class LocatorNodeConfig:
     """What every locator node is built from; a node's config adds its inputs and locator settings.
 
-    Subclasses define `from_parameters`, `input_topics` and `locator_settings`.
+    Subclasses define `from_parameters`, `input_topics` and `locator_settings`; the fields declared
+    with `plen_locate.settings.setting` are the node's own ROS parameters (`settings_of`).
     """
 
-    calibration_file: str
-    output_topic: str = PARTICLES_TOPIC
-    shard_index: int = 0
-    shard_count: int = 1
-    shard_period_s: float = 0.0
-    qos_depth: int = 10
-    expected_rate_hz: float = 0.0
+    calibration_file: str = setting("", "Calibration YAML file.", read_only=True)
+    output_topic: str = setting(PARTICLES_TOPIC, "Particle clouds (sensor_msgs/PointCloud2).", read_only=True)
+    shard_index: int = setting(0, "Shard of the input (frames, or sets of one stamp) this node processes, "
+                               "0..shard_count-1.", minimum=0, maximum=1023)
+    shard_count: int = setting(1, "Number of nodes of this kind sharing the input as shards.", minimum=1,
+                               maximum=1024)
+    shard_period_s: float = setting(0.0, "Frame period for round-robin sharding by stamp (0: stamp hash).",
+                                    minimum=0.0, maximum=3600.0)
+    qos_depth: int = setting(10, "Queue depth of the subscriptions and the publisher (reliable, keep-last).",
+                             minimum=1, maximum=10000, read_only=True)
+    expected_rate_hz: float = setting(0.0, "Input rate the node should keep up with, for /diagnostics (0: no "
+                                      "check).", minimum=0.0, maximum=100000.0)
 
     @classmethod
     def from_parameters(cls, values: Mapping[str, Any]) -> "LocatorNodeConfig":
@@ -146,7 +122,10 @@ class LocatorNode(PlenNode):
         super().__init__(node_name)
         self._config_type = config_type
         values = declare_parameters(self, params)
-        self.config = config_type.from_parameters(values)
+        try:
+            self.config = config_type.from_parameters(values)
+        except ValueError as error:
+            raise ValueError(with_guesses(str(error), misspelt_parameters(self, params))) from None
         self._values = dict(values)
         self.calibration = load_calibration(self.config.calibration_file)
         self.locator = self.make_locator(self.config)

@@ -1,79 +1,73 @@
-"""Declaring a node's parameters once, from a table of specs, with ranges and choices.
+"""A node's ROS parameters from the settings it declares once (`plen_locate.settings.Setting`).
 
-rclpy itself refuses values outside a descriptor's range and values of the wrong type; the
-callback made here adds choices and the node's own checks, and `unknown_overrides` names
-parameters given on the command line or in a YAML file that the node does not have (rclpy
-would otherwise ignore them silently).
+The descriptors carry the ranges, so ``ros2 param describe`` shows them and rclpy refuses values
+out of range or of the wrong ROS type; the callback made here applies the rest of
+`Setting.parse` (choices, NaN and infinities, exclusive bounds) and the node's own checks.
+`unknown_overrides` names parameters given on the command line or in a YAML file that the node
+does not have (rclpy would otherwise ignore them silently), with the likely intended one.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from plen_locate.settings import Setting, closest_name
 
-@dataclass(frozen=True)
-class ParamSpec:
-    """One parameter: name, default (its type is the parameter's type), description, bounds.
-
-    ``minimum``/``maximum`` bound integers and floats (inclusive); ``choices`` lists the allowed
-    string values; ``read_only`` parameters are fixed after start-up.
-    """
-
-    name: str
-    default: Any
-    description: str
-    minimum: float | int | None = None
-    maximum: float | int | None = None
-    choices: tuple[str, ...] = ()
-    read_only: bool = False
-
-    def descriptor(self) -> ParameterDescriptor:
-        text = self.description + (f" One of: {', '.join(self.choices)}." if self.choices else "")
-        descriptor = ParameterDescriptor(name=self.name, description=text, read_only=self.read_only)
-        if self.minimum is not None or self.maximum is not None:
-            if isinstance(self.default, bool):
-                raise TypeError(f"{self.name}: a bool parameter has no range")
-            if isinstance(self.default, int):
-                descriptor.integer_range = [IntegerRange(
-                    from_value=int(self.minimum if self.minimum is not None else -2**63),
-                    to_value=int(self.maximum if self.maximum is not None else 2**63 - 1), step=0)]
-            else:
-                descriptor.floating_point_range = [FloatingPointRange(
-                    from_value=float(self.minimum if self.minimum is not None else -1e308),
-                    to_value=float(self.maximum if self.maximum is not None else 1e308), step=0.0)]
-        return descriptor
-
-    def check(self, value: Any) -> str | None:
-        """The reason ``value`` is refused, or None."""
-        if self.choices and value not in self.choices:
-            return f"{self.name}: '{value}' is not one of {list(self.choices)}"
-        return None
+#: the declaration of one parameter (a node's own parameters are settings too)
+ParamSpec = Setting
 
 
-def declare_parameters(node: Node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
-    """Declare every spec on ``node`` and return the values in effect (overrides applied).
+def descriptor(spec: Setting) -> ParameterDescriptor:
+    """The ROS descriptor of a setting: description (with unit and choices), range, read-only."""
+    text = spec.description + (f" Unit: {spec.unit}." if spec.unit else "") + \
+        (f" One of: {', '.join(str(c) for c in spec.choices)}." if spec.choices else "")
+    out = ParameterDescriptor(name=spec.name, description=text, read_only=spec.read_only)
+    if spec.minimum is not None or spec.maximum is not None:
+        if isinstance(spec.default, int):
+            out.integer_range = [IntegerRange(
+                from_value=int(spec.minimum if spec.minimum is not None else -2**63),
+                to_value=int(spec.maximum if spec.maximum is not None else 2**63 - 1), step=0)]
+        else:
+            out.floating_point_range = [FloatingPointRange(
+                from_value=float(spec.minimum if spec.minimum is not None else -1e308),
+                to_value=float(spec.maximum if spec.maximum is not None else 1e308), step=0.0)]
+    return out
+
+
+def declare_parameters(node: Node, specs: Sequence[Setting]) -> dict[str, Any]:
+    """Declare every spec on ``node`` and return the values in effect (overrides applied, parsed).
 
     Overrides naming a parameter the node does not have are logged as one error each (they are
-    most likely misspelt). Raises `ValueError` for an override outside its choices (ranges and
-    types rclpy checks).
+    most likely misspelt), with the likely intended name. An integer override of a float
+    parameter is taken as that float (as in YAML settings files). Raises `ValueError` with one
+    line for a refused override.
     """
-    for name in unknown_overrides(node, specs):
-        node.get_logger().error(f"unknown parameter '{name}' ignored (known: {', '.join(s.name for s in specs)})")
+    for name, guess in misspelt_parameters(node, specs).items():
+        node.get_logger().error(f"unknown parameter '{name}' ignored" + (f" (did you mean {guess}?)" if guess else "")
+                                + f"; known: {', '.join(s.name for s in specs)}")
+    overrides = getattr(node, "_parameter_overrides", None)
     values = {}
     for spec in specs:
-        value = node.declare_parameter(spec.name, spec.default, spec.descriptor()).value
-        reason = spec.check(value)
-        if reason:
-            raise ValueError(reason)
-        values[spec.name] = value
+        override = overrides.get(spec.name) if isinstance(overrides, dict) else None
+        if override is not None and isinstance(spec.default, float) and override.type_ == Parameter.Type.INTEGER:
+            overrides[spec.name] = Parameter(spec.name, Parameter.Type.DOUBLE, float(override.value))
+        try:
+            value = node.declare_parameter(spec.name, spec.plain_default, descriptor(spec)).value
+        except (InvalidParameterTypeException, InvalidParameterValueException) as error:
+            reason = spec.refusal(override.value) if override is not None else None
+            raise ValueError(f"parameter {reason and spec.name + ': ' + reason or error}") from None
+        try:
+            values[spec.name] = spec.parse(value)
+        except ValueError as error:
+            raise ValueError(f"parameter {error}") from None
     return values
 
 
-def unknown_overrides(node: Node, specs: Sequence[ParamSpec]) -> list[str]:
+def unknown_overrides(node: Node, specs: Sequence[Setting]) -> list[str]:
     """Names of parameter overrides given to ``node`` that no spec declares.
 
     rclpy keeps the overrides in a private attribute and offers no public accessor; the names
@@ -84,9 +78,21 @@ def unknown_overrides(node: Node, specs: Sequence[ParamSpec]) -> list[str]:
     return sorted(name for name in overrides if name not in declared)
 
 
-def validator(specs: Sequence[ParamSpec],
+def misspelt_parameters(node: Node, specs: Sequence[Setting]) -> dict[str, str | None]:
+    """Each unknown override of ``node`` (`unknown_overrides`) with the declared name it most likely misspells."""
+    return {name: closest_name(name, [s.name for s in specs]) for name in unknown_overrides(node, specs)}
+
+
+def with_guesses(message: str, misspelt: dict[str, str | None]) -> str:
+    """``message`` ending in "did you mean X?" for each misspelt override whose likely name X it mentions."""
+    hints = [f"'{name}' was given: did you mean {guess}?" for name, guess in misspelt.items()
+             if guess and guess in message]
+    return message + (f" ({'; '.join(hints)})" if hints else "")
+
+
+def validator(specs: Sequence[Setting],
               apply: Callable[[dict[str, Any]], str | None] | None = None) -> Callable[[list[Parameter]], SetParametersResult]:
-    """A callback for ``add_on_set_parameters_callback``: choices first, then ``apply``.
+    """A callback for ``add_on_set_parameters_callback``: `Setting.parse` first, then ``apply``.
 
     ``apply`` receives the changed values by name and returns a reason to refuse, or None after
     taking them into use.
@@ -99,34 +105,12 @@ def validator(specs: Sequence[ParamSpec],
             spec = by_name.get(parameter.name)
             if spec is None:
                 continue
-            reason = spec.check(parameter.value)
+            reason = spec.refusal(parameter.value)
             if reason:
-                return SetParametersResult(successful=False, reason=reason)
-            changed[parameter.name] = parameter.value
+                return SetParametersResult(successful=False, reason=f"{parameter.name}: {reason}")
+            changed[parameter.name] = spec.parse(parameter.value)
         reason = apply(changed) if apply and changed else None
         return SetParametersResult(successful=reason is None, reason=reason or "")
 
     return on_set
 
-
-def yaml_defaults(node_name: str, specs: Sequence[ParamSpec]) -> str:
-    """The `config/<node>.yaml` text of the defaults (``node: ros__parameters:``)."""
-    import yaml
-
-    return yaml.safe_dump({node_name: {"ros__parameters": {s.name: s.default for s in specs}}}, sort_keys=False)
-
-
-def markdown_table(specs: Sequence[ParamSpec]) -> str:
-    """The README's parameter table of a node: name, default, range or choices, description."""
-    rows = ["| parameter | default | range | description |", "| --- | --- | --- | --- |"]
-    for spec in specs:
-        if spec.choices:
-            bounds = " / ".join(spec.choices)
-        elif spec.minimum is not None or spec.maximum is not None:
-            bounds = f"{'' if spec.minimum is None else spec.minimum} .. {'' if spec.maximum is None else spec.maximum}"
-        else:
-            bounds = ""
-        default = "''" if spec.default == "" else spec.default
-        text = spec.description.replace("|", "\\|") + (" (read-only)" if spec.read_only else "")
-        rows.append(f"| `{spec.name}` | `{default}` | {bounds} | {text} |")
-    return "\n".join(rows)

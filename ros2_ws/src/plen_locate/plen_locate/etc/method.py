@@ -10,6 +10,7 @@ import yaml
 from plen_locate.etc.config import EtcConfig, config_from_mapping
 from plen_locate.etc.locator import EtcLocator
 from plen_locate.locate_methods import LocateMethod
+from plen_locate.settings import parse_assignments
 
 
 def _add_arguments(group: argparse._ArgumentGroup) -> None:
@@ -48,11 +49,7 @@ def config_from_args(args: argparse.Namespace) -> EtcConfig:
         except (OSError, yaml.YAMLError) as error:
             raise ValueError(f"{args.etc_config}: cannot read settings: {error}") from error
         values.update(settings_of_document(document, str(args.etc_config)))
-    for item in args.etc_set:
-        name, sep, text = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set {item}: expected NAME=VALUE")
-        values[name.strip()] = yaml.safe_load(text)
+    values.update(parse_assignments(args.etc_set, "--set"))
     return config_from_mapping(values, source="locate settings")
 
 

@@ -27,7 +27,8 @@ import yaml
 
 from plen_locate.calibration import save_calibration
 from plen_locate.camera import N_LENS_TYPES
-from plen_locate.presets import get_preset
+from plen_locate.presets import PRESETS, get_preset
+from plen_locate.settings import check_settings, setting
 from plen_locate.synth.flows import FLOW_NAMES, Flow, make_flow
 from plen_locate.synth.render import FrameTruth, MicroImages, OpticsParams, SensorParams, SyntheticCamera
 
@@ -56,54 +57,22 @@ GROUND_TRUTH_COLUMNS = (
 
 @dataclass(frozen=True)
 class RecordingConfig:
-    """What to simulate.
+    """What to simulate (each setting declared once, `plen_locate.settings.setting`)."""
 
-    Attributes
-    ----------
-    preset : str
-        Camera preset (`plen_locate.presets`).
-    flow : str
-        One of `flows.FLOW_NAMES`.
-    n_particles : int
-        Particles of the advected flows (the fixed-field target brings its own dots).
-    n_frames : int
-    fps : float
-        Frame rate (Hz): sets the stamps.
-    seed : int
-    fmt : {'png', 'tiff', 'mcap', 'sqlite3'}
-    bit_depth : {8, 16}
-    start_ns : int
-        Stamp of frame 0.
-    write_npz : bool
-        Also write ground_truth.npz with all micro-images.
-    """
-
-    preset: str = "macro_f2.4"
-    flow: str = "vortex_ring"
-    n_particles: int = 1000
-    n_frames: int = 10
-    fps: float = 10.0
-    seed: int = 0
-    fmt: str = "png"
-    bit_depth: int = 8
-    start_ns: int = 0
-    write_npz: bool = False
+    preset: str = setting("macro_f2.4", "Camera preset (plen_locate.presets).", choices=tuple(sorted(PRESETS)))
+    flow: str = setting("vortex_ring", "Flow seen by the camera, sized for the preset volume.", choices=FLOW_NAMES)
+    n_particles: int = setting(1000, "Particles of the advected flows (the fixed-field target brings its own "
+                               "dots).", minimum=0)
+    n_frames: int = setting(10, "Frames to write.", minimum=1)
+    fps: float = setting(10.0, "Frame rate (Hz): sets the stamps.", minimum=0.0, exclusive_minimum=True, unit="Hz")
+    seed: int = setting(0, "Random seed: same seed, same bytes.")
+    fmt: str = setting("png", "Image files or rosbag2 storage.", choices=FORMATS)
+    bit_depth: int = setting(8, "8 (mono8) or 16 (mono16).", choices=(8, 16))
+    start_ns: int = setting(0, "Stamp of frame 0.", minimum=0)
+    write_npz: bool = setting(False, "Also write ground_truth.npz with all micro-images.")
 
     def __post_init__(self) -> None:
-        if self.flow not in FLOW_NAMES:
-            raise ValueError(f"flow '{self.flow}' is not one of {', '.join(FLOW_NAMES)}")
-        if self.fmt not in FORMATS:
-            raise ValueError(f"format '{self.fmt}' is not one of {', '.join(FORMATS)}")
-        if self.bit_depth not in (8, 16):
-            raise ValueError(f"bit depth must be 8 or 16, got {self.bit_depth}")
-        if int(self.n_frames) < 1:
-            raise ValueError(f"frames must be >= 1, got {self.n_frames}")
-        if int(self.n_particles) < 0:
-            raise ValueError(f"particles must be >= 0, got {self.n_particles}")
-        if not (np.isfinite(self.fps) and self.fps > 0):
-            raise ValueError(f"fps must be > 0, got {self.fps}")
-        if int(self.start_ns) < 0:
-            raise ValueError(f"start stamp must be >= 0 ns, got {self.start_ns}")
+        check_settings(self)
 
 
 @dataclass(frozen=True)
