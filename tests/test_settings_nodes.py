@@ -18,3 +18,13 @@ def test_refused_parameters_give_one_line(nodes, args, expected):
     assert "ValueError" not in log and "Traceback" not in log, log
     if "did you mean" in expected:
         assert "unknown parameter 'calibration' ignored (did you mean calibration_file?)" in log, log
+
+
+def test_an_integer_for_a_float_parameter_is_taken_as_that_float(nodes, tmp_path):
+    # as in YAML settings files and --set; rclpy alone would refuse the override's type
+    missing = tmp_path / "missing.yaml"
+    proc = nodes.start("plen_locate", "refocus_node", ros_args=("-p", f"calibration_file:={missing}",
+                                                                "-p", "peak_threshold:=1", "-p", "output_scale:=2"))
+    assert proc.wait(60) == 2
+    log = nodes.log_of(proc)
+    assert "missing.yaml" in log and "peak_threshold" not in log and "output_scale" not in log, log
