@@ -34,77 +34,51 @@ SMOOTHING_WINDOWS = ("adaptive", "fixed")
 
 @dataclass(frozen=True)
 class PostprocessConfig:
-    """Parameters of the post-processing chain. Lengths mm, time frames.
+    """Parameters of the post-processing chain, each declared once. Lengths mm, time frames.
 
-    Attributes
-    ----------
-    acceleration_threshold_mm_per_frame2 : float
-        a_T of eq. 32. Appendix B.1/C.2 ``art = 2`` ("acceleration rejection threshold in
-        mm/frame^2").
-    acceleration_z_weight : float
-        Factor on the z component of the acceleration in eq. 32: B.1 ``zaf = 0.05``, applied
-        here to the z difference like A_z in eq. 31 (E.4 multiplies the *squared* z term by
-        zaf, i.e. 0.22 on the difference; at the thesis's raw noise, Table 7, that lets z
-        noise exceed a_T at ~2 % of the points and break most tracks, see bench_tracker).
-    link_max_gap_frames : int
-        Largest m (frames from a segment's end to the next one's start); sec. 4.3.2
-        "m = 1...5", B.1/C.2 ``fp = 5``.
-    link_position_radius_mm : float
-        r_p of the linkage: z-weighted distance between the predicted and the actual start;
-        grows as m^(1/8) with the gap (E.5). B.1/C.2 ``range = 1``.
-    link_velocity_radius_mm_per_frame : float
-        r_v: z-weighted difference between the predicted velocity and the later segment's first
-        displacement. E.5 uses ``vrange = range`` = 1.
-    link_z_weight : float
-        Factor on z differences in the linkage: B.1 ``lzdt = 0.05``, applied to the difference
-        as above (E.5 applies it to the squared difference).
-    smoothing_window : str
-        ``'adaptive'`` (default): m of eq. 36 chosen per frame and axis, within
-        [``smoothing_min_half_window_frames``, ``smoothing_max_half_window_frames``], as the window
-        minimising an estimate of the velocity's mean squared error (`plen_track.adaptive_window`;
-        bench_tracker: at least as good as the fixed window on every flow and axis, 10-23x
-        instead of 3.5-15x at 1000 particles). ``'fixed'``: the thesis's one m for everything,
-        ``smoothing_half_window_frames``.
-    smoothing_half_window_frames : int
-        m of eq. 36 when ``smoothing_window='fixed'``: measured points within +-m frames enter
-        each fit. C.2 ``smoothstrength = 10`` (B.1: 16; "generally want at least 5 and not more
-        than 20").
-    smoothing_min_half_window_frames, smoothing_max_half_window_frames : int
-        Range of m for ``smoothing_window='adaptive'``: 2 (5 points, the shortest window a
-        quadratic's slope is over-determined in) and 20 (the thesis's upper bound). The largest
-        window also sets the pilot (cubic over +-max) that estimates the path's curvature change.
-    smoothing_outlier_sigma : float
-        0 (the thesis): every measured point enters the smoothing fits. > 0: points whose z
-        residual exceeds this many robust standard deviations are left out of a second fit
-        (gross z errors of the locator, which the A_z-weighted breaking test does not see).
-    min_track_frames : int
-        Measured points a track needs to be smoothed and kept; sec. 4.3.3 "tracks of l >= 5".
-    max_iterations : int
-        Safety bound on the break and link iterations.
+    The comments give the thesis's values (Appendix B.1/C.2, E.4/E.5) and the measurements behind
+    the defaults.
     """
 
+    # B.1/C.2 art = 2 ("acceleration rejection threshold in mm/frame^2")
     acceleration_threshold_mm_per_frame2: float = setting(2.0, "a_T of eq. 32: accelerations above it break a "
                                                           "track.", minimum=0.0, exclusive_minimum=True)
+    # B.1 zaf = 0.05, applied here to the z difference like A_z in eq. 31 (E.4 multiplies the *squared* z term by
+    # zaf, i.e. 0.22 on the difference; at the thesis's raw noise, Table 7, that lets z noise exceed a_T at ~2 % of
+    # the points and break most tracks, see bench_tracker)
     acceleration_z_weight: float = setting(0.05, "Factor on the z component of the acceleration in eq. 32.",
                                            minimum=0.0, exclusive_minimum=True)
+    # sec. 4.3.2 "m = 1...5", B.1/C.2 fp = 5
     link_max_gap_frames: int = setting(5, "Largest gap m from a segment's end to the next one's start.", minimum=0)
+    # E.5; B.1/C.2 range = 1
     link_position_radius_mm: float = setting(1.0, "r_p of the linkage: z-weighted distance between the predicted "
                                              "and the actual start (grows as m^(1/8)).", minimum=0.0,
                                              exclusive_minimum=True)
+    # E.5 uses vrange = range = 1
     link_velocity_radius_mm_per_frame: float = setting(1.0, "r_v: z-weighted difference between the predicted "
                                                        "velocity and the later segment's first displacement.",
                                                        minimum=0.0, exclusive_minimum=True)
+    # B.1 lzdt = 0.05, applied to the difference as above (E.5 applies it to the squared difference)
     link_z_weight: float = setting(0.05, "Factor on z differences in the linkage.", minimum=0.0,
                                    exclusive_minimum=True)
+    # adaptive: the window minimising an estimate of the velocity's mean squared error (plen_track.adaptive_window);
+    # bench_tracker: at least as good as the fixed window on every flow and axis, 10-23x instead of 3.5-15x at 1000
+    # particles
     smoothing_window: str = setting("adaptive", "adaptive: m of eq. 36 per frame and axis; fixed: the thesis's one "
                                     "m, smoothing_half_window_frames.", choices=SMOOTHING_WINDOWS)
+    # measured points within +-m frames enter each fit; C.2 smoothstrength = 10 (B.1: 16; "generally want at least 5
+    # and not more than 20")
     smoothing_half_window_frames: int = setting(10, "m of eq. 36 with smoothing_window fixed (a quadratic needs 3 "
                                                 "points).", minimum=2)
+    # 2: 5 points, the shortest window a quadratic's slope is over-determined in; 20: the thesis's upper bound
     smoothing_min_half_window_frames: int = setting(2, "Smallest m with smoothing_window adaptive.", minimum=2)
+    # also sets the pilot (cubic over +-max) that estimates the path's curvature change
     smoothing_max_half_window_frames: int = setting(20, "Largest m with smoothing_window adaptive (also the "
                                                     "pilot fit's).", minimum=2)
+    # 0 is the thesis; > 0 catches gross z errors of the locator, which the A_z-weighted breaking test does not see
     smoothing_outlier_sigma: float = setting(0.0, "Points whose z residual exceeds this many robust standard "
                                              "deviations leave a second smoothing fit (0: off).", minimum=0.0)
+    # sec. 4.3.3 "tracks of l >= 5"
     min_track_frames: int = setting(5, "Measured points a track needs to be smoothed and kept.", minimum=3)
     max_iterations: int = setting(200, "Safety bound on the break and link iterations.", minimum=1)
 
