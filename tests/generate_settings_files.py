@@ -37,6 +37,7 @@ OFFLINE_CONFIGS = [
     ("plen_track.postprocess", "PostprocessConfig", "`track --name-with-dashes VALUE` and `process`"),
     ("plen_locate.synth.recording", "RecordingConfig",
      "`simulate` (options `--particles`, `--frames`, `--format`, `--npz`; the others named after the setting)"),
+    ("plen_driver.demo", "DemoConfig", "`demo --name-with-dashes VALUE`"),
 ]
 
 

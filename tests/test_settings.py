@@ -94,6 +94,7 @@ def test_set_items_are_yaml_values():
 
 
 def test_every_field_of_every_config_is_declared():
+    from plen_driver.demo import DemoConfig
     from plen_driver.record import RecordConfig
     from plen_driver.replay_node import ReplayConfig
     from plen_driver.sim_node import SimConfig
@@ -103,7 +104,7 @@ def test_every_field_of_every_config_is_declared():
     from plen_track.tracker_node import TrackerNodeConfig
 
     for config_type in (EtcConfig, RefocusConfig, RawDepthConfig, CorrelationEtcConfig, TrackerConfig,
-                        PostprocessConfig, RecordingConfig, ReplayConfig, SimConfig, RecordConfig):
+                        PostprocessConfig, RecordingConfig, ReplayConfig, SimConfig, RecordConfig, DemoConfig):
         declared = [s.name for s in settings_of(config_type)]
         assert declared == [f.name for f in fields(config_type)], config_type.__name__
         defaults = config_type()

@@ -23,11 +23,32 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from plen_locate.presets import PRESETS
+from plen_locate.settings import add_options, check_settings, config_from_options, setting
+from plen_locate.synth.flows import FLOW_NAMES
 
 from plen_driver.processes import NodeProcesses
 
 NS_PER_S = 1_000_000_000
 IMAGE_TOPIC, PARTICLES_TOPIC, TRACKS_TOPIC = "/plen/image_raw", "/plen/particles", "/plen/tracks"
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """The demo's own settings (its options; the built-in recording and the graph), each declared once."""
+
+    frames: int = setting(300, "Frames of the built-in recording.", minimum=1)
+    particles: int = setting(400, "Particles of the built-in recording.", minimum=0)
+    fps: float = setting(30.0, "Frame rate of the built-in recording (with --source: of the source, for the "
+                         "sharding).", minimum=0.0, exclusive_minimum=True, unit="Hz")
+    flow: str = setting("vortex_ring", "Flow of the built-in recording.", choices=FLOW_NAMES)
+    preset: str = setting("macro_f2.4", "Camera preset of the built-in recording.", choices=tuple(sorted(PRESETS)))
+    seed: int = setting(1, "Random seed of the built-in recording.", minimum=0)
+    shards: int = setting(1, "etc_node processes sharing the frames.", minimum=1, maximum=1024)
+    timeout_s: float = setting(600.0, "Give up after this long.", minimum=0.0, exclusive_minimum=True)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
 
 
 def cache_dir() -> Path:
@@ -129,20 +150,17 @@ def percentile_ms(values: list[float], q: float) -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=300, help="frames of the built-in recording")
-    parser.add_argument("--particles", type=int, default=400, help="particles of the built-in recording")
-    parser.add_argument("--fps", type=float, default=30.0, help="frame rate of the built-in recording (Hz)")
-    parser.add_argument("--flow", default="vortex_ring", help="flow of the built-in recording")
-    parser.add_argument("--preset", default="macro_f2.4", help="camera preset of the built-in recording")
-    parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--shards", type=int, default=1, help="etc_node processes sharing the frames")
+    add_options(parser, DemoConfig)
     parser.add_argument("--source", type=Path, help="your own bag or image directory instead")
     parser.add_argument("--calibration", type=Path, help="calibration file for --source")
     parser.add_argument("--white", type=Path, help="white image for --source")
     parser.add_argument("--truth", type=Path, help="ground_truth.csv for --source (accuracy)")
     parser.add_argument("-o", "--output", type=Path, default=Path("results") / "demo", help="results directory")
-    parser.add_argument("--timeout-s", type=float, default=600.0, help="give up after this long")
     args = parser.parse_args(argv)
+    try:
+        config_from_options(args, DemoConfig)
+    except ValueError as error:
+        parser.error(str(error))
 
     if args.source:
         if not (args.calibration and args.white):
