@@ -34,11 +34,10 @@ def test_live_changes_pass_the_same_rules(nodes, rclpy_context):
     import math
 
     import rclpy
+    from conftest import spin_until
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import DescribeParameters, SetParameters
     from rclpy.executors import SingleThreadedExecutor
-
-    from conftest import spin_until
 
     proc = nodes.start("plen_track", "tracker_node")
     node = rclpy.create_node("setter", context=rclpy_context)
