@@ -64,6 +64,12 @@ def test_accepted_values_are_normalised():
     assert isinstance(config.ratio, float) and config.ratio == 1.0
     assert config.mode is BorderMode.WEIGHT and config.items == (5,) and config.enabled is False
     assert Example(ratio=1).ratio == 1.0 and isinstance(Example(ratio=1).ratio, float)
+    import numpy as np
+
+    from_numpy = Example(count=np.int64(4), ratio=np.float32(0.25), enabled=np.bool_(False))
+    assert (type(from_numpy.count), type(from_numpy.ratio), type(from_numpy.enabled)) == (int, float, bool)
+    with pytest.raises(ValueError, match="expected an integer"):
+        Example(count=np.bool_(True))
 
 
 def test_direct_construction_follows_the_same_rules():

@@ -24,6 +24,7 @@ import difflib
 import enum
 import functools
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -92,8 +93,12 @@ class Setting:
         default = self.default
         if isinstance(default, enum.Enum):
             return type(default)(value)
+        if isinstance(default, bool):
+            return bool(value)
         if isinstance(default, float):
             return float(value)
+        if isinstance(default, int):
+            return int(value)
         if isinstance(default, tuple):
             return tuple(value)
         if isinstance(default, list):
@@ -121,7 +126,7 @@ class Setting:
             return reason
         if self.choices and value not in self.choices:
             return f"{value!r} is not one of {list(self.choices)}"
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if isinstance(value, numbers.Real) and not _is_bool(value):
             too_low = self.minimum is not None and (value <= self.minimum if self.exclusive_minimum
                                                     else value < self.minimum)
             if too_low or (self.maximum is not None and value > self.maximum):
@@ -130,14 +135,20 @@ class Setting:
         return None
 
 
+def _is_bool(value: Any) -> bool:
+    kind = type(value)
+    return isinstance(value, bool) or (kind.__module__ == "numpy" and kind.__name__ in ("bool", "bool_"))
+
+
 def _type_refusal(default: Any, value: Any) -> str | None:
+    # numbers.Integral/Real: numpy's integers and floats count as integers and numbers
     if isinstance(default, bool):
-        return None if isinstance(value, bool) else f"expected true or false, got {value!r}"
+        return None if _is_bool(value) else f"expected true or false, got {value!r}"
     if isinstance(default, int):
-        return None if isinstance(value, int) and not isinstance(value, bool) else \
+        return None if isinstance(value, numbers.Integral) and not _is_bool(value) else \
             f"expected an integer, got {value!r}"
     if isinstance(default, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if _is_bool(value) or not isinstance(value, numbers.Real):
             return f"expected a number, got {value!r}"
         return None if math.isfinite(value) else f"expected a finite number, got {value!r}"
     if isinstance(default, str):
