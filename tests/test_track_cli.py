@@ -96,7 +96,7 @@ def test_track_cli_missing_file_and_bad_parameter(tmp_path, capsys):
     assert main([str(particles), "-o", str(tmp_path / "t.csv"), "--z-weight", "-1"]) == 2
     assert "z_weight" in capsys.readouterr().err
     assert main([str(particles), "-o", str(tmp_path / "t.csv"), "--smoothing-window", "gaussian"]) == 2
-    assert "smoothing_window must be one of adaptive, fixed" in capsys.readouterr().err
+    assert "smoothing_window: 'gaussian' is not one of ['adaptive', 'fixed']" in capsys.readouterr().err
 
 
 def test_tracks_csv_round_trip(tmp_path):

@@ -58,66 +58,45 @@ class LinkMethod(IntEnum):
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    """Parameters of `Tracker`. Lengths in mm, time in frames.
+    """Parameters of `Tracker`, each declared once. Lengths in mm, time in frames.
 
     Defaults follow the thesis's ETC settings (Appendix C.2, ``A_RUN_JH_Plen_PTV``, "particle
     tracking (units of mm)"), which were chosen for ~6 mm particle spacing and ~0.5 mm/frame
-    motion: scale the radii to the particle spacing and motion of an experiment.
-
-    Attributes
-    ----------
-    search_radius_mm : float
-        r_T of eq. 25/29: largest z-weighted displacement a two-frame link may have.
-        C.2 ``search = 1.2`` (B.1, refocusing: 2).
-    neighbourhood_radius_mm : float
-        r_n of eq. 24, plain 3-D distance. C.2 ``neighbor = 3`` (B.1: 20).
-    trust_radius_mm : float
-        r_q of eq. 28 (quasi-rigidity radius), z-weighted. C.2/B.1 ``quasi = .3``.
-    prediction_radius_mm : float
-        r_p of eq. 31, z-weighted. C.2/B.1 ``range = 1``.
-    z_weight : float
-        A_z: factor on z differences in all distances above (dimensionless, > 0). The thesis's
-        refocusing setting ``zdt = 0.05`` (B.1, applied to dz in E.1) equals 1/20, the ratio of
-        in-plane to out-of-plane uncertainty measured in ch. 5 (Table 7: "roughly 20 times");
-        its ETC setting was 0.4.
-    fit_points_max : int
-        Most recent measured points per prediction fit; sec. 4.2 "typically, up to 10".
-    fit_order : int
-        Degree of the prediction polynomial; sec. 4.2 "second-order polynomial" (eq. 30).
-    min_frames_for_prediction : int
-        Measured points after which a track is continued by prediction; sec. 4.1 "tracked
-        continuously through 4 frames".
-    max_prediction_frames : int
-        Largest m in the search at t+m (sec. 4.2 "typically m = 1, 2, 3"; E.3 ``ap = 3``): a
-        predicted track without a particle for this many frames ends.
-    min_neighbour_matches : int
-        Neighbours that must confirm a displacement (eq. 28) for the neighbourhood method to
-        accept it; otherwise nearest neighbour (eq. 29) decides. E.1 accepts any count > 0.
-    continue_failed_predictions : bool
-        Let a predicted track whose prediction found nothing be continued by the two-frame
-        methods in the same frame (E.3 leaves its particle in the two-frame set, E.2 then
-        extends the track).
+    motion: scale the radii to the particle spacing and motion of an experiment. The comments
+    give the thesis's values.
     """
 
+    # C.2 search = 1.2 (B.1, refocusing: 2)
     search_radius_mm: float = setting(1.2, "r_T (eq. 25/29): largest z-weighted two-frame displacement.",
                                       minimum=1e-6, maximum=1e4)
+    # C.2 neighbor = 3 (B.1: 20)
     neighbourhood_radius_mm: float = setting(3.0, "r_n (eq. 24): neighbourhood of the two-frame vote (plain 3-D "
                                              "distance).", minimum=1e-6, maximum=1e4)
+    # quasi-rigidity radius; C.2/B.1 quasi = .3
     trust_radius_mm: float = setting(0.3, "r_q (eq. 28): z-weighted tolerance of a neighbour's carried position.",
                                      minimum=1e-6, maximum=1e4)
+    # C.2/B.1 range = 1
     prediction_radius_mm: float = setting(1.0, "r_p (eq. 31): z-weighted acceptance radius around the polynomial "
                                           "prediction.", minimum=1e-6, maximum=1e4)
+    # the thesis's refocusing setting zdt = 0.05 (B.1, applied to dz in E.1) equals 1/20, the ratio of in-plane to
+    # out-of-plane uncertainty measured in ch. 5 (Table 7: "roughly 20 times"); its ETC setting was 0.4
     z_weight: float = setting(0.05, "A_z: factor on z differences in all distances (z noise is ~20x the in-plane "
                               "noise).", minimum=1e-6, maximum=100.0)
+    # sec. 4.2 "typically, up to 10"
     fit_points_max: int = setting(10, "Most recent points per prediction fit.", minimum=2, maximum=1000,
                                   read_only=True)
+    # sec. 4.2 "second-order polynomial" (eq. 30)
     fit_order: int = setting(2, "Degree of the prediction polynomial.", minimum=1, maximum=3)
+    # sec. 4.1 "tracked continuously through 4 frames"
     min_frames_for_prediction: int = setting(4, "Measured points after which a track is continued by prediction.",
                                              minimum=2, maximum=1000)
+    # sec. 4.2 "typically m = 1, 2, 3"; E.3 ap = 3
     max_prediction_frames: int = setting(3, "Largest m in the search at t+m; a predicted track unmatched this long "
                                          "ends.", minimum=1, maximum=100)
+    # the neighbourhood method (eq. 28) accepts with this many, else nearest neighbour (eq. 29); E.1 accepts any > 0
     min_neighbour_matches: int = setting(1, "Neighbours that must confirm a two-frame displacement, else nearest "
                                          "neighbour decides.", minimum=1, maximum=100000)
+    # E.3 leaves its particle in the two-frame set, E.2 then extends the track
     continue_failed_predictions: bool = setting(True, "Let the two-frame methods continue a predicted track whose "
                                                 "prediction found nothing.")
 
