@@ -10,22 +10,19 @@ import argparse
 from plen_locate.locate_methods import LocateMethod
 from plen_locate.refocus.config import CorrelationEtcConfig
 from plen_locate.refocus.etc_correlation import CorrelationEtcLocator
-from plen_locate.refocus.method_options import config_of
+from plen_locate.refocus.method_options import add_set_option, config_of, white_of
 
 
 def _add_arguments(group: argparse._ArgumentGroup) -> None:
-    group.add_argument("--correlation-set", dest="correlation_set", action="append", default=[], metavar="NAME=VALUE",
-                       help="override one CorrelationEtcConfig setting (repeatable); ETC settings from --etc-config "
-                            "and --set, white images from --white")
+    add_set_option(group, "--correlation-set", CorrelationEtcConfig,
+                   "; ETC settings from --etc-config and --set, white images from --white")
 
 
 def _build(args: argparse.Namespace, calibration) -> CorrelationEtcLocator:
-    from plen_locate.etc.method import config_from_args, load_white
+    from plen_locate.etc.method import config_from_args
 
-    if not args.white:
-        raise ValueError("--method etc-correlation needs --white WHITE (repeat for several white images)")
     correlation = config_of(CorrelationEtcConfig, args.correlation_set, "--correlation-set")
-    return CorrelationEtcLocator(calibration, load_white(args.white), config_from_args(args), correlation)
+    return CorrelationEtcLocator(calibration, white_of(args, "etc-correlation"), config_from_args(args), correlation)
 
 
 METHOD = LocateMethod(name="etc-correlation", summary="ETC with particle images matched by cross-correlation "

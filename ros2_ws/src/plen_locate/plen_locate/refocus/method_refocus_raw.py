@@ -10,24 +10,19 @@ import argparse
 
 from plen_locate.locate_methods import LocateMethod
 from plen_locate.refocus.config import RAW_REFOCUS_CONFIG, RawDepthConfig, RefocusConfig
-from plen_locate.refocus.method_options import config_of
+from plen_locate.refocus.method_options import add_set_option, config_of, white_of
 from plen_locate.refocus.raw_depth import RawRefocusLocator
 
 
 def _add_arguments(group: argparse._ArgumentGroup) -> None:
-    group.add_argument("--raw-depth-set", dest="raw_depth_set", action="append", default=[], metavar="NAME=VALUE",
-                       help="override one RawDepthConfig setting (repeatable), e.g. --raw-depth-set patch_radius_px=3;"
-                            " the RefocusConfig settings come from --refocus-set; white images from --white")
+    add_set_option(group, "--raw-depth-set", RawDepthConfig, ", e.g. --raw-depth-set patch_radius_px=3; the "
+                   "RefocusConfig settings come from --refocus-set; white images from --white")
 
 
 def _build(args: argparse.Namespace, calibration) -> RawRefocusLocator:
-    from plen_locate.etc.method import load_white
-
-    if not args.white:
-        raise ValueError("--method refocus-raw needs --white WHITE (repeat for several white images)")
     raw = config_of(RawDepthConfig, args.raw_depth_set, "--raw-depth-set")
     refocus = config_of(RefocusConfig, args.refocus_set, "--refocus-set", base=RAW_REFOCUS_CONFIG)
-    return RawRefocusLocator(calibration, load_white(args.white), raw, refocus)
+    return RawRefocusLocator(calibration, white_of(args, "refocus-raw"), raw, refocus)
 
 
 METHOD = LocateMethod(name="refocus-raw", summary="refocus method on depth maps plen estimates from raw frames by "
