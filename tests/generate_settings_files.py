@@ -34,7 +34,7 @@ OFFLINE_CONFIGS = [
     ("plen_locate.refocus.config", "RawDepthConfig", "`locate --method refocus-raw --raw-depth-set NAME=VALUE`"),
     ("plen_locate.refocus.config", "CorrelationEtcConfig",
      "`locate --method etc-correlation --correlation-set NAME=VALUE` (ETC settings from `--set`)"),
-    ("plen_track.postprocess", "PostprocessConfig", "`track --name-with-dashes VALUE` and `process`"),
+    ("plen_track.postprocess", "PostprocessConfig", "`track --name-with-dashes VALUE`; `process` uses the defaults"),
     ("plen_locate.synth.recording", "RecordingConfig",
      "`simulate` (options `--particles`, `--frames`, `--format`, `--npz`; the others named after the setting)"),
     ("plen_driver.demo", "DemoConfig", "`demo --name-with-dashes VALUE`"),
@@ -95,6 +95,7 @@ def expected_files() -> dict[Path, str]:
 
 
 def main(argv: list[str]) -> int:
+    """List the stale generated files (exit 1 if any), or rewrite them with ``--write``."""
     stale = [path for path, text in expected_files().items() if not path.exists() or path.read_text() != text]
     if "--write" in argv:
         for path, text in expected_files().items():
