@@ -90,8 +90,8 @@ def with_guesses(message: str, misspelt: dict[str, str | None]) -> str:
     return message + (f" ({'; '.join(hints)})" if hints else "")
 
 
-def validator(specs: Sequence[Setting],
-              apply: Callable[[dict[str, Any]], str | None] | None = None) -> Callable[[list[Parameter]], SetParametersResult]:
+def validator(specs: Sequence[Setting], apply: Callable[[dict[str, Any]], str | None] | None = None
+              ) -> Callable[[list[Parameter]], SetParametersResult]:
     """A callback for ``add_on_set_parameters_callback``: `Setting.parse` first, then ``apply``.
 
     ``apply`` receives the changed values by name and returns a reason to refuse, or None after
