@@ -273,8 +273,9 @@ def parse_assignments(items: Sequence[str], option: str = "--set") -> dict[str, 
 def add_options(parser: Any, config_type: type, flags: Mapping[str, str] | None = None) -> None:
     """One command-line option per setting of ``config_type`` (``--name-with-dashes`` unless ``flags`` names it).
 
-    The option's destination is the setting's name; bools get ``--x/--no-x``. Values are
-    checked when the config is built (`config_from_options`), by the rules of `Setting.parse`.
+    The option's destination is the setting's name; bools get ``--x/--no-x``. Values, choices
+    included, are checked when the config is built (`config_from_options`), by the rules of
+    `Setting.parse`.
     """
     import argparse
 
@@ -286,8 +287,9 @@ def add_options(parser: Any, config_type: type, flags: Mapping[str, str] | None 
             parser.add_argument(flag, dest=d.name, action=argparse.BooleanOptionalAction, default=d.default,
                                 help=text)
         elif isinstance(d.default, (int, float, str)):
-            parser.add_argument(flag, dest=d.name, type=type(d.default), default=d.default,
-                                choices=d.choices or None, help=text)
+            metavar = "{" + ",".join(str(c) for c in d.choices) + "}" if d.choices else None
+            parser.add_argument(flag, dest=d.name, type=type(d.default), default=d.default, metavar=metavar,
+                                help=text)
 
 
 def config_from_options(args: Any, config_type: type) -> Any:

@@ -9,9 +9,10 @@ linkage and smoothing (`plen_track.postprocess`). Every field of `TrackerConfig`
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
+
+from plen_locate.settings import add_options, config_from_options
 
 from plen_track.postprocess import PostprocessConfig, postprocess
 from plen_track.tracker import TrackerConfig, track_table
@@ -20,29 +21,10 @@ from plen_track.tracks_io import TrackFileError, read_particles_csv, write_track
 _FIELD_HELP_SOURCE = {TrackerConfig: "tracker", PostprocessConfig: "post-processing"}
 
 
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
 def _add_config_options(parser: argparse.ArgumentParser, config_type: type) -> None:
     group = parser.add_argument_group(f"{_FIELD_HELP_SOURCE[config_type]} parameters "
                                       f"(defaults from the thesis, see {config_type.__name__})")
-    defaults = config_type()
-    for field in dataclasses.fields(config_type):
-        default = getattr(defaults, field.name)
-        if isinstance(default, bool):
-            group.add_argument(_flag(field.name), dest=field.name, action=argparse.BooleanOptionalAction,
-                               default=default, help=f"default: {default}")
-        elif isinstance(default, str):
-            group.add_argument(_flag(field.name), dest=field.name, default=default, metavar="STR",
-                               help=f"default: {default}")
-        else:
-            group.add_argument(_flag(field.name), dest=field.name, type=type(default), default=default,
-                               metavar=type(default).__name__.upper(), help=f"default: {default:g}")
-
-
-def _config_from(args: argparse.Namespace, config_type: type):
-    return config_type(**{f.name: getattr(args, f.name) for f in dataclasses.fields(config_type)})
+    add_options(group, config_type)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -62,8 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     try:
-        tracker_config = _config_from(args, TrackerConfig)
-        post_config = _config_from(args, PostprocessConfig)
+        tracker_config = config_from_options(args, TrackerConfig)
+        post_config = config_from_options(args, PostprocessConfig)
     except ValueError as error:
         print(f"track: {error}", file=sys.stderr)
         return 2
