@@ -16,6 +16,7 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
 from plen_driver.camera import PIXEL_FORMATS, Acquirer, CameraError, CameraStream, HarvesterAcquirer
+from plen_locate import topics
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
 from plen_locate.common.node_main import PlenNode, Worker, run_node
@@ -32,7 +33,7 @@ PARAMS = (
               maximum=10000.0, read_only=True),
     ParamSpec("pixel_format", "Mono8", "GenICam pixel format.", choices=tuple(PIXEL_FORMATS), read_only=True),
     ParamSpec("frame_id", "plen_camera_optical", "frame_id of the published frames.", read_only=True),
-    ParamSpec("topic", "/plen/image_raw", "Image topic.", read_only=True),
+    ParamSpec("topic", topics.IMAGE_RAW, "Image topic.", read_only=True),
     ParamSpec("fetch_timeout_s", 1.0, "Wait at most this long for one buffer.", minimum=0.001, maximum=60.0),
     ParamSpec("reconnect_interval_s", 1.0, "Retry period after a lost connection.", minimum=0.01, maximum=600.0),
     ParamSpec("qos_depth", 20, "Publisher queue depth (reliable).", minimum=1, maximum=10000, read_only=True),
@@ -58,7 +59,7 @@ class CameraNode(PlenNode):
         self.diagnostics = StageDiagnostics(self, expected_rate_hz=s["frame_rate_hz"])
         qos = qos or data_qos(s["qos_depth"])
         self.image_publisher = self.create_publisher(Image, s["topic"], qos)
-        self.info_publisher = self.create_publisher(FrameInfo, "/plen/frame_info", qos)
+        self.info_publisher = self.create_publisher(FrameInfo, topics.FRAME_INFO, qos)
         self.worker.start()
 
     def _apply(self, changed: dict) -> None:

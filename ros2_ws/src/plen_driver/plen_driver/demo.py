@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from plen_driver.processes import NodeProcesses
+from plen_locate import topics
 
 NS_PER_S = 1_000_000_000
-IMAGE_TOPIC, PARTICLES_TOPIC, TRACKS_TOPIC = "/plen/image_raw", "/plen/particles", "/plen/tracks"
 
 
 def cache_dir() -> Path:
@@ -104,10 +104,10 @@ def start_probe(probe: Probe):
         for status in msg.status:
             probe.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
 
-    node.create_subscription(Image, IMAGE_TOPIC, on_image, data_qos(50), raw=True)
-    node.create_subscription(TrackArray, TRACKS_TOPIC, on_tracks, data_qos(100), raw=True)
-    node.create_subscription(PointCloud2, PARTICLES_TOPIC, on_particles, data_qos(100), raw=True)
-    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, diagnostics_qos())
+    node.create_subscription(Image, topics.IMAGE_RAW, on_image, data_qos(50), raw=True)
+    node.create_subscription(TrackArray, topics.TRACKS, on_tracks, data_qos(100), raw=True)
+    node.create_subscription(PointCloud2, topics.PARTICLES, on_particles, data_qos(100), raw=True)
+    node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, on_diagnostics, diagnostics_qos())
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     return node, executor
@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     started = None
     try:
         graph.start("plen_driver", "record", name="record", params=dict(
-            output=str(bag_dir), topics=f"[{IMAGE_TOPIC},{PARTICLES_TOPIC},{TRACKS_TOPIC}]", max_segment_mb=256.0))
+            output=str(bag_dir), topics=f"[{','.join(topics.RECORDED_BY_DEFAULT)}]", max_segment_mb=256.0))
         graph.start("plen_track", "tracker_node", name="tracker_node", params=dict(frame_period_s=1.0 / fps))
         for index in range(args.shards):
             graph.start("plen_locate", "etc_node", name=f"etc_node_{index}", params=dict(
@@ -177,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
                 shard_count=args.shards, shard_period_s=1.0 / fps, qos_depth=max(10, 4 * args.shards)))
         spin_for(executor, 3.0)  # discovery, and the locators load their calibration
         replay = graph.start("plen_driver", "replay_node", name="replay_node", params=dict(
-            source=str(source), rate=0.0, wait_for_subscribers=args.shards + 2, flow_control_topic=TRACKS_TOPIC,
+            source=str(source), rate=0.0, wait_for_subscribers=args.shards + 2, flow_control_topic=topics.TRACKS,
             max_in_flight=2 * args.shards + 2, flow_control_timeout_s=30.0))
         started = time.monotonic()
         print(f"demo: running the graph on {source} ({args.shards} locator process(es)); logs in {results / 'logs'}")

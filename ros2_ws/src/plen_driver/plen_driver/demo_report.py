@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from plen_locate import topics
 from plen_locate.bags import read_messages, typestore
 from plen_locate.common.clouds import cloud_to_array
 from plen_track.report import FrameParticles, analyse, summary_lines, write_figures
@@ -20,7 +21,7 @@ def particles_from_recording(bag: Path) -> tuple[FrameParticles, dict[str, int]]
     counts: dict[str, int] = {}
     for message in read_messages(bag):
         counts[message.topic] = counts.get(message.topic, 0) + 1
-        if message.topic != "/plen/particles":
+        if message.topic != topics.PARTICLES:
             continue
         cloud = store.deserialize_cdr(message.rawdata, message.msgtype)
         points = cloud_to_array(cloud)

@@ -12,6 +12,7 @@ import time
 
 from sensor_msgs.msg import Image
 
+from plen_locate import topics
 from plen_locate.common.images import ImageFormatError, image_to_array
 from plen_locate.common.node_main import PlenNode, run_node
 from plen_locate.common.params import ParamSpec, declare_parameters, validator
@@ -19,7 +20,7 @@ from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import stamp_to_ns
 
 PARAMS = (
-    ParamSpec("topic", "/plen/image_raw", "Image topic to receive.", read_only=True),
+    ParamSpec("topic", topics.IMAGE_RAW, "Image topic to receive.", read_only=True),
     ParamSpec("expect", 0, "End after this many frames (0 = run until idle or Ctrl-C).", minimum=0),
     ParamSpec("idle_timeout_s", 0.0, "End when no frame arrived for this long after the first (0 = never).",
               minimum=0.0),

@@ -17,7 +17,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-from plen_locate.common.diagnostics import DIAGNOSTICS_TOPIC
+from plen_locate import topics
 from plen_locate.common.qos import diagnostics_qos
 
 LEVELS = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
@@ -80,7 +80,7 @@ class Monitor(Node):
     def __init__(self):
         super().__init__("plen_monitor")
         self.stages: dict[str, StageState] = {}
-        self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, diagnostics_qos())
+        self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diagnostics, diagnostics_qos())
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         now = time.monotonic()

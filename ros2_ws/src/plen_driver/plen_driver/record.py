@@ -12,6 +12,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 
+from plen_locate import topics
 from plen_locate.bags import SegmentedBagWriter
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.node_main import PlenNode, run_node
@@ -19,7 +20,7 @@ from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 
 PARAMS = (
-    ParamSpec("topics", ["/plen/image_raw", "/plen/particles", "/plen/tracks"],
+    ParamSpec("topics", list(topics.RECORDED_BY_DEFAULT),
               "Topics to record (absolute names).", read_only=True),
     ParamSpec("output", "", "Recording directory to create (segments are bags inside it).", read_only=True),
     ParamSpec("storage", "mcap", "Bag storage format.", choices=("mcap", "sqlite3"), read_only=True),
@@ -63,12 +64,16 @@ class RecordNode(PlenNode):
         self.diagnostics = StageDiagnostics(self)
         self.message_counts: Counter[str] = Counter()
         self._subscriptions_by_topic = {}
+        try:   # the graph's names of the wanted topics, after the node's remap rules (-r /plen/x:=/cam2/x)
+            self._wanted = {self.resolve_topic_name(topic) for topic in self.config.topics}
+        except RuntimeError as error:
+            raise ValueError(f"parameter 'topics': {error}") from error
         self._discovery_timer = self.create_timer(0.2, self._subscribe_new_topics)
         self.get_logger().info(f"recording {self.config.topics} into {self.config.output}")
 
     def _subscribe_new_topics(self) -> None:
         for topic, types in self.get_topic_names_and_types():
-            if topic not in self.config.topics or topic in self._subscriptions_by_topic:
+            if topic not in self._wanted or topic in self._subscriptions_by_topic:
                 continue
             type_name = types[0]
             try:

@@ -21,6 +21,7 @@ from rclpy.duration import Duration
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
+from plen_locate import topics
 from plen_locate.sources import SourceFrame, bag_frames, image_file_frames, is_bag, list_image_files
 from plen_locate.bags import BagError
 from plen_locate.common.diagnostics import StageDiagnostics
@@ -34,8 +35,8 @@ NS_PER_S = 1_000_000_000
 PARAMS = (
     ParamSpec("source", "", "Image directory, image file, or rosbag2 bag (directory or .mcap/.db3) to replay "
               "(mode refocus_set: a directory of RxLive export sets).", read_only=True),
-    ParamSpec("bag_topic", "/plen/image_raw", "Image topic to read from a bag.", read_only=True),
-    ParamSpec("topic", "/plen/image_raw", "Topic the frames are published on.", read_only=True),
+    ParamSpec("bag_topic", topics.IMAGE_RAW, "Image topic to read from a bag.", read_only=True),
+    ParamSpec("topic", topics.IMAGE_RAW, "Topic the frames are published on.", read_only=True),
     ParamSpec("frame_id", "", "frame_id of published frames; empty keeps the bag's, or plen_camera_optical "
               "for image files.", read_only=True),
     ParamSpec("fps", 10.0, "Frame rate of image files (Hz): sets their stamps and the replay timing.",
@@ -51,7 +52,7 @@ PARAMS = (
               read_only=True),
     ParamSpec("shutdown_when_done", True, "End the process after the last frame was acknowledged."),
     ParamSpec("flow_control_topic", "", "End-to-end flow control: a downstream topic whose messages carry the "
-              "frames' stamps (e.g. /plen/tracks); at most max_in_flight frames are published ahead of it. "
+              f"frames' stamps (e.g. {topics.TRACKS}); at most max_in_flight frames are published ahead of it. "
               "Empty = off.", read_only=True),
     ParamSpec("max_in_flight", 4, "Frames published but not yet seen on flow_control_topic.", minimum=1,
               maximum=10000),
@@ -60,20 +61,18 @@ PARAMS = (
     ParamSpec("mode", "frames", "frames: raw frames from image files or a bag; refocus_set: a directory of RxLive "
               "export sets, each published as focus + three depth maps with one stamp.",
               choices=("frames", "refocus_set"), read_only=True),
-    ParamSpec("refocus_topic_prefix", "/plen/refocus", "refocus_set mode: the four topics are <prefix>/focus, "
+    ParamSpec("refocus_topic_prefix", topics.REFOCUS_PREFIX, "refocus_set mode: the four topics are <prefix>/focus, "
               "<prefix>/depth_far, <prefix>/depth_mid, <prefix>/depth_near (topic is not used).", read_only=True),
     ParamSpec("refocus_byte_order", "little", "refocus_set mode: byte order of the float32 depth in the RGBA "
               "channels (little: R holds the least significant byte).", choices=("little", "big"), read_only=True),
 )
-#: topic suffixes of a refocus set, in the order of `refocus_set_frames` pixels
-REFOCUS_SLOTS = ("focus", "depth_far", "depth_mid", "depth_near")
 
 
 @dataclass
 class ReplayConfig:
     source: str
-    bag_topic: str = "/plen/image_raw"
-    topic: str = "/plen/image_raw"
+    bag_topic: str = topics.IMAGE_RAW
+    topic: str = topics.IMAGE_RAW
     frame_id: str = ""
     fps: float = 10.0
     rate: float = 1.0
@@ -86,7 +85,7 @@ class ReplayConfig:
     max_in_flight: int = 4
     flow_control_timeout_s: float = 10.0
     mode: str = "frames"
-    refocus_topic_prefix: str = "/plen/refocus"
+    refocus_topic_prefix: str = topics.REFOCUS_PREFIX
     refocus_byte_order: str = "little"
 
 
@@ -122,9 +121,9 @@ class ReplayNode(PlenNode):
         qos = qos or data_qos(self.config.qos_depth)
         self.depth_publishers = []
         if self.config.mode == "refocus_set":
-            prefix = self.config.refocus_topic_prefix.rstrip("/")
-            self.publisher = self.create_publisher(Image, f"{prefix}/{REFOCUS_SLOTS[0]}", qos)
-            self.depth_publishers = [self.create_publisher(Image, f"{prefix}/{slot}", qos) for slot in REFOCUS_SLOTS[1:]]
+            focus, *depths = topics.refocus_topics(self.config.refocus_topic_prefix)
+            self.publisher = self.create_publisher(Image, focus, qos)
+            self.depth_publishers = [self.create_publisher(Image, topic, qos) for topic in depths]
         else:
             self.publisher = self.create_publisher(Image, self.config.topic, qos)
         self.frames_published = 0
@@ -263,13 +262,17 @@ class DownstreamFlow:
         self.condition = threading.Condition()
         self.subscription = None
         self.seen = 0
+        try:   # the graph's name of the topic, after the node's remap rules
+            self.topic = node.resolve_topic_name(config.flow_control_topic)
+        except RuntimeError as error:
+            raise ValueError(f"parameter 'flow_control_topic': {error}") from error
         node.create_timer(0.2, self._subscribe_when_published)
 
     def _subscribe_when_published(self) -> None:
         if self.subscription is not None:
             return
         for topic, types in self.node.get_topic_names_and_types():
-            if topic == self.config.flow_control_topic:
+            if topic == self.topic:
                 from plen_driver.record import message_class
                 self.subscription = self.node.create_subscription(
                     message_class(types[0]), topic, self._on_downstream, data_qos(100), raw=True)

@@ -20,6 +20,7 @@ from rclpy.duration import Duration
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image, PointCloud2
 
+from plen_locate import topics
 from plen_locate.common.clouds import array_to_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
@@ -52,8 +53,8 @@ PARAMS = (
     ParamSpec("seed", 0, "Random seed: same seed, same frames.", minimum=0, maximum=2**31 - 1, read_only=True),
     ParamSpec("frame_id", "plen_camera_optical", "frame_id of the frames and the truth cloud.", read_only=True),
     ParamSpec("bit_depth", 8, "8 (mono8) or 16 (mono16).", minimum=8, maximum=16, read_only=True),
-    ParamSpec("image_topic", "/plen/image_raw", "Topic of the frames.", read_only=True),
-    ParamSpec("truth_topic", "/plen/ground_truth", "Topic of the ground-truth clouds.", read_only=True),
+    ParamSpec("image_topic", topics.IMAGE_RAW, "Topic of the frames.", read_only=True),
+    ParamSpec("truth_topic", topics.GROUND_TRUTH, "Topic of the ground-truth clouds.", read_only=True),
     ParamSpec("qos_depth", 10, "Publisher queue depth (reliable, keep-last).", minimum=1, maximum=10000,
               read_only=True),
     ParamSpec("wait_for_subscribers", 0, "Image subscribers to wait for before the first frame.", minimum=0,
@@ -72,8 +73,8 @@ class SimConfig:
     seed: int = 0
     frame_id: str = "plen_camera_optical"
     bit_depth: int = 8
-    image_topic: str = "/plen/image_raw"
-    truth_topic: str = "/plen/ground_truth"
+    image_topic: str = topics.IMAGE_RAW
+    truth_topic: str = topics.GROUND_TRUTH
     qos_depth: int = 10
     wait_for_subscribers: int = 0
     shutdown_when_done: bool = True

@@ -27,8 +27,9 @@ import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
+from plen_locate import topics
 from plen_locate.common.images import ImageFormatError, image_to_array
-from plen_locate.common.locator_node import OUTPUT_TOPIC_PARAM, PARTICLES_TOPIC, LocatorNode, LocatorNodeConfig, \
+from plen_locate.common.locator_node import OUTPUT_TOPIC_PARAM, LocatorNode, LocatorNodeConfig, \
     shard_of, stream_params
 from plen_locate.common.node_main import run_node
 from plen_locate.common.params import ParamSpec
@@ -37,9 +38,8 @@ from plen_locate.etc.config import CONFIG_RANGES, NODE_ONLY_PARAMETERS, BestEsti
     config_from_mapping
 from plen_locate.etc.locator import EtcLocator
 
-IMAGE_TOPIC = "/plen/image_raw"
-#: the public names, with `shard_of` and `PARTICLES_TOPIC` (from the common shell, named here too)
-__all__ = ["IMAGE_TOPIC", "PARTICLES_TOPIC", "ETC_PARAMS", "NODE_PARAMS", "PARAMS", "shard_of", "EtcNodeConfig",
+#: the public names, with `shard_of` (from the common shell, named here too)
+__all__ = ["ETC_PARAMS", "NODE_PARAMS", "PARAMS", "shard_of", "EtcNodeConfig",
            "EtcNode", "main"]
 
 _DEFAULTS = EtcConfig()
@@ -100,7 +100,7 @@ NODE_PARAMS = (
     ParamSpec("calibration_file", "", "Calibration YAML (needs the microlens section; metric for x, y, z).",
               read_only=True),
     ParamSpec("white_images", "", "White image file(s) of the set-up, comma-separated (averaged).", read_only=True),
-    ParamSpec("input_topic", IMAGE_TOPIC, "Raw frames (sensor_msgs/Image mono8/mono16).", read_only=True),
+    ParamSpec("input_topic", topics.IMAGE_RAW, "Raw frames (sensor_msgs/Image mono8/mono16).", read_only=True),
     OUTPUT_TOPIC_PARAM,
     *stream_params("etc_node", "frame", n_inputs=1),
 )
@@ -115,7 +115,7 @@ class EtcNodeConfig(LocatorNodeConfig):
 
     white_images: tuple[str, ...]
     etc: EtcConfig = EtcConfig()
-    input_topic: str = IMAGE_TOPIC
+    input_topic: str = topics.IMAGE_RAW
 
     @staticmethod
     def from_parameters(values: dict) -> "EtcNodeConfig":

@@ -25,6 +25,7 @@ from typing import Iterator
 
 import numpy as np
 
+from plen_locate import topics
 from plen_locate.calibration import CalibrationError, load_calibration
 from plen_locate.locate_methods import available_methods
 from plen_locate.particles import PARTICLE_COLUMNS
@@ -40,7 +41,7 @@ def build_parser(methods) -> argparse.ArgumentParser:
                                      epilog="\n\n".join(__doc__.split("\n\n")[1:]))
     parser.add_argument("frames", nargs="*", type=Path, metavar="FRAME", help="raw frames (PNG/TIFF)")
     parser.add_argument("--bag", type=Path, help="read the frames from a rosbag2 bag (or split recording)")
-    parser.add_argument("--topic", default="/plen/image_raw", help="image topic in --bag (default %(default)s)")
+    parser.add_argument("--topic", default=topics.IMAGE_RAW, help="image topic in --bag (default %(default)s)")
     parser.add_argument("--calibration", type=Path, required=True, help="calibration YAML")
     parser.add_argument("--method", choices=list(methods), default=next(iter(methods)),
                         help="location method (default %(default)s)")

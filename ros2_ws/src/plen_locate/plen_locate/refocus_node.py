@@ -35,6 +35,7 @@ import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
+from plen_locate import topics
 from plen_locate.common.images import DEPTH_ENCODINGS, ENCODINGS, ImageFormatError, image_to_array
 from plen_locate.common.locator_node import OUTPUT_TOPIC_PARAM, LocatorNode, LocatorNodeConfig, stream_params
 from plen_locate.common.node_main import run_node
@@ -44,8 +45,6 @@ from plen_locate.refocus.config import (DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR, REFOC
                                         check_lens_type_mapping, config_from_mapping)
 from plen_locate.refocus.locator import RefocusInputError, RefocusLocator
 
-FOCUS_TOPIC = "/plen/refocus/focus"
-DEPTH_TOPICS = ("/plen/refocus/depth_far", "/plen/refocus/depth_mid", "/plen/refocus/depth_near")
 #: slot names of a set, in subscription order
 SLOTS = ("focus", "depth_far", "depth_mid", "depth_near")
 #: stamps remembered after their set was located or given up (late images of them are refused)
@@ -80,10 +79,12 @@ REFOCUS_PARAMS = tuple(_refocus_spec(f.name) for f in fields(RefocusConfig))
 NODE_PARAMS = (
     ParamSpec("calibration_file", "", "Calibration YAML (sensor size; metric for x, y, z; microlens for "
               "residual_px).", read_only=True),
-    ParamSpec("focus_topic", FOCUS_TOPIC, "Total-focus images (sensor_msgs/Image mono8/mono16).", read_only=True),
-    ParamSpec("depth_far_topic", DEPTH_TOPICS[0], "Far-field lenses' virtual depth (32FC1).", read_only=True),
-    ParamSpec("depth_mid_topic", DEPTH_TOPICS[1], "Mid-field lenses' virtual depth (32FC1).", read_only=True),
-    ParamSpec("depth_near_topic", DEPTH_TOPICS[2], "Near-field lenses' virtual depth (32FC1).", read_only=True),
+    ParamSpec("focus_topic", topics.REFOCUS_FOCUS, "Total-focus images (sensor_msgs/Image mono8/mono16).",
+              read_only=True),
+    ParamSpec("depth_far_topic", topics.REFOCUS_DEPTH_FAR, "Far-field lenses' virtual depth (32FC1).", read_only=True),
+    ParamSpec("depth_mid_topic", topics.REFOCUS_DEPTH_MID, "Mid-field lenses' virtual depth (32FC1).", read_only=True),
+    ParamSpec("depth_near_topic", topics.REFOCUS_DEPTH_NEAR, "Near-field lenses' virtual depth (32FC1).",
+              read_only=True),
     OUTPUT_TOPIC_PARAM,
     ParamSpec("lens_type_of_far_mid_near", list(DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR),
               "Lens type (0, 1, 2) of the far, mid and near depth maps.", read_only=True),
@@ -101,10 +102,10 @@ class RefocusNodeConfig(LocatorNodeConfig):
     """Everything the node is built from (the ROS parameters of `PARAMS`)."""
 
     refocus: RefocusConfig = RefocusConfig()
-    focus_topic: str = FOCUS_TOPIC
-    depth_far_topic: str = DEPTH_TOPICS[0]
-    depth_mid_topic: str = DEPTH_TOPICS[1]
-    depth_near_topic: str = DEPTH_TOPICS[2]
+    focus_topic: str = topics.REFOCUS_FOCUS
+    depth_far_topic: str = topics.REFOCUS_DEPTH_FAR
+    depth_mid_topic: str = topics.REFOCUS_DEPTH_MID
+    depth_near_topic: str = topics.REFOCUS_DEPTH_NEAR
     lens_type_of_far_mid_near: tuple[int, int, int] = DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR
     pairing_timeout_s: float = 2.0
     max_pending_sets: int = 16

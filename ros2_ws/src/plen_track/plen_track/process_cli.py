@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+from plen_locate import topics
 from plen_track.report import FrameParticles, analyse, summary_lines, write_figures
 from plen_track.tracks_io import TrackFileError, read_particles_csv, write_tracks_csv
 
@@ -35,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calibration", type=Path, help="calibration YAML (default: the recording's)")
     parser.add_argument("--white", type=Path, help="white image (default: the recording's)")
     parser.add_argument("--truth", type=Path, help="ground_truth.csv to score against (default: the recording's)")
-    parser.add_argument("--topic", default="/plen/image_raw", help="image topic of a bag")
+    parser.add_argument("--topic", default=topics.IMAGE_RAW, help="image topic of a bag (default %(default)s)")
     parser.add_argument("--jobs", type=int, default=2, help="locator processes (default %(default)s)")
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate: stamps of image files, units of figures")
     parser.add_argument("--quiet", action="store_true")

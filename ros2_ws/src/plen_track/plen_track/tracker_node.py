@@ -29,6 +29,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
+from plen_locate import topics
 from plen_locate.common.clouds import CloudFormatError, cloud_to_array
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.node_main import PlenNode, run_node
@@ -40,9 +41,6 @@ from plen_track.reorder import ReleasedFrame, ReorderBuffer
 from plen_track.track_cdr import serialize_track_array
 from plen_track.tracker import Tracker, TrackerConfig, TrackState
 
-PARTICLES_TOPIC = "/plen/particles"
-TRACKS_TOPIC = "/plen/tracks"
-MARKERS_TOPIC = "/plen/track_markers"
 MM_PER_M = 1000.0
 
 _TRACKER_DEFAULTS = TrackerConfig()
@@ -133,9 +131,9 @@ class TrackerNode(PlenNode):
         qos = qos or data_qos(self.config.qos_depth)
         expected_rate = 1.0 / self.config.frame_period_s if self.config.frame_period_s > 0 else 0.0
         self.diagnostics = StageDiagnostics(self, expected_rate_hz=expected_rate)
-        self.tracks_publisher = self.create_publisher(TrackArray, TRACKS_TOPIC, qos)
-        self.markers_publisher = self.create_publisher(MarkerArray, MARKERS_TOPIC, qos)
-        self.subscription = self.create_subscription(PointCloud2, PARTICLES_TOPIC, self._on_cloud, qos)
+        self.tracks_publisher = self.create_publisher(TrackArray, topics.TRACKS, qos)
+        self.markers_publisher = self.create_publisher(MarkerArray, topics.TRACK_MARKERS, qos)
+        self.subscription = self.create_subscription(PointCloud2, topics.PARTICLES, self._on_cloud, qos)
         self._flush_timer = self.create_timer(max(0.01, self.config.reorder_max_wait_s / 2), self._flush)
         self._lines: dict[int, deque] = {}
         self._last_markers_s = -float("inf")
@@ -143,7 +141,7 @@ class TrackerNode(PlenNode):
         self.nan_rows_dropped = 0
         self.empty_clouds = 0
         self.frames_tracked = 0
-        self.get_logger().info(f"tracking {PARTICLES_TOPIC} -> {TRACKS_TOPIC}, {MARKERS_TOPIC} "
+        self.get_logger().info(f"tracking {topics.PARTICLES} -> {topics.TRACKS}, {topics.TRACK_MARKERS} "
                                f"({self.config.tracker})")
 
     # ------------------------------------------------------------------ parameters

@@ -14,9 +14,9 @@ from collections import Counter, deque
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 
+from plen_locate import topics
 from plen_locate.common.qos import diagnostics_qos
 
-DIAGNOSTICS_TOPIC = "/diagnostics"
 
 
 class StageDiagnostics:
@@ -47,7 +47,7 @@ class StageDiagnostics:
         self._arrivals: deque[float] = deque(maxlen=200)
         self._processing_s: deque[float] = deque(maxlen=200)
         self._skipped_reported = 0
-        self._publisher = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos())
+        self._publisher = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, diagnostics_qos())
         self._timer = node.create_timer(period_s, self.publish)
 
     def frame_in(self) -> None:

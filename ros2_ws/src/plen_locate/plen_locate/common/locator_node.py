@@ -25,6 +25,7 @@ import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import PointCloud2
 
+from plen_locate import topics
 from plen_locate.calibration import load_calibration
 from plen_locate.common.clouds import particle_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
@@ -32,8 +33,7 @@ from plen_locate.common.node_main import PlenNode
 from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 
-PARTICLES_TOPIC = "/plen/particles"
-OUTPUT_TOPIC_PARAM = ParamSpec("output_topic", PARTICLES_TOPIC, "Particle clouds (sensor_msgs/PointCloud2).",
+OUTPUT_TOPIC_PARAM = ParamSpec("output_topic", topics.PARTICLES, "Particle clouds (sensor_msgs/PointCloud2).",
                                read_only=True)
 
 
@@ -86,7 +86,7 @@ class LocatorNodeConfig:
     """
 
     calibration_file: str
-    output_topic: str = PARTICLES_TOPIC
+    output_topic: str = topics.PARTICLES
     shard_index: int = 0
     shard_count: int = 1
     shard_period_s: float = 0.0

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 import yaml
 
+from plen_locate import topics
 from plen_locate.calibration import save_calibration
 from plen_locate.camera import N_LENS_TYPES
 from plen_locate.presets import get_preset
@@ -44,7 +45,6 @@ __all__ = [
 
 NS_PER_S = 1_000_000_000
 FORMATS = ("png", "tiff", "mcap", "sqlite3")
-IMAGE_TOPIC = "/plen/image_raw"
 FRAME_ID = "plen_camera_optical"
 
 GROUND_TRUTH_COLUMNS = (
@@ -336,7 +336,7 @@ def write_recording(directory, config: RecordingConfig,
         "plen_recording": 1,
         "config": asdict(config),
         "frames": str(frames_path.name),
-        "topic": IMAGE_TOPIC if config.fmt in ("mcap", "sqlite3") else None,
+        "topic": topics.IMAGE_RAW if config.fmt in ("mcap", "sqlite3") else None,
         "frame_id": FRAME_ID,
         "camera": {"optics": _plain(asdict(simulator.camera.optics)), "sensor": asdict(simulator.camera.sensor),
                    "f_number": simulator.camera.f_number, "spot_sigma_px": simulator.camera.spot_sigma_px},
@@ -385,9 +385,9 @@ def _write_bag(path: Path, frames: Iterator[SimulatedFrame], storage: str) -> in
 
     def messages():
         for frame in frames:
-            yield IMAGE_TOPIC, frame.stamp_ns, image_bag_message(store, frame.image, frame.stamp_ns, FRAME_ID)
+            yield topics.IMAGE_RAW, frame.stamp_ns, image_bag_message(store, frame.image, frame.stamp_ns, FRAME_ID)
 
-    return write_bag(path, {IMAGE_TOPIC: "sensor_msgs/msg/Image"}, messages(), storage=storage)
+    return write_bag(path, {topics.IMAGE_RAW: "sensor_msgs/msg/Image"}, messages(), storage=storage)
 
 
 def _flow_description(flow: Flow) -> dict:
