@@ -165,3 +165,150 @@ def test_camera_node_publishes_frames_and_frame_info_from_an_injected_acquirer(r
     assert [int(image_to_array(m)[0, 0]) for m in images] == [10, 11, 14, 15]
     assert images[0].header.frame_id == "plen_camera_optical" and images[0].encoding == "mono8"
     listener.destroy_node()
+
+
+class FakeFeature:
+    """One GenICam feature of a fake node map; writing it raises ``error`` when given."""
+
+    def __init__(self, log: list, name: str, error: Exception | None = None):
+        self.log, self.name, self.error = log, name, error
+
+    @property
+    def value(self):
+        return None
+
+    @value.setter
+    def value(self, value):
+        if self.error is not None:
+            raise self.error
+        self.log.append(f"{self.name}={value}")
+
+
+class FakeImageAcquirer:
+    """What `Harvester.create` returns, with genicam exceptions where a test puts them."""
+
+    def __init__(self, log: list, feature_errors: dict, start_error: Exception | None, stop_error: Exception | None):
+        names = ("PixelFormat", "ExposureTime", "AcquisitionFrameRate")
+        node_map = type("NodeMap", (), {})()
+        for name in names:
+            setattr(node_map, name, FakeFeature(log, name, feature_errors.get(name)))
+        self.remote_device = type("RemoteDevice", (), {"node_map": node_map})()
+        self.log, self.start_error, self.stop_error = log, start_error, stop_error
+
+    def start(self):
+        if self.start_error is not None:
+            raise self.start_error
+        self.log.append("start")
+
+    def stop(self):
+        self.log.append("stop")
+        if self.stop_error is not None:
+            raise self.stop_error
+
+    def destroy(self):
+        self.log.append("destroy")
+
+
+def fake_harvesters(monkeypatch, feature_errors=None, start_error=None, stop_error=None, create_error=None):
+    """Install a fake `harvesters.core` whose Harvester logs its calls; returns the log."""
+    import sys
+    import types
+
+    log: list[str] = []
+
+    class Harvester:
+        device_info_list = [types.SimpleNamespace(serial_number="R5-1")]
+
+        def add_file(self, path):
+            log.append("add_file")
+
+        def update(self):
+            log.append("update")
+
+        def create(self, which):
+            if create_error is not None:
+                raise create_error
+            log.append(f"create {which}")
+            return FakeImageAcquirer(log, feature_errors or {}, start_error, stop_error)
+
+        def reset(self):
+            log.append("reset")
+
+    core = types.ModuleType("harvesters.core")
+    core.Harvester = Harvester
+    monkeypatch.setitem(sys.modules, "harvesters", types.ModuleType("harvesters"))
+    monkeypatch.setitem(sys.modules, "harvesters.core", core)
+    return log
+
+
+@pytest.fixture
+def cti(tmp_path):
+    path = tmp_path / "vendor.cti"
+    path.write_bytes(b"")
+    return str(path)
+
+
+def test_harvester_acquirer_opens_sets_features_and_closes_everything(monkeypatch, cti):
+    from plen_driver.camera import HarvesterAcquirer
+
+    log = fake_harvesters(monkeypatch)
+    camera = HarvesterAcquirer(cti, serial_number="R5-1", exposure_us=500.0, frame_rate_hz=90.0, pixel_format="Mono12")
+    camera.open()
+    assert log == ["add_file", "update", "create {'serial_number': 'R5-1'}", "PixelFormat=Mono12",
+                   "ExposureTime=500.0", "AcquisitionFrameRate=90.0", "start"]
+    camera.close()
+    assert log[-3:] == ["stop", "destroy", "reset"]
+
+
+@pytest.mark.parametrize("where", ["PixelFormat", "ExposureTime", "AcquisitionFrameRate", "start", "create"])
+def test_genicam_errors_while_opening_become_camera_errors_and_release_the_camera(monkeypatch, cti, where):
+    """A feature write the camera refuses, a failing start or create: CameraError, nothing left open."""
+    from genicam.gentl import ResourceInUseException
+    from genicam.genapi import AccessException, LogicalErrorException, OutOfRangeException
+
+    from plen_driver.camera import HarvesterAcquirer
+
+    errors = {"PixelFormat": LogicalErrorException("Mono12 is not an entry of PixelFormat"),
+              "ExposureTime": OutOfRangeException("value 5e+06 greater than max 1e+06"),
+              "AcquisitionFrameRate": AccessException("node is not writable")}
+    log = fake_harvesters(monkeypatch, feature_errors={where: errors.get(where)},
+                          start_error=ResourceInUseException("stream in use") if where == "start" else None,
+                          create_error=ResourceInUseException("device in use") if where == "create" else None)
+    camera = HarvesterAcquirer(cti, exposure_us=5e6, frame_rate_hz=90.0, pixel_format="Mono12")
+    with pytest.raises(CameraError) as info:
+        camera.open()
+    message = str(info.value)
+    if where == "create":
+        assert message.startswith("cannot open a camera through") and "device in use" in message
+        assert log[-1] == "reset" and "destroy" not in log
+    else:
+        expected = "cannot start acquisition" if where == "start" else f"cannot set {where} = "
+        assert message.startswith(expected), message
+        assert type(errors.get(where, ResourceInUseException("x"))).__name__ in message
+        assert log[-2:] == ["destroy", "reset"]     # the half-opened camera and the producer are released
+    assert camera._acquirer is None and camera._harvester is None
+
+
+def test_a_camera_stream_reconnects_after_a_refused_feature_write(monkeypatch, cti):
+    """Through CameraStream: the open fails with CameraError (not a genicam type), the stream keeps going."""
+    from genicam.genapi import OutOfRangeException
+
+    from plen_driver.camera import HarvesterAcquirer
+
+    fake_harvesters(monkeypatch, feature_errors={"ExposureTime": OutOfRangeException("too long")})
+    stream = CameraStream(HarvesterAcquirer(cti, exposure_us=5e6), reconnect_interval_s=0.5, monotonic=lambda: 0.0)
+    assert stream.next_frame() is None
+    assert stream.state == "reconnecting" and "cannot set ExposureTime" in stream.last_error
+
+
+def test_close_releases_the_producer_even_when_stop_fails(monkeypatch, cti):
+    from genicam.gentl import IoException
+
+    from plen_driver.camera import HarvesterAcquirer
+
+    log = fake_harvesters(monkeypatch, stop_error=IoException("cable pulled"))
+    camera = HarvesterAcquirer(cti)
+    camera.open()
+    with pytest.raises(CameraError, match="stop: IoException: cable pulled"):
+        camera.close()
+    assert log[-3:] == ["stop", "destroy", "reset"]

@@ -250,6 +250,12 @@ class HarvesterAcquirer:
         self._acquirer = None
 
     def open(self) -> None:
+        """Load the producer, open the camera, apply the settings and start acquisition.
+
+        Every failure, GenICam's and GenTL's exceptions included, is raised as `CameraError`
+        naming the step, after releasing whatever was opened (a camera left created stays
+        locked by this process until it exits).
+        """
         if not self.cti_path or not Path(self.cti_path).is_file():
             raise CameraError(f"GenTL producer not found: '{self.cti_path}' (set cti_path to the vendor's .cti file)")
         try:
@@ -257,35 +263,64 @@ class HarvesterAcquirer:
         except ImportError as error:
             raise CameraError(f"harvesters is not installed: {error}") from error
         harvester = Harvester()
+        acquirer = None
+        step = f"cannot load GenTL producer {self.cti_path}"
         try:
             harvester.add_file(self.cti_path)
             harvester.update()
-        except Exception as error:  # noqa: BLE001 - GenTL loading raises vendor-specific types
-            harvester.reset()
-            raise CameraError(f"cannot load GenTL producer {self.cti_path}: {type(error).__name__}: {error}") from error
-        devices = harvester.device_info_list
+            step = f"cannot open a camera through {self.cti_path}"
+            acquirer = harvester.create(self._device_to_open(harvester.device_info_list))
+            node_map = acquirer.remote_device.node_map
+            for name, value in self._settings():
+                step = f"cannot set {name} = {value} on the camera"
+                getattr(node_map, name).value = value
+            step = "cannot start acquisition"
+            acquirer.start()
+        except Exception as error:  # noqa: BLE001 - GenICam/GenTL raise vendor- and feature-specific types
+            self._release(acquirer, harvester)
+            if isinstance(error, CameraError):
+                raise
+            raise CameraError(f"{step}: {type(error).__name__}: {error}") from error
+        self._harvester, self._acquirer = harvester, acquirer
+
+    def _device_to_open(self, devices) -> dict | int:
+        """What `Harvester.create` opens: the camera of ``serial_number``, or the only one found."""
         serials = [getattr(d, "serial_number", "?") for d in devices]
         if not devices:
-            harvester.reset()
             raise CameraError(f"no camera found through {self.cti_path}")
         if self.serial_number:
             if self.serial_number not in serials:
-                harvester.reset()
                 raise CameraError(f"camera {self.serial_number} not found; found {serials}")
-            acquirer = harvester.create({"serial_number": self.serial_number})
-        elif len(devices) > 1:
-            harvester.reset()
+            return {"serial_number": self.serial_number}
+        if len(devices) > 1:
             raise CameraError(f"several cameras found {serials}: set serial_number")
-        else:
-            acquirer = harvester.create(0)
-        node_map = acquirer.remote_device.node_map
-        node_map.PixelFormat.value = self.pixel_format
+        return 0
+
+    def _settings(self) -> list[tuple[str, str | float]]:
+        """The GenICam feature writes of `open`, in order: (feature name, value)."""
+        settings: list[tuple[str, str | float]] = [("PixelFormat", self.pixel_format)]
         if self.exposure_us > 0:
-            node_map.ExposureTime.value = float(self.exposure_us)
+            settings.append(("ExposureTime", float(self.exposure_us)))
         if self.frame_rate_hz > 0:
-            node_map.AcquisitionFrameRate.value = float(self.frame_rate_hz)
-        acquirer.start()
-        self._harvester, self._acquirer = harvester, acquirer
+            settings.append(("AcquisitionFrameRate", float(self.frame_rate_hz)))
+        return settings
+
+    @staticmethod
+    def _release(acquirer, harvester) -> list[str]:
+        """Stop and destroy the camera, then reset the harvester, each tried whatever the others raise.
+
+        Returns what failed, one 'step: error' each.
+        """
+        steps = [("stop", acquirer.stop), ("destroy", acquirer.destroy)] if acquirer is not None else []
+        if harvester is not None:
+            steps.append(("reset", harvester.reset))
+        failed = []
+        for name, step in steps:
+            try:
+                step()
+            except Exception as error:  # noqa: BLE001 - GenTL raises many types; the rest must still run
+                failed.append(f"{name}: {type(error).__name__}: {error}")
+        return failed
 
     def fetch(self, timeout_s: float) -> RawBuffer:
         from genicam.gentl import TimeoutException
@@ -304,13 +339,9 @@ class HarvesterAcquirer:
             raise CameraError(f"camera connection lost: {type(error).__name__}: {error}") from error
 
     def close(self) -> None:
-        try:
-            if self._acquirer is not None:
-                self._acquirer.stop()
-                self._acquirer.destroy()
-            if self._harvester is not None:
-                self._harvester.reset()
-        except Exception as error:  # noqa: BLE001
-            raise CameraError(f"closing the camera failed: {error}") from error
-        finally:
-            self._acquirer = self._harvester = None
+        """Release the camera and the producer; `CameraError` afterwards if any step failed."""
+        acquirer, harvester = self._acquirer, self._harvester
+        self._acquirer = self._harvester = None
+        failed = self._release(acquirer, harvester)
+        if failed:
+            raise CameraError(f"closing the camera failed: {'; '.join(failed)}")
