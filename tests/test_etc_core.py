@@ -175,15 +175,38 @@ def test_without_metric_calibration_the_metric_columns_are_nan(setup, rendered):
     assert len(match.truth) >= 0.75 * len(truth)
 
 
-def test_border_handling_changes_the_result(setup, rendered):
-    white, image, truth = rendered
-    results = {}
+def test_border_modes_trade_views_against_the_pull_of_the_lens_border(setup):
+    """Cut micro-images pull centroids towards the lens centre, which biases z towards the camera.
+
+    Pooled over three frames (75 particles): `exclude` drops the cut images (a third fewer views,
+    little bias), the default `symmetric` keeps them (as many views as `off`) with less bias than `off`.
+    """
+    assert EtcConfig().border_mode is BorderMode.SYMMETRIC
+    frames = []
+    for seed in (11, 12, 13):
+        rng = np.random.default_rng(seed)
+        white = setup.camera.render_white(rng)
+        image, truth = setup.camera.render(particles_in_view(setup, 25, rng), rng)
+        frames.append((white, image, truth))
+    found, views, z_bias_mm = {}, {}, {}
     for mode in (BorderMode.OFF, BorderMode.SYMMETRIC, BorderMode.EXCLUDE):
-        table = EtcLocator(setup.calibration, white, EtcConfig(border_mode=mode)).locate(image)
-        detected = np.column_stack([table["x_mm"], table["y_mm"], table["z_mm"]])
-        match = match_to_truth(detected, truth.xyz_mm, 0.5, 3.0)
-        results[mode] = (len(table), len(match.detected))
-    assert results[BorderMode.OFF] != results[BorderMode.EXCLUDE]
+        errors, n_views = [], []
+        for white, image, truth in frames:
+            table = EtcLocator(setup.calibration, white, EtcConfig(border_mode=mode)).locate(image)
+            detected = np.column_stack([table["x_mm"], table["y_mm"], table["z_mm"]])
+            match = match_to_truth(detected, truth.xyz_mm, 0.5, 3.0)
+            errors.append(detected[match.detected] - truth.xyz_mm[match.truth])
+            n_views.append(table["n_views"])
+        found[mode] = sum(len(e) for e in errors)
+        views[mode] = float(np.concatenate(n_views).mean())
+        z_bias_mm[mode] = float(np.concatenate(errors)[:, 2].mean())
+    report = f"found {found}, mean views {views}, mean z error {z_bias_mm} mm"
+    assert views[BorderMode.EXCLUDE] < 0.8 * views[BorderMode.OFF], report
+    assert views[BorderMode.SYMMETRIC] > 0.95 * views[BorderMode.OFF], report
+    assert z_bias_mm[BorderMode.OFF] < -0.03, report                        # the pull is there to remove
+    assert abs(z_bias_mm[BorderMode.SYMMETRIC]) < abs(z_bias_mm[BorderMode.OFF]), report
+    assert abs(z_bias_mm[BorderMode.EXCLUDE]) < abs(z_bias_mm[BorderMode.OFF]), report
+    assert found[BorderMode.SYMMETRIC] >= found[BorderMode.EXCLUDE] >= 0.85 * 75, report
 
 
 def test_wrong_frame_size_is_refused_with_both_sizes(setup, rendered):

@@ -29,6 +29,18 @@ def test_track_views_and_histograms_are_drawn(tmp_path):
 
 
 def test_many_tracks_are_thinned_to_the_longest(tmp_path):
-    track_id, frame, xyz, velocity = helices(n_tracks=50, n_frames=10)
-    path = plot_track_views(track_id, frame, xyz, velocity, tmp_path / "v.png", max_tracks=5)
-    assert path.exists()
+    """max_tracks=5 draws exactly the picture of the five longest tracks alone."""
+    track_id, frame, xyz, velocity = helices(n_tracks=50, n_frames=60)
+    length = 5 + np.random.default_rng(4).permutation(50)   # 5..54 frames, the longest not the last ids
+    keep_rows = frame < length[track_id]
+    track_id, frame, xyz, velocity = track_id[keep_rows], frame[keep_rows], xyz[keep_rows], velocity[keep_rows]
+    longest = np.argsort(length)[-5:]
+    assert sorted(length[longest]) == [50, 51, 52, 53, 54] and not np.array_equal(np.sort(longest), np.arange(45, 50))
+    thinned = cv2.imread(str(plot_track_views(track_id, frame, xyz, velocity, tmp_path / "thin.png", max_tracks=5)))
+    only = np.isin(track_id, longest)
+    alone = cv2.imread(str(plot_track_views(track_id[only], frame[only], xyz[only], velocity[only],
+                                            tmp_path / "alone.png")))
+    everything = cv2.imread(str(plot_track_views(track_id, frame, xyz, velocity, tmp_path / "all.png")))
+    assert thinned.shape == alone.shape == everything.shape
+    assert np.array_equal(thinned, alone)
+    assert np.abs(thinned.astype(int) - everything).sum() > 1000    # thinning changed the picture
