@@ -1,4 +1,4 @@
-"""Calibration file: exact round trip, DESIGN.md layout, merging, and one clear error per kind of bad file."""
+"""Calibration file: exact round trip, docs/interfaces.md layout, merging, one clear error per kind of bad file."""
 from __future__ import annotations
 
 import copy

@@ -1,4 +1,4 @@
-"""The locate tool: image files and bags in, the DESIGN.md particle CSV out, bad frames skipped."""
+"""The locate tool: image files and bags in, the particle CSV of docs/interfaces.md out, bad frames skipped."""
 from __future__ import annotations
 
 import csv

@@ -1,6 +1,6 @@
 """The calibration file (YAML): sensor, micro-lens lattice and metric model.
 
-Layout (DESIGN.md, "Calibration file"; every key and unit is documented in README.md)::
+Layout (docs/interfaces.md, "The calibration file"; every key and unit is documented in README.md)::
 
     sensor: {width_px: 2048, height_px: 2048, pixel_size_mm: 0.0055}
     microlens:
@@ -348,7 +348,7 @@ def _list_text(values) -> str:
 
 
 def calibration_yaml(cal: Calibration) -> str:
-    """The file text for a calibration, in the DESIGN.md layout."""
+    """The file text for a calibration, in the docs/interfaces.md layout."""
     problem = cal.metric_sensor_mismatch()
     if problem:
         raise ValueError(problem)

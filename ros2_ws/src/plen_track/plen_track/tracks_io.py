@@ -1,6 +1,6 @@
 """CSV files of the tracker: the `locate` particle table in, the `track` table out.
 
-Column sets are those of /work/shared/DESIGN.md ("Files users exchange"):
+Column sets are those of docs/interfaces.md ("Files users exchange"):
 
 - particles (from ``locate``): ``frame,stamp_ns,x_mm,y_mm,z_mm,...``; only ``frame, x_mm,
   y_mm, z_mm`` are required here (``stamp_ns`` is used when present), other columns ignored.
