@@ -64,7 +64,11 @@ def test_track_executable_runs_like_ros2_run(tmp_path):
     proc = subprocess.run([executable("plen_track", "track"), str(particles), "-o", str(out), "--quiet"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert len(read_tracks_csv(out)) > 0
+    # the installed executable is the same program: byte-identical output to main() in this process
+    in_process = tmp_path / "tracks_in_process.csv"
+    assert main([str(particles), "-o", str(in_process), "--quiet"]) == 0
+    assert out.read_bytes() == in_process.read_bytes()
+    assert len(np.unique(read_tracks_csv(out).track_id)) >= 15      # most of the 20 particles tracked
     help_text = subprocess.run([executable("plen_track", "track"), "--help"], capture_output=True, text=True,
                                timeout=60).stdout
     for flag in ("--search-radius-mm", "--z-weight", "--acceleration-threshold-mm-per-frame2",
