@@ -79,3 +79,14 @@ def diagnostic_values(arrays, name_part: str) -> dict:
             if name_part in status.name:
                 values = {kv.key: kv.value for kv in status.values}
     return values
+
+
+def spinning_node(context, name: str = "feeder"):
+    """A node of the test process in ``context`` and a single-threaded executor spinning it."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    node = rclpy.create_node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    return node, executor

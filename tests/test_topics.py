@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from conftest import run_python_without_rclpy, spin_until
+from conftest import run_python_without_rclpy, spin_until, spinning_node
 from plen_locate import topics
 
 REPO = Path(__file__).resolve().parents[1]
@@ -41,7 +41,8 @@ def test_the_literal_finder_sees_plain_and_f_string_names(tmp_path):
     """The check below must be able to fail: it finds plain, f-string and keyword-default names."""
     probe = tmp_path / "probe.py"
     probe.write_text('"""Docs may say /plen/particles."""\nA = "/plen/tracks"\nB = f"{A}/plen/x"\n'
-                     'def f(t="/diagnostics"):\n    """/plen/none here."""\n    return "plen/relative", "on /diagnostics"\n')
+                     'def f(t="/diagnostics"):\n    """/plen/none here."""\n'
+                     '    return "plen/relative", "on /diagnostics"\n')
     found = topic_literals(probe)
     assert [line.split(": ", 1)[1] for line in found] == ["'/plen/tracks'", "'/plen/x'", "'/diagnostics'"]
 
@@ -87,9 +88,7 @@ def test_launch_file_remaps_every_node():
 
 def test_remapped_tracker_and_recorder_use_the_new_names(nodes, rclpy_context, tmp_path):
     """`--ros-args -r /plen/particles:=/cam2/particles ...`: input, output and recording move."""
-    import rclpy
     from rclpy._rclpy_pybind11 import NodeNameNonExistentError
-    from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import PointCloud2
 
     from plen_locate.bags import read_messages
@@ -102,9 +101,7 @@ def test_remapped_tracker_and_recorder_use_the_new_names(nodes, rclpy_context, t
                           ros_args=tuple(rules))
     recording = tmp_path / "rec"
     recorder = nodes.start("plen_driver", "record", params={"output": str(recording)}, ros_args=tuple(rules))
-    node = rclpy.create_node("feeder", context=rclpy_context)
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(node)
+    node, executor = spinning_node(rclpy_context)
     publisher = node.create_publisher(PointCloud2, "/cam2/particles", data_qos(20))
     remapped, default = [], []
     node.create_subscription(TrackArray, "/cam2/tracks", remapped.append, data_qos(20))
