@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from conftest import run_python_without_rclpy, spin_until, spinning_node
+from conftest import diagnostic_values, run_python_without_rclpy, spin_until, spinning_node
 from plen_locate import topics
 
 REPO = Path(__file__).resolve().parents[1]
@@ -88,12 +88,13 @@ def test_launch_file_remaps_every_node():
 
 def test_remapped_tracker_and_recorder_use_the_new_names(nodes, rclpy_context, tmp_path):
     """`--ros-args -r /plen/particles:=/cam2/particles ...`: input, output and recording move."""
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy._rclpy_pybind11 import NodeNameNonExistentError
     from sensor_msgs.msg import PointCloud2
 
     from plen_locate.bags import read_messages
     from plen_locate.common.clouds import array_to_cloud
-    from plen_locate.common.qos import data_qos
+    from plen_locate.common.qos import data_qos, diagnostics_qos
     from plen_msgs.msg import TrackArray
 
     rules = [arg for old, new in topics.remappings("/cam2") for arg in ("-r", f"{old}:={new}")]
@@ -106,6 +107,8 @@ def test_remapped_tracker_and_recorder_use_the_new_names(nodes, rclpy_context, t
     remapped, default = [], []
     node.create_subscription(TrackArray, "/cam2/tracks", remapped.append, data_qos(20))
     node.create_subscription(TrackArray, topics.TRACKS, default.append, data_qos(20))
+    diagnostics = []
+    node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, diagnostics.append, diagnostics_qos())
     assert spin_until(node, lambda: publisher.get_subscription_count() >= 2, 30.0, executor), nodes.log_of(tracker)
 
     def tracker_topics():
@@ -116,24 +119,35 @@ def test_remapped_tracker_and_recorder_use_the_new_names(nodes, rclpy_context, t
 
     assert spin_until(node, lambda: {"/cam2/tracks", "/cam2/track_markers"} <= tracker_topics(), 10.0, executor)
     assert topics.TRACKS not in tracker_topics() and topics.TRACK_MARKERS not in tracker_topics()
-    # the recorder subscribes what it discovers (every 0.2 s); then let the tracker's publishers match it
-    assert spin_until(node, lambda: node.count_subscribers("/cam2/tracks") >= 2, 10.0, executor), nodes.log_of(recorder)
-    time.sleep(1.5)
     rng = np.random.default_rng(5)
     points = np.zeros(10, dtype=[("x", np.float32), ("y", np.float32), ("z", np.float32)])
-    stamps = [1_700_000_000_000_000_000 + k * 10_000_000 for k in range(6)]
-    for stamp in stamps:
+    stamps = []
+
+    def send_cloud():
+        stamps.append(1_700_000_000_000_000_000 + len(stamps) * 10_000_000)
         for axis in "xyz":
             points[axis] = rng.uniform(0.0, 0.01, 10)
-        publisher.publish(array_to_cloud(points, stamp, "plen_camera_optical"))
-        spin_until(node, lambda: False, 0.05, executor)
+        publisher.publish(array_to_cloud(points, stamps[-1], "plen_camera_optical"))
+        spin_until(node, lambda: False, 0.1, executor)
+
+    def recorded_tracks() -> int:
+        return int(diagnostic_values(diagnostics, "record").get("messages./cam2/tracks", 0))
+
+    # the recorder subscribes what it discovers, and DDS matches it with the tracker's publisher some time later
+    # (seconds on a loaded machine): clouds go out until its /diagnostics count tracks
+    deadline = time.monotonic() + 30.0
+    while recorded_tracks() == 0 and time.monotonic() < deadline:
+        send_cloud()
+    assert recorded_tracks() > 0, nodes.log_of(recorder)
+    for _ in range(3):
+        send_cloud()
     assert spin_until(node, lambda: len(remapped) == len(stamps), 15.0, executor), nodes.log_of(tracker)
     spin_until(node, lambda: False, 0.5, executor)
     assert [a.header.stamp.sec * 1_000_000_000 + a.header.stamp.nanosec for a in remapped] == stamps
     assert default == []
     assert nodes.stop(recorder) == 0, nodes.log_of(recorder)
     recorded = [m.topic for m in read_messages(recording)]
-    assert recorded.count("/cam2/tracks") == len(stamps), nodes.log_of(recorder)
+    assert 4 <= recorded.count("/cam2/tracks") <= len(stamps), nodes.log_of(recorder)
     assert recorded.count("/cam2/particles") == len(stamps)
-    assert topics.TRACKS not in recorded
+    assert topics.TRACKS not in recorded and topics.PARTICLES not in recorded
     node.destroy_node()
