@@ -20,6 +20,7 @@ from rclpy.duration import Duration
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image, PointCloud2
 
+from plen_locate import topics
 from plen_locate.common.clouds import array_to_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
@@ -56,8 +57,8 @@ class SimConfig:
     seed: int = setting(0, "Random seed: same seed, same frames.", minimum=0, maximum=2**31 - 1, read_only=True)
     frame_id: str = setting("plen_camera_optical", "frame_id of the frames and the truth cloud.", read_only=True)
     bit_depth: int = setting(8, "8 (mono8) or 16 (mono16).", minimum=8, maximum=16, read_only=True)
-    image_topic: str = setting("/plen/image_raw", "Topic of the frames.", read_only=True)
-    truth_topic: str = setting("/plen/ground_truth", "Topic of the ground-truth clouds.", read_only=True)
+    image_topic: str = setting(topics.IMAGE_RAW, "Topic of the frames.", read_only=True)
+    truth_topic: str = setting(topics.GROUND_TRUTH, "Topic of the ground-truth clouds.", read_only=True)
     qos_depth: int = setting(10, "Publisher queue depth (reliable, keep-last).", minimum=1, maximum=10000,
                              read_only=True)
     wait_for_subscribers: int = setting(0, "Image subscribers to wait for before the first frame.", minimum=0,

@@ -27,8 +27,9 @@ import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
+from plen_locate import topics
 from plen_locate.common.images import ImageFormatError, image_to_array
-from plen_locate.common.locator_node import PARTICLES_TOPIC, LocatorNode, LocatorNodeConfig, shard_of
+from plen_locate.common.locator_node import LocatorNode, LocatorNodeConfig, shard_of
 from plen_locate.common.node_main import run_node
 from plen_locate.common.params import ParamSpec
 from plen_locate.common.stamps import stamp_to_ns
@@ -36,9 +37,8 @@ from plen_locate.settings import setting, settings_of
 from plen_locate.etc.config import NODE_ONLY_PARAMETERS, EtcConfig, config_from_mapping
 from plen_locate.etc.locator import EtcLocator
 
-IMAGE_TOPIC = "/plen/image_raw"
-#: the public names, with `shard_of` and `PARTICLES_TOPIC` (from the common shell, named here too)
-__all__ = ["IMAGE_TOPIC", "PARTICLES_TOPIC", "ETC_PARAMS", "NODE_PARAMS", "PARAMS", "shard_of", "EtcNodeConfig",
+#: the public names, with `shard_of` (from the common shell, named here too)
+__all__ = ["ETC_PARAMS", "NODE_PARAMS", "PARAMS", "shard_of", "EtcNodeConfig",
            "EtcNode", "main"]
 
 ETC_PARAMS = settings_of(EtcConfig)
@@ -52,7 +52,7 @@ class EtcNodeConfig(LocatorNodeConfig):
 
     calibration_file: str = setting("", "Calibration YAML (needs the microlens section; metric for x, y, z).",
                                     read_only=True)
-    input_topic: str = setting(IMAGE_TOPIC, "Raw frames (sensor_msgs/Image mono8/mono16).", read_only=True)
+    input_topic: str = setting(topics.IMAGE_RAW, "Raw frames (sensor_msgs/Image mono8/mono16).", read_only=True)
     white_images: tuple[str, ...] = ()
     etc: EtcConfig = EtcConfig()
 

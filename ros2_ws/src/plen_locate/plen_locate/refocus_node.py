@@ -35,6 +35,7 @@ import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
+from plen_locate import topics
 from plen_locate.common.images import DEPTH_ENCODINGS, ENCODINGS, ImageFormatError, image_to_array
 from plen_locate.common.locator_node import LocatorNode, LocatorNodeConfig
 from plen_locate.common.node_main import run_node
@@ -44,8 +45,6 @@ from plen_locate.refocus.config import (DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR, Refoc
                                         config_from_mapping)
 from plen_locate.refocus.locator import RefocusInputError, RefocusLocator
 
-FOCUS_TOPIC = "/plen/refocus/focus"
-DEPTH_TOPICS = ("/plen/refocus/depth_far", "/plen/refocus/depth_mid", "/plen/refocus/depth_near")
 #: slot names of a set, in subscription order
 SLOTS = ("focus", "depth_far", "depth_mid", "depth_near")
 #: stamps remembered after their set was located or given up (late images of them are refused)
@@ -60,10 +59,10 @@ class RefocusNodeConfig(LocatorNodeConfig):
 
     calibration_file: str = setting("", "Calibration YAML (sensor size; metric for x, y, z; microlens for "
                                     "residual_px).", read_only=True)
-    focus_topic: str = setting(FOCUS_TOPIC, "Total-focus images (sensor_msgs/Image mono8/mono16).", read_only=True)
-    depth_far_topic: str = setting(DEPTH_TOPICS[0], "Far-field lenses' virtual depth (32FC1).", read_only=True)
-    depth_mid_topic: str = setting(DEPTH_TOPICS[1], "Mid-field lenses' virtual depth (32FC1).", read_only=True)
-    depth_near_topic: str = setting(DEPTH_TOPICS[2], "Near-field lenses' virtual depth (32FC1).", read_only=True)
+    focus_topic: str = setting(topics.REFOCUS_FOCUS, "Total-focus images (sensor_msgs/Image mono8/mono16).", read_only=True)
+    depth_far_topic: str = setting(topics.REFOCUS_DEPTH_FAR, "Far-field lenses' virtual depth (32FC1).", read_only=True)
+    depth_mid_topic: str = setting(topics.REFOCUS_DEPTH_MID, "Mid-field lenses' virtual depth (32FC1).", read_only=True)
+    depth_near_topic: str = setting(topics.REFOCUS_DEPTH_NEAR, "Near-field lenses' virtual depth (32FC1).", read_only=True)
     lens_type_of_far_mid_near: tuple[int, int, int] = setting(
         list(DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR), "Lens type (0, 1, 2) of the far, mid and near depth maps.",
         read_only=True)

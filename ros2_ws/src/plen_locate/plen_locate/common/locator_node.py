@@ -25,6 +25,7 @@ import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import PointCloud2
 
+from plen_locate import topics
 from plen_locate.calibration import load_calibration
 from plen_locate.common.clouds import particle_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
@@ -33,7 +34,6 @@ from plen_locate.common.params import ParamSpec, declare_parameters, misspelt_pa
 from plen_locate.common.qos import data_qos
 from plen_locate.settings import setting
 
-PARTICLES_TOPIC = "/plen/particles"
 def shard_of(stamp_ns: int, shard_count: int, shard_period_s: float = 0.0) -> int:
     """The shard (0..shard_count-1) of a frame, from its stamp alone (see the module docstring)."""
     if shard_count <= 1:
@@ -57,7 +57,7 @@ class LocatorNodeConfig:
     """
 
     calibration_file: str = setting("", "Calibration YAML file.", read_only=True)
-    output_topic: str = setting(PARTICLES_TOPIC, "Particle clouds (sensor_msgs/PointCloud2).", read_only=True)
+    output_topic: str = setting(topics.PARTICLES, "Particle clouds (sensor_msgs/PointCloud2).", read_only=True)
     shard_index: int = setting(0, "Shard of the input (frames, or sets of one stamp) this node processes, "
                                "0..shard_count-1.", minimum=0, maximum=1023)
     shard_count: int = setting(1, "Number of nodes of this kind sharing the input as shards.", minimum=1,
