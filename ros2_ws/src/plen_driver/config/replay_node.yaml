@@ -8,6 +8,7 @@ replay_node:
     fps: 10.0
     rate: 1.0
     repeat: 1
+    stamps: auto
     start_offset_s: 0.0
     wait_for_subscribers: 1
     qos_depth: 20

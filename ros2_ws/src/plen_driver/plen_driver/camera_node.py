@@ -90,12 +90,15 @@ class CameraNode(PlenNode):
             self.diagnostics.frame_in()
             if frame.lost_before:
                 self.diagnostics.skip("lost_by_camera", frame.lost_before)
-            self.image_publisher.publish(array_to_image(frame.pixels, frame.stamp_ns, self.settings["frame_id"]))
             info = FrameInfo(frame_id_camera=frame.frame_id, frames_lost=self.stream.lost.lost, source="camera:"
                              + (self.settings["serial_number"] or "default"))
             info.header.stamp = ns_to_stamp(frame.stamp_ns)
             info.header.frame_id = self.settings["frame_id"]
-            self.info_publisher.publish(info)
+            with self.worker.guard:
+                if self.worker.closed:
+                    break
+                self.image_publisher.publish(array_to_image(frame.pixels, frame.stamp_ns, self.settings["frame_id"]))
+                self.info_publisher.publish(info)
             self.diagnostics.set("hardware_timestamps", frame.hardware_stamp)
             self.diagnostics.set("reconnects", self.stream.reconnects)
             self.diagnostics.frame_out(time.perf_counter() - started)

@@ -73,7 +73,7 @@ class FrameSink(PlenNode):
         expect, idle = self.settings["expect"], self.settings["idle_timeout_s"]
         if (expect and self.received >= expect) or (
                 idle and self._last_wall and time.monotonic() - self._last_wall > idle):
-            self.context.try_shutdown()
+            self.request_shutdown()
 
     def summary(self) -> str:
         span = (self._last_wall - self._first_wall) if self.received > 1 else 0.0

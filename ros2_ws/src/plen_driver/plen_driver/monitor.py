@@ -16,8 +16,10 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 from plen_locate.common.diagnostics import DIAGNOSTICS_TOPIC
+from plen_locate.common.node_main import StopSignals, ready_line
 from plen_locate.common.qos import diagnostics_qos
 
 LEVELS = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
@@ -102,14 +104,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--period-s", type=float, default=1.0, help="redraw period in seconds")
     parser.add_argument("--duration-s", type=float, default=0.0, help="end after this long (0 = until Ctrl-C)")
     args, ros_args = parser.parse_known_args(argv)
-    rclpy.init(args=ros_args)
+    rclpy.init(args=ros_args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = StopSignals().install()  # Ctrl-C and SIGTERM end the loop below, with the context still valid
     node = Monitor()
+    node.get_logger().info(ready_line(node))
     tty = sys.stdout.isatty()
     started = time.monotonic()
     drawn = 0
     try:
         next_draw = started + args.period_s
-        while rclpy.ok() and not (args.duration_s and time.monotonic() - started > args.duration_s):
+        while rclpy.ok() and not stop.requested.is_set() and not (
+                args.duration_s and time.monotonic() - started > args.duration_s):
             rclpy.spin_once(node, timeout_sec=0.05)
             if time.monotonic() >= next_draw:
                 next_draw += args.period_s
@@ -122,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        stop.closing()
+        node.destroy_node()
         rclpy.try_shutdown()
     return 0
 

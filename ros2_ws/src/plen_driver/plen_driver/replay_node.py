@@ -1,6 +1,9 @@
 """replay_node: publishes recorded frames (image files or a rosbag2 bag) as sensor_msgs/Image.
 
-Frames keep their recorded stamps (bags) or get ``start + index / fps`` (image files). With
+Stamps (``stamps``): by default a bag's frames keep their recorded stamps and image files get
+``wall clock at start + index / fps`` (``ros2 topic delay`` then means something); ``wall_clock``
+shifts a bag's stamps to start at the wall clock too, ``source`` keeps ``index / fps`` from 0 for
+files. Pacing follows the stamps over all passes (``repeat``), so a wrap keeps the frame period. With
 ``mode`` ``refocus_set`` the source is a directory of RxLive export sets
 (`plen_locate.refocus.rxlive_io`: ``<name>_Focus_Depth`` and ``_Depth_Far|Mid|Near`` files) and
 each set goes out as four images with one stamp: the total focus (mono8/mono16) on
@@ -17,7 +20,6 @@ import threading
 import time
 from dataclasses import dataclass
 
-from rclpy.duration import Duration
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
@@ -44,6 +46,9 @@ PARAMS = (
               "acknowledge.", minimum=0.0, maximum=1000.0),
     ParamSpec("repeat", 1, "Passes over the recording (0 = endless); later passes keep increasing stamps.",
               minimum=0),
+    ParamSpec("stamps", "auto", "Frame stamps: auto (a bag's recorded ones, wall clock at start + index/fps for "
+              "image files), wall_clock (both start at the wall clock), source (a bag's, or index/fps from 0).",
+              choices=("auto", "wall_clock", "source"), read_only=True),
     ParamSpec("start_offset_s", 0.0, "Skip the frames of the first seconds of the recording.", minimum=0.0),
     ParamSpec("wait_for_subscribers", 1, "Subscribers to wait for before the first frame.", minimum=0, maximum=1000),
     ParamSpec("qos_depth", 20, "Publisher queue depth (reliable, keep-last); at rate 0 at most half of it is "
@@ -78,6 +83,7 @@ class ReplayConfig:
     fps: float = 10.0
     rate: float = 1.0
     repeat: int = 1
+    stamps: str = "auto"
     start_offset_s: float = 0.0
     wait_for_subscribers: int = 1
     qos_depth: int = 20
@@ -130,6 +136,8 @@ class ReplayNode(PlenNode):
         self.frames_published = 0
         self.flow = DownstreamFlow(self, self.config) if self.config.flow_control_topic else None
         self.done = threading.Event()
+        self._stamp_shift_ns = 0  # added to the source's stamps: wall-clock start, then one span per pass
+        self._pacing_origin: tuple[float, int] | None = None  # (monotonic s, stamp ns) of the first frame
         self.worker.start()
 
     def _apply(self, changed: dict) -> str | None:
@@ -158,36 +166,43 @@ class ReplayNode(PlenNode):
         try:
             if not self._wait_for_subscribers():
                 return
-            stamp_shift_ns = 0
             passes = 0
             while not self.worker.stopping:
-                span = self._replay_once(stamp_shift_ns)
+                span = self._replay_once()
                 passes += 1
                 if span is None or (self.config.repeat and passes >= self.config.repeat):
                     break
                 # the next pass continues one frame period after this one, so stamps keep increasing
                 first, last, period = span
-                stamp_shift_ns += last - first + period
+                self._stamp_shift_ns += last - first + period
             self._wait_for_acks()
             if self.flow is not None:
                 self.flow.drain(self.worker.stop_event)
-            self.get_logger().info(
-                f"replay finished: {self.frames_published} frames published, "
-                f"{sum(self.diagnostics.skipped.values())} skipped")
+            with self.worker.guard:
+                if not self.worker.closed:
+                    self.get_logger().info(
+                        f"replay {'stopped' if self.worker.stopping else 'finished'}: {self.frames_published} "
+                        f"frames published, {sum(self.diagnostics.skipped.values())} skipped")
         except (BagError, FileNotFoundError, ValueError) as error:
             self.diagnostics.error = str(error)
             self.diagnostics.skip("source_error")
             self.get_logger().error(f"replay stopped: {error}")
         finally:
-            self.diagnostics.publish_final()
+            with self.worker.guard:
+                if not self.worker.closed:
+                    self.diagnostics.publish_final()
             self.done.set()
             if self.config.shutdown_when_done and not self.worker.stopping:
-                self.context.try_shutdown()
+                self.request_shutdown()
 
-    def _replay_once(self, stamp_shift_ns: int) -> tuple[int, int, int] | None:
-        """Publish every frame once; returns (first, last recorded stamp, last period), None if none."""
+    def _wall_clock_stamps(self) -> bool:
+        return self.config.stamps == "wall_clock" or (
+            self.config.stamps == "auto" and (self.config.mode == "refocus_set" or not is_bag(self.config.source)))
+
+    def _replay_once(self) -> tuple[int, int, int] | None:
+        """Publish every frame once; returns (first published, last source stamp, last period), None if none."""
         first_stamp = None
-        wall_start = None
+        first_published = None
         last_stamp = None
         period_ns = round(NS_PER_S / self.config.fps)
         for frame in self._frames():
@@ -197,8 +212,14 @@ class ReplayNode(PlenNode):
                 first_stamp = frame.stamp_ns
             if frame.stamp_ns - first_stamp < self.config.start_offset_s * NS_PER_S:
                 continue
-            if wall_start is None:
-                wall_start = (time.monotonic(), frame.stamp_ns)
+            if first_published is None:
+                first_published = frame.stamp_ns
+            if self._pacing_origin is None:
+                if self._wall_clock_stamps():
+                    self._stamp_shift_ns = self.get_clock().now().nanoseconds - frame.stamp_ns
+                # one origin for every pass: the first frame of a pass is due one period after the
+                # last of the previous pass, as its stamp says
+                self._pacing_origin = (time.monotonic(), frame.stamp_ns + self._stamp_shift_ns)
             if last_stamp is not None and frame.stamp_ns > last_stamp:
                 period_ns = frame.stamp_ns - last_stamp
             last_stamp = frame.stamp_ns
@@ -207,20 +228,24 @@ class ReplayNode(PlenNode):
                 self.diagnostics.skip("unreadable_frame")
                 self.get_logger().error(f"skipping frame {frame.index}: {frame.error}")
                 continue
-            self._pace(wall_start, frame)
+            stamp_ns = frame.stamp_ns + self._stamp_shift_ns
+            self._pace(stamp_ns)
             if self.flow is not None and not self.flow.wait_for_room(self.worker.stop_event):
                 break
             started = time.perf_counter()
             frame_id = self.config.frame_id or frame.frame_id or "plen_camera_optical"
             if self.flow is not None:
-                self.flow.sent(frame.stamp_ns + stamp_shift_ns)
-            self._publish(frame.pixels, frame.stamp_ns + stamp_shift_ns, frame_id)
+                self.flow.sent(stamp_ns)
+            with self.worker.guard:
+                if self.worker.closed:
+                    break
+                self._publish(frame.pixels, stamp_ns, frame_id)
             if self.config.rate == 0 and (self.frames_published + 1) % max(1, self.config.qos_depth // 2) == 0:
                 # flow control: never more than half the queue unacknowledged, so keep-last drops nothing
                 self._wait_for_acks()
             self.frames_published += 1
             self.diagnostics.frame_out(time.perf_counter() - started)
-        return None if last_stamp is None else (first_stamp, last_stamp, period_ns)
+        return None if first_published is None else (first_published, last_stamp, period_ns)
 
     def _image_publishers(self) -> list:
         return [self.publisher, *self.depth_publishers]
@@ -235,13 +260,14 @@ class ReplayNode(PlenNode):
         self.publisher.publish(array_to_image(pixels, stamp_ns, frame_id))
 
     def _wait_for_acks(self) -> None:
-        for publisher in self._image_publishers():
-            publisher.wait_for_all_acked(Duration(seconds=5))
+        self.worker.wait_for_acks(self._image_publishers())
 
-    def _pace(self, wall_start: tuple[float, int], frame: SourceFrame) -> None:
+    def _pace(self, stamp_ns: int) -> None:
+        """Wait until the frame of this (shifted) stamp is due; the origin is the replay's first frame."""
         if self.config.rate <= 0:
             return
-        self.worker.sleep_until(wall_start[0] + (frame.stamp_ns - wall_start[1]) / NS_PER_S / self.config.rate)
+        wall_s, origin_ns = self._pacing_origin
+        self.worker.sleep_until(wall_s + (stamp_ns - origin_ns) / NS_PER_S / self.config.rate)
 
     def close(self) -> None:
         self.worker.stop()

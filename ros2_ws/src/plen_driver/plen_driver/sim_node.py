@@ -16,7 +16,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from rclpy.duration import Duration
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image, PointCloud2
 
@@ -142,8 +141,11 @@ class SimNode(PlenNode):
                 stamp_ns = start_ns + elapsed_ns
                 frame = self.simulator.frame(k)
                 header_id = self.config.frame_id
-                self.image_publisher.publish(array_to_image(frame.image, stamp_ns, header_id))
-                self.truth_publisher.publish(array_to_cloud(truth_points(frame, fps), stamp_ns, header_id))
+                with self.worker.guard:
+                    if self.worker.closed:
+                        break
+                    self.image_publisher.publish(array_to_image(frame.image, stamp_ns, header_id))
+                    self.truth_publisher.publish(array_to_cloud(truth_points(frame, fps), stamp_ns, header_id))
                 self.frames_published += 1
                 if time.monotonic() > due + 1.0 / fps:
                     self.diagnostics.skip("late_frame")  # rendering slower than the frame rate
@@ -151,17 +153,21 @@ class SimNode(PlenNode):
                 self.diagnostics.frame_out(time.perf_counter() - started)
                 elapsed_ns += round(NS_PER_S / fps)
                 k += 1
-            self.image_publisher.wait_for_all_acked(Duration(seconds=5))
-            self.truth_publisher.wait_for_all_acked(Duration(seconds=5))
-            self.get_logger().info(f"simulation finished: {self.frames_published} frames published")
+            self.worker.wait_for_acks((self.image_publisher, self.truth_publisher))
+            with self.worker.guard:
+                if not self.worker.closed:
+                    self.get_logger().info(f"simulation {'stopped' if self.worker.stopping else 'finished'}: "
+                                           f"{self.frames_published} frames published")
         except (ValueError, ArithmeticError) as error:
             self.diagnostics.error = str(error)
             self.get_logger().error(f"simulation stopped: {error}")
         finally:
-            self.diagnostics.publish()
+            with self.worker.guard:
+                if not self.worker.closed:
+                    self.diagnostics.publish()
             self.done.set()
             if self.config.frames and self.config.shutdown_when_done and not self.worker.stopping:
-                self.context.try_shutdown()
+                self.request_shutdown()
 
     def close(self) -> None:
         self.worker.stop(timeout_s=5.0)

@@ -13,11 +13,18 @@ frame), puts frames back in stamp order (`plen_track.reorder.ReorderBuffer`), ru
 Malformed clouds (missing x/y/z, unreadable layout) are logged, counted on /diagnostics and
 skipped; NaN rows are dropped and counted; a cloud with zero points is a frame without
 particles. Late frames (older than one already tracked) and duplicates are counted and dropped;
-stamp gaps are counted and passed to the tracker as skipped frame indices.
+stamp gaps are counted and passed to the tracker as skipped frame indices. Stamps that jump by
+more than ``segment_jump_s`` (a restarted source) start a new segment: a fresh tracker, logged and
+counted (``segments_started``); track ids go on from the previous segment's.
+
+Tracking runs in a worker thread fed by the subscription (clouds in, reorder buffer, queue), so
+the node answers Ctrl-C and parameter requests while a large cloud is being tracked.
 """
 from __future__ import annotations
 
 import dataclasses
+import queue
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -31,7 +38,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from plen_locate.common.clouds import CloudFormatError, cloud_to_array
 from plen_locate.common.diagnostics import StageDiagnostics
-from plen_locate.common.node_main import PlenNode, run_node
+from plen_locate.common.node_main import PlenNode, Worker, run_node
 from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import ns_to_stamp, stamp_to_ns
@@ -79,6 +86,8 @@ PARAMS = _TRACKER_PARAMS + (
               "(latency in frames); 0 = no reordering.", minimum=0, maximum=1000, read_only=True),
     ParamSpec("reorder_max_wait_s", 0.5, "A held frame is tracked after waiting this long even if the "
               "reorder buffer is not full.", minimum=0.0, maximum=60.0),
+    ParamSpec("segment_jump_s", 1.0, "Stamps jumping back or ahead by more (and more than 10 frame periods) start "
+              "a new track segment (a restarted source), s.", minimum=1e-3, maximum=1e6, read_only=True),
     ParamSpec("marker_period_s", 0.2, "Least time between two MarkerArrays (building ~1000 line strips takes "
               "tens of ms in Python); 0 = every frame.", minimum=0.0, maximum=3600.0),
     ParamSpec("marker_history_frames", 20, "Positions per track line in the markers.", minimum=2, maximum=10000),
@@ -99,6 +108,7 @@ class TrackerNodeConfig:
     frame_period_s: float = 0.0
     reorder_depth_frames: int = 4
     reorder_max_wait_s: float = 0.5
+    segment_jump_s: float = 1.0
     marker_period_s: float = 0.2
     marker_history_frames: int = 20
     marker_speed_max_m_per_s: float = 0.05
@@ -123,13 +133,16 @@ class TrackerNode(PlenNode):
 
     def __init__(self, qos: QoSProfile | None = None):
         super().__init__("tracker_node")
+        self.worker = Worker(self._track_loop, "track")
         values = declare_parameters(self, PARAMS)
         self.config = TrackerNodeConfig.from_parameters(values)
         self._values = dict(values)
         self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
         self.tracker = Tracker(self.config.tracker)
+        self._tracker_lock = threading.Lock()  # the worker tracks, parameter changes reconfigure
         self.reorder = ReorderBuffer(self.config.reorder_depth_frames, self.config.reorder_max_wait_s,
-                                     self.config.frame_period_s)
+                                     self.config.frame_period_s, self.config.segment_jump_s)
+        self._released: queue.Queue[ReleasedFrame] = queue.Queue(maxsize=self.config.qos_depth)
         qos = qos or data_qos(self.config.qos_depth)
         expected_rate = 1.0 / self.config.frame_period_s if self.config.frame_period_s > 0 else 0.0
         self.diagnostics = StageDiagnostics(self, expected_rate_hz=expected_rate)
@@ -143,6 +156,10 @@ class TrackerNode(PlenNode):
         self.nan_rows_dropped = 0
         self.empty_clouds = 0
         self.frames_tracked = 0
+        self._track_id_base = 0  # added to the ids of the current segment's tracker
+        self._next_track_id = 0  # one more than the largest id published
+        self._last_tracked_stamp_ns: int | None = None
+        self.worker.start()
         self.get_logger().info(f"tracking {PARTICLES_TOPIC} -> {TRACKS_TOPIC}, {MARKERS_TOPIC} "
                                f"({self.config.tracker})")
 
@@ -154,7 +171,8 @@ class TrackerNode(PlenNode):
         except ValueError as error:
             return str(error)
         try:
-            self.tracker.reconfigure(config.tracker)
+            with self._tracker_lock:
+                self.tracker.reconfigure(config.tracker)
         except ValueError as error:
             return str(error)
         self._values = values
@@ -192,22 +210,49 @@ class TrackerNode(PlenNode):
         if status != "ok":
             self.diagnostics.skip(f"{status}_frames")
             self.get_logger().warning(f"{status} cloud of stamp {stamp_ns} ns dropped (the tracker is already "
-                                      "past it; raise reorder_depth_frames for more locator shards)",
-                                      throttle_duration_sec=2.0)
-        self._track(released)
+                                      f"past it by less than segment_jump_s; raise reorder_depth_frames for more "
+                                      "locator shards)", throttle_duration_sec=2.0)
+        self._hand_over(released)
 
     def _flush(self) -> None:
-        self._track(self.reorder.due(time.monotonic()))
+        self._hand_over(self.reorder.due(time.monotonic()))
+
+    def _hand_over(self, frames: list[ReleasedFrame]) -> None:
+        """Queue released frames for the worker; waits while it is behind (back-pressure into DDS)."""
+        for frame in frames:
+            while not self.stop_requested:
+                try:
+                    self._released.put(frame, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
 
     # ------------------------------------------------------------------ tracking and output
-    def _track(self, frames: list[ReleasedFrame]) -> None:
-        for frame in frames:
-            t0 = time.perf_counter()
-            if frame.missing_before:
-                self.diagnostics.skip("gap_frames", frame.missing_before)
-                self.get_logger().warning(f"{frame.missing_before} frame(s) missing before stamp {frame.stamp_ns} ns "
-                                          f"(period {self.reorder.period_s * 1e3:.3f} ms)", throttle_duration_sec=2.0)
+    def _track_loop(self) -> None:
+        while not self.worker.stopping:
+            try:
+                frame = self._released.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self._track(frame)
+
+    def _track(self, frame: ReleasedFrame) -> None:
+        t0 = time.perf_counter()
+        if frame.new_segment:
+            self._start_segment(frame.stamp_ns)
+        if frame.missing_before:
+            self.diagnostics.skip("gap_frames", frame.missing_before)
+            self.get_logger().warning(f"{frame.missing_before} frame(s) missing before stamp {frame.stamp_ns} ns "
+                                      f"(period {self.reorder.period_s * 1e3:.3f} ms)", throttle_duration_sec=2.0)
+        with self._tracker_lock:
             result = self.tracker.next_frame(frame.item, frame.stamp_ns, frame.frame_index)
+        result = dataclasses.replace(result, track_id=result.track_id + self._track_id_base)
+        if len(result.track_id):
+            self._next_track_id = max(self._next_track_id, int(result.track_id.max()) + 1)
+        self._last_tracked_stamp_ns = frame.stamp_ns
+        with self.worker.guard:
+            if self.worker.closed:
+                return
             self.frames_tracked += 1
             self.tracks_publisher.publish(self._track_array(result))
             self._update_lines(result)
@@ -216,10 +261,21 @@ class TrackerNode(PlenNode):
                     and now - self._last_markers_s >= self.config.marker_period_s):
                 self._last_markers_s = now
                 self.markers_publisher.publish(self._markers(result))
-            self.diagnostics.set("tracks", int((result.state != TrackState.ENDED).sum()))
-            self.diagnostics.set("frame_period_ms", self.reorder.period_s * 1e3)
-            self.diagnostics.set("reordered_frames", self.reorder.reordered_frames)
-            self.diagnostics.frame_out(time.perf_counter() - t0)
+        self.diagnostics.set("tracks", int((result.state != TrackState.ENDED).sum()))
+        self.diagnostics.set("frame_period_ms", self.reorder.period_s * 1e3)
+        self.diagnostics.set("reordered_frames", self.reorder.reordered_frames)
+        self.diagnostics.frame_out(time.perf_counter() - t0)
+
+    def _start_segment(self, stamp_ns: int) -> None:
+        """A fresh tracker for a stream whose stamps jumped; the old segment's tracks are dropped."""
+        with self._tracker_lock:
+            self.tracker = Tracker(self.config.tracker)
+        self._track_id_base = self._next_track_id
+        self._lines = {}
+        self.diagnostics.set("segments_started", self.reorder.segments_started)
+        self.get_logger().warning(
+            f"stamps jumped from {self._last_tracked_stamp_ns} to {stamp_ns} ns (a restarted source?): new track "
+            f"segment {self.reorder.segments_started}, its track ids start at {self._track_id_base}")
 
     def _header(self, stamp_ns: int) -> Header:
         return Header(stamp=ns_to_stamp(stamp_ns), frame_id=self._frame_id)
@@ -268,9 +324,13 @@ class TrackerNode(PlenNode):
         return MarkerArray(markers=markers)
 
     def close(self) -> None:
-        # frames still held are not tracked any more: the graph is shutting down
+        # frames still held or queued are not tracked any more: the graph is shutting down
+        self.worker.stop(timeout_s=1.0)
+        if not hasattr(self, "reorder"):  # construction failed
+            return
         self.get_logger().info(
-            f"tracked {self.frames_tracked} frames ({len(self.reorder)} still buffered at shutdown); "
+            f"tracked {self.frames_tracked} frames ({len(self.reorder) + self._released.qsize()} still buffered "
+            f"at shutdown, {self.reorder.segments_started} new segment(s)); "
             f"skipped: {dict(self.diagnostics.skipped)}; NaN rows dropped {self.nan_rows_dropped}; "
             f"empty clouds {self.empty_clouds}")
 
