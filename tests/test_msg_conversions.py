@@ -121,3 +121,35 @@ def test_depth_map_32fc1_round_trip_and_big_endian():
     with pytest.raises(ImageFormatError, match="mono8") as error:
         image_to_array(array_to_image(np.zeros((4, 6), np.uint8), 0, "f"), encodings=DEPTH_ENCODINGS)
     assert error.value.kind == "encoding"
+
+
+def test_particle_cloud_is_4_byte_aligned_and_older_26_byte_clouds_still_read():
+    from plen_locate.bags import typestore
+
+    points = np.zeros(5, PARTICLE_DTYPE)
+    for name in PARTICLE_DTYPE.names:
+        points[name] = RNG.uniform(0, 200, size=5).astype(PARTICLE_DTYPE[name])
+    msg = array_to_cloud(points, 7, "plen_camera_optical")
+    assert msg.point_step == 28 and msg.point_step % 4 == 0 and msg.row_step == 5 * 28
+    assert [(f.name, f.offset) for f in msg.fields] == [
+        ("x", 0), ("y", 4), ("z", 8), ("intensity", 12), ("residual_px", 16), ("virtual_depth", 20),
+        ("lens_type", 24), ("n_views", 25)]
+    assert bytes(msg.data)[26:28] == b"\0\0"  # the padding is zeros, not leftover memory
+    # a recording made before the padding: same fields packed into point_step 26
+    packed = np.dtype([(name, PARTICLE_DTYPE[name]) for name in PARTICLE_DTYPE.names])
+    assert packed.itemsize == 26
+    old = array_to_cloud(points.astype(packed), 7, "plen_camera_optical")
+    assert old.point_step == 26
+    store = typestore()  # and as a bag reader sees it (rosbags message, numpy data)
+    raw = store.serialize_cdr(store.types["sensor_msgs/msg/PointCloud2"](
+        header=store.types["std_msgs/msg/Header"](stamp=store.types["builtin_interfaces/msg/Time"](sec=0, nanosec=7),
+                                                  frame_id="plen_camera_optical"),
+        height=1, width=5, fields=[store.types["sensor_msgs/msg/PointField"](
+            name=f.name, offset=f.offset, datatype=f.datatype, count=f.count) for f in old.fields],
+        is_bigendian=False, point_step=26, row_step=130, data=np.frombuffer(bytes(old.data), np.uint8),
+        is_dense=True), "sensor_msgs/msg/PointCloud2")
+    from_bag = store.deserialize_cdr(raw, "sensor_msgs/msg/PointCloud2")
+    for cloud in (msg, old, from_bag):
+        back = cloud_to_array(cloud)
+        for name in PARTICLE_DTYPE.names:
+            assert np.array_equal(back[name], points[name]), name

@@ -177,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
                 shard_count=args.shards, shard_period_s=1.0 / fps, qos_depth=max(10, 4 * args.shards)))
         spin_for(executor, 3.0)  # discovery, and the locators load their calibration
         replay = graph.start("plen_driver", "replay_node", name="replay_node", params=dict(
-            source=str(source), rate=0.0, wait_for_subscribers=args.shards + 2, flow_control_topic=TRACKS_TOPIC,
+            source=str(source), stamps="source",  # the stamps ground_truth.csv has, also for image files
+            rate=0.0, wait_for_subscribers=args.shards + 2, flow_control_topic=TRACKS_TOPIC,
             max_in_flight=2 * args.shards + 2, flow_control_timeout_s=30.0))
         started = time.monotonic()
         print(f"demo: running the graph on {source} ({args.shards} locator process(es)); logs in {results / 'logs'}")

@@ -31,12 +31,12 @@ from plen_locate.synth.recording import SimulatedFrame, Simulator
 
 NS_PER_S = 1_000_000_000
 
-#: the fields of /plen/ground_truth
+#: the fields of /plen/ground_truth (aligned: point_step 36, a multiple of 4, like /plen/particles)
 TRUTH_DTYPE = np.dtype([
     ("x", np.float32), ("y", np.float32), ("z", np.float32), ("particle_id", np.uint32),
     ("vx", np.float32), ("vy", np.float32), ("vz", np.float32),
     ("virtual_depth", np.float32), ("n_views", np.uint16),
-])
+], align=True)
 
 PARAMS = (
     ParamSpec("preset", "macro_f2.4", "Camera preset (plen_locate.presets).", choices=tuple(sorted(PRESETS)),

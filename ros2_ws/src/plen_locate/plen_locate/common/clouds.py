@@ -2,7 +2,8 @@
 
 plen's particle clouds carry one point per particle: ``x, y, z`` (float32, metres, camera optical
 frame) plus per-particle fields (see `PARTICLE_DTYPE`). Reading follows ``point_step``,
-``row_step``, field offsets and ``is_bigendian``, so clouds from other producers are read too.
+``row_step``, field offsets and ``is_bigendian``, so clouds from other producers are read too, and
+so are plen's own older recordings (``point_step`` 26, before the padding to 28).
 """
 from __future__ import annotations
 
@@ -26,12 +27,14 @@ FIELD_DTYPES = {
 }
 _DTYPE_CODES = {dtype: code for code, dtype in FIELD_DTYPES.items()}
 
-#: the fields every locator publishes on /plen/particles (x, y, z in metres)
+#: the fields every locator publishes on /plen/particles (x, y, z in metres): six float32 and two
+#: uint8 (26 bytes), padded to a point_step of 28 so that every point starts 4-byte aligned (what
+#: PCL-style and zero-copy readers expect); the two pad bytes belong to no field
 PARTICLE_DTYPE = np.dtype([
     ("x", np.float32), ("y", np.float32), ("z", np.float32),
     ("intensity", np.float32), ("residual_px", np.float32), ("virtual_depth", np.float32),
     ("lens_type", np.uint8), ("n_views", np.uint8),
-])
+], align=True)
 
 
 class CloudFormatError(ValueError):
@@ -46,7 +49,8 @@ def array_to_cloud(points: np.ndarray, stamp_ns: int, frame_id: str) -> PointClo
     """Return a structured array of N points as an unorganised (height 1) PointCloud2.
 
     Every field of ``points.dtype`` becomes a PointField (scalar fields of the types PointField
-    knows); the buffer is little-endian with ``point_step = points.dtype.itemsize``.
+    knows); the buffer is little-endian with ``point_step = points.dtype.itemsize`` (padding
+    bytes of the dtype included, and written as zeros).
     """
     points = np.asarray(points)
     if points.dtype.names is None or points.ndim != 1:
@@ -58,7 +62,9 @@ def array_to_cloud(points: np.ndarray, stamp_ns: int, frame_id: str) -> PointClo
         if code is None or field_dtype.shape:
             raise ValueError(f"field '{name}' has type {field_dtype}, which PointField cannot describe")
         fields.append(PointField(name=name, offset=int(offset), datatype=code, count=1))
-    little = points.astype(points.dtype.newbyteorder("<"), copy=False)
+    little = np.zeros(points.shape, dtype=points.dtype.newbyteorder("<"))  # pad bytes zero, not leftovers
+    for name in points.dtype.names:
+        little[name] = points[name]
     msg = PointCloud2()
     msg.header.stamp = ns_to_stamp(stamp_ns)
     msg.header.frame_id = frame_id
