@@ -201,3 +201,30 @@ def test_track_array_cdr_equals_rclpy_serialisation(n_tracks, frame_id):
     # equal except in alignment padding (rmw leaves it uninitialised)
     same = np.frombuffer(reference, np.uint8) == np.frombuffer(ours, np.uint8)
     assert same.mean() > 0.9
+
+
+def test_reorder_buffer_starts_a_segment_when_stamps_jump_back_or_far_ahead():
+    from plen_track.reorder import ReorderBuffer
+
+    ms = 1_000_000
+    buffer = ReorderBuffer(depth_frames=2, max_wait_s=1.0, frame_period_s=0.010, segment_jump_s=1.0)
+    released = []
+    for stamp in (5000, 5010, 5020):
+        released += buffer.push(stamp * ms, stamp, now_s=0.0)[1]
+    assert buffer.push(4900 * ms, "late", now_s=0.0)[0] == "late"   # 0.1 s behind: a lagging shard, dropped
+    # a restarted source: 5 s back; what was held leaves first, then the new segment begins
+    status, out = buffer.push(20 * ms, 20, now_s=0.0)
+    released += out
+    for stamp in (30, 40):
+        released += buffer.push(stamp * ms, stamp, now_s=0.0)[1]
+    # and far ahead (a source restarted with wall-clock stamps): another segment
+    released += buffer.push(90_000 * ms, 90_000, now_s=0.0)[1] + buffer.drain()
+    assert status == "ok" and buffer.late_frames == 1 and buffer.segments_started == 2
+    assert [(r.item, r.frame_index, r.new_segment) for r in released] == [
+        (5000, 0, False), (5010, 1, False), (5020, 2, False), (20, 3, True), (30, 4, False), (40, 5, False),
+        (90_000, 6, True)]
+    assert buffer.missing_frames == 0  # a jump is no lost frames
+    # at 0.5 fps a period is 2 s: a 2 s step is the next frame, not a jump
+    slow = ReorderBuffer(depth_frames=0, max_wait_s=1.0, frame_period_s=2.0, segment_jump_s=1.0)
+    frames = [slow.push(s * 2000 * ms, s, 0.0)[1][0] for s in range(4)]
+    assert slow.segments_started == 0 and [f.frame_index for f in frames] == [0, 1, 2, 3]
