@@ -79,3 +79,14 @@ def diagnostic_values(arrays, name_part: str) -> dict:
             if name_part in status.name:
                 values = {kv.key: kv.value for kv in status.values}
     return values
+
+
+def feeder(context, name: str):
+    """A node of the test process in ``context`` and the executor that spins it."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    node = Node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    return node, executor

@@ -129,7 +129,8 @@ def test_replay_node_publishes_refocus_sets_that_refocus_node_locates(nodes, rcl
     assert replay.wait(30) == 0, nodes.log_of(replay)
     assert "Image_0003_Focus_Depth.png" in nodes.log_of(replay)
     stamps = [c.header.stamp.sec * 1_000_000_000 + c.header.stamp.nanosec for c in clouds]
-    assert stamps == [0, 50_000_000, 100_000_000]
+    # file replays are stamped from the wall clock at start, one period apart
+    assert np.diff(stamps).tolist() == [50_000_000] * 2 and abs(stamps[0] - time.time_ns()) < 120 * 1_000_000_000
     for cloud, (truth, with_depth) in zip(clouds, truths):
         points = cloud_to_array(cloud)
         xyz_mm = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64) * 1000.0

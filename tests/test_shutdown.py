@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import executable, spin_until
+from conftest import executable, feeder, spin_until
 from etc_synthetic import particles_in_view, small_setup
 
 from plen_locate.calibration import save_calibration
@@ -53,17 +53,6 @@ def assert_clean_stop(nodes, proc, signum: int, timeout_s: float = 10.0) -> str:
     assert code == 0, log
     assert not [word for word in UNCLEAN if word in log], log
     return log
-
-
-def feeder(context, name: str):
-    """A node of the test process in ``context`` and the executor that spins it."""
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
-
-    node = Node(name, context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    return node, executor
 
 
 def write_frames(directory: Path, n: int, shape=(32, 32)) -> Path:

@@ -6,20 +6,9 @@ import time
 
 import cv2
 import numpy as np
-from conftest import diagnostic_values, spin_until
+from conftest import diagnostic_values, feeder, spin_until
 
 NS_PER_S = 1_000_000_000
-
-
-def feeder(context, name: str):
-    """A node of the test process in ``context`` and the executor that spins it."""
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
-
-    node = Node(name, context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    return node, executor
 
 
 def test_file_replay_has_wall_clock_stamps_and_keeps_its_pace_across_passes(nodes, rclpy_context, tmp_path):

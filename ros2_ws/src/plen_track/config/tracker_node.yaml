@@ -16,7 +16,7 @@ tracker_node:
     frame_period_s: 0.0
     reorder_depth_frames: 4
     reorder_max_wait_s: 0.5
-    segment_jump_s: 1.0
+    segment_jump_s: 5.0
     marker_period_s: 0.2
     marker_history_frames: 20
     marker_speed_max_m_per_s: 0.05

@@ -56,7 +56,7 @@ class ReorderBuffer:
     """
 
     def __init__(self, depth_frames: int = 4, max_wait_s: float = 0.5, frame_period_s: float = 0.0,
-                 segment_jump_s: float = 1.0):
+                 segment_jump_s: float = 5.0):
         if depth_frames < 0:
             raise ValueError(f"depth_frames must be >= 0, got {depth_frames}")
         if not max_wait_s >= 0:

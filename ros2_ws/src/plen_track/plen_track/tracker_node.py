@@ -86,8 +86,9 @@ PARAMS = _TRACKER_PARAMS + (
               "(latency in frames); 0 = no reordering.", minimum=0, maximum=1000, read_only=True),
     ParamSpec("reorder_max_wait_s", 0.5, "A held frame is tracked after waiting this long even if the "
               "reorder buffer is not full.", minimum=0.0, maximum=60.0),
-    ParamSpec("segment_jump_s", 1.0, "Stamps jumping back or ahead by more (and more than 10 frame periods) start "
-              "a new track segment (a restarted source), s.", minimum=1e-3, maximum=1e6, read_only=True),
+    ParamSpec("segment_jump_s", 5.0, "Stamps jumping back or ahead by more (and by 10 frame periods) start a new "
+              "track segment (a restarted source); smaller steps back are late frames, smaller gaps lost frames, s.",
+              minimum=1e-3, maximum=1e6, read_only=True),
     ParamSpec("marker_period_s", 0.2, "Least time between two MarkerArrays (building ~1000 line strips takes "
               "tens of ms in Python); 0 = every frame.", minimum=0.0, maximum=3600.0),
     ParamSpec("marker_history_frames", 20, "Positions per track line in the markers.", minimum=2, maximum=10000),
@@ -108,7 +109,7 @@ class TrackerNodeConfig:
     frame_period_s: float = 0.0
     reorder_depth_frames: int = 4
     reorder_max_wait_s: float = 0.5
-    segment_jump_s: float = 1.0
+    segment_jump_s: float = 5.0
     marker_period_s: float = 0.2
     marker_history_frames: int = 20
     marker_speed_max_m_per_s: float = 0.05
