@@ -29,16 +29,17 @@ def test_file_replay_has_wall_clock_stamps_and_keeps_its_pace_across_passes(node
     before_ns = time.time_ns()
     replay = nodes.start("plen_driver", "replay_node", ros_args=(
         "-p", f"source:={frames}", "-p", f"fps:={fps}", "-p", "repeat:=0"))
-    assert spin_until(node, lambda: len(arrivals) >= 10, 60.0, executor), nodes.log_of(replay)
-    t, stamps, index = (np.array(column) for column in zip(*arrivals))
-    assert list(index[:9]) == [0, 1, 2] * 3
+    assert spin_until(node, lambda: len(arrivals) >= 14, 60.0, executor), nodes.log_of(replay)
+    t, stamps, index = (np.array(column) for column in zip(*arrivals[:14]))
+    assert list(index) == [0, 1, 2] * 4 + [0, 1]
     period_ns = round(NS_PER_S / fps)
     assert set(np.diff(stamps)) == {period_ns}  # the wraps too: stamps go on by one period
     assert before_ns <= stamps[0] <= time.time_ns()  # the wall clock at start, not 1970
-    gaps = np.diff(t)
-    wrap_gaps = gaps[index[1:] == 0]  # arrival gaps from the last frame of a pass to the first of the next
-    # each pass restarted the pacing clock: the wrap gap was a few ms instead of one period
-    assert len(wrap_gaps) >= 2 and wrap_gaps.min() > 0.5 / fps, gaps
+    # 12 periods from the 2nd to the 14th frame (the 1st may wait for discovery), 4 of them at a
+    # wrap; when each pass restarted the pacing clock, a wrap took a few ms instead of a period:
+    # 8 periods in all. A late frame on a loaded machine lengthens the span rather than shortens it.
+    span_s = t[-1] - t[1]
+    assert span_s > (12 - 4 / 2) / fps, np.diff(t)
     node.destroy_node()
 
 
