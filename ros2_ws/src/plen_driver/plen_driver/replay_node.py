@@ -138,11 +138,14 @@ class ReplayNode(PlenNode):
         self.done = threading.Event()
         self._stamp_shift_ns = 0  # added to the source's stamps: wall-clock start, then one span per pass
         self._pacing_origin: tuple[float, int] | None = None  # (monotonic s, stamp ns) of the first frame
+        self._last_paced: tuple[float, int] | None = None  # the same of the frame last sent
         self.worker.start()
 
     def _apply(self, changed: dict) -> str | None:
         for name, value in changed.items():
             setattr(self.config, name, value)
+        if "rate" in changed and self._last_paced is not None:
+            self._pacing_origin = self._last_paced  # a new speed from the frame last sent on, not from the start
         return None
 
     def _frames(self):
@@ -264,10 +267,10 @@ class ReplayNode(PlenNode):
 
     def _pace(self, stamp_ns: int) -> None:
         """Wait until the frame of this (shifted) stamp is due; the origin is the replay's first frame."""
-        if self.config.rate <= 0:
-            return
-        wall_s, origin_ns = self._pacing_origin
-        self.worker.sleep_until(wall_s + (stamp_ns - origin_ns) / NS_PER_S / self.config.rate)
+        if self.config.rate > 0:
+            wall_s, origin_ns = self._pacing_origin
+            self.worker.sleep_until(wall_s + (stamp_ns - origin_ns) / NS_PER_S / self.config.rate)
+        self._last_paced = (time.monotonic(), stamp_ns)
 
     def close(self) -> None:
         self.worker.stop()
