@@ -158,7 +158,7 @@ def test_refocus_node_stops_cleanly_on_sigterm(nodes, rclpy_context, tmp_path):
 
     from plen_locate.common.images import array_to_image
     from plen_locate.common.qos import data_qos
-    from plen_locate.synth.rxlive import refocus_outputs
+    from plen_driver.synth.rxlive import refocus_outputs
 
     setup, rng, calibration, _ = locator_inputs(tmp_path)
     _, truth = setup.camera.render(particles_in_view(setup, 20, rng), rng)
