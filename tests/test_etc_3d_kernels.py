@@ -14,7 +14,8 @@ from plen_locate.etc.completion import complete, distinct_points, predicted_view
 from plen_locate.etc.grouping import (EpipolarLinks, epipolar_links, etc_groups, group_members_kernel,
                                      group_members_reference)
 from plen_locate.etc.lenses import LensGraph, LensRuns, lens_runs
-from plen_locate.etc.merge import cluster_estimates
+from plen_locate.etc.config import BestEstimate
+from plen_locate.etc.merge import Clusters, choose, cluster_estimates
 from plen_locate.etc.triangulation import solve_groups_kernel, triangulate
 
 
@@ -306,3 +307,18 @@ def test_completion_counts_equal_its_predictions(graph):
     np.testing.assert_allclose(result.distance_px, np.hypot(*(image_xy[result.image] - predicted[row]).T))
     assert result.distance_px.max() <= 0.5
     np.testing.assert_array_equal(result.found, np.bincount(result.group[interior[row]], minlength=xy.shape[0]))
+
+
+@pytest.mark.parametrize("rule", [BestEstimate.RESIDUAL, BestEstimate.INTENSITY])
+def test_choose_equals_the_lexsort_of_each_cluster(rule):
+    rng = np.random.default_rng(9)
+    label = rng.integers(0, 310, 2000)  # some of the 310 clusters stay empty
+    residual = np.round(rng.uniform(0, 0.5, label.size), 2)  # many ties
+    intensity = np.round(rng.uniform(0, 1, label.size), 2)
+    residual[rng.uniform(size=label.size) < 0.05] = np.nan
+    intensity[rng.uniform(size=label.size) < 0.05] = np.inf
+    clusters = Clusters(label, 310)
+    compiled = choose(clusters, rule, residual, intensity)
+    reference = choose(clusters, rule, residual, intensity, compiled=False)
+    assert (reference == -1).any() and (reference >= 0).sum() > 290
+    np.testing.assert_array_equal(compiled, reference)

@@ -88,10 +88,24 @@ def cluster_estimates(position: np.ndarray, lens_type: np.ndarray, xy_tolerance:
     return Clusters(label, int(n_clusters))
 
 
-def choose(clusters: Clusters, rule: BestEstimate, residual_px: np.ndarray, intensity: np.ndarray) -> np.ndarray:
-    """Index of the winning estimate of each cluster under RESIDUAL or INTENSITY (ties: first)."""
+def choose(clusters: Clusters, rule: BestEstimate, residual_px: np.ndarray, intensity: np.ndarray, *,
+           compiled: bool = True) -> np.ndarray:
+    """Index of the winning estimate of each cluster under RESIDUAL or INTENSITY (ties: first).
+
+    ``compiled=False``: a lexsort by cluster, score and index (the first of each cluster wins),
+    the reference the tests compare `best_of_clusters_kernel` with. A cluster without
+    estimates gets -1.
+    """
     score = residual_px if rule is BestEstimate.RESIDUAL else -intensity
     score = np.where(np.isfinite(score), score, np.inf)
+    if not compiled:
+        label = np.asarray(clusters.label, dtype=np.int64)
+        order = np.lexsort((np.arange(label.size), score, label))
+        first = np.ones(order.size, bool)
+        first[1:] = label[order][1:] != label[order][:-1]
+        best = np.full(clusters.n_clusters, -1, np.int64)
+        best[label[order[first]]] = order[first]
+        return best
     best = np.empty(clusters.n_clusters, np.int64)
     best_of_clusters_kernel(np.ascontiguousarray(clusters.label, dtype=np.int64), clusters.n_clusters, score, best)
     return best
