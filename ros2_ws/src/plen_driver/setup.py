@@ -14,6 +14,7 @@ console_scripts = [
     "monitor = plen_driver.monitor:main",
     "simulate = plen_driver.simulate:main",
     "sim_node = plen_driver.sim_node:main",
+    "foxglove_bridge = plen_driver.foxglove_bridge:main",
 ]
 
 setup(
@@ -23,7 +24,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml")),
+        ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml") + glob("config/*.json")),
         ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
     ],
     install_requires=["setuptools"],

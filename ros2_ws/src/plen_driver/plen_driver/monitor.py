@@ -76,6 +76,19 @@ def warnings(stages: dict[str, StageState], window: int = 5) -> list[str]:
     return lines
 
 
+def update_stages(stages: dict[str, StageState], statuses, now_s: float) -> list[tuple[StageState | None, StageState]]:
+    """Take one /diagnostics array's statuses into ``stages``; returns (previous or None, new) per status."""
+    changes = []
+    for status in statuses:
+        previous = stages.get(status.name)
+        state = StageState(status, now_s, previous.backlog_history if previous else [])
+        state.backlog_history.append(backlog(state.values))
+        del state.backlog_history[:-50]
+        stages[status.name] = state
+        changes.append((previous, state))
+    return changes
+
+
 class Monitor(Node):
     def __init__(self):
         super().__init__("plen_monitor")
@@ -83,13 +96,7 @@ class Monitor(Node):
         self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, diagnostics_qos())
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
-        now = time.monotonic()
-        for status in msg.status:
-            previous = self.stages.get(status.name)
-            state = StageState(status, now, previous.backlog_history if previous else [])
-            state.backlog_history.append(backlog(state.values))
-            del state.backlog_history[:-50]
-            self.stages[status.name] = state
+        update_stages(self.stages, msg.status, time.monotonic())
 
     def render(self) -> list[str]:
         now = time.monotonic()

@@ -1,0 +1,285 @@
+"""foxglove_bridge: a live view of the plen graph in Foxglove, over its WebSocket protocol, without ROS tools.
+
+On the pip-wheel install there is neither RViz2 nor the ROS foxglove_bridge; this node serves
+the graph's data with the Foxglove SDK's WebSocket server (``ws://host:port``, protocol
+``foxglove.websocket.v1``), in Foxglove's own schemas:
+
+=========================== ================================ =========================================
+Foxglove topic              schema                           from
+=========================== ================================ =========================================
+``/plen/particles``         foxglove.PointCloud              /plen/particles (all numeric fields, m)
+``/plen/tracks``            foxglove.SceneUpdate             /plen/tracks: a line strip per live track
+                                                             over its last ``trail_frames`` positions,
+                                                             coloured by speed (viridis)
+``/plen/preview``           foxglove.RawImage (mono8)        /plen/image_raw, block maximum over
+                                                             ``preview_downsample`` px
+``/plen/preview/particles`` foxglove.ImageAnnotations        the particles projected through
+                                                             ``calibration_file`` (circles)
+``/plen/diagnostics``       JSON                             /diagnostics: one line per node (monitor)
+``/plen/log``               foxglove.Log                     /diagnostics: a line per level change
+=========================== ================================ =========================================
+
+Frames and clouds are subscribed best-effort, keep-last 1 (tracks: keep-last 100, as every one
+extends the trails), so that a slow viewer never slows the instrument; the newest of each is sent
+at most ``max_rate_hz`` times a second, and only while a client subscribes to it
+(``superseded.*`` on /diagnostics counts what was not shown). The layout
+`config/foxglove_layout.json` arranges these topics in Foxglove.
+
+The SDK's server speaks the protocol under the name ``foxglove.sdk.v1`` (the messages of
+``foxglove.websocket.v1``): current Foxglove and Lichtblick connect; clients that offer only the
+old name are refused in the handshake.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import foxglove
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from foxglove.channels import (
+    ImageAnnotationsChannel,
+    LogChannel,
+    PointCloudChannel,
+    RawImageChannel,
+    SceneUpdateChannel,
+)
+from foxglove.messages import Log, LogLevel
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image, PointCloud2
+
+from plen_driver import live_view
+from plen_driver.monitor import LEVELS, StageState, format_line, update_stages, warnings
+from plen_locate.common.clouds import CloudFormatError, cloud_to_array
+from plen_locate.common.diagnostics import DIAGNOSTICS_TOPIC, StageDiagnostics
+from plen_locate.common.images import ImageFormatError, image_to_array
+from plen_locate.common.node_main import PlenNode, run_node
+from plen_locate.common.params import ParamSpec, declare_parameters, validator
+from plen_locate.common.qos import diagnostics_qos
+from plen_locate.common.stamps import stamp_to_ns
+from plen_msgs.msg import TrackArray
+
+IMAGE_TOPIC = "/plen/image_raw"
+PARTICLES_TOPIC = "/plen/particles"
+TRACKS_TOPIC = "/plen/tracks"
+#: the Foxglove topics the bridge serves (the layout file names them too)
+VIEW_TOPICS = {"particles": "/plen/particles", "tracks": "/plen/tracks", "preview": "/plen/preview",
+               "marks": "/plen/preview/particles", "diagnostics": "/plen/diagnostics", "log": "/plen/log"}
+DEFAULT_FRAME = "plen_camera_optical"
+TRACKS_QUEUE_DEPTH = 100
+_LOG_LEVELS = {0: LogLevel.Info, 1: LogLevel.Warning, 2: LogLevel.Error, 3: LogLevel.Warning}
+_DIAGNOSTICS_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "stamp_ns": {"type": "integer"},
+        "nodes": {"type": "array", "items": {"type": "object", "properties": {
+            "name": {"type": "string"}, "level": {"type": "string"}, "line": {"type": "string"},
+            "values": {"type": "object", "additionalProperties": {"type": "string"}}}}},
+        "warnings": {"type": "array", "items": {"type": "string"}},
+    },
+}
+
+PARAMS = (
+    ParamSpec("host", "127.0.0.1", "Address the WebSocket server binds to (0.0.0.0 serves other machines; the "
+              "protocol has no authentication).", read_only=True),
+    ParamSpec("port", 8765, "WebSocket port; 0 picks a free one (logged at start).", minimum=0, maximum=65535,
+              read_only=True),
+    ParamSpec("max_rate_hz", 5.0, "Most messages per second on each view topic (the newest wins).",
+              minimum=0.1, maximum=200.0, read_only=True),
+    ParamSpec("preview_downsample", 4, "Preview pixel = maximum of N x N frame pixels.", minimum=1, maximum=64),
+    ParamSpec("calibration_file", "", "Calibration YAML with a metric section: the preview marks the particles at "
+              "their projected image positions ('' = no marks).", read_only=True),
+    ParamSpec("trail_frames", 30, "Positions per track line.", minimum=2, maximum=10000, read_only=True),
+    ParamSpec("max_tracks_drawn", 2000, "Most tracks drawn (the longest trails); the rest are counted as "
+              "tracks_not_drawn.", minimum=1, maximum=1000000),
+    ParamSpec("speed_max_m_per_s", 0.0, "Speed at the top of the colour scale, m/s; 0 = the fastest track shown.",
+              minimum=0.0, maximum=1000.0),
+    ParamSpec("line_width_px", 2.0, "Width of the track lines on screen, px.", minimum=0.1, maximum=50.0),
+    ParamSpec("mark_diameter_px", 6.0, "Diameter of the particle circles in the preview, px.", minimum=0.5,
+              maximum=200.0),
+)
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    """The bridge's settings (see `PARAMS`)."""
+
+    host: str = "127.0.0.1"
+    port: int = 8765
+    max_rate_hz: float = 5.0
+    preview_downsample: int = 4
+    calibration_file: str = ""
+    trail_frames: int = 30
+    max_tracks_drawn: int = 2000
+    speed_max_m_per_s: float = 0.0
+    line_width_px: float = 2.0
+    mark_diameter_px: float = 6.0
+
+    @staticmethod
+    def from_parameters(values: dict) -> "BridgeConfig":
+        return BridgeConfig(**{f.name: values[f.name] for f in dataclasses.fields(BridgeConfig)})
+
+
+def view_qos(depth: int = 1) -> QoSProfile:
+    """Best effort, keep-last ``depth``: the viewer never holds back a publisher."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+def load_metric(path: str):
+    """The metric model of a calibration file, or None for ''; ValueError when the file has no metric section."""
+    if not path:
+        return None
+    from plen_locate.calibration import load_calibration
+
+    metric = load_calibration(path).metric
+    if metric is None:
+        raise ValueError(f"{path} has no metric section: the particles cannot be projected into the preview")
+    return metric
+
+
+class FoxgloveBridge(PlenNode):
+    """Subscribes the graph's topics and serves their views to Foxglove clients; see the module docstring."""
+
+    def __init__(self, qos: QoSProfile | None = None):
+        super().__init__("foxglove_bridge")
+        self._server = None
+        values = declare_parameters(self, PARAMS)
+        self.config = BridgeConfig.from_parameters(values)
+        self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
+        self.metric = load_metric(self.config.calibration_file)
+        self.diagnostics = StageDiagnostics(self)
+        self.superseded: Counter[str] = Counter()
+        self._pending: dict[str, object] = {"image": None, "cloud": None}
+        self.trails = live_view.TrackTrails(self.config.trail_frames)
+        self._tracks_header = None
+        self.stages: dict[str, StageState] = {}
+        self._stages_changed = False
+
+        self.foxglove_context = foxglove.Context()
+        ctx = self.foxglove_context
+        self.channels = {
+            "particles": PointCloudChannel(VIEW_TOPICS["particles"], context=ctx),
+            "tracks": SceneUpdateChannel(VIEW_TOPICS["tracks"], context=ctx),
+            "preview": RawImageChannel(VIEW_TOPICS["preview"], context=ctx),
+            "marks": ImageAnnotationsChannel(VIEW_TOPICS["marks"], context=ctx),
+            "diagnostics": foxglove.Channel(VIEW_TOPICS["diagnostics"], schema=_DIAGNOSTICS_SCHEMA, context=ctx),
+            "log": LogChannel(VIEW_TOPICS["log"], context=ctx),
+        }
+        qos = qos or view_qos()
+        self.create_subscription(Image, IMAGE_TOPIC, lambda msg: self._hold("image", msg), qos)
+        self.create_subscription(PointCloud2, PARTICLES_TOPIC, lambda msg: self._hold("cloud", msg), qos)
+        # every TrackArray extends the trails, so a burst is queued rather than replaced
+        self.create_subscription(TrackArray, TRACKS_TOPIC, self._on_tracks, view_qos(TRACKS_QUEUE_DEPTH))
+        self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, diagnostics_qos())
+        self._server = foxglove.start_server(name="plen", host=self.config.host, port=self.config.port,
+                                             context=ctx)
+        self.create_timer(1.0 / self.config.max_rate_hz, self._send)
+        marks = "marks the particles" if self.metric is not None else "no particle marks (no calibration_file)"
+        self.get_logger().info(f"ready: serving ws://{self.config.host}:{self._server.port} "
+                               f"(Foxglove: open connection, Foxglove WebSocket); preview {marks}")
+
+    def _apply(self, changed: dict) -> None:
+        self.config = dataclasses.replace(self.config, **changed)
+
+    # ---- input: keep the newest, count what is replaced unseen --------------------------------
+    def _hold(self, kind: str, msg) -> None:
+        self.diagnostics.frame_in()
+        if self._pending[kind] is not None:
+            self.superseded[kind] += 1
+        self._pending[kind] = msg
+
+    def _on_tracks(self, msg: TrackArray) -> None:
+        if not self.channels["tracks"].has_sinks():
+            return
+        n = len(msg.tracks)
+        ids = np.fromiter((t.id for t in msg.tracks), np.uint64, n)
+        xyz = np.array([(t.position.x, t.position.y, t.position.z) for t in msg.tracks], float).reshape(n, 3)
+        velocity = np.array([(t.velocity.x, t.velocity.y, t.velocity.z) for t in msg.tracks], float).reshape(n, 3)
+        self.trails.update(ids, xyz, np.linalg.norm(velocity, axis=1))
+        self._tracks_header = msg.header
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for previous, state in update_stages(self.stages, msg.status, time.monotonic()):
+            message = state.status.message
+            if previous is None or (previous.level, previous.status.message) != (state.level, message):
+                self.channels["log"].log(Log(timestamp=live_view.timestamp(stamp_to_ns(msg.header.stamp)),
+                                             level=_LOG_LEVELS.get(state.level, LogLevel.Unknown),
+                                             message=f"{LEVELS.get(state.level, '?')}: {message}",
+                                             name=state.status.name))
+        self._stages_changed = True
+
+    # ---- output, at most max_rate_hz ---------------------------------------------------------
+    def _send(self) -> None:
+        started = time.perf_counter()
+        image, cloud = self._pending["image"], self._pending["cloud"]
+        self._pending = {"image": None, "cloud": None}
+        sent = 0
+        if image is not None and self.channels["preview"].has_sinks():
+            sent += self._send_preview(image)
+        if cloud is not None and (self.channels["particles"].has_sinks() or self.channels["marks"].has_sinks()):
+            sent += self._send_cloud(cloud)
+        if self._tracks_header is not None:
+            lines, left_out = self.trails.lines(self.config.max_tracks_drawn)
+            header, self._tracks_header = self._tracks_header, None
+            self.channels["tracks"].log(live_view.track_scene(
+                lines, stamp_to_ns(header.stamp), header.frame_id or DEFAULT_FRAME, self.config.speed_max_m_per_s,
+                self.config.line_width_px))
+            self.diagnostics.set("tracks_not_drawn", left_out)
+        if self._stages_changed:
+            self._stages_changed = False
+            self.channels["diagnostics"].log(self.diagnostics_summary())
+        for kind, n in self.superseded.items():
+            self.diagnostics.set(f"superseded.{kind}", n)
+        if sent:
+            self.diagnostics.frame_out(time.perf_counter() - started)
+
+    def _send_preview(self, msg: Image) -> int:
+        try:
+            pixels = image_to_array(msg)
+        except ImageFormatError as error:
+            self.diagnostics.skip(f"image_{error.kind}", message=f"frame not shown: {error}")
+            return 0
+        preview = live_view.preview_pixels(pixels, self.config.preview_downsample)
+        self.channels["preview"].log(live_view.raw_image(preview, stamp_to_ns(msg.header.stamp),
+                                                         msg.header.frame_id or DEFAULT_FRAME))
+        return 1
+
+    def _send_cloud(self, msg: PointCloud2) -> int:
+        try:
+            points = live_view.finite_points(cloud_to_array(msg))
+        except CloudFormatError as error:
+            self.diagnostics.skip(f"cloud_{error.kind}", message=f"cloud not shown: {error}")
+            return 0
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        self.channels["particles"].log(live_view.point_cloud(points, stamp_ns, msg.header.frame_id or DEFAULT_FRAME))
+        if self.metric is not None and self.channels["marks"].has_sinks():
+            try:
+                x_px, y_px = live_view.project_particles(self.metric, points)
+            except ArithmeticError as error:
+                self.diagnostics.skip("marks_projection", message=f"particles not marked: {error}")
+                return 1
+            self.channels["marks"].log(live_view.particle_marks(x_px, y_px, self.config.preview_downsample,
+                                                                stamp_ns, self.config.mark_diameter_px))
+        return 1
+
+    def diagnostics_summary(self) -> dict:
+        """The JSON message of /plen/diagnostics: every node's status line (as `monitor` prints it) and warnings."""
+        now = time.monotonic()
+        nodes = [{"name": name, "level": LEVELS.get(state.level, "?"), "line": format_line(name, state, now),
+                  "values": state.values} for name, state in sorted(self.stages.items())]
+        return {"stamp_ns": time.time_ns(), "nodes": nodes, "warnings": warnings(self.stages)}
+
+    def close(self) -> None:
+        if self._server is not None:
+            self._server.stop()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the bridge until Ctrl-C (`ros2 run plen_driver foxglove_bridge`)."""
+    return run_node(FoxgloveBridge, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
