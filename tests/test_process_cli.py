@@ -1,6 +1,7 @@
 """process: locate + track + figures offline over a simulate recording, scored against its truth."""
 import subprocess
 
+import numpy as np
 import pytest
 
 from conftest import executable
@@ -22,7 +23,7 @@ def test_process_a_recording(small_recording, tmp_path):
                              "--fps", "30", "--quiet"], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     for name in ("particles.csv", "tracks.csv", "tracks_raw.png", "tracks_smoothed.png", "velocity_raw.png",
-                 "velocity_smoothed.png", "summary.txt"):
+                 "velocity_smoothed.png", "tracks_3d.gif", "summary.txt"):
         assert (out / name).is_file(), name
     summary = (out / "summary.txt").read_text()
     located = float(summary.split("located ")[2].split(" %")[0])
@@ -30,6 +31,15 @@ def test_process_a_recording(small_recording, tmp_path):
     assert "correct links" in summary
     header = (out / "tracks.csv").read_text().splitlines()[0]
     assert header.startswith("track_id,frame,x_mm,y_mm,z_mm,x_raw_mm")
+    # the 3D animation: one picture per frame of the tracks' span (12 frames < the 60-picture cap), all different
+    from PIL import Image, ImageSequence
+
+    from plen_track.plots import animation_frames
+    frames = np.loadtxt(out / "tracks.csv", delimiter=",", skiprows=1, usecols=1, dtype=int)
+    with Image.open(out / "tracks_3d.gif") as gif:
+        pictures = [np.asarray(p.convert("RGB")).astype(int) for p in ImageSequence.Iterator(gif)]
+    assert len(pictures) == len(animation_frames(frames.min(), frames.max(), 60)) == frames.max() - frames.min() + 1
+    assert all(np.abs(a - b).mean() > 0.5 for a, b in zip(pictures, pictures[1:]))
 
 
 def test_process_needs_a_calibration(tmp_path):

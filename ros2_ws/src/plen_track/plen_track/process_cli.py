@@ -4,7 +4,9 @@
     process RECORDING_DIR -o results/          (a `simulate` recording: its bag, calibration, white, truth)
 
 Writes ``particles.csv`` (the `locate` CSV), ``tracks.csv`` (the `track` CSV), the track views and
-velocity histograms as PNG, and ``summary.txt``; with ground truth the summary scores the run.
+velocity histograms as PNG, ``tracks_3d.gif`` (the smoothed tracks in 3D cycling through groups of
+frames, coloured by speed: at most ``--animation-frames`` pictures and the 500 longest tracks) and
+``summary.txt``; with ground truth the summary scores the run.
 Locating runs in ``--jobs`` processes, so archives are reprocessed as fast as the cores allow.
 """
 from __future__ import annotations
@@ -14,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+from plen_track.plots import animate_tracks_3d
 from plen_track.report import FrameParticles, analyse, summary_lines, write_figures
 from plen_track.tracks_io import TrackFileError, read_particles_csv, write_tracks_csv
 
@@ -38,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--topic", default="/plen/image_raw", help="image topic of a bag")
     parser.add_argument("--jobs", type=int, default=2, help="locator processes (default %(default)s)")
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate: stamps of image files, units of figures")
+    parser.add_argument("--animation-frames", type=int, default=60,
+                        help="most pictures in tracks_3d.gif, spread over the run (0: none; default %(default)s)")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
 
@@ -77,6 +82,11 @@ def main(argv: list[str] | None = None) -> int:
     results = analyse(particles, truth)
     write_tracks_csv(results.smoothed, args.output / "tracks.csv")
     figures = write_figures(results, args.output, args.fps, args.source.name)
+    if args.animation_frames > 0:
+        s = results.smoothed
+        figures.append(animate_tracks_3d(s.track_id, s.frame, s.xyz_mm, s.velocity_mm_per_frame,
+                                         args.output / "tracks_3d.gif", title=args.source.name, fps=args.fps,
+                                         max_frames=args.animation_frames))
     n_frames = results.n_frames
     lines = [f"process: {args.source}", f"located {n_frames} frames in {located_s:.1f} s with {args.jobs} "
              f"process(es): {n_frames / located_s:.2f} frames/s"] + summary_lines(results)
