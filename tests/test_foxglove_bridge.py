@@ -263,3 +263,13 @@ def test_preview_keeps_small_bright_spots(dtype):
     small = preview_pixels(frame, 4)
     assert small.shape == (12, 15) and small.dtype == np.uint8
     assert small[3, 5] == (200 if dtype == np.uint8 else 255) and np.count_nonzero(small) == 1
+
+
+@pytest.mark.parametrize("factor", [1, 3, 4, 7])
+def test_preview_is_the_block_maximum(factor):
+    from plen_driver.live_view import preview_pixels
+
+    frame = np.random.default_rng(factor).integers(0, 256, (45, 52)).astype(np.uint8)
+    h, w = 45 // factor, 52 // factor
+    reference = frame[: h * factor, : w * factor].reshape(h, factor, w, factor).max(axis=(1, 3))
+    np.testing.assert_array_equal(preview_pixels(frame, factor), reference)

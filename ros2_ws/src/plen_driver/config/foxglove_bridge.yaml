@@ -6,7 +6,7 @@ foxglove_bridge:
     max_rate_hz: 5.0
     preview_downsample: 4
     calibration_file: ''
-    trail_frames: 30
+    trail_frames: 20
     max_tracks_drawn: 2000
     speed_max_m_per_s: 0.0
     line_width_px: 2.0

@@ -91,7 +91,7 @@ PARAMS = (
     ParamSpec("preview_downsample", 4, "Preview pixel = maximum of N x N frame pixels.", minimum=1, maximum=64),
     ParamSpec("calibration_file", "", "Calibration YAML with a metric section: the preview marks the particles at "
               "their projected image positions ('' = no marks).", read_only=True),
-    ParamSpec("trail_frames", 30, "Positions per track line.", minimum=2, maximum=10000, read_only=True),
+    ParamSpec("trail_frames", 20, "Positions per track line.", minimum=2, maximum=10000, read_only=True),
     ParamSpec("max_tracks_drawn", 2000, "Most tracks drawn (the longest trails); the rest are counted as "
               "tracks_not_drawn.", minimum=1, maximum=1000000),
     ParamSpec("speed_max_m_per_s", 0.0, "Speed at the top of the colour scale, m/s; 0 = the fastest track shown.",
@@ -104,18 +104,18 @@ PARAMS = (
 
 @dataclass(frozen=True)
 class BridgeConfig:
-    """The bridge's settings (see `PARAMS`)."""
+    """The bridge's settings; `PARAMS` declares them (defaults, ranges, meaning)."""
 
-    host: str = "127.0.0.1"
-    port: int = 8765
-    max_rate_hz: float = 5.0
-    preview_downsample: int = 4
-    calibration_file: str = ""
-    trail_frames: int = 30
-    max_tracks_drawn: int = 2000
-    speed_max_m_per_s: float = 0.0
-    line_width_px: float = 2.0
-    mark_diameter_px: float = 6.0
+    host: str
+    port: int
+    max_rate_hz: float
+    preview_downsample: int
+    calibration_file: str
+    trail_frames: int
+    max_tracks_drawn: int
+    speed_max_m_per_s: float
+    line_width_px: float
+    mark_diameter_px: float
 
     @staticmethod
     def from_parameters(values: dict) -> "BridgeConfig":

@@ -88,11 +88,15 @@ def point_cloud(points: np.ndarray, stamp_ns: int, frame_id: str) -> PointCloud:
                       point_stride=int(packed_dtype.itemsize), fields=fields, data=packed.tobytes())
 
 
+_SPEED_LUT = np.asarray(colormaps[SPEED_COLORMAP](np.linspace(0.0, 1.0, 256)), dtype=float)
+
+
 def speed_colours(speed: np.ndarray, top: float) -> np.ndarray:
-    """RGBA in 0..1, shape (N, 4), for speeds on the scale 0..``top`` (same units); NaN is grey."""
-    speed = np.asarray(speed, dtype=float)
-    rgba = colormaps[SPEED_COLORMAP](np.clip(speed / top, 0.0, 1.0) if top > 0 else np.zeros_like(speed))
-    rgba = np.array(rgba, dtype=float).reshape(-1, 4)
+    """RGBA in 0..1, shape (N, 4), for speeds on the scale 0..``top`` (same units; 256 steps); NaN is grey."""
+    speed = np.asarray(speed, dtype=float).reshape(-1)
+    with np.errstate(invalid="ignore"):
+        fraction = np.clip(speed / top, 0.0, 1.0) if top > 0 else np.zeros_like(speed)
+    rgba = _SPEED_LUT[np.rint(np.nan_to_num(fraction) * 255).astype(np.intp)]
     rgba[~np.isfinite(speed)] = (0.5, 0.5, 0.5, 1.0)
     return rgba
 
@@ -147,13 +151,16 @@ def track_scene(lines: list[tuple[int, np.ndarray]], stamp_ns: int, frame_id: st
         speeds = np.concatenate([line[:, 3] for _, line in lines]) if lines else np.zeros(0)
         speeds = speeds[np.isfinite(speeds)]
         top = float(speeds.max()) if speeds.size else 1.0
-    primitives = []
+    # building the SDK's message objects dominates: one colour lookup for all vertices, plain floats
+    rgba = speed_colours(np.concatenate([line[:, 3] for _, line in lines]) if lines else np.zeros(0), top).tolist()
+    primitives, start = [], 0
+    pose = _identity_pose()
     for _, line in lines:
-        colours = [Color(r=r, g=g, b=b, a=a) for r, g, b, a in speed_colours(line[:, 3], top)]
-        primitives.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=_identity_pose(),
-                                        thickness=line_width_px, scale_invariant=True,
-                                        points=[Point3(x=x, y=y, z=z) for x, y, z in line[:, :3]],
-                                        colors=colours))
+        colours = [Color(r=r, g=g, b=b, a=a) for r, g, b, a in rgba[start:start + len(line)]]
+        start += len(line)
+        primitives.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=pose, thickness=line_width_px,
+                                        scale_invariant=True, colors=colours,
+                                        points=[Point3(x=x, y=y, z=z) for x, y, z in line[:, :3].tolist()]))
     entity = SceneEntity(timestamp=timestamp(stamp_ns), frame_id=frame_id, id=TRACKS_ENTITY_ID, lines=primitives)
     return SceneUpdate(entities=[entity])
 
@@ -167,8 +174,10 @@ def preview_pixels(pixels: np.ndarray, factor: int) -> np.ndarray:
     """
     factor = int(factor)
     height, width = pixels.shape[0] // factor, pixels.shape[1] // factor
-    blocks = np.asarray(pixels)[: height * factor, : width * factor].reshape(height, factor, width, factor)
-    small = blocks.max(axis=(1, 3))
+    cropped = np.asarray(pixels)[: height * factor, : width * factor]
+    # maxima of strided views, rows then columns: ~10x faster than a reduction over a 4-D block view
+    rows = np.maximum.reduce([cropped[i::factor] for i in range(factor)])
+    small = np.maximum.reduce([rows[:, j::factor] for j in range(factor)])
     if small.dtype == np.uint8:
         return np.ascontiguousarray(small)
     top = int(small.max()) if small.size else 0
