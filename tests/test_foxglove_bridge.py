@@ -162,6 +162,23 @@ def check_the_views(client, nodes, proc, rclpy_context, calibration) -> None:
         nodes.log_of(proc)
     time.sleep(0.5)   # let the bridge's readers match our writers too
 
+    # a frame of an encoding plen does not take: counted on the bridge's /diagnostics, the bridge goes on
+    bad = array_to_image(np.zeros((8, 8), np.uint8), STAMP_NS, FRAME)
+    bad.encoding = "rgb8"
+
+    def bad_frame_counted() -> bool:
+        summary = client.latest("/plen/diagnostics") or {"nodes": []}
+        return any(n["name"] == "/foxglove_bridge" and n["values"].get("skipped.image_encoding", "0") != "0"
+                   for n in summary["nodes"])
+
+    deadline = time.monotonic() + 20
+    while not bad_frame_counted() and time.monotonic() < deadline:
+        publishers["image"].publish(bad)
+        executor.spin_once(timeout_sec=0.05)
+        client.read(0.3)
+    assert bad_frame_counted(), client.received.get("/plen/diagnostics", [])[-1:]
+    assert "encoding 'rgb8' is not one of" in nodes.log_of(proc)
+
     # two tracks over three frames: track 7 at 0.01 m/s, track 9 at 0.04 m/s
     start = {7: np.array([0.0, 0.0, 0.3]), 9: np.array([0.01, 0.0, 0.31])}
     speed = {7: 0.01, 9: 0.04}
@@ -273,3 +290,13 @@ def test_preview_is_the_block_maximum(factor):
     h, w = 45 // factor, 52 // factor
     reference = frame[: h * factor, : w * factor].reshape(h, factor, w, factor).max(axis=(1, 3))
     np.testing.assert_array_equal(preview_pixels(frame, factor), reference)
+
+
+def test_sigterm_ends_the_bridge_cleanly(nodes):
+    import signal
+
+    proc = nodes.start("plen_driver", "foxglove_bridge", params={"port": 0})
+    bridge_port(nodes, proc)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(20) == 0
+    assert "Traceback" not in nodes.log_of(proc), nodes.log_of(proc)
