@@ -129,11 +129,11 @@ def check_the_views(client, nodes, proc, rclpy_context, calibration) -> None:
     from plen_msgs.msg import Track, TrackArray
 
     deadline = time.monotonic() + 15
-    while len(client.channels) < 6 and time.monotonic() < deadline:
+    while len(client.channels) < 7 and time.monotonic() < deadline:
         client.read(0.2)
     assert {c["topic"] for c in client.channels.values()} >= {
         "/plen/particles", "/plen/tracks", "/plen/preview", "/plen/preview/particles", "/plen/diagnostics",
-        "/plen/log"}, client.channels
+        "/plen/log", "/plen/tf"}, client.channels
     client.subscribe_all()
 
     # particles at known image positions (px) and virtual depths, through the calibration to metres
@@ -199,6 +199,7 @@ def check_the_views(client, nodes, proc, rclpy_context, calibration) -> None:
         scene = client.latest("/plen/tracks")
         diagnostics = client.latest("/plen/diagnostics")
         return (client.latest("/plen/particles") is not None and client.latest("/plen/preview") is not None
+                and client.latest("/plen/tf") is not None
                 and marks is not None and scene is not None and len(scene.entities[0].lines) == 2
                 and all(len(line.points) == 3 for line in scene.entities[0].lines)
                 and diagnostics is not None and any(n["name"] == "/etc_node" for n in diagnostics["nodes"]))
@@ -239,6 +240,13 @@ def check_the_views(client, nodes, proc, rclpy_context, calibration) -> None:
                                    [start[tid] + [0.001 * k, 0.0, 0.0] for k in range(3)], atol=1e-12)
     slow, fast = ([(c.r, c.g, c.b) for c in line.colors] for line in lines)
     assert len(slow) == 3 and slow[0] != fast[0] and fast[0] == fast[-1]   # by speed; top = the fastest
+
+    tf = client.latest("/plen/tf")
+    assert (tf.parent_frame_id, tf.child_frame_id) == ("plen_camera", FRAME)
+    q = np.array([tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w])
+    rotate = lambda v: v + 2 * q[3] * np.cross(q[:3], v) + 2 * np.cross(q[:3], np.cross(q[:3], v))  # noqa: E731
+    np.testing.assert_allclose([rotate(np.eye(3)[k]) for k in range(3)],   # optical x, y, z in the body frame
+                               [[0, -1, 0], [0, 0, -1], [1, 0, 0]], atol=1e-12)   # right, down, forward
 
     summary = client.latest("/plen/diagnostics")
     etc = next(n for n in summary["nodes"] if n["name"] == "/etc_node")
@@ -297,6 +305,7 @@ def test_sigterm_ends_the_bridge_cleanly(nodes):
 
     proc = nodes.start("plen_driver", "foxglove_bridge", params={"port": 0})
     bridge_port(nodes, proc)
+    time.sleep(1.0)  # running, not starting: a signal before the spin loop is run_node's case (#18.1)
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(20) == 0
+    assert proc.wait(20) == 0, nodes.log_of(proc)
     assert "Traceback" not in nodes.log_of(proc), nodes.log_of(proc)

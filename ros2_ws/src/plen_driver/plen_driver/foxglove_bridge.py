@@ -17,6 +17,8 @@ Foxglove topic              schema                           from
                                                              ``calibration_file`` (circles)
 ``/plen/diagnostics``       JSON                             /diagnostics: one line per node (monitor)
 ``/plen/log``               foxglove.Log                     /diagnostics: a line per level change
+``/plen/tf``                foxglove.FrameTransform          plen_camera (x forward, z up) -> the
+                                                             optical frame, once a second
 =========================== ================================ =========================================
 
 Frames and clouds are subscribed best-effort, keep-last 1 (tracks: keep-last 100, as every one
@@ -40,6 +42,7 @@ import foxglove
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from foxglove.channels import (
+    FrameTransformChannel,
     ImageAnnotationsChannel,
     LogChannel,
     PointCloudChannel,
@@ -66,7 +69,8 @@ PARTICLES_TOPIC = "/plen/particles"
 TRACKS_TOPIC = "/plen/tracks"
 #: the Foxglove topics the bridge serves (the layout file names them too)
 VIEW_TOPICS = {"particles": "/plen/particles", "tracks": "/plen/tracks", "preview": "/plen/preview",
-               "marks": "/plen/preview/particles", "diagnostics": "/plen/diagnostics", "log": "/plen/log"}
+               "marks": "/plen/preview/particles", "diagnostics": "/plen/diagnostics", "log": "/plen/log",
+               "tf": "/plen/tf"}
 DEFAULT_FRAME = "plen_camera_optical"
 TRACKS_QUEUE_DEPTH = 100
 _LOG_LEVELS = {0: LogLevel.Info, 1: LogLevel.Warning, 2: LogLevel.Error, 3: LogLevel.Warning}
@@ -166,7 +170,9 @@ class FoxgloveBridge(PlenNode):
             "marks": ImageAnnotationsChannel(VIEW_TOPICS["marks"], context=ctx),
             "diagnostics": foxglove.Channel(VIEW_TOPICS["diagnostics"], schema=_DIAGNOSTICS_SCHEMA, context=ctx),
             "log": LogChannel(VIEW_TOPICS["log"], context=ctx),
+            "tf": FrameTransformChannel(VIEW_TOPICS["tf"], context=ctx),
         }
+        self._frames_seen = {DEFAULT_FRAME}
         qos = qos or view_qos()
         self.create_subscription(Image, IMAGE_TOPIC, lambda msg: self._hold("image", msg), qos)
         self.create_subscription(PointCloud2, PARTICLES_TOPIC, lambda msg: self._hold("cloud", msg), qos)
@@ -176,9 +182,11 @@ class FoxgloveBridge(PlenNode):
         self._server = foxglove.start_server(name="plen", host=self.config.host, port=self.config.port,
                                              context=ctx)
         self.create_timer(1.0 / self.config.max_rate_hz, self._send)
+        self.create_timer(1.0, self._send_transforms)
         marks = "marks the particles" if self.metric is not None else "no particle marks (no calibration_file)"
-        self.get_logger().info(f"ready: serving ws://{self.config.host}:{self._server.port} "
-                               f"(Foxglove: open connection, Foxglove WebSocket); preview {marks}")
+        self.get_logger().info(f"serving ws://{self.config.host}:{self._server.port} "
+                               f"(Foxglove: open connection, Foxglove WebSocket, or {self._server.app_url()}); "
+                               f"preview {marks}")
 
     def _apply(self, changed: dict) -> None:
         self.config = dataclasses.replace(self.config, **changed)
@@ -224,7 +232,7 @@ class FoxgloveBridge(PlenNode):
             lines, left_out = self.trails.lines(self.config.max_tracks_drawn)
             header, self._tracks_header = self._tracks_header, None
             self.channels["tracks"].log(live_view.track_scene(
-                lines, stamp_to_ns(header.stamp), header.frame_id or DEFAULT_FRAME, self.config.speed_max_m_per_s,
+                lines, stamp_to_ns(header.stamp), self._frame_of(header), self.config.speed_max_m_per_s,
                 self.config.line_width_px))
             self.diagnostics.set("tracks_not_drawn", left_out)
         if self._stages_changed:
@@ -235,6 +243,16 @@ class FoxgloveBridge(PlenNode):
         if sent:
             self.diagnostics.frame_out(time.perf_counter() - started)
 
+    def _send_transforms(self) -> None:
+        now_ns = time.time_ns()
+        for frame in sorted(self._frames_seen - {live_view.BODY_FRAME}):
+            self.channels["tf"].log(live_view.optical_frame_transform(frame, now_ns))
+
+    def _frame_of(self, header) -> str:
+        frame = header.frame_id or DEFAULT_FRAME
+        self._frames_seen.add(frame)
+        return frame
+
     def _send_preview(self, msg: Image) -> int:
         try:
             pixels = image_to_array(msg)
@@ -243,7 +261,7 @@ class FoxgloveBridge(PlenNode):
             return 0
         preview = live_view.preview_pixels(pixels, self.config.preview_downsample)
         self.channels["preview"].log(live_view.raw_image(preview, stamp_to_ns(msg.header.stamp),
-                                                         msg.header.frame_id or DEFAULT_FRAME))
+                                                         self._frame_of(msg.header)))
         return 1
 
     def _send_cloud(self, msg: PointCloud2) -> int:
@@ -253,7 +271,7 @@ class FoxgloveBridge(PlenNode):
             self.diagnostics.skip(f"cloud_{error.kind}", message=f"cloud not shown: {error}")
             return 0
         stamp_ns = stamp_to_ns(msg.header.stamp)
-        self.channels["particles"].log(live_view.point_cloud(points, stamp_ns, msg.header.frame_id or DEFAULT_FRAME))
+        self.channels["particles"].log(live_view.point_cloud(points, stamp_ns, self._frame_of(msg.header)))
         if self.metric is not None and self.channels["marks"].has_sinks():
             try:
                 x_px, y_px = live_view.project_particles(self.metric, points)

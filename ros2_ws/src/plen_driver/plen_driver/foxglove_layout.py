@@ -11,13 +11,14 @@ import json
 
 import foxglove.layouts as fl
 
-from plen_driver.foxglove_bridge import DEFAULT_FRAME, VIEW_TOPICS
+from plen_driver.foxglove_bridge import VIEW_TOPICS
+from plen_driver.live_view import BODY_FRAME
 
 
 def layout() -> fl.Layout:
     """The layout: a 3D panel, the preview image, the diagnostics lines and the log."""
     three_d = fl.ThreeDeePanel(title="particles and tracks", config=fl.ThreeDeeConfig(
-        follow_tf=DEFAULT_FRAME,
+        follow_tf=BODY_FRAME,
         topics={VIEW_TOPICS["particles"]: fl.BaseRendererPointCloudTopicSettings(
                     visible=True, point_size=4.0, color_mode="colormap", color_field="z", color_map="turbo"),
                 VIEW_TOPICS["tracks"]: fl.BaseRendererSceneUpdateTopicSettings(visible=True)}))

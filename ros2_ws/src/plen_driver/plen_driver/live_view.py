@@ -8,6 +8,8 @@
   so that particle images of a few pixels stay visible) as 8-bit grey, and circles at the
   particles' image positions as ``foxglove.ImageAnnotations`` in the preview's pixels.
 - `project_particles`: object points (m) to image positions (px) through a metric calibration.
+- `optical_frame_transform`: the camera body frame (x forward, y left, z up) above the optical
+  frame, so that Foxglove's 3D view (z up) shows depth as depth.
 
 Image positions: plen's x_px, y_px have their origin at the first pixel's centre; Foxglove's image
 coordinates at that pixel's top-left corner, hence the half-pixel shift in `particle_marks`.
@@ -20,6 +22,7 @@ import numpy as np
 from foxglove.messages import (
     CircleAnnotation,
     Color,
+    FrameTransform,
     ImageAnnotations,
     LinePrimitive,
     LinePrimitiveLineType,
@@ -40,6 +43,10 @@ from matplotlib import colormaps
 
 #: the colour map of speeds, the same as the offline track figures (plen_track.plots)
 SPEED_COLORMAP = "viridis"
+#: the camera's body frame (REP 103: x forward, y left, z up), parent of the optical frame
+BODY_FRAME = "plen_camera"
+#: the rotation from the body frame to the optical frame (z forward, x right, y down), x y z w
+OPTICAL_IN_BODY = (-0.5, 0.5, -0.5, 0.5)
 #: the one entity of the track scene (re-sent entities with the same id replace the old one)
 TRACKS_ENTITY_ID = "plen_tracks"
 NS_PER_S = 1_000_000_000
@@ -212,3 +219,10 @@ def particle_marks(x_px: np.ndarray, y_px: np.ndarray, factor: int, stamp_ns: in
                for x, y in zip(np.asarray(x_px, float).tolist(), np.asarray(y_px, float).tolist())
                if np.isfinite(x) and np.isfinite(y)]
     return ImageAnnotations(circles=circles)
+
+
+def optical_frame_transform(optical_frame: str, stamp_ns: int) -> FrameTransform:
+    """The optical frame's pose in the camera body frame `BODY_FRAME`: same origin, axes turned (REP 103)."""
+    x, y, z, w = OPTICAL_IN_BODY
+    return FrameTransform(timestamp=timestamp(stamp_ns), parent_frame_id=BODY_FRAME, child_frame_id=optical_frame,
+                          translation=Vector3(x=0.0, y=0.0, z=0.0), rotation=Quaternion(x=x, y=y, z=z, w=w))
