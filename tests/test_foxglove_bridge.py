@@ -241,6 +241,33 @@ def check_the_views(client, nodes, proc, rclpy_context, calibration) -> None:
     slow, fast = ([(c.r, c.g, c.b) for c in line.colors] for line in lines)
     assert len(slow) == 3 and slow[0] != fast[0] and fast[0] == fast[-1]   # by speed; top = the fastest
 
+    # a preview waits for its own frame's cloud: frames S1, S2, then only S1's cloud -> S1's preview, never S2's
+    s1, s2 = STAMP_NS + 1_000_000_000, STAMP_NS + 1_010_000_000
+    first, second = np.zeros((256, 320), np.uint16), np.zeros((256, 320), np.uint16)
+    first[100, 100], second[200, 300] = 50, 50
+    cloud_s1 = array_to_cloud(points, s1, FRAME)
+
+    def stamps(topic: str) -> list[int]:
+        out = []
+        for m in client.received.get(topic, []):
+            t = m.timestamp if topic == "/plen/preview" else (m.circles[0].timestamp if m.circles else None)
+            out += [t.seconds * 10**9 + t.nanos] if t is not None else []
+        return out
+
+    deadline = time.monotonic() + 20
+    while s1 not in stamps("/plen/preview/particles") and time.monotonic() < deadline:
+        for frame_pixels, stamp in ((first, s1), (second, s2)):
+            publishers["image"].publish(array_to_image(frame_pixels, stamp, FRAME))
+            executor.spin_once(timeout_sec=0.05)
+            client.read(0.1)
+        publishers["cloud"].publish(cloud_s1)
+        executor.spin_once(timeout_sec=0.05)
+        client.read(0.3)
+    assert s1 in stamps("/plen/preview") and s1 in stamps("/plen/preview/particles"), stamps("/plen/preview")
+    assert s2 not in stamps("/plen/preview")
+    marked = next(m for m in client.received["/plen/preview"] if m.timestamp.seconds * 10**9 + m.timestamp.nanos == s1)
+    assert np.frombuffer(marked.data, np.uint8).reshape(64, 80)[100 // FACTOR, 100 // FACTOR] == 255
+
     tf = client.latest("/plen/tf")
     assert (tf.parent_frame_id, tf.child_frame_id) == ("plen_camera", FRAME)
     q = np.array([tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w])

@@ -22,9 +22,12 @@ Foxglove topic              schema                           from
 =========================== ================================ =========================================
 
 Frames and clouds are subscribed best-effort, keep-last 1 (tracks: keep-last 100, as every one
-extends the trails), so that a slow viewer never slows the instrument; the newest of each is sent
-at most ``max_rate_hz`` times a second, and only while a client subscribes to it
-(``superseded.*`` on /diagnostics counts what was not shown). The layout
+extends the trails), so that a slow viewer never slows the instrument; at most ``max_rate_hz``
+times a second the newest cloud and track lines are sent, and a frame is made a preview, only
+while a client subscribes (``superseded.*`` on /diagnostics counts what was not shown). A
+preview waits for the cloud of its own frame (the locator's latency) and goes out with its
+marks, so that marks and image always show the same frame; without a calibration, or while no
+cloud arrives (no locator), previews go out at once. The layout
 `config/foxglove_layout.json` arranges these topics in Foxglove.
 
 The SDK's server speaks the protocol under the name ``foxglove.sdk.v1`` (the messages of
@@ -35,7 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import dataclass
 
 import foxglove
@@ -73,6 +76,10 @@ VIEW_TOPICS = {"particles": "/plen/particles", "tracks": "/plen/tracks", "previe
                "tf": "/plen/tf"}
 DEFAULT_FRAME = "plen_camera_optical"
 TRACKS_QUEUE_DEPTH = 100
+#: previews held for the cloud of their frame (at max_rate_hz, 5 Hz: 3 s of locator latency)
+PREVIEWS_WAITING = 16
+#: without a cloud for this long (no locator running), previews are sent unmarked at once, s
+CLOUDLESS_AFTER_S = 2.0
 _LOG_LEVELS = {0: LogLevel.Info, 1: LogLevel.Warning, 2: LogLevel.Error, 3: LogLevel.Warning}
 _DIAGNOSTICS_SCHEMA = {
     "type": "object",
@@ -155,7 +162,11 @@ class FoxgloveBridge(PlenNode):
         self.metric = load_metric(self.config.calibration_file)
         self.diagnostics = StageDiagnostics(self)
         self.superseded: Counter[str] = Counter()
-        self._pending: dict[str, object] = {"image": None, "cloud": None}
+        self._cloud = None                       # the newest cloud, not yet sent
+        self._previews: OrderedDict = OrderedDict()  # stamp_ns -> preview waiting for its frame's cloud
+        self._paired = None                      # (preview, cloud) of one frame, to send together
+        self._next_preview_s = 0.0
+        self._last_cloud_s = -float("inf")
         self.trails = live_view.TrackTrails(self.config.trail_frames)
         self._tracks_header = None
         self.stages: dict[str, StageState] = {}
@@ -174,8 +185,8 @@ class FoxgloveBridge(PlenNode):
         }
         self._frames_seen = {DEFAULT_FRAME}
         qos = qos or view_qos()
-        self.create_subscription(Image, IMAGE_TOPIC, lambda msg: self._hold("image", msg), qos)
-        self.create_subscription(PointCloud2, PARTICLES_TOPIC, lambda msg: self._hold("cloud", msg), qos)
+        self.create_subscription(Image, IMAGE_TOPIC, self._on_image, qos)
+        self.create_subscription(PointCloud2, PARTICLES_TOPIC, self._on_cloud, qos)
         # every TrackArray extends the trails, so a burst is queued rather than replaced
         self.create_subscription(TrackArray, TRACKS_TOPIC, self._on_tracks, view_qos(TRACKS_QUEUE_DEPTH))
         self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, diagnostics_qos())
@@ -192,11 +203,34 @@ class FoxgloveBridge(PlenNode):
         self.config = dataclasses.replace(self.config, **changed)
 
     # ---- input: keep the newest, count what is replaced unseen --------------------------------
-    def _hold(self, kind: str, msg) -> None:
+    def _on_image(self, msg: Image) -> None:
+        """Make a preview at most max_rate_hz; with marks to draw, it waits for its frame's cloud."""
         self.diagnostics.frame_in()
-        if self._pending[kind] is not None:
-            self.superseded[kind] += 1
-        self._pending[kind] = msg
+        now = time.monotonic()
+        if now < self._next_preview_s or not self.channels["preview"].has_sinks():
+            self.superseded["image"] += 1
+            return
+        self._next_preview_s = now + 1.0 / self.config.max_rate_hz
+        preview = self._preview(msg)
+        if preview is None:
+            return
+        if self.metric is None or now - self._last_cloud_s > CLOUDLESS_AFTER_S:
+            self.channels["preview"].log(preview)   # no locator running, or nothing to mark
+            return
+        self._previews[stamp_to_ns(msg.header.stamp)] = preview
+        while len(self._previews) > PREVIEWS_WAITING:
+            self._previews.popitem(last=False)
+            self.superseded["preview_unpaired"] += 1
+
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        self.diagnostics.frame_in()
+        self._last_cloud_s = time.monotonic()
+        preview = self._previews.pop(stamp_to_ns(msg.header.stamp), None)
+        if preview is not None:
+            self._paired = (preview, msg)
+        if self._cloud is not None:
+            self.superseded["cloud"] += 1
+        self._cloud = msg
 
     def _on_tracks(self, msg: TrackArray) -> None:
         if not self.channels["tracks"].has_sinks():
@@ -221,13 +255,13 @@ class FoxgloveBridge(PlenNode):
     # ---- output, at most max_rate_hz ---------------------------------------------------------
     def _send(self) -> None:
         started = time.perf_counter()
-        image, cloud = self._pending["image"], self._pending["cloud"]
-        self._pending = {"image": None, "cloud": None}
+        cloud, self._cloud = self._cloud, None
+        paired, self._paired = self._paired, None
         sent = 0
-        if image is not None and self.channels["preview"].has_sinks():
-            sent += self._send_preview(image)
-        if cloud is not None and (self.channels["particles"].has_sinks() or self.channels["marks"].has_sinks()):
+        if cloud is not None and self.channels["particles"].has_sinks():
             sent += self._send_cloud(cloud)
+        if paired is not None:
+            sent += self._send_marked_preview(*paired)
         if self._tracks_header is not None:
             lines, left_out = self.trails.lines(self.config.max_tracks_drawn)
             header, self._tracks_header = self._tracks_header, None
@@ -253,33 +287,45 @@ class FoxgloveBridge(PlenNode):
         self._frames_seen.add(frame)
         return frame
 
-    def _send_preview(self, msg: Image) -> int:
+    def _preview(self, msg: Image):
+        """The frame's preview as a foxglove.RawImage, or None (counted) for a frame plen cannot read."""
         try:
             pixels = image_to_array(msg)
         except ImageFormatError as error:
             self.diagnostics.skip(f"image_{error.kind}", message=f"frame not shown: {error}")
-            return 0
+            return None
         preview = live_view.preview_pixels(pixels, self.config.preview_downsample)
-        self.channels["preview"].log(live_view.raw_image(preview, stamp_to_ns(msg.header.stamp),
-                                                         self._frame_of(msg.header)))
-        return 1
+        return live_view.raw_image(preview, stamp_to_ns(msg.header.stamp), self._frame_of(msg.header))
 
-    def _send_cloud(self, msg: PointCloud2) -> int:
+    def _points(self, msg: PointCloud2) -> np.ndarray | None:
         try:
-            points = live_view.finite_points(cloud_to_array(msg))
+            return live_view.finite_points(cloud_to_array(msg))
         except CloudFormatError as error:
             self.diagnostics.skip(f"cloud_{error.kind}", message=f"cloud not shown: {error}")
+            return None
+
+    def _send_cloud(self, msg: PointCloud2) -> int:
+        points = self._points(msg)
+        if points is None:
             return 0
-        stamp_ns = stamp_to_ns(msg.header.stamp)
-        self.channels["particles"].log(live_view.point_cloud(points, stamp_ns, self._frame_of(msg.header)))
-        if self.metric is not None and self.channels["marks"].has_sinks():
-            try:
-                x_px, y_px = live_view.project_particles(self.metric, points)
-            except ArithmeticError as error:
-                self.diagnostics.skip("marks_projection", message=f"particles not marked: {error}")
-                return 1
-            self.channels["marks"].log(live_view.particle_marks(x_px, y_px, self.config.preview_downsample,
-                                                                stamp_ns, self.config.mark_diameter_px))
+        self.channels["particles"].log(live_view.point_cloud(points, stamp_to_ns(msg.header.stamp),
+                                                             self._frame_of(msg.header)))
+        return 1
+
+    def _send_marked_preview(self, preview, cloud: PointCloud2) -> int:
+        """A preview and the marks of its own frame's particles, one after the other."""
+        self.channels["preview"].log(preview)
+        points = self._points(cloud)
+        if points is None:
+            return 1
+        try:
+            x_px, y_px = live_view.project_particles(self.metric, points)
+        except ArithmeticError as error:
+            self.diagnostics.skip("marks_projection", message=f"particles not marked: {error}")
+            return 1
+        self.channels["marks"].log(live_view.particle_marks(x_px, y_px, self.config.preview_downsample,
+                                                            stamp_to_ns(cloud.header.stamp),
+                                                            self.config.mark_diameter_px))
         return 1
 
     def diagnostics_summary(self) -> dict:
