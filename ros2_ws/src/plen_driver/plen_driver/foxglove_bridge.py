@@ -78,7 +78,7 @@ DEFAULT_FRAME = "plen_camera_optical"
 TRACKS_QUEUE_DEPTH = 100
 #: previews held for the cloud of their frame (at max_rate_hz, 5 Hz: 3 s of locator latency)
 PREVIEWS_WAITING = 16
-#: without a cloud for this long (no locator running), previews are sent unmarked at once, s
+#: without a cloud for this long, and for three frame intervals (no locator running), previews go out unmarked, s
 CLOUDLESS_AFTER_S = 2.0
 _LOG_LEVELS = {0: LogLevel.Info, 1: LogLevel.Warning, 2: LogLevel.Error, 3: LogLevel.Warning}
 _DIAGNOSTICS_SCHEMA = {
@@ -165,8 +165,11 @@ class FoxgloveBridge(PlenNode):
         self._cloud = None                       # the newest cloud, not yet sent
         self._previews: OrderedDict = OrderedDict()  # stamp_ns -> preview waiting for its frame's cloud
         self._paired = None                      # (preview, cloud) of one frame, to send together
+        self._recent_clouds: OrderedDict = OrderedDict()  # stamp_ns -> cloud, for a frame that comes after it
         self._next_preview_s = 0.0
         self._last_cloud_s = -float("inf")
+        self._last_image_s = -float("inf")
+        self._image_interval_s = 0.0
         self.trails = live_view.TrackTrails(self.config.trail_frames)
         self._tracks_header = None
         self.stages: dict[str, StageState] = {}
@@ -207,6 +210,7 @@ class FoxgloveBridge(PlenNode):
         """Make a preview at most max_rate_hz; with marks to draw, it waits for its frame's cloud."""
         self.diagnostics.frame_in()
         now = time.monotonic()
+        self._image_interval_s, self._last_image_s = now - self._last_image_s, now
         if now < self._next_preview_s or not self.channels["preview"].has_sinks():
             self.superseded["image"] += 1
             return
@@ -214,10 +218,15 @@ class FoxgloveBridge(PlenNode):
         preview = self._preview(msg)
         if preview is None:
             return
-        if self.metric is None or now - self._last_cloud_s > CLOUDLESS_AFTER_S:
-            self.channels["preview"].log(preview)   # no locator running, or nothing to mark
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        if stamp_ns in self._recent_clouds:                 # the cloud came first
+            self._paired = (preview, self._recent_clouds[stamp_ns])
             return
-        self._previews[stamp_to_ns(msg.header.stamp)] = preview
+        # no locator running (no cloud for three frame intervals, at least 2 s), or nothing to mark
+        if self.metric is None or now - self._last_cloud_s > max(CLOUDLESS_AFTER_S, 3.0 * self._image_interval_s):
+            self.channels["preview"].log(preview)
+            return
+        self._previews[stamp_ns] = preview
         while len(self._previews) > PREVIEWS_WAITING:
             self._previews.popitem(last=False)
             self.superseded["preview_unpaired"] += 1
@@ -225,9 +234,13 @@ class FoxgloveBridge(PlenNode):
     def _on_cloud(self, msg: PointCloud2) -> None:
         self.diagnostics.frame_in()
         self._last_cloud_s = time.monotonic()
-        preview = self._previews.pop(stamp_to_ns(msg.header.stamp), None)
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        preview = self._previews.pop(stamp_ns, None)
         if preview is not None:
             self._paired = (preview, msg)
+        self._recent_clouds[stamp_ns] = msg
+        while len(self._recent_clouds) > PREVIEWS_WAITING:
+            self._recent_clouds.popitem(last=False)
         if self._cloud is not None:
             self.superseded["cloud"] += 1
         self._cloud = msg
