@@ -57,6 +57,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, PointCloud2
 
 from plen_driver import live_view
+from plen_driver.live_view import DEFAULT_FRAME, VIEW_TOPICS
 from plen_driver.monitor import LEVELS, StageState, format_line, update_stages, warnings
 from plen_locate.common.clouds import CloudFormatError, cloud_to_array
 from plen_locate.common.diagnostics import DIAGNOSTICS_TOPIC, StageDiagnostics
@@ -70,11 +71,6 @@ from plen_msgs.msg import TrackArray
 IMAGE_TOPIC = "/plen/image_raw"
 PARTICLES_TOPIC = "/plen/particles"
 TRACKS_TOPIC = "/plen/tracks"
-#: the Foxglove topics the bridge serves (the layout file names them too)
-VIEW_TOPICS = {"particles": "/plen/particles", "tracks": "/plen/tracks", "preview": "/plen/preview",
-               "marks": "/plen/preview/particles", "diagnostics": "/plen/diagnostics", "log": "/plen/log",
-               "tf": "/plen/tf"}
-DEFAULT_FRAME = "plen_camera_optical"
 TRACKS_QUEUE_DEPTH = 100
 #: previews held for the cloud of their frame (at max_rate_hz, 5 Hz: 3 s of locator latency)
 PREVIEWS_WAITING = 16

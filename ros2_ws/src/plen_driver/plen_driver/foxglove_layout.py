@@ -11,8 +11,7 @@ import json
 
 import foxglove.layouts as fl
 
-from plen_driver.foxglove_bridge import VIEW_TOPICS
-from plen_driver.live_view import BODY_FRAME
+from plen_driver.live_view import BODY_FRAME, VIEW_TOPICS
 
 
 def layout() -> fl.Layout:

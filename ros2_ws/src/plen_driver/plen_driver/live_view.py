@@ -41,6 +41,12 @@ from foxglove.messages import (
 )
 from matplotlib import colormaps
 
+#: the Foxglove topics the bridge serves, by kind (the layout file names them too)
+VIEW_TOPICS = {"particles": "/plen/particles", "tracks": "/plen/tracks", "preview": "/plen/preview",
+               "marks": "/plen/preview/particles", "diagnostics": "/plen/diagnostics", "log": "/plen/log",
+               "tf": "/plen/tf"}
+#: the frame of plen's messages (REP 103 camera optical frame) where a message names none
+DEFAULT_FRAME = "plen_camera_optical"
 #: the colour map of speeds, the same as the offline track figures (plen_track.plots)
 SPEED_COLORMAP = "viridis"
 #: the camera's body frame (REP 103: x forward, y left, z up), parent of the optical frame
