@@ -206,7 +206,9 @@ class FoxgloveBridge(PlenNode):
         """Make a preview at most max_rate_hz; with marks to draw, it waits for its frame's cloud."""
         self.diagnostics.frame_in()
         now = time.monotonic()
-        self._image_interval_s, self._last_image_s = now - self._last_image_s, now
+        if self._last_image_s > -float("inf"):
+            self._image_interval_s = now - self._last_image_s
+        self._last_image_s = now
         if now < self._next_preview_s or not self.channels["preview"].has_sinks():
             self.superseded["image"] += 1
             return
@@ -324,7 +326,7 @@ class FoxgloveBridge(PlenNode):
     def _send_marked_preview(self, preview, cloud: PointCloud2) -> int:
         """A preview and the marks of its own frame's particles, one after the other."""
         self.channels["preview"].log(preview)
-        points = self._points(cloud)
+        points = self._points(cloud) if self.channels["marks"].has_sinks() else None
         if points is None:
             return 1
         try:
