@@ -24,6 +24,7 @@ NODES = [
     ("plen_driver", "record", ""),
     ("plen_driver", "camera_node", ""),
     ("plen_driver", "sim_node", ""),
+    ("plen_driver", "foxglove_bridge", ""),
     ("plen_locate", "etc_node", ""),
     ("plen_locate", "refocus_node", "Radii in total-focus pixels, thresholds as fractions of full scale, times in s."),
     ("plen_track", "tracker_node", "Tracker values from the thesis, Appendix C.2. Radii in mm, z_weight dimensionless "

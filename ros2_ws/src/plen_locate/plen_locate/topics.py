@@ -34,6 +34,12 @@ REFOCUS_PREFIX = f"{PREFIX}/refocus"
 #: Suffixes of a refocused set: total-focus image, then the far, mid and near lens types' depth maps.
 REFOCUS_SUFFIXES = ("focus", "depth_far", "depth_mid", "depth_near")
 
+#: The channels the Foxglove bridge (plen_driver foxglove_bridge) serves to Foxglove clients, by kind; they are
+#: WebSocket channels of the bridge, not ROS topics, and its layout file names them too.
+FOXGLOVE_CHANNELS = {"particles": f"{PREFIX}/particles", "tracks": f"{PREFIX}/tracks", "preview": f"{PREFIX}/preview",
+                     "marks": f"{PREFIX}/preview/particles", "diagnostics": f"{PREFIX}/diagnostics",
+                     "log": f"{PREFIX}/log", "tf": f"{PREFIX}/tf"}
+
 #: Node status, diagnostic_msgs/DiagnosticArray, once a second from every node (the ROS convention's name).
 DIAGNOSTICS = "/diagnostics"
 
