@@ -25,6 +25,7 @@ ROSDEP_KEYS = {
     "cv2": "python3-opencv",
     "yaml": "python3-yaml",
     "matplotlib": "python3-matplotlib",
+    "mpl_toolkits": "python3-matplotlib",  # matplotlib's own 3D axes
     "numba": "python3-numba",
     "tqdm": "python3-tqdm",
 }
@@ -37,7 +38,8 @@ MESSAGE_PACKAGES = {"std_msgs", "geometry_msgs", "builtin_interfaces"}
 #: dependencies used without an import: package -> {key: why}
 USED_WITHOUT_IMPORT = {"plen_locate": {"plen_msgs": "bags.py reads its .msg files from its share directory"}}
 #: libraries without a rosdep key: import name -> requirements.txt name
-PIP_ONLY = {"rosbags": "rosbags", "harvesters": "harvesters", "genicam": "genicam", "trackpy": "trackpy"}
+PIP_ONLY = {"rosbags": "rosbags", "harvesters": "harvesters", "genicam": "genicam", "trackpy": "trackpy",
+            "foxglove": "foxglove-sdk"}
 #: which of our packages each one may use (the data path: locate <- track, locate/track <- driver)
 ALLOWED_OURS = {"plen_locate": set(), "plen_track": {"plen_locate"}, "plen_driver": {"plen_locate", "plen_track"}}
 
