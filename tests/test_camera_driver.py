@@ -27,10 +27,10 @@ def pack_lsb(values: np.ndarray, bits: int) -> np.ndarray:
 
 
 @pytest.mark.parametrize("fmt, bits", [("Mono10p", 10), ("Mono12p", 12)])
-def test_packed_formats_unpack_to_camera_values(fmt, bits):
+def test_packed_formats_unpack_to_camera_values_msb_aligned(fmt, bits):
     pixels = RNG.integers(0, 2**bits, size=(6, 10), dtype=np.uint16)
     buffer = RawBuffer(0, 10, 6, fmt, pack_lsb(pixels.reshape(-1), bits))
-    assert np.array_equal(buffer_to_pixels(buffer), pixels)
+    assert np.array_equal(buffer_to_pixels(buffer), pixels << (16 - bits))
 
 
 def test_mono8_and_mono12_containers():
@@ -38,7 +38,10 @@ def test_mono8_and_mono12_containers():
     assert np.array_equal(buffer_to_pixels(RawBuffer(0, 5, 4, "Mono8", mono8.reshape(-1))), mono8)
     mono12 = RNG.integers(0, 4096, size=(4, 5), dtype=np.uint16)
     out = buffer_to_pixels(RawBuffer(0, 5, 4, "Mono12", mono12.astype("<u2").view(np.uint8)))
-    assert out.dtype == np.uint16 and np.array_equal(out, mono12)
+    # MSB-aligned: the full scale of a mono16 frame is 16 bit whatever the camera's depth
+    assert out.dtype == np.uint16 and np.array_equal(out, mono12 * 16)
+    full = np.full(20, 4095, "<u2").view(np.uint8)
+    assert buffer_to_pixels(RawBuffer(0, 5, 4, "Mono12", full)).max() == 0xFFF0
 
 
 @pytest.mark.parametrize("buffer, message", [

@@ -64,7 +64,11 @@ def _unpack_lsb(data: np.ndarray, bits: int, n_pixels: int) -> np.ndarray:
 
 
 def buffer_to_pixels(buffer: RawBuffer) -> np.ndarray:
-    """The (height, width) pixels of a buffer: uint8 for Mono8, uint16 (camera bits) otherwise.
+    """The (height, width) pixels of a buffer: uint8 for Mono8, uint16 otherwise, MSB-aligned.
+
+    sensor_msgs/Image has no bit-depth field: a 10- or 12-bit camera's values are shifted to the
+    top of the 16 bits (value * 2**(16 - bits)), so that every consumer of a mono16 frame, live or
+    recorded, reads it as full-scale 16 bit.
 
     Raises `ValueError` for an unsupported pixel format or a payload of the wrong size.
     """
@@ -77,11 +81,16 @@ def buffer_to_pixels(buffer: RawBuffer) -> np.ndarray:
         if data.size < n:
             raise ValueError(f"Mono8 buffer holds {data.size} B, {n} B needed")
         return data[:n].reshape(buffer.height, buffer.width)
+    bits = PIXEL_FORMATS[fmt][1]
     if fmt.endswith("p"):
-        return _unpack_lsb(data, PIXEL_FORMATS[fmt][1], n).reshape(buffer.height, buffer.width)
-    if data.size < 2 * n:
+        pixels = _unpack_lsb(data, bits, n)
+    elif data.size < 2 * n:
         raise ValueError(f"{fmt} buffer holds {data.size} B, {2 * n} B needed")
-    return data[: 2 * n].view("<u2").astype(np.uint16).reshape(buffer.height, buffer.width)
+    else:
+        pixels = data[: 2 * n].view("<u2").astype(np.uint16)
+    if bits < 16:  # MSB-aligned: a mono16 frame is full-scale 16 bit (plen_locate.etc.levels)
+        np.left_shift(pixels, 16 - bits, out=pixels)
+    return pixels.reshape(buffer.height, buffer.width)
 
 
 class LostFrameCounter:

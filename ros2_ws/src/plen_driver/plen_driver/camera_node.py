@@ -1,7 +1,7 @@
 """camera_node: a live GenICam camera (through harvesters) as sensor_msgs/Image + plen_msgs/FrameInfo.
 
 Mono8 frames are published as mono8, Mono10/Mono12/Mono16 (and the packed Mono10p/Mono12p) as
-mono16 holding the camera's bit values. Stamps are the camera's hardware timestamps mapped onto
+mono16, MSB-aligned (the camera's bits shifted to the top: full-scale 16 bit for every consumer). Stamps are the camera's hardware timestamps mapped onto
 the host clock when the camera gives them, else the receive time. Frames lost between camera
 frame ids are counted (FrameInfo.frames_lost and /diagnostics); after a cable pull the node keeps
 trying to reconnect every ``reconnect_interval_s``. Without a producer or camera it stops with one

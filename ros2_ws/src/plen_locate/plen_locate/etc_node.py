@@ -174,10 +174,13 @@ class EtcNode(LocatorNode):
             return
         try:
             table = self.locator.locate(pixels)
-        except ValueError as error:
-            self.skip("locate", f"frame of stamp {stamp_ns} ns skipped: {error}")
+        except ValueError as error:  # a FrameRefused (noise, a white) is counted under its kind
+            self.skip(getattr(error, "kind", "locate"), f"frame of stamp {stamp_ns} ns skipped: {error}")
             return
-        self.publish_particles(table, msg.header, start)
+        level = self.locator.last_level
+        if level.warning:
+            self.diagnostics.warn(level.warning, message=f"frame of stamp {stamp_ns} ns: {level.message}")
+        self.publish_particles(table, msg.header, start, bit_depth=level.bit_depth)
         self.frames_located += 1
 
 

@@ -79,8 +79,14 @@ def _init_worker(args: argparse.Namespace) -> None:
     _WORKER_LOCATOR = method.build(args, load_calibration(args.calibration))
 
 
-def _locate_in_worker(pixels: np.ndarray) -> np.ndarray:
-    return _WORKER_LOCATOR.locate(pixels)
+def _locate_in_worker(pixels: np.ndarray) -> tuple[np.ndarray, str]:
+    return _WORKER_LOCATOR.locate(pixels), _level_warning(_WORKER_LOCATOR)
+
+
+def _level_warning(locator) -> str:
+    """The locator's warning about the last frame's level ("key: message"), empty for none."""
+    level = getattr(locator, "last_level", None)
+    return f"{level.warning}: {level.message}" if level is not None and level.warning else ""
 
 
 def _format_row(frame: int, stamp_ns: int, row) -> list[str]:
@@ -115,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     total = None if args.bag is not None else len(args.frames)
     progress = tqdm(total=total, unit="frame", disable=args.quiet, file=sys.stderr)
     skipped = located = particles = 0
+    warned: dict[str, int] = {}
     args.output.parent.mkdir(parents=True, exist_ok=True)
     try:
         with open(args.output, "w", newline="") as stream:
@@ -126,6 +133,13 @@ def main(argv: list[str] | None = None) -> int:
                     skipped += 1
                     progress.write(f"locate: skipped frame {frame.index}: {result}", file=sys.stderr)
                     continue
+                result, warning = result
+                if warning:
+                    key = warning.partition(":")[0]
+                    if key not in warned:
+                        progress.write(f"locate: warning, frame {frame.index}: {warning} (further ones counted)",
+                                       file=sys.stderr)
+                    warned[key] = warned.get(key, 0) + 1
                 located += 1
                 particles += result.shape[0]
                 writer.writerows(_format_row(frame.index, frame.stamp_ns, row) for row in result)
@@ -136,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     progress.close()
     print(f"locate: {located} frames, {particles} particles -> {args.output}"
-          + (f"; {skipped} frames skipped" if skipped else ""), file=sys.stderr)
+          + (f"; {skipped} frames skipped" if skipped else "")
+          + "".join(f"; {n} frames with warning {key}" for key, n in warned.items()), file=sys.stderr)
     return 1 if skipped else 0
 
 
@@ -168,7 +183,7 @@ def _locate_here(locator, frame):
     if frame.pixels is None:
         return frame.error
     try:
-        return locator.locate(frame.pixels)
+        return locator.locate(frame.pixels), _level_warning(locator)
     except ValueError as error:
         return f"{frame.name}: {error}"
 

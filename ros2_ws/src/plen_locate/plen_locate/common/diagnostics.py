@@ -4,7 +4,7 @@ Each node owns one `StageDiagnostics`: it counts frames in and out, skipped fram
 processing time, and any extra values the node sets; once per period it publishes one
 `diagnostic_msgs/DiagnosticStatus` named after the node on /diagnostics, with level WARN when
 the measured input rate falls under ``rate_warn_fraction`` of the expected rate or frames were
-skipped since the last report, and ERROR when the node has an error set.
+skipped or warned about (`warn`: located, but doubtful) since the last report, and ERROR when the node has an error set.
 """
 from __future__ import annotations
 
@@ -42,11 +42,13 @@ class StageDiagnostics:
         self.frames_in = 0
         self.frames_out = 0
         self.skipped: Counter[str] = Counter()
+        self.warnings: Counter[str] = Counter()
         self.values: dict[str, str] = {}
         self.error: str | None = None
         self._arrivals: deque[float] = deque(maxlen=200)
         self._processing_s: deque[float] = deque(maxlen=200)
         self._skipped_reported = 0
+        self._warnings_reported = 0
         self._publisher = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos())
         self._timer = node.create_timer(period_s, self.publish)
 
@@ -71,6 +73,16 @@ class StageDiagnostics:
                                           f"skipped.{reason}, not logged)")
         self.skipped[reason] += n
 
+    def warn(self, reason: str, n: int = 1, message: str | None = None) -> None:
+        """Count ``n`` frames processed despite a problem ``reason`` (a short stable key), as ``warnings.<reason>``.
+
+        ``message`` is logged as a warning the first time a reason occurs, later ones only counted.
+        """
+        if message is not None and reason not in self.warnings:
+            self._node.get_logger().warning(message + " (further ones are counted on /diagnostics as "
+                                            f"warnings.{reason}, not logged)")
+        self.warnings[reason] += n
+
     def set(self, key: str, value: object) -> None:
         """Report ``key: value`` with every status from now on (queue depth, particles per frame...)."""
         self.values[key] = f"{value:.6g}" if isinstance(value, float) else str(value)
@@ -89,16 +101,21 @@ class StageDiagnostics:
         processing = sorted(self._processing_s)
         median_ms = 1e3 * processing[len(processing) // 2] if processing else 0.0
         skipped_total = sum(self.skipped.values())
+        warnings_total = sum(self.warnings.values())
         level, message = DiagnosticStatus.OK, "ok"
         if self.error:
             level, message = DiagnosticStatus.ERROR, self.error
         elif skipped_total > self._skipped_reported:
             level, message = DiagnosticStatus.WARN, f"skipped {skipped_total - self._skipped_reported} since last report"
+        elif warnings_total > self._warnings_reported:
+            level, message = DiagnosticStatus.WARN, (f"{warnings_total - self._warnings_reported} warnings since last "
+                                                     f"report: {', '.join(sorted(self.warnings))}")
         elif self.expected_rate_hz > 0 and 0 < rate < self.rate_warn_fraction * self.expected_rate_hz:
             level, message = DiagnosticStatus.WARN, f"input {rate:.1f} Hz below expected {self.expected_rate_hz:.1f} Hz"
         elif self.expected_rate_hz > 0 and median_ms > 1e3 / self.expected_rate_hz:
             level, message = DiagnosticStatus.WARN, f"falling behind: {median_ms:.1f} ms per frame"
         self._skipped_reported = skipped_total
+        self._warnings_reported = warnings_total
         pairs = {
             "frames_in": self.frames_in,
             "frames_out": self.frames_out,
@@ -108,6 +125,7 @@ class StageDiagnostics:
             "skipped_total": skipped_total,
         }
         pairs.update({f"skipped.{reason}": n for reason, n in sorted(self.skipped.items())})
+        pairs.update({f"warnings.{reason}": n for reason, n in sorted(self.warnings.items())})
         pairs.update(self.values)
         return DiagnosticStatus(level=level, name=self._node.get_fully_qualified_name(), message=message,
                                 hardware_id="plen", values=[KeyValue(key=k, value=str(v)) for k, v in pairs.items()])

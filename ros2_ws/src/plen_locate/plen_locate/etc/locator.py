@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plen_locate.etc.completion import Completion, complete, distinct_points
+from plen_locate.etc.consistency import FrameBackground, check_white
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
@@ -21,6 +22,7 @@ from plen_locate.etc import group_kernels
 from plen_locate.etc.group_kernels import solve_groups_kernel
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups, lens_runs
 from plen_locate.etc.lenses import LensGraph, LensRuns
+from plen_locate.etc.levels import FrameLevels, LevelCheck
 from plen_locate.etc.merge import Clusters, choose, cluster_estimates, weighted_mean
 from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
 
@@ -110,7 +112,8 @@ class EtcLocator:
     Raises
     ------
     ValueError
-        No micro-lens calibration, or a white image whose size differs from the sensor's.
+        No micro-lens calibration, a white image whose size differs from the sensor's, or one
+        that is saturated or no white (`plen_locate.etc.consistency.check_white`).
     """
 
     def __init__(self, calibration, white: np.ndarray, config: EtcConfig | None = None, *,
@@ -125,6 +128,7 @@ class EtcLocator:
         if white.shape != (self.height_px, self.width_px):
             raise ValueError(f"white image is {white.shape[1]}x{white.shape[0]} px, the calibration's sensor "
                              f"{self.width_px}x{self.height_px} px")
+        check_white(white)  # saturated, or not a white (a particle frame): refused by name
         self.microlens = calibration.microlens
         self.metric = calibration.metric
         self.graph = LensGraph(self.microlens, self.width_px, self.height_px)
@@ -144,11 +148,15 @@ class EtcLocator:
             cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px,
             aperture_radius_px=self.usable_radius_px if symmetric else 0.0,
             crowded_tolerance_px=cfg.crowded_tolerance_px, bit_depth=cfg.bit_depth, keep_corrected=keep_corrected)
+        self.levels = FrameLevels(white, cfg.bit_depth)
+        self.background = FrameBackground(white, self.pixel_lens >= 0)
         group_kernels.warm_up()  # compile (or load) the 3D stages' kernels now, not on the first frame
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_images: ParticleImages | None = None
         self.last_estimates: TypeEstimates | None = None
+        #: the last frame's bit depth and level warning (`plen_locate.etc.levels`)
+        self.last_level = LevelCheck(cfg.bit_depth)
 
     # ---- stages ---------------------------------------------------------------------------
     def _correction(self, dtype: np.dtype) -> WhiteCorrection:
@@ -300,14 +308,22 @@ class EtcLocator:
         Parameters
         ----------
         frame : (H, W) uint8 / uint16 array (or float in [0, 1]), [row=y, col=x]
+            Integer frames hold ``bit_depth`` significant bits, inferred for uint16 where it is 0
+            (`plen_locate.etc.levels`); a level that does not fit the white is in `last_level`.
 
         Raises
         ------
         ValueError
-            A frame whose size differs from the calibration's sensor.
+            A frame whose size differs from the calibration's sensor; `consistency.FrameRefused`
+            for one that cannot be a particle frame (noise, a white).
         """
         self.last_timing_ms = {}
         self.last_counts = {}
+        frame = np.asarray(frame)
+        self.last_level = self.levels.check(frame)
+        self.frame_pass.bit_depth = self.last_level.bit_depth
+        if frame.shape == self.frame_pass.shape and not self.last_level.warning:
+            self.background.check(frame)  # noise or a white is refused (consistency.FrameRefused)
         images = self.particle_images(frame)
         estimates = self.type_estimates(images)
         start = time.perf_counter()

@@ -1,0 +1,98 @@
+"""Is the input what it claims? A white that lights the micro-images, a particle frame that is mostly dark.
+
+The ETC locator finds bright spots and links those that line up across micro-images; fed with
+input of the wrong kind it still finds spots and chance alignments among them, which look like
+particles (#19.2: a frame of uniform noise gave 1082 "particles", a particle frame given as the
+white 811). These checks refuse such input by name before it gets there:
+
+- `check_white`: a white image lights every micro-image, so a large share of its pixels lies
+  near its bright level (synthetic R5: 80 %); a particle frame has 1-4 % there. A white with most
+  pixels at its maximum is saturated (its vignetting, which the correction divides out, is lost).
+- `FrameBackground`: a particle frame is dark background with particle images; over the
+  micro-image pixels its median stays near the dark level (synthetic R5, 25-500 particles per
+  512 x 512 px, i.e. up to 8000 on the full sensor: 3-7 % of the white's bright level). A frame
+  of noise, a white, or a frame under strong stray light has its median at 50-90 %; it is refused
+  (`FrameRefused`) when the median exceeds `MAX_BACKGROUND_FRACTION`.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+#: a white needs at least this share of its pixels at half its bright level or more
+MIN_WHITE_LIT_FRACTION = 0.2
+#: a white with this share of its pixels at its maximum value (or more) is saturated
+MAX_WHITE_SATURATED_FRACTION = 0.25
+#: a frame whose median over the micro-image pixels exceeds this fraction of the white's bright
+#: level (both above the dark level) is not a particle frame
+MAX_BACKGROUND_FRACTION = 0.25
+#: pixels sampled for the frame's median (a fixed spread over the micro-images: ~0.1 ms)
+BACKGROUND_SAMPLES = 16384
+#: percentiles of the white image that give its dark and bright levels
+DARK_PERCENTILE, BRIGHT_PERCENTILE = 1.0, 99.5
+
+
+class FrameRefused(ValueError):
+    """A frame that cannot be a particle frame for this white; ``kind`` is a short stable key."""
+
+    def __init__(self, kind: str, message: str):
+        super().__init__(message)
+        self.kind = kind
+
+
+def check_white(white: np.ndarray) -> None:
+    """Raise ValueError, saying why, for a white image that is saturated or lights too few pixels.
+
+    Parameters
+    ----------
+    white : (H, W) array
+        The white image (any dtype), [row=y, col=x].
+    """
+    white = np.asarray(white, dtype=np.float64)
+    top = float(white.max()) if white.size else 0.0
+    at_top = float(np.mean(white >= top)) if white.size else 0.0
+    if top > 0 and at_top >= MAX_WHITE_SATURATED_FRACTION:
+        raise ValueError(f"the white image is saturated: {100 * at_top:.0f} % of its pixels are at its maximum "
+                         f"{top:.6g} (expose it shorter: the micro-images' vignetting must be visible)")
+    dark, bright = np.percentile(white, [DARK_PERCENTILE, BRIGHT_PERCENTILE])
+    if bright <= dark:
+        raise ValueError("the white image is black (its bright level does not exceed its dark level)")
+    lit = float(np.mean(white - dark >= 0.5 * (bright - dark)))
+    if lit < MIN_WHITE_LIT_FRACTION:
+        raise ValueError(f"the white image does not look like a white: only {100 * lit:.1f} % of its pixels reach "
+                         f"half its bright level (a white lights every micro-image: at least "
+                         f"{100 * MIN_WHITE_LIT_FRACTION:.0f} %); is it a particle frame?")
+
+
+class FrameBackground:
+    """The background test of frames against one white (see the module docstring).
+
+    Parameters
+    ----------
+    white : (H, W) array
+        The white image, in the frames' pixel values.
+    usable : (H, W) bool array
+        Pixels inside a usable micro-image.
+    """
+
+    def __init__(self, white: np.ndarray, usable: np.ndarray):
+        white = np.asarray(white, dtype=np.float64)
+        self.dark, self.bright = (float(v) for v in np.percentile(white, [DARK_PERCENTILE, BRIGHT_PERCENTILE]))
+        pixels = np.flatnonzero(np.asarray(usable).reshape(-1))
+        step = max(1, pixels.size // BACKGROUND_SAMPLES)
+        self.samples = pixels[::step]
+
+    def background_fraction(self, frame: np.ndarray) -> float:
+        """Median of the sampled micro-image pixels above the dark level, as a fraction of the white's."""
+        if self.samples.size == 0 or self.bright <= self.dark:
+            return 0.0
+        values = np.asarray(frame).reshape(-1)[self.samples].astype(np.float64)
+        return (float(np.median(values)) - self.dark) / (self.bright - self.dark)
+
+    def check(self, frame: np.ndarray) -> None:
+        """Raise `FrameRefused` for a frame whose background is far too bright to be a particle frame."""
+        fraction = self.background_fraction(frame)
+        if fraction > MAX_BACKGROUND_FRACTION:
+            raise FrameRefused("not_a_particle_frame",
+                               f"not a particle frame: the median of its micro-image pixels is {100 * fraction:.0f} % "
+                               f"of the white's bright level (a particle frame is mostly dark background, at most "
+                               f"{100 * MAX_BACKGROUND_FRACTION:.0f} %): noise, a white, or strong stray light")

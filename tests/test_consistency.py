@@ -1,0 +1,61 @@
+"""Input that cannot be what it claims is refused by name (#19.2): noise frames, particle frames as whites."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from etc_synthetic import particles_in_view, small_setup
+
+from plen_locate.etc.consistency import FrameBackground, FrameRefused, check_white
+from plen_locate.etc.locator import EtcLocator
+
+
+@pytest.fixture(scope="module")
+def scene():
+    setup = small_setup("macro_f2.4")
+    rng = np.random.default_rng(23)
+    white = setup.camera.render_white(rng)
+    frames = {n: setup.camera.render(particles_in_view(setup, n, rng), rng)[0] for n in (25, 500)}
+    return setup, rng, white, frames, EtcLocator(setup.calibration, white)
+
+
+def test_noise_and_half_white_frames_are_refused_real_ones_are_not(scene):
+    setup, rng, white, frames, locator = scene
+    noise = rng.integers(0, 256, white.shape).astype(np.uint8)
+    half = np.clip(white // 2 + rng.integers(0, 30, white.shape), 0, 255).astype(np.uint8)
+    for frame in (noise, half, white):
+        with pytest.raises(FrameRefused, match="not a particle frame") as refused:
+            locator.locate(frame)
+        assert refused.value.kind == "not_a_particle_frame"
+    # 25 and 500 particles per 512 x 512 px (400 and 8000 on the full sensor) are located
+    assert len(locator.locate(frames[25])) >= 20
+    assert len(locator.locate(frames[500])) >= 100
+    background = FrameBackground(white, locator.pixel_lens >= 0)
+    assert background.background_fraction(frames[500]) < 0.1 < 0.5 < background.background_fraction(half)
+
+
+def test_noise_frame_is_refused_cheaply(scene):
+    _, rng, white, _, locator = scene
+    noise = rng.integers(0, 256, white.shape).astype(np.uint8)
+    start = time.perf_counter()
+    for _ in range(5):
+        with pytest.raises(FrameRefused):
+            locator.locate(noise)
+    refused_s = (time.perf_counter() - start) / 5
+    assert refused_s < 0.05  # loose: the refusal is before the frame pass (~1 ms here)
+
+
+def test_a_particle_frame_or_a_saturated_white_is_no_white(scene):
+    setup, _, white, frames, _ = scene
+    with pytest.raises(ValueError, match="does not look like a white.*particle frame"):
+        EtcLocator(setup.calibration, frames[25])
+    with pytest.raises(ValueError, match="does not look like a white"):
+        check_white(frames[500])
+    saturated = np.full_like(white, 255)
+    saturated[::7] = 3
+    with pytest.raises(ValueError, match="saturated: 8[0-9] %"):
+        EtcLocator(setup.calibration, saturated)
+    with pytest.raises(ValueError, match="black"):
+        check_white(np.zeros((8, 8)))
+    check_white(white)  # the real one passes
