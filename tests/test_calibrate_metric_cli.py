@@ -143,3 +143,13 @@ def test_executable_is_installed():
     result = subprocess.run([executable("plen_locate", "calibrate_metric"), "--help"], capture_output=True,
                             text=True, timeout=60)
     assert result.returncode == 0 and "--spacing-mm" in result.stdout
+
+
+def test_a_tenfold_target_spacing_is_refused_by_name(session, tmp_path, capsys):
+    output = tmp_path / "tenfold.yaml"
+    args = _args(session, output, session["targets"][:5]) + ["--no-plots"]
+    args[args.index("--spacing-mm") + 1] = str(10 * SPACING_MM)
+    rc = main(args)
+    err = capsys.readouterr().err
+    assert rc == 2 and not output.exists()
+    assert "implausible" in err and "mla_sensor_distance_mm" in err and "target spacing" in err

@@ -189,6 +189,17 @@ BAD_FILES = [
     ("magnifying-string", lambda d: d["metric"].update(magnifying_conjugate="yes please"),
      "'metric.magnifying_conjugate' must be true or false"),
     ("metric-list", lambda d: d.update(metric=[1, 2]), "'metric' must be a mapping"),
+    # implausible against the optics (#19.3)
+    ("duplicate-key", DESIGN_EXAMPLE.replace("  radius_px: 11\n", "  radius_px: 11\n  radius_px: 5\n"),
+     "duplicate key 'radius_px' .lines 6 and 7.: which value"),
+    ("origin-far", lambda d: d["microlens"].update(origin_px=[1e9, 1e9]), "'microlens.origin_px'.*far off the 2048x2048"),
+    ("pitch-2.3", lambda d: d["microlens"].update(a1_px=[1.992, 1.15], a2_px=[0.0, 2.3], radius_px=1.1),
+     r"\|microlens.a1_px\|' = 2.3.* out of range \[6.0"),
+    ("pitch-huge", lambda d: (d["sensor"].update(width_px=100, height_px=100), d["metric"].update(x0_mm=0, y0_mm=0),
+                              d["microlens"].update(origin_px=[50, 50], a1_px=[34.64, 20], a2_px=[0, 40])),
+     "fewer than 3 lenses across"),
+    ("b-tenth", lambda d: d["metric"].update(mla_sensor_distance_mm=[0.0334, 0.0336, 0.0347]),
+     r"mla_sensor_distance_mm\[0\]' = 0.0334 mm is implausible.*f/0.261"),
 ]
 
 

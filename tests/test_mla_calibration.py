@@ -108,3 +108,36 @@ def test_cli_names_an_unreadable_white_image(tmp_path):
     assert result.returncode == 2
     assert str(bad) in result.stderr
     assert not (tmp_path / "c.yaml").exists()
+
+
+@pytest.fixture(scope="module")
+def small_white():
+    setup = small_setup("macro_f2.4", size_px=512)
+    return setup, _whites(setup.camera, 1, seed=5)[0]
+
+
+@pytest.mark.parametrize("factor", [2.0, 0.5])
+def test_a_wrong_pitch_is_refused_by_name(small_white, factor):
+    setup, white = small_white
+    pitch = float(np.hypot(*setup.calibration.microlens.a1_px))
+    with pytest.raises(MlaCalibrationError, match=f"pitch_px {factor * pitch:g} disagrees with the fitted lattice"):
+        calibrate_mla([white], pitch_px=factor * pitch)
+
+
+def test_a_radius_beyond_the_pitch_or_negative_is_refused_early(small_white):
+    _, white = small_white
+    with pytest.raises(MlaCalibrationError, match="radius_px 100 exceeds the lens pitch, 23"):
+        calibrate_mla([white], radius_px=100)  # was 45 s and 17 GB on the full sensor
+    with pytest.raises(MlaCalibrationError, match="radius_px must be a positive number of pixels, got -1"):
+        calibrate_mla([white], radius_px=-1)
+
+
+def test_cli_refuses_a_bad_overlay_before_writing(small_white, tmp_path):
+    _, white = small_white
+    cv2.imwrite(str(tmp_path / "white.png"), white)
+    for overlay, message in ((tmp_path / "overlay.txt", "not an image file name"), (tmp_path, "is a directory")):
+        result = subprocess.run([executable("plen_locate", "calibrate_mla"), str(tmp_path / "white.png"), "-o",
+                                 str(tmp_path / "c.yaml"), "--overlay", str(overlay)],
+                                capture_output=True, text=True, timeout=60)
+        assert result.returncode == 2 and message in result.stderr and str(overlay) in result.stderr
+        assert not (tmp_path / "c.yaml").exists()

@@ -22,7 +22,8 @@ import datetime
 import sys
 from pathlib import Path
 
-from .calibration import Calibration, CalibrationError, load_calibration, save_calibration, update_calibration
+from .calibration import (Calibration, CalibrationError, implausible_f_number, load_calibration, save_calibration,
+                          update_calibration)
 from .metric_calibration import (INTRINSIC_NAMES, LOSSES, METHODS, RESIDUALS, FitOptions, IndexedTarget, TargetError,
                                  TargetPoints, DOT_CENTROID_RADIUS_PX, calibrate_metric, dot_target_etc_config,
                                  index_target, plot_detected_vs_model, plot_residual_histograms)
@@ -173,6 +174,10 @@ def main(argv: list[str] | None = None) -> int:
                                   start=start, options=options)
     except ValueError as error:
         return _fail(str(error))
+    implausible = implausible_f_number(calibration.microlens, result.model, calibration.sensor.pixel_size_mm)
+    if implausible:
+        return _fail(f"not written, the fit is implausible: {implausible} "
+                     f"(focus_distance_mm {result.model.focus_distance_mm:.6g})")
 
     output = Path(args.output)
     plots = []

@@ -11,6 +11,7 @@ lattice vectors. Exit status 0 on success, 2 for unusable input (one message nam
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -39,6 +40,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from plen_locate.sources import read_image_file
+
+    problem = _overlay_problem(args.overlay) if args.overlay else None
+    if problem:  # before the fit: nothing is written when the overlay cannot be
+        print(f"calibrate_mla: --overlay {args.overlay}: {problem}", file=sys.stderr)
+        return 2
 
     try:
         images = [read_image_file(path) for path in args.white]
@@ -82,6 +88,22 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         print(f"  wrote {args.overlay}")
     return 0
+
+
+def _overlay_problem(path: Path) -> str | None:
+    """Why the overlay image cannot be written at ``path`` (None: it can)."""
+    import cv2
+
+    if path.is_dir():
+        return "is a directory"
+    if not cv2.haveImageWriter(str(path)):
+        return "not an image file name OpenCV can write (use .png)"
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        return f"cannot write into {parent}"
+    return None
 
 
 if __name__ == "__main__":

@@ -60,10 +60,14 @@ METRIC_OPTIONAL_KEYS = ("magnifying_conjugate",)
 # Plausible ranges; values outside are refused with the expected unit in the message.
 PIXEL_SIZE_RANGE_MM = (0.0005, 0.05)  # 0.5 um .. 50 um
 SENSOR_SIZE_RANGE_PX = (1, 100_000)
-LENS_PITCH_RANGE_PX = (2.0, 1000.0)
+# below ~6 px a micro-image cannot hold a particle image and its ETC neighbours (the R5: 23.3 px)
+LENS_PITCH_RANGE_PX = (6.0, 1000.0)
 LATTICE_ANGLE_RANGE_DEG = (50.0, 70.0)
 FOCAL_LENGTH_RANGE_MM = (1.0, 5000.0)
 MLA_DISTANCE_RANGE_MM = (0.01, 20.0)
+# B / lens pitch is the micro-lenses' working f-number, matched to the main lens's (no lens is
+# faster than ~f/0.7; past f/40 diffraction blurs a 5 um pixel): the R5 f/2.4 preset has 2.7
+MLA_F_NUMBER_RANGE = (0.7, 40.0)
 
 
 class CalibrationError(ValueError):
@@ -120,8 +124,22 @@ class Calibration:
 # ---------------------------------------------------------------------------------------------
 # YAML reading: PyYAML implements YAML 1.1, where ``1e-5`` (no dot) is a string.  Calibration
 # files are hand-edited, so floats are resolved the YAML 1.2 way.
+class _DuplicateKey(yaml.YAMLError):
+    """A mapping with the same key twice (PyYAML would keep the last one silently)."""
+
+
 class _Loader(yaml.SafeLoader):
-    pass
+    def construct_mapping(self, node, deep=False):
+        # PyYAML keeps the last of two equal keys without a word: a hand-edited file's typo
+        seen: dict = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            if isinstance(key, (str, int, float, bool)) and key in seen:
+                lines = f"lines {seen[key] + 1} and {key_node.start_mark.line + 1}"
+                raise _DuplicateKey(f"duplicate key '{key}' ({lines}): which value is meant? remove one")
+            if isinstance(key, (str, int, float, bool)):
+                seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep=deep)
 
 
 _Loader.yaml_implicit_resolvers = {
@@ -257,6 +275,32 @@ def _parse_microlens(check: _Checker, data: dict) -> MicroLensArray | None:
     return MicroLensArray(np.array(origin), np.array(a1), np.array(a2), radius)
 
 
+def _check_lattice_on_sensor(check: _Checker, microlens: MicroLensArray, sensor: SensorSpec) -> None:
+    """The origin is a lens centre: on the sensor or within one sensor size of it; lenses must fit on it."""
+    x, y = (float(v) for v in microlens.origin_px)
+    width, height = sensor.width_px, sensor.height_px
+    if not (-width <= x <= 2 * width and -height <= y <= 2 * height):
+        raise check.fail(f"'microlens.origin_px' = [{x:.6g}, {y:.6g}] px is far off the {width}x{height} px sensor "
+                         "(the origin is the centre of a lens on or near the sensor)")
+    pitch = max(math.hypot(*microlens.a1_px), math.hypot(*microlens.a2_px))
+    if 3 * pitch > min(width, height):
+        raise check.fail(f"the micro-lens pitch {pitch:.4g} px leaves fewer than 3 lenses across the "
+                         f"{width}x{height} px sensor (an ETC triangle needs three neighbouring lenses)")
+
+
+def implausible_f_number(microlens: MicroLensArray, metric: MetricModel, pixel_size_mm: float) -> str | None:
+    """What is implausible about B / lens pitch, the micro-lenses' working f-number (`MLA_F_NUMBER_RANGE`), or None."""
+    pitch_mm = math.hypot(*microlens.a1_px) * pixel_size_mm
+    lo, hi = MLA_F_NUMBER_RANGE
+    for index, distance in enumerate(np.asarray(metric.mla_sensor_distance_mm, dtype=float)):
+        f_number = float(distance) / pitch_mm
+        if not lo <= f_number <= hi:
+            return (f"'metric.mla_sensor_distance_mm[{index}]' = {distance:.4g} mm is implausible: with the lens pitch "
+                    f"{pitch_mm:.4g} mm it makes the micro-lenses f/{f_number:.3g} (a camera has f/{lo:g}..f/{hi:g}; "
+                    "R5 f/2.4: 0.34 mm); a wrong target spacing in calibrate_metric?")
+    return None
+
+
 def _parse_metric(check: _Checker, data: dict, sensor: SensorSpec) -> MetricModel | None:
     section = check.section(data, "metric", required=False)
     if section is None:
@@ -315,6 +359,8 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
         raise check.fail("calibration file is empty")
     try:
         data = yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+    except _DuplicateKey as error:
+        raise check.fail(str(error)) from None
     except yaml.YAMLError as error:
         raise check.fail(f"not valid YAML (truncated or corrupted?): {error}") from None
     if data is None:
@@ -324,6 +370,11 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
     sensor = _parse_sensor(check, data)
     microlens = _parse_microlens(check, data)
     metric = _parse_metric(check, data, sensor)
+    if microlens is not None:
+        _check_lattice_on_sensor(check, microlens, sensor)
+        problem = None if metric is None else implausible_f_number(microlens, metric, sensor.pixel_size_mm)
+        if problem:
+            raise check.fail(problem)
     extra = {key: value for key, value in data.items() if key not in SECTIONS}
     return Calibration(sensor=sensor, microlens=microlens, metric=metric, extra=extra)
 

@@ -47,6 +47,11 @@ WINDOW_FRACTION_OF_PITCH = 0.5
 RIM_LEVEL = 0.5
 
 TYPE_PHASES = ("auto", "centre")
+#: a given pitch may differ from the fitted lattice's by this fraction
+PITCH_TOLERANCE = 0.1
+#: the 95th percentile of the centres' lattice residuals may be at most this fraction of the pitch
+#: (thesis 5.2: 0.133 px of 23.3 px, 0.6 %; a wrong pitch gives 4-17 %)
+MAX_RESIDUAL_P95_FRACTION = 0.05
 
 
 class MlaCalibrationError(ValueError):
@@ -357,22 +362,38 @@ def calibrate_mla(white_images, radius_px: float | None = None, type_phase: str 
     Raises
     ------
     MlaCalibrationError
-        No lattice can be found, or an unknown ``type_phase``.
+        No lattice can be found, an unknown ``type_phase``, a radius or pitch that is not positive,
+        a radius beyond the pitch, a pitch other than the lattice's (`PITCH_TOLERANCE`), or lattice
+        residuals beyond `MAX_RESIDUAL_P95_FRACTION` of the pitch.
     """
     if type_phase not in TYPE_PHASES:
         raise MlaCalibrationError(f"type_phase '{type_phase}' is not one of {list(TYPE_PHASES)}")
+    for name, value in (("radius_px", radius_px), ("pitch_px", pitch_px)):
+        if value is not None and not (np.isfinite(value) and value > 0):
+            raise MlaCalibrationError(f"{name} must be a positive number of pixels, got {value}")
+    if radius_px is not None and pitch_px is not None and radius_px > pitch_px:
+        raise MlaCalibrationError(f"radius_px {radius_px:g} exceeds the lens pitch {pitch_px:g} px (a micro-image's "
+                                  "usable radius is at most half the pitch, plus its rim)")
     white = average_white(white_images)
     dark = float(np.percentile(white, DARK_PERCENTILE)) if dark_level is None else float(dark_level)
     signal = white - dark
     if float(np.percentile(signal, BRIGHT_PERCENTILE)) <= 0:
         raise MlaCalibrationError("the white image is black: nothing brighter than its dark level")
     centres, pitch = micro_image_centres(signal, pitch_px)
+    if radius_px is not None and radius_px > pitch:  # before the per-lens windows of that radius (GBs)
+        raise MlaCalibrationError(f"radius_px {radius_px:g} exceeds the lens pitch, {pitch:.4g} px in the white "
+                                  "image (a micro-image's usable radius is at most half the pitch, plus its rim)")
     a1, a2 = lattice_vectors(centres)
     h, w = signal.shape
     sensor_centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
     seed = centres[int(np.argmin(np.hypot(*(centres - sensor_centre).T)))]
     limit = float(outlier_px) if outlier_px is not None else 0.1 * pitch
     origin, a1, a2, ij, used = fit_lattice(centres, seed, a1, a2, limit)
+    fitted_pitch = 0.5 * (float(np.hypot(*a1)) + float(np.hypot(*a2)))
+    if pitch_px is not None and abs(fitted_pitch / pitch_px - 1.0) > PITCH_TOLERANCE:
+        raise MlaCalibrationError(f"pitch_px {pitch_px:g} disagrees with the fitted lattice's {fitted_pitch:.4g} px "
+                                  f"(by {100 * abs(fitted_pitch / pitch_px - 1):.0f} %): give the nearest-neighbour "
+                                  "lens distance, or leave it out to measure it")
     centres_used = centres[used]
     ij_used = ij[used]
     radius = float(radius_px) if radius_px is not None else usable_radius(signal, origin + ij_used @ np.column_stack([a1, a2]).T, pitch)
@@ -399,6 +420,11 @@ def calibrate_mla(white_images, radius_px: float | None = None, type_phase: str 
     microlens = MicroLensArray(origin, a1, a2, radius)
     predicted = origin + ij_used @ np.column_stack([a1, a2]).T
     residual = np.hypot(*(centres_used - predicted).T)
+    p95 = float(np.percentile(residual, 95.0))
+    if p95 > MAX_RESIDUAL_P95_FRACTION * fitted_pitch:
+        raise MlaCalibrationError(f"the lattice does not fit the micro-images: residual p95 {p95:.3g} px is over "
+                                  f"{100 * MAX_RESIDUAL_P95_FRACTION:.0f} % of the pitch {fitted_pitch:.4g} px "
+                                  "(thesis: 0.133 px)")
     return MlaFit(microlens, centres_used, ij_used, residual, falloff_by_type, type_phase,
                   int(centres.shape[0] - centres_used.shape[0]))
 
