@@ -12,6 +12,7 @@ console_scripts = [
     "etc_node = plen_locate.etc_node:main",
     "refocus_node = plen_locate.refocus_node:main",
     "calibrate_metric = plen_locate.calibrate_metric_cli:main",
+    "recover = plen_locate.recover_cli:main",
 ]
 
 setup(

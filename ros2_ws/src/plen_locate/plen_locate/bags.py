@@ -4,14 +4,22 @@ No rclpy here: the offline tools and the recorder share this module. Bags are MC
 sqlite3 on request; both are read. A rosbags writer that is never closed leaves no readable bag
 (its metadata is written on close), so `SegmentedBagWriter` splits a recording into segments
 that each close on their own: a killed recorder loses at most the open segment.
+
+A truncated MCAP file (disk full, power cut, kill -9) has no summary section or end magic, and
+rosbags refuses it whole. `McapSalvage` reads its record stream from the start with the mcap
+library (no summary needed) up to the first incomplete record: every complete chunk's messages
+survive. `read_messages` falls back to it, names the bag and says how much was lost; the
+``recover`` executable (`plen_locate.recover_cli`) rewrites a readable bag from it. An open
+segment of a killed recorder (an .mcap without metadata.yaml) is read the same way.
 """
 from __future__ import annotations
 
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.interfaces import Connection
@@ -62,22 +70,40 @@ class BagMessage:
 
 
 def bag_paths(path: str | os.PathLike) -> list[Path]:
-    """The bag directories of a recording: the bag itself, or the segments under a split recording."""
+    """The bag directories of a recording: the bag itself, or the segments under a split recording.
+
+    A directory with an .mcap file but no metadata.yaml (a killed recorder's open segment) counts.
+    """
     path = Path(path)
-    if (path / "metadata.yaml").is_file() or path.suffix in (".mcap", ".db3"):
+    if (path / "metadata.yaml").is_file() or path.suffix in (".mcap", ".db3") or _open_segment_files(path):
         return [path]
-    segments = sorted(p for p in path.glob("*") if (p / "metadata.yaml").is_file())
+    # a SEGMENT.broken is what `recover` set aside after rewriting it
+    segments = sorted(p for p in path.glob("*") if not p.name.endswith(".broken")
+                      and ((p / "metadata.yaml").is_file() or _open_segment_files(p)))
     if not segments:
         raise BagError(f"{path}: no rosbag2 bag (no metadata.yaml) here or in its segment folders")
     return segments
 
 
-def read_messages(path: str | os.PathLike, topics: Sequence[str] | None = None) -> Iterator[BagMessage]:
+def read_messages(path: str | os.PathLike, topics: Sequence[str] | None = None,
+                  report: Callable[[str], None] | None = None) -> Iterator[BagMessage]:
     """Yield the messages of a bag (or of every segment of a split recording) in log-time order.
 
-    Raises `BagError` naming the bag for a missing, empty, truncated or corrupt file.
+    A truncated MCAP bag (or open segment) yields its intact messages (in file
+    order); ``report`` (default: stderr) gets one line naming it and what was lost (`McapSalvage`). Raises
+    `BagError` naming the bag for a missing, empty or corrupt file with nothing to salvage.
     """
-    for bag in bag_paths(path):
+    report = report or _stderr
+    bags = bag_paths(path)
+    for bag in bags:
+        files = mcap_files(bag)
+        if files and not is_readable(bag):
+            for salvage in map(McapSalvage, files):
+                yield from (m for m in salvage if topics is None or m.topic in topics)
+                if not salvage.messages_read and len(bags) == 1:
+                    raise BagError(f"{salvage.path}: cannot read bag, and nothing in it is intact: {salvage.error}")
+                report(salvage.summary())  # a recording's open segment may hold nothing yet: said, not raised
+            continue
         try:
             with AnyReader([bag], default_typestore=typestore()) as reader:
                 connections = [c for c in reader.connections if topics is None or c.topic in topics]
@@ -89,6 +115,80 @@ def read_messages(path: str | os.PathLike, topics: Sequence[str] | None = None) 
             raise BagError(f"{bag}: cannot read bag: {error}") from error
         except Exception as error:  # noqa: BLE001 - storage plugins raise their own errors on corrupt files
             raise BagError(f"{bag}: cannot read bag ({type(error).__name__}): {error}") from error
+
+
+class McapSalvage:
+    """The messages of the complete records of an MCAP file, read as a stream up to the first broken one.
+
+    Iterate it for the messages (`BagMessage`, in file order, one at a time); afterwards
+    ``messages_read``, ``topics`` (topic -> type), ``intact_bytes`` (up to the end of the last
+    complete record), ``file_bytes`` and ``error`` (why reading stopped; '' for a complete file)
+    say what was read, and `summary` says it in one line.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.file_bytes = self.path.stat().st_size
+        self.messages_read = 0
+        self.topics: dict[str, str] = {}
+        self.intact_bytes = 0
+        self.error = ""
+
+    def __iter__(self) -> Iterator[BagMessage]:
+        from mcap.records import Channel, Message, Schema
+        from mcap.stream_reader import StreamReader
+
+        schemas: dict[int, str] = {}
+        channels: dict[int, tuple[str, str]] = {}
+        with open(self.path, "rb") as stream:
+            try:
+                for record in StreamReader(stream, validate_crcs=True, record_size_limit=self.file_bytes).records:
+                    if isinstance(record, Schema):
+                        schemas[record.id] = record.name
+                    elif isinstance(record, Channel):
+                        channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+                        self.topics[record.topic] = channels[record.id][1]
+                    elif isinstance(record, Message) and record.channel_id in channels:
+                        topic, msgtype = channels[record.channel_id]
+                        self.messages_read += 1
+                        yield BagMessage(topic, msgtype, int(record.log_time), bytes(record.data))
+                    self.intact_bytes = stream.tell()
+            except Exception as stop:  # noqa: BLE001 - the first broken record ends the stream, whatever it raises
+                self.error = f"{type(stop).__name__}: {stop}" if str(stop) else type(stop).__name__
+
+    def summary(self) -> str:
+        """One line: the file, what was read, what was lost."""
+        lost = self.file_bytes - self.intact_bytes
+        return (f"{self.path}: {'truncated or corrupt' if self.error else 'no summary'}, read the intact "
+                f"{self.messages_read} messages ({self.intact_bytes / 1e6:.1f} of {self.file_bytes / 1e6:.1f} MB); "
+                f"{lost / 1e6:.1f} MB after them lost" + (f" ({self.error})" if self.error else "")
+                + "; `recover` rewrites a readable bag")
+
+
+def mcap_files(bag: Path) -> list[Path]:
+    """The .mcap files of a bag (directory or file)."""
+    if bag.suffix == ".mcap":
+        return [bag]
+    return sorted(bag.glob("*.mcap")) if bag.is_dir() else []
+
+
+def _open_segment_files(path: Path) -> list[Path]:
+    return mcap_files(path) if path.is_dir() and not (path / "metadata.yaml").is_file() else []
+
+
+def is_readable(bag: Path) -> bool:
+    """Whether rosbags opens the bag (a truncated MCAP has no end magic; an open segment no metadata)."""
+    if _open_segment_files(bag):
+        return False
+    try:
+        with AnyReader([bag], default_typestore=typestore()):
+            return True
+    except Exception:  # noqa: BLE001 - any failure to open: salvage instead
+        return False
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr)
 
 
 def topic_types(path: str | os.PathLike) -> dict[str, str]:

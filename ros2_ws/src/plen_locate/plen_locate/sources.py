@@ -118,4 +118,6 @@ def is_bag(path: str | os.PathLike) -> bool:
     path = Path(path)
     if path.suffix in (".mcap", ".db3") or (path / "metadata.yaml").is_file():
         return True
-    return path.is_dir() and any((p / "metadata.yaml").is_file() for p in path.iterdir())
+    # an .mcap without metadata.yaml: a killed recorder's open segment (read as far as it is intact)
+    return path.is_dir() and (any(path.glob("*.mcap")) or any(
+        (p / "metadata.yaml").is_file() or any(p.glob("*.mcap")) for p in path.iterdir() if p.is_dir()))
