@@ -89,6 +89,16 @@ def test_etc_node_clouds_match_truth_and_bad_frames_are_counted(nodes, rclpy_con
     assert values.get("frames_out") == "3", values
     log = nodes.log_of(proc)
     assert log.count("300x200") == 0 and "256x256" in log  # each kind logged once
+    assert values.get("lost_upstream") == "0", values
+
+    # a noise frame is refused by name (#19.2); frames 7-9 never arrive: lost upstream, counted (#19.7)
+    send(np.random.default_rng(5).integers(0, 256, frames[0].image.shape).astype(np.uint8), 6)
+    send(frames[0].image, 10)
+    assert spin_until(node, lambda: len(clouds) >= 4, 30.0, executor), nodes.log_of(proc)
+    spin_until(node, lambda: False, 2.0, executor)
+    values = diagnostic_values(diagnostics, "etc_node")
+    assert values.get("skipped.not_a_particle_frame") == "1" and values.get("lost_upstream") == "3", values
+    assert "not a particle frame" in nodes.log_of(proc)
 
 
 def test_shards_split_frames_by_stamp():

@@ -162,6 +162,7 @@ class EtcNode(LocatorNode):
     # ------------------------------------------------------------------ frames
     def _on_image(self, msg: Image) -> None:
         stamp_ns = stamp_to_ns(msg.header.stamp)
+        self.diagnostics.stamp_in(stamp_ns)  # every frame, of every shard: gaps are frames lost upstream
         if not self.config.takes(stamp_ns):
             self.frames_other_shard += 1
             return

@@ -174,6 +174,8 @@ class RefocusNode(LocatorNode):
     # ------------------------------------------------------------------ pairing
     def _on_image(self, slot: str, msg: Image) -> None:
         stamp_ns = stamp_to_ns(msg.header.stamp)
+        if slot == "focus":  # one image per set: its stamp gaps are sets lost upstream
+            self.diagnostics.stamp_in(stamp_ns)
         if not self.config.takes(stamp_ns):
             self.images_other_shard += 1
             return

@@ -3,8 +3,9 @@
 Each node owns one `StageDiagnostics`: it counts frames in and out, skipped frames by reason,
 processing time, and any extra values the node sets; once per period it publishes one
 `diagnostic_msgs/DiagnosticStatus` named after the node on /diagnostics, with level WARN when
-the measured input rate falls under ``rate_warn_fraction`` of the expected rate or frames were
-skipped or warned about (`warn`: located, but doubtful) since the last report, and ERROR when the node has an error set.
+the measured input rate falls under ``rate_warn_fraction`` of the expected rate, frames were lost
+upstream (`StampGaps`, from the stamps given to `stamp_in`), or frames were skipped or warned
+about (`warn`: located, but doubtful) since the last report, and ERROR when the node has an error set.
 """
 from __future__ import annotations
 
@@ -17,6 +18,54 @@ from rclpy.node import Node
 from plen_locate.common.qos import diagnostics_qos
 
 DIAGNOSTICS_TOPIC = "/diagnostics"
+
+
+class StampGaps:
+    """Frames lost upstream of a node, from the gaps in the stamps of the frames that reach it.
+
+    A DDS keep-last queue overflowing in front of a slow node, or a publisher dropping frames,
+    leaves no trace but the stamps: a gap of n periods between two arrivals is n - 1 frames lost.
+    The period is the expected one where given, else a low percentile (`PERIOD_PERCENTILE`) of
+    the recent stamp differences, which are mostly single periods even when frames are lost in
+    runs. A gap of more than ``max_gap_periods`` is a jump (a pause, a restart), counted apart;
+    stamps that go backwards restart the count.
+    """
+
+    PERIOD_PERCENTILE = 10.0
+
+    def __init__(self, window: int = 64, min_deltas: int = 3, max_gap_periods: float = 100.0):
+        self.min_deltas = int(min_deltas)
+        self.max_gap_periods = float(max_gap_periods)
+        self.lost = 0
+        self.jumps = 0
+        self._last_ns: int | None = None
+        self._deltas: deque[int] = deque(maxlen=window)
+
+    def period_ns(self, expected_period_ns: float = 0.0) -> float:
+        """The period the gaps are measured in (0 while unknown)."""
+        if expected_period_ns > 0:
+            return float(expected_period_ns)
+        if len(self._deltas) < self.min_deltas:
+            return 0.0
+        deltas = sorted(self._deltas)
+        return float(deltas[int(len(deltas) * self.PERIOD_PERCENTILE / 100.0)])
+
+    def update(self, stamp_ns: int, expected_period_ns: float = 0.0) -> int:
+        """Register the stamp of an arriving frame; returns how many frames were lost just before it."""
+        last, self._last_ns = self._last_ns, int(stamp_ns)
+        if last is None or stamp_ns <= last:
+            return 0
+        delta = int(stamp_ns) - last
+        period = self.period_ns(expected_period_ns)
+        self._deltas.append(delta)
+        if period <= 0 or delta < 1.5 * period:
+            return 0
+        if delta > self.max_gap_periods * period:
+            self.jumps += 1
+            return 0
+        lost = int(round(delta / period)) - 1
+        self.lost += lost
+        return lost
 
 
 class StageDiagnostics:
@@ -49,6 +98,8 @@ class StageDiagnostics:
         self._processing_s: deque[float] = deque(maxlen=200)
         self._skipped_reported = 0
         self._warnings_reported = 0
+        self.stamp_gaps = StampGaps()
+        self._lost_reported = 0
         self._publisher = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos())
         self._timer = node.create_timer(period_s, self.publish)
 
@@ -56,6 +107,11 @@ class StageDiagnostics:
         """Count one frame arriving at the stage."""
         self.frames_in += 1
         self._arrivals.append(time.monotonic())
+
+    def stamp_in(self, stamp_ns: int) -> int:
+        """Register the stamp of every frame reaching the node (before any shard test); frames lost before it."""
+        period_ns = 1e9 / self.expected_rate_hz if self.expected_rate_hz > 0 else 0.0
+        return self.stamp_gaps.update(stamp_ns, period_ns)
 
     def frame_out(self, processing_s: float) -> None:
         """Count one frame leaving the stage after ``processing_s`` seconds of work."""
@@ -107,6 +163,9 @@ class StageDiagnostics:
             level, message = DiagnosticStatus.ERROR, self.error
         elif skipped_total > self._skipped_reported:
             level, message = DiagnosticStatus.WARN, f"skipped {skipped_total - self._skipped_reported} since last report"
+        elif self.stamp_gaps.lost > self._lost_reported:
+            level, message = DiagnosticStatus.WARN, (f"{self.stamp_gaps.lost - self._lost_reported} frames lost "
+                                                     "upstream since last report (stamp gaps)")
         elif warnings_total > self._warnings_reported:
             level, message = DiagnosticStatus.WARN, (f"{warnings_total - self._warnings_reported} warnings since last "
                                                      f"report: {', '.join(sorted(self.warnings))}")
@@ -116,6 +175,7 @@ class StageDiagnostics:
             level, message = DiagnosticStatus.WARN, f"falling behind: {median_ms:.1f} ms per frame"
         self._skipped_reported = skipped_total
         self._warnings_reported = warnings_total
+        self._lost_reported = self.stamp_gaps.lost
         pairs = {
             "frames_in": self.frames_in,
             "frames_out": self.frames_out,
@@ -123,6 +183,8 @@ class StageDiagnostics:
             "expected_rate_hz": f"{self.expected_rate_hz:.2f}",
             "processing_ms_median": f"{median_ms:.2f}",
             "skipped_total": skipped_total,
+            "lost_upstream": self.stamp_gaps.lost,
+            "stamp_jumps": self.stamp_gaps.jumps,
         }
         pairs.update({f"skipped.{reason}": n for reason, n in sorted(self.skipped.items())})
         pairs.update({f"warnings.{reason}": n for reason, n in sorted(self.warnings.items())})
