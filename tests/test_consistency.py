@@ -59,3 +59,16 @@ def test_a_particle_frame_or_a_saturated_white_is_no_white(scene):
     with pytest.raises(ValueError, match="black"):
         check_white(np.zeros((8, 8)))
     check_white(white)  # the real one passes
+
+
+def test_noise_or_another_lattice_as_white_is_refused(scene):
+    import dataclasses
+
+    setup, rng, white, _, _ = scene
+    with pytest.raises(ValueError, match="shows no micro-images where the calibration puts them"):
+        EtcLocator(setup.calibration, rng.integers(0, 256, white.shape).astype(np.uint8))
+    microlens = setup.calibration.microlens
+    # the lattice shifted by half a lens: centres fall on the gaps of the white
+    shifted = dataclasses.replace(microlens, origin_px=microlens.origin_px + 0.5 * (microlens.a1_px + microlens.a2_px))
+    with pytest.raises(ValueError, match="wrong calibration"):
+        EtcLocator(dataclasses.replace(setup.calibration, microlens=shifted), white)

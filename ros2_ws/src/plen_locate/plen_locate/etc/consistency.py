@@ -8,6 +8,8 @@ white 811). These checks refuse such input by name before it gets there:
 - `check_white`: a white image lights every micro-image, so a large share of its pixels lies
   near its bright level (synthetic R5: 80 %); a particle frame has 1-4 % there. A white with most
   pixels at its maximum is saturated (its vignetting, which the correction divides out, is lost).
+- `check_white_lattice`: a white is bright at the calibration's lens centres and dark between the
+  micro-images; noise, a grey, or a white of another lattice is not.
 - `FrameBackground`: a particle frame is dark background with particle images; over the
   micro-image pixels its median stays near the dark level (synthetic R5, 25-500 particles per
   512 x 512 px, i.e. up to 8000 on the full sensor: 3-7 % of the white's bright level). A frame
@@ -22,6 +24,9 @@ import numpy as np
 MIN_WHITE_LIT_FRACTION = 0.2
 #: a white with this share of its pixels at its maximum value (or more) is saturated
 MAX_WHITE_SATURATED_FRACTION = 0.25
+#: a white's median at the lens centres must exceed its median between the micro-images by this
+#: fraction of its range (synthetic R5: 0.96; uniform noise: 0)
+MIN_WHITE_LATTICE_CONTRAST = 0.3
 #: a frame whose median over the micro-image pixels exceeds this fraction of the white's bright
 #: level (both above the dark level) is not a particle frame
 MAX_BACKGROUND_FRACTION = 0.25
@@ -47,10 +52,14 @@ def check_white(white: np.ndarray) -> None:
     white : (H, W) array
         The white image (any dtype), [row=y, col=x].
     """
+    from plen_locate.etc.levels import bits_covering
+
     white = np.asarray(white, dtype=np.float64)
     top = float(white.max()) if white.size else 0.0
     at_top = float(np.mean(white >= top)) if white.size else 0.0
-    if top > 0 and at_top >= MAX_WHITE_SATURATED_FRACTION:
+    # saturated: many pixels at the top, and the top at a sensor's full scale (255, 1023, 4095, ...)
+    full_scale = float((1 << bits_covering(top)) - 1)
+    if top >= 0.98 * full_scale and at_top >= MAX_WHITE_SATURATED_FRACTION:
         raise ValueError(f"the white image is saturated: {100 * at_top:.0f} % of its pixels are at its maximum "
                          f"{top:.6g} (expose it shorter: the micro-images' vignetting must be visible)")
     dark, bright = np.percentile(white, [DARK_PERCENTILE, BRIGHT_PERCENTILE])
@@ -61,6 +70,31 @@ def check_white(white: np.ndarray) -> None:
         raise ValueError(f"the white image does not look like a white: only {100 * lit:.1f} % of its pixels reach "
                          f"half its bright level (a white lights every micro-image: at least "
                          f"{100 * MIN_WHITE_LIT_FRACTION:.0f} %); is it a particle frame?")
+
+
+def check_white_lattice(white: np.ndarray, lens_centres: np.ndarray, gaps: np.ndarray) -> None:
+    """Raise ValueError when the white shows no micro-images where the calibration puts them.
+
+    A white is bright at the lens centres and dark in the gaps between micro-images; uniform
+    noise, a uniform grey or a white of another set-up (or the wrong calibration) is not. The
+    median at the centres must exceed the median in the gaps by `MIN_WHITE_LATTICE_CONTRAST` of
+    the white's range.
+
+    Parameters
+    ----------
+    white : (H, W) array
+    lens_centres, gaps : (H, W) bool arrays
+        Pixels near the calibration's lens centres, and pixels outside every usable micro-image.
+    """
+    white = np.asarray(white, dtype=np.float64)
+    if not lens_centres.any() or not gaps.any():
+        return
+    dark, bright = np.percentile(white, [DARK_PERCENTILE, BRIGHT_PERCENTILE])
+    centre, gap = float(np.median(white[lens_centres])), float(np.median(white[gaps]))
+    if centre - gap < MIN_WHITE_LATTICE_CONTRAST * (bright - dark):
+        raise ValueError(f"the white image shows no micro-images where the calibration puts them (median "
+                         f"{centre:.4g} at the lens centres, {gap:.4g} between the micro-images, range {dark:.4g}.."
+                         f"{bright:.4g}): noise, not a white of this set-up, or the wrong calibration")
 
 
 class FrameBackground:

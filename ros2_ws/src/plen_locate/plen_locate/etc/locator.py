@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plen_locate.etc.completion import Completion, complete, distinct_points
-from plen_locate.etc.consistency import FrameBackground, check_white
+from plen_locate.etc.consistency import FrameBackground, check_white, check_white_lattice
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
@@ -148,6 +148,8 @@ class EtcLocator:
             cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px,
             aperture_radius_px=self.usable_radius_px if symmetric else 0.0,
             crowded_tolerance_px=cfg.crowded_tolerance_px, bit_depth=cfg.bit_depth, keep_corrected=keep_corrected)
+        centres = self.graph.pixel_owner(self.width_px, self.height_px, 0.5 * self.usable_radius_px) >= 0
+        check_white_lattice(white, centres, self.pixel_lens < 0)
         self.levels = FrameLevels(white, cfg.bit_depth)
         self.background = FrameBackground(white, self.pixel_lens >= 0)
         group_kernels.warm_up()  # compile (or load) the 3D stages' kernels now, not on the first frame
