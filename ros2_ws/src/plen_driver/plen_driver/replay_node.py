@@ -108,6 +108,26 @@ def refocus_set_frames(directory: str, fps: float, byte_order: str = "little"):
             yield SourceFrame(index, stamp_ns, None, name, error=str(error))
 
 
+def _check_source(source: str, mode: str) -> None:
+    """Raise FileNotFoundError / ValueError, naming the source, when it holds nothing to replay."""
+    from pathlib import Path
+
+    from plen_locate.bags import bag_paths
+
+    path = Path(source)
+    if not path.exists():
+        raise FileNotFoundError(f"source {source}: no such file or directory")
+    if mode == "refocus_set":
+        return
+    if is_bag(path):
+        try:
+            bag_paths(path)
+        except BagError as error:
+            raise ValueError(str(error)) from None
+    else:
+        list_image_files(path)  # an empty directory: "no PNG or TIFF files"
+
+
 class ReplayNode(PlenNode):
     """Publishes a recording's frames on ``config.topic``; the work runs in its own thread."""
 
@@ -118,6 +138,7 @@ class ReplayNode(PlenNode):
         self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
         if not self.config.source:
             raise ValueError("parameter 'source' is empty: give an image directory or a bag")
+        _check_source(self.config.source, self.config.mode)  # nothing to replay: one line, exit 2
         self.diagnostics = StageDiagnostics(self, expected_rate_hz=0.0)
         qos = qos or data_qos(self.config.qos_depth)
         self.depth_publishers = []

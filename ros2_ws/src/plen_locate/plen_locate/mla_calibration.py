@@ -34,6 +34,7 @@ from scipy.ndimage import maximum_filter, uniform_filter
 from scipy.spatial import cKDTree
 
 from plen_locate.camera import N_LENS_TYPES, MicroLensArray
+from plen_locate.etc.consistency import check_white
 from plen_locate.etc.detection import CentroidWindow
 
 #: percentile of the white image taken as the dark level
@@ -375,6 +376,10 @@ def calibrate_mla(white_images, radius_px: float | None = None, type_phase: str 
         raise MlaCalibrationError(f"radius_px {radius_px:g} exceeds the lens pitch {pitch_px:g} px (a micro-image's "
                                   "usable radius is at most half the pitch, plus its rim)")
     white = average_white(white_images)
+    try:
+        check_white(white)  # saturated, black, or a particle frame: named
+    except ValueError as error:
+        raise MlaCalibrationError(str(error)) from None
     dark = float(np.percentile(white, DARK_PERCENTILE)) if dark_level is None else float(dark_level)
     signal = white - dark
     if float(np.percentile(signal, BRIGHT_PERCENTILE)) <= 0:

@@ -62,6 +62,8 @@ def read_image_file(path: str | os.PathLike) -> np.ndarray:
     channel of 8 or 16 bits.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: is a directory, not an image file (give its files, e.g. {path}/*.png)")
     if path.stat().st_size == 0:
         raise ValueError(f"{path}: empty file")
     pixels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
