@@ -384,10 +384,12 @@ def calibrate_mla(white_images, radius_px: float | None = None, type_phase: str 
     signal = white - dark
     if float(np.percentile(signal, BRIGHT_PERCENTILE)) <= 0:
         raise MlaCalibrationError("the white image is black: nothing brighter than its dark level")
-    centres, pitch = micro_image_centres(signal, pitch_px)
-    if radius_px is not None and radius_px > pitch:  # before the per-lens windows of that radius (GBs)
+    # the pitch first (one FFT of a 512 px patch): a radius beyond it is refused before any other work
+    pitch = float(pitch_px) if pitch_px is not None else _estimate_pitch(signal)
+    if radius_px is not None and radius_px > pitch:  # the per-lens windows of that radius took GBs
         raise MlaCalibrationError(f"radius_px {radius_px:g} exceeds the lens pitch, {pitch:.4g} px in the white "
                                   "image (a micro-image's usable radius is at most half the pitch, plus its rim)")
+    centres, pitch = micro_image_centres(signal, pitch)
     a1, a2 = lattice_vectors(centres)
     h, w = signal.shape
     sensor_centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
