@@ -72,3 +72,14 @@ def test_noise_or_another_lattice_as_white_is_refused(scene):
     shifted = dataclasses.replace(microlens, origin_px=microlens.origin_px + 0.5 * (microlens.a1_px + microlens.a2_px))
     with pytest.raises(ValueError, match="wrong calibration"):
         EtcLocator(dataclasses.replace(setup.calibration, microlens=shifted), white)
+
+
+def test_fainter_noise_puts_peaks_everywhere_and_is_refused(scene):
+    setup, rng, white, frames, locator = scene
+    for top in (30, 60, 90):  # 15-50 % of the white level: the median test passes them
+        noise = rng.integers(0, top + 1, white.shape).astype(np.uint8)
+        assert locator.background.background_fraction(noise) < 0.25
+        with pytest.raises(FrameRefused, match="peaks per micro-image"):
+            locator.locate(noise)
+    locator.locate(frames[500])
+    assert locator.last_counts["peaks"] / locator.graph.n_lenses < 25 / 2

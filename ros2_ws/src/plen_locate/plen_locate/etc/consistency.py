@@ -15,6 +15,9 @@ white 811). These checks refuse such input by name before it gets there:
   512 x 512 px, i.e. up to 8000 on the full sensor: 3-7 % of the white's bright level). A frame
   of noise, a white, or a frame under strong stray light has its median at 50-90 %; it is refused
   (`FrameRefused`) when the median exceeds `MAX_BACKGROUND_FRACTION`.
+- `check_peak_density`: fainter noise passes the median test but puts peaks everywhere (35-50 per
+  micro-image against at most 14 at 16000 particles per frame); refused after the frame pass,
+  before the 3D stages, which are what noise made expensive.
 """
 from __future__ import annotations
 
@@ -30,6 +33,9 @@ MIN_WHITE_LATTICE_CONTRAST = 0.3
 #: a frame whose median over the micro-image pixels exceeds this fraction of the white's bright
 #: level (both above the dark level) is not a particle frame
 MAX_BACKGROUND_FRACTION = 0.25
+#: peaks per micro-image above which a frame is noise, not particle images (synthetic R5: 7 at 4000
+#: particles per frame, 14 at 16000; uniform noise of 15-100 % of the white level: 35-47)
+MAX_PEAKS_PER_LENS = 25.0
 #: pixels sampled for the frame's median (a fixed spread over the micro-images: ~0.1 ms)
 BACKGROUND_SAMPLES = 16384
 #: percentiles of the white image that give its dark and bright levels
@@ -95,6 +101,23 @@ def check_white_lattice(white: np.ndarray, lens_centres: np.ndarray, gaps: np.nd
         raise ValueError(f"the white image shows no micro-images where the calibration puts them (median "
                          f"{centre:.4g} at the lens centres, {gap:.4g} between the micro-images, range {dark:.4g}.."
                          f"{bright:.4g}): noise, not a white of this set-up, or the wrong calibration")
+
+
+def check_peak_density(n_peaks: int, n_lenses: int) -> None:
+    """Raise `FrameRefused` when the frame pass found peaks everywhere (`MAX_PEAKS_PER_LENS`): noise.
+
+    Parameters
+    ----------
+    n_peaks : int
+        Peaks inside usable micro-images (`EtcLocator.last_counts['peaks']`).
+    n_lenses : int
+        Lenses on the sensor.
+    """
+    per_lens = n_peaks / max(int(n_lenses), 1)
+    if per_lens > MAX_PEAKS_PER_LENS:
+        raise FrameRefused("not_a_particle_frame",
+                           f"not a particle frame: {per_lens:.0f} peaks per micro-image (particle frames have a few, "
+                           f"at most {MAX_PEAKS_PER_LENS:g} here; a frame of noise has 35-50)")
 
 
 class FrameBackground:

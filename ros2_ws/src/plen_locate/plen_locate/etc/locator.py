@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plen_locate.etc.completion import Completion, complete, distinct_points
-from plen_locate.etc.consistency import FrameBackground, check_white, check_white_lattice
+from plen_locate.etc.consistency import FrameBackground, check_peak_density, check_white, check_white_lattice
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
@@ -324,9 +324,12 @@ class EtcLocator:
         frame = np.asarray(frame)
         self.last_level = self.levels.check(frame)
         self.frame_pass.bit_depth = self.last_level.bit_depth
-        if frame.shape == self.frame_pass.shape and not self.last_level.warning:
-            self.background.check(frame)  # noise or a white is refused (consistency.FrameRefused)
+        # noise or a white is refused (consistency.FrameRefused); not a frame in other units than the
+        # white's (far brighter), whose background cannot be compared and which was warned about
+        if frame.shape == self.frame_pass.shape and self.last_level.warning != "frame_far_brighter_than_white":
+            self.background.check(frame)
         images = self.particle_images(frame)
+        check_peak_density(self.last_counts["peaks"], self.graph.n_lenses)
         estimates = self.type_estimates(images)
         start = time.perf_counter()
         table = self.merge(estimates)
