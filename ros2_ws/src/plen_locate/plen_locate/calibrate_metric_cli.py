@@ -22,7 +22,8 @@ import datetime
 import sys
 from pathlib import Path
 
-from .calibration import Calibration, CalibrationError, load_calibration, save_calibration, update_calibration
+from .calibration import (Calibration, CalibrationError, implausible_f_number, load_calibration, save_calibration,
+                          update_calibration)
 from plen_locate.metric_calibration.calibrate import calibrate_metric
 from plen_locate.metric_calibration.fit import INTRINSIC_NAMES, LOSSES, METHODS, RESIDUALS, FitOptions
 from plen_locate.metric_calibration.plots import plot_detected_vs_model, plot_residual_histograms
@@ -175,6 +176,10 @@ def main(argv: list[str] | None = None) -> int:
                                   start=start, options=options)
     except ValueError as error:
         return _fail(str(error))
+    implausible = implausible_f_number(calibration.microlens, result.model, calibration.sensor.pixel_size_mm)
+    if implausible:
+        return _fail(f"not written, the fit is implausible: {implausible} "
+                     f"(focus_distance_mm {result.model.focus_distance_mm:.6g})")
 
     output = Path(args.output)
     plots = []

@@ -62,6 +62,8 @@ def read_image_file(path: str | os.PathLike) -> np.ndarray:
     channel of 8 or 16 bits.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: is a directory, not an image file (give its files, e.g. {path}/*.png)")
     if path.stat().st_size == 0:
         raise ValueError(f"{path}: empty file")
     pixels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -118,4 +120,6 @@ def is_bag(path: str | os.PathLike) -> bool:
     path = Path(path)
     if path.suffix in (".mcap", ".db3") or (path / "metadata.yaml").is_file():
         return True
-    return path.is_dir() and any((p / "metadata.yaml").is_file() for p in path.iterdir())
+    # an .mcap without metadata.yaml: a killed recorder's open segment (read as far as it is intact)
+    return path.is_dir() and (any(path.glob("*.mcap")) or any(
+        (p / "metadata.yaml").is_file() or any(p.glob("*.mcap")) for p in path.iterdir() if p.is_dir()))

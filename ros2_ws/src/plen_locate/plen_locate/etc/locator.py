@@ -15,10 +15,12 @@ import numpy as np
 from plen_locate.etc import completion as completion_step
 from plen_locate.etc import grouping, lenses, merge, triangulation
 from plen_locate.etc.completion import Completion, complete, distinct_points
+from plen_locate.etc.consistency import FrameBackground, check_peak_density, check_white, check_white_lattice
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
+from plen_locate.etc.levels import FrameLevels, LevelCheck
 from plen_locate.etc.lenses import LensGraph, LensRuns, lens_runs, usable_images_kernel
 from plen_locate.etc.merge import Clusters, choose, cluster_estimates, dense_labels_kernel, weighted_mean
 from plen_locate.etc.triangulation import TypeEstimates, solve_groups
@@ -68,7 +70,8 @@ class EtcLocator:
     Raises
     ------
     ValueError
-        No micro-lens calibration, or a white image whose size differs from the sensor's.
+        No micro-lens calibration, a white image whose size differs from the sensor's, or one
+        that is saturated or no white (`plen_locate.etc.consistency.check_white`).
     """
 
     def __init__(self, calibration, white: np.ndarray, config: EtcConfig | None = None, *,
@@ -83,6 +86,7 @@ class EtcLocator:
         if white.shape != (self.height_px, self.width_px):
             raise ValueError(f"white image is {white.shape[1]}x{white.shape[0]} px, the calibration's sensor "
                              f"{self.width_px}x{self.height_px} px")
+        check_white(white)  # saturated, or not a white (a particle frame): refused by name
         self.microlens = calibration.microlens
         self.metric = calibration.metric
         self.graph = LensGraph(self.microlens, self.width_px, self.height_px)
@@ -102,6 +106,10 @@ class EtcLocator:
             cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px,
             aperture_radius_px=self.usable_radius_px if symmetric else 0.0,
             crowded_tolerance_px=cfg.crowded_tolerance_px, bit_depth=cfg.bit_depth, keep_corrected=keep_corrected)
+        centres = self.graph.pixel_owner(self.width_px, self.height_px, 0.5 * self.usable_radius_px) >= 0
+        check_white_lattice(white, centres, self.pixel_lens < 0)
+        self.levels = FrameLevels(white, cfg.bit_depth)
+        self.background = FrameBackground(white, self.pixel_lens >= 0)
         # compile (or load) the 3D steps' kernels now, not on the first frame
         for step in (lenses, grouping, completion_step, triangulation, merge):
             step.warm_up()
@@ -109,6 +117,8 @@ class EtcLocator:
         self.last_counts: dict[str, int] = {}
         self.last_images: ParticleImages | None = None
         self.last_estimates: TypeEstimates | None = None
+        #: the last frame's bit depth and level warning (`plen_locate.etc.levels`)
+        self.last_level = LevelCheck(cfg.bit_depth)
 
     # ---- stages ---------------------------------------------------------------------------
     def _correction(self, dtype: np.dtype) -> WhiteCorrection:
@@ -241,15 +251,26 @@ class EtcLocator:
         Parameters
         ----------
         frame : (H, W) uint8 / uint16 array (or float in [0, 1]), [row=y, col=x]
+            Integer frames hold ``bit_depth`` significant bits, inferred for uint16 where it is 0
+            (`plen_locate.etc.levels`); a level that does not fit the white is in `last_level`.
 
         Raises
         ------
         ValueError
-            A frame whose size differs from the calibration's sensor.
+            A frame whose size differs from the calibration's sensor; `consistency.FrameRefused`
+            for one that cannot be a particle frame (noise, a white).
         """
         self.last_timing_ms = {}
         self.last_counts = {}
+        frame = np.asarray(frame)
+        self.last_level = self.levels.check(frame)
+        self.frame_pass.bit_depth = self.last_level.bit_depth
+        # noise or a white is refused (consistency.FrameRefused); not a frame in other units than the
+        # white's (far brighter), whose background cannot be compared and which was warned about
+        if frame.shape == self.frame_pass.shape and self.last_level.warning != "frame_far_brighter_than_white":
+            self.background.check(frame)
         images = self.particle_images(frame)
+        check_peak_density(self.last_counts["peaks"], self.graph.n_lenses)
         estimates = self.type_estimates(images)
         start = time.perf_counter()
         table = self.merge(estimates)
