@@ -13,6 +13,13 @@ Flows (plen_locate.synth.flows, all in the 60 mm cube of the "vortex" preset, th
 - ``droplet``: particles around a rising Hadamard-Rybczynski droplet (ch. 6), scaled to the
   same volume so that all flows share one noise model; rise speed 1.4 mm/frame (fastest
   particles ~1.05 mm/frame).
+- ``strong_ring`` (plen_locate.synth.fast_flows, issue #16): a strong vortex ring held in place
+  (seen from a frame moving with it, fluid streaming through at its 2.2 mm/frame self-speed),
+  core particles at up to 3.8 mm/frame = one mean particle spacing at 4000 particles;
+- ``turbulence``: random Fourier modes, E(k) ~ k^-5/3 from 60 to 6 mm, fastest particles
+  2 mm/frame (99.9th percentile of |u|).
+  These two always get the issue's measurement model: 3 % of detections missed per frame
+  (``--dropout`` is for the three above), noise as below.
 
 Noise: what the locator gives, in-plane sigma 0.02 mm and z sigma 0.4 mm (x20). The ratio is the
 thesis's "out-of-plane uncertainty being roughly 20 times larger" (sec. 5.4; Table 7 smoothed:
@@ -23,6 +30,10 @@ spread of Table 7 instead: 95 % of one-frame displacements within +-0.18 mm (x) 
 
 Measures (all against the flows' identities and exact velocities):
 
+- found by |d|: per bin of true displacement (mm/frame), the fraction of true consecutive
+  detection pairs that the live tracker (and trackpy) linked;
+- a95 raw / smoothed: 95 % half-width of the acceleration error (mm/frame^2), raw = second
+  difference of three measured points on correct live links, smoothed = the adaptive window's;
 - links ok: fraction of links (consecutive points of one track) joining the same particle;
   "live" = the streaming Tracker's tracks, "post" = after breaking/linkage/smoothing
   (measured points only), "trackpy" = trackpy.link on the same detections;
@@ -43,8 +54,10 @@ Measures (all against the flows' identities and exact velocities):
   loaded machine); trackpy's is its total link wall time / frames.
 
 trackpy.link runs on the same detections with z scaled by A_z (= z_weight), so that its
-spherical search range is the tracker's ellipsoid, search_range = the tracker's r_T, and
-memory = 3 when detections are missed (``--dropout``), else 0.
+spherical search range is the tracker's ellipsoid, search_range = the tracker's r_T for the
+three slow flows, and for the fast flows the 99th percentile of the true z-weighted
+displacement (an oracle: trackpy is told the motion it must reach), memory = 3 when detections
+are missed, else 0.
 """
 from __future__ import annotations
 
@@ -61,6 +74,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from plen_locate.presets import get_preset  # noqa: E402
+from plen_locate.synth.fast_flows import (  # noqa: E402
+    StandingVortexRingFlow,
+    TurbulenceLikeFlow,
+    material_acceleration,
+    observe,
+)
 from plen_locate.synth.flows import make_flow  # noqa: E402
 from plen_track.postprocess import SMOOTHING_WINDOWS, PostprocessConfig, postprocess  # noqa: E402
 from plen_track.tables import segment_starts  # noqa: E402
@@ -69,19 +88,22 @@ from plen_track.tracker import Tracker, TrackerConfig, track_table  # noqa: E402
 # the fastest particles move about r_T = 1.2 mm (the thesis's search radius) per frame
 FLOW_SPEED = {"vortex_ring": {"translation_fraction": 1 / 150},      # ring 0.4, peak 1.15 mm/frame
               "droplet": {"rise_speed_mm_per_frame": 1.4}}          # peak ~1.05 mm/frame
+FAST_FLOWS = {"strong_ring": StandingVortexRingFlow, "turbulence": TurbulenceLikeFlow}
+FAST_MISSING = 0.03
 NOISE = {"locator": (0.02, 0.4), "thesis_raw": (0.065, 1.6)}
 MIN_TRACK = 5
+DISPLACEMENT_BINS_MM = (0.0, 0.3, 0.6, 1.0, 1.5, 2.5, 4.0, np.inf)
 
 
 def ground_truth(flow_name: str, n_particles: int, n_frames: int, seed: int, volume: np.ndarray):
-    """Per detection: frame, id, true xyz, exact velocity (mm/frame)."""
+    """Per detection: frame, id, true xyz, exact velocity (mm/frame), acceleration (mm/frame^2)."""
     if flow_name == "fixed_field":
         extent = volume[:2, 1] - volume[:2, 0]
         spacing = float(np.sqrt(extent.prod() / n_particles))
         flow = make_flow("fixed_field_y", volume, n_frames=n_frames, spacing_mm=spacing, dot_diameter_mm=spacing / 20)
     else:
         flow = make_flow(flow_name, volume, n_particles=n_particles, seed=seed, **FLOW_SPEED[flow_name])
-    frames, ids, xyz, vel = [], [], [], []
+    frames, ids, xyz, vel, acc = [], [], [], [], []
     for k in range(n_frames):
         i, p = flow.positions(k)
         i2, v = flow.velocity(k)
@@ -91,7 +113,8 @@ def ground_truth(flow_name: str, n_particles: int, n_frames: int, seed: int, vol
         ids.append(i[inside])
         xyz.append(p[inside])
         vel.append(v[inside])
-    return np.concatenate(frames), np.concatenate(ids), np.concatenate(xyz), np.concatenate(vel)
+        acc.append(material_acceleration(flow, p[inside], float(k)))
+    return tuple(np.concatenate(c) for c in (frames, ids, xyz, vel, acc))
 
 
 def link_fraction(track_id, frame, truth):
@@ -124,23 +147,60 @@ def half_width_95(err):
     return (hi - lo) / 2
 
 
-def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, rng):
+def detections(flow_name, n_particles, n_frames, args, noise, rng):
+    """frame, id, true xyz, velocity, acceleration, measured xyz and the missed fraction of a case."""
     volume = np.asarray(get_preset("vortex").volume_mm, dtype=np.float64)
-    frame, gid, true_xyz, true_vel = ground_truth(flow_name, n_particles, args.frames, args.seed, volume)
+    if flow_name in FAST_FLOWS:
+        flow = FAST_FLOWS[flow_name](volume, n_particles=n_particles, seed=args.seed)
+        obs = observe(flow, n_frames, args.seed, (noise[0], noise[0], noise[1]), FAST_MISSING)
+        return (obs.frame, obs.particle_id, obs.true_xyz_mm, obs.true_velocity_mm_per_frame,
+                obs.true_acceleration_mm_per_frame2, obs.measured_xyz_mm, FAST_MISSING)
+    frame, gid, true_xyz, true_vel, true_acc = ground_truth(flow_name, n_particles, n_frames, args.seed, volume)
     order = np.lexsort((rng.random(len(frame)), frame))          # shuffled within each frame
-    frame, gid, true_xyz, true_vel = frame[order], gid[order], true_xyz[order], true_vel[order]
+    frame, gid, true_xyz, true_vel, true_acc = (c[order] for c in (frame, gid, true_xyz, true_vel, true_acc))
     if args.dropout > 0:                                         # detections the locator missed
         seen = rng.random(len(frame)) >= args.dropout
-        frame, gid, true_xyz, true_vel = frame[seen], gid[seen], true_xyz[seen], true_vel[seen]
+        frame, gid, true_xyz, true_vel, true_acc = (c[seen] for c in (frame, gid, true_xyz, true_vel, true_acc))
     meas = true_xyz + rng.normal(size=true_xyz.shape) * [noise[0], noise[0], noise[1]]
+    return frame, gid, true_xyz, true_vel, true_acc, meas, args.dropout
+
+
+def true_steps(frame, gid):
+    """Row pairs (a, b): the same particle detected in consecutive frames."""
+    key = gid * (int(frame.max()) + 2) + frame
+    order = np.argsort(key)
+    k = key[order]
+    consecutive = np.flatnonzero(k[1:] - k[:-1] == 1)
+    same = gid[order][consecutive] == gid[order][consecutive + 1]
+    return order[consecutive[same]], order[consecutive[same] + 1]
+
+
+def found_by_displacement(label, frame, gid, true_xyz):
+    """Fraction of true consecutive pairs linked (same label on both rows), per displacement bin.
+
+    label (P,) int per detection, -1 if none."""
+    a, b = true_steps(frame, gid)
+    d = np.linalg.norm(true_xyz[b] - true_xyz[a], axis=1)
+    found = (label[a] >= 0) & (label[a] == label[b])
+    bins = np.digitize(d, DISPLACEMENT_BINS_MM[1:-1])
+    n_bins = len(DISPLACEMENT_BINS_MM) - 1
+    total = np.bincount(bins, minlength=n_bins)
+    hit = np.bincount(bins, weights=found, minlength=n_bins)
+    return hit / np.maximum(total, 1), total
+
+
+def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, rng):
+    n_frames = args.fast_frames if flow_name in FAST_FLOWS else args.frames
+    frame, gid, true_xyz, true_vel, true_acc, meas, missing = detections(flow_name, n_particles, n_frames, args,
+                                                                          noise, rng)
     if args.z_outliers > 0:                                      # wrong depths (locator ghosts)
         bad = rng.random(len(frame)) < args.z_outliers
         meas[bad, 2] += rng.uniform(-args.z_outlier_mm, args.z_outlier_mm, int(bad.sum()))
 
     raw = track_table(frame, meas, tracker_config)
     # speed: the live tracker alone, frame by frame, repeated (the machine is shared)
-    bounds = np.searchsorted(frame, np.arange(args.frames + 1))
-    per_frame = [meas[bounds[k]:bounds[k + 1]] for k in range(args.frames)]
+    bounds = np.searchsorted(frame, np.arange(n_frames + 1))
+    per_frame = [meas[bounds[k]:bounds[k + 1]] for k in range(n_frames)]
     ms, cpu_ms = [], []
     for _ in range(args.timing_repeats):
         tracker = Tracker(tracker_config)
@@ -158,7 +218,7 @@ def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, r
     tracks, stats = smoothed[post_config.smoothing_window]
 
     _, per_id = np.unique(gid, return_counts=True)
-    row = {"flow": flow_name, "N": n_particles, "n_per_frame": len(frame) / args.frames,
+    row = {"flow": flow_name, "N": n_particles, "n_per_frame": len(frame) / n_frames, "frames": n_frames,
            "gt_len": per_id.mean(), "ms": float(np.median(ms)),
            "cpu_ms": float(np.median(cpu_ms)), "post_s": post_s}
     row["live_ok"], row["live_links"] = link_fraction(raw.track_id, raw.frame, gid[raw.detection])
@@ -175,11 +235,19 @@ def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, r
     step = (rt[1:] == rt[:-1]) & (rf[1:] - rf[:-1] == 1) & (gid[rd[1:]] == gid[rd[:-1]])
     raw_err = (rx[1:] - rx[:-1])[step] - (true_xyz[rd[1:]] - true_xyz[rd[:-1]])[step]
     row["v95_raw"] = half_width_95(raw_err)
+    triple = step[:-1] & step[1:] & (rt[2:] == rt[:-2])
+    raw_acc = (rx[2:] - 2 * rx[1:-1] + rx[:-2])[triple] - true_acc[rd[1:-1]][triple]
+    row["a95_raw"] = half_width_95(raw_acc) if triple.any() else np.full(3, np.nan)
+    live_label = np.full(len(frame), -1)
+    live_label[raw.detection] = raw.track_id
+    row["found"], row["bin_total"] = found_by_displacement(live_label, frame, gid, true_xyz)
     for window, (window_tracks, _) in smoothed.items():
         # same tracks and rows whatever the window: only the smoothed kinematics differ
         assert np.array_equal(window_tracks.detection, tracks.detection)
         smooth_err = window_tracks.velocity_mm_per_frame[measured][ok] - true_vel[det][ok]
         row[f"v95_{window}"] = half_width_95(smooth_err)
+    acc_err = tracks.acceleration_mm_per_frame2[measured][ok] - true_acc[det][ok]
+    row["a95_smooth"] = half_width_95(acc_err[np.isfinite(acc_err).all(axis=1)])
 
     if not args.no_trackpy:
         import pandas as pd
@@ -188,22 +256,34 @@ def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, r
         tp.quiet()
         # memory bridges missed detections, but without prediction it also joins a vanished
         # particle to a newcomer; it only helps when detections are missed
-        tp_memory = 3 if args.dropout > 0 else 0
-        df = pd.DataFrame({"x": meas[:, 0], "y": meas[:, 1], "zw": meas[:, 2] * tracker_config.z_weight,
-                           "frame": frame, "gid": gid})
+        tp_memory = 3 if missing > 0 else 0
+        zw = tracker_config.z_weight
+        tp_frames = n_frames
+        tp_range = tracker_config.search_radius_mm
+        if flow_name in FAST_FLOWS:
+            tp_frames = min(n_frames, args.tp_fast_frames)
+            a, b = true_steps(frame, gid)
+            tp_range = float(np.percentile(np.linalg.norm((true_xyz[b] - true_xyz[a]) * [1, 1, zw], axis=1), 99))
+        row["tp_range"], row["tp_frames"] = tp_range, tp_frames
+        rows = np.flatnonzero(frame < tp_frames)
+        df = pd.DataFrame({"x": meas[rows, 0], "y": meas[rows, 1], "zw": meas[rows, 2] * zw, "frame": frame[rows],
+                           "gid": gid[rows], "row": rows})
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            linked = tp.link(df, tracker_config.search_radius_mm, pos_columns=["x", "y", "zw"], memory=tp_memory,
-                             adaptive_stop=0.05 * tracker_config.search_radius_mm, adaptive_step=0.9)
-        row["tp_ms"] = (time.perf_counter() - t0) * 1e3 / args.frames
+            linked = tp.link(df, tp_range, pos_columns=["x", "y", "zw"], memory=tp_memory,
+                             adaptive_stop=0.05 * tp_range, adaptive_step=0.9)
+        row["tp_ms"] = (time.perf_counter() - t0) * 1e3 / tp_frames
+        tp_label = np.full(len(frame), -1)
+        tp_label[linked["row"].to_numpy()] = linked["particle"].to_numpy()
+        row["tp_found"], _ = found_by_displacement(tp_label[rows], frame[rows], gid[rows], true_xyz[rows])
         particle = linked["particle"].to_numpy()
         tp_frame, tp_gid = linked["frame"].to_numpy(), linked["gid"].to_numpy()
         row["tp_ok"], _ = link_fraction(particle, tp_frame, tp_gid)
         counts = np.bincount(particle)
         kept = counts[particle] >= MIN_TRACK
         tp_ok_rows = majority_ok(particle[kept], tp_gid[kept])
-        row["tp_yield"] = tp_ok_rows.sum() / len(frame)
+        row["tp_yield"] = tp_ok_rows.sum() / len(rows)
         row["tp_length"] = counts[counts >= MIN_TRACK].mean()
     row["stats"] = stats
     return row
@@ -220,8 +300,11 @@ def fmt4(v):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=100)
+    parser.add_argument("--fast-frames", type=int, default=40, help="frames of strong_ring and turbulence")
+    parser.add_argument("--tp-fast-frames", type=int, default=8,
+                        help="frames trackpy links of the fast flows (with its oracle search range: seconds per frame)")
     parser.add_argument("--densities", default="250,1000,4000")
-    parser.add_argument("--flows", default="fixed_field,vortex_ring,droplet")
+    parser.add_argument("--flows", default="fixed_field,vortex_ring,droplet,strong_ring,turbulence")
     parser.add_argument("--noise", choices=sorted(NOISE), default="locator")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--no-trackpy", action="store_true")
@@ -245,16 +328,19 @@ def main(argv=None):
     tracker_config = overrides(args.tracker, TrackerConfig)
     post_config = overrides(args.post, PostprocessConfig)
     noise = NOISE[args.noise]
-    print(f"# {args.frames} frames, noise sigma {noise[0]} mm in-plane / {noise[1]} mm z ({args.noise}), "
+    print(f"# {args.frames} frames ({args.fast_frames} for {', '.join(FAST_FLOWS)}, trackpy on their first "
+          f"{args.tp_fast_frames}), noise sigma {noise[0]} mm in-plane / {noise[1]} mm z ({args.noise}), "
           f"{100 * args.dropout:g} % detections missed, {100 * args.z_outliers:g} % z outliers "
           f"(+-{args.z_outlier_mm:g} mm), seed {args.seed}")
     print(f"# {tracker_config}")
     print(f"# {post_config}")
     header = ("flow", "N", "N/frame", "live ok", "post ok", "tp ok", "yield", "tp yield", "length", "tp len", "GT len",
               "v95 raw x/y/z", "v95 fixed x/y/z", "ratio fixed", "v95 adaptive x/y/z", "ratio adaptive",
-              "ms/frame", "cpu ms/fr", "tp ms/fr", "post s fixed/adaptive")
+              "a95 raw x/y/z", "a95 smoothed x/y/z", "ms/frame", "cpu ms/fr", "tp ms/fr", "tp range/frames",
+              "post s fixed/adaptive")
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
+    by_bin = []
     for flow_name in args.flows.split(","):
         for n in (int(d) for d in args.densities.split(",")):
             # one stream per case: a row does not depend on which other rows ran
@@ -267,10 +353,23 @@ def main(argv=None):
                      f"{r['gt_len']:.1f}", fmt3(r["v95_raw"]),
                      fmt4(r["v95_fixed"]), "/".join(f"{x:.1f}" for x in ratio["fixed"]),
                      fmt4(r["v95_adaptive"]), "/".join(f"{x:.1f}" for x in ratio["adaptive"]),
-                     f"{r['ms']:.2f}", f"{r['cpu_ms']:.2f}", f"{r.get('tp_ms', np.nan):.1f}",
+                     fmt3(r["a95_raw"]), fmt4(r["a95_smooth"]), f"{r['ms']:.2f}", f"{r['cpu_ms']:.2f}",
+                     f"{r.get('tp_ms', np.nan):.1f}",
+                     f"{r.get('tp_range', np.nan):.2f}/{r.get('tp_frames', 0)}",
                      f"{r['post_s']['fixed']:.2f}/{r['post_s']['adaptive']:.2f}")
             print("| " + " | ".join(str(c) for c in cells) + " |", flush=True)
             print(f"#   {r['stats']}", file=sys.stderr)
+            by_bin.append(r)
+    edges = DISPLACEMENT_BINS_MM
+    names = [f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">{lo:g}" for lo, hi in zip(edges[:-1], edges[1:])]
+    print("\nTrue consecutive pairs linked, by true displacement (mm/frame): live tracker % / trackpy % (pairs)")
+    print("| flow | N | " + " | ".join(names) + " |")
+    print("|" + "---|" * (len(names) + 2))
+    for r in by_bin:
+        tp_found = r.get("tp_found", np.full(len(names), np.nan))
+        cells = [f"{100 * f:.1f} / {100 * t:.1f} ({c})" if c else "-" for f, t, c in
+                 zip(r["found"], tp_found, r["bin_total"])]
+        print(f"| {r['flow']} | {r['N']} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
