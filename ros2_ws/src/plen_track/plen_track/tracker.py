@@ -26,6 +26,7 @@ know the frame period convert (the node does, for its SI messages).
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Callable, Iterable
@@ -33,9 +34,11 @@ from typing import Callable, Iterable
 import numpy as np
 from scipy.spatial import cKDTree
 
+from plen_track.initialisation import field_estimate, mean_spacing_mm, neighbourhood_vote, predicted_links
 from plen_track.matching import greedy_one_to_one, z_weighted
-from plen_track.polyfit import evaluate, fit_polynomials
+from plen_track.polyfit import evaluate
 from plen_track.tables import RawTracks
+from plen_track.track_store import TrackStore
 
 
 class TrackState(IntEnum):
@@ -53,6 +56,7 @@ class LinkMethod(IntEnum):
     PREDICTION = 0
     NEIGHBOURHOOD = 1
     NEAREST_NEIGHBOUR = 2
+    FIELD = 3           # around the displacement of tracked neighbours (plen_track.initialisation)
 
 
 @dataclass(frozen=True)
@@ -96,6 +100,30 @@ class TrackerConfig:
         Let a predicted track whose prediction found nothing be continued by the two-frame
         methods in the same frame (E.3 leaves its particle in the two-frame set, E.2 then
         extends the track).
+    predict_tentative : bool
+        Continue tracks of 2 .. min_frames_for_prediction - 1 points by their straight line
+        within ``prediction_radius_mm`` before the two-frame methods (a start is confirmed by
+        where it leads, the idea of Ouellette et al. 2006's multi-frame estimate).
+    field_neighbours, field_min_neighbours : int
+        Tracks (nearest first, at most / at least) whose displacements into the frame estimate an
+        open end's displacement (`plen_track.initialisation.field_estimate`).
+    field_radius_spacings : float
+        Those tracks lie within this many mean particle spacings (measured per frame).
+    cold_search_spacings : float
+        Where no track is near: the bounded neighbourhood vote's search radius, plain 3-D, in
+        mean particle spacings (at least ``search_radius_mm``).
+    cold_min_matches : int
+        Confirmations that vote needs, at least ``min_neighbour_matches`` (a chance coincidence
+        of one neighbour is common in dense frames; several are not).
+    max_candidates, max_neighbours : int
+        Bounds of the candidate and neighbour lists of the two-frame methods (cost stays linear
+        in the number of particles whatever the density).
+    growth_rounds : int
+        Rounds of (field links, vote seeds): each round's links are the next one's tracked
+        neighbours, so linking grows region by region from confident seeds.
+    warn_displacement_spacings : float
+        Warn (once, RuntimeWarning) when the 95th percentile of a frame's one-frame link
+        displacements exceeds this many mean particle spacings.
     """
 
     search_radius_mm: float = 1.2
@@ -109,6 +137,16 @@ class TrackerConfig:
     max_prediction_frames: int = 3
     min_neighbour_matches: int = 1
     continue_failed_predictions: bool = True
+    predict_tentative: bool = True
+    field_neighbours: int = 8
+    field_min_neighbours: int = 3
+    field_radius_spacings: float = 2.5
+    cold_search_spacings: float = 1.2
+    cold_min_matches: int = 2
+    max_candidates: int = 12
+    max_neighbours: int = 8
+    growth_rounds: int = 3
+    warn_displacement_spacings: float = 1.0
 
     def __post_init__(self):
         for name in ("search_radius_mm", "neighbourhood_radius_mm", "trust_radius_mm",
@@ -128,6 +166,14 @@ class TrackerConfig:
             raise ValueError(f"TrackerConfig.max_prediction_frames must be >= 1, got {self.max_prediction_frames}")
         if self.min_neighbour_matches < 1:
             raise ValueError(f"TrackerConfig.min_neighbour_matches must be >= 1, got {self.min_neighbour_matches}")
+        for name in ("field_neighbours", "field_min_neighbours", "cold_min_matches", "max_candidates",
+                     "max_neighbours", "growth_rounds"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrackerConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("field_radius_spacings", "cold_search_spacings", "warn_displacement_spacings"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"TrackerConfig.{name} must be a finite number > 0, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -168,11 +214,50 @@ class FrameResult:
     n_frames: np.ndarray                     # (M,) measured points so far
     first_stamp_ns: np.ndarray               # (M,) int64
     state: np.ndarray                        # (M,) uint8, TrackState
+    displacement_to_spacing: float = float("nan")   # 95th pct. one-frame link length / mean spacing
 
 
 def _empty_links() -> FrameLinks:
     z = np.zeros(0, dtype=np.int64)
     return FrameLinks(z, z, z, z, np.zeros(0, dtype=np.int8))
+
+
+class _FrameLinkLists:
+    """Links of one frame as they are made, step by step."""
+
+    def __init__(self):
+        self.rows: list[np.ndarray] = []
+        self.from_frame: list[np.ndarray] = []
+        self.from_particle: list[np.ndarray] = []
+        self.to: list[np.ndarray] = []
+        self.method: list[np.ndarray] = []
+
+    def add(self, rows, from_frame, from_particle, to, method) -> None:
+        self.rows.append(np.asarray(rows, np.int64))
+        self.from_frame.append(np.asarray(from_frame, np.int64))
+        self.from_particle.append(np.asarray(from_particle, np.int64))
+        self.to.append(np.asarray(to, np.int64))
+        self.method.append(np.broadcast_to(np.asarray(method, np.int8), (len(rows),)))
+
+    def frame_links(self, ids: np.ndarray) -> FrameLinks:
+        if not self.rows:
+            return _empty_links()
+        rows = np.concatenate(self.rows)
+        return FrameLinks(ids[rows].copy(), np.concatenate(self.from_frame), np.concatenate(self.from_particle),
+                          np.concatenate(self.to), np.concatenate(self.method).astype(np.int8))
+
+
+@dataclass
+class _Frame:
+    """The frame being tracked: its particles and who owns them so far."""
+
+    index: int
+    xyz: np.ndarray            # (N, 3) mm
+    tree_w: cKDTree            # of the z-weighted positions
+    owner: np.ndarray          # (N,) track row of each particle, -1 while free
+    matched: np.ndarray        # (n,) bool per track row: measured in this frame
+    links: _FrameLinkLists
+    spacing_mm: float
 
 
 class Tracker:
@@ -186,29 +271,22 @@ class Tracker:
 
     def __init__(self, config: TrackerConfig | None = None):
         self.config = config or TrackerConfig()
-        cfg = self.config
-        self._history = cfg.fit_points_max
-        self._n = 0
-        cap = 64
-        self._ids = np.zeros(cap, np.int64)
-        self._hist_xyz = np.zeros((cap, self._history, 3))
-        self._hist_frame = np.zeros((cap, self._history), np.int64)
-        self._n_measured = np.zeros(cap, np.int64)
-        self._last_frame = np.zeros(cap, np.int64)
-        self._last_particle = np.zeros(cap, np.int64)
-        self._first_stamp = np.zeros(cap, np.int64)
-        self._next_id = 0
+        self._store = TrackStore(self.config.fit_points_max)
         self._frame: int | None = None
         self._prev_xyz = np.zeros((0, 3))
         self._prev_owner = np.zeros(0, np.int64)
         self._prev_tree: cKDTree | None = None
         self._prev_stamp = 0
+        self._warned = False
+        #: largest displacement-to-spacing ratio met so far (95th percentile of a frame's links)
+        self.max_displacement_to_spacing = 0.0
 
     def reconfigure(self, config: TrackerConfig) -> None:
         """Use new parameters from the next frame on (tracks are kept). ``fit_points_max`` sizes
         the stored history and cannot change; raises ValueError if it does."""
-        if config.fit_points_max != self._history:
-            raise ValueError(f"fit_points_max cannot change while tracking ({self._history} -> {config.fit_points_max})")
+        if config.fit_points_max != self._store.history:
+            raise ValueError(f"fit_points_max cannot change while tracking ({self._store.history} -> "
+                             f"{config.fit_points_max})")
         self.config = config
 
     @property
@@ -219,36 +297,7 @@ class Tracker:
     @property
     def n_tracks(self) -> int:
         """Tracks currently held (tentative, predicted and coasting)."""
-        return self._n
-
-    # ------------------------------------------------------------------ storage
-    def _grow(self, extra: int) -> None:
-        need = self._n + extra
-        cap = len(self._ids)
-        if need <= cap:
-            return
-        new_cap = max(need, 2 * cap)
-        for name in ("_ids", "_hist_xyz", "_hist_frame", "_n_measured", "_last_frame",
-                     "_last_particle", "_first_stamp"):
-            old = getattr(self, name)
-            new = np.zeros((new_cap,) + old.shape[1:], dtype=old.dtype)
-            new[:cap] = old
-            setattr(self, name, new)
-
-    def _append_points(self, rows: np.ndarray, xyz: np.ndarray, frame: int, particles: np.ndarray) -> None:
-        slot = self._n_measured[rows] % self._history
-        self._hist_xyz[rows, slot] = xyz
-        self._hist_frame[rows, slot] = frame
-        self._n_measured[rows] += 1
-        self._last_frame[rows] = frame
-        self._last_particle[rows] = particles
-
-    def _fit(self, rows: np.ndarray, frame: int, order: int) -> np.ndarray:
-        """Polynomial coefficients (len(rows), order+1, 3) in t = frame_index - ``frame``."""
-        n_valid = np.minimum(self._n_measured[rows], self._history)
-        valid = np.arange(self._history)[None, :] < n_valid[:, None]
-        t = (self._hist_frame[rows] - frame).astype(np.float64)
-        return fit_polynomials(t, self._hist_xyz[rows], valid, order)
+        return self._store.n
 
     # ------------------------------------------------------------------ the frame step
     def next_frame(self, xyz_mm: np.ndarray, stamp_ns: int, frame_index: int | None = None) -> FrameResult:
@@ -269,7 +318,6 @@ class Tracker:
         -------
         FrameResult
         """
-        cfg = self.config
         xyz = np.array(xyz_mm, dtype=np.float64)      # a copy: kept as the previous frame
         if xyz.size == 0:
             xyz = np.zeros((0, 3))
@@ -283,204 +331,238 @@ class Tracker:
         if self._frame is not None and frame <= self._frame:
             raise ValueError(f"frame_index {frame} is not after the previous frame {self._frame}")
 
-        n_particles = len(xyz)
-        xyz_w = z_weighted(xyz, cfg.z_weight)
-        tree_w = cKDTree(xyz_w) if n_particles else None
-        owner = np.full(n_particles, -1, dtype=np.int64)          # track row of each new particle
-        n = self._n
-        matched = np.zeros(n, dtype=bool)
-        links_rows, links_from_frame, links_from_particle, links_to, links_method = [], [], [], [], []
+        tree_w = cKDTree(z_weighted(xyz, self.config.z_weight))
+        now = _Frame(frame, xyz, tree_w, np.full(len(xyz), -1, np.int64), np.zeros(self._store.n, bool),
+                     _FrameLinkLists(), mean_spacing_mm(xyz))
+        self._predict(now)
+        self._initialise(now)
+        result = self._result(now, int(stamp_ns))
+        self._advance(now, result.state, int(stamp_ns))
+        return result
 
-        # 1. prediction (eq. 30-31), all tracks in one batched fit
-        since = frame - self._last_frame[:n]
-        predicting = np.flatnonzero((self._n_measured[:n] >= cfg.min_frames_for_prediction)
-                                    & (since <= cfg.max_prediction_frames))
-        if predicting.size and n_particles:
-            predicted = self._fit(predicting, frame, cfg.fit_order)[:, 0]
-            k = min(3, n_particles)
-            dist, idx = tree_w.query(z_weighted(predicted, cfg.z_weight), k=k,
-                                     distance_upper_bound=cfg.prediction_radius_mm)
-            dist, idx = dist.reshape(len(predicting), k), idx.reshape(len(predicting), k)
-            found = np.isfinite(dist)
-            cand_track = np.broadcast_to(np.arange(len(predicting))[:, None], dist.shape)[found]
-            chosen = greedy_one_to_one(cand_track, idx[found], dist[found])
-            rows, particles = predicting[cand_track[chosen]], idx[found][chosen]
-            owner[particles] = rows
-            matched[rows] = True
-            links_rows.append(rows)
-            links_from_frame.append(self._last_frame[rows].copy())
-            links_from_particle.append(self._last_particle[rows].copy())
-            links_to.append(particles)
-            links_method.append(np.full(len(rows), LinkMethod.PREDICTION, np.int8))
-            self._append_points(rows, xyz[particles], frame, particles)
+    # ------------------------------------------------------------------ steps
+    def _link(self, now: _Frame, rows: np.ndarray, particles: np.ndarray, method: LinkMethod) -> None:
+        """Continue track ``rows`` with ``particles`` of this frame."""
+        st = self._store
+        now.links.add(rows, st.last_frame[rows], st.last_particle[rows], particles, method)
+        st.append(rows, now.xyz[particles], now.index, particles)
+        now.owner[particles] = rows
+        now.matched[rows] = True
 
-        # 2.-3. two-frame methods between the previous frame's open ends and the free particles
-        new_rows = np.zeros(0, dtype=np.int64)
-        if self._frame is not None and frame - self._frame == 1 and n_particles and len(self._prev_xyz):
-            prev_owner = self._prev_owner
-            tentative = self._n_measured[:n] < cfg.min_frames_for_prediction
-            open_owned = ~matched & (tentative | cfg.continue_failed_predictions)
-            is_open = prev_owner < 0
-            is_open[~is_open] = open_owned[prev_owner[~is_open]]
-            open_prev = np.flatnonzero(is_open)
-            free_new = np.flatnonzero(owner < 0)
-            if open_prev.size and free_new.size:
-                a, b, method = self._two_frame(open_prev, xyz, xyz_w, tree_w, free_new)
-                if a.size:
-                    a_owner = prev_owner[a]
-                    extend = a_owner >= 0
-                    rows = a_owner[extend]
-                    matched[rows] = True
-                    owner[b[extend]] = rows
-                    links_rows.append(rows)
-                    links_from_frame.append(self._last_frame[rows].copy())
-                    links_from_particle.append(self._last_particle[rows].copy())
-                    links_to.append(b[extend])
-                    links_method.append(method[extend])
-                    self._append_points(rows, xyz[b[extend]], frame, b[extend])
-                    # new tracks: first point in the previous frame, second in this one
-                    starts = ~extend
-                    n_new = int(starts.sum())
-                    self._grow(n_new)
-                    new_rows = np.arange(self._n, self._n + n_new)
-                    self._ids[new_rows] = self._next_id + np.arange(n_new)
-                    self._next_id += n_new
-                    self._n_measured[new_rows] = 0
-                    self._first_stamp[new_rows] = self._prev_stamp
-                    self._append_points(new_rows, self._prev_xyz[a[starts]], self._frame, a[starts])
-                    self._append_points(new_rows, xyz[b[starts]], frame, b[starts])
-                    self._n += n_new
-                    owner[b[starts]] = new_rows
-                    links_rows.append(new_rows)
-                    links_from_frame.append(np.full(n_new, self._frame, np.int64))
-                    links_from_particle.append(a[starts])
-                    links_to.append(b[starts])
-                    links_method.append(method[starts])
+    def _predict(self, now: _Frame) -> None:
+        """Step 1 (eq. 30-31): tracks continued at their polynomial prediction, the established ones
+        (>= min_frames_for_prediction points) first, then the tentative ones by their straight line
+        (2-3 points, the four-frame estimate's idea: a start is confirmed by where it leads)."""
+        cfg, st = self.config, self._store
+        n = st.n
+        if n == 0 or len(now.xyz) == 0:
+            return
+        since = now.index - st.last_frame[:n]
+        reachable = since <= cfg.max_prediction_frames
+        established = st.n_measured[:n] >= cfg.min_frames_for_prediction
+        groups = [(np.flatnonzero(reachable & established), cfg.fit_order, cfg.fit_points_max)]
+        if cfg.predict_tentative:
+            groups.append((np.flatnonzero(reachable & ~established & (st.n_measured[:n] >= 2)), 1, None))
+        for rows, order, points in groups:
+            if rows.size == 0:
+                continue
+            predicted = st.fit(rows, now.index, order, points)[:, 0]
+            radius = np.full(len(rows), cfg.prediction_radius_mm)
+            a, b = predicted_links(predicted, radius, now.tree_w, now.owner < 0, cfg.z_weight, k=3)
+            self._link(now, rows[a], b, LinkMethod.PREDICTION)
 
-        # states after this frame
-        n = self._n
-        matched = np.r_[matched, np.ones(n - len(matched), dtype=bool)]
-        since = frame - self._last_frame[:n]
-        long_enough = self._n_measured[:n] >= cfg.min_frames_for_prediction
+    def _open_ends(self, now: _Frame) -> np.ndarray:
+        """Previous-frame particles the two-frame methods may link: without a track, on a tentative
+        track not continued, or (``continue_failed_predictions``) on any track not continued."""
+        cfg, st = self.config, self._store
+        owner = self._prev_owner
+        tentative = st.n_measured[: len(now.matched)] < cfg.min_frames_for_prediction
+        open_owned = ~now.matched & (tentative | cfg.continue_failed_predictions)
+        is_open = owner < 0
+        is_open[~is_open] = open_owned[owner[~is_open]]
+        return np.flatnonzero(is_open)
+
+    def _initialise(self, now: _Frame) -> None:
+        """Step 2 (eq. 24-29 generalised, `plen_track.initialisation`): link the previous frame's open
+        ends, first where tracked neighbours give the local displacement, growing from the links of
+        a bounded neighbourhood vote where none do, then the thesis's vote and nearest neighbour
+        for ends that never had tracked neighbours."""
+        cfg = self.config
+        if (self._frame is None or now.index - self._frame != 1 or len(now.xyz) == 0
+                or len(self._prev_xyz) == 0):
+            return
+        prev = self._prev_xyz
+        if self._prev_tree is None:
+            self._prev_tree = cKDTree(prev)
+        spacing = min(now.spacing_mm, mean_spacing_mm(prev, self._prev_tree))
+        spacing = spacing if np.isfinite(spacing) else cfg.search_radius_mm
+        open_prev = self._open_ends(now)
+        ever_supported = np.zeros(len(open_prev), dtype=bool)
+        for _ in range(cfg.growth_rounds):
+            if open_prev.size == 0 or not (now.owner < 0).any():
+                break
+            source_from, source_to = self._sources(now)
+            est = field_estimate(prev[open_prev], prev[source_from], now.xyz[source_to] - prev[source_from],
+                                 cfg.field_neighbours, cfg.field_min_neighbours, cfg.field_radius_spacings * spacing,
+                                 cfg.z_weight, cfg.trust_radius_mm, cfg.search_radius_mm)
+            ever_supported |= est.supported
+            linked = np.zeros(len(open_prev), dtype=bool)
+            sup = np.flatnonzero(est.supported)
+            a, b = predicted_links(prev[open_prev[sup]] + est.displacement_mm[sup], est.radius_mm[sup], now.tree_w,
+                                   now.owner < 0, cfg.z_weight)
+            self._join(now, open_prev[sup[a]], b, LinkMethod.FIELD)
+            linked[sup[a]] = True
+            cold = np.flatnonzero(~ever_supported)
+            free = np.flatnonzero(now.owner < 0)
+            a, b, _ = neighbourhood_vote(
+                prev[open_prev[cold]], prev, self._prev_tree, open_prev[cold], now.xyz[free], now.tree_w,
+                max(cfg.search_radius_mm, cfg.cold_search_spacings * spacing), 1.0,
+                max(cfg.neighbourhood_radius_mm, 2.0 * spacing), cfg.trust_radius_mm, cfg.z_weight,
+                cfg.max_candidates, cfg.max_neighbours, max(cfg.cold_min_matches, cfg.min_neighbour_matches))
+            self._join(now, open_prev[cold[a]], free[b], LinkMethod.NEIGHBOURHOOD)
+            linked[cold[a]] = True
+            keep = ~linked
+            open_prev, ever_supported = open_prev[keep], ever_supported[keep]
+            if not linked.any():
+                break
+        # the thesis's two-frame methods (eq. 24-29, r_T) where no track was ever near
+        cold = open_prev[~ever_supported]
+        free = np.flatnonzero(now.owner < 0)
+        if cold.size and free.size:
+            a, b, method = self._thesis_two_frame(cold, now, free)
+            self._join(now, a, b, method)
+
+    def _sources(self, now: _Frame) -> tuple[np.ndarray, np.ndarray]:
+        """(previous-frame particle, this-frame particle) of every link into this frame so far from
+        the frame just before: the displacements that estimate the local field."""
+        links = now.links
+        if not links.rows:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        from_frame = np.concatenate(links.from_frame)
+        one_step = from_frame == now.index - 1
+        return np.concatenate(links.from_particle)[one_step], np.concatenate(links.to)[one_step]
+
+    def _join(self, now: _Frame, prev_particles: np.ndarray, particles: np.ndarray, method) -> None:
+        """Two-frame links: extend the open end's track, or start a track (step 3, new tracks) with its
+        first point in the previous frame and its second in this one."""
+        if prev_particles.size == 0:
+            return
+        method = np.broadcast_to(np.asarray(method, np.int8), prev_particles.shape)
+        st = self._store
+        owner = self._prev_owner[prev_particles]
+        extend = owner >= 0
+        for m in np.unique(method[extend]):
+            pick = extend & (method == m)
+            self._link(now, owner[pick], particles[pick], LinkMethod(int(m)))
+        starts = ~extend
+        if not starts.any():
+            return
+        rows = st.add(int(starts.sum()), self._prev_stamp)
+        now.matched = np.r_[now.matched, np.zeros(len(rows), dtype=bool)]
+        st.append(rows, self._prev_xyz[prev_particles[starts]], self._frame, prev_particles[starts])
+        self._prev_owner[prev_particles[starts]] = rows
+        now.links.add(rows, np.full(len(rows), self._frame), prev_particles[starts], particles[starts],
+                      method[starts])
+        st.append(rows, now.xyz[particles[starts]], now.index, particles[starts])
+        now.owner[particles[starts]] = rows
+        now.matched[rows] = True
+
+    def _thesis_two_frame(self, open_prev: np.ndarray, now: _Frame,
+                          free_new: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Neighbourhood (eq. 24-28, r_T z-weighted) then nearest-neighbour (eq. 29) links.
+
+        Returns indices into the previous frame, into this frame, and the LinkMethod of each.
+        """
+        cfg = self.config
+        prev, xyz = self._prev_xyz, now.xyz
+        a, b, _ = neighbourhood_vote(prev[open_prev], prev, self._prev_tree, open_prev, xyz[free_new], now.tree_w,
+                                     cfg.search_radius_mm, cfg.z_weight, cfg.neighbourhood_radius_mm, cfg.trust_radius_mm, cfg.z_weight,
+                                     cfg.max_candidates, cfg.max_neighbours, cfg.min_neighbour_matches)
+        a_used = np.zeros(len(open_prev), dtype=bool)
+        a_used[a] = True
+        b_used = np.zeros(len(free_new), dtype=bool)
+        b_used[b] = True
+        # eq. 29: nearest neighbour among the pairs whose both ends are still free
+        rest_a, rest_b = np.flatnonzero(~a_used), np.flatnonzero(~b_used)
+        na = nb = np.zeros(0, np.int64)
+        if rest_a.size and rest_b.size:
+            free_tree = cKDTree(z_weighted(xyz[free_new[rest_b]], cfg.z_weight))
+            k = min(cfg.max_candidates, len(rest_b))
+            d, j = free_tree.query(z_weighted(prev[open_prev[rest_a]], cfg.z_weight), k=k,
+                                   distance_upper_bound=cfg.search_radius_mm)
+            d, j = d.reshape(len(rest_a), k), j.reshape(len(rest_a), k)
+            ok = np.isfinite(d)
+            i = np.broadcast_to(np.arange(len(rest_a))[:, None], d.shape)[ok]
+            chosen = greedy_one_to_one(i, j[ok], d[ok])
+            na, nb = rest_a[i[chosen]], rest_b[j[ok][chosen]]
+        method = np.r_[np.full(len(a), LinkMethod.NEIGHBOURHOOD, np.int8),
+                       np.full(len(na), LinkMethod.NEAREST_NEIGHBOUR, np.int8)]
+        return open_prev[np.r_[a, na]], free_new[np.r_[b, nb]], method
+
+    def _result(self, now: _Frame, stamp_ns: int) -> FrameResult:
+        """Step 4: states and kinematics (rolling quadratic; a line for two-point tracks)."""
+        cfg, st = self.config, self._store
+        n = st.n
+        matched = now.matched
+        since = now.index - st.last_frame[:n]
+        long_enough = st.n_measured[:n] >= cfg.min_frames_for_prediction
         state = np.where(long_enough, TrackState.PREDICTED, TrackState.TENTATIVE).astype(np.uint8)
         coasting = ~matched & long_enough & (since < cfg.max_prediction_frames)
         state[coasting] = TrackState.COASTING
         state[~matched & ~coasting] = TrackState.ENDED
 
-        # kinematics from a rolling quadratic (a line for two-point tracks)
         position = np.zeros((n, 3))
         velocity = np.zeros((n, 3))
         acceleration = np.zeros((n, 3))
-        t_eval = np.where(state == TrackState.ENDED, self._last_frame[:n] - frame, 0).astype(np.float64)
-        for order, rows in ((1, np.flatnonzero(self._n_measured[:n] == 2)),
-                            (2, np.flatnonzero(self._n_measured[:n] >= 3))):
+        t_eval = np.where(state == TrackState.ENDED, st.last_frame[:n] - now.index, 0).astype(np.float64)
+        for order, rows in ((1, np.flatnonzero(st.n_measured[:n] == 2)),
+                            (2, np.flatnonzero(st.n_measured[:n] >= 3))):
             if rows.size == 0:
                 continue
-            coeffs = self._fit(rows, frame, order)
+            coeffs = st.fit(rows, now.index, order)
             value, slope = evaluate(coeffs, t_eval[rows])
             position[rows] = value
             velocity[rows] = slope
             if order == 2:
                 acceleration[rows] = 2.0 * coeffs[:, 2]
         measured_now = matched | (state == TrackState.ENDED)
-        last_slot = (self._n_measured[:n] - 1) % self._history
-        position[measured_now] = self._hist_xyz[np.arange(n), last_slot][measured_now]
+        position[measured_now] = st.last_xyz(np.flatnonzero(measured_now))
 
-        if links_rows:
-            rows = np.concatenate(links_rows)
-            links = FrameLinks(self._ids[rows].copy(), np.concatenate(links_from_frame),
-                               np.concatenate(links_from_particle), np.concatenate(links_to),
-                               np.concatenate(links_method).astype(np.int8))
-        else:
-            links = _empty_links()
-        particle_track_id = np.where(owner >= 0, self._ids[:n][owner], -1) if n else np.full(n_particles, -1)
-        result = FrameResult(
-            frame_index=frame, stamp_ns=int(stamp_ns), links=links, particle_track_id=particle_track_id,
-            track_id=self._ids[:n].copy(), position_mm=position, velocity_mm_per_frame=velocity,
-            acceleration_mm_per_frame2=acceleration, n_frames=self._n_measured[:n].copy(),
-            first_stamp_ns=self._first_stamp[:n].copy(), state=state)
+        ratio = self._displacement_to_spacing(now)
+        owner = now.owner
+        particle_track_id = np.where(owner >= 0, st.ids[:n][owner], -1) if n else np.full(len(owner), -1)
+        return FrameResult(
+            frame_index=now.index, stamp_ns=stamp_ns, links=now.links.frame_links(st.ids),
+            particle_track_id=particle_track_id, track_id=st.ids[:n].copy(), position_mm=position,
+            velocity_mm_per_frame=velocity, acceleration_mm_per_frame2=acceleration,
+            n_frames=st.n_measured[:n].copy(), first_stamp_ns=st.first_stamp[:n].copy(), state=state,
+            displacement_to_spacing=ratio)
 
-        # drop ended tracks; this frame becomes the previous one
-        keep = state != TrackState.ENDED
-        remap = np.full(n + 1, -1, dtype=np.int64)   # remap[-1] == -1 for particles without track
-        remap[:n][keep] = np.arange(int(keep.sum()))
-        for name in ("_ids", "_hist_xyz", "_hist_frame", "_n_measured", "_last_frame",
-                     "_last_particle", "_first_stamp"):
-            arr = getattr(self, name)
-            arr[: int(keep.sum())] = arr[:n][keep]
-        self._n = int(keep.sum())
-        self._prev_owner = remap[owner]
-        self._prev_xyz = xyz
+    def _displacement_to_spacing(self, now: _Frame) -> float:
+        """95th percentile of this frame's one-frame link displacements / the mean particle spacing;
+        warns once when it passes ``config.warn_displacement_spacings``."""
+        prev_particle, particle = self._sources(now)
+        if particle.size < 10 or not np.isfinite(now.spacing_mm):
+            return float("nan")
+        step = np.linalg.norm(now.xyz[particle] - self._prev_xyz[prev_particle], axis=1)
+        ratio = float(np.percentile(step, 95)) / now.spacing_mm
+        self.max_displacement_to_spacing = max(self.max_displacement_to_spacing, ratio)
+        if ratio > self.config.warn_displacement_spacings and not self._warned:
+            self._warned = True
+            warnings.warn(f"frame {now.index}: particles move {ratio:.2f} mean spacings per frame (95th "
+                          f"percentile, spacing {now.spacing_mm:.2f} mm); links beyond "
+                          f"{self.config.warn_displacement_spacings:g} spacings are unreliable", RuntimeWarning,
+                          stacklevel=3)
+        return ratio
+
+    def _advance(self, now: _Frame, state: np.ndarray, stamp_ns: int) -> None:
+        """Drop ended tracks; this frame becomes the previous one."""
+        remap = self._store.compact(state != TrackState.ENDED)
+        self._prev_owner = remap[now.owner]
+        self._prev_xyz = now.xyz
         self._prev_tree = None
-        self._prev_stamp = int(stamp_ns)
-        self._frame = frame
-        return result
-
-    def _two_frame(self, open_prev: np.ndarray, xyz: np.ndarray, xyz_w: np.ndarray, tree_w: cKDTree,
-                   free_new: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Neighbourhood (eq. 24-28) then nearest-neighbour (eq. 29) links.
-
-        Returns indices into the previous frame, into this frame, and the LinkMethod of each.
-        """
-        cfg = self.config
-        prev = self._prev_xyz
-        a_xyz = prev[open_prev]
-        a_tree_w = cKDTree(z_weighted(a_xyz, cfg.z_weight))
-        b_tree_w = cKDTree(xyz_w[free_new])
-        cand = a_tree_w.sparse_distance_matrix(b_tree_w, cfg.search_radius_mm, output_type="ndarray")
-        ci, cj, cd = cand["i"].astype(np.int64), cand["j"].astype(np.int64), cand["v"]
-        empty = np.zeros(0, dtype=np.int64)
-        if ci.size == 0:
-            return empty, empty, np.zeros(0, np.int8)
-
-        # eq. 24: neighbours of each open end among all previous-frame particles (plain 3-D)
-        if self._prev_tree is None:
-            self._prev_tree = cKDTree(prev)
-        nbr = cKDTree(a_xyz).sparse_distance_matrix(self._prev_tree, cfg.neighbourhood_radius_mm,
-                                                    output_type="ndarray")
-        ni, nk = nbr["i"].astype(np.int64), nbr["j"].astype(np.int64)
-        not_self = nk != open_prev[ni]
-        ni, nk = ni[not_self], nk[not_self]
-        order = np.argsort(ni, kind="stable")
-        ni, nk = ni[order], nk[order]
-        n_count = np.bincount(ni, minlength=len(open_prev))
-        n_start = np.cumsum(n_count) - n_count
-
-        # eq. 26-28: carry every candidate displacement onto the neighbours, count confirmations
-        per_cand = n_count[ci]
-        total = int(per_cand.sum())
-        hits = np.zeros(len(ci))
-        residual_sum = np.zeros(len(ci))
-        if total:
-            rep = np.repeat(np.arange(len(ci)), per_cand)
-            within = np.arange(total) - np.repeat(np.cumsum(per_cand) - per_cand, per_cand)
-            neighbour = nk[n_start[ci][rep] + within]
-            displacement = xyz[free_new[cj]] - a_xyz[ci]
-            carried = prev[neighbour] + displacement[rep]
-            d, _ = tree_w.query(z_weighted(carried, cfg.z_weight), k=1,
-                                distance_upper_bound=cfg.trust_radius_mm)
-            hit = np.isfinite(d)
-            hits = np.bincount(rep, weights=hit, minlength=len(ci))
-            residual_sum = np.bincount(rep[hit], weights=d[hit], minlength=len(ci))
-        confirmed = np.flatnonzero(hits >= cfg.min_neighbour_matches)
-        # most confirmations first; among equals, the smaller mean residual (< r_q, so the
-        # fraction added below stays < 0.5 and never outweighs one confirmation)
-        mean_residual = residual_sum[confirmed] / hits[confirmed]
-        cost = -hits[confirmed] + mean_residual / (2.0 * cfg.trust_radius_mm)
-        chosen = confirmed[greedy_one_to_one(ci[confirmed], cj[confirmed], cost)]
-
-        # eq. 29: nearest neighbour among the pairs whose both ends are still free
-        a_used = np.zeros(len(open_prev), dtype=bool)
-        a_used[ci[chosen]] = True
-        b_used = np.zeros(len(free_new), dtype=bool)
-        b_used[cj[chosen]] = True
-        rest = np.flatnonzero(~a_used[ci] & ~b_used[cj])
-        nearest = rest[greedy_one_to_one(ci[rest], cj[rest], cd[rest])]
-
-        pairs = np.r_[chosen, nearest]
-        method = np.r_[np.full(len(chosen), LinkMethod.NEIGHBOURHOOD, np.int8),
-                       np.full(len(nearest), LinkMethod.NEAREST_NEIGHBOUR, np.int8)]
-        return open_prev[ci[pairs]], free_new[cj[pairs]], method
+        self._prev_stamp = stamp_ns
+        self._frame = now.index
 
 
 def track_table(frame: np.ndarray, xyz_mm: np.ndarray, config: TrackerConfig | None = None,
@@ -491,8 +573,8 @@ def track_table(frame: np.ndarray, xyz_mm: np.ndarray, config: TrackerConfig | N
     Parameters
     ----------
     frame : (P,) int
-        Frame index of each particle (any order; frames without particles may be absent and
-        are tracked as empty frames).
+        Frame index of each particle (any order; frames without particles may be absent: the
+        tracker is told the jump, and only frames with particles are iterated).
     xyz_mm : (P, 3) float
         Finite positions in mm.
     config : TrackerConfig, optional
@@ -513,24 +595,27 @@ def track_table(frame: np.ndarray, xyz_mm: np.ndarray, config: TrackerConfig | N
         return RawTracks.empty()
     order = np.argsort(frame, kind="stable")
     frames_sorted = frame[order]
-    first, last = int(frames_sorted[0]), int(frames_sorted[-1])
-    bounds = np.searchsorted(frames_sorted, np.arange(first, last + 2))
+    # only the frames that hold particles: a frame index jump tells the tracker about the gap,
+    # so the cost grows with the particles, not with the frame span
+    present = np.unique(frames_sorted)
+    bounds = np.searchsorted(frames_sorted, np.r_[present, present[-1] + 1])
     stamps = np.zeros(len(frame), np.int64) if stamp_ns is None else np.asarray(stamp_ns, np.int64)
     tracker = Tracker(config)
     track_of = np.full(len(frame), -1, dtype=np.int64)
-    frames_iter: Iterable[int] = range(first, last + 1)
+    frames_iter: Iterable[int] = range(len(present))
     if progress is not None:
         frames_iter = progress(frames_iter)
     prev_rows = np.zeros(0, dtype=np.int64)
-    for f in frames_iter:
-        rows = order[bounds[f - first]: bounds[f - first + 1]]
-        stamp = int(stamps[rows[0]]) if rows.size else 0
-        result = tracker.next_frame(xyz_mm[rows], stamp, f)
+    prev_frame = None
+    for k in frames_iter:
+        f = int(present[k])
+        rows = order[bounds[k]: bounds[k + 1]]
+        result = tracker.next_frame(xyz_mm[rows], int(stamps[rows[0]]), f)
         links = result.links
         track_of[rows] = result.particle_track_id
-        starts = links.from_frame == f - 1
+        starts = links.from_frame == prev_frame
         if starts.any():   # first points of new tracks (and re-stated previous points)
             track_of[prev_rows[links.from_particle[starts]]] = links.track_id[starts]
-        prev_rows = rows
+        prev_rows, prev_frame = rows, f
     on_track = np.flatnonzero(track_of >= 0)
     return RawTracks(track_of[on_track], frame[on_track], xyz_mm[on_track], on_track).sorted()

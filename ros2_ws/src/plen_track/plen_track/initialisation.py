@@ -1,0 +1,165 @@
+"""Two-frame initialisation past a fixed search radius: the local displacement from the data itself.
+
+The thesis's neighbourhood method (eq. 24-28) looks for an open end's partner within r_T of
+where it was: it cannot link a particle that moved further than r_T, and a larger r_T makes the
+candidates (and the neighbours' chance coincidences) grow with its cube. Here the displacement
+of an open end (a particle of the previous frame that no track continued) is first *estimated*:
+
+1. **From tracked neighbours** (`field_estimate`): the displacements that tracks made into this
+   frame, weighted by closeness, within a few mean particle spacings. The partner is then
+   searched around ``previous + estimate`` within a radius from the neighbours' own scatter
+   (the local velocity gradient), never more than r_T: eq. 24-29 generalised, with the
+   neighbours' common displacement taken from the tracks rather than voted for.
+2. **Where no track is near** (the first frames, an empty region): the eq. 24-28 vote over
+   bounded candidate lists (`neighbourhood_vote`: the k nearest particles within a radius of
+   about one spacing, the k nearest neighbours), accepted only where several neighbours agree;
+   its links then serve as tracked neighbours for step 1 in the next round, so that linking
+   grows region by region from the confident seeds.
+
+All radii are z-weighted (A_z, `plen_track.matching.z_weighted`) where they compare a
+measurement with a prediction, and plain 3-D where they bound a displacement (motion is
+isotropic; only the measurement noise is not). Lengths mm, one frame apart.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from plen_track.matching import greedy_one_to_one, z_weighted
+
+#: mean nearest-neighbour distance of uniformly random points is 0.554 rho^(-1/3)
+_POISSON_NN_FACTOR = 0.554
+
+
+def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples: int = 512) -> float:
+    """Mean particle spacing rho^(-1/3) (mm) of a frame, from its nearest-neighbour distances.
+
+    Uses the median nearest-neighbour distance of up to ``max_samples`` evenly chosen points
+    (plain 3-D) divided by the Poisson factor 0.554; inf for fewer than two points.
+    """
+    n = len(xyz_mm)
+    if n < 2:
+        return float("inf")
+    tree = tree if tree is not None else cKDTree(xyz_mm)
+    sample = xyz_mm[:: max(1, n // max_samples)]
+    d, _ = tree.query(sample, k=2)
+    return float(np.median(d[:, 1])) / _POISSON_NN_FACTOR
+
+
+@dataclass(frozen=True)
+class FieldEstimate:
+    """Displacement estimates for query points from tracked neighbours (rows without enough
+    neighbours have ``supported`` False and zeros elsewhere)."""
+
+    displacement_mm: np.ndarray   # (Q, 3)
+    radius_mm: np.ndarray         # (Q,) z-weighted search radius around the predicted position
+    supported: np.ndarray         # (Q,) bool
+
+
+def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displacement: np.ndarray,
+                   neighbours: int, min_neighbours: int, radius_mm: float, z_weight: float,
+                   min_search_mm: float, max_search_mm: float) -> FieldEstimate:
+    """Local displacement at ``query_xyz`` (Q, 3) from tracks at ``source_xyz`` (S, 3) that moved by
+    ``source_displacement`` (S, 3) into this frame.
+
+    The ``neighbours`` nearest sources within ``radius_mm`` (plain 3-D) are averaged with weights
+    1 / (distance + radius / 4); at least ``min_neighbours`` are needed. The search radius is
+    three times the weighted RMS z-weighted deviation of the sources from that average (how much
+    the displacement varies there), clipped to [min_search_mm, max_search_mm].
+    """
+    q = len(query_xyz)
+    out = FieldEstimate(np.zeros((q, 3)), np.zeros(q), np.zeros(q, dtype=bool))
+    if q == 0 or len(source_xyz) < min_neighbours:
+        return out
+    k = min(neighbours, len(source_xyz))
+    dist, idx = cKDTree(source_xyz).query(query_xyz, k=k, distance_upper_bound=radius_mm)
+    dist, idx = dist.reshape(q, k), idx.reshape(q, k)
+    found = np.isfinite(dist)
+    count = found.sum(axis=1)
+    ok = count >= min_neighbours
+    if not ok.any():
+        return out
+    dist, idx, found = dist[ok], np.where(found[ok], idx[ok], 0), found[ok]
+    weight = np.where(found, 1.0 / (dist + 0.25 * radius_mm), 0.0)
+    weight /= weight.sum(axis=1, keepdims=True)
+    disp = source_displacement[idx]                                   # (q_ok, k, 3)
+    mean = np.einsum("qk,qkc->qc", weight, disp)
+    deviation = z_weighted((disp - mean[:, None, :]).reshape(-1, 3), z_weight).reshape(disp.shape)
+    spread = np.sqrt(np.einsum("qk,qk->q", weight, (deviation ** 2).sum(axis=2)))
+    out.displacement_mm[ok] = mean
+    out.radius_mm[ok] = np.clip(3.0 * spread, min_search_mm, max_search_mm)
+    out.supported[ok] = True
+    return out
+
+
+def predicted_links(predicted_xyz: np.ndarray, radius_mm: np.ndarray, tree_w: cKDTree, free: np.ndarray,
+                    z_weight: float, k: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one links of predicted positions (P, 3) to free particles of this frame.
+
+    Candidates are the ``k`` nearest particles (z-weighted) within each prediction's own radius
+    (P,) that are still ``free`` (bool per particle); the pairs are chosen globally, closest
+    first. Returns (prediction index, particle index) pairs.
+    """
+    empty = np.zeros(0, dtype=np.int64)
+    if len(predicted_xyz) == 0 or tree_w.n == 0:
+        return empty, empty
+    k = min(k, tree_w.n)
+    dist, idx = tree_w.query(z_weighted(predicted_xyz, z_weight), k=k, distance_upper_bound=float(radius_mm.max()))
+    dist, idx = dist.reshape(len(predicted_xyz), k), idx.reshape(len(predicted_xyz), k)
+    ok = np.isfinite(dist) & (dist <= radius_mm[:, None])
+    ok[ok] = free[idx[ok]]
+    rows = np.broadcast_to(np.arange(len(predicted_xyz))[:, None], dist.shape)[ok]
+    cols, cost = idx[ok], dist[ok]
+    chosen = greedy_one_to_one(rows, cols, cost)
+    return rows[chosen], cols[chosen]
+
+
+def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cKDTree, open_index: np.ndarray,
+                       free_xyz: np.ndarray, tree_w: cKDTree, search_mm: float, search_z_weight: float,
+                       neighbour_mm: float,
+                       trust_mm: float, z_weight: float, max_candidates: int, max_neighbours: int,
+                       min_matches: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. 24-28 over bounded candidate lists.
+
+    For each open end (``open_xyz`` (A, 3), its row ``open_index`` in ``prev_xyz``), the
+    ``max_candidates`` nearest particles of ``free_xyz`` (F, 3) within ``search_mm`` (z scaled by
+    ``search_z_weight``: 1 bounds a displacement, A_z the thesis's r_T ellipsoid) are candidate partners; each candidate displacement is carried onto the end's
+    ``max_neighbours`` nearest previous-frame neighbours within ``neighbour_mm``, and a carried
+    neighbour that lands within ``trust_mm`` (z-weighted, ``tree_w`` = this frame's z-weighted
+    tree) of some particle confirms it. Candidates with at least ``min_matches`` confirmations are
+    chosen one-to-one, most confirmations first (ties: smaller mean residual).
+
+    Returns (open end index, free index, confirmations) of the chosen pairs.
+    """
+    empty = np.zeros(0, dtype=np.int64)
+    if len(open_xyz) == 0 or len(free_xyz) == 0:
+        return empty, empty, empty
+    kc = min(max_candidates, len(free_xyz))
+    cd, cj = cKDTree(z_weighted(free_xyz, search_z_weight)).query(z_weighted(open_xyz, search_z_weight), k=kc,
+                                                                  distance_upper_bound=search_mm)
+    cd, cj = cd.reshape(len(open_xyz), kc), cj.reshape(len(open_xyz), kc)
+    has = np.isfinite(cd)
+    ci = np.broadcast_to(np.arange(len(open_xyz))[:, None], cd.shape)[has]
+    cj = cj[has]
+    if ci.size == 0:
+        return empty, empty, empty
+    kn = min(max_neighbours + 1, len(prev_xyz))
+    nd, nk = prev_tree.query(open_xyz, k=kn, distance_upper_bound=neighbour_mm)
+    nd, nk = nd.reshape(len(open_xyz), kn), nk.reshape(len(open_xyz), kn)
+    usable = np.isfinite(nd) & (nk != open_index[:, None])
+    displacement = free_xyz[cj] - open_xyz[ci]                           # (C, 3)
+    neighbour_ok = usable[ci]                                            # (C, kn)
+    neighbour = np.where(neighbour_ok, nk[ci], 0)
+    carried = prev_xyz[neighbour] + displacement[:, None, :]
+    d, _ = tree_w.query(z_weighted(carried.reshape(-1, 3), z_weight), k=1, distance_upper_bound=trust_mm)
+    d = d.reshape(neighbour.shape)
+    hit = np.isfinite(d) & neighbour_ok
+    hits = hit.sum(axis=1)
+    residual = np.where(hit, d, 0.0).sum(axis=1) / np.maximum(hits, 1)
+    confirmed = np.flatnonzero(hits >= min_matches)
+    # residual / (2 r_q) < 0.5 never outweighs one confirmation
+    cost = -hits[confirmed] + residual[confirmed] / (2.0 * trust_mm)
+    chosen = confirmed[greedy_one_to_one(ci[confirmed], cj[confirmed], cost)]
+    return ci[chosen], cj[chosen], hits[chosen]

@@ -1,0 +1,90 @@
+"""The tracker's track storage: one row per open track, a ring buffer of its measured points."""
+from __future__ import annotations
+
+import numpy as np
+
+from plen_track.polyfit import fit_polynomials
+
+
+class TrackStore:
+    """Open tracks as parallel arrays (rows ``0 .. n - 1``), grown by doubling, compacted per frame.
+
+    Parameters
+    ----------
+    history : int
+        Measured points kept per track (the newest ``history``; older ones are overwritten).
+    """
+
+    #: every per-track array, so that growing and compacting treat them all alike
+    FIELDS = ("ids", "hist_xyz", "hist_frame", "n_measured", "last_frame", "last_particle", "first_stamp")
+
+    def __init__(self, history: int, capacity: int = 64):
+        self.history = int(history)
+        self.n = 0
+        self.next_id = 0
+        self.ids = np.zeros(capacity, np.int64)
+        self.hist_xyz = np.zeros((capacity, self.history, 3))     # mm
+        self.hist_frame = np.zeros((capacity, self.history), np.int64)
+        self.n_measured = np.zeros(capacity, np.int64)
+        self.last_frame = np.zeros(capacity, np.int64)
+        self.last_particle = np.zeros(capacity, np.int64)         # index in the last measured frame
+        self.first_stamp = np.zeros(capacity, np.int64)           # ns
+
+    def _grow(self, extra: int) -> None:
+        need = self.n + extra
+        cap = len(self.ids)
+        if need <= cap:
+            return
+        new_cap = max(need, 2 * cap)
+        for name in self.FIELDS:
+            old = getattr(self, name)
+            new = np.zeros((new_cap,) + old.shape[1:], dtype=old.dtype)
+            new[:cap] = old
+            setattr(self, name, new)
+
+    def add(self, count: int, first_stamp_ns: int) -> np.ndarray:
+        """Open ``count`` new tracks without points; returns their rows."""
+        self._grow(count)
+        rows = np.arange(self.n, self.n + count)
+        self.ids[rows] = self.next_id + np.arange(count)
+        self.next_id += count
+        self.n_measured[rows] = 0
+        self.first_stamp[rows] = first_stamp_ns
+        self.n += count
+        return rows
+
+    def append(self, rows: np.ndarray, xyz_mm: np.ndarray, frame: int, particles: np.ndarray) -> None:
+        """Add one measured point (xyz_mm (K, 3), particle index of ``frame``) to each track row."""
+        slot = self.n_measured[rows] % self.history
+        self.hist_xyz[rows, slot] = xyz_mm
+        self.hist_frame[rows, slot] = frame
+        self.n_measured[rows] += 1
+        self.last_frame[rows] = frame
+        self.last_particle[rows] = particles
+
+    def last_xyz(self, rows: np.ndarray) -> np.ndarray:
+        """Latest measured position (K, 3) of each row, mm."""
+        return self.hist_xyz[rows, (self.n_measured[rows] - 1) % self.history]
+
+    def fit(self, rows: np.ndarray, frame: int, order: int, max_points: int | None = None) -> np.ndarray:
+        """Least-squares polynomials (K, order + 1, 3) in t = frame index - ``frame`` over the newest
+        ``max_points`` (default all kept) measured points of each row."""
+        n_valid = np.minimum(self.n_measured[rows], self.history)
+        age = (self.n_measured[rows, None] - 1 - np.arange(self.history)[None, :]) % self.history
+        valid = age < n_valid[:, None]
+        if max_points is not None:
+            valid &= age < max_points
+        t = (self.hist_frame[rows] - frame).astype(np.float64)
+        return fit_polynomials(t, self.hist_xyz[rows], valid, order)
+
+    def compact(self, keep: np.ndarray) -> np.ndarray:
+        """Keep the rows where ``keep`` (n,) is true, in order; returns old row -> new row (-1 dropped),
+        with one extra entry -1 at the end so that ``remap[-1] == -1``."""
+        n_keep = int(keep.sum())
+        remap = np.full(self.n + 1, -1, dtype=np.int64)
+        remap[: self.n][keep] = np.arange(n_keep)
+        for name in self.FIELDS:
+            array = getattr(self, name)
+            array[:n_keep] = array[: self.n][keep]
+        self.n = n_keep
+        return remap
