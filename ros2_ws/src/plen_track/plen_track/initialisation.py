@@ -55,7 +55,8 @@ class FieldEstimate:
 
     displacement_mm: np.ndarray   # (Q, 3)
     radius_mm: np.ndarray         # (Q,) z-weighted search radius around the predicted position
-    supported: np.ndarray         # (Q,) bool
+    supported: np.ndarray         # (Q,) bool: enough neighbours, and they agree within r_T
+    near: np.ndarray              # (Q,) bool: enough neighbours
 
 
 def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displacement: np.ndarray,
@@ -64,13 +65,15 @@ def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displac
     """Local displacement at ``query_xyz`` (Q, 3) from tracks at ``source_xyz`` (S, 3) that moved by
     ``source_displacement`` (S, 3) into this frame.
 
-    The ``neighbours`` nearest sources within ``radius_mm`` (plain 3-D) are averaged with weights
-    1 / (distance + radius / 4); at least ``min_neighbours`` are needed. The search radius is
-    three times the weighted RMS z-weighted deviation of the sources from that average (how much
-    the displacement varies there), clipped to [min_search_mm, max_search_mm].
+    The ``neighbours`` nearest sources within ``radius_mm`` (plain 3-D), weighted by
+    1 / (distance + radius / 4), give a local affine field (weighted least squares with a ridge
+    on the gradient, so that few or coplanar sources give their weighted mean); at least
+    ``min_neighbours`` are needed. The search radius is three times the weighted RMS z-weighted
+    residual of the sources about that field (how well it describes the motion there), clipped
+    to [min_search_mm, max_search_mm].
     """
     q = len(query_xyz)
-    out = FieldEstimate(np.zeros((q, 3)), np.zeros(q), np.zeros(q, dtype=bool))
+    out = FieldEstimate(np.zeros((q, 3)), np.zeros(q), np.zeros(q, dtype=bool), np.zeros(q, dtype=bool))
     if q == 0 or len(source_xyz) < min_neighbours:
         return out
     k = min(neighbours, len(source_xyz))
@@ -79,18 +82,30 @@ def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displac
     found = np.isfinite(dist)
     count = found.sum(axis=1)
     ok = count >= min_neighbours
+    out.near[ok] = True
     if not ok.any():
         return out
     dist, idx, found = dist[ok], np.where(found[ok], idx[ok], 0), found[ok]
     weight = np.where(found, 1.0 / (dist + 0.25 * radius_mm), 0.0)
     weight /= weight.sum(axis=1, keepdims=True)
     disp = source_displacement[idx]                                   # (q_ok, k, 3)
-    mean = np.einsum("qk,qkc->qc", weight, disp)
-    deviation = z_weighted((disp - mean[:, None, :]).reshape(-1, 3), z_weight).reshape(disp.shape)
+    # a local affine field d(x) = c + G (x - x_q), weighted least squares; the ridge term on G
+    # (relative to the sources' spread) falls back to the weighted mean where they are few or flat
+    rel = source_xyz[idx] - query_xyz[ok][:, None, :]                 # (q_ok, k, 3)
+    design = np.concatenate([np.ones(rel.shape[:2] + (1,)), rel], axis=2)
+    normal = np.einsum("qk,qki,qkj->qij", weight, design, design)
+    ridge = 0.3 * np.einsum("qk,qki->qi", weight, rel ** 2).sum(axis=1) / 3.0 + 1e-9
+    normal[:, 1:, 1:] += ridge[:, None, None] * np.eye(3)
+    rhs = np.einsum("qk,qki,qkc->qic", weight, design, disp)
+    coef = np.linalg.solve(normal, rhs)                                # (q_ok, 4, 3)
+    mean = coef[:, 0, :]
+    fitted = np.einsum("qki,qic->qkc", design, coef)
+    deviation = z_weighted((disp - fitted).reshape(-1, 3), z_weight).reshape(disp.shape)
     spread = np.sqrt(np.einsum("qk,qk->q", weight, (deviation ** 2).sum(axis=2)))
     out.displacement_mm[ok] = mean
     out.radius_mm[ok] = np.clip(3.0 * spread, min_search_mm, max_search_mm)
-    out.supported[ok] = True
+    # where the neighbours disagree by more than r_T, the field is no guide (a vortex core)
+    out.supported[ok] = 3.0 * spread <= max_search_mm
     return out
 
 

@@ -100,6 +100,15 @@ class TrackerConfig:
         Let a predicted track whose prediction found nothing be continued by the two-frame
         methods in the same frame (E.3 leaves its particle in the two-frame set, E.2 then
         extends the track).
+    prediction_points : int
+        Newest measured points in a prediction fit (<= ``fit_points_max``, which also sets the
+        kinematics' rolling fit): a quadratic over fewer points follows a path whose curvature
+        changes (turbulence, a vortex core) with a smaller prediction error.
+    prediction_radius_residuals : float
+        The radius actually used is this many times the median z-weighted residual of the last
+        frame's prediction links (per group: established, tentative), within
+        [``trust_radius_mm``, ``prediction_radius_mm``]: it follows the prediction error the
+        flow gives instead of a fixed r_p.
     predict_tentative : bool
         Continue tracks of 2 .. min_frames_for_prediction - 1 points by their straight line
         within ``prediction_radius_mm`` before the two-frame methods (a start is confirmed by
@@ -137,6 +146,8 @@ class TrackerConfig:
     max_prediction_frames: int = 3
     min_neighbour_matches: int = 1
     continue_failed_predictions: bool = True
+    prediction_points: int = 5
+    prediction_radius_residuals: float = 4.0
     predict_tentative: bool = True
     field_neighbours: int = 8
     field_min_neighbours: int = 3
@@ -162,6 +173,9 @@ class TrackerConfig:
         if self.fit_points_max < self.min_frames_for_prediction:
             raise ValueError("TrackerConfig.fit_points_max must be >= min_frames_for_prediction, "
                              f"got {self.fit_points_max}")
+        if not self.min_frames_for_prediction <= self.prediction_points <= self.fit_points_max:
+            raise ValueError("TrackerConfig.prediction_points must be within [min_frames_for_prediction, "
+                             f"fit_points_max], got {self.prediction_points}")
         if self.max_prediction_frames < 1:
             raise ValueError(f"TrackerConfig.max_prediction_frames must be >= 1, got {self.max_prediction_frames}")
         if self.min_neighbour_matches < 1:
@@ -170,7 +184,8 @@ class TrackerConfig:
                      "max_neighbours", "growth_rounds"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrackerConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("field_radius_spacings", "cold_search_spacings", "warn_displacement_spacings"):
+        for name in ("field_radius_spacings", "cold_search_spacings", "warn_displacement_spacings",
+                     "prediction_radius_residuals"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"TrackerConfig.{name} must be a finite number > 0, got {value!r}")
@@ -220,6 +235,9 @@ class FrameResult:
 def _empty_links() -> FrameLinks:
     z = np.zeros(0, dtype=np.int64)
     return FrameLinks(z, z, z, z, np.zeros(0, dtype=np.int8))
+
+
+_MIN_RESIDUALS = 20
 
 
 class _FrameLinkLists:
@@ -278,6 +296,8 @@ class Tracker:
         self._prev_tree: cKDTree | None = None
         self._prev_stamp = 0
         self._warned = False
+        # prediction radius per group (established, tentative), from the last frame's residuals
+        self._prediction_radius = [self.config.prediction_radius_mm, self.config.prediction_radius_mm]
         #: largest displacement-to-spacing ratio met so far (95th percentile of a frame's links)
         self.max_displacement_to_spacing = 0.0
 
@@ -360,16 +380,25 @@ class Tracker:
         since = now.index - st.last_frame[:n]
         reachable = since <= cfg.max_prediction_frames
         established = st.n_measured[:n] >= cfg.min_frames_for_prediction
-        groups = [(np.flatnonzero(reachable & established), cfg.fit_order, cfg.fit_points_max)]
+        groups = [(np.flatnonzero(reachable & established), cfg.fit_order, cfg.prediction_points)]
         if cfg.predict_tentative:
-            groups.append((np.flatnonzero(reachable & ~established & (st.n_measured[:n] >= 2)), 1, None))
-        for rows, order, points in groups:
+            groups.append((np.flatnonzero(reachable & ~established & (st.n_measured[:n] >= 2)), 1,
+                           cfg.prediction_points))
+        for group, (rows, order, points) in enumerate(groups):
             if rows.size == 0:
                 continue
             predicted = st.fit(rows, now.index, order, points)[:, 0]
-            radius = np.full(len(rows), cfg.prediction_radius_mm)
+            # a tentative track's line is no better a predictor than an established track's polynomial
+            radius = np.full(len(rows), min(self._prediction_radius[: group + 1]))
             a, b = predicted_links(predicted, radius, now.tree_w, now.owner < 0, cfg.z_weight, k=3)
             self._link(now, rows[a], b, LinkMethod.PREDICTION)
+            if a.size >= _MIN_RESIDUALS:
+                # the next frame's radius: a multiple of this one's typical residual, within
+                # [r_q, r_p]; a wrong link's residual is as large as the radius allows, so the
+                # median (not a high percentile) keeps them from widening it
+                residual = np.linalg.norm(z_weighted(now.xyz[b] - predicted[a], cfg.z_weight), axis=1)
+                self._prediction_radius[group] = float(np.clip(cfg.prediction_radius_residuals * np.median(residual),
+                                                               cfg.trust_radius_mm, cfg.prediction_radius_mm))
 
     def _open_ends(self, now: _Frame) -> np.ndarray:
         """Previous-frame particles the two-frame methods may link: without a track, on a tentative
@@ -398,6 +427,7 @@ class Tracker:
         spacing = spacing if np.isfinite(spacing) else cfg.search_radius_mm
         open_prev = self._open_ends(now)
         ever_supported = np.zeros(len(open_prev), dtype=bool)
+        ever_near = np.zeros(len(open_prev), dtype=bool)
         for _ in range(cfg.growth_rounds):
             if open_prev.size == 0 or not (now.owner < 0).any():
                 break
@@ -406,6 +436,7 @@ class Tracker:
                                  cfg.field_neighbours, cfg.field_min_neighbours, cfg.field_radius_spacings * spacing,
                                  cfg.z_weight, cfg.trust_radius_mm, cfg.search_radius_mm)
             ever_supported |= est.supported
+            ever_near |= est.near
             linked = np.zeros(len(open_prev), dtype=bool)
             sup = np.flatnonzero(est.supported)
             a, b = predicted_links(prev[open_prev[sup]] + est.displacement_mm[sup], est.radius_mm[sup], now.tree_w,
@@ -422,11 +453,11 @@ class Tracker:
             self._join(now, open_prev[cold[a]], free[b], LinkMethod.NEIGHBOURHOOD)
             linked[cold[a]] = True
             keep = ~linked
-            open_prev, ever_supported = open_prev[keep], ever_supported[keep]
+            open_prev, ever_supported, ever_near = open_prev[keep], ever_supported[keep], ever_near[keep]
             if not linked.any():
                 break
         # the thesis's two-frame methods (eq. 24-29, r_T) where no track was ever near
-        cold = open_prev[~ever_supported]
+        cold = open_prev[~ever_near]
         free = np.flatnonzero(now.owner < 0)
         if cold.size and free.size:
             a, b, method = self._thesis_two_frame(cold, now, free)
