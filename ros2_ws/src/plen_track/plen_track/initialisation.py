@@ -140,7 +140,8 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
 
     For each open end (``open_xyz`` (A, 3), its row ``open_index`` in ``prev_xyz``), the
     ``max_candidates`` nearest particles of ``free_xyz`` (F, 3) within ``search_mm`` (z scaled by
-    ``search_z_weight``: 1 bounds a displacement, A_z the thesis's r_T ellipsoid) are candidate partners; each candidate displacement is carried onto the end's
+    ``search_z_weight``: 1 bounds a displacement, A_z the thesis's r_T ellipsoid) are candidate
+    partners; each candidate displacement is carried onto the end's
     ``max_neighbours`` nearest previous-frame neighbours within ``neighbour_mm``, and a carried
     neighbour that lands within ``trust_mm`` (z-weighted, ``tree_w`` = this frame's z-weighted
     tree) of some particle confirms it. Candidates with at least ``min_matches`` confirmations are

@@ -507,7 +507,8 @@ class Tracker:
         cfg = self.config
         prev, xyz = self._prev_xyz, now.xyz
         a, b, _ = neighbourhood_vote(prev[open_prev], prev, self._prev_tree, open_prev, xyz[free_new], now.tree_w,
-                                     cfg.search_radius_mm, cfg.z_weight, cfg.neighbourhood_radius_mm, cfg.trust_radius_mm, cfg.z_weight,
+                                     cfg.search_radius_mm, cfg.z_weight, cfg.neighbourhood_radius_mm,
+                                     cfg.trust_radius_mm, cfg.z_weight,
                                      cfg.max_candidates, cfg.max_neighbours, cfg.min_neighbour_matches)
         a_used = np.zeros(len(open_prev), dtype=bool)
         a_used[a] = True
