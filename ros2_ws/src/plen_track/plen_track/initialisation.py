@@ -93,15 +93,15 @@ def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displac
     # (relative to the sources' spread) falls back to the weighted mean where they are few or flat
     rel = source_xyz[idx] - query_xyz[ok][:, None, :]                 # (q_ok, k, 3)
     design = np.concatenate([np.ones(rel.shape[:2] + (1,)), rel], axis=2)
-    normal = np.einsum("qk,qki,qkj->qij", weight, design, design)
-    ridge = 0.3 * np.einsum("qk,qki->qi", weight, rel ** 2).sum(axis=1) / 3.0 + 1e-9
+    weighted = design * weight[:, :, None]
+    normal = weighted.transpose(0, 2, 1) @ design                      # (q_ok, 4, 4)
+    ridge = 0.3 * (weight[:, :, None] * rel ** 2).sum(axis=(1, 2)) / 3.0 + 1e-9
     normal[:, 1:, 1:] += ridge[:, None, None] * np.eye(3)
-    rhs = np.einsum("qk,qki,qkc->qic", weight, design, disp)
-    coef = np.linalg.solve(normal, rhs)                                # (q_ok, 4, 3)
+    coef = np.linalg.solve(normal, weighted.transpose(0, 2, 1) @ disp)  # (q_ok, 4, 3)
     mean = coef[:, 0, :]
-    fitted = np.einsum("qki,qic->qkc", design, coef)
-    deviation = z_weighted((disp - fitted).reshape(-1, 3), z_weight).reshape(disp.shape)
-    spread = np.sqrt(np.einsum("qk,qk->q", weight, (deviation ** 2).sum(axis=2)))
+    residual = disp - design @ coef
+    residual[:, :, 2] *= z_weight
+    spread = np.sqrt((weight * (residual ** 2).sum(axis=2)).sum(axis=1))
     out.displacement_mm[ok] = mean
     out.radius_mm[ok] = np.clip(3.0 * spread, min_search_mm, max_search_mm)
     # where the neighbours disagree by more than r_T, the field is no guide (a vortex core)

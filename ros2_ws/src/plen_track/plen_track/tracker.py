@@ -272,6 +272,7 @@ class _Frame:
     index: int
     xyz: np.ndarray            # (N, 3) mm
     tree_w: cKDTree            # of the z-weighted positions
+    tree: cKDTree              # of the positions
     owner: np.ndarray          # (N,) track row of each particle, -1 while free
     matched: np.ndarray        # (n,) bool per track row: measured in this frame
     links: _FrameLinkLists
@@ -294,6 +295,7 @@ class Tracker:
         self._prev_xyz = np.zeros((0, 3))
         self._prev_owner = np.zeros(0, np.int64)
         self._prev_tree: cKDTree | None = None
+        self._prev_spacing = float("inf")
         self._prev_stamp = 0
         self._warned = False
         # prediction radius per group (established, tentative), from the last frame's residuals
@@ -352,8 +354,9 @@ class Tracker:
             raise ValueError(f"frame_index {frame} is not after the previous frame {self._frame}")
 
         tree_w = cKDTree(z_weighted(xyz, self.config.z_weight))
-        now = _Frame(frame, xyz, tree_w, np.full(len(xyz), -1, np.int64), np.zeros(self._store.n, bool),
-                     _FrameLinkLists(), mean_spacing_mm(xyz))
+        tree = cKDTree(xyz)
+        now = _Frame(frame, xyz, tree_w, tree, np.full(len(xyz), -1, np.int64), np.zeros(self._store.n, bool),
+                     _FrameLinkLists(), mean_spacing_mm(xyz, tree))
         self._predict(now)
         self._initialise(now)
         result = self._result(now, int(stamp_ns))
@@ -421,9 +424,7 @@ class Tracker:
                 or len(self._prev_xyz) == 0):
             return
         prev = self._prev_xyz
-        if self._prev_tree is None:
-            self._prev_tree = cKDTree(prev)
-        spacing = min(now.spacing_mm, mean_spacing_mm(prev, self._prev_tree))
+        spacing = min(now.spacing_mm, self._prev_spacing)
         spacing = spacing if np.isfinite(spacing) else cfg.search_radius_mm
         open_prev = self._open_ends(now)
         ever_supported = np.zeros(len(open_prev), dtype=bool)
@@ -432,15 +433,18 @@ class Tracker:
             if open_prev.size == 0 or not (now.owner < 0).any():
                 break
             source_from, source_to = self._sources(now)
-            est = field_estimate(prev[open_prev], prev[source_from], now.xyz[source_to] - prev[source_from],
+            # after the first round only the ends without support can gain it (from new seeds)
+            ask = np.flatnonzero(~ever_supported)
+            est = field_estimate(prev[open_prev[ask]], prev[source_from], now.xyz[source_to] - prev[source_from],
                                  cfg.field_neighbours, cfg.field_min_neighbours, cfg.field_radius_spacings * spacing,
                                  cfg.z_weight, cfg.trust_radius_mm, cfg.search_radius_mm)
-            ever_supported |= est.supported
-            ever_near |= est.near
+            ever_supported[ask] |= est.supported
+            ever_near[ask] |= est.near
             linked = np.zeros(len(open_prev), dtype=bool)
             sup = np.flatnonzero(est.supported)
-            a, b = predicted_links(prev[open_prev[sup]] + est.displacement_mm[sup], est.radius_mm[sup], now.tree_w,
-                                   now.owner < 0, cfg.z_weight)
+            a, b = predicted_links(prev[open_prev[ask[sup]]] + est.displacement_mm[sup], est.radius_mm[sup],
+                                   now.tree_w, now.owner < 0, cfg.z_weight)
+            sup = ask[sup]
             self._join(now, open_prev[sup[a]], b, LinkMethod.FIELD)
             linked[sup[a]] = True
             cold = np.flatnonzero(~ever_supported)
@@ -454,7 +458,7 @@ class Tracker:
             linked[cold[a]] = True
             keep = ~linked
             open_prev, ever_supported, ever_near = open_prev[keep], ever_supported[keep], ever_near[keep]
-            if not linked.any():
+            if a.size == 0:      # no new seeds: another round would find what this one found
                 break
         # the thesis's two-frame methods (eq. 24-29, r_T) where no track was ever near
         cold = open_prev[~ever_near]
@@ -592,7 +596,8 @@ class Tracker:
         remap = self._store.compact(state != TrackState.ENDED)
         self._prev_owner = remap[now.owner]
         self._prev_xyz = now.xyz
-        self._prev_tree = None
+        self._prev_tree = now.tree
+        self._prev_spacing = now.spacing_mm
         self._prev_stamp = stamp_ns
         self._frame = now.index
 
