@@ -145,7 +145,8 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
     ``max_neighbours`` nearest previous-frame neighbours within ``neighbour_mm``, and a carried
     neighbour that lands within ``trust_mm`` (z-weighted, ``tree_w`` = this frame's z-weighted
     tree) of some particle confirms it. Candidates with at least ``min_matches`` confirmations are
-    chosen one-to-one, most confirmations first (ties: smaller mean residual).
+    chosen one-to-one, most confirmations first (ties: the shorter displacement and the smaller
+    mean residual).
 
     Returns (open end index, free index, confirmations) of the chosen pairs.
     """
@@ -175,7 +176,10 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
     hits = hit.sum(axis=1)
     residual = np.where(hit, d, 0.0).sum(axis=1) / np.maximum(hits, 1)
     confirmed = np.flatnonzero(hits >= min_matches)
-    # residual / (2 r_q) < 0.5 never outweighs one confirmation
-    cost = -hits[confirmed] + residual[confirmed] / (2.0 * trust_mm)
+    # among equally confirmed candidates the shorter displacement, then the smaller residual
+    # (each term < 0.25, so together they never outweigh one confirmation): on a regular
+    # lattice (a dot target) every lattice step is confirmed by all neighbours alike
+    length = np.linalg.norm(z_weighted(displacement[confirmed], search_z_weight), axis=1)
+    cost = -hits[confirmed] + length / (4.0 * search_mm) + residual[confirmed] / (4.0 * trust_mm)
     chosen = confirmed[greedy_one_to_one(ci[confirmed], cj[confirmed], cost)]
     return ci[chosen], cj[chosen], hits[chosen]
