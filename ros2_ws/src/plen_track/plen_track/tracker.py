@@ -118,6 +118,11 @@ class TrackerConfig:
         open end's displacement (`plen_track.initialisation.field_estimate`).
     field_radius_spacings : float
         Those tracks lie within this many mean particle spacings (measured per frame).
+    field_max_radius_mm : float
+        Largest z-weighted search radius around the field's prediction (three times the tracks'
+        scatter about the local affine field, at least ``trust_radius_mm``, at most this and
+        ``search_radius_mm``); where they scatter more, the field is no guide and the end is left
+        to the vote (a vortex core).
     cold_search_spacings : float
         Where no track is near: the bounded neighbourhood vote's search radius, plain 3-D, in
         mean particle spacings (at least ``search_radius_mm``).
@@ -152,8 +157,9 @@ class TrackerConfig:
     field_neighbours: int = 8
     field_min_neighbours: int = 3
     field_radius_spacings: float = 2.5
+    field_max_radius_mm: float = 0.8
     cold_search_spacings: float = 1.2
-    cold_min_matches: int = 2
+    cold_min_matches: int = 3
     max_candidates: int = 12
     max_neighbours: int = 8
     growth_rounds: int = 3
@@ -184,8 +190,8 @@ class TrackerConfig:
                      "max_neighbours", "growth_rounds"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrackerConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("field_radius_spacings", "cold_search_spacings", "warn_displacement_spacings",
-                     "prediction_radius_residuals"):
+        for name in ("field_radius_spacings", "field_max_radius_mm", "cold_search_spacings",
+                     "warn_displacement_spacings", "prediction_radius_residuals"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"TrackerConfig.{name} must be a finite number > 0, got {value!r}")
@@ -437,7 +443,7 @@ class Tracker:
             ask = np.flatnonzero(~ever_supported)
             est = field_estimate(prev[open_prev[ask]], prev[source_from], now.xyz[source_to] - prev[source_from],
                                  cfg.field_neighbours, cfg.field_min_neighbours, cfg.field_radius_spacings * spacing,
-                                 cfg.z_weight, cfg.trust_radius_mm, cfg.search_radius_mm)
+                                 cfg.z_weight, cfg.trust_radius_mm, min(cfg.field_max_radius_mm, cfg.search_radius_mm))
             ever_supported[ask] |= est.supported
             ever_near[ask] |= est.near
             linked = np.zeros(len(open_prev), dtype=bool)
