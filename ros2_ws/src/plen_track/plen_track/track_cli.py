@@ -12,9 +12,10 @@ import argparse
 import dataclasses
 import sys
 import time
+import warnings
 
 from plen_track.postprocess import PostprocessConfig, postprocess
-from plen_track.tracker import TrackerConfig, track_table
+from plen_track.tracker import Tracker, TrackerConfig, track_table
 from plen_track.tracks_io import TrackFileError, read_particles_csv, write_tracks_csv
 
 _FIELD_HELP_SOURCE = {TrackerConfig: "tracker", PostprocessConfig: "post-processing"}
@@ -88,7 +89,12 @@ def main(argv: list[str] | None = None) -> int:
             return tqdm(frames, desc="track", unit="frame", file=sys.stderr)
 
     t0 = time.perf_counter()
-    raw = track_table(particles.frame, particles.xyz_mm, tracker_config, particles.stamp_ns, progress)
+    tracker = Tracker(tracker_config)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        raw = track_table(particles.frame, particles.xyz_mm, tracker_config, particles.stamp_ns, progress, tracker)
+    for warning in caught:
+        print(f"track: warning: {warning.message}", file=sys.stderr)
     t1 = time.perf_counter()
     tracks, stats = postprocess(raw, post_config)
     t2 = time.perf_counter()
@@ -98,7 +104,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"track: {args.output}: cannot write ({error.strerror})", file=sys.stderr)
         return 2
     log(f"track: {len(particles.frame)} particles in {particles.frame.max() - particles.frame.min() + 1} frames; "
-        f"{len(raw)} on raw tracks ({t1 - t0:.1f} s); breaking removed {stats.points_removed_by_breaking} "
+        f"{len(raw)} on raw tracks ({t1 - t0:.1f} s; particles moved up to "
+        f"{tracker.max_displacement_to_spacing:.2f} mean spacings per frame, 95th percentile); "
+        f"breaking removed {stats.points_removed_by_breaking} "
         f"point(s) and split {stats.splits} time(s); linkage made {stats.links} link(s); "
         f"{stats.tracks_out} tracks of >= {post_config.min_track_frames} points kept, "
         f"{stats.tracks_dropped_short} shorter dropped; {stats.points_out} rows "

@@ -435,11 +435,11 @@ class Tracker:
         open_prev = self._open_ends(now)
         ever_supported = np.zeros(len(open_prev), dtype=bool)
         ever_near = np.zeros(len(open_prev), dtype=bool)
-        for _ in range(cfg.growth_rounds):
+        for round_index in range(cfg.growth_rounds):
             if open_prev.size == 0 or not (now.owner < 0).any():
                 break
             source_from, source_to = self._sources(now)
-            # after the first round only the ends without support can gain it (from new seeds)
+            # after the first round only the ends without support can gain it (from new links)
             ask = np.flatnonzero(~ever_supported)
             est = field_estimate(prev[open_prev[ask]], prev[source_from], now.xyz[source_to] - prev[source_from],
                                  cfg.field_neighbours, cfg.field_min_neighbours, cfg.field_radius_spacings * spacing,
@@ -453,18 +453,20 @@ class Tracker:
             sup = ask[sup]
             self._join(now, open_prev[sup[a]], b, LinkMethod.FIELD)
             linked[sup[a]] = True
-            cold = np.flatnonzero(~ever_supported)
-            free = np.flatnonzero(now.owner < 0)
-            a, b, _ = neighbourhood_vote(
-                prev[open_prev[cold]], prev, self._prev_tree, open_prev[cold], now.xyz[free], now.tree_w,
-                max(cfg.search_radius_mm, cfg.cold_search_spacings * spacing), 1.0,
-                max(cfg.neighbourhood_radius_mm, 2.0 * spacing), cfg.trust_radius_mm, cfg.z_weight,
-                cfg.max_candidates, cfg.max_neighbours, max(cfg.cold_min_matches, cfg.min_neighbour_matches))
-            self._join(now, open_prev[cold[a]], free[b], LinkMethod.NEIGHBOURHOOD)
-            linked[cold[a]] = True
-            keep = ~linked
-            open_prev, ever_supported, ever_near = open_prev[keep], ever_supported[keep], ever_near[keep]
-            if a.size == 0:      # no new seeds: another round would find what this one found
+            if round_index == 0:
+                # seeds where the field is no guide; the later rounds grow the field from them (the
+                # vote itself would find again what it found: its candidates only get taken)
+                cold = np.flatnonzero(~ever_supported)
+                free = np.flatnonzero(now.owner < 0)
+                c, d, _ = neighbourhood_vote(
+                    prev[open_prev[cold]], prev, self._prev_tree, open_prev[cold], now.xyz[free], now.tree_w,
+                    max(cfg.search_radius_mm, cfg.cold_search_spacings * spacing), 1.0,
+                    max(cfg.neighbourhood_radius_mm, 2.0 * spacing), cfg.trust_radius_mm, cfg.z_weight,
+                    cfg.max_candidates, cfg.max_neighbours, max(cfg.cold_min_matches, cfg.min_neighbour_matches))
+                self._join(now, open_prev[cold[c]], free[d], LinkMethod.NEIGHBOURHOOD)
+                linked[cold[c]] = True
+            open_prev, ever_supported, ever_near = open_prev[~linked], ever_supported[~linked], ever_near[~linked]
+            if not linked.any():      # nothing new to grow from
                 break
         # the thesis's two-frame methods (eq. 24-29, r_T) where no track was ever near
         cold = open_prev[~ever_near]
@@ -610,7 +612,7 @@ class Tracker:
 
 def track_table(frame: np.ndarray, xyz_mm: np.ndarray, config: TrackerConfig | None = None,
                 stamp_ns: np.ndarray | None = None,
-                progress: Callable[[Iterable], Iterable] | None = None) -> RawTracks:
+                progress: Callable[[Iterable], Iterable] | None = None, tracker: Tracker | None = None) -> RawTracks:
     """Run `Tracker` over a whole particle table (the offline chain's first step).
 
     Parameters
@@ -625,6 +627,9 @@ def track_table(frame: np.ndarray, xyz_mm: np.ndarray, config: TrackerConfig | N
         Acquisition stamps (only carried into ``first_stamp_ns``); default 0.
     progress : callable, optional
         Wraps the iterable of frames (e.g. ``tqdm``).
+    tracker : Tracker, optional
+        A fresh tracker to use (to read its ``max_displacement_to_spacing`` afterwards); default
+        a new one from ``config``.
 
     Returns
     -------
@@ -643,7 +648,7 @@ def track_table(frame: np.ndarray, xyz_mm: np.ndarray, config: TrackerConfig | N
     present = np.unique(frames_sorted)
     bounds = np.searchsorted(frames_sorted, np.r_[present, present[-1] + 1])
     stamps = np.zeros(len(frame), np.int64) if stamp_ns is None else np.asarray(stamp_ns, np.int64)
-    tracker = Tracker(config)
+    tracker = tracker if tracker is not None else Tracker(config)
     track_of = np.full(len(frame), -1, dtype=np.int64)
     frames_iter: Iterable[int] = range(len(present))
     if progress is not None:
