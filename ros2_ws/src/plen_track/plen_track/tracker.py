@@ -162,7 +162,7 @@ class TrackerConfig:
     cold_min_matches: int = 3
     max_candidates: int = 12
     max_neighbours: int = 8
-    growth_rounds: int = 3
+    growth_rounds: int = 2
     warn_displacement_spacings: float = 1.0
 
     def __post_init__(self):
