@@ -149,3 +149,22 @@ def test_track_store_prediction_fit_uses_the_newest_points():
     np.testing.assert_allclose(coeffs[0, :, 1], expected, atol=1e-9)
     value, _ = evaluate(coeffs, np.zeros(1))
     assert abs(value[0, 0] - 7.0) < 1e-9
+
+
+def test_field_estimate_recovers_an_affine_displacement_field():
+    from plen_track.initialisation import field_estimate
+
+    rng = np.random.default_rng(8)
+    sources = rng.uniform(-10, 10, (300, 3))
+    gradient = np.array([[0.05, -0.1, 0.0], [0.1, 0.02, 0.0], [0.0, 0.0, -0.03]])   # 1/frame
+
+    def field(x):
+        return np.array([1.5, -0.5, 0.2]) + x @ gradient.T
+
+    queries = rng.uniform(-5, 5, (50, 3))
+    est = field_estimate(queries, sources, field(sources), 12, 4, 8.0, 0.05, 0.1, 0.8)
+    assert est.supported.all()
+    # the ridge on the gradient costs a little of it: within 0.1 mm where the field varies by ~2 mm
+    np.testing.assert_allclose(est.displacement_mm, field(queries), atol=0.1)
+    far = field_estimate(np.array([[100.0, 0, 0]]), sources, field(sources), 12, 4, 8.0, 0.05, 0.1, 0.8)
+    assert not far.near.any() and not far.supported.any()
