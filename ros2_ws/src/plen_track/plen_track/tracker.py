@@ -1,25 +1,37 @@
 """Streaming 3-D particle tracker (thesis ch. 4.1-4.2), one frame in, one result out.
 
-Per frame, in this order (sec. 4.2, last paragraph):
+Per frame, in this order (sec. 4.2, last paragraph), each a method of `Tracker` over one
+`plen_track.track_store.TrackStore`:
 
-1. **Prediction** (eq. 30-31). Every track with at least ``min_frames_for_prediction`` measured
-   points gets a least-squares polynomial (``fit_order``, over its last ``fit_points_max``
-   measured points) per coordinate, evaluated at the new frame ``t + m`` where m is the number
-   of frames since its last measured point (1..``max_prediction_frames``, i.e. gaps bridged).
-   The nearest particle within ``prediction_radius_mm`` under the z-weighted distance is a
-   candidate; the fits of all tracks are one batched solve, candidates come from one cKDTree
-   query, and two tracks wanting one particle are resolved globally by distance
-   (`plen_track.matching.greedy_one_to_one`).
-2. **Neighbourhood two-frame initialisation** (eq. 24-28) between the open ends of the
-   previous frame (unlinked particles, tentative tracks, and predicted tracks whose prediction
-   just failed) and the particles still free: for every candidate displacement within
-   ``search_radius_mm``, count the previous-frame neighbours (within
-   ``neighbourhood_radius_mm``) that the same displacement carries onto some particle of the
-   new frame within ``trust_radius_mm``; the displacement with most such neighbours wins.
-3. **Nearest neighbour** (eq. 29) within ``search_radius_mm`` for whatever is left.
+1. **Prediction** (`Tracker._predict`, eq. 30-31). Every track with at least
+   ``min_frames_for_prediction`` measured points gets a least-squares polynomial (``fit_order``,
+   over its newest ``prediction_points`` measured points) per coordinate, evaluated at the new
+   frame ``t + m`` where m is the number of frames since its last measured point
+   (1..``max_prediction_frames``, i.e. gaps bridged); tentative tracks (2-3 points) follow with
+   their straight line. The nearest particles within the prediction radius under the z-weighted
+   distance are candidates, two tracks wanting one particle are resolved globally by distance
+   (`plen_track.matching.greedy_one_to_one`). The radius follows the prediction error the flow
+   gives: ``prediction_radius_residuals`` times the last frame's median residual, within
+   [``trust_radius_mm``, ``prediction_radius_mm``].
+2. **Two-frame initialisation** (`Tracker._initialise`, eq. 24-29 generalised,
+   `plen_track.initialisation`) between the open ends of the previous frame (unlinked
+   particles, tentative tracks, and predicted tracks whose prediction just failed) and the
+   particles still free: the local displacement is taken from the tracks linked into this
+   frame nearby (an affine fit), the partner searched around it; where no track is near, a
+   vote over bounded candidate lists (eq. 24-28 within about one mean spacing) seeds links the
+   field then grows from; where no track was ever near, the thesis's vote within
+   ``search_radius_mm`` and nearest neighbour (eq. 29) as before.
+3. **New tracks** (`Tracker._join`): a two-frame link of a particle without a track opens one
+   with its first point in the previous frame.
+4. **Kinematics** (`Tracker._result`): states, and position, velocity and acceleration from a
+   rolling quadratic over the newest ``fit_points_max`` points (a line for two-point tracks).
 
-The z weighting (A_z) multiplies z differences in steps 1-3 (and in r_q of step 2) so that the
-acceptance regions are ellipsoids elongated along z, where the locator is ~20x noisier.
+The z weighting (A_z) multiplies z differences wherever a measurement is compared with a
+prediction, so that the acceptance regions are ellipsoids elongated along z, where the locator
+is ~20x noisier; a radius that bounds a displacement (the cold vote's) is plain 3-D. The
+tracker measures the mean particle spacing of every frame and reports the displacement-to-
+spacing ratio it met (`FrameResult.displacement_to_spacing`, a RuntimeWarning once above
+``warn_displacement_spacings``).
 
 Time is counted in frames: velocities are mm/frame, accelerations mm/frame^2. Callers that
 know the frame period convert (the node does, for its SI messages).
@@ -28,12 +40,12 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from enum import IntEnum
 from typing import Callable, Iterable
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from plen_track.frame_result import FrameLinks, FrameResult, LinkMethod, TrackState, empty_links
 from plen_track.initialisation import field_estimate, mean_spacing_mm, neighbourhood_vote, predicted_links
 from plen_track.matching import greedy_one_to_one, z_weighted
 from plen_track.polyfit import evaluate
@@ -41,31 +53,15 @@ from plen_track.tables import RawTracks
 from plen_track.track_store import TrackStore
 
 
-class TrackState(IntEnum):
-    """Track states; the values are those of plen_msgs/Track STATE_*."""
-
-    TENTATIVE = 0   # from two-frame initialisation, fewer than min_frames_for_prediction points
-    PREDICTED = 1   # continued by polynomial prediction, measured in this frame
-    COASTING = 2    # predicted track without a particle in this frame; may still be bridged
-    ENDED = 3       # finished in this frame
-
-
-class LinkMethod(IntEnum):
-    """How a link of a `FrameResult` was made."""
-
-    PREDICTION = 0
-    NEIGHBOURHOOD = 1
-    NEAREST_NEIGHBOUR = 2
-    FIELD = 3           # around the displacement of tracked neighbours (plen_track.initialisation)
-
-
 @dataclass(frozen=True)
 class TrackerConfig:
     """Parameters of `Tracker`. Lengths in mm, time in frames.
 
-    Defaults follow the thesis's ETC settings (Appendix C.2, ``A_RUN_JH_Plen_PTV``, "particle
-    tracking (units of mm)"), which were chosen for ~6 mm particle spacing and ~0.5 mm/frame
-    motion: scale the radii to the particle spacing and motion of an experiment.
+    The radii follow the thesis's ETC settings (Appendix C.2, ``A_RUN_JH_Plen_PTV``, "particle
+    tracking (units of mm)"), chosen for ~6 mm particle spacing and ~0.5 mm/frame motion; the
+    two-frame search no longer depends on them bounding the displacement (it is estimated from
+    tracked neighbours and bounded in mean spacings measured per frame), so the same defaults
+    serve 0.05 to ~4 mm/frame and up to 4000 particles per frame (bench_tracker).
 
     Attributes
     ----------
@@ -197,52 +193,6 @@ class TrackerConfig:
                 raise ValueError(f"TrackerConfig.{name} must be a finite number > 0, got {value!r}")
 
 
-@dataclass(frozen=True)
-class FrameLinks:
-    """Links made in one frame: the particle ``to_particle`` of this frame joined track
-    ``track_id``, whose previous measured point is particle ``from_particle`` of frame
-    ``from_frame`` (for a new track: its first point, in the previous frame)."""
-
-    track_id: np.ndarray       # (K,) int64
-    from_frame: np.ndarray     # (K,) int64
-    from_particle: np.ndarray  # (K,) int64, index in that frame's positions
-    to_particle: np.ndarray    # (K,) int64, index in this frame's positions
-    method: np.ndarray         # (K,) int8, LinkMethod
-
-    def __len__(self) -> int:
-        return len(self.track_id)
-
-
-@dataclass(frozen=True)
-class FrameResult:
-    """What `Tracker.next_frame` returns for one frame.
-
-    Track arrays have one row per track that is active after this frame, plus the tracks that
-    ended in it (state ENDED, reported once). Positions in mm (latest measurement; the
-    prediction while coasting; the last measurement for ENDED), velocity in mm/frame and
-    acceleration in mm/frame^2 from the rolling polynomial at this frame (at the last measured
-    frame for ENDED).
-    """
-
-    frame_index: int
-    stamp_ns: int
-    links: FrameLinks
-    particle_track_id: np.ndarray            # (N,) int64, track of each particle of the frame, -1 if none
-    track_id: np.ndarray                     # (M,) int64
-    position_mm: np.ndarray                  # (M, 3)
-    velocity_mm_per_frame: np.ndarray        # (M, 3)
-    acceleration_mm_per_frame2: np.ndarray   # (M, 3)
-    n_frames: np.ndarray                     # (M,) measured points so far
-    first_stamp_ns: np.ndarray               # (M,) int64
-    state: np.ndarray                        # (M,) uint8, TrackState
-    displacement_to_spacing: float = float("nan")   # 95th pct. one-frame link length / mean spacing
-
-
-def _empty_links() -> FrameLinks:
-    z = np.zeros(0, dtype=np.int64)
-    return FrameLinks(z, z, z, z, np.zeros(0, dtype=np.int8))
-
-
 _MIN_RESIDUALS = 20
 
 
@@ -265,7 +215,7 @@ class _FrameLinkLists:
 
     def frame_links(self, ids: np.ndarray) -> FrameLinks:
         if not self.rows:
-            return _empty_links()
+            return empty_links()
         rows = np.concatenate(self.rows)
         return FrameLinks(ids[rows].copy(), np.concatenate(self.from_frame), np.concatenate(self.from_particle),
                           np.concatenate(self.to), np.concatenate(self.method).astype(np.int8))
