@@ -536,7 +536,7 @@ class Tracker:
         """95th percentile of this frame's one-frame link displacements / the mean particle spacing;
         warns once when it passes ``config.warn_displacement_spacings``."""
         prev_particle, particle = self._sources(now)
-        if particle.size < 10 or not np.isfinite(now.spacing_mm):
+        if particle.size < 10 or not (np.isfinite(now.spacing_mm) and now.spacing_mm > 0):
             return float("nan")
         step = np.linalg.norm(now.xyz[particle] - self._prev_xyz[prev_particle], axis=1)
         ratio = float(np.percentile(step, 95)) / now.spacing_mm
