@@ -47,6 +47,7 @@ def _config_from(args: argparse.Namespace, config_type: type):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``track`` argument parser: files, --quiet, and one option per config field."""
     parser = argparse.ArgumentParser(
         prog="track", description="Track particles of a locate CSV (frame,x_mm,y_mm,z_mm; other columns "
         "ignored) and write the track CSV: two-frame initialisation, polynomial prediction, "
@@ -60,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``track``; returns the exit status (0 done, 2 bad input or parameters)."""
     args = build_parser().parse_args(argv)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     try:
