@@ -15,6 +15,19 @@ tracker_node:
     max_prediction_frames: 3
     min_neighbour_matches: 1
     continue_failed_predictions: true
+    prediction_points: 5
+    prediction_radius_residuals: 4.0
+    predict_tentative: true
+    field_neighbours: 8
+    field_min_neighbours: 3
+    field_radius_spacings: 2.5
+    field_max_radius_mm: 0.8
+    cold_search_spacings: 1.2
+    cold_min_matches: 3
+    max_candidates: 12
+    max_neighbours: 8
+    growth_rounds: 2
+    warn_displacement_spacings: 1.0
     frame_period_s: 0.0
     reorder_depth_frames: 4
     reorder_max_wait_s: 0.5

@@ -11,11 +11,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 
 from plen_locate.settings import add_options, config_from_options
 
 from plen_track.postprocess import PostprocessConfig, postprocess
-from plen_track.tracker import TrackerConfig, track_table
+from plen_track.tracker import Tracker, TrackerConfig, track_table
 from plen_track.tracks_io import TrackFileError, read_particles_csv, write_tracks_csv
 
 _FIELD_HELP_SOURCE = {TrackerConfig: "tracker", PostprocessConfig: "post-processing"}
@@ -28,6 +29,7 @@ def _add_config_options(parser: argparse.ArgumentParser, config_type: type) -> N
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``track`` argument parser: files, --quiet, and one option per config field."""
     parser = argparse.ArgumentParser(
         prog="track", description="Track particles of a locate CSV (frame,x_mm,y_mm,z_mm; other columns "
         "ignored) and write the track CSV: two-frame initialisation, polynomial prediction, "
@@ -41,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``track``; returns the exit status (0 done, 2 bad input or parameters)."""
     args = build_parser().parse_args(argv)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     try:
@@ -70,7 +73,12 @@ def main(argv: list[str] | None = None) -> int:
             return tqdm(frames, desc="track", unit="frame", file=sys.stderr)
 
     t0 = time.perf_counter()
-    raw = track_table(particles.frame, particles.xyz_mm, tracker_config, particles.stamp_ns, progress)
+    tracker = Tracker(tracker_config)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        raw = track_table(particles.frame, particles.xyz_mm, tracker_config, particles.stamp_ns, progress, tracker)
+    for warning in caught:
+        print(f"track: warning: {warning.message}", file=sys.stderr)
     t1 = time.perf_counter()
     tracks, stats = postprocess(raw, post_config)
     t2 = time.perf_counter()
@@ -80,7 +88,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"track: {args.output}: cannot write ({error.strerror})", file=sys.stderr)
         return 2
     log(f"track: {len(particles.frame)} particles in {particles.frame.max() - particles.frame.min() + 1} frames; "
-        f"{len(raw)} on raw tracks ({t1 - t0:.1f} s); breaking removed {stats.points_removed_by_breaking} "
+        f"{len(raw)} on raw tracks ({t1 - t0:.1f} s; particles moved up to "
+        f"{tracker.max_displacement_to_spacing:.2f} mean spacings per frame, 95th percentile); "
+        f"breaking removed {stats.points_removed_by_breaking} "
         f"point(s) and split {stats.splits} time(s); linkage made {stats.links} link(s); "
         f"{stats.tracks_out} tracks of >= {post_config.min_track_frames} points kept, "
         f"{stats.tracks_dropped_short} shorter dropped; {stats.points_out} rows "
