@@ -1,6 +1,7 @@
 """calibrate_mla: fit the micro-lens lattice to white images and write the microlens section.
 
     calibrate_mla WHITE [WHITE ...] -o camera.yaml [--overlay overlay.png]
+    calibrate_mla --from-raytrix FILE.xml -o camera.yaml [--sensor-size W H]
 
 The white images (PNG/TIFF, 8 or 16 bit, one channel) are averaged; the fit is
 `plen_locate.mla_calibration.calibrate_mla`. An existing calibration file keeps its other
@@ -23,7 +24,11 @@ from plen_locate.mla_calibration import (TYPE_PHASES, MlaCalibrationError, avera
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="calibrate_mla", description=__doc__.split("\n\n")[0])
-    parser.add_argument("white", nargs="+", type=Path, help="white (flat-field) images, averaged")
+    parser.add_argument("white", nargs="*", type=Path, help="white (flat-field) images, averaged")
+    parser.add_argument("--from-raytrix", type=Path, metavar="FILE.xml",
+                        help="import an RxLive RayCalibData file instead of fitting whites (docs/raytrix.md)")
+    parser.add_argument("--sensor-size", type=int, nargs=2, metavar=("W", "H"),
+                        help="sensor size in px for --from-raytrix (default: the existing file's sensor)")
     parser.add_argument("-o", "--output", type=Path, required=True, help="calibration YAML to write or update")
     parser.add_argument("--overlay", type=Path, help="write a PNG of the white image with lens centres coloured by type")
     parser.add_argument("--radius", type=float, help="usable micro-image radius in px (default: measured)")
@@ -37,7 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.from_raytrix is not None:
+        return _from_raytrix(args)
+    if not args.white:
+        parser.error("give white images or --from-raytrix FILE.xml")
     from plen_locate.sources import read_image_file
 
     try:
@@ -81,6 +91,24 @@ def main(argv: list[str] | None = None) -> int:
             print(f"calibrate_mla: cannot write {args.overlay}", file=sys.stderr)
             return 2
         print(f"  wrote {args.overlay}")
+    return 0
+
+
+def _from_raytrix(args: argparse.Namespace) -> int:
+    from plen_locate.raytrix_calibration import RaytrixCalibrationError, import_raytrix_calibration
+
+    try:
+        raytrix, written = import_raytrix_calibration(args.from_raytrix, args.output, args.sensor_size,
+                                                      args.pixel_size_mm)
+    except (RaytrixCalibrationError, CalibrationError) as error:
+        print(f"calibrate_mla: {error}", file=sys.stderr)
+        return 2
+    m = written.microlens
+    print(f"calibrate_mla: imported {args.from_raytrix}: pitch {raytrix.diameter_px:.4f} px, rotation "
+          f"{raytrix.rotation_rad:.6g} rad; origin (type 0) {np.round(m.origin_px, 4).tolist()} px, "
+          f"a1 {np.round(m.a1_px, 4).tolist()} px, a2 {np.round(m.a2_px, 4).tolist()} px, "
+          f"usable radius {m.radius_px:.3f} px")
+    print(f"  wrote {args.output}")
     return 0
 
 
