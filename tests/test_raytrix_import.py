@@ -135,3 +135,48 @@ def test_bases_that_are_not_hexagonal_are_refused(tmp_path):
     path.write_text(text)
     with pytest.raises(RaytrixCalibrationError, match="not 60"):
         read_raytrix_calibration(path)
+
+
+def _first_shell(image: np.ndarray, min_lag_px: float = 15.0, max_lag_px: float = 45.0) -> np.ndarray:
+    """The six strongest autocorrelation peaks between the lags given, sub-pixel ([dx, dy] px)."""
+    from scipy.ndimage import maximum_filter
+
+    signal = image.astype(np.float64) - image.mean()
+    h, w = signal.shape
+    spectrum = np.fft.rfft2(signal, s=(2 * h, 2 * w))
+    correlation = np.fft.fftshift(np.fft.irfft2(np.abs(spectrum) ** 2, s=(2 * h, 2 * w)))
+    yy, xx = np.mgrid[:2 * h, :2 * w]
+    lag = np.hypot(xx - w, yy - h)
+    peaks = (correlation == maximum_filter(correlation, size=9)) & (lag > min_lag_px) & (lag < max_lag_px)
+    ys, xs = np.nonzero(peaks)
+    strongest = np.argsort(correlation[ys, xs])[::-1][:6]
+    shell = []
+    for y, x in zip(ys[strongest], xs[strongest]):
+        left, mid, right = correlation[y, x - 1:x + 2]
+        up, _, down = correlation[y - 1:y + 2, x]
+        dx = 0.5 * (left - right) / (left - 2 * mid + right)
+        dy = 0.5 * (up - down) / (up - 2 * mid + down)
+        shell.append([x + dx - w, y + dy - h])
+    return np.array(shell)
+
+
+def test_r42_raw_crop_shows_the_imported_orientation_not_its_pitch():
+    """The scene frame's six-fold pattern lies along the imported R42 lattice's directions.
+
+    Its radius (30.0 px) is not the stated diameter (34.86 px): in a scene frame the pattern is the
+    scene repeated by neighbouring micro-images, shifted by the disparity (docs/raytrix.md).
+    """
+    import cv2
+
+    image = cv2.imread(str(DATA / "R42_sc2_klein_grey_480.png"), cv2.IMREAD_UNCHANGED)
+    shell = _first_shell(image)
+    angles = np.arctan2(shell[:, 1], shell[:, 0])
+    measured = np.angle(np.mean(np.exp(6j * angles))) / 6.0
+    lattice = read_raytrix_calibration(DATA / "R42_sc2_klein.xml").microlens(7716, 5364)
+    imported = math.atan2(lattice.a1_px[1], lattice.a1_px[0])
+    difference = (measured - imported + math.pi / 6) % (math.pi / 3) - math.pi / 6
+    assert abs(math.degrees(difference)) < 0.5
+    # all six at one radius: a regular hexagonal pattern, as the file's single diameter says
+    radius = np.hypot(*shell.T)
+    assert radius.std() < 0.02 * radius.mean()
+    assert radius.mean() == pytest.approx(30.0, abs=0.5)
