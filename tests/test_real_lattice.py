@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from plen_locate.camera import MicroLensArray
 from plen_locate.lattice_conventions import SIN60, row_aligned
-from plen_locate.mla_calibration import fit_lattice, lattice_vectors
+from plen_locate.mla_calibration import MlaFit, fit_lattice, lattice_vectors
 from scipy.optimize import least_squares
 
 DATA = Path(__file__).parent / "data" / "r12"
@@ -67,6 +67,9 @@ def test_fit_in_libpleno_convention_equals_libpleno_model_on_the_same_centres(r1
     assert abs(ours.shear_px) < 2e-3
     # our own pitch definition (|a2|) is not libpleno's p1: the lattice is 40 ppm taller than wide
     assert np.linalg.norm(microlens.a2_px) < p1 - 3e-4
+    # what calibrate_mla writes for comparison with other tools
+    fit = MlaFit(microlens, table[:, 2:4], np.zeros((len(table), 2), int), np.zeros(len(table)), np.ones(3), "auto", 0)
+    assert fit.report()["row_aligned_pitch_px"] == [pytest.approx(p0, abs=2e-5), pytest.approx(p1, abs=5e-5)]
 
 
 def test_fit_agrees_with_the_published_r12_lattice(r12):

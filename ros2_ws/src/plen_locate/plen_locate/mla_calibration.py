@@ -35,6 +35,7 @@ from scipy.spatial import cKDTree
 
 from plen_locate.camera import N_LENS_TYPES, MicroLensArray
 from plen_locate.etc.detection import CentroidWindow
+from plen_locate.lattice_conventions import row_aligned
 
 #: percentile of the white image taken as the dark level
 DARK_PERCENTILE = 1.0
@@ -90,12 +91,15 @@ class MlaFit:
     def report(self) -> dict:
         """Plain values for the calibration file's extra section and for printing."""
         a1, a2 = self.microlens.a1_px, self.microlens.a2_px
+        rows = row_aligned(self.microlens)
         return {
             "lenses_fitted": int(self.centres_px.shape[0]),
             "lenses_rejected": int(self.n_rejected),
             "residual_px_percentiles": {f"p{int(p)}": round(v, 5) for p, v in self.residual_percentiles().items()},
             "same_type_vectors_px": [[round(float(c), 4) for c in row] for row in thesis_same_type_vectors(self.microlens)],
             "nearest_neighbour_vectors_px": [[round(float(c), 4) for c in a1], [round(float(c), 4) for c in a2]],
+            # libpleno/COMPOTE's pitch definition (along a row, row spacing / sin 60), to compare with other tools
+            "row_aligned_pitch_px": [round(rows.row_pitch_px, 5), round(rows.across_pitch_px, 5)],
             "type_falloff_rim_to_centre": [round(float(f), 4) for f in self.falloff],
             "type_phase": self.type_phase,
         }
