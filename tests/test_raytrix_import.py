@@ -180,3 +180,20 @@ def test_r42_raw_crop_shows_the_imported_orientation_not_its_pitch():
     radius = np.hypot(*shell.T)
     assert radius.std() < 0.02 * radius.mean()
     assert radius.mean() == pytest.approx(30.0, abs=0.5)
+
+
+def test_type_1_against_lens_base_y_swaps_our_vectors(tmp_path):
+    """Type offsets swapped (type 1 at -lens_base_x): our a1 still points to a type-1 lens."""
+    text = (DATA / "R42_sc2_klein.xml").read_text()
+    one = "<lens_type id=\"1\">\n    <offset units=\"lens\">\n      <x>1.000000000000</x>"
+    two = "<lens_type id=\"2\">\n    <offset units=\"lens\">\n      <x>-1.000000000000</x>"
+    assert one in text and two in text
+    text = text.replace(one, one.replace("<x>1.0", "<x>-1.0")).replace(two, two.replace("<x>-1.0", "<x>1.0"))
+    path = tmp_path / "swapped.xml"
+    path.write_text(text)
+    m = read_raytrix_calibration(path).microlens(*SENSOR)
+    d = 2.0 * (m.radius_px + 1.0)  # diameter = 2 (radius + border), border 1 px
+    np.testing.assert_allclose(m.a1_px, [0.5 * d, 0.5 * math.sqrt(3.0) * d], atol=1e-6)  # swapped: along base_y
+    assert _type_of_position(m, m.origin_px + [-d, 0.0]) == 1
+    assert _type_of_position(m, m.origin_px + [d, 0.0]) == 2
+    assert _type_of_position(m, m.origin_px + m.a1_px) == 1

@@ -143,6 +143,12 @@ class _Reader:
             raise self.fail(f"<{where}/{tag}> is {value}")
         return value
 
+    def integer(self, text: str, where: str) -> int:
+        try:
+            return int(text)
+        except ValueError:
+            raise self.fail(f"{where} is '{text}', not an integer") from None
+
     def pair(self, parent: ElementTree.Element, tag: str, keys: tuple[str, str], where: str,
              required: bool = True) -> tuple[float, float] | None:
         element = parent.find(tag)
@@ -192,7 +198,7 @@ def read_raytrix_calibration(path: str | os.PathLike) -> RaytrixCalibration:
         function = (distortion.findtext("function") or "").strip() or None
         parameter = distortion.find("parameter")
         if parameter is not None:
-            count = int(parameter.get("count", "0"))
+            count = read.integer(parameter.get("count", "0"), "distortion/parameter count")
             texts = [t for t in (parameter.text or "").replace(",", ";").split(";") if t.strip()]
             try:
                 values = tuple(float(t) for t in texts)
@@ -204,7 +210,7 @@ def read_raytrix_calibration(path: str | os.PathLike) -> RaytrixCalibration:
         distortion_offset = read.pair(distortion, "offset", xy, "distortion", required=False)
     lens_types = []
     for element in root.findall("lens_type"):
-        type_id = int(element.get("id", len(lens_types)))
+        type_id = read.integer(element.get("id", str(len(lens_types))), "lens_type id")
         offset = read.pair(element, "offset", xy, f"lens_type id={type_id}")
         depth = read.pair(element, "depth_range", ("min", "max"), f"lens_type id={type_id}")
         lens_types.append(RaytrixLensType(type_id, offset, depth))
