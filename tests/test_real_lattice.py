@@ -7,9 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from plen_locate.camera import MicroLensArray
-from plen_locate.lattice_conventions import SIN60, row_aligned
+from plen_locate.lattice_conventions import fit_row_aligned_mesh, row_aligned
 from plen_locate.mla_calibration import MlaFit, fit_lattice, lattice_vectors
-from scipy.optimize import least_squares
 
 DATA = Path(__file__).parent / "data" / "r12"
 
@@ -28,21 +27,6 @@ def r12():
     return table, mesh, MicroLensArray(origin, a1, a2, 0.4 * pitch), residual, used
 
 
-def _libpleno_mesh_fit(table: np.ndarray) -> np.ndarray:
-    """Least squares of libpleno's own rows-aligned mesh model (p0, p1, theta, tx, ty) on the centres."""
-    column, row, centres = table[:, 0], table[:, 1], table[:, 2:4]
-    x0 = column + 0.5 * (row % 2 == 0)
-    y0 = row * SIN60
-
-    def error(p):
-        p0, p1, theta, tx, ty = p
-        c, s = np.cos(theta), np.sin(theta)
-        x, y = p0 * x0, p1 * y0
-        return np.concatenate([c * x - s * y + tx - centres[:, 0], s * x + c * y + ty - centres[:, 1]])
-
-    return least_squares(error, [23.3, 23.3, 0.0, 0.0, 0.0], x_scale=[1, 1, 1e-3, 1, 1], xtol=1e-14).x
-
-
 def test_fit_keeps_every_real_lens_and_reports_its_residuals(r12):
     """All 26,600 lenses stay in the fit, with the residual distribution of a real MLA."""
     table, _, _, residual, used = r12
@@ -58,7 +42,7 @@ def test_fit_in_libpleno_convention_equals_libpleno_model_on_the_same_centres(r1
     """Converted to libpleno's pitch definition, our fit is what libpleno's own model gives on these centres."""
     table, _, microlens, _, _ = r12
     ours = row_aligned(microlens)
-    p0, p1, theta, _, _ = _libpleno_mesh_fit(table)
+    p0, p1, theta, _, _ = fit_row_aligned_mesh(table[:, 0], table[:, 1], table[:, 2:4])
     assert ours.row_pitch_px == pytest.approx(p0, abs=2e-5)
     assert ours.across_pitch_px == pytest.approx(p1, abs=5e-5)
     # libpleno turns rows and columns by one angle; our affine fit lets the row direction alone

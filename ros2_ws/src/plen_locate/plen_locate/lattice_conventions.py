@@ -76,3 +76,39 @@ def row_aligned(microlens: MicroLensArray) -> RowAlignedHex:
     spacing = float(_cross(direction, step))
     shear = float(np.dot(step, direction) - 0.5 * row_pitch)
     return RowAlignedHex(row_pitch, spacing, float(np.arctan2(row[1], row[0])), shear)
+
+
+def fit_row_aligned_mesh(column: np.ndarray, row: np.ndarray, centres_px: np.ndarray) -> np.ndarray:
+    """Least squares of libpleno's rows-aligned mesh model itself on indexed centres.
+
+    Node (k, l) at ``R(theta) [p0 (k + 1/2 [l even]), p1 l sin 60] + (tx, ty)`` (libpleno
+    ``GridMesh::node`` and ``nodeInWorld``); what COMPOTE's ``calibration_MIA`` minimises.
+
+    Parameters
+    ----------
+    column, row : (N,) integer arrays
+        libpleno indices k (along a row) and l (row number).
+    centres_px : (N, 2) float64
+        Measured centres [x, y].
+
+    Returns
+    -------
+    (5,) float64
+        p0 (px), p1 (px), theta (rad), tx (px), ty (px).
+    """
+    from scipy.optimize import least_squares
+
+    x0 = np.asarray(column, float) + 0.5 * (np.asarray(row) % 2 == 0)
+    y0 = np.asarray(row, float) * SIN60
+    centres = np.asarray(centres_px, float)
+
+    def error(p):
+        p0, p1, theta, tx, ty = p
+        c, s = np.cos(theta), np.sin(theta)
+        x, y = p0 * x0, p1 * y0
+        return np.concatenate([c * x - s * y + tx - centres[:, 0], s * x + c * y + ty - centres[:, 1]])
+
+    # start: the row pitch from the extent of the centres along x over that of the columns
+    start_pitch = float(np.ptp(centres[:, 0]) / np.ptp(x0)) if np.ptp(x0) > 0 else 1.0
+    return least_squares(error, [start_pitch, start_pitch, 0.0, 0.0, 0.0], x_scale=[1, 1, 1e-3, 1, 1],
+                         xtol=1e-14).x
