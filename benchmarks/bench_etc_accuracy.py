@@ -36,6 +36,7 @@ DEPTH_BINS = ((2.0, 3.0), (3.0, 4.0), (4.0, 5.0), (5.0, 6.0), (6.0, 7.0), (7.0, 
 
 
 def camera_and_preset():
+    """The f/2.4 macro preset and its synthetic camera, sharpest at the preset's best-focus virtual depth."""
     preset = get_preset("macro_f2.4")
     camera = SyntheticCamera.from_preset("macro_f2.4",
                                          optics=OpticsParams(best_virtual_depth=preset.best_focus_virtual_depth))
@@ -43,6 +44,7 @@ def camera_and_preset():
 
 
 def particles_in_view(camera, preset, n, rng, margin_px=20.0):
+    """``n`` random particles of the preset's volume whose images fall at least ``margin_px`` inside the sensor."""
     volume = np.asarray(preset.volume_mm, dtype=np.float64)
     chosen = []
     while sum(len(c) for c in chosen) < n:
@@ -56,6 +58,7 @@ def particles_in_view(camera, preset, n, rng, margin_px=20.0):
 
 
 def render_frames(camera, preset, n_particles, n_frames, seed):
+    """``n_frames`` rendered (image, truth) pairs of ``n_particles`` new particles each, from ``seed``."""
     rng = np.random.default_rng(seed)
     frames = []
     for k in range(n_frames):
@@ -64,6 +67,7 @@ def render_frames(camera, preset, n_particles, n_frames, seed):
 
 
 def score(locator, frames):
+    """Locate every frame; scores against all true particles and against those seen, matchings, CPU s."""
     all_particles = LocationScore(TOLERANCE_XY_MM, TOLERANCE_Z_MM)
     seen = LocationScore(TOLERANCE_XY_MM, TOLERANCE_Z_MM)
     matchings = []
@@ -79,17 +83,20 @@ def score(locator, frames):
 
 
 def header():
+    """The column titles of the accuracy table."""
     return (f"{'config':<28} {'truth':>6} {'found':>6} {'located':>8} {'loc.(seen)':>10} {'ghosts':>7} "
             f"{'X95 mm':>7} {'Y95 mm':>7} {'Z95 mm':>7} {'cpu s':>6}")
 
 
 def line(label, all_particles, seen, cpu_s):
+    """One row of the accuracy table."""
     r = all_particles.row()
     return (f"{label:<28} {r['truth']:>6d} {r['detected']:>6d} {r['located']:>8.3f} {seen.located_fraction:>10.3f} "
             f"{r['ghosts']:>7.3f} {r['x95_mm']:>7.3f} {r['y95_mm']:>7.3f} {r['z95_mm']:>7.3f} {cpu_s:>6.2f}")
 
 
 def by_depth(matchings):
+    """Print located fraction and 95 % errors per bin of true virtual depth."""
     print(f"\n{'v (truth, type mean)':<22} {'truth':>6} {'located':>8} {'X95 mm':>7} {'Y95 mm':>7} {'Z95 mm':>7}")
     for low, high in DEPTH_BINS:
         n_truth = n_found = 0
@@ -108,6 +115,7 @@ def by_depth(matchings):
 
 
 def main(argv=None):
+    """Run the benchmark and print its tables."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--densities", type=int, nargs="+", default=[250, 1000, 4000])
     parser.add_argument("--frames", type=int, default=2, help="frames per density")

@@ -28,7 +28,6 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_etc_accuracy import camera_and_preset, particles_in_view  # noqa: E402
-
 from plen_locate.etc import STAGES, EtcConfig, EtcLocator  # noqa: E402
 
 TWO_D_STAGES = ("frame", "images")
@@ -38,6 +37,7 @@ STAGE_LABELS = {"frame": "frame pass (white, band-pass, peaks, lens, centroids)"
 
 
 def main(argv=None):
+    """Run the benchmark and print its table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--particles", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=7)

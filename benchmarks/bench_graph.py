@@ -26,6 +26,7 @@ TRACKS = "/plen/tracks"
 
 
 def make_recording(path: Path, particles: int, frames: int) -> Path:
+    """A cached synthetic MCAP recording at ``path`` (written once)."""
     from plen_locate.synth.recording import RecordingConfig, write_recording
 
     if not (path / "recording.yaml").exists():
@@ -35,6 +36,7 @@ def make_recording(path: Path, particles: int, frames: int) -> Path:
 
 
 def rss_mb(pid: int) -> float:
+    """Resident memory of process ``pid`` in MiB (NaN when /proc does not say)."""
     with open(f"/proc/{pid}/status") as status:
         for line in status:
             if line.startswith("VmRSS:"):
@@ -43,6 +45,7 @@ def rss_mb(pid: int) -> float:
 
 
 def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_rss: bool = False):
+    """Replay ``recording`` through ``shards`` locators and the tracker; what the probe measured."""
     probe = Probe()
     node, executor = start_probe(probe)
     graph = NodeProcesses(dict(os.environ), results / "logs")
@@ -78,6 +81,7 @@ def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_r
 
 
 def main() -> None:
+    """Run the scale or soak benchmark and print its table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("mode", choices=("scale", "soak"))
     parser.add_argument("--particles", type=int, default=1000)

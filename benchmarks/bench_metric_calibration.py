@@ -30,9 +30,16 @@ import numpy as np
 
 from plen_locate.calibration import Calibration
 from plen_locate.etc import EtcLocator
-from plen_locate.metric_calibration import (FitOptions, TargetError, TargetPoints, calibrate_metric,
-                                            dot_target_etc_config, index_target, plan_target_poses,
-                                            simulate_target_points)
+from plen_locate.metric_calibration import (
+    FitOptions,
+    TargetError,
+    TargetPoints,
+    calibrate_metric,
+    dot_target_etc_config,
+    index_target,
+    plan_target_poses,
+    simulate_target_points,
+)
 from plen_locate.presets import get_preset
 from plen_locate.synth.render import Particles, Pose, SyntheticCamera
 
@@ -45,12 +52,14 @@ N_WHITE = 16
 
 
 def relative_errors_pct(model, truth):
+    """Errors of T_L and of B0..B2 relative to the truth, %."""
     t_l = 100.0 * (model.focus_distance_mm / truth.focus_distance_mm - 1.0)
     b = 100.0 * (model.mla_sensor_distance_mm / truth.mla_sensor_distance_mm - 1.0)
     return t_l, b
 
 
 def interval_text(interval):
+    """A residual 95 % interval per axis as '(lo,hi)/(lo,hi)/(lo,hi)'."""
     return "/".join(f"({lo:+.3f},{hi:+.3f})" for lo, hi in (interval[a] for a in "xyz"))
 
 
@@ -59,6 +68,7 @@ NOISE_LEVELS = {"etc": (0.2, 0.005), "2x": (0.3, 0.01)}
 
 
 def exact_dots(preset_name: str, seed: int, options: FitOptions, noise: str = "etc"):
+    """Calibrate from exactly projected dots plus noise of the given level (case A)."""
     preset = get_preset(preset_name)
     rng = np.random.default_rng(seed)
     targets = []
@@ -221,6 +231,7 @@ def fixed_field(session: RenderedSession, fitted_model, n_y_steps: int, n_z_step
 
 
 def main() -> None:
+    """Run the cases and print their tables."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=3, help="independent repetitions of A and B")
     parser.add_argument("--presets", nargs="+", default=list(SPACING_MM))

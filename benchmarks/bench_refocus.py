@@ -1,6 +1,7 @@
 """Refocus methods against ETC on the same synthetic frames, and the speed of the raw depth estimator.
 
-    eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_refocus.py [--densities 250 1000] [--frames 2] [--speed-only]
+    eval "$(./plen env 2>/dev/null)"
+    python benchmarks/bench_refocus.py [--densities 250 1000] [--frames 2] [--speed-only]
 
 Frames: those of ``bench_etc_accuracy`` (the ``macro_f2.4`` preset camera, 85 mm, Table 6,
 lens types focused at the preset's design depths, shot and read noise, 8 bit; particles uniform
@@ -41,7 +42,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_etc_accuracy import TOLERANCE_XY_MM, TOLERANCE_Z_MM, camera_and_preset, particles_in_view  # noqa: E402
-
 from plen_locate.etc import EtcLocator  # noqa: E402
 from plen_locate.evaluation import LocationScore, locatable  # noqa: E402
 from plen_locate.refocus import RawDepthConfig, RefocusConfig, RefocusLocator  # noqa: E402
@@ -58,6 +58,7 @@ LARGE_RAW = RawDepthConfig(patch_radius_px=3, depth_radius_px=12.0, render_radiu
 
 
 def render(camera, preset, n, frames, seed, diameter_factor):
+    """``frames`` rendered frames of ``n`` particles, their diameters scaled by ``diameter_factor``."""
     rng = np.random.default_rng(seed)
     out = []
     for k in range(frames):
@@ -69,6 +70,7 @@ def render(camera, preset, n, frames, seed, diameter_factor):
 
 
 def score(locate, frames):
+    """Locate every frame with ``locate``; scores against all and against seen particles, CPU s."""
     all_particles = LocationScore(TOLERANCE_XY_MM, TOLERANCE_Z_MM)
     seen = LocationScore(TOLERANCE_XY_MM, TOLERANCE_Z_MM)
     cpu = []
@@ -88,6 +90,7 @@ HEADER = (f"{'method':<18} {'n':>5} {'size':>5} {'truth':>6} {'found':>6} {'loca
 
 
 def line(method, n, size, all_particles, seen, cpu):
+    """One row of the accuracy table."""
     r = all_particles.row()
     return (f"{method:<18} {n:>5d} {size:>5} {r['truth']:>6d} {r['detected']:>6d} {r['located']:>8.3f} "
             f"{seen.located_fraction:>8.3f} {r['ghosts']:>7.3f} {r['x95_mm']:>7.3f} {r['y95_mm']:>7.3f} "
@@ -95,6 +98,7 @@ def line(method, n, size, all_particles, seen, cpu):
 
 
 def main(argv=None):
+    """Run the benchmark and print its tables."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--densities", type=int, nargs="+", default=[250, 1000])
     parser.add_argument("--frames", type=int, default=2, help="frames per density and size")
@@ -108,10 +112,11 @@ def main(argv=None):
     calibration = preset.calibration
     etc = EtcLocator(calibration, white)
     etc_correlation = CorrelationEtcLocator(calibration, white)
-    rxlive = {False: RefocusLocator(calibration, RefocusConfig()), True: RefocusLocator(calibration, RefocusConfig(**LARGE))}
+    rxlive = {False: RefocusLocator(calibration, RefocusConfig()),
+              True: RefocusLocator(calibration, RefocusConfig(**LARGE))}
     raw = {False: RawRefocusLocator(calibration, white),
-           True: RawRefocusLocator(calibration, white, LARGE_RAW,
-                                   RAW_REFOCUS_CONFIG.with_updates(**LARGE, min_depth_samples=270, peak_threshold=0.02))}
+           True: RawRefocusLocator(calibration, white, LARGE_RAW, RAW_REFOCUS_CONFIG.with_updates(
+               **LARGE, min_depth_samples=270, peak_threshold=0.02))}
 
     def methods(large: bool):
         """Name -> locate(frame) of every method; a frame is (raw image, truth, RxLive-style outputs)."""
@@ -123,7 +128,8 @@ def main(argv=None):
         }
 
     print(f"bench_refocus: macro_f2.4, {args.frames} frame(s) per density and size, tolerance "
-          f"{TOLERANCE_XY_MM} mm / {TOLERANCE_Z_MM} mm, particle diameters {preset.particle_diameters_mm[0]:.3f} mm (1x)"
+          f"{TOLERANCE_XY_MM} mm / {TOLERANCE_Z_MM} mm, "
+          f"particle diameters {preset.particle_diameters_mm[0]:.3f} mm (1x)"
           f" and {2 * preset.particle_diameters_mm[0]:.3f} mm (2x)")
     if not args.speed_only:
         print(HEADER)

@@ -24,6 +24,7 @@ from plen_locate.synth.render import Particles, SyntheticCamera  # noqa: E402
 
 
 def main() -> None:
+    """Time the renderer and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--preset", default="macro_f2.4")
     parser.add_argument("--repeats", type=int, default=7)

@@ -23,11 +23,13 @@ TOPIC = "/plen/image_raw"
 
 
 def exe(package: str, name: str) -> str:
+    """The installed executable ``name`` of ``package`` (as `ros2 run` finds it)."""
     from ament_index_python.packages import get_package_prefix
     return str(Path(get_package_prefix(package)) / "lib" / package / name)
 
 
 def make_bag(path: Path, n_frames: int) -> None:
+    """A bag of ``n_frames`` 2048x2048 mono8 frames at 200 Hz stamps."""
     rng = np.random.default_rng(0)
     store = typestore()
     frames = [rng.integers(0, 255, (2048, 2048), dtype=np.uint8) for _ in range(8)]
@@ -37,6 +39,7 @@ def make_bag(path: Path, n_frames: int) -> None:
 
 
 def one_run(bag: Path, n_frames: int, env: dict, tmp: Path, depth: int) -> tuple[float, int]:
+    """Replay the bag into frame_sink once; (seconds, frames received)."""
     log = tmp / "sink.jsonl"
     sink = subprocess.Popen([exe("plen_driver", "frame_sink"), "--ros-args", "-p", f"expect:={n_frames}",
                              "-p", "idle_timeout_s:=5.0", "-p", f"log:={log}"], env=env,
@@ -50,6 +53,7 @@ def one_run(bag: Path, n_frames: int, env: dict, tmp: Path, depth: int) -> tuple
 
 
 def main() -> None:
+    """Run the replay benchmark and print its table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--runs", type=int, default=3)

@@ -120,11 +120,13 @@ def majority_ok(track_id, truth):
 
 
 def half_width_95(err):
+    """Half the width of the central 95 % interval of each column."""
     lo, hi = np.percentile(err, [2.5, 97.5], axis=0)
     return (hi - lo) / 2
 
 
 def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, rng):
+    """Track one flow at one density, live and post-processed, against ground truth; the figures."""
     volume = np.asarray(get_preset("vortex").volume_mm, dtype=np.float64)
     frame, gid, true_xyz, true_vel = ground_truth(flow_name, n_particles, args.frames, args.seed, volume)
     order = np.lexsort((rng.random(len(frame)), frame))          # shuffled within each frame
@@ -210,14 +212,17 @@ def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, r
 
 
 def fmt3(v):
+    """Three numbers as 'a/b/c' with 3 decimals."""
     return "/".join(f"{x:.3f}" for x in v)
 
 
 def fmt4(v):
+    """Three numbers as 'a/b/c' with 4 decimals."""
     return "/".join(f"{x:.4f}" for x in v)
 
 
 def main(argv=None):
+    """Run the benchmark and print its table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--densities", default="250,1000,4000")
@@ -230,7 +235,8 @@ def main(argv=None):
     parser.add_argument("--z-outliers", type=float, default=0.0,
                         help="fraction of detections whose z is off by up to --z-outlier-mm (uniform)")
     parser.add_argument("--z-outlier-mm", type=float, default=10.0)
-    parser.add_argument("--tracker", default="", help="TrackerConfig overrides, e.g. prediction_radius_mm=0.3,z_weight=0.05")
+    parser.add_argument("--tracker", default="",
+                        help="TrackerConfig overrides, e.g. prediction_radius_mm=0.3,z_weight=0.05")
     parser.add_argument("--post", default="", help="PostprocessConfig overrides")
     args = parser.parse_args(argv)
 
@@ -263,7 +269,8 @@ def main(argv=None):
             ratio = {window: r["v95_raw"] / r[f"v95_{window}"] for window in ("fixed", "adaptive")}
             cells = (flow_name, n, f"{r['n_per_frame']:.0f}", f"{100 * r['live_ok']:.2f}", f"{100 * r['post_ok']:.2f}",
                      f"{100 * r.get('tp_ok', np.nan):.2f}", f"{100 * r['yield']:.1f}",
-                     f"{100 * r.get('tp_yield', np.nan):.1f}", f"{r['length']:.1f}", f"{r.get('tp_length', np.nan):.1f}",
+                     f"{100 * r.get('tp_yield', np.nan):.1f}", f"{r['length']:.1f}",
+                     f"{r.get('tp_length', np.nan):.1f}",
                      f"{r['gt_len']:.1f}", fmt3(r["v95_raw"]),
                      fmt4(r["v95_fixed"]), "/".join(f"{x:.1f}" for x in ratio["fixed"]),
                      fmt4(r["v95_adaptive"]), "/".join(f"{x:.1f}" for x in ratio["adaptive"]),

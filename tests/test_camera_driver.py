@@ -8,8 +8,15 @@ import numpy as np
 import pytest
 
 from conftest import executable, spin_until
-from plen_driver.camera import (CameraError, CameraStream, FetchTimeout, LostFrameCounter, RawBuffer, Timestamper,
-                                buffer_to_pixels)
+from plen_driver.camera import (
+    CameraError,
+    CameraStream,
+    FetchTimeout,
+    LostFrameCounter,
+    RawBuffer,
+    Timestamper,
+    buffer_to_pixels,
+)
 
 RNG = np.random.default_rng(3)
 
@@ -130,13 +137,12 @@ def test_camera_node_without_producer_fails_with_one_clear_message(ros_env, tmp_
     assert "Traceback" not in result.stderr
     not_a_producer = tmp_path / "vendor.cti"
     not_a_producer.write_bytes(b"not a shared library")
-    result = subprocess.run([executable("plen_driver", "camera_node"), "--ros-args", "-p", f"cti_path:={not_a_producer}"],
-                            env=ros_env, capture_output=True, text=True, timeout=60)
+    command = [executable("plen_driver", "camera_node"), "--ros-args", "-p", f"cti_path:={not_a_producer}"]
+    result = subprocess.run(command, env=ros_env, capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "vendor.cti" in result.stderr and "Traceback" not in result.stderr
 
 
 def test_camera_node_publishes_frames_and_frame_info_from_an_injected_acquirer(rclpy_context):
-    import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from sensor_msgs.msg import Image
@@ -263,8 +269,8 @@ def test_harvester_acquirer_opens_sets_features_and_closes_everything(monkeypatc
 @pytest.mark.parametrize("where", ["PixelFormat", "ExposureTime", "AcquisitionFrameRate", "start", "create"])
 def test_genicam_errors_while_opening_become_camera_errors_and_release_the_camera(monkeypatch, cti, where):
     """A feature write the camera refuses, a failing start or create: CameraError, nothing left open."""
-    from genicam.gentl import ResourceInUseException
     from genicam.genapi import AccessException, LogicalErrorException, OutOfRangeException
+    from genicam.gentl import ResourceInUseException
 
     from plen_driver.camera import HarvesterAcquirer
 

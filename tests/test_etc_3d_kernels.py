@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from etc_synthetic import small_setup
 
+from etc_synthetic import small_setup
 from plen_locate.etc.completion import complete, distinct_points, predicted_views
 from plen_locate.etc.group_kernels import group_members_kernel, solve_groups_kernel
 from plen_locate.etc.grouping import EpipolarLinks, epipolar_links, etc_groups, lens_runs
@@ -49,7 +49,7 @@ def _links_reference(xy, lens, graph, tolerance, depth_min, depth_max):
     distance = np.full((k_images, 6), np.nan)
     disparity = np.full((k_images, 6), np.nan)
     offset = xy - graph.centres_px[lens]
-    by_lens = {int(l): np.flatnonzero(lens == l) for l in np.unique(lens)}
+    by_lens = {int(lens_id): np.flatnonzero(lens == lens_id) for lens_id in np.unique(lens)}
     for k in range(3):
         vector = graph.direction_vectors_px[k]
         length = float(np.hypot(*vector))
@@ -310,8 +310,8 @@ def test_predicted_views_equal_all_lenses_of_the_type(graph):
         ox = (xy[g, 0] - graph.centres_x[same]) / v[g]
         oy = (xy[g, 1] - graph.centres_y[same]) / v[g]
         inside = ox * ox + oy * oy <= 11.0 * 11.0
-        rows += [(g, l, graph.centres_x[l] + a, graph.centres_y[l] + b)
-                 for l, a, b in zip(same[inside], ox[inside], oy[inside])]
+        rows += [(g, lens_id, graph.centres_x[lens_id] + a, graph.centres_y[lens_id] + b)
+                 for lens_id, a, b in zip(same[inside], ox[inside], oy[inside])]
     reference = np.array(rows)
     assert reference.shape[0] > 10 * xy.shape[0]
     by_lens = np.lexsort((lens, group))
@@ -337,8 +337,8 @@ def test_completion_counts_equal_its_predictions(graph):
     np.testing.assert_array_equal(result.expected, np.bincount(group[interior], minlength=xy.shape[0]))
     # each member is the prediction of its group in its lens, within the tolerance, one per image
     assert result.image.size > 0.5 * take.sum() and np.unique(result.image).size == result.image.size
-    prediction = {(g, l): row for row, (g, l) in enumerate(zip(group, lens))}
-    row = np.array([prediction[(g, l)] for g, l in zip(result.group, image_lens[result.image])])
+    prediction = {(g, lens_id): row for row, (g, lens_id) in enumerate(zip(group, lens))}
+    row = np.array([prediction[(g, lens_id)] for g, lens_id in zip(result.group, image_lens[result.image])])
     np.testing.assert_allclose(result.distance_px, np.hypot(*(image_xy[result.image] - predicted[row]).T))
     assert result.distance_px.max() <= 0.5
     np.testing.assert_array_equal(result.found, np.bincount(result.group[interior[row]], minlength=xy.shape[0]))

@@ -4,9 +4,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from etc_synthetic import particles_in_view, small_setup
 from scipy.special import erf
 
+from etc_synthetic import particles_in_view, small_setup
 from plen_locate.etc import STAGES, BorderMode, EtcConfig, EtcLocator, ParticleImages
 from plen_locate.etc.config import config_from_mapping
 from plen_locate.etc.detection import GAIN_CODE_MAX, CentroidWindow, WhiteCorrection, bandpass, find_peaks

@@ -7,9 +7,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import spin_until, diagnostic_values
-from etc_synthetic import particles_in_view, small_setup
 
+from conftest import diagnostic_values, spin_until
+from etc_synthetic import particles_in_view, small_setup
 from plen_locate.calibration import save_calibration
 from plen_locate.evaluation import match_to_truth
 
@@ -94,7 +94,8 @@ def test_etc_node_clouds_match_truth_and_bad_frames_are_counted(nodes, rclpy_con
 def test_shards_split_frames_by_stamp():
     from plen_locate.etc_node import shard_of
 
-    stamps = [STAMP0 + k * PERIOD_NS + int(j) for k, j in zip(range(400), np.random.default_rng(1).integers(-1000, 1000, 400))]
+    jitter_ns = np.random.default_rng(1).integers(-1000, 1000, 400)
+    stamps = [STAMP0 + k * PERIOD_NS + int(j) for k, j in zip(range(400), jitter_ns)]
     round_robin = [shard_of(s, 4, PERIOD_NS / 1e9) for s in stamps]
     assert round_robin[:8] == [round_robin[0], (round_robin[0] + 1) % 4, (round_robin[0] + 2) % 4,
                                (round_robin[0] + 3) % 4] * 2

@@ -5,8 +5,15 @@ import numpy as np
 import pytest
 
 from plen_locate.presets import get_preset
-from plen_locate.synth.flows import (FLOW_NAMES, DropletFlow, FixedFieldFlow, VortexRingFlow,
-                                     hadamard_rybczynski_velocity, make_flow, vortex_ring_velocity)
+from plen_locate.synth.flows import (
+    FLOW_NAMES,
+    DropletFlow,
+    FixedFieldFlow,
+    VortexRingFlow,
+    hadamard_rybczynski_velocity,
+    make_flow,
+    vortex_ring_velocity,
+)
 
 SMALL_VOLUME = ((-3.0, 3.0), (-3.0, 3.0), (150.0, 152.0))
 
@@ -175,7 +182,8 @@ def test_droplet_moves_against_gravity_and_drags_its_neighbours():
     # inside: the droplet's own motion (-x) plus its internal circulation, mean over the sphere ~ -U
     assert np.mean(u[inside, 0]) == pytest.approx(-0.03, rel=0.15)
     # the disturbance decays away from the droplet (Stokes: like a/r); near it fluid is dragged along -x
-    shells = [np.median(np.linalg.norm(u[(r > lo) & (r < hi)], axis=1)) for lo, hi in ((1.1, 1.5), (1.5, 2.0), (2.0, 3.0))]
+    shells = [np.median(np.linalg.norm(u[(r > lo) & (r < hi)], axis=1))
+              for lo, hi in ((1.1, 1.5), (1.5, 2.0), (2.0, 3.0))]
     assert shells[0] > shells[1] > shells[2] and shells[2] < 0.6 * 0.03
     assert np.mean(u[(r > 1.0) & (r < 1.3) & (np.abs(xyz[:, 0] - flow.centre_mm(0)[0]) < 0.3), 0]) < -0.005
 

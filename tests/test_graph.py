@@ -50,12 +50,12 @@ class StageCounter:
 
     def __init__(self, context):
         from diagnostic_msgs.msg import DiagnosticArray
-        from plen_msgs.msg import TrackArray
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from sensor_msgs.msg import PointCloud2
 
         from plen_locate.common.qos import data_qos, diagnostics_qos
+        from plen_msgs.msg import TrackArray
 
         self.node = Node("stage_counter", context=context)
         self.particles, self.tracks = Counter(), Counter()

@@ -7,9 +7,9 @@ import subprocess
 import cv2
 import numpy as np
 import pytest
+
 from conftest import executable
 from etc_synthetic import particles_in_view, small_setup
-
 from plen_locate.bags import image_bag_message, typestore, write_bag
 from plen_locate.calibration import Calibration, save_calibration
 from plen_locate.evaluation import match_to_truth

@@ -5,10 +5,22 @@ import numpy as np
 import pytest
 
 from plen_locate.camera import MetricModel
-from plen_locate.metric_calibration import (DOT_CENTROID_RADIUS_PX, INTRINSIC_NAMES, FitOptions, TargetError,
-                                            TargetPoints, calibrate_metric, dot_target_etc_config,
-                                            estimate_start_model, index_dot_grid, index_target, plan_target_poses,
-                                            plot_detected_vs_model, plot_residual_histograms, simulate_target_points)
+from plen_locate.metric_calibration import (
+    DOT_CENTROID_RADIUS_PX,
+    INTRINSIC_NAMES,
+    FitOptions,
+    TargetError,
+    TargetPoints,
+    calibrate_metric,
+    dot_target_etc_config,
+    estimate_start_model,
+    index_dot_grid,
+    index_target,
+    plan_target_poses,
+    plot_detected_vs_model,
+    plot_residual_histograms,
+    simulate_target_points,
+)
 from plen_locate.presets import get_preset
 
 SPACING_MM = {"macro_f2.4": 5.927, "micro_f26": 0.677}
@@ -169,8 +181,9 @@ def test_index_target_merges_lens_types_and_names_bad_images():
     assert len(target) == len(points) and target.n_ignored == 0
     assert _consistent_lattice(target.grid_ab, true_ab)
     # a non-finite row and a merged estimate (lens type 255) are left out and counted
-    x, y, v, t = (np.append(a, extra) for a, extra in ((points.x_px, [1.0, 2.0]), (points.y_px, [np.nan, 3.0]),
-                                                        (points.virtual_depth, [4.0, 4.0]), (points.lens_type, [0, 255])))
+    extras = ((points.x_px, [1.0, 2.0]), (points.y_px, [np.nan, 3.0]), (points.virtual_depth, [4.0, 4.0]),
+              (points.lens_type, [0, 255]))
+    x, y, v, t = (np.append(a, extra) for a, extra in extras)
     with_invalid = TargetPoints(x, y, v, t, "img7")
     assert with_invalid.n_invalid == 2 and len(with_invalid) == len(points)
     assert index_target(with_invalid).n_ignored == 2

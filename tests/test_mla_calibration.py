@@ -7,9 +7,9 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+
 from conftest import executable
 from etc_synthetic import small_setup
-
 from plen_locate.calibration import load_calibration, save_calibration
 from plen_locate.camera import MicroLensArray
 from plen_locate.mla_calibration import MlaCalibrationError, calibrate_mla, thesis_same_type_vectors

@@ -32,7 +32,6 @@ PUBLISHER = textwrap.dedent("""
 
 
 def test_track_array_between_two_processes(rclpy_context, ros_env):
-    import rclpy
     from rclpy.node import Node
 
     from conftest import spin_until

@@ -2,8 +2,14 @@
 import numpy as np
 import pytest
 
-from plen_track.postprocess import (PostprocessConfig, accelerations, break_tracks, link_segments, postprocess,
-                                    smooth_tracks)
+from plen_track.postprocess import (
+    PostprocessConfig,
+    accelerations,
+    break_tracks,
+    link_segments,
+    postprocess,
+    smooth_tracks,
+)
 from plen_track.tables import RawTracks
 from plen_track.tracks_io import write_tracks_csv
 
@@ -152,7 +158,9 @@ def test_smoothing_outlier_rejection_in_z():
     raw = _table([(0, frames, noisy)])
     plain = smooth_tracks(raw, 10, window="fixed")
     robust = smooth_tracks(raw, 10, outlier_sigma=4.0, window="fixed")
-    error = lambda s: np.sqrt(((s.xyz_mm[:, 2] - truth[:, 2]) ** 2).mean())
+    def error(s):
+        return np.sqrt(((s.xyz_mm[:, 2] - truth[:, 2]) ** 2).mean())
+
     assert error(robust) < 0.5 * error(plain)
     np.testing.assert_array_equal(robust.xyz_raw_mm, plain.xyz_raw_mm)   # raw values are kept
     # without outliers the rejection changes little
@@ -168,7 +176,8 @@ def test_smoothing_outlier_rejection_in_z():
 def _circling(frames, radius_mm, rad_per_frame, z_speed_mm_per_frame=0.05):
     """A particle on a helix around the z axis (vortex-core-like in-plane motion): xyz and exact velocity."""
     phase = rad_per_frame * np.asarray(frames, dtype=float)
-    xyz = np.c_[radius_mm * np.cos(phase), radius_mm * np.sin(phase), 40.0 + z_speed_mm_per_frame * phase / rad_per_frame]
+    z_mm = 40.0 + z_speed_mm_per_frame * phase / rad_per_frame
+    xyz = np.c_[radius_mm * np.cos(phase), radius_mm * np.sin(phase), z_mm]
     velocity = np.c_[-radius_mm * rad_per_frame * np.sin(phase), radius_mm * rad_per_frame * np.cos(phase),
                      np.full(len(phase), z_speed_mm_per_frame)]
     return xyz, velocity

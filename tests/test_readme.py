@@ -22,7 +22,8 @@ def generated_section() -> str:
              "checks that this section matches the code. Defaults are also in each package's `config/<node>.yaml`.",
              ""]
     for package, node in NODES:
-        lines += [f"### {node} ({package})", "", markdown_table(importlib.import_module(f"{package}.{node}").PARAMS), ""]
+        params = importlib.import_module(f"{package}.{node}").PARAMS
+        lines += [f"### {node} ({package})", "", markdown_table(params), ""]
     return "\n".join(lines)
 
 

@@ -4,13 +4,20 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from etc_synthetic import particles_in_view, small_setup
 
+from etc_synthetic import particles_in_view, small_setup
 from plen_locate.evaluation import match_to_truth
 from plen_locate.refocus import RefocusConfig, RefocusInputError, RefocusLocator
 from plen_locate.refocus.association import associate_depths, robust_median
-from plen_locate.refocus.rxlive_io import (RxLiveFormatError, decode_depth, encode_depth, find_rxlive_sets,
-                                           read_depth_file, read_rxlive_set, write_rxlive_set)
+from plen_locate.refocus.rxlive_io import (
+    RxLiveFormatError,
+    decode_depth,
+    encode_depth,
+    find_rxlive_sets,
+    read_depth_file,
+    read_rxlive_set,
+    write_rxlive_set,
+)
 from plen_locate.synth.rxlive import RefocusParams, refocus_outputs
 
 

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from etc_synthetic import particles_in_view, small_setup
 
+from etc_synthetic import particles_in_view, small_setup
 from plen_locate.refocus.correlation import _QUADRATIC_FIT, correlate_candidates, mutual_best
 from plen_locate.refocus.kernels import correlate_pairs_kernel
 from plen_locate.refocus.raw_depth import RawDepthEstimator, image_depths, link_groups

@@ -5,9 +5,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from conftest import spin_until, diagnostic_values
-from etc_synthetic import particles_in_view, small_setup
 
+from conftest import diagnostic_values, spin_until
+from etc_synthetic import particles_in_view, small_setup
 from plen_locate.calibration import save_calibration
 from plen_locate.evaluation import match_to_truth
 from plen_locate.synth.rxlive import refocus_outputs
@@ -20,11 +20,11 @@ TOPICS = ("/plen/refocus/focus", "/plen/refocus/depth_far", "/plen/refocus/depth
 
 
 def test_refocus_node_locates_a_published_set_and_refuses_bad_ones(nodes, rclpy_context, tmp_path):
+    import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import Image, PointCloud2
 
-    import rclpy
     from plen_locate.common.clouds import cloud_to_array
     from plen_locate.common.images import array_to_image
     from plen_locate.common.qos import data_qos, diagnostics_qos
@@ -93,10 +93,10 @@ def test_refocus_node_locates_a_published_set_and_refuses_bad_ones(nodes, rclpy_
 
 
 def test_replay_node_publishes_refocus_sets_that_refocus_node_locates(nodes, rclpy_context, tmp_path):
+    import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import PointCloud2
 
-    import rclpy
     from plen_locate.common.clouds import cloud_to_array
     from plen_locate.common.qos import data_qos
     from plen_locate.refocus.rxlive_io import write_rxlive_set

@@ -7,10 +7,10 @@ import subprocess
 import cv2
 import numpy as np
 import pytest
-from conftest import executable
-from etc_synthetic import particles_in_view, small_setup
 from scipy.spatial import cKDTree
 
+from conftest import executable
+from etc_synthetic import particles_in_view, small_setup
 from plen_locate.calibration import save_calibration
 from plen_locate.etc.detection import find_peaks
 from plen_locate.evaluation import locatable, match_to_truth

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import executable
-from plen_locate.bags import read_messages, typestore, write_bag, image_bag_message
+from plen_locate.bags import image_bag_message, read_messages, typestore, write_bag
 
 RNG = np.random.default_rng(7)
 TOPIC = "/plen/image_raw"
@@ -119,7 +119,8 @@ def test_recorder_writes_segments_that_read_back_and_survive_a_kill(nodes, tmp_p
     out = tmp_path / "recording"
     record = nodes.start("plen_driver", "record", ros_args=(
         "-p", f"output:={out}", "-p", f"topics:=[{TOPIC}]", "-p", "max_segment_mb:=2.0"))
-    replay = nodes.start("plen_driver", "replay_node", ros_args=("-p", f"source:={tmp_path / 'bag'}", "-p", "rate:=0.0"))
+    replay = nodes.start("plen_driver", "replay_node",
+                         ros_args=("-p", f"source:={tmp_path / 'bag'}", "-p", "rate:=0.0"))
     assert replay.wait(60) == 0
     time.sleep(1.0)
     assert nodes.stop(record) == 0
@@ -134,7 +135,8 @@ def test_recorder_writes_segments_that_read_back_and_survive_a_kill(nodes, tmp_p
     out2 = tmp_path / "killed"
     record = nodes.start("plen_driver", "record", ros_args=(
         "-p", f"output:={out2}", "-p", f"topics:=[{TOPIC}]", "-p", "max_segment_mb:=2.0"))
-    replay = nodes.start("plen_driver", "replay_node", ros_args=("-p", f"source:={tmp_path / 'bag'}", "-p", "rate:=0.0"))
+    replay = nodes.start("plen_driver", "replay_node",
+                         ros_args=("-p", f"source:={tmp_path / 'bag'}", "-p", "rate:=0.0"))
     assert replay.wait(60) == 0
     time.sleep(1.0)
     record.send_signal(signal.SIGKILL)

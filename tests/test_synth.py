@@ -81,7 +81,8 @@ def test_isolated_in_focus_particle_centroids_lie_at_projections(camera, diamete
             # the truth's rendered centroid is that of the (vignetted) raw spot
             raw, _ = measured_centroid(signal, camera, centre)
             np.testing.assert_allclose(raw, sharp.centroid_px[row], atol=1e-6)
-            found_noisy = peak_centroid(noisy, white, camera, centre, sharp.spot_radius_px[row] + 3 * camera.spot_sigma_px)
+            window_px = sharp.spot_radius_px[row] + 3 * camera.spot_sigma_px
+            found_noisy = peak_centroid(noisy, white, camera, centre, window_px)
             assert np.linalg.norm(found_noisy - expected) < 2 * tolerance_px + 0.1
             checked += 1
     assert checked >= 9

@@ -177,7 +177,9 @@ def test_bad_input_and_empty_frames():
         tracker.next_frame(np.array([[0.0, np.nan, 1.0]]), 0)
     with pytest.raises(ValueError, match="shape"):
         tracker.next_frame(np.zeros((3, 2)), 0)
-    line = lambda f: np.array([[0.3 * f, 0.0, 0.0], [0.3 * f, 5.0, 0.0]])
+    def line(f):
+        return np.array([[0.3 * f, 0.0, 0.0], [0.3 * f, 5.0, 0.0]])
+
     for f in range(6):
         tracker.next_frame(line(f), f)
     empty = tracker.next_frame(np.zeros((0, 3)), 6)        # an empty cloud is a valid frame
@@ -200,7 +202,9 @@ def test_greedy_one_to_one_equals_sorted_greedy():
         used_r, used_c, expected = set(), set(), []
         for i in np.lexsort((cols, rows, cost)):
             if rows[i] not in used_r and cols[i] not in used_c:
-                used_r.add(rows[i]); used_c.add(cols[i]); expected.append(i)
+                used_r.add(rows[i])
+                used_c.add(cols[i])
+                expected.append(i)
         assert sorted(chosen.tolist()) == sorted(expected)
 
 

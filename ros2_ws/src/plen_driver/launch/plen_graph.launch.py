@@ -5,25 +5,28 @@
 
 ``source`` is a bag or image directory for replay_node, or ``camera`` for camera_node (then
 ``cti_path``). ``topic_prefix:=/cam2`` moves every topic of the graph from /plen to /cam2 (ROS
-remapping, `plen_locate.topics.remappings`), so a second camera's graph can run beside the first. Every node reads its defaults from its package's config/<node>.yaml, the same
+remapping, `plen_locate.topics.remappings`), so a second camera's graph can run beside the first.
+Every node reads its defaults from its package's config/<node>.yaml, the same
 files the nodes declare; the arguments here override a few of them.
 """
 import os
 
 from ament_index_python.packages import get_package_share_directory
-from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
+from launch import LaunchDescription
 from plen_locate import topics
 
 
 def config(package: str, node: str) -> str:
+    """The installed config/<node>.yaml of ``package``."""
     return os.path.join(get_package_share_directory(package), "config", f"{node}.yaml")
 
 
 def graph(context):
+    """The graph's nodes for the launch arguments."""
     arg = lambda name: LaunchConfiguration(name).perform(context)  # noqa: E731
     shards = int(arg("shards"))
     remap = topics.remappings(arg("topic_prefix"))
@@ -56,6 +59,7 @@ def graph(context):
 
 
 def generate_launch_description():
+    """The launch arguments and the graph built from them."""
     return LaunchDescription([
         DeclareLaunchArgument("source", description="bag or image directory to replay, or 'camera'"),
         DeclareLaunchArgument("calibration", description="calibration file (YAML)"),

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import time
 
-from plen_msgs.msg import FrameInfo
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
@@ -23,6 +22,7 @@ from plen_locate.common.node_main import PlenNode, Worker, run_node
 from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import ns_to_stamp
+from plen_msgs.msg import FrameInfo
 
 PARAMS = (
     ParamSpec("cti_path", "", "GenTL producer (.cti) of the camera vendor.", read_only=True),
@@ -79,7 +79,8 @@ class CameraNode(PlenNode):
             if frame is None:
                 if self.stream.state == "reconnecting" and self.stream.last_error != reported_error:
                     reported_error = self.stream.last_error
-                    self.get_logger().error(f"{reported_error}; reconnecting every {self.stream.reconnect_interval_s} s")
+                    self.get_logger().error(
+                        f"{reported_error}; reconnecting every {self.stream.reconnect_interval_s} s")
                 self.diagnostics.error = reported_error if self.stream.state == "reconnecting" else None
                 if self.stream.state == "reconnecting":
                     time.sleep(min(0.05, self.stream.reconnect_interval_s))
@@ -108,6 +109,7 @@ class CameraNode(PlenNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(CameraNode, args)
 
 

@@ -81,12 +81,12 @@ def start_probe(probe: Probe):
     """A node in this process that fills ``probe``; returns (node, executor)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from plen_msgs.msg import TrackArray
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from sensor_msgs.msg import Image, PointCloud2
 
     from plen_locate.common.qos import data_qos, diagnostics_qos
+    from plen_msgs.msg import TrackArray
 
     rclpy.init()
     node = Node("demo_probe")
@@ -114,6 +114,7 @@ def start_probe(probe: Probe):
 
 
 def spin_for(executor, seconds: float, until=lambda: False) -> bool:
+    """Spin ``executor`` for up to ``seconds``, until ``until()``; returns ``until()``."""
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         if until():
@@ -123,10 +124,12 @@ def spin_for(executor, seconds: float, until=lambda: False) -> bool:
 
 
 def percentile_ms(values: list[float], q: float) -> float:
+    """The ``q`` percentile of durations in seconds, in ms (NaN for none)."""
     return float(np.percentile(values, q) * 1e3) if values else float("nan")
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``demo`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     parser = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=300, help="frames of the built-in recording")

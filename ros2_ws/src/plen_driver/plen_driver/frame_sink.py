@@ -90,6 +90,7 @@ class FrameSink(PlenNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(FrameSink, args)
 
 

@@ -43,6 +43,7 @@ class StageState:
 
 
 def backlog(values: dict[str, str]) -> int:
+    """Frames a node took in but neither published nor skipped, from its /diagnostics values."""
     try:
         return int(values.get("frames_in", 0)) - int(values.get("frames_out", 0)) - int(values.get("skipped_total", 0))
     except ValueError:
@@ -98,6 +99,7 @@ class Monitor(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``monitor`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     parser = argparse.ArgumentParser(prog="monitor", description=__doc__.split("\n\n")[0])
     parser.add_argument("--period-s", type=float, default=1.0, help="redraw period in seconds")
     parser.add_argument("--duration-s", type=float, default=0.0, help="end after this long (0 = until Ctrl-C)")

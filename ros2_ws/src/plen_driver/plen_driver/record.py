@@ -11,7 +11,6 @@ import importlib
 from collections import Counter
 from dataclasses import dataclass
 
-
 from plen_locate import topics
 from plen_locate.bags import SegmentedBagWriter
 from plen_locate.common.diagnostics import StageDiagnostics
@@ -85,7 +84,8 @@ class RecordNode(PlenNode):
                 self._subscriptions_by_topic[topic] = None
                 continue
             self._subscriptions_by_topic[topic] = self.create_subscription(
-                cls, topic, lambda data, topic=topic: self._write(topic, data), data_qos(self.config.qos_depth), raw=True)
+                cls, topic, lambda data, topic=topic: self._write(topic, data), data_qos(self.config.qos_depth),
+                raw=True)
             self.get_logger().info(f"recording {topic} ({type_name})")
 
     def _write(self, topic: str, data: bytes) -> None:
@@ -104,6 +104,7 @@ class RecordNode(PlenNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(RecordNode, args)
 
 

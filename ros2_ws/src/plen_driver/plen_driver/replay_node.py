@@ -22,13 +22,13 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
 from plen_locate import topics
-from plen_locate.sources import SourceFrame, bag_frames, image_file_frames, is_bag, list_image_files
 from plen_locate.bags import BagError
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
 from plen_locate.common.node_main import PlenNode, Worker, run_node
 from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
+from plen_locate.sources import SourceFrame, bag_frames, image_file_frames, is_bag, list_image_files
 
 NS_PER_S = 1_000_000_000
 
@@ -319,6 +319,7 @@ class DownstreamFlow:
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(ReplayNode, args)
 
 

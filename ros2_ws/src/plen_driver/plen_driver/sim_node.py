@@ -169,6 +169,7 @@ class SimNode(PlenNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(SimNode, args)
 
 

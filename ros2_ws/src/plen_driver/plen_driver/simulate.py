@@ -17,6 +17,7 @@ from plen_locate.synth.recording import FORMATS, RecordingConfig, write_recordin
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The command line options of ``simulate``."""
     parser = argparse.ArgumentParser(prog="simulate", description=__doc__.split("\n")[0].split(": ", 1)[1])
     parser.add_argument("--preset", default="macro_f2.4", choices=sorted(PRESETS), help="camera preset")
     parser.add_argument("--flow", default="vortex_ring", choices=FLOW_NAMES, help="flow (sized for the preset volume)")
@@ -35,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``simulate`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     args = build_parser().parse_args(argv)
     try:
         config = RecordingConfig(preset=args.preset, flow=args.flow, n_particles=args.particles,

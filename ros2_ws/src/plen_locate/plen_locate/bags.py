@@ -146,7 +146,8 @@ class SegmentedBagWriter:
         path = self.directory / f"{self.prefix}_{self.segments_closed:04d}"
         self._writer = Writer(path, version=9, storage_plugin=STORAGE_PLUGINS[self.storage])
         self._writer.open()
-        self._connections = {t: self._writer.add_connection(t, m, typestore=self.store) for t, m in self._topics.items()}
+        self._connections = {t: self._writer.add_connection(t, m, typestore=self.store)
+                             for t, m in self._topics.items()}
         self._segment_bytes = 0
         self._segment_start_ns = None
 

@@ -23,9 +23,23 @@ import sys
 from pathlib import Path
 
 from .calibration import Calibration, CalibrationError, load_calibration, save_calibration, update_calibration
-from .metric_calibration import (INTRINSIC_NAMES, LOSSES, METHODS, RESIDUALS, FitOptions, IndexedTarget, TargetError,
-                                 TargetPoints, DOT_CENTROID_RADIUS_PX, calibrate_metric, dot_target_etc_config,
-                                 index_target, plot_detected_vs_model, plot_residual_histograms)
+from .metric_calibration import (
+    DOT_CENTROID_RADIUS_PX,
+    INTRINSIC_NAMES,
+    LOSSES,
+    METHODS,
+    RESIDUALS,
+    FitOptions,
+    IndexedTarget,
+    TargetError,
+    TargetPoints,
+    calibrate_metric,
+    dot_target_etc_config,
+    index_target,
+    plot_detected_vs_model,
+    plot_residual_histograms,
+)
+
 
 def expand_targets(names: list[str]) -> list[Path]:
     """Target files in the order given; a directory stands for its PNG/TIFF files in natural order."""
@@ -39,6 +53,7 @@ def expand_targets(names: list[str]) -> list[Path]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The command line options of ``calibrate_metric``."""
     parser = argparse.ArgumentParser(
         prog="calibrate_metric",
         description="Metric calibration (thesis 3.4, eq. 19-23) from raw plenoptic images of a planar dot "
@@ -119,6 +134,7 @@ def locate_targets(locator, paths: list[Path], min_dots: int) -> tuple[list[Inde
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``calibrate_metric`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     args = build_parser().parse_args(argv)
     from .etc import EtcLocator
     from .etc.method import load_white

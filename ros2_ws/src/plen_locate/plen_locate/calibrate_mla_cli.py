@@ -17,17 +17,26 @@ from pathlib import Path
 import numpy as np
 
 from plen_locate.calibration import CalibrationError, SensorSpec, load_calibration, update_calibration
-from plen_locate.mla_calibration import (TYPE_PHASES, MlaCalibrationError, average_white, calibrate_mla,
-                                         overlay_image, thesis_same_type_vectors)
+from plen_locate.mla_calibration import (
+    TYPE_PHASES,
+    MlaCalibrationError,
+    average_white,
+    calibrate_mla,
+    overlay_image,
+    thesis_same_type_vectors,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The command line options of ``calibrate_mla``."""
     parser = argparse.ArgumentParser(prog="calibrate_mla", description=__doc__.split("\n\n")[0])
     parser.add_argument("white", nargs="+", type=Path, help="white (flat-field) images, averaged")
     parser.add_argument("-o", "--output", type=Path, required=True, help="calibration YAML to write or update")
-    parser.add_argument("--overlay", type=Path, help="write a PNG of the white image with lens centres coloured by type")
+    parser.add_argument("--overlay", type=Path,
+                        help="write a PNG of the white image with lens centres coloured by type")
     parser.add_argument("--radius", type=float, help="usable micro-image radius in px (default: measured)")
-    parser.add_argument("--pitch", type=float, help="nearest-neighbour lens distance in px, if known (default: measured)")
+    parser.add_argument("--pitch", type=float,
+                        help="nearest-neighbour lens distance in px, if known (default: measured)")
     parser.add_argument("--type-phase", choices=TYPE_PHASES, default="auto",
                         help="auto: type 0 = strongest vignetting fall-off (shortest focal length); "
                              "centre: type 0 at the lens nearest the sensor centre, type 1 at origin + a1")
@@ -37,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``calibrate_mla`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     args = build_parser().parse_args(argv)
     from plen_locate.sources import read_image_file
 

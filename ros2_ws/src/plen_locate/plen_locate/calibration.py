@@ -223,7 +223,8 @@ def _parse_sensor(check: _Checker, data: dict) -> SensorSpec:
     lo, hi = PIXEL_SIZE_RANGE_MM
     if not lo <= pixel <= hi:
         if 1000 * lo <= pixel <= 1000 * hi:
-            hint = f"wrong units: pixel_size_mm is in millimetres; {pixel} looks like micrometres (use {pixel / 1000:g})"
+            hint = (f"wrong units: pixel_size_mm is in millimetres; {pixel} looks like micrometres "
+                    f"(use {pixel / 1000:g})")
         else:
             hint = "wrong units: pixel_size_mm is in millimetres (0.0055 for 5.5 um pixels)"
         raise check.fail(f"'sensor.pixel_size_mm' = {pixel} is out of range [{lo}, {hi}] mm: {hint}")
@@ -242,7 +243,8 @@ def _parse_microlens(check: _Checker, data: dict) -> MicroLensArray | None:
     lengths = []
     for key, vec in (("microlens.a1_px", a1), ("microlens.a2_px", a2)):
         length = math.hypot(*vec)
-        check.in_range(length, f"|{key}|", LENS_PITCH_RANGE_PX, "nearest-neighbour lens distance in pixels (~23.3 on the R5)")
+        check.in_range(length, f"|{key}|", LENS_PITCH_RANGE_PX,
+                       "nearest-neighbour lens distance in pixels (~23.3 on the R5)")
         lengths.append(length)
     cosine = (a1[0] * a2[0] + a1[1] * a2[1]) / (lengths[0] * lengths[1])
     angle = math.degrees(math.acos(max(-1.0, min(1.0, cosine))))
@@ -250,10 +252,12 @@ def _parse_microlens(check: _Checker, data: dict) -> MicroLensArray | None:
     if not lo <= angle <= hi:
         raise check.fail(
             f"'microlens.a1_px' and 'microlens.a2_px' are {angle:.2f} degrees apart; nearest-neighbour vectors of "
-            f"a hexagonal lattice must be about 60 degrees apart (allowed {lo}..{hi}); for a 120 degree pair use a2 - a1"
+            f"a hexagonal lattice must be about 60 degrees apart (allowed {lo}..{hi}); "
+            "for a 120 degree pair use a2 - a1"
         )
     if not 0.0 < radius <= min(lengths):
-        raise check.fail(f"'microlens.radius_px' = {radius} must be in (0, {min(lengths):.4g}] px (at most the lens pitch)")
+        raise check.fail(f"'microlens.radius_px' = {radius} must be in (0, {min(lengths):.4g}] px "
+                         "(at most the lens pitch)")
     return MicroLensArray(np.array(origin), np.array(a1), np.array(a2), radius)
 
 
@@ -373,7 +377,8 @@ def calibration_yaml(cal: Calibration) -> str:
             f"  focus_distance_mm: {_float_text(m.focus_distance_mm)}",
             f"  mla_sensor_distance_mm: {_list_text(m.mla_sensor_distance_mm)}",
         ]
-        lines += [f"  {key}: {_float_text(getattr(m, key))}" for key in ("x0_mm", "y0_mm", "k1", "k2", "d1", "d2", "dD")]
+        lines += [f"  {key}: {_float_text(getattr(m, key))}"
+                  for key in ("x0_mm", "y0_mm", "k1", "k2", "d1", "d2", "dD")]
         if m.magnifying_conjugate:
             lines.append("  magnifying_conjugate: true")
     text = "\n".join(lines) + "\n"

@@ -298,7 +298,8 @@ def focal_length_for_depth_of_field(
     from scipy.optimize import brentq
 
     def excess(f: float) -> float:
-        return design_camera(f, fov, mla_sensor_distance_mm, max_virtual_depth, s, model=model).depth_of_field_mm - depth
+        design = design_camera(f, fov, mla_sensor_distance_mm, max_virtual_depth, s, model=model)
+        return design.depth_of_field_mm - depth
 
     grid = np.geomspace(1.0, 5000.0, 200)
     values = np.array([excess(f) for f in grid])
@@ -433,6 +434,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run ``design`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     parser = _parser()
     args = parser.parse_args(argv)
     if args.preset:

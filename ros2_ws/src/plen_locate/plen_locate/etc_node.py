@@ -29,13 +29,18 @@ from sensor_msgs.msg import Image
 
 from plen_locate import topics
 from plen_locate.common.images import ImageFormatError, image_to_array
-from plen_locate.common.locator_node import OUTPUT_TOPIC_PARAM, LocatorNode, LocatorNodeConfig, \
-    shard_of, stream_params
+from plen_locate.common.locator_node import OUTPUT_TOPIC_PARAM, LocatorNode, LocatorNodeConfig, shard_of, stream_params
 from plen_locate.common.node_main import run_node
 from plen_locate.common.params import ParamSpec
 from plen_locate.common.stamps import stamp_to_ns
-from plen_locate.etc.config import CONFIG_RANGES, NODE_ONLY_PARAMETERS, BestEstimate, BorderMode, EtcConfig, \
-    config_from_mapping
+from plen_locate.etc.config import (
+    CONFIG_RANGES,
+    NODE_ONLY_PARAMETERS,
+    BestEstimate,
+    BorderMode,
+    EtcConfig,
+    config_from_mapping,
+)
 from plen_locate.etc.locator import EtcLocator
 
 #: the public names, with `shard_of` (from the common shell, named here too)
@@ -182,6 +187,7 @@ class EtcNode(LocatorNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(EtcNode, args)
 
 

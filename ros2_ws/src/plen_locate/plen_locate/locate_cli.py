@@ -36,6 +36,7 @@ _FLOAT_FORMAT = {"x_mm": "{:.5f}", "y_mm": "{:.5f}", "z_mm": "{:.5f}", "x_px": "
 
 
 def build_parser(methods) -> argparse.ArgumentParser:
+    """The command line options of ``locate``."""
     parser = argparse.ArgumentParser(prog="locate", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="\n\n".join(__doc__.split("\n\n")[1:]))
@@ -97,6 +98,7 @@ def _format_row(frame: int, stamp_ns: int, row) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``locate`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     methods = available_methods()
     parser = build_parser(methods)
     args = parser.parse_args(argv)

@@ -58,8 +58,8 @@ from typing import Sequence
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.sparse.csgraph import connected_components
 from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 

@@ -94,7 +94,8 @@ class MlaFit:
             "lenses_fitted": int(self.centres_px.shape[0]),
             "lenses_rejected": int(self.n_rejected),
             "residual_px_percentiles": {f"p{int(p)}": round(v, 5) for p, v in self.residual_percentiles().items()},
-            "same_type_vectors_px": [[round(float(c), 4) for c in row] for row in thesis_same_type_vectors(self.microlens)],
+            "same_type_vectors_px": [[round(float(c), 4) for c in row]
+                                     for row in thesis_same_type_vectors(self.microlens)],
             "nearest_neighbour_vectors_px": [[round(float(c), 4) for c in a1], [round(float(c), 4) for c in a2]],
             "type_falloff_rim_to_centre": [round(float(f), 4) for f in self.falloff],
             "type_phase": self.type_phase,
@@ -375,7 +376,10 @@ def calibrate_mla(white_images, radius_px: float | None = None, type_phase: str 
     origin, a1, a2, ij, used = fit_lattice(centres, seed, a1, a2, limit)
     centres_used = centres[used]
     ij_used = ij[used]
-    radius = float(radius_px) if radius_px is not None else usable_radius(signal, origin + ij_used @ np.column_stack([a1, a2]).T, pitch)
+    if radius_px is not None:
+        radius = float(radius_px)
+    else:
+        radius = usable_radius(signal, origin + ij_used @ np.column_stack([a1, a2]).T, pitch)
 
     classes = np.mod(ij_used[:, 0] + 2 * ij_used[:, 1], N_LENS_TYPES)
     fitted = origin + ij_used @ np.column_stack([a1, a2]).T

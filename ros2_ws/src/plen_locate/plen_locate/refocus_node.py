@@ -41,8 +41,13 @@ from plen_locate.common.locator_node import OUTPUT_TOPIC_PARAM, LocatorNode, Loc
 from plen_locate.common.node_main import run_node
 from plen_locate.common.params import ParamSpec
 from plen_locate.common.stamps import stamp_to_ns
-from plen_locate.refocus.config import (DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR, REFOCUS_CONFIG_RANGES, RefocusConfig,
-                                        check_lens_type_mapping, config_from_mapping)
+from plen_locate.refocus.config import (
+    DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR,
+    REFOCUS_CONFIG_RANGES,
+    RefocusConfig,
+    check_lens_type_mapping,
+    config_from_mapping,
+)
 from plen_locate.refocus.locator import RefocusInputError, RefocusLocator
 
 #: slot names of a set, in subscription order
@@ -250,6 +255,7 @@ class RefocusNode(LocatorNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(RefocusNode, args)
 
 

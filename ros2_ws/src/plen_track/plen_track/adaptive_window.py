@@ -33,8 +33,9 @@ grows strongly with depth would want a per-track or per-depth sigma); the window
 the velocity, and position and acceleration come from the same polynomial (eq. 36-38), not from
 windows of their own; the pilots see x''' over at least +-5 frames, which averages it down on
 paths turning by more than ~1 rad within that (particles next to a vortex core), so their
-windows come out somewhat too long (measured: about half the true beta at the worst points). Everything is computed for all tracks at once from moment sums
-that grow by two samples per step in m (no per-track loop, no padded windows).
+windows come out somewhat too long (measured: about half the true beta at the worst points).
+Everything is computed for all tracks at once from moment sums that grow by two samples per step
+in m (no per-track loop, no padded windows).
 """
 from __future__ import annotations
 

@@ -27,7 +27,6 @@ from plen_track.matching import greedy_one_to_one, z_weighted
 from plen_track.polyfit import evaluate, fit_polynomials
 from plen_track.tables import RawTracks, SmoothedTracks, segment_starts
 
-
 SMOOTHING_WINDOWS = ("adaptive", "fixed")
 
 
@@ -392,7 +391,8 @@ def smooth_tracks(raw: RawTracks, half_window_frames: int = 10, min_track_frames
     starts, lengths, seg = _segments(raw.track_id)
     long_enough = lengths >= min_track_frames
     keep_rows = long_enough[seg]
-    tid, frame, xyz, det = raw.track_id[keep_rows], raw.frame[keep_rows], raw.xyz_mm[keep_rows], raw.detection[keep_rows]
+    tid, frame = raw.track_id[keep_rows], raw.frame[keep_rows]
+    xyz, det = raw.xyz_mm[keep_rows], raw.detection[keep_rows]
     starts, lengths, seg = _segments(tid)
     n_tracks = len(starts)
     if n_tracks == 0:

@@ -29,6 +29,7 @@ def recording_defaults(source: Path) -> dict[str, Path | None]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``process`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     parser = argparse.ArgumentParser(prog="process", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("source", type=Path, help="bag, split recording, image directory, or simulate recording")
@@ -48,8 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     truth_path = args.truth or defaults.get("truth")
     if calibration is None or white is None:
         parser.error("--calibration and --white are needed (or give a simulate recording directory)")
-    from plen_locate.sources import is_bag, list_image_files
     from plen_locate import locate_cli
+    from plen_locate.sources import is_bag, list_image_files
 
     source = defaults.get("bag") or defaults.get("frames") or args.source
     args.output.mkdir(parents=True, exist_ok=True)

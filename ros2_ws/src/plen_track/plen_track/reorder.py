@@ -2,9 +2,10 @@
 
 Several locator processes (shards) publish the particle clouds of successive frames; they can
 arrive out of order. `ReorderBuffer` holds up to ``depth_frames`` frames and releases them in
-stamp order (a frame that directly follows the last released one leaves at once), each with the frame index the tracker should use: frames lost on the way (a stamp
-gap of k expected periods) advance the index by k, so the tracker's predictions skip them
-instead of treating the next frame as adjacent. A frame older than one already released is
+stamp order (a frame that directly follows the last released one leaves at once), each with
+the frame index the tracker should use: frames lost on the way (a stamp gap of k expected
+periods) advance the index by k, so the tracker's predictions skip them instead of treating the
+next frame as adjacent. A frame older than one already released is
 *late*: it is refused and counted, never merged into the stream.
 """
 from __future__ import annotations

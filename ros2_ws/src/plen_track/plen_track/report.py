@@ -155,6 +155,7 @@ def summary_lines(results: RunResults) -> list[str]:
             f"correct links: {100 * results.correct_link_fraction:.2f} %",
             "velocity error 95 % half-width (mm/frame): raw " + " ".join(
                 f"{c} {v:.4f}" for c, v in zip("uvw", results.velocity_95_raw_mm_per_frame))
-            + ", smoothed " + " ".join(f"{c} {v:.4f}" for c, v in zip("uvw", results.velocity_95_smoothed_mm_per_frame)),
+            + ", smoothed " + " ".join(
+                f"{c} {v:.4f}" for c, v in zip("uvw", results.velocity_95_smoothed_mm_per_frame)),
         ]
     return lines

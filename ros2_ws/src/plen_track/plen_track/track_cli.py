@@ -46,6 +46,7 @@ def _config_from(args: argparse.Namespace, config_type: type):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The command line options of ``track``."""
     parser = argparse.ArgumentParser(
         prog="track", description="Track particles of a locate CSV (frame,x_mm,y_mm,z_mm; other columns "
         "ignored) and write the track CSV: two-frame initialisation, polynomial prediction, "
@@ -59,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``track`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     args = build_parser().parse_args(argv)
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     try:

@@ -208,7 +208,8 @@ class Tracker:
         """Use new parameters from the next frame on (tracks are kept). ``fit_points_max`` sizes
         the stored history and cannot change; raises ValueError if it does."""
         if config.fit_points_max != self._history:
-            raise ValueError(f"fit_points_max cannot change while tracking ({self._history} -> {config.fit_points_max})")
+            raise ValueError("fit_points_max cannot change while tracking "
+                             f"({self._history} -> {config.fit_points_max})")
         self.config = config
 
     @property

@@ -274,4 +274,5 @@ class TrackerNode(PlenNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(TrackerNode, args)

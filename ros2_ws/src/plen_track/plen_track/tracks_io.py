@@ -74,7 +74,8 @@ def read_particles_csv(path: str | Path) -> ParticleTable:
         reader = csv.reader(handle)
         header = next(reader, None)
         if header is None:
-            raise TrackFileError(f"{path}: empty file, expected a header with columns {', '.join(PARTICLE_REQUIRED_COLUMNS)}")
+            raise TrackFileError(f"{path}: empty file, expected a header with columns "
+                                 f"{', '.join(PARTICLE_REQUIRED_COLUMNS)}")
         header = [h.strip() for h in header]
         missing = [c for c in PARTICLE_REQUIRED_COLUMNS if c not in header]
         if missing:
@@ -102,7 +103,8 @@ def read_particles_csv(path: str | Path) -> ParticleTable:
                 try:
                     stamps.append(int(row[i_stamp]))
                 except ValueError:
-                    raise TrackFileError(f"{path}: line {line_no}: stamp_ns {row[i_stamp]!r} is not an integer") from None
+                    raise TrackFileError(
+                        f"{path}: line {line_no}: stamp_ns {row[i_stamp]!r} is not an integer") from None
             else:
                 stamps.append(0)
             lines.append(line_no)

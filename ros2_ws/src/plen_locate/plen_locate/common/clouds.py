@@ -101,7 +101,8 @@ def cloud_to_array(msg: PointCloud2, required_fields: tuple[str, ...] = ("x", "y
         raise CloudFormatError("layout", f"fields do not fit point_step {point_step} / row_step {row_step}")
     buffer = np.frombuffer(msg.data, dtype=np.uint8)
     if buffer.size < row_step * height:
-        raise CloudFormatError("buffer", f"data holds {buffer.size} B, expected row_step*height = {row_step * height} B")
+        raise CloudFormatError("buffer",
+                               f"data holds {buffer.size} B, expected row_step*height = {row_step * height} B")
     layout = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
     rows = buffer[: row_step * height].reshape(height, row_step)[:, : point_step * width]
     points = np.ascontiguousarray(rows).view(layout).reshape(-1)

@@ -18,7 +18,6 @@ from plen_locate import topics
 from plen_locate.common.qos import diagnostics_qos
 
 
-
 class StageDiagnostics:
     """Counters of one pipeline stage and their periodic /diagnostics report.
 
@@ -93,7 +92,8 @@ class StageDiagnostics:
         if self.error:
             level, message = DiagnosticStatus.ERROR, self.error
         elif skipped_total > self._skipped_reported:
-            level, message = DiagnosticStatus.WARN, f"skipped {skipped_total - self._skipped_reported} since last report"
+            skipped_now = skipped_total - self._skipped_reported
+            level, message = DiagnosticStatus.WARN, f"skipped {skipped_now} since last report"
         elif self.expected_rate_hz > 0 and 0 < rate < self.rate_warn_fraction * self.expected_rate_hz:
             level, message = DiagnosticStatus.WARN, f"input {rate:.1f} Hz below expected {self.expected_rate_hz:.1f} Hz"
         elif self.expected_rate_hz > 0 and median_ms > 1e3 / self.expected_rate_hz:

@@ -84,8 +84,8 @@ def unknown_overrides(node: Node, specs: Sequence[ParamSpec]) -> list[str]:
     return sorted(name for name in overrides if name not in declared)
 
 
-def validator(specs: Sequence[ParamSpec],
-              apply: Callable[[dict[str, Any]], str | None] | None = None) -> Callable[[list[Parameter]], SetParametersResult]:
+def validator(specs: Sequence[ParamSpec], apply: Callable[[dict[str, Any]], str | None] | None = None
+              ) -> Callable[[list[Parameter]], SetParametersResult]:
     """A callback for ``add_on_set_parameters_callback``: choices first, then ``apply``.
 
     ``apply`` receives the changed values by name and returns a reason to refuse, or None after

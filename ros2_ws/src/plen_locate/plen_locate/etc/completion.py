@@ -14,8 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plen_locate.etc.group_kernels import (distinct_points_kernel, match_predictions_kernel,
-                                          predicted_views_kernel)
+from plen_locate.etc.group_kernels import distinct_points_kernel, match_predictions_kernel, predicted_views_kernel
 from plen_locate.etc.grouping import lens_runs
 from plen_locate.etc.lenses import LensGraph, LensRuns
 

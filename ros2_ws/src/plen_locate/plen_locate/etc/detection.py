@@ -146,7 +146,8 @@ class WhiteCorrection:
     def __call__(self, raw: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The white-corrected frame as float32 (H, W), into ``out`` when given (reused buffer)."""
         if raw.shape != self.shape:
-            raise ValueError(f"frame is {raw.shape[1]}x{raw.shape[0]} px, white image {self.shape[1]}x{self.shape[0]} px")
+            raise ValueError(f"frame is {raw.shape[1]}x{raw.shape[0]} px, "
+                             f"white image {self.shape[1]}x{self.shape[0]} px")
         if raw.dtype not in (np.uint8, np.uint16, np.float32):
             raw = raw.astype(np.float32)
         if out is None or out.shape != self.shape or out.dtype != np.float32:

@@ -84,7 +84,8 @@ class LensGraph:
         """Table index of lattice indices ``ij`` ((M, 2) int); -1 for lenses not on the sensor."""
         ij = np.asarray(ij, dtype=np.int64).reshape(-1, 2)
         rel = ij - self._ij_min
-        inside = (rel[:, 0] >= 0) & (rel[:, 1] >= 0) & (rel[:, 0] < self._lookup.shape[0]) & (rel[:, 1] < self._lookup.shape[1])
+        inside = ((rel[:, 0] >= 0) & (rel[:, 1] >= 0)
+                  & (rel[:, 0] < self._lookup.shape[0]) & (rel[:, 1] < self._lookup.shape[1]))
         out = np.full(ij.shape[0], -1, dtype=np.int64)
         out[inside] = self._lookup[rel[inside, 0], rel[inside, 1]]
         return out

@@ -12,14 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plen_locate.etc import group_kernels
 from plen_locate.etc.completion import Completion, complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
-from plen_locate.etc.kernels import usable_images_kernel
-from plen_locate.etc import group_kernels
 from plen_locate.etc.group_kernels import solve_groups_kernel
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups, lens_runs
+from plen_locate.etc.kernels import usable_images_kernel
 from plen_locate.etc.lenses import LensGraph, LensRuns
 from plen_locate.etc.merge import Clusters, choose, cluster_estimates, weighted_mean
 from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table

@@ -27,8 +27,8 @@ def load_white(paths) -> np.ndarray:
     Raises ValueError (or OSError) naming the file that cannot be read or whose size differs
     from the first one's.
     """
-    from plen_locate.sources import read_image_file
     from plen_locate.mla_calibration import average_white
+    from plen_locate.sources import read_image_file
 
     paths = [str(path) for path in paths]
     images = [read_image_file(path) for path in paths]

@@ -22,7 +22,8 @@ def check_lens_type_mapping(mapping) -> tuple[int, int, int]:
     """``mapping`` as a tuple if it is a permutation of the lens types 0..2, else ValueError."""
     values = tuple(int(t) for t in mapping)
     if sorted(values) != list(range(N_LENS_TYPES)):
-        raise ValueError(f"lens types of the far/mid/near depth maps must be a permutation of 0, 1, 2, got {list(mapping)}")
+        raise ValueError("lens types of the far/mid/near depth maps must be a permutation of 0, 1, 2, "
+                         f"got {list(mapping)}")
     return values
 
 

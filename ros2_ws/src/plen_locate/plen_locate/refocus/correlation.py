@@ -338,7 +338,8 @@ def correlate_candidates(image: np.ndarray, type_map: np.ndarray, peaks_xy: np.n
                                int(patch_radius_px), np.ascontiguousarray(peaks_xy[:, 0]),
                                np.ascontiguousarray(peaks_xy[:, 1]), image_type.astype(np.int8), first, second,
                                np.ascontiguousarray(centre[:, 0]), np.ascontiguousarray(centre[:, 1]),
-                               np.argsort(first, kind="stable"), _QUADRATIC_FIT, float(min_correlation), shift, correlation, sharpness, overlap, offset)
+                               np.argsort(first, kind="stable"), _QUADRATIC_FIT, float(min_correlation), shift,
+                               correlation, sharpness, overlap, offset)
     else:
         _score_pairs_numpy(PatchCorrelator(image, type_map, patch_radius_px, packed), peaks_xy, image_type, first,
                            second, centre, min_correlation, shift, correlation, sharpness, overlap, offset)

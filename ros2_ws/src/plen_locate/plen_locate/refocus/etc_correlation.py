@@ -31,8 +31,13 @@ from plen_locate.etc.grouping import EpipolarLinks, etc_groups
 from plen_locate.etc.lenses import N_DIRECTIONS
 from plen_locate.etc.locator import EtcLocator, ParticleImages, TypeEstimates
 from plen_locate.refocus.config import CorrelationEtcConfig
-from plen_locate.refocus.correlation import (CorrelationLinks, PatchCorrelator, correlate_candidates,
-                                             lens_type_map, mutual_best)
+from plen_locate.refocus.correlation import (
+    CorrelationLinks,
+    PatchCorrelator,
+    correlate_candidates,
+    lens_type_map,
+    mutual_best,
+)
 from plen_locate.refocus.kernels import warm_up
 
 __all__ = ["CorrelationEtcLocator", "refine_positions", "to_epipolar_links"]
@@ -148,10 +153,10 @@ class CorrelationEtcLocator(EtcLocator):
         inside = np.flatnonzero((peaks[:, 0] >= margin) & (peaks[:, 0] < self.width_px - margin)
                                 & (peaks[:, 1] >= margin) & (peaks[:, 1] < self.height_px - margin))
         # the white-corrected frame of the last particle_images call, kept by the frame pass
-        links = correlate_candidates(self.frame_pass.corrected, self.type_map, peaks[inside], images.lens[inside], self.graph,
-                                     corr.patch_radius_px, corr.epipolar_tolerance_px, cfg.virtual_depth_min,
-                                     cfg.virtual_depth_max, packed=self._packed, guide_xy_px=images.xy_px[inside],
-                                     min_correlation=corr.min_correlation)
+        links = correlate_candidates(self.frame_pass.corrected, self.type_map, peaks[inside], images.lens[inside],
+                                     self.graph, corr.patch_radius_px, corr.epipolar_tolerance_px,
+                                     cfg.virtual_depth_min, cfg.virtual_depth_max, packed=self._packed,
+                                     guide_xy_px=images.xy_px[inside], min_correlation=corr.min_correlation)
         links = mutual_best(links, inside.size, corr.min_correlation, corr.match_tolerance_px, corr.min_overlap_px,
                             cfg.virtual_depth_min, cfg.virtual_depth_max, corr.min_sharpness)
         return replace(links, first=inside[links.first], second=inside[links.second])

@@ -38,8 +38,8 @@ def candidate_pairs_kernel(x, y, lens, neighbours, order, start, count, ex, ey, 
     """`correlation.candidate_pairs`: images of each image's forward neighbour lens near its epipolar line.
 
     ``x, y`` (K,) image positions, ``lens`` (K,) their lenses, ``neighbours`` (N, 6) the lens
-    graph; ``order, start, count``: the images of each lens (``order[start[l]:start[l] +
-    count[l]]``, by index); per direction k (0..2): the baseline's unit vector ``ex[k], ey[k]``
+    graph; ``order, start, count``: the images of each lens (``order[start[link]:start[link] +
+    count[link]]``, by index); per direction k (0..2): the baseline's unit vector ``ex[k], ey[k]``
     and the along-baseline range. Pairs come direction by direction, then by first and second
     image, into the outputs, which must hold every image of every forward neighbour lens plus
     one. Returns how many pairs.
@@ -78,33 +78,34 @@ def mutual_best_kernel(first, second, direction, correlation, sharpness, overlap
     ok = np.empty(m, np.bool_)
     best_first = np.full(3 * n_images, -np.inf)
     best_second = np.full(3 * n_images, -np.inf)
-    for l in range(m):
-        v = virtual_depth[l]
-        ok[l] = (correlation[l] >= min_correlation and sharpness[l] >= min_sharpness and overlap[l] >= min_overlap_px
-                 and abs(across[l]) <= tolerance_px and math.isfinite(v) and v >= virtual_depth_min
-                 and v <= virtual_depth_max)
-        if ok[l]:
-            key_first = 3 * first[l] + direction[l]
-            key_second = 3 * second[l] + direction[l]
-            best_first[key_first] = max(best_first[key_first], correlation[l])
-            best_second[key_second] = max(best_second[key_second], correlation[l])
+    for link in range(m):
+        v = virtual_depth[link]
+        ok[link] = (correlation[link] >= min_correlation and sharpness[link] >= min_sharpness
+                    and overlap[link] >= min_overlap_px and abs(across[link]) <= tolerance_px and math.isfinite(v)
+                    and v >= virtual_depth_min and v <= virtual_depth_max)
+        if ok[link]:
+            key_first = 3 * first[link] + direction[link]
+            key_second = 3 * second[link] + direction[link]
+            best_first[key_first] = max(best_first[key_first], correlation[link])
+            best_second[key_second] = max(best_second[key_second], correlation[link])
     taken_first = np.zeros(3 * n_images, np.bool_)
     n = 0
-    for l in range(m):
-        key_first = 3 * first[l] + direction[l]
-        if (ok[l] and correlation[l] == best_first[key_first]
-                and correlation[l] == best_second[3 * second[l] + direction[l]] and not taken_first[key_first]):
+    for link in range(m):
+        key_first = 3 * first[link] + direction[link]
+        if (ok[link] and correlation[link] == best_first[key_first]
+                and correlation[link] == best_second[3 * second[link] + direction[link]]
+                and not taken_first[key_first]):
             taken_first[key_first] = True
-            keep[n] = l
+            keep[n] = link
             n += 1
     taken_second = np.zeros(3 * n_images, np.bool_)
     kept = 0
     for q in range(n):
-        l = keep[q]
-        key_second = 3 * second[l] + direction[l]
+        link = keep[q]
+        key_second = 3 * second[link] + direction[link]
         if not taken_second[key_second]:
             taken_second[key_second] = True
-            keep[kept] = l
+            keep[kept] = link
             kept += 1
     return kept
 
@@ -473,9 +474,9 @@ def image_depths_kernel(first, second, virtual_depth, correlation, n_images, agr
     mean correlation (0 there).
     """
     count = np.zeros(n_images + 1, np.int64)
-    for l in range(first.size):
-        count[first[l] + 1] += 1
-        count[second[l] + 1] += 1
+    for link in range(first.size):
+        count[first[link] + 1] += 1
+        count[second[link] + 1] += 1
     for i in range(n_images):
         count[i + 1] += count[i]
     fill = count[:n_images].copy()
@@ -483,11 +484,11 @@ def image_depths_kernel(first, second, virtual_depth, correlation, n_images, agr
     score = np.empty(2 * first.size, np.float64)
     for side in range(2):
         images = first if side == 0 else second
-        for l in range(first.size):
-            k = fill[images[l]]
-            v[k] = virtual_depth[l]
-            score[k] = correlation[l]
-            fill[images[l]] = k + 1
+        for link in range(first.size):
+            k = fill[images[link]]
+            v[k] = virtual_depth[link]
+            score[k] = correlation[link]
+            fill[images[link]] = k + 1
     needed = max(1, min_links)
     for i in range(n_images):
         lo = count[i]
@@ -536,9 +537,9 @@ def link_components_kernel(first, second, min_views, group_of_image):
     n_images = group_of_image.size
     parent = np.arange(n_images)
     size = np.ones(n_images, np.int64)
-    for l in range(first.size):
-        a = union_find_root(parent, first[l])
-        b = union_find_root(parent, second[l])
+    for link in range(first.size):
+        a = union_find_root(parent, first[link])
+        b = union_find_root(parent, second[link])
         if a == b:
             continue
         if size[a] < size[b]:

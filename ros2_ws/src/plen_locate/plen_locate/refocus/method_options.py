@@ -23,6 +23,7 @@ def config_of(cls, items: list[str], option: str, base=None):
 
 
 def add_refocus_settings(group, option: str = "--refocus-set") -> None:
+    """Add the repeatable ``NAME=VALUE`` option that overrides RefocusConfig settings to ``group``."""
     group.add_argument(option, dest=option.lstrip("-").replace("-", "_"), action="append", default=[],
                        metavar="NAME=VALUE",
                        help="override one RefocusConfig setting (repeatable), e.g. --refocus-set depth_radius_px=12")

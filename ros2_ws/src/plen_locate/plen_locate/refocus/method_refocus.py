@@ -16,8 +16,13 @@ from plen_locate.locate_methods import LocateMethod
 from plen_locate.refocus.config import RefocusConfig
 from plen_locate.refocus.locator import RefocusLocator
 from plen_locate.refocus.method_options import add_refocus_settings, config_of
-from plen_locate.refocus.rxlive_io import (BYTE_ORDERS, FOCUS_SUFFIX, RxLiveFormatError, find_rxlive_sets,
-                                           read_rxlive_set)
+from plen_locate.refocus.rxlive_io import (
+    BYTE_ORDERS,
+    FOCUS_SUFFIX,
+    RxLiveFormatError,
+    find_rxlive_sets,
+    read_rxlive_set,
+)
 
 NS_PER_S = 1_000_000_000
 

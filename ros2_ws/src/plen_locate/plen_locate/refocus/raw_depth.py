@@ -35,10 +35,20 @@ from plen_locate.etc.frame_pass import FramePass
 from plen_locate.etc.lenses import LensGraph
 from plen_locate.refocus.association import disc_offsets
 from plen_locate.refocus.config import RAW_REFOCUS_CONFIG, RawDepthConfig, RefocusConfig
-from plen_locate.refocus.correlation import (CorrelationLinks, PatchCorrelator, correlate_candidates,
-                                             lens_type_map, mutual_best)
-from plen_locate.refocus.kernels import (depth_discs_kernel, image_depths_kernel, link_components_kernel,
-                                        render_kernel, warm_up)
+from plen_locate.refocus.correlation import (
+    CorrelationLinks,
+    PatchCorrelator,
+    correlate_candidates,
+    lens_type_map,
+    mutual_best,
+)
+from plen_locate.refocus.kernels import (
+    depth_discs_kernel,
+    image_depths_kernel,
+    link_components_kernel,
+    render_kernel,
+    warm_up,
+)
 
 __all__ = ["ImageDepths", "LinkGroups", "RawDepthEstimator", "RawRefocusLocator", "RefocusInputs", "image_depths",
            "link_groups"]

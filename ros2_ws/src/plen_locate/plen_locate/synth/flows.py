@@ -419,7 +419,8 @@ class VortexRingFlow(AdvectedFlow):
 
     def _self_speed(self, circulation: float, core: float) -> float:
         probe = np.array([[0.0, self.ring_radius_mm, 0.0]])
-        return float(vortex_ring_velocity(probe, np.zeros(3), self.ring_radius_mm, core, circulation, self.n_nodes)[0, 0])
+        velocity = vortex_ring_velocity(probe, np.zeros(3), self.ring_radius_mm, core, circulation, self.n_nodes)
+        return float(velocity[0, 0])
 
     def ring_speed(self, t_frames: float) -> float:
         """Translation speed of the ring along +x (mm/frame) at time t."""
@@ -485,7 +486,8 @@ def hadamard_rybczynski_velocity(relative_mm, radius_mm: float, speed: float, vi
     if np.isinf(lam):
         c_a, c_b, inner_scale = 1.5, 0.5, 0.0
     else:
-        c_a, c_b, inner_scale = (2.0 + 3.0 * lam) / (2.0 * (1.0 + lam)), lam / (2.0 * (1.0 + lam)), 1.0 / (2.0 * (1.0 + lam))
+        c_a, c_b = (2.0 + 3.0 * lam) / (2.0 * (1.0 + lam)), lam / (2.0 * (1.0 + lam))
+        inner_scale = 1.0 / (2.0 * (1.0 + lam))
     outside = r >= a
     q = np.where(outside, a / safe_r, 0.0)
     f_out = speed * (1.0 - c_a * q + c_b * q**3)
