@@ -28,16 +28,15 @@ import time
 
 import numpy as np
 
+from plen_driver.synth.render import SyntheticCamera
+from plen_driver.synth.targets import Pose, plan_target_poses, simulate_target_points
+from plen_driver.synth.truth import Particles
 from plen_locate.calibration import Calibration
 from plen_locate.etc import EtcLocator
-from plen_driver.synth.targets import plan_target_poses, simulate_target_points
 from plen_locate.metric_calibration.calibrate import calibrate_metric
 from plen_locate.metric_calibration.fit import FitOptions
 from plen_locate.metric_calibration.targets import TargetError, TargetPoints, dot_target_etc_config, index_target
 from plen_locate.presets import get_preset
-from plen_driver.synth.render import SyntheticCamera
-from plen_driver.synth.targets import Pose
-from plen_driver.synth.truth import Particles
 
 SPACING_MM = {"macro_f2.4": 5.927, "micro_f26": 0.677}
 THESIS_95_MM = {"macro_f2.4": {"x": (-0.18, 0.18), "y": (-0.17, 0.16), "z": (-0.77, 0.80)},
@@ -48,12 +47,14 @@ N_WHITE = 16
 
 
 def relative_errors_pct(model, truth):
+    """Errors of T_L and of B0..B2 relative to the truth, %."""
     t_l = 100.0 * (model.focus_distance_mm / truth.focus_distance_mm - 1.0)
     b = 100.0 * (model.mla_sensor_distance_mm / truth.mla_sensor_distance_mm - 1.0)
     return t_l, b
 
 
 def interval_text(interval):
+    """A residual 95 % interval per axis as '(lo,hi)/(lo,hi)/(lo,hi)'."""
     return "/".join(f"({lo:+.3f},{hi:+.3f})" for lo, hi in (interval[a] for a in "xyz"))
 
 
@@ -62,6 +63,7 @@ NOISE_LEVELS = {"etc": (0.2, 0.005), "2x": (0.3, 0.01)}
 
 
 def exact_dots(preset_name: str, seed: int, options: FitOptions, noise: str = "etc"):
+    """Calibrate from exactly projected dots plus noise of the given level (case A)."""
     preset = get_preset(preset_name)
     rng = np.random.default_rng(seed)
     targets = []
@@ -224,6 +226,7 @@ def fixed_field(session: RenderedSession, fitted_model, n_y_steps: int, n_z_step
 
 
 def main() -> None:
+    """Run the cases and print their tables."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=3, help="independent repetitions of A and B")
     parser.add_argument("--presets", nargs="+", default=list(SPACING_MM))

@@ -19,12 +19,13 @@ for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
-from plen_locate.presets import get_preset  # noqa: E402
 from plen_driver.synth.render import SyntheticCamera  # noqa: E402
 from plen_driver.synth.truth import Particles  # noqa: E402
+from plen_locate.presets import get_preset  # noqa: E402
 
 
 def main() -> None:
+    """Time the renderer and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--preset", default="macro_f2.4")
     parser.add_argument("--repeats", type=int, default=7)

@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from plen_locate.camera import MicroLensArray
 from plen_locate.lattice_conventions import fit_row_aligned_mesh, row_aligned
 from plen_locate.mla_calibration import fit_lattice, lattice_vectors

@@ -10,11 +10,19 @@ import time
 
 import numpy as np
 import pytest
+
 from conftest import executable
 from etc_synthetic import particles_in_view, small_setup
-
-from plen_locate.bags import BagError, McapSalvage, bag_paths, image_bag_message, is_readable, read_messages, \
-    typestore, write_bag
+from plen_locate.bags import (
+    BagError,
+    McapSalvage,
+    bag_paths,
+    image_bag_message,
+    is_readable,
+    read_messages,
+    typestore,
+    write_bag,
+)
 
 TOPIC = "/plen/image_raw"
 N_FRAMES = 20

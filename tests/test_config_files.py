@@ -4,6 +4,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+
 from generate_settings_files import NODES, config_yaml
 
 SRC = Path(__file__).resolve().parents[1] / "ros2_ws" / "src"

@@ -5,8 +5,8 @@ import time
 
 import numpy as np
 import pytest
-from etc_synthetic import particles_in_view, small_setup
 
+from etc_synthetic import particles_in_view, small_setup
 from plen_locate.etc.consistency import FrameBackground, FrameRefused, check_white
 from plen_locate.etc.locator import EtcLocator
 

@@ -8,13 +8,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from etc_synthetic import small_setup
 
+from etc_synthetic import small_setup
 from plen_locate.etc.completion import complete, distinct_points, predicted_views
-from plen_locate.etc.grouping import (EpipolarLinks, epipolar_links, etc_groups, group_members_kernel,
-                                     group_members_reference)
-from plen_locate.etc.lenses import LensGraph, LensRuns, lens_runs
 from plen_locate.etc.config import BestEstimate
+from plen_locate.etc.grouping import (
+    EpipolarLinks,
+    epipolar_links,
+    etc_groups,
+    group_members_kernel,
+    group_members_reference,
+)
+from plen_locate.etc.lenses import LensGraph, LensRuns, lens_runs
 from plen_locate.etc.merge import Clusters, choose, cluster_estimates
 from plen_locate.etc.triangulation import solve_groups_kernel, triangulate
 
@@ -302,8 +307,8 @@ def test_completion_counts_equal_its_predictions(graph):
     np.testing.assert_array_equal(result.expected, np.bincount(group[interior], minlength=xy.shape[0]))
     # each member is the prediction of its group in its lens, within the tolerance, one per image
     assert result.image.size > 0.5 * take.sum() and np.unique(result.image).size == result.image.size
-    prediction = {(g, l): row for row, (g, l) in enumerate(zip(group, lens))}
-    row = np.array([prediction[(g, l)] for g, l in zip(result.group, image_lens[result.image])])
+    prediction = {(g, lens_id): row for row, (g, lens_id) in enumerate(zip(group, lens))}
+    row = np.array([prediction[(g, lens_id)] for g, lens_id in zip(result.group, image_lens[result.image])])
     np.testing.assert_allclose(result.distance_px, np.hypot(*(image_xy[result.image] - predicted[row]).T))
     assert result.distance_px.max() <= 0.5
     np.testing.assert_array_equal(result.found, np.bincount(result.group[interior[row]], minlength=xy.shape[0]))

@@ -6,9 +6,9 @@ import subprocess
 import cv2
 import numpy as np
 import pytest
+
 from conftest import executable
 from etc_synthetic import particles_in_view, small_setup
-
 from plen_locate.calibration import save_calibration
 from plen_locate.etc.config import EtcConfig
 from plen_locate.etc.levels import FrameLevels, bits_covering

@@ -58,8 +58,8 @@ def test_message_fields_match_the_msg_files():
 
 
 def test_csv_columns_are_the_tools_columns():
-    from plen_locate.locate_cli import CSV_COLUMNS
     from plen_locate.ground_truth import GROUND_TRUTH_COLUMNS
+    from plen_locate.locate_cli import CSV_COLUMNS
     from plen_track.tracks_io import PARTICLE_REQUIRED_COLUMNS, TRACK_COLUMNS
 
     files = section("Files users exchange")

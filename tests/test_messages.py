@@ -6,9 +6,9 @@ import subprocess
 import cv2
 import numpy as np
 import pytest
+
 from conftest import executable
 from etc_synthetic import small_setup
-
 from plen_locate.calibration import save_calibration
 from plen_locate.mla_calibration import MlaCalibrationError, calibrate_mla
 

@@ -4,14 +4,20 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from plen_locate.camera import MetricModel
 from plen_driver.synth.targets import plan_target_poses, simulate_target_points
+from plen_locate.camera import MetricModel
 from plen_locate.metric_calibration.calibrate import calibrate_metric
 from plen_locate.metric_calibration.fit import INTRINSIC_NAMES, FitOptions
 from plen_locate.metric_calibration.plots import plot_detected_vs_model, plot_residual_histograms
 from plen_locate.metric_calibration.start import estimate_start_model
-from plen_locate.metric_calibration.targets import (DOT_CENTROID_RADIUS_PX, TargetError, TargetPoints,
-                                                    dot_target_etc_config, index_dot_grid, index_target)
+from plen_locate.metric_calibration.targets import (
+    DOT_CENTROID_RADIUS_PX,
+    TargetError,
+    TargetPoints,
+    dot_target_etc_config,
+    index_dot_grid,
+    index_target,
+)
 from plen_locate.presets import get_preset
 
 SPACING_MM = {"macro_f2.4": 5.927, "micro_f26": 0.677}
@@ -172,8 +178,9 @@ def test_index_target_merges_lens_types_and_names_bad_images():
     assert len(target) == len(points) and target.n_ignored == 0
     assert _consistent_lattice(target.grid_ab, true_ab)
     # a non-finite row and a merged estimate (lens type 255) are left out and counted
-    x, y, v, t = (np.append(a, extra) for a, extra in ((points.x_px, [1.0, 2.0]), (points.y_px, [np.nan, 3.0]),
-                                                        (points.virtual_depth, [4.0, 4.0]), (points.lens_type, [0, 255])))
+    extras = ((points.x_px, [1.0, 2.0]), (points.y_px, [np.nan, 3.0]), (points.virtual_depth, [4.0, 4.0]),
+              (points.lens_type, [0, 255]))
+    x, y, v, t = (np.append(a, extra) for a, extra in extras)
     with_invalid = TargetPoints(x, y, v, t, "img7")
     assert with_invalid.n_invalid == 2 and len(with_invalid) == len(points)
     assert index_target(with_invalid).n_ignored == 2
@@ -236,10 +243,10 @@ def test_dot_target_locator_measures_unbiased_virtual_depths():
     only 2-4 views each, most of them cut by the micro-image rim: the located dots' v against the truth."""
     from scipy.spatial import cKDTree
 
-    from plen_locate.calibration import Calibration
-    from plen_locate.etc import EtcLocator
     from plen_driver.synth.render import SyntheticCamera
     from plen_driver.synth.targets import Pose
+    from plen_locate.calibration import Calibration
+    from plen_locate.etc import EtcLocator
 
     preset = get_preset("macro_f2.4")
     camera = SyntheticCamera.from_preset("macro_f2.4")

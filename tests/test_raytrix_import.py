@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from plen_locate.calibrate_mla_cli import main as calibrate_mla_main
 from plen_locate.calibration import load_calibration
 from plen_locate.camera import MicroLensArray

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from plen_locate.camera import MicroLensArray
 from plen_locate.lattice_conventions import fit_row_aligned_mesh, row_aligned
 from plen_locate.mla_calibration import MlaFit, fit_lattice, lattice_vectors

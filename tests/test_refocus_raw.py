@@ -7,10 +7,11 @@ import subprocess
 import cv2
 import numpy as np
 import pytest
-from conftest import executable
-from etc_synthetic import particles_in_view, small_setup
 from scipy.spatial import cKDTree
 
+from conftest import executable
+from etc_synthetic import particles_in_view, small_setup
+from plen_driver.synth.rxlive import refocus_outputs
 from plen_locate.calibration import save_calibration
 from plen_locate.etc.detection import find_peaks
 from plen_locate.evaluation import locatable, match_to_truth
@@ -19,7 +20,6 @@ from plen_locate.refocus.correlation import correlate_candidates, mutual_best
 from plen_locate.refocus.etc_correlation import CorrelationEtcLocator
 from plen_locate.refocus.raw_depth import RawDepthEstimator, RawRefocusLocator
 from plen_locate.refocus.rxlive_io import write_rxlive_set
-from plen_driver.synth.rxlive import refocus_outputs
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,8 @@
 """The run report scores particles, links and velocities against ground truth (noisy truth as input)."""
 import numpy as np
 
-from plen_locate.presets import get_preset
 from plen_driver.synth.flows import make_flow
+from plen_locate.presets import get_preset
 from plen_track.report import FrameParticles, analyse, summary_lines, write_figures
 
 RNG = np.random.default_rng(5)

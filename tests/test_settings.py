@@ -4,6 +4,7 @@ import math
 from dataclasses import dataclass, fields
 
 import pytest
+
 from plen_locate.etc.config import BorderMode, EtcConfig, config_from_mapping
 from plen_locate.refocus.config import CorrelationEtcConfig, RawDepthConfig, RefocusConfig
 from plen_locate.settings import (
@@ -132,9 +133,10 @@ def test_a_default_outside_its_own_range_is_a_declaration_error():
 
 
 def test_node_parameters_are_the_declarations():
+    from rcl_interfaces.msg import ParameterDescriptor
+
     from plen_locate.common.params import descriptor
     from plen_locate.etc_node import ETC_PARAMS, PARAMS
-    from rcl_interfaces.msg import ParameterDescriptor
 
     assert ETC_PARAMS == settings_of(EtcConfig) and set(ETC_PARAMS) <= set(PARAMS)
     spec = {s.name: s for s in ETC_PARAMS}

@@ -16,9 +16,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from conftest import executable, spin_until, spinning_node
 from etc_synthetic import particles_in_view, small_setup
-
 from plen_locate.calibration import save_calibration
 
 REPO = Path(__file__).resolve().parents[1]
@@ -156,9 +156,9 @@ def test_etc_node_stopped_mid_frame_exits_cleanly(nodes, rclpy_context, tmp_path
 def test_refocus_node_stops_cleanly_on_sigterm(nodes, rclpy_context, tmp_path):
     from sensor_msgs.msg import Image
 
+    from plen_driver.synth.rxlive import refocus_outputs
     from plen_locate.common.images import array_to_image
     from plen_locate.common.qos import data_qos
-    from plen_driver.synth.rxlive import refocus_outputs
 
     setup, rng, calibration, _ = locator_inputs(tmp_path)
     _, truth = setup.camera.render(particles_in_view(setup, 20, rng), rng)

@@ -4,13 +4,13 @@ from __future__ import annotations
 import numpy as np
 
 from conftest import spin_until
+from plen_driver.synth.flows import make_flow
+from plen_driver.synth.recording import Simulator
 from plen_locate.common.clouds import cloud_to_array
 from plen_locate.common.images import image_to_array
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import stamp_to_ns
 from plen_locate.presets import get_preset
-from plen_driver.synth.flows import make_flow
-from plen_driver.synth.recording import Simulator
 
 
 def test_sim_node_publishes_frames_and_matching_truth(nodes, rclpy_context):

@@ -12,10 +12,10 @@ from rosbags.typesys import Stores, get_typestore
 
 from conftest import executable
 from plen_driver import simulate
-from plen_locate.calibration import load_calibration
-from plen_locate.presets import PRESETS, get_preset
 from plen_driver.synth.flows import FLOW_NAMES, make_flow
+from plen_locate.calibration import load_calibration
 from plen_locate.ground_truth import GROUND_TRUTH_COLUMNS, read_ground_truth_csv
+from plen_locate.presets import PRESETS, get_preset
 
 
 def run(out: Path, *args: str) -> int:

@@ -6,6 +6,7 @@ import time
 
 import cv2
 import numpy as np
+
 from conftest import diagnostic_values, spin_until, spinning_node
 
 NS_PER_S = 1_000_000_000
@@ -49,8 +50,8 @@ def test_tracker_keeps_tracking_when_its_source_restarts(nodes, rclpy_context):
 
     from plen_locate.common.clouds import PARTICLE_DTYPE, array_to_cloud
     from plen_locate.common.qos import data_qos, diagnostics_qos
-    from plen_msgs.msg import TrackArray
     from plen_locate.common.stamps import stamp_to_ns
+    from plen_msgs.msg import TrackArray
 
     proc = nodes.start("plen_track", "tracker_node", ros_args=("-p", "frame_period_s:=0.05"))
     node, executor = spinning_node(rclpy_context, "cloud_source")

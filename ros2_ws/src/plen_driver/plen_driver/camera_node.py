@@ -1,7 +1,8 @@
 """camera_node: a live GenICam camera (through harvesters) as sensor_msgs/Image + plen_msgs/FrameInfo.
 
 Mono8 frames are published as mono8, Mono10/Mono12/Mono16 (and the packed Mono10p/Mono12p) as
-mono16, MSB-aligned (the camera's bits shifted to the top: full-scale 16 bit for every consumer). Stamps are the camera's hardware timestamps mapped onto
+mono16, MSB-aligned (the camera's bits shifted to the top: full-scale 16 bit for every consumer).
+Stamps are the camera's hardware timestamps mapped onto
 the host clock when the camera gives them, else the receive time. Frames lost between camera
 frame ids are counted (FrameInfo.frames_lost and /diagnostics); after a cable pull the node keeps
 trying to reconnect every ``reconnect_interval_s``. Without a producer or camera it stops with one
@@ -11,7 +12,6 @@ from __future__ import annotations
 
 import time
 
-from plen_msgs.msg import FrameInfo
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
@@ -23,6 +23,7 @@ from plen_locate.common.node_main import PlenNode, Worker, run_node
 from plen_locate.common.params import ParamSpec, declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import ns_to_stamp
+from plen_msgs.msg import FrameInfo
 
 PARAMS = (
     ParamSpec("cti_path", "", "GenTL producer (.cti) of the camera vendor.", read_only=True),
@@ -79,7 +80,8 @@ class CameraNode(PlenNode):
             if frame is None:
                 if self.stream.state == "reconnecting" and self.stream.last_error != reported_error:
                     reported_error = self.stream.last_error
-                    self.get_logger().error(f"{reported_error}; reconnecting every {self.stream.reconnect_interval_s} s")
+                    self.get_logger().error(
+                        f"{reported_error}; reconnecting every {self.stream.reconnect_interval_s} s")
                 self.diagnostics.error = reported_error if self.stream.state == "reconnecting" else None
                 if self.stream.state == "reconnecting":
                     time.sleep(min(0.05, self.stream.reconnect_interval_s))
@@ -111,6 +113,7 @@ class CameraNode(PlenNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(CameraNode, args)
 
 

@@ -23,12 +23,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from plen_locate.presets import PRESETS
-from plen_locate.settings import add_options, check_settings, config_from_options, setting
-from plen_driver.synth.flows import FLOW_NAMES
 
 from plen_driver.processes import NodeProcesses
+from plen_driver.synth.flows import FLOW_NAMES
 from plen_locate import topics
+from plen_locate.presets import PRESETS
+from plen_locate.settings import add_options, check_settings, config_from_options, setting
 
 NS_PER_S = 1_000_000_000
 
@@ -102,12 +102,12 @@ def start_probe(probe: Probe):
     """A node in this process that fills ``probe``; returns (node, executor)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from plen_msgs.msg import TrackArray
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from sensor_msgs.msg import Image, PointCloud2
 
     from plen_locate.common.qos import data_qos, diagnostics_qos
+    from plen_msgs.msg import TrackArray
 
     rclpy.init()
     node = Node("demo_probe")
@@ -135,6 +135,7 @@ def start_probe(probe: Probe):
 
 
 def spin_for(executor, seconds: float, until=lambda: False) -> bool:
+    """Spin ``executor`` for up to ``seconds``, until ``until()``; returns ``until()``."""
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         if until():
@@ -144,10 +145,12 @@ def spin_for(executor, seconds: float, until=lambda: False) -> bool:
 
 
 def percentile_ms(values: list[float], q: float) -> float:
+    """The ``q`` percentile of durations in seconds, in ms (NaN for none)."""
     return float(np.percentile(values, q) * 1e3) if values else float("nan")
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``demo`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     parser = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_options(parser, DemoConfig)

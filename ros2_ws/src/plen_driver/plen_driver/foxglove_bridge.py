@@ -58,8 +58,8 @@ from sensor_msgs.msg import Image, PointCloud2
 
 from plen_driver import live_view
 from plen_driver.live_view import DEFAULT_FRAME, VIEW_TOPICS
-from plen_locate import topics
 from plen_driver.monitor import LEVELS, StageState, format_line, update_stages, warnings
+from plen_locate import topics
 from plen_locate.common.clouds import CloudFormatError, cloud_to_array
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import ImageFormatError, image_to_array

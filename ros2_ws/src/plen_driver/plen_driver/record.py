@@ -19,6 +19,7 @@ from plen_locate.common.qos import data_qos
 from plen_locate.settings import check_settings, setting, settings_of
 from plen_locate.topics import RECORDED_BY_DEFAULT
 
+
 @dataclass
 class RecordConfig:
     """Everything record is built from, each setting declared once (its ROS parameters)."""
@@ -83,7 +84,8 @@ class RecordNode(PlenNode):
                 self._subscriptions_by_topic[topic] = None
                 continue
             self._subscriptions_by_topic[topic] = self.create_subscription(
-                cls, topic, lambda data, topic=topic: self._write(topic, data), data_qos(self.config.qos_depth), raw=True)
+                cls, topic, lambda data, topic=topic: self._write(topic, data), data_qos(self.config.qos_depth),
+                raw=True)
             self.get_logger().info(f"recording {topic} ({type_name})")
 
     def _write(self, topic: str, data: bytes) -> None:
@@ -102,6 +104,7 @@ class RecordNode(PlenNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(RecordNode, args)
 
 

@@ -19,6 +19,8 @@ import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image, PointCloud2
 
+from plen_driver.synth.flows import FLOW_NAMES
+from plen_driver.synth.recording import SimulatedFrame, Simulator
 from plen_locate import topics
 from plen_locate.common.clouds import array_to_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
@@ -28,8 +30,6 @@ from plen_locate.common.params import declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.presets import PRESETS
 from plen_locate.settings import check_settings, setting, settings_of
-from plen_driver.synth.flows import FLOW_NAMES
-from plen_driver.synth.recording import SimulatedFrame, Simulator
 
 NS_PER_S = 1_000_000_000
 
@@ -167,6 +167,7 @@ class SimNode(PlenNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(SimNode, args)
 
 

@@ -11,11 +11,12 @@ import argparse
 import sys
 import time
 
-from plen_locate.settings import add_options, config_from_options
 from plen_driver.synth.recording import RecordingConfig, write_recording
+from plen_locate.settings import add_options, config_from_options
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The command line options of ``simulate``."""
     parser = argparse.ArgumentParser(prog="simulate", description=__doc__.split("\n")[0].split(": ", 1)[1])
     add_options(parser, RecordingConfig, flags={"n_particles": "--particles", "n_frames": "--frames",
                                                  "fmt": "--format", "write_npz": "--npz"})
@@ -26,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``simulate`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     args = build_parser().parse_args(argv)
     try:
         config = config_from_options(args, RecordingConfig)

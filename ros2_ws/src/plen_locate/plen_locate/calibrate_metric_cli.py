@@ -22,13 +22,27 @@ import datetime
 import sys
 from pathlib import Path
 
-from .calibration import (Calibration, CalibrationError, implausible_f_number, load_calibration, save_calibration,
-                          update_calibration)
 from plen_locate.metric_calibration.calibrate import calibrate_metric
 from plen_locate.metric_calibration.fit import INTRINSIC_NAMES, LOSSES, METHODS, RESIDUALS, FitOptions
 from plen_locate.metric_calibration.plots import plot_detected_vs_model, plot_residual_histograms
-from plen_locate.metric_calibration.targets import (DOT_CENTROID_RADIUS_PX, IndexedTarget, TargetError, TargetPoints,
-                                                    dot_target_etc_config, index_target)
+from plen_locate.metric_calibration.targets import (
+    DOT_CENTROID_RADIUS_PX,
+    IndexedTarget,
+    TargetError,
+    TargetPoints,
+    dot_target_etc_config,
+    index_target,
+)
+
+from .calibration import (
+    Calibration,
+    CalibrationError,
+    implausible_f_number,
+    load_calibration,
+    save_calibration,
+    update_calibration,
+)
+
 
 def expand_targets(names: list[str]) -> list[Path]:
     """Target files in the order given; a directory stands for its PNG/TIFF files in natural order."""
@@ -42,6 +56,7 @@ def expand_targets(names: list[str]) -> list[Path]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The command line options of ``calibrate_metric``."""
     parser = argparse.ArgumentParser(
         prog="calibrate_metric",
         description="Metric calibration (thesis 3.4, eq. 19-23) from raw plenoptic images of a planar dot "
@@ -122,6 +137,7 @@ def locate_targets(locator, paths: list[Path], min_dots: int) -> tuple[list[Inde
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``calibrate_metric`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     args = build_parser().parse_args(argv)
     from .etc import EtcLocator
     from .etc.method import load_white

@@ -33,9 +33,9 @@ from plen_locate.common.locator_node import LocatorNode, LocatorNodeConfig, shar
 from plen_locate.common.node_main import run_node
 from plen_locate.common.params import ParamSpec
 from plen_locate.common.stamps import stamp_to_ns
-from plen_locate.settings import setting, settings_of
 from plen_locate.etc.config import NODE_ONLY_PARAMETERS, EtcConfig, config_from_mapping
 from plen_locate.etc.locator import EtcLocator
+from plen_locate.settings import setting, settings_of
 
 #: the public names, with `shard_of` (from the common shell, named here too)
 __all__ = ["ETC_PARAMS", "NODE_PARAMS", "PARAMS", "shard_of", "EtcNodeConfig",
@@ -131,6 +131,7 @@ class EtcNode(LocatorNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(EtcNode, args)
 
 

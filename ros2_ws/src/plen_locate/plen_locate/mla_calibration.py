@@ -102,7 +102,8 @@ class MlaFit:
             "lenses_fitted": int(self.centres_px.shape[0]),
             "lenses_rejected": int(self.n_rejected),
             "residual_px_percentiles": {f"p{int(p)}": round(v, 5) for p, v in self.residual_percentiles().items()},
-            "same_type_vectors_px": [[round(float(c), 4) for c in row] for row in thesis_same_type_vectors(self.microlens)],
+            "same_type_vectors_px": [[round(float(c), 4) for c in row]
+                                     for row in thesis_same_type_vectors(self.microlens)],
             "nearest_neighbour_vectors_px": [[round(float(c), 4) for c in a1], [round(float(c), 4) for c in a2]],
             # libpleno/COMPOTE's pitch definition (along a row, row spacing / sin 60), to compare with other tools
             "row_aligned_pitch_px": [round(rows.row_pitch_px, 5), round(rows.across_pitch_px, 5)],
@@ -407,7 +408,10 @@ def calibrate_mla(white_images, radius_px: float | None = None, type_phase: str 
                                   "lens distance, or leave it out to measure it")
     centres_used = centres[used]
     ij_used = ij[used]
-    radius = float(radius_px) if radius_px is not None else usable_radius(signal, origin + ij_used @ np.column_stack([a1, a2]).T, pitch)
+    if radius_px is not None:
+        radius = float(radius_px)
+    else:
+        radius = usable_radius(signal, origin + ij_used @ np.column_stack([a1, a2]).T, pitch)
 
     classes = np.mod(ij_used[:, 0] + 2 * ij_used[:, 1], N_LENS_TYPES)
     fitted = origin + ij_used @ np.column_stack([a1, a2]).T

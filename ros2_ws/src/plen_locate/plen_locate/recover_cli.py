@@ -16,7 +16,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from plen_locate.bags import STORAGE_PLUGINS, BagError, McapSalvage, mcap_files, is_readable, bag_paths, typestore
+from plen_locate.bags import STORAGE_PLUGINS, BagError, McapSalvage, bag_paths, is_readable, mcap_files, typestore
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -40,10 +40,14 @@ from plen_locate.common.images import DEPTH_ENCODINGS, ENCODINGS, ImageFormatErr
 from plen_locate.common.locator_node import LocatorNode, LocatorNodeConfig
 from plen_locate.common.node_main import run_node
 from plen_locate.common.stamps import stamp_to_ns
-from plen_locate.settings import setting, settings_of
-from plen_locate.refocus.config import (DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR, RefocusConfig, check_lens_type_mapping,
-                                        config_from_mapping)
+from plen_locate.refocus.config import (
+    DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR,
+    RefocusConfig,
+    check_lens_type_mapping,
+    config_from_mapping,
+)
 from plen_locate.refocus.locator import RefocusInputError, RefocusLocator
+from plen_locate.settings import setting, settings_of
 
 #: slot names of a set, in subscription order
 SLOTS = ("focus", "depth_far", "depth_mid", "depth_near")
@@ -59,10 +63,12 @@ class RefocusNodeConfig(LocatorNodeConfig):
 
     calibration_file: str = setting("", "Calibration YAML (sensor size; metric for x, y, z; microlens for "
                                     "residual_px).", read_only=True)
-    focus_topic: str = setting(topics.REFOCUS_FOCUS, "Total-focus images (sensor_msgs/Image mono8/mono16).", read_only=True)
+    focus_topic: str = setting(topics.REFOCUS_FOCUS, "Total-focus images (sensor_msgs/Image mono8/mono16).",
+                               read_only=True)
     depth_far_topic: str = setting(topics.REFOCUS_DEPTH_FAR, "Far-field lenses' virtual depth (32FC1).", read_only=True)
     depth_mid_topic: str = setting(topics.REFOCUS_DEPTH_MID, "Mid-field lenses' virtual depth (32FC1).", read_only=True)
-    depth_near_topic: str = setting(topics.REFOCUS_DEPTH_NEAR, "Near-field lenses' virtual depth (32FC1).", read_only=True)
+    depth_near_topic: str = setting(topics.REFOCUS_DEPTH_NEAR, "Near-field lenses' virtual depth (32FC1).",
+                                    read_only=True)
     lens_type_of_far_mid_near: tuple[int, int, int] = setting(
         list(DEFAULT_LENS_TYPE_OF_FAR_MID_NEAR), "Lens type (0, 1, 2) of the far, mid and near depth maps.",
         read_only=True)
@@ -218,6 +224,7 @@ class RefocusNode(LocatorNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C or shutdown; returns the exit status."""
     return run_node(RefocusNode, args)
 
 

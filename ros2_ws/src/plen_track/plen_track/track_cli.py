@@ -14,7 +14,6 @@ import time
 import warnings
 
 from plen_locate.settings import add_options, config_from_options
-
 from plen_track.postprocess import PostprocessConfig, postprocess
 from plen_track.tracker import Tracker, TrackerConfig, track_table
 from plen_track.tracks_io import TrackFileError, read_particles_csv, write_tracks_csv

@@ -43,9 +43,9 @@ from dataclasses import dataclass
 from typing import Callable, Iterable
 
 import numpy as np
-from plen_locate.settings import check_settings, setting
 from scipy.spatial import cKDTree
 
+from plen_locate.settings import check_settings, setting
 from plen_track.frame_result import FrameLinks, FrameResult, LinkMethod, TrackState, empty_links
 from plen_track.initialisation import field_estimate, mean_spacing_mm, neighbourhood_vote, predicted_links
 from plen_track.matching import greedy_one_to_one, z_weighted

@@ -19,7 +19,6 @@ from plen_locate import topics
 from plen_locate.common.qos import diagnostics_qos
 
 
-
 class StampGaps:
     """Frames lost upstream of a node, from the gaps in the stamps of the frames that reach it.
 
@@ -162,7 +161,8 @@ class StageDiagnostics:
         if self.error:
             level, message = DiagnosticStatus.ERROR, self.error
         elif skipped_total > self._skipped_reported:
-            level, message = DiagnosticStatus.WARN, f"skipped {skipped_total - self._skipped_reported} since last report"
+            level = DiagnosticStatus.WARN
+            message = f"skipped {skipped_total - self._skipped_reported} since last report"
         elif self.stamp_gaps.lost > self._lost_reported:
             level, message = DiagnosticStatus.WARN, (f"{self.stamp_gaps.lost - self._lost_reported} frames lost "
                                                      "upstream since last report (stamp gaps)")

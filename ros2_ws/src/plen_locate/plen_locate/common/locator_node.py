@@ -34,6 +34,7 @@ from plen_locate.common.params import ParamSpec, declare_parameters, misspelt_pa
 from plen_locate.common.qos import data_qos
 from plen_locate.settings import setting
 
+
 def shard_of(stamp_ns: int, shard_count: int, shard_period_s: float = 0.0) -> int:
     """The shard (0..shard_count-1) of a frame, from its stamp alone (see the module docstring)."""
     if shard_count <= 1:

@@ -15,13 +15,13 @@ import numpy as np
 from plen_locate.etc import completion as completion_step
 from plen_locate.etc import grouping, lenses, merge, triangulation
 from plen_locate.etc.completion import Completion, complete, distinct_points
-from plen_locate.etc.consistency import FrameBackground, check_peak_density, check_white, check_white_lattice
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
+from plen_locate.etc.consistency import FrameBackground, check_peak_density, check_white, check_white_lattice
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
-from plen_locate.etc.levels import FrameLevels, LevelCheck
 from plen_locate.etc.lenses import LensGraph, LensRuns, lens_runs, usable_images_kernel
+from plen_locate.etc.levels import FrameLevels, LevelCheck
 from plen_locate.etc.merge import Clusters, choose, cluster_estimates, dense_labels_kernel, weighted_mean
 from plen_locate.etc.triangulation import TypeEstimates, solve_groups
 from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
