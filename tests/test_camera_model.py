@@ -136,12 +136,17 @@ def test_bad_lattices_are_refused():
 
 
 # ---- projection ----------------------------------------------------------------------------
-def test_projection_is_the_ray_through_the_lens_centre():
-    rng = np.random.default_rng(3)
+def random_virtual_points(seed: int, sensor_px: int, n: int, position_px: tuple[float, float],
+                          virtual_depth: tuple[float, float]):
+    """An ideal array, its lens centres on a square sensor, ``n`` uniform points (px) and their virtual depths."""
+    rng = np.random.default_rng(seed)
     mla = ideal_array()
-    centres = mla.lenses(400, 400).centres_px
-    p = rng.uniform(50, 350, size=(20, 2))
-    v = rng.uniform(1.5, 10, size=20)
+    centres = mla.lenses(sensor_px, sensor_px).centres_px
+    return mla, centres, rng.uniform(*position_px, size=(n, 2)), rng.uniform(*virtual_depth, size=n)
+
+
+def test_projection_is_the_ray_through_the_lens_centre():
+    _, centres, p, v = random_virtual_points(3, 400, 20, (50, 350), (1.5, 10))
     x = project_to_lenses(p, v, centres)
     assert x.shape == (20, len(centres), 2)
     # ray from the lens centre at v = 0 through the sensor image at v = 1 reaches p at depth v
@@ -152,11 +157,7 @@ def test_projection_is_the_ray_through_the_lens_centre():
 
 
 def test_visibility_counts_lenses_within_v_times_radius():
-    rng = np.random.default_rng(5)
-    mla = ideal_array()
-    centres = mla.lenses(600, 600).centres_px
-    p = rng.uniform(250, 350, size=(50, 2))
-    v = rng.uniform(2, 9, size=50)
+    mla, centres, p, v = random_virtual_points(5, 600, 50, (250, 350), (2, 9))
     mask = visible(project_to_lenses(p, v, centres), centres, mla.radius_px)
     distance = np.linalg.norm(p[:, None, :] - centres[None], axis=2)
     np.testing.assert_array_equal(mask, distance <= v[:, None] * mla.radius_px)
