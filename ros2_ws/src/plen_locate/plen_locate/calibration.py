@@ -402,6 +402,12 @@ def _list_text(values) -> str:
     return "[" + ", ".join(_float_text(v) for v in values) + "]"
 
 
+def _field_lines(section: Any, keys: tuple[str, ...]) -> list[str]:
+    """The indented ``key: value`` lines of a section's fields, each a number or a list of numbers."""
+    return [f"  {key}: {_float_text(value) if np.ndim(value) == 0 else _list_text(value)}"
+            for key, value in ((key, getattr(section, key)) for key in keys)]
+
+
 def calibration_yaml(cal: Calibration) -> str:
     """The file text for a calibration, in the docs/interfaces.md layout."""
     problem = cal.metric_sensor_mismatch()
@@ -412,24 +418,12 @@ def calibration_yaml(cal: Calibration) -> str:
              f"pixel_size_mm: {_float_text(s.pixel_size_mm)}}}"]
     if cal.microlens is not None:
         m = cal.microlens
-        lines += [
-            "microlens:",
-            f"  origin_px: {_list_text(m.origin_px)}",
-            f"  a1_px: {_list_text(m.a1_px)}",
-            f"  a2_px: {_list_text(m.a2_px)}",
-            f"  radius_px: {_float_text(m.radius_px)}",
-            "  # the lens at origin + i*a1 + j*a2 has type (i + 2*j) mod 3",
-        ]
+        lines += ["microlens:", *_field_lines(m, ("origin_px", "a1_px", "a2_px", "radius_px")),
+                  "  # the lens at origin + i*a1 + j*a2 has type (i + 2*j) mod 3"]
     if cal.metric is not None:
         m = cal.metric
-        lines += [
-            "metric:",
-            f"  focal_length_mm: {_float_text(m.focal_length_mm)}",
-            f"  focus_distance_mm: {_float_text(m.focus_distance_mm)}",
-            f"  mla_sensor_distance_mm: {_list_text(m.mla_sensor_distance_mm)}",
-        ]
-        lines += [f"  {key}: {_float_text(getattr(m, key))}"
-                  for key in ("x0_mm", "y0_mm", "k1", "k2", "d1", "d2", "dD")]
+        lines += ["metric:", *_field_lines(m, ("focal_length_mm", "focus_distance_mm", "mla_sensor_distance_mm",
+                                               "x0_mm", "y0_mm", "k1", "k2", "d1", "d2", "dD"))]
         if m.magnifying_conjugate:
             lines.append("  magnifying_conjugate: true")
     text = "\n".join(lines) + "\n"
