@@ -9,6 +9,8 @@ Column sets are those of docs/interfaces.md ("Files users exchange"):
 from __future__ import annotations
 
 import csv
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,6 +56,18 @@ def _float(cell: str) -> float:
     return float(cell) if cell.strip() else np.nan
 
 
+@contextmanager
+def _csv_rows(path: Path) -> Iterator[tuple[list[str] | None, Iterator[tuple[int, list[str]]]]]:
+    """The header (None for an empty file) and the (line number, cells) of the rows after it, read as they go."""
+    try:
+        handle = path.open(newline="")
+    except OSError as error:
+        raise TrackFileError(f"{path}: cannot open ({error.strerror})") from None
+    with handle:
+        reader = csv.reader(handle)
+        yield next(reader, None), enumerate(reader, start=2)
+
+
 def read_particles_csv(path: str | Path) -> ParticleTable:
     """Read the particle table the tracker needs from a `locate` CSV.
 
@@ -66,13 +80,7 @@ def read_particles_csv(path: str | Path) -> ParticleTable:
         ``n_nan_rows``.
     """
     path = Path(path)
-    try:
-        handle = path.open(newline="")
-    except OSError as error:
-        raise TrackFileError(f"{path}: cannot open ({error.strerror})") from None
-    with handle:
-        reader = csv.reader(handle)
-        header = next(reader, None)
+    with _csv_rows(path) as (header, rows):
         if header is None:
             raise TrackFileError(f"{path}: empty file, expected a header with columns "
                                  f"{', '.join(PARTICLE_REQUIRED_COLUMNS)}")
@@ -85,7 +93,7 @@ def read_particles_csv(path: str | Path) -> ParticleTable:
         i_stamp = col.get("stamp_ns")
         frames, stamps, xyz, lines = [], [], [], []
         width = len(header)
-        for line_no, row in enumerate(reader, start=2):
+        for line_no, row in rows:
             if not row or all(not c.strip() for c in row):
                 continue
             if len(row) < width:
@@ -143,17 +151,11 @@ def read_tracks_csv(path: str | Path) -> SmoothedTracks:
     cell that is not a number.
     """
     path = Path(path)
-    try:
-        handle = path.open(newline="")
-    except OSError as error:
-        raise TrackFileError(f"{path}: cannot open ({error.strerror})") from None
-    with handle:
-        reader = csv.reader(handle)
-        header = next(reader, None)
+    with _csv_rows(path) as (header, rows):
         if header is None or tuple(h.strip() for h in header) != TRACK_COLUMNS:
             raise TrackFileError(f"{path}: header must be {','.join(TRACK_COLUMNS)}")
         ids, frames, values = [], [], []
-        for line_no, row in enumerate(reader, start=2):
+        for line_no, row in rows:
             if not row:
                 continue
             if len(row) != len(TRACK_COLUMNS):
