@@ -21,7 +21,12 @@ white 811). These checks refuse such input by name before it gets there:
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from plen_locate.calibration import Calibration
 
 #: a white needs at least this share of its pixels at half its bright level or more
 MIN_WHITE_LIT_FRACTION = 0.2
@@ -48,6 +53,22 @@ class FrameRefused(ValueError):
     def __init__(self, kind: str, message: str):
         super().__init__(message)
         self.kind = kind
+
+
+def check_calibration_white(calibration: Calibration, white: np.ndarray) -> np.ndarray:
+    """The white as an array, after checking that a raw-frame locator can use it with ``calibration``.
+
+    Raise ValueError, saying what is wrong, where the calibration has no micro-lens section or the
+    white is not the size (px) of the calibration's sensor.
+    """
+    if calibration.microlens is None:
+        raise ValueError("the calibration has no microlens section: run calibrate_mla first")
+    width_px, height_px = int(calibration.sensor.width_px), int(calibration.sensor.height_px)
+    white = np.asarray(white)
+    if white.shape != (height_px, width_px):
+        raise ValueError(f"white image is {white.shape[1]}x{white.shape[0]} px, the calibration's sensor "
+                         f"{width_px}x{height_px} px")
+    return white
 
 
 def check_white(white: np.ndarray) -> None:

@@ -16,7 +16,13 @@ from plen_locate.etc import completion as completion_step
 from plen_locate.etc import grouping, lenses, merge, triangulation
 from plen_locate.etc.completion import Completion, complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
-from plen_locate.etc.consistency import FrameBackground, check_peak_density, check_white, check_white_lattice
+from plen_locate.etc.consistency import (
+    FrameBackground,
+    check_calibration_white,
+    check_peak_density,
+    check_white,
+    check_white_lattice,
+)
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
@@ -76,16 +82,11 @@ class EtcLocator:
 
     def __init__(self, calibration, white: np.ndarray, config: EtcConfig | None = None, *,
                  keep_corrected: bool = False):
-        if calibration.microlens is None:
-            raise ValueError("the calibration has no microlens section: run calibrate_mla first")
+        white = check_calibration_white(calibration, white)
         self.calibration = calibration
         self.config = config or EtcConfig()
         self.width_px = int(calibration.sensor.width_px)
         self.height_px = int(calibration.sensor.height_px)
-        white = np.asarray(white)
-        if white.shape != (self.height_px, self.width_px):
-            raise ValueError(f"white image is {white.shape[1]}x{white.shape[0]} px, the calibration's sensor "
-                             f"{self.width_px}x{self.height_px} px")
         check_white(white)  # saturated, or not a white (a particle frame): refused by name
         self.microlens = calibration.microlens
         self.metric = calibration.metric

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from plen_locate.camera import N_LENS_TYPES
+from plen_locate.etc.consistency import check_calibration_white
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass
 from plen_locate.etc.lenses import LensGraph
@@ -163,16 +164,11 @@ class RawDepthEstimator:
 
     def __init__(self, calibration, white: np.ndarray, config: RawDepthConfig | None = None,
                  reuse_outputs: bool = False, compiled: bool = True):
-        if calibration.microlens is None:
-            raise ValueError("the calibration has no microlens section: run calibrate_mla first")
+        white = check_calibration_white(calibration, white)
         self.config = cfg = config or RawDepthConfig()
         self.microlens = calibration.microlens
         self.width_px = int(calibration.sensor.width_px)
         self.height_px = int(calibration.sensor.height_px)
-        white = np.asarray(white)
-        if white.shape != (self.height_px, self.width_px):
-            raise ValueError(f"white image is {white.shape[1]}x{white.shape[0]} px, the calibration's sensor "
-                             f"{self.width_px}x{self.height_px} px")
         self.graph = LensGraph(self.microlens, self.width_px, self.height_px)
         self.usable_radius_px = float(cfg.usable_radius_px or self.microlens.radius_px)
         self.owner = self.graph.pixel_owner(self.width_px, self.height_px, self.usable_radius_px)
