@@ -67,6 +67,11 @@ def render_frames(camera, preset, n_particles, n_frames, seed):
     return frames
 
 
+# settings swept at 1000 particles/frame, every choice once: (table title, EtcConfig field, row label, choices)
+CHOICE_SWEEPS = (("border handling (cut particle images)", "border_mode", "border", BorderMode),
+                 ("best-estimate rule (thesis 3.5)", "best_estimate", "best", BestEstimate))
+
+
 def score(locator, frames):
     """Locate every frame; scores against all true particles and against those seen, matchings, CPU s."""
     all_particles = LocationScore(TOLERANCE_XY_MM, TOLERANCE_Z_MM)
@@ -138,20 +143,14 @@ def main(argv=None):
         print(line(f"{n} particles/frame", all_particles, seen, cpu))
     if 1000 in frames_by_density:
         frames = frames_by_density[1000]
-        print("\n1000 particles/frame, border handling (cut particle images):")
-        print(header())
-        for mode in BorderMode:
-            config = default.with_updates(border_mode=mode)
-            all_particles, seen, matchings, cpu = score(EtcLocator(calibration, white, config), frames)
-            label = f"border {mode.value}" + (" (default)" if mode is default.border_mode else "")
-            print(line(label, all_particles, seen, cpu))
-        print("\n1000 particles/frame, best-estimate rule (thesis 3.5):")
-        print(header())
-        for rule in BestEstimate:
-            config = default.with_updates(best_estimate=rule)
-            all_particles, seen, matchings, cpu = score(EtcLocator(calibration, white, config), frames)
-            label = f"best {rule.value}" + (" (default)" if rule is default.best_estimate else "")
-            print(line(label, all_particles, seen, cpu))
+        for title, name, label, choices in CHOICE_SWEEPS:
+            print(f"\n1000 particles/frame, {title}:")
+            print(header())
+            for choice in choices:
+                config = default.with_updates(**{name: choice})
+                all_particles, seen, matchings, cpu = score(EtcLocator(calibration, white, config), frames)
+                marker = " (default)" if choice is getattr(default, name) else ""
+                print(line(f"{label} {choice.value}{marker}", all_particles, seen, cpu))
         print("\n1000 particles/frame, thesis-like settings vs default:")
         print(header())
         thesis = default.with_updates(border_mode=BorderMode.OFF, completion=False, robust_iterations=0,
