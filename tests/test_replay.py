@@ -113,17 +113,21 @@ def test_unknown_parameter_is_named(nodes, tmp_path):
     assert "unknown parameter 'fsp'" in replay_log
 
 
+def record_a_replay(nodes, bag: Path, out: Path):
+    """Start `record` into ``out`` (2 MB segments), replay ``bag`` at full speed to its end; the running recorder."""
+    record = nodes.start("plen_driver", "record", ros_args=(
+        "-p", f"output:={out}", "-p", f"topics:=[{TOPIC}]", "-p", "max_segment_mb:=2.0"))
+    replay = nodes.start("plen_driver", "replay_node", ros_args=("-p", f"source:={bag}", "-p", "rate:=0.0"))
+    assert replay.wait(60) == 0
+    time.sleep(1.0)
+    return record
+
+
 def test_recorder_writes_segments_that_read_back_and_survive_a_kill(nodes, tmp_path):
     frames = make_frames(30, (512, 512), np.uint8)  # 262 kB each
     write_image_bag(tmp_path / "bag", frames)
     out = tmp_path / "recording"
-    record = nodes.start("plen_driver", "record", ros_args=(
-        "-p", f"output:={out}", "-p", f"topics:=[{TOPIC}]", "-p", "max_segment_mb:=2.0"))
-    replay = nodes.start("plen_driver", "replay_node",
-                         ros_args=("-p", f"source:={tmp_path / 'bag'}", "-p", "rate:=0.0"))
-    assert replay.wait(60) == 0
-    time.sleep(1.0)
-    assert nodes.stop(record) == 0
+    assert nodes.stop(record_a_replay(nodes, tmp_path / "bag", out)) == 0
     recorded = list(read_messages(out, [TOPIC]))
     store = typestore()
     pixels = [np.frombuffer(store.deserialize_cdr(m.rawdata, m.msgtype).data, np.uint8).reshape(512, 512)
@@ -133,12 +137,7 @@ def test_recorder_writes_segments_that_read_back_and_survive_a_kill(nodes, tmp_p
 
     # kill -9 mid-recording: every closed segment survives, only the open one is lost
     out2 = tmp_path / "killed"
-    record = nodes.start("plen_driver", "record", ros_args=(
-        "-p", f"output:={out2}", "-p", f"topics:=[{TOPIC}]", "-p", "max_segment_mb:=2.0"))
-    replay = nodes.start("plen_driver", "replay_node",
-                         ros_args=("-p", f"source:={tmp_path / 'bag'}", "-p", "rate:=0.0"))
-    assert replay.wait(60) == 0
-    time.sleep(1.0)
+    record = record_a_replay(nodes, tmp_path / "bag", out2)
     record.send_signal(signal.SIGKILL)
     record.wait(10)
     survived = list(read_messages(out2, [TOPIC]))
