@@ -18,6 +18,18 @@ PERIOD_NS = 50_000_000
 TOPICS = ("/plen/refocus/focus", "/plen/refocus/depth_far", "/plen/refocus/depth_mid", "/plen/refocus/depth_near")
 
 
+def refocus_sets(tmp_path, seed: int, n_sets: int, n_particles: int):
+    """The small f/2.4 setup's calibration file in ``tmp_path`` and ``n_sets`` (refocus outputs, truth) pairs."""
+    setup = small_setup("macro_f2.4", size_px=512)
+    rng = np.random.default_rng(seed)
+    calibration = tmp_path / "camera.yaml"
+    save_calibration(setup.calibration, calibration)
+    sets = []
+    for k in range(n_sets):
+        _, truth = setup.camera.render(particles_in_view(setup, n_particles, rng), rng, frame_index=k)
+        sets.append((refocus_outputs(setup.camera, truth, rng), truth))
+    return calibration, sets
+
 
 def test_refocus_node_locates_a_published_set_and_refuses_bad_ones(nodes, rclpy_context, tmp_path):
     import rclpy
@@ -29,14 +41,7 @@ def test_refocus_node_locates_a_published_set_and_refuses_bad_ones(nodes, rclpy_
     from plen_locate.common.images import array_to_image
     from plen_locate.common.qos import data_qos, diagnostics_qos
 
-    setup = small_setup("macro_f2.4", size_px=512)
-    rng = np.random.default_rng(77)
-    calibration = tmp_path / "camera.yaml"
-    save_calibration(setup.calibration, calibration)
-    sets = []
-    for k in range(2):
-        _, truth = setup.camera.render(particles_in_view(setup, 20, rng), rng, frame_index=k)
-        sets.append((refocus_outputs(setup.camera, truth, rng), truth))
+    calibration, sets = refocus_sets(tmp_path, seed=77, n_sets=2, n_particles=20)
 
     proc = nodes.start("plen_locate", "refocus_node", ros_args=(
         "--params-file", str(REPO / "ros2_ws/src/plen_locate/config/refocus_node.yaml"),
@@ -101,16 +106,9 @@ def test_replay_node_publishes_refocus_sets_that_refocus_node_locates(nodes, rcl
     from plen_locate.common.qos import data_qos
     from plen_locate.refocus.rxlive_io import write_rxlive_set
 
-    setup = small_setup("macro_f2.4", size_px=512)
-    rng = np.random.default_rng(78)
-    calibration = tmp_path / "camera.yaml"
-    save_calibration(setup.calibration, calibration)
-    truths = []
-    for k in range(3):
-        _, truth = setup.camera.render(particles_in_view(setup, 15, rng), rng, frame_index=k)
-        refocus = refocus_outputs(setup.camera, truth, rng)
+    calibration, sets = refocus_sets(tmp_path, seed=78, n_sets=3, n_particles=15)
+    for k, (refocus, _) in enumerate(sets):
         write_rxlive_set(tmp_path / "exports", f"Image_{k:04d}", refocus.total_focus, refocus.depth_maps)
-        truths.append((truth, refocus.truth.has_depth.any(axis=1)))
     (tmp_path / "exports" / "Image_0003_Focus_Depth.png").write_bytes(b"")  # an unreadable set is skipped
 
     node = rclpy.create_node("refocus_sink", context=rclpy_context)
@@ -131,7 +129,8 @@ def test_replay_node_publishes_refocus_sets_that_refocus_node_locates(nodes, rcl
     stamps = [c.header.stamp.sec * 1_000_000_000 + c.header.stamp.nanosec for c in clouds]
     # file replays are stamped from the wall clock at start, one period apart
     assert np.diff(stamps).tolist() == [50_000_000] * 2 and abs(stamps[0] - time.time_ns()) < 120 * 1_000_000_000
-    for cloud, (truth, with_depth) in zip(clouds, truths):
+    for cloud, (refocus, truth) in zip(clouds, sets):
         points = cloud_to_array(cloud)
         xyz_mm = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64) * 1000.0
+        with_depth = refocus.truth.has_depth.any(axis=1)
         assert len(match_to_truth(xyz_mm, truth.xyz_mm, 0.5, 3.0).truth) >= 0.8 * with_depth.sum()
