@@ -90,3 +90,21 @@ def spinning_node(context, name: str = "feeder"):
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     return node, executor
+
+
+def collected(node, msg_type, topic: str, qos) -> list:
+    """A list to which ``node`` appends every message it receives on ``topic``."""
+    messages = []
+    node.create_subscription(msg_type, topic, messages.append, qos)
+    return messages
+
+
+def collected_diagnostics(node) -> list:
+    """A list to which ``node`` appends every /diagnostics array it receives."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from plen_locate import topics
+    from plen_locate.common.qos import diagnostics_qos
+
+    return collected(node, DiagnosticArray, topics.DIAGNOSTICS, diagnostics_qos())
+

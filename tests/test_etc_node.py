@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import diagnostic_values, spin_until
+from cloud_checks import PARTICLE_CLOUD_FIELDS, cloud_points_mm, stamps_ns
+from conftest import collected, collected_diagnostics, diagnostic_values, spin_until, spinning_node
 from etc_synthetic import particles_in_view, small_setup
 from plen_locate.calibration import save_calibration
 from plen_locate.evaluation import match_to_truth
@@ -20,14 +21,10 @@ PERIOD_NS = 50_000_000
 
 
 def test_etc_node_clouds_match_truth_and_bad_frames_are_counted(nodes, rclpy_context, tmp_path):
-    import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import Image, PointCloud2
 
-    from plen_locate.common.clouds import cloud_to_array
     from plen_locate.common.images import array_to_image
-    from plen_locate.common.qos import data_qos, diagnostics_qos
+    from plen_locate.common.qos import data_qos
 
     setup = small_setup("macro_f2.4", size_px=512)
     rng = np.random.default_rng(41)
@@ -40,13 +37,10 @@ def test_etc_node_clouds_match_truth_and_bad_frames_are_counted(nodes, rclpy_con
     proc = nodes.start("plen_locate", "etc_node", ros_args=(
         "--params-file", str(REPO / "ros2_ws/src/plen_locate/config/etc_node.yaml"),
         "-p", f"calibration_file:={calibration}", "-p", f"white_images:={white}"))
-    node = rclpy.create_node("feeder", context=rclpy_context)
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(node)
+    node, executor = spinning_node(rclpy_context, "feeder")
     publisher = node.create_publisher(Image, "/plen/image_raw", data_qos(10))
-    clouds, diagnostics = [], []
-    node.create_subscription(PointCloud2, "/plen/particles", clouds.append, data_qos(20))
-    node.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, diagnostics_qos())
+    clouds = collected(node, PointCloud2, "/plen/particles", data_qos(20))
+    diagnostics = collected_diagnostics(node)
     assert spin_until(node, lambda: publisher.get_subscription_count() > 0, 30.0, executor), nodes.log_of(proc)
     time.sleep(0.5)
     executor.spin_once(timeout_sec=0.1)
@@ -68,14 +62,11 @@ def test_etc_node_clouds_match_truth_and_bad_frames_are_counted(nodes, rclpy_con
     spin_until(node, lambda: False, 2.0, executor)              # the diagnostics of the last frames
     assert proc.poll() is None, nodes.log_of(proc)
 
-    stamps = [c.header.stamp.sec * 1_000_000_000 + c.header.stamp.nanosec for c in clouds]
-    assert stamps == [STAMP0, STAMP0 + 3 * PERIOD_NS, STAMP0 + 5 * PERIOD_NS]
+    assert stamps_ns(clouds) == [STAMP0, STAMP0 + 3 * PERIOD_NS, STAMP0 + 5 * PERIOD_NS]
     assert all(c.header.frame_id == "plen_camera_optical" for c in clouds)
-    names = {f.name for f in clouds[0].fields}
-    assert {"x", "y", "z", "intensity", "residual_px", "virtual_depth", "lens_type", "n_views"} <= names
+    assert PARTICLE_CLOUD_FIELDS <= {f.name for f in clouds[0].fields}
     for cloud, (_, truth) in zip(clouds, frames):
-        points = cloud_to_array(cloud)
-        xyz_mm = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64) * 1000.0
+        points, xyz_mm = cloud_points_mm(cloud)
         match = match_to_truth(xyz_mm, truth.xyz_mm, 0.5, 3.0)
         assert len(match.truth) >= 0.75 * len(truth)
         error = xyz_mm[match.detected] - truth.xyz_mm[match.truth]

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from conftest import diagnostic_values, spin_until
+from cloud_checks import PARTICLE_CLOUD_FIELDS, cloud_points_mm, stamps_ns
+from conftest import collected, collected_diagnostics, diagnostic_values, spin_until, spinning_node
 from etc_synthetic import particles_in_view, small_setup
 from plen_driver.synth.rxlive import refocus_outputs
 from plen_locate.calibration import save_calibration
@@ -32,27 +33,20 @@ def refocus_sets(tmp_path, seed: int, n_sets: int, n_particles: int):
 
 
 def test_refocus_node_locates_a_published_set_and_refuses_bad_ones(nodes, rclpy_context, tmp_path):
-    import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import Image, PointCloud2
 
-    from plen_locate.common.clouds import cloud_to_array
     from plen_locate.common.images import array_to_image
-    from plen_locate.common.qos import data_qos, diagnostics_qos
+    from plen_locate.common.qos import data_qos
 
     calibration, sets = refocus_sets(tmp_path, seed=77, n_sets=2, n_particles=20)
 
     proc = nodes.start("plen_locate", "refocus_node", ros_args=(
         "--params-file", str(REPO / "ros2_ws/src/plen_locate/config/refocus_node.yaml"),
         "-p", f"calibration_file:={calibration}", "-p", "pairing_timeout_s:=1.0"))
-    node = rclpy.create_node("refocus_feeder", context=rclpy_context)
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(node)
+    node, executor = spinning_node(rclpy_context, "refocus_feeder")
     publishers = [node.create_publisher(Image, topic, data_qos(10)) for topic in TOPICS]
-    clouds, diagnostics = [], []
-    node.create_subscription(PointCloud2, "/plen/particles", clouds.append, data_qos(20))
-    node.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, diagnostics_qos())
+    clouds = collected(node, PointCloud2, "/plen/particles", data_qos(20))
+    diagnostics = collected_diagnostics(node)
     assert spin_until(node, lambda: all(p.get_subscription_count() > 0 for p in publishers), 30.0, executor), \
         nodes.log_of(proc)
     time.sleep(0.5)
@@ -75,13 +69,10 @@ def test_refocus_node_locates_a_published_set_and_refuses_bad_ones(nodes, rclpy_
     spin_until(node, lambda: False, 2.5, executor)  # the pairing timeout and a diagnostics period
     assert proc.poll() is None, nodes.log_of(proc)
 
-    stamps = [c.header.stamp.sec * 1_000_000_000 + c.header.stamp.nanosec for c in clouds]
-    assert stamps == [STAMP0, STAMP0 + 3 * PERIOD_NS]
-    names = {f.name for f in clouds[0].fields}
-    assert {"x", "y", "z", "intensity", "residual_px", "virtual_depth", "lens_type", "n_views"} <= names
+    assert stamps_ns(clouds) == [STAMP0, STAMP0 + 3 * PERIOD_NS]
+    assert PARTICLE_CLOUD_FIELDS <= {f.name for f in clouds[0].fields}
     for cloud, (refocus, truth) in zip(clouds, sets):
-        points = cloud_to_array(cloud)
-        xyz_mm = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64) * 1000.0
+        _, xyz_mm = cloud_points_mm(cloud)
         match = match_to_truth(xyz_mm, truth.xyz_mm, 0.5, 3.0)
         with_depth = refocus.truth.has_depth.any(axis=1)
         assert len(match.truth) >= 0.8 * with_depth.sum(), (len(match.truth), with_depth.sum())
@@ -98,11 +89,8 @@ def test_refocus_node_locates_a_published_set_and_refuses_bad_ones(nodes, rclpy_
 
 
 def test_replay_node_publishes_refocus_sets_that_refocus_node_locates(nodes, rclpy_context, tmp_path):
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import PointCloud2
 
-    from plen_locate.common.clouds import cloud_to_array
     from plen_locate.common.qos import data_qos
     from plen_locate.refocus.rxlive_io import write_rxlive_set
 
@@ -111,9 +99,7 @@ def test_replay_node_publishes_refocus_sets_that_refocus_node_locates(nodes, rcl
         write_rxlive_set(tmp_path / "exports", f"Image_{k:04d}", refocus.total_focus, refocus.depth_maps)
     (tmp_path / "exports" / "Image_0003_Focus_Depth.png").write_bytes(b"")  # an unreadable set is skipped
 
-    node = rclpy.create_node("refocus_sink", context=rclpy_context)
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(node)
+    node, executor = spinning_node(rclpy_context, "refocus_sink")
     clouds = []
     node.create_subscription(PointCloud2, "/plen/particles", clouds.append, data_qos(20))
     locator = nodes.start("plen_locate", "refocus_node", ros_args=("-p", f"calibration_file:={calibration}"))
@@ -126,11 +112,10 @@ def test_replay_node_publishes_refocus_sets_that_refocus_node_locates(nodes, rcl
     assert spin_until(node, lambda: len(clouds) >= 3, 60.0, executor), nodes.log_of(replay) + nodes.log_of(locator)
     assert replay.wait(30) == 0, nodes.log_of(replay)
     assert "Image_0003_Focus_Depth.png" in nodes.log_of(replay)
-    stamps = [c.header.stamp.sec * 1_000_000_000 + c.header.stamp.nanosec for c in clouds]
+    stamps = stamps_ns(clouds)
     # file replays are stamped from the wall clock at start, one period apart
     assert np.diff(stamps).tolist() == [50_000_000] * 2 and abs(stamps[0] - time.time_ns()) < 120 * 1_000_000_000
     for cloud, (refocus, truth) in zip(clouds, sets):
-        points = cloud_to_array(cloud)
-        xyz_mm = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64) * 1000.0
+        _, xyz_mm = cloud_points_mm(cloud)
         with_depth = refocus.truth.has_depth.any(axis=1)
         assert len(match_to_truth(xyz_mm, truth.xyz_mm, 0.5, 3.0).truth) >= 0.8 * with_depth.sum()

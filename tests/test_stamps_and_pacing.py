@@ -7,7 +7,7 @@ import time
 import cv2
 import numpy as np
 
-from conftest import diagnostic_values, spin_until, spinning_node
+from conftest import collected, collected_diagnostics, diagnostic_values, spin_until, spinning_node
 
 NS_PER_S = 1_000_000_000
 
@@ -45,20 +45,18 @@ def test_file_replay_has_wall_clock_stamps_and_keeps_its_pace_across_passes(node
 
 
 def test_tracker_keeps_tracking_when_its_source_restarts(nodes, rclpy_context):
-    from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import PointCloud2
 
     from plen_locate.common.clouds import PARTICLE_DTYPE, array_to_cloud
-    from plen_locate.common.qos import data_qos, diagnostics_qos
+    from plen_locate.common.qos import data_qos
     from plen_locate.common.stamps import stamp_to_ns
     from plen_msgs.msg import TrackArray
 
     proc = nodes.start("plen_track", "tracker_node", ros_args=("-p", "frame_period_s:=0.05"))
     node, executor = spinning_node(rclpy_context, "cloud_source")
     publisher = node.create_publisher(PointCloud2, "/plen/particles", data_qos(50))
-    arrays, diagnostics = [], []
-    node.create_subscription(TrackArray, "/plen/tracks", arrays.append, data_qos(100))
-    node.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, diagnostics_qos())
+    arrays = collected(node, TrackArray, "/plen/tracks", data_qos(100))
+    diagnostics = collected_diagnostics(node)
     assert spin_until(node, lambda: publisher.get_subscription_count() > 0, 30.0, executor), nodes.log_of(proc)
     spin_until(node, lambda: False, 0.5, executor)
     rng = np.random.default_rng(8)
