@@ -108,3 +108,11 @@ def collected_diagnostics(node) -> list:
 
     return collected(node, DiagnosticArray, topics.DIAGNOSTICS, diagnostics_qos())
 
+
+def vortex_ring_recording(path: Path, n_particles: int, n_frames: int, seed: int) -> Path:
+    """Write a `simulate` recording (mcap, f/2.4 preset, vortex ring at 30 fps) at ``path``; returns ``path``."""
+    from plen_driver.synth.recording import RecordingConfig, write_recording
+
+    write_recording(path, RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=n_particles,
+                                          n_frames=n_frames, fps=30.0, seed=seed, fmt="mcap"))
+    return path

@@ -12,19 +12,14 @@ from collections import Counter
 
 import pytest
 
-from conftest import spin_until
+from conftest import spin_until, vortex_ring_recording
 
 PARTICLES, TRACKS = "/plen/particles", "/plen/tracks"
 
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    from plen_driver.synth.recording import RecordingConfig, write_recording
-
-    path = tmp_path_factory.mktemp("graph") / "rec"
-    write_recording(path, RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=40, n_frames=20,
-                                          fps=30.0, seed=3, fmt="mcap"))
-    return path
+    return vortex_ring_recording(tmp_path_factory.mktemp("graph") / "rec", n_particles=40, n_frames=20, seed=3)
 
 
 def replayed_stamps(recording, passes: int) -> list[int]:

@@ -4,17 +4,12 @@ import subprocess
 import numpy as np
 import pytest
 
-from conftest import executable
+from conftest import executable, vortex_ring_recording
 
 
 @pytest.fixture(scope="module")
 def small_recording(tmp_path_factory):
-    from plen_driver.synth.recording import RecordingConfig, write_recording
-
-    path = tmp_path_factory.mktemp("process") / "rec"
-    write_recording(path, RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=150, n_frames=12,
-                                          fps=30.0, seed=4, fmt="mcap"))
-    return path
+    return vortex_ring_recording(tmp_path_factory.mktemp("process") / "rec", n_particles=150, n_frames=12, seed=4)
 
 
 def test_process_a_recording(small_recording, tmp_path):
