@@ -90,3 +90,29 @@ def spinning_node(context, name: str = "feeder"):
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     return node, executor
+
+
+def collected(node, msg_type, topic: str, qos) -> list:
+    """A list to which ``node`` appends every message it receives on ``topic``."""
+    messages = []
+    node.create_subscription(msg_type, topic, messages.append, qos)
+    return messages
+
+
+def collected_diagnostics(node) -> list:
+    """A list to which ``node`` appends every /diagnostics array it receives."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from plen_locate import topics
+    from plen_locate.common.qos import diagnostics_qos
+
+    return collected(node, DiagnosticArray, topics.DIAGNOSTICS, diagnostics_qos())
+
+
+def vortex_ring_recording(path: Path, n_particles: int, n_frames: int, seed: int) -> Path:
+    """Write a `simulate` recording (mcap, f/2.4 preset, vortex ring at 30 fps) at ``path``; returns ``path``."""
+    from plen_driver.synth.recording import RecordingConfig, write_recording
+
+    write_recording(path, RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=n_particles,
+                                          n_frames=n_frames, fps=30.0, seed=seed, fmt="mcap"))
+    return path
