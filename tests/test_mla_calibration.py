@@ -1,6 +1,7 @@
 """calibrate_mla against synthetic white images of known lattices (thesis 3.3.1)."""
 from __future__ import annotations
 
+import itertools
 import subprocess
 
 import cv2
@@ -11,6 +12,8 @@ import yaml
 from conftest import executable
 from etc_synthetic import small_setup
 from plen_driver.synth.render import SyntheticCamera
+from plen_driver.synth.whites import white_case
+from plen_locate import calibrate_mla_cli
 from plen_locate.calibration import load_calibration, save_calibration
 from plen_locate.camera import MicroLensArray
 from plen_locate.mla_calibration import MlaCalibrationError, calibrate_mla, thesis_same_type_vectors
@@ -140,4 +143,45 @@ def test_cli_refuses_a_bad_overlay_before_writing(small_white, tmp_path):
                                  str(tmp_path / "c.yaml"), "--overlay", str(overlay)],
                                 capture_output=True, text=True, timeout=60)
         assert result.returncode == 2 and message in result.stderr and str(overlay) in result.stderr
+        assert not (tmp_path / "c.yaml").exists()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 3])
+def test_whites_with_lenses_cut_by_the_sensor_edge(seed):
+    # seed 0: flat discs (vignetting 1 %), 16 bit: stopped with "CentroidWindow: peaks must lie at least 13 px
+    # inside" before the edge lenses were windowed on a zero-padded image; 1: strong vignetting, 8 bit, 3 whites
+    case = white_case(seed, size_px=(512, 384))
+    fit = calibrate_mla(case.whites)
+    table = case.microlens.lenses(512, 384, margin_px=case.microlens.radius_px + 1.0)
+    ij, centres = fit.microlens.nearest_lens(table.centres_px)
+    error = np.hypot(*(centres - table.centres_px).T)
+    assert np.percentile(error, 95) < 0.05
+    types = fit.microlens.lens_type(ij[:, 0], ij[:, 1])
+    relabelled = max(np.mean(np.asarray(order)[types] == table.types) for order in itertools.permutations(range(3)))
+    assert relabelled >= 0.99
+    assert fit.n_cut_by_edge > 0  # the cut micro-images were found and left out of the fit
+    assert fit.report()["lenses_cut_by_edge_left_out"] == fit.n_cut_by_edge
+
+
+def _bad_whites(good):
+    noise = np.random.default_rng(7).integers(0, 200, good.shape, dtype=np.uint8)
+    return {
+        "blank": (np.zeros_like(good), "black"),
+        "saturated": (np.full_like(good, 255), "saturated"),
+        "no_lattice": (noise, "no periodic micro-lens structure"),
+        "wrong_size": (good[:256], "is 512x256 px"),
+        "colour": (np.dstack([good] * 3), "expected one channel"),
+    }
+
+
+def test_cli_refuses_each_bad_white_with_one_message_naming_it(small_white, tmp_path, capsys):
+    _, white = small_white
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), white)
+    for name, (pixels, message) in _bad_whites(white).items():
+        bad = tmp_path / f"{name}.png"
+        cv2.imwrite(str(bad), pixels)
+        assert calibrate_mla_cli.main([str(good), str(bad), "-o", str(tmp_path / "c.yaml")]) == 2, name
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and str(bad) in lines[0] and message in lines[0], (name, lines)
         assert not (tmp_path / "c.yaml").exists()

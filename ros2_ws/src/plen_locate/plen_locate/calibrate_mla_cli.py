@@ -68,13 +68,17 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         images = [read_image_file(path) for path in args.white]
+        _check_each_white(args.white, images)
     except (ValueError, OSError) as error:
         print(f"calibrate_mla: {error}", file=sys.stderr)
         return 2
     try:
         if args.output.exists():
             load_calibration(args.output)  # a broken file is reported before any work
-        fit = calibrate_mla(images, radius_px=args.radius, type_phase=args.type_phase, pitch_px=args.pitch)
+        try:
+            fit = calibrate_mla(images, radius_px=args.radius, type_phase=args.type_phase, pitch_px=args.pitch)
+        except MlaCalibrationError as error:  # about the whites together: name them
+            raise MlaCalibrationError(f"{', '.join(map(str, args.white))}: {error}") from None
         height, width = images[0].shape
         sensor = None if args.output.exists() else SensorSpec(width, height, args.pixel_size_mm)
         if sensor is None:
@@ -108,6 +112,25 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         print(f"  wrote {args.overlay}")
     return 0
+
+
+def _check_each_white(paths: list[Path], images: list[np.ndarray]) -> None:
+    """Raise ValueError naming the file of the first white that is of another size than the first
+    white, blank, saturated, no white (`plen_locate.etc.consistency.check_white`) or without a
+    micro-lens lattice (`plen_locate.mla_calibration.check_lattice_visible`)."""
+    from plen_locate.etc.consistency import check_white
+    from plen_locate.mla_calibration import check_lattice_visible
+
+    height, width = images[0].shape
+    for path, image in zip(paths, images):
+        if image.shape != (height, width):
+            raise ValueError(f"{path}: is {image.shape[1]}x{image.shape[0]} px, {paths[0]} {width}x{height} px "
+                             "(the whites of one set-up have one size)")
+        try:
+            check_white(image)
+            check_lattice_visible(image)
+        except ValueError as error:
+            raise ValueError(f"{path}: {error}") from None
 
 
 def _overlay_problem(path: Path) -> str | None:

@@ -4,10 +4,14 @@ Steps, all vectorised over the ~9000 micro-images of an R5 frame:
 
 1. Average the white images; remove the dark level (the darkest percentile: gaps between
    micro-images).
-2. Micro-image centres: local maxima of the smoothed white image, refined by an
+2. Micro-image centres: local maxima of the white smoothed by a Gaussian of a quarter pitch
+   (one peak per disc, flat or vignetted), refined by an
    intensity-weighted centroid in a soft-edged circular window of radius half the pitch,
    re-centred on the running estimate (`plen_locate.etc.detection.CentroidWindow`), so the
-   whole vignetted disc and its rim take part and no neighbour does. Micro-images cut by the sensor edge are left out.
+   whole vignetted disc and its rim take part and no neighbour does. The image is zero-padded
+   (the dark level), so lenses up to the sensor edge are found; micro-images whose window the
+   edge cuts are then left out of the fit (excluded, not corrected: a cut disc's centroid lies
+   off its lens centre, and the lattice needs none of them).
 3. Lattice vectors: nearest-neighbour displacements (k-d tree) give the pitch and, through the
    circular mean of six times their angle, the lattice orientation, so any rotation works
    (f/2.4 columns vertical, f/26 columns horizontal). They are refined by least squares on
@@ -30,7 +34,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import maximum_filter, uniform_filter
+from scipy.ndimage import gaussian_filter, maximum_filter
 from scipy.spatial import cKDTree
 
 from plen_locate.camera import N_LENS_TYPES, MicroLensArray
@@ -47,6 +51,8 @@ BRIGHT_PERCENTILE = 99.5
 WINDOW_FRACTION_OF_PITCH = 0.5
 #: the radial profile's level, relative to the centre, that marks the aperture rim
 RIM_LEVEL = 0.5
+#: at most this many centroid passes, each from the last pass's rounded centres
+CENTRE_PASSES = 4
 
 TYPE_PHASES = ("auto", "centre")
 #: a given pitch may differ from the fitted lattice's by this fraction
@@ -80,6 +86,9 @@ class MlaFit:
         How the types were assigned ('auto' from the fall-off, or 'centre').
     n_rejected : int
         Detected centres left out as outliers.
+    n_cut_by_edge : int
+        Micro-images left out of the fit because the sensor edge cuts them (their centroids are
+        biased towards the sensor; the fitted lattice still covers those lenses).
     """
 
     microlens: MicroLensArray
@@ -89,6 +98,7 @@ class MlaFit:
     falloff: np.ndarray
     type_phase: str
     n_rejected: int
+    n_cut_by_edge: int = 0
 
     def residual_percentiles(self, percentiles=(50.0, 95.0, 99.0)) -> dict[float, float]:
         """Percentiles of the fit residuals (px), e.g. {95.0: 0.01}."""
@@ -101,6 +111,7 @@ class MlaFit:
         return {
             "lenses_fitted": int(self.centres_px.shape[0]),
             "lenses_rejected": int(self.n_rejected),
+            "lenses_cut_by_edge_left_out": int(self.n_cut_by_edge),
             "residual_px_percentiles": {f"p{int(p)}": round(v, 5) for p, v in self.residual_percentiles().items()},
             "same_type_vectors_px": [[round(float(c), 4) for c in row]
                                      for row in thesis_same_type_vectors(self.microlens)],
@@ -179,47 +190,75 @@ def _estimate_pitch(signal: np.ndarray) -> float:
     return float(peak_r)
 
 
-def micro_image_centres(white: np.ndarray, pitch_px: float | None = None) -> tuple[np.ndarray, float]:
-    """Sub-pixel centres of the micro-images of a (dark-subtracted) white image.
+def check_lattice_visible(white: np.ndarray) -> float:
+    """Raise `MlaCalibrationError` when a white shows no periodic micro-lens structure; else its pitch (px).
+
+    One FFT of the image's central 512 px (`_estimate_pitch`), so each of several whites can be
+    checked, and named, before they are averaged.
+    """
+    white = np.asarray(white, dtype=np.float64)
+    return _estimate_pitch(white - float(np.percentile(white, DARK_PERCENTILE)))
+
+
+def micro_image_centres(white: np.ndarray, pitch_px: float | None = None) -> tuple[np.ndarray, float, int]:
+    """Sub-pixel centres of the whole micro-images of a (dark-subtracted) white image.
+
+    Micro-images cut by the sensor edge are found too, but left out: the centroid of a cut disc
+    lies inside the sensor, off its lens centre (by up to a third of the pitch), and the lattice fit
+    needs none of them (the lattice extrapolates to the edge lenses).
 
     Parameters
     ----------
     white : (H, W) float64
-        White image with the dark level removed.
+        White image with the dark level removed, [row=y, col=x].
     pitch_px : float, optional
         Lattice pitch (nearest-neighbour distance); estimated from the autocorrelation if
         not given.
 
     Returns
     -------
-    centres : (N, 2) float64 [x, y]
+    centres : (N, 2) float64 [x, y] px
     pitch_px : float
+    n_cut : int
+        Micro-images left out because their centroid window reaches beyond the sensor edge.
     """
     if pitch_px is None:
         pitch_px = _estimate_pitch(white)
     h, w = white.shape
-    smooth = uniform_filter(white, size=max(3, int(round(pitch_px / 3.0))) | 1)
+    # a Gaussian of a quarter pitch turns every disc, flat or vignetted, into one smooth peak at
+    # its centre (a box filter left plateaus on flat discs: several maxima, off-centre starts)
+    smooth = gaussian_filter(white, sigma=0.25 * pitch_px, mode="constant")
     neighbourhood = max(3, int(round(0.6 * pitch_px)) | 1)
     bright = float(np.percentile(smooth, BRIGHT_PERCENTILE))
-    peaks = (smooth == maximum_filter(smooth, size=neighbourhood)) & (smooth > 0.3 * bright)
+    peaks = (smooth == maximum_filter(smooth, size=neighbourhood, mode="constant")) & (smooth > 0.3 * bright)
     window = CentroidWindow(WINDOW_FRACTION_OF_PITCH * pitch_px, refine_iterations=6)
-    edge = window.reach_px + 1
+    pad = window.reach_px + 1
+    # zero padding is the dark level: windows of edge lenses reach off the sensor without error
+    image = np.pad(np.clip(white, 0.0, None).astype(np.float32), pad)
     ys, xs = np.nonzero(peaks)
-    inside = (xs >= edge) & (xs < w - edge) & (ys >= edge) & (ys < h - edge)
-    xy = np.column_stack([xs[inside], ys[inside]]).astype(np.int64)
+    xy = np.column_stack([xs, ys]).astype(np.float64)
     if xy.shape[0] < 10:
         raise MlaCalibrationError(f"found only {xy.shape[0]} micro-images in the white image")
-    image = np.clip(white, 0.0, None).astype(np.float32)
-    result = window(image, xy)
-    # one more pass from the rounded result, so that the window is centred on the lens
-    result = window(image, np.rint(result.xy_px).astype(np.int64))
-    centres = result.xy_px[result.mass > 0]
-    # a plateau can give two maxima for one lens: keep one centre per lens
+    start = np.clip(np.rint(xy), 0, [w - 1, h - 1]).astype(np.int64)
+    for _ in range(CENTRE_PASSES):  # each pass re-centres the window on the last pass's rounded centre
+        result = window(image, start + pad)
+        xy = np.where(np.isfinite(result.xy_px), result.xy_px - pad, xy)
+        rounded = np.clip(np.rint(xy), 0, [w - 1, h - 1]).astype(np.int64)
+        if np.array_equal(rounded, start):
+            break
+        start = rounded
+    keep = result.mass > 0
+    reach = window.radius_px + 1.0
+    whole = (xy[:, 0] >= reach) & (xy[:, 0] <= w - 1 - reach) & (xy[:, 1] >= reach) & (xy[:, 1] <= h - 1 - reach)
+    # a plateau or noise can give two maxima for one lens: they converge to one centre, keep one
+    centres = xy[keep]
+    inner = whole[keep]
     tree = cKDTree(centres)
     pairs = tree.query_pairs(0.3 * pitch_px, output_type="ndarray")
-    drop = np.zeros(centres.shape[0], dtype=bool)
-    drop[pairs[:, 1]] = True
-    return centres[~drop], float(pitch_px)
+    unique = np.ones(centres.shape[0], dtype=bool)
+    unique[pairs[:, 1]] = False
+    n_cut = int(np.sum(unique & ~inner))
+    return centres[unique & inner], float(pitch_px), n_cut
 
 
 def lattice_vectors(centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -394,7 +433,7 @@ def calibrate_mla(white_images, radius_px: float | None = None, type_phase: str 
     if radius_px is not None and radius_px > pitch:  # the per-lens windows of that radius took GBs
         raise MlaCalibrationError(f"radius_px {radius_px:g} exceeds the lens pitch, {pitch:.4g} px in the white "
                                   "image (a micro-image's usable radius is at most half the pitch, plus its rim)")
-    centres, pitch = micro_image_centres(signal, pitch)
+    centres, pitch, n_cut = micro_image_centres(signal, pitch)
     a1, a2 = lattice_vectors(centres)
     h, w = signal.shape
     sensor_centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
@@ -441,7 +480,7 @@ def calibrate_mla(white_images, radius_px: float | None = None, type_phase: str 
                                   f"{100 * MAX_RESIDUAL_P95_FRACTION:.0f} % of the pitch {fitted_pitch:.4g} px "
                                   "(thesis: 0.133 px)")
     return MlaFit(microlens, centres_used, ij_used, residual, falloff_by_type, type_phase,
-                  int(centres.shape[0] - centres_used.shape[0]))
+                  int(centres.shape[0] - centres_used.shape[0]), n_cut)
 
 
 def _per_lens_falloff(signal: np.ndarray, centres: np.ndarray, radius: float) -> np.ndarray:
