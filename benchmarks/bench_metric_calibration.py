@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -44,6 +45,8 @@ THESIS_95_MM = {"macro_f2.4": {"x": (-0.18, 0.18), "y": (-0.17, 0.16), "z": (-0.
 N_POSES = 8
 #: white frames averaged into the white image (one 8-bit frame biases the dots' v by ~0.1 %, B_i by ~0.3 %)
 N_WHITE = 16
+#: the white's level at an unvignetted lens centre, a fraction of full well (`render_white`'s default)
+WHITE_LEVEL = 0.7
 
 
 def relative_errors_pct(model, truth):
@@ -82,16 +85,24 @@ def exact_dots(preset_name: str, seed: int, options: FitOptions, noise: str = "e
 class RenderedSession:
     """One synthetic camera of a preset with its white image and a per-type ETC locator."""
 
-    def __init__(self, preset_name: str, seed: int):
+    def __init__(self, preset_name: str, seed: int, background: float = 0.0, remove_background: bool = True):
         self.preset_name = preset_name
         self.preset = get_preset(preset_name)
         self.camera = SyntheticCamera.from_preset(preset_name)
+        # light on every pixel of the target frames that the white lacks, a fraction of the white level
+        ambient_e = background * WHITE_LEVEL * self.camera.sensor.full_well_e
+        self.camera = SyntheticCamera.from_preset(preset_name, replace(self.camera.optics, ambient_e=ambient_e))
         self.rng = np.random.default_rng(seed)
         # the mean of N_WHITE white frames, as a lab averages them (`calibrate_metric --white W1 W2 ...`)
-        self.white = np.mean([self.camera.render_white(self.rng) for _ in range(N_WHITE)], axis=0).astype(np.float32)
+        self.white = np.mean([self.camera.render_white(self.rng, WHITE_LEVEL) for _ in range(N_WHITE)],
+                             axis=0).astype(np.float32)
+        self.background_found = []
         microlens = self.preset.calibration.microlens
         image_only = Calibration(self.preset.calibration.sensor, microlens)
         self.per_type = EtcLocator(image_only, self.white, dot_target_etc_config(microlens.radius_px))
+        self.remove_background = remove_background
+        if not remove_background:  # what the locator did before it measured each frame's background
+            self.per_type.frame_pass.background = None
 
     def calibrate(self, options: FitOptions):
         spacing = SPACING_MM[self.preset_name]
@@ -102,6 +113,7 @@ class RenderedSession:
             target = self.camera.render_dot_target(Pose(rotation, translation), spacing, spacing / 20, self.rng,
                                                    grid_shape=(13, 13))
             table = self.per_type.locate(target.image)
+            self.background_found.append(self.per_type.last_background_fraction)
             for t in range(3):
                 rows = table[table["lens_type"] == t]
                 truth_xy = np.column_stack([target.truth.x_px[:, t], target.truth.y_px[:, t]])
@@ -122,8 +134,12 @@ class RenderedSession:
     def locators(self, fitted_model):
         """Default-config ETC locators with the true and with the fitted metric model."""
         cal = self.preset.calibration
-        return {name: EtcLocator(Calibration(cal.sensor, cal.microlens, model), self.white)
-                for name, model in (("true", cal.metric), ("fitted", fitted_model))}
+        locators = {name: EtcLocator(Calibration(cal.sensor, cal.microlens, model), self.white)
+                    for name, model in (("true", cal.metric), ("fitted", fitted_model))}
+        for locator in locators.values():
+            if not self.remove_background:
+                locator.frame_pass.background = None
+        return locators
 
 
 def match_to_truth(table, truth_xy_px, radius_px=2.0):
@@ -232,10 +248,23 @@ def main() -> None:
     parser.add_argument("--presets", nargs="+", default=list(SPACING_MM))
     parser.add_argument("--loss", default=FitOptions().loss)
     parser.add_argument("--quick", action="store_true", help="fewer frames in C and D")
+    parser.add_argument("--background", type=float, default=0.0,
+                        help="light on every pixel of the target and particle frames (B, C, D) that the white lacks, "
+                             "a fraction of the white level (e.g. 0.03)")
+    parser.add_argument("--keep-background", action="store_true",
+                        help="do not remove each frame's own background (the locator before #14.3), to compare")
+    parser.add_argument("--parts", default="ABCD", help="which measurements to run (default ABCD; e.g. B)")
     args = parser.parse_args()
     options = FitOptions(loss=args.loss)
     n_y, n_z = (10, 20) if args.quick else (20, 40)
 
+    if "A" in args.parts:
+        exact_dots_table(args, options)
+    rendered_tables(args, options, n_y, n_z)
+
+
+def exact_dots_table(args, options) -> None:
+    """Measurement A."""
     print(f"A. exact dots + noise ({', '.join(f'{k}: {a} px, {100 * b:g} % v' for k, (a, b) in NOISE_LEVELS.items())})"
           f", {N_POSES} poses, {args.seeds} seeds, loss {args.loss}")
     print(f"{'preset':<11s}{'noise':>6s}{'seed':>5s}{'T_L err %':>11s}{'B0 %':>8s}{'B1 %':>8s}{'B2 %':>8s}"
@@ -253,14 +282,19 @@ def main() -> None:
             print(f"{preset_name:<11s}{noise:>6s}{'max':>5s}{worst[0]:>11.4f}{worst[1]:>8.3f}{worst[2]:>8.3f}"
                   f"{worst[3]:>8.3f}{np.median(np.array(rows)[:, 4]):>7.2f}  (max |error|, median fit time)")
 
-    print(f"\nB. rendered targets + ETC locator, {N_POSES} poses, {args.seeds} seeds  "
+
+
+def rendered_tables(args, options, n_y: int, n_z: int) -> None:
+    """Measurements B, C and D (C and D on seed 0 of B)."""
+    print(f"\nB. rendered targets + ETC locator, {N_POSES} poses, {args.seeds} seeds, background "
+          f"{100 * args.background:g} % of the white level{' (kept)' if args.keep_background else ''}  "
           f"(thesis lab 95%: macro x/y +-0.18, z +-0.8 mm; micro +-0.04 mm)")
     print(f"{'preset':<11s}{'seed':>5s}{'used':>5s}{'T_L err %':>11s}{'B0 %':>8s}{'B1 %':>8s}{'B2 %':>8s}"
           f"{'fit s':>7s}  95% residual x / y / z [mm]")
     sessions = {}
     for preset_name in args.presets:
         for seed in range(args.seeds):
-            session = RenderedSession(preset_name, 100 + seed)
+            session = RenderedSession(preset_name, 100 + seed, args.background, not args.keep_background)
             result, seconds, skipped = session.calibrate(options)
             if seed == 0:
                 sessions[preset_name] = (session, result)
@@ -272,10 +306,21 @@ def main() -> None:
             print(f"{'':<16s}median z residual by lens type [mm]: "
                   + ", ".join(f"{k} {v:+.4f}" for k, v in z_by_type.items())
                   + (f"; skipped: {'; '.join(skipped)}" if skipped else ""))
+            print(f"{'':<16s}background found, % of the white level: median "
+                  f"{100 * np.median(session.background_found):.3f}, range {100 * np.min(session.background_found):.3f}"
+                  f"..{100 * np.max(session.background_found):.3f}")
             print(f"{'':<16s}located dots' v error vs truth, median [%] (count): "
                   + ", ".join(f"type{t} {np.median(e):+.3f} ({e.size})" if e.size else f"type{t} - (0)"
                               for t, e in session.v_error_pct.items()))
 
+    if "C" in args.parts:
+        end_to_end_table(args, sessions)
+    if "D" in args.parts:
+        fixed_field_table(sessions, n_y, n_z)
+
+
+def end_to_end_table(args, sessions) -> None:
+    """Measurement C."""
     print("\nC. end to end: particle field located with the fitted vs the true metric model (seed 0 of B)")
     print(f"{'preset':<11s}{'model':>8s}{'located':>9s}{'median |dZ|':>13s}{'rms99 dZ':>10s}{'p95 |dZ|':>10s}"
           f"{'median dZ':>11s}  ratio median / rms99 / p95")
@@ -287,6 +332,10 @@ def main() -> None:
             print(f"{preset_name:<11s}{name:>8s}{e['located']:>9.3f}{e['median_abs']:>13.4f}{e['rms99']:>10.4f}"
                   f"{e['p95_abs']:>10.4f}{e['bias']:>+11.4f}  {ratios}")
 
+
+
+def fixed_field_table(sessions, n_y: int, n_z: int) -> None:
+    """Measurement D."""
     print(f"\nD. fixed-field traverse (thesis ch. 5): {n_y} steps in y, {n_z} towards the camera; median step [mm]"
           " (thesis: 0.464 for 0.5 in y, 0.347 for 0.5 in z)")
     print(f"{'preset':<11s}{'series':>8s}{'model':>8s}{'median':>10s}{'+-se':>8s}{'error %':>9s}{'steps':>7s}")

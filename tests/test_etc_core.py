@@ -233,10 +233,11 @@ def test_fused_frame_pass_equals_white_bandpass_and_peaks(setup, rendered):
     white, image, _ = rendered
     locator = EtcLocator(setup.calibration, white, EtcConfig())
     cfg = locator.config
-    corrected = locator._correction(image.dtype)(image)
+    images = locator.particle_images(image)
+    # with the frame's own background (`frame_pass.GapBackground`, here ~0: the white's light only)
+    corrected = locator._correction(image.dtype)(image, background=locator.frame_pass.last_background)
     filtered = bandpass(corrected, cfg.background_half_width_px, cfg.noise_threshold)
     expected = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, locator.edge_px)
-    images = locator.particle_images(image)
     assert locator.last_counts["peaks"] == len(expected) > 50
     # the pass itself keeps only a ring of band-passed rows; the whole frame on request
     kept = np.full(image.shape, np.nan, np.float32)

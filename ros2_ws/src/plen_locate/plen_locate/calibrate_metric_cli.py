@@ -113,8 +113,13 @@ def _fail(message: str) -> int:
     return 2
 
 
-def locate_targets(locator, paths: list[Path], min_dots: int) -> tuple[list[IndexedTarget], list[dict]]:
-    """Locate and index every target image; the unusable ones are reported, not raised."""
+def locate_targets(locator, paths: list[Path], min_dots: int,
+                   backgrounds: dict | None = None) -> tuple[list[IndexedTarget], list[dict]]:
+    """Locate and index every target image; the unusable ones are reported, not raised.
+
+    ``backgrounds`` receives each located image's own background (light the white lacks, removed
+    before centroiding: `plen_locate.etc.frame_pass.GapBackground`) as a fraction of the white level.
+    """
     from plen_locate.sources import read_image_file
 
     used, skipped = [], []
@@ -125,10 +130,14 @@ def locate_targets(locator, paths: list[Path], min_dots: int) -> tuple[list[Inde
                 table = locator.locate(frame)
             except ValueError as error:
                 raise ValueError(f"{path}: {error}") from None
+            background = locator.last_background_fraction
+            if backgrounds is not None:
+                backgrounds[str(path)] = round(background, 5)
             used.append(index_target(TargetPoints.from_particle_table(table, str(path)), min_dots=min_dots))
             target = used[-1]
             print(f"{path}: {target.n_dots} dots on the grid, {len(target)} detections used, "
-                  f"{target.n_ignored} ignored", file=sys.stderr)
+                  f"{target.n_ignored} ignored, background {100 * background:.2f} % of the white level removed",
+                  file=sys.stderr)
         except (ValueError, TargetError, OSError) as error:
             reason = str(error)
             print(f"calibrate_metric: skipping {reason}", file=sys.stderr)
@@ -181,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
         paths = expand_targets(args.targets)
     except FileNotFoundError as error:
         return _fail(str(error))
-    targets, skipped = locate_targets(locator, paths, args.min_dots)
+    backgrounds: dict[str, float] = {}
+    targets, skipped = locate_targets(locator, paths, args.min_dots, backgrounds)
     if skipped:
         print(f"calibrate_metric: skipped {len(skipped)} of {len(paths)} target image(s)", file=sys.stderr)
     if len(targets) < options.min_targets:
@@ -208,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         plot_detected_vs_model(result, views)
         plots = [str(histogram), str(views)]
     report = result.report()
-    report.update(skipped=skipped, plots=plots, created_utc=datetime.datetime.now(datetime.timezone.utc)
+    report.update(skipped=skipped, plots=plots, background_fraction_of_white=backgrounds, created_utc=datetime.datetime.now(datetime.timezone.utc)
                   .isoformat(timespec="seconds"), white=args.white[0] if len(args.white) == 1 else list(args.white),
                   rim_margin_px=float(locator.usable_radius_px - locator.config.completion_radius_px))
     try:

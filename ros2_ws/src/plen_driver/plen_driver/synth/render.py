@@ -21,7 +21,8 @@ Image formation (numpy/scipy only; every accuracy figure of plen is measured aga
    of a spot outside it is lost (particles cut at the lens border, flagged in the truth),
    and light never crosses into a neighbouring micro-image.
 5. Per-type vignetting inside each micro-image (brighter centre, stronger for shorter
-   focal length), cos^4 fall-off of the main lens, a uniform scene background, then the
+   focal length), cos^4 fall-off of the main lens, a uniform scene background (vignetted like
+   the white) and optionally ambient light that the white lacks (on every pixel), then the
    sensor: Poisson shot noise, a dark offset, Gaussian read noise, full-well saturation
    and quantisation to mono8/mono16.
 
@@ -90,6 +91,10 @@ class OpticsParams:
     cut_threshold : float
         A micro-image is flagged ``cut`` when less than this fraction of its spot lies
         inside the lens aperture and on the sensor.
+    ambient_e : float
+        Uniform light on every pixel of the particle and target frames, not vignetted and also
+        between the micro-images (e-/px): ambient or scattered light, or another dark offset,
+        that the white image (`SyntheticCamera.render_white`) lacks (#14.3).
     """
 
     best_virtual_depth: tuple[float, float, float] | None = None
@@ -101,6 +106,7 @@ class OpticsParams:
     particle_flux_e: float = 4.0e5
     background_e: float = 20.0
     cut_threshold: float = 0.98
+    ambient_e: float = 0.0
 
     def __post_init__(self) -> None:
         if self.best_virtual_depth is not None:
@@ -115,7 +121,7 @@ class OpticsParams:
         for name in ("wavelength_mm", "particle_flux_e"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("aberration_sigma_px", "background_e"):
+        for name in ("aberration_sigma_px", "background_e", "ambient_e"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.f_number is not None and not self.f_number > 0:
@@ -553,6 +559,7 @@ class SyntheticCamera:
         points = self.image_points(particles)
         signal, micro = self.signal_e(points, particles.ids)
         signal += self.background_e()
+        signal += self.optics.ambient_e
         image = self.digitize(self.expose(signal, rng), bit_depth)
         return Rendered(image, self._truth(particles, points, micro, frame_index, stamp_ns))
 

@@ -142,8 +142,12 @@ class WhiteCorrection:
         other._set_step(np.float32(self.gain_step / np.float32(factor)))
         return other
 
-    def __call__(self, raw: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """The white-corrected frame as float32 (H, W), into ``out`` when given (reused buffer)."""
+    def __call__(self, raw: np.ndarray, out: np.ndarray | None = None, background: float = 0.0) -> np.ndarray:
+        """The white-corrected frame as float32 (H, W), into ``out`` when given (reused buffer).
+
+        ``background``: the frame's own uniform background above the white's dark level, in its
+        pixel values (`frame_pass.GapBackground`), removed with the dark level.
+        """
         if raw.shape != self.shape:
             raise ValueError(f"frame is {raw.shape[1]}x{raw.shape[0]} px, "
                              f"white image {self.shape[1]}x{self.shape[0]} px")
@@ -152,7 +156,9 @@ class WhiteCorrection:
         if out is None or out.shape != self.shape or out.dtype != np.float32:
             out = np.empty(self.shape, dtype=np.float32)
         cv2.multiply(raw, self.gain, dst=out, dtype=cv2.CV_32F)
-        return cv2.subtract(out, self.offset, dst=out)
+        offset = self.offset if not background else (self.gain.astype(np.float64) * (self.dark_level + background)
+                                                     ).astype(np.float32)
+        return cv2.subtract(out, offset, dst=out)
 
 
 def bandpass(image: np.ndarray, half_width_px: int, noise_threshold: float,

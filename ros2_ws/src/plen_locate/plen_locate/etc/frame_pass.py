@@ -2,7 +2,9 @@
 
 White correction, eq. (13) band-pass, peaks, the lens of each peak and its centroids in one or
 two windows (`frame_kernel`), with the buffers it writes into kept between frames.
-Used by `plen_locate.etc.EtcLocator` and the refocus package's raw depth estimator.
+Used by `plen_locate.etc.EtcLocator` and the refocus package's raw depth estimator. Each
+frame's own background, light that the white lacks, is measured between the micro-images and
+removed with the dark level (`GapBackground`).
 """
 from __future__ import annotations
 
@@ -19,6 +21,52 @@ from plen_locate.etc.detection import (
     centroid_kernel,
     full_scale_of,
 )
+
+#: pixels sampled between the micro-images for each frame's own background (~0.1 ms a frame)
+GAP_SAMPLES = 16384
+#: fewer gap pixels than this: no background estimate (micro-images that touch leave no gaps)
+MIN_GAP_SAMPLES = 256
+#: the gap samples' mean is taken between these percentiles (stray particle light, hot pixels)
+GAP_TRIM_PERCENTILES = (5.0, 95.0)
+
+
+def _trimmed_mean(values: np.ndarray) -> float:
+    low, high = np.percentile(values, GAP_TRIM_PERCENTILES)
+    inside = values[(values >= low) & (values <= high)]
+    return float(inside.mean()) if inside.size else float(np.median(values))
+
+
+class GapBackground:
+    """Each frame's own uniform background: its level between the micro-images above the white's there.
+
+    Light that the white lacks (ambient or scattered light, another dark offset) lies on every
+    pixel of a frame. The white correction divides it by the vignetted white, so that it becomes a
+    ring rising towards each micro-image's rim, a different one per lens type, which the eq. (13)
+    band-pass does not remove: it pulls the centroids outwards (dot targets at 3 % of the white
+    level: B_0, B_1, B_2 1.0, 3.0, 1.5 % off). The gaps between the micro-images see none of the
+    white's light and none of the particles': there the frame shows its dark level plus that
+    background, the white its dark level alone. The difference of their trimmed means is removed
+    with the dark level (`frame_kernel`'s ``dark_level``: no extra work per pixel).
+
+    Parameters
+    ----------
+    white : (H, W) array
+        The white image, in the frames' pixel values.
+    gaps : (H, W) bool array
+        Pixels no micro-image reaches.
+    """
+
+    def __init__(self, white: np.ndarray, gaps: np.ndarray):
+        pixels = np.flatnonzero(np.asarray(gaps).reshape(-1))
+        self.samples = pixels[::max(1, pixels.size // GAP_SAMPLES)]
+        values = np.asarray(white).reshape(-1)[self.samples].astype(np.float64)
+        self.white_level = _trimmed_mean(values) if self.samples.size >= MIN_GAP_SAMPLES else 0.0
+
+    def __call__(self, frame: np.ndarray) -> float:
+        """The frame's background above the white's dark level, in its pixel values (0: no gaps)."""
+        if self.samples.size < MIN_GAP_SAMPLES:
+            return 0.0
+        return _trimmed_mean(np.asarray(frame).reshape(-1)[self.samples].astype(np.float64)) - self.white_level
 
 
 @dataclass(frozen=True)
@@ -115,13 +163,19 @@ class FramePass:
         Bits per pixel of integer frames (0: the dtype's).
     keep_corrected : bool
         Also keep the white-corrected frame (`FramePeaks.corrected`), written by the same pass.
+    background : GapBackground, optional
+        Estimates each frame's own background, removed with the dark level (`last_background`,
+        in the frame's pixel values); None: none removed.
     """
 
     def __init__(self, white_unit: WhiteCorrection, pixel_lens: np.ndarray, centres_px: np.ndarray,
                  windows: WindowSet, background_half_width_px: int, noise_threshold: float, peak_threshold: float,
                  peak_half_width_px: int, edge_px: int, aperture_radius_px: float = 0.0,
-                 crowded_tolerance_px: float = 0.0, bit_depth: int = 0, keep_corrected: bool = False):
+                 crowded_tolerance_px: float = 0.0, bit_depth: int = 0, keep_corrected: bool = False,
+                 background: GapBackground | None = None):
         self.white_unit = white_unit
+        self.background = background
+        self.last_background = 0.0
         self.shape = tuple(white_unit.shape)
         if pixel_lens.shape != self.shape:
             raise ValueError(f"FramePass: pixel_lens is {pixel_lens.shape}, the white image {self.shape}")
@@ -181,11 +235,12 @@ class FramePass:
         if frame.dtype not in (np.uint8, np.uint16, np.float32):
             frame = frame.astype(np.float32)
         correction = self.correction(frame.dtype)
+        self.last_background = self.background(frame) if self.background is not None else 0.0
         windows = self.windows
         while True:
             x, y, mass, size, kept = self._centroids
             n = frame_kernel(np.ascontiguousarray(frame), correction.gain_code, float(correction.gain_step),
-                             correction.dark_level,
+                             correction.dark_level + self.last_background,
                              self.background_half_width_px, self.noise_threshold, self.peak_threshold,
                              self.peak_half_width_px, self.edge_px, filtered_out, self.corrected, self._peaks,
                              self.lens_runs.start_px, self.lens_runs.lens, self.lens_runs.row_first_run,

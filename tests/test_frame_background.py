@@ -1,0 +1,88 @@
+"""Backgrounds that the white lacks (#14.3): found between the micro-images and removed before centroiding."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from etc_synthetic import particles_in_view, small_setup
+from plen_driver.synth.render import SyntheticCamera
+from plen_locate.etc import EtcConfig, EtcLocator
+from plen_locate.etc.detection import bandpass
+
+WHITE_LEVEL = 0.7  # render_white's default, a fraction of full well
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return small_setup("macro_f2.4")
+
+
+@pytest.fixture(scope="module")
+def white(setup):
+    rng = np.random.default_rng(3)
+    return np.mean([setup.camera.render_white(rng) for _ in range(8)], axis=0).astype(np.float32)
+
+
+def _frame(setup, fraction: float, seed: int, n_particles: int = 30):
+    """A particle frame with light on every pixel of ``fraction`` of the white level that the white lacks."""
+    optics = replace(setup.camera.optics, ambient_e=fraction * WHITE_LEVEL * setup.camera.sensor.full_well_e)
+    camera = SyntheticCamera(setup.camera.microlens, setup.camera.metric, optics, setup.camera.sensor)
+    rng = np.random.default_rng(seed)
+    return camera.render(particles_in_view(setup, n_particles, rng), rng)
+
+
+def _radial_bias_px(locator, rendered) -> float:
+    """Median outward displacement (px) of the located particle images from their true positions."""
+    micro = rendered.truth.micro_images
+    truth = np.column_stack([micro.x_px, micro.y_px])[micro.inside & ~micro.cut]
+    centres = micro.lens_centre_px[micro.inside & ~micro.cut]
+    images = locator.particle_images(rendered.image)
+    distance = np.hypot(*(images.xy_px[:, None, :] - truth[None, :, :]).transpose(2, 0, 1))
+    nearest = np.argmin(distance, axis=1)
+    ok = distance[np.arange(nearest.size), nearest] < 0.5
+    error = images.xy_px[ok] - truth[nearest[ok]]
+    outward = truth[nearest[ok]] - centres[nearest[ok]]
+    length = np.hypot(*outward.T)
+    far = length > 3.0  # the radial direction is defined away from the lens centre
+    return float(np.median(np.sum(error[far] * outward[far], axis=1) / length[far]))
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.03, 0.10])
+def test_the_background_level_is_found(setup, white, fraction):
+    locator = EtcLocator(setup.calibration, white)
+    rendered = _frame(setup, fraction, seed=5)
+    locator.locate(rendered.image)
+    sensor = setup.camera.sensor
+    ambient_dn = fraction * WHITE_LEVEL * sensor.full_well_e * sensor.gain_dn_per_e(8)
+    # within 0.15 DN: the white's gaps are 0.08-0.10 DN brighter than its dark offset (mono8 rounding of 0.24 DN
+    # read noise), the frame's not (the background's shot noise dithers them)
+    assert locator.frame_pass.last_background == pytest.approx(ambient_dn, abs=0.15 if fraction else 0.03)
+    assert locator.last_background_fraction == pytest.approx(fraction, abs=0.003)
+
+
+def test_frame_pass_with_the_background_equals_the_reference(setup, white):
+    locator = EtcLocator(setup.calibration, white)
+    cfg = locator.config
+    rendered = _frame(setup, 0.05, seed=6)
+    kept = np.empty(rendered.image.shape, np.float32)
+    locator.frame_pass(rendered.image, filtered_out=kept)
+    background = locator.frame_pass.last_background
+    assert background > 1.0
+    corrected = locator._correction(rendered.image.dtype)(rendered.image, background=background)
+    np.testing.assert_allclose(kept, bandpass(corrected, cfg.background_half_width_px, cfg.noise_threshold),
+                               atol=2e-6)
+
+
+def test_removing_the_background_removes_the_outward_pull(setup, white):
+    # the cause: the white correction divides the background by the vignetted white, a ring rising
+    # towards each rim that the band-pass leaves; it pulls particle images outwards
+    removed = EtcLocator(setup.calibration, white, EtcConfig())
+    kept = EtcLocator(setup.calibration, white, EtcConfig())
+    kept.frame_pass.background = None
+    clean = _radial_bias_px(removed, _frame(setup, 0.0, seed=7, n_particles=60))
+    with_removal = _radial_bias_px(removed, _frame(setup, 0.10, seed=7, n_particles=60))
+    without = _radial_bias_px(kept, _frame(setup, 0.10, seed=7, n_particles=60))
+    assert without - clean > 0.004  # px, median over ~500 particle images
+    assert abs(with_removal - clean) < 0.3 * (without - clean)
