@@ -483,15 +483,6 @@ def calibrate_mla(white_images, radius_px: float | None = None, type_phase: str 
                   int(centres.shape[0] - centres_used.shape[0]), n_cut)
 
 
-def _per_lens_falloff(signal: np.ndarray, centres: np.ndarray, radius: float) -> np.ndarray:
-    _, _, (r, values, on) = radial_profile(signal, centres, radius)
-    centre = on & (r <= 0.3 * radius)
-    rim = on & (r >= 0.55 * radius) & (r <= 0.8 * radius)
-    centre_mean = (values * centre).sum(axis=1) / np.maximum(centre.sum(axis=1), 1)
-    rim_mean = (values * rim).sum(axis=1) / np.maximum(rim.sum(axis=1), 1)
-    return rim_mean / np.where(centre_mean > 0, centre_mean, np.nan)
-
-
 def _canonical(origin, a1, a2, ij, sensor_centre):
     """Among the three type-preserving choices of (a1, a2) (rotations by 120 degrees), the one
     whose a1 points closest to +x; the origin moved to the type-0 lens nearest the sensor centre."""
