@@ -58,7 +58,7 @@ class GapBackground:
 
     def __init__(self, white: np.ndarray, gaps: np.ndarray):
         pixels = np.flatnonzero(np.asarray(gaps).reshape(-1))
-        self.samples = pixels[::max(1, pixels.size // GAP_SAMPLES)]
+        self.samples = pixels[np.linspace(0, pixels.size - 1, min(pixels.size, GAP_SAMPLES)).astype(np.int64)]
         values = np.asarray(white).reshape(-1)[self.samples].astype(np.float64)
         self.white_level = _trimmed_mean(values) if self.samples.size >= MIN_GAP_SAMPLES else 0.0
 
