@@ -219,7 +219,8 @@ def main(argv: list[str] | None = None) -> int:
         plots = [str(histogram), str(views)]
     report = result.report()
     report.update(skipped=skipped, plots=plots, background_fraction_of_white=backgrounds,
-                  created_utc=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), white=args.white[0] if len(args.white) == 1 else list(args.white),
+                  created_utc=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                  white=args.white[0] if len(args.white) == 1 else list(args.white),
                   rim_margin_px=float(locator.usable_radius_px - locator.config.completion_radius_px))
     try:
         if output.exists() and output.resolve() == Path(args.calibration).resolve():
