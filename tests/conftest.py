@@ -116,3 +116,11 @@ def vortex_ring_recording(path: Path, n_particles: int, n_frames: int, seed: int
     write_recording(path, RecordingConfig(preset="macro_f2.4", flow="vortex_ring", n_particles=n_particles,
                                           n_frames=n_frames, fps=30.0, seed=seed, fmt="mcap"))
     return path
+
+
+@pytest.fixture(scope="module")
+def setup():
+    """The small synthetic macro_f2.4 set-up of the ETC core tests (tests/etc_synthetic.py), built once per module."""
+    from etc_synthetic import small_setup
+
+    return small_setup("macro_f2.4")

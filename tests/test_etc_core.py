@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.special import erf
 
-from etc_synthetic import particles_in_view, small_setup
+from etc_synthetic import particles_in_view
 from plen_locate.etc import STAGES, BorderMode, EtcConfig, EtcLocator, ParticleImages
 from plen_locate.etc.config import config_from_mapping
 from plen_locate.etc.detection import GAIN_CODE_MAX, CentroidWindow, WhiteCorrection, bandpass, find_peaks
@@ -14,11 +14,6 @@ from plen_locate.etc.grouping import epipolar_links, etc_groups
 from plen_locate.etc.lenses import LensGraph
 from plen_locate.etc.triangulation import triangulate
 from plen_locate.evaluation import match_to_truth
-
-
-@pytest.fixture(scope="module")
-def setup():
-    return small_setup("macro_f2.4")
 
 
 @pytest.fixture(scope="module")

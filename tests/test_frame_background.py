@@ -6,17 +6,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from etc_synthetic import particles_in_view, small_setup
+from etc_synthetic import particles_in_view
 from plen_driver.synth.render import SyntheticCamera
 from plen_locate.etc import EtcConfig, EtcLocator
 from plen_locate.etc.detection import bandpass
 
 WHITE_LEVEL = 0.7  # render_white's default, a fraction of full well
-
-
-@pytest.fixture(scope="module")
-def setup():
-    return small_setup("macro_f2.4")
 
 
 @pytest.fixture(scope="module")
