@@ -215,12 +215,7 @@ def epipolar_kernel(xy, lens, centres_x, centres_y, order, start, count, neighbo
     largest = 0
     for lens_p in range(n_lenses):
         largest = max(largest, count[lens_p])
-    t_p = np.empty(largest)
-    a_p = np.empty(largest)
-    t_q = np.empty(largest)
-    a_q = np.empty(largest)
-    best_p = np.empty(largest)
-    best_q = np.empty(largest)
+    t_p, a_p, t_q, a_q, best_p, best_q = np.empty((6, largest))  # one scratch row each, reused per lens pair
     for k in range(3):
         length = math.hypot(direction_x[k], direction_y[k])
         ex = direction_x[k] / length

@@ -364,13 +364,7 @@ def solve_groups_kernel(member, group, n_groups, image_xy, image_mass, image_len
     by_group, start = counting_sort(group, n_groups)
     members = member[by_group]
     largest = longest_run(start)
-    x = np.empty(largest)
-    y = np.empty(largest)
-    cx = np.empty(largest)
-    cy = np.empty(largest)
-    base = np.empty(largest)
-    weight = np.empty(largest)
-    residual = np.empty(largest)
+    x, y, cx, cy, base, weight, residual = np.empty((7, largest))  # one scratch row each, reused per group
     lens = np.empty(largest, np.int64)
     solution = np.empty(5)
     best = np.full(n_lenses, -1, np.int64)
