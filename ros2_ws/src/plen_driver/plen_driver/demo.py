@@ -188,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     bag_dir = results / "recording"
     n_frames = None
     started = None
+    graph_started = time.monotonic()
     try:
         graph.start("plen_driver", "record", name="record", params=dict(
             output=str(bag_dir), topics=f"[{','.join(topics.RECORDED_BY_DEFAULT)}]", max_segment_mb=256.0))
@@ -196,7 +197,9 @@ def main(argv: list[str] | None = None) -> int:
             graph.start("plen_locate", "etc_node", name=f"etc_node_{index}", params=dict(
                 calibration_file=str(calibration), white_images=str(white), shard_index=index,
                 shard_count=args.shards, shard_period_s=1.0 / fps, qos_depth=max(10, 4 * args.shards)))
-        spin_for(executor, 3.0)  # discovery, and the locators load their calibration
+        # the tracker and the recorder must hear the first cloud; replay itself waits for the frames' subscribers
+        # (the locators subscribe once their kernels are loaded), so it starts while they start up
+        spin_for(executor, 30.0, until=lambda: node.count_subscribers(topics.PARTICLES) >= 3)
         replay = graph.start("plen_driver", "replay_node", name="replay_node", params=dict(
             source=str(source), stamps="source",  # the stamps ground_truth.csv has, also for image files
             rate=0.0, wait_for_subscribers=args.shards + 2, flow_control_topic=topics.TRACKS,
@@ -233,6 +236,9 @@ def main(argv: list[str] | None = None) -> int:
         "frames_tracked": len(probe.tracks_arrival),
         "particle_clouds": probe.particles_seen,
         "elapsed_s": elapsed,
+        # from starting the first node process to the first /plen/tracks message (start-up included)
+        "first_track_s": (min(probe.tracks_arrival.values()) - graph_started if probe.tracks_arrival
+                          else float("nan")),
         "throughput_fps": len(probe.tracks_arrival) / elapsed if elapsed > 0 else float("nan"),
         "latency_p50_ms": percentile_ms(latencies, 50),
         "latency_p99_ms": percentile_ms(latencies, 99),

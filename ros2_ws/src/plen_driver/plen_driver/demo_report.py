@@ -44,7 +44,8 @@ def write_report(results_dir: Path, bag: Path, live: dict, truth_csv: Path | Non
              f"recording {bag}: " + ", ".join(f"{t} {n}" for t, n in sorted(counts.items()))]
     for name, values in sorted(live["diagnostics"].items()):
         lines.append(f"  {name:<24} " + "  ".join(f"{k} {values.get(k, '?')}" for k in STAGE_KEYS))
-    lines += [f"throughput: {live['throughput_fps']:.1f} frames/s over {live['elapsed_s']:.1f} s",
+    lines += [f"first track {live['first_track_s']:.1f} s after the graph started (node start-up included)",
+              f"throughput: {live['throughput_fps']:.1f} frames/s over {live['elapsed_s']:.1f} s",
               f"latency camera-to-tracks: p50 {live['latency_p50_ms']:.0f} ms, p99 {live['latency_p99_ms']:.0f} ms"]
     lines += summary_lines(results)
     lines += ["figures: " + ", ".join(str(p) for p in figures)]

@@ -95,6 +95,10 @@ class EtcNode(LocatorNode):
 
         return load_white(self.config.white_images)
 
+    def load_inputs(self) -> None:
+        self.log_startup(f"loading white image(s) {', '.join(self.config.white_images)}")
+        _ = self.white
+
     def make_locator(self, config: EtcNodeConfig) -> EtcLocator:
         return EtcLocator(self.calibration, self.white, config.etc)
 

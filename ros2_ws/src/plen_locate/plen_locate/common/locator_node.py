@@ -25,11 +25,11 @@ import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import PointCloud2
 
-from plen_locate import topics
+from plen_locate import kernel_cache, topics
 from plen_locate.calibration import load_calibration
 from plen_locate.common.clouds import particle_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
-from plen_locate.common.node_main import PlenNode
+from plen_locate.common.node_main import PlenNode, process_age_s
 from plen_locate.common.params import ParamSpec, declare_parameters, misspelt_parameters, validator, with_guesses
 from plen_locate.common.qos import data_qos
 from plen_locate.settings import setting
@@ -128,8 +128,12 @@ class LocatorNode(PlenNode):
         except ValueError as error:
             raise ValueError(with_guesses(str(error), misspelt_parameters(self, params))) from None
         self._values = dict(values)
+        self.log_startup(f"loading calibration {self.config.calibration_file}")
         self.calibration = load_calibration(self.config.calibration_file)
-        self.locator = self.make_locator(self.config)
+        self.load_inputs()
+        self.log_startup("building the locator: loading its numba kernels (compiled by ./plen setup) or compiling them")
+        self.kernels = self._make_first_locator()
+        self.first_frame_logged = False
         self.add_on_set_parameters_callback(validator(params, self._apply))
         qos = qos or data_qos(self.config.qos_depth)
         self.diagnostics = StageDiagnostics(self, expected_rate_hz=self.config.expected_rate_hz)
@@ -137,7 +141,22 @@ class LocatorNode(PlenNode):
         self.start_inputs(qos)
         metric = "metric" if self.calibration.metric is not None else "no metric calibration: x, y, z are NaN"
         self.get_logger().info(f"locating {', '.join(self.config.input_topics)} -> {self.config.output_topic} "
-                               f"(shard {self.config.shard_index}/{self.config.shard_count}, {metric})")
+                               f"(shard {self.config.shard_index}/{self.config.shard_count}, {metric}; kernels "
+                               f"{self.kernels.describe()})")
+        if self.kernels.compiled:
+            self.get_logger().warning(f"{self.kernels.compiled} numba kernels were compiled at start-up, not loaded "
+                                      "from the cache: run ./plen setup once to compile them ahead")
+
+    def _make_first_locator(self) -> kernel_cache.KernelCounts:
+        """Build `locator`; what its numba kernels cost (loaded from the cache or compiled)."""
+        started = time.monotonic()
+        hits, misses = kernel_cache.loaded_kernel_counts()
+        self.locator = self.make_locator(self.config)
+        after_hits, after_misses = kernel_cache.loaded_kernel_counts()
+        return kernel_cache.KernelCounts(after_hits - hits, after_misses - misses, time.monotonic() - started)
+
+    def load_inputs(self) -> None:
+        """Read what the locator needs besides the calibration (white images), logging it with `log_startup`."""
 
     def make_locator(self, config: LocatorNodeConfig) -> Any:
         """The locator for ``config`` (after `calibration` is loaded); ValueError for bad settings.
@@ -183,6 +202,9 @@ class LocatorNode(PlenNode):
         """
         self.publisher.publish(particle_cloud(table, header))
         self.diagnostics.frame_out(time.perf_counter() - start_s)
+        if not self.first_frame_logged:
+            self.first_frame_logged = True
+            self.get_logger().info(f"first frame located {process_age_s():.1f} s after the process started")
         self.diagnostics.set("particles", int(table.shape[0]))
         for key, value in values.items():
             self.diagnostics.set(key, value)

@@ -10,10 +10,12 @@ a callback still runs interrupts it (KeyboardInterrupt), for a node stuck in a l
 """
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Callable
 
 import rclpy
@@ -25,6 +27,19 @@ from rclpy.signals import SignalHandlerOptions
 _INFRASTRUCTURE_TOPICS = ("/rosout", "/parameter_events")
 #: longest wait of the spin loop, s: how soon a stop request is noticed when nothing arrives
 _SPIN_TICK_S = 0.1
+#: when this module was imported (`process_age_s` without /proc)
+_IMPORTED_MONOTONIC_S = time.monotonic()
+
+
+def process_age_s() -> float:
+    """Seconds since this process started (Linux /proc; elsewhere since this module was imported)."""
+    try:
+        # /proc/self/stat field 22 (starttime, clock ticks after boot); fields counted after the ")" of the name
+        start_ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime_s = float(Path("/proc/uptime").read_text().split()[0])
+        return max(0.0, uptime_s - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return time.monotonic() - _IMPORTED_MONOTONIC_S
 
 
 class StopSignals:
@@ -65,7 +80,8 @@ def ready_line(node: Node) -> str:
         found = sorted({e.topic_name for e in endpoints} - set(_INFRASTRUCTURE_TOPICS))
         return ", ".join(found) or "nothing yet"
 
-    return f"ready: subscribed to {names(node.subscriptions)}; publishing {names(node.publishers)}"
+    return (f"ready: subscribed to {names(node.subscriptions)}; publishing {names(node.publishers)} "
+            f"({process_age_s():.1f} s after the process started)")
 
 
 def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
@@ -117,6 +133,10 @@ class PlenNode(Node):
 
     def close(self) -> None:
         """Release what the node holds; called once, before the node is destroyed."""
+
+    def log_startup(self, doing: str) -> None:
+        """Log one start-up stage before the node takes frames (``doing``: what it does now)."""
+        self.get_logger().info(f"start-up ({process_age_s():.1f} s): {doing}")
 
     @property
     def stop_requested(self) -> bool:
