@@ -1,0 +1,43 @@
+"""`demo` end to end on a tiny built-in recording: every frame tracked, first_track_s in the summary.
+
+Also the locator's start-up log: one line per stage, in order, before its first frame.
+"""
+from __future__ import annotations
+
+import math
+import re
+import subprocess
+import sys
+import time
+
+import yaml
+
+from conftest import executable
+
+STARTUP_STAGES = ("loading calibration", "loading white image", "building the locator", "ready: subscribed",
+                  "first frame located")
+
+
+def test_demo_tracks_every_frame_and_reports_first_track_s(ros_env, tmp_path):
+    env = dict(ros_env, PLEN_CACHE_DIR=str(tmp_path / "cache"))
+    results = tmp_path / "results"
+    started = time.monotonic()
+    out = subprocess.run([sys.executable, executable("plen_driver", "demo"), "--frames", "6", "--particles", "30",
+                          "--timeout-s", "120", "-o", str(results)], env=env, capture_output=True, text=True,
+                         timeout=300)
+    wall_s = time.monotonic() - started
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    live = yaml.safe_load((results / "summary.yaml").read_text())["live"]
+    assert live["frames_replayed"] == live["frames_tracked"] == 6
+
+    (log_file,) = (results / "logs").glob("etc_node_0*.log")
+    log = log_file.read_text()
+    positions = [log.find(stage) for stage in STARTUP_STAGES]
+    assert -1 not in positions and positions == sorted(positions), log[-3000:]
+    ready_age_s = float(re.search(r"ready: .*\((\d+\.\d) s after the process started\)", log).group(1))
+    first_frame_age_s = float(re.search(r"first frame located (\d+\.\d) s after", log).group(1))
+    assert 0.0 < ready_age_s <= first_frame_age_s
+    # the graph starts before the locator's process, and its first tracks follow the locator's first frame
+    first_track_s = live["first_track_s"]
+    assert math.isfinite(first_track_s)
+    assert first_frame_age_s - 0.1 <= first_track_s < wall_s
