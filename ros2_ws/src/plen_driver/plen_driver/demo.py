@@ -99,21 +99,21 @@ class Probe:
 
 
 def start_probe(probe: Probe):
-    """A node in this process that fills ``probe``; returns (node, executor)."""
+    """A node in this process that fills ``probe``; returns (node, executor).
+
+    Its /plen/image_raw subscription comes later (`probe_frames`): replay waits for it.
+    """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
-    from sensor_msgs.msg import Image, PointCloud2
+    from sensor_msgs.msg import PointCloud2
 
     from plen_locate.common.qos import data_qos, diagnostics_qos
     from plen_msgs.msg import TrackArray
 
     rclpy.init()
     node = Node("demo_probe")
-
-    def on_image(data: bytes) -> None:
-        probe.image_arrival.setdefault(header_stamp_ns(data), time.monotonic())
 
     def on_tracks(data: bytes) -> None:
         probe.tracks_arrival.setdefault(header_stamp_ns(data), time.monotonic())
@@ -125,13 +125,24 @@ def start_probe(probe: Probe):
         for status in msg.status:
             probe.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
 
-    node.create_subscription(Image, topics.IMAGE_RAW, on_image, data_qos(50), raw=True)
     node.create_subscription(TrackArray, topics.TRACKS, on_tracks, data_qos(100), raw=True)
     node.create_subscription(PointCloud2, topics.PARTICLES, on_particles, data_qos(100), raw=True)
     node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, on_diagnostics, diagnostics_qos())
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     return node, executor
+
+
+def probe_frames(node, probe: Probe) -> None:
+    """Subscribe ``node`` to /plen/image_raw, recording each frame's arrival in ``probe``."""
+    from sensor_msgs.msg import Image
+
+    from plen_locate.common.qos import data_qos
+
+    def on_image(data: bytes) -> None:
+        probe.image_arrival.setdefault(header_stamp_ns(data), time.monotonic())
+
+    node.create_subscription(Image, topics.IMAGE_RAW, on_image, data_qos(50), raw=True)
 
 
 def spin_for(executor, seconds: float, until=lambda: False) -> bool:
@@ -197,13 +208,15 @@ def main(argv: list[str] | None = None) -> int:
             graph.start("plen_locate", "etc_node", name=f"etc_node_{index}", params=dict(
                 calibration_file=str(calibration), white_images=str(white), shard_index=index,
                 shard_count=args.shards, shard_period_s=1.0 / fps, qos_depth=max(10, 4 * args.shards)))
-        # the tracker and the recorder must hear the first cloud; replay itself waits for the frames' subscribers
-        # (the locators subscribe once their kernels are loaded), so it starts while they start up
-        spin_for(executor, 30.0, until=lambda: node.count_subscribers(topics.PARTICLES) >= 3)
+        # every process starts at once; replay's first frame waits for its shards + 2 subscribers: the
+        # locators (subscribed once their kernels are loaded), the recorder and this probe, which subscribes
+        # only when the tracker and the recorder listen for the first cloud
         replay = graph.start("plen_driver", "replay_node", name="replay_node", params=dict(
             source=str(source), stamps="source",  # the stamps ground_truth.csv has, also for image files
             rate=0.0, wait_for_subscribers=args.shards + 2, flow_control_topic=topics.TRACKS,
             max_in_flight=2 * args.shards + 2, flow_control_timeout_s=30.0))
+        spin_for(executor, 60.0, until=lambda: node.count_subscribers(topics.PARTICLES) >= 3)
+        probe_frames(node, probe)
         started = time.monotonic()
         print(f"demo: running the graph on {source} ({args.shards} locator process(es)); logs in {results / 'logs'}")
         last_report = 0.0

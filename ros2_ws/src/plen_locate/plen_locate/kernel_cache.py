@@ -163,21 +163,17 @@ def warm_up_module(name: str) -> KernelCounts:
     return KernelCounts(after_hits - hits, after_misses - misses, time.monotonic() - started)
 
 
-def warm_up_modules(names: Sequence[str], jobs: int = 1) -> KernelCounts:
-    """`warm_up_module` of every name, in ``jobs`` processes; the counts summed, ``seconds`` the wall time."""
-    started = time.monotonic()
+def warm_up_modules(names: Sequence[str], jobs: int = 1) -> dict[str, KernelCounts]:
+    """`warm_up_module` of every name, in ``jobs`` processes; name -> what it loaded and compiled."""
     if jobs <= 1 or len(names) <= 1:
-        parts = [warm_up_module(name) for name in names]
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+        return {name: warm_up_module(name) for name in names}
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
 
-        # spawn: a fresh interpreter per worker (no forked threads), each compiles whole modules
-        with ProcessPoolExecutor(max_workers=min(jobs, len(names)),
-                                 mp_context=multiprocessing.get_context("spawn")) as pool:
-            parts = list(pool.map(warm_up_module, names))
-    total = sum(parts, KernelCounts(0, 0, 0.0))
-    return KernelCounts(total.loaded, total.compiled, time.monotonic() - started)
+    # spawn: a fresh interpreter per worker (no forked threads), each compiles whole modules
+    spawn = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(jobs, len(names)), mp_context=spawn) as pool:
+        return dict(zip(names, pool.map(warm_up_module, names)))
 
 
 def ensure_warm(stamp_file: Path | None, jobs: int, log=print, packages: Sequence[str] = PACKAGES) -> bool:
@@ -196,8 +192,13 @@ def ensure_warm(stamp_file: Path | None, jobs: int, log=print, packages: Sequenc
     removed = purge_cache(sources) if previous != stamp else 0
     log(f"compiling the numba kernels of {len(modules)} modules in {jobs} process(es)"
         + (f" (removed {removed} cache files of changed sources)" if removed else ""))
-    counts = warm_up_modules([name for name, _ in modules], jobs)
-    log(f"kernels ready: {counts.describe()}")
+    started = time.monotonic()
+    parts = warm_up_modules([name for name, _ in modules], jobs)
+    total = sum(parts.values(), KernelCounts(0, 0, 0.0))
+    slowest = ", ".join(f"{name.rsplit('.', 1)[-1]} {counts.seconds:.0f} s"
+                        for name, counts in sorted(parts.items(), key=lambda item: -item[1].seconds)[:3])
+    log(f"kernels ready: {KernelCounts(total.loaded, total.compiled, time.monotonic() - started).describe()} "
+        f"(slowest: {slowest})")
     if stamp_file is not None:
         stamp_file.parent.mkdir(parents=True, exist_ok=True)
         stamp_file.write_text(stamp + "\n")
