@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from plen_track.kernels import PointGrid, affine_field_kernel, confirmations_kernel
 from plen_track.matching import greedy_one_to_one, z_weighted
 
 #: mean nearest-neighbour distance of uniformly random points is 0.554 rho^(-1/3)
@@ -61,7 +62,7 @@ class FieldEstimate:
 
 def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displacement: np.ndarray,
                    neighbours: int, min_neighbours: int, radius_mm: float, z_weight: float,
-                   min_search_mm: float, max_search_mm: float) -> FieldEstimate:
+                   min_search_mm: float, max_search_mm: float, *, compiled: bool = True) -> FieldEstimate:
     """Local displacement at ``query_xyz`` (Q, 3) from tracks at ``source_xyz`` (S, 3) that moved by
     ``source_displacement`` (S, 3) into this frame.
 
@@ -71,6 +72,9 @@ def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displac
     ``min_neighbours`` are needed. The search radius is three times the weighted RMS z-weighted
     residual of the sources about that field (how well it describes the motion there), clipped
     to [min_search_mm, max_search_mm].
+
+    ``compiled=False``: the batched numpy solve below, the reference the tests compare
+    `plen_track.kernels.affine_field_kernel` with.
     """
     q = len(query_xyz)
     out = FieldEstimate(np.zeros((q, 3)), np.zeros(q), np.zeros(q, dtype=bool), np.zeros(q, dtype=bool))
@@ -79,6 +83,13 @@ def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displac
     k = min(neighbours, len(source_xyz))
     dist, idx = cKDTree(source_xyz).query(query_xyz, k=k, distance_upper_bound=radius_mm)
     dist, idx = dist.reshape(q, k), idx.reshape(q, k)
+    if compiled:
+        affine_field_kernel(np.ascontiguousarray(query_xyz, dtype=np.float64),
+                            np.ascontiguousarray(source_xyz, dtype=np.float64),
+                            np.ascontiguousarray(source_displacement, dtype=np.float64), dist, idx.astype(np.int64),
+                            int(min_neighbours), float(radius_mm), float(z_weight), float(min_search_mm),
+                            float(max_search_mm), out.displacement_mm, out.radius_mm, out.supported, out.near)
+        return out
     found = np.isfinite(dist)
     count = found.sum(axis=1)
     ok = count >= min_neighbours
@@ -135,7 +146,7 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
                        free_xyz: np.ndarray, tree_w: cKDTree, search_mm: float, search_z_weight: float,
                        neighbour_mm: float,
                        trust_mm: float, z_weight: float, max_candidates: int, max_neighbours: int,
-                       min_matches: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       min_matches: int, *, compiled: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eq. 24-28 over bounded candidate lists.
 
     For each open end (``open_xyz`` (A, 3), its row ``open_index`` in ``prev_xyz``), the
@@ -147,6 +158,9 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
     tree) of some particle confirms it. Candidates with at least ``min_matches`` confirmations are
     chosen one-to-one, most confirmations first (ties: the shorter displacement and the smaller
     mean residual).
+
+    ``compiled=False``: one k-d tree query per carried neighbour, the reference the tests compare
+    the compiled count (`plen_track.kernels.confirmations_kernel` over a cell grid) with.
 
     Returns (open end index, free index, confirmations) of the chosen pairs.
     """
@@ -167,14 +181,24 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
     nd, nk = nd.reshape(len(open_xyz), kn), nk.reshape(len(open_xyz), kn)
     usable = np.isfinite(nd) & (nk != open_index[:, None])
     displacement = free_xyz[cj] - open_xyz[ci]                           # (C, 3)
-    neighbour_ok = usable[ci]                                            # (C, kn)
-    neighbour = np.where(neighbour_ok, nk[ci], 0)
-    carried = prev_xyz[neighbour] + displacement[:, None, :]
-    d, _ = tree_w.query(z_weighted(carried.reshape(-1, 3), z_weight), k=1, distance_upper_bound=trust_mm)
-    d = d.reshape(neighbour.shape)
-    hit = np.isfinite(d) & neighbour_ok
-    hits = hit.sum(axis=1)
-    residual = np.where(hit, d, 0.0).sum(axis=1) / np.maximum(hits, 1)
+    if compiled:
+        grid = PointGrid(tree_w.data, trust_mm)
+        hits, residual = np.zeros(ci.size, np.int64), np.zeros(ci.size)
+        confirmations_kernel(np.ascontiguousarray(open_xyz, dtype=np.float64),
+                             np.ascontiguousarray(free_xyz, dtype=np.float64),
+                             np.ascontiguousarray(prev_xyz, dtype=np.float64), ci.astype(np.int64),
+                             cj.astype(np.int64), np.where(usable, nk, 0).astype(np.int64), usable, float(z_weight),
+                             grid.sorted_xyz, grid.lo, grid.cell, grid.dims, grid.cell_start,
+                             float(trust_mm) ** 2, hits, residual)
+    else:
+        neighbour_ok = usable[ci]                                        # (C, kn)
+        neighbour = np.where(neighbour_ok, nk[ci], 0)
+        carried = prev_xyz[neighbour] + displacement[:, None, :]
+        d, _ = tree_w.query(z_weighted(carried.reshape(-1, 3), z_weight), k=1, distance_upper_bound=trust_mm)
+        d = d.reshape(neighbour.shape)
+        hit = np.isfinite(d) & neighbour_ok
+        hits = hit.sum(axis=1)
+        residual = np.where(hit, d, 0.0).sum(axis=1) / np.maximum(hits, 1)
     confirmed = np.flatnonzero(hits >= min_matches)
     # among equally confirmed candidates the shorter displacement, then the smaller residual
     # (each term < 0.25, so together they never outweigh one confirmation): on a regular

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from plen_track.kernels import polynomial_fit_kernel
 from plen_track.polyfit import fit_polynomials
 
 
@@ -66,9 +67,19 @@ class TrackStore:
         """Latest measured position (K, 3) of each row, mm."""
         return self.hist_xyz[rows, (self.n_measured[rows] - 1) % self.history]
 
-    def fit(self, rows: np.ndarray, frame: int, order: int, max_points: int | None = None) -> np.ndarray:
+    def fit(self, rows: np.ndarray, frame: int, order: int, max_points: int | None = None, *,
+            compiled: bool = True) -> np.ndarray:
         """Least-squares polynomials (K, order + 1, 3) in t = frame index - ``frame`` over the newest
-        ``max_points`` (default all kept) measured points of each row."""
+        ``max_points`` (default all kept) measured points of each row (NaN: fewer than order + 1).
+
+        ``compiled=False``: the masked batch of `plen_track.polyfit.fit_polynomials`, the reference the
+        tests compare `plen_track.kernels.polynomial_fit_kernel` (degree <= 2) with."""
+        if compiled and order <= 2:
+            out = np.empty((len(rows), order + 1, 3))
+            polynomial_fit_kernel(self.hist_xyz, self.hist_frame, self.n_measured, np.asarray(rows, np.int64),
+                                  int(frame), int(order), self.history if max_points is None else int(max_points),
+                                  out)
+            return out
         n_valid = np.minimum(self.n_measured[rows], self.history)
         age = (self.n_measured[rows, None] - 1 - np.arange(self.history)[None, :]) % self.history
         valid = age < n_valid[:, None]

@@ -1,0 +1,304 @@
+"""Compiled (numba) kernels of the tracker's hot loops, each beside the readable numpy reference
+of its step (``compiled=False`` there; tests/test_tracker_kernels.py compares the two).
+
+- `confirmations_kernel`: the eq. 28 confirmation count of `plen_track.initialisation.neighbourhood_vote`
+  (a neighbour carried by a candidate displacement lands within r_q of some particle), with a
+  cell grid (`PointGrid`) in place of one k-d tree query per carried neighbour;
+- `polynomial_fit_kernel`: the least-squares polynomials of `plen_track.track_store.TrackStore.fit`
+  read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`).
+
+Lengths mm, time in frames, like their callers.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+#: grid cells per point at most (bounds the grid's memory whatever the points' extent)
+_CELLS_PER_POINT = 16
+
+
+class PointGrid:
+    """Points (N, 3) sorted into cubic cells of side >= 2 r, for "nearest point within r" queries
+    that visit at most 2 x 2 x 2 cells.
+
+    Parameters
+    ----------
+    xyz : (N, 3) float
+        The points (any length unit; queries use the same).
+    radius : float
+        Largest query radius the grid serves (same unit).
+    """
+
+    def __init__(self, xyz: np.ndarray, radius: float):
+        self.xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+        self.radius = float(radius)
+        n = len(self.xyz)
+        lo = self.xyz.min(axis=0) if n else np.zeros(3)
+        extent = (self.xyz.max(axis=0) - lo) if n else np.zeros(3)
+        # a margin over 2 r so that rounding at a cell face never hides a point
+        cell = max(2.05 * self.radius, 1e-12)
+        while np.prod(np.floor(extent / cell) + 1) > _CELLS_PER_POINT * n + 1000:
+            cell *= 1.5
+        self.lo = lo
+        self.cell = cell
+        self.dims = (np.floor(extent / cell) + 1).astype(np.int64)
+        self.cell_start, order = _grid_kernel(self.xyz, lo, cell, self.dims)
+        self.sorted_xyz = self.xyz[order]       # cell by cell: a query reads its cells' points in a row
+
+
+@njit(cache=True, nogil=True)
+def _cell_index(value, lo, cell, dim):
+    """Cell of ``value`` along one axis, clipped into [0, dim)."""
+    c = int(math.floor((value - lo) / cell))
+    return min(max(c, 0), dim - 1)
+
+
+@njit(cache=True, nogil=True)
+def _grid_kernel(xyz, lo, cell, dims):
+    """Counting sort of the points by cell: (cell_start (cells + 1,), order (N,))."""
+    n = xyz.shape[0]
+    n_cells = dims[0] * dims[1] * dims[2]
+    key = np.empty(n, np.int64)
+    cell_start = np.zeros(n_cells + 1, np.int64)
+    for i in range(n):
+        cx = _cell_index(xyz[i, 0], lo[0], cell, dims[0])
+        cy = _cell_index(xyz[i, 1], lo[1], cell, dims[1])
+        cz = _cell_index(xyz[i, 2], lo[2], cell, dims[2])
+        key[i] = (cx * dims[1] + cy) * dims[2] + cz
+        cell_start[key[i] + 1] += 1
+    for c in range(n_cells):
+        cell_start[c + 1] += cell_start[c]
+    fill = cell_start[:-1].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[fill[key[i]]] = i
+        fill[key[i]] += 1
+    return cell_start, order
+
+
+@njit(cache=True, nogil=True)
+def _nearest_within(qx, qy, qz, xyz, lo, cell, dims, cell_start, radius2):
+    """Squared distance to the nearest point (``xyz`` sorted by cell) strictly within sqrt(radius2)
+    of q, or inf."""
+    best = np.inf
+    fx, fy, fz = (qx - lo[0]) / cell, (qy - lo[1]) / cell, (qz - lo[2]) / cell
+    bx, by, bz = int(math.floor(fx)), int(math.floor(fy)), int(math.floor(fz))
+    # the ball (radius <= cell / 2) reaches only the neighbour cell on the nearer side
+    sx = bx - 1 if fx - bx < 0.5 else bx
+    sy = by - 1 if fy - by < 0.5 else by
+    sz = bz - 1 if fz - bz < 0.5 else bz
+    for cx in range(max(sx, 0), min(sx + 2, dims[0])):
+        for cy in range(max(sy, 0), min(sy + 2, dims[1])):
+            for cz in range(max(sz, 0), min(sz + 2, dims[2])):
+                c = (cx * dims[1] + cy) * dims[2] + cz
+                for j in range(cell_start[c], cell_start[c + 1]):
+                    dx = qx - xyz[j, 0]
+                    dy = qy - xyz[j, 1]
+                    dz = qz - xyz[j, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 < radius2 and d2 < best:
+                        best = d2
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _pairwise_sum(values, n):
+    """numpy's summation order for ``n`` < 128 values (so that sums match the reference's)."""
+    if n < 8:
+        total = 0.0
+        for i in range(n):
+            total += values[i]
+        return total
+    r = values[:8].copy()
+    i = 8
+    while i < n - (n % 8):
+        for j in range(8):
+            r[j] += values[i + j]
+        i += 8
+    total = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        total += values[i]
+        i += 1
+    return total
+
+
+@njit(cache=True, nogil=True)
+def confirmations_kernel(open_xyz, free_xyz, prev_xyz, ci, cj, neighbour, usable, z_weight,
+                         grid_xyz, lo, cell, dims, cell_start, trust2, hits, residual):
+    """Per candidate pair (open end ``ci``, free particle ``cj``): carry the end's usable
+    neighbours (``neighbour``/``usable`` (A, kn) rows of `prev_xyz`) by the pair's displacement and
+    count those landing within sqrt(``trust2``) (z-weighted) of a grid point (`PointGrid`'s
+    ``sorted_xyz`` .. ``cell_start``); ``hits`` (C,) and
+    ``residual`` (C,) (mean distance of the hits, 0 without) are written."""
+    kn = neighbour.shape[1]
+    dist = np.zeros(kn)
+    for c in range(ci.size):
+        a, f = ci[c], cj[c]
+        ddx = free_xyz[f, 0] - open_xyz[a, 0]
+        ddy = free_xyz[f, 1] - open_xyz[a, 1]
+        ddz = free_xyz[f, 2] - open_xyz[a, 2]
+        count = 0
+        for k in range(kn):
+            dist[k] = 0.0
+            if not usable[a, k]:
+                continue
+            j = neighbour[a, k]
+            d2 = _nearest_within(prev_xyz[j, 0] + ddx, prev_xyz[j, 1] + ddy, (prev_xyz[j, 2] + ddz) * z_weight,
+                                 grid_xyz, lo, cell, dims, cell_start, trust2)
+            if d2 < np.inf:
+                dist[k] = math.sqrt(d2)
+                count += 1
+        hits[c] = count
+        residual[c] = _pairwise_sum(dist, kn) / max(count, 1)
+
+
+@njit(cache=True, nogil=True)
+def polynomial_fit_kernel(hist_xyz, hist_frame, n_measured, rows, frame, order, max_points, out):
+    """Least-squares polynomial of degree ``order`` (<= 2) in t = frame index - ``frame`` through the
+    newest ``max_points`` kept points of each track row; ``out`` (K, order + 1, 3), NaN where
+    fewer than order + 1 points."""
+    history = hist_xyz.shape[1]
+    n_coef = order + 1
+    moments = np.zeros(2 * order + 1)
+    rhs = np.zeros((n_coef, 3))
+    normal = np.zeros((n_coef, n_coef))
+    for r in range(rows.size):
+        row = rows[r]
+        n_valid = min(n_measured[row], history, max_points)
+        if n_valid < n_coef:
+            out[r] = np.nan
+            continue
+        moments[:] = 0.0
+        rhs[:] = 0.0
+        for age in range(n_valid):
+            slot = (n_measured[row] - 1 - age) % history
+            t = float(hist_frame[row, slot] - frame)
+            power = 1.0
+            for k in range(2 * order + 1):
+                moments[k] += power
+                if k < n_coef:
+                    for d in range(3):
+                        rhs[k, d] += power * hist_xyz[row, slot, d]
+                power *= t
+        for i in range(n_coef):
+            for j in range(n_coef):
+                normal[i, j] = moments[i + j]
+        if n_coef == 1:
+            for d in range(3):
+                out[r, 0, d] = rhs[0, d] / normal[0, 0]
+        elif n_coef == 2:
+            det = normal[0, 0] * normal[1, 1] - normal[0, 1] * normal[1, 0]
+            for d in range(3):
+                out[r, 0, d] = (normal[1, 1] * rhs[0, d] - normal[0, 1] * rhs[1, d]) / det
+                out[r, 1, d] = (-normal[1, 0] * rhs[0, d] + normal[0, 0] * rhs[1, d]) / det
+        else:
+            a = normal
+            c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+            c01 = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
+            c02 = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
+            c10 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+            c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
+            c12 = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
+            c20 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+            c21 = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
+            c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+            det = a[0, 0] * c00 + a[0, 1] * c10 + a[0, 2] * c20
+            for d in range(3):
+                out[r, 0, d] = (c00 * rhs[0, d] + c01 * rhs[1, d] + c02 * rhs[2, d]) / det
+                out[r, 1, d] = (c10 * rhs[0, d] + c11 * rhs[1, d] + c12 * rhs[2, d]) / det
+                out[r, 2, d] = (c20 * rhs[0, d] + c21 * rhs[1, d] + c22 * rhs[2, d]) / det
+
+
+@njit(cache=True, nogil=True)
+def _solve_4(a, b, x):
+    """x (4, m) = a^-1 b by Gaussian elimination with partial pivoting (a, b are overwritten)."""
+    n, m = 4, b.shape[1]
+    for col in range(n):
+        pivot = col
+        for r in range(col + 1, n):
+            if abs(a[r, col]) > abs(a[pivot, col]):
+                pivot = r
+        if pivot != col:
+            for c in range(n):
+                a[col, c], a[pivot, c] = a[pivot, c], a[col, c]
+            for c in range(m):
+                b[col, c], b[pivot, c] = b[pivot, c], b[col, c]
+        for r in range(col + 1, n):
+            factor = a[r, col] / a[col, col]
+            for c in range(col, n):
+                a[r, c] -= factor * a[col, c]
+            for c in range(m):
+                b[r, c] -= factor * b[col, c]
+    for r in range(n - 1, -1, -1):
+        for c in range(m):
+            value = b[r, c]
+            for k in range(r + 1, n):
+                value -= a[r, k] * x[k, c]
+            x[r, c] = value / a[r, r]
+
+
+@njit(cache=True, nogil=True)
+def affine_field_kernel(query_xyz, source_xyz, source_displacement, dist, idx, min_neighbours, radius_mm, z_weight,
+                        min_search_mm, max_search_mm, displacement, search_radius, supported, near):
+    """The local affine displacement field of `plen_track.initialisation.field_estimate` for each query
+    from its k nearest sources (``dist``/``idx`` (Q, k), inf where none): writes ``displacement``
+    (Q, 3), ``search_radius`` (Q,), ``supported`` and ``near`` (Q,) bool."""
+    q, k = dist.shape
+    weight = np.zeros(k)
+    rel = np.zeros((k, 4))
+    normal = np.zeros((4, 4))
+    rhs = np.zeros((4, 3))
+    coef = np.zeros((4, 3))
+    ridge_terms = np.zeros(k)
+    spread_terms = np.zeros(k)
+    for i in range(q):
+        count = 0
+        for j in range(k):
+            if np.isfinite(dist[i, j]):
+                count += 1
+        if count < min_neighbours:
+            continue
+        near[i] = True
+        for j in range(k):
+            weight[j] = 1.0 / (dist[i, j] + 0.25 * radius_mm) if np.isfinite(dist[i, j]) else 0.0
+        total = _pairwise_sum(weight, k)
+        for j in range(k):
+            weight[j] /= total
+            s = idx[i, j] if np.isfinite(dist[i, j]) else 0
+            rel[j, 0] = 1.0
+            for d in range(3):
+                rel[j, d + 1] = source_xyz[s, d] - query_xyz[i, d]
+            ridge_terms[j] = weight[j] * (rel[j, 1] ** 2 + rel[j, 2] ** 2 + rel[j, 3] ** 2)
+        normal[:] = 0.0
+        rhs[:] = 0.0
+        for j in range(k):
+            s = idx[i, j] if np.isfinite(dist[i, j]) else 0
+            for a in range(4):
+                wa = rel[j, a] * weight[j]
+                for b in range(4):
+                    normal[a, b] += wa * rel[j, b]
+                for d in range(3):
+                    rhs[a, d] += wa * source_displacement[s, d]
+        ridge = 0.3 * _pairwise_sum(ridge_terms, k) / 3.0 + 1e-9
+        for a in range(1, 4):
+            normal[a, a] += ridge
+        _solve_4(normal, rhs, coef)
+        for j in range(k):
+            s = idx[i, j] if np.isfinite(dist[i, j]) else 0
+            sq = 0.0
+            for d in range(3):
+                fitted = coef[0, d] + rel[j, 1] * coef[1, d] + rel[j, 2] * coef[2, d] + rel[j, 3] * coef[3, d]
+                res = source_displacement[s, d] - fitted
+                if d == 2:
+                    res *= z_weight
+                sq += res * res
+            spread_terms[j] = weight[j] * sq
+        spread = math.sqrt(_pairwise_sum(spread_terms, k))
+        for d in range(3):
+            displacement[i, d] = coef[0, d]
+        search_radius[i] = min(max(3.0 * spread, min_search_mm), max_search_mm)
+        # where the neighbours disagree by more than r_T, the field is no guide (a vortex core)
+        supported[i] = 3.0 * spread <= max_search_mm

@@ -1,0 +1,107 @@
+"""The tracker's compiled kernels (plen_track.kernels) against the readable references of their steps."""
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from plen_track.initialisation import field_estimate, neighbourhood_vote
+from plen_track.kernels import PointGrid, _nearest_within
+from plen_track.matching import z_weighted
+from plen_track.track_store import TrackStore
+from plen_track.tracker import Tracker
+
+NOISE_MM = np.array([0.02, 0.02, 0.4])
+
+
+def _frames(rng, n=300, n_frames=8, step=(0.8, 0.3, 0.5)):
+    """Noisy, shuffled frames of a sheared cloud in a 30 mm cube (mm)."""
+    start = rng.uniform(-15, 15, (n, 3))
+    out = []
+    for f in range(n_frames):
+        ids = rng.permutation(n)
+        shift = f * np.asarray(step) * (1.0 + 0.02 * start[:, :1])
+        out.append(((start + shift)[ids] + rng.normal(size=(n, 3)) * NOISE_MM)[rng.random(n) > 0.03])
+    return out
+
+
+def test_point_grid_finds_what_the_kd_tree_finds():
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-10, 10, (2000, 3)) * [1, 1, 0.05]
+    queries = np.r_[rng.uniform(-11, 11, (3000, 3)) * [1, 1, 0.05], points[:50] + 0.01]
+    grid = PointGrid(points, 0.3)
+    d2 = np.array([_nearest_within(q[0], q[1], q[2], grid.sorted_xyz, grid.lo, grid.cell, grid.dims,
+                                   grid.cell_start, 0.09) for q in queries])
+    d_tree, _ = cKDTree(points).query(queries, k=1, distance_upper_bound=0.3)
+    assert np.isfinite(d_tree).sum() > 100
+    np.testing.assert_array_equal(np.sqrt(d2), d_tree)
+
+
+@pytest.mark.parametrize("search_z_weight", [1.0, 0.05])
+def test_vote_compiled_matches_reference(search_z_weight):
+    rng = np.random.default_rng(4)
+    prev, now = _frames(rng, n=800, n_frames=2)
+    tree_w, prev_tree = cKDTree(z_weighted(now, 0.05)), cKDTree(prev)
+    open_index = np.flatnonzero(rng.random(len(prev)) < 0.5)
+    free = np.flatnonzero(rng.random(len(now)) < 0.7)
+    args = (prev[open_index], prev, prev_tree, open_index, now[free], tree_w, 2.0, search_z_weight, 5.0, 0.3, 0.05,
+            12, 8, 2)
+    fast = neighbourhood_vote(*args)
+    slow = neighbourhood_vote(*args, compiled=False)
+    assert len(slow[0]) > 100
+    for a, b in zip(fast, slow):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_field_compiled_matches_reference():
+    rng = np.random.default_rng(5)
+    source = rng.uniform(-15, 15, (500, 3))
+    displacement = np.c_[0.1 * source[:, 1], 0.5 + 0.02 * source[:, 0], np.zeros(500)]
+    displacement += rng.normal(size=(500, 3)) * 0.05
+    query = rng.uniform(-16, 16, (400, 3))
+    args = (query, source, displacement, 8, 3, 6.0, 0.05, 0.3, 1.2)
+    fast, slow = field_estimate(*args), field_estimate(*args, compiled=False)
+    assert slow.supported.sum() > 100 and (~slow.near).sum() > 0
+    np.testing.assert_array_equal(fast.near, slow.near)
+    np.testing.assert_array_equal(fast.supported, slow.supported)
+    np.testing.assert_allclose(fast.displacement_mm, slow.displacement_mm, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fast.radius_mm, slow.radius_mm, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("order", [0, 1, 2])
+def test_fit_compiled_matches_reference(order):
+    rng = np.random.default_rng(6)
+    store = TrackStore(history=6)
+    rows = store.add(40, 0)
+    for f in range(9):                       # wraps the ring buffer; rows get 1 .. 9 points
+        live = rows[rows >= 4 * (8 - f)] if f < 8 else rows
+        store.append(live, rng.normal(size=(len(live), 3)) * 5, f, np.arange(len(live)))
+    for max_points in (None, 4):
+        fast = store.fit(rows, 9, order, max_points)
+        slow = store.fit(rows, 9, order, max_points, compiled=False)
+        np.testing.assert_array_equal(np.isnan(fast), np.isnan(slow))
+        np.testing.assert_allclose(fast, slow, rtol=1e-9, atol=1e-9)
+        assert np.isfinite(slow).any()
+
+
+def test_tracker_links_do_not_depend_on_the_kernels(monkeypatch):
+    """The whole tracker with every kernel replaced by its reference gives the same links."""
+    rng = np.random.default_rng(7)
+    frames = _frames(rng, n=600, n_frames=10)
+    tracker = Tracker()
+    fast = [tracker.next_frame(xyz, f, f).links for f, xyz in enumerate(frames)]
+    import plen_track.initialisation as init
+    import plen_track.track_store as store
+
+    for module, name in ((init, "field_estimate"), (init, "neighbourhood_vote")):
+        reference = getattr(module, name)
+        monkeypatch.setattr(module, name, lambda *a, _f=reference, **k: _f(*a, **k, compiled=False))
+    import plen_track.tracker as tracker_module
+    monkeypatch.setattr(tracker_module, "field_estimate", init.field_estimate)
+    monkeypatch.setattr(tracker_module, "neighbourhood_vote", init.neighbourhood_vote)
+    fit = store.TrackStore.fit
+    monkeypatch.setattr(store.TrackStore, "fit", lambda self, *a, **k: fit(self, *a, **k, compiled=False))
+    tracker = Tracker()
+    slow = [tracker.next_frame(xyz, f, f).links for f, xyz in enumerate(frames)]
+    assert sum(len(links) for links in slow) > 3000
+    for a, b in zip(fast, slow):
+        for field in ("track_id", "from_frame", "from_particle", "to_particle", "method"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
