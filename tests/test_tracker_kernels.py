@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from plen_track.initialisation import field_estimate, neighbourhood_vote
+from plen_track.initialisation import WeightedPoints, field_estimate, neighbourhood_vote, predicted_links
 from plen_track.kernels import PointGrid, _nearest_within
 from plen_track.matching import z_weighted
 from plen_track.track_store import TrackStore
@@ -39,16 +39,31 @@ def test_point_grid_finds_what_the_kd_tree_finds():
 def test_vote_compiled_matches_reference(search_z_weight):
     rng = np.random.default_rng(4)
     prev, now = _frames(rng, n=800, n_frames=2)
-    tree_w, prev_tree = cKDTree(z_weighted(now, 0.05)), cKDTree(prev)
+    points_w, prev_tree = WeightedPoints(z_weighted(now, 0.05)), cKDTree(prev)
     open_index = np.flatnonzero(rng.random(len(prev)) < 0.5)
     free = np.flatnonzero(rng.random(len(now)) < 0.7)
-    args = (prev[open_index], prev, prev_tree, open_index, now[free], tree_w, 2.0, search_z_weight, 5.0, 0.3, 0.05,
+    args = (prev[open_index], prev, prev_tree, open_index, now[free], points_w, 2.0, search_z_weight, 5.0, 0.3, 0.05,
             12, 8, 2)
     fast = neighbourhood_vote(*args)
     slow = neighbourhood_vote(*args, compiled=False)
     assert len(slow[0]) > 100
     for a, b in zip(fast, slow):
         np.testing.assert_array_equal(a, b)
+
+
+def test_predicted_links_compiled_matches_reference():
+    rng = np.random.default_rng(8)
+    now = rng.uniform(-15, 15, (1500, 3))
+    predicted = now[rng.permutation(1500)[:900]] + rng.normal(size=(900, 3)) * [0.2, 0.2, 3.0]
+    radius = rng.uniform(0.2, 0.6, 900)
+    free = rng.random(1500) < 0.8
+    for k in (1, 3, 4):
+        points_w = WeightedPoints(z_weighted(now, 0.05))
+        fast = predicted_links(predicted, radius, points_w, free, 0.05, k, grid_radius_mm=1.0)
+        slow = predicted_links(predicted, radius, points_w, free, 0.05, k, compiled=False)
+        assert len(slow[0]) > 200
+        for a, b in zip(fast, slow):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_field_compiled_matches_reference():
@@ -91,12 +106,13 @@ def test_tracker_links_do_not_depend_on_the_kernels(monkeypatch):
     import plen_track.initialisation as init
     import plen_track.track_store as store
 
-    for module, name in ((init, "field_estimate"), (init, "neighbourhood_vote")):
+    for module, name in ((init, "field_estimate"), (init, "neighbourhood_vote"), (init, "predicted_links")):
         reference = getattr(module, name)
         monkeypatch.setattr(module, name, lambda *a, _f=reference, **k: _f(*a, **k, compiled=False))
     import plen_track.tracker as tracker_module
     monkeypatch.setattr(tracker_module, "field_estimate", init.field_estimate)
     monkeypatch.setattr(tracker_module, "neighbourhood_vote", init.neighbourhood_vote)
+    monkeypatch.setattr(tracker_module, "predicted_links", init.predicted_links)
     fit = store.TrackStore.fit
     monkeypatch.setattr(store.TrackStore, "fit", lambda self, *a, **k: fit(self, *a, **k, compiled=False))
     tracker = Tracker()

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from plen_track.kernels import PointGrid, affine_field_kernel, confirmations_kernel
+from plen_track.kernels import PointGrid, affine_field_kernel, candidates_kernel, confirmations_kernel
 from plen_track.matching import greedy_one_to_one, z_weighted
 
 #: mean nearest-neighbour distance of uniformly random points is 0.554 rho^(-1/3)
@@ -47,6 +47,36 @@ def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples
     sample = xyz_mm[:: max(1, n // max_samples)]
     d, _ = tree.query(sample, k=2)
     return float(np.median(d[:, 1])) / _POISSON_NN_FACTOR
+
+
+class WeightedPoints:
+    """A frame's z-weighted positions (N, 3) and the search structures over them, each built on
+    first use: a k-d tree (the references) and cell grids (the compiled kernels)."""
+
+    def __init__(self, xyz_w: np.ndarray):
+        self.xyz = np.ascontiguousarray(xyz_w, dtype=np.float64)
+        self._tree: cKDTree | None = None
+        self._grids: list[PointGrid] = []
+
+    @property
+    def n(self) -> int:
+        """Number of points."""
+        return len(self.xyz)
+
+    @property
+    def tree(self) -> cKDTree:
+        """k-d tree of the points."""
+        if self._tree is None:
+            self._tree = cKDTree(self.xyz)
+        return self._tree
+
+    def grid(self, radius: float) -> PointGrid:
+        """A grid that serves queries within ``radius``: one built for up to twice that is reused."""
+        for grid in self._grids:
+            if radius <= grid.radius <= 2.0 * radius:
+                return grid
+        self._grids.append(PointGrid(self.xyz, radius))
+        return self._grids[-1]
 
 
 @dataclass(frozen=True)
@@ -120,19 +150,36 @@ def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displac
     return out
 
 
-def predicted_links(predicted_xyz: np.ndarray, radius_mm: np.ndarray, tree_w: cKDTree, free: np.ndarray,
-                    z_weight: float, k: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def predicted_links(predicted_xyz: np.ndarray, radius_mm: np.ndarray, points_w: WeightedPoints, free: np.ndarray,
+                    z_weight: float, k: int = 4, *, grid_radius_mm: float = 0.0,
+                    compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """One-to-one links of predicted positions (P, 3) to free particles of this frame.
 
-    Candidates are the ``k`` nearest particles (z-weighted) within each prediction's own radius
-    (P,) that are still ``free`` (bool per particle); the pairs are chosen globally, closest
-    first. Returns (prediction index, particle index) pairs.
+    Candidates are the ``k`` nearest particles of ``points_w`` (this frame, z-weighted) within
+    each prediction's own radius (P,) that are still ``free`` (bool per particle); the pairs are
+    chosen globally, closest first. Returns (prediction index, particle index) pairs.
+
+    ``compiled=False``: a k-d tree query, the reference the tests compare the compiled candidate
+    search (`plen_track.kernels.candidates_kernel` over a cell grid) with. ``grid_radius_mm``: the
+    grid is built for at least this radius (so that calls with radii below it share one).
     """
     empty = np.zeros(0, dtype=np.int64)
-    if len(predicted_xyz) == 0 or tree_w.n == 0:
+    if len(predicted_xyz) == 0 or points_w.n == 0:
         return empty, empty
-    k = min(k, tree_w.n)
-    dist, idx = tree_w.query(z_weighted(predicted_xyz, z_weight), k=k, distance_upper_bound=float(radius_mm.max()))
+    k = min(k, points_w.n)
+    if compiled:
+        query = z_weighted(predicted_xyz, z_weight)
+        bound = float(radius_mm.max())
+        grid = points_w.grid(max(bound, grid_radius_mm))
+        rows, cols = np.empty(len(query) * k, np.int64), np.empty(len(query) * k, np.int64)
+        cost = np.empty(len(query) * k)
+        n = candidates_kernel(query, np.asarray(radius_mm, np.float64), k, bound * bound, grid.sorted_xyz, grid.order,
+                              grid.lo, grid.cell, grid.dims, grid.cell_start, np.asarray(free, bool), rows, cols, cost)
+        rows, cols, cost = rows[:n], cols[:n], cost[:n]
+        chosen = greedy_one_to_one(rows, cols, cost)
+        return rows[chosen], cols[chosen]
+    dist, idx = points_w.tree.query(z_weighted(predicted_xyz, z_weight), k=k,
+                                    distance_upper_bound=float(radius_mm.max()))
     dist, idx = dist.reshape(len(predicted_xyz), k), idx.reshape(len(predicted_xyz), k)
     ok = np.isfinite(dist) & (dist <= radius_mm[:, None])
     ok[ok] = free[idx[ok]]
@@ -143,7 +190,7 @@ def predicted_links(predicted_xyz: np.ndarray, radius_mm: np.ndarray, tree_w: cK
 
 
 def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cKDTree, open_index: np.ndarray,
-                       free_xyz: np.ndarray, tree_w: cKDTree, search_mm: float, search_z_weight: float,
+                       free_xyz: np.ndarray, points_w: WeightedPoints, search_mm: float, search_z_weight: float,
                        neighbour_mm: float,
                        trust_mm: float, z_weight: float, max_candidates: int, max_neighbours: int,
                        min_matches: int, *, compiled: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -154,8 +201,8 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
     ``search_z_weight``: 1 bounds a displacement, A_z the thesis's r_T ellipsoid) are candidate
     partners; each candidate displacement is carried onto the end's
     ``max_neighbours`` nearest previous-frame neighbours within ``neighbour_mm``, and a carried
-    neighbour that lands within ``trust_mm`` (z-weighted, ``tree_w`` = this frame's z-weighted
-    tree) of some particle confirms it. Candidates with at least ``min_matches`` confirmations are
+    neighbour that lands within ``trust_mm`` (z-weighted) of some particle of ``points_w`` (this
+    frame, z-weighted) confirms it. Candidates with at least ``min_matches`` confirmations are
     chosen one-to-one, most confirmations first (ties: the shorter displacement and the smaller
     mean residual).
 
@@ -182,7 +229,7 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
     usable = np.isfinite(nd) & (nk != open_index[:, None])
     displacement = free_xyz[cj] - open_xyz[ci]                           # (C, 3)
     if compiled:
-        grid = PointGrid(tree_w.data, trust_mm)
+        grid = points_w.grid(trust_mm)
         hits, residual = np.zeros(ci.size, np.int64), np.zeros(ci.size)
         confirmations_kernel(np.ascontiguousarray(open_xyz, dtype=np.float64),
                              np.ascontiguousarray(free_xyz, dtype=np.float64),
@@ -194,7 +241,7 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
         neighbour_ok = usable[ci]                                        # (C, kn)
         neighbour = np.where(neighbour_ok, nk[ci], 0)
         carried = prev_xyz[neighbour] + displacement[:, None, :]
-        d, _ = tree_w.query(z_weighted(carried.reshape(-1, 3), z_weight), k=1, distance_upper_bound=trust_mm)
+        d, _ = points_w.tree.query(z_weighted(carried.reshape(-1, 3), z_weight), k=1, distance_upper_bound=trust_mm)
         d = d.reshape(neighbour.shape)
         hit = np.isfinite(d) & neighbour_ok
         hits = hit.sum(axis=1)

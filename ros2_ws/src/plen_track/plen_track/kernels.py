@@ -4,6 +4,8 @@ of its step (``compiled=False`` there; tests/test_tracker_kernels.py compares th
 - `confirmations_kernel`: the eq. 28 confirmation count of `plen_track.initialisation.neighbourhood_vote`
   (a neighbour carried by a candidate displacement lands within r_q of some particle), with a
   cell grid (`PointGrid`) in place of one k-d tree query per carried neighbour;
+- `candidates_kernel`: the k nearest particles within each prediction's radius of
+  `plen_track.initialisation.predicted_links` (the reference: a k-d tree query), over the grid;
 - `polynomial_fit_kernel`: the least-squares polynomials of `plen_track.track_store.TrackStore.fit`
   read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`).
 
@@ -36,8 +38,8 @@ class PointGrid:
         self.xyz = np.ascontiguousarray(xyz, dtype=np.float64)
         self.radius = float(radius)
         n = len(self.xyz)
-        lo = self.xyz.min(axis=0) if n else np.zeros(3)
-        extent = (self.xyz.max(axis=0) - lo) if n else np.zeros(3)
+        lo, hi = _bounds_kernel(self.xyz)     # numpy's axis-0 min/max of (N, 3) cost ~0.2 ms each
+        extent = hi - lo
         # a margin over 2 r so that rounding at a cell face never hides a point
         cell = max(2.05 * self.radius, 1e-12)
         while np.prod(np.floor(extent / cell) + 1) > _CELLS_PER_POINT * n + 1000:
@@ -45,8 +47,23 @@ class PointGrid:
         self.lo = lo
         self.cell = cell
         self.dims = (np.floor(extent / cell) + 1).astype(np.int64)
-        self.cell_start, order = _grid_kernel(self.xyz, lo, cell, self.dims)
-        self.sorted_xyz = self.xyz[order]       # cell by cell: a query reads its cells' points in a row
+        # sorted_xyz: cell by cell, so that a query reads its cells' points in a row
+        self.cell_start, self.order, self.sorted_xyz = _grid_kernel(self.xyz, lo, cell, self.dims)
+
+
+@njit(cache=True, nogil=True)
+def _bounds_kernel(xyz):
+    """Lower and upper corner (3,) of the points' bounding box (zeros for no points)."""
+    lo, hi = np.zeros(3), np.zeros(3)
+    if xyz.shape[0] == 0:
+        return lo, hi
+    lo[:] = xyz[0]
+    hi[:] = xyz[0]
+    for i in range(1, xyz.shape[0]):
+        for d in range(3):
+            lo[d] = min(lo[d], xyz[i, d])
+            hi[d] = max(hi[d], xyz[i, d])
+    return lo, hi
 
 
 @njit(cache=True, nogil=True)
@@ -58,7 +75,7 @@ def _cell_index(value, lo, cell, dim):
 
 @njit(cache=True, nogil=True)
 def _grid_kernel(xyz, lo, cell, dims):
-    """Counting sort of the points by cell: (cell_start (cells + 1,), order (N,))."""
+    """Counting sort of the points by cell: cell_start (cells + 1,), order (N,), the sorted points (N, 3)."""
     n = xyz.shape[0]
     n_cells = dims[0] * dims[1] * dims[2]
     key = np.empty(n, np.int64)
@@ -73,10 +90,12 @@ def _grid_kernel(xyz, lo, cell, dims):
         cell_start[c + 1] += cell_start[c]
     fill = cell_start[:-1].copy()
     order = np.empty(n, np.int64)
+    sorted_xyz = np.empty((n, 3))
     for i in range(n):
         order[fill[key[i]]] = i
+        sorted_xyz[fill[key[i]]] = xyz[i]
         fill[key[i]] += 1
-    return cell_start, order
+    return cell_start, order, sorted_xyz
 
 
 @njit(cache=True, nogil=True)
@@ -302,3 +321,50 @@ def affine_field_kernel(query_xyz, source_xyz, source_displacement, dist, idx, m
         search_radius[i] = min(max(3.0 * spread, min_search_mm), max_search_mm)
         # where the neighbours disagree by more than r_T, the field is no guide (a vortex core)
         supported[i] = 3.0 * spread <= max_search_mm
+
+
+@njit(cache=True, nogil=True)
+def candidates_kernel(query, radius, k, ub2, grid_xyz, grid_index, lo, cell, dims, cell_start, free,
+                      rows, cols, cost):
+    """For each query point (Q, 3): its ``k`` nearest grid points strictly within sqrt(``ub2``),
+    kept where within the query's own ``radius`` (Q,) and ``free`` (per original point index);
+    writes (query, point, distance) pairs into ``rows``/``cols``/``cost`` (Q * k,) in query order,
+    nearest first, and returns how many."""
+    best_d2 = np.empty(k)
+    best_j = np.empty(k, np.int64)
+    n_out = 0
+    for i in range(query.shape[0]):
+        qx, qy, qz = query[i, 0], query[i, 1], query[i, 2]
+        n_best = 0
+        fx, fy, fz = (qx - lo[0]) / cell, (qy - lo[1]) / cell, (qz - lo[2]) / cell
+        bx, by, bz = int(math.floor(fx)), int(math.floor(fy)), int(math.floor(fz))
+        sx = bx - 1 if fx - bx < 0.5 else bx
+        sy = by - 1 if fy - by < 0.5 else by
+        sz = bz - 1 if fz - bz < 0.5 else bz
+        for cx in range(max(sx, 0), min(sx + 2, dims[0])):
+            for cy in range(max(sy, 0), min(sy + 2, dims[1])):
+                for cz in range(max(sz, 0), min(sz + 2, dims[2])):
+                    c = (cx * dims[1] + cy) * dims[2] + cz
+                    for s in range(cell_start[c], cell_start[c + 1]):
+                        dx = qx - grid_xyz[s, 0]
+                        dy = qy - grid_xyz[s, 1]
+                        dz = qz - grid_xyz[s, 2]
+                        d2 = dx * dx + dy * dy + dz * dz
+                        if d2 >= ub2 or (n_best == k and d2 >= best_d2[k - 1]):
+                            continue
+                        slot = min(n_best, k - 1)       # insertion into the sorted k best
+                        while slot > 0 and best_d2[slot - 1] > d2:
+                            best_d2[slot] = best_d2[slot - 1]
+                            best_j[slot] = best_j[slot - 1]
+                            slot -= 1
+                        best_d2[slot] = d2
+                        best_j[slot] = grid_index[s]
+                        n_best = min(n_best + 1, k)
+        for b in range(n_best):
+            d = math.sqrt(best_d2[b])
+            if d <= radius[i] and free[best_j[b]]:
+                rows[n_out] = i
+                cols[n_out] = best_j[b]
+                cost[n_out] = d
+                n_out += 1
+    return n_out

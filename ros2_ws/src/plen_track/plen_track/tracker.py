@@ -47,7 +47,13 @@ from scipy.spatial import cKDTree
 
 from plen_locate.settings import check_settings, setting
 from plen_track.frame_result import FrameLinks, FrameResult, LinkMethod, TrackState, empty_links
-from plen_track.initialisation import field_estimate, mean_spacing_mm, neighbourhood_vote, predicted_links
+from plen_track.initialisation import (
+    WeightedPoints,
+    field_estimate,
+    mean_spacing_mm,
+    neighbourhood_vote,
+    predicted_links,
+)
 from plen_track.matching import greedy_one_to_one, z_weighted
 from plen_track.polyfit import evaluate
 from plen_track.tables import RawTracks
@@ -181,7 +187,7 @@ class _Frame:
 
     index: int
     xyz: np.ndarray            # (N, 3) mm
-    tree_w: cKDTree            # of the z-weighted positions
+    points_w: WeightedPoints   # the z-weighted positions and their search structures
     tree: cKDTree              # of the positions
     owner: np.ndarray          # (N,) track row of each particle, -1 while free
     matched: np.ndarray        # (n,) bool per track row: measured in this frame
@@ -263,9 +269,9 @@ class Tracker:
         if self._frame is not None and frame <= self._frame:
             raise ValueError(f"frame_index {frame} is not after the previous frame {self._frame}")
 
-        tree_w = cKDTree(z_weighted(xyz, self.config.z_weight))
+        points_w = WeightedPoints(z_weighted(xyz, self.config.z_weight))
         tree = cKDTree(xyz)
-        now = _Frame(frame, xyz, tree_w, tree, np.full(len(xyz), -1, np.int64), np.zeros(self._store.n, bool),
+        now = _Frame(frame, xyz, points_w, tree, np.full(len(xyz), -1, np.int64), np.zeros(self._store.n, bool),
                      _FrameLinkLists(), mean_spacing_mm(xyz, tree))
         self._predict(now)
         self._initialise(now)
@@ -303,7 +309,8 @@ class Tracker:
             predicted = st.fit(rows, now.index, order, points)[:, 0]
             # a tentative track's line is no better a predictor than an established track's polynomial
             radius = np.full(len(rows), min(self._prediction_radius[: group + 1]))
-            a, b = predicted_links(predicted, radius, now.tree_w, now.owner < 0, cfg.z_weight, k=3)
+            a, b = predicted_links(predicted, radius, now.points_w, now.owner < 0, cfg.z_weight, k=3,
+                                   grid_radius_mm=cfg.prediction_radius_mm)
             self._link(now, rows[a], b, LinkMethod.PREDICTION)
             if a.size >= _MIN_RESIDUALS:
                 # the next frame's radius: a multiple of this one's typical residual, within
@@ -353,7 +360,7 @@ class Tracker:
             linked = np.zeros(len(open_prev), dtype=bool)
             sup = np.flatnonzero(est.supported)
             a, b = predicted_links(prev[open_prev[ask[sup]]] + est.displacement_mm[sup], est.radius_mm[sup],
-                                   now.tree_w, now.owner < 0, cfg.z_weight)
+                                   now.points_w, now.owner < 0, cfg.z_weight, grid_radius_mm=cfg.prediction_radius_mm)
             sup = ask[sup]
             self._join(now, open_prev[sup[a]], b, LinkMethod.FIELD)
             linked[sup[a]] = True
@@ -363,7 +370,7 @@ class Tracker:
                 cold = np.flatnonzero(~ever_supported)
                 free = np.flatnonzero(now.owner < 0)
                 c, d, _ = neighbourhood_vote(
-                    prev[open_prev[cold]], prev, self._prev_tree, open_prev[cold], now.xyz[free], now.tree_w,
+                    prev[open_prev[cold]], prev, self._prev_tree, open_prev[cold], now.xyz[free], now.points_w,
                     max(cfg.search_radius_mm, cfg.cold_search_spacings * spacing), 1.0,
                     max(cfg.neighbourhood_radius_mm, 2.0 * spacing), cfg.trust_radius_mm, cfg.z_weight,
                     cfg.max_candidates, cfg.max_neighbours, max(cfg.cold_min_matches, cfg.min_neighbour_matches))
@@ -422,7 +429,7 @@ class Tracker:
         """
         cfg = self.config
         prev, xyz = self._prev_xyz, now.xyz
-        a, b, _ = neighbourhood_vote(prev[open_prev], prev, self._prev_tree, open_prev, xyz[free_new], now.tree_w,
+        a, b, _ = neighbourhood_vote(prev[open_prev], prev, self._prev_tree, open_prev, xyz[free_new], now.points_w,
                                      cfg.search_radius_mm, cfg.z_weight, cfg.neighbourhood_radius_mm,
                                      cfg.trust_radius_mm, cfg.z_weight,
                                      cfg.max_candidates, cfg.max_neighbours, cfg.min_neighbour_matches)
