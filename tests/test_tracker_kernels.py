@@ -4,7 +4,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from plen_track.initialisation import WeightedPoints, field_estimate, neighbourhood_vote, predicted_links
-from plen_track.kernels import PointGrid, _nearest_within
+from plen_track.kernels import PointGrid, _nearest_within, k_nearest_kernel
 from plen_track.matching import z_weighted
 from plen_track.track_store import TrackStore
 from plen_track.tracker import Tracker
@@ -33,6 +33,20 @@ def test_point_grid_finds_what_the_kd_tree_finds():
     d_tree, _ = cKDTree(points).query(queries, k=1, distance_upper_bound=0.3)
     assert np.isfinite(d_tree).sum() > 100
     np.testing.assert_array_equal(np.sqrt(d2), d_tree)
+
+
+def test_grid_k_nearest_equals_the_kd_tree_query():
+    rng = np.random.default_rng(9)
+    points = rng.uniform(-30, 30, (3000, 3))
+    queries = rng.uniform(-33, 33, (700, 3))
+    grid = PointGrid(points, 9.0)
+    dist, idx = np.empty((700, 8)), np.empty((700, 8), np.int64)
+    k_nearest_kernel(queries, 8, 81.0, grid.sorted_xyz, grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start,
+                     dist, idx)
+    d_tree, i_tree = cKDTree(points).query(queries, k=8, distance_upper_bound=9.0)
+    assert np.isfinite(d_tree).all(axis=1).sum() > 300 and (~np.isfinite(d_tree)).any()
+    np.testing.assert_array_equal(dist, d_tree)
+    np.testing.assert_array_equal(idx, i_tree)
 
 
 @pytest.mark.parametrize("search_z_weight", [1.0, 0.05])

@@ -27,7 +27,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from plen_track.kernels import PointGrid, affine_field_kernel, candidates_kernel, confirmations_kernel
+from plen_track.kernels import (
+    PointGrid,
+    affine_field_kernel,
+    candidates_kernel,
+    confirmations_kernel,
+    k_nearest_kernel,
+)
 from plen_track.matching import greedy_one_to_one, z_weighted
 
 #: mean nearest-neighbour distance of uniformly random points is 0.554 rho^(-1/3)
@@ -103,23 +109,27 @@ def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displac
     residual of the sources about that field (how well it describes the motion there), clipped
     to [min_search_mm, max_search_mm].
 
-    ``compiled=False``: the batched numpy solve below, the reference the tests compare
-    `plen_track.kernels.affine_field_kernel` with.
+    ``compiled=False``: a k-d tree of the sources and the batched numpy solve below, the reference
+    the tests compare `plen_track.kernels.k_nearest_kernel` and `affine_field_kernel` with.
     """
     q = len(query_xyz)
     out = FieldEstimate(np.zeros((q, 3)), np.zeros(q), np.zeros(q, dtype=bool), np.zeros(q, dtype=bool))
     if q == 0 or len(source_xyz) < min_neighbours:
         return out
     k = min(neighbours, len(source_xyz))
-    dist, idx = cKDTree(source_xyz).query(query_xyz, k=k, distance_upper_bound=radius_mm)
-    dist, idx = dist.reshape(q, k), idx.reshape(q, k)
     if compiled:
+        grid = PointGrid(source_xyz, radius_mm)
+        dist, idx = np.empty((q, k)), np.empty((q, k), np.int64)
+        k_nearest_kernel(np.ascontiguousarray(query_xyz, dtype=np.float64), k, float(radius_mm) ** 2,
+                         grid.sorted_xyz, grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, dist, idx)
         affine_field_kernel(np.ascontiguousarray(query_xyz, dtype=np.float64),
                             np.ascontiguousarray(source_xyz, dtype=np.float64),
                             np.ascontiguousarray(source_displacement, dtype=np.float64), dist, idx.astype(np.int64),
                             int(min_neighbours), float(radius_mm), float(z_weight), float(min_search_mm),
                             float(max_search_mm), out.displacement_mm, out.radius_mm, out.supported, out.near)
         return out
+    dist, idx = cKDTree(source_xyz).query(query_xyz, k=k, distance_upper_bound=radius_mm)
+    dist, idx = dist.reshape(q, k), idx.reshape(q, k)
     found = np.isfinite(dist)
     count = found.sum(axis=1)
     ok = count >= min_neighbours

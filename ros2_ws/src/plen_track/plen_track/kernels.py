@@ -6,6 +6,8 @@ of its step (``compiled=False`` there; tests/test_tracker_kernels.py compares th
   cell grid (`PointGrid`) in place of one k-d tree query per carried neighbour;
 - `candidates_kernel`: the k nearest particles within each prediction's radius of
   `plen_track.initialisation.predicted_links` (the reference: a k-d tree query), over the grid;
+- `k_nearest_kernel`: the k nearest sources within a radius of `plen_track.initialisation.field_estimate`
+  (the reference: a k-d tree of the sources per call);
 - `polynomial_fit_kernel`: the least-squares polynomials of `plen_track.track_store.TrackStore.fit`
   read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`).
 
@@ -324,6 +326,57 @@ def affine_field_kernel(query_xyz, source_xyz, source_displacement, dist, idx, m
 
 
 @njit(cache=True, nogil=True)
+def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
+    """The ``k`` nearest grid points (positions in the sorted grid) strictly within sqrt(``ub2``) of
+    q, nearest first, into ``best_d2``/``best_s``; returns how many."""
+    n_best = 0
+    fx, fy, fz = (qx - lo[0]) / cell, (qy - lo[1]) / cell, (qz - lo[2]) / cell
+    bx, by, bz = int(math.floor(fx)), int(math.floor(fy)), int(math.floor(fz))
+    # the ball (radius <= cell / 2) reaches only the neighbour cell on the nearer side
+    sx = bx - 1 if fx - bx < 0.5 else bx
+    sy = by - 1 if fy - by < 0.5 else by
+    sz = bz - 1 if fz - bz < 0.5 else bz
+    for cx in range(max(sx, 0), min(sx + 2, dims[0])):
+        for cy in range(max(sy, 0), min(sy + 2, dims[1])):
+            for cz in range(max(sz, 0), min(sz + 2, dims[2])):
+                c = (cx * dims[1] + cy) * dims[2] + cz
+                for s in range(cell_start[c], cell_start[c + 1]):
+                    dx = qx - grid_xyz[s, 0]
+                    dy = qy - grid_xyz[s, 1]
+                    dz = qz - grid_xyz[s, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 >= ub2 or (n_best == k and d2 >= best_d2[k - 1]):
+                        continue
+                    slot = min(n_best, k - 1)       # insertion into the sorted k best
+                    while slot > 0 and best_d2[slot - 1] > d2:
+                        best_d2[slot] = best_d2[slot - 1]
+                        best_s[slot] = best_s[slot - 1]
+                        slot -= 1
+                    best_d2[slot] = d2
+                    best_s[slot] = s
+                    n_best = min(n_best + 1, k)
+    return n_best
+
+
+@njit(cache=True, nogil=True)
+def k_nearest_kernel(query, k, ub2, grid_xyz, grid_index, lo, cell, dims, cell_start, dist, idx):
+    """``cKDTree.query(query, k, distance_upper_bound=sqrt(ub2))`` over the grid: ``dist``/``idx``
+    (Q, k), nearest first, inf / the number of points where fewer are within the bound."""
+    best_d2 = np.empty(k)
+    best_s = np.empty(k, np.int64)
+    for i in range(query.shape[0]):
+        n_best = _k_nearest(query[i, 0], query[i, 1], query[i, 2], k, ub2, grid_xyz, lo, cell, dims, cell_start,
+                            best_d2, best_s)
+        for b in range(k):
+            if b < n_best:
+                dist[i, b] = math.sqrt(best_d2[b])
+                idx[i, b] = grid_index[best_s[b]]
+            else:
+                dist[i, b] = np.inf
+                idx[i, b] = grid_xyz.shape[0]
+
+
+@njit(cache=True, nogil=True)
 def candidates_kernel(query, radius, k, ub2, grid_xyz, grid_index, lo, cell, dims, cell_start, free,
                       rows, cols, cost):
     """For each query point (Q, 3): its ``k`` nearest grid points strictly within sqrt(``ub2``),
@@ -331,40 +384,16 @@ def candidates_kernel(query, radius, k, ub2, grid_xyz, grid_index, lo, cell, dim
     writes (query, point, distance) pairs into ``rows``/``cols``/``cost`` (Q * k,) in query order,
     nearest first, and returns how many."""
     best_d2 = np.empty(k)
-    best_j = np.empty(k, np.int64)
+    best_s = np.empty(k, np.int64)
     n_out = 0
     for i in range(query.shape[0]):
-        qx, qy, qz = query[i, 0], query[i, 1], query[i, 2]
-        n_best = 0
-        fx, fy, fz = (qx - lo[0]) / cell, (qy - lo[1]) / cell, (qz - lo[2]) / cell
-        bx, by, bz = int(math.floor(fx)), int(math.floor(fy)), int(math.floor(fz))
-        sx = bx - 1 if fx - bx < 0.5 else bx
-        sy = by - 1 if fy - by < 0.5 else by
-        sz = bz - 1 if fz - bz < 0.5 else bz
-        for cx in range(max(sx, 0), min(sx + 2, dims[0])):
-            for cy in range(max(sy, 0), min(sy + 2, dims[1])):
-                for cz in range(max(sz, 0), min(sz + 2, dims[2])):
-                    c = (cx * dims[1] + cy) * dims[2] + cz
-                    for s in range(cell_start[c], cell_start[c + 1]):
-                        dx = qx - grid_xyz[s, 0]
-                        dy = qy - grid_xyz[s, 1]
-                        dz = qz - grid_xyz[s, 2]
-                        d2 = dx * dx + dy * dy + dz * dz
-                        if d2 >= ub2 or (n_best == k and d2 >= best_d2[k - 1]):
-                            continue
-                        slot = min(n_best, k - 1)       # insertion into the sorted k best
-                        while slot > 0 and best_d2[slot - 1] > d2:
-                            best_d2[slot] = best_d2[slot - 1]
-                            best_j[slot] = best_j[slot - 1]
-                            slot -= 1
-                        best_d2[slot] = d2
-                        best_j[slot] = grid_index[s]
-                        n_best = min(n_best + 1, k)
+        n_best = _k_nearest(query[i, 0], query[i, 1], query[i, 2], k, ub2, grid_xyz, lo, cell, dims, cell_start,
+                            best_d2, best_s)
         for b in range(n_best):
             d = math.sqrt(best_d2[b])
-            if d <= radius[i] and free[best_j[b]]:
+            if d <= radius[i] and free[grid_index[best_s[b]]]:
                 rows[n_out] = i
-                cols[n_out] = best_j[b]
+                cols[n_out] = grid_index[best_s[b]]
                 cost[n_out] = d
                 n_out += 1
     return n_out
