@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 from plen_track.kernels import (
     PointGrid,
     affine_field_kernel,
+    bounds_kernel,
     candidates_kernel,
     confirmations_kernel,
     k_nearest_kernel,
@@ -40,18 +41,38 @@ from plen_track.matching import greedy_one_to_one, z_weighted
 _POISSON_NN_FACTOR = 0.554
 
 
-def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples: int = 512) -> float:
+def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples: int = 512, *,
+                    compiled: bool = True) -> float:
     """Mean particle spacing rho^(-1/3) (mm) of a frame, from its nearest-neighbour distances.
 
     Uses the median nearest-neighbour distance of up to ``max_samples`` evenly chosen points
     (plain 3-D) divided by the Poisson factor 0.554; inf for fewer than two points.
+
+    ``compiled=False``: a k-d tree query, the reference; compiled: a grid search
+    (`plen_track.kernels.k_nearest_kernel`) within the mean spacing of a uniform filling of the
+    bounding box, the k-d tree (``tree``, built if None) only for points with no neighbour there.
     """
     n = len(xyz_mm)
     if n < 2:
         return float("inf")
-    tree = tree if tree is not None else cKDTree(xyz_mm)
     sample = xyz_mm[:: max(1, n // max_samples)]
-    d, _ = tree.query(sample, k=2)
+    d = None
+    if compiled:
+        points = np.ascontiguousarray(xyz_mm, dtype=np.float64)
+        lo, hi = bounds_kernel(points)
+        radius = float(np.cbrt(np.prod(hi - lo) / n))
+        if radius > 0:
+            grid = PointGrid(points, radius)
+            d, idx = np.empty((len(sample), 2)), np.empty((len(sample), 2), np.int64)
+            k_nearest_kernel(np.ascontiguousarray(sample, dtype=np.float64), 2, radius * radius, grid.sorted_xyz,
+                             grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, d, idx)
+            far = ~np.isfinite(d[:, 1])
+            if far.any():
+                tree = tree if tree is not None else cKDTree(xyz_mm)
+                d[far] = tree.query(sample[far], k=2)[0]
+    if d is None:
+        tree = tree if tree is not None else cKDTree(xyz_mm)
+        d, _ = tree.query(sample, k=2)
     return float(np.median(d[:, 1])) / _POISSON_NN_FACTOR
 
 

@@ -39,22 +39,13 @@ class PointGrid:
     def __init__(self, xyz: np.ndarray, radius: float):
         self.xyz = np.ascontiguousarray(xyz, dtype=np.float64)
         self.radius = float(radius)
-        n = len(self.xyz)
-        lo, hi = _bounds_kernel(self.xyz)     # numpy's axis-0 min/max of (N, 3) cost ~0.2 ms each
-        extent = hi - lo
-        # a margin over 2 r so that rounding at a cell face never hides a point
-        cell = max(2.05 * self.radius, 1e-12)
-        while np.prod(np.floor(extent / cell) + 1) > _CELLS_PER_POINT * n + 1000:
-            cell *= 1.5
-        self.lo = lo
-        self.cell = cell
-        self.dims = (np.floor(extent / cell) + 1).astype(np.int64)
-        # sorted_xyz: cell by cell, so that a query reads its cells' points in a row
-        self.cell_start, self.order, self.sorted_xyz = _grid_kernel(self.xyz, lo, cell, self.dims)
+        # one compiled call: numpy's axis-0 min/max of (N, 3) alone cost ~0.2 ms each
+        self.lo, self.cell, self.dims, self.cell_start, self.order, self.sorted_xyz = _grid_kernel(
+            self.xyz, self.radius, _CELLS_PER_POINT)
 
 
 @njit(cache=True, nogil=True)
-def _bounds_kernel(xyz):
+def bounds_kernel(xyz):
     """Lower and upper corner (3,) of the points' bounding box (zeros for no points)."""
     lo, hi = np.zeros(3), np.zeros(3)
     if xyz.shape[0] == 0:
@@ -76,9 +67,23 @@ def _cell_index(value, lo, cell, dim):
 
 
 @njit(cache=True, nogil=True)
-def _grid_kernel(xyz, lo, cell, dims):
-    """Counting sort of the points by cell: cell_start (cells + 1,), order (N,), the sorted points (N, 3)."""
+def _grid_kernel(xyz, radius, cells_per_point):
+    """The grid of `PointGrid`: lower corner (3,), cell side, cells per axis (3,), and a counting
+    sort of the points by cell: cell_start (cells + 1,), order (N,), the sorted points (N, 3)."""
     n = xyz.shape[0]
+    lo, hi = bounds_kernel(xyz)
+    # a margin over 2 r so that rounding at a cell face never hides a point
+    cell = max(2.05 * radius, 1e-12)
+    dims = np.ones(3, np.int64)
+    while True:
+        total = 1.0
+        for d in range(3):
+            total *= math.floor((hi[d] - lo[d]) / cell) + 1.0
+        if total <= cells_per_point * n + 1000:
+            break
+        cell *= 1.5
+    for d in range(3):
+        dims[d] = int(math.floor((hi[d] - lo[d]) / cell)) + 1
     n_cells = dims[0] * dims[1] * dims[2]
     key = np.empty(n, np.int64)
     cell_start = np.zeros(n_cells + 1, np.int64)
@@ -97,7 +102,7 @@ def _grid_kernel(xyz, lo, cell, dims):
         order[fill[key[i]]] = i
         sorted_xyz[fill[key[i]]] = xyz[i]
         fill[key[i]] += 1
-    return cell_start, order, sorted_xyz
+    return lo, cell, dims, cell_start, order, sorted_xyz
 
 
 @njit(cache=True, nogil=True)
