@@ -3,7 +3,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from plen_track.initialisation import WeightedPoints, field_estimate, neighbourhood_vote, predicted_links
+from plen_track.initialisation import (
+    WeightedPoints,
+    field_estimate,
+    mean_spacing_mm,
+    neighbourhood_vote,
+    predicted_links,
+)
 from plen_track.kernels import PointGrid, _nearest_within, k_nearest_kernel
 from plen_track.matching import z_weighted
 from plen_track.track_store import TrackStore
@@ -135,3 +141,12 @@ def test_tracker_links_do_not_depend_on_the_kernels(monkeypatch):
     for a, b in zip(fast, slow):
         for field in ("track_id", "from_frame", "from_particle", "to_particle", "method"):
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+
+
+def test_mean_spacing_compiled_matches_reference():
+    rng = np.random.default_rng(10)
+    uniform = rng.uniform(-30, 30, (3000, 3))
+    clustered = np.r_[rng.normal(size=(500, 3)) * 0.5, rng.uniform(-30, 30, (50, 3))]   # most far from uniform
+    planar = np.c_[rng.uniform(-30, 30, (400, 2)), np.full(400, 850.0)]                  # zero extent in z
+    for xyz in (uniform, clustered, planar, uniform[:2]):
+        assert mean_spacing_mm(xyz) == mean_spacing_mm(xyz, compiled=False)
