@@ -62,7 +62,7 @@ def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples
         lo, hi = bounds_kernel(points)
         radius = float(np.cbrt(np.prod(hi - lo) / n))
         if radius > 0:
-            grid = PointGrid(points, radius)
+            grid = PointGrid(points, radius, cell_radii=0.7)
             d, idx = np.empty((len(sample), 2)), np.empty((len(sample), 2), np.int64)
             k_nearest_kernel(np.ascontiguousarray(sample, dtype=np.float64), 2, radius * radius, grid.sorted_xyz,
                              grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, d, idx)
@@ -139,7 +139,7 @@ def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displac
         return out
     k = min(neighbours, len(source_xyz))
     if compiled:
-        grid = PointGrid(source_xyz, radius_mm)
+        grid = PointGrid(source_xyz, radius_mm, cell_radii=0.7)
         dist, idx = np.empty((q, k)), np.empty((q, k), np.int64)
         k_nearest_kernel(np.ascontiguousarray(query_xyz, dtype=np.float64), k, float(radius_mm) ** 2,
                          grid.sorted_xyz, grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, dist, idx)

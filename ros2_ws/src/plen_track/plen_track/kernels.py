@@ -25,8 +25,7 @@ _CELLS_PER_POINT = 16
 
 
 class PointGrid:
-    """Points (N, 3) sorted into cubic cells of side >= 2 r, for "nearest point within r" queries
-    that visit at most 2 x 2 x 2 cells.
+    """Points (N, 3) sorted into cubic cells, for "nearest points within r" queries.
 
     Parameters
     ----------
@@ -34,14 +33,18 @@ class PointGrid:
         The points (any length unit; queries use the same).
     radius : float
         Largest query radius the grid serves (same unit).
+    cell_radii : float
+        Cell side in radii: >= 2 (the default, a margin over it) lets `_nearest_within` visit
+        2 x 2 x 2 cells; `_k_nearest` visits the cells its ball meets whatever the side (smaller
+        cells: fewer points to test where the radius holds many).
     """
 
-    def __init__(self, xyz: np.ndarray, radius: float):
+    def __init__(self, xyz: np.ndarray, radius: float, cell_radii: float = 2.05):
         self.xyz = np.ascontiguousarray(xyz, dtype=np.float64)
         self.radius = float(radius)
         # one compiled call: numpy's axis-0 min/max of (N, 3) alone cost ~0.2 ms each
         self.lo, self.cell, self.dims, self.cell_start, self.order, self.sorted_xyz = _grid_kernel(
-            self.xyz, self.radius, _CELLS_PER_POINT)
+            self.xyz, self.radius, float(cell_radii), _CELLS_PER_POINT)
 
 
 @njit(cache=True, nogil=True)
@@ -67,13 +70,12 @@ def _cell_index(value, lo, cell, dim):
 
 
 @njit(cache=True, nogil=True)
-def _grid_kernel(xyz, radius, cells_per_point):
+def _grid_kernel(xyz, radius, cell_radii, cells_per_point):
     """The grid of `PointGrid`: lower corner (3,), cell side, cells per axis (3,), and a counting
     sort of the points by cell: cell_start (cells + 1,), order (N,), the sorted points (N, 3)."""
     n = xyz.shape[0]
     lo, hi = bounds_kernel(xyz)
-    # a margin over 2 r so that rounding at a cell face never hides a point
-    cell = max(2.05 * radius, 1e-12)
+    cell = max(cell_radii * radius, 1e-12)
     dims = np.ones(3, np.int64)
     while True:
         total = 1.0
@@ -335,15 +337,14 @@ def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2
     """The ``k`` nearest grid points (positions in the sorted grid) strictly within sqrt(``ub2``) of
     q, nearest first, into ``best_d2``/``best_s``; returns how many."""
     n_best = 0
-    fx, fy, fz = (qx - lo[0]) / cell, (qy - lo[1]) / cell, (qz - lo[2]) / cell
-    bx, by, bz = int(math.floor(fx)), int(math.floor(fy)), int(math.floor(fz))
-    # the ball (radius <= cell / 2) reaches only the neighbour cell on the nearer side
-    sx = bx - 1 if fx - bx < 0.5 else bx
-    sy = by - 1 if fy - by < 0.5 else by
-    sz = bz - 1 if fz - bz < 0.5 else bz
-    for cx in range(max(sx, 0), min(sx + 2, dims[0])):
-        for cy in range(max(sy, 0), min(sy + 2, dims[1])):
-            for cz in range(max(sz, 0), min(sz + 2, dims[2])):
+    # every cell the ball meets (a relative margin so that rounding never hides a point)
+    reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12
+    x0, x1 = _cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0])
+    y0, y1 = _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1])
+    z0, z1 = _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2])
+    for cx in range(x0, x1 + 1):
+        for cy in range(y0, y1 + 1):
+            for cz in range(z0, z1 + 1):
                 c = (cx * dims[1] + cy) * dims[2] + cz
                 for s in range(cell_start[c], cell_start[c + 1]):
                     dx = qx - grid_xyz[s, 0]
