@@ -4,7 +4,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from plen_track.initialisation import (
-    WeightedPoints,
+    FramePoints,
     field_estimate,
     mean_spacing_mm,
     neighbourhood_vote,
@@ -59,10 +59,10 @@ def test_grid_k_nearest_equals_the_kd_tree_query():
 def test_vote_compiled_matches_reference(search_z_weight):
     rng = np.random.default_rng(4)
     prev, now = _frames(rng, n=800, n_frames=2)
-    points_w, prev_tree = WeightedPoints(z_weighted(now, 0.05)), cKDTree(prev)
+    points_w, prev_points = FramePoints(z_weighted(now, 0.05)), FramePoints(prev)
     open_index = np.flatnonzero(rng.random(len(prev)) < 0.5)
     free = np.flatnonzero(rng.random(len(now)) < 0.7)
-    args = (prev[open_index], prev, prev_tree, open_index, now[free], points_w, 2.0, search_z_weight, 5.0, 0.3, 0.05,
+    args = (prev[open_index], prev, prev_points, open_index, now[free], points_w, 2.0, search_z_weight, 5.0, 0.3, 0.05,
             12, 8, 2)
     fast = neighbourhood_vote(*args)
     slow = neighbourhood_vote(*args, compiled=False)
@@ -78,7 +78,7 @@ def test_predicted_links_compiled_matches_reference():
     radius = rng.uniform(0.2, 0.6, 900)
     free = rng.random(1500) < 0.8
     for k in (1, 3, 4):
-        points_w = WeightedPoints(z_weighted(now, 0.05))
+        points_w = FramePoints(z_weighted(now, 0.05))
         fast = predicted_links(predicted, radius, points_w, free, 0.05, k, grid_radius_mm=1.0)
         slow = predicted_links(predicted, radius, points_w, free, 0.05, k, compiled=False)
         assert len(slow[0]) > 200

@@ -76,14 +76,14 @@ def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples
     return float(np.median(d[:, 1])) / _POISSON_NN_FACTOR
 
 
-class WeightedPoints:
-    """A frame's z-weighted positions (N, 3) and the search structures over them, each built on
-    first use: a k-d tree (the references) and cell grids (the compiled kernels)."""
+class FramePoints:
+    """A frame's positions (N, 3), plain or z-weighted, and the search structures over them, each
+    built on first use: a k-d tree (the references) and cell grids (the compiled kernels)."""
 
-    def __init__(self, xyz_w: np.ndarray):
-        self.xyz = np.ascontiguousarray(xyz_w, dtype=np.float64)
+    def __init__(self, xyz: np.ndarray):
+        self.xyz = np.ascontiguousarray(xyz, dtype=np.float64)
         self._tree: cKDTree | None = None
-        self._grids: list[PointGrid] = []
+        self._grids: list[tuple[PointGrid, float]] = []
 
     @property
     def n(self) -> int:
@@ -97,13 +97,14 @@ class WeightedPoints:
             self._tree = cKDTree(self.xyz)
         return self._tree
 
-    def grid(self, radius: float) -> PointGrid:
-        """A grid that serves queries within ``radius``: one built for up to twice that is reused."""
-        for grid in self._grids:
-            if radius <= grid.radius <= 2.0 * radius:
+    def grid(self, radius: float, cell_radii: float = 2.05) -> PointGrid:
+        """A grid that serves queries within ``radius`` (`PointGrid`): one built for up to twice that
+        with the same ``cell_radii`` is reused."""
+        for grid, cells in self._grids:
+            if radius <= grid.radius <= 2.0 * radius and cells == cell_radii:
                 return grid
-        self._grids.append(PointGrid(self.xyz, radius))
-        return self._grids[-1]
+        self._grids.append((PointGrid(self.xyz, radius, cell_radii), cell_radii))
+        return self._grids[-1][0]
 
 
 @dataclass(frozen=True)
@@ -181,7 +182,7 @@ def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displac
     return out
 
 
-def predicted_links(predicted_xyz: np.ndarray, radius_mm: np.ndarray, points_w: WeightedPoints, free: np.ndarray,
+def predicted_links(predicted_xyz: np.ndarray, radius_mm: np.ndarray, points_w: FramePoints, free: np.ndarray,
                     z_weight: float, k: int = 4, *, grid_radius_mm: float = 0.0,
                     compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """One-to-one links of predicted positions (P, 3) to free particles of this frame.
@@ -220,8 +221,8 @@ def predicted_links(predicted_xyz: np.ndarray, radius_mm: np.ndarray, points_w: 
     return rows[chosen], cols[chosen]
 
 
-def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cKDTree, open_index: np.ndarray,
-                       free_xyz: np.ndarray, points_w: WeightedPoints, search_mm: float, search_z_weight: float,
+def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_points: FramePoints, open_index: np.ndarray,
+                       free_xyz: np.ndarray, points_w: FramePoints, search_mm: float, search_z_weight: float,
                        neighbour_mm: float,
                        trust_mm: float, z_weight: float, max_candidates: int, max_neighbours: int,
                        min_matches: int, *, compiled: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -231,14 +232,16 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
     ``max_candidates`` nearest particles of ``free_xyz`` (F, 3) within ``search_mm`` (z scaled by
     ``search_z_weight``: 1 bounds a displacement, A_z the thesis's r_T ellipsoid) are candidate
     partners; each candidate displacement is carried onto the end's
-    ``max_neighbours`` nearest previous-frame neighbours within ``neighbour_mm``, and a carried
+    ``max_neighbours`` nearest previous-frame neighbours (``prev_points``: ``prev_xyz``, plain)
+    within ``neighbour_mm``, and a carried
     neighbour that lands within ``trust_mm`` (z-weighted) of some particle of ``points_w`` (this
     frame, z-weighted) confirms it. Candidates with at least ``min_matches`` confirmations are
     chosen one-to-one, most confirmations first (ties: the shorter displacement and the smaller
     mean residual).
 
-    ``compiled=False``: one k-d tree query per carried neighbour, the reference the tests compare
-    the compiled count (`plen_track.kernels.confirmations_kernel` over a cell grid) with.
+    ``compiled=False``: k-d tree queries (one per carried neighbour), the reference the tests
+    compare the compiled grid searches (`plen_track.kernels.k_nearest_kernel` for the neighbours,
+    `confirmations_kernel` for the count) with.
 
     Returns (open end index, free index, confirmations) of the chosen pairs.
     """
@@ -255,7 +258,13 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
     if ci.size == 0:
         return empty, empty, empty
     kn = min(max_neighbours + 1, len(prev_xyz))
-    nd, nk = prev_tree.query(open_xyz, k=kn, distance_upper_bound=neighbour_mm)
+    if compiled:
+        grid = prev_points.grid(neighbour_mm, cell_radii=0.7)
+        nd, nk = np.empty((len(open_xyz), kn)), np.empty((len(open_xyz), kn), np.int64)
+        k_nearest_kernel(np.ascontiguousarray(open_xyz, dtype=np.float64), kn, float(neighbour_mm) ** 2,
+                         grid.sorted_xyz, grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, nd, nk)
+    else:
+        nd, nk = prev_points.tree.query(open_xyz, k=kn, distance_upper_bound=neighbour_mm)
     nd, nk = nd.reshape(len(open_xyz), kn), nk.reshape(len(open_xyz), kn)
     usable = np.isfinite(nd) & (nk != open_index[:, None])
     displacement = free_xyz[cj] - open_xyz[ci]                           # (C, 3)

@@ -48,7 +48,7 @@ from scipy.spatial import cKDTree
 from plen_locate.settings import check_settings, setting
 from plen_track.frame_result import FrameLinks, FrameResult, LinkMethod, TrackState, empty_links
 from plen_track.initialisation import (
-    WeightedPoints,
+    FramePoints,
     field_estimate,
     mean_spacing_mm,
     neighbourhood_vote,
@@ -187,8 +187,8 @@ class _Frame:
 
     index: int
     xyz: np.ndarray            # (N, 3) mm
-    points_w: WeightedPoints   # the z-weighted positions and their search structures
-    tree: cKDTree              # of the positions
+    points_w: FramePoints      # the z-weighted positions and their search structures
+    points: FramePoints        # the positions and their search structures
     owner: np.ndarray          # (N,) track row of each particle, -1 while free
     matched: np.ndarray        # (n,) bool per track row: measured in this frame
     links: _FrameLinkLists
@@ -210,7 +210,7 @@ class Tracker:
         self._frame: int | None = None
         self._prev_xyz = np.zeros((0, 3))
         self._prev_owner = np.zeros(0, np.int64)
-        self._prev_tree: cKDTree | None = None
+        self._prev_points = FramePoints(np.zeros((0, 3)))
         self._prev_spacing = float("inf")
         self._prev_stamp = 0
         self._warned = False
@@ -269,10 +269,10 @@ class Tracker:
         if self._frame is not None and frame <= self._frame:
             raise ValueError(f"frame_index {frame} is not after the previous frame {self._frame}")
 
-        points_w = WeightedPoints(z_weighted(xyz, self.config.z_weight))
-        tree = cKDTree(xyz)
-        now = _Frame(frame, xyz, points_w, tree, np.full(len(xyz), -1, np.int64), np.zeros(self._store.n, bool),
-                     _FrameLinkLists(), mean_spacing_mm(xyz, tree))
+        points_w = FramePoints(z_weighted(xyz, self.config.z_weight))
+        now = _Frame(frame, xyz, points_w, FramePoints(xyz), np.full(len(xyz), -1, np.int64),
+                     np.zeros(self._store.n, bool),
+                     _FrameLinkLists(), mean_spacing_mm(xyz))
         self._predict(now)
         self._initialise(now)
         result = self._result(now, int(stamp_ns))
@@ -370,7 +370,7 @@ class Tracker:
                 cold = np.flatnonzero(~ever_supported)
                 free = np.flatnonzero(now.owner < 0)
                 c, d, _ = neighbourhood_vote(
-                    prev[open_prev[cold]], prev, self._prev_tree, open_prev[cold], now.xyz[free], now.points_w,
+                    prev[open_prev[cold]], prev, self._prev_points, open_prev[cold], now.xyz[free], now.points_w,
                     max(cfg.search_radius_mm, cfg.cold_search_spacings * spacing), 1.0,
                     max(cfg.neighbourhood_radius_mm, 2.0 * spacing), cfg.trust_radius_mm, cfg.z_weight,
                     cfg.max_candidates, cfg.max_neighbours, max(cfg.cold_min_matches, cfg.min_neighbour_matches))
@@ -429,7 +429,7 @@ class Tracker:
         """
         cfg = self.config
         prev, xyz = self._prev_xyz, now.xyz
-        a, b, _ = neighbourhood_vote(prev[open_prev], prev, self._prev_tree, open_prev, xyz[free_new], now.points_w,
+        a, b, _ = neighbourhood_vote(prev[open_prev], prev, self._prev_points, open_prev, xyz[free_new], now.points_w,
                                      cfg.search_radius_mm, cfg.z_weight, cfg.neighbourhood_radius_mm,
                                      cfg.trust_radius_mm, cfg.z_weight,
                                      cfg.max_candidates, cfg.max_neighbours, cfg.min_neighbour_matches)
@@ -515,7 +515,7 @@ class Tracker:
         remap = self._store.compact(state != TrackState.ENDED)
         self._prev_owner = remap[now.owner]
         self._prev_xyz = now.xyz
-        self._prev_tree = now.tree
+        self._prev_points = now.points
         self._prev_spacing = now.spacing_mm
         self._prev_stamp = stamp_ns
         self._frame = now.index
