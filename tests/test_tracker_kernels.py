@@ -10,7 +10,7 @@ from plen_track.initialisation import (
     neighbourhood_vote,
     predicted_links,
 )
-from plen_track.kernels import PointGrid, _nearest_within, k_nearest_kernel
+from plen_track.kernels import PointGrid, k_nearest_kernel
 from plen_track.matching import z_weighted
 from plen_track.track_store import TrackStore
 from plen_track.tracker import Tracker
@@ -29,16 +29,22 @@ def _frames(rng, n=300, n_frames=8, step=(0.8, 0.3, 0.5)):
     return out
 
 
+def _same(fast, slow):
+    for a, b in zip(fast, slow):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_point_grid_finds_what_the_kd_tree_finds():
     rng = np.random.default_rng(3)
     points = rng.uniform(-10, 10, (2000, 3)) * [1, 1, 0.05]
     queries = np.r_[rng.uniform(-11, 11, (3000, 3)) * [1, 1, 0.05], points[:50] + 0.01]
-    grid = PointGrid(points, 0.3)
-    d2 = np.array([_nearest_within(q[0], q[1], q[2], grid.sorted_xyz, grid.lo, grid.cell, grid.dims,
-                                   grid.cell_start, 0.09) for q in queries])
-    d_tree, _ = cKDTree(points).query(queries, k=1, distance_upper_bound=0.3)
+    grid = PointGrid(points, 0.3)               # the vote's layout: 2 x 2 x 2 cells per query
+    dist, idx = np.empty((len(queries), 1)), np.empty((len(queries), 1), np.int64)
+    k_nearest_kernel(queries, 1, 0.09, grid.sorted_xyz, grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start,
+                     dist, idx)
+    d_tree, i_tree = cKDTree(points).query(queries, k=1, distance_upper_bound=0.3)
     assert np.isfinite(d_tree).sum() > 100
-    np.testing.assert_array_equal(np.sqrt(d2), d_tree)
+    _same((dist[:, 0], idx[:, 0]), (d_tree, i_tree))
 
 
 def test_grid_k_nearest_equals_the_kd_tree_query():
@@ -51,8 +57,7 @@ def test_grid_k_nearest_equals_the_kd_tree_query():
                      dist, idx)
     d_tree, i_tree = cKDTree(points).query(queries, k=8, distance_upper_bound=9.0)
     assert np.isfinite(d_tree).all(axis=1).sum() > 300 and (~np.isfinite(d_tree)).any()
-    np.testing.assert_array_equal(dist, d_tree)
-    np.testing.assert_array_equal(idx, i_tree)
+    _same((dist, idx), (d_tree, i_tree))
 
 
 @pytest.mark.parametrize("search_z_weight", [1.0, 0.05])
@@ -67,8 +72,7 @@ def test_vote_compiled_matches_reference(search_z_weight):
     fast = neighbourhood_vote(*args)
     slow = neighbourhood_vote(*args, compiled=False)
     assert len(slow[0]) > 100
-    for a, b in zip(fast, slow):
-        np.testing.assert_array_equal(a, b)
+    _same(fast, slow)
 
 
 def test_predicted_links_compiled_matches_reference():
@@ -82,8 +86,7 @@ def test_predicted_links_compiled_matches_reference():
         fast = predicted_links(predicted, radius, points_w, free, 0.05, k, grid_radius_mm=1.0)
         slow = predicted_links(predicted, radius, points_w, free, 0.05, k, compiled=False)
         assert len(slow[0]) > 200
-        for a, b in zip(fast, slow):
-            np.testing.assert_array_equal(a, b)
+        _same(fast, slow)
 
 
 def test_field_compiled_matches_reference():

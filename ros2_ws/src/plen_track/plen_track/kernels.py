@@ -34,9 +34,8 @@ class PointGrid:
     radius : float
         Largest query radius the grid serves (same unit).
     cell_radii : float
-        Cell side in radii: >= 2 (the default, a margin over it) lets `_nearest_within` visit
-        2 x 2 x 2 cells; `_k_nearest` visits the cells its ball meets whatever the side (smaller
-        cells: fewer points to test where the radius holds many).
+        Cell side in radii: a query visits the cells its ball meets, 2 x 2 x 2 at most for the
+        default (just over 2); smaller cells test fewer points where the radius holds many.
     """
 
     def __init__(self, xyz: np.ndarray, radius: float, cell_radii: float = 2.05):
@@ -108,31 +107,6 @@ def _grid_kernel(xyz, radius, cell_radii, cells_per_point):
 
 
 @njit(cache=True, nogil=True)
-def _nearest_within(qx, qy, qz, xyz, lo, cell, dims, cell_start, radius2):
-    """Squared distance to the nearest point (``xyz`` sorted by cell) strictly within sqrt(radius2)
-    of q, or inf."""
-    best = np.inf
-    fx, fy, fz = (qx - lo[0]) / cell, (qy - lo[1]) / cell, (qz - lo[2]) / cell
-    bx, by, bz = int(math.floor(fx)), int(math.floor(fy)), int(math.floor(fz))
-    # the ball (radius <= cell / 2) reaches only the neighbour cell on the nearer side
-    sx = bx - 1 if fx - bx < 0.5 else bx
-    sy = by - 1 if fy - by < 0.5 else by
-    sz = bz - 1 if fz - bz < 0.5 else bz
-    for cx in range(max(sx, 0), min(sx + 2, dims[0])):
-        for cy in range(max(sy, 0), min(sy + 2, dims[1])):
-            for cz in range(max(sz, 0), min(sz + 2, dims[2])):
-                c = (cx * dims[1] + cy) * dims[2] + cz
-                for j in range(cell_start[c], cell_start[c + 1]):
-                    dx = qx - xyz[j, 0]
-                    dy = qy - xyz[j, 1]
-                    dz = qz - xyz[j, 2]
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 < radius2 and d2 < best:
-                        best = d2
-    return best
-
-
-@njit(cache=True, nogil=True)
 def _pairwise_sum(values, n):
     """numpy's summation order for ``n`` < 128 values (so that sums match the reference's)."""
     if n < 8:
@@ -163,6 +137,7 @@ def confirmations_kernel(open_xyz, free_xyz, prev_xyz, ci, cj, neighbour, usable
     ``residual`` (C,) (mean distance of the hits, 0 without) are written."""
     kn = neighbour.shape[1]
     dist = np.zeros(kn)
+    best_d2, best_s = np.empty(1), np.empty(1, np.int64)
     for c in range(ci.size):
         a, f = ci[c], cj[c]
         ddx = free_xyz[f, 0] - open_xyz[a, 0]
@@ -174,10 +149,9 @@ def confirmations_kernel(open_xyz, free_xyz, prev_xyz, ci, cj, neighbour, usable
             if not usable[a, k]:
                 continue
             j = neighbour[a, k]
-            d2 = _nearest_within(prev_xyz[j, 0] + ddx, prev_xyz[j, 1] + ddy, (prev_xyz[j, 2] + ddz) * z_weight,
-                                 grid_xyz, lo, cell, dims, cell_start, trust2)
-            if d2 < np.inf:
-                dist[k] = math.sqrt(d2)
+            if _k_nearest(prev_xyz[j, 0] + ddx, prev_xyz[j, 1] + ddy, (prev_xyz[j, 2] + ddz) * z_weight, 1, trust2,
+                          grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
+                dist[k] = math.sqrt(best_d2[0])
                 count += 1
         hits[c] = count
         residual[c] = _pairwise_sum(dist, kn) / max(count, 1)
