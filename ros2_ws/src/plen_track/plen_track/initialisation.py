@@ -240,8 +240,8 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_points: 
     mean residual).
 
     ``compiled=False``: k-d tree queries (one per carried neighbour), the reference the tests
-    compare the compiled grid searches (`plen_track.kernels.k_nearest_kernel` for the neighbours,
-    `confirmations_kernel` for the count) with.
+    compare the compiled grid searches (`plen_track.kernels.k_nearest_kernel` for the candidates
+    and the neighbours, `confirmations_kernel` for the count) with.
 
     Returns (open end index, free index, confirmations) of the chosen pairs.
     """
@@ -249,8 +249,15 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_points: 
     if len(open_xyz) == 0 or len(free_xyz) == 0:
         return empty, empty, empty
     kc = min(max_candidates, len(free_xyz))
-    cd, cj = cKDTree(z_weighted(free_xyz, search_z_weight)).query(z_weighted(open_xyz, search_z_weight), k=kc,
-                                                                  distance_upper_bound=search_mm)
+    free_points = FramePoints(z_weighted(free_xyz, search_z_weight))
+    open_w = z_weighted(open_xyz, search_z_weight)
+    if compiled:
+        grid = free_points.grid(search_mm, cell_radii=0.7)
+        cd, cj = np.empty((len(open_xyz), kc)), np.empty((len(open_xyz), kc), np.int64)
+        k_nearest_kernel(open_w, kc, float(search_mm) ** 2, grid.sorted_xyz, grid.order, grid.lo, grid.cell,
+                         grid.dims, grid.cell_start, cd, cj)
+    else:
+        cd, cj = free_points.tree.query(open_w, k=kc, distance_upper_bound=search_mm)
     cd, cj = cd.reshape(len(open_xyz), kc), cj.reshape(len(open_xyz), kc)
     has = np.isfinite(cd)
     ci = np.broadcast_to(np.arange(len(open_xyz))[:, None], cd.shape)[has]
