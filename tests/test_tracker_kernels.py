@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from plen_track import kernels
 from plen_track.initialisation import (
     FramePoints,
     field_estimate,
@@ -153,3 +154,11 @@ def test_mean_spacing_compiled_matches_reference():
     planar = np.c_[rng.uniform(-30, 30, (400, 2)), np.full(400, 850.0)]                  # zero extent in z
     for xyz in (uniform, clustered, planar, uniform[:2]):
         assert mean_spacing_mm(xyz) == mean_spacing_mm(xyz, compiled=False)
+
+
+def test_warm_up_compiles_every_kernel():
+    kernels.warm_up()
+    compiled = [name for name in ("confirmations_kernel", "k_nearest_kernel", "candidates_kernel",
+                                  "affine_field_kernel", "polynomial_fit_kernel")
+                if getattr(kernels, name).signatures]
+    assert len(compiled) == 5, compiled

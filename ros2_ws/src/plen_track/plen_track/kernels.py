@@ -377,3 +377,17 @@ def candidates_kernel(query, radius, k, ub2, grid_xyz, grid_index, lo, cell, dim
                 cost[n_out] = d
                 n_out += 1
     return n_out
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel of this module for the argument types the
+    tracker passes, by tracking a few small seeded frames (a node can call this before its first
+    frame so that the first frame is not the slow one)."""
+    from plen_track.tracker import Tracker  # the tracker imports this module
+
+    rng = np.random.default_rng(0)
+    start = rng.uniform(-10.0, 10.0, (60, 3))
+    tracker = Tracker()
+    for frame in range(8):       # tracked particles and, each frame, new ones (open ends: the field, the vote)
+        moved = start + frame * np.array([0.5, 0.2, 0.0]) + rng.normal(size=(60, 3)) * 0.01
+        tracker.next_frame(np.r_[moved, rng.uniform(-10.0, 10.0, (20, 3))], frame, frame)
