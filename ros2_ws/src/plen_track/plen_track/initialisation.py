@@ -27,25 +27,84 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from plen_track.kernels import (
+    PointGrid,
+    affine_field_kernel,
+    bounds_kernel,
+    candidates_kernel,
+    confirmations_kernel,
+    k_nearest_kernel,
+)
 from plen_track.matching import greedy_one_to_one, z_weighted
 
 #: mean nearest-neighbour distance of uniformly random points is 0.554 rho^(-1/3)
 _POISSON_NN_FACTOR = 0.554
 
 
-def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples: int = 512) -> float:
+def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples: int = 512, *,
+                    compiled: bool = True) -> float:
     """Mean particle spacing rho^(-1/3) (mm) of a frame, from its nearest-neighbour distances.
 
     Uses the median nearest-neighbour distance of up to ``max_samples`` evenly chosen points
     (plain 3-D) divided by the Poisson factor 0.554; inf for fewer than two points.
+
+    ``compiled=False``: a k-d tree query, the reference; compiled: a grid search
+    (`plen_track.kernels.k_nearest_kernel`) within the mean spacing of a uniform filling of the
+    bounding box, the k-d tree (``tree``, built if None) only for points with no neighbour there.
     """
     n = len(xyz_mm)
     if n < 2:
         return float("inf")
-    tree = tree if tree is not None else cKDTree(xyz_mm)
     sample = xyz_mm[:: max(1, n // max_samples)]
-    d, _ = tree.query(sample, k=2)
+    d = None
+    if compiled:
+        points = np.ascontiguousarray(xyz_mm, dtype=np.float64)
+        lo, hi = bounds_kernel(points)
+        radius = float(np.cbrt(np.prod(hi - lo) / n))
+        if radius > 0:
+            grid = PointGrid(points, radius, cell_radii=0.7)
+            d, idx = np.empty((len(sample), 2)), np.empty((len(sample), 2), np.int64)
+            k_nearest_kernel(np.ascontiguousarray(sample, dtype=np.float64), 2, radius * radius, grid.sorted_xyz,
+                             grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, d, idx)
+            far = ~np.isfinite(d[:, 1])
+            if far.any():
+                tree = tree if tree is not None else cKDTree(xyz_mm)
+                d[far] = tree.query(sample[far], k=2)[0]
+    if d is None:
+        tree = tree if tree is not None else cKDTree(xyz_mm)
+        d, _ = tree.query(sample, k=2)
     return float(np.median(d[:, 1])) / _POISSON_NN_FACTOR
+
+
+class FramePoints:
+    """A frame's positions (N, 3), plain or z-weighted, and the search structures over them, each
+    built on first use: a k-d tree (the references) and cell grids (the compiled kernels)."""
+
+    def __init__(self, xyz: np.ndarray):
+        self.xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+        self._tree: cKDTree | None = None
+        self._grids: list[tuple[PointGrid, float]] = []
+
+    @property
+    def n(self) -> int:
+        """Number of points."""
+        return len(self.xyz)
+
+    @property
+    def tree(self) -> cKDTree:
+        """k-d tree of the points."""
+        if self._tree is None:
+            self._tree = cKDTree(self.xyz)
+        return self._tree
+
+    def grid(self, radius: float, cell_radii: float = 2.05) -> PointGrid:
+        """A grid that serves queries within ``radius`` (`PointGrid`): one built for up to twice that
+        with the same ``cell_radii`` is reused."""
+        for grid, cells in self._grids:
+            if radius <= grid.radius <= 2.0 * radius and cells == cell_radii:
+                return grid
+        self._grids.append((PointGrid(self.xyz, radius, cell_radii), cell_radii))
+        return self._grids[-1][0]
 
 
 @dataclass(frozen=True)
@@ -61,7 +120,7 @@ class FieldEstimate:
 
 def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displacement: np.ndarray,
                    neighbours: int, min_neighbours: int, radius_mm: float, z_weight: float,
-                   min_search_mm: float, max_search_mm: float) -> FieldEstimate:
+                   min_search_mm: float, max_search_mm: float, *, compiled: bool = True) -> FieldEstimate:
     """Local displacement at ``query_xyz`` (Q, 3) from tracks at ``source_xyz`` (S, 3) that moved by
     ``source_displacement`` (S, 3) into this frame.
 
@@ -71,12 +130,26 @@ def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displac
     ``min_neighbours`` are needed. The search radius is three times the weighted RMS z-weighted
     residual of the sources about that field (how well it describes the motion there), clipped
     to [min_search_mm, max_search_mm].
+
+    ``compiled=False``: a k-d tree of the sources and the batched numpy solve below, the reference
+    the tests compare `plen_track.kernels.k_nearest_kernel` and `affine_field_kernel` with.
     """
     q = len(query_xyz)
     out = FieldEstimate(np.zeros((q, 3)), np.zeros(q), np.zeros(q, dtype=bool), np.zeros(q, dtype=bool))
     if q == 0 or len(source_xyz) < min_neighbours:
         return out
     k = min(neighbours, len(source_xyz))
+    if compiled:
+        grid = PointGrid(source_xyz, radius_mm, cell_radii=0.7)
+        dist, idx = np.empty((q, k)), np.empty((q, k), np.int64)
+        k_nearest_kernel(np.ascontiguousarray(query_xyz, dtype=np.float64), k, float(radius_mm) ** 2,
+                         grid.sorted_xyz, grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, dist, idx)
+        affine_field_kernel(np.ascontiguousarray(query_xyz, dtype=np.float64),
+                            np.ascontiguousarray(source_xyz, dtype=np.float64),
+                            np.ascontiguousarray(source_displacement, dtype=np.float64), dist, idx.astype(np.int64),
+                            int(min_neighbours), float(radius_mm), float(z_weight), float(min_search_mm),
+                            float(max_search_mm), out.displacement_mm, out.radius_mm, out.supported, out.near)
+        return out
     dist, idx = cKDTree(source_xyz).query(query_xyz, k=k, distance_upper_bound=radius_mm)
     dist, idx = dist.reshape(q, k), idx.reshape(q, k)
     found = np.isfinite(dist)
@@ -109,19 +182,36 @@ def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displac
     return out
 
 
-def predicted_links(predicted_xyz: np.ndarray, radius_mm: np.ndarray, tree_w: cKDTree, free: np.ndarray,
-                    z_weight: float, k: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def predicted_links(predicted_xyz: np.ndarray, radius_mm: np.ndarray, points_w: FramePoints, free: np.ndarray,
+                    z_weight: float, k: int = 4, *, grid_radius_mm: float = 0.0,
+                    compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """One-to-one links of predicted positions (P, 3) to free particles of this frame.
 
-    Candidates are the ``k`` nearest particles (z-weighted) within each prediction's own radius
-    (P,) that are still ``free`` (bool per particle); the pairs are chosen globally, closest
-    first. Returns (prediction index, particle index) pairs.
+    Candidates are the ``k`` nearest particles of ``points_w`` (this frame, z-weighted) within
+    each prediction's own radius (P,) that are still ``free`` (bool per particle); the pairs are
+    chosen globally, closest first. Returns (prediction index, particle index) pairs.
+
+    ``compiled=False``: a k-d tree query, the reference the tests compare the compiled candidate
+    search (`plen_track.kernels.candidates_kernel` over a cell grid) with. ``grid_radius_mm``: the
+    grid is built for at least this radius (so that calls with radii below it share one).
     """
     empty = np.zeros(0, dtype=np.int64)
-    if len(predicted_xyz) == 0 or tree_w.n == 0:
+    if len(predicted_xyz) == 0 or points_w.n == 0:
         return empty, empty
-    k = min(k, tree_w.n)
-    dist, idx = tree_w.query(z_weighted(predicted_xyz, z_weight), k=k, distance_upper_bound=float(radius_mm.max()))
+    k = min(k, points_w.n)
+    if compiled:
+        query = z_weighted(predicted_xyz, z_weight)
+        bound = float(radius_mm.max())
+        grid = points_w.grid(max(bound, grid_radius_mm))
+        rows, cols = np.empty(len(query) * k, np.int64), np.empty(len(query) * k, np.int64)
+        cost = np.empty(len(query) * k)
+        n = candidates_kernel(query, np.asarray(radius_mm, np.float64), k, bound * bound, grid.sorted_xyz, grid.order,
+                              grid.lo, grid.cell, grid.dims, grid.cell_start, np.asarray(free, bool), rows, cols, cost)
+        rows, cols, cost = rows[:n], cols[:n], cost[:n]
+        chosen = greedy_one_to_one(rows, cols, cost)
+        return rows[chosen], cols[chosen]
+    dist, idx = points_w.tree.query(z_weighted(predicted_xyz, z_weight), k=k,
+                                    distance_upper_bound=float(radius_mm.max()))
     dist, idx = dist.reshape(len(predicted_xyz), k), idx.reshape(len(predicted_xyz), k)
     ok = np.isfinite(dist) & (dist <= radius_mm[:, None])
     ok[ok] = free[idx[ok]]
@@ -131,22 +221,27 @@ def predicted_links(predicted_xyz: np.ndarray, radius_mm: np.ndarray, tree_w: cK
     return rows[chosen], cols[chosen]
 
 
-def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cKDTree, open_index: np.ndarray,
-                       free_xyz: np.ndarray, tree_w: cKDTree, search_mm: float, search_z_weight: float,
+def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_points: FramePoints, open_index: np.ndarray,
+                       free_xyz: np.ndarray, points_w: FramePoints, search_mm: float, search_z_weight: float,
                        neighbour_mm: float,
                        trust_mm: float, z_weight: float, max_candidates: int, max_neighbours: int,
-                       min_matches: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       min_matches: int, *, compiled: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eq. 24-28 over bounded candidate lists.
 
     For each open end (``open_xyz`` (A, 3), its row ``open_index`` in ``prev_xyz``), the
     ``max_candidates`` nearest particles of ``free_xyz`` (F, 3) within ``search_mm`` (z scaled by
     ``search_z_weight``: 1 bounds a displacement, A_z the thesis's r_T ellipsoid) are candidate
     partners; each candidate displacement is carried onto the end's
-    ``max_neighbours`` nearest previous-frame neighbours within ``neighbour_mm``, and a carried
-    neighbour that lands within ``trust_mm`` (z-weighted, ``tree_w`` = this frame's z-weighted
-    tree) of some particle confirms it. Candidates with at least ``min_matches`` confirmations are
+    ``max_neighbours`` nearest previous-frame neighbours (``prev_points``: ``prev_xyz``, plain)
+    within ``neighbour_mm``, and a carried
+    neighbour that lands within ``trust_mm`` (z-weighted) of some particle of ``points_w`` (this
+    frame, z-weighted) confirms it. Candidates with at least ``min_matches`` confirmations are
     chosen one-to-one, most confirmations first (ties: the shorter displacement and the smaller
     mean residual).
+
+    ``compiled=False``: k-d tree queries (one per carried neighbour), the reference the tests
+    compare the compiled grid searches (`plen_track.kernels.k_nearest_kernel` for the candidates
+    and the neighbours, `confirmations_kernel` for the count) with.
 
     Returns (open end index, free index, confirmations) of the chosen pairs.
     """
@@ -154,8 +249,15 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
     if len(open_xyz) == 0 or len(free_xyz) == 0:
         return empty, empty, empty
     kc = min(max_candidates, len(free_xyz))
-    cd, cj = cKDTree(z_weighted(free_xyz, search_z_weight)).query(z_weighted(open_xyz, search_z_weight), k=kc,
-                                                                  distance_upper_bound=search_mm)
+    free_points = FramePoints(z_weighted(free_xyz, search_z_weight))
+    open_w = z_weighted(open_xyz, search_z_weight)
+    if compiled:
+        grid = free_points.grid(search_mm, cell_radii=0.7)
+        cd, cj = np.empty((len(open_xyz), kc)), np.empty((len(open_xyz), kc), np.int64)
+        k_nearest_kernel(open_w, kc, float(search_mm) ** 2, grid.sorted_xyz, grid.order, grid.lo, grid.cell,
+                         grid.dims, grid.cell_start, cd, cj)
+    else:
+        cd, cj = free_points.tree.query(open_w, k=kc, distance_upper_bound=search_mm)
     cd, cj = cd.reshape(len(open_xyz), kc), cj.reshape(len(open_xyz), kc)
     has = np.isfinite(cd)
     ci = np.broadcast_to(np.arange(len(open_xyz))[:, None], cd.shape)[has]
@@ -163,18 +265,34 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_tree: cK
     if ci.size == 0:
         return empty, empty, empty
     kn = min(max_neighbours + 1, len(prev_xyz))
-    nd, nk = prev_tree.query(open_xyz, k=kn, distance_upper_bound=neighbour_mm)
+    if compiled:
+        grid = prev_points.grid(neighbour_mm, cell_radii=0.7)
+        nd, nk = np.empty((len(open_xyz), kn)), np.empty((len(open_xyz), kn), np.int64)
+        k_nearest_kernel(np.ascontiguousarray(open_xyz, dtype=np.float64), kn, float(neighbour_mm) ** 2,
+                         grid.sorted_xyz, grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, nd, nk)
+    else:
+        nd, nk = prev_points.tree.query(open_xyz, k=kn, distance_upper_bound=neighbour_mm)
     nd, nk = nd.reshape(len(open_xyz), kn), nk.reshape(len(open_xyz), kn)
     usable = np.isfinite(nd) & (nk != open_index[:, None])
     displacement = free_xyz[cj] - open_xyz[ci]                           # (C, 3)
-    neighbour_ok = usable[ci]                                            # (C, kn)
-    neighbour = np.where(neighbour_ok, nk[ci], 0)
-    carried = prev_xyz[neighbour] + displacement[:, None, :]
-    d, _ = tree_w.query(z_weighted(carried.reshape(-1, 3), z_weight), k=1, distance_upper_bound=trust_mm)
-    d = d.reshape(neighbour.shape)
-    hit = np.isfinite(d) & neighbour_ok
-    hits = hit.sum(axis=1)
-    residual = np.where(hit, d, 0.0).sum(axis=1) / np.maximum(hits, 1)
+    if compiled:
+        grid = points_w.grid(trust_mm)
+        hits, residual = np.zeros(ci.size, np.int64), np.zeros(ci.size)
+        confirmations_kernel(np.ascontiguousarray(open_xyz, dtype=np.float64),
+                             np.ascontiguousarray(free_xyz, dtype=np.float64),
+                             np.ascontiguousarray(prev_xyz, dtype=np.float64), ci.astype(np.int64),
+                             cj.astype(np.int64), np.where(usable, nk, 0).astype(np.int64), usable, float(z_weight),
+                             grid.sorted_xyz, grid.lo, grid.cell, grid.dims, grid.cell_start,
+                             float(trust_mm) ** 2, hits, residual)
+    else:
+        neighbour_ok = usable[ci]                                        # (C, kn)
+        neighbour = np.where(neighbour_ok, nk[ci], 0)
+        carried = prev_xyz[neighbour] + displacement[:, None, :]
+        d, _ = points_w.tree.query(z_weighted(carried.reshape(-1, 3), z_weight), k=1, distance_upper_bound=trust_mm)
+        d = d.reshape(neighbour.shape)
+        hit = np.isfinite(d) & neighbour_ok
+        hits = hit.sum(axis=1)
+        residual = np.where(hit, d, 0.0).sum(axis=1) / np.maximum(hits, 1)
     confirmed = np.flatnonzero(hits >= min_matches)
     # among equally confirmed candidates the shorter displacement, then the smaller residual
     # (each term < 0.25, so together they never outweigh one confirmation): on a regular

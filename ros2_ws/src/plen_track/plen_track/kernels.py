@@ -1,0 +1,393 @@
+"""Compiled (numba) kernels of the tracker's hot loops, each beside the readable numpy reference
+of its step (``compiled=False`` there; tests/test_tracker_kernels.py compares the two).
+
+- `confirmations_kernel`: the eq. 28 confirmation count of `plen_track.initialisation.neighbourhood_vote`
+  (a neighbour carried by a candidate displacement lands within r_q of some particle), with a
+  cell grid (`PointGrid`) in place of one k-d tree query per carried neighbour;
+- `candidates_kernel`: the k nearest particles within each prediction's radius of
+  `plen_track.initialisation.predicted_links` (the reference: a k-d tree query), over the grid;
+- `k_nearest_kernel`: the k nearest sources within a radius of `plen_track.initialisation.field_estimate`
+  (the reference: a k-d tree of the sources per call);
+- `polynomial_fit_kernel`: the least-squares polynomials of `plen_track.track_store.TrackStore.fit`
+  read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`).
+
+Lengths mm, time in frames, like their callers.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+#: grid cells per point at most (bounds the grid's memory whatever the points' extent)
+_CELLS_PER_POINT = 16
+
+
+class PointGrid:
+    """Points (N, 3) sorted into cubic cells, for "nearest points within r" queries.
+
+    Parameters
+    ----------
+    xyz : (N, 3) float
+        The points (any length unit; queries use the same).
+    radius : float
+        Largest query radius the grid serves (same unit).
+    cell_radii : float
+        Cell side in radii: a query visits the cells its ball meets, 2 x 2 x 2 at most for the
+        default (just over 2); smaller cells test fewer points where the radius holds many.
+    """
+
+    def __init__(self, xyz: np.ndarray, radius: float, cell_radii: float = 2.05):
+        self.xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+        self.radius = float(radius)
+        # one compiled call: numpy's axis-0 min/max of (N, 3) alone cost ~0.2 ms each
+        self.lo, self.cell, self.dims, self.cell_start, self.order, self.sorted_xyz = _grid_kernel(
+            self.xyz, self.radius, float(cell_radii), _CELLS_PER_POINT)
+
+
+@njit(cache=True, nogil=True)
+def bounds_kernel(xyz):
+    """Lower and upper corner (3,) of the points' bounding box (zeros for no points)."""
+    lo, hi = np.zeros(3), np.zeros(3)
+    if xyz.shape[0] == 0:
+        return lo, hi
+    lo[:] = xyz[0]
+    hi[:] = xyz[0]
+    for i in range(1, xyz.shape[0]):
+        for d in range(3):
+            lo[d] = min(lo[d], xyz[i, d])
+            hi[d] = max(hi[d], xyz[i, d])
+    return lo, hi
+
+
+@njit(cache=True, nogil=True)
+def _cell_index(value, lo, cell, dim):
+    """Cell of ``value`` along one axis, clipped into [0, dim)."""
+    c = int(math.floor((value - lo) / cell))
+    return min(max(c, 0), dim - 1)
+
+
+@njit(cache=True, nogil=True)
+def _grid_kernel(xyz, radius, cell_radii, cells_per_point):
+    """The grid of `PointGrid`: lower corner (3,), cell side, cells per axis (3,), and a counting
+    sort of the points by cell: cell_start (cells + 1,), order (N,), the sorted points (N, 3)."""
+    n = xyz.shape[0]
+    lo, hi = bounds_kernel(xyz)
+    cell = max(cell_radii * radius, 1e-12)
+    dims = np.ones(3, np.int64)
+    while True:
+        total = 1.0
+        for d in range(3):
+            total *= math.floor((hi[d] - lo[d]) / cell) + 1.0
+        if total <= cells_per_point * n + 1000:
+            break
+        cell *= 1.5
+    for d in range(3):
+        dims[d] = int(math.floor((hi[d] - lo[d]) / cell)) + 1
+    n_cells = dims[0] * dims[1] * dims[2]
+    key = np.empty(n, np.int64)
+    cell_start = np.zeros(n_cells + 1, np.int64)
+    for i in range(n):
+        cx = _cell_index(xyz[i, 0], lo[0], cell, dims[0])
+        cy = _cell_index(xyz[i, 1], lo[1], cell, dims[1])
+        cz = _cell_index(xyz[i, 2], lo[2], cell, dims[2])
+        key[i] = (cx * dims[1] + cy) * dims[2] + cz
+        cell_start[key[i] + 1] += 1
+    for c in range(n_cells):
+        cell_start[c + 1] += cell_start[c]
+    fill = cell_start[:-1].copy()
+    order = np.empty(n, np.int64)
+    sorted_xyz = np.empty((n, 3))
+    for i in range(n):
+        order[fill[key[i]]] = i
+        sorted_xyz[fill[key[i]]] = xyz[i]
+        fill[key[i]] += 1
+    return lo, cell, dims, cell_start, order, sorted_xyz
+
+
+@njit(cache=True, nogil=True)
+def _pairwise_sum(values, n):
+    """numpy's summation order for ``n`` < 128 values (so that sums match the reference's)."""
+    if n < 8:
+        total = 0.0
+        for i in range(n):
+            total += values[i]
+        return total
+    r = values[:8].copy()
+    i = 8
+    while i < n - (n % 8):
+        for j in range(8):
+            r[j] += values[i + j]
+        i += 8
+    total = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        total += values[i]
+        i += 1
+    return total
+
+
+@njit(cache=True, nogil=True)
+def confirmations_kernel(open_xyz, free_xyz, prev_xyz, ci, cj, neighbour, usable, z_weight,
+                         grid_xyz, lo, cell, dims, cell_start, trust2, hits, residual):
+    """Per candidate pair (open end ``ci``, free particle ``cj``): carry the end's usable
+    neighbours (``neighbour``/``usable`` (A, kn) rows of `prev_xyz`) by the pair's displacement and
+    count those landing within sqrt(``trust2``) (z-weighted) of a grid point (`PointGrid`'s
+    ``sorted_xyz`` .. ``cell_start``); ``hits`` (C,) and
+    ``residual`` (C,) (mean distance of the hits, 0 without) are written."""
+    kn = neighbour.shape[1]
+    dist = np.zeros(kn)
+    best_d2, best_s = np.empty(1), np.empty(1, np.int64)
+    for c in range(ci.size):
+        a, f = ci[c], cj[c]
+        ddx = free_xyz[f, 0] - open_xyz[a, 0]
+        ddy = free_xyz[f, 1] - open_xyz[a, 1]
+        ddz = free_xyz[f, 2] - open_xyz[a, 2]
+        count = 0
+        for k in range(kn):
+            dist[k] = 0.0
+            if not usable[a, k]:
+                continue
+            j = neighbour[a, k]
+            if _k_nearest(prev_xyz[j, 0] + ddx, prev_xyz[j, 1] + ddy, (prev_xyz[j, 2] + ddz) * z_weight, 1, trust2,
+                          grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
+                dist[k] = math.sqrt(best_d2[0])
+                count += 1
+        hits[c] = count
+        residual[c] = _pairwise_sum(dist, kn) / max(count, 1)
+
+
+@njit(cache=True, nogil=True)
+def polynomial_fit_kernel(hist_xyz, hist_frame, n_measured, rows, frame, order, max_points, out):
+    """Least-squares polynomial of degree ``order`` (<= 2) in t = frame index - ``frame`` through the
+    newest ``max_points`` kept points of each track row; ``out`` (K, order + 1, 3), NaN where
+    fewer than order + 1 points."""
+    history = hist_xyz.shape[1]
+    n_coef = order + 1
+    moments = np.zeros(2 * order + 1)
+    rhs = np.zeros((n_coef, 3))
+    normal = np.zeros((n_coef, n_coef))
+    for r in range(rows.size):
+        row = rows[r]
+        n_valid = min(n_measured[row], history, max_points)
+        if n_valid < n_coef:
+            out[r] = np.nan
+            continue
+        moments[:] = 0.0
+        rhs[:] = 0.0
+        for age in range(n_valid):
+            slot = (n_measured[row] - 1 - age) % history
+            t = float(hist_frame[row, slot] - frame)
+            power = 1.0
+            for k in range(2 * order + 1):
+                moments[k] += power
+                if k < n_coef:
+                    for d in range(3):
+                        rhs[k, d] += power * hist_xyz[row, slot, d]
+                power *= t
+        for i in range(n_coef):
+            for j in range(n_coef):
+                normal[i, j] = moments[i + j]
+        if n_coef == 1:
+            for d in range(3):
+                out[r, 0, d] = rhs[0, d] / normal[0, 0]
+        elif n_coef == 2:
+            det = normal[0, 0] * normal[1, 1] - normal[0, 1] * normal[1, 0]
+            for d in range(3):
+                out[r, 0, d] = (normal[1, 1] * rhs[0, d] - normal[0, 1] * rhs[1, d]) / det
+                out[r, 1, d] = (-normal[1, 0] * rhs[0, d] + normal[0, 0] * rhs[1, d]) / det
+        else:
+            a = normal
+            c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+            c01 = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
+            c02 = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
+            c10 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+            c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
+            c12 = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
+            c20 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+            c21 = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
+            c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+            det = a[0, 0] * c00 + a[0, 1] * c10 + a[0, 2] * c20
+            for d in range(3):
+                out[r, 0, d] = (c00 * rhs[0, d] + c01 * rhs[1, d] + c02 * rhs[2, d]) / det
+                out[r, 1, d] = (c10 * rhs[0, d] + c11 * rhs[1, d] + c12 * rhs[2, d]) / det
+                out[r, 2, d] = (c20 * rhs[0, d] + c21 * rhs[1, d] + c22 * rhs[2, d]) / det
+
+
+@njit(cache=True, nogil=True)
+def _solve_4(a, b, x):
+    """x (4, m) = a^-1 b by Gaussian elimination with partial pivoting (a, b are overwritten)."""
+    n, m = 4, b.shape[1]
+    for col in range(n):
+        pivot = col
+        for r in range(col + 1, n):
+            if abs(a[r, col]) > abs(a[pivot, col]):
+                pivot = r
+        if pivot != col:
+            for c in range(n):
+                a[col, c], a[pivot, c] = a[pivot, c], a[col, c]
+            for c in range(m):
+                b[col, c], b[pivot, c] = b[pivot, c], b[col, c]
+        for r in range(col + 1, n):
+            factor = a[r, col] / a[col, col]
+            for c in range(col, n):
+                a[r, c] -= factor * a[col, c]
+            for c in range(m):
+                b[r, c] -= factor * b[col, c]
+    for r in range(n - 1, -1, -1):
+        for c in range(m):
+            value = b[r, c]
+            for k in range(r + 1, n):
+                value -= a[r, k] * x[k, c]
+            x[r, c] = value / a[r, r]
+
+
+@njit(cache=True, nogil=True)
+def affine_field_kernel(query_xyz, source_xyz, source_displacement, dist, idx, min_neighbours, radius_mm, z_weight,
+                        min_search_mm, max_search_mm, displacement, search_radius, supported, near):
+    """The local affine displacement field of `plen_track.initialisation.field_estimate` for each query
+    from its k nearest sources (``dist``/``idx`` (Q, k), inf where none): writes ``displacement``
+    (Q, 3), ``search_radius`` (Q,), ``supported`` and ``near`` (Q,) bool."""
+    q, k = dist.shape
+    weight = np.zeros(k)
+    rel = np.zeros((k, 4))
+    normal = np.zeros((4, 4))
+    rhs = np.zeros((4, 3))
+    coef = np.zeros((4, 3))
+    ridge_terms = np.zeros(k)
+    spread_terms = np.zeros(k)
+    for i in range(q):
+        count = 0
+        for j in range(k):
+            if np.isfinite(dist[i, j]):
+                count += 1
+        if count < min_neighbours:
+            continue
+        near[i] = True
+        for j in range(k):
+            weight[j] = 1.0 / (dist[i, j] + 0.25 * radius_mm) if np.isfinite(dist[i, j]) else 0.0
+        total = _pairwise_sum(weight, k)
+        for j in range(k):
+            weight[j] /= total
+            s = idx[i, j] if np.isfinite(dist[i, j]) else 0
+            rel[j, 0] = 1.0
+            for d in range(3):
+                rel[j, d + 1] = source_xyz[s, d] - query_xyz[i, d]
+            ridge_terms[j] = weight[j] * (rel[j, 1] ** 2 + rel[j, 2] ** 2 + rel[j, 3] ** 2)
+        normal[:] = 0.0
+        rhs[:] = 0.0
+        for j in range(k):
+            s = idx[i, j] if np.isfinite(dist[i, j]) else 0
+            for a in range(4):
+                wa = rel[j, a] * weight[j]
+                for b in range(4):
+                    normal[a, b] += wa * rel[j, b]
+                for d in range(3):
+                    rhs[a, d] += wa * source_displacement[s, d]
+        ridge = 0.3 * _pairwise_sum(ridge_terms, k) / 3.0 + 1e-9
+        for a in range(1, 4):
+            normal[a, a] += ridge
+        _solve_4(normal, rhs, coef)
+        for j in range(k):
+            s = idx[i, j] if np.isfinite(dist[i, j]) else 0
+            sq = 0.0
+            for d in range(3):
+                fitted = coef[0, d] + rel[j, 1] * coef[1, d] + rel[j, 2] * coef[2, d] + rel[j, 3] * coef[3, d]
+                res = source_displacement[s, d] - fitted
+                if d == 2:
+                    res *= z_weight
+                sq += res * res
+            spread_terms[j] = weight[j] * sq
+        spread = math.sqrt(_pairwise_sum(spread_terms, k))
+        for d in range(3):
+            displacement[i, d] = coef[0, d]
+        search_radius[i] = min(max(3.0 * spread, min_search_mm), max_search_mm)
+        # where the neighbours disagree by more than r_T, the field is no guide (a vortex core)
+        supported[i] = 3.0 * spread <= max_search_mm
+
+
+@njit(cache=True, nogil=True)
+def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
+    """The ``k`` nearest grid points (positions in the sorted grid) strictly within sqrt(``ub2``) of
+    q, nearest first, into ``best_d2``/``best_s``; returns how many."""
+    n_best = 0
+    # every cell the ball meets (a relative margin so that rounding never hides a point)
+    reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12
+    x0, x1 = _cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0])
+    y0, y1 = _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1])
+    z0, z1 = _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2])
+    for cx in range(x0, x1 + 1):
+        for cy in range(y0, y1 + 1):
+            for cz in range(z0, z1 + 1):
+                c = (cx * dims[1] + cy) * dims[2] + cz
+                for s in range(cell_start[c], cell_start[c + 1]):
+                    dx = qx - grid_xyz[s, 0]
+                    dy = qy - grid_xyz[s, 1]
+                    dz = qz - grid_xyz[s, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 >= ub2 or (n_best == k and d2 >= best_d2[k - 1]):
+                        continue
+                    slot = min(n_best, k - 1)       # insertion into the sorted k best
+                    while slot > 0 and best_d2[slot - 1] > d2:
+                        best_d2[slot] = best_d2[slot - 1]
+                        best_s[slot] = best_s[slot - 1]
+                        slot -= 1
+                    best_d2[slot] = d2
+                    best_s[slot] = s
+                    n_best = min(n_best + 1, k)
+    return n_best
+
+
+@njit(cache=True, nogil=True)
+def k_nearest_kernel(query, k, ub2, grid_xyz, grid_index, lo, cell, dims, cell_start, dist, idx):
+    """``cKDTree.query(query, k, distance_upper_bound=sqrt(ub2))`` over the grid: ``dist``/``idx``
+    (Q, k), nearest first, inf / the number of points where fewer are within the bound."""
+    best_d2 = np.empty(k)
+    best_s = np.empty(k, np.int64)
+    for i in range(query.shape[0]):
+        n_best = _k_nearest(query[i, 0], query[i, 1], query[i, 2], k, ub2, grid_xyz, lo, cell, dims, cell_start,
+                            best_d2, best_s)
+        for b in range(k):
+            if b < n_best:
+                dist[i, b] = math.sqrt(best_d2[b])
+                idx[i, b] = grid_index[best_s[b]]
+            else:
+                dist[i, b] = np.inf
+                idx[i, b] = grid_xyz.shape[0]
+
+
+@njit(cache=True, nogil=True)
+def candidates_kernel(query, radius, k, ub2, grid_xyz, grid_index, lo, cell, dims, cell_start, free,
+                      rows, cols, cost):
+    """For each query point (Q, 3): its ``k`` nearest grid points strictly within sqrt(``ub2``),
+    kept where within the query's own ``radius`` (Q,) and ``free`` (per original point index);
+    writes (query, point, distance) pairs into ``rows``/``cols``/``cost`` (Q * k,) in query order,
+    nearest first, and returns how many."""
+    best_d2 = np.empty(k)
+    best_s = np.empty(k, np.int64)
+    n_out = 0
+    for i in range(query.shape[0]):
+        n_best = _k_nearest(query[i, 0], query[i, 1], query[i, 2], k, ub2, grid_xyz, lo, cell, dims, cell_start,
+                            best_d2, best_s)
+        for b in range(n_best):
+            d = math.sqrt(best_d2[b])
+            if d <= radius[i] and free[grid_index[best_s[b]]]:
+                rows[n_out] = i
+                cols[n_out] = grid_index[best_s[b]]
+                cost[n_out] = d
+                n_out += 1
+    return n_out
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel of this module for the argument types the
+    tracker passes, by tracking a few small seeded frames (a node can call this before its first
+    frame so that the first frame is not the slow one)."""
+    from plen_track.tracker import Tracker  # the tracker imports this module
+
+    rng = np.random.default_rng(0)
+    start = rng.uniform(-10.0, 10.0, (60, 3))
+    tracker = Tracker()
+    for frame in range(8):       # tracked particles and, each frame, new ones (open ends: the field, the vote)
+        moved = start + frame * np.array([0.5, 0.2, 0.0]) + rng.normal(size=(60, 3)) * 0.01
+        tracker.next_frame(np.r_[moved, rng.uniform(-10.0, 10.0, (20, 3))], frame, frame)
