@@ -45,6 +45,7 @@ from plen_locate.common.qos import data_qos
 from plen_locate.common.stamps import ns_to_stamp, stamp_to_ns
 from plen_locate.settings import check_settings, config_from_mapping, setting, settings_of
 from plen_msgs.msg import TrackArray
+from plen_track.kernels import warm_up as warm_up_kernels
 from plen_track.reorder import ReleasedFrame, ReorderBuffer
 from plen_track.track_cdr import serialize_track_array
 from plen_track.tracker import Tracker, TrackerConfig, TrackState
@@ -106,6 +107,9 @@ class TrackerNode(PlenNode):
         self.config = TrackerNodeConfig.from_parameters(values)
         self._values = dict(values)
         self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
+        t0 = time.monotonic()
+        warm_up_kernels()  # loaded from numba's cache after ./plen setup: the first cloud is not the slow one
+        self.get_logger().info(f"tracker kernels ready in {time.monotonic() - t0:.1f} s")
         self.tracker = Tracker(self.config.tracker)
         self._tracker_lock = threading.Lock()  # the worker tracks, parameter changes reconfigure
         self.reorder = ReorderBuffer(self.config.reorder_depth_frames, self.config.reorder_max_wait_s,
