@@ -195,7 +195,7 @@ def ensure_warm(stamp_file: Path | None, jobs: int, log=print, packages: Sequenc
     started = time.monotonic()
     parts = warm_up_modules([name for name, _ in modules], jobs)
     total = sum(parts.values(), KernelCounts(0, 0, 0.0))
-    slowest = ", ".join(f"{name.rsplit('.', 1)[-1]} {counts.seconds:.0f} s"
+    slowest = ", ".join(f"{name} {counts.seconds:.0f} s"
                         for name, counts in sorted(parts.items(), key=lambda item: -item[1].seconds)[:3])
     log(f"kernels ready: {KernelCounts(total.loaded, total.compiled, time.monotonic() - started).describe()} "
         f"(slowest: {slowest})")
