@@ -25,6 +25,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from plen_locate.etc.detection import WHITE_DARK_PERCENTILE, WHITE_REFERENCE_PERCENTILE
+
 if TYPE_CHECKING:
     from plen_locate.calibration import Calibration
 
@@ -43,8 +45,8 @@ MAX_BACKGROUND_FRACTION = 0.25
 MAX_PEAKS_PER_LENS = 25.0
 #: pixels sampled for the frame's median (a fixed spread over the micro-images: ~0.1 ms)
 BACKGROUND_SAMPLES = 16384
-#: percentiles of the white image that give its dark and bright levels
-DARK_PERCENTILE, BRIGHT_PERCENTILE = 1.0, 99.5
+#: percentiles of the white image that give its dark and bright levels: the white correction's own
+DARK_PERCENTILE, BRIGHT_PERCENTILE = WHITE_DARK_PERCENTILE, WHITE_REFERENCE_PERCENTILE
 
 
 class FrameRefused(ValueError):

@@ -21,14 +21,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plen_locate.etc.detection import WHITE_REFERENCE_PERCENTILE
+
 #: significant bit depths of monochrome machine-vision cameras (GenICam Mono8..Mono16)
 STANDARD_BIT_DEPTHS = (8, 10, 12, 14, 16)
 #: a frame whose brightest pixel is below this fraction of the white's bright level is "far darker"
 DARK_FRACTION = 1.0 / 16.0
 #: a frame whose brightest pixel exceeds this multiple of the white's bright level is "far brighter"
 BRIGHT_FACTOR = 4.0
-#: percentile of the white image that is its bright level (robust to hot pixels)
-BRIGHT_PERCENTILE = 99.5
+#: percentile of the white image that is its bright level (robust to hot pixels): the white correction's own
+BRIGHT_PERCENTILE = WHITE_REFERENCE_PERCENTILE
 
 
 def bits_covering(value: float) -> int:

@@ -23,7 +23,13 @@ from plen_locate.etc.consistency import (
     check_white,
     check_white_lattice,
 )
-from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
+from plen_locate.etc.detection import (
+    WHITE_DARK_PERCENTILE,
+    WHITE_REFERENCE_PERCENTILE,
+    CentroidWindow,
+    WhiteCorrection,
+    WindowSet,
+)
 from plen_locate.etc.frame_pass import FramePass, GapBackground
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
 from plen_locate.etc.lenses import LensGraph, LensRuns, lens_runs, usable_images_kernel
@@ -107,8 +113,8 @@ class EtcLocator:
         symmetric = cfg.border_mode is BorderMode.SYMMETRIC
         # the gaps: pixels beyond every aperture (its rim blurs by about a pixel) and dark in the white
         gaps = self.graph.pixel_owner(self.width_px, self.height_px, self.microlens.radius_px + GAP_MARGIN_PX) < 0
-        white_signal = white - np.percentile(white, 1.0)
-        gaps &= white_signal <= GAP_WHITE_FRACTION * np.percentile(white_signal, 99.5)
+        white_signal = white - np.percentile(white, WHITE_DARK_PERCENTILE)
+        gaps &= white_signal <= GAP_WHITE_FRACTION * np.percentile(white_signal, WHITE_REFERENCE_PERCENTILE)
         self.frame_pass = FramePass(
             WhiteCorrection(white, cfg.white_floor, 1.0, usable_mask=self.pixel_lens >= 0), self.pixel_lens,
             self.graph.centres_px, self.windows, cfg.background_half_width_px, cfg.noise_threshold,
