@@ -83,8 +83,6 @@ class ReplayConfig:
 
 
 PARAMS = settings_of(ReplayConfig)
-#: topic suffixes of a refocus set, in the order of `refocus_set_frames` pixels
-REFOCUS_SLOTS = ("focus", "depth_far", "depth_mid", "depth_near")
 
 
 def refocus_set_frames(directory: str, fps: float, byte_order: str = "little"):

@@ -50,7 +50,7 @@ from plen_locate.refocus.locator import RefocusInputError, RefocusLocator
 from plen_locate.settings import setting, settings_of
 
 #: slot names of a set, in subscription order
-SLOTS = ("focus", "depth_far", "depth_mid", "depth_near")
+SLOTS = topics.REFOCUS_SUFFIXES
 #: stamps remembered after their set was located or given up (late images of them are refused)
 FINISHED_MEMORY = 256
 
