@@ -159,13 +159,13 @@ def track_scene(lines: list[tuple[int, np.ndarray]], stamp_ns: int, frame_id: st
 
     ``speed_top_m_per_s`` <= 0 scales the colours to the fastest speed in ``lines``.
     """
+    speeds = np.concatenate([line[:, 3] for _, line in lines]) if lines else np.zeros(0)
     top = speed_top_m_per_s
     if top <= 0:
-        speeds = np.concatenate([line[:, 3] for _, line in lines]) if lines else np.zeros(0)
-        speeds = speeds[np.isfinite(speeds)]
-        top = float(speeds.max()) if speeds.size else 1.0
+        finite = speeds[np.isfinite(speeds)]
+        top = float(finite.max()) if finite.size else 1.0
     # building the SDK's message objects dominates: one colour lookup for all vertices, plain floats
-    rgba = speed_colours(np.concatenate([line[:, 3] for _, line in lines]) if lines else np.zeros(0), top).tolist()
+    rgba = speed_colours(speeds, top).tolist()
     primitives, start = [], 0
     pose = _identity_pose()
     for _, line in lines:
