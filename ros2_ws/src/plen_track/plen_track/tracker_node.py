@@ -107,9 +107,8 @@ class TrackerNode(PlenNode):
         self.config = TrackerNodeConfig.from_parameters(values)
         self._values = dict(values)
         self.add_on_set_parameters_callback(validator(PARAMS, self._apply))
-        t0 = time.monotonic()
-        warm_up_kernels()  # loaded from numba's cache after ./plen setup: the first cloud is not the slow one
-        self.get_logger().info(f"tracker kernels ready in {time.monotonic() - t0:.1f} s")
+        self.log_startup("loading the tracker's numba kernels (compiled by ./plen setup) or compiling them")
+        warm_up_kernels()  # before the first cloud, so that it is not the slow one
         self.tracker = Tracker(self.config.tracker)
         self._tracker_lock = threading.Lock()  # the worker tracks, parameter changes reconfigure
         self.reorder = ReorderBuffer(self.config.reorder_depth_frames, self.config.reorder_max_wait_s,
