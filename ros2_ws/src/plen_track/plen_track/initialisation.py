@@ -33,7 +33,6 @@ from plen_track.kernels import (
     bounds_kernel,
     candidates_kernel,
     confirmations_kernel,
-    k_nearest_kernel,
 )
 from plen_track.matching import greedy_one_to_one, z_weighted
 
@@ -63,9 +62,7 @@ def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples
         radius = float(np.cbrt(np.prod(hi - lo) / n))
         if radius > 0:
             grid = PointGrid(points, radius, cell_radii=0.7)
-            d, idx = np.empty((len(sample), 2)), np.empty((len(sample), 2), np.int64)
-            k_nearest_kernel(np.ascontiguousarray(sample, dtype=np.float64), 2, radius * radius, grid.sorted_xyz,
-                             grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, d, idx)
+            d, idx = grid.k_nearest(sample, 2, radius)
             far = ~np.isfinite(d[:, 1])
             if far.any():
                 tree = tree if tree is not None else cKDTree(xyz_mm)
@@ -141,12 +138,10 @@ def field_estimate(query_xyz: np.ndarray, source_xyz: np.ndarray, source_displac
     k = min(neighbours, len(source_xyz))
     if compiled:
         grid = PointGrid(source_xyz, radius_mm, cell_radii=0.7)
-        dist, idx = np.empty((q, k)), np.empty((q, k), np.int64)
-        k_nearest_kernel(np.ascontiguousarray(query_xyz, dtype=np.float64), k, float(radius_mm) ** 2,
-                         grid.sorted_xyz, grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, dist, idx)
+        dist, idx = grid.k_nearest(query_xyz, k, radius_mm)
         affine_field_kernel(np.ascontiguousarray(query_xyz, dtype=np.float64),
                             np.ascontiguousarray(source_xyz, dtype=np.float64),
-                            np.ascontiguousarray(source_displacement, dtype=np.float64), dist, idx.astype(np.int64),
+                            np.ascontiguousarray(source_displacement, dtype=np.float64), dist, idx,
                             int(min_neighbours), float(radius_mm), float(z_weight), float(min_search_mm),
                             float(max_search_mm), out.displacement_mm, out.radius_mm, out.supported, out.near)
         return out
@@ -253,9 +248,7 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_points: 
     open_w = z_weighted(open_xyz, search_z_weight)
     if compiled:
         grid = free_points.grid(search_mm, cell_radii=0.7)
-        cd, cj = np.empty((len(open_xyz), kc)), np.empty((len(open_xyz), kc), np.int64)
-        k_nearest_kernel(open_w, kc, float(search_mm) ** 2, grid.sorted_xyz, grid.order, grid.lo, grid.cell,
-                         grid.dims, grid.cell_start, cd, cj)
+        cd, cj = grid.k_nearest(open_w, kc, search_mm)
     else:
         cd, cj = free_points.tree.query(open_w, k=kc, distance_upper_bound=search_mm)
     cd, cj = cd.reshape(len(open_xyz), kc), cj.reshape(len(open_xyz), kc)
@@ -267,9 +260,7 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_points: 
     kn = min(max_neighbours + 1, len(prev_xyz))
     if compiled:
         grid = prev_points.grid(neighbour_mm, cell_radii=0.7)
-        nd, nk = np.empty((len(open_xyz), kn)), np.empty((len(open_xyz), kn), np.int64)
-        k_nearest_kernel(np.ascontiguousarray(open_xyz, dtype=np.float64), kn, float(neighbour_mm) ** 2,
-                         grid.sorted_xyz, grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, nd, nk)
+        nd, nk = grid.k_nearest(open_xyz, kn, neighbour_mm)
     else:
         nd, nk = prev_points.tree.query(open_xyz, k=kn, distance_upper_bound=neighbour_mm)
     nd, nk = nd.reshape(len(open_xyz), kn), nk.reshape(len(open_xyz), kn)

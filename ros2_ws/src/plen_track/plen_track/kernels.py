@@ -45,6 +45,18 @@ class PointGrid:
         self.lo, self.cell, self.dims, self.cell_start, self.order, self.sorted_xyz = _grid_kernel(
             self.xyz, self.radius, float(cell_radii), _CELLS_PER_POINT)
 
+    def k_nearest(self, query: np.ndarray, k: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """Distances (Q, k) and indices (Q, k) of each query's k nearest points within ``radius``.
+
+        As ``cKDTree.query(query, k, distance_upper_bound=radius)``: misses are inf and N
+        (`k_nearest_kernel`). ``radius`` is at most the grid's.
+        """
+        query = np.ascontiguousarray(query, dtype=np.float64)
+        dist, idx = np.empty((len(query), k)), np.empty((len(query), k), np.int64)
+        k_nearest_kernel(query, k, float(radius) ** 2, self.sorted_xyz, self.order, self.lo, self.cell, self.dims,
+                         self.cell_start, dist, idx)
+        return dist, idx
+
 
 @njit(cache=True, nogil=True)
 def bounds_kernel(xyz):
