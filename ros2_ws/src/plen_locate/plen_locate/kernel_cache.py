@@ -69,26 +69,36 @@ def package_dirs(packages: Sequence[str] = PACKAGES) -> list[Path]:
     return found
 
 
-def kernel_modules(packages: Sequence[str] = PACKAGES) -> list[tuple[str, Path]]:
-    """(module name, source file) of every kernel module (see the module docstring), largest file first.
+def _numba_files(packages: Sequence[str]) -> list[tuple[str, Path, bool]]:
+    """(module name, source file, defines ``warm_up``) of every source of ``packages`` that imports numba.
 
-    Found by reading the sources, not importing them: the set-up's quick path imports no numba.
+    Read, not imported: the set-up's quick path imports no numba. Each package is paired with its
+    own directories, so a missing package leaves no other's files misnamed.
     """
-    modules = []
-    for name, root in zip(packages, package_dirs(packages)):
-        for path in sorted(root.rglob("*.py")):
-            text = path.read_text(encoding="utf-8", errors="replace")
-            if _USES_NUMBA.search(text) and _DEFINES_WARM_UP.search(text):
-                parts = path.relative_to(root).with_suffix("").parts
-                modules.append((".".join((name, *parts)), path))
+    found = []
+    for name in packages:
+        for root in package_dirs((name,)):
+            for path in sorted(root.rglob("*.py")):
+                text = path.read_text(encoding="utf-8", errors="replace")
+                if _USES_NUMBA.search(text):
+                    module = ".".join((name, *path.relative_to(root).with_suffix("").parts))
+                    found.append((module, path, bool(_DEFINES_WARM_UP.search(text))))
+    return found
+
+
+def _kernel_modules_of(files: list[tuple[str, Path, bool]]) -> list[tuple[str, Path]]:
     # the biggest compile first: the pool's workers then finish at about the same time
-    return sorted(modules, key=lambda item: -item[1].stat().st_size)
+    return sorted(((module, path) for module, path, warm in files if warm), key=lambda item: -item[1].stat().st_size)
+
+
+def kernel_modules(packages: Sequence[str] = PACKAGES) -> list[tuple[str, Path]]:
+    """(module name, source file) of every kernel module (see the module docstring), largest file first."""
+    return _kernel_modules_of(_numba_files(packages))
 
 
 def numba_sources(packages: Sequence[str] = PACKAGES) -> list[Path]:
     """Every source file of ``packages`` that imports numba (kernel modules and the kernels they call)."""
-    return [path for root in package_dirs(packages) for path in sorted(root.rglob("*.py"))
-            if _USES_NUMBA.search(path.read_text(encoding="utf-8", errors="replace"))]
+    return [path for _, path, _ in _numba_files(packages)]
 
 
 def sources_stamp(sources: Iterable[Path]) -> str:
@@ -183,9 +193,10 @@ def ensure_warm(stamp_file: Path | None, jobs: int, log=print, packages: Sequenc
     packages (see the module docstring); a kernel module without cache files (removed by hand,
     another ``NUMBA_CACHE_DIR``) is warmed up too. The stamp is written after success.
     """
-    sources = numba_sources(packages)
+    files = _numba_files(packages)  # one read of the sources serves the stamp and the module list
+    sources = [path for _, path, _ in files]
     stamp = sources_stamp(sources)
-    modules = kernel_modules(packages)
+    modules = _kernel_modules_of(files)
     previous = stamp_file.read_text().strip() if stamp_file is not None and stamp_file.is_file() else None
     if previous == stamp and all(cache_files([path]) for _, path in modules):
         return False
