@@ -64,9 +64,10 @@ from plen_locate.common.clouds import CloudFormatError, cloud_to_array
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import ImageFormatError, image_to_array
 from plen_locate.common.node_main import PlenNode, run_node
-from plen_locate.common.params import ParamSpec, declare_parameters, validator
+from plen_locate.common.params import declare_parameters, validator
 from plen_locate.common.qos import diagnostics_qos
 from plen_locate.common.stamps import stamp_to_ns
+from plen_locate.settings import check_settings, setting, settings_of
 from plen_msgs.msg import TrackArray
 
 TRACKS_QUEUE_DEPTH = 100
@@ -86,45 +87,38 @@ _DIAGNOSTICS_SCHEMA = {
     },
 }
 
-PARAMS = (
-    ParamSpec("host", "127.0.0.1", "Address the WebSocket server binds to (0.0.0.0 serves other machines; the "
-              "protocol has no authentication).", read_only=True),
-    ParamSpec("port", 8765, "WebSocket port; 0 picks a free one (logged at start).", minimum=0, maximum=65535,
-              read_only=True),
-    ParamSpec("max_rate_hz", 5.0, "Most messages per second on each view topic (the newest wins).",
-              minimum=0.1, maximum=200.0, read_only=True),
-    ParamSpec("preview_downsample", 4, "Preview pixel = maximum of N x N frame pixels.", minimum=1, maximum=64),
-    ParamSpec("calibration_file", "", "Calibration YAML with a metric section: the preview marks the particles at "
-              "their projected image positions ('' = no marks).", read_only=True),
-    ParamSpec("trail_frames", 20, "Positions per track line.", minimum=2, maximum=10000, read_only=True),
-    ParamSpec("max_tracks_drawn", 2000, "Most tracks drawn (the longest trails); the rest are counted as "
-              "tracks_not_drawn.", minimum=1, maximum=1000000),
-    ParamSpec("speed_max_m_per_s", 0.0, "Speed at the top of the colour scale, m/s; 0 = the fastest track shown.",
-              minimum=0.0, maximum=1000.0),
-    ParamSpec("line_width_px", 2.0, "Width of the track lines on screen, px.", minimum=0.1, maximum=50.0),
-    ParamSpec("mark_diameter_px", 6.0, "Diameter of the particle circles in the preview, px.", minimum=0.5,
-              maximum=200.0),
-)
-
-
 @dataclass(frozen=True)
 class BridgeConfig:
-    """The bridge's settings; `PARAMS` declares them (defaults, ranges, meaning)."""
+    """Everything the bridge is built from, each setting declared once (its ROS parameters)."""
 
-    host: str
-    port: int
-    max_rate_hz: float
-    preview_downsample: int
-    calibration_file: str
-    trail_frames: int
-    max_tracks_drawn: int
-    speed_max_m_per_s: float
-    line_width_px: float
-    mark_diameter_px: float
+    host: str = setting("127.0.0.1", "Address the WebSocket server binds to (0.0.0.0 serves other machines; the "
+                        "protocol has no authentication).", read_only=True)
+    port: int = setting(8765, "WebSocket port; 0 picks a free one (logged at start).", minimum=0, maximum=65535,
+                        read_only=True)
+    max_rate_hz: float = setting(5.0, "Most messages per second on each view topic (the newest wins).",
+                                 minimum=0.1, maximum=200.0, read_only=True)
+    preview_downsample: int = setting(4, "Preview pixel = maximum of N x N frame pixels.", minimum=1, maximum=64)
+    calibration_file: str = setting("", "Calibration YAML with a metric section: the preview marks the particles "
+                                    "at their projected image positions ('' = no marks).", read_only=True)
+    trail_frames: int = setting(20, "Positions per track line.", minimum=2, maximum=10000, read_only=True)
+    max_tracks_drawn: int = setting(2000, "Most tracks drawn (the longest trails); the rest are counted as "
+                                    "tracks_not_drawn.", minimum=1, maximum=1000000)
+    speed_max_m_per_s: float = setting(0.0, "Speed at the top of the colour scale; 0 = the fastest track shown.",
+                                       minimum=0.0, maximum=1000.0)
+    line_width_px: float = setting(2.0, "Width of the track lines on screen.", minimum=0.1, maximum=50.0)
+    mark_diameter_px: float = setting(6.0, "Diameter of the particle circles in the preview.", minimum=0.5,
+                                      maximum=200.0)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
 
     @staticmethod
     def from_parameters(values: dict) -> "BridgeConfig":
-        return BridgeConfig(**{f.name: values[f.name] for f in dataclasses.fields(BridgeConfig)})
+        """The config of the declared parameters' values (by name)."""
+        return BridgeConfig(**{spec.name: values[spec.name] for spec in PARAMS})
+
+
+PARAMS = settings_of(BridgeConfig)
 
 
 def view_qos(depth: int = 1) -> QoSProfile:
