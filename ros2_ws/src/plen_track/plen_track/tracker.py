@@ -202,11 +202,14 @@ class Tracker:
     Parameters
     ----------
     config : TrackerConfig
+    first_track_id : int
+        Id of the first track it starts (a new segment of a live stream continues the ids of the last).
     """
 
-    def __init__(self, config: TrackerConfig | None = None):
+    def __init__(self, config: TrackerConfig | None = None, first_track_id: int = 0):
         self.config = config or TrackerConfig()
         self._store = TrackStore(self.config.fit_points_max)
+        self._store.next_id = int(first_track_id)
         self._frame: int | None = None
         self._prev_xyz = np.zeros((0, 3))
         self._prev_owner = np.zeros(0, np.int64)
@@ -231,6 +234,11 @@ class Tracker:
     def frame_index(self) -> int | None:
         """Index of the last frame processed (None before the first)."""
         return self._frame
+
+    @property
+    def next_track_id(self) -> int:
+        """Id the next new track gets (one more than any id given so far, or ``first_track_id``)."""
+        return self._store.next_id
 
     @property
     def n_tracks(self) -> int:

@@ -22,7 +22,6 @@ the node answers Ctrl-C and parameter requests while a large cloud is being trac
 """
 from __future__ import annotations
 
-import dataclasses
 import queue
 import threading
 import time
@@ -127,8 +126,6 @@ class TrackerNode(PlenNode):
         self.nan_rows_dropped = 0
         self.empty_clouds = 0
         self.frames_tracked = 0
-        self._track_id_base = 0  # added to the ids of the current segment's tracker
-        self._next_track_id = 0  # one more than the largest id published
         self._last_tracked_stamp_ns: int | None = None
         self.worker.start()
         self.get_logger().info(f"tracking {topics.PARTICLES} -> {topics.TRACKS}, {topics.TRACK_MARKERS} "
@@ -217,9 +214,6 @@ class TrackerNode(PlenNode):
                                       f"(period {self.reorder.period_s * 1e3:.3f} ms)", throttle_duration_sec=2.0)
         with self._tracker_lock:
             result = self.tracker.next_frame(frame.item, frame.stamp_ns, frame.frame_index)
-        result = dataclasses.replace(result, track_id=result.track_id + self._track_id_base)
-        if len(result.track_id):
-            self._next_track_id = max(self._next_track_id, int(result.track_id.max()) + 1)
         self._last_tracked_stamp_ns = frame.stamp_ns
         with self.worker.guard:
             if self.worker.closed:
@@ -240,13 +234,13 @@ class TrackerNode(PlenNode):
     def _start_segment(self, stamp_ns: int) -> None:
         """A fresh tracker for a stream whose stamps jumped; the old segment's tracks are dropped."""
         with self._tracker_lock:
-            self.tracker = Tracker(self.config.tracker)
-        self._track_id_base = self._next_track_id
+            # the ids go on from the last segment's: a track id stays unique over the node's run
+            self.tracker = Tracker(self.config.tracker, first_track_id=self.tracker.next_track_id)
         self._lines = {}
         self.diagnostics.set("segments_started", self.reorder.segments_started)
         self.get_logger().warning(
             f"stamps jumped from {self._last_tracked_stamp_ns} to {stamp_ns} ns (a restarted source?): new track "
-            f"segment {self.reorder.segments_started}, its track ids start at {self._track_id_base}")
+            f"segment {self.reorder.segments_started}, its track ids start at {self.tracker.next_track_id}")
 
     def _header(self, stamp_ns: int) -> Header:
         return Header(stamp=ns_to_stamp(stamp_ns), frame_id=self._frame_id)
