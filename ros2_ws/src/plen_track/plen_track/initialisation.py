@@ -103,6 +103,16 @@ class FramePoints:
         self._grids.append((PointGrid(self.xyz, radius, cell_radii), cell_radii))
         return self._grids[-1][0]
 
+    def k_nearest(self, query: np.ndarray, k: int, radius: float,
+                  compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Distances and indices (Q, k) of each query's k nearest points within ``radius`` (misses:
+        inf and N): a grid search of small cells (``compiled``), or the k-d tree, its reference."""
+        if compiled:
+            dist, idx = self.grid(radius, cell_radii=0.7).k_nearest(query, k, radius)
+        else:
+            dist, idx = self.tree.query(query, k=k, distance_upper_bound=radius)
+        return dist.reshape(len(query), k), idx.reshape(len(query), k)
+
 
 @dataclass(frozen=True)
 class FieldEstimate:
@@ -246,24 +256,14 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_points: 
     kc = min(max_candidates, len(free_xyz))
     free_points = FramePoints(z_weighted(free_xyz, search_z_weight))
     open_w = z_weighted(open_xyz, search_z_weight)
-    if compiled:
-        grid = free_points.grid(search_mm, cell_radii=0.7)
-        cd, cj = grid.k_nearest(open_w, kc, search_mm)
-    else:
-        cd, cj = free_points.tree.query(open_w, k=kc, distance_upper_bound=search_mm)
-    cd, cj = cd.reshape(len(open_xyz), kc), cj.reshape(len(open_xyz), kc)
+    cd, cj = free_points.k_nearest(open_w, kc, search_mm, compiled)
     has = np.isfinite(cd)
     ci = np.broadcast_to(np.arange(len(open_xyz))[:, None], cd.shape)[has]
     cj = cj[has]
     if ci.size == 0:
         return empty, empty, empty
     kn = min(max_neighbours + 1, len(prev_xyz))
-    if compiled:
-        grid = prev_points.grid(neighbour_mm, cell_radii=0.7)
-        nd, nk = grid.k_nearest(open_xyz, kn, neighbour_mm)
-    else:
-        nd, nk = prev_points.tree.query(open_xyz, k=kn, distance_upper_bound=neighbour_mm)
-    nd, nk = nd.reshape(len(open_xyz), kn), nk.reshape(len(open_xyz), kn)
+    nd, nk = prev_points.k_nearest(open_xyz, kn, neighbour_mm, compiled)
     usable = np.isfinite(nd) & (nk != open_index[:, None])
     displacement = free_xyz[cj] - open_xyz[ci]                           # (C, 3)
     if compiled:
