@@ -9,8 +9,9 @@ Image formation (numpy/scipy only; every accuracy figure of plen is measured aga
    c of type t with ``|p - c| <= v R`` images the point at ``x = c + (p - c) / v``, i.e.
    inside its micro-image, and receives the share ``A_cell / (pi v^2 R^2)`` of the light.
 3. Each such micro-image shows the particle as a radially symmetric spot centred exactly
-   on x: a disc of radius ``rho = hypot(r_particle / v, r_defocus)`` with a Gaussian edge
-   of width ``sigma``, where
+   on x (`OpticsParams.psf` picks the model of `psf.PSF_MODELS`; by default): a disc of
+   radius ``rho = hypot(r_particle / v, r_defocus)`` with a Gaussian edge of width ``sigma``,
+   where
    * ``r_particle`` is the particle's virtual-image radius (diameter times the local
      lateral magnification of the model, px),
    * ``r_defocus = D / 2 * |1/v - 1/v_best,t|`` is the micro-lens defocus blur
@@ -21,10 +22,10 @@ Image formation (numpy/scipy only; every accuracy figure of plen is measured aga
    of a spot outside it is lost (particles cut at the lens border, flagged in the truth),
    and light never crosses into a neighbouring micro-image.
 5. Per-type vignetting inside each micro-image (brighter centre, stronger for shorter
-   focal length), cos^4 fall-off of the main lens, a uniform scene background (vignetted like
-   the white) and optionally ambient light that the white lacks (on every pixel), then the
-   sensor: Poisson shot noise, a dark offset, Gaussian read noise, full-well saturation
-   and quantisation to mono8/mono16.
+   focal length; profile shapes in `psf.VIGNETTING_PROFILES`), cos^4 fall-off of the main
+   lens, a uniform scene background (vignetted like the white) and optionally ambient light
+   that the white lacks (on every pixel), then the sensor: Poisson shot noise, a dark offset,
+   Gaussian read noise, full-well saturation and quantisation to mono8/mono16.
 
 Stamps are evaluated only on the pixels they touch, vectorised over all (particle, lens)
 pairs and accumulated with one `np.bincount`; no full-frame convolution.
@@ -40,8 +41,8 @@ import functools
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.special import erf
 
+from plen_driver.synth.psf import PSF_MODELS, VIGNETTING_PROFILES, spot_extent_px, stamp_profile, vignetting
 from plen_driver.synth.targets import DotTarget, Pose, dot_grid
 from plen_driver.synth.truth import FrameTruth, ImagePoints, MicroImages, Particles, Rendered, _empty_micro_images
 from plen_locate.camera import N_LENS_TYPES, MetricModel, MicroLensArray
@@ -54,7 +55,6 @@ __all__ = [
     "SyntheticCamera",
 ]
 
-_SQRT2 = np.sqrt(2.0)
 # Pixel elements per vectorised stamp batch: bounds the temporary arrays to ~100 MB.
 _BATCH_ELEMENTS = 1_500_000
 
@@ -73,8 +73,14 @@ class OpticsParams:
         lenses, smallest v, as in `MetricModel`). None: the preset's
         (`SyntheticCamera.from_preset`), else `presets.equal_blur_focus_depths(9.35)`.
     lens_vignetting : (3,) float
-        Relative intensity drop at the micro-image rim per type, ``1 - s (r/R)^2``; the
-        shortest focal length (type 0) vignettes most (thesis 3.3.2).
+        Relative intensity drop s at the micro-image rim per type; the shortest focal length
+        (type 0) vignettes most (thesis 3.3.2).
+    lens_vignetting_profile : (3,) str
+        Shape of each type's fall-off from centre to rim, one of `psf.VIGNETTING_PROFILES`
+        (default ``quadratic``, ``1 - s (r/R)^2``).
+    psf : str
+        Point-spread model of the micro-image spots, one of `psf.PSF_MODELS` (default
+        ``soft_disc``: a disc of the geometric spot radius with a Gaussian edge).
     main_lens_cos4 : bool
         Apply the cos^4 fall-off of the main lens over the field (angle from B_L).
     wavelength_mm : float
@@ -99,6 +105,8 @@ class OpticsParams:
 
     best_virtual_depth: tuple[float, float, float] | None = None
     lens_vignetting: tuple[float, float, float] = (0.30, 0.20, 0.12)
+    lens_vignetting_profile: tuple[str, str, str] = ("quadratic", "quadratic", "quadratic")
+    psf: str = "soft_disc"
     main_lens_cos4: bool = True
     wavelength_mm: float = 550e-6
     f_number: float | None = None
@@ -118,6 +126,13 @@ class OpticsParams:
         if len(vignetting) != N_LENS_TYPES or not all(0.0 <= s < 1.0 for s in vignetting):
             raise ValueError(f"lens_vignetting must be 3 values in [0, 1), got {self.lens_vignetting}")
         object.__setattr__(self, "lens_vignetting", vignetting)
+        profiles = tuple(str(p) for p in self.lens_vignetting_profile)
+        if len(profiles) != N_LENS_TYPES or not all(p in VIGNETTING_PROFILES for p in profiles):
+            raise ValueError(f"lens_vignetting_profile must be 3 of {VIGNETTING_PROFILES}, "
+                             f"got {self.lens_vignetting_profile}")
+        object.__setattr__(self, "lens_vignetting_profile", profiles)
+        if self.psf not in PSF_MODELS:
+            raise ValueError(f"psf must be one of {PSF_MODELS}, got {self.psf!r}")
         for name in ("wavelength_mm", "particle_flux_e"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
@@ -136,7 +151,7 @@ class SensorParams:
 
     Defaults are those of a CMOSIS CMV4000-class sensor (2048 x 2048, 5.5 um, 180 fps, the
     R5's format): 13 500 e- full well, 13 e- read noise. The full range ``full_well_e +
-    dark_offset_e`` maps to the full 8- or 16-bit range.
+    dark_offset_e`` maps to the full 8- or 16-bit range unless ``full_scale_e`` says otherwise.
 
     Attributes
     ----------
@@ -148,12 +163,17 @@ class SensorParams:
         Dark level (black offset) added before quantisation (e-).
     shot_noise : bool
         Poisson photon noise on the signal.
+    full_scale_e : float or None
+        Electrons (dark offset included) that give the top DN, i.e. the gain; None: ``full_well_e +
+        dark_offset_e``. Set it to keep the gain when the dark offset changes (a white taken at
+        another black level, `SyntheticCamera.render_white`).
     """
 
     full_well_e: float = 13500.0
     read_noise_e: float = 13.0
     dark_offset_e: float = 250.0
     shot_noise: bool = True
+    full_scale_e: float | None = None
 
     def __post_init__(self) -> None:
         if not self.full_well_e > 0:
@@ -161,10 +181,13 @@ class SensorParams:
         for name in ("read_noise_e", "dark_offset_e"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.full_scale_e is not None and not (np.isfinite(self.full_scale_e) and self.full_scale_e > 0):
+            raise ValueError(f"full_scale_e must be positive, got {self.full_scale_e}")
 
     def gain_dn_per_e(self, bit_depth: int) -> float:
         """DN per electron at the output bit depth (8 or 16)."""
-        return _max_dn(bit_depth) / (self.full_well_e + self.dark_offset_e)
+        full_scale = self.full_well_e + self.dark_offset_e if self.full_scale_e is None else self.full_scale_e
+        return _max_dn(bit_depth) / full_scale
 
 
 def _max_dn(bit_depth: int) -> int:
@@ -176,32 +199,12 @@ def _max_dn(bit_depth: int) -> int:
 # --------------------------------------------------------------------------------------------
 # the camera
 # --------------------------------------------------------------------------------------------
-def _spot_profile(r, rho, sigma):
-    """Radially symmetric soft disc: radius rho, Gaussian edge sigma (unnormalised).
-
-    ``erf((rho - r)/(sqrt2 s)) + erf((rho + r)/(sqrt2 s))`` is flat inside a wide disc
-    and tends to a Gaussian of sigma s as rho -> 0 (there it is replaced by the limit to
-    avoid 0/0 after normalisation). Keeps the dtype of ``r`` (float32 for stamps).
-    """
-    r = np.asarray(r)
-    rho = np.asarray(rho, dtype=r.dtype)
-    scale = r.dtype.type(1.0 / (_SQRT2 * sigma))
-    with np.errstate(invalid="ignore"):
-        out = erf((rho - r) * scale)
-        out += erf((rho + r) * scale)
-    small = rho < 0.05 * sigma
-    if np.any(small):
-        gauss = np.exp(r.dtype.type(-0.5 / sigma**2) * r * r)
-        out = np.where(small, gauss, out)
-    return out
-
-
 @functools.lru_cache(maxsize=4)
 def _lens_maps_cached(key, centres_bytes: bytes, types_bytes: bytes):
     centres = np.frombuffer(centres_bytes, dtype=np.float64).reshape(-1, 2)
     types = np.frombuffer(types_bytes, dtype=np.int8)
-    (_, _, _, radius, width, height, vignetting_strength, cos4, image_distance_mm, principal_point,
-     pixel_size_mm) = key
+    (_, _, _, radius, width, height, vignetting_strength, vignetting_profile, cos4, image_distance_mm,
+     principal_point, pixel_size_mm) = key
     # Stamp every lens's disc (plus the anti-aliased rim) on its pixel window; where two
     # windows meet (radius close to pitch / 2) the nearer centre owns the pixel.
     half = int(np.ceil(radius)) + 1
@@ -228,12 +231,12 @@ def _lens_maps_cached(key, centres_bytes: bytes, types_bytes: bytes):
     radial[flat[win]] = np.minimum(distance[win] / radius, 1.0)
     lens_type = np.where(owner >= 0, types[np.maximum(owner, 0)], 0)
     strength = np.asarray(vignetting_strength, dtype=np.float32)[lens_type]
-    vignetting = (1.0 - strength * radial**2).astype(np.float32)
+    falloff = vignetting(np.asarray(vignetting_profile)[lens_type], strength, radial).astype(np.float32)
     if cos4:
         gx, gy = np.meshgrid(np.arange(width) - principal_point[0], np.arange(height) - principal_point[1])
         tan2 = (np.hypot(gx, gy).ravel() * pixel_size_mm / image_distance_mm) ** 2
-        vignetting *= (1.0 / (1.0 + tan2) ** 2).astype(np.float32)
-    transmission = (aperture * vignetting).astype(np.float32)
+        falloff *= (1.0 / (1.0 + tan2) ** 2).astype(np.float32)
+    transmission = (aperture * falloff).astype(np.float32)
     for array in (owner, aperture, transmission):
         array.flags.writeable = False
     return owner, aperture, transmission
@@ -331,8 +334,9 @@ class SyntheticCamera:
         self._lens_index[local[:, 0], local[:, 1]] = np.arange(len(table))
         key = (tuple(self.microlens.origin_px), tuple(self.microlens.a1_px), tuple(self.microlens.a2_px),
                self.radius_px, self.width_px, self.height_px, self.optics.lens_vignetting,
-               self.optics.main_lens_cos4, float(self.metric.main_lens_image_distance_mm),
-               tuple(self.metric.principal_point_px), float(self.metric.pixel_size_mm))
+               self.optics.lens_vignetting_profile, self.optics.main_lens_cos4,
+               float(self.metric.main_lens_image_distance_mm), tuple(self.metric.principal_point_px),
+               float(self.metric.pixel_size_mm))
         # flat (H*W,) maps: owning lens (-1 in the gaps), aperture coverage, white-field response
         self.owner, self.aperture, self.transmission = _lens_maps(key, table.centres_px, table.types)
 
@@ -399,7 +403,7 @@ class SyntheticCamera:
             return image.reshape(self.shape), _empty_micro_images()
         particle, lens, x, rho, defocus, flux = pairs
         sigma = self.spot_sigma_px
-        half = np.ceil(rho + 4.0 * sigma).astype(np.int64)
+        half = np.ceil(spot_extent_px(self.optics.psf, rho, sigma)).astype(np.int64)
         visible = np.zeros(particle.shape[0])
         centroid = np.zeros((particle.shape[0], 2))
         lit_pixels, lit_values = [], []
@@ -441,7 +445,8 @@ class SyntheticCamera:
             p = np.column_stack([points.x_px[ok, t], points.y_px[ok, t]])
             defocus = 0.5 * self.pitch_px * np.abs(1.0 / v - 1.0 / self.best_virtual_depth[t])
             rho = np.hypot(points.radius_px[ok, t] / v, defocus)
-            reach = v * (radius + rho + 3.5 * sigma)  # |p - c| beyond which no light enters lens c
+            # |p - c| beyond which no light enters lens c (half a sigma of the stamp's margin spare)
+            reach = v * (radius + spot_extent_px(self.optics.psf, rho, sigma) - 0.5 * sigma)
             centre_ij = np.rint(self.microlens.lattice_coordinates(p)).astype(np.int64)
             box = np.ceil(reach / lattice_step).astype(np.int64) + 1
             for b in np.unique(box):
@@ -480,8 +485,7 @@ class SyntheticCamera:
         dx = (base[:, 0] - xs[:, 0]).astype(np.float32)[:, None] + ox.astype(np.float32)[None, :]
         dy = (base[:, 1] - xs[:, 1]).astype(np.float32)[:, None] + oy.astype(np.float32)[None, :]
         r = np.sqrt(dx * dx + dy * dy)
-        profile = _spot_profile(r, rho[sel, None].astype(np.float32), np.float32(self.spot_sigma_px))
-        norm = profile.sum(axis=1, dtype=np.float64)
+        profile, norm = stamp_profile(self.optics.psf, r, rho[sel], np.float32(self.spot_sigma_px))
         px = base[:, 0, None] + ox[None, :]
         py = base[:, 1, None] + oy[None, :]
         on_sensor = (px >= 0) & (px < width) & (py >= 0) & (py < height)
@@ -503,7 +507,7 @@ class SyntheticCamera:
         """(H, W) expected electrons of the uniform scene background (vignetted)."""
         return (self.optics.background_e * self.transmission).reshape(self.shape)
 
-    def expose(self, signal_e: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def expose(self, signal_e: np.ndarray, rng: np.random.Generator, dark_offset_e: float | None = None) -> np.ndarray:
         """Sensor response in electrons: shot noise, saturation, dark offset, read noise.
 
         Parameters
@@ -511,6 +515,8 @@ class SyntheticCamera:
         signal_e : (H, W) array
             Expected photo-electrons per pixel.
         rng : numpy Generator
+        dark_offset_e : float, optional
+            Dark offset of this exposure (default the sensor's).
 
         Returns
         -------
@@ -525,7 +531,7 @@ class SyntheticCamera:
         noise = rng.standard_normal(signal.shape, dtype=np.float32)
         noise *= np.float32(self.sensor.read_noise_e)
         signal += noise
-        signal += np.float32(self.sensor.dark_offset_e)
+        signal += np.float32(self.sensor.dark_offset_e if dark_offset_e is None else dark_offset_e)
         return signal
 
     def digitize(self, electrons: np.ndarray, bit_depth: int = 8) -> np.ndarray:
@@ -573,7 +579,8 @@ class SyntheticCamera:
                           particles.diameter_mm.copy(), points.x_px, points.y_px, points.virtual_depth, n_views,
                           micro)
 
-    def render_white(self, rng: np.random.Generator, level: float = 0.7, bit_depth: int = 8) -> np.ndarray:
+    def render_white(self, rng: np.random.Generator, level: float = 0.7, bit_depth: int = 8,
+                     dark_offset_e: float | None = None) -> np.ndarray:
         """A white (flat-field) image of the micro-lens array: what calibrate_mla averages.
 
         Bright vignetted discs of radius ``radius_px`` around the lens centres, dark gaps at
@@ -585,11 +592,14 @@ class SyntheticCamera:
         level : float
             Signal at the centre of an unvignetted lens as a fraction of full well.
         bit_depth : {8, 16}
+        dark_offset_e : float, optional
+            The white's dark offset, where it differs from the frames' (another black level or
+            exposure); set `SensorParams.full_scale_e` to keep the gain.
         """
         if not 0.0 <= level <= 1.0:
             raise ValueError(f"white level must be a fraction of full well in [0, 1], got {level}")
         signal = (level * self.sensor.full_well_e) * self.transmission.reshape(self.shape).astype(np.float64)
-        return self.digitize(self.expose(signal, rng), bit_depth)
+        return self.digitize(self.expose(signal, rng, dark_offset_e), bit_depth)
 
     def render_dot_target(self, pose: Pose, spacing_mm: float, dot_diameter_mm: float, rng: np.random.Generator,
                           grid_shape: tuple[int, int] = (11, 11), bit_depth: int = 8,

@@ -29,7 +29,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from plen_driver.synth.render import SyntheticCamera, _spot_profile
+from plen_driver.synth.psf import soft_disc
+from plen_driver.synth.render import SyntheticCamera
 from plen_driver.synth.truth import FrameTruth, Particles
 from plen_locate.camera import N_LENS_TYPES
 
@@ -344,8 +345,8 @@ def _total_focus(camera, params, rng, x, y, radius, flux, has_depth, ghosts, sca
         px = (flat % width + 0.5) / scale - 0.5
         py = (flat // width + 0.5) / scale - 0.5
         r = np.hypot(px - cx[owner], py - cy[owner])
-        profile = _spot_profile(r, rho[owner], sigma)
-        peak = _spot_profile(np.zeros(rho.size), rho, sigma)
+        profile = soft_disc(r, rho[owner], sigma)
+        peak = soft_disc(np.zeros(rho.size), rho, sigma)
         np.maximum.at(image, flat, amplitude[owner] * profile / peak[owner])
     image += params.image_noise_fraction * rng.standard_normal(image.size)
     image[~mask] = 0.0

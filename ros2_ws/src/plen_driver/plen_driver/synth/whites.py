@@ -1,21 +1,18 @@
-"""Seeded white images of cameras unlike the presets: lattices cut by the sensor edge, any vignetting.
+"""Seeded white images of cameras unlike the presets: a view of the camera family (`synth.family`).
 
-`white_case` draws one camera from a seeded family around a preset's lattice (the cases
-`calibrate_mla` must handle, issue #14.2): the lattice shifted anywhere (so the outer
-micro-images are cut by the sensor edge) and rotated within +-0.5 degrees, per-type vignetting
-from none (flat discs) to strong, the main lens's cos^4 fall-off on or off, a dark offset, 8 or
-16 bit and one to three whites to average. Its truth is the drawn `MicroLensArray`.
+`white_case` is one camera of the family (lattice shifted anywhere, so the outer micro-images are
+cut by the sensor edge, rotated within +-0.5 degrees, per-type vignetting of several shapes, cos^4
+on or off, different dark offsets, 8 or 16 bit, 1-3 whites to average) with its whites and the
+true lattice, for the cases `calibrate_mla` must handle (issue #14.2).
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-from plen_driver.synth.render import OpticsParams, SensorParams, SyntheticCamera
+from plen_driver.synth.family import DrawnCamera, draw_camera
 from plen_locate.camera import MicroLensArray
-from plen_locate.presets import get_preset
 
 __all__ = ["WhiteCase", "white_case"]
 
@@ -27,57 +24,29 @@ class WhiteCase:
     Attributes
     ----------
     whites : list of (H, W) uint8 or uint16 arrays
-    microlens : MicroLensArray
-        The true lattice.
-    vignetting : (3,) float
-        Per-type fall-off ``s`` of ``1 - s (r/R)^2`` inside the micro-images.
-    cos4 : bool
-    bit_depth : int
-    dark_offset_e : float
-    rotation_deg : float
+    camera : DrawnCamera
+        The camera of the family (its truth, `describe()`).
     """
 
     whites: list
-    microlens: MicroLensArray
-    vignetting: tuple
-    cos4: bool
-    bit_depth: int
-    dark_offset_e: float
-    rotation_deg: float
+    camera: DrawnCamera
+
+    @property
+    def microlens(self) -> MicroLensArray:
+        """The true lattice."""
+        return self.camera.microlens
 
 
 def white_case(seed: int, preset: str = "macro_f2.4", size_px: tuple[int, int] | None = None) -> WhiteCase:
-    """One seeded camera of the family and its whites.
+    """The whites of camera ``seed`` of the family.
 
     Parameters
     ----------
     seed : int
     preset : str
-        The lattice (pitch, radius) and metric model to start from.
+        The preset the family is drawn around.
     size_px : (width, height), optional
-        A sensor crop (the principal point is its centre); default the preset's sensor.
+        A sensor size instead of the drawn one (small sensors for quick tests).
     """
-    rng = np.random.default_rng(seed)
-    calibration = get_preset(preset).calibration
-    true = calibration.microlens
-    metric = calibration.metric
-    width, height = size_px or (calibration.sensor.width_px, calibration.sensor.height_px)
-    origin = np.asarray(true.origin_px, dtype=np.float64) - [(calibration.sensor.width_px - width) / 2.0,
-                                                             (calibration.sensor.height_px - height) / 2.0]
-    metric = dataclasses.replace(metric, sensor_width_px=width, sensor_height_px=height)
-    rotation_deg = float(rng.uniform(-0.5, 0.5))
-    angle = np.radians(rotation_deg)
-    rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
-    pitch = float(np.hypot(*true.a1_px))
-    origin = origin + rng.uniform(0.0, pitch, 2)
-    microlens = MicroLensArray(origin, rotation @ true.a1_px, rotation @ true.a2_px, true.radius_px)
-    strength = float(rng.uniform(0.0, 0.6))
-    vignetting = tuple(float(v) for v in np.sort(strength * rng.uniform(0.3, 1.0, 3))[::-1])
-    cos4 = bool(rng.integers(2))
-    bit_depth = int(rng.choice([8, 16]))
-    dark_offset_e = float(rng.uniform(0.0, 1500.0))
-    camera = SyntheticCamera(microlens, metric, OpticsParams(lens_vignetting=vignetting, main_lens_cos4=cos4),
-                             SensorParams(dark_offset_e=dark_offset_e))
-    level = float(rng.uniform(0.3, 0.9))
-    whites = [camera.render_white(rng, level=level, bit_depth=bit_depth) for _ in range(int(rng.integers(1, 4)))]
-    return WhiteCase(whites, microlens, vignetting, cos4, bit_depth, dark_offset_e, rotation_deg)
+    camera = draw_camera(seed, preset, **({} if size_px is None else {"size_px": tuple(size_px)}))
+    return WhiteCase(camera.render_white(np.random.default_rng([int(seed), 1])), camera)
