@@ -1,7 +1,6 @@
 """calibrate_mla against synthetic white images of known lattices (thesis 3.3.1)."""
 from __future__ import annotations
 
-import itertools
 import subprocess
 
 import cv2
@@ -146,18 +145,21 @@ def test_cli_refuses_a_bad_overlay_before_writing(small_white, tmp_path):
         assert not (tmp_path / "c.yaml").exists()
 
 
-@pytest.mark.parametrize("seed", [0, 1, 3])
-def test_whites_with_lenses_cut_by_the_sensor_edge(seed):
-    # seed 0: flat discs (vignetting 1 %), 16 bit: stopped with "CentroidWindow: peaks must lie at least 13 px
-    # inside" before the edge lenses were windowed on a zero-padded image; 1: strong vignetting, 8 bit, 3 whites
-    case = white_case(seed, size_px=(512, 384))
+@pytest.mark.parametrize("seed, overrides", [(0, {"lens_vignetting": (0.01, 0.01, 0.01), "bit_depth": 16}),
+                                             (1, {"lens_vignetting": (0.6, 0.5, 0.4), "bit_depth": 8,
+                                                  "n_whites": 3}),
+                                             (3, {})])
+def test_whites_with_lenses_cut_by_the_sensor_edge(seed, overrides):
+    # flat discs (vignetting 1 %), 16 bit: stopped with "CentroidWindow: peaks must lie at least 13 px inside"
+    # before the edge lenses were windowed on a zero-padded image; then strong vignetting, 8 bit, 3 whites;
+    # then a camera of the family as drawn
+    case = white_case(seed, size_px=(512, 384), **overrides)
     fit = calibrate_mla(case.whites)
     table = case.microlens.lenses(512, 384, margin_px=case.microlens.radius_px + 1.0)
-    ij, centres = fit.microlens.nearest_lens(table.centres_px)
+    _, centres = fit.microlens.nearest_lens(table.centres_px)
     error = np.hypot(*(centres - table.centres_px).T)
     assert np.percentile(error, 95) < 0.05
-    types = fit.microlens.lens_type(ij[:, 0], ij[:, 1])
-    relabelled = max(np.mean(np.asarray(order)[types] == table.types) for order in itertools.permutations(range(3)))
+    _, relabelled = case.camera.type_relabelling(fit.microlens)
     assert relabelled >= 0.99
     assert fit.n_cut_by_edge > 0  # the cut micro-images were found and left out of the fit
     assert fit.report()["lenses_cut_by_edge_left_out"] == fit.n_cut_by_edge

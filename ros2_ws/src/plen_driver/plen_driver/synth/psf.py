@@ -16,8 +16,9 @@ Models (`PSF_MODELS`):
 ``gaussian``
     One Gaussian with the second moment of that soft disc, ``hypot(sigma, rho / 2)``.
 ``defocus_disc``
-    A geometric defocus disc of radius ``hypot(rho, sigma)`` whose edge is softened only by the
-    pixel (a box of 1 px: sigma 1/sqrt(12) px): flat top, sharp rim.
+    A geometric defocus disc of radius ``hypot(rho, 2 sigma)`` (in focus, a disc of the second
+    moment of the Gaussian sigma) whose edge is softened only by the pixel (a box of 1 px: sigma
+    1/sqrt(12) px): flat top, sharp rim.
 ``ring``
     Ring-like diffraction: the soft disc holding 80 % of the flux and a bright ring (Gaussian
     section of width sigma) at ``rho + 2.5 sigma`` holding 20 % (the rings of a defocused,
@@ -81,7 +82,7 @@ def spot_extent_px(model: str, rho, sigma: float):
     if model == "gaussian":
         return 4.0 * np.hypot(sigma, 0.5 * rho)
     if model == "defocus_disc":
-        return np.hypot(rho, sigma) + 4.0 * PIXEL_SIGMA_PX
+        return np.hypot(rho, 2.0 * sigma) + 4.0 * PIXEL_SIGMA_PX
     if model == "ring":
         return rho + (RING_OFFSET_SIGMAS + 4.0) * sigma
     return rho + 4.0 * sigma
@@ -114,7 +115,7 @@ def stamp_profile(model: str, r: np.ndarray, rho: np.ndarray, sigma: float) -> t
         width = np.hypot(sigma, 0.5 * rho).astype(r.dtype)
         profile = np.exp(dtype(-0.5) * (r / width) ** 2)
     elif model == "defocus_disc":
-        profile = soft_disc(r, np.hypot(rho, sigma).astype(r.dtype), PIXEL_SIGMA_PX)
+        profile = soft_disc(r, np.hypot(rho, 2.0 * sigma).astype(r.dtype), PIXEL_SIGMA_PX)
     else:
         profile = soft_disc(r, rho.astype(r.dtype), sigma)
     if model == "ring":

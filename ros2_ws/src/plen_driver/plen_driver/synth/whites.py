@@ -37,7 +37,8 @@ class WhiteCase:
         return self.camera.microlens
 
 
-def white_case(seed: int, preset: str = "macro_f2.4", size_px: tuple[int, int] | None = None) -> WhiteCase:
+def white_case(seed: int, preset: str = "macro_f2.4", size_px: tuple[int, int] | None = None,
+               **overrides) -> WhiteCase:
     """The whites of camera ``seed`` of the family.
 
     Parameters
@@ -47,6 +48,10 @@ def white_case(seed: int, preset: str = "macro_f2.4", size_px: tuple[int, int] |
         The preset the family is drawn around.
     size_px : (width, height), optional
         A sensor size instead of the drawn one (small sensors for quick tests).
+    **overrides
+        Drawn parameters to replace (`draw_camera`), e.g. ``lens_vignetting=(0.01, 0.01, 0.01)``.
     """
-    camera = draw_camera(seed, preset, **({} if size_px is None else {"size_px": tuple(size_px)}))
+    if size_px is not None:
+        overrides["size_px"] = tuple(size_px)
+    camera = draw_camera(seed, preset, **overrides)
     return WhiteCase(camera.render_white(np.random.default_rng([int(seed), 1])), camera)
