@@ -93,8 +93,8 @@ def test_the_white_and_the_frames_have_their_own_dark_offset_and_the_frames_thei
     gain = cam.sensor.gain_dn_per_e(16)
     gaps = cam.camera.aperture.reshape(cam.camera.shape) == 0
     white = cam.render_white(np.random.default_rng(1), n=1)[0]
-    frame = cam.camera.render(Particles(np.zeros(0, int), np.zeros((0, 3)), 0.1), np.random.default_rng(2),
-                              bit_depth=16).image
+    frame = cam.render(Particles(np.zeros(0, int), np.zeros((0, 3)), 0.1), np.random.default_rng(2)).image
+    assert frame.dtype == white.dtype == np.uint16  # the camera's bit depth, frames and whites
     noise_dn = cam.sensor.read_noise_e * gain
     assert abs(white[gaps].mean() - 200.0 * gain) < 0.5 * noise_dn
     assert abs(frame[gaps].mean() - (900.0 + cam.optics.ambient_e) * gain) < 0.5 * noise_dn

@@ -174,6 +174,16 @@ class DrawnCamera:
         return [self.camera.render_white(rng, self.white_level, self.bit_depth, self.white_dark_offset_e)
                 for _ in range(count)]
 
+    def render(self, particles, rng: np.random.Generator, frame_index: int = 0, stamp_ns: int = 0):
+        """A particle frame (`SyntheticCamera.render`) at the camera's bit depth, with its background."""
+        return self.camera.render(particles, rng, self.bit_depth, frame_index, stamp_ns)
+
+    def render_dot_target(self, pose, spacing_mm: float, dot_diameter_mm: float, rng: np.random.Generator,
+                          **kwargs):
+        """A dot-target frame (`SyntheticCamera.render_dot_target`) at the camera's bit depth."""
+        kwargs.setdefault("bit_depth", self.bit_depth)
+        return self.camera.render_dot_target(pose, spacing_mm, dot_diameter_mm, rng, **kwargs)
+
     def with_background(self, fraction: float) -> "DrawnCamera":
         """The same camera with a frame background of ``fraction`` of the white level."""
         fraction = float(fraction)
