@@ -187,3 +187,15 @@ def test_cli_refuses_each_bad_white_with_one_message_naming_it(small_white, tmp_
         lines = capsys.readouterr().err.strip().splitlines()
         assert len(lines) == 1 and str(bad) in lines[0] and message in lines[0], (name, lines)
         assert not (tmp_path / "c.yaml").exists()
+
+
+@pytest.mark.parametrize("falloff", [0.5, 0.8])
+def test_a_main_lens_falloff_over_the_field_does_not_pull_the_centres(falloff):
+    # its gradient across each micro-image pulls the centroids towards the sensor centre: on 640x480 px
+    # with 50 % (80 %) in the corners that was p95 0.09 (0.19) px before the white was flattened by its field
+    case = white_case(0, size_px=(640, 480), main_lens_falloff=falloff)
+    fit = calibrate_mla(case.whites)
+    table = case.microlens.lenses(640, 480, margin_px=case.microlens.radius_px + 1.0)
+    _, centres = fit.microlens.nearest_lens(table.centres_px)
+    assert np.percentile(np.hypot(*(centres - table.centres_px).T), 95) < 0.005
+    assert case.camera.type_relabelling(fit.microlens)[1] >= 0.99

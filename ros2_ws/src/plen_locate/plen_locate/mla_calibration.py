@@ -12,6 +12,10 @@ Steps, all vectorised over the ~9000 micro-images of an R5 frame:
    (the dark level), so lenses up to the sensor edge are found; micro-images whose window the
    edge cuts are then left out of the fit (excluded, not corrected: a cut disc's centroid lies
    off its lens centre, and the lattice needs none of them).
+   After a first lattice fit, the white's brightness over the field (main-lens vignetting) is
+   fitted to the lenses (`field_brightness`) and, where it is not flat, the white is divided by it
+   and steps 2-4 run again: its gradient across a micro-image pulls the centroid towards the
+   brighter side (on the family's 640x480 px cameras with 50 % in the corners: p95 0.09 px).
 3. Lattice vectors: nearest-neighbour displacements (k-d tree) give the pitch and, through the
    circular mean of six times their angle, the lattice orientation, so any rotation works
    (f/2.4 columns vertical, f/26 columns horizontal). They are refined by least squares on
@@ -57,6 +61,10 @@ CENTRE_PASSES = 4
 TYPE_PHASES = ("auto", "centre")
 #: a given pitch may differ from the fitted lattice's by this fraction
 PITCH_TOLERANCE = 0.1
+#: degree of the 2-D polynomial that models the white's brightness over the field (main-lens vignetting)
+FIELD_DEGREE = 6
+#: a white whose fitted field varies less than this (max / min - 1 over the lenses) is not flattened
+FIELD_FLAT = 0.003
 #: the 95th percentile of the centres' lattice residuals may be at most this fraction of the pitch
 #: (thesis 5.2: 0.133 px of 23.3 px, 0.6 %; a wrong pitch gives 4-17 %)
 MAX_RESIDUAL_P95_FRACTION = 0.05
@@ -326,6 +334,60 @@ def fit_lattice(centres: np.ndarray, origin: np.ndarray, a1: np.ndarray, a2: np.
     return origin, a1, a2, ij, used
 
 
+def field_brightness(white: np.ndarray, centres: np.ndarray, classes: np.ndarray,
+                     pitch_px: float) -> np.ndarray | None:
+    """The white's brightness over the field (H, W), relative, or None where it is flat within `FIELD_FLAT`.
+
+    Main-lens vignetting (cos^4, mechanical) dims the micro-images towards the corners; its gradient
+    across a micro-image pulls that image's intensity-weighted centroid towards the brighter side (by
+    about the disc's variance times the gradient of the log brightness: 0.03 px at a 50 % corner
+    fall-off), and not by an amount the lattice can absorb. Each lens's brightness (mean within a
+    quarter pitch of its centre) is fitted by ``s_c P(x, y)``: one 2-D polynomial of `FIELD_DEGREE` in
+    the field for all lenses and a scale ``s_c`` per lens class (the types vignette differently).
+
+    Parameters
+    ----------
+    white : (H, W) float64
+        Dark-subtracted white, [row=y, col=x].
+    centres : (N, 2) float64
+        Centres [x, y] px of whole micro-images.
+    classes : (N,) int
+        Each lens's class (i + 2 j) mod 3.
+    pitch_px : float
+    """
+    h, w = white.shape
+    reach = int(np.ceil(0.25 * pitch_px))
+    dy, dx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
+    near = np.hypot(dx, dy).ravel() <= 0.25 * pitch_px
+    base = np.rint(centres).astype(np.int64)
+    px = np.clip(base[:, :1] + dx.ravel()[near][None, :], 0, w - 1)
+    py = np.clip(base[:, 1:] + dy.ravel()[near][None, :], 0, h - 1)
+    brightness = white[py, px].mean(axis=1)
+    u = (centres[:, 0] - (w - 1) / 2.0) / (w / 2.0)
+    v = (centres[:, 1] - (h - 1) / 2.0) / (h / 2.0)
+    powers = [(i, j) for i in range(FIELD_DEGREE + 1) for j in range(FIELD_DEGREE + 1 - i)]
+    terms = np.column_stack([u**i * v**j for i, j in powers])
+    coefficients = []
+    for k in range(N_LENS_TYPES):  # P per class, scaled to 1 at the centre, then averaged
+        mine = (classes == k) & (brightness > 0)
+        if mine.sum() < 3 * len(powers):
+            return None
+        c, *_ = np.linalg.lstsq(terms[mine], brightness[mine], rcond=None)
+        if not c[0] > 0:
+            return None
+        coefficients.append(c / c[0])
+    c = np.mean(coefficients, axis=0)
+    at_lenses = terms @ c
+    if not np.all(at_lenses > 0) or at_lenses.max() / at_lenses.min() - 1.0 < FIELD_FLAT:
+        return None
+    grid = np.zeros((FIELD_DEGREE + 1, FIELD_DEGREE + 1))
+    for (i, j), value in zip(powers, c):
+        grid[j, i] = value  # rows: powers of v (y), columns: powers of u (x)
+    field = np.polynomial.polynomial.polygrid2d((np.arange(h) - (h - 1) / 2.0) / (h / 2.0),
+                                                (np.arange(w) - (w - 1) / 2.0) / (w / 2.0), grid)
+    return np.maximum(field, 0.5 * at_lenses.min())
+
+
 def radial_profile(white: np.ndarray, centres: np.ndarray, max_radius_px: float, bin_px: float = 0.25):
     """Mean white level against distance from the nearest given centre.
 
@@ -433,13 +495,20 @@ def calibrate_mla(white_images, radius_px: float | None = None, type_phase: str 
     if radius_px is not None and radius_px > pitch:  # the per-lens windows of that radius took GBs
         raise MlaCalibrationError(f"radius_px {radius_px:g} exceeds the lens pitch, {pitch:.4g} px in the white "
                                   "image (a micro-image's usable radius is at most half the pitch, plus its rim)")
-    centres, pitch, n_cut = micro_image_centres(signal, pitch)
-    a1, a2 = lattice_vectors(centres)
     h, w = signal.shape
     sensor_centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-    seed = centres[int(np.argmin(np.hypot(*(centres - sensor_centre).T)))]
-    limit = float(outlier_px) if outlier_px is not None else 0.1 * pitch
-    origin, a1, a2, ij, used = fit_lattice(centres, seed, a1, a2, limit)
+
+    def lattice_of(image: np.ndarray, pitch: float):
+        centres, pitch, n_cut = micro_image_centres(image, pitch)
+        a1, a2 = lattice_vectors(centres)
+        seed = centres[int(np.argmin(np.hypot(*(centres - sensor_centre).T)))]
+        limit = float(outlier_px) if outlier_px is not None else 0.1 * pitch
+        return (centres, pitch, n_cut, *fit_lattice(centres, seed, a1, a2, limit))
+
+    centres, pitch, n_cut, origin, a1, a2, ij, used = lattice_of(signal, pitch)
+    field = field_brightness(signal, centres[used], np.mod(ij[used, 0] + 2 * ij[used, 1], N_LENS_TYPES), pitch)
+    if field is not None:  # its gradient pulls every centroid towards the brighter side: flatten, centre again
+        centres, pitch, n_cut, origin, a1, a2, ij, used = lattice_of(signal / field, pitch)
     fitted_pitch = 0.5 * (float(np.hypot(*a1)) + float(np.hypot(*a2)))
     if pitch_px is not None and abs(fitted_pitch / pitch_px - 1.0) > PITCH_TOLERANCE:
         raise MlaCalibrationError(f"pitch_px {pitch_px:g} disagrees with the fitted lattice's {fitted_pitch:.4g} px "

@@ -13,7 +13,8 @@ lens-type arrangement     which of the three interlaced classes carries which ty
                           (basis (a1 - a2, a1) instead of (a1, a2))
 vignetting                per type a rim fall-off s in U(10 %, 60 %) (type 0, the shortest focal
                           length, strongest) and a profile shape (`psf.VIGNETTING_PROFILES`);
-                          the main lens's cos^4 on or off
+                          the main lens's cos^4 on or off; its further fall-off over the field
+                          (`OpticsParams.main_lens_falloff`) is not drawn: 0 unless overridden
 best-focus depths         the preset's per type x (1 + U(-10 %, +10 %)), kept in increasing order
 point-spread model        one of `psf.PSF_MODELS`
 B_i, T_L                  the preset's x (1 + U(-1 %, +1 %)) each
@@ -96,6 +97,7 @@ def _draw(rng: np.random.Generator) -> dict:
         "bit_depth": int(rng.choice([8, 16])),
         "white_level": float(_uniform(rng, "white_level")),
         "n_whites": int(rng.integers(FAMILY_RANGES["n_whites"][0], FAMILY_RANGES["n_whites"][1] + 1)),
+        "main_lens_falloff": 0.0,
     }
     return drawn
 
@@ -240,7 +242,8 @@ class DrawnCamera:
                 f"T_L {100 * (p['focus_distance_scale'] - 1):+.2f}% bg {100 * self.background_fraction:.1f}% "
                 f"dark {self.sensor.dark_offset_e:.0f}/{self.white_dark_offset_e:.0f}e "
                 f"rn {self.sensor.read_noise_e:.0f}e "
-                f"fw {self.sensor.full_well_e:.0f}e white {self.white_level:.2f}x{self.n_whites}")
+                f"fw {self.sensor.full_well_e:.0f}e white {self.white_level:.2f}x{self.n_whites}"
+                + (f" main-lens fall-off {self.optics.main_lens_falloff:.2f}" if self.optics.main_lens_falloff else ""))
 
 
 def _ambient_e(fraction: float, white_level: float, sensor: SensorParams) -> float:
@@ -264,7 +267,7 @@ def draw_camera(seed: int, preset: str = "macro_f2.4", **overrides) -> DrawnCame
         ``lens_vignetting_profile``, ``main_lens_cos4``, ``focus_scale`` (3), ``psf``,
         ``focus_distance_scale``, ``mla_sensor_distance_scale`` (3), ``background_fraction``,
         ``dark_offset_e``, ``white_dark_offset_e``, ``full_well_e``, ``read_noise_e``,
-        ``full_scale_factor``, ``bit_depth``, ``white_level``, ``n_whites``.
+        ``full_scale_factor``, ``bit_depth``, ``white_level``, ``n_whites``, ``main_lens_falloff``.
 
     Raises
     ------
@@ -304,7 +307,8 @@ def draw_camera(seed: int, preset: str = "macro_f2.4", **overrides) -> DrawnCame
     focus = tuple(sorted(float(v) * f for v, f in zip(base.best_focus_virtual_depth, p["focus_scale"])))
     optics = OpticsParams(best_virtual_depth=focus, lens_vignetting=tuple(p["lens_vignetting"]),
                           lens_vignetting_profile=tuple(p["lens_vignetting_profile"]),
-                          main_lens_cos4=bool(p["main_lens_cos4"]), psf=str(p["psf"]), f_number=base.f_number,
+                          main_lens_cos4=bool(p["main_lens_cos4"]),
+                          main_lens_falloff=float(p["main_lens_falloff"]), psf=str(p["psf"]), f_number=base.f_number,
                           ambient_e=_ambient_e(p["background_fraction"], p["white_level"], sensor))
     return DrawnCamera(int(seed), preset, calibration, optics, sensor, int(p["bit_depth"]),
                        float(p["background_fraction"]), float(p["white_dark_offset_e"]), float(p["white_level"]),

@@ -83,6 +83,9 @@ class OpticsParams:
         ``soft_disc``: a disc of the geometric spot radius with a Gaussian edge).
     main_lens_cos4 : bool
         Apply the cos^4 fall-off of the main lens over the field (angle from B_L).
+    main_lens_falloff : float
+        Further (mechanical) vignetting of the main lens over the field, ``1 - f (r / r_corner)^2``
+        with r the distance from the principal point: f = 0.3 leaves 70 % in the corners.
     wavelength_mm : float
         Illumination wavelength for the diffraction spot (0.55 um: green LED/laser).
     f_number : float or None
@@ -108,6 +111,7 @@ class OpticsParams:
     lens_vignetting_profile: tuple[str, str, str] = ("quadratic", "quadratic", "quadratic")
     psf: str = "soft_disc"
     main_lens_cos4: bool = True
+    main_lens_falloff: float = 0.0
     wavelength_mm: float = 550e-6
     f_number: float | None = None
     aberration_sigma_px: float = 0.30
@@ -131,6 +135,8 @@ class OpticsParams:
             raise ValueError(f"lens_vignetting_profile must be 3 of {VIGNETTING_PROFILES}, "
                              f"got {self.lens_vignetting_profile}")
         object.__setattr__(self, "lens_vignetting_profile", profiles)
+        if not 0.0 <= self.main_lens_falloff < 1.0:
+            raise ValueError(f"main_lens_falloff must be in [0, 1), got {self.main_lens_falloff}")
         if self.psf not in PSF_MODELS:
             raise ValueError(f"psf must be one of {PSF_MODELS}, got {self.psf!r}")
         for name in ("wavelength_mm", "particle_flux_e"):
@@ -203,8 +209,8 @@ def _max_dn(bit_depth: int) -> int:
 def _lens_maps_cached(key, centres_bytes: bytes, types_bytes: bytes):
     centres = np.frombuffer(centres_bytes, dtype=np.float64).reshape(-1, 2)
     types = np.frombuffer(types_bytes, dtype=np.int8)
-    (_, _, _, radius, width, height, vignetting_strength, vignetting_profile, cos4, image_distance_mm,
-     principal_point, pixel_size_mm) = key
+    (_, _, _, radius, width, height, vignetting_strength, vignetting_profile, cos4, field_falloff,
+     image_distance_mm, principal_point, pixel_size_mm) = key
     # Stamp every lens's disc (plus the anti-aliased rim) on its pixel window; where two
     # windows meet (radius close to pitch / 2) the nearer centre owns the pixel.
     half = int(np.ceil(radius)) + 1
@@ -236,6 +242,10 @@ def _lens_maps_cached(key, centres_bytes: bytes, types_bytes: bytes):
         gx, gy = np.meshgrid(np.arange(width) - principal_point[0], np.arange(height) - principal_point[1])
         tan2 = (np.hypot(gx, gy).ravel() * pixel_size_mm / image_distance_mm) ** 2
         falloff *= (1.0 / (1.0 + tan2) ** 2).astype(np.float32)
+    if field_falloff:
+        gx, gy = np.meshgrid(np.arange(width) - principal_point[0], np.arange(height) - principal_point[1])
+        corner2 = float(np.sum(np.square(principal_point)))
+        falloff *= (1.0 - field_falloff * (gx * gx + gy * gy).ravel() / corner2).astype(np.float32)
     transmission = (aperture * falloff).astype(np.float32)
     for array in (owner, aperture, transmission):
         array.flags.writeable = False
@@ -334,7 +344,7 @@ class SyntheticCamera:
         self._lens_index[local[:, 0], local[:, 1]] = np.arange(len(table))
         key = (tuple(self.microlens.origin_px), tuple(self.microlens.a1_px), tuple(self.microlens.a2_px),
                self.radius_px, self.width_px, self.height_px, self.optics.lens_vignetting,
-               self.optics.lens_vignetting_profile, self.optics.main_lens_cos4,
+               self.optics.lens_vignetting_profile, self.optics.main_lens_cos4, self.optics.main_lens_falloff,
                float(self.metric.main_lens_image_distance_mm), tuple(self.metric.principal_point_px),
                float(self.metric.pixel_size_mm))
         # flat (H*W,) maps: owning lens (-1 in the gaps), aperture coverage, white-field response
