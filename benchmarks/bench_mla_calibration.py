@@ -9,7 +9,11 @@ micro-image is on the sensor, and its p95 over the inner region (lenses more tha
 inside), the share of lenses whose type is a consistent relabelling of the truth, the micro-images
 cut by the edge that the fit left out, and the time. Then median and worst over the family.
 
-    eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_mla_calibration.py [--cameras 8] [--first-seed 0]
+    eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_mla_calibration.py [--cameras 8] [--first-seed 0] \
+        [--preset macro_f2.4] [--main-lens-falloff F] [--size W H]
+
+``--main-lens-falloff`` adds a main-lens vignetting of F in the corners (not drawn by the family),
+``--size`` replaces the drawn sensor sizes.
 """
 from __future__ import annotations
 
@@ -41,11 +45,17 @@ def main() -> None:
     parser.add_argument("--cameras", type=int, default=8, help="cameras of the family (default 8)")
     parser.add_argument("--first-seed", type=int, default=0, help="seed of the first camera (default 0)")
     parser.add_argument("--preset", default="macro_f2.4")
+    parser.add_argument("--main-lens-falloff", type=float, default=0.0,
+                        help="main-lens vignetting in the corners, 0-1 (default 0)")
+    parser.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="sensor size instead of the drawn")
     args = parser.parse_args()
+    overrides = {"main_lens_falloff": args.main_lens_falloff}
+    if args.size:
+        overrides["size_px"] = tuple(args.size)
     print(f"{'p95 px':>8} {'max px':>8} {'p95 in':>8} {'types':>6} {'cut':>4} {'s':>5}  camera")
     rows = []
     for seed in range(args.first_seed, args.first_seed + args.cameras):
-        camera = draw_camera(seed, args.preset)
+        camera = draw_camera(seed, args.preset, **overrides)
         whites = camera.render_white(np.random.default_rng([seed, 1]))
         start = time.perf_counter()
         try:
