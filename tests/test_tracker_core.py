@@ -199,13 +199,14 @@ def test_greedy_one_to_one_equals_sorted_greedy():
         k = int(rng.integers(1, 60))
         rows, cols, cost = rng.integers(0, 12, k), rng.integers(0, 12, k), rng.random(k)
         chosen = greedy_one_to_one(rows, cols, cost)
+        np.testing.assert_array_equal(chosen, greedy_one_to_one(rows, cols, cost, compiled=False))
         used_r, used_c, expected = set(), set(), []
         for i in np.lexsort((cols, rows, cost)):
             if rows[i] not in used_r and cols[i] not in used_c:
                 used_r.add(rows[i])
                 used_c.add(cols[i])
                 expected.append(i)
-        assert sorted(chosen.tolist()) == sorted(expected)
+        assert chosen.tolist() == sorted(expected)
 
 
 def test_batched_polynomial_fits_match_numpy():

@@ -128,12 +128,17 @@ def test_tracker_links_do_not_depend_on_the_kernels(monkeypatch):
     tracker = Tracker()
     fast = [tracker.next_frame(xyz, f, f).links for f, xyz in enumerate(frames)]
     import plen_track.initialisation as init
+    import plen_track.matching as matching
     import plen_track.track_store as store
+    import plen_track.tracker as tracker_module
+
+    greedy = matching.greedy_one_to_one
+    for module in (init, tracker_module):
+        monkeypatch.setattr(module, "greedy_one_to_one", lambda *a, **k: greedy(*a, **k, compiled=False))
 
     for module, name in ((init, "field_estimate"), (init, "neighbourhood_vote"), (init, "predicted_links")):
         reference = getattr(module, name)
         monkeypatch.setattr(module, name, lambda *a, _f=reference, **k: _f(*a, **k, compiled=False))
-    import plen_track.tracker as tracker_module
     monkeypatch.setattr(tracker_module, "field_estimate", init.field_estimate)
     monkeypatch.setattr(tracker_module, "neighbourhood_vote", init.neighbourhood_vote)
     monkeypatch.setattr(tracker_module, "predicted_links", init.predicted_links)
@@ -159,6 +164,6 @@ def test_mean_spacing_compiled_matches_reference():
 def test_warm_up_compiles_every_kernel():
     kernels.warm_up()
     compiled = [name for name in ("confirmations_kernel", "k_nearest_kernel", "candidates_kernel",
-                                  "affine_field_kernel", "polynomial_fit_kernel")
+                                  "affine_field_kernel", "polynomial_fit_kernel", "greedy_kernel")
                 if getattr(kernels, name).signatures]
-    assert len(compiled) == 5, compiled
+    assert len(compiled) == 6, compiled

@@ -40,7 +40,7 @@ from plen_track.matching import greedy_one_to_one, z_weighted
 _POISSON_NN_FACTOR = 0.554
 
 
-def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples: int = 512, *,
+def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples: int = 256, *,
                     compiled: bool = True) -> float:
     """Mean particle spacing rho^(-1/3) (mm) of a frame, from its nearest-neighbour distances.
 
@@ -49,27 +49,24 @@ def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples
 
     ``compiled=False``: a k-d tree query, the reference; compiled: a grid search
     (`plen_track.kernels.k_nearest_kernel`) within the mean spacing of a uniform filling of the
-    bounding box, the k-d tree (``tree``, built if None) only for points with no neighbour there.
+    bounding box. A point with no neighbour there is farther than every one found, so the median
+    is exact while it falls on found ones; the k-d tree (``tree``, built if None) only otherwise.
     """
     n = len(xyz_mm)
     if n < 2:
         return float("inf")
-    sample = xyz_mm[:: max(1, n // max_samples)]
-    d = None
+    sample = xyz_mm[:: -(-n // max_samples)]      # every ceil(n / max_samples)-th
     if compiled:
         points = np.ascontiguousarray(xyz_mm, dtype=np.float64)
         lo, hi = bounds_kernel(points)
         radius = float(np.cbrt(np.prod(hi - lo) / n))
         if radius > 0:
-            grid = PointGrid(points, radius, cell_radii=0.7)
-            d, idx = grid.k_nearest(sample, 2, radius)
-            far = ~np.isfinite(d[:, 1])
-            if far.any():
-                tree = tree if tree is not None else cKDTree(xyz_mm)
-                d[far] = tree.query(sample[far], k=2)[0]
-    if d is None:
-        tree = tree if tree is not None else cKDTree(xyz_mm)
-        d, _ = tree.query(sample, k=2)
+            nearest = PointGrid(points, radius, cell_radii=1.0).k_nearest(sample, 2, radius)[0][:, 1]
+            median = float(np.median(nearest))
+            if np.isfinite(median):
+                return median / _POISSON_NN_FACTOR
+    tree = tree if tree is not None else cKDTree(xyz_mm)
+    d, _ = tree.query(sample, k=2)
     return float(np.median(d[:, 1])) / _POISSON_NN_FACTOR
 
 

@@ -8,6 +8,8 @@ of its step (``compiled=False`` there; tests/test_tracker_kernels.py compares th
   `plen_track.initialisation.predicted_links` (the reference: a k-d tree query), over the grid;
 - `k_nearest_kernel`: the k nearest sources within a radius of `plen_track.initialisation.field_estimate`
   (the reference: a k-d tree of the sources per call);
+- `greedy_kernel`: the sequential greedy one-to-one choice of `plen_track.matching.greedy_one_to_one`
+  (the reference: the same choice in vectorised numpy rounds);
 - `polynomial_fit_kernel`: the least-squares polynomials of `plen_track.track_store.TrackStore.fit`
   read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`).
 
@@ -321,32 +323,52 @@ def affine_field_kernel(query_xyz, source_xyz, source_displacement, dist, idx, m
 @njit(cache=True, nogil=True)
 def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
     """The ``k`` nearest grid points (positions in the sorted grid) strictly within sqrt(``ub2``) of
-    q, nearest first, into ``best_d2``/``best_s``; returns how many."""
+    q, nearest first, into ``best_d2``/``best_s``; returns how many.
+
+    The cells the ball meets are visited in rings of growing Chebyshev distance R from q's cell,
+    and the search stops once no point of the next ring can beat the k-th best: those points
+    lie at least (R - 1) cells plus q's margin to its own cell's faces away."""
     n_best = 0
     # every cell the ball meets (a relative margin so that rounding never hides a point)
     reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12
     x0, x1 = _cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0])
     y0, y1 = _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1])
     z0, z1 = _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2])
-    for cx in range(x0, x1 + 1):
-        for cy in range(y0, y1 + 1):
-            for cz in range(z0, z1 + 1):
-                c = (cx * dims[1] + cy) * dims[2] + cz
-                for s in range(cell_start[c], cell_start[c + 1]):
-                    dx = qx - grid_xyz[s, 0]
-                    dy = qy - grid_xyz[s, 1]
-                    dz = qz - grid_xyz[s, 2]
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 >= ub2 or (n_best == k and d2 >= best_d2[k - 1]):
+    qcx, qcy, qcz = _cell_index(qx, lo[0], cell, dims[0]), _cell_index(qy, lo[1], cell, dims[1]), \
+        _cell_index(qz, lo[2], cell, dims[2])
+    # q's distance to the faces of its (clipped) cell; negative outside the grid, where 0 still bounds
+    margin = min(qx - (lo[0] + qcx * cell), lo[0] + (qcx + 1) * cell - qx,
+                 qy - (lo[1] + qcy * cell), lo[1] + (qcy + 1) * cell - qy,
+                 qz - (lo[2] + qcz * cell), lo[2] + (qcz + 1) * cell - qz)
+    margin = max(margin, 0.0) * (1.0 - 1e-9)
+    rings = max(qcx - x0, x1 - qcx, qcy - y0, y1 - qcy, qcz - z0, z1 - qcz)
+    for ring in range(rings + 1):
+        if ring > 0:
+            gap = (ring - 1) * cell + margin
+            if gap * gap >= ub2 or (n_best == k and gap * gap >= best_d2[k - 1]):
+                break
+        for cx in range(max(x0, qcx - ring), min(x1, qcx + ring) + 1):
+            for cy in range(max(y0, qcy - ring), min(y1, qcy + ring) + 1):
+                on_x_or_y = abs(cx - qcx) == ring or abs(cy - qcy) == ring
+                for cz in range(max(z0, qcz - ring), min(z1, qcz + ring) + 1):
+                    if not on_x_or_y and abs(cz - qcz) != ring:
                         continue
-                    slot = min(n_best, k - 1)       # insertion into the sorted k best
-                    while slot > 0 and best_d2[slot - 1] > d2:
-                        best_d2[slot] = best_d2[slot - 1]
-                        best_s[slot] = best_s[slot - 1]
-                        slot -= 1
-                    best_d2[slot] = d2
-                    best_s[slot] = s
-                    n_best = min(n_best + 1, k)
+                    c = (cx * dims[1] + cy) * dims[2] + cz
+                    for s in range(cell_start[c], cell_start[c + 1]):
+                        dx = qx - grid_xyz[s, 0]
+                        dy = qy - grid_xyz[s, 1]
+                        dz = qz - grid_xyz[s, 2]
+                        d2 = dx * dx + dy * dy + dz * dz
+                        if d2 >= ub2 or (n_best == k and d2 >= best_d2[k - 1]):
+                            continue
+                        slot = min(n_best, k - 1)       # insertion into the sorted k best
+                        while slot > 0 and best_d2[slot - 1] > d2:
+                            best_d2[slot] = best_d2[slot - 1]
+                            best_s[slot] = best_s[slot - 1]
+                            slot -= 1
+                        best_d2[slot] = d2
+                        best_s[slot] = s
+                        n_best = min(n_best + 1, k)
     return n_best
 
 
@@ -389,6 +411,24 @@ def candidates_kernel(query, radius, k, ub2, grid_xyz, grid_index, lo, cell, dim
                 cost[n_out] = d
                 n_out += 1
     return n_out
+
+
+@njit(cache=True, nogil=True)
+def greedy_kernel(rows, cols, order, n_rows, n_cols, taken):
+    """Walk the candidate pairs in ``order`` (cheapest first) and accept each whose row and column
+    are both still unused: ``taken`` (K,) bool is set per accepted pair; returns how many."""
+    used_r = np.zeros(n_rows, np.bool_)
+    used_c = np.zeros(n_cols, np.bool_)
+    count = 0
+    for i in order:
+        r, c = rows[i], cols[i]
+        if used_r[r] or used_c[c]:
+            continue
+        used_r[r] = True
+        used_c[c] = True
+        taken[i] = True
+        count += 1
+    return count
 
 
 def warm_up() -> None:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from plen_track.kernels import greedy_kernel
 from plen_track.tables import segment_starts
 
 
@@ -18,11 +19,12 @@ def z_weighted(xyz_mm: np.ndarray, z_weight: float) -> np.ndarray:
     return out
 
 
-def greedy_one_to_one(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> np.ndarray:
+def greedy_one_to_one(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray, *, compiled: bool = True) -> np.ndarray:
     """Choose pairs so that each row and each column is used at most once, cheapest first.
 
-    The result equals the classic greedy assignment (sort all candidate pairs by cost, accept a
-    pair when both its row and its column are still free), computed in vectorised rounds: in
+    The classic greedy assignment: sort all candidate pairs by cost, accept a pair when both its
+    row and its column are still free (`plen_track.kernels.greedy_kernel`). ``compiled=False``,
+    the reference, computes the same choice in vectorised rounds: in
     each round every pair that is the cheapest remaining pair of both its row and its column is
     accepted (such pairs never compete), then pairs touching an accepted row or column are
     dropped. Ties are broken by (row, col) so that the result is deterministic.
@@ -37,13 +39,17 @@ def greedy_one_to_one(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> n
     Returns
     -------
     (M,) int
-        Indices into the candidate arrays of the accepted pairs.
+        Indices into the candidate arrays of the accepted pairs, ascending.
     """
     rows = np.asarray(rows, dtype=np.int64)
     cols = np.asarray(cols, dtype=np.int64)
     cost = np.asarray(cost, dtype=np.float64)
     if rows.size == 0:
         return np.zeros(0, dtype=np.int64)
+    if compiled:
+        taken = np.zeros(rows.size, dtype=bool)
+        greedy_kernel(rows, cols, np.lexsort((cols, rows, cost)), int(rows.max()) + 1, int(cols.max()) + 1, taken)
+        return np.flatnonzero(taken)
     # a row none of whose columns appears in another row's pairs competes with nobody: its
     # cheapest pair is what the greedy would take (the common case: one track, own candidates)
     n_r, n_c = int(rows.max()) + 1, int(cols.max()) + 1
@@ -71,4 +77,4 @@ def greedy_one_to_one(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> n
         used_c = np.zeros(n_c, dtype=bool)
         used_c[c[take]] = True
         remaining = remaining[~(used_r[r] | used_c[c])]
-    return np.concatenate(accepted)
+    return np.sort(np.concatenate(accepted))
