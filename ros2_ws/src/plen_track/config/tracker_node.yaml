@@ -24,7 +24,7 @@ tracker_node:
     field_max_radius_mm: 0.8
     cold_search_spacings: 1.2
     cold_min_matches: 3
-    max_candidates: 12
+    max_candidates: 8
     max_neighbours: 8
     growth_rounds: 2
     warn_displacement_spacings: 1.0

@@ -131,7 +131,7 @@ class TrackerConfig:
     # a chance coincidence of one neighbour is common in dense frames; several are not
     cold_min_matches: int = setting(3, "Confirmations that vote needs (at least min_neighbour_matches).",
                                     minimum=1, maximum=1000)
-    max_candidates: int = setting(12, "Most candidates per end in the two-frame methods (cost stays linear in "
+    max_candidates: int = setting(8, "Most candidates per end in the two-frame methods (cost stays linear in "
                                   "the particles whatever the density).", minimum=1, maximum=1000)
     max_neighbours: int = setting(8, "Most neighbours per end in the two-frame methods.", minimum=1, maximum=1000)
     growth_rounds: int = setting(2, "Rounds of field links and vote seeds: each round's links are the next one's "
@@ -157,28 +157,36 @@ _MIN_RESIDUALS = 20
 
 
 class _FrameLinkLists:
-    """Links of one frame as they are made, step by step."""
+    """Links of one frame as they are made, step by step (joined into arrays once per step that reads them)."""
 
     def __init__(self):
-        self.rows: list[np.ndarray] = []
-        self.from_frame: list[np.ndarray] = []
-        self.from_particle: list[np.ndarray] = []
-        self.to: list[np.ndarray] = []
-        self.method: list[np.ndarray] = []
+        self._parts: list[tuple[np.ndarray, ...]] = []
+        self._joined: tuple[np.ndarray, ...] | None = None
 
     def add(self, rows, from_frame, from_particle, to, method) -> None:
-        self.rows.append(np.asarray(rows, np.int64))
-        self.from_frame.append(np.asarray(from_frame, np.int64))
-        self.from_particle.append(np.asarray(from_particle, np.int64))
-        self.to.append(np.asarray(to, np.int64))
-        self.method.append(np.broadcast_to(np.asarray(method, np.int8), (len(rows),)))
+        """Links of track ``rows`` from (``from_frame``, ``from_particle``) to particles ``to`` of this frame."""
+        n = len(rows)
+        self._parts.append((np.asarray(rows, np.int64), np.broadcast_to(np.asarray(from_frame, np.int64), (n,)),
+                            np.asarray(from_particle, np.int64), np.asarray(to, np.int64),
+                            np.broadcast_to(np.asarray(method, np.int8), (n,))))
+        self._joined = None
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """(rows, from_frame, from_particle, to, method) of every link so far."""
+        if self._joined is None:
+            if not self._parts:
+                z = np.zeros(0, np.int64)
+                self._joined = (z, z, z, z, np.zeros(0, np.int8))
+            else:
+                self._joined = tuple(np.concatenate(column) for column in zip(*self._parts))
+        return self._joined
 
     def frame_links(self, ids: np.ndarray) -> FrameLinks:
-        if not self.rows:
+        """The links as a FrameLinks, tracks named by their ``ids`` (per row)."""
+        if not self._parts:
             return empty_links()
-        rows = np.concatenate(self.rows)
-        return FrameLinks(ids[rows].copy(), np.concatenate(self.from_frame), np.concatenate(self.from_particle),
-                          np.concatenate(self.to), np.concatenate(self.method).astype(np.int8))
+        rows, from_frame, from_particle, to, method = self.arrays()
+        return FrameLinks(ids[rows], from_frame, from_particle, to, method)
 
 
 @dataclass
@@ -397,34 +405,33 @@ class Tracker:
     def _sources(self, now: _Frame) -> tuple[np.ndarray, np.ndarray]:
         """(previous-frame particle, this-frame particle) of every link into this frame so far from
         the frame just before: the displacements that estimate the local field."""
-        links = now.links
-        if not links.rows:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        from_frame = np.concatenate(links.from_frame)
+        _, from_frame, from_particle, to, _ = now.links.arrays()
         one_step = from_frame == now.index - 1
-        return np.concatenate(links.from_particle)[one_step], np.concatenate(links.to)[one_step]
+        return from_particle[one_step], to[one_step]
 
     def _join(self, now: _Frame, prev_particles: np.ndarray, particles: np.ndarray, method) -> None:
         """Two-frame links: extend the open end's track, or start a track (step 3, new tracks) with its
         first point in the previous frame and its second in this one."""
         if prev_particles.size == 0:
             return
-        method = np.broadcast_to(np.asarray(method, np.int8), prev_particles.shape)
         st = self._store
         owner = self._prev_owner[prev_particles]
         extend = owner >= 0
-        for m in np.unique(method[extend]):
-            pick = extend & (method == m)
-            self._link(now, owner[pick], particles[pick], LinkMethod(int(m)))
-        starts = ~extend
-        if not starts.any():
+        if np.ndim(method) == 0:
+            self._link(now, owner[extend], particles[extend], method)
+        else:
+            for m in np.unique(method[extend]):
+                pick = extend & (method == m)
+                self._link(now, owner[pick], particles[pick], LinkMethod(int(m)))
+        starts = np.flatnonzero(~extend)
+        if starts.size == 0:
             return
-        rows = st.add(int(starts.sum()), self._prev_stamp)
-        now.matched = np.r_[now.matched, np.zeros(len(rows), dtype=bool)]
+        rows = st.add(starts.size, self._prev_stamp)
+        now.matched = np.concatenate([now.matched, np.zeros(len(rows), dtype=bool)])
         st.append(rows, self._prev_xyz[prev_particles[starts]], self._frame, prev_particles[starts])
         self._prev_owner[prev_particles[starts]] = rows
-        now.links.add(rows, np.full(len(rows), self._frame), prev_particles[starts], particles[starts],
-                      method[starts])
+        now.links.add(rows, self._frame, prev_particles[starts], particles[starts],
+                      method if np.ndim(method) == 0 else method[starts])
         st.append(rows, now.xyz[particles[starts]], now.index, particles[starts])
         now.owner[particles[starts]] = rows
         now.matched[rows] = True
@@ -507,7 +514,8 @@ class Tracker:
         prev_particle, particle = self._sources(now)
         if particle.size < 10 or not (np.isfinite(now.spacing_mm) and now.spacing_mm > 0):
             return float("nan")
-        step = np.linalg.norm(now.xyz[particle] - self._prev_xyz[prev_particle], axis=1)
+        delta = now.xyz[particle] - self._prev_xyz[prev_particle]
+        step = np.sqrt(np.einsum("ij,ij->i", delta, delta))
         ratio = float(np.percentile(step, 95)) / now.spacing_mm
         self.max_displacement_to_spacing = max(self.max_displacement_to_spacing, ratio)
         if ratio > self.config.warn_displacement_spacings and not self._warned:
