@@ -6,7 +6,7 @@ positions get the locator's anisotropic noise (in-plane sigma 0.02 mm, z sigma 0
 import numpy as np
 import pytest
 
-from plen_track.matching import greedy_one_to_one
+from plen_track.matching import greedy_one_to_one, quantile
 from plen_track.polyfit import evaluate, fit_polynomials
 from plen_track.tracker import LinkMethod, Tracker, TrackerConfig, TrackState, track_table
 
@@ -207,6 +207,15 @@ def test_greedy_one_to_one_equals_sorted_greedy():
                 used_c.add(cols[i])
                 expected.append(i)
         assert chosen.tolist() == sorted(expected)
+
+
+def test_quantile_equals_numpy_percentile():
+    rng = np.random.default_rng(12)
+    for n in (1, 2, 7, 500, 501):
+        values = rng.normal(size=n)
+        for q in (0.0, 0.5, 0.95, 1.0):
+            assert quantile(values, q) == pytest.approx(np.percentile(values, 100 * q), abs=1e-12)
+    assert quantile(np.array([1.0, np.inf, 2.0]), 0.5) == 2.0 and np.isnan(quantile(np.zeros(0), 0.5))
 
 
 def test_batched_polynomial_fits_match_numpy():

@@ -121,6 +121,21 @@ def test_fit_compiled_matches_reference(order):
         assert np.isfinite(slow).any()
 
 
+def test_kinematics_compiled_matches_reference():
+    rng = np.random.default_rng(11)
+    store = TrackStore(history=6)
+    rows = store.add(40, 0)
+    for f in range(9):                       # wraps the ring buffer; rows get 1 .. 9 points
+        live = rows[rows >= 4 * (8 - f)] if f < 8 else rows
+        store.append(live, rng.normal(size=(len(live), 3)) * 5, f, np.arange(len(live)))
+    t_eval = np.where(rng.random(40) < 0.3, -rng.integers(0, 3, 40), 0).astype(float)
+    fast = store.kinematics(9, t_eval)
+    slow = store.kinematics(9, t_eval, compiled=False)
+    for a, b in zip(fast, slow):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+    assert (store.n_measured[:40] == 2).any() and np.abs(slow[2]).max() > 0
+
+
 def test_tracker_links_do_not_depend_on_the_kernels(monkeypatch):
     """The whole tracker with every kernel replaced by its reference gives the same links."""
     rng = np.random.default_rng(7)
@@ -164,6 +179,7 @@ def test_mean_spacing_compiled_matches_reference():
 def test_warm_up_compiles_every_kernel():
     kernels.warm_up()
     compiled = [name for name in ("confirmations_kernel", "k_nearest_kernel", "candidates_kernel",
-                                  "affine_field_kernel", "polynomial_fit_kernel", "greedy_kernel")
+                                  "affine_field_kernel", "polynomial_fit_kernel", "greedy_kernel",
+                                  "kinematics_kernel")
                 if getattr(kernels, name).signatures]
-    assert len(compiled) == 6, compiled
+    assert len(compiled) == 7, compiled

@@ -34,7 +34,7 @@ from plen_track.kernels import (
     candidates_kernel,
     confirmations_kernel,
 )
-from plen_track.matching import greedy_one_to_one, z_weighted
+from plen_track.matching import greedy_one_to_one, quantile, z_weighted
 
 #: mean nearest-neighbour distance of uniformly random points is 0.554 rho^(-1/3)
 _POISSON_NN_FACTOR = 0.554
@@ -62,12 +62,12 @@ def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples
         radius = float(np.cbrt(np.prod(hi - lo) / n))
         if radius > 0:
             nearest = PointGrid(points, radius, cell_radii=1.0).k_nearest(sample, 2, radius)[0][:, 1]
-            median = float(np.median(nearest))
+            median = quantile(nearest, 0.5)
             if np.isfinite(median):
                 return median / _POISSON_NN_FACTOR
     tree = tree if tree is not None else cKDTree(xyz_mm)
     d, _ = tree.query(sample, k=2)
-    return float(np.median(d[:, 1])) / _POISSON_NN_FACTOR
+    return quantile(d[:, 1], 0.5) / _POISSON_NN_FACTOR
 
 
 class FramePoints:
@@ -255,7 +255,7 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_points: 
     open_w = z_weighted(open_xyz, search_z_weight)
     cd, cj = free_points.k_nearest(open_w, kc, search_mm, compiled)
     has = np.isfinite(cd)
-    ci = np.broadcast_to(np.arange(len(open_xyz))[:, None], cd.shape)[has]
+    ci = np.nonzero(has)[0]                                              # row-major: the end of each
     cj = cj[has]
     if ci.size == 0:
         return empty, empty, empty
@@ -281,11 +281,12 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_points: 
         hit = np.isfinite(d) & neighbour_ok
         hits = hit.sum(axis=1)
         residual = np.where(hit, d, 0.0).sum(axis=1) / np.maximum(hits, 1)
-    confirmed = np.flatnonzero(hits >= min_matches)
+    confirmed = np.nonzero(hits >= min_matches)[0]
     # among equally confirmed candidates the shorter displacement, then the smaller residual
     # (each term < 0.25, so together they never outweigh one confirmation): on a regular
     # lattice (a dot target) every lattice step is confirmed by all neighbours alike
-    length = np.linalg.norm(z_weighted(displacement[confirmed], search_z_weight), axis=1)
+    step = z_weighted(displacement[confirmed], search_z_weight)
+    length = np.sqrt(np.einsum("ij,ij->i", step, step))
     cost = -hits[confirmed] + length / (4.0 * search_mm) + residual[confirmed] / (4.0 * trust_mm)
     chosen = confirmed[greedy_one_to_one(ci[confirmed], cj[confirmed], cost)]
     return ci[chosen], cj[chosen], hits[chosen]

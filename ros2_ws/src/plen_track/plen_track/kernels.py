@@ -172,60 +172,92 @@ def confirmations_kernel(open_xyz, free_xyz, prev_xyz, ci, cj, neighbour, usable
 
 
 @njit(cache=True, nogil=True)
+def _fit_row(hist_xyz, hist_frame, n_measured, row, frame, order, max_points, coef, moments, rhs, normal):
+    """Least-squares polynomial of degree ``order`` (<= 2) of one track row into ``coef``
+    (order + 1, 3); returns False (``coef`` untouched) where it has fewer than order + 1 points."""
+    history = hist_xyz.shape[1]
+    n_coef = order + 1
+    n_valid = min(n_measured[row], history, max_points)
+    if n_valid < n_coef:
+        return False
+    moments[:] = 0.0
+    rhs[:] = 0.0
+    for age in range(n_valid):
+        slot = (n_measured[row] - 1 - age) % history
+        t = float(hist_frame[row, slot] - frame)
+        power = 1.0
+        for k in range(2 * order + 1):
+            moments[k] += power
+            if k < n_coef:
+                for d in range(3):
+                    rhs[k, d] += power * hist_xyz[row, slot, d]
+            power *= t
+    for i in range(n_coef):
+        for j in range(n_coef):
+            normal[i, j] = moments[i + j]
+    if n_coef == 1:
+        for d in range(3):
+            coef[0, d] = rhs[0, d] / normal[0, 0]
+    elif n_coef == 2:
+        det = normal[0, 0] * normal[1, 1] - normal[0, 1] * normal[1, 0]
+        for d in range(3):
+            coef[0, d] = (normal[1, 1] * rhs[0, d] - normal[0, 1] * rhs[1, d]) / det
+            coef[1, d] = (-normal[1, 0] * rhs[0, d] + normal[0, 0] * rhs[1, d]) / det
+    else:
+        a = normal
+        c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+        c01 = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
+        c02 = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
+        c10 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+        c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
+        c12 = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
+        c20 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+        c21 = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
+        c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+        det = a[0, 0] * c00 + a[0, 1] * c10 + a[0, 2] * c20
+        for d in range(3):
+            coef[0, d] = (c00 * rhs[0, d] + c01 * rhs[1, d] + c02 * rhs[2, d]) / det
+            coef[1, d] = (c10 * rhs[0, d] + c11 * rhs[1, d] + c12 * rhs[2, d]) / det
+            coef[2, d] = (c20 * rhs[0, d] + c21 * rhs[1, d] + c22 * rhs[2, d]) / det
+    return True
+
+
+@njit(cache=True, nogil=True)
 def polynomial_fit_kernel(hist_xyz, hist_frame, n_measured, rows, frame, order, max_points, out):
     """Least-squares polynomial of degree ``order`` (<= 2) in t = frame index - ``frame`` through the
     newest ``max_points`` kept points of each track row; ``out`` (K, order + 1, 3), NaN where
     fewer than order + 1 points."""
-    history = hist_xyz.shape[1]
-    n_coef = order + 1
     moments = np.zeros(2 * order + 1)
-    rhs = np.zeros((n_coef, 3))
-    normal = np.zeros((n_coef, n_coef))
+    rhs = np.zeros((order + 1, 3))
+    normal = np.zeros((order + 1, order + 1))
     for r in range(rows.size):
-        row = rows[r]
-        n_valid = min(n_measured[row], history, max_points)
-        if n_valid < n_coef:
+        if not _fit_row(hist_xyz, hist_frame, n_measured, rows[r], frame, order, max_points, out[r], moments, rhs,
+                        normal):
             out[r] = np.nan
+
+
+@njit(cache=True, nogil=True)
+def kinematics_kernel(hist_xyz, hist_frame, n_measured, n_rows, frame, t_eval, position, velocity, acceleration):
+    """Position, velocity and acceleration (each (n_rows, 3), written where a track has >= 2 points)
+    of track rows ``0 .. n_rows - 1`` at t = ``t_eval`` (frames after ``frame``): the least-squares
+    line of a two-point track, the quadratic through every kept point of a longer one
+    (`plen_track.track_store.TrackStore.kinematics`)."""
+    history = hist_xyz.shape[1]
+    moments = np.zeros(5)
+    rhs = np.zeros((3, 3))
+    normal = np.zeros((3, 3))
+    coef = np.zeros((3, 3))
+    for row in range(n_rows):
+        order = 1 if n_measured[row] == 2 else 2
+        if n_measured[row] < 2 or not _fit_row(hist_xyz, hist_frame, n_measured, row, frame, order, history, coef,
+                                               moments, rhs, normal):
             continue
-        moments[:] = 0.0
-        rhs[:] = 0.0
-        for age in range(n_valid):
-            slot = (n_measured[row] - 1 - age) % history
-            t = float(hist_frame[row, slot] - frame)
-            power = 1.0
-            for k in range(2 * order + 1):
-                moments[k] += power
-                if k < n_coef:
-                    for d in range(3):
-                        rhs[k, d] += power * hist_xyz[row, slot, d]
-                power *= t
-        for i in range(n_coef):
-            for j in range(n_coef):
-                normal[i, j] = moments[i + j]
-        if n_coef == 1:
-            for d in range(3):
-                out[r, 0, d] = rhs[0, d] / normal[0, 0]
-        elif n_coef == 2:
-            det = normal[0, 0] * normal[1, 1] - normal[0, 1] * normal[1, 0]
-            for d in range(3):
-                out[r, 0, d] = (normal[1, 1] * rhs[0, d] - normal[0, 1] * rhs[1, d]) / det
-                out[r, 1, d] = (-normal[1, 0] * rhs[0, d] + normal[0, 0] * rhs[1, d]) / det
-        else:
-            a = normal
-            c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
-            c01 = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
-            c02 = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
-            c10 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
-            c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
-            c12 = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
-            c20 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
-            c21 = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
-            c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
-            det = a[0, 0] * c00 + a[0, 1] * c10 + a[0, 2] * c20
-            for d in range(3):
-                out[r, 0, d] = (c00 * rhs[0, d] + c01 * rhs[1, d] + c02 * rhs[2, d]) / det
-                out[r, 1, d] = (c10 * rhs[0, d] + c11 * rhs[1, d] + c12 * rhs[2, d]) / det
-                out[r, 2, d] = (c20 * rhs[0, d] + c21 * rhs[1, d] + c22 * rhs[2, d]) / det
+        t = t_eval[row]
+        for d in range(3):
+            c2 = coef[2, d] if order == 2 else 0.0
+            position[row, d] = coef[0, d] + t * (coef[1, d] + t * c2)
+            velocity[row, d] = coef[1, d] + 2.0 * c2 * t
+            acceleration[row, d] = 2.0 * c2
 
 
 @njit(cache=True, nogil=True)

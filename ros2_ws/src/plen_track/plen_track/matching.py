@@ -19,6 +19,23 @@ def z_weighted(xyz_mm: np.ndarray, z_weight: float) -> np.ndarray:
     return out
 
 
+def quantile(values: np.ndarray, q: float) -> float:
+    """The ``q`` quantile (0..1) of ``values`` (K,) with numpy's default linear interpolation, by one
+    partial sort: np.percentile and np.median cost several times more per call, and the tracker
+    takes a few per frame (NaN for no values)."""
+    values = np.asarray(values, dtype=np.float64).ravel()
+    if values.size == 0:
+        return float("nan")
+    position = q * (values.size - 1)
+    lo = int(position)
+    fraction = position - lo
+    if fraction == 0.0:
+        return float(np.partition(values, lo)[lo])
+    part = np.partition(values, [lo, lo + 1])
+    low = float(part[lo])
+    return low + fraction * (float(part[lo + 1]) - low)
+
+
 def greedy_one_to_one(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray, *, compiled: bool = True) -> np.ndarray:
     """Choose pairs so that each row and each column is used at most once, cheapest first.
 
@@ -49,7 +66,7 @@ def greedy_one_to_one(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray, *, c
     if compiled:
         taken = np.zeros(rows.size, dtype=bool)
         greedy_kernel(rows, cols, np.lexsort((cols, rows, cost)), int(rows.max()) + 1, int(cols.max()) + 1, taken)
-        return np.flatnonzero(taken)
+        return np.nonzero(taken)[0]
     # a row none of whose columns appears in another row's pairs competes with nobody: its
     # cheapest pair is what the greedy would take (the common case: one track, own candidates)
     n_r, n_c = int(rows.max()) + 1, int(cols.max()) + 1

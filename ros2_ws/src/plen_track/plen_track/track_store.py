@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from plen_track.kernels import polynomial_fit_kernel
-from plen_track.polyfit import fit_polynomials
+from plen_track.kernels import kinematics_kernel, polynomial_fit_kernel
+from plen_track.polyfit import evaluate, fit_polynomials
 
 
 class TrackStore:
@@ -87,6 +87,31 @@ class TrackStore:
             valid &= age < max_points
         t = (self.hist_frame[rows] - frame).astype(np.float64)
         return fit_polynomials(t, self.hist_xyz[rows], valid, order)
+
+    def kinematics(self, frame: int, t_eval: np.ndarray, *,
+                   compiled: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position (mm), velocity (mm/frame) and acceleration (mm/frame^2), each (n, 3), of every
+        track at t = ``t_eval`` (n,) frames after ``frame``: the least-squares line through a
+        two-point track, the quadratic through all kept points of a longer one (zeros below two).
+
+        ``compiled=False``: `fit` per degree and `plen_track.polyfit.evaluate`, the reference the
+        tests compare `plen_track.kernels.kinematics_kernel` with."""
+        n = self.n
+        position, velocity, acceleration = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        t_eval = np.asarray(t_eval, np.float64)
+        if compiled:
+            kinematics_kernel(self.hist_xyz, self.hist_frame, self.n_measured, n, int(frame), t_eval, position,
+                              velocity, acceleration)
+            return position, velocity, acceleration
+        for order, rows in ((1, np.flatnonzero(self.n_measured[:n] == 2)),
+                            (2, np.flatnonzero(self.n_measured[:n] >= 3))):
+            if rows.size == 0:
+                continue
+            coeffs = self.fit(rows, frame, order, compiled=False)
+            position[rows], velocity[rows] = evaluate(coeffs, t_eval[rows])
+            if order == 2:
+                acceleration[rows] = 2.0 * coeffs[:, 2]
+        return position, velocity, acceleration
 
     def compact(self, keep: np.ndarray) -> np.ndarray:
         """Keep the rows where ``keep`` (n,) is true, in order; returns old row -> new row (-1 dropped),

@@ -54,8 +54,7 @@ from plen_track.initialisation import (
     neighbourhood_vote,
     predicted_links,
 )
-from plen_track.matching import greedy_one_to_one, z_weighted
-from plen_track.polyfit import evaluate
+from plen_track.matching import greedy_one_to_one, quantile, z_weighted
 from plen_track.tables import RawTracks
 from plen_track.track_store import TrackStore
 
@@ -156,6 +155,11 @@ class TrackerConfig:
 _MIN_RESIDUALS = 20
 
 
+def _column(value, n: int, dtype) -> np.ndarray:
+    """``value`` (one number, or (n,)) as an (n,) array of ``dtype``."""
+    return np.full(n, value, dtype) if np.ndim(value) == 0 else np.asarray(value, dtype)
+
+
 class _FrameLinkLists:
     """Links of one frame as they are made, step by step (joined into arrays once per step that reads them)."""
 
@@ -166,9 +170,8 @@ class _FrameLinkLists:
     def add(self, rows, from_frame, from_particle, to, method) -> None:
         """Links of track ``rows`` from (``from_frame``, ``from_particle``) to particles ``to`` of this frame."""
         n = len(rows)
-        self._parts.append((np.asarray(rows, np.int64), np.broadcast_to(np.asarray(from_frame, np.int64), (n,)),
-                            np.asarray(from_particle, np.int64), np.asarray(to, np.int64),
-                            np.broadcast_to(np.asarray(method, np.int8), (n,))))
+        self._parts.append((np.asarray(rows, np.int64), _column(from_frame, n, np.int64),
+                            np.asarray(from_particle, np.int64), np.asarray(to, np.int64), _column(method, n, np.int8)))
         self._joined = None
 
     def arrays(self) -> tuple[np.ndarray, ...]:
@@ -315,9 +318,9 @@ class Tracker:
         since = now.index - st.last_frame[:n]
         reachable = since <= cfg.max_prediction_frames
         established = st.n_measured[:n] >= cfg.min_frames_for_prediction
-        groups = [(np.flatnonzero(reachable & established), cfg.fit_order, cfg.prediction_points)]
+        groups = [(np.nonzero(reachable & established)[0], cfg.fit_order, cfg.prediction_points)]
         if cfg.predict_tentative:
-            groups.append((np.flatnonzero(reachable & ~established & (st.n_measured[:n] >= 2)), 1,
+            groups.append((np.nonzero(reachable & ~established & (st.n_measured[:n] >= 2))[0], 1,
                            cfg.prediction_points))
         for group, (rows, order, points) in enumerate(groups):
             if rows.size == 0:
@@ -332,9 +335,10 @@ class Tracker:
                 # the next frame's radius: a multiple of this one's typical residual, within
                 # [r_q, r_p]; a wrong link's residual is as large as the radius allows, so the
                 # median (not a high percentile) keeps them from widening it
-                residual = np.linalg.norm(z_weighted(now.xyz[b] - predicted[a], cfg.z_weight), axis=1)
-                self._prediction_radius[group] = float(np.clip(cfg.prediction_radius_residuals * np.median(residual),
-                                                               cfg.trust_radius_mm, cfg.prediction_radius_mm))
+                residual = z_weighted(now.xyz[b] - predicted[a], cfg.z_weight)
+                residual = np.sqrt(np.einsum("ij,ij->i", residual, residual))
+                self._prediction_radius[group] = min(max(cfg.prediction_radius_residuals * quantile(residual, 0.5),
+                                                         cfg.trust_radius_mm), cfg.prediction_radius_mm)
 
     def _open_ends(self, now: _Frame) -> np.ndarray:
         """Previous-frame particles the two-frame methods may link: without a track, on a tentative
@@ -345,7 +349,7 @@ class Tracker:
         open_owned = ~now.matched & (tentative | cfg.continue_failed_predictions)
         is_open = owner < 0
         is_open[~is_open] = open_owned[owner[~is_open]]
-        return np.flatnonzero(is_open)
+        return np.nonzero(is_open)[0]
 
     def _initialise(self, now: _Frame) -> None:
         """Step 2 (eq. 24-29 generalised, `plen_track.initialisation`): link the previous frame's open
@@ -367,14 +371,14 @@ class Tracker:
                 break
             source_from, source_to = self._sources(now)
             # after the first round only the ends without support can gain it (from new links)
-            ask = np.flatnonzero(~ever_supported)
+            ask = np.nonzero(~ever_supported)[0]
             est = field_estimate(prev[open_prev[ask]], prev[source_from], now.xyz[source_to] - prev[source_from],
                                  cfg.field_neighbours, cfg.field_min_neighbours, cfg.field_radius_spacings * spacing,
                                  cfg.z_weight, cfg.trust_radius_mm, min(cfg.field_max_radius_mm, cfg.search_radius_mm))
             ever_supported[ask] |= est.supported
             ever_near[ask] |= est.near
             linked = np.zeros(len(open_prev), dtype=bool)
-            sup = np.flatnonzero(est.supported)
+            sup = np.nonzero(est.supported)[0]
             a, b = predicted_links(prev[open_prev[ask[sup]]] + est.displacement_mm[sup], est.radius_mm[sup],
                                    now.points_w, now.owner < 0, cfg.z_weight, grid_radius_mm=cfg.prediction_radius_mm)
             sup = ask[sup]
@@ -383,8 +387,8 @@ class Tracker:
             if round_index == 0:
                 # seeds where the field is no guide; the later rounds grow the field from them (the
                 # vote itself would find again what it found: its candidates only get taken)
-                cold = np.flatnonzero(~ever_supported)
-                free = np.flatnonzero(now.owner < 0)
+                cold = np.nonzero(~ever_supported)[0]
+                free = np.nonzero(now.owner < 0)[0]
                 c, d, _ = neighbourhood_vote(
                     prev[open_prev[cold]], prev, self._prev_points, open_prev[cold], now.xyz[free], now.points_w,
                     max(cfg.search_radius_mm, cfg.cold_search_spacings * spacing), 1.0,
@@ -397,7 +401,7 @@ class Tracker:
                 break
         # the thesis's two-frame methods (eq. 24-29, r_T) where no track was ever near
         cold = open_prev[~ever_near]
-        free = np.flatnonzero(now.owner < 0)
+        free = np.nonzero(now.owner < 0)[0]
         if cold.size and free.size:
             a, b, method = self._thesis_two_frame(cold, now, free)
             self._join(now, a, b, method)
@@ -423,7 +427,7 @@ class Tracker:
             for m in np.unique(method[extend]):
                 pick = extend & (method == m)
                 self._link(now, owner[pick], particles[pick], LinkMethod(int(m)))
-        starts = np.flatnonzero(~extend)
+        starts = np.nonzero(~extend)[0]
         if starts.size == 0:
             return
         rows = st.add(starts.size, self._prev_stamp)
@@ -453,7 +457,7 @@ class Tracker:
         b_used = np.zeros(len(free_new), dtype=bool)
         b_used[b] = True
         # eq. 29: nearest neighbour among the pairs whose both ends are still free
-        rest_a, rest_b = np.flatnonzero(~a_used), np.flatnonzero(~b_used)
+        rest_a, rest_b = np.nonzero(~a_used)[0], np.nonzero(~b_used)[0]
         na = nb = np.zeros(0, np.int64)
         if rest_a.size and rest_b.size:
             free_tree = cKDTree(z_weighted(xyz[free_new[rest_b]], cfg.z_weight))
@@ -462,7 +466,7 @@ class Tracker:
                                    distance_upper_bound=cfg.search_radius_mm)
             d, j = d.reshape(len(rest_a), k), j.reshape(len(rest_a), k)
             ok = np.isfinite(d)
-            i = np.broadcast_to(np.arange(len(rest_a))[:, None], d.shape)[ok]
+            i = np.nonzero(ok)[0]
             chosen = greedy_one_to_one(i, j[ok], d[ok])
             na, nb = rest_a[i[chosen]], rest_b[j[ok][chosen]]
         method = np.r_[np.full(len(a), LinkMethod.NEIGHBOURHOOD, np.int8),
@@ -481,22 +485,10 @@ class Tracker:
         state[coasting] = TrackState.COASTING
         state[~matched & ~coasting] = TrackState.ENDED
 
-        position = np.zeros((n, 3))
-        velocity = np.zeros((n, 3))
-        acceleration = np.zeros((n, 3))
         t_eval = np.where(state == TrackState.ENDED, st.last_frame[:n] - now.index, 0).astype(np.float64)
-        for order, rows in ((1, np.flatnonzero(st.n_measured[:n] == 2)),
-                            (2, np.flatnonzero(st.n_measured[:n] >= 3))):
-            if rows.size == 0:
-                continue
-            coeffs = st.fit(rows, now.index, order)
-            value, slope = evaluate(coeffs, t_eval[rows])
-            position[rows] = value
-            velocity[rows] = slope
-            if order == 2:
-                acceleration[rows] = 2.0 * coeffs[:, 2]
+        position, velocity, acceleration = st.kinematics(now.index, t_eval)
         measured_now = matched | (state == TrackState.ENDED)
-        position[measured_now] = st.last_xyz(np.flatnonzero(measured_now))
+        position[measured_now] = st.last_xyz(np.nonzero(measured_now)[0])
 
         ratio = self._displacement_to_spacing(now)
         owner = now.owner
@@ -516,7 +508,7 @@ class Tracker:
             return float("nan")
         delta = now.xyz[particle] - self._prev_xyz[prev_particle]
         step = np.sqrt(np.einsum("ij,ij->i", delta, delta))
-        ratio = float(np.percentile(step, 95)) / now.spacing_mm
+        ratio = quantile(step, 0.95) / now.spacing_mm
         self.max_displacement_to_spacing = max(self.max_displacement_to_spacing, ratio)
         if ratio > self.config.warn_displacement_spacings and not self._warned:
             self._warned = True
@@ -592,5 +584,5 @@ def track_table(frame: np.ndarray, xyz_mm: np.ndarray, config: TrackerConfig | N
         if starts.any():   # first points of new tracks (and re-stated previous points)
             track_of[prev_rows[links.from_particle[starts]]] = links.track_id[starts]
         prev_rows, prev_frame = rows, f
-    on_track = np.flatnonzero(track_of >= 0)
+    on_track = np.nonzero(track_of >= 0)[0]
     return RawTracks(track_of[on_track], frame[on_track], xyz_mm[on_track], on_track).sorted()
