@@ -64,6 +64,25 @@ def test_displacements_beyond_the_search_radius_link_from_the_data():
     assert np.isin([LinkMethod.NEIGHBOURHOOD, LinkMethod.FIELD], methods).all()
 
 
+@pytest.mark.parametrize("rim_mm_per_frame", [0.05, 0.5, 2.0])
+def test_the_same_defaults_link_slow_and_fast_rotations(rim_mm_per_frame):
+    # issue #16.3: 0.05 .. 2 mm/frame at the rim (20 mm), ~4 mm spacing, with the defaults; the
+    # displacement-to-spacing ratio the tracker reports follows the motion it met
+    rng = np.random.default_rng(13)
+    frames = _rotating(800, 10, rim_mm_per_frame / 20.0, rng)
+    tracker = Tracker()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        results = [tracker.next_frame(xyz, f, f) for f, (_, xyz) in enumerate(frames)]
+    correct, total = _link_truth(frames, results)
+    # (at 2 mm/frame a tentative track's line misses by 0.33 mm: 98.2 % without the parabola where three points bend)
+    assert total >= 0.97 * 800 * 9 and correct / total >= 0.99
+    spacing = (40.0 * 40.0 * 16.0 / 800) ** (1 / 3)
+    # the 95th percentile of |step| over the disc: ~0.9 of the rim speed, plus the z noise (0.4 mm: ~0.3 spacings)
+    ratio = results[-1].displacement_to_spacing
+    assert 0.6 * rim_mm_per_frame / spacing < ratio < rim_mm_per_frame / spacing + 0.5
+
+
 def test_turbulence_like_flow_links_correct_against_truth():
     flow = TurbulenceLikeFlow([(-15, 15), (-15, 15), (-15, 15)], n_particles=800, seed=3, max_speed_mm_per_frame=1.2,
                               smallest_length_mm=5.0)

@@ -8,8 +8,9 @@ Per frame, in this order (sec. 4.2, last paragraph), each a method of `Tracker` 
    over its newest ``prediction_points`` measured points) per coordinate, evaluated at the new
    frame ``t + m`` where m is the number of frames since its last measured point
    (1..``max_prediction_frames``, i.e. gaps bridged); tentative tracks (2-3 points) follow with
-   their straight line. The nearest particles within the prediction radius under the z-weighted
-   distance are candidates, two tracks wanting one particle are resolved globally by distance
+   their straight line, or their parabola where three points bend beyond the noise. The nearest
+   particles within the prediction radius under the z-weighted distance are candidates, two
+   tracks wanting one particle are resolved globally by distance
    (`plen_track.matching.greedy_one_to_one`). The radius follows the prediction error the flow
    gives: ``prediction_radius_residuals`` times the last frame's median residual, within
    [``trust_radius_mm``, ``prediction_radius_mm``].
@@ -310,7 +311,11 @@ class Tracker:
     def _predict(self, now: _Frame) -> None:
         """Step 1 (eq. 30-31): tracks continued at their polynomial prediction, the established ones
         (>= min_frames_for_prediction points) first, then the tentative ones by their straight line
-        (2-3 points, the four-frame estimate's idea: a start is confirmed by where it leads)."""
+        (2-3 points, the four-frame estimate's idea: a start is confirmed by where it leads), or by
+        the parabola through three points where those bend by more than half of r_q (z-weighted
+        second difference): there a line misses by 5/3 of the bend, which in a turning flow (a
+        rotation at 2 mm/frame, a vortex core) is more than the distance to a wrong particle, while
+        below it the parabola's larger noise (19 against 2.3 sigma^2) costs more than the bend."""
         cfg, st = self.config, self._store
         n = st.n
         if n == 0 or len(now.xyz) == 0:
@@ -326,6 +331,13 @@ class Tracker:
             if rows.size == 0:
                 continue
             predicted = st.fit(rows, now.index, order, points)[:, 0]
+            if group == 1:
+                three = np.nonzero(st.n_measured[rows] >= 3)[0]
+                if three.size:
+                    curve = st.fit(rows[three], now.index, 2, points)
+                    bend = z_weighted(2.0 * curve[:, 2], cfg.z_weight)
+                    bent = np.einsum("ij,ij->i", bend, bend) > (0.5 * cfg.trust_radius_mm) ** 2
+                    predicted[three[bent]] = curve[bent, 0]
             # a tentative track's line is no better a predictor than an established track's polynomial
             radius = np.full(len(rows), min(self._prediction_radius[: group + 1]))
             a, b = predicted_links(predicted, radius, now.points_w, now.owner < 0, cfg.z_weight, k=3,
