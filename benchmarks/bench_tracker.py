@@ -2,6 +2,8 @@
 
     ./plen run plen_track track --help      # (the CLI this measures the core of)
     eval "$(./plen env 2>/dev/null)"; OMP_NUM_THREADS=1 python benchmarks/bench_tracker.py
+    # issue #16's closing table, one flow per run (trackpy needs seconds per frame at 4000 on the fast flows):
+    python benchmarks/bench_tracker.py --flows strong_ring --densities 1000,4000
 
 Flows (plen_driver.synth.flows, all in the 60 mm cube of the "vortex" preset, thesis Table 10):
 
@@ -48,6 +50,12 @@ Measures (all against the flows' identities and exact velocities):
   per-axis adaptive window (``'adaptive'``, plen_track.adaptive_window); ratio = raw / smoothed
   (the thesis's bar, ch. 5: more than an order of magnitude). The other post-processing columns
   (post ok, yield, length) do not depend on the window;
+- tp ...: the same measures of trackpy's tracks (its tracks of >= 2 points, on the frames it
+  linked), through the same post-processing (breaking, linkage, smoothing) as the live
+  tracker's, so that the columns compare the linkers and not the smoothing;
+- d/s met: the largest displacement-to-spacing ratio the live tracker reported (95th percentile
+  of a frame's link lengths / its mean particle spacing), "(warned)" where it warned that links
+  beyond ``warn_displacement_spacings`` are unreliable;
 - post s fixed/adaptive: wall time of the whole post-processing with each window;
 - ms/frame, cpu ms/fr: median wall and thread-CPU time of one `Tracker.next_frame` (frames 4
   on, ``--timing-repeats`` runs; single-threaded, so CPU time is what one core needs even on a
@@ -82,7 +90,7 @@ from plen_driver.synth.fast_flows import (  # noqa: E402
 from plen_driver.synth.flows import make_flow  # noqa: E402
 from plen_locate.presets import get_preset  # noqa: E402
 from plen_track.postprocess import SMOOTHING_WINDOWS, PostprocessConfig, postprocess  # noqa: E402
-from plen_track.tables import segment_starts  # noqa: E402
+from plen_track.tables import RawTracks, segment_starts  # noqa: E402
 from plen_track.tracker import Tracker, TrackerConfig, track_table  # noqa: E402
 
 # the fastest particles move about r_T = 1.2 mm (the thesis's search radius) per frame
@@ -190,6 +198,48 @@ def found_by_displacement(label, frame, gid, true_xyz):
     return hit / np.maximum(total, 1), total
 
 
+def measure_tracks(raw, frame, gid, true_xyz, true_vel, true_acc, post_config, n_detections):
+    """Everything the table reports about one set of raw tracks (live tracker or trackpy) against the truth.
+
+    Links ok, found by displacement bin, raw velocity/acceleration errors of correct links, and after
+    `postprocess` (each smoothing window): post ok, yield, mean length and the smoothed errors."""
+    row = {}
+    row["ok"], row["links"] = link_fraction(raw.track_id, raw.frame, gid[raw.detection])
+    # velocity errors, raw: one-frame displacements of correct links
+    r_order = np.lexsort((raw.frame, raw.track_id))
+    rt, rf, rx, rd = raw.track_id[r_order], raw.frame[r_order], raw.xyz_mm[r_order], raw.detection[r_order]
+    step = (rt[1:] == rt[:-1]) & (rf[1:] - rf[:-1] == 1) & (gid[rd[1:]] == gid[rd[:-1]])
+    raw_err = (rx[1:] - rx[:-1])[step] - (true_xyz[rd[1:]] - true_xyz[rd[:-1]])[step]
+    row["v95_raw"] = half_width_95(raw_err) if step.any() else np.full(3, np.nan)
+    triple = step[:-1] & step[1:] & (rt[2:] == rt[:-2])
+    raw_acc = (rx[2:] - 2 * rx[1:-1] + rx[:-2])[triple] - true_acc[rd[1:-1]][triple]
+    row["a95_raw"] = half_width_95(raw_acc) if triple.any() else np.full(3, np.nan)
+    label = np.full(len(frame), -1)
+    label[raw.detection] = raw.track_id
+    row["found"], row["bin_total"] = found_by_displacement(label, frame, gid, true_xyz)
+    smoothed, row["post_s"] = {}, {}
+    for window in SMOOTHING_WINDOWS:     # breaking and linkage are the same for both
+        t0 = time.perf_counter()
+        smoothed[window] = postprocess(raw, dataclasses.replace(post_config, smoothing_window=window))
+        row["post_s"][window] = time.perf_counter() - t0
+    tracks, row["stats"] = smoothed[post_config.smoothing_window]
+    measured = tracks.detection >= 0
+    det = tracks.detection[measured]
+    row["post_ok"], _ = link_fraction(tracks.track_id[measured], tracks.frame[measured], gid[det])
+    ok = majority_ok(tracks.track_id[measured], gid[det]) if measured.any() else np.zeros(0, bool)
+    row["yield"] = ok.sum() / n_detections
+    row["length"] = np.bincount(tracks.track_id[measured]).mean() if measured.any() else 0.0
+    for window, (window_tracks, _) in smoothed.items():
+        # same tracks and rows whatever the window: only the smoothed kinematics differ
+        assert np.array_equal(window_tracks.detection, tracks.detection)
+        smooth_err = window_tracks.velocity_mm_per_frame[measured][ok] - true_vel[det][ok]
+        row[f"v95_{window}"] = half_width_95(smooth_err) if ok.any() else np.full(3, np.nan)
+    acc_err = tracks.acceleration_mm_per_frame2[measured][ok] - true_acc[det][ok]
+    acc_err = acc_err[np.isfinite(acc_err).all(axis=1)]
+    row["a95_smooth"] = half_width_95(acc_err) if len(acc_err) else np.full(3, np.nan)
+    return row
+
+
 def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, rng):
     """Track one flow at one density, live and post-processed (and with trackpy), against its truth."""
     n_frames = args.fast_frames if flow_name in FAST_FLOWS else args.frames
@@ -199,57 +249,32 @@ def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, r
         bad = rng.random(len(frame)) < args.z_outliers
         meas[bad, 2] += rng.uniform(-args.z_outlier_mm, args.z_outlier_mm, int(bad.sum()))
 
-    raw = track_table(frame, meas, tracker_config)
+    tracker = Tracker(tracker_config)
+    with warnings.catch_warnings(record=True) as warned:
+        warnings.simplefilter("always")
+        raw = track_table(frame, meas, tracker_config, tracker=tracker)
     # speed: the live tracker alone, frame by frame, repeated (the machine is shared)
     bounds = np.searchsorted(frame, np.arange(n_frames + 1))
     per_frame = [meas[bounds[k]:bounds[k + 1]] for k in range(n_frames)]
     ms, cpu_ms = [], []
-    for _ in range(args.timing_repeats):
-        tracker = Tracker(tracker_config)
-        for k, xyz in enumerate(per_frame):
-            t0, c0 = time.perf_counter(), time.thread_time()
-            tracker.next_frame(xyz, k, k)
-            if k >= 4:                                            # after the start-up frames
-                ms.append((time.perf_counter() - t0) * 1e3)
-                cpu_ms.append((time.thread_time() - c0) * 1e3)
-    smoothed, post_s = {}, {}
-    for window in SMOOTHING_WINDOWS:     # breaking and linkage are the same for both
-        t0 = time.perf_counter()
-        smoothed[window] = postprocess(raw, dataclasses.replace(post_config, smoothing_window=window))
-        post_s[window] = time.perf_counter() - t0
-    tracks, stats = smoothed[post_config.smoothing_window]
-
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for _ in range(args.timing_repeats):
+            timed = Tracker(tracker_config)
+            for k, xyz in enumerate(per_frame):
+                t0, c0 = time.perf_counter(), time.thread_time()
+                timed.next_frame(xyz, k, k)
+                if k >= 4:                                            # after the start-up frames
+                    ms.append((time.perf_counter() - t0) * 1e3)
+                    cpu_ms.append((time.thread_time() - c0) * 1e3)
     _, per_id = np.unique(gid, return_counts=True)
     row = {"flow": flow_name, "N": n_particles, "n_per_frame": len(frame) / n_frames, "frames": n_frames,
-           "gt_len": per_id.mean(), "ms": float(np.median(ms)),
-           "cpu_ms": float(np.median(cpu_ms)), "post_s": post_s}
-    row["live_ok"], row["live_links"] = link_fraction(raw.track_id, raw.frame, gid[raw.detection])
-    measured = tracks.detection >= 0
-    det = tracks.detection[measured]
-    row["post_ok"], _ = link_fraction(tracks.track_id[measured], tracks.frame[measured], gid[det])
-    ok = majority_ok(tracks.track_id[measured], gid[det])
-    row["yield"] = ok.sum() / len(frame)
-    row["length"] = np.bincount(tracks.track_id[measured]).mean() if measured.any() else 0.0
-
-    # velocity errors, raw: one-frame displacements of correct live links
-    r_order = np.lexsort((raw.frame, raw.track_id))
-    rt, rf, rx, rd = raw.track_id[r_order], raw.frame[r_order], raw.xyz_mm[r_order], raw.detection[r_order]
-    step = (rt[1:] == rt[:-1]) & (rf[1:] - rf[:-1] == 1) & (gid[rd[1:]] == gid[rd[:-1]])
-    raw_err = (rx[1:] - rx[:-1])[step] - (true_xyz[rd[1:]] - true_xyz[rd[:-1]])[step]
-    row["v95_raw"] = half_width_95(raw_err)
-    triple = step[:-1] & step[1:] & (rt[2:] == rt[:-2])
-    raw_acc = (rx[2:] - 2 * rx[1:-1] + rx[:-2])[triple] - true_acc[rd[1:-1]][triple]
-    row["a95_raw"] = half_width_95(raw_acc) if triple.any() else np.full(3, np.nan)
-    live_label = np.full(len(frame), -1)
-    live_label[raw.detection] = raw.track_id
-    row["found"], row["bin_total"] = found_by_displacement(live_label, frame, gid, true_xyz)
-    for window, (window_tracks, _) in smoothed.items():
-        # same tracks and rows whatever the window: only the smoothed kinematics differ
-        assert np.array_equal(window_tracks.detection, tracks.detection)
-        smooth_err = window_tracks.velocity_mm_per_frame[measured][ok] - true_vel[det][ok]
-        row[f"v95_{window}"] = half_width_95(smooth_err)
-    acc_err = tracks.acceleration_mm_per_frame2[measured][ok] - true_acc[det][ok]
-    row["a95_smooth"] = half_width_95(acc_err[np.isfinite(acc_err).all(axis=1)])
+           "gt_len": per_id.mean(), "ms": float(np.median(ms)), "cpu_ms": float(np.median(cpu_ms)),
+           "ratio_met": tracker.max_displacement_to_spacing,
+           "warned": any(issubclass(w.category, RuntimeWarning) for w in warned)}
+    live = measure_tracks(raw, frame, gid, true_xyz, true_vel, true_acc, post_config, len(frame))
+    row.update(live)
+    row["live_ok"], row["live_links"] = live["ok"], live["links"]
 
     if not args.no_trackpy:
         import pandas as pd
@@ -269,25 +294,24 @@ def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, r
         row["tp_range"], row["tp_frames"] = tp_range, tp_frames
         rows = np.flatnonzero(frame < tp_frames)
         df = pd.DataFrame({"x": meas[rows, 0], "y": meas[rows, 1], "zw": meas[rows, 2] * zw, "frame": frame[rows],
-                           "gid": gid[rows], "row": rows})
+                           "row": rows})
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             linked = tp.link(df, tp_range, pos_columns=["x", "y", "zw"], memory=tp_memory,
                              adaptive_stop=0.05 * tp_range, adaptive_step=0.9)
         row["tp_ms"] = (time.perf_counter() - t0) * 1e3 / tp_frames
-        tp_label = np.full(len(frame), -1)
-        tp_label[linked["row"].to_numpy()] = linked["particle"].to_numpy()
-        row["tp_found"], _ = found_by_displacement(tp_label[rows], frame[rows], gid[rows], true_xyz[rows])
-        particle = linked["particle"].to_numpy()
-        tp_frame, tp_gid = linked["frame"].to_numpy(), linked["gid"].to_numpy()
-        row["tp_ok"], _ = link_fraction(particle, tp_frame, tp_gid)
-        counts = np.bincount(particle)
-        kept = counts[particle] >= MIN_TRACK
-        tp_ok_rows = majority_ok(particle[kept], tp_gid[kept])
-        row["tp_yield"] = tp_ok_rows.sum() / len(rows)
-        row["tp_length"] = counts[counts >= MIN_TRACK].mean()
-    row["stats"] = stats
+        # trackpy's tracks (singletons dropped: our tracker reports tracks of >= 2 points) through the same
+        # measures and post-processing as the live tracker's, on the frames it linked
+        particle, det = linked["particle"].to_numpy(), linked["row"].to_numpy()
+        on_track = np.bincount(particle)[particle] >= 2
+        tp_raw = RawTracks(particle[on_track], frame[det[on_track]], meas[det[on_track]], det[on_track]).sorted()
+        sub = np.zeros(len(frame), np.int64) - 1
+        sub[rows] = np.arange(len(rows))           # rows -> the sub-table of the frames trackpy saw
+        tp_raw = RawTracks(tp_raw.track_id, tp_raw.frame, tp_raw.xyz_mm, sub[tp_raw.detection])
+        tp_row = measure_tracks(tp_raw, frame[rows], gid[rows], true_xyz[rows], true_vel[rows], true_acc[rows],
+                                post_config, len(rows))
+        row.update({f"tp_{key}": value for key, value in tp_row.items()})
     return row
 
 
@@ -340,28 +364,31 @@ def main(argv=None):
           f"(+-{args.z_outlier_mm:g} mm), seed {args.seed}")
     print(f"# {tracker_config}")
     print(f"# {post_config}")
-    header = ("flow", "N", "N/frame", "live ok", "post ok", "tp ok", "yield", "tp yield", "length", "tp len", "GT len",
-              "v95 raw x/y/z", "v95 fixed x/y/z", "ratio fixed", "v95 adaptive x/y/z", "ratio adaptive",
-              "a95 raw x/y/z", "a95 smoothed x/y/z", "ms/frame", "cpu ms/fr", "tp ms/fr", "tp range/frames",
+    header = ("flow", "N", "N/frame", "live ok", "tp ok", "post ok", "tp post ok", "yield", "tp yield", "length",
+              "tp len", "GT len", "v95 raw x/y/z", "tp v95 raw x/y/z", "v95 fixed x/y/z", "v95 adaptive x/y/z",
+              "tp v95 adaptive x/y/z", "ratio adaptive", "a95 raw x/y/z", "tp a95 raw x/y/z", "a95 smoothed x/y/z",
+              "tp a95 smoothed x/y/z", "d/s met", "ms/frame", "cpu ms/fr", "tp ms/fr", "tp range/frames",
               "post s fixed/adaptive")
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
+    nan3 = np.full(3, np.nan)
     by_bin = []
     for flow_name in args.flows.split(","):
         for n in (int(d) for d in args.densities.split(",")):
             # one stream per case: a row does not depend on which other rows ran
             rng = np.random.default_rng([args.seed, sum(map(ord, flow_name)), n])
             r = run_case(flow_name, n, args, tracker_config, post_config, noise, rng)
-            ratio = {window: r["v95_raw"] / r[f"v95_{window}"] for window in ("fixed", "adaptive")}
-            cells = (flow_name, n, f"{r['n_per_frame']:.0f}", f"{100 * r['live_ok']:.2f}", f"{100 * r['post_ok']:.2f}",
-                     f"{100 * r.get('tp_ok', np.nan):.2f}", f"{100 * r['yield']:.1f}",
+            ratio = r["v95_raw"] / r["v95_adaptive"]
+            cells = (flow_name, n, f"{r['n_per_frame']:.0f}", f"{100 * r['live_ok']:.2f}",
+                     f"{100 * r.get('tp_ok', np.nan):.2f}", f"{100 * r['post_ok']:.2f}",
+                     f"{100 * r.get('tp_post_ok', np.nan):.2f}", f"{100 * r['yield']:.1f}",
                      f"{100 * r.get('tp_yield', np.nan):.1f}", f"{r['length']:.1f}",
-                     f"{r.get('tp_length', np.nan):.1f}",
-                     f"{r['gt_len']:.1f}", fmt3(r["v95_raw"]),
-                     fmt4(r["v95_fixed"]), "/".join(f"{x:.1f}" for x in ratio["fixed"]),
-                     fmt4(r["v95_adaptive"]), "/".join(f"{x:.1f}" for x in ratio["adaptive"]),
-                     fmt3(r["a95_raw"]), fmt4(r["a95_smooth"]), f"{r['ms']:.2f}", f"{r['cpu_ms']:.2f}",
-                     f"{r.get('tp_ms', np.nan):.1f}",
+                     f"{r.get('tp_length', np.nan):.1f}", f"{r['gt_len']:.1f}", fmt3(r["v95_raw"]),
+                     fmt3(r.get("tp_v95_raw", nan3)), fmt4(r["v95_fixed"]), fmt4(r["v95_adaptive"]),
+                     fmt4(r.get("tp_v95_adaptive", nan3)), "/".join(f"{x:.1f}" for x in ratio),
+                     fmt3(r["a95_raw"]), fmt3(r.get("tp_a95_raw", nan3)), fmt4(r["a95_smooth"]),
+                     fmt4(r.get("tp_a95_smooth", nan3)), f"{r['ratio_met']:.2f}{' (warned)' if r['warned'] else ''}",
+                     f"{r['ms']:.2f}", f"{r['cpu_ms']:.2f}", f"{r.get('tp_ms', np.nan):.1f}",
                      f"{r.get('tp_range', np.nan):.2f}/{r.get('tp_frames', 0)}",
                      f"{r['post_s']['fixed']:.2f}/{r['post_s']['adaptive']:.2f}")
             print("| " + " | ".join(str(c) for c in cells) + " |", flush=True)

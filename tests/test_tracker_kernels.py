@@ -105,14 +105,19 @@ def test_field_compiled_matches_reference():
     np.testing.assert_allclose(fast.radius_mm, slow.radius_mm, rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("order", [0, 1, 2])
-def test_fit_compiled_matches_reference(order):
-    rng = np.random.default_rng(6)
+def _store_of_random_tracks(rng):
+    """40 track rows of 1 .. 9 random points (mm) in frames 0 .. 8, kept in a ring buffer of 6."""
     store = TrackStore(history=6)
     rows = store.add(40, 0)
-    for f in range(9):                       # wraps the ring buffer; rows get 1 .. 9 points
+    for f in range(9):                       # wraps the ring buffer
         live = rows[rows >= 4 * (8 - f)] if f < 8 else rows
         store.append(live, rng.normal(size=(len(live), 3)) * 5, f, np.arange(len(live)))
+    return store, rows
+
+
+@pytest.mark.parametrize("order", [0, 1, 2])
+def test_fit_compiled_matches_reference(order):
+    store, rows = _store_of_random_tracks(np.random.default_rng(6))
     for max_points in (None, 4):
         fast = store.fit(rows, 9, order, max_points)
         slow = store.fit(rows, 9, order, max_points, compiled=False)
@@ -123,11 +128,7 @@ def test_fit_compiled_matches_reference(order):
 
 def test_kinematics_compiled_matches_reference():
     rng = np.random.default_rng(11)
-    store = TrackStore(history=6)
-    rows = store.add(40, 0)
-    for f in range(9):                       # wraps the ring buffer; rows get 1 .. 9 points
-        live = rows[rows >= 4 * (8 - f)] if f < 8 else rows
-        store.append(live, rng.normal(size=(len(live), 3)) * 5, f, np.arange(len(live)))
+    store, _ = _store_of_random_tracks(rng)
     t_eval = np.where(rng.random(40) < 0.3, -rng.integers(0, 3, 40), 0).astype(float)
     fast = store.kinematics(9, t_eval)
     slow = store.kinematics(9, t_eval, compiled=False)
