@@ -105,20 +105,36 @@ def test_field_compiled_matches_reference():
     np.testing.assert_allclose(fast.radius_mm, slow.radius_mm, rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("order", [0, 1, 2])
-def test_fit_compiled_matches_reference(order):
-    rng = np.random.default_rng(6)
+def _store_of_random_tracks(rng):
+    """40 track rows of 1 .. 9 random points (mm) in frames 0 .. 8, kept in a ring buffer of 6."""
     store = TrackStore(history=6)
     rows = store.add(40, 0)
-    for f in range(9):                       # wraps the ring buffer; rows get 1 .. 9 points
+    for f in range(9):                       # wraps the ring buffer
         live = rows[rows >= 4 * (8 - f)] if f < 8 else rows
         store.append(live, rng.normal(size=(len(live), 3)) * 5, f, np.arange(len(live)))
+    return store, rows
+
+
+@pytest.mark.parametrize("order", [0, 1, 2])
+def test_fit_compiled_matches_reference(order):
+    store, rows = _store_of_random_tracks(np.random.default_rng(6))
     for max_points in (None, 4):
         fast = store.fit(rows, 9, order, max_points)
         slow = store.fit(rows, 9, order, max_points, compiled=False)
         np.testing.assert_array_equal(np.isnan(fast), np.isnan(slow))
         np.testing.assert_allclose(fast, slow, rtol=1e-9, atol=1e-9)
         assert np.isfinite(slow).any()
+
+
+def test_kinematics_compiled_matches_reference():
+    rng = np.random.default_rng(11)
+    store, _ = _store_of_random_tracks(rng)
+    t_eval = np.where(rng.random(40) < 0.3, -rng.integers(0, 3, 40), 0).astype(float)
+    fast = store.kinematics(9, t_eval)
+    slow = store.kinematics(9, t_eval, compiled=False)
+    for a, b in zip(fast, slow):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+    assert (store.n_measured[:40] == 2).any() and np.abs(slow[2]).max() > 0
 
 
 def test_tracker_links_do_not_depend_on_the_kernels(monkeypatch):
@@ -128,12 +144,17 @@ def test_tracker_links_do_not_depend_on_the_kernels(monkeypatch):
     tracker = Tracker()
     fast = [tracker.next_frame(xyz, f, f).links for f, xyz in enumerate(frames)]
     import plen_track.initialisation as init
+    import plen_track.matching as matching
     import plen_track.track_store as store
+    import plen_track.tracker as tracker_module
+
+    greedy = matching.greedy_one_to_one
+    for module in (init, tracker_module):
+        monkeypatch.setattr(module, "greedy_one_to_one", lambda *a, **k: greedy(*a, **k, compiled=False))
 
     for module, name in ((init, "field_estimate"), (init, "neighbourhood_vote"), (init, "predicted_links")):
         reference = getattr(module, name)
         monkeypatch.setattr(module, name, lambda *a, _f=reference, **k: _f(*a, **k, compiled=False))
-    import plen_track.tracker as tracker_module
     monkeypatch.setattr(tracker_module, "field_estimate", init.field_estimate)
     monkeypatch.setattr(tracker_module, "neighbourhood_vote", init.neighbourhood_vote)
     monkeypatch.setattr(tracker_module, "predicted_links", init.predicted_links)
@@ -159,6 +180,7 @@ def test_mean_spacing_compiled_matches_reference():
 def test_warm_up_compiles_every_kernel():
     kernels.warm_up()
     compiled = [name for name in ("confirmations_kernel", "k_nearest_kernel", "candidates_kernel",
-                                  "affine_field_kernel", "polynomial_fit_kernel")
+                                  "affine_field_kernel", "polynomial_fit_kernel", "greedy_kernel",
+                                  "kinematics_kernel")
                 if getattr(kernels, name).signatures]
-    assert len(compiled) == 5, compiled
+    assert len(compiled) == 7, compiled

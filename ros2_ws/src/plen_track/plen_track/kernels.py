@@ -8,6 +8,8 @@ of its step (``compiled=False`` there; tests/test_tracker_kernels.py compares th
   `plen_track.initialisation.predicted_links` (the reference: a k-d tree query), over the grid;
 - `k_nearest_kernel`: the k nearest sources within a radius of `plen_track.initialisation.field_estimate`
   (the reference: a k-d tree of the sources per call);
+- `greedy_kernel`: the sequential greedy one-to-one choice of `plen_track.matching.greedy_one_to_one`
+  (the reference: the same choice in vectorised numpy rounds);
 - `polynomial_fit_kernel`: the least-squares polynomials of `plen_track.track_store.TrackStore.fit`
   read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`).
 
@@ -170,60 +172,92 @@ def confirmations_kernel(open_xyz, free_xyz, prev_xyz, ci, cj, neighbour, usable
 
 
 @njit(cache=True, nogil=True)
+def _fit_row(hist_xyz, hist_frame, n_measured, row, frame, order, max_points, coef, moments, rhs, normal):
+    """Least-squares polynomial of degree ``order`` (<= 2) of one track row into ``coef``
+    (order + 1, 3); returns False (``coef`` untouched) where it has fewer than order + 1 points."""
+    history = hist_xyz.shape[1]
+    n_coef = order + 1
+    n_valid = min(n_measured[row], history, max_points)
+    if n_valid < n_coef:
+        return False
+    moments[:] = 0.0
+    rhs[:] = 0.0
+    for age in range(n_valid):
+        slot = (n_measured[row] - 1 - age) % history
+        t = float(hist_frame[row, slot] - frame)
+        power = 1.0
+        for k in range(2 * order + 1):
+            moments[k] += power
+            if k < n_coef:
+                for d in range(3):
+                    rhs[k, d] += power * hist_xyz[row, slot, d]
+            power *= t
+    for i in range(n_coef):
+        for j in range(n_coef):
+            normal[i, j] = moments[i + j]
+    if n_coef == 1:
+        for d in range(3):
+            coef[0, d] = rhs[0, d] / normal[0, 0]
+    elif n_coef == 2:
+        det = normal[0, 0] * normal[1, 1] - normal[0, 1] * normal[1, 0]
+        for d in range(3):
+            coef[0, d] = (normal[1, 1] * rhs[0, d] - normal[0, 1] * rhs[1, d]) / det
+            coef[1, d] = (-normal[1, 0] * rhs[0, d] + normal[0, 0] * rhs[1, d]) / det
+    else:
+        a = normal
+        c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+        c01 = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
+        c02 = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
+        c10 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+        c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
+        c12 = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
+        c20 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+        c21 = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
+        c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+        det = a[0, 0] * c00 + a[0, 1] * c10 + a[0, 2] * c20
+        for d in range(3):
+            coef[0, d] = (c00 * rhs[0, d] + c01 * rhs[1, d] + c02 * rhs[2, d]) / det
+            coef[1, d] = (c10 * rhs[0, d] + c11 * rhs[1, d] + c12 * rhs[2, d]) / det
+            coef[2, d] = (c20 * rhs[0, d] + c21 * rhs[1, d] + c22 * rhs[2, d]) / det
+    return True
+
+
+@njit(cache=True, nogil=True)
 def polynomial_fit_kernel(hist_xyz, hist_frame, n_measured, rows, frame, order, max_points, out):
     """Least-squares polynomial of degree ``order`` (<= 2) in t = frame index - ``frame`` through the
     newest ``max_points`` kept points of each track row; ``out`` (K, order + 1, 3), NaN where
     fewer than order + 1 points."""
-    history = hist_xyz.shape[1]
-    n_coef = order + 1
     moments = np.zeros(2 * order + 1)
-    rhs = np.zeros((n_coef, 3))
-    normal = np.zeros((n_coef, n_coef))
+    rhs = np.zeros((order + 1, 3))
+    normal = np.zeros((order + 1, order + 1))
     for r in range(rows.size):
-        row = rows[r]
-        n_valid = min(n_measured[row], history, max_points)
-        if n_valid < n_coef:
+        if not _fit_row(hist_xyz, hist_frame, n_measured, rows[r], frame, order, max_points, out[r], moments, rhs,
+                        normal):
             out[r] = np.nan
+
+
+@njit(cache=True, nogil=True)
+def kinematics_kernel(hist_xyz, hist_frame, n_measured, n_rows, frame, t_eval, position, velocity, acceleration):
+    """Position, velocity and acceleration (each (n_rows, 3), written where a track has >= 2 points)
+    of track rows ``0 .. n_rows - 1`` at t = ``t_eval`` (frames after ``frame``): the least-squares
+    line of a two-point track, the quadratic through every kept point of a longer one
+    (`plen_track.track_store.TrackStore.kinematics`)."""
+    history = hist_xyz.shape[1]
+    moments = np.zeros(5)
+    rhs = np.zeros((3, 3))
+    normal = np.zeros((3, 3))
+    coef = np.zeros((3, 3))
+    for row in range(n_rows):
+        order = 1 if n_measured[row] == 2 else 2
+        if n_measured[row] < 2 or not _fit_row(hist_xyz, hist_frame, n_measured, row, frame, order, history, coef,
+                                               moments, rhs, normal):
             continue
-        moments[:] = 0.0
-        rhs[:] = 0.0
-        for age in range(n_valid):
-            slot = (n_measured[row] - 1 - age) % history
-            t = float(hist_frame[row, slot] - frame)
-            power = 1.0
-            for k in range(2 * order + 1):
-                moments[k] += power
-                if k < n_coef:
-                    for d in range(3):
-                        rhs[k, d] += power * hist_xyz[row, slot, d]
-                power *= t
-        for i in range(n_coef):
-            for j in range(n_coef):
-                normal[i, j] = moments[i + j]
-        if n_coef == 1:
-            for d in range(3):
-                out[r, 0, d] = rhs[0, d] / normal[0, 0]
-        elif n_coef == 2:
-            det = normal[0, 0] * normal[1, 1] - normal[0, 1] * normal[1, 0]
-            for d in range(3):
-                out[r, 0, d] = (normal[1, 1] * rhs[0, d] - normal[0, 1] * rhs[1, d]) / det
-                out[r, 1, d] = (-normal[1, 0] * rhs[0, d] + normal[0, 0] * rhs[1, d]) / det
-        else:
-            a = normal
-            c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
-            c01 = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
-            c02 = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
-            c10 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
-            c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
-            c12 = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
-            c20 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
-            c21 = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
-            c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
-            det = a[0, 0] * c00 + a[0, 1] * c10 + a[0, 2] * c20
-            for d in range(3):
-                out[r, 0, d] = (c00 * rhs[0, d] + c01 * rhs[1, d] + c02 * rhs[2, d]) / det
-                out[r, 1, d] = (c10 * rhs[0, d] + c11 * rhs[1, d] + c12 * rhs[2, d]) / det
-                out[r, 2, d] = (c20 * rhs[0, d] + c21 * rhs[1, d] + c22 * rhs[2, d]) / det
+        t = t_eval[row]
+        for d in range(3):
+            c2 = coef[2, d] if order == 2 else 0.0
+            position[row, d] = coef[0, d] + t * (coef[1, d] + t * c2)
+            velocity[row, d] = coef[1, d] + 2.0 * c2 * t
+            acceleration[row, d] = 2.0 * c2
 
 
 @njit(cache=True, nogil=True)
@@ -321,32 +355,52 @@ def affine_field_kernel(query_xyz, source_xyz, source_displacement, dist, idx, m
 @njit(cache=True, nogil=True)
 def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
     """The ``k`` nearest grid points (positions in the sorted grid) strictly within sqrt(``ub2``) of
-    q, nearest first, into ``best_d2``/``best_s``; returns how many."""
+    q, nearest first, into ``best_d2``/``best_s``; returns how many.
+
+    The cells the ball meets are visited in rings of growing Chebyshev distance R from q's cell,
+    and the search stops once no point of the next ring can beat the k-th best: those points
+    lie at least (R - 1) cells plus q's margin to its own cell's faces away."""
     n_best = 0
     # every cell the ball meets (a relative margin so that rounding never hides a point)
     reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12
     x0, x1 = _cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0])
     y0, y1 = _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1])
     z0, z1 = _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2])
-    for cx in range(x0, x1 + 1):
-        for cy in range(y0, y1 + 1):
-            for cz in range(z0, z1 + 1):
-                c = (cx * dims[1] + cy) * dims[2] + cz
-                for s in range(cell_start[c], cell_start[c + 1]):
-                    dx = qx - grid_xyz[s, 0]
-                    dy = qy - grid_xyz[s, 1]
-                    dz = qz - grid_xyz[s, 2]
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 >= ub2 or (n_best == k and d2 >= best_d2[k - 1]):
+    qcx, qcy, qcz = _cell_index(qx, lo[0], cell, dims[0]), _cell_index(qy, lo[1], cell, dims[1]), \
+        _cell_index(qz, lo[2], cell, dims[2])
+    # q's distance to the faces of its (clipped) cell; negative outside the grid, where 0 still bounds
+    margin = min(qx - (lo[0] + qcx * cell), lo[0] + (qcx + 1) * cell - qx,
+                 qy - (lo[1] + qcy * cell), lo[1] + (qcy + 1) * cell - qy,
+                 qz - (lo[2] + qcz * cell), lo[2] + (qcz + 1) * cell - qz)
+    margin = max(margin, 0.0) * (1.0 - 1e-9)
+    rings = max(qcx - x0, x1 - qcx, qcy - y0, y1 - qcy, qcz - z0, z1 - qcz)
+    for ring in range(rings + 1):
+        if ring > 0:
+            gap = (ring - 1) * cell + margin
+            if gap * gap >= ub2 or (n_best == k and gap * gap >= best_d2[k - 1]):
+                break
+        for cx in range(max(x0, qcx - ring), min(x1, qcx + ring) + 1):
+            for cy in range(max(y0, qcy - ring), min(y1, qcy + ring) + 1):
+                on_x_or_y = abs(cx - qcx) == ring or abs(cy - qcy) == ring
+                for cz in range(max(z0, qcz - ring), min(z1, qcz + ring) + 1):
+                    if not on_x_or_y and abs(cz - qcz) != ring:
                         continue
-                    slot = min(n_best, k - 1)       # insertion into the sorted k best
-                    while slot > 0 and best_d2[slot - 1] > d2:
-                        best_d2[slot] = best_d2[slot - 1]
-                        best_s[slot] = best_s[slot - 1]
-                        slot -= 1
-                    best_d2[slot] = d2
-                    best_s[slot] = s
-                    n_best = min(n_best + 1, k)
+                    c = (cx * dims[1] + cy) * dims[2] + cz
+                    for s in range(cell_start[c], cell_start[c + 1]):
+                        dx = qx - grid_xyz[s, 0]
+                        dy = qy - grid_xyz[s, 1]
+                        dz = qz - grid_xyz[s, 2]
+                        d2 = dx * dx + dy * dy + dz * dz
+                        if d2 >= ub2 or (n_best == k and d2 >= best_d2[k - 1]):
+                            continue
+                        slot = min(n_best, k - 1)       # insertion into the sorted k best
+                        while slot > 0 and best_d2[slot - 1] > d2:
+                            best_d2[slot] = best_d2[slot - 1]
+                            best_s[slot] = best_s[slot - 1]
+                            slot -= 1
+                        best_d2[slot] = d2
+                        best_s[slot] = s
+                        n_best = min(n_best + 1, k)
     return n_best
 
 
@@ -389,6 +443,24 @@ def candidates_kernel(query, radius, k, ub2, grid_xyz, grid_index, lo, cell, dim
                 cost[n_out] = d
                 n_out += 1
     return n_out
+
+
+@njit(cache=True, nogil=True)
+def greedy_kernel(rows, cols, order, n_rows, n_cols, taken):
+    """Walk the candidate pairs in ``order`` (cheapest first) and accept each whose row and column
+    are both still unused: ``taken`` (K,) bool is set per accepted pair; returns how many."""
+    used_r = np.zeros(n_rows, np.bool_)
+    used_c = np.zeros(n_cols, np.bool_)
+    count = 0
+    for i in order:
+        r, c = rows[i], cols[i]
+        if used_r[r] or used_c[c]:
+            continue
+        used_r[r] = True
+        used_c[c] = True
+        taken[i] = True
+        count += 1
+    return count
 
 
 def warm_up() -> None:

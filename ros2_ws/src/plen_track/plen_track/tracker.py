@@ -8,8 +8,9 @@ Per frame, in this order (sec. 4.2, last paragraph), each a method of `Tracker` 
    over its newest ``prediction_points`` measured points) per coordinate, evaluated at the new
    frame ``t + m`` where m is the number of frames since its last measured point
    (1..``max_prediction_frames``, i.e. gaps bridged); tentative tracks (2-3 points) follow with
-   their straight line. The nearest particles within the prediction radius under the z-weighted
-   distance are candidates, two tracks wanting one particle are resolved globally by distance
+   their straight line, or their parabola where three points bend beyond the noise. The nearest
+   particles within the prediction radius under the z-weighted distance are candidates, two
+   tracks wanting one particle are resolved globally by distance
    (`plen_track.matching.greedy_one_to_one`). The radius follows the prediction error the flow
    gives: ``prediction_radius_residuals`` times the last frame's median residual, within
    [``trust_radius_mm``, ``prediction_radius_mm``].
@@ -54,8 +55,7 @@ from plen_track.initialisation import (
     neighbourhood_vote,
     predicted_links,
 )
-from plen_track.matching import greedy_one_to_one, z_weighted
-from plen_track.polyfit import evaluate
+from plen_track.matching import greedy_one_to_one, quantile, z_weighted
 from plen_track.tables import RawTracks
 from plen_track.track_store import TrackStore
 
@@ -131,7 +131,7 @@ class TrackerConfig:
     # a chance coincidence of one neighbour is common in dense frames; several are not
     cold_min_matches: int = setting(3, "Confirmations that vote needs (at least min_neighbour_matches).",
                                     minimum=1, maximum=1000)
-    max_candidates: int = setting(12, "Most candidates per end in the two-frame methods (cost stays linear in "
+    max_candidates: int = setting(8, "Most candidates per end in the two-frame methods (cost stays linear in "
                                   "the particles whatever the density).", minimum=1, maximum=1000)
     max_neighbours: int = setting(8, "Most neighbours per end in the two-frame methods.", minimum=1, maximum=1000)
     growth_rounds: int = setting(2, "Rounds of field links and vote seeds: each round's links are the next one's "
@@ -156,29 +156,41 @@ class TrackerConfig:
 _MIN_RESIDUALS = 20
 
 
+def _column(value, n: int, dtype) -> np.ndarray:
+    """``value`` (one number, or (n,)) as an (n,) array of ``dtype``."""
+    return np.full(n, value, dtype) if np.ndim(value) == 0 else np.asarray(value, dtype)
+
+
 class _FrameLinkLists:
-    """Links of one frame as they are made, step by step."""
+    """Links of one frame as they are made, step by step (joined into arrays once per step that reads them)."""
 
     def __init__(self):
-        self.rows: list[np.ndarray] = []
-        self.from_frame: list[np.ndarray] = []
-        self.from_particle: list[np.ndarray] = []
-        self.to: list[np.ndarray] = []
-        self.method: list[np.ndarray] = []
+        self._parts: list[tuple[np.ndarray, ...]] = []
+        self._joined: tuple[np.ndarray, ...] | None = None
 
     def add(self, rows, from_frame, from_particle, to, method) -> None:
-        self.rows.append(np.asarray(rows, np.int64))
-        self.from_frame.append(np.asarray(from_frame, np.int64))
-        self.from_particle.append(np.asarray(from_particle, np.int64))
-        self.to.append(np.asarray(to, np.int64))
-        self.method.append(np.broadcast_to(np.asarray(method, np.int8), (len(rows),)))
+        """Links of track ``rows`` from (``from_frame``, ``from_particle``) to particles ``to`` of this frame."""
+        n = len(rows)
+        self._parts.append((np.asarray(rows, np.int64), _column(from_frame, n, np.int64),
+                            np.asarray(from_particle, np.int64), np.asarray(to, np.int64), _column(method, n, np.int8)))
+        self._joined = None
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """(rows, from_frame, from_particle, to, method) of every link so far."""
+        if self._joined is None:
+            if not self._parts:
+                z = np.zeros(0, np.int64)
+                self._joined = (z, z, z, z, np.zeros(0, np.int8))
+            else:
+                self._joined = tuple(np.concatenate(column) for column in zip(*self._parts))
+        return self._joined
 
     def frame_links(self, ids: np.ndarray) -> FrameLinks:
-        if not self.rows:
+        """The links as a FrameLinks, tracks named by their ``ids`` (per row)."""
+        if not self._parts:
             return empty_links()
-        rows = np.concatenate(self.rows)
-        return FrameLinks(ids[rows].copy(), np.concatenate(self.from_frame), np.concatenate(self.from_particle),
-                          np.concatenate(self.to), np.concatenate(self.method).astype(np.int8))
+        rows, from_frame, from_particle, to, method = self.arrays()
+        return FrameLinks(ids[rows], from_frame, from_particle, to, method)
 
 
 @dataclass
@@ -299,7 +311,11 @@ class Tracker:
     def _predict(self, now: _Frame) -> None:
         """Step 1 (eq. 30-31): tracks continued at their polynomial prediction, the established ones
         (>= min_frames_for_prediction points) first, then the tentative ones by their straight line
-        (2-3 points, the four-frame estimate's idea: a start is confirmed by where it leads)."""
+        (2-3 points, the four-frame estimate's idea: a start is confirmed by where it leads), or by
+        the parabola through three points where those bend by more than half of r_q (z-weighted
+        second difference): there a line misses by 5/3 of the bend, which in a turning flow (a
+        rotation at 2 mm/frame, a vortex core) is more than the distance to a wrong particle, while
+        below it the parabola's larger noise (19 against 2.3 sigma^2) costs more than the bend."""
         cfg, st = self.config, self._store
         n = st.n
         if n == 0 or len(now.xyz) == 0:
@@ -307,14 +323,21 @@ class Tracker:
         since = now.index - st.last_frame[:n]
         reachable = since <= cfg.max_prediction_frames
         established = st.n_measured[:n] >= cfg.min_frames_for_prediction
-        groups = [(np.flatnonzero(reachable & established), cfg.fit_order, cfg.prediction_points)]
+        groups = [(np.nonzero(reachable & established)[0], cfg.fit_order, cfg.prediction_points)]
         if cfg.predict_tentative:
-            groups.append((np.flatnonzero(reachable & ~established & (st.n_measured[:n] >= 2)), 1,
+            groups.append((np.nonzero(reachable & ~established & (st.n_measured[:n] >= 2))[0], 1,
                            cfg.prediction_points))
         for group, (rows, order, points) in enumerate(groups):
             if rows.size == 0:
                 continue
             predicted = st.fit(rows, now.index, order, points)[:, 0]
+            if group == 1:
+                three = np.nonzero(st.n_measured[rows] >= 3)[0]
+                if three.size:
+                    curve = st.fit(rows[three], now.index, 2, points)
+                    bend = z_weighted(2.0 * curve[:, 2], cfg.z_weight)
+                    bent = np.einsum("ij,ij->i", bend, bend) > (0.5 * cfg.trust_radius_mm) ** 2
+                    predicted[three[bent]] = curve[bent, 0]
             # a tentative track's line is no better a predictor than an established track's polynomial
             radius = np.full(len(rows), min(self._prediction_radius[: group + 1]))
             a, b = predicted_links(predicted, radius, now.points_w, now.owner < 0, cfg.z_weight, k=3,
@@ -324,9 +347,10 @@ class Tracker:
                 # the next frame's radius: a multiple of this one's typical residual, within
                 # [r_q, r_p]; a wrong link's residual is as large as the radius allows, so the
                 # median (not a high percentile) keeps them from widening it
-                residual = np.linalg.norm(z_weighted(now.xyz[b] - predicted[a], cfg.z_weight), axis=1)
-                self._prediction_radius[group] = float(np.clip(cfg.prediction_radius_residuals * np.median(residual),
-                                                               cfg.trust_radius_mm, cfg.prediction_radius_mm))
+                residual = z_weighted(now.xyz[b] - predicted[a], cfg.z_weight)
+                residual = np.sqrt(np.einsum("ij,ij->i", residual, residual))
+                self._prediction_radius[group] = min(max(cfg.prediction_radius_residuals * quantile(residual, 0.5),
+                                                         cfg.trust_radius_mm), cfg.prediction_radius_mm)
 
     def _open_ends(self, now: _Frame) -> np.ndarray:
         """Previous-frame particles the two-frame methods may link: without a track, on a tentative
@@ -337,7 +361,7 @@ class Tracker:
         open_owned = ~now.matched & (tentative | cfg.continue_failed_predictions)
         is_open = owner < 0
         is_open[~is_open] = open_owned[owner[~is_open]]
-        return np.flatnonzero(is_open)
+        return np.nonzero(is_open)[0]
 
     def _initialise(self, now: _Frame) -> None:
         """Step 2 (eq. 24-29 generalised, `plen_track.initialisation`): link the previous frame's open
@@ -359,14 +383,14 @@ class Tracker:
                 break
             source_from, source_to = self._sources(now)
             # after the first round only the ends without support can gain it (from new links)
-            ask = np.flatnonzero(~ever_supported)
+            ask = np.nonzero(~ever_supported)[0]
             est = field_estimate(prev[open_prev[ask]], prev[source_from], now.xyz[source_to] - prev[source_from],
                                  cfg.field_neighbours, cfg.field_min_neighbours, cfg.field_radius_spacings * spacing,
                                  cfg.z_weight, cfg.trust_radius_mm, min(cfg.field_max_radius_mm, cfg.search_radius_mm))
             ever_supported[ask] |= est.supported
             ever_near[ask] |= est.near
             linked = np.zeros(len(open_prev), dtype=bool)
-            sup = np.flatnonzero(est.supported)
+            sup = np.nonzero(est.supported)[0]
             a, b = predicted_links(prev[open_prev[ask[sup]]] + est.displacement_mm[sup], est.radius_mm[sup],
                                    now.points_w, now.owner < 0, cfg.z_weight, grid_radius_mm=cfg.prediction_radius_mm)
             sup = ask[sup]
@@ -375,8 +399,8 @@ class Tracker:
             if round_index == 0:
                 # seeds where the field is no guide; the later rounds grow the field from them (the
                 # vote itself would find again what it found: its candidates only get taken)
-                cold = np.flatnonzero(~ever_supported)
-                free = np.flatnonzero(now.owner < 0)
+                cold = np.nonzero(~ever_supported)[0]
+                free = np.nonzero(now.owner < 0)[0]
                 c, d, _ = neighbourhood_vote(
                     prev[open_prev[cold]], prev, self._prev_points, open_prev[cold], now.xyz[free], now.points_w,
                     max(cfg.search_radius_mm, cfg.cold_search_spacings * spacing), 1.0,
@@ -389,7 +413,7 @@ class Tracker:
                 break
         # the thesis's two-frame methods (eq. 24-29, r_T) where no track was ever near
         cold = open_prev[~ever_near]
-        free = np.flatnonzero(now.owner < 0)
+        free = np.nonzero(now.owner < 0)[0]
         if cold.size and free.size:
             a, b, method = self._thesis_two_frame(cold, now, free)
             self._join(now, a, b, method)
@@ -397,34 +421,33 @@ class Tracker:
     def _sources(self, now: _Frame) -> tuple[np.ndarray, np.ndarray]:
         """(previous-frame particle, this-frame particle) of every link into this frame so far from
         the frame just before: the displacements that estimate the local field."""
-        links = now.links
-        if not links.rows:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        from_frame = np.concatenate(links.from_frame)
+        _, from_frame, from_particle, to, _ = now.links.arrays()
         one_step = from_frame == now.index - 1
-        return np.concatenate(links.from_particle)[one_step], np.concatenate(links.to)[one_step]
+        return from_particle[one_step], to[one_step]
 
     def _join(self, now: _Frame, prev_particles: np.ndarray, particles: np.ndarray, method) -> None:
         """Two-frame links: extend the open end's track, or start a track (step 3, new tracks) with its
         first point in the previous frame and its second in this one."""
         if prev_particles.size == 0:
             return
-        method = np.broadcast_to(np.asarray(method, np.int8), prev_particles.shape)
         st = self._store
         owner = self._prev_owner[prev_particles]
         extend = owner >= 0
-        for m in np.unique(method[extend]):
-            pick = extend & (method == m)
-            self._link(now, owner[pick], particles[pick], LinkMethod(int(m)))
-        starts = ~extend
-        if not starts.any():
+        if np.ndim(method) == 0:
+            self._link(now, owner[extend], particles[extend], method)
+        else:
+            for m in np.unique(method[extend]):
+                pick = extend & (method == m)
+                self._link(now, owner[pick], particles[pick], LinkMethod(int(m)))
+        starts = np.nonzero(~extend)[0]
+        if starts.size == 0:
             return
-        rows = st.add(int(starts.sum()), self._prev_stamp)
-        now.matched = np.r_[now.matched, np.zeros(len(rows), dtype=bool)]
+        rows = st.add(starts.size, self._prev_stamp)
+        now.matched = np.concatenate([now.matched, np.zeros(len(rows), dtype=bool)])
         st.append(rows, self._prev_xyz[prev_particles[starts]], self._frame, prev_particles[starts])
         self._prev_owner[prev_particles[starts]] = rows
-        now.links.add(rows, np.full(len(rows), self._frame), prev_particles[starts], particles[starts],
-                      method[starts])
+        now.links.add(rows, self._frame, prev_particles[starts], particles[starts],
+                      method if np.ndim(method) == 0 else method[starts])
         st.append(rows, now.xyz[particles[starts]], now.index, particles[starts])
         now.owner[particles[starts]] = rows
         now.matched[rows] = True
@@ -446,7 +469,7 @@ class Tracker:
         b_used = np.zeros(len(free_new), dtype=bool)
         b_used[b] = True
         # eq. 29: nearest neighbour among the pairs whose both ends are still free
-        rest_a, rest_b = np.flatnonzero(~a_used), np.flatnonzero(~b_used)
+        rest_a, rest_b = np.nonzero(~a_used)[0], np.nonzero(~b_used)[0]
         na = nb = np.zeros(0, np.int64)
         if rest_a.size and rest_b.size:
             free_tree = cKDTree(z_weighted(xyz[free_new[rest_b]], cfg.z_weight))
@@ -455,7 +478,7 @@ class Tracker:
                                    distance_upper_bound=cfg.search_radius_mm)
             d, j = d.reshape(len(rest_a), k), j.reshape(len(rest_a), k)
             ok = np.isfinite(d)
-            i = np.broadcast_to(np.arange(len(rest_a))[:, None], d.shape)[ok]
+            i = np.nonzero(ok)[0]
             chosen = greedy_one_to_one(i, j[ok], d[ok])
             na, nb = rest_a[i[chosen]], rest_b[j[ok][chosen]]
         method = np.r_[np.full(len(a), LinkMethod.NEIGHBOURHOOD, np.int8),
@@ -474,22 +497,10 @@ class Tracker:
         state[coasting] = TrackState.COASTING
         state[~matched & ~coasting] = TrackState.ENDED
 
-        position = np.zeros((n, 3))
-        velocity = np.zeros((n, 3))
-        acceleration = np.zeros((n, 3))
         t_eval = np.where(state == TrackState.ENDED, st.last_frame[:n] - now.index, 0).astype(np.float64)
-        for order, rows in ((1, np.flatnonzero(st.n_measured[:n] == 2)),
-                            (2, np.flatnonzero(st.n_measured[:n] >= 3))):
-            if rows.size == 0:
-                continue
-            coeffs = st.fit(rows, now.index, order)
-            value, slope = evaluate(coeffs, t_eval[rows])
-            position[rows] = value
-            velocity[rows] = slope
-            if order == 2:
-                acceleration[rows] = 2.0 * coeffs[:, 2]
+        position, velocity, acceleration = st.kinematics(now.index, t_eval)
         measured_now = matched | (state == TrackState.ENDED)
-        position[measured_now] = st.last_xyz(np.flatnonzero(measured_now))
+        position[measured_now] = st.last_xyz(np.nonzero(measured_now)[0])
 
         ratio = self._displacement_to_spacing(now)
         owner = now.owner
@@ -507,8 +518,9 @@ class Tracker:
         prev_particle, particle = self._sources(now)
         if particle.size < 10 or not (np.isfinite(now.spacing_mm) and now.spacing_mm > 0):
             return float("nan")
-        step = np.linalg.norm(now.xyz[particle] - self._prev_xyz[prev_particle], axis=1)
-        ratio = float(np.percentile(step, 95)) / now.spacing_mm
+        delta = now.xyz[particle] - self._prev_xyz[prev_particle]
+        step = np.sqrt(np.einsum("ij,ij->i", delta, delta))
+        ratio = quantile(step, 0.95) / now.spacing_mm
         self.max_displacement_to_spacing = max(self.max_displacement_to_spacing, ratio)
         if ratio > self.config.warn_displacement_spacings and not self._warned:
             self._warned = True
@@ -584,5 +596,5 @@ def track_table(frame: np.ndarray, xyz_mm: np.ndarray, config: TrackerConfig | N
         if starts.any():   # first points of new tracks (and re-stated previous points)
             track_of[prev_rows[links.from_particle[starts]]] = links.track_id[starts]
         prev_rows, prev_frame = rows, f
-    on_track = np.flatnonzero(track_of >= 0)
+    on_track = np.nonzero(track_of >= 0)[0]
     return RawTracks(track_of[on_track], frame[on_track], xyz_mm[on_track], on_track).sorted()
