@@ -5,7 +5,10 @@
     python benchmarks/bench_graph.py soak [--total 5000]
 
 scale: replay (rate 0, flow-controlled by /plen/tracks) -> etc_node x N -> tracker_node on a
-synthetic recording; frames/s from the first to the last TrackArray, and frames lost.
+synthetic recording; frames/s from the first to the last TrackArray, and frames lost, against N
+times the locator's compute-only rate (the same frames located in this process, one core, before
+the graph runs); then each node's per-frame cost by stage (medians of the ``node_ms.*`` values
+the nodes report on /diagnostics, see docs/interfaces.md) for every N.
 soak: the same graph with one locator over ``--total`` frames (a short recording replayed in
 passes); resident memory (RSS) of every process sampled each second; growth = last minute's
 median minus the median of the minute after warm-up.
@@ -19,10 +22,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from plen_driver.demo import Probe, spin_for, start_probe
+from plen_driver.demo import Probe, probe_frames, spin_for, start_probe
 from plen_driver.processes import NodeProcesses
 
 TRACKS = "/plen/tracks"
+TOPIC_IMAGES = "/plen/image_raw"
 
 
 def make_recording(path: Path, particles: int, frames: int) -> Path:
@@ -44,10 +48,42 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def compute_only_ms(recording: Path) -> list[float]:
+    """ms per frame of `EtcLocator.locate` on every frame of the recording, in this process (one core)."""
+    from plen_locate.calibration import load_calibration
+    from plen_locate.etc import EtcLocator
+    from plen_locate.etc.method import load_white
+    from plen_locate.sources import bag_frames
+
+    locator = EtcLocator(load_calibration(recording / "calibration.yaml"), load_white([recording / "white.png"]))
+    times = []
+    for frame in bag_frames(recording / "bag", TOPIC_IMAGES):
+        started = time.perf_counter()
+        locator.locate(frame.pixels)
+        times.append(1e3 * (time.perf_counter() - started))
+    return times[1:] or times  # the first call pays one-off allocations
+
+
+def stage_table(runs: dict[int, dict[str, dict[str, str]]]) -> list[str]:
+    """Markdown rows of the nodes' ``node_ms.*`` medians (and processing_ms_median), per (N, node), from their last
+    /diagnostics."""
+    stages = ("read", "receive", "convert", "locate", "cloud", "publish", "beyond_locator", "dds_threads", "total")
+    lines = ["| locator processes | node | " + " | ".join(stages) + " | processing_ms_median |",
+             "| ---: | --- |" + " ---: |" * (len(stages) + 1)]
+    for shards, diagnostics in runs.items():
+        for name, values in sorted(diagnostics.items()):
+            if "processing_ms_median" not in values:
+                continue
+            cells = [values.get(f"node_ms.{stage}", "") for stage in stages] + [values["processing_ms_median"]]
+            lines.append(f"| {shards} | {name.lstrip('/')} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_rss: bool = False):
     """Replay ``recording`` through ``shards`` locators and the tracker; what the probe measured."""
     probe = Probe()
     node, executor = start_probe(probe)
+    probe_frames(node, probe)  # replay waits for this subscriber too (wait_for_subscribers)
     graph = NodeProcesses(dict(os.environ), results / "logs")
     rss: dict[str, list[tuple[float, float]]] = {}
     try:
@@ -77,7 +113,7 @@ def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_r
         rclpy.try_shutdown()
     arrivals = sorted(probe.tracks_arrival.values())
     fps = (len(arrivals) - 1) / (arrivals[-1] - arrivals[0]) if len(arrivals) > 1 else float("nan")
-    return len(probe.image_arrival), len(probe.tracks_arrival), fps, rss
+    return len(probe.image_arrival), len(probe.tracks_arrival), fps, rss, probe.diagnostics
 
 
 def main() -> None:
@@ -95,20 +131,27 @@ def main() -> None:
         if args.mode == "scale":
             recording = make_recording(args.cache / f"rec_{args.particles}p_{args.frames}f", args.particles,
                                        args.frames)
+            located_ms = statistics.median(compute_only_ms(recording))
+            compute_fps = 1e3 / located_ms
             print(f"graph throughput, {args.particles} particles/frame, {args.frames * args.repeat} frames, "
-                  f"2048x2048 mono8, {os.cpu_count()} cores")
-            print("| locator processes | frames in | frames tracked | frames/s |")
-            print("| ---: | ---: | ---: | ---: |")
+                  f"2048x2048 mono8, {os.cpu_count()} cores; compute-only: EtcLocator.locate {located_ms:.1f} ms "
+                  f"per frame (median, in this process) = {compute_fps:.1f} frames/s")
+            print("| locator processes | frames in | frames tracked | frames/s | N x compute-only frames/s | ratio |")
+            print("| ---: | ---: | ---: | ---: | ---: | ---: |")
+            stages = {}
             for shards in (1, 2):
                 results = Path(tmp) / f"s{shards}"
                 (results / "logs").mkdir(parents=True)
-                sent, tracked, fps, _ = run_graph(recording, shards, args.repeat, results)
-                print(f"| {shards} | {sent} | {tracked} | {fps:.2f} |", flush=True)
+                sent, tracked, fps, _, stages[shards] = run_graph(recording, shards, args.repeat, results)
+                print(f"| {shards} | {sent} | {tracked} | {fps:.2f} | {shards * compute_fps:.1f} | "
+                      f"{fps / (shards * compute_fps):.2f} |", flush=True)
+            print("\nper-frame cost by stage, ms (medians over each node's last 200 frames, from /diagnostics)")
+            print("\n".join(stage_table(stages)))
         else:
             recording = make_recording(args.cache / "rec_soak_100p_20f", 100, 20)
             results = Path(tmp) / "soak"
             (results / "logs").mkdir(parents=True)
-            sent, tracked, fps, rss = run_graph(recording, 1, args.total // 20, results, sample_rss=True)
+            sent, tracked, fps, rss, _ = run_graph(recording, 1, args.total // 20, results, sample_rss=True)
             print(f"soak: {sent} frames replayed, {tracked} tracked, {fps:.1f} frames/s")
             print("| process | RSS after warm-up (MB) | RSS at the end (MB) | growth (MB) |")
             print("| --- | ---: | ---: | ---: |")

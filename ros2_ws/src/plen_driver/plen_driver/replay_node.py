@@ -26,7 +26,7 @@ from sensor_msgs.msg import Image
 from plen_locate import topics
 from plen_locate.bags import BagError
 from plen_locate.common.diagnostics import StageDiagnostics
-from plen_locate.common.images import array_to_image
+from plen_locate.common.image_cdr import SerializedImage, image_cdr
 from plen_locate.common.node_main import PlenNode, Worker, run_node
 from plen_locate.common.params import declare_parameters, validator
 from plen_locate.common.qos import data_qos
@@ -149,6 +149,7 @@ class ReplayNode(PlenNode):
         self._stamp_shift_ns = 0  # added to the source's stamps: wall-clock start, then one span per pass
         self._pacing_origin: tuple[float, int] | None = None  # (monotonic s, stamp ns) of the first frame
         self._last_paced: tuple[float, int] | None = None  # the same of the frame last sent
+        self._read_ms = 0.0  # how long the source took to give the current frame
         self.worker.start()
 
     def _apply(self, changed: dict) -> str | None:
@@ -163,8 +164,19 @@ class ReplayNode(PlenNode):
         if self.config.mode == "refocus_set":
             return refocus_set_frames(source, self.config.fps, self.config.refocus_byte_order)
         if is_bag(source):
-            return bag_frames(source, self.config.bag_topic)
+            return bag_frames(source, self.config.bag_topic, serialized=True)  # republished as recorded
         return image_file_frames(list_image_files(source), self.config.fps)
+
+    def _timed_frames(self):
+        """`_frames`, keeping the time each took to read (``_read_ms``) for the per-frame stage times."""
+        frames = iter(self._frames())
+        while True:
+            started = time.perf_counter()
+            frame = next(frames, None)
+            self._read_ms = 1e3 * (time.perf_counter() - started)
+            if frame is None:
+                return
+            yield frame
 
     def _wait_for_subscribers(self) -> bool:
         wanted = self.config.wait_for_subscribers
@@ -218,7 +230,7 @@ class ReplayNode(PlenNode):
         first_published = None
         last_stamp = None
         period_ns = round(NS_PER_S / self.config.fps)
-        for frame in self._frames():
+        for frame in self._timed_frames():
             if self.worker.stopping:
                 break
             if first_stamp is None:
@@ -252,25 +264,40 @@ class ReplayNode(PlenNode):
             with self.worker.guard:
                 if self.worker.closed:
                     break
-                self._publish(frame.pixels, stamp_ns, frame_id)
+                convert_ms, publish_ms = self._publish(frame.pixels, stamp_ns, frame_id)
             if self.config.rate == 0 and (self.frames_published + 1) % max(1, self.config.qos_depth // 2) == 0:
                 # flow control: never more than half the queue unacknowledged, so keep-last drops nothing
                 self._wait_for_acks()
             self.frames_published += 1
             self.diagnostics.frame_out(time.perf_counter() - started)
+            self.diagnostics.stage_times({"read": self._read_ms, "convert": convert_ms, "publish": publish_ms,
+                                          "total": self._read_ms + convert_ms + publish_ms})
         return None if first_published is None else (first_published, last_stamp, period_ns)
 
     def _image_publishers(self) -> list:
         return [self.publisher, *self.depth_publishers]
 
-    def _publish(self, pixels, stamp_ns: int, frame_id: str) -> None:
-        """One frame, or a refocus set's depth maps and then its focus image, all with one stamp."""
+    def _publish(self, pixels, stamp_ns: int, frame_id: str) -> tuple[float, float]:
+        """One frame, or a refocus set's depth maps and then its focus image, all with one stamp.
+
+        Published serialized (`plen_locate.common.image_cdr`: one copy of the pixels, none for a
+        bag's frame that keeps its header); returns the ms spent serializing and publishing.
+        """
+        started = time.perf_counter()
+        messages = []
         if self.depth_publishers:
             focus, *maps = pixels
-            for publisher, depth in zip(self.depth_publishers, maps):
-                publisher.publish(array_to_image(depth, stamp_ns, frame_id))
+            messages = [(publisher, image_cdr(depth, stamp_ns, frame_id))
+                        for publisher, depth in zip(self.depth_publishers, maps)]
             pixels = focus
-        self.publisher.publish(array_to_image(pixels, stamp_ns, frame_id))
+        if isinstance(pixels, SerializedImage):
+            messages.append((self.publisher, pixels.with_header(stamp_ns, frame_id)))
+        else:
+            messages.append((self.publisher, image_cdr(pixels, stamp_ns, frame_id)))
+        serialized = time.perf_counter()
+        for publisher, message in messages:
+            publisher.publish(message)
+        return 1e3 * (serialized - started), 1e3 * (time.perf_counter() - serialized)
 
     def _wait_for_acks(self) -> None:
         self.worker.wait_for_acks(self._image_publishers())

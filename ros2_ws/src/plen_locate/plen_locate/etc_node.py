@@ -26,13 +26,15 @@ from functools import cached_property
 import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
+from std_msgs.msg import Header
 
 from plen_locate import topics
+from plen_locate.common.image_cdr import CdrFormatError, SerializedImage
 from plen_locate.common.images import ImageFormatError, image_to_array
 from plen_locate.common.locator_node import LocatorNode, LocatorNodeConfig, shard_of
 from plen_locate.common.node_main import run_node
 from plen_locate.common.params import ParamSpec
-from plen_locate.common.stamps import stamp_to_ns
+from plen_locate.common.stamps import ns_to_stamp
 from plen_locate.etc.config import NODE_ONLY_PARAMETERS, EtcConfig, config_from_mapping
 from plen_locate.etc.locator import EtcLocator
 from plen_locate.settings import setting, settings_of
@@ -106,31 +108,41 @@ class EtcNode(LocatorNode):
         self.expected_shape = (self.calibration.sensor.height_px, self.calibration.sensor.width_px)
         self.frames_located = 0
         self.frames_other_shard = 0
-        self.subscription = self.create_subscription(Image, self.config.input_topic, self._on_image, qos)
+        # serialized frames (raw): the pixels stay a view on the received bytes (`common.image_cdr`)
+        self.subscription = self.create_subscription(Image, self.config.input_topic, self._on_image, qos, raw=True)
 
     # ------------------------------------------------------------------ frames
-    def _on_image(self, msg: Image) -> None:
-        stamp_ns = stamp_to_ns(msg.header.stamp)
+    def _on_image(self, raw: bytes) -> None:
+        start = time.perf_counter()
+        try:
+            msg = SerializedImage.parse(raw)
+        except CdrFormatError as error:
+            self.skip(error.kind, f"message skipped: {error}")
+            return
+        stamp_ns = msg.stamp_ns
         self.diagnostics.stamp_in(stamp_ns)  # every frame, of every shard: gaps are frames lost upstream
         if not self.config.takes(stamp_ns):
             self.frames_other_shard += 1
             return
+        self.frame_clock.begin(start)
         self.diagnostics.frame_in()
-        start = time.perf_counter()
         try:
             pixels = image_to_array(msg, self.expected_shape)
         except ImageFormatError as error:
             self.skip(error.kind, f"frame of stamp {stamp_ns} ns skipped: {error}")
             return
+        self.frame_clock.lap("convert")
         try:
             table = self.locator.locate(pixels)
         except ValueError as error:  # a FrameRefused (noise, a white) is counted under its kind
             self.skip(getattr(error, "kind", "locate"), f"frame of stamp {stamp_ns} ns skipped: {error}")
             return
+        self.frame_clock.lap("locate")
         level = self.locator.last_level
         if level.warning:
             self.diagnostics.warn(level.warning, message=f"frame of stamp {stamp_ns} ns: {level.message}")
-        self.publish_particles(table, msg.header, start, bit_depth=level.bit_depth)
+        header = Header(stamp=ns_to_stamp(stamp_ns), frame_id=msg.frame_id)
+        self.publish_particles(table, header, start, bit_depth=level.bit_depth)
         self.frames_located += 1
 
 

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from plen_locate.bags import BagError, read_messages, typestore
+from plen_locate.common.image_cdr import CdrFormatError, SerializedImage
 from plen_locate.common.images import ImageFormatError, image_to_array
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
@@ -27,12 +28,13 @@ class SourceFrame:
 
     ``index`` counts frames in input order from 0 (unreadable ones included); ``stamp_ns`` is the
     acquisition stamp (recorded for bags, ``start + index / fps`` for image files); ``pixels`` is
-    (height, width) uint8 or uint16; ``name`` names the input (file path, bag:index).
+    (height, width) uint8 or uint16 (or the serialized message: `bag_frames` ``serialized``); ``name`` names
+    the input (file path, bag:index).
     """
 
     index: int
     stamp_ns: int
-    pixels: np.ndarray | None
+    pixels: np.ndarray | SerializedImage | None
     name: str
     error: str | None = None
     frame_id: str | None = None
@@ -88,10 +90,13 @@ def image_file_frames(paths: Sequence[Path], fps: float, start_stamp_ns: int = 0
             yield SourceFrame(index, stamp_ns, None, str(path), error=str(error))
 
 
-def bag_frames(path: str | os.PathLike, topic: str) -> Iterator[SourceFrame]:
+def bag_frames(path: str | os.PathLike, topic: str, serialized: bool = False) -> Iterator[SourceFrame]:
     """Frames of the sensor_msgs/Image messages on ``topic`` of a bag, with their recorded stamps.
 
-    Raises `BagError` when the bag cannot be opened or read on (the frames before are yielded).
+    With ``serialized`` each frame's ``pixels`` is the message as recorded, a
+    `plen_locate.common.image_cdr.SerializedImage` (encoding and layout checked, the pixels not
+    copied): what a node that republishes the frames needs. Raises `BagError` when the bag cannot
+    be opened or read on (the frames before are yielded).
     """
     store = typestore()
     found = False
@@ -103,10 +108,15 @@ def bag_frames(path: str | os.PathLike, topic: str) -> Iterator[SourceFrame]:
                               error=f"{name}: type {message.msgtype} is not sensor_msgs/msg/Image")
             continue
         try:
+            if serialized:
+                frame = SerializedImage.parse(message.rawdata)
+                image_to_array(frame)  # the checks of a decoded frame, on a view
+                yield SourceFrame(index, frame.stamp_ns, frame, name, frame_id=frame.frame_id)
+                continue
             image = store.deserialize_cdr(message.rawdata, message.msgtype)
             stamp_ns = image.header.stamp.sec * NS_PER_S + image.header.stamp.nanosec
             yield SourceFrame(index, stamp_ns, np.array(image_to_array(image)), name, frame_id=image.header.frame_id)
-        except ImageFormatError as error:
+        except (ImageFormatError, CdrFormatError) as error:
             yield SourceFrame(index, message.log_time_ns, None, name, error=f"{name}: {error}")
         except Exception as error:  # noqa: BLE001 - rosbags raises several types on corrupt CDR
             yield SourceFrame(index, message.log_time_ns, None, name,

@@ -67,6 +67,58 @@ class StampGaps:
         return lost
 
 
+class FrameClock:
+    """The cost of one frame in a node, stage by stage (ms), for `StageDiagnostics.stage_times`.
+
+    `begin` starts a frame (``receive`` is then the CPU time the node's thread spent since the
+    last frame ended: rclpy's executor taking this frame, and frames of other shards, from DDS);
+    `lap` closes the stage named since the last lap (wall time); `end` adds ``dds_threads`` (the
+    CPU time of the process's other threads over the same span: the middleware moving the
+    frames), ``total`` and ``beyond_locator`` (``total`` minus ``locate``) and returns the times.
+    Laps outside a frame (a node that does not time its frames) are ignored.
+    """
+
+    def __init__(self) -> None:
+        self.times: dict[str, float] = {}
+        self._active = False
+        self._thread_cpu_s = time.thread_time()
+        self._process_cpu_s = time.process_time()
+        self._began_s = self._lap_s = 0.0
+
+    def begin(self, started_s: float | None = None) -> None:
+        """Start a frame whose callback began at ``started_s`` (``time.perf_counter()``; default now)."""
+        thread_cpu_s = time.thread_time()
+        self.times = {"receive": 1e3 * (thread_cpu_s - self._thread_cpu_s)}
+        self._active = True
+        self._began_s = self._lap_s = time.perf_counter() if started_s is None else started_s
+
+    def lap(self, stage: str) -> None:
+        """Close ``stage``: the wall time since `begin` or the last lap."""
+        if self._active:
+            now = time.perf_counter()
+            self.times[stage] = self.times.get(stage, 0.0) + 1e3 * (now - self._lap_s)
+            self._lap_s = now
+
+    def end(self) -> dict[str, float]:
+        """Close the frame; its stage times (ms), empty when no frame was begun."""
+        if not self._active:
+            return {}
+        self._active = False
+        thread_cpu_s, process_cpu_s = time.thread_time(), time.process_time()
+        others_s = (process_cpu_s - self._process_cpu_s) - (thread_cpu_s - self._thread_cpu_s)
+        self._thread_cpu_s, self._process_cpu_s = thread_cpu_s, process_cpu_s
+        times = self.times
+        times["dds_threads"] = max(0.0, 1e3 * others_s)
+        times["total"] = times["receive"] + 1e3 * (time.perf_counter() - self._began_s)
+        times["beyond_locator"] = times["total"] - times.get("locate", 0.0)
+        return times
+
+
+def _median(values) -> float:
+    ordered = sorted(values)
+    return ordered[len(ordered) // 2] if ordered else 0.0
+
+
 class StageDiagnostics:
     """Counters of one pipeline stage and their periodic /diagnostics report.
 
@@ -95,6 +147,7 @@ class StageDiagnostics:
         self.error: str | None = None
         self._arrivals: deque[float] = deque(maxlen=200)
         self._processing_s: deque[float] = deque(maxlen=200)
+        self._stage_ms: dict[str, deque[float]] = {}
         self._skipped_reported = 0
         self._warnings_reported = 0
         self.stamp_gaps = StampGaps()
@@ -116,6 +169,11 @@ class StageDiagnostics:
         """Count one frame leaving the stage after ``processing_s`` seconds of work."""
         self.frames_out += 1
         self._processing_s.append(processing_s)
+
+    def stage_times(self, times_ms: dict[str, float]) -> None:
+        """Add one frame's time per stage (ms); the status reports each stage's median as ``node_ms.<stage>``."""
+        for stage, ms in times_ms.items():
+            self._stage_ms.setdefault(stage, deque(maxlen=self._processing_s.maxlen)).append(ms)
 
     def skip(self, reason: str, n: int = 1, message: str | None = None) -> None:
         """Count ``n`` frames (or items) skipped for ``reason`` (a short stable key).
@@ -188,6 +246,7 @@ class StageDiagnostics:
         }
         pairs.update({f"skipped.{reason}": n for reason, n in sorted(self.skipped.items())})
         pairs.update({f"warnings.{reason}": n for reason, n in sorted(self.warnings.items())})
+        pairs.update({f"node_ms.{stage}": f"{_median(times):.2f}" for stage, times in self._stage_ms.items()})
         pairs.update(self.values)
         return DiagnosticStatus(level=level, name=self._node.get_fully_qualified_name(), message=message,
                                 hardware_id="plen", values=[KeyValue(key=k, value=str(v)) for k, v in pairs.items()])

@@ -28,7 +28,7 @@ from sensor_msgs.msg import PointCloud2
 from plen_locate import kernel_cache, topics
 from plen_locate.calibration import load_calibration
 from plen_locate.common.clouds import particle_cloud
-from plen_locate.common.diagnostics import StageDiagnostics
+from plen_locate.common.diagnostics import FrameClock, StageDiagnostics
 from plen_locate.common.node_main import PlenNode, process_age_s
 from plen_locate.common.params import ParamSpec, declare_parameters, misspelt_parameters, validator, with_guesses
 from plen_locate.common.qos import data_qos
@@ -137,6 +137,7 @@ class LocatorNode(PlenNode):
         self.add_on_set_parameters_callback(validator(params, self._apply))
         qos = qos or data_qos(self.config.qos_depth)
         self.diagnostics = StageDiagnostics(self, expected_rate_hz=self.config.expected_rate_hz)
+        self.frame_clock = FrameClock()  # a node that times its frames calls begin(); see publish_particles
         self.publisher = self.create_publisher(PointCloud2, self.config.output_topic, qos)
         self.start_inputs(qos)
         metric = "metric" if self.calibration.metric is not None else "no metric calibration: x, y, z are NaN"
@@ -199,8 +200,14 @@ class LocatorNode(PlenNode):
             ``time.perf_counter()`` when the frame's processing began.
         **values
             Further /diagnostics values of the node (set after ``particles``).
+
+        A node that began `frame_clock` for the frame gets its ``cloud`` and ``publish`` stages
+        timed and the frame's stage times reported (``node_ms.<stage>``).
         """
-        self.publisher.publish(particle_cloud(table, header))
+        cloud = particle_cloud(table, header)
+        self.frame_clock.lap("cloud")
+        self.publisher.publish(cloud)
+        self.frame_clock.lap("publish")
         self.diagnostics.frame_out(time.perf_counter() - start_s)
         if not self.first_frame_logged:
             self.first_frame_logged = True
@@ -210,7 +217,9 @@ class LocatorNode(PlenNode):
             self.diagnostics.set(key, value)
         for stage, ms in self.locator.last_timing_ms.items():
             self.diagnostics.set(f"stage_ms.{stage}", round(ms, 2))
+        self.diagnostics.stage_times(self.frame_clock.end())
 
     def skip(self, kind: str, message: str) -> None:
         """Count refused input under ``skipped.<kind>``; the first of each kind logs ``message``."""
+        self.frame_clock.end()  # a refused frame's times are not a located frame's
         self.diagnostics.skip(kind, message=message)
