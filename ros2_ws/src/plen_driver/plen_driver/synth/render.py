@@ -23,7 +23,8 @@ Image formation (numpy/scipy only; every accuracy figure of plen is measured aga
 5. Per-type vignetting inside each micro-image (brighter centre, stronger for shorter
    focal length), cos^4 fall-off of the main lens, a uniform scene background (vignetted like
    the white) and optionally ambient light that the white lacks (on every pixel), then the
-   sensor: Poisson shot noise, a dark offset, Gaussian read noise, full-well saturation
+   sensor: Poisson shot noise (its normal approximation where that is exact enough,
+   `shot_noise_e`), a dark offset, Gaussian read noise, full-well saturation
    and quantisation to mono8/mono16.
 
 Stamps are evaluated only on the pixels they touch, vectorised over all (particle, lens)
@@ -165,6 +166,36 @@ class SensorParams:
     def gain_dn_per_e(self, bit_depth: int) -> float:
         """DN per electron at the output bit depth (8 or 16)."""
         return _max_dn(bit_depth) / (self.full_well_e + self.dark_offset_e)
+
+
+#: the shot noise of a pixel is drawn from the normal approximation of its Poisson count where the
+#: skewness of shot plus read noise, ``lam / (lam + read_noise_e**2) ** 1.5``, is at most this: the
+#: two distributions then differ by a total variation of about 0.13 times the skewness (<= 0.7 %),
+#: far below what quantisation keeps (`shot_noise_e`)
+GAUSSIAN_SHOT_NOISE_MAX_SKEWNESS = 0.05
+
+
+def shot_noise_e(signal_e: np.ndarray, read_noise_e: float, rng: np.random.Generator) -> np.ndarray:
+    """Photo-electrons counted per pixel: Poisson counts of the expected ``signal_e`` (e-, any shape).
+
+    Where the Poisson count plus the sensor's Gaussian read noise (``read_noise_e``, added after
+    this) is Gaussian to within `GAUSSIAN_SHOT_NOISE_MAX_SKEWNESS`, the count is drawn from its
+    normal approximation ``lam + sqrt(lam) z`` (same mean and variance; numpy's Poisson sampler
+    is about 4x slower than a normal draw, and was most of the render time of a frame). With the
+    R5's 13 e- read noise that is every pixel (the sum's skewness peaks at 0.03, at 340 e-); with
+    less read noise the pixels of low counts get exact Poisson counts. Returns float32 e-.
+    """
+    lam = np.maximum(np.asarray(signal_e, dtype=np.float32), np.float32(0.0))
+    counts = rng.standard_normal(lam.shape, dtype=np.float32)
+    counts *= np.sqrt(lam)
+    counts += lam
+    read_variance = float(read_noise_e) ** 2
+    # the sum's skewness is largest at lam = 2 read_variance: 2 / (3 ** 1.5 read_noise_e)
+    if read_variance == 0 or 2.0 / (3.0 ** 1.5 * float(read_noise_e)) > GAUSSIAN_SHOT_NOISE_MAX_SKEWNESS:
+        with np.errstate(divide="ignore", invalid="ignore"):  # lam = 0 is exact already (a count of 0)
+            exact = lam / (lam + np.float32(read_variance)) ** 1.5 > np.float32(GAUSSIAN_SHOT_NOISE_MAX_SKEWNESS)
+        counts[exact] = rng.poisson(lam[exact].astype(np.float64))
+    return counts
 
 
 def _max_dn(bit_depth: int) -> int:
@@ -516,11 +547,10 @@ class SyntheticCamera:
         -------
         (H, W) float32 electrons including the dark offset (before quantisation).
         """
-        signal = np.asarray(signal_e, dtype=np.float64)
         if self.sensor.shot_noise:
-            signal = rng.poisson(np.maximum(signal, 0.0)).astype(np.float32)
+            signal = shot_noise_e(signal_e, self.sensor.read_noise_e, rng)
         else:
-            signal = signal.astype(np.float32)
+            signal = np.array(signal_e, dtype=np.float32)
         np.minimum(signal, np.float32(self.sensor.full_well_e), out=signal)
         noise = rng.standard_normal(signal.shape, dtype=np.float32)
         noise *= np.float32(self.sensor.read_noise_e)
