@@ -37,7 +37,7 @@ NS_PER_S = 1_000_000_000
 class DemoConfig:
     """The demo's own settings (its options; the built-in recording and the graph), each declared once."""
 
-    frames: int = setting(90, "Frames of the built-in recording (3 s at 30 fps: a quick first run).", minimum=1)
+    frames: int = setting(60, "Frames of the built-in recording (2 s at 30 fps: a quick first run).", minimum=1)
     particles: int = setting(400, "Particles of the built-in recording.", minimum=0)
     fps: float = setting(30.0, "Frame rate of the built-in recording (with --source: of the source, for the "
                          "sharding).", minimum=0.0, exclusive_minimum=True, unit="Hz")
