@@ -48,20 +48,21 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def compute_only_ms(recording: Path) -> list[float]:
-    """ms per frame of `EtcLocator.locate` on every frame of the recording, in this process (one core)."""
+def compute_only_ms(recording: Path) -> tuple[list[float], list[float]]:
+    """Wall and CPU ms per frame of `EtcLocator.locate` on every frame of the recording, in this process."""
     from plen_locate.calibration import load_calibration
     from plen_locate.etc import EtcLocator
     from plen_locate.etc.method import load_white
     from plen_locate.sources import bag_frames
 
     locator = EtcLocator(load_calibration(recording / "calibration.yaml"), load_white([recording / "white.png"]))
-    times = []
+    wall, cpu = [], []
     for frame in bag_frames(recording / "bag", TOPIC_IMAGES):
-        started = time.perf_counter()
+        started, started_cpu = time.perf_counter(), time.thread_time()
         locator.locate(frame.pixels)
-        times.append(1e3 * (time.perf_counter() - started))
-    return times[1:] or times  # the first call pays one-off allocations
+        wall.append(1e3 * (time.perf_counter() - started))
+        cpu.append(1e3 * (time.thread_time() - started_cpu))
+    return wall[1:] or wall, cpu[1:] or cpu  # the first call pays one-off allocations
 
 
 def stage_table(runs: dict[int, dict[str, dict[str, str]]]) -> list[str]:
@@ -77,6 +78,40 @@ def stage_table(runs: dict[int, dict[str, dict[str, str]]]) -> list[str]:
             cells = [values.get(f"node_ms.{stage}", "") for stage in stages] + [values["processing_ms_median"]]
             lines.append(f"| {shards} | {name.lstrip('/')} | " + " | ".join(cells) + " |")
     return lines
+
+
+def projection(located_ms: float, diagnostics: dict[str, dict[str, str]], shards: int, rate_hz: float = 180.0,
+               frame_bytes: int = 2048 * 2048) -> list[str]:
+    """What ``rate_hz`` frames/s need, from one run's measured per-frame costs (ms of CPU; markdown rows).
+
+    ``located_ms`` is the compute-only locate CPU time; ``diagnostics`` the last /diagnostics values of
+    the run with ``shards`` locator processes (its etc_node, replay_node and tracker_node).
+    """
+    def value(node: str, key: str) -> float:
+        found = [float(v[key]) for name, v in diagnostics.items() if node in name and key in v]
+        return statistics.median(found) if found else float("nan")
+
+    beyond = value("etc_node", "node_ms.beyond_locator") + value("etc_node", "node_ms.dds_threads")
+    # receive and dds_threads are per located frame, and a node takes every shard's frames
+    take = (value("etc_node", "node_ms.receive") + value("etc_node", "node_ms.dds_threads")) / shards
+    replay = value("replay_node", "node_ms.total")
+    tracker = value("tracker_node", "processing_ms_median")
+    locator_cores = rate_hz * (located_ms + beyond) / 1e3
+    n_locators = max(1, int(-(-locator_cores // 1)))
+    rows = [
+        f"| locating ({located_ms:.1f} ms compute-only + {beyond:.1f} ms node cost per frame) | "
+        f"{locator_cores:.1f} cores: {n_locators} locator processes |",
+        f"| every locator taking every frame of the shared topic ({take:.2f} ms per frame it drops) | "
+        f"{n_locators * rate_hz * take * (n_locators - 1) / n_locators / 1e3:.2f} cores over the {n_locators} |",
+        f"| replay / camera publishing ({replay:.1f} ms per frame) | {rate_hz * replay / 1e3:.2f} cores |",
+        f"| tracker, one process ({tracker:.1f} ms per frame; the budget is {1e3 / rate_hz:.2f} ms) | "
+        f"{rate_hz * tracker / 1e3:.2f} cores: {'fits' if tracker * rate_hz < 1e3 else 'does not fit'} one |",
+        f"| recorder: raw frames to disk | {rate_hz * frame_bytes / 1e6:.0f} MB/s "
+        f"({rate_hz * frame_bytes * 3600 / 1e12:.2f} TB per hour) |",
+        f"| each host receiving the frame topic over UDPv4 | {rate_hz * frame_bytes * 8 / 1e9:.2f} Gbit/s in; the "
+        "publisher sends one copy per subscribing host |",
+    ]
+    return [f"| {rate_hz:.0f} frames/s at the measured costs ({shards} locator run) | needs |", "| --- | --- |", *rows]
 
 
 def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_rss: bool = False):
@@ -131,11 +166,12 @@ def main() -> None:
         if args.mode == "scale":
             recording = make_recording(args.cache / f"rec_{args.particles}p_{args.frames}f", args.particles,
                                        args.frames)
-            located_ms = statistics.median(compute_only_ms(recording))
-            compute_fps = 1e3 / located_ms
+            wall_ms, cpu_ms = (statistics.median(times) for times in compute_only_ms(recording))
+            compute_fps = 1e3 / wall_ms
             print(f"graph throughput, {args.particles} particles/frame, {args.frames * args.repeat} frames, "
-                  f"2048x2048 mono8, {os.cpu_count()} cores; compute-only: EtcLocator.locate {located_ms:.1f} ms "
-                  f"per frame (median, in this process) = {compute_fps:.1f} frames/s")
+                  f"2048x2048 mono8, {os.cpu_count()} cores (load average {os.getloadavg()[0]:.1f}); compute-only: "
+                  f"EtcLocator.locate {wall_ms:.1f} ms wall, {cpu_ms:.1f} ms CPU per frame (medians, in this "
+                  f"process) = {compute_fps:.1f} frames/s")
             print("| locator processes | frames in | frames tracked | frames/s | N x compute-only frames/s | ratio |")
             print("| ---: | ---: | ---: | ---: | ---: | ---: |")
             stages = {}
@@ -145,8 +181,11 @@ def main() -> None:
                 sent, tracked, fps, _, stages[shards] = run_graph(recording, shards, args.repeat, results)
                 print(f"| {shards} | {sent} | {tracked} | {fps:.2f} | {shards * compute_fps:.1f} | "
                       f"{fps / (shards * compute_fps):.2f} |", flush=True)
-            print("\nper-frame cost by stage, ms (medians over each node's last 200 frames, from /diagnostics)")
+            print("\nper-frame cost by stage, ms of CPU time (medians over each node's last 200 frames, from "
+                  "/diagnostics; processing_ms_median is wall time)")
             print("\n".join(stage_table(stages)))
+            print()
+            print("\n".join(projection(cpu_ms, stages[2], 2)))
         else:
             recording = make_recording(args.cache / "rec_soak_100p_20f", 100, 20)
             results = Path(tmp) / "soak"

@@ -78,6 +78,10 @@ def test_etc_node_clouds_match_truth_and_bad_frames_are_counted(nodes, rclpy_con
     assert values.get("skipped.size") == "2", values
     assert values.get("skipped.encoding") == "1", values
     assert values.get("frames_out") == "3", values
+    stages = {key.removeprefix("node_ms."): float(v) for key, v in values.items() if key.startswith("node_ms.")}
+    assert set(stages) == {"receive", "convert", "locate", "cloud", "publish", "dds_threads", "total",
+                           "beyond_locator"}, values
+    assert 0 < stages["locate"] <= stages["total"] and min(stages.values()) >= 0, values  # per frame, so medians too
     log = nodes.log_of(proc)
     assert log.count("300x200") == 0 and "256x256" in log  # each kind logged once
     assert values.get("lost_upstream") == "0", values

@@ -171,9 +171,9 @@ class ReplayNode(PlenNode):
         """`_frames`, keeping the time each took to read (``_read_ms``) for the per-frame stage times."""
         frames = iter(self._frames())
         while True:
-            started = time.perf_counter()
+            started = time.thread_time()  # CPU time, like the locators' node_ms (common.diagnostics.FrameClock)
             frame = next(frames, None)
-            self._read_ms = 1e3 * (time.perf_counter() - started)
+            self._read_ms = 1e3 * (time.thread_time() - started)
             if frame is None:
                 return
             yield frame
@@ -281,9 +281,9 @@ class ReplayNode(PlenNode):
         """One frame, or a refocus set's depth maps and then its focus image, all with one stamp.
 
         Published serialized (`plen_locate.common.image_cdr`: one copy of the pixels, none for a
-        bag's frame that keeps its header); returns the ms spent serializing and publishing.
+        bag's frame that keeps its header); returns the CPU ms spent serializing and publishing.
         """
-        started = time.perf_counter()
+        started = time.thread_time()
         messages = []
         if self.depth_publishers:
             focus, *maps = pixels
@@ -294,10 +294,10 @@ class ReplayNode(PlenNode):
             messages.append((self.publisher, pixels.with_header(stamp_ns, frame_id)))
         else:
             messages.append((self.publisher, image_cdr(pixels, stamp_ns, frame_id)))
-        serialized = time.perf_counter()
+        serialized = time.thread_time()
         for publisher, message in messages:
             publisher.publish(message)
-        return 1e3 * (serialized - started), 1e3 * (time.perf_counter() - serialized)
+        return 1e3 * (serialized - started), 1e3 * (time.thread_time() - serialized)
 
     def _wait_for_acks(self) -> None:
         self.worker.wait_for_acks(self._image_publishers())

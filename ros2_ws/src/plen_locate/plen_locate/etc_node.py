@@ -124,7 +124,7 @@ class EtcNode(LocatorNode):
         if not self.config.takes(stamp_ns):
             self.frames_other_shard += 1
             return
-        self.frame_clock.begin(start)
+        self.frame_clock.begin()
         self.diagnostics.frame_in()
         try:
             pixels = image_to_array(msg, self.expected_shape)

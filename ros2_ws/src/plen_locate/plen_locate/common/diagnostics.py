@@ -68,48 +68,49 @@ class StampGaps:
 
 
 class FrameClock:
-    """The cost of one frame in a node, stage by stage (ms), for `StageDiagnostics.stage_times`.
+    """The cost of one frame in a node, stage by stage (ms of CPU time), for `StageDiagnostics.stage_times`.
 
-    `begin` starts a frame (``receive`` is then the CPU time the node's thread spent since the
-    last frame ended: rclpy's executor taking this frame, and frames of other shards, from DDS);
-    `lap` closes the stage named since the last lap (wall time); `end` adds ``dds_threads`` (the
-    CPU time of the process's other threads over the same span: the middleware moving the
-    frames), ``total`` and ``beyond_locator`` (``total`` minus ``locate``) and returns the times.
-    Laps outside a frame (a node that does not time its frames) are ignored.
+    Every time is CPU time of the calling thread (``time.thread_time``), not wall time: on a
+    shared machine a stage that is preempted would otherwise count other processes' work.
+    `begin` starts a frame (``receive`` is then the CPU time the thread spent since the last frame
+    ended: rclpy's executor taking this frame, and frames of other shards, from DDS); `lap` closes
+    the stage named since the last lap; `end` adds ``dds_threads`` (the CPU time of the process's
+    other threads over the same span: the middleware moving the frames), ``total`` (the thread's)
+    and ``beyond_locator`` (``total`` minus ``locate``) and returns the times. Laps outside a frame
+    (a node that does not time its frames) are ignored.
     """
 
     def __init__(self) -> None:
         self.times: dict[str, float] = {}
         self._active = False
-        self._thread_cpu_s = time.thread_time()
+        self._thread_cpu_s = self._lap_s = time.thread_time()
         self._process_cpu_s = time.process_time()
-        self._began_s = self._lap_s = 0.0
 
-    def begin(self, started_s: float | None = None) -> None:
-        """Start a frame whose callback began at ``started_s`` (``time.perf_counter()``; default now)."""
-        thread_cpu_s = time.thread_time()
-        self.times = {"receive": 1e3 * (thread_cpu_s - self._thread_cpu_s)}
+    def begin(self) -> None:
+        """Start a frame."""
+        self._lap_s = time.thread_time()
+        self.times = {"receive": 1e3 * (self._lap_s - self._thread_cpu_s)}
         self._active = True
-        self._began_s = self._lap_s = time.perf_counter() if started_s is None else started_s
 
     def lap(self, stage: str) -> None:
-        """Close ``stage``: the wall time since `begin` or the last lap."""
+        """Close ``stage``: the thread's CPU time since `begin` or the last lap."""
         if self._active:
-            now = time.perf_counter()
+            now = time.thread_time()
             self.times[stage] = self.times.get(stage, 0.0) + 1e3 * (now - self._lap_s)
             self._lap_s = now
 
     def end(self) -> dict[str, float]:
         """Close the frame; its stage times (ms), empty when no frame was begun."""
+        thread_cpu_s, process_cpu_s = time.thread_time(), time.process_time()
+        others_s = (process_cpu_s - self._process_cpu_s) - (thread_cpu_s - self._thread_cpu_s)
+        total_s = thread_cpu_s - self._thread_cpu_s
+        self._thread_cpu_s, self._process_cpu_s = thread_cpu_s, process_cpu_s
         if not self._active:
             return {}
         self._active = False
-        thread_cpu_s, process_cpu_s = time.thread_time(), time.process_time()
-        others_s = (process_cpu_s - self._process_cpu_s) - (thread_cpu_s - self._thread_cpu_s)
-        self._thread_cpu_s, self._process_cpu_s = thread_cpu_s, process_cpu_s
         times = self.times
         times["dds_threads"] = max(0.0, 1e3 * others_s)
-        times["total"] = times["receive"] + 1e3 * (time.perf_counter() - self._began_s)
+        times["total"] = 1e3 * total_s
         times["beyond_locator"] = times["total"] - times.get("locate", 0.0)
         return times
 
