@@ -80,12 +80,15 @@ def stage_table(runs: dict[int, dict[str, dict[str, str]]]) -> list[str]:
     return lines
 
 
-def projection(located_ms: float, diagnostics: dict[str, dict[str, str]], shards: int, rate_hz: float = 180.0,
-               frame_bytes: int = 2048 * 2048) -> list[str]:
+def projection(located_ms: float, diagnostics: dict[str, dict[str, str]], shards: int, reference_ms: float,
+               rate_hz: float = 180.0, frame_bytes: int = 2048 * 2048) -> list[str]:
     """What ``rate_hz`` frames/s need, from one run's measured per-frame costs (ms of CPU; markdown rows).
 
-    ``located_ms`` is the compute-only locate CPU time; ``diagnostics`` the last /diagnostics values of
-    the run with ``shards`` locator processes (its etc_node, replay_node and tracker_node).
+    ``located_ms`` is the compute-only locate CPU time of the run; ``diagnostics`` the last
+    /diagnostics values of the run with ``shards`` locator processes (its etc_node, replay_node and
+    tracker_node). A second column scales every cost by ``reference_ms / located_ms``: the costs on
+    a core where the locator takes ``reference_ms`` (a quiet one; the shared machine's load slows
+    every stage, assumed here by the same factor).
     """
     def value(node: str, key: str) -> float:
         found = [float(v[key]) for name, v in diagnostics.items() if node in name and key in v]
@@ -96,22 +99,30 @@ def projection(located_ms: float, diagnostics: dict[str, dict[str, str]], shards
     take = (value("etc_node", "node_ms.receive") + value("etc_node", "node_ms.dds_threads")) / shards
     replay = value("replay_node", "node_ms.total")
     tracker = value("tracker_node", "processing_ms_median")
-    locator_cores = rate_hz * (located_ms + beyond) / 1e3
-    n_locators = max(1, int(-(-locator_cores // 1)))
-    rows = [
-        f"| locating ({located_ms:.1f} ms compute-only + {beyond:.1f} ms node cost per frame) | "
-        f"{locator_cores:.1f} cores: {n_locators} locator processes |",
-        f"| every locator taking every frame of the shared topic ({take:.2f} ms per frame it drops) | "
-        f"{n_locators * rate_hz * take * (n_locators - 1) / n_locators / 1e3:.2f} cores over the {n_locators} |",
-        f"| replay / camera publishing ({replay:.1f} ms per frame) | {rate_hz * replay / 1e3:.2f} cores |",
-        f"| tracker, one process ({tracker:.1f} ms per frame; the budget is {1e3 / rate_hz:.2f} ms) | "
-        f"{rate_hz * tracker / 1e3:.2f} cores: {'fits' if tracker * rate_hz < 1e3 else 'does not fit'} one |",
-        f"| recorder: raw frames to disk | {rate_hz * frame_bytes / 1e6:.0f} MB/s "
-        f"({rate_hz * frame_bytes * 3600 / 1e12:.2f} TB per hour) |",
-        f"| each host receiving the frame topic over UDPv4 | {rate_hz * frame_bytes * 8 / 1e9:.2f} Gbit/s in; the "
-        "publisher sends one copy per subscribing host |",
-    ]
-    return [f"| {rate_hz:.0f} frames/s at the measured costs ({shards} locator run) | needs |", "| --- | --- |", *rows]
+
+    def needs(scale: float) -> list[str]:
+        locator_cores = rate_hz * scale * (located_ms + beyond) / 1e3
+        n = max(1, int(-(-locator_cores // 1)))
+        fits = "fits" if scale * tracker * rate_hz < 1e3 else "does not fit"
+        return [f"{locator_cores:.1f} cores: {n} locator processes",
+                f"{n * rate_hz * scale * take * (n - 1) / n / 1e3:.2f} cores over the {n}",
+                f"{rate_hz * scale * replay / 1e3:.2f} cores",
+                f"{rate_hz * scale * tracker / 1e3:.2f} cores: {fits} one"]
+
+    factor = reference_ms / located_ms
+    rows = zip((f"locating ({located_ms:.1f} ms compute-only + {beyond:.1f} ms node cost per frame)",
+                f"every locator taking every frame of the shared topic ({take:.2f} ms per frame it drops)",
+                f"replay / camera publishing ({replay:.1f} ms per frame)",
+                f"tracker, one process ({tracker:.1f} ms per frame, wall; the budget is {1e3 / rate_hz:.2f} ms)"),
+               needs(1.0), needs(factor))
+    lines = [f"| {rate_hz:.0f} frames/s, from the {shards}-locator run | at the measured costs | scaled by "
+             f"{factor:.2f} (locate {reference_ms:.1f} ms) |", "| --- | --- | --- |"]
+    lines += [f"| {label} | {measured} | {scaled} |" for label, measured, scaled in rows]
+    disk = f"{rate_hz * frame_bytes / 1e6:.0f} MB/s ({rate_hz * frame_bytes * 3600 / 1e12:.2f} TB per hour)"
+    lines.append(f"| recorder: raw frames to disk | {disk} | {disk} |")
+    link = f"{rate_hz * frame_bytes * 8 / 1e9:.2f} Gbit/s in; the publisher sends one copy per subscribing host"
+    lines.append(f"| each host receiving the frame topic over UDPv4 | {link} | {link} |")
+    return lines
 
 
 def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_rss: bool = False):
@@ -159,6 +170,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=30, help="frames of the recording")
     parser.add_argument("--repeat", type=int, default=4, help="passes over it (scale)")
     parser.add_argument("--total", type=int, default=5000, help="frames through the graph (soak)")
+    parser.add_argument("--reference-locate-ms", type=float, default=18.2,
+                        help="locate time of a quiet core for the projection's scaled column (bench_etc_speed)")
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "plen_bench_graph")
     args = parser.parse_args()
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -185,7 +198,7 @@ def main() -> None:
                   "/diagnostics; processing_ms_median is wall time)")
             print("\n".join(stage_table(stages)))
             print()
-            print("\n".join(projection(cpu_ms, stages[2], 2)))
+            print("\n".join(projection(cpu_ms, stages[2], 2, args.reference_locate_ms)))
         else:
             recording = make_recording(args.cache / "rec_soak_100p_20f", 100, 20)
             results = Path(tmp) / "soak"
