@@ -5,7 +5,10 @@
     python benchmarks/bench_graph.py soak [--total 5000]
 
 scale: replay (rate 0, flow-controlled by /plen/tracks) -> etc_node x N -> tracker_node on a
-synthetic recording; frames/s from the first to the last TrackArray, and frames lost.
+synthetic recording; frames/s from the first to the last TrackArray, and frames lost, against N
+times the locator's compute-only rate (the same frames located in this process, one core, before
+the graph runs); then each node's per-frame cost by stage (medians of the ``node_ms.*`` values
+the nodes report on /diagnostics, see docs/interfaces.md) for every N.
 soak: the same graph with one locator over ``--total`` frames (a short recording replayed in
 passes); resident memory (RSS) of every process sampled each second; growth = last minute's
 median minus the median of the minute after warm-up.
@@ -19,10 +22,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from plen_driver.demo import Probe, spin_for, start_probe
+from plen_driver.demo import Probe, probe_frames, spin_for, start_probe
 from plen_driver.processes import NodeProcesses
 
 TRACKS = "/plen/tracks"
+TOPIC_IMAGES = "/plen/image_raw"
 
 
 def make_recording(path: Path, particles: int, frames: int) -> Path:
@@ -44,10 +48,88 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def compute_only_ms(recording: Path) -> tuple[list[float], list[float]]:
+    """Wall and CPU ms per frame of `EtcLocator.locate` on every frame of the recording, in this process."""
+    from plen_locate.calibration import load_calibration
+    from plen_locate.etc import EtcLocator
+    from plen_locate.etc.method import load_white
+    from plen_locate.sources import bag_frames
+
+    locator = EtcLocator(load_calibration(recording / "calibration.yaml"), load_white([recording / "white.png"]))
+    wall, cpu = [], []
+    for frame in bag_frames(recording / "bag", TOPIC_IMAGES):
+        started, started_cpu = time.perf_counter(), time.thread_time()
+        locator.locate(frame.pixels)
+        wall.append(1e3 * (time.perf_counter() - started))
+        cpu.append(1e3 * (time.thread_time() - started_cpu))
+    return wall[1:] or wall, cpu[1:] or cpu  # the first call pays one-off allocations
+
+
+def stage_table(runs: dict[int, dict[str, dict[str, str]]]) -> list[str]:
+    """Markdown rows of the nodes' ``node_ms.*`` medians (and processing_ms_median), per (N, node), from their last
+    /diagnostics."""
+    stages = ("read", "receive", "convert", "locate", "cloud", "publish", "beyond_locator", "dds_threads", "total")
+    lines = ["| locator processes | node | " + " | ".join(stages) + " | processing_ms_median |",
+             "| ---: | --- |" + " ---: |" * (len(stages) + 1)]
+    for shards, diagnostics in runs.items():
+        for name, values in sorted(diagnostics.items()):
+            if "processing_ms_median" not in values:
+                continue
+            cells = [values.get(f"node_ms.{stage}", "") for stage in stages] + [values["processing_ms_median"]]
+            lines.append(f"| {shards} | {name.lstrip('/')} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def projection(located_ms: float, diagnostics: dict[str, dict[str, str]], shards: int, reference_ms: float,
+               rate_hz: float = 180.0, frame_bytes: int = 2048 * 2048) -> list[str]:
+    """What ``rate_hz`` frames/s need, from one run's measured per-frame costs (ms of CPU; markdown rows).
+
+    ``located_ms`` is the compute-only locate CPU time of the run; ``diagnostics`` the last
+    /diagnostics values of the run with ``shards`` locator processes (its etc_node, replay_node and
+    tracker_node). A second column scales every cost by ``reference_ms / located_ms``: the costs on
+    a core where the locator takes ``reference_ms`` (a quiet one; the shared machine's load slows
+    every stage, assumed here by the same factor).
+    """
+    def value(node: str, key: str) -> float:
+        found = [float(v[key]) for name, v in diagnostics.items() if node in name and key in v]
+        return statistics.median(found) if found else float("nan")
+
+    beyond = value("etc_node", "node_ms.beyond_locator") + value("etc_node", "node_ms.dds_threads")
+    # receive and dds_threads are per located frame, and a node takes every shard's frames
+    take = (value("etc_node", "node_ms.receive") + value("etc_node", "node_ms.dds_threads")) / shards
+    replay = value("replay_node", "node_ms.total")
+    tracker = value("tracker_node", "processing_ms_median")
+
+    def needs(scale: float) -> list[str]:
+        locator_cores = rate_hz * scale * (located_ms + beyond) / 1e3
+        n = max(1, int(-(-locator_cores // 1)))
+        fits = "fits" if scale * tracker * rate_hz < 1e3 else "does not fit"
+        return [f"{locator_cores:.1f} cores: {n} locator processes",
+                f"{n * rate_hz * scale * take * (n - 1) / n / 1e3:.2f} cores over the {n}",
+                f"{rate_hz * scale * replay / 1e3:.2f} cores",
+                f"{rate_hz * scale * tracker / 1e3:.2f} cores: {fits} one"]
+
+    factor = reference_ms / located_ms
+    rows = zip((f"locating ({located_ms:.1f} ms compute-only + {beyond:.1f} ms node cost per frame)",
+                f"every locator taking every frame of the shared topic ({take:.2f} ms per frame it drops)",
+                f"replay / camera publishing ({replay:.1f} ms per frame)",
+                f"tracker, one process ({tracker:.1f} ms per frame, wall; the budget is {1e3 / rate_hz:.2f} ms)"),
+               needs(1.0), needs(factor))
+    lines = [f"| {rate_hz:.0f} frames/s, from the {shards}-locator run | at the measured costs | scaled by "
+             f"{factor:.2f} (locate {reference_ms:.1f} ms) |", "| --- | --- | --- |"]
+    lines += [f"| {label} | {measured} | {scaled} |" for label, measured, scaled in rows]
+    disk = f"{rate_hz * frame_bytes / 1e6:.0f} MB/s ({rate_hz * frame_bytes * 3600 / 1e12:.2f} TB per hour)"
+    lines.append(f"| recorder: raw frames to disk | {disk} | {disk} |")
+    link = f"{rate_hz * frame_bytes * 8 / 1e9:.2f} Gbit/s in; the publisher sends one copy per subscribing host"
+    lines.append(f"| each host receiving the frame topic over UDPv4 | {link} | {link} |")
+    return lines
+
+
 def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_rss: bool = False):
     """Replay ``recording`` through ``shards`` locators and the tracker; what the probe measured."""
     probe = Probe()
     node, executor = start_probe(probe)
+    probe_frames(node, probe)  # replay waits for this subscriber too (wait_for_subscribers)
     graph = NodeProcesses(dict(os.environ), results / "logs")
     rss: dict[str, list[tuple[float, float]]] = {}
     try:
@@ -77,7 +159,7 @@ def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_r
         rclpy.try_shutdown()
     arrivals = sorted(probe.tracks_arrival.values())
     fps = (len(arrivals) - 1) / (arrivals[-1] - arrivals[0]) if len(arrivals) > 1 else float("nan")
-    return len(probe.image_arrival), len(probe.tracks_arrival), fps, rss
+    return len(probe.image_arrival), len(probe.tracks_arrival), fps, rss, probe.diagnostics
 
 
 def main() -> None:
@@ -88,6 +170,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=30, help="frames of the recording")
     parser.add_argument("--repeat", type=int, default=4, help="passes over it (scale)")
     parser.add_argument("--total", type=int, default=5000, help="frames through the graph (soak)")
+    parser.add_argument("--reference-locate-ms", type=float, default=18.2,
+                        help="locate time of a quiet core for the projection's scaled column (bench_etc_speed)")
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "plen_bench_graph")
     args = parser.parse_args()
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -95,20 +179,31 @@ def main() -> None:
         if args.mode == "scale":
             recording = make_recording(args.cache / f"rec_{args.particles}p_{args.frames}f", args.particles,
                                        args.frames)
+            wall_ms, cpu_ms = (statistics.median(times) for times in compute_only_ms(recording))
+            compute_fps = 1e3 / wall_ms
             print(f"graph throughput, {args.particles} particles/frame, {args.frames * args.repeat} frames, "
-                  f"2048x2048 mono8, {os.cpu_count()} cores")
-            print("| locator processes | frames in | frames tracked | frames/s |")
-            print("| ---: | ---: | ---: | ---: |")
+                  f"2048x2048 mono8, {os.cpu_count()} cores (load average {os.getloadavg()[0]:.1f}); compute-only: "
+                  f"EtcLocator.locate {wall_ms:.1f} ms wall, {cpu_ms:.1f} ms CPU per frame (medians, in this "
+                  f"process) = {compute_fps:.1f} frames/s")
+            print("| locator processes | frames in | frames tracked | frames/s | N x compute-only frames/s | ratio |")
+            print("| ---: | ---: | ---: | ---: | ---: | ---: |")
+            stages = {}
             for shards in (1, 2):
                 results = Path(tmp) / f"s{shards}"
                 (results / "logs").mkdir(parents=True)
-                sent, tracked, fps, _ = run_graph(recording, shards, args.repeat, results)
-                print(f"| {shards} | {sent} | {tracked} | {fps:.2f} |", flush=True)
+                sent, tracked, fps, _, stages[shards] = run_graph(recording, shards, args.repeat, results)
+                print(f"| {shards} | {sent} | {tracked} | {fps:.2f} | {shards * compute_fps:.1f} | "
+                      f"{fps / (shards * compute_fps):.2f} |", flush=True)
+            print("\nper-frame cost by stage, ms of CPU time (medians over each node's last 200 frames, from "
+                  "/diagnostics; processing_ms_median is wall time)")
+            print("\n".join(stage_table(stages)))
+            print()
+            print("\n".join(projection(cpu_ms, stages[2], 2, args.reference_locate_ms)))
         else:
             recording = make_recording(args.cache / "rec_soak_100p_20f", 100, 20)
             results = Path(tmp) / "soak"
             (results / "logs").mkdir(parents=True)
-            sent, tracked, fps, rss = run_graph(recording, 1, args.total // 20, results, sample_rss=True)
+            sent, tracked, fps, rss, _ = run_graph(recording, 1, args.total // 20, results, sample_rss=True)
             print(f"soak: {sent} frames replayed, {tracked} tracked, {fps:.1f} frames/s")
             print("| process | RSS after warm-up (MB) | RSS at the end (MB) | growth (MB) |")
             print("| --- | ---: | ---: | ---: |")
