@@ -90,6 +90,17 @@ def test_every_executable_is_listed_under_its_package(package):
     assert declared and listed == declared
 
 
+def test_live_mode_keys_are_documented():
+    from plen_driver.demo_report import LIVE_KEYS
+
+    executables = section("Executables")
+    summary = executables.split("**demo's `summary.yaml`.**")[1]
+    missing = [key for key in LIVE_KEYS if f"`{key}`" not in summary]
+    assert not missing, missing
+    for key in ("skipped.behind", "bridged_frames", "late_skipped_notices", "max_waiting_frames"):
+        assert f"`{key}`" in section("Topics"), key
+
+
 def test_readme_links_the_interfaces_not_the_shared_design_file():
     readme = (REPO / "README.md").read_text()
     assert "(docs/interfaces.md)" in readme

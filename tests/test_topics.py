@@ -62,7 +62,7 @@ def test_topics_module_is_rclpy_free_and_names_every_graph_topic():
                                                        "/cam2/refocus/depth_mid", "/cam2/refocus/depth_near")
     assert (topics.REFOCUS_FOCUS, topics.REFOCUS_DEPTH_NEAR) == ("/plen/refocus/focus", "/plen/refocus/depth_near")
     assert all(name.startswith(topics.PREFIX + "/") for name in topics.PLEN_TOPICS)
-    assert len(set(topics.PLEN_TOPICS)) == len(topics.PLEN_TOPICS) == 10
+    assert len(set(topics.PLEN_TOPICS)) == len(topics.PLEN_TOPICS) == 11
     assert set(topics.RECORDED_BY_DEFAULT) <= set(topics.PLEN_TOPICS)
 
 

@@ -4,8 +4,11 @@
         white:=white.png shards:=2 record:=/data/run42_results
 
 ``source`` is a bag or image directory for replay_node, or ``camera`` for camera_node (then
-``cti_path``). ``topic_prefix:=/cam2`` moves every topic of the graph from /plen to /cam2 (ROS
-remapping, `plen_locate.topics.remappings`), so a second camera's graph can run beside the first.
+``cti_path``). A camera, or a replay at ``rate`` > 0, does not wait for the graph: the locators
+then take the newest frame of their shard and skip (count, announce) older ones when they fall
+behind (etc_node ``max_waiting_frames`` 1), so latency stays bounded. ``topic_prefix:=/cam2``
+moves every topic of the graph from /plen to /cam2 (ROS remapping, `plen_locate.topics.remappings`),
+so a second camera's graph can run beside the first.
 Every node reads its defaults from its package's config/<node>.yaml, the same
 files the nodes declare; the arguments here override a few of them.
 """
@@ -30,6 +33,7 @@ def graph(context):
     arg = lambda name: LaunchConfiguration(name).perform(context)  # noqa: E731
     shards = int(arg("shards"))
     remap = topics.remappings(arg("topic_prefix"))
+    live = arg("source") == "camera" or float(arg("rate")) > 0
     fastdds = os.path.join(get_package_share_directory("plen_driver"), "config", "fastdds_large_frames.xml")
     env = {"FASTDDS_DEFAULT_PROFILES_FILE": os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE", fastdds)}
     actions = []
@@ -47,7 +51,8 @@ def graph(context):
         actions.append(Node(package="plen_locate", executable="etc_node", name=f"etc_node_{index}",
                             parameters=[config("plen_locate", "etc_node"),
                                         {"calibration_file": arg("calibration"), "white_images": arg("white"),
-                                         "shard_index": index, "shard_count": shards}],
+                                         "shard_index": index, "shard_count": shards,
+                                         "max_waiting_frames": 1 if live else 0}],
                             remappings=remap, additional_env=env))
     actions.append(Node(package="plen_track", executable="tracker_node", name="tracker_node",
                         parameters=[config("plen_track", "tracker_node")], remappings=remap, additional_env=env))

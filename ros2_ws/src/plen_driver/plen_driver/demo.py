@@ -2,7 +2,11 @@
 
 Runs, as separate processes over DDS: replay_node -> etc_node (x shards) -> tracker_node, and
 the recorder writing raw frames, particles and tracks to one bag. Replay is flow-controlled by
-/plen/tracks, so no frame is lost however slow a stage is. At the end it prints a summary
+/plen/tracks, so no frame is lost however slow a stage is. With ``--live`` it behaves like a
+camera instead: frames go out at the recording's rate whether or not the graph keeps up, a
+locator that falls behind skips the oldest frames of its shard (counted, announced on
+/plen/skipped_frames, bridged by the tracker) and the summary's ``frames_lost`` counts the
+frames that vanished without any count. At the end it prints a summary
 (frames in and out at every stage, particles per frame, tracks, throughput, camera-to-tracks
 latency, accuracy against the recording's ground truth) and writes track views and velocity
 histograms as PNG.
@@ -31,6 +35,9 @@ from plen_locate.presets import PRESETS
 from plen_locate.settings import add_options, check_settings, config_from_options, setting
 
 NS_PER_S = 1_000_000_000
+#: frames of its shard a live locator keeps waiting (etc_node max_waiting_frames): one, the newest, so that
+#: the camera-to-tracks latency stays within about two locator steps
+LIVE_MAX_WAITING_FRAMES = 1
 
 
 @dataclass(frozen=True)
@@ -45,6 +52,8 @@ class DemoConfig:
     preset: str = setting("macro_f2.4", "Camera preset of the built-in recording.", choices=tuple(sorted(PRESETS)))
     seed: int = setting(1, "Random seed of the built-in recording.", minimum=0)
     shards: int = setting(1, "etc_node processes sharing the frames.", minimum=1, maximum=1024)
+    live: bool = setting(False, "Like a camera: replay at the recording's rate without waiting for the graph; "
+                         "locators skip, count and announce the frames they cannot keep up with.")
     timeout_s: float = setting(600.0, "Give up after this long.", minimum=0.0, exclusive_minimum=True)
 
     def __post_init__(self) -> None:
@@ -94,6 +103,7 @@ class Probe:
 
     image_arrival: dict[int, float] = field(default_factory=dict)
     tracks_arrival: dict[int, float] = field(default_factory=dict)
+    skipped_stamps: set[int] = field(default_factory=set)
     particles_seen: int = 0
     diagnostics: dict[str, dict[str, str]] = field(default_factory=dict)
 
@@ -108,8 +118,9 @@ def start_probe(probe: Probe):
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import Header
 
-    from plen_locate.common.qos import data_qos, diagnostics_qos
+    from plen_locate.common.qos import SKIPPED_FRAMES_DEPTH, data_qos, diagnostics_qos
     from plen_msgs.msg import TrackArray
 
     rclpy.init()
@@ -127,6 +138,8 @@ def start_probe(probe: Probe):
 
     node.create_subscription(TrackArray, topics.TRACKS, on_tracks, data_qos(100), raw=True)
     node.create_subscription(PointCloud2, topics.PARTICLES, on_particles, data_qos(100), raw=True)
+    node.create_subscription(Header, topics.SKIPPED_FRAMES, lambda data: probe.skipped_stamps.add(
+        header_stamp_ns(data)), data_qos(SKIPPED_FRAMES_DEPTH), raw=True)
     node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, on_diagnostics, diagnostics_qos())
     executor = SingleThreadedExecutor()
     executor.add_node(node)
@@ -158,6 +171,29 @@ def spin_for(executor, seconds: float, until=lambda: False) -> bool:
 def percentile_ms(values: list[float], q: float) -> float:
     """The ``q`` percentile of durations in seconds, in ms (NaN for none)."""
     return float(np.percentile(values, q) * 1e3) if values else float("nan")
+
+
+def frames_lost(probe: Probe) -> int:
+    """Frames replayed that were neither tracked nor counted as skipped by any stage.
+
+    Locators announce each frame they skip by stamp (/plen/skipped_frames); the tracker counts the
+    clouds it refuses (late, duplicate, malformed) on /diagnostics: those count as skipped too.
+    """
+    unaccounted = set(probe.image_arrival) - set(probe.tracks_arrival) - probe.skipped_stamps
+    tracker = probe.diagnostics.get("/tracker_node", {})
+    refused_clouds = (int(tracker.get("skipped_total", 0)) - int(tracker.get("skipped.nan_rows", 0))
+                      - int(tracker.get("skipped.gap_frames", 0)))
+    return max(0, len(unaccounted) - refused_clouds)
+
+
+def replay_params(args, source: Path) -> dict:
+    """replay_node's parameters: flow-controlled by /plen/tracks, or (``--live``) at the recording's rate."""
+    params = dict(source=str(source), stamps="source",  # the stamps ground_truth.csv has, also for image files
+                  wait_for_subscribers=args.shards + 2)
+    if args.live:  # a camera: no waiting for the graph
+        return dict(params, rate=1.0, fps=args.fps)
+    return dict(params, rate=0.0, flow_control_topic=topics.TRACKS, max_in_flight=2 * args.shards + 2,
+                flow_control_timeout_s=30.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -207,18 +243,17 @@ def main(argv: list[str] | None = None) -> int:
         for index in range(args.shards):
             graph.start("plen_locate", "etc_node", name=f"etc_node_{index}", params=dict(
                 calibration_file=str(calibration), white_images=str(white), shard_index=index,
-                shard_count=args.shards, shard_period_s=1.0 / fps, qos_depth=max(10, 4 * args.shards)))
+                shard_count=args.shards, shard_period_s=1.0 / fps, qos_depth=max(10, 4 * args.shards),
+                max_waiting_frames=LIVE_MAX_WAITING_FRAMES if args.live else 0))
         # every process starts at once; replay's first frame waits for its shards + 2 subscribers: the
         # locators (subscribed once their kernels are loaded), the recorder and this probe, which subscribes
         # only when the tracker and the recorder listen for the first cloud
-        replay = graph.start("plen_driver", "replay_node", name="replay_node", params=dict(
-            source=str(source), stamps="source",  # the stamps ground_truth.csv has, also for image files
-            rate=0.0, wait_for_subscribers=args.shards + 2, flow_control_topic=topics.TRACKS,
-            max_in_flight=2 * args.shards + 2, flow_control_timeout_s=30.0))
+        replay = graph.start("plen_driver", "replay_node", name="replay_node", params=replay_params(args, source))
         spin_for(executor, 60.0, until=lambda: node.count_subscribers(topics.PARTICLES) >= 3)
         probe_frames(node, probe)
         started = time.monotonic()
-        print(f"demo: running the graph on {source} ({args.shards} locator process(es)); logs in {results / 'logs'}")
+        print(f"demo: running the graph on {source} ({args.shards} locator process(es)"
+              f"{', live at ' + format(fps, 'g') + ' frames/s' if args.live else ''}); logs in {results / 'logs'}")
         last_report = 0.0
         while replay.poll() is None and time.monotonic() - started < args.timeout_s:
             spin_for(executor, 0.5)
@@ -227,10 +262,10 @@ def main(argv: list[str] | None = None) -> int:
                     raise RuntimeError(f"{name} stopped; see {log}")
             if time.monotonic() - last_report > 5:
                 last_report = time.monotonic()
-                print(f"demo: {len(probe.image_arrival)} frames replayed, {len(probe.tracks_arrival)} tracked",
-                      flush=True)
+                print(f"demo: {len(probe.image_arrival)} frames replayed, {len(probe.tracks_arrival)} tracked, "
+                      f"{len(probe.skipped_stamps)} skipped", flush=True)
         n_frames = len(probe.image_arrival)
-        spin_for(executor, 10.0, until=lambda: len(probe.tracks_arrival) >= n_frames)
+        spin_for(executor, 10.0, until=lambda: len(probe.tracks_arrival.keys() | probe.skipped_stamps) >= n_frames)
         elapsed = max(probe.tracks_arrival.values(), default=time.monotonic()) - started
         spin_for(executor, 2.0)  # the last diagnostics and the recorder's queue
     finally:
@@ -247,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
     live = {
         "frames_replayed": n_frames,
         "frames_tracked": len(probe.tracks_arrival),
+        "frames_skipped": len(probe.skipped_stamps),  # announced by the locators, bridged by the tracker
+        "frames_lost": frames_lost(probe),
         "particle_clouds": probe.particles_seen,
         "elapsed_s": elapsed,
         # from starting the first node process to the first /plen/tracks message (start-up included)
@@ -257,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
         "latency_p99_ms": percentile_ms(latencies, 99),
         "diagnostics": probe.diagnostics,
     }
-    return write_report(results, bag_dir, live, truth, fps)
+    return write_report(results, bag_dir, live, truth, fps, args.live)
 
 
 if __name__ == "__main__":

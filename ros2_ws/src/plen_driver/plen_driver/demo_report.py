@@ -11,7 +11,10 @@ from plen_locate.bags import read_messages, typestore
 from plen_locate.common.clouds import cloud_to_array
 from plen_track.report import FrameParticles, analyse, summary_lines, write_figures
 
-STAGE_KEYS = ("frames_in", "frames_out", "skipped_total", "processing_ms_median")
+STAGE_KEYS = ("frames_in", "frames_out", "skipped_total", "lost_upstream", "processing_ms_median")
+#: the ``live:`` section of summary.yaml, in order (docs/interfaces.md describes each)
+LIVE_KEYS = ("frames_replayed", "frames_recorded", "frames_tracked", "frames_skipped", "frames_lost",
+             "particle_clouds", "elapsed_s", "first_track_s", "throughput_fps", "latency_p50_ms", "latency_p99_ms")
 
 
 def particles_from_recording(bag: Path) -> tuple[FrameParticles, dict[str, int]]:
@@ -30,16 +33,22 @@ def particles_from_recording(bag: Path) -> tuple[FrameParticles, dict[str, int]]
     return FrameParticles.from_frames(stamps, xyz), counts
 
 
-def write_report(results_dir: Path, bag: Path, live: dict, truth_csv: Path | None, fps: float) -> int:
-    """Print the summary, write summary.yaml and the PNGs; exit status 0 when every frame came through."""
+def write_report(results_dir: Path, bag: Path, live: dict, truth_csv: Path | None, fps: float,
+                 live_mode: bool = False) -> int:
+    """Print the summary, write summary.yaml and the PNGs; exit status 0 when every frame came through.
+
+    ``live_mode`` (the camera-like run): every frame recorded and none lost, skipped frames allowed.
+    """
     from plen_locate.ground_truth import read_ground_truth_csv
 
     particles, counts = particles_from_recording(bag)
+    live = dict(live, frames_recorded=counts.get(topics.IMAGE_RAW, 0))
     truth = read_ground_truth_csv(truth_csv) if truth_csv and Path(truth_csv).exists() else None
     results = analyse(particles, truth)
     figures = write_figures(results, results_dir, fps, "demo")
     lines = ["", "=== plen demo summary ===",
-             f"frames: replayed {live['frames_replayed']}, tracked {live['frames_tracked']}, "
+             f"frames: replayed {live['frames_replayed']}, recorded {live['frames_recorded']}, tracked "
+             f"{live['frames_tracked']}, skipped {live['frames_skipped']} (bridged), lost {live['frames_lost']}, "
              f"particle clouds {live['particle_clouds']}",
              f"recording {bag}: " + ", ".join(f"{t} {n}" for t, n in sorted(counts.items()))]
     for name, values in sorted(live["diagnostics"].items()):
@@ -50,8 +59,11 @@ def write_report(results_dir: Path, bag: Path, live: dict, truth_csv: Path | Non
     lines += summary_lines(results)
     lines += ["figures: " + ", ".join(str(p) for p in figures)]
     print("\n".join(lines))
-    summary = {"live": {k: v for k, v in live.items() if k != "diagnostics"}, "stages": live["diagnostics"],
+    summary = {"live": {k: live[k] for k in LIVE_KEYS}, "stages": live["diagnostics"],
                "recording_counts": counts, "text": lines[2:]}
     (results_dir / "summary.yaml").write_text(yaml.safe_dump(summary, sort_keys=False))
-    complete = live["frames_tracked"] == live["frames_replayed"] and live["frames_replayed"] > 0
+    if live_mode:
+        complete = live["frames_lost"] == 0 and live["frames_recorded"] == live["frames_replayed"] > 0
+    else:
+        complete = live["frames_tracked"] == live["frames_replayed"] and live["frames_replayed"] > 0
     return 0 if complete else 1

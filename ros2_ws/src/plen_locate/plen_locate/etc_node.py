@@ -32,7 +32,6 @@ from plen_locate.common.images import ImageFormatError, image_to_array
 from plen_locate.common.locator_node import LocatorNode, LocatorNodeConfig, shard_of
 from plen_locate.common.node_main import run_node
 from plen_locate.common.params import ParamSpec
-from plen_locate.common.stamps import stamp_to_ns
 from plen_locate.etc.config import NODE_ONLY_PARAMETERS, EtcConfig, config_from_mapping
 from plen_locate.etc.locator import EtcLocator
 from plen_locate.settings import setting, settings_of
@@ -53,6 +52,11 @@ class EtcNodeConfig(LocatorNodeConfig):
     calibration_file: str = setting("", "Calibration YAML (needs the microlens section; metric for x, y, z).",
                                     read_only=True)
     input_topic: str = setting(topics.IMAGE_RAW, "Raw frames (sensor_msgs/Image mono8/mono16).", read_only=True)
+    max_waiting_frames: int = setting(0, "Live input: frames of this shard kept waiting while the node works; "
+                                      "when more arrive, the oldest are skipped (skipped.behind, announced on "
+                                      + topics.SKIPPED_FRAMES + "), so latency stays bounded. 0 = locate every "
+                                      "frame (a replay that waits for the graph).", minimum=0, maximum=10000,
+                                      read_only=True)
     white_images: tuple[str, ...] = ()
     etc: EtcConfig = EtcConfig()
 
@@ -105,27 +109,21 @@ class EtcNode(LocatorNode):
     def start_inputs(self, qos: QoSProfile) -> None:
         self.expected_shape = (self.calibration.sensor.height_px, self.calibration.sensor.width_px)
         self.frames_located = 0
-        self.frames_other_shard = 0
-        self.subscription = self.create_subscription(Image, self.config.input_topic, self._on_image, qos)
+        self.subscription = self.subscribe_frames(Image, self.config.input_topic, qos, self._on_image,
+                                                  lambda msg: msg.header, self.config.max_waiting_frames)
 
     # ------------------------------------------------------------------ frames
-    def _on_image(self, msg: Image) -> None:
-        stamp_ns = stamp_to_ns(msg.header.stamp)
-        self.diagnostics.stamp_in(stamp_ns)  # every frame, of every shard: gaps are frames lost upstream
-        if not self.config.takes(stamp_ns):
-            self.frames_other_shard += 1
-            return
-        self.diagnostics.frame_in()
+    def _on_image(self, msg: Image, stamp_ns: int) -> None:
         start = time.perf_counter()
         try:
             pixels = image_to_array(msg, self.expected_shape)
         except ImageFormatError as error:
-            self.skip(error.kind, f"frame of stamp {stamp_ns} ns skipped: {error}")
+            self.skip(error.kind, f"frame of stamp {stamp_ns} ns skipped: {error}", msg.header)
             return
         try:
             table = self.locator.locate(pixels)
         except ValueError as error:  # a FrameRefused (noise, a white) is counted under its kind
-            self.skip(getattr(error, "kind", "locate"), f"frame of stamp {stamp_ns} ns skipped: {error}")
+            self.skip(getattr(error, "kind", "locate"), f"frame of stamp {stamp_ns} ns skipped: {error}", msg.header)
             return
         level = self.locator.last_level
         if level.warning:

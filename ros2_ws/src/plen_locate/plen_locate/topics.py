@@ -24,6 +24,9 @@ FRAME_INFO = f"{PREFIX}/frame_info"
 GROUND_TRUTH = f"{PREFIX}/ground_truth"
 #: Located particles, sensor_msgs/PointCloud2 with the frame's header (etc_node, refocus_node).
 PARTICLES = f"{PREFIX}/particles"
+#: The header of every frame a locator skipped on purpose (behind in live mode, refused input), std_msgs/Header:
+#: the tracker bridges these frames at once instead of waiting for them, and the demo counts them.
+SKIPPED_FRAMES = f"{PREFIX}/skipped_frames"
 #: Tracks, plen_msgs/TrackArray (tracker_node).
 TRACKS = f"{PREFIX}/tracks"
 #: Track lines for RViz2/Foxglove, visualization_msgs/MarkerArray (tracker_node).
@@ -57,7 +60,7 @@ REFOCUS_FOCUS, REFOCUS_DEPTH_FAR, REFOCUS_DEPTH_MID, REFOCUS_DEPTH_NEAR = refocu
 RECORDED_BY_DEFAULT = (IMAGE_RAW, PARTICLES, TRACKS)
 
 #: Every topic under `PREFIX`, i.e. all of the graph's own topics.
-PLEN_TOPICS = (IMAGE_RAW, FRAME_INFO, GROUND_TRUTH, PARTICLES, TRACKS, TRACK_MARKERS,
+PLEN_TOPICS = (IMAGE_RAW, FRAME_INFO, GROUND_TRUTH, PARTICLES, SKIPPED_FRAMES, TRACKS, TRACK_MARKERS,
                REFOCUS_FOCUS, REFOCUS_DEPTH_FAR, REFOCUS_DEPTH_MID, REFOCUS_DEPTH_NEAR)
 
 

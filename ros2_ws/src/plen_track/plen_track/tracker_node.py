@@ -17,11 +17,18 @@ stamp gaps are counted and passed to the tracker as skipped frame indices. Stamp
 more than ``segment_jump_s`` (a restarted source) start a new segment: a fresh tracker, logged and
 counted (``segments_started``); track ids go on from the previous segment's.
 
+Frames a locator skipped on purpose (behind in live mode, refused input) are announced by header
+on ``/plen/skipped_frames``: each takes its place in the reorder buffer as a hole, so the frames
+after it leave at once instead of waiting for it, and the tracker bridges it (the next frame's
+index jumps past it; tracks are predicted across, up to ``max_prediction_frames``). Bridged holes
+are counted (``bridged_frames``), never as lost.
+
 Tracking runs in a worker thread fed by the subscription (clouds in, reorder buffer, queue), so
 the node answers Ctrl-C and parameter requests while a large cloud is being tracked.
 """
 from __future__ import annotations
 
+import heapq
 import queue
 import threading
 import time
@@ -38,9 +45,10 @@ from visualization_msgs.msg import Marker, MarkerArray
 from plen_locate import topics
 from plen_locate.common.clouds import CloudFormatError, cloud_to_array
 from plen_locate.common.diagnostics import StageDiagnostics
+from plen_locate.common.live_input import take_waiting
 from plen_locate.common.node_main import PlenNode, Worker, run_node
 from plen_locate.common.params import declare_parameters, validator
-from plen_locate.common.qos import data_qos
+from plen_locate.common.qos import SKIPPED_FRAMES_DEPTH, data_qos
 from plen_locate.common.stamps import ns_to_stamp, stamp_to_ns
 from plen_locate.settings import check_settings, config_from_mapping, setting, settings_of
 from plen_msgs.msg import TrackArray
@@ -50,6 +58,8 @@ from plen_track.track_cdr import serialize_track_array
 from plen_track.tracker import Tracker, TrackerConfig, TrackState
 
 MM_PER_M = 1000.0
+#: the reorder buffer's item for a frame a locator announced as skipped: a hole the tracker bridges
+SKIPPED_FRAME = object()
 
 @dataclass(frozen=True)
 class TrackerNodeConfig:
@@ -119,6 +129,8 @@ class TrackerNode(PlenNode):
         self.tracks_publisher = self.create_publisher(TrackArray, topics.TRACKS, qos)
         self.markers_publisher = self.create_publisher(MarkerArray, topics.TRACK_MARKERS, qos)
         self.subscription = self.create_subscription(PointCloud2, topics.PARTICLES, self._on_cloud, qos)
+        self.skipped_subscription = self.create_subscription(Header, topics.SKIPPED_FRAMES, self._on_skipped,
+                                                             data_qos(SKIPPED_FRAMES_DEPTH))
         self._flush_timer = self.create_timer(max(0.01, self.config.reorder_max_wait_s / 2), self._flush)
         self._lines: dict[int, deque] = {}
         self._last_markers_s = -float("inf")
@@ -126,6 +138,10 @@ class TrackerNode(PlenNode):
         self.nan_rows_dropped = 0
         self.empty_clouds = 0
         self.frames_tracked = 0
+        self.frames_bridged = 0
+        self.late_skipped_notices = 0
+        self._pending_holes: list[tuple[int, float]] = []  # (stamp ns, arrival s) of announced skipped frames
+        self._newest_cloud_ns: int | None = None
         self._last_tracked_stamp_ns: int | None = None
         self.worker.start()
         self.get_logger().info(f"tracking {topics.PARTICLES} -> {topics.TRACKS}, {topics.TRACK_MARKERS} "
@@ -152,8 +168,16 @@ class TrackerNode(PlenNode):
 
     # ------------------------------------------------------------------ input
     def _on_cloud(self, msg: PointCloud2) -> None:
-        self.diagnostics.frame_in()
         stamp_ns = stamp_to_ns(msg.header.stamp)
+        # the executor takes one message per subscription in turn, so a burst of skip notices falls behind
+        # the clouds that follow it: take them all now, and let the holes before this frame in first
+        for header in take_waiting(self.skipped_subscription):
+            heapq.heappush(self._pending_holes, (stamp_to_ns(header.stamp), time.monotonic()))
+        self._push_holes(before_ns=stamp_ns)
+        newest = self._newest_cloud_ns
+        restarted = newest is not None and stamp_ns < newest - self.config.segment_jump_s * 1e9
+        self._newest_cloud_ns = stamp_ns if restarted or newest is None else max(stamp_ns, newest)
+        self.diagnostics.frame_in()
         try:
             points = cloud_to_array(msg, ("x", "y", "z"))
         except CloudFormatError as error:
@@ -182,7 +206,28 @@ class TrackerNode(PlenNode):
                                       "locator shards)", throttle_duration_sec=2.0)
         self._hand_over(released)
 
+    def _on_skipped(self, header: Header) -> None:
+        """A frame a locator skipped: a hole in the stream, so the frames after it need not wait for it."""
+        heapq.heappush(self._pending_holes, (stamp_to_ns(header.stamp), time.monotonic()))
+        self._push_holes()
+
+    def _push_holes(self, before_ns: int | None = None) -> None:
+        """Holes into the reorder buffer: those before ``before_ns`` (default: the newest cloud), and any
+        that waited ``reorder_max_wait_s``; a hole ahead of every cloud waits, as a hole announced
+        before the cloud of an earlier frame must not push that frame out as late."""
+        limit = self._newest_cloud_ns if before_ns is None else before_ns
+        now = time.monotonic()
+        while self._pending_holes and ((limit is not None and self._pending_holes[0][0] < limit)
+                                       or now - self._pending_holes[0][1] >= self.config.reorder_max_wait_s):
+            stamp_ns, _ = heapq.heappop(self._pending_holes)
+            status, released = self.reorder.push(stamp_ns, SKIPPED_FRAME, now)
+            if status != "ok":  # already passed (then counted as a gap) or announced twice: nothing to hold
+                self.late_skipped_notices += 1
+                self.diagnostics.set("late_skipped_notices", self.late_skipped_notices)
+            self._hand_over(released)
+
     def _flush(self) -> None:
+        self._push_holes()
         self._hand_over(self.reorder.due(time.monotonic()))
 
     def _hand_over(self, frames: list[ReleasedFrame]) -> None:
@@ -212,6 +257,10 @@ class TrackerNode(PlenNode):
             self.diagnostics.skip("gap_frames", frame.missing_before)
             self.get_logger().warning(f"{frame.missing_before} frame(s) missing before stamp {frame.stamp_ns} ns "
                                       f"(period {self.reorder.period_s * 1e3:.3f} ms)", throttle_duration_sec=2.0)
+        if frame.item is SKIPPED_FRAME:
+            self.frames_bridged += 1  # the next frame's index jumps past it: the tracker predicts across
+            self.diagnostics.set("bridged_frames", self.frames_bridged)
+            return
         with self._tracker_lock:
             result = self.tracker.next_frame(frame.item, frame.stamp_ns, frame.frame_index)
         self._last_tracked_stamp_ns = frame.stamp_ns

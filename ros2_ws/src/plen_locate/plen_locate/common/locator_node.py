@@ -19,19 +19,22 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, fields
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
 
 from plen_locate import kernel_cache, topics
 from plen_locate.calibration import load_calibration
 from plen_locate.common.clouds import particle_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
+from plen_locate.common.live_input import WaitingFrames, take_waiting
 from plen_locate.common.node_main import PlenNode, process_age_s
 from plen_locate.common.params import ParamSpec, declare_parameters, misspelt_parameters, validator, with_guesses
-from plen_locate.common.qos import data_qos
+from plen_locate.common.qos import SKIPPED_FRAMES_DEPTH, data_qos
+from plen_locate.common.stamps import stamp_to_ns
 from plen_locate.settings import setting
 
 
@@ -115,7 +118,8 @@ class LocatorNode(PlenNode):
     QoS (``qos``, or reliable keep-last of ``qos_depth``) and logs what it locates.
 
     Subclasses implement `make_locator` and `start_inputs`; their callbacks use `config.takes` for
-    the shard check, `publish_particles` for a located frame and `skip` for refused input.
+    the shard check (or `subscribe_frames` does it), `publish_particles` for a located frame and
+    `skip` for refused input.
     """
 
     def __init__(self, node_name: str, params: Sequence[ParamSpec], config_type: type[LocatorNodeConfig],
@@ -138,6 +142,8 @@ class LocatorNode(PlenNode):
         qos = qos or data_qos(self.config.qos_depth)
         self.diagnostics = StageDiagnostics(self, expected_rate_hz=self.config.expected_rate_hz)
         self.publisher = self.create_publisher(PointCloud2, self.config.output_topic, qos)
+        self.skipped_publisher = self.create_publisher(Header, topics.SKIPPED_FRAMES, data_qos(SKIPPED_FRAMES_DEPTH))
+        self.frames_other_shard = 0
         self.start_inputs(qos)
         metric = "metric" if self.calibration.metric is not None else "no metric calibration: x, y, z are NaN"
         self.get_logger().info(f"locating {', '.join(self.config.input_topics)} -> {self.config.output_topic} "
@@ -211,6 +217,62 @@ class LocatorNode(PlenNode):
         for stage, ms in self.locator.last_timing_ms.items():
             self.diagnostics.set(f"stage_ms.{stage}", round(ms, 2))
 
-    def skip(self, kind: str, message: str) -> None:
-        """Count refused input under ``skipped.<kind>``; the first of each kind logs ``message``."""
+    def skip(self, kind: str, message: str, header: Header | None = None) -> None:
+        """Count refused input under ``skipped.<kind>``; the first of each kind logs ``message``.
+
+        With the ``header`` of the refused frame, the frame is also announced on /plen/skipped_frames.
+        """
         self.diagnostics.skip(kind, message=message)
+        if header is not None:
+            self.skipped_publisher.publish(header)
+
+    # ------------------------------------------------------------------ live input
+    def subscribe_frames(self, msg_type: type, topic: str, qos: QoSProfile, locate: Callable[[Any, int], None],
+                         header_of: Callable[[Any], Header], max_waiting_frames: int = 0) -> Any:
+        """Subscribe ``topic``; every frame of this node's shard goes to ``locate(msg, stamp_ns)``.
+
+        Every frame's stamp goes to `StageDiagnostics.stamp_in` (gaps: frames lost upstream) and
+        each frame of the shard counts as ``frames_in``. With ``max_waiting_frames`` n > 0 the
+        node is live (`plen_locate.common.live_input`): each time it comes to a frame it takes
+        every frame waiting in the subscription, keeps the newest n of its shard and skips the
+        older ones (``skipped.behind``, announced on /plen/skipped_frames). 0 locates every frame.
+        """
+        self._waiting = WaitingFrames(max_waiting_frames)
+        self._locate_frame, self._header_of = locate, header_of
+        subscription = self.create_subscription(msg_type, topic, self._on_frame, qos)
+        self._frame_subscription = subscription
+        # the frames still waiting after one was located: handled in the next turn of the executor
+        self._more_waiting = self.create_guard_condition(self._take_and_locate)
+        return subscription
+
+    def _on_frame(self, msg: Any) -> None:
+        self._receive(msg)
+        self._take_and_locate()
+
+    def _take_and_locate(self) -> None:
+        if self._waiting.max_waiting:
+            for waiting in take_waiting(self._frame_subscription):
+                self._receive(waiting)
+        self._locate_next()
+
+    def _receive(self, msg: Any) -> None:
+        header = self._header_of(msg)
+        stamp_ns = stamp_to_ns(header.stamp)
+        self.diagnostics.stamp_in(stamp_ns)  # every frame, of every shard: gaps are frames lost upstream
+        if not self.config.takes(stamp_ns):
+            self.frames_other_shard += 1
+            return
+        self.diagnostics.frame_in()
+        for skipped_ns, skipped in self._waiting.add(stamp_ns, msg):
+            self.skip("behind", f"frame of stamp {skipped_ns} ns skipped: newer frames of this shard were waiting "
+                      f"(max_waiting_frames {self._waiting.max_waiting}; the node is slower than its input)",
+                      self._header_of(skipped))
+
+    def _locate_next(self) -> None:
+        waiting = self._waiting.pop()
+        if waiting is None:
+            return
+        stamp_ns, msg = waiting
+        self._locate_frame(msg, stamp_ns)
+        if len(self._waiting):
+            self._more_waiting.trigger()

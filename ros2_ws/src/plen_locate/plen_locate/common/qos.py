@@ -15,6 +15,10 @@ def data_qos(depth: int = 10) -> QoSProfile:
                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 
+#: queue depth of /plen/skipped_frames (a header each: deep enough for any burst of skips, for no memory to speak of)
+SKIPPED_FRAMES_DEPTH = 1000
+
+
 def diagnostics_qos() -> QoSProfile:
     """The /diagnostics profile of diagnostic_updater: reliable, keep-last 10."""
     return data_qos(10)

@@ -1,0 +1,138 @@
+"""Live mode over DDS: replay at a rate the locator cannot follow, like a camera (#17.3).
+
+replay_node (rate 1, no flow control) -> etc_node (max_waiting_frames 1) -> tracker_node, and
+the recorder. Every replayed frame is either tracked or skipped by name (announced on
+/plen/skipped_frames, counted on /diagnostics), none vanishes; the recorder writes every raw
+frame; the tracker bridges the skipped frames (tracks keep their ids across them); latency
+stays bounded.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from conftest import spin_until, spinning_node
+from etc_synthetic import particles_in_view, small_setup
+from plen_locate.calibration import save_calibration
+
+REPO = Path(__file__).resolve().parents[1]
+FPS = 400.0  # frames/s: far more than etc_node locates on 512 px frames on any machine here
+FRAMES, PASSES = 30, 3
+
+
+def write_moving_frames(directory: Path, tmp_path: Path) -> tuple[Path, Path]:
+    """``FRAMES`` PNG frames of 25 particles drifting 0.01 mm/frame; returns (calibration, white)."""
+    from plen_driver.synth.truth import Particles
+
+    setup = small_setup("macro_f2.4", size_px=512)
+    rng = np.random.default_rng(17)
+    white = tmp_path / "white.png"
+    cv2.imwrite(str(white), setup.camera.render_white(rng))
+    calibration = tmp_path / "camera.yaml"
+    save_calibration(setup.calibration, calibration)
+    start = particles_in_view(setup, 25, rng)
+    directory.mkdir()
+    for k in range(FRAMES):
+        moved = Particles(start.ids, start.xyz_mm + k * np.array([0.01, 0.005, 0.0]), start.diameter_mm)
+        cv2.imwrite(str(directory / f"{k:03d}.png"), setup.camera.render(moved, rng, frame_index=k).image)
+    return calibration, white
+
+
+def test_a_locator_behind_a_live_source_skips_counts_and_the_tracker_bridges(nodes, rclpy_context, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Header
+
+    from plen_driver.demo import header_stamp_ns
+    from plen_locate import topics
+    from plen_locate.bags import read_messages
+    from plen_locate.common.qos import SKIPPED_FRAMES_DEPTH, data_qos, diagnostics_qos
+    from plen_locate.common.stamps import stamp_to_ns
+    from plen_msgs.msg import TrackArray
+
+    frames = tmp_path / "frames"
+    calibration, white = write_moving_frames(frames, tmp_path)
+    record_dir = tmp_path / "recording"
+    record = nodes.start("plen_driver", "record", params=dict(output=str(record_dir), topics=f"[{topics.IMAGE_RAW}]"))
+    tracker = nodes.start("plen_track", "tracker_node", params=dict(frame_period_s=1.0 / FPS))
+    locator = nodes.start("plen_locate", "etc_node", ros_args=(
+        "--params-file", str(REPO / "ros2_ws/src/plen_locate/config/etc_node.yaml"),
+        "-p", f"calibration_file:={calibration}", "-p", f"white_images:={white}", "-p", "max_waiting_frames:=1",
+        "-p", "qos_depth:=200"))  # the DDS queue must hold what arrives during one (slow) locator step: 0.5 s here
+    node, executor = spinning_node(rclpy_context, "live_probe")
+    images, tracks, skipped, diagnostics = {}, {}, set(), {}
+    node.create_subscription(Image, topics.IMAGE_RAW, lambda d: images.setdefault(header_stamp_ns(d), time.monotonic()),
+                             data_qos(500), raw=True)
+    node.create_subscription(Header, topics.SKIPPED_FRAMES, lambda m: skipped.add(stamp_to_ns(m.stamp)),
+                             data_qos(SKIPPED_FRAMES_DEPTH))
+
+    def on_tracks(msg):
+        tracks[stamp_to_ns(msg.header.stamp)] = (time.monotonic(), {t.id for t in msg.tracks})
+
+    def on_diagnostics(msg):
+        for status in msg.status:
+            diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
+
+    node.create_subscription(TrackArray, topics.TRACKS, on_tracks, data_qos(500))
+    node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, on_diagnostics, diagnostics_qos())
+    assert spin_until(node, lambda: node.count_publishers(topics.PARTICLES) >= 1
+                      and node.count_subscribers(topics.IMAGE_RAW) >= 2, 60.0, executor), nodes.log_of(locator)
+    replay = nodes.start("plen_driver", "replay_node", params=dict(
+        source=str(frames), fps=FPS, rate=1.0, repeat=PASSES, wait_for_subscribers=3,
+        qos_depth=100))  # 0.25 s of frames kept for a subscriber (this probe) starved by a loaded machine
+    assert spin_until(node, lambda: replay.poll() is not None, 60.0, executor), nodes.log_of(replay)
+    n = FRAMES * PASSES
+    spin_until(node, lambda: len(tracks.keys() | skipped) >= n, 20.0, executor)
+    spin_until(node, lambda: False, 2.5, executor)  # the last diagnostics
+    logs = "\n".join(nodes.log_of(p)[-2000:] for p in (replay, locator, tracker))
+
+    assert len(images) == n, logs
+    assert skipped, "the locator kept up with 400 frames/s: nothing was skipped, nothing tested"
+    assert not (skipped & tracks.keys())
+    unaccounted = images.keys() - tracks.keys() - skipped
+    assert not unaccounted and tracks.keys() | skipped == images.keys(), (  # frames_lost 0
+        sorted(unaccounted), diagnostics, logs)
+    locator_values, tracker_values = diagnostics["/etc_node"], diagnostics["/tracker_node"]
+    assert locator_values["skipped.behind"] == str(len(skipped)) == locator_values["skipped_total"], locator_values
+    assert int(locator_values["frames_in"]) == int(locator_values["frames_out"]) + len(skipped) == n
+    assert locator_values["lost_upstream"] == "0", locator_values
+    assert tracker_values["bridged_frames"] == str(len(skipped)), tracker_values
+    assert "skipped.gap_frames" not in tracker_values, tracker_values
+
+    # bounded latency: with one frame waiting, a frame waits for at most the one being located
+    processing_s = float(locator_values["processing_ms_median"]) / 1e3
+    latencies = sorted(tracks[s][0] - images[s] for s in tracks)
+    assert latencies[int(0.9 * len(latencies))] < 0.25 + 4 * processing_s, (latencies, processing_s)
+
+    # bridged, not restarted: a track seen before a skipped frame goes on after it under its id
+    ordered = sorted(images)
+    carried = []
+    for i in range(1, len(ordered) - 1):
+        before, now, after = ordered[i - 1], ordered[i], ordered[i + 1]
+        if now in skipped and before in tracks and after in tracks and i % FRAMES not in (0, FRAMES - 1):
+            ids_before = tracks[before][1]
+            carried.append(len(ids_before & tracks[after][1]) / max(1, len(ids_before)))
+    assert carried and np.median(carried) > 0.7, carried
+
+    nodes.stop(record)
+    recorded = sum(1 for m in read_messages(record_dir) if m.topic == topics.IMAGE_RAW)
+    assert recorded == n, nodes.log_of(record)  # the recording loses nothing
+    node.destroy_node()
+
+
+def test_waiting_frames_keep_the_newest_and_hand_out_the_rest_oldest_first():
+    from plen_locate.common.live_input import WaitingFrames
+
+    newest_only = WaitingFrames(1)
+    assert newest_only.add(1, "a") == []
+    assert newest_only.add(2, "b") == [(1, "a")]
+    assert newest_only.add(3, "c") == [(2, "b")] and len(newest_only) == 1
+    assert newest_only.pop() == (3, "c") and newest_only.pop() is None
+    two = WaitingFrames(2)
+    pushed = [two.add(k, k) for k in range(5)]
+    assert pushed == [[], [], [(0, 0)], [(1, 1)], [(2, 2)]] and [two.pop(), two.pop()] == [(3, 3), (4, 4)]
+    every = WaitingFrames(0)
+    assert all(every.add(k, k) == [] for k in range(50)) and len(every) == 50
