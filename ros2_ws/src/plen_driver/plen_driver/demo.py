@@ -18,6 +18,7 @@ directory and calibration instead (accuracy needs ``--truth``).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shutil
 import struct
@@ -38,6 +39,9 @@ NS_PER_S = 1_000_000_000
 #: frames of its shard a live locator keeps waiting (etc_node max_waiting_frames): one, the newest, so that
 #: the camera-to-tracks latency stays within about two locator steps
 LIVE_MAX_WAITING_FRAMES = 1
+#: seconds of frames (of every shard: each locator receives them all) the DDS queue in front of a live locator
+#: holds while it works: a step on a loaded machine, or its slow first frame, must not overflow it unseen
+LIVE_QUEUE_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -54,6 +58,9 @@ class DemoConfig:
     shards: int = setting(1, "etc_node processes sharing the frames.", minimum=1, maximum=1024)
     live: bool = setting(False, "Like a camera: replay at the recording's rate without waiting for the graph; "
                          "locators skip, count and announce the frames they cannot keep up with.")
+    rate: float = setting(1.0, "With --live: replay speed relative to the recording (0.5 = a camera at half the "
+                          "recording's frame rate watching a flow half as fast: the same motion per frame).",
+                          minimum=0.0, exclusive_minimum=True, maximum=1000.0)
     timeout_s: float = setting(600.0, "Give up after this long.", minimum=0.0, exclusive_minimum=True)
 
     def __post_init__(self) -> None:
@@ -191,7 +198,7 @@ def replay_params(args, source: Path) -> dict:
     params = dict(source=str(source), stamps="source",  # the stamps ground_truth.csv has, also for image files
                   wait_for_subscribers=args.shards + 2)
     if args.live:  # a camera: no waiting for the graph
-        return dict(params, rate=1.0, fps=args.fps)
+        return dict(params, rate=args.rate, fps=args.fps)
     return dict(params, rate=0.0, flow_control_topic=topics.TRACKS, max_in_flight=2 * args.shards + 2,
                 flow_control_timeout_s=30.0)
 
@@ -240,10 +247,11 @@ def main(argv: list[str] | None = None) -> int:
         graph.start("plen_driver", "record", name="record", params=dict(
             output=str(bag_dir), topics=f"[{','.join(topics.RECORDED_BY_DEFAULT)}]", max_segment_mb=256.0))
         graph.start("plen_track", "tracker_node", name="tracker_node", params=dict(frame_period_s=1.0 / fps))
+        depth = max(10, 4 * args.shards, math.ceil(fps * args.rate * LIVE_QUEUE_S) if args.live else 0)
         for index in range(args.shards):
             graph.start("plen_locate", "etc_node", name=f"etc_node_{index}", params=dict(
                 calibration_file=str(calibration), white_images=str(white), shard_index=index,
-                shard_count=args.shards, shard_period_s=1.0 / fps, qos_depth=max(10, 4 * args.shards),
+                shard_count=args.shards, shard_period_s=1.0 / fps, qos_depth=depth,
                 max_waiting_frames=LIVE_MAX_WAITING_FRAMES if args.live else 0))
         # every process starts at once; replay's first frame waits for its shards + 2 subscribers: the
         # locators (subscribed once their kernels are loaded), the recorder and this probe, which subscribes
@@ -253,7 +261,8 @@ def main(argv: list[str] | None = None) -> int:
         probe_frames(node, probe)
         started = time.monotonic()
         print(f"demo: running the graph on {source} ({args.shards} locator process(es)"
-              f"{', live at ' + format(fps, 'g') + ' frames/s' if args.live else ''}); logs in {results / 'logs'}")
+              f"{', live at ' + format(fps * args.rate, 'g') + ' frames/s' if args.live else ''}); logs in "
+              f"{results / 'logs'}")
         last_report = 0.0
         while replay.poll() is None and time.monotonic() - started < args.timeout_s:
             spin_for(executor, 0.5)
