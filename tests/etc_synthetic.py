@@ -7,6 +7,7 @@ holds ~500 micro-lenses, enough for every stage of the locator.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 
@@ -48,3 +49,16 @@ def particles_in_view(setup: SmallSetup, n: int, rng: np.random.Generator, v_ran
     v = rng.uniform(*v_range, n)
     xyz = np.column_stack(metric.image_to_object(x, y, v, 0))
     return Particles(np.arange(n), xyz, np.full(n, setup.particle_diameter_mm))
+
+
+def write_calibration_and_white(setup: SmallSetup, directory: Path, rng: np.random.Generator) -> tuple[Path, Path]:
+    """The set-up's calibration (``camera.yaml``) and one rendered white (``white.png``) in ``directory``."""
+    import cv2
+
+    from plen_locate.calibration import save_calibration
+
+    white = directory / "white.png"
+    cv2.imwrite(str(white), setup.camera.render_white(rng))
+    calibration = directory / "camera.yaml"
+    save_calibration(setup.calibration, calibration)
+    return calibration, white

@@ -10,7 +10,7 @@ import pytest
 
 from cloud_checks import PARTICLE_CLOUD_FIELDS, cloud_points_mm, stamps_ns
 from conftest import collected, collected_diagnostics, diagnostic_values, spin_until, spinning_node
-from etc_synthetic import particles_in_view, small_setup
+from etc_synthetic import particles_in_view, small_setup, write_calibration_and_white
 from plen_locate.calibration import save_calibration
 from plen_locate.evaluation import match_to_truth
 
@@ -28,10 +28,7 @@ def test_etc_node_clouds_match_truth_and_bad_frames_are_counted(nodes, rclpy_con
 
     setup = small_setup("macro_f2.4", size_px=512)
     rng = np.random.default_rng(41)
-    white = tmp_path / "white.png"
-    cv2.imwrite(str(white), setup.camera.render_white(rng))
-    calibration = tmp_path / "camera.yaml"
-    save_calibration(setup.calibration, calibration)
+    calibration, white = write_calibration_and_white(setup, tmp_path, rng)
     frames = [setup.camera.render(particles_in_view(setup, 25, rng), rng, frame_index=k) for k in range(3)]
 
     proc = nodes.start("plen_locate", "etc_node", ros_args=(

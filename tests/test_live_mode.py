@@ -14,9 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from conftest import spin_until, spinning_node
-from etc_synthetic import particles_in_view, small_setup
-from plen_locate.calibration import save_calibration
+from conftest import collected_diagnostics, diagnostic_values, spin_until, spinning_node
+from etc_synthetic import particles_in_view, small_setup, write_calibration_and_white
 
 REPO = Path(__file__).resolve().parents[1]
 FPS = 400.0  # frames/s: far more than etc_node locates on 512 px frames on any machine here
@@ -29,10 +28,7 @@ def write_moving_frames(directory: Path, tmp_path: Path) -> tuple[Path, Path]:
 
     setup = small_setup("macro_f2.4", size_px=512)
     rng = np.random.default_rng(17)
-    white = tmp_path / "white.png"
-    cv2.imwrite(str(white), setup.camera.render_white(rng))
-    calibration = tmp_path / "camera.yaml"
-    save_calibration(setup.calibration, calibration)
+    calibration, white = write_calibration_and_white(setup, tmp_path, rng)
     start = particles_in_view(setup, 25, rng)
     directory.mkdir()
     for k in range(FRAMES):
@@ -107,19 +103,69 @@ def test_a_locator_behind_a_live_source_skips_counts_and_the_tracker_bridges(nod
     latencies = sorted(tracks[s][0] - images[s] for s in tracks)
     assert latencies[int(0.9 * len(latencies))] < 0.25 + 4 * processing_s, (latencies, processing_s)
 
-    # bridged, not restarted: a track seen before a skipped frame goes on after it under its id
-    ordered = sorted(images)
-    carried = []
-    for i in range(1, len(ordered) - 1):
-        before, now, after = ordered[i - 1], ordered[i], ordered[i + 1]
-        if now in skipped and before in tracks and after in tracks and i % FRAMES not in (0, FRAMES - 1):
-            ids_before = tracks[before][1]
-            carried.append(len(ids_before & tracks[after][1]) / max(1, len(ids_before)))
-    assert carried and np.median(carried) > 0.7, carried
-
     nodes.stop(record)
     recorded = sum(1 for m in read_messages(record_dir) if m.topic == topics.IMAGE_RAW)
     assert recorded == n, nodes.log_of(record)  # the recording loses nothing
+    node.destroy_node()
+
+
+def test_the_tracker_bridges_announced_frames_whether_the_notice_comes_before_or_after_the_next_cloud(
+        nodes, rclpy_context):
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import Header
+
+    from plen_locate import topics
+    from plen_locate.common.clouds import PARTICLE_DTYPE, array_to_cloud
+    from plen_locate.common.qos import data_qos
+    from plen_locate.common.stamps import ns_to_stamp, stamp_to_ns
+    from plen_msgs.msg import TrackArray
+
+    period_ns = 50_000_000
+    proc = nodes.start("plen_track", "tracker_node", params=dict(frame_period_s=period_ns / 1e9))
+    node, executor = spinning_node(rclpy_context, "skipping_locator")
+    clouds = node.create_publisher(PointCloud2, topics.PARTICLES, data_qos(50))
+    notices = node.create_publisher(Header, topics.SKIPPED_FRAMES, data_qos(50))
+    tracks = {}
+    node.create_subscription(TrackArray, topics.TRACKS, lambda m: tracks.setdefault(
+        stamp_to_ns(m.header.stamp), {t.id for t in m.tracks if t.n_frames >= 4}), data_qos(100))
+    diagnostics = collected_diagnostics(node)
+    assert spin_until(node, lambda: clouds.get_subscription_count() > 0 and notices.get_subscription_count() > 0,
+                      30.0, executor), nodes.log_of(proc)
+    spin_until(node, lambda: False, 0.5, executor)
+    rng = np.random.default_rng(23)
+    start_m = rng.uniform([-0.01, -0.01, 0.29], [0.01, 0.01, 0.31], (30, 3))
+    stamp0 = 1_700_000_000_000_000_000
+    skipped = {k for k in range(6, 40, 3)}  # one frame in three after the tracks are built
+
+    def cloud(k: int):
+        points = np.zeros(len(start_m), PARTICLE_DTYPE)
+        xyz = start_m + k * np.array([2e-4, -1e-4, 0.0])
+        points["x"], points["y"], points["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        return array_to_cloud(points, stamp0 + k * period_ns, "plen_camera_optical")
+
+    k = 0
+    while k < 42:
+        if k in skipped and k % 2:  # the notice after the next frame's cloud (another shard was quicker)
+            clouds.publish(cloud(k + 1))
+            notices.publish(Header(stamp=ns_to_stamp(stamp0 + k * period_ns), frame_id="plen_camera_optical"))
+            k += 2
+        else:
+            if k in skipped:
+                notices.publish(Header(stamp=ns_to_stamp(stamp0 + k * period_ns), frame_id="plen_camera_optical"))
+            else:
+                clouds.publish(cloud(k))
+            k += 1
+        spin_until(node, lambda: False, 0.03, executor)
+    sent = [stamp0 + k * period_ns for k in range(42) if k not in skipped]
+    assert spin_until(node, lambda: len(tracks) >= len(sent), 30.0, executor), nodes.log_of(proc)
+    spin_until(node, lambda: False, 1.5, executor)
+    assert sorted(tracks) == sent
+    values = diagnostic_values(diagnostics, "tracker_node")
+    assert values.get("bridged_frames") == str(len(skipped)), values
+    assert "skipped.gap_frames" not in values and "skipped.late_frames" not in values, values
+    for k in sorted(skipped)[1:]:  # bridged, not restarted: the tracks before a skipped frame go on after it
+        before, after = tracks[stamp0 + (k - 1) * period_ns], tracks[stamp0 + (k + 1) * period_ns]
+        assert len(before) >= 25 and len(before & after) >= 0.9 * len(before), (k, len(before), len(after))
     node.destroy_node()
 
 
