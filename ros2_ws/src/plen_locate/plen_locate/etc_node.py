@@ -29,7 +29,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
 from plen_locate import topics
-from plen_locate.common.image_cdr import CdrFormatError, SerializedImage
+from plen_locate.common.image_cdr import SerializedImage
 from plen_locate.common.images import ImageFormatError, image_to_array
 from plen_locate.common.locator_node import LocatorNode, LocatorNodeConfig, shard_of
 from plen_locate.common.node_main import run_node
@@ -55,6 +55,11 @@ class EtcNodeConfig(LocatorNodeConfig):
     calibration_file: str = setting("", "Calibration YAML (needs the microlens section; metric for x, y, z).",
                                     read_only=True)
     input_topic: str = setting(topics.IMAGE_RAW, "Raw frames (sensor_msgs/Image mono8/mono16).", read_only=True)
+    max_waiting_frames: int = setting(0, "Live input: frames of this shard kept waiting while the node works; "
+                                      "when more arrive, the oldest are skipped (skipped.behind, announced on "
+                                      + topics.SKIPPED_FRAMES + "), so latency stays bounded. 0 = locate every "
+                                      "frame (a replay that waits for the graph).", minimum=0, maximum=10000,
+                                      read_only=True)
     white_images: tuple[str, ...] = ()
     etc: EtcConfig = EtcConfig()
 
@@ -107,43 +112,37 @@ class EtcNode(LocatorNode):
     def start_inputs(self, qos: QoSProfile) -> None:
         self.expected_shape = (self.calibration.sensor.height_px, self.calibration.sensor.width_px)
         self.frames_located = 0
-        self.frames_other_shard = 0
         # serialized frames (raw): the pixels stay a view on the received bytes (`common.image_cdr`)
-        self.subscription = self.create_subscription(Image, self.config.input_topic, self._on_image, qos, raw=True)
+        self.subscription = self.subscribe_frames(Image, self.config.input_topic, qos, self._on_image, _read_image,
+                                                  self.config.max_waiting_frames, raw=True)
 
     # ------------------------------------------------------------------ frames
-    def _on_image(self, raw: bytes) -> None:
+    def _on_image(self, msg: SerializedImage, header: Header, stamp_ns: int) -> None:
         start = time.perf_counter()
-        try:
-            msg = SerializedImage.parse(raw)
-        except CdrFormatError as error:
-            self.skip(error.kind, f"message skipped: {error}")
-            return
-        stamp_ns = msg.stamp_ns
-        self.diagnostics.stamp_in(stamp_ns)  # every frame, of every shard: gaps are frames lost upstream
-        if not self.config.takes(stamp_ns):
-            self.frames_other_shard += 1
-            return
         self.frame_clock.begin()
-        self.diagnostics.frame_in()
         try:
             pixels = image_to_array(msg, self.expected_shape)
         except ImageFormatError as error:
-            self.skip(error.kind, f"frame of stamp {stamp_ns} ns skipped: {error}")
+            self.skip(error.kind, f"frame of stamp {stamp_ns} ns skipped: {error}", header)
             return
         self.frame_clock.lap("convert")
         try:
             table = self.locator.locate(pixels)
         except ValueError as error:  # a FrameRefused (noise, a white) is counted under its kind
-            self.skip(getattr(error, "kind", "locate"), f"frame of stamp {stamp_ns} ns skipped: {error}")
+            self.skip(getattr(error, "kind", "locate"), f"frame of stamp {stamp_ns} ns skipped: {error}", header)
             return
         self.frame_clock.lap("locate")
         level = self.locator.last_level
         if level.warning:
             self.diagnostics.warn(level.warning, message=f"frame of stamp {stamp_ns} ns: {level.message}")
-        header = Header(stamp=ns_to_stamp(stamp_ns), frame_id=msg.frame_id)
         self.publish_particles(table, header, start, bit_depth=level.bit_depth)
         self.frames_located += 1
+
+
+def _read_image(raw: bytes) -> tuple[SerializedImage, Header]:
+    """A serialized sensor_msgs/Image and its header (`CdrFormatError`, with its kind, when refused)."""
+    msg = SerializedImage.parse(raw)
+    return msg, Header(stamp=ns_to_stamp(msg.stamp_ns), frame_id=msg.frame_id)
 
 
 def main(args: list[str] | None = None) -> int:
