@@ -39,7 +39,7 @@ MESSAGE_PACKAGES = {"std_msgs", "geometry_msgs", "builtin_interfaces"}
 USED_WITHOUT_IMPORT = {"plen_locate": {"plen_msgs": "bags.py reads its .msg files from its share directory"}}
 #: libraries without a rosdep key: import name -> requirements.txt name
 PIP_ONLY = {"rosbags": "rosbags", "harvesters": "harvesters", "genicam": "genicam", "trackpy": "trackpy",
-            "foxglove": "foxglove-sdk", "mcap": "mcap"}
+            "foxglove": "foxglove-sdk", "mcap": "mcap", "distributed": "distributed"}
 #: which of our packages each one may use (the data path: locate <- track, locate/track <- driver)
 ALLOWED_OURS = {"plen_locate": set(), "plen_track": {"plen_locate"}, "plen_driver": {"plen_locate", "plen_track"}}
 

@@ -96,25 +96,52 @@ def read_messages(path: str | os.PathLike, topics: Sequence[str] | None = None,
     report = report or _stderr
     bags = bag_paths(path)
     for bag in bags:
-        files = mcap_files(bag)
-        if files and not is_readable(bag):
-            for salvage in map(McapSalvage, files):
-                yield from (m for m in salvage if topics is None or m.topic in topics)
-                if not salvage.messages_read and len(bags) == 1:
-                    raise BagError(f"{salvage.path}: cannot read bag, and nothing in it is intact: {salvage.error}")
-                report(salvage.summary())  # a recording's open segment may hold nothing yet: said, not raised
-            continue
-        try:
-            with AnyReader([bag], default_typestore=typestore()) as reader:
-                connections = [c for c in reader.connections if topics is None or c.topic in topics]
-                if not connections:  # rosbags reads every connection when given none
-                    continue
-                for connection, log_time, rawdata in reader.messages(connections=connections):
-                    yield BagMessage(connection.topic, connection.msgtype, int(log_time), bytes(rawdata))
-        except (AnyReaderError, OSError, ValueError, KeyError, IndexError) as error:
-            raise BagError(f"{bag}: cannot read bag: {error}") from error
-        except Exception as error:  # noqa: BLE001 - storage plugins raise their own errors on corrupt files
-            raise BagError(f"{bag}: cannot read bag ({type(error).__name__}): {error}") from error
+        yield from segment_messages(bag, topics, report, alone=len(bags) == 1)
+
+
+def segment_messages(bag: str | os.PathLike, topics: Sequence[str] | None = None,
+                     report: Callable[[str], None] | None = None, alone: bool = True) -> Iterator[BagMessage]:
+    """The messages of one bag or one segment of a split recording (a path from `bag_paths`).
+
+    As `read_messages` for that bag; ``alone`` False (a segment of a longer recording): a segment
+    with nothing intact is reported, not raised.
+    """
+    bag, report = Path(bag), report or _stderr
+    files = mcap_files(bag)
+    if files and not is_readable(bag):
+        for salvage in map(McapSalvage, files):
+            yield from (m for m in salvage if topics is None or m.topic in topics)
+            if not salvage.messages_read and alone:
+                raise BagError(f"{salvage.path}: cannot read bag, and nothing in it is intact: {salvage.error}")
+            report(salvage.summary())  # a recording's open segment may hold nothing yet: said, not raised
+        return
+    try:
+        with AnyReader([bag], default_typestore=typestore()) as reader:
+            connections = [c for c in reader.connections if topics is None or c.topic in topics]
+            if not connections:  # rosbags reads every connection when given none
+                return
+            for connection, log_time, rawdata in reader.messages(connections=connections):
+                yield BagMessage(connection.topic, connection.msgtype, int(log_time), bytes(rawdata))
+    except (AnyReaderError, OSError, ValueError, KeyError, IndexError) as error:
+        raise BagError(f"{bag}: cannot read bag: {error}") from error
+    except Exception as error:  # noqa: BLE001 - storage plugins raise their own errors on corrupt files
+        raise BagError(f"{bag}: cannot read bag ({type(error).__name__}): {error}") from error
+
+
+def count_messages(bag: str | os.PathLike, topic: str) -> int:
+    """How many messages on ``topic`` `segment_messages` yields for one bag or segment.
+
+    From the bag's index where rosbags opens it (no message is read); a truncated or open MCAP
+    segment is counted by reading its intact records (as they would be read). Raises `BagError`.
+    """
+    bag = Path(bag)
+    if mcap_files(bag) and not is_readable(bag):
+        return sum(1 for salvage in map(McapSalvage, mcap_files(bag)) for m in salvage if m.topic == topic)
+    try:
+        with AnyReader([bag], default_typestore=typestore()) as reader:
+            return sum(c.msgcount for c in reader.connections if c.topic == topic)
+    except Exception as error:  # noqa: BLE001 - rosbags and its storage plugins raise several types
+        raise BagError(f"{bag}: cannot read bag ({type(error).__name__}): {error}") from error
 
 
 class McapSalvage:

@@ -14,7 +14,7 @@ from typing import Iterator, Sequence
 import cv2
 import numpy as np
 
-from plen_locate.bags import BagError, read_messages, typestore
+from plen_locate.bags import BagError, BagMessage, read_messages, typestore
 from plen_locate.common.images import ImageFormatError, image_to_array
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
@@ -76,11 +76,15 @@ def read_image_file(path: str | os.PathLike) -> np.ndarray:
     return pixels
 
 
-def image_file_frames(paths: Sequence[Path], fps: float, start_stamp_ns: int = 0) -> Iterator[SourceFrame]:
-    """Frames of an image-file sequence, stamped ``start_stamp_ns + index / fps``."""
+def image_file_frames(paths: Sequence[Path], fps: float, start_stamp_ns: int = 0,
+                      first_index: int = 0) -> Iterator[SourceFrame]:
+    """Frames of an image-file sequence, stamped ``start_stamp_ns + index / fps``.
+
+    ``first_index``: the index of ``paths[0]`` in the whole sequence (a part of it read elsewhere).
+    """
     if fps <= 0:
         raise ValueError(f"fps must be > 0 for image files, got {fps}")
-    for index, path in enumerate(paths):
+    for index, path in enumerate(paths, start=first_index):
         stamp_ns = start_stamp_ns + round(index * NS_PER_S / fps)
         try:
             yield SourceFrame(index, stamp_ns, read_image_file(path), str(path))
@@ -97,22 +101,25 @@ def bag_frames(path: str | os.PathLike, topic: str) -> Iterator[SourceFrame]:
     found = False
     for index, message in enumerate(read_messages(path, [topic])):
         found = True
-        name = f"{path}:{topic}#{index}"
-        if message.msgtype != "sensor_msgs/msg/Image":
-            yield SourceFrame(index, message.log_time_ns, None, name,
-                              error=f"{name}: type {message.msgtype} is not sensor_msgs/msg/Image")
-            continue
-        try:
-            image = store.deserialize_cdr(message.rawdata, message.msgtype)
-            stamp_ns = image.header.stamp.sec * NS_PER_S + image.header.stamp.nanosec
-            yield SourceFrame(index, stamp_ns, np.array(image_to_array(image)), name, frame_id=image.header.frame_id)
-        except ImageFormatError as error:
-            yield SourceFrame(index, message.log_time_ns, None, name, error=f"{name}: {error}")
-        except Exception as error:  # noqa: BLE001 - rosbags raises several types on corrupt CDR
-            yield SourceFrame(index, message.log_time_ns, None, name,
-                              error=f"{name}: cannot deserialize ({type(error).__name__}: {error})")
+        yield image_message_frame(store, message, index, f"{path}:{topic}#{index}")
     if not found:
         raise BagError(f"{path}: no messages on topic {topic}")
+
+
+def image_message_frame(store, message: BagMessage, index: int, name: str) -> SourceFrame:
+    """The `SourceFrame` of one bag message that should be a sensor_msgs/Image (``error`` set when not)."""
+    if message.msgtype != "sensor_msgs/msg/Image":
+        return SourceFrame(index, message.log_time_ns, None, name,
+                           error=f"{name}: type {message.msgtype} is not sensor_msgs/msg/Image")
+    try:
+        image = store.deserialize_cdr(message.rawdata, message.msgtype)
+        stamp_ns = image.header.stamp.sec * NS_PER_S + image.header.stamp.nanosec
+        return SourceFrame(index, stamp_ns, np.array(image_to_array(image)), name, frame_id=image.header.frame_id)
+    except ImageFormatError as error:
+        return SourceFrame(index, message.log_time_ns, None, name, error=f"{name}: {error}")
+    except Exception as error:  # noqa: BLE001 - rosbags raises several types on corrupt CDR
+        return SourceFrame(index, message.log_time_ns, None, name,
+                           error=f"{name}: cannot deserialize ({type(error).__name__}: {error})")
 
 
 def is_bag(path: str | os.PathLike) -> bool:

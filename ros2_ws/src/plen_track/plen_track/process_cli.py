@@ -1,13 +1,16 @@
 """process: the whole chain offline over a recording, without DDS: locate + track + figures.
 
     process BAG -o results/ --calibration camera.yaml --white white.png [--jobs N] [--truth ground_truth.csv]
+    process BAG -o results/ ... --scheduler tcp://HOST:PORT   (locate on a dask.distributed cluster's workers)
     process RECORDING_DIR -o results/          (a `simulate` recording: its bag, calibration, white, truth)
 
 Writes ``particles.csv`` (the `locate` CSV), ``tracks.csv`` (the `track` CSV), the track views and
 velocity histograms as PNG, ``tracks_3d.gif`` (the smoothed tracks in 3D cycling through groups of
 frames, coloured by speed: at most ``--animation-frames`` pictures and the 500 longest tracks) and
 ``summary.txt``; with ground truth the summary scores the run.
-Locating runs in ``--jobs`` processes, so archives are reprocessed as fast as the cores allow.
+Locating runs in ``--jobs`` processes, or on the workers of a dask.distributed scheduler
+(``--scheduler``: each worker reads its frame ranges of the bag itself; see `plen_locate.cluster`),
+so archives are reprocessed as fast as the cores, or the hosts, allow.
 """
 from __future__ import annotations
 
@@ -42,6 +45,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--truth", type=Path, help="ground_truth.csv to score against (default: the recording's)")
     parser.add_argument("--topic", default=topics.IMAGE_RAW, help="image topic of a bag (default %(default)s)")
     parser.add_argument("--jobs", type=int, default=2, help="locator processes (default %(default)s)")
+    parser.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                        help="locate on this dask.distributed scheduler's workers instead of --jobs processes")
+    parser.add_argument("--scheduler-timeout", type=float, default=10.0, metavar="S",
+                        help="seconds to reach the scheduler and find a worker (default %(default)s)")
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate: stamps of image files, units of figures")
     parser.add_argument("--animation-frames", type=int, default=60,
                         help="most pictures in tracks_3d.gif, spread over the run (0: none; default %(default)s)")
@@ -60,7 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     source = defaults.get("bag") or defaults.get("frames") or args.source
     args.output.mkdir(parents=True, exist_ok=True)
     particles_csv = args.output / "particles.csv"
-    locate_args = ["--calibration", str(calibration), "--white", str(white), "--jobs", str(args.jobs),
+    where = (["--scheduler", args.scheduler, "--scheduler-timeout", str(args.scheduler_timeout)] if args.scheduler
+             else ["--jobs", str(args.jobs)])
+    locate_args = ["--calibration", str(calibration), "--white", str(white), *where,
                    "--fps", str(args.fps), "-o", str(particles_csv)] + (["--quiet"] if args.quiet else [])
     if is_bag(source):
         locate_args += ["--bag", str(source), "--topic", args.topic]
@@ -90,8 +99,9 @@ def main(argv: list[str] | None = None) -> int:
                                          args.output / "tracks_3d.gif", title=args.source.name, fps=args.fps,
                                          max_frames=args.animation_frames))
     n_frames = results.n_frames
-    lines = [f"process: {args.source}", f"located {n_frames} frames in {located_s:.1f} s with {args.jobs} "
-             f"process(es): {n_frames / located_s:.2f} frames/s"] + summary_lines(results)
+    by = f"the workers of {args.scheduler}" if args.scheduler else f"{args.jobs} process(es)"
+    lines = [f"process: {args.source}", f"located {n_frames} frames in {located_s:.1f} s with {by}: "
+             f"{n_frames / located_s:.2f} frames/s"] + summary_lines(results)
     lines += [f"wrote {particles_csv}, {args.output / 'tracks.csv'}, " + ", ".join(p.name for p in figures)]
     (args.output / "summary.txt").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
