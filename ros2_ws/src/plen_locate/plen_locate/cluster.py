@@ -53,7 +53,7 @@ def plan_on_a_worker(client, args: argparse.Namespace) -> list[FrameRange]:
     """The frame ranges of the input, planned on a worker for a bag (it lists and counts the segments there)."""
     from plen_locate.locate_cli import plan
 
-    min_ranges = 2 * sum(client.nthreads().values())
+    min_ranges = sum(client.nthreads().values())
     if args.bag is None:
         return plan(args, min_ranges)  # the file names are the plan: nothing to read
     return client.submit(_plan_here, args, min_ranges, pure=False).result()

@@ -23,7 +23,7 @@ import numpy as np
 from plen_locate.bags import BagError, bag_paths, count_messages, segment_messages, typestore
 from plen_locate.sources import SourceFrame, image_file_frames, image_message_frame
 
-#: most frames one range holds by default: what a lost worker costs to redo, and the progress step
+#: most frames one range of image files holds by default: what a lost worker costs to redo, the progress step
 FRAMES_PER_RANGE = 32
 
 
@@ -122,13 +122,15 @@ def plan_file_ranges(paths: Sequence[str | Path], fps: float, min_ranges: int = 
 
 
 def plan_bag_ranges(path: str | Path, topic: str, min_ranges: int = 1,
-                    frames_per_range: int = FRAMES_PER_RANGE) -> list[FrameRange]:
+                    frames_per_range: int | None = None) -> list[FrameRange]:
     """Ranges of the frames on ``topic`` of a bag or split recording, segment by segment.
 
-    Each segment is counted from its index (no frame is read) and cut into near-equal ranges of at
-    most ``frames_per_range``, with at least ``min_ranges`` in all where frames allow. A range
-    inside a segment reads past the segment's earlier messages without decoding them. Raises
-    `BagError` for an unreadable recording or one without messages on ``topic``.
+    Each segment is counted from its index (no frame is read) and is one range, cut into
+    near-equal ranges only to make at least ``min_ranges`` in all (where frames allow) or ranges of
+    at most ``frames_per_range`` (None: no limit). A range inside a segment reads past the
+    segment's earlier messages without decoding them (rosbags seeks by time, not by index): a
+    segment cut in k ranges is read (k + 1) / 2 times over, so segments are cut only when needed.
+    Raises `BagError` for an unreadable recording or one without messages on ``topic``.
     """
     segments = bag_paths(path)
     counts = [count_messages(segment, topic) for segment in segments]
@@ -137,7 +139,7 @@ def plan_bag_ranges(path: str | Path, topic: str, min_ranges: int = 1,
         raise BagError(f"{path}: no messages on topic {topic}")
     ranges, first = [], 0
     for segment, count in zip(segments, counts):
-        parts = max(math.ceil(count / frames_per_range), math.ceil(min_ranges * count / total))
+        parts = max(math.ceil(count / (frames_per_range or count or 1)), math.ceil(min_ranges * count / total))
         ranges += [FrameRange(first + skip, size, bag=str(segment), recording=str(path), topic=topic, skip=skip,
                               alone=len(segments) == 1, ends_segment=skip + size == count)
                    for skip, size in _split(count, parts)]

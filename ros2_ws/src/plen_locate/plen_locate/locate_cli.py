@@ -10,8 +10,8 @@ columns: ``frame,stamp_ns,x_mm,y_mm,z_mm,x_px,y_px,virtual_depth,lens_type,n_vie
 intensity``; the metric columns are empty without a metric calibration. A frame that cannot be
 read or located (truncated file, wrong size) is named on stderr, counted and skipped.
 
-The input is cut into frame ranges (`plen_locate.frame_ranges`: at most ``--frames-per-task``
-frames of one bag segment or file list each). ``--jobs N`` runs them in N processes here,
+The input is cut into frame ranges (`plen_locate.frame_ranges`: image files by 32, bags by
+segment, or at most ``--frames-per-task`` frames each). ``--jobs N`` runs them in N processes here,
 ``--scheduler`` on the workers of a dask.distributed scheduler, which read their frames from the
 same paths themselves (`plen_locate.cluster`); the CSV is the same bytes either way. A range that
 cannot be read (a worker without the path, a worker lost too often) is named with its worker
@@ -71,8 +71,9 @@ def build_parser(methods) -> argparse.ArgumentParser:
                              "there under the same path)")
     parser.add_argument("--scheduler-timeout", type=float, default=10.0, metavar="S",
                         help="seconds to reach the scheduler and find a worker (default %(default)s)")
-    parser.add_argument("--frames-per-task", type=int, default=FRAMES_PER_RANGE, metavar="N",
-                        help="most frames one job or worker task locates (default %(default)s)")
+    parser.add_argument("--frames-per-task", type=int, metavar="N",
+                        help=f"most frames one job or worker task locates (default: {FRAMES_PER_RANGE} image files; "
+                             "a bag segment, cut only to give each job or worker a task)")
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate of image files: their stamps (Hz)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     for method in methods.values():
@@ -86,7 +87,7 @@ def plan(args, min_ranges: int) -> list[FrameRange]:
         return [FrameRange(0, None)]
     if args.bag is not None:
         return plan_bag_ranges(args.bag, args.topic, min_ranges, args.frames_per_task)
-    return plan_file_ranges(args.frames, args.fps, min_ranges, args.frames_per_task)
+    return plan_file_ranges(args.frames, args.fps, min_ranges, args.frames_per_task or FRAMES_PER_RANGE)
 
 
 def run_range(args, frame_range: FrameRange, locator, where: str = "") -> RangeResult:
@@ -135,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if (args.bag is None) == (not args.frames):
         parser.error("give either FRAME files or --bag PATH")
-    if args.jobs < 1 or args.frames_per_task < 1:
+    if args.jobs < 1 or (args.frames_per_task is not None and args.frames_per_task < 1):
         parser.error("--jobs and --frames-per-task must be at least 1")
     if args.scheduler and args.jobs != 1:
         parser.error("give --jobs (processes here) or --scheduler (a dask cluster's workers), not both")
@@ -150,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
             ranges = cluster.plan_on_a_worker(client, args)
             results = cluster.range_results(client, args, ranges)
         else:
-            ranges = plan(args, 1 if args.jobs == 1 else 2 * args.jobs)
+            ranges = plan(args, args.jobs)
             results = _range_results(args, locator, ranges)
         return _write_csv(args, ranges, results)
     except (CalibrationError, BagError, ClusterError, ValueError, OSError) as error:
