@@ -74,6 +74,8 @@ def range_results(client, args: argparse.Namespace, ranges: list[FrameRange]) ->
 
 # ---- on the workers ------------------------------------------------------------------------
 _LOCATORS = threading.local()  # a dask worker runs tasks in threads: one locator per thread
+#: options that do not change the locator: a worker keeps its locator from run to run across them
+_NOT_THE_LOCATORS = {"output", "quiet", "jobs", "scheduler", "scheduler_timeout", "frames_per_task"}
 
 
 def _where() -> str:
@@ -97,7 +99,7 @@ def _plan_here(args: argparse.Namespace, min_ranges: int) -> list[FrameRange]:
 def _locator_here(args: argparse.Namespace):
     from plen_locate.locate_cli import build_locator
 
-    key = repr(sorted(vars(args).items()))
+    key = repr(sorted((k, v) for k, v in vars(args).items() if k not in _NOT_THE_LOCATORS))
     if getattr(_LOCATORS, "key", None) != key:
         _LOCATORS.locator, _LOCATORS.key = build_locator(args), key
     return _LOCATORS.locator
