@@ -14,7 +14,7 @@ from typing import Iterator, Sequence
 import cv2
 import numpy as np
 
-from plen_locate.bags import BagError, read_messages, typestore
+from plen_locate.bags import BagError, BagMessage, read_messages, typestore
 from plen_locate.common.image_cdr import CdrFormatError, SerializedImage
 from plen_locate.common.images import ImageFormatError, image_to_array
 
@@ -78,11 +78,15 @@ def read_image_file(path: str | os.PathLike) -> np.ndarray:
     return pixels
 
 
-def image_file_frames(paths: Sequence[Path], fps: float, start_stamp_ns: int = 0) -> Iterator[SourceFrame]:
-    """Frames of an image-file sequence, stamped ``start_stamp_ns + index / fps``."""
+def image_file_frames(paths: Sequence[Path], fps: float, start_stamp_ns: int = 0,
+                      first_index: int = 0) -> Iterator[SourceFrame]:
+    """Frames of an image-file sequence, stamped ``start_stamp_ns + index / fps``.
+
+    ``first_index``: the index of ``paths[0]`` in the whole sequence (a part of it read elsewhere).
+    """
     if fps <= 0:
         raise ValueError(f"fps must be > 0 for image files, got {fps}")
-    for index, path in enumerate(paths):
+    for index, path in enumerate(paths, start=first_index):
         stamp_ns = start_stamp_ns + round(index * NS_PER_S / fps)
         try:
             yield SourceFrame(index, stamp_ns, read_image_file(path), str(path))
@@ -102,27 +106,32 @@ def bag_frames(path: str | os.PathLike, topic: str, serialized: bool = False) ->
     found = False
     for index, message in enumerate(read_messages(path, [topic])):
         found = True
-        name = f"{path}:{topic}#{index}"
-        if message.msgtype != "sensor_msgs/msg/Image":
-            yield SourceFrame(index, message.log_time_ns, None, name,
-                              error=f"{name}: type {message.msgtype} is not sensor_msgs/msg/Image")
-            continue
-        try:
-            if serialized:
-                frame = SerializedImage.parse(message.rawdata)
-                image_to_array(frame)  # the checks of a decoded frame, on a view
-                yield SourceFrame(index, frame.stamp_ns, frame, name, frame_id=frame.frame_id)
-                continue
-            image = store.deserialize_cdr(message.rawdata, message.msgtype)
-            stamp_ns = image.header.stamp.sec * NS_PER_S + image.header.stamp.nanosec
-            yield SourceFrame(index, stamp_ns, np.array(image_to_array(image)), name, frame_id=image.header.frame_id)
-        except (ImageFormatError, CdrFormatError) as error:
-            yield SourceFrame(index, message.log_time_ns, None, name, error=f"{name}: {error}")
-        except Exception as error:  # noqa: BLE001 - rosbags raises several types on corrupt CDR
-            yield SourceFrame(index, message.log_time_ns, None, name,
-                              error=f"{name}: cannot deserialize ({type(error).__name__}: {error})")
+        yield image_message_frame(store, message, index, f"{path}:{topic}#{index}", serialized)
     if not found:
         raise BagError(f"{path}: no messages on topic {topic}")
+
+
+def image_message_frame(store, message: BagMessage, index: int, name: str, serialized: bool = False) -> SourceFrame:
+    """The `SourceFrame` of one bag message that should be a sensor_msgs/Image (``error`` set when not).
+
+    With ``serialized`` its ``pixels`` is the message as recorded (`bag_frames`).
+    """
+    if message.msgtype != "sensor_msgs/msg/Image":
+        return SourceFrame(index, message.log_time_ns, None, name,
+                           error=f"{name}: type {message.msgtype} is not sensor_msgs/msg/Image")
+    try:
+        if serialized:
+            frame = SerializedImage.parse(message.rawdata)
+            image_to_array(frame)  # the checks of a decoded frame, on a view
+            return SourceFrame(index, frame.stamp_ns, frame, name, frame_id=frame.frame_id)
+        image = store.deserialize_cdr(message.rawdata, message.msgtype)
+        stamp_ns = image.header.stamp.sec * NS_PER_S + image.header.stamp.nanosec
+        return SourceFrame(index, stamp_ns, np.array(image_to_array(image)), name, frame_id=image.header.frame_id)
+    except (ImageFormatError, CdrFormatError) as error:
+        return SourceFrame(index, message.log_time_ns, None, name, error=f"{name}: {error}")
+    except Exception as error:  # noqa: BLE001 - rosbags raises several types on corrupt CDR
+        return SourceFrame(index, message.log_time_ns, None, name,
+                           error=f"{name}: cannot deserialize ({type(error).__name__}: {error})")
 
 
 def is_bag(path: str | os.PathLike) -> bool:
