@@ -1,6 +1,7 @@
 """ETC locator accuracy against the synthetic R5 (f/2.4 preset, thesis Table 6 optics).
 
     eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_etc_accuracy.py [--densities 250 1000 4000] [--frames 2]
+    python benchmarks/bench_etc_accuracy.py --cameras 8 [--densities 1000 4000] [--frames 2]
 
 Frames: the `macro_f2.4` preset camera (85 mm, T_L 624.82 mm, B_i of Table 6), its lens types
 focused at the preset's design depths (`CameraPreset.best_focus_virtual_depth`, equal-blur
@@ -15,8 +16,14 @@ matched / true particles, ghosts = unmatched / located particles, errors = 95 % 
 least 3 micro-images of one lens type (the fewest an ETC triangle needs).
 
 Tables: per density with the default configuration; at 1000 particles per frame the border
-handling modes (the thesis's main error) and the best-estimate rules; at 1000 the located
-fraction and errors by virtual depth.
+handling modes (the thesis's main error), the best-estimate rules and the lens-type fits
+(`TypeFit`: per-type estimates and merge, or one joint fit); at 1000 the located fraction and
+errors by virtual depth.
+
+``--cameras N`` (N > 0): the same scoring over the first N cameras of the family
+(`plen_driver.synth.family`, each with its true calibration, white and volume) for every
+`TypeFit`: a row per camera, then the median and the worst over the cameras, and the located
+fraction by virtual depth pooled over the cameras; "ms" is the median CPU time of `locate`.
 """
 from __future__ import annotations
 
@@ -27,7 +34,7 @@ import numpy as np
 
 from plen_driver.synth.render import OpticsParams, SyntheticCamera
 from plen_driver.synth.truth import Particles
-from plen_locate.etc import BestEstimate, BorderMode, EtcConfig, EtcLocator
+from plen_locate.etc import BestEstimate, BorderMode, EtcConfig, EtcLocator, TypeFit
 from plen_locate.evaluation import LocationScore, locatable
 from plen_locate.presets import get_preset
 
@@ -44,9 +51,9 @@ def camera_and_preset():
     return camera, preset
 
 
-def particles_in_view(camera, preset, n, rng, margin_px=20.0):
-    """``n`` random particles of the preset's volume whose images fall at least ``margin_px`` inside the sensor."""
-    volume = np.asarray(preset.volume_mm, dtype=np.float64)
+def particles_in_view(camera, preset, n, rng, margin_px=20.0, volume_mm=None):
+    """``n`` random particles of the volume (default the preset's) imaged at least ``margin_px`` inside the sensor."""
+    volume = np.asarray(preset.volume_mm if volume_mm is None else volume_mm, dtype=np.float64)
     chosen = []
     while sum(len(c) for c in chosen) < n:
         xyz = rng.uniform(volume[:, 0], volume[:, 1], (4 * n, 3))
@@ -69,7 +76,8 @@ def render_frames(camera, preset, n_particles, n_frames, seed):
 
 # settings swept at 1000 particles/frame, every choice once: (table title, EtcConfig field, row label, choices)
 CHOICE_SWEEPS = (("border handling (cut particle images)", "border_mode", "border", BorderMode),
-                 ("best-estimate rule (thesis 3.5)", "best_estimate", "best", BestEstimate))
+                 ("best-estimate rule (thesis 3.5)", "best_estimate", "best", BestEstimate),
+                 ("lens-type fit (#15.1)", "type_fit", "fit", TypeFit))
 
 
 def score(locator, frames):
@@ -120,13 +128,93 @@ def by_depth(matchings):
         print(f"{f'{low:.0f}-{high:.0f}':<22} {n_truth:>6d} {located:>8.3f} {hw[0]:>7.3f} {hw[1]:>7.3f} {hw[2]:>7.3f}")
 
 
+FAMILY_COLUMNS = ("located", "ghosts", "x95_mm", "y95_mm", "z95_mm", "ms")
+
+
+def family_frames(drawn, n_particles, n_frames, seed):
+    """``n_frames`` (image, truth) pairs of one family camera, its particles in its own volume."""
+    rng = np.random.default_rng(seed)
+    preset = get_preset(drawn.preset)
+    return [drawn.render(particles_in_view(drawn.camera, preset, n_particles, rng, volume_mm=drawn.volume_mm), rng,
+                         frame_index=k) for k in range(n_frames)]
+
+
+def family_main(args):
+    """Every `TypeFit` over the first ``args.cameras`` cameras of the family: per camera, median, worst."""
+    from plen_driver.synth.family import camera_family
+    from plen_locate.mla_calibration import average_white
+
+    fits = tuple(TypeFit)
+    rows = {}  # (density, fit) -> list of row dicts
+    depth_matchings = {fit: [] for fit in fits}
+    print(f"bench_etc_accuracy over the family: {args.cameras} camera(s), {args.frames} frame(s) per density, "
+          f"tolerance {TOLERANCE_XY_MM} mm / {TOLERANCE_Z_MM} mm")
+    print(f"{'camera':<8} {'density':>7} {'fit':<9} {'truth':>6} {'found':>6} {'located':>8} {'ghosts':>7} "
+          f"{'X95 mm':>7} {'Y95 mm':>7} {'Z95 mm':>7} {'ms':>6}  camera")
+    for drawn in camera_family(args.cameras, first_seed=args.first_camera):
+        white = average_white(drawn.render_white(np.random.default_rng([drawn.seed, 1])))
+        locators = {fit: EtcLocator(drawn.calibration, white, EtcConfig(type_fit=fit)) for fit in fits}
+        for n in args.densities:
+            frames = family_frames(drawn, n, args.frames, args.seed + n + 7919 * drawn.seed)
+            for fit in fits:
+                all_particles, _, matchings, cpu = score(locators[fit], frames)
+                r = dict(all_particles.row(), ms=1e3 * cpu)
+                rows.setdefault((n, fit), []).append(r)
+                if n == 1000:
+                    depth_matchings[fit].extend(matchings)
+                print(f"{drawn.seed:<8d} {n:>7d} {fit.value:<9} {r['truth']:>6d} {r['detected']:>6d} "
+                      f"{r['located']:>8.3f} {r['ghosts']:>7.3f} {r['x95_mm']:>7.3f} {r['y95_mm']:>7.3f} "
+                      f"{r['z95_mm']:>7.3f} {r['ms']:>6.0f}  {drawn.describe()}", flush=True)
+    print(f"\n{'density':>7} {'fit':<9} {'over':<7} " + " ".join(f"{c:>8}" for c in FAMILY_COLUMNS))
+    for (n, fit), values in rows.items():
+        table = {c: np.array([float(v[c]) for v in values]) for c in FAMILY_COLUMNS}
+        worst = {c: (table[c].min() if c == "located" else table[c].max()) for c in FAMILY_COLUMNS}
+        for label, row in (("median", {c: np.median(table[c]) for c in FAMILY_COLUMNS}), ("worst", worst)):
+            print(f"{n:>7d} {fit.value:<9} {label:<7} " + " ".join(f"{row[c]:>8.3f}" for c in FAMILY_COLUMNS))
+    for fit in fits:
+        if depth_matchings[fit]:
+            print(f"\n1000 particles/frame, {fit.value}, pooled over the cameras:", end="")
+            by_depth(depth_matchings[fit])
+
+
+def fits_main(args):
+    """Each `TypeFit` on the preset's camera: a row per density, the by-depth table at 1000 for each."""
+    camera, preset = camera_and_preset()
+    white = camera.render_white(np.random.default_rng(args.seed), level=0.7)
+    locators = {fit: EtcLocator(preset.calibration, white, EtcConfig(type_fit=fit)) for fit in TypeFit}
+    print(f"bench_etc_accuracy --fits-only: macro_f2.4, {args.frames} frame(s) per density")
+    print(header())
+    depth = {}
+    for n in args.densities:
+        frames = render_frames(camera, preset, n, args.frames, args.seed + n)
+        for fit, locator in locators.items():
+            all_particles, seen, matchings, cpu = score(locator, frames)
+            print(line(f"{n}/frame fit {fit.value}", all_particles, seen, cpu), flush=True)
+            if n == 1000:
+                depth[fit] = matchings
+    for fit, matchings in depth.items():
+        print(f"\n1000 particles/frame, fit {fit.value}:", end="")
+        by_depth(matchings)
+
+
 def main(argv=None):
     """Run the benchmark and print its tables."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--densities", type=int, nargs="+", default=[250, 1000, 4000])
     parser.add_argument("--frames", type=int, default=2, help="frames per density")
     parser.add_argument("--seed", type=int, default=2024)
+    parser.add_argument("--cameras", type=int, default=0,
+                        help="cameras of the family (plen_driver.synth.family) to run over; 0: the preset's camera")
+    parser.add_argument("--first-camera", type=int, default=0, help="seed of the family's first camera")
+    parser.add_argument("--fits-only", action="store_true",
+                        help="only the TypeFit comparison: a row per density and fit, by depth at 1000 for each fit")
     args = parser.parse_args(argv)
+    if args.cameras > 0:
+        family_main(args)
+        return
+    if args.fits_only:
+        fits_main(args)
+        return
     camera, preset = camera_and_preset()
     white = camera.render_white(np.random.default_rng(args.seed), level=0.7)
     calibration = preset.calibration

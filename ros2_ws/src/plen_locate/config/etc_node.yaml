@@ -41,6 +41,7 @@ etc_node:
     border_particle_radius_px: 0.0
     border_weight: 0.1
     border_min_kept_fraction: 0.3
+    type_fit: per_type
     best_estimate: intensity
     merge_xy_mm: 0.5
     merge_z_mm: 5.0

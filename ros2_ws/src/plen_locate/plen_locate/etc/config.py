@@ -25,6 +25,20 @@ class BestEstimate(str, enum.Enum):
     NONE = "none"
 
 
+class TypeFit(str, enum.Enum):
+    """How a particle's micro-images of the three lens types become its position.
+
+    PER_TYPE: the thesis's method (3.3, 3.5): ETC triangles of same-type lenses, one estimate per
+        lens type, merged by `BestEstimate` (only points seen by three lenses of one type).
+    JOINT: one fit across the types (`plen_locate.etc.cross_type`): triangles of adjacent lenses
+        of any type, every view of every type in one (x, y, z') fit with each type's B
+        (needs a metric calibration; without one PER_TYPE is used).
+    """
+
+    PER_TYPE = "per_type"
+    JOINT = "joint"
+
+
 class BorderMode(str, enum.Enum):
     """What to do with particle images cut by the micro-image border (the thesis's main error).
 
@@ -122,6 +136,8 @@ class EtcConfig:
                                    minimum=0.0, maximum=1.0)
     border_min_kept_fraction: float = setting(0.3, "With border_mode symmetric: least fraction of window mass an "
                                               "image must keep.", minimum=0.0, maximum=1.0)
+    type_fit: TypeFit = setting(TypeFit.PER_TYPE, "How the lens types are combined: per-type estimates and "
+                                "their merge (thesis), or one fit across the types (TypeFit).")
     best_estimate: BestEstimate = setting(BestEstimate.INTENSITY, "How the per-lens-type estimates of a particle "
                                           "become one (thesis 3.5, BestEstimate).")
     # thesis xyrt, zrt. 5 mm in depth (the thesis's Matlab used 2): estimates of one particle from two lens types

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from plen_locate.etc import completion as completion_step
-from plen_locate.etc import grouping, lenses, merge, triangulation
+from plen_locate.etc import cross_type, grouping, joint, lenses, merge, triangulation
 from plen_locate.etc.completion import Completion, complete, distinct_points
-from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig
+from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig, TypeFit
 from plen_locate.etc.consistency import (
     FrameBackground,
     check_calibration_white,
@@ -127,8 +127,11 @@ class EtcLocator:
         self.levels = FrameLevels(white, cfg.bit_depth)
         self.background = FrameBackground(white, self.pixel_lens >= 0)
         # compile (or load) the 3D steps' kernels now, not on the first frame
-        for step in (lenses, grouping, completion_step, triangulation, merge):
+        for step in (lenses, grouping, completion_step, triangulation, merge, cross_type):
             step.warm_up()
+        #: the joint fit across lens types (`TypeFit.JOINT`; it needs each type's B of a metric calibration)
+        self.joint_optics = (cross_type.JointOptics(self.graph, self.metric.mla_sensor_distance_mm)
+                      if cfg.type_fit is TypeFit.JOINT and self.metric is not None else None)
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_images: ParticleImages | None = None
@@ -174,6 +177,8 @@ class EtcLocator:
         cfg = self.config
         clock = _Clock(self.last_timing_ms, start=time.perf_counter())
         runs = lens_runs(images.lens, self.graph.n_lenses)
+        if self.joint_optics is not None:
+            return self._joint_estimates(images, runs, clock)
         links = epipolar_links(images.xy_px, images.lens, self.graph, cfg.epipolar_tolerance_px,
                                cfg.virtual_depth_min, cfg.virtual_depth_max, runs=runs)
         groups = etc_groups(links, cfg.disparity_tolerance_px, cfg.error_filter_epsilon,
@@ -182,6 +187,20 @@ class EtcLocator:
         estimates = self._triangulate(images, groups, runs)
         clock.lap("triangulation")
         self.last_counts.update(triangles=groups.n_triangles, groups=groups.n_groups, estimates=len(estimates))
+        return estimates
+
+    def _joint_estimates(self, images: ParticleImages, runs: LensRuns, clock: "_Clock") -> TypeEstimates:
+        """`cross_type.joint_estimates` with object-space positions (one estimate per particle)."""
+        result = joint.joint_estimates(self.joint_optics, images.xy_px, images.mass, images.lens, images.cut,
+                                            self.config, self.usable_radius_px, runs)
+        estimates = result.estimates
+        clock.lap("grouping")  # links, triangles, groups, joint fit and completion: one stage
+        self.last_timing_ms["triangulation"] = 0.0
+        if len(estimates):
+            v0 = self.joint_optics.virtual_depth(result.xi_mm, 0)
+            x_mm, y_mm, z_mm = self.metric.image_to_object(estimates.xy_px[:, 0], estimates.xy_px[:, 1], v0, 0)
+            estimates = estimates.with_metric(np.column_stack([x_mm, y_mm, z_mm]))
+        self.last_counts.update(triangles=result.n_triangles, groups=result.n_distinct, estimates=len(estimates))
         return estimates
 
     def _triangulate(self, images: ParticleImages, groups: EtcGroups, runs: LensRuns | None = None) -> TypeEstimates:
@@ -241,8 +260,8 @@ class EtcLocator:
         """
         cfg = self.config
         n = len(estimates)
-        if n == 0:
-            return _table(estimates, np.arange(0))
+        if n == 0 or self.joint_optics is not None:  # joint estimates are one per particle already
+            return _table(estimates, np.arange(n))
         if self.metric is not None:
             clusters = cluster_estimates(estimates.xyz_mm, estimates.lens_type, cfg.merge_xy_mm, cfg.merge_z_mm)
         else:
