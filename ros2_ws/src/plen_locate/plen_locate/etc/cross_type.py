@@ -32,7 +32,7 @@ from numba import njit
 from plen_locate.etc._shared_kernels import counting_sort, longest_run
 from plen_locate.etc.grouping import EpipolarLinks
 from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph, LensRuns, lens_runs
-from plen_locate.etc.triangulation import TypeEstimates
+from plen_locate.etc.triangulation import TypeEstimates, cauchy_weights, drop_outliers, one_view_per_lens
 from plen_locate.particles import MERGED_LENS_TYPE
 
 #: neighbour directions of a lens: six adjacent lenses and six of its own type
@@ -544,32 +544,11 @@ def solve_joint_kernel(member, group, n_groups, image_xy, image_mass, image_lens
             base[m] = weight[m]
         _joint_fit(x, y, cx, cy, s, weight, n, np.nan, residual, solution)
         _joint_fit(x, y, cx, cy, s, weight, n, solution[2], residual, solution)
-        for m in range(n):  # one view per lens: the lowest residual of the first solve
-            lens_m = lens[m]
-            if stamp[lens_m] != g:
-                stamp[lens_m] = g
-                best[lens_m] = m
-                continue
-            j = best[lens_m]
-            if residual[m] < residual[j]:
-                base[j] = 0.0
-                best[lens_m] = m
-            else:
-                base[m] = 0.0
+        one_view_per_lens(lens, residual, base, n, g, stamp, best)  # the lowest residual of the first solve
         for _ in range(max(robust_iterations, 1)):
-            for m in range(n):
-                if robust_iterations:
-                    r = residual[m] / robust_scale_px
-                    weight[m] = base[m] / (1.0 + r * r)
-                else:
-                    weight[m] = base[m]
+            cauchy_weights(residual, base, weight, n, robust_iterations, robust_scale_px)
             _joint_fit(x, y, cx, cy, s, weight, n, solution[2], residual, solution)
-        dropped = False
-        for m in range(n):
-            if residual[m] > outlier_residual_px and weight[m] != 0.0:
-                weight[m] = 0.0
-                dropped = True
-        if dropped:
+        if drop_outliers(residual, weight, n, outlier_residual_px):
             _joint_fit(x, y, cx, cy, s, weight, n, solution[2], residual, solution)
         xi = solution[2]
         n_views = int(solution[4])

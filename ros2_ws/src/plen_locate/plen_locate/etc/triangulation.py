@@ -337,6 +337,48 @@ def _triangulate_views(x, y, cx, cy, w, n, residual, solution):
     solution[4] = count
 
 
+@njit(cache=True, nogil=True, inline="always")
+def one_view_per_lens(lens, residual, base, n, g, stamp, best):
+    """Of each lens's views ``[:n]`` of group ``g``, all but the lowest residual get ``base`` 0 (ties: the first).
+
+    ``stamp`` / ``best`` ((L,) scratch, shared across groups): the group that last used each lens, its best view.
+    """
+    for s in range(n):
+        lens_s = lens[s]
+        if stamp[lens_s] != g:
+            stamp[lens_s] = g
+            best[lens_s] = s
+            continue
+        j = best[lens_s]
+        if residual[s] < residual[j]:
+            base[j] = 0.0
+            best[lens_s] = s
+        else:
+            base[s] = 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def cauchy_weights(residual, base, weight, n, robust_iterations, robust_scale_px):
+    """``weight[:n]``: ``base / (1 + (r / scale)^2)`` (``base`` where ``robust_iterations`` is 0)."""
+    for s in range(n):
+        if robust_iterations:
+            r = residual[s] / robust_scale_px
+            weight[s] = base[s] / (1.0 + r * r)
+        else:
+            weight[s] = base[s]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def drop_outliers(residual, weight, n, outlier_residual_px):
+    """Views ``[:n]`` with a residual above the limit get weight 0; True when any did."""
+    dropped = False
+    for s in range(n):
+        if residual[s] > outlier_residual_px and weight[s] != 0.0:
+            weight[s] = 0.0
+            dropped = True
+    return dropped
+
+
 @njit(cache=True, nogil=True)
 def solve_groups_kernel(member, group, n_groups, image_xy, image_mass, image_lens, image_cut, centres_x,
                         centres_y, lens_types, n_lenses, weigh_cut, cut_weight, robust_iterations, robust_scale_px,
@@ -384,34 +426,13 @@ def solve_groups_kernel(member, group, n_groups, image_xy, image_mass, image_len
             base[s] = weight[s]
         _triangulate_views(x, y, cx, cy, weight, n, residual, solution)
         _finite_or_inf(residual, n)
-        # one view per lens: the lowest residual of the first solve
-        for s in range(n):
-            lens_s = lens[s]
-            if stamp[lens_s] != g:
-                stamp[lens_s] = g
-                best[lens_s] = s
-                continue
-            j = best[lens_s]
-            if residual[s] < residual[j]:
-                base[j] = 0.0
-                best[lens_s] = s
-            else:
-                base[s] = 0.0
+        one_view_per_lens(lens, residual, base, n, g, stamp, best)  # the lowest residual of the first solve
         for _ in range(max(robust_iterations, 1)):
-            for s in range(n):
-                if robust_iterations:
-                    r = residual[s] / robust_scale_px
-                    weight[s] = base[s] / (1.0 + r * r)
-                else:
-                    weight[s] = base[s]
+            cauchy_weights(residual, base, weight, n, robust_iterations, robust_scale_px)
             _triangulate_views(x, y, cx, cy, weight, n, residual, solution)
             _finite_or_inf(residual, n)
-        dropped = False
-        for s in range(n):
-            if residual[s] > outlier_residual_px and weight[s] != 0.0:
-                weight[s] = 0.0
-                dropped = True
-        if dropped:  # else the same weights: the last solve stands, bit for bit
+        # else the same weights: the last solve stands, bit for bit
+        if drop_outliers(residual, weight, n, outlier_residual_px):
             _triangulate_views(x, y, cx, cy, weight, n, residual, solution)
         v = solution[2]
         n_views = int(solution[4])
