@@ -10,6 +10,7 @@ from etc_synthetic import particles_in_view
 from plen_driver.synth.render import SyntheticCamera
 from plen_locate.etc import EtcConfig, EtcLocator
 from plen_locate.etc.detection import bandpass
+from plen_locate.refocus.raw_depth import RawDepthEstimator, RawRefocusLocator
 
 WHITE_LEVEL = 0.7  # render_white's default, a fraction of full well
 
@@ -28,16 +29,23 @@ def _frame(setup, fraction: float, seed: int, n_particles: int = 30):
     return camera.render(particles_in_view(setup, n_particles, rng), rng)
 
 
+def _image_xy_px(locator, image) -> np.ndarray:
+    """The centroids (K, 2) of a frame's particle images, by the ETC locator or the raw depth estimator."""
+    if isinstance(locator, RawDepthEstimator):
+        return locator.particle_images(image)[3]
+    return locator.particle_images(image).xy_px
+
+
 def _radial_bias_px(locator, rendered) -> float:
     """Median outward displacement (px) of the located particle images from their true positions."""
     micro = rendered.truth.micro_images
     truth = np.column_stack([micro.x_px, micro.y_px])[micro.inside & ~micro.cut]
     centres = micro.lens_centre_px[micro.inside & ~micro.cut]
-    images = locator.particle_images(rendered.image)
-    distance = np.hypot(*(images.xy_px[:, None, :] - truth[None, :, :]).transpose(2, 0, 1))
+    xy_px = _image_xy_px(locator, rendered.image)
+    distance = np.hypot(*(xy_px[:, None, :] - truth[None, :, :]).transpose(2, 0, 1))
     nearest = np.argmin(distance, axis=1)
     ok = distance[np.arange(nearest.size), nearest] < 0.5
-    error = images.xy_px[ok] - truth[nearest[ok]]
+    error = xy_px[ok] - truth[nearest[ok]]
     outward = truth[nearest[ok]] - centres[nearest[ok]]
     length = np.hypot(*outward.T)
     far = length > 3.0  # the radial direction is defined away from the lens centre
@@ -81,3 +89,34 @@ def test_removing_the_background_removes_the_outward_pull(setup, white):
     without = _radial_bias_px(kept, _frame(setup, 0.10, seed=7, n_particles=60))
     assert without - clean > 0.004  # px, median over ~500 particle images
     assert abs(with_removal - clean) < 0.3 * (without - clean)
+
+
+def test_the_raw_depth_path_finds_and_removes_the_background(setup, white):
+    # the refocus raw-depth path takes the same estimate (GapBackground.between_lenses) from the same frame pass
+    estimator = RawDepthEstimator(setup.calibration, white)
+    rendered = _frame(setup, 0.10, seed=8, n_particles=60)
+    estimator.estimate(rendered.image)
+    assert estimator.last_background_fraction == pytest.approx(0.10, abs=0.003)
+    # what the correlation and the rendering read: the white-corrected frame, ~0 in the micro-images
+    # where no particle's light falls (truth: no micro-image of any particle within 6 px)
+    micro = rendered.truth.micro_images
+    lit = np.zeros(rendered.image.shape, bool)
+    for x, y in np.column_stack([micro.x_px, micro.y_px]).astype(int):
+        lit[max(y - 6, 0):y + 7, max(x - 6, 0):x + 7] = True
+    dark = (estimator.owner >= 0) & ~lit
+    corrected = estimator.particle_images(rendered.image)[0]
+    # (of the white's reference level); without the removal 0.077 (0.10 / the white's level there, rising to the rims)
+    assert abs(float(np.median(corrected[dark]))) < 0.005
+    kept = RawDepthEstimator(setup.calibration, white)
+    kept.frame_pass.background = None
+    assert float(np.median(kept.particle_images(rendered.image)[0][dark])) > 0.05
+    # and its centroids are no longer pulled outwards by the ring the white correction made of it
+    clean = _radial_bias_px(estimator, _frame(setup, 0.0, seed=8, n_particles=60))
+    with_removal = _radial_bias_px(estimator, rendered)
+    without = _radial_bias_px(kept, rendered)
+    assert without - clean > 0.004
+    assert abs(with_removal - clean) < 0.3 * (without - clean)
+    # the raw refocus locator reports the level it removed
+    locator = RawRefocusLocator(setup.calibration, white)
+    locator.locate(rendered.image)
+    assert locator.last_background_fraction == pytest.approx(estimator.last_background_fraction)

@@ -2,9 +2,10 @@
 
 White correction, eq. (13) band-pass, peaks, the lens of each peak and its centroids in one or
 two windows (`frame_kernel`), with the buffers it writes into kept between frames.
-Used by `plen_locate.etc.EtcLocator` and the refocus package's raw depth estimator. Each
-frame's own background, light that the white lacks, is measured between the micro-images and
-removed with the dark level (`GapBackground`).
+Used by `plen_locate.etc.EtcLocator` (and so the ETC-with-correlation locator and the dot
+locator of calibrate_metric) and the refocus package's raw depth estimator. Each frame's own
+background, light that the white lacks, is measured between the micro-images and removed with
+the dark level (`GapBackground.between_lenses`: the one estimate every raw-frame locator uses).
 """
 from __future__ import annotations
 
@@ -14,6 +15,8 @@ import numpy as np
 from numba import njit
 
 from plen_locate.etc.detection import (
+    WHITE_DARK_PERCENTILE,
+    WHITE_REFERENCE_PERCENTILE,
     WhiteCorrection,
     WindowSet,
     _centroid_setup,
@@ -21,6 +24,7 @@ from plen_locate.etc.detection import (
     centroid_kernel,
     full_scale_of,
 )
+from plen_locate.etc.lenses import LensGraph
 
 #: pixels sampled between the micro-images for each frame's own background (~0.1 ms a frame)
 GAP_SAMPLES = 16384
@@ -28,6 +32,10 @@ GAP_SAMPLES = 16384
 MIN_GAP_SAMPLES = 256
 #: the gap samples' mean is taken between these percentiles (stray particle light, hot pixels)
 GAP_TRIM_PERCENTILES = (5.0, 95.0)
+#: gap pixels lie this far beyond the aperture radius of every lens (its rim blurs by about a pixel)
+GAP_MARGIN_PX = 1.5
+#: ... and at most this fraction of the white's bright level above its dark level
+GAP_WHITE_FRACTION = 0.02
 
 
 def _trimmed_mean(values: np.ndarray) -> float:
@@ -61,6 +69,26 @@ class GapBackground:
         self.samples = pixels[np.linspace(0, pixels.size - 1, min(pixels.size, GAP_SAMPLES)).astype(np.int64)]
         values = np.asarray(white).reshape(-1)[self.samples].astype(np.float64)
         self.white_level = _trimmed_mean(values) if self.samples.size >= MIN_GAP_SAMPLES else 0.0
+
+    @classmethod
+    def between_lenses(cls, white: np.ndarray, graph: LensGraph, aperture_radius_px: float) -> "GapBackground":
+        """The estimate of a camera's frames: gaps beyond every aperture (by `GAP_MARGIN_PX`) and dark in the white.
+
+        Parameters
+        ----------
+        white : (H, W) array
+            The white image, [row=y, col=x], in the frames' pixel values.
+        graph : LensGraph
+            The micro-lenses on that sensor.
+        aperture_radius_px : float
+            The micro-images' radius (`MicroLensArray.radius_px`).
+        """
+        white = np.asarray(white)
+        height, width = white.shape
+        gaps = graph.pixel_owner(width, height, aperture_radius_px + GAP_MARGIN_PX) < 0
+        signal = white - np.percentile(white, WHITE_DARK_PERCENTILE)
+        gaps &= signal <= GAP_WHITE_FRACTION * np.percentile(signal, WHITE_REFERENCE_PERCENTILE)
+        return cls(white, gaps)
 
     def __call__(self, frame: np.ndarray) -> float:
         """The frame's background above the white's dark level, in its pixel values (0: no gaps)."""
@@ -199,6 +227,12 @@ class FramePass:
         self._not_kept = np.zeros((0, 0), dtype=np.float32)
         self.corrected = np.zeros(self.shape if keep_corrected else (0, 0), dtype=np.float32)
         self._allocate(1 << 16)
+
+    @property
+    def last_background_fraction(self) -> float:
+        """The last frame's own background (`GapBackground`), removed before centroiding, as a fraction of
+        the white's bright level above its dark level (0 without a background estimate)."""
+        return self.last_background / self.white_unit.white_reference
 
     def _allocate(self, capacity: int) -> None:
         n_windows = len(self.windows.windows)

@@ -23,13 +23,7 @@ from plen_locate.etc.consistency import (
     check_white,
     check_white_lattice,
 )
-from plen_locate.etc.detection import (
-    WHITE_DARK_PERCENTILE,
-    WHITE_REFERENCE_PERCENTILE,
-    CentroidWindow,
-    WhiteCorrection,
-    WindowSet,
-)
+from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
 from plen_locate.etc.frame_pass import FramePass, GapBackground
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
 from plen_locate.etc.lenses import LensGraph, LensRuns, lens_runs, usable_images_kernel
@@ -43,10 +37,6 @@ from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
 #: lens of each peak, its centroids and the choice between the two centroid windows), "images"
 #: the micro-image checks of each centroid
 STAGES = ("frame", "images", "grouping", "triangulation", "merge")
-#: gap pixels (`frame_pass.GapBackground`) lie this far beyond the aperture radius of every lens
-GAP_MARGIN_PX = 1.5
-#: ... and at most this fraction of the white's bright level above its dark level
-GAP_WHITE_FRACTION = 0.02
 
 
 @dataclass(frozen=True)
@@ -111,17 +101,13 @@ class EtcLocator:
         self.windows = WindowSet.of((self.window,) if self.inner_window is None else (self.window, self.inner_window))
         self.edge_px = max(self.windows.reach_px, cfg.peak_half_width_px) + 1
         symmetric = cfg.border_mode is BorderMode.SYMMETRIC
-        # the gaps: pixels beyond every aperture (its rim blurs by about a pixel) and dark in the white
-        gaps = self.graph.pixel_owner(self.width_px, self.height_px, self.microlens.radius_px + GAP_MARGIN_PX) < 0
-        white_signal = white - np.percentile(white, WHITE_DARK_PERCENTILE)
-        gaps &= white_signal <= GAP_WHITE_FRACTION * np.percentile(white_signal, WHITE_REFERENCE_PERCENTILE)
         self.frame_pass = FramePass(
             WhiteCorrection(white, cfg.white_floor, 1.0, usable_mask=self.pixel_lens >= 0), self.pixel_lens,
             self.graph.centres_px, self.windows, cfg.background_half_width_px, cfg.noise_threshold,
             cfg.peak_threshold, cfg.peak_half_width_px, self.edge_px,
             aperture_radius_px=self.usable_radius_px if symmetric else 0.0,
             crowded_tolerance_px=cfg.crowded_tolerance_px, bit_depth=cfg.bit_depth, keep_corrected=keep_corrected,
-            background=GapBackground(white, gaps))
+            background=GapBackground.between_lenses(white, self.graph, self.microlens.radius_px))
         centres = self.graph.pixel_owner(self.width_px, self.height_px, 0.5 * self.usable_radius_px) >= 0
         check_white_lattice(white, centres, self.pixel_lens < 0)
         self.levels = FrameLevels(white, cfg.bit_depth)
@@ -140,7 +126,7 @@ class EtcLocator:
     def last_background_fraction(self) -> float:
         """The last frame's own background (`frame_pass.GapBackground`), removed before centroiding, as a
         fraction of the white's bright level above its dark level."""
-        return self.frame_pass.last_background / self.frame_pass.white_unit.white_reference
+        return self.frame_pass.last_background_fraction
 
     # ---- stages ---------------------------------------------------------------------------
     def _correction(self, dtype: np.dtype) -> WhiteCorrection:

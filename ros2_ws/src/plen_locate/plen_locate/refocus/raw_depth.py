@@ -5,7 +5,10 @@ reference 27), restricted to what a particle field has: signal only at particle 
 
 1. White correction (`plen_locate.etc.detection.WhiteCorrection`), band-pass, local maxima and
    centroids in the ETC's compiled pass (`plen_locate.etc.frame_pass.FramePass`): the particle
-   images of the frame, each in its micro-image.
+   images of the frame, each in its micro-image. The frame's own background (light the white
+   lacks) is measured between the micro-images and removed first, as in the ETC
+   (`frame_pass.GapBackground`); the white-corrected frame that the correlation and the
+   rendering read is then free of it too.
 2. Depth by correlation (`correlation`): every particle image against the particle images of
    its six same-type neighbour lenses near its epipolar lines; masked normalised
    cross-correlation, sub-pixel peak, mutual best links; a link of displacement d over
@@ -32,7 +35,7 @@ import numpy as np
 from plen_locate.camera import N_LENS_TYPES
 from plen_locate.etc.consistency import check_calibration_white
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
-from plen_locate.etc.frame_pass import FramePass
+from plen_locate.etc.frame_pass import FramePass, GapBackground
 from plen_locate.etc.lenses import LensGraph
 from plen_locate.refocus.association import disc_offsets
 from plen_locate.refocus.config import RAW_REFOCUS_CONFIG, RawDepthConfig, RefocusConfig
@@ -180,7 +183,9 @@ class RawDepthEstimator:
         self.frame_pass = FramePass(WhiteCorrection(white, cfg.white_floor, 1.0, usable_mask=self.owner >= 0),
                                     self.owner, self.graph.centres_px, WindowSet.of((self.centroid,)),
                                     cfg.background_half_width_px, 0.0, cfg.peak_threshold, cfg.peak_half_width_px,
-                                    self.edge_px, bit_depth=cfg.bit_depth, keep_corrected=True)
+                                    self.edge_px, bit_depth=cfg.bit_depth, keep_corrected=True,
+                                    background=GapBackground.between_lenses(white, self.graph,
+                                                                            self.microlens.radius_px))
         self._render_dx, self._render_dy = disc_offsets(cfg.render_radius_px)
         self._depth_dx, self._depth_dy = disc_offsets(cfg.depth_radius_px)
         self.reuse_outputs = bool(reuse_outputs)
@@ -194,6 +199,11 @@ class RawDepthEstimator:
         self.last_links: CorrelationLinks | None = None
         self.last_groups: LinkGroups | None = None
         self.last_group_xy_px: np.ndarray | None = None
+
+    @property
+    def last_background_fraction(self) -> float:
+        """The last frame's own background, removed before centroiding, a fraction of the white level."""
+        return self.frame_pass.last_background_fraction
 
     def particle_images(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Step 1 of the module docstring on one raw frame (of the sensor's size, [row=y, col=x]).
@@ -537,6 +547,11 @@ class RawRefocusLocator:
         self.locator = RefocusLocator(calibration, refocus or RAW_REFOCUS_CONFIG)
         self.last_inputs: RefocusInputs | None = None  # valid until the next frame
         self.last_timing_ms: dict[str, float] = {}
+
+    @property
+    def last_background_fraction(self) -> float:
+        """The last frame's own background (`RawDepthEstimator.last_background_fraction`)."""
+        return self.estimator.last_background_fraction
 
     def locate(self, frame: np.ndarray) -> np.ndarray:
         """Particle table of one raw frame (ValueError for a frame of the wrong size)."""
