@@ -21,10 +21,11 @@ def white(setup):
     return np.mean([setup.camera.render_white(rng) for _ in range(8)], axis=0).astype(np.float32)
 
 
-def _frame(setup, fraction: float, seed: int, n_particles: int = 30):
+def _frame(setup, fraction: float, seed: int, n_particles: int = 30, noiseless: bool = False):
     """A particle frame with light on every pixel of ``fraction`` of the white level that the white lacks."""
     optics = replace(setup.camera.optics, ambient_e=fraction * WHITE_LEVEL * setup.camera.sensor.full_well_e)
-    camera = SyntheticCamera(setup.camera.microlens, setup.camera.metric, optics, setup.camera.sensor)
+    sensor = replace(setup.camera.sensor, shot_noise=False, read_noise_e=0.0) if noiseless else setup.camera.sensor
+    camera = SyntheticCamera(setup.camera.microlens, setup.camera.metric, optics, sensor)
     rng = np.random.default_rng(seed)
     return camera.render(particles_in_view(setup, n_particles, rng), rng)
 
@@ -120,3 +121,23 @@ def test_the_raw_depth_path_finds_and_removes_the_background(setup, white):
     locator = RawRefocusLocator(setup.calibration, white)
     locator.locate(rendered.image)
     assert locator.last_background_fraction == pytest.approx(estimator.last_background_fraction)
+
+
+def test_the_noise_floor_is_found_and_sets_the_threshold(setup, white):
+    # the gaps' spread is the frame's additive noise: read noise and the background's shot noise (+ mono8 rounding)
+    locator = EtcLocator(setup.calibration, white, EtcConfig(noise_threshold_sigmas=3.0))
+    rendered = _frame(setup, 0.05, seed=9)
+    locator.locate(rendered.image)
+    sensor = setup.camera.sensor
+    ambient_e = 0.05 * WHITE_LEVEL * sensor.full_well_e
+    expected_dn = np.sqrt((sensor.read_noise_e ** 2 + ambient_e) * sensor.gain_dn_per_e(8) ** 2 + 1.0 / 12.0)
+    frame_pass = locator.frame_pass
+    assert frame_pass.background.last_noise == pytest.approx(expected_dn, rel=0.15)
+    gains = frame_pass.correction(np.uint8).gain
+    assert frame_pass.rim_gain(np.uint8) == pytest.approx(np.percentile(gains[gains > 0], 95.0), rel=1e-6)
+    assert frame_pass.last_noise_threshold == pytest.approx(3.0 * frame_pass.background.last_noise
+                                                            * frame_pass.rim_gain(np.uint8))
+    assert frame_pass.last_noise_threshold < locator.config.peak_threshold
+    # 0 sigmas: the configured threshold alone
+    assert EtcLocator(setup.calibration, white).frame_pass.frame_noise_threshold(rendered.image) == 0.0
+

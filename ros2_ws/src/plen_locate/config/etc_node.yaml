@@ -15,6 +15,7 @@ etc_node:
     white_floor: 0.2
     background_half_width_px: 3
     noise_threshold: 0.0
+    noise_threshold_sigmas: 0.0
     peak_threshold: 0.05
     peak_half_width_px: 1
     centroid_radius_px: 2.5

@@ -68,6 +68,10 @@ class EtcConfig:
                                             minimum=1, maximum=15)
     noise_threshold: float = setting(0.0, "Band-passed values at or below it are zeroed (fraction of the white "
                                      "level; thesis bpass threshold).", minimum=0.0, maximum=1.0)
+    noise_threshold_sigmas: float = setting(0.0, "Also zero band-passed values up to this many times each frame's "
+                                            "noise (its gap pixels' spread) at the micro-image rims' white gain "
+                                            "(0: noise_threshold alone; frame_pass.FramePass).",
+                                            minimum=0.0, maximum=20.0)
     # thesis 0.02 of full scale; 0.05 halves the ghosts on the synthetic R5 at no cost in located particles
     peak_threshold: float = setting(0.05, "Minimum band-passed peak of a particle image (fraction of the white "
                                     "level).", minimum=0.0, maximum=10.0)

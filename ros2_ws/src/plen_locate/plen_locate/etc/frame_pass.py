@@ -32,6 +32,10 @@ GAP_SAMPLES = 16384
 MIN_GAP_SAMPLES = 256
 #: the gap samples' mean is taken between these percentiles (stray particle light, hot pixels)
 GAP_TRIM_PERCENTILES = (5.0, 95.0)
+#: ... their spread (the frame's noise floor) between these
+GAP_NOISE_PERCENTILES = (0.5, 99.5)
+#: the usable pixels' gain percentile that stands for the micro-image rim (the largest gains: dimmest white)
+RIM_GAIN_PERCENTILE = 95.0
 #: gap pixels lie this far beyond the aperture radius of every lens (its rim blurs by about a pixel)
 GAP_MARGIN_PX = 1.5
 #: ... and at most this fraction of the white's bright level above its dark level
@@ -69,6 +73,7 @@ class GapBackground:
         self.samples = pixels[np.linspace(0, pixels.size - 1, min(pixels.size, GAP_SAMPLES)).astype(np.int64)]
         values = np.asarray(white).reshape(-1)[self.samples].astype(np.float64)
         self.white_level = _trimmed_mean(values) if self.samples.size >= MIN_GAP_SAMPLES else 0.0
+        self.last_noise = 0.0
 
     @classmethod
     def between_lenses(cls, white: np.ndarray, graph: LensGraph, aperture_radius_px: float) -> "GapBackground":
@@ -91,10 +96,18 @@ class GapBackground:
         return cls(white, gaps)
 
     def __call__(self, frame: np.ndarray) -> float:
-        """The frame's background above the white's dark level, in its pixel values (0: no gaps)."""
+        """The frame's background above the white's dark level, in its pixel values (0: no gaps).
+
+        Also sets ``last_noise``: the standard deviation of the frame's gap pixels (its pixel
+        values; read noise, the background's shot noise and quantisation), 0 without gaps.
+        """
+        self.last_noise = 0.0
         if self.samples.size < MIN_GAP_SAMPLES:
             return 0.0
-        return _trimmed_mean(np.asarray(frame).reshape(-1)[self.samples].astype(np.float64)) - self.white_level
+        values = np.asarray(frame).reshape(-1)[self.samples].astype(np.float64)
+        low, high = np.percentile(values, GAP_NOISE_PERCENTILES)
+        self.last_noise = float(np.std(values[(values >= low) & (values <= high)]))
+        return _trimmed_mean(values) - self.white_level
 
 
 @dataclass(frozen=True)
@@ -194,16 +207,30 @@ class FramePass:
     background : GapBackground, optional
         Estimates each frame's own background, removed with the dark level (`last_background`,
         in the frame's pixel values); None: none removed.
+    noise_threshold_sigmas : float
+        With ``background``: band-passed values are also zeroed at or below this many times the
+        frame's noise floor (the gap pixels' spread, `GapBackground`) as the white correction
+        scales it at the micro-image rim (`RIM_GAIN_PERCENTILE` of the gains): the frame's
+        threshold is the larger of the two (`last_noise_threshold`). 0: ``noise_threshold``
+        alone. Why: zeroing at a threshold near 0 keeps the positive half of the noise, a
+        pedestal of ~0.4 sigma; the white correction scales sigma by 1 / white, so that the
+        pedestal rises towards each rim and pulls centroids outwards (see
+        `plen_locate.metric_calibration.targets.dot_target_etc_config`).
     """
 
     def __init__(self, white_unit: WhiteCorrection, pixel_lens: np.ndarray, centres_px: np.ndarray,
                  windows: WindowSet, background_half_width_px: int, noise_threshold: float, peak_threshold: float,
                  peak_half_width_px: int, edge_px: int, aperture_radius_px: float = 0.0,
                  crowded_tolerance_px: float = 0.0, bit_depth: int = 0, keep_corrected: bool = False,
-                 background: GapBackground | None = None):
+                 background: GapBackground | None = None, noise_threshold_sigmas: float = 0.0):
         self.white_unit = white_unit
         self.background = background
         self.last_background = 0.0
+        self.noise_threshold_sigmas = max(float(noise_threshold_sigmas), 0.0)
+        self.last_noise_threshold = 0.0
+        usable_gains = white_unit.gain[white_unit.gain > 0]
+        #: the gain at the micro-image rims, for full scale 1 (`rim_gain`)
+        self._rim_gain_unit = float(np.percentile(usable_gains, RIM_GAIN_PERCENTILE)) if usable_gains.size else 0.0
         self.shape = tuple(white_unit.shape)
         if pixel_lens.shape != self.shape:
             raise ValueError(f"FramePass: pixel_lens is {pixel_lens.shape}, the white image {self.shape}")
@@ -242,6 +269,17 @@ class FramePass:
         self._centroids = np.empty((5, n_windows, capacity))  # detection.CENTROID_VALUES
         self._cut = np.empty((n_windows, capacity), dtype=bool)
 
+    def rim_gain(self, dtype: np.dtype) -> float:
+        """The white correction's gain at the micro-image rims for frames of ``dtype`` (per pixel value)."""
+        return self._rim_gain_unit / full_scale_of(dtype, self.bit_depth or None)
+
+    def frame_noise_threshold(self, frame: np.ndarray) -> float:
+        """The band-pass threshold of ``frame``, after its background was estimated (see the class doc)."""
+        if self.background is None or self.noise_threshold_sigmas == 0.0:
+            return self.noise_threshold
+        noise = self.noise_threshold_sigmas * self.background.last_noise * self.rim_gain(frame.dtype)
+        return max(self.noise_threshold, noise)
+
     def correction(self, dtype: np.dtype) -> WhiteCorrection:
         """The white correction of frames of ``dtype`` (cached per full scale)."""
         full_scale = full_scale_of(dtype, self.bit_depth or None)
@@ -270,12 +308,13 @@ class FramePass:
             frame = frame.astype(np.float32)
         correction = self.correction(frame.dtype)
         self.last_background = self.background(frame) if self.background is not None else 0.0
+        self.last_noise_threshold = noise_threshold = self.frame_noise_threshold(frame)
         windows = self.windows
         while True:
             x, y, mass, size, kept = self._centroids
             n = frame_kernel(np.ascontiguousarray(frame), correction.gain_code, float(correction.gain_step),
                              correction.dark_level + self.last_background,
-                             self.background_half_width_px, self.noise_threshold, self.peak_threshold,
+                             self.background_half_width_px, noise_threshold, self.peak_threshold,
                              self.peak_half_width_px, self.edge_px, filtered_out, self.corrected, self._peaks,
                              self.lens_runs.start_px, self.lens_runs.lens, self.lens_runs.row_first_run,
                              self.centres_x, self.centres_y, windows.dx, windows.dy, windows.table,

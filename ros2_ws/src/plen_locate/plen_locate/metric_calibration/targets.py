@@ -323,6 +323,8 @@ def index_target(points: TargetPoints, min_dots: int = 12, tolerance: float = 0.
 #: Centroid window radius of the dot-target locator (px): a defocused dot image is 2-3 px in
 #: radius (f/2.4 type 0 near v = 3: 2.4 px), more than the particle locator's 2.5 px window holds.
 DOT_CENTROID_RADIUS_PX = 3.5
+#: the dot locator's band-pass threshold, in units of each frame's noise at the micro-image rims
+DOT_NOISE_THRESHOLD_SIGMAS = 3.0
 
 
 def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None = None, **changes):
@@ -350,6 +352,18 @@ def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None =
     only 2-4 views per lens type, and few of them away from the rim), two completion rounds
     (the second predicts from the rim-free solution), and no merge of the lens types.
 
+    The band-pass zeroes values up to `DOT_NOISE_THRESHOLD_SIGMAS` times each frame's own noise
+    (measured in the gaps between the micro-images, `plen_locate.etc.frame_pass.FramePass`),
+    not at 0: zeroing at 0 keeps the positive half of the noise around every dot, a pedestal
+    of ~0.4 sigma that the white correction scales by 1 / white, i.e. one that rises towards
+    each micro-image's rim and pulls the dots' centroids outwards, so that v comes out low and
+    the B_i high. Found on the camera family (#14.3; synthetic ground truth, family seed 1,
+    3 % background, 8 poses): noise-free frames B_i +0.06/+0.08/+0.01 %, with the noise
+    +0.57/+0.59/+0.48 % (median outward centroid bias of types 1, 2 +0.007/+0.005 px, v
+    -0.10/-0.07 %); a threshold of 0.015 or 0.03 of the white level (~2.5 and 5 sigma at the
+    rim there) -0.01/+0.05/-0.04 and -0.01/-0.03/-0.01 %. The background that light the white
+    lacks adds its shot noise, which is why the bias grew with it.
+
     Parameters
     ----------
     usable_radius_px : float
@@ -372,7 +386,8 @@ def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None =
     if not (np.isfinite(margin) and 0.0 <= margin < radius):
         raise ValueError(f"rim margin {margin} px must be in [0, {radius}) px (the usable micro-image radius)")
     settings = dict(best_estimate=BestEstimate.NONE, centroid_radius_px=window, crowded_radius_px=0.0,
-                    background_half_width_px=6, border_min_kept_fraction=0.7, min_views=2, completion=True,
+                    background_half_width_px=6, noise_threshold_sigmas=DOT_NOISE_THRESHOLD_SIGMAS,
+                    border_min_kept_fraction=0.7, min_views=2, completion=True,
                     completion_rounds=2, completion_radius_px=radius - margin)
     settings.update(changes)
     return EtcConfig(**settings)
