@@ -1,7 +1,18 @@
 """Metric calibration (thesis 3.4) against the synthetic camera's ground truth.
 
-Four measurements, for the f/2.4 (thesis Table 6) and f/26 (Table 9) presets, 8 target poses
-each (tilts up to 30 degrees, depths over the volume, `plan_target_poses`):
+F (the default, #14.3): over the camera family (`plen_driver.synth.family`, ``--cameras 8``),
+per camera and background of the target and particle frames that the white lacks (0, 3 and
+10 % of the white level): T_L and each B_i error (%), the background each frame's own estimate
+found, and end to end the |dZ| and |dXY| 95th percentiles of the particles of a field across
+the volume, located with the fitted against the true model (the same particle images, each
+estimate mapped through both models and merged: the calibration's own displacement of a
+particle, not the locator's noise, which both share). Per-camera rows, then median and worst
+per background and over all, against the bars (worst: T_L 0.2 %, B_i 0.5 %, |dZ| 0.3 mm,
+|dXY| 0.02 mm). One white per camera (its drawn ``n_whites`` averaged, no background) and its
+two locators serve all three backgrounds. ``--quick``: two cameras, 6 poses, backgrounds 0 and 10 %.
+
+The presets' measurements, each for the f/2.4 (thesis Table 6) and f/26 (Table 9) presets, 8
+target poses each (tilts up to 30 degrees, depths over the volume, `plan_target_poses`):
 
 A. exact image-space dots (`MetricModel.object_to_image`) plus Gaussian noise, at two levels:
    "etc" 0.2 px in x, y and 0.5 % of v (what the ETC locator gives on rendered targets for a
@@ -17,7 +28,8 @@ D. the fixed-field test of thesis chapter 5: a frontal target traversed in 0.5 m
    then in steps towards the camera (0.5 mm, as Table 8 expects, and the traverse's 0.1 mm),
    located with both calibrations; median measured step per direction.
 
-    eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_metric_calibration.py [--seeds 3] [--quick]
+    eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_metric_calibration.py [--cameras 8] [--quick]
+    python benchmarks/bench_metric_calibration.py --parts ABCD [--seeds 3] [--quick]
 
 Every number comes from one run; medians over seeds where there are several.
 """
@@ -25,7 +37,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -241,6 +253,151 @@ def fixed_field(session: RenderedSession, fitted_model, n_y_steps: int, n_z_step
     return out
 
 
+# ---- F: over the camera family (#14.3) ----------------------------------------------------------
+#: backgrounds of the target and particle frames that the white lacks, fractions of the white level
+FAMILY_BACKGROUNDS = (0.0, 0.03, 0.10)
+#: per camera and background (see the module docstring for why these suffice)
+FAMILY_POSES, FAMILY_FRAMES, FAMILY_PARTICLES = 8, 1, 600
+#: the bars of #14 (worst camera): T_L %, every B_i %, end-to-end |dZ| and |dXY| p95 (mm)
+BARS = {"T_L": 0.2, "B_i": 0.5, "dZ": 0.3, "dXY": 0.02}
+
+
+@dataclass(frozen=True)
+class FamilyRow:
+    """One camera at one background: calibration errors and end-to-end displacements."""
+
+    camera: int
+    background: float
+    found: float
+    targets: int
+    t_l_pct: float
+    b_pct: tuple[float, float, float]
+    dz_p95_mm: float
+    dxy_p95_mm: float
+    compared: int
+    seconds: float
+
+    def worst(self) -> dict[str, float]:
+        """|error| per bar."""
+        return {"T_L": abs(self.t_l_pct), "B_i": float(np.max(np.abs(self.b_pct))), "dZ": self.dz_p95_mm,
+                "dXY": self.dxy_p95_mm}
+
+
+def fitted_against_true(locator: EtcLocator, fitted_model, truth, match_xy_mm: float, match_z_mm: float):
+    """|dZ|, |dXY| (mm) of the particles of one located frame between the fitted and the true model.
+
+    ``locator`` carries the true model and has just located the frame; its estimates are mapped
+    through the fitted model and merged again (what a locator with the fitted model gives, from
+    the same particle images). Compared: the particles that the true-model table matches to the
+    truth (no ghosts), where both tables chose the same estimate.
+    """
+    from plen_locate.evaluation import match_to_truth as match_xyz
+
+    estimates = locator.last_estimates
+    true_table = locator.merge(estimates)
+    xyz = np.column_stack(fitted_model.image_to_object(estimates.xy_px[:, 0], estimates.xy_px[:, 1],
+                                                       estimates.virtual_depth, estimates.lens_type))
+    fitted_table = locator.merge(estimates.with_metric(xyz))
+    true_xyz = np.column_stack([true_table["x_mm"], true_table["y_mm"], true_table["z_mm"]])
+    located = match_xyz(true_xyz, truth.xyz_mm, match_xy_mm, match_z_mm).detected
+    fitted_row = {(x, y, t): k for k, (x, y, t) in enumerate(zip(fitted_table["x_px"], fitted_table["y_px"],
+                                                                fitted_table["lens_type"]))}
+    pairs = [(k, fitted_row[key]) for k in located
+             if (key := (true_table["x_px"][k], true_table["y_px"][k], true_table["lens_type"][k])) in fitted_row]
+    if not pairs:
+        return np.zeros(0), np.zeros(0)
+    rows, partner = np.array(pairs).T
+    d = np.column_stack([fitted_table[a][partner] - true_table[a][rows] for a in ("x_mm", "y_mm", "z_mm")])
+    return np.abs(d[:, 2]), np.hypot(d[:, 0], d[:, 1])
+
+
+def measure_camera(drawn, index: int, args, options: FitOptions) -> list[FamilyRow]:
+    """T_L, B_i and end-to-end errors of one camera at each background.
+
+    One white (the camera's own `n_whites` averaged, no background) and the locators serve every background;
+    each background gets its own target images (the same poses) and particle frames (the same
+    particles).
+    """
+    preset = get_preset(args.preset)
+    spacing = SPACING_MM[args.preset]
+    rng = np.random.default_rng(1000 + index)
+    truth = drawn.calibration
+    white = np.mean(drawn.render_white(rng), axis=0).astype(np.float32)
+    dots = EtcLocator(Calibration(truth.sensor, truth.microlens), white,
+                      dot_target_etc_config(truth.microlens.radius_px))
+    particles = EtcLocator(truth, white)
+    poses = plan_target_poses(drawn.volume_mm, args.poses, 30.0, rng)
+    (x_lo, x_hi), (y_lo, y_hi), (z_lo, z_hi) = drawn.volume_mm
+    fields = [Particles(np.arange(args.particles),
+                        np.column_stack([rng.uniform(0.85 * x_lo, 0.85 * x_hi, args.particles),
+                                         rng.uniform(0.85 * y_lo, 0.85 * y_hi, args.particles),
+                                         rng.uniform(z_lo, z_hi - 0.2 * (z_hi - z_lo), args.particles)]),
+                        preset.particle_diameters_mm[0]) for _ in range(args.frames)]
+    match_xy_mm, match_z_mm = 0.01 * (x_hi - x_lo), 0.05 * (z_hi - z_lo)
+    rows = []
+    for background in args.backgrounds:
+        start = time.perf_counter()
+        camera = drawn.with_background(background)
+        targets, found = [], []
+        for k, (rotation, translation) in enumerate(poses):
+            target = camera.render_dot_target(Pose(rotation, translation), spacing, spacing / 20, rng,
+                                              grid_shape=(13, 13))
+            table = dots.locate(target.image)
+            found.append(dots.last_background_fraction)
+            try:
+                targets.append(index_target(TargetPoints.from_particle_table(table, f"pose{k}")))
+            except TargetError:
+                pass
+        result = calibrate_metric(targets, spacing, truth.metric.focal_length_mm, truth.sensor, options=options)
+        t_l, b = relative_errors_pct(result.model, truth.metric)
+        dz, dxy = [], []
+        for field in fields:
+            rendered = camera.render(field, rng)
+            particles.locate(rendered.image)
+            z_error, xy_error = fitted_against_true(particles, result.model, rendered.truth, match_xy_mm, match_z_mm)
+            dz.append(z_error)
+            dxy.append(xy_error)
+        dz, dxy = np.concatenate(dz), np.concatenate(dxy)
+        rows.append(FamilyRow(index, background, float(np.median(found)), len(result.targets), t_l,
+                              tuple(float(x) for x in b), float(np.percentile(dz, 95)) if dz.size else np.nan,
+                              float(np.percentile(dxy, 95)) if dxy.size else np.nan, int(dz.size),
+                              time.perf_counter() - start))
+    return rows
+
+
+def family_table(args, options: FitOptions) -> list[FamilyRow]:
+    """Measurement F: per camera and background, then median and worst against the bars."""
+    from plen_driver.synth.family import draw_camera
+
+    print(f"F. metric calibration over {args.cameras} cameras of the {args.preset} family (seeds {args.first_seed}.."
+          f"{args.first_seed + args.cameras - 1}): {args.poses} target poses, {args.frames} x {args.particles} "
+          "particles per camera and background; each camera's own white (its n_whites averaged) without the "
+          "background; 'found': the background each frame's estimate removed (the frames' dark offset minus the "
+          "white's included), % of the white level")
+    print(f"{'cam':>4s}{'bg %':>6s}{'found %':>9s}{'used':>5s}{'T_L %':>9s}{'B0 %':>8s}{'B1 %':>8s}{'B2 %':>8s}"
+          f"{'|dZ|95 mm':>11s}{'|dXY|95 mm':>12s}{'n':>6s}{'s':>6s}  camera")
+    rows = []
+    for index in range(args.cameras):
+        drawn = draw_camera(args.first_seed + index, args.preset)
+        for row in measure_camera(drawn, index, args, options):
+            rows.append(row)
+            print(f"{row.camera:>4d}{100 * row.background:>6.0f}{100 * row.found:>9.3f}{row.targets:>5d}"
+                  f"{row.t_l_pct:>+9.3f}{row.b_pct[0]:>+8.3f}{row.b_pct[1]:>+8.3f}{row.b_pct[2]:>+8.3f}"
+                  f"{row.dz_p95_mm:>11.4f}{row.dxy_p95_mm:>12.5f}{row.compared:>6d}{row.seconds:>6.1f}  "
+                  f"{drawn.describe() if row.background == args.backgrounds[0] else ''}", flush=True)
+    print(f"\n{'background':>10s}{'':>8s}{'|T_L| %':>9s}{'max|B_i| %':>12s}{'|dZ|95 mm':>11s}{'|dXY|95 mm':>12s}")
+    for background in (*args.backgrounds, None):
+        chosen = [r.worst() for r in rows if background is None or r.background == background]
+        label = "all" if background is None else f"{100 * background:g} %"
+        for name, reduce in (("median", np.median), ("worst", np.max)):
+            values = [float(reduce([c[k] for c in chosen])) for k in BARS]
+            print(f"{label:>10s}{name:>8s}{values[0]:>9.3f}{values[1]:>12.3f}{values[2]:>11.4f}{values[3]:>12.5f}")
+    worst = {k: max(r.worst()[k] for r in rows) for k in BARS}
+    print("bars (worst): " + ", ".join(f"{k} {worst[k]:.4g} <= {bar:g} {'ok' if worst[k] <= bar else 'MISSED'}"
+                                        for k, bar in BARS.items()))
+    return rows
+
+
 def main() -> None:
     """Run the cases and print their tables."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -253,14 +410,29 @@ def main() -> None:
                              "a fraction of the white level (e.g. 0.03)")
     parser.add_argument("--keep-background", action="store_true",
                         help="do not remove each frame's own background (the locator before #14.3), to compare")
-    parser.add_argument("--parts", default="ABCD", help="which measurements to run (default ABCD; e.g. B)")
+    parser.add_argument("--parts", default="F",
+                        help="which measurements to run (default F, the camera family; A-D on the presets)")
+    family = parser.add_argument_group("F: over the camera family (#14.3)")
+    family.add_argument("--cameras", type=int, default=8, help="cameras of the family (default 8)")
+    family.add_argument("--first-seed", type=int, default=0, help="seed of the first camera")
+    family.add_argument("--preset", default="macro_f2.4", choices=list(SPACING_MM), help="the family's preset")
+    family.add_argument("--poses", type=int, default=FAMILY_POSES, help="target poses per camera and background")
+    family.add_argument("--frames", type=int, default=FAMILY_FRAMES, help="particle frames per camera and background")
+    family.add_argument("--particles", type=int, default=FAMILY_PARTICLES, help="particles per frame")
+    family.add_argument("--backgrounds", type=float, nargs="+", default=list(FAMILY_BACKGROUNDS),
+                        help="backgrounds the white lacks, fractions of the white level")
     args = parser.parse_args()
     options = FitOptions(loss=args.loss)
     n_y, n_z = (10, 20) if args.quick else (20, 40)
+    if args.quick:  # a smoke test of F: two cameras, the extreme backgrounds
+        args.cameras, args.poses, args.frames, args.backgrounds = min(args.cameras, 2), 6, 1, [0.0, 0.10]
 
+    if "F" in args.parts:
+        family_table(args, options)
     if "A" in args.parts:
         exact_dots_table(args, options)
-    rendered_tables(args, options, n_y, n_z)
+    if any(part in args.parts for part in "BCD"):
+        rendered_tables(args, options, n_y, n_z)
 
 
 def exact_dots_table(args, options) -> None:
