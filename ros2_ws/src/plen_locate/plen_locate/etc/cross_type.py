@@ -32,7 +32,14 @@ from numba import njit
 from plen_locate.etc._shared_kernels import counting_sort, longest_run
 from plen_locate.etc.grouping import EpipolarLinks
 from plen_locate.etc.lenses import N_DIRECTIONS, LensGraph, LensRuns, lens_runs
-from plen_locate.etc.triangulation import TypeEstimates, cauchy_weights, drop_outliers, one_view_per_lens
+from plen_locate.etc.triangulation import (
+    TypeEstimates,
+    cauchy_weights,
+    drop_outliers,
+    group_support,
+    mean_used_mass,
+    one_view_per_lens,
+)
 from plen_locate.particles import MERGED_LENS_TYPE
 
 #: neighbour directions of a lens: six adjacent lenses and six of its own type
@@ -554,26 +561,15 @@ def solve_joint_kernel(member, group, n_groups, image_xy, image_mass, image_lens
         n_views = int(solution[4])
         if not (n_views >= min_views and math.isfinite(xi) and xi >= xi_min and xi <= xi_max):
             continue
-        n_expected = n_views
-        n_found = n_views
-        if group_expected.size:
-            n_expected = group_expected[g]
-            n_found = group_found[g]
-            support = n_found / max(n_expected, 1) if n_expected > 0 else 1.0
-            if not support >= min_support:
-                continue
-        used = 0.0
-        mass = 0.0
-        for m in range(n):
-            if weight[m] > 0:
-                used += 1.0
-                mass += image_mass[members[start[g] + m]]
+        passes, n_expected, n_found = group_support(group_expected, group_found, g, n_views, min_support)
+        if not passes:
+            continue
         out_xy[n_out, 0] = solution[0]
         out_xy[n_out, 1] = solution[1]
         out_xi[n_out] = xi
         out_views[n_out] = n_views
         out_rms[n_out] = solution[3]
-        out_intensity[n_out] = mass / max(used, 1.0)
+        out_intensity[n_out] = mean_used_mass(weight, n, image_mass, members, start[g])
         out_source[n_out] = g
         out_expected[n_out] = n_expected
         out_found[n_out] = n_found

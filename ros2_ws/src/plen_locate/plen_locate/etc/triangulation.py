@@ -369,6 +369,35 @@ def cauchy_weights(residual, base, weight, n, robust_iterations, robust_scale_px
 
 
 @njit(cache=True, nogil=True, inline="always")
+def group_support(group_expected, group_found, g, n_views, min_support):
+    """Whether group ``g`` found enough of its expected views: (passes, n expected, n found).
+
+    Without completion counts (``group_expected`` empty) the views used are all there are.
+    """
+    if group_expected.size == 0:
+        return True, n_views, n_views
+    n_expected = group_expected[g]
+    n_found = group_found[g]
+    support = n_found / max(n_expected, 1) if n_expected > 0 else 1.0
+    return support >= min_support, n_expected, n_found
+
+
+@njit(cache=True, nogil=True, inline="always")
+def mean_used_mass(weight, n, image_mass, members, first):
+    """Mean mass of a group's used views (``weight > 0``); its ``n`` views are ``members[first:first + n]``."""
+    used = 0.0
+    mass = 0.0
+    for m in range(n):
+        # the same sum as a bincount of the masses with 0 for the unused views
+        if weight[m] > 0:
+            used += 1.0
+            mass += image_mass[members[first + m]]
+        else:
+            mass += 0.0
+    return mass / max(used, 1.0)
+
+
+@njit(cache=True, nogil=True, inline="always")
 def drop_outliers(residual, weight, n, outlier_residual_px):
     """Views ``[:n]`` with a residual above the limit get weight 0; True when any did."""
     dropped = False
@@ -438,30 +467,16 @@ def solve_groups_kernel(member, group, n_groups, image_xy, image_mass, image_len
         n_views = int(solution[4])
         if not (n_views >= min_views and math.isfinite(v) and v >= depth_min and v <= depth_max):
             continue
-        n_expected = n_views
-        n_found = n_views
-        if group_expected.size:
-            n_expected = group_expected[g]
-            n_found = group_found[g]
-            support = n_found / max(n_expected, 1) if n_expected > 0 else 1.0
-            if not support >= min_support:
-                continue
-        used = 0.0
-        mass = 0.0
-        for s in range(n):
-            # the same sum as a bincount of the masses with 0 for the unused views
-            if weight[s] > 0:
-                used += 1.0
-                mass += image_mass[members[start[g] + s]]
-            else:
-                mass += 0.0
+        passes, n_expected, n_found = group_support(group_expected, group_found, g, n_views, min_support)
+        if not passes:
+            continue
         out_xy[n_out, 0] = solution[0]
         out_xy[n_out, 1] = solution[1]
         out_v[n_out] = v
         out_type[n_out] = lens_types[lens[n - 1]] if n else 0
         out_views[n_out] = n_views
         out_rms[n_out] = solution[3]
-        out_intensity[n_out] = mass / max(used, 1.0)
+        out_intensity[n_out] = mean_used_mass(weight, n, image_mass, members, start[g])
         out_source[n_out] = g
         out_expected[n_out] = n_expected
         out_found[n_out] = n_found
