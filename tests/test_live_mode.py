@@ -39,7 +39,7 @@ def write_moving_frames(directory: Path, tmp_path: Path) -> tuple[Path, Path]:
 
 def test_a_locator_behind_a_live_source_skips_counts_and_the_tracker_bridges(nodes, rclpy_context, tmp_path):
     from diagnostic_msgs.msg import DiagnosticArray
-    from sensor_msgs.msg import Image
+    from sensor_msgs.msg import Image, PointCloud2
     from std_msgs.msg import Header
 
     from plen_driver.demo import header_stamp_ns
@@ -73,6 +73,9 @@ def test_a_locator_behind_a_live_source_skips_counts_and_the_tracker_bridges(nod
             diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
 
     node.create_subscription(TrackArray, topics.TRACKS, on_tracks, data_qos(500))
+    clouds = set()  # what the locator published: tells a frame lost before it from one lost after it
+    node.create_subscription(PointCloud2, topics.PARTICLES, lambda d: clouds.add(header_stamp_ns(d)),
+                             data_qos(500), raw=True)
     node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, on_diagnostics, diagnostics_qos())
     assert spin_until(node, lambda: node.count_publishers(topics.PARTICLES) >= 1
                       and node.count_subscribers(topics.IMAGE_RAW) >= 2, 60.0, executor), nodes.log_of(locator)
@@ -89,8 +92,10 @@ def test_a_locator_behind_a_live_source_skips_counts_and_the_tracker_bridges(nod
     assert skipped, "the locator kept up with 400 frames/s: nothing was skipped, nothing tested"
     assert not (skipped & tracks.keys())
     unaccounted = images.keys() - tracks.keys() - skipped
+    frame_index = {stamp: k for k, stamp in enumerate(sorted(images))}
     assert not unaccounted and tracks.keys() | skipped == images.keys(), (  # frames_lost 0
-        sorted(unaccounted), diagnostics, logs)
+        "frames neither tracked nor skipped (index, published by the locator):",
+        [(frame_index[s], s in clouds) for s in sorted(unaccounted)], diagnostics, logs)
     locator_values, tracker_values = diagnostics["/etc_node"], diagnostics["/tracker_node"]
     assert locator_values["skipped.behind"] == str(len(skipped)) == locator_values["skipped_total"], locator_values
     assert int(locator_values["frames_in"]) == int(locator_values["frames_out"]) + len(skipped) == n

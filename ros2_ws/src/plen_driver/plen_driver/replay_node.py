@@ -368,11 +368,17 @@ class DownstreamFlow:
                                                f"after {self.config.flow_control_timeout_s} s")
 
     def wait_for_room(self, stop: threading.Event) -> bool:
-        """Block until fewer than max_in_flight frames are pending (or the subscription exists)."""
+        """Block until the subscription hears a publisher and fewer than max_in_flight frames are pending.
+
+        The topic in the graph is not enough: until discovery has matched our subscription with
+        its publisher, the downstream stamps of the first frames would go unheard and those frames
+        be counted as timed out although they arrived.
+        """
         with self.condition:
             while not stop.is_set():
                 self._expire()
-                if self.subscription is not None and len(self.pending) < self.config.max_in_flight:
+                if (self.subscription is not None and self.subscription.get_publisher_count() > 0
+                        and len(self.pending) < self.config.max_in_flight):
                     return True
                 self.condition.wait(0.1)
         return False

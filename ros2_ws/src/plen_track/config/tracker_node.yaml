@@ -36,4 +36,4 @@ tracker_node:
     marker_history_frames: 20
     marker_speed_max_m_per_s: 0.05
     marker_line_width_m: 0.0002
-    qos_depth: 10
+    qos_depth: 100

@@ -81,7 +81,10 @@ class TrackerNodeConfig:
     marker_speed_max_m_per_s: float = setting(0.05, "Speed drawn red (0 blue) in the markers.",
                                               minimum=1e-9, maximum=1e6)
     marker_line_width_m: float = setting(0.0002, "Width of the marker lines.", minimum=1e-9, maximum=10.0)
-    qos_depth: int = setting(10, "Queue depth of the subscription and publishers (reliable, keep-last).",
+    # keep-last: a cloud arriving while `qos_depth` older ones still wait in the subscription pushes the oldest
+    # out unseen. 10 was lost in live mode at 400 frames/s on a loaded machine (a burst of clouds after a slow
+    # locator step, while the executor turned through skip notices); a cloud is ~30 kB at 1000 particles
+    qos_depth: int = setting(100, "Queue depth of the subscription and publishers (reliable, keep-last).",
                              minimum=1, maximum=10000, read_only=True)
 
     def __post_init__(self) -> None:
