@@ -15,15 +15,26 @@ from plen_driver.processes import NodeProcesses, executable  # noqa: F401 - exec
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _domain_for(nodeid: str) -> int:
-    # Different tests, and test runs of different processes, land on different domains.
-    return 1 + (zlib.crc32(f"{nodeid}:{os.getpid()}".encode()) % 200)
+_DOMAINS = 200
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID", str(os.getpid()))  # shared by the workers of one run
+_WORKER, _WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:]), int(
+    os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+_tests_started = 0
+
+
+def _next_domain() -> int:
+    # The workers of one run take turns through the domains (two tests running at once never share one);
+    # separate runs, such as several sessions on one machine, start at different places.
+    global _tests_started
+    _tests_started += 1
+    offset = zlib.crc32(_RUN.encode()) // _WORKERS * _WORKERS
+    return 1 + (offset + _tests_started * _WORKERS + _WORKER) % (_DOMAINS // _WORKERS * _WORKERS)
 
 
 @pytest.fixture
 def ros_env(request, monkeypatch) -> dict[str, str]:
     """Environment of an isolated ROS graph for this test (also applied to the test process)."""
-    domain = str(_domain_for(request.node.nodeid))
+    domain = str(_next_domain())
     monkeypatch.setenv("ROS_DOMAIN_ID", domain)
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     monkeypatch.setenv("PYTHONUNBUFFERED", "1")

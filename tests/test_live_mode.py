@@ -103,10 +103,11 @@ def test_a_locator_behind_a_live_source_skips_counts_and_the_tracker_bridges(nod
     assert tracker_values["bridged_frames"] == str(len(skipped)), tracker_values
     assert "skipped.gap_frames" not in tracker_values, tracker_values
 
-    # bounded latency: with one frame waiting, a frame waits for at most the one being located
-    processing_s = float(locator_values["processing_ms_median"]) / 1e3
-    latencies = sorted(tracks[s][0] - images[s] for s in tracks)
-    assert latencies[int(0.9 * len(latencies))] < 0.25 + 4 * processing_s, (latencies, processing_s)
+    # bounded latency: with one frame waiting, a frame waits for at most the one being located. Timed by the
+    # locator itself: this probe's own arrival times lag by up to ~0.5 s on a loaded machine (tracks came
+    # before their frames); a backlog of the 90 frames would wait tens of steps
+    waited_ms, step_ms = float(locator_values["waited_ms_max"]), float(locator_values["step_ms_max"])
+    assert 0 <= waited_ms <= 2 * step_ms + 100.0, locator_values
 
     nodes.stop(record)
     recorded = sum(1 for m in read_messages(record_dir) if m.topic == topics.IMAGE_RAW)

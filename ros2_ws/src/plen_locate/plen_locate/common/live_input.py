@@ -16,18 +16,20 @@ from collections import deque
 from typing import Any, Iterator
 
 
-def take_waiting(subscription: Any) -> Iterator[Any]:
+def take_waiting(subscription: Any, with_info: bool = False) -> Iterator[Any]:
     """Every message waiting in ``subscription``'s queue now, oldest first.
 
     The executor delivers one message per callback; this takes the rest in the callback, with
     the call rclpy's own executor and ``wait_for_message`` make (raw bytes for a raw subscription).
+    With ``with_info``, (message, rclpy MessageInfo) pairs: the info's ``received_timestamp``
+    (ns, system clock) is when the middleware received the message.
     """
     while True:
         with subscription.handle:
             taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
         if taken is None:
             return
-        yield taken[0]
+        yield taken if with_info else taken[0]
 
 
 class WaitingFrames:

@@ -252,6 +252,7 @@ class LocatorNode(PlenNode):
         older ones (``skipped.behind``, announced on /plen/skipped_frames). 0 locates every frame.
         """
         self._waiting = WaitingFrames(max_waiting_frames)
+        self._longest_wait_s = self._longest_step_s = 0.0  # live mode's bound: see `_locate_next`
         self._locate_frame, self._read_frame = locate, read_frame
         subscription = self.create_subscription(msg_type, topic, self._on_frame, qos, raw=raw)
         self._frame_subscription = subscription
@@ -259,17 +260,17 @@ class LocatorNode(PlenNode):
         self._more_waiting = self.create_guard_condition(self._take_and_locate)
         return subscription
 
-    def _on_frame(self, msg: Any) -> None:
-        self._receive(msg)
+    def _on_frame(self, msg: Any, info: dict) -> None:  # two parameters: rclpy passes the MessageInfo too
+        self._receive(msg, info["received_timestamp"])
         self._take_and_locate()
 
     def _take_and_locate(self) -> None:
         if self._waiting.max_waiting:
-            for waiting in take_waiting(self._frame_subscription):
-                self._receive(waiting)
+            for waiting, info in take_waiting(self._frame_subscription, with_info=True):
+                self._receive(waiting, info["received_timestamp"])
         self._locate_next()
 
-    def _receive(self, msg: Any) -> None:
+    def _receive(self, msg: Any, received_ns: int) -> None:
         try:
             frame, header = self._read_frame(msg)
         except ValueError as error:
@@ -283,7 +284,8 @@ class LocatorNode(PlenNode):
             self.frames_other_shard += 1
             return
         self.diagnostics.frame_in()
-        for skipped_ns, (_, skipped_header) in self._waiting.add(stamp_ns, (frame, header)):
+        received_ns = received_ns if received_ns > 0 else time.time_ns()  # 0: a middleware that does not tell
+        for skipped_ns, (_, skipped_header, _) in self._waiting.add(stamp_ns, (frame, header, received_ns)):
             self.skip("behind", f"frame of stamp {skipped_ns} ns skipped: newer frames of this shard were waiting "
                       f"(max_waiting_frames {self._waiting.max_waiting}; the node is slower than its input)",
                       skipped_header)
@@ -292,7 +294,15 @@ class LocatorNode(PlenNode):
         waiting = self._waiting.pop()
         if waiting is None:
             return
-        stamp_ns, (frame, header) = waiting
+        stamp_ns, (frame, header, received_ns) = waiting
+        # from the middleware's reception (system clock) to the start of the frame's location: with n frames
+        # kept waiting, a frame waits for about the n + 1 steps in front of it at most, however long the node
+        # runs behind: waited_ms_max against step_ms_max shows the live queue bounded, on any machine load
+        self._longest_wait_s = max(self._longest_wait_s, (time.time_ns() - received_ns) / 1e9)
+        started_s = time.monotonic()
         self._locate_frame(frame, header, stamp_ns)
+        self._longest_step_s = max(self._longest_step_s, time.monotonic() - started_s)
+        self.diagnostics.set("waited_ms_max", round(1e3 * self._longest_wait_s, 1))
+        self.diagnostics.set("step_ms_max", round(1e3 * self._longest_step_s, 1))
         if len(self._waiting):
             self._more_waiting.trigger()
