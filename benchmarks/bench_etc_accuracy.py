@@ -52,14 +52,20 @@ def camera_and_preset():
 
 
 def particles_in_view(camera, preset, n, rng, margin_px=20.0, volume_mm=None):
-    """``n`` random particles of the volume (default the preset's) imaged at least ``margin_px`` inside the sensor."""
+    """``n`` random particles of the volume (default the preset's) imaged at least ``margin_px`` inside the sensor.
+
+    The sensor is ``camera.metric``'s, width and height apart: a family camera of 2048x1536 or
+    1936x1216 px must not count particles imaged beside its short side (up to 32 % of them when
+    the height was taken for the width: issue #15's "54-70 % located on family cameras").
+    """
     volume = np.asarray(preset.volume_mm if volume_mm is None else volume_mm, dtype=np.float64)
     chosen = []
     while sum(len(c) for c in chosen) < n:
         xyz = rng.uniform(volume[:, 0], volume[:, 1], (4 * n, 3))
         x, y, v = camera.metric.object_to_image(xyz[:, 0], xyz[:, 1], xyz[:, 2], 0)
-        size = camera.metric.sensor_width_px
-        ok = (x >= margin_px) & (x <= size - 1 - margin_px) & (y >= margin_px) & (y <= size - 1 - margin_px) & (v >= 2)
+        width, height = camera.metric.sensor_width_px, camera.metric.sensor_height_px
+        ok = ((x >= margin_px) & (x <= width - 1 - margin_px) & (y >= margin_px) & (y <= height - 1 - margin_px)
+              & (v >= 2))
         chosen.append(xyz[ok])
     xyz = np.concatenate(chosen)[:n]
     return Particles(np.arange(n), xyz, np.full(n, preset.particle_diameters_mm[0]))
