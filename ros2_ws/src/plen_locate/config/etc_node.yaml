@@ -52,4 +52,5 @@ etc_node:
     unconfirmed_min_support: 0.4
     unconfirmed_max_residual_px: 0.1
     unconfirmed_bright_intensity: 1.0
+    unconfirmed_residual_factor: 1.5
     unconfirmed_bright_residual_factor: 2.2

@@ -168,6 +168,16 @@ class EtcConfig:
     unconfirmed_bright_intensity: float = setting(1.0, "Mean particle-image intensity (fraction of the white level "
                                                   "x px, ParticleImages.mass) from which an unconfirmed estimate is "
                                                   "bright.", minimum=0.0, maximum=1000.0)
+    # the frame's own centroid noise: confirmed estimates (two lens types agree: real) measure what residual a real
+    # one of each type has; flat-topped or sharp-edged spots (defocus discs, rings) have larger ones than the preset's
+    # soft discs, and the fixed 0.1 px dropped their real unconfirmed estimates (issue #15). 1.5, 1000 particles/frame,
+    # bench_etc_accuracy --cameras 8 --frames 1: per_type worst located 0.678 -> 0.712 (median 0.819 -> 0.820), worst
+    # ghosts 0.034 -> 0.038; preset camera (3 frames) located 0.808 -> 0.808, ghosts 0.017 -> 0.019. 2.0: worst
+    # located 0.730 but preset ghosts 0.022
+    unconfirmed_residual_factor: float = setting(1.5, "The unconfirmed residual limit is at least this factor times "
+                                                 "the median residual of the frame's confirmed estimates of the "
+                                                 "same lens type (0: the fixed limit alone).", minimum=0.0,
+                                                 maximum=100.0)
     unconfirmed_bright_residual_factor: float = setting(2.2, "Factor on unconfirmed_max_residual_px for bright "
                                                         "unconfirmed estimates (1: none).", minimum=1.0, maximum=100.0)
 

@@ -244,6 +244,10 @@ class EtcLocator:
         ones (mean particle-image intensity at least ``unconfirmed_bright_intensity``) may have
         ``unconfirmed_bright_residual_factor`` times the residual: a focused particle's images
         are seldom blends of faint defocused ones, which is what most unconfirmed ghosts are.
+        The residual limit is at least ``unconfirmed_residual_factor`` times the median residual
+        of the frame's confirmed estimates of the same type (`merge.typical_residual_px`): the
+        camera's own centroid noise, larger for flat-topped or sharp-edged spots than the fixed
+        limit was tuned for.
         """
         cfg = self.config
         n = len(estimates)
@@ -257,6 +261,9 @@ class EtcLocator:
         alone = np.bincount(clusters.label, minlength=clusters.n_clusters)[clusters.label] == 1
         bright = estimates.intensity >= cfg.unconfirmed_bright_intensity
         residual_limit = cfg.unconfirmed_max_residual_px * np.where(bright, cfg.unconfirmed_bright_residual_factor, 1.0)
+        if cfg.unconfirmed_residual_factor > 0:
+            typical = merge.typical_residual_px(estimates.residual_px, estimates.lens_type, ~alone)
+            residual_limit = np.maximum(residual_limit, cfg.unconfirmed_residual_factor * typical[estimates.lens_type])
         doubtful = alone & ((estimates.support < cfg.unconfirmed_min_support)
                             | (estimates.residual_px > residual_limit))
         if doubtful.any():

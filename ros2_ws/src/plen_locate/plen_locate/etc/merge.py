@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from plen_locate.camera import N_LENS_TYPES
 from plen_locate.etc._shared_kernels import counting_sort, union_find_root, union_min
 from plen_locate.etc.config import BestEstimate
 
@@ -109,6 +110,36 @@ def choose(clusters: Clusters, rule: BestEstimate, residual_px: np.ndarray, inte
     best = np.empty(clusters.n_clusters, np.int64)
     best_of_clusters_kernel(np.ascontiguousarray(clusters.label, dtype=np.int64), clusters.n_clusters, score, best)
     return best
+
+
+#: fewest confirmed estimates of a lens type in a frame whose median residual `typical_residual_px` trusts
+MIN_CONFIRMED_FOR_TYPICAL = 20
+
+
+def typical_residual_px(residual_px: np.ndarray, lens_type: np.ndarray, confirmed: np.ndarray) -> np.ndarray:
+    """Per lens type, the median RMS residual (px) of one frame's confirmed estimates.
+
+    Parameters
+    ----------
+    residual_px : (G,) float
+        Per-view RMS triangulation residual of each estimate, px.
+    lens_type : (G,) int
+        Lens type (0, 1, 2) of each estimate.
+    confirmed : (G,) bool
+        Estimates that another lens type confirms (their merge cluster holds more than one).
+
+    Returns
+    -------
+    (N_LENS_TYPES,) float64
+        The median per type; 0 where a type has fewer than `MIN_CONFIRMED_FOR_TYPICAL` confirmed
+        estimates (no frame-relative limit then).
+    """
+    typical = np.zeros(N_LENS_TYPES)
+    for t in range(N_LENS_TYPES):
+        values = residual_px[confirmed & (lens_type == t)]
+        if values.size >= MIN_CONFIRMED_FOR_TYPICAL:
+            typical[t] = float(np.median(values))
+    return typical
 
 
 def weighted_mean(clusters: Clusters, values: np.ndarray, residual_px: np.ndarray) -> np.ndarray:
