@@ -24,6 +24,7 @@ errors by virtual depth.
 (`plen_driver.synth.family`, each with its true calibration, white and volume) for every
 `TypeFit`: a row per camera, then the median and the worst over the cameras, and the located
 fraction by virtual depth pooled over the cameras; "ms" is the median CPU time of `locate`.
+``--psf MODEL`` draws every camera with that spot model (all else as drawn).
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ import time
 
 import numpy as np
 
+from plen_driver.synth.psf import PSF_MODELS
 from plen_driver.synth.render import OpticsParams, SyntheticCamera
 from plen_driver.synth.truth import Particles
 from plen_locate.etc import BestEstimate, BorderMode, EtcConfig, EtcLocator, TypeFit
@@ -147,7 +149,7 @@ def family_frames(drawn, n_particles, n_frames, seed):
 
 def family_main(args):
     """Every `TypeFit` over the first ``args.cameras`` cameras of the family: per camera, median, worst."""
-    from plen_driver.synth.family import camera_family
+    from plen_driver.synth.family import camera_family, draw_camera
     from plen_locate.mla_calibration import average_white
 
     fits = tuple(TypeFit)
@@ -157,7 +159,10 @@ def family_main(args):
           f"tolerance {TOLERANCE_XY_MM} mm / {TOLERANCE_Z_MM} mm")
     print(f"{'camera':<8} {'density':>7} {'fit':<9} {'truth':>6} {'found':>6} {'located':>8} {'ghosts':>7} "
           f"{'X95 mm':>7} {'Y95 mm':>7} {'Z95 mm':>7} {'ms':>6}  camera")
-    for drawn in camera_family(args.cameras, first_seed=args.first_camera):
+    cameras = camera_family(args.cameras, first_seed=args.first_camera)
+    if args.psf:  # one drawn property changed on every camera (the spot model; issue #15's probe)
+        cameras = [draw_camera(drawn.seed, drawn.preset, psf=args.psf) for drawn in cameras]
+    for drawn in cameras:
         white = average_white(drawn.render_white(np.random.default_rng([drawn.seed, 1])))
         locators = {fit: EtcLocator(drawn.calibration, white, EtcConfig(type_fit=fit)) for fit in fits}
         for n in args.densities:
@@ -212,6 +217,8 @@ def main(argv=None):
     parser.add_argument("--cameras", type=int, default=0,
                         help="cameras of the family (plen_driver.synth.family) to run over; 0: the preset's camera")
     parser.add_argument("--first-camera", type=int, default=0, help="seed of the family's first camera")
+    parser.add_argument("--psf", choices=PSF_MODELS, default=None,
+                        help="with --cameras: every camera drawn with this spot model instead of its own")
     parser.add_argument("--fits-only", action="store_true",
                         help="only the TypeFit comparison: a row per density and fit, by depth at 1000 for each fit")
     args = parser.parse_args(argv)
