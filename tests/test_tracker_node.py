@@ -127,6 +127,10 @@ def test_tracker_node_tracks_identities_and_skips_malformed_clouds(nodes, rclpy_
     assert values.get("skipped.late_frames") == "1"
     assert values.get("skipped.gap_frames") == "1"
     assert values.get("empty_clouds") == "1"
+    # the ratio the tracker met: |v| 0.43 mm/frame (plus the noise) against a ~5.8 mm mean spacing
+    ratio, worst = float(values["displacement_to_spacing"]), float(values["max_displacement_to_spacing"])
+    assert 0.03 < ratio <= worst < 1.0, values
+    assert float(values["node_ms.track"]) > 0.0, values
     node.destroy_node()
 
 

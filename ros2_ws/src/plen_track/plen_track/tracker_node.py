@@ -262,7 +262,10 @@ class TrackerNode(PlenNode):
             self.diagnostics.set("bridged_frames", self.frames_bridged)
             return
         with self._tracker_lock:
+            cpu_s = time.thread_time()
             result = self.tracker.next_frame(frame.item, frame.stamp_ns, frame.frame_index)
+            cpu_s = time.thread_time() - cpu_s
+            max_ratio = self.tracker.max_displacement_to_spacing
         self._last_tracked_stamp_ns = frame.stamp_ns
         with self.worker.guard:
             if self.worker.closed:
@@ -278,6 +281,11 @@ class TrackerNode(PlenNode):
         self.diagnostics.set("tracks", int((result.state != TrackState.ENDED).sum()))
         self.diagnostics.set("frame_period_ms", self.reorder.period_s * 1e3)
         self.diagnostics.set("reordered_frames", self.reorder.reordered_frames)
+        # the displacement-to-spacing ratio the tracker met (NaN: too few links to tell) and the worst so far
+        if np.isfinite(result.displacement_to_spacing):
+            self.diagnostics.set("displacement_to_spacing", float(result.displacement_to_spacing))
+        self.diagnostics.set("max_displacement_to_spacing", float(max_ratio))
+        self.diagnostics.stage_times({"track": cpu_s * 1e3})   # Tracker.next_frame, CPU ms of the worker thread
         self.diagnostics.frame_out(time.perf_counter() - t0)
 
     def _start_segment(self, stamp_ns: int) -> None:
