@@ -195,9 +195,11 @@ def test_bad_input_and_empty_frames():
 
 def test_greedy_one_to_one_equals_sorted_greedy():
     rng = np.random.default_rng(7)
-    for _ in range(50):
+    for trial in range(100):
         k = int(rng.integers(1, 60))
         rows, cols, cost = rng.integers(0, 12, k), rng.integers(0, 12, k), rng.random(k)
+        if trial % 2:                  # many equal costs: ties go by row, then column
+            cost = np.floor(4 * cost) - rng.integers(0, 3, k)
         chosen = greedy_one_to_one(rows, cols, cost)
         np.testing.assert_array_equal(chosen, greedy_one_to_one(rows, cols, cost, compiled=False))
         used_r, used_c, expected = set(), set(), []

@@ -271,7 +271,7 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_points: 
                              np.ascontiguousarray(prev_xyz, dtype=np.float64), ci.astype(np.int64),
                              cj.astype(np.int64), np.where(usable, nk, 0).astype(np.int64), usable, float(z_weight),
                              grid.sorted_xyz, grid.lo, grid.cell, grid.dims, grid.cell_start,
-                             float(trust_mm) ** 2, hits, residual)
+                             float(trust_mm) ** 2, int(min_matches), hits, residual)
     else:
         neighbour_ok = usable[ci]                                        # (C, kn)
         neighbour = np.where(neighbour_ok, nk[ci], 0)

@@ -142,30 +142,62 @@ def _pairwise_sum(values, n):
 
 
 @njit(cache=True, nogil=True)
+def _nearest_within(qx, qy, qz, ub2, grid_xyz, lo, cell, dims, cell_start):
+    """Squared distance to the nearest grid point strictly within sqrt(``ub2``) of q (inf if none):
+    every cell the ball meets, visited directly (the distance `_k_nearest` with k = 1 finds, without
+    its rings: for a radius of at most half a cell, `PointGrid`'s default, that is 2 x 2 x 2 cells)."""
+    reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12
+    x0, x1 = _cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0])
+    y0, y1 = _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1])
+    z0, z1 = _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2])
+    best = np.inf
+    for cx in range(x0, x1 + 1):
+        for cy in range(y0, y1 + 1):
+            row = (cx * dims[1] + cy) * dims[2]
+            for s in range(cell_start[row + z0], cell_start[row + z1 + 1]):   # the z cells are contiguous
+                dx = qx - grid_xyz[s, 0]
+                dy = qy - grid_xyz[s, 1]
+                dz = qz - grid_xyz[s, 2]
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < ub2 and d2 < best:
+                    best = d2
+    return best
+
+
+@njit(cache=True, nogil=True)
 def confirmations_kernel(open_xyz, free_xyz, prev_xyz, ci, cj, neighbour, usable, z_weight,
-                         grid_xyz, lo, cell, dims, cell_start, trust2, hits, residual):
+                         grid_xyz, lo, cell, dims, cell_start, trust2, min_matches, hits, residual):
     """Per candidate pair (open end ``ci``, free particle ``cj``): carry the end's usable
     neighbours (``neighbour``/``usable`` (A, kn) rows of `prev_xyz`) by the pair's displacement and
     count those landing within sqrt(``trust2``) (z-weighted) of a grid point (`PointGrid`'s
     ``sorted_xyz`` .. ``cell_start``); ``hits`` (C,) and
-    ``residual`` (C,) (mean distance of the hits, 0 without) are written."""
+    ``residual`` (C,) (mean distance of the hits, 0 without) are written. A candidate stops being
+    counted once it cannot reach ``min_matches``: its ``hits`` is then below ``min_matches``, not
+    exact (the vote only chooses among candidates with at least ``min_matches``)."""
     kn = neighbour.shape[1]
     dist = np.zeros(kn)
-    best_d2, best_s = np.empty(1), np.empty(1, np.int64)
     for c in range(ci.size):
         a, f = ci[c], cj[c]
         ddx = free_xyz[f, 0] - open_xyz[a, 0]
         ddy = free_xyz[f, 1] - open_xyz[a, 1]
         ddz = free_xyz[f, 2] - open_xyz[a, 2]
-        count = 0
+        remaining = 0
         for k in range(kn):
-            dist[k] = 0.0
+            if usable[a, k]:
+                remaining += 1
+        count = 0
+        dist[:] = 0.0
+        for k in range(kn):
             if not usable[a, k]:
                 continue
+            if count + remaining < min_matches:
+                break
+            remaining -= 1
             j = neighbour[a, k]
-            if _k_nearest(prev_xyz[j, 0] + ddx, prev_xyz[j, 1] + ddy, (prev_xyz[j, 2] + ddz) * z_weight, 1, trust2,
-                          grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
-                dist[k] = math.sqrt(best_d2[0])
+            d2 = _nearest_within(prev_xyz[j, 0] + ddx, prev_xyz[j, 1] + ddy, (prev_xyz[j, 2] + ddz) * z_weight, trust2,
+                                 grid_xyz, lo, cell, dims, cell_start)
+            if d2 < trust2:
+                dist[k] = math.sqrt(d2)
                 count += 1
         hits[c] = count
         residual[c] = _pairwise_sum(dist, kn) / max(count, 1)
@@ -446,13 +478,36 @@ def candidates_kernel(query, radius, k, ub2, grid_xyz, grid_index, lo, cell, dim
 
 
 @njit(cache=True, nogil=True)
-def greedy_kernel(rows, cols, order, n_rows, n_cols, taken):
-    """Walk the candidate pairs in ``order`` (cheapest first) and accept each whose row and column
-    are both still unused: ``taken`` (K,) bool is set per accepted pair; returns how many."""
+def _cost_order(rows, cols, cost):
+    """Indices of the pairs by cost, ties by row then column: ``np.lexsort((cols, rows, cost))``
+    (a stable sort by cost, then each run of equal costs put in (row, col) order)."""
+    order = np.argsort(cost, kind="mergesort")
+    start = 0
+    n = order.size
+    while start < n:
+        end = start + 1
+        while end < n and cost[order[end]] == cost[order[start]]:
+            end += 1
+        for i in range(start + 1, end):          # insertion sort of the (short) run, stable
+            item = order[i]
+            j = i
+            while j > start and (rows[order[j - 1]] > rows[item]
+                                 or (rows[order[j - 1]] == rows[item] and cols[order[j - 1]] > cols[item])):
+                order[j] = order[j - 1]
+                j -= 1
+            order[j] = item
+        start = end
+    return order
+
+
+@njit(cache=True, nogil=True)
+def greedy_kernel(rows, cols, cost, n_rows, n_cols, taken):
+    """Walk the candidate pairs cheapest first (ties by row, then column) and accept each whose row
+    and column are both still unused: ``taken`` (K,) bool is set per accepted pair; returns how many."""
     used_r = np.zeros(n_rows, np.bool_)
     used_c = np.zeros(n_cols, np.bool_)
     count = 0
-    for i in order:
+    for i in _cost_order(rows, cols, cost):
         r, c = rows[i], cols[i]
         if used_r[r] or used_c[c]:
             continue

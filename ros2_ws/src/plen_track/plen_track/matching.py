@@ -65,7 +65,7 @@ def greedy_one_to_one(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray, *, c
         return np.zeros(0, dtype=np.int64)
     if compiled:
         taken = np.zeros(rows.size, dtype=bool)
-        greedy_kernel(rows, cols, np.lexsort((cols, rows, cost)), int(rows.max()) + 1, int(cols.max()) + 1, taken)
+        greedy_kernel(rows, cols, cost, int(rows.max()) + 1, int(cols.max()) + 1, taken)
         return np.nonzero(taken)[0]
     # a row none of whose columns appears in another row's pairs competes with nobody: its
     # cheapest pair is what the greedy would take (the common case: one track, own candidates)
