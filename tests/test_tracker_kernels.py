@@ -126,6 +126,21 @@ def test_fit_compiled_matches_reference(order):
         assert np.isfinite(slow).any()
 
 
+def test_append_compiled_matches_reference():
+    rng = np.random.default_rng(12)
+    stores = (TrackStore(history=6), TrackStore(history=6))
+    for f in range(9):                       # wraps the ring buffer
+        for store in stores:
+            if f == 0:
+                store.add(40, 0)
+        rows = rng.permutation(40)[: rng.integers(1, 40)]
+        xyz, particles = rng.normal(size=(len(rows), 3)), rng.integers(0, 100, len(rows))
+        stores[0].append(rows, xyz, f, particles)
+        stores[1].append(rows, xyz, f, particles, compiled=False)
+    for name in TrackStore.FIELDS:
+        np.testing.assert_array_equal(getattr(stores[0], name), getattr(stores[1], name))
+
+
 def test_kinematics_compiled_matches_reference():
     rng = np.random.default_rng(11)
     store, _ = _store_of_random_tracks(rng)
@@ -158,8 +173,9 @@ def test_tracker_links_do_not_depend_on_the_kernels(monkeypatch):
     monkeypatch.setattr(tracker_module, "field_estimate", init.field_estimate)
     monkeypatch.setattr(tracker_module, "neighbourhood_vote", init.neighbourhood_vote)
     monkeypatch.setattr(tracker_module, "predicted_links", init.predicted_links)
-    fit = store.TrackStore.fit
+    fit, append = store.TrackStore.fit, store.TrackStore.append
     monkeypatch.setattr(store.TrackStore, "fit", lambda self, *a, **k: fit(self, *a, **k, compiled=False))
+    monkeypatch.setattr(store.TrackStore, "append", lambda self, *a, **k: append(self, *a, **k, compiled=False))
     tracker = Tracker()
     slow = [tracker.next_frame(xyz, f, f).links for f, xyz in enumerate(frames)]
     assert sum(len(links) for links in slow) > 3000
@@ -181,6 +197,6 @@ def test_warm_up_compiles_every_kernel():
     kernels.warm_up()
     compiled = [name for name in ("confirmations_kernel", "k_nearest_kernel", "candidates_kernel",
                                   "affine_field_kernel", "polynomial_fit_kernel", "greedy_kernel",
-                                  "kinematics_kernel")
+                                  "kinematics_kernel", "append_kernel")
                 if getattr(kernels, name).signatures]
-    assert len(compiled) == 7, compiled
+    assert len(compiled) == 8, compiled

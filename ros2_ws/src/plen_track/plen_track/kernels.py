@@ -11,7 +11,9 @@ of its step (``compiled=False`` there; tests/test_tracker_kernels.py compares th
 - `greedy_kernel`: the sequential greedy one-to-one choice of `plen_track.matching.greedy_one_to_one`
   (the reference: the same choice in vectorised numpy rounds);
 - `polynomial_fit_kernel`: the least-squares polynomials of `plen_track.track_store.TrackStore.fit`
-  read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`).
+  read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`);
+- `append_kernel`: `plen_track.track_store.TrackStore.append`'s writes into the ring buffer (the
+  reference: numpy fancy-index assignments).
 
 Lengths mm, time in frames, like their callers.
 """
@@ -269,6 +271,22 @@ def polynomial_fit_kernel(hist_xyz, hist_frame, n_measured, rows, frame, order, 
 
 
 @njit(cache=True, nogil=True)
+def append_kernel(hist_xyz, hist_frame, n_measured, last_frame, last_particle, rows, xyz, frame, particles):
+    """One measured point per track row into the ring buffer of `plen_track.track_store.TrackStore`
+    (its ``append``): position ``xyz`` (K, 3), ``frame``, particle index ``particles`` (K,)."""
+    history = hist_xyz.shape[1]
+    for i in range(rows.size):
+        r = rows[i]
+        slot = n_measured[r] % history
+        for d in range(3):
+            hist_xyz[r, slot, d] = xyz[i, d]
+        hist_frame[r, slot] = frame
+        n_measured[r] += 1
+        last_frame[r] = frame
+        last_particle[r] = particles[i]
+
+
+@njit(cache=True, nogil=True)
 def kinematics_kernel(hist_xyz, hist_frame, n_measured, n_rows, frame, t_eval, position, velocity, acceleration):
     """Position, velocity and acceleration (each (n_rows, 3), written where a track has >= 2 points)
     of track rows ``0 .. n_rows - 1`` at t = ``t_eval`` (frames after ``frame``): the least-squares
@@ -385,13 +403,24 @@ def affine_field_kernel(query_xyz, source_xyz, source_displacement, dist, idx, m
 
 
 @njit(cache=True, nogil=True)
+def _gap(value, lo, cell, c):
+    """Squared distance along one axis from ``value`` to cell ``c``'s slab (0 inside it), less a
+    slack of 1e-9 cells (a point the cell index put in c may lie outside it by rounding)."""
+    below = lo + c * cell - value
+    above = value - (lo + (c + 1) * cell)
+    gap = max(max(below, above) - 1e-9 * cell, 0.0)
+    return gap * gap
+
+
+@njit(cache=True, nogil=True)
 def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
     """The ``k`` nearest grid points (positions in the sorted grid) strictly within sqrt(``ub2``) of
     q, nearest first, into ``best_d2``/``best_s``; returns how many.
 
     The cells the ball meets are visited in rings of growing Chebyshev distance R from q's cell,
     and the search stops once no point of the next ring can beat the k-th best: those points
-    lie at least (R - 1) cells plus q's margin to its own cell's faces away."""
+    lie at least (R - 1) cells plus q's margin to its own cell's faces away; within a ring, a cell
+    whose box is no nearer than the k-th best (or the bound) is passed over."""
     n_best = 0
     # every cell the ball meets (a relative margin so that rounding never hides a point)
     reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12
@@ -414,8 +443,13 @@ def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2
         for cx in range(max(x0, qcx - ring), min(x1, qcx + ring) + 1):
             for cy in range(max(y0, qcy - ring), min(y1, qcy + ring) + 1):
                 on_x_or_y = abs(cx - qcx) == ring or abs(cy - qcy) == ring
+                gap_xy = _gap(qx, lo[0], cell, cx) + _gap(qy, lo[1], cell, cy)
                 for cz in range(max(z0, qcz - ring), min(z1, qcz + ring) + 1):
                     if not on_x_or_y and abs(cz - qcz) != ring:
+                        continue
+                    # a cell whose box is no nearer than the bound holds no point that could count
+                    box2 = gap_xy + _gap(qz, lo[2], cell, cz)
+                    if box2 >= ub2 or (n_best == k and box2 >= best_d2[k - 1]):
                         continue
                     c = (cx * dims[1] + cy) * dims[2] + cz
                     for s in range(cell_start[c], cell_start[c + 1]):
