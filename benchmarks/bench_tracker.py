@@ -8,7 +8,10 @@
 Flows (plen_driver.synth.flows, all in the 60 mm cube of the "vortex" preset, thesis Table 10):
 
 - ``fixed_field``: the ch. 5 dot target stepping 0.5 mm/frame in y, its pitch set so that about
-  N dots are in view (dots leave and enter across the y faces);
+  N dots are in view (dots leave and enter across the y faces); where the pitch is below twice
+  the step (4000 dots: 0.95 mm) the row is marked "(aliased)": positions cannot tell the motion
+  of a lattice then (`lattice_aliasing`), so it is no bar case. Issue #16's "earlier flows stay at
+  >= 99.9 %" are these three flows at 1000 particles, where they were first measured;
 - ``vortex_ring``: particles advected by a translating vortex ring (ch. 7), ring speed
   0.4 mm/frame so that the fastest particles (near the core) move 1.15 mm/frame, about the
   thesis's search radius r_T = 1.2 mm;
@@ -123,6 +126,25 @@ def ground_truth(flow_name: str, n_particles: int, n_frames: int, seed: int, vol
         vel.append(v[inside])
         acc.append(material_acceleration(flow, p[inside], float(k)))
     return tuple(np.concatenate(c) for c in (frames, ids, xyz, vel, acc))
+
+
+def lattice_aliasing(flow_name: str, n_particles: int, volume: np.ndarray) -> str:
+    """For the dot lattice (fixed_field): a note when its pitch is below twice its step per frame, else "".
+
+    Then the dot one pitch behind each dot's new position lies nearer to it than its true partner,
+    and a lattice is the same after a one-pitch shift: positions alone cannot tell the motion, for
+    any two-frame (or nearest-partner) linker. Such a row is physically ambiguous, not a tracker
+    result to hold against a bar. (The issue's earlier flows were measured at 1000 particles, where
+    the pitch is 1.9 mm against the 0.5 mm step.)"""
+    if flow_name != "fixed_field":
+        return ""
+    extent = volume[:2, 1] - volume[:2, 0]
+    pitch = float(np.sqrt(extent.prod() / n_particles))
+    flow = make_flow("fixed_field_y", volume, n_frames=1, spacing_mm=pitch, dot_diameter_mm=pitch / 20)
+    step = float(np.linalg.norm(flow.step_mm))
+    if pitch >= 2.0 * step:
+        return ""
+    return f"aliased: lattice pitch {pitch:.2f} mm < 2 x step {step:.2f} mm"
 
 
 def link_fraction(track_id, frame, truth):
@@ -372,14 +394,19 @@ def main(argv=None):
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
     nan3 = np.full(3, np.nan)
-    by_bin = []
+    by_bin, notes = [], []
+    volume = np.asarray(get_preset("vortex").volume_mm, dtype=np.float64)
     for flow_name in args.flows.split(","):
         for n in (int(d) for d in args.densities.split(",")):
             # one stream per case: a row does not depend on which other rows ran
             rng = np.random.default_rng([args.seed, sum(map(ord, flow_name)), n])
             r = run_case(flow_name, n, args, tracker_config, post_config, noise, rng)
             ratio = r["v95_raw"] / r["v95_adaptive"]
-            cells = (flow_name, n, f"{r['n_per_frame']:.0f}", f"{100 * r['live_ok']:.2f}",
+            note = lattice_aliasing(flow_name, n, volume)
+            if note:
+                notes.append(f"# {flow_name} at {n}: {note}: positions cannot tell the motion (no bar case)")
+            cells = (flow_name + (" (aliased)" if note else ""), n, f"{r['n_per_frame']:.0f}",
+                     f"{100 * r['live_ok']:.2f}",
                      f"{100 * r.get('tp_ok', np.nan):.2f}", f"{100 * r['post_ok']:.2f}",
                      f"{100 * r.get('tp_post_ok', np.nan):.2f}", f"{100 * r['yield']:.1f}",
                      f"{100 * r.get('tp_yield', np.nan):.1f}", f"{r['length']:.1f}",
@@ -394,6 +421,7 @@ def main(argv=None):
             print("| " + " | ".join(str(c) for c in cells) + " |", flush=True)
             print(f"#   {r['stats']}", file=sys.stderr)
             by_bin.append(r)
+    print("\n".join(notes))
     edges = DISPLACEMENT_BINS_MM
     names = [f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">{lo:g}" for lo, hi in zip(edges[:-1], edges[1:])]
     print("\nTrue consecutive pairs linked, by true displacement (mm/frame): live tracker % / trackpy % (pairs)")
