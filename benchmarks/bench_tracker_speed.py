@@ -151,6 +151,13 @@ def profile(frames: list[np.ndarray], top: int) -> None:
     pstats.Stats(profiler).sort_stats("tottime").print_stats(top)
 
 
+def table_header(title: str, columns: tuple[str, ...]) -> None:
+    """Print ``# title`` and a markdown table's header."""
+    print(f"# {title}")
+    print("| " + " | ".join(columns) + " |")
+    print("|" + "---|" * len(columns))
+
+
 def cases(args) -> list[tuple[str, int]]:
     """(flow, particles) of every case asked for."""
     return [(flow, int(n)) for flow in args.flows.split(",") for n in args.densities.split(",")]
@@ -175,26 +182,21 @@ def renamed_copy(checkout: Path) -> str:
     return "plen_track_base"
 
 
-def against(args) -> None:
+def against(args, cache: Path | None) -> None:
     """Paired runs of DIR's plen_track (A) and this checkout's (B) in one process: every frame is
     tracked by both, one right after the other (which goes first alternates), so that both see the
     same load; per-frame CPU ms, the median of the per-frame ratios B/A, and whether the links agree."""
     import importlib
 
-    from plen_track.kernels import warm_up
     from plen_track.tracker import Tracker
 
     base = importlib.import_module(renamed_copy(Path(args.against)))
     base_tracker = importlib.import_module(base.__name__ + ".tracker")
     importlib.import_module(base.__name__ + ".kernels").warm_up()     # compiles the copy once (then cached)
-    warm_up()
-    cache = Path(args.cache) if args.cache else None
-    if cache is not None:
-        cache.mkdir(parents=True, exist_ok=True)
-    print(f"# paired in one process, every frame by A then B or B then A (alternating), {args.repeats} runs, "
-          f"frames {SKIP_FRAMES} on; CPU ms per frame (time.thread_time); A = {args.against}, B = this checkout")
-    print("| flow | N | A median ms | B median ms | B/A (median of per-frame ratios) | B/A IQR | same links |")
-    print("|---|---|---|---|---|---|---|")
+    table_header(f"paired in one process, every frame by A then B or B then A (alternating), {args.repeats} runs, "
+                 f"frames {SKIP_FRAMES} on; CPU ms per frame (time.thread_time); A = {args.against}, B = this checkout",
+                 ("flow", "N", "A median ms", "B median ms", "B/A (median of per-frame ratios)", "B/A IQR",
+                  "same links"))
     for flow, n in cases(args):
         frames = frames_of(flow, n, args.frames, args.seed, cache)
         spent: dict[str, list[float]] = {"A": [], "B": []}
@@ -232,19 +234,18 @@ def main(argv=None) -> None:
     parser.add_argument("--profile", type=int, default=0, metavar="N", help="cProfile's top N functions per case")
     parser.add_argument("--against", default="", metavar="DIR", help="paired A/B against DIR's plen_track")
     args = parser.parse_args(argv)
-    if args.against:
-        against(args)
-        return
     from plen_track.kernels import warm_up
 
     warm_up()
     cache = Path(args.cache) if args.cache else None
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
-    print(f"# Tracker.next_frame, CPU ms per frame (time.thread_time), frames {SKIP_FRAMES}-{args.frames - 1} of "
-          f"{args.repeats} runs; bar <= 5 ms at 1000, <= 20 ms at 4000")
-    print("| flow | N | particles/frame | CPU ms median | CPU ms p95 | wall ms median | links sha1 |")
-    print("|---|---|---|---|---|---|---|")
+    if args.against:
+        against(args, cache)
+        return
+    table_header(f"Tracker.next_frame, CPU ms per frame (time.thread_time), frames {SKIP_FRAMES}-{args.frames - 1} "
+                 f"of {args.repeats} runs; bar <= 5 ms at 1000, <= 20 ms at 4000",
+                 ("flow", "N", "particles/frame", "CPU ms median", "CPU ms p95", "wall ms median", "links sha1"))
     for flow, n in cases(args):
         frames = frames_of(flow, n, args.frames, args.seed, cache)
         r = time_case(frames, args.repeats)
