@@ -11,7 +11,9 @@ of its step (``compiled=False`` there; tests/test_tracker_kernels.py compares th
 - `greedy_kernel`: the sequential greedy one-to-one choice of `plen_track.matching.greedy_one_to_one`
   (the reference: the same choice in vectorised numpy rounds);
 - `polynomial_fit_kernel`: the least-squares polynomials of `plen_track.track_store.TrackStore.fit`
-  read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`).
+  read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`);
+- `append_kernel`: `plen_track.track_store.TrackStore.append`'s writes into the ring buffer (the
+  reference: numpy fancy-index assignments).
 
 Lengths mm, time in frames, like their callers.
 """
@@ -142,30 +144,62 @@ def _pairwise_sum(values, n):
 
 
 @njit(cache=True, nogil=True)
+def _nearest_within(qx, qy, qz, ub2, grid_xyz, lo, cell, dims, cell_start):
+    """Squared distance to the nearest grid point strictly within sqrt(``ub2``) of q (inf if none):
+    every cell the ball meets, visited directly (the distance `_k_nearest` with k = 1 finds, without
+    its rings: for a radius of at most half a cell, `PointGrid`'s default, that is 2 x 2 x 2 cells)."""
+    reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12
+    x0, x1 = _cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0])
+    y0, y1 = _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1])
+    z0, z1 = _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2])
+    best = np.inf
+    for cx in range(x0, x1 + 1):
+        for cy in range(y0, y1 + 1):
+            row = (cx * dims[1] + cy) * dims[2]
+            for s in range(cell_start[row + z0], cell_start[row + z1 + 1]):   # the z cells are contiguous
+                dx = qx - grid_xyz[s, 0]
+                dy = qy - grid_xyz[s, 1]
+                dz = qz - grid_xyz[s, 2]
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < ub2 and d2 < best:
+                    best = d2
+    return best
+
+
+@njit(cache=True, nogil=True)
 def confirmations_kernel(open_xyz, free_xyz, prev_xyz, ci, cj, neighbour, usable, z_weight,
-                         grid_xyz, lo, cell, dims, cell_start, trust2, hits, residual):
+                         grid_xyz, lo, cell, dims, cell_start, trust2, min_matches, hits, residual):
     """Per candidate pair (open end ``ci``, free particle ``cj``): carry the end's usable
     neighbours (``neighbour``/``usable`` (A, kn) rows of `prev_xyz`) by the pair's displacement and
     count those landing within sqrt(``trust2``) (z-weighted) of a grid point (`PointGrid`'s
     ``sorted_xyz`` .. ``cell_start``); ``hits`` (C,) and
-    ``residual`` (C,) (mean distance of the hits, 0 without) are written."""
+    ``residual`` (C,) (mean distance of the hits, 0 without) are written. A candidate stops being
+    counted once it cannot reach ``min_matches``: its ``hits`` is then below ``min_matches``, not
+    exact (the vote only chooses among candidates with at least ``min_matches``)."""
     kn = neighbour.shape[1]
     dist = np.zeros(kn)
-    best_d2, best_s = np.empty(1), np.empty(1, np.int64)
     for c in range(ci.size):
         a, f = ci[c], cj[c]
         ddx = free_xyz[f, 0] - open_xyz[a, 0]
         ddy = free_xyz[f, 1] - open_xyz[a, 1]
         ddz = free_xyz[f, 2] - open_xyz[a, 2]
-        count = 0
+        remaining = 0
         for k in range(kn):
-            dist[k] = 0.0
+            if usable[a, k]:
+                remaining += 1
+        count = 0
+        dist[:] = 0.0
+        for k in range(kn):
             if not usable[a, k]:
                 continue
+            if count + remaining < min_matches:
+                break
+            remaining -= 1
             j = neighbour[a, k]
-            if _k_nearest(prev_xyz[j, 0] + ddx, prev_xyz[j, 1] + ddy, (prev_xyz[j, 2] + ddz) * z_weight, 1, trust2,
-                          grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
-                dist[k] = math.sqrt(best_d2[0])
+            d2 = _nearest_within(prev_xyz[j, 0] + ddx, prev_xyz[j, 1] + ddy, (prev_xyz[j, 2] + ddz) * z_weight, trust2,
+                                 grid_xyz, lo, cell, dims, cell_start)
+            if d2 < trust2:
+                dist[k] = math.sqrt(d2)
                 count += 1
         hits[c] = count
         residual[c] = _pairwise_sum(dist, kn) / max(count, 1)
@@ -234,6 +268,22 @@ def polynomial_fit_kernel(hist_xyz, hist_frame, n_measured, rows, frame, order, 
         if not _fit_row(hist_xyz, hist_frame, n_measured, rows[r], frame, order, max_points, out[r], moments, rhs,
                         normal):
             out[r] = np.nan
+
+
+@njit(cache=True, nogil=True)
+def append_kernel(hist_xyz, hist_frame, n_measured, last_frame, last_particle, rows, xyz, frame, particles):
+    """One measured point per track row into the ring buffer of `plen_track.track_store.TrackStore`
+    (its ``append``): position ``xyz`` (K, 3), ``frame``, particle index ``particles`` (K,)."""
+    history = hist_xyz.shape[1]
+    for i in range(rows.size):
+        r = rows[i]
+        slot = n_measured[r] % history
+        for d in range(3):
+            hist_xyz[r, slot, d] = xyz[i, d]
+        hist_frame[r, slot] = frame
+        n_measured[r] += 1
+        last_frame[r] = frame
+        last_particle[r] = particles[i]
 
 
 @njit(cache=True, nogil=True)
@@ -353,13 +403,24 @@ def affine_field_kernel(query_xyz, source_xyz, source_displacement, dist, idx, m
 
 
 @njit(cache=True, nogil=True)
+def _gap(value, lo, cell, c):
+    """Squared distance along one axis from ``value`` to cell ``c``'s slab (0 inside it), less a
+    slack of 1e-9 cells (a point the cell index put in c may lie outside it by rounding)."""
+    below = lo + c * cell - value
+    above = value - (lo + (c + 1) * cell)
+    gap = max(max(below, above) - 1e-9 * cell, 0.0)
+    return gap * gap
+
+
+@njit(cache=True, nogil=True)
 def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
     """The ``k`` nearest grid points (positions in the sorted grid) strictly within sqrt(``ub2``) of
     q, nearest first, into ``best_d2``/``best_s``; returns how many.
 
     The cells the ball meets are visited in rings of growing Chebyshev distance R from q's cell,
     and the search stops once no point of the next ring can beat the k-th best: those points
-    lie at least (R - 1) cells plus q's margin to its own cell's faces away."""
+    lie at least (R - 1) cells plus q's margin to its own cell's faces away; within a ring, a cell
+    whose box is no nearer than the k-th best (or the bound) is passed over."""
     n_best = 0
     # every cell the ball meets (a relative margin so that rounding never hides a point)
     reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12
@@ -382,8 +443,13 @@ def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2
         for cx in range(max(x0, qcx - ring), min(x1, qcx + ring) + 1):
             for cy in range(max(y0, qcy - ring), min(y1, qcy + ring) + 1):
                 on_x_or_y = abs(cx - qcx) == ring or abs(cy - qcy) == ring
+                gap_xy = _gap(qx, lo[0], cell, cx) + _gap(qy, lo[1], cell, cy)
                 for cz in range(max(z0, qcz - ring), min(z1, qcz + ring) + 1):
                     if not on_x_or_y and abs(cz - qcz) != ring:
+                        continue
+                    # a cell whose box is no nearer than the bound holds no point that could count
+                    box2 = gap_xy + _gap(qz, lo[2], cell, cz)
+                    if box2 >= ub2 or (n_best == k and box2 >= best_d2[k - 1]):
                         continue
                     c = (cx * dims[1] + cy) * dims[2] + cz
                     for s in range(cell_start[c], cell_start[c + 1]):
@@ -446,13 +512,36 @@ def candidates_kernel(query, radius, k, ub2, grid_xyz, grid_index, lo, cell, dim
 
 
 @njit(cache=True, nogil=True)
-def greedy_kernel(rows, cols, order, n_rows, n_cols, taken):
-    """Walk the candidate pairs in ``order`` (cheapest first) and accept each whose row and column
-    are both still unused: ``taken`` (K,) bool is set per accepted pair; returns how many."""
+def _cost_order(rows, cols, cost):
+    """Indices of the pairs by cost, ties by row then column: ``np.lexsort((cols, rows, cost))``
+    (a stable sort by cost, then each run of equal costs put in (row, col) order)."""
+    order = np.argsort(cost, kind="mergesort")
+    start = 0
+    n = order.size
+    while start < n:
+        end = start + 1
+        while end < n and cost[order[end]] == cost[order[start]]:
+            end += 1
+        for i in range(start + 1, end):          # insertion sort of the (short) run, stable
+            item = order[i]
+            j = i
+            while j > start and (rows[order[j - 1]] > rows[item]
+                                 or (rows[order[j - 1]] == rows[item] and cols[order[j - 1]] > cols[item])):
+                order[j] = order[j - 1]
+                j -= 1
+            order[j] = item
+        start = end
+    return order
+
+
+@njit(cache=True, nogil=True)
+def greedy_kernel(rows, cols, cost, n_rows, n_cols, taken):
+    """Walk the candidate pairs cheapest first (ties by row, then column) and accept each whose row
+    and column are both still unused: ``taken`` (K,) bool is set per accepted pair; returns how many."""
     used_r = np.zeros(n_rows, np.bool_)
     used_c = np.zeros(n_cols, np.bool_)
     count = 0
-    for i in order:
+    for i in _cost_order(rows, cols, cost):
         r, c = rows[i], cols[i]
         if used_r[r] or used_c[c]:
             continue
