@@ -1,14 +1,15 @@
-"""Metric calibration on a camera of the family (#14.3): the bars hold where rectified noise pulled dots outwards."""
+"""Metric calibration on cameras of the family (#14.3): the bars hold where rectified noise pulled dots outwards, and
+every dot estimate seeds all three lens types where one type is far from its focus."""
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from plen_driver.synth.family import draw_camera
 from plen_driver.synth.targets import Pose, plan_target_poses
-from plen_locate.calibration import Calibration
-from plen_locate.etc import EtcLocator
 from plen_locate.metric_calibration.calibrate import calibrate_metric
-from plen_locate.metric_calibration.targets import TargetPoints, dot_target_etc_config, index_target
+from plen_locate.metric_calibration.dot_locator import DotTargetLocator
+from plen_locate.metric_calibration.targets import TargetPoints, index_target
 
 SPACING_MM = 5.927  # the macro_f2.4 dot target (thesis Table 6)
 
@@ -21,8 +22,7 @@ def test_family_camera_meets_the_metric_bars():
     truth = drawn.calibration
     rng = np.random.default_rng(1001)
     white = np.mean(drawn.render_white(rng), axis=0).astype(np.float32)
-    locator = EtcLocator(Calibration(truth.sensor, truth.microlens), white,
-                         dot_target_etc_config(truth.microlens.radius_px))
+    locator = DotTargetLocator(truth, white)
     targets = []
     for k, (rotation, translation) in enumerate(plan_target_poses(drawn.volume_mm, 8, 30.0, rng)):
         target = drawn.render_dot_target(Pose(rotation, translation), SPACING_MM, SPACING_MM / 20, rng,
@@ -46,3 +46,30 @@ def test_family_camera_meets_the_metric_bars():
         xyz = np.column_stack(result.model.image_to_object(*image, lens_type))
         assert np.percentile(np.abs(xyz[:, 2] - grid[:, 2]), 95) <= 0.3
         assert np.percentile(np.hypot(*(xyz[:, :2] - grid[:, :2]).T), 95) <= 0.02
+
+
+def test_a_type_far_from_its_focus_is_seeded_by_the_others():
+    # family camera 4: lens type 0 is focused at v = 2.09, so the target's dots at v = 3-4 are defocused discs in its
+    # (49 % vignetted) micro-images and its ETC triangles seldom form; the plain ETC locator found 1 of the 13 dots
+    # below that a 1024x768 crop shows in two or more rim-free type-0 views (8 poses, full sensor: 6 of 50), and
+    # B_0 rested on 9-15 dots; with every estimate seeding all types, 12 of 13
+    drawn = draw_camera(4, size_px=(1024, 768)).with_background(0.03)
+    truth = drawn.calibration
+    rng = np.random.default_rng(1004)
+    locator = DotTargetLocator(truth, drawn.render_white(rng)[0].astype(np.float32))
+    pose = plan_target_poses(draw_camera(4).volume_mm, 8, 30.0, np.random.default_rng(1004))[0]
+    target = drawn.render_dot_target(Pose(*pose), SPACING_MM, SPACING_MM / 20, rng, grid_shape=(13, 13))
+    table = locator.locate(target.image)
+    micro = target.truth.micro_images
+    offset = np.hypot(*(np.column_stack([micro.x_px, micro.y_px]) - micro.lens_centre_px).T)
+    usable = micro.inside & ~micro.cut & (offset <= locator.config.completion_radius_px) & (micro.lens_type == 0)
+    dots, views = np.unique(micro.particle_index[usable], return_counts=True)
+    seen = dots[(views >= 2) & (target.truth.virtual_depth[dots, 0] < 4.0)]
+    assert seen.size >= 10
+    rows = table[table["lens_type"] == 0]
+    distance, nearest = cKDTree(np.column_stack([target.truth.x_px[seen, 0], target.truth.y_px[seen, 0]])).query(
+        np.column_stack([rows["x_px"], rows["y_px"]]))
+    matched = distance < 1.0
+    assert np.unique(nearest[matched]).size >= 0.75 * seen.size
+    v_error = rows["virtual_depth"][matched] / target.truth.virtual_depth[seen[nearest[matched]], 0] - 1.0
+    assert np.median(np.abs(v_error)) < 0.003

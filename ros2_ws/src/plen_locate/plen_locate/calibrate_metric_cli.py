@@ -148,8 +148,8 @@ def locate_targets(locator, paths: list[Path], min_dots: int,
 def main(argv: list[str] | None = None) -> int:
     """Run ``calibrate_metric`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     args = build_parser().parse_args(argv)
-    from .etc import EtcLocator
     from .etc.method import load_white
+    from .metric_calibration.dot_locator import DotTargetLocator
 
     try:
         calibration = load_calibration(args.calibration)
@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"--rim-margin-px: {error}")
     try:
         # per-type estimates, unmerged: each lens type measures its own virtual depth
-        locator = EtcLocator(Calibration(calibration.sensor, calibration.microlens), white, config)
+        locator = DotTargetLocator(calibration, white, config)
     except ValueError as error:
         return _fail(f"{', '.join(args.white)}: {error}")
 

@@ -197,9 +197,7 @@ class EtcLocator:
         seeds = self._solve(images, groups.image, groups.group, groups.n_groups,
                             robust_iterations=min(cfg.robust_iterations, 1))
         if cfg.completion and len(seeds):
-            keep = distinct_points(seeds.xy_px, seeds.virtual_depth, seeds.lens_type, seeds.n_views,
-                                   cfg.completion_tolerance_px, cfg.completion_tolerance_px / 10.0)
-            xy, depth, kind = seeds.xy_px[keep], seeds.virtual_depth[keep], seeds.lens_type[keep]
+            xy, depth, kind = self._completion_seeds(seeds)
             radius = cfg.completion_radius_px or self.usable_radius_px
             for round_index in range(cfg.completion_rounds):  # at least one (EtcConfig's range)
                 completion = complete(self.graph, xy, depth, kind, images.xy_px, images.lens, radius,
@@ -219,6 +217,14 @@ class EtcLocator:
                                                            estimates.virtual_depth, estimates.lens_type)
             estimates = estimates.with_metric(np.column_stack([x_mm, y_mm, z_mm]))
         return estimates
+
+    def _completion_seeds(self, seeds: TypeEstimates) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The points (xy_px (G, 2), virtual_depth (G,), lens_type (G,)) whose predicted views the completion
+        gathers: the distinct ETC-group estimates (a subclass may seed more)."""
+        tolerance = self.config.completion_tolerance_px
+        keep = distinct_points(seeds.xy_px, seeds.virtual_depth, seeds.lens_type, seeds.n_views, tolerance,
+                               tolerance / 10.0)
+        return seeds.xy_px[keep], seeds.virtual_depth[keep], seeds.lens_type[keep]
 
     def _solve(self, images: ParticleImages, member: np.ndarray, group: np.ndarray, n_groups: int,
                robust_iterations: int, completion: Completion | None = None,

@@ -1,0 +1,65 @@
+"""`DotTargetLocator`: the ETC locator of dot-target images, each dot's views gathered in every lens type."""
+from __future__ import annotations
+
+import numpy as np
+
+from plen_locate.calibration import Calibration
+from plen_locate.camera import N_LENS_TYPES
+from plen_locate.etc import EtcConfig, EtcLocator, TypeEstimates
+from plen_locate.etc.completion import distinct_points
+from plen_locate.metric_calibration.targets import dot_target_etc_config
+
+
+class DotTargetLocator(EtcLocator):
+    """Per-type image-space estimates (x_px, y_px, v) of the dots of target images; every estimate seeds all types.
+
+    The ETC locator (`plen_locate.etc.EtcLocator`) with `dot_target_etc_config` and one change:
+    the guided completion starts from each ETC-group estimate in all three lens types, not only
+    in its own. Each type's estimate is still triangulated from that type's views alone (the
+    seed only says where to look; the second completion round predicts from the type's own
+    solution), so the lens types stay independent measurements of their own virtual depth.
+
+    Why: an ETC group needs three mutually consistent views of one type, and a dot near the
+    far end of the volume (v = 3-4) has only 2-4 views per type, most of them near the rim;
+    a type far from its focus there (a defocused, vignetted disc) rarely forms a triangle.
+    On family camera 4 (type 0 focused at v = 2.09, rim fall-off 49 %, defocus-disc spots;
+    8 poses) type 0 had 50 dots at v = 3-4 with two or more rim-free views but only 14 seeds
+    and 6 estimates there (ground truth: completion from the true points keeps all 50); its
+    B_0 rested on 9-15 dots over 8 poses and scattered by -0.92..+0.36 % between backgrounds.
+    With every estimate seeding all types: 54-56 type-0 estimates (#14.3, benchmarks/
+    bench_metric_calibration.py, README).
+
+    Parameters
+    ----------
+    calibration : plen_locate.calibration.Calibration
+        Needs the ``microlens`` section; a metric section is ignored (the dots are located in
+        image space, their metric model is what the targets calibrate).
+    white : (H, W) array
+        Averaged white image of the same set-up, [row=y, col=x].
+    config : EtcConfig, optional
+        Default `dot_target_etc_config` for the lattice's micro-image radius.
+    """
+
+    def __init__(self, calibration, white: np.ndarray, config: EtcConfig | None = None):
+        if calibration.microlens is None:
+            raise ValueError("the dot-target locator needs a calibration with a microlens section")
+        if config is None:
+            config = dot_target_etc_config(calibration.microlens.radius_px)
+        super().__init__(Calibration(calibration.sensor, calibration.microlens), white, config)
+
+    def _completion_seeds(self, seeds: TypeEstimates) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each estimate as a seed of every lens type (its own type's kept where several coincide)."""
+        kind = np.tile(np.arange(N_LENS_TYPES), len(seeds))
+        xy, depth = np.repeat(seeds.xy_px, N_LENS_TYPES, axis=0), np.repeat(seeds.virtual_depth, N_LENS_TYPES)
+        views = np.where(kind == np.repeat(seeds.lens_type, N_LENS_TYPES), np.repeat(seeds.n_views, N_LENS_TYPES), 0)
+        tolerance = self.config.completion_tolerance_px
+        keep = distinct_points(xy, depth, kind, views, tolerance, tolerance / 10.0)
+        return xy[keep], depth[keep], kind[keep]
+
+    def _triangulate(self, images, groups, runs=None) -> TypeEstimates:
+        """`EtcLocator._triangulate`, then one estimate per point and type (seeds of two types that found the
+        same views give the same point)."""
+        estimates = super()._triangulate(images, groups, runs)
+        tolerance = self.config.completion_tolerance_px
+        return estimates.subset(distinct_points(estimates.xy_px, estimates.virtual_depth, estimates.lens_type,
+                                                estimates.n_views, tolerance, tolerance / 10.0))
