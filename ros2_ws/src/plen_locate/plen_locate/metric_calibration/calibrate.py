@@ -130,6 +130,12 @@ _LOSS_CURVATURE = {
     "arctan": lambda z: -2.0 * z / (1.0 + z * z) ** 2,
 }
 _IRLS_ITERATIONS = 15
+#: ... or until a reweighted solve moves no intrinsic parameter by more than this many of its fit scales
+#: (`fit._fit_scales`: 1e-3 of T_L and the B_i, so 1e-5 of their values). The weights converge linearly (by
+#: ~0.65 a pass on family seed 1, 3 % background, 8 poses): the weight test alone ran all 15 passes there, the
+#: last seven moving B_i by under 0.001 %; this stops after 8 (B_0 +0.1909 % instead of +0.1912 %), fit CPU
+#: time 7.9 -> 5.4 s
+_IRLS_STEP_TOLERANCE = 0.01
 
 
 def _component_scales(residual: np.ndarray, given_mm: float | None, multiple: float) -> np.ndarray:
@@ -151,7 +157,7 @@ def _robust_fit(problem: _Problem, result, options: FitOptions, scales: np.ndarr
     """A robust loss by iteratively reweighted least squares (either method).
 
     Each residual is weighted by sqrt(rho'((r / scale)^2)) from the last solution and the
-    fit is rerun (warm) until the weights settle; the fixed point is the M-estimate the
+    fit is rerun (warm) until the weights or the intrinsics settle; the fixed point is the M-estimate the
     loss defines (what ``least_squares(loss=...)`` finds, but with a scale per residual
     component and without TRF's SVD of the Jacobian in every step).
     """
@@ -167,6 +173,8 @@ def _robust_fit(problem: _Problem, result, options: FitOptions, scales: np.ndarr
         problem = problem.reweighted(result.x, base * robust)
         result = _solve(problem, options)
         nfev += result.nfev
+        if np.max(np.abs(result.x[:problem.n_free]), initial=0.0) < _IRLS_STEP_TOLERANCE:
+            break
     return problem, result, nfev
 
 
