@@ -10,6 +10,7 @@ particle, not the locator's noise, which both share). Per-camera rows, then medi
 per background and over all, against the bars (worst: T_L 0.2 %, B_i 0.5 %, |dZ| 0.3 mm,
 |dXY| 0.02 mm). One white per camera (its drawn ``n_whites`` averaged, no background) and its
 two locators serve all three backgrounds. ``--quick``: two cameras, 6 poses, backgrounds 0 and 10 %.
+The dots are located by `DotTargetLocator` (every estimate seeds all three lens types).
 
 The presets' measurements, each for the f/2.4 (thesis Table 6) and f/26 (Table 9) presets, 8
 target poses each (tilts up to 30 degrees, depths over the volume, `plan_target_poses`):
@@ -47,8 +48,9 @@ from plen_driver.synth.truth import Particles
 from plen_locate.calibration import Calibration
 from plen_locate.etc import EtcLocator
 from plen_locate.metric_calibration.calibrate import calibrate_metric
+from plen_locate.metric_calibration.dot_locator import DotTargetLocator
 from plen_locate.metric_calibration.fit import FitOptions
-from plen_locate.metric_calibration.targets import TargetError, TargetPoints, dot_target_etc_config, index_target
+from plen_locate.metric_calibration.targets import TargetError, TargetPoints, index_target
 from plen_locate.presets import get_preset
 
 SPACING_MM = {"macro_f2.4": 5.927, "micro_f26": 0.677}
@@ -111,7 +113,7 @@ class RenderedSession:
         self.background_found = []
         microlens = self.preset.calibration.microlens
         image_only = Calibration(self.preset.calibration.sensor, microlens)
-        self.per_type = EtcLocator(image_only, self.white, dot_target_etc_config(microlens.radius_px))
+        self.per_type = DotTargetLocator(image_only, self.white)
         self.remove_background = remove_background
         if not remove_background:  # what the locator did before it measured each frame's background
             self.per_type.frame_pass.background = None
@@ -256,8 +258,10 @@ def fixed_field(session: RenderedSession, fitted_model, n_y_steps: int, n_z_step
 # ---- F: over the camera family (#14.3) ----------------------------------------------------------
 #: backgrounds of the target and particle frames that the white lacks, fractions of the white level
 FAMILY_BACKGROUNDS = (0.0, 0.03, 0.10)
-#: per camera and background (see the module docstring for why these suffice)
-FAMILY_POSES, FAMILY_FRAMES, FAMILY_PARTICLES = 8, 1, 600
+#: per camera and background. 12 poses: with 8 the B_i scattered by up to 0.59 % over the family (common to the
+#: three types: too few poses to separate them from the poses' depths), with 12 by <= 0.3 % (#14.3); a lab
+#: takes 12 target images, the fit's CPU time grows about 1.5 x
+FAMILY_POSES, FAMILY_FRAMES, FAMILY_PARTICLES = 12, 1, 600
 #: the bars of #14 (worst camera): T_L %, every B_i %, end-to-end |dZ| and |dXY| p95 (mm)
 BARS = {"T_L": 0.2, "B_i": 0.5, "dZ": 0.3, "dXY": 0.02}
 
@@ -323,8 +327,7 @@ def measure_camera(drawn, index: int, args, options: FitOptions) -> list[FamilyR
     rng = np.random.default_rng(1000 + index)
     truth = drawn.calibration
     white = np.mean(drawn.render_white(rng), axis=0).astype(np.float32)
-    dots = EtcLocator(Calibration(truth.sensor, truth.microlens), white,
-                      dot_target_etc_config(truth.microlens.radius_px))
+    dots = DotTargetLocator(truth, white)
     particles = EtcLocator(truth, white)
     poses = plan_target_poses(drawn.volume_mm, args.poses, 30.0, rng)
     (x_lo, x_hi), (y_lo, y_hi), (z_lo, z_hi) = drawn.volume_mm

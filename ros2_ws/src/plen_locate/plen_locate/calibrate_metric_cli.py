@@ -63,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "target: fits T_L, B_0..B_2, x0, y0, k1, k2, d1, d2, dD and one pose per image.")
     parser.add_argument("targets", nargs="+", metavar="TARGET",
                         help="raw target images (PNG/TIFF, one channel, 8/16 bit) or directories of them; "
-                             "at least 8 poses covering the volume are recommended")
+                             "12 poses covering the volume are recommended (8: B_i scatter by up to 0.6 %%)")
     parser.add_argument("--calibration", required=True, help="calibration file with the microlens section")
     parser.add_argument("--white", required=True, action="append", metavar="WHITE",
                         help="white (flat-field) image of the same set-up; repeat the option for several, which "
@@ -194,6 +194,11 @@ def main(argv: list[str] | None = None) -> int:
     targets, skipped = locate_targets(locator, paths, args.min_dots, backgrounds)
     if skipped:
         print(f"calibrate_metric: skipped {len(skipped)} of {len(paths)} target image(s)", file=sys.stderr)
+    if backgrounds:
+        levels = sorted(backgrounds.values())
+        print(f"calibrate_metric: background removed (light the white lacks), % of the white level: median "
+              f"{100 * levels[len(levels) // 2]:.2f}, range {100 * levels[0]:.2f}..{100 * levels[-1]:.2f} over "
+              f"{len(levels)} image(s)", file=sys.stderr)
     if len(targets) < options.min_targets:
         return _fail(f"only {len(targets)} usable target image(s) of {len(paths)}, need at least "
                      f"{options.min_targets}")
