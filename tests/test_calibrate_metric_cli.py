@@ -1,4 +1,5 @@
 """`calibrate_metric` on rendered dot targets (synthetic camera + ETC locator) against ground truth."""
+import re
 import subprocess
 
 import cv2
@@ -66,6 +67,11 @@ def test_calibrates_from_rendered_targets_skipping_bad_ones(session, tmp_path, c
     assert f"skipping {blank}: no dots found" in captured.err
     assert f"skipping {few}: only" in captured.err
     assert "skipped 3 of 11 target image(s)" in captured.err
+    # the background each image's estimate removed, per image and over all (no light the white lacks here)
+    assert "background 0.00 % of the white level removed" in captured.err
+    # (over the 10 images located: the blank one and the one with too few dots too)
+    assert re.search(r"background removed \(light the white lacks\), % of the white level: median -?0\.0\d, range "
+                     r"-?\d\.\d\d\.\.-?\d\.\d\d over 10 image\(s\)", captured.err)
 
     calibration = load_calibration(output)
     assert calibration.microlens == session["microlens"]
