@@ -316,7 +316,7 @@ def fitted_against_true(locator: EtcLocator, fitted_model, truth, match_xy_mm: f
     return np.abs(d[:, 2]), np.hypot(d[:, 0], d[:, 1])
 
 
-def measure_camera(drawn, index: int, args, options: FitOptions) -> list[FamilyRow]:
+def measure_camera(drawn, seed: int, args, options: FitOptions) -> list[FamilyRow]:
     """T_L, B_i and end-to-end errors of one camera at each background.
 
     One white (the camera's own `n_whites` averaged, no background) and the locators serve every background;
@@ -325,7 +325,7 @@ def measure_camera(drawn, index: int, args, options: FitOptions) -> list[FamilyR
     """
     preset = get_preset(args.preset)
     spacing = SPACING_MM[args.preset]
-    rng = np.random.default_rng(1000 + index)
+    rng = np.random.default_rng(1000 + seed)  # by the camera's seed: --first-seed 4 --cameras 1 repeats camera 4
     truth = drawn.calibration
     white = np.mean(drawn.render_white(rng), axis=0).astype(np.float32)
     dots = DotTargetLocator(truth, white)
@@ -362,7 +362,7 @@ def measure_camera(drawn, index: int, args, options: FitOptions) -> list[FamilyR
             dz.append(z_error)
             dxy.append(xy_error)
         dz, dxy = np.concatenate(dz), np.concatenate(dxy)
-        rows.append(FamilyRow(index, background, float(np.median(found)), len(result.targets), t_l,
+        rows.append(FamilyRow(seed, background, float(np.median(found)), len(result.targets), t_l,
                               tuple(float(x) for x in b), float(np.percentile(dz, 95)) if dz.size else np.nan,
                               float(np.percentile(dxy, 95)) if dxy.size else np.nan, int(dz.size),
                               time.perf_counter() - start))
@@ -382,8 +382,9 @@ def family_table(args, options: FitOptions) -> list[FamilyRow]:
           f"{'|dZ|95 mm':>11s}{'|dXY|95 mm':>12s}{'n':>6s}{'s':>6s}  camera")
     rows = []
     for index in range(args.cameras):
-        drawn = draw_camera(args.first_seed + index, args.preset)
-        for row in measure_camera(drawn, index, args, options):
+        seed = args.first_seed + index
+        drawn = draw_camera(seed, args.preset)
+        for row in measure_camera(drawn, seed, args, options):
             rows.append(row)
             print(f"{row.camera:>4d}{100 * row.background:>6.0f}{100 * row.found:>9.3f}{row.targets:>5d}"
                   f"{row.t_l_pct:>+9.3f}{row.b_pct[0]:>+8.3f}{row.b_pct[1]:>+8.3f}{row.b_pct[2]:>+8.3f}"
