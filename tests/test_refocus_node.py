@@ -119,3 +119,59 @@ def test_replay_node_publishes_refocus_sets_that_refocus_node_locates(nodes, rcl
         _, xyz_mm = cloud_points_mm(cloud)
         with_depth = refocus.truth.has_depth.any(axis=1)
         assert len(match_to_truth(xyz_mm, truth.xyz_mm, 0.5, 3.0).truth) >= 0.8 * with_depth.sum()
+
+
+def test_refocus_node_in_live_mode_skips_the_sets_it_cannot_keep_up_with_and_announces_them(
+        nodes, rclpy_context, tmp_path):
+    from sensor_msgs.msg import Image, PointCloud2
+    from std_msgs.msg import Header
+
+    from plen_locate import topics
+    from plen_locate.common.images import array_to_image
+    from plen_locate.common.qos import SKIPPED_FRAMES_DEPTH, data_qos
+    from plen_locate.common.stamps import stamp_to_ns
+
+    n = 20  # sets after the first, one every 5 ms: far faster than the node's ~40 ms (CPU) per set
+    calibration, sets = refocus_sets(tmp_path, seed=79, n_sets=2, n_particles=20)
+    proc = nodes.start("plen_locate", "refocus_node", ros_args=(
+        "-p", f"calibration_file:={calibration}", "-p", "max_waiting_frames:=1",
+        "-p", f"qos_depth:={n}", "-p", f"max_pending_sets:={n + 1}"))  # what arrives during one locator step
+    node, executor = spinning_node(rclpy_context, "live_refocus_feeder")
+    publishers = [node.create_publisher(Image, topic, data_qos(n)) for topic in TOPICS]
+    clouds = collected(node, PointCloud2, topics.PARTICLES, data_qos(n))
+    skipped = set()
+    node.create_subscription(Header, topics.SKIPPED_FRAMES, lambda m: skipped.add(stamp_to_ns(m.stamp)),
+                             data_qos(SKIPPED_FRAMES_DEPTH))
+    diagnostics = collected_diagnostics(node)
+    assert spin_until(node, lambda: all(p.get_subscription_count() > 0 for p in publishers)
+                      and node.count_publishers(topics.SKIPPED_FRAMES) > 0, 30.0, executor), nodes.log_of(proc)
+    spin_until(node, lambda: False, 0.5, executor)
+
+    stamps = [STAMP0 + k * PERIOD_NS for k in range(n + 1)]
+
+    def send(k):  # depth maps first, then the focus image, as replay_node sends a set
+        refocus = sets[k % 2][0]
+        for publisher, image in zip(publishers[1:] + publishers[:1], [*refocus.depth_maps[:3], refocus.total_focus]):
+            publisher.publish(array_to_image(image, stamps[k], "plen_camera_optical"))
+
+    send(0)  # the first set loads the locator's kernels (~1 s): then a camera-like stream
+    assert spin_until(node, lambda: len(clouds) + len(skipped) >= 1, 30.0, executor), nodes.log_of(proc)
+    for k in range(1, n + 1):
+        send(k)
+        time.sleep(0.005)
+    assert spin_until(node, lambda: len(clouds) + len(skipped) >= n + 1, 30.0, executor), nodes.log_of(proc)
+    spin_until(node, lambda: False, 1.5, executor)  # the last diagnostics
+    assert proc.poll() is None, nodes.log_of(proc)
+
+    located = stamps_ns(clouds)
+    assert skipped, "the node kept up with the stream: nothing was skipped, nothing tested"
+    assert not skipped & set(located) and skipped | set(located) == set(stamps), (located, sorted(skipped))
+    for cloud in clouds:  # each set located from its own four images, not a mix of two stamps
+        refocus, truth = sets[stamps.index(stamp_to_ns(cloud.header.stamp)) % 2]
+        _, xyz_mm = cloud_points_mm(cloud)
+        assert len(match_to_truth(xyz_mm, truth.xyz_mm, 0.5, 3.0).truth) >= 0.8 * refocus.truth.has_depth.any(
+            axis=1).sum()
+    values = diagnostic_values(diagnostics, "refocus_node")
+    assert values.get("skipped.behind") == str(len(skipped)) == values.get("skipped_total"), values
+    assert int(values["frames_in"]) == int(values["frames_out"]) + len(skipped) == n + 1, values
+    assert int(values.get("images_of_skipped_sets", 0)) == 3 * len(skipped), values  # their depth maps went too

@@ -20,6 +20,7 @@ refocus_node:
     - 2
     pairing_timeout_s: 2.0
     max_pending_sets: 16
+    max_waiting_frames: 0
     output_scale: 0.0
     bit_depth: 0
     background_half_width_px: 11

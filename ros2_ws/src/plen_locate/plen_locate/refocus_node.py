@@ -24,19 +24,31 @@ its reason, later ones are counted only.
 
 Sharding as etc_node (`plen_locate.common.locator_node.shard_of`): a node takes the sets whose
 stamp falls in its ``shard_index``.
+
+Live mode as etc_node (`LocatorNode.subscribe_frames`, `plen_locate.common.live_input`): with
+``max_waiting_frames`` n > 0 the node, each time it comes to a set, takes every image waiting in
+its four subscriptions, keeps the newest n focus images of its shard and skips the sets of the
+older ones (``skipped.behind``, announced by header on ``/plen/skipped_frames``, so the tracker
+bridges them); their depth maps, whenever they come, go with them (counted as
+``images_of_skipped_sets``). 0 locates every set. A set refused for any other reason is
+announced too, so ``frames_in`` = ``frames_out`` + the sets refused. A live step takes every
+waiting depth map, up to ``qos_depth`` sets ahead of their focus images, so live mode needs
+``max_pending_sets`` > ``qos_depth``.
 """
 from __future__ import annotations
 
 import time
-from collections import OrderedDict, deque
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
+from std_msgs.msg import Header
 
 from plen_locate import topics
 from plen_locate.common.images import DEPTH_ENCODINGS, ENCODINGS, ImageFormatError, image_to_array
+from plen_locate.common.live_input import take_waiting
 from plen_locate.common.locator_node import LocatorNode, LocatorNodeConfig
 from plen_locate.common.node_main import run_node
 from plen_locate.common.stamps import stamp_to_ns
@@ -53,6 +65,8 @@ from plen_locate.settings import setting, settings_of
 SLOTS = topics.REFOCUS_SUFFIXES
 #: stamps remembered after their set was located or given up (late images of them are refused)
 FINISHED_MEMORY = 256
+#: how a finished set ended when its later images are dropped without a refusal: skipped by the live queue
+SKIPPED_BEHIND = "behind"
 
 REFOCUS_PARAMS = settings_of(RefocusConfig)
 
@@ -76,6 +90,11 @@ class RefocusNodeConfig(LocatorNodeConfig):
                                        "refused as incomplete.", minimum=0.01, maximum=3600.0)
     max_pending_sets: int = setting(16, "Sets waiting for their other images; beyond, the oldest is refused.",
                                     minimum=1, maximum=10000)
+    max_waiting_frames: int = setting(0, "Live input: sets (focus images) of this shard kept waiting while the "
+                                      "node works; when more arrive, the oldest are skipped (skipped.behind, "
+                                      "announced on " + topics.SKIPPED_FRAMES + "), so latency stays bounded. "
+                                      "0 = locate every set (a replay that waits for the graph).", minimum=0,
+                                      maximum=10000, read_only=True)
     refocus: RefocusConfig = RefocusConfig()
 
     @staticmethod
@@ -86,6 +105,10 @@ class RefocusNodeConfig(LocatorNodeConfig):
         refocus = config_from_mapping(RefocusConfig, {spec.name: values[spec.name] for spec in REFOCUS_PARAMS},
                                       source="refocus_node parameters")
         far_mid_near = check_lens_type_mapping(values["lens_type_of_far_mid_near"])
+        if values["max_waiting_frames"] and values["max_pending_sets"] <= values["qos_depth"]:
+            # a live step takes every waiting depth map: up to qos_depth sets ahead of their focus images
+            raise ValueError(f"max_pending_sets ({values['max_pending_sets']}) must exceed qos_depth "
+                             f"({values['qos_depth']}) in live mode (max_waiting_frames > 0)")
         return RefocusNodeConfig.with_values(values, refocus=refocus, lens_type_of_far_mid_near=far_mid_near)
 
     @property
@@ -108,10 +131,13 @@ PARAMS = NODE_PARAMS + REFOCUS_PARAMS
 
 @dataclass
 class PendingSet:
-    """The images of one stamp received so far (decoded arrays, or the reason one was unusable)."""
+    """The images of one stamp received so far (decoded arrays, or the reason one was unusable).
+
+    ``header`` is the focus image's, until it comes the first image's (the set's stamp and frame).
+    """
 
     first_arrival_s: float
-    header: object = None
+    header: Header | None = None
     images: dict = field(default_factory=dict)
     errors: list = field(default_factory=list)
 
@@ -134,32 +160,49 @@ class RefocusNode(LocatorNode):
         self._slot_type = {"focus": None, "depth_far": far_mid_near[0], "depth_mid": far_mid_near[1],
                            "depth_near": far_mid_near[2]}
         self.pending: OrderedDict[int, PendingSet] = OrderedDict()
-        self._finished: deque[int] = deque(maxlen=FINISHED_MEMORY)
-        self._finished_set: set[int] = set()
+        self._finished: OrderedDict[int, str] = OrderedDict()  # stamp -> how its set ended
         self.sets_located = 0
         self.refusals = 0
         self.images_other_shard = 0
-        self.subscriptions_by_slot = {
-            slot: self.create_subscription(Image, topic, lambda msg, s=slot: self._on_image(s, msg), qos)
-            for slot, topic in zip(SLOTS, self.config.topics)}
+        self.images_of_skipped_sets = 0
+        # one focus image per set: it carries the set through the shell's live queue (stamp gaps, shard,
+        # frames_in, skipping when behind); the depth maps join their set in `pending`
+        focus_topic, *depth_topics = self.config.topics
+        self.subscriptions_by_slot = {"focus": self.subscribe_frames(
+            Image, focus_topic, qos, self._on_focus, _read_focus, self.config.max_waiting_frames)}
+        for slot, topic in zip(SLOTS[1:], depth_topics):
+            self.subscriptions_by_slot[slot] = self.create_subscription(
+                Image, topic, lambda msg, s=slot: self._on_depth(s, msg), qos)
         self._timer = self.create_timer(min(0.1, self.config.pairing_timeout_s / 2), self._expire)
 
     # ------------------------------------------------------------------ pairing
-    def _on_image(self, slot: str, msg: Image) -> None:
+    def _on_focus(self, msg: Image, header: Header, stamp_ns: int) -> None:
+        """A focus image of this shard, its turn come: its set is located once its depth maps are in."""
+        self._add_image("focus", stamp_ns, msg)
+        if self.config.max_waiting_frames:  # live: the depth maps waiting now join their sets (this one's too)
+            for slot in SLOTS[1:]:
+                for waiting in take_waiting(self.subscriptions_by_slot[slot]):
+                    self._on_depth(slot, waiting)
+
+    def _on_depth(self, slot: str, msg: Image) -> None:
         stamp_ns = stamp_to_ns(msg.header.stamp)
-        if slot == "focus":  # one image per set: its stamp gaps are sets lost upstream
-            self.diagnostics.stamp_in(stamp_ns)
         if not self.config.takes(stamp_ns):
             self.images_other_shard += 1
             return
-        if stamp_ns in self._finished_set:
+        self._add_image(slot, stamp_ns, msg)
+
+    def _add_image(self, slot: str, stamp_ns: int, msg: Image) -> None:
+        ended = self._finished.get(stamp_ns)
+        if ended == SKIPPED_BEHIND:  # counted once, as its set, under skipped.behind
+            self._dropped_with_skipped_set(1)
+            return
+        if ended is not None:
             self._refuse("late_image", f"{slot} image of stamp {stamp_ns} ns arrived after its set was located or "
                                        "given up; dropped")
             return
         pending = self.pending.get(stamp_ns)
         if pending is None:
             pending = self.pending[stamp_ns] = PendingSet(time.monotonic())
-            self.diagnostics.frame_in()
         if slot in pending.images:
             self._refuse("duplicate_image", f"second {slot} image for stamp {stamp_ns} ns; the first is kept")
             return
@@ -169,38 +212,54 @@ class RefocusNode(LocatorNode):
         except ImageFormatError as error:
             pending.images[slot] = None
             pending.errors.append((error.kind, f"{slot} image: {error}"))
-        if slot == "focus":
+        if slot == "focus" or pending.header is None:
             pending.header = msg.header
         if not pending.missing():
             del self.pending[stamp_ns]
-            self._finish(stamp_ns)
+            self._finish(stamp_ns, "located")
             self._locate(stamp_ns, pending)
-        while len(self.pending) > self.config.max_pending_sets:
+        while len(self.pending) > self.config.max_pending_sets:  # (live mode keeps it above qos_depth)
             oldest, stale = self.pending.popitem(last=False)
-            self._finish(oldest)
-            self._refuse("incomplete_set", f"set of stamp {oldest} ns given up (more than "
-                                           f"{self.config.max_pending_sets} sets pending): missing "
-                                           f"{', '.join(stale.missing())}")
+            self._give_up(oldest, stale, f"set of stamp {oldest} ns given up (more than {self.config.max_pending_sets} "
+                                         f"sets pending): missing {', '.join(stale.missing())}")
 
     def _expire(self) -> None:
         limit = time.monotonic() - self.config.pairing_timeout_s
         for stamp_ns in [s for s, p in self.pending.items() if p.first_arrival_s < limit]:
             stale = self.pending.pop(stamp_ns)
-            self._finish(stamp_ns)
-            self._refuse("incomplete_set", f"set of stamp {stamp_ns} ns incomplete after "
+            self._give_up(stamp_ns, stale, f"set of stamp {stamp_ns} ns incomplete after "
                                            f"{self.config.pairing_timeout_s} s: missing {', '.join(stale.missing())}")
 
-    def _finish(self, stamp_ns: int) -> None:
-        if len(self._finished) == self._finished.maxlen:
-            self._finished_set.discard(self._finished[0])
-        self._finished.append(stamp_ns)
-        self._finished_set.add(stamp_ns)
+    def _give_up(self, stamp_ns: int, stale: PendingSet, message: str) -> None:
+        """Refuse an incomplete set; one whose focus never came counts in here (its focus would have)."""
+        self._finish(stamp_ns, "incomplete_set")
+        if "focus" not in stale.images:
+            self.diagnostics.frame_in()
+        self._refuse("incomplete_set", message, stale.header)
+
+    def _finish(self, stamp_ns: int, ended: str) -> None:
+        self._finished[stamp_ns] = ended
+        while len(self._finished) > FINISHED_MEMORY:
+            self._finished.popitem(last=False)
+
+    def skip(self, kind: str, message: str, header: Header | None = None) -> None:
+        """`LocatorNode.skip`; a set the live queue skipped (``behind``) takes its depth maps with it."""
+        super().skip(kind, message, header)
+        if kind == SKIPPED_BEHIND and header is not None:
+            stamp_ns = stamp_to_ns(header.stamp)
+            self._finish(stamp_ns, SKIPPED_BEHIND)
+            stale = self.pending.pop(stamp_ns, None)
+            self._dropped_with_skipped_set(len(stale.images) if stale else 0)
+
+    def _dropped_with_skipped_set(self, n_images: int) -> None:
+        self.images_of_skipped_sets += n_images
+        self.diagnostics.set("images_of_skipped_sets", self.images_of_skipped_sets)
 
     # ------------------------------------------------------------------ location
     def _locate(self, stamp_ns: int, pending: PendingSet) -> None:
         if pending.errors:
             kind, reason = pending.errors[0]
-            self._refuse(kind, f"set of stamp {stamp_ns} ns refused: {reason}")
+            self._refuse(kind, f"set of stamp {stamp_ns} ns refused: {reason}", pending.header)
             return
         start = time.perf_counter()
         maps = [None] * 3
@@ -210,7 +269,7 @@ class RefocusNode(LocatorNode):
         try:
             table = self.locator.locate(pending.images["focus"], maps)
         except RefocusInputError as error:
-            self._refuse(error.kind, f"set of stamp {stamp_ns} ns refused: {error}")
+            self._refuse(error.kind, f"set of stamp {stamp_ns} ns refused: {error}", pending.header)
             return
         invalid = self.locator.last_counts.get("invalid_depth_samples", 0)
         if invalid:
@@ -218,9 +277,15 @@ class RefocusNode(LocatorNode):
         self.publish_particles(table, pending.header, start, pending_sets=len(self.pending))
         self.sets_located += 1
 
-    def _refuse(self, kind: str, message: str) -> None:
+    def _refuse(self, kind: str, message: str, header: Header | None = None) -> None:
+        """Count a refusal; a refused set (``header``) is also announced on /plen/skipped_frames."""
         self.refusals += 1
-        self.skip(kind, message)
+        self.skip(kind, message, header)
+
+
+def _read_focus(msg: Image) -> tuple[Image, Header]:
+    """The focus image as the frame of the live queue (decoded when its set is complete), and its header."""
+    return msg, msg.header
 
 
 def main(args: list[str] | None = None) -> int:
