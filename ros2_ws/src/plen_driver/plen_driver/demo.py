@@ -180,25 +180,42 @@ def percentile_ms(values: list[float], q: float) -> float:
     return float(np.percentile(values, q) * 1e3) if values else float("nan")
 
 
+def frames_replayed(probe: Probe) -> int:
+    """Frames replay_node published: its own count (/diagnostics), or the probe's if that saw more.
+
+    The probe is one more subscriber of the frames, as starved as any on a loaded machine: the
+    frames it missed were still published, and must be tracked or skipped like the others.
+    """
+    published = int(probe.diagnostics.get("/replay_node", {}).get("frames_out", 0))
+    return max(published, len(probe.image_arrival))
+
+
 def frames_lost(probe: Probe) -> int:
     """Frames replayed that were neither tracked nor counted as skipped by any stage.
 
     Locators announce each frame they skip by stamp (/plen/skipped_frames); the tracker counts the
     clouds it refuses (late, duplicate, malformed) on /diagnostics: those count as skipped too.
+    A frame no locator ever received (a DDS queue overflowing) is lost, whoever else saw it.
     """
-    unaccounted = set(probe.image_arrival) - set(probe.tracks_arrival) - probe.skipped_stamps
+    accounted = set(probe.tracks_arrival) | probe.skipped_stamps
     tracker = probe.diagnostics.get("/tracker_node", {})
     refused_clouds = (int(tracker.get("skipped_total", 0)) - int(tracker.get("skipped.nan_rows", 0))
                       - int(tracker.get("skipped.gap_frames", 0)))
-    return max(0, len(unaccounted) - refused_clouds)
+    return max(0, frames_replayed(probe) - len(accounted) - refused_clouds)
+
+
+def live_queue_depth(args) -> int:
+    """Depth of the frame queues of a live run (``LIVE_QUEUE_S`` of frames; at least 10, 4 per locator)."""
+    return max(10, 4 * args.shards, math.ceil(args.fps * args.rate * LIVE_QUEUE_S) if args.live else 0)
 
 
 def replay_params(args, source: Path) -> dict:
     """replay_node's parameters: flow-controlled by /plen/tracks, or (``--live``) at the recording's rate."""
     params = dict(source=str(source), stamps="source",  # the stamps ground_truth.csv has, also for image files
                   wait_for_subscribers=args.shards + 2)
-    if args.live:  # a camera: no waiting for the graph
-        return dict(params, rate=args.rate, fps=args.fps)
+    if args.live:  # a camera: no waiting for the graph; its reliable writer keeps what a starved reader
+        # (the recorder) has not yet acknowledged for as long as the readers' queues hold frames
+        return dict(params, rate=args.rate, fps=args.fps, qos_depth=live_queue_depth(args))
     return dict(params, rate=0.0, flow_control_topic=topics.TRACKS, max_in_flight=2 * args.shards + 2,
                 flow_control_timeout_s=30.0)
 
@@ -247,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         graph.start("plen_driver", "record", name="record", params=dict(
             output=str(bag_dir), topics=f"[{','.join(topics.RECORDED_BY_DEFAULT)}]", max_segment_mb=256.0))
         graph.start("plen_track", "tracker_node", name="tracker_node", params=dict(frame_period_s=1.0 / fps))
-        depth = max(10, 4 * args.shards, math.ceil(fps * args.rate * LIVE_QUEUE_S) if args.live else 0)
+        depth = live_queue_depth(args)
         for index in range(args.shards):
             graph.start("plen_locate", "etc_node", name=f"etc_node_{index}", params=dict(
                 calibration_file=str(calibration), white_images=str(white), shard_index=index,
@@ -273,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
                 last_report = time.monotonic()
                 print(f"demo: {len(probe.image_arrival)} frames replayed, {len(probe.tracks_arrival)} tracked, "
                       f"{len(probe.skipped_stamps)} skipped", flush=True)
-        n_frames = len(probe.image_arrival)
+        spin_for(executor, 0.5)  # replay's last diagnostics (frames_out)
+        n_frames = frames_replayed(probe)
         spin_for(executor, 10.0, until=lambda: len(probe.tracks_arrival.keys() | probe.skipped_stamps) >= n_frames)
         elapsed = max(probe.tracks_arrival.values(), default=time.monotonic()) - started
         spin_for(executor, 2.0)  # the last diagnostics and the recorder's queue
@@ -289,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     latencies = [probe.tracks_arrival[s] - probe.image_arrival[s] for s in probe.tracks_arrival
                  if s in probe.image_arrival]
     live = {
-        "frames_replayed": n_frames,
+        "frames_replayed": frames_replayed(probe),
         "frames_tracked": len(probe.tracks_arrival),
         "frames_skipped": len(probe.skipped_stamps),  # announced by the locators, bridged by the tracker
         "frames_lost": frames_lost(probe),
