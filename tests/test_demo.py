@@ -41,3 +41,21 @@ def test_demo_tracks_every_frame_and_reports_first_track_s(ros_env, tmp_path):
     first_track_s = live["first_track_s"]
     assert math.isfinite(first_track_s)
     assert first_frame_age_s - 0.1 <= first_track_s < wall_s
+
+
+def test_live_latency_counts_from_the_frames_publication_not_from_a_late_probe():
+    from plen_driver.demo import Probe, camera_to_tracks_s
+
+    period_ns, t0 = 33_333_333, 100.0
+    # frames published every period from t0; the probe took frames 1-3 late (starved), tracks 0.05 s after
+    published = {k * period_ns: t0 + k * period_ns / 1e9 for k in range(5)}
+    probe = Probe(image_arrival={s: t + (0.4 if s in (period_ns, 2 * period_ns, 3 * period_ns) else 0.002)
+                                 for s, t in published.items()},
+                  tracks_arrival={s: t + 0.05 for s, t in published.items()})
+    live = camera_to_tracks_s(probe, live_rate=1.0)
+    assert max(abs(latency - 0.05) for latency in live) < 0.003, live
+    flow_controlled = camera_to_tracks_s(probe)  # arrival at the probe: negative for the late-taken frames
+    assert min(flow_controlled) < 0 < max(flow_controlled)
+    half_rate = Probe(image_arrival={s: t0 + 2 * (t - t0) for s, t in published.items()},
+                      tracks_arrival={s: t0 + 2 * (t - t0) + 0.05 for s, t in published.items()})
+    assert max(abs(latency - 0.05) for latency in camera_to_tracks_s(half_rate, live_rate=0.5)) < 1e-6

@@ -180,6 +180,23 @@ def percentile_ms(values: list[float], q: float) -> float:
     return float(np.percentile(values, q) * 1e3) if values else float("nan")
 
 
+def camera_to_tracks_s(probe: Probe, live_rate: float | None = None) -> list[float]:
+    """Seconds from each tracked frame's publication to its tracks' arrival at the probe.
+
+    Flow-controlled, a frame's publication is taken as its arrival at the probe. Live, replay
+    publishes frame k at t0 + (stamp_k - stamp_0) / (``live_rate``) (stamps from the recording):
+    the probe, one more starved subscriber of 4 MB frames, may take a frame long after it went
+    out, so t0 is the earliest any frame could have gone out given every arrival (the least
+    delayed arrival; the latencies are then low by at most that one frame's delivery time).
+    """
+    arrivals = probe.image_arrival
+    if not live_rate or not arrivals:
+        return [probe.tracks_arrival[s] - arrivals[s] for s in probe.tracks_arrival if s in arrivals]
+    first = min(arrivals)
+    t0 = min(t - (s - first) / (live_rate * NS_PER_S) for s, t in arrivals.items())
+    return [t - (t0 + (s - first) / (live_rate * NS_PER_S)) for s, t in probe.tracks_arrival.items()]
+
+
 def frames_replayed(probe: Probe) -> int:
     """Frames replay_node published: its own count (/diagnostics), or the probe's if that saw more.
 
@@ -304,8 +321,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     from plen_driver.demo_report import write_report
 
-    latencies = [probe.tracks_arrival[s] - probe.image_arrival[s] for s in probe.tracks_arrival
-                 if s in probe.image_arrival]
+    latencies = camera_to_tracks_s(probe, args.rate if args.live else None)
     live = {
         "frames_replayed": frames_replayed(probe),
         "frames_tracked": len(probe.tracks_arrival),
