@@ -634,8 +634,10 @@ def warm_up() -> None:
     for image_dtype in (np.float32, np.float64):
         centroid_kernel(np.zeros(256, image_dtype), 16, one_i, one_i, one_f, one_f, dx, dx, np.ones((1, 2, 2)),
                         np.ones(1), 1, True, 5.0, np.zeros((5, 1, 1)), np.zeros((1, 1), np.bool_))
-    for dtype in (np.uint8, np.uint16, np.float32):
-        raw = np.zeros((16, 16), dtype)
+    read_only = [np.zeros((16, 16), dtype) for dtype in (np.uint8, np.uint16)]
+    for raw in read_only:  # etc_node's frames: a read-only view on the received message, its own numba type
+        raw.setflags(write=False)
+    for raw in [np.zeros((16, 16), dtype) for dtype in (np.uint8, np.uint16, np.float32)] + read_only:
         plane = np.zeros((16, 16), np.float32)
         frame_kernel(raw, np.zeros((16, 16), np.uint16), 1.0, 0.0, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), plane,
                      np.empty((4, 2), np.int64), np.zeros(16, np.int64), np.full(16, -1, np.int64),
