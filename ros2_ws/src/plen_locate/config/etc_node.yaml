@@ -9,8 +9,8 @@ etc_node:
     shard_period_s: 0.0
     qos_depth: 10
     expected_rate_hz: 0.0
-    input_topic: /plen/image_raw
     max_waiting_frames: 0
+    input_topic: /plen/image_raw
     white_images: ''
     bit_depth: 0
     white_floor: 0.2

@@ -10,6 +10,7 @@ refocus_node:
     shard_period_s: 0.0
     qos_depth: 10
     expected_rate_hz: 0.0
+    max_waiting_frames: 0
     focus_topic: /plen/refocus/focus
     depth_far_topic: /plen/refocus/depth_far
     depth_mid_topic: /plen/refocus/depth_mid
@@ -20,7 +21,6 @@ refocus_node:
     - 2
     pairing_timeout_s: 2.0
     max_pending_sets: 16
-    max_waiting_frames: 0
     output_scale: 0.0
     bit_depth: 0
     background_half_width_px: 11

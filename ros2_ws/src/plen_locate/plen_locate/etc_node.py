@@ -55,11 +55,6 @@ class EtcNodeConfig(LocatorNodeConfig):
     calibration_file: str = setting("", "Calibration YAML (needs the microlens section; metric for x, y, z).",
                                     read_only=True)
     input_topic: str = setting(topics.IMAGE_RAW, "Raw frames (sensor_msgs/Image mono8/mono16).", read_only=True)
-    max_waiting_frames: int = setting(0, "Live input: frames of this shard kept waiting while the node works; "
-                                      "when more arrive, the oldest are skipped (skipped.behind, announced on "
-                                      + topics.SKIPPED_FRAMES + "), so latency stays bounded. 0 = locate every "
-                                      "frame (a replay that waits for the graph).", minimum=0, maximum=10000,
-                                      read_only=True)
     white_images: tuple[str, ...] = ()
     etc: EtcConfig = EtcConfig()
 

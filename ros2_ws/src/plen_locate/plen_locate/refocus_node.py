@@ -90,11 +90,6 @@ class RefocusNodeConfig(LocatorNodeConfig):
                                        "refused as incomplete.", minimum=0.01, maximum=3600.0)
     max_pending_sets: int = setting(16, "Sets waiting for their other images; beyond, the oldest is refused.",
                                     minimum=1, maximum=10000)
-    max_waiting_frames: int = setting(0, "Live input: sets (focus images) of this shard kept waiting while the "
-                                      "node works; when more arrive, the oldest are skipped (skipped.behind, "
-                                      "announced on " + topics.SKIPPED_FRAMES + "), so latency stays bounded. "
-                                      "0 = locate every set (a replay that waits for the graph).", minimum=0,
-                                      maximum=10000, read_only=True)
     refocus: RefocusConfig = RefocusConfig()
 
     @staticmethod

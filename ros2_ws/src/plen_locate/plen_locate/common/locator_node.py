@@ -72,6 +72,11 @@ class LocatorNodeConfig:
                              minimum=1, maximum=10000, read_only=True)
     expected_rate_hz: float = setting(0.0, "Input rate the node should keep up with, for /diagnostics (0: no "
                                       "check).", minimum=0.0, maximum=100000.0)
+    max_waiting_frames: int = setting(0, "Live input: frames (refocus_node: sets, by their focus image) of this "
+                                      "shard kept waiting while the node works; when more arrive, the oldest are "
+                                      "skipped (skipped.behind, announced on " + topics.SKIPPED_FRAMES + "), so "
+                                      "latency stays bounded. 0 = locate every one (a replay that waits for the "
+                                      "graph).", minimum=0, maximum=10000, read_only=True)
 
     @classmethod
     def from_parameters(cls, values: Mapping[str, Any]) -> "LocatorNodeConfig":
