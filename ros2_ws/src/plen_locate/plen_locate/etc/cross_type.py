@@ -36,6 +36,7 @@ from plen_locate.etc.triangulation import (
     TypeEstimates,
     cauchy_weights,
     drop_outliers,
+    gather_group_views,
     group_support,
     mean_used_mass,
     one_view_per_lens,
@@ -538,17 +539,10 @@ def solve_joint_kernel(member, group, n_groups, image_xy, image_mass, image_lens
     n_out = 0
     for g in range(n_groups):
         n = start[g + 1] - start[g]
+        gather_group_views(members, start[g], n, image_xy, image_lens, image_cut, centres_x, centres_y, weigh_cut,
+                           cut_weight, lens, x, y, cx, cy, weight, base)
         for m in range(n):
-            image = members[start[g] + m]
-            lens_m = image_lens[image]
-            lens[m] = lens_m
-            x[m] = image_xy[image, 0]
-            y[m] = image_xy[image, 1]
-            cx[m] = centres_x[lens_m]
-            cy[m] = centres_y[lens_m]
-            s[m] = lens_scale[lens_m]
-            weight[m] = (cut_weight if weigh_cut and image_cut[image] else 1.0)
-            base[m] = weight[m]
+            s[m] = lens_scale[lens[m]]
         _joint_fit(x, y, cx, cy, s, weight, n, np.nan, residual, solution)
         _joint_fit(x, y, cx, cy, s, weight, n, solution[2], residual, solution)
         one_view_per_lens(lens, residual, base, n, g, stamp, best)  # the lowest residual of the first solve

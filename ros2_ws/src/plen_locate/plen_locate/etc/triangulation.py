@@ -338,6 +338,26 @@ def _triangulate_views(x, y, cx, cy, w, n, residual, solution):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def gather_group_views(members, first, n, image_xy, image_lens, image_cut, centres_x, centres_y, weigh_cut,
+                       cut_weight, lens, x, y, cx, cy, weight, base):
+    """A group's ``n`` views ``members[first:first + n]`` into the scratch rows ``[:n]``, in member order.
+
+    Per view: its lens, image point ``x, y`` and lens centre ``cx, cy`` (px), and its weight (1, or
+    ``cut_weight`` where ``weigh_cut`` and the image is cut), also kept as ``base``.
+    """
+    for s in range(n):
+        image = members[first + s]
+        lens_s = image_lens[image]
+        lens[s] = lens_s
+        x[s] = image_xy[image, 0]
+        y[s] = image_xy[image, 1]
+        cx[s] = centres_x[lens_s]
+        cy[s] = centres_y[lens_s]
+        weight[s] = cut_weight if weigh_cut and image_cut[image] else 1.0
+        base[s] = weight[s]
+
+
+@njit(cache=True, nogil=True, inline="always")
 def one_view_per_lens(lens, residual, base, n, g, stamp, best):
     """Of each lens's views ``[:n]`` of group ``g``, all but the lowest residual get ``base`` 0 (ties: the first).
 
@@ -443,16 +463,8 @@ def solve_groups_kernel(member, group, n_groups, image_xy, image_mass, image_len
     n_out = 0
     for g in range(n_groups):
         n = start[g + 1] - start[g]
-        for s in range(n):
-            image = members[start[g] + s]
-            lens_s = image_lens[image]
-            lens[s] = lens_s
-            x[s] = image_xy[image, 0]
-            y[s] = image_xy[image, 1]
-            cx[s] = centres_x[lens_s]
-            cy[s] = centres_y[lens_s]
-            weight[s] = cut_weight if weigh_cut and image_cut[image] else 1.0
-            base[s] = weight[s]
+        gather_group_views(members, start[g], n, image_xy, image_lens, image_cut, centres_x, centres_y, weigh_cut,
+                           cut_weight, lens, x, y, cx, cy, weight, base)
         _triangulate_views(x, y, cx, cy, weight, n, residual, solution)
         _finite_or_inf(residual, n)
         one_view_per_lens(lens, residual, base, n, g, stamp, best)  # the lowest residual of the first solve
