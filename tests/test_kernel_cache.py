@@ -71,6 +71,38 @@ def test_a_changed_callee_in_another_file_is_recompiled_not_loaded_stale(tmp_pat
     assert _run_probe(tmp_path, stamp) == (1, 6.0)
 
 
+LEAVE_RUN = '''
+import sys
+from pathlib import Path
+from plen_locate.kernel_cache import ensure_warm
+lines = []
+ran = ensure_warm(Path(sys.argv[1]), jobs=1, log=lines.append, packages=("kcprobe",), leave=sys.argv[2:])
+print(int(ran), lines[0] if lines else "-")
+'''
+
+
+def test_a_left_module_is_compiled_by_the_next_run_alone(tmp_path):
+    stamp = tmp_path / "stamp"
+    _write_probe_package(tmp_path, 1)
+    env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
+    env.pop("NUMBA_CACHE_DIR", None)
+
+    def run(*leave: str) -> str:
+        out = subprocess.run([sys.executable, "-c", LEAVE_RUN, str(stamp), *leave], env=env, capture_output=True,
+                             text=True, timeout=300)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.strip()
+
+    (tmp_path / "kcprobe" / "other.py").write_text(CALLER.replace("caller(", "other("))
+    caller, other = (tmp_path / "kcprobe" / f"{name}.py" for name in ("caller", "other"))
+    first = run("kcprobe.other")  # ./plen demo: the modules its nodes load
+    assert first.startswith("1 compiling the numba kernels of 1 modules") and "left for later: kcprobe.other" in first
+    assert kernel_cache.cache_files([caller]) and not kernel_cache.cache_files([other])
+    assert run().startswith("1 compiling the numba kernels of 1 modules")  # the next full set-up: the left one only
+    assert kernel_cache.cache_files([other])
+    assert run() == "0 -"
+
+
 def test_cache_files_and_purge_touch_only_the_given_sources(tmp_path, monkeypatch):
     from numba.core.caching import _CacheLocator
 

@@ -237,6 +237,14 @@ def replay_params(args, source: Path) -> dict:
                 flow_control_timeout_s=30.0)
 
 
+def children_cpu_s() -> float:
+    """CPU seconds (user + system) of this process's finished child processes."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``demo`` with the command line ``argv`` (default: sys.argv); returns the exit status."""
     parser = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0],
@@ -247,11 +255,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--white", type=Path, help="white image for --source")
     parser.add_argument("--truth", type=Path, help="ground_truth.csv for --source (accuracy)")
     parser.add_argument("-o", "--output", type=Path, default=Path("results") / "demo", help="results directory")
+    parser.add_argument("--prepare", action="store_true", help="only generate the built-in recording (if not "
+                        "cached) and exit: ./plen demo runs this beside its build")
     args = parser.parse_args(argv)
     try:
         config_from_options(args, DemoConfig)
     except ValueError as error:
         parser.error(str(error))
+    if args.prepare:
+        if not args.source:
+            ensure_recording(args)
+        return 0
 
     if args.source:
         if not (args.calibration and args.white):
@@ -317,6 +331,9 @@ def main(argv: list[str] | None = None) -> int:
         node.destroy_node()
         import rclpy
         rclpy.try_shutdown()
+    # the node processes' CPU time: on a shared machine their wall time says as much about the neighbours
+    print(f"demo: the graph ran {time.monotonic() - graph_started:.0f} s (start-up to stop), "
+          f"{children_cpu_s():.0f} s CPU in its {len(graph.procs)} node processes", file=sys.stderr)
     if n_frames is None:
         return 1
     from plen_driver.demo_report import write_report
@@ -337,7 +354,10 @@ def main(argv: list[str] | None = None) -> int:
         "latency_p99_ms": percentile_ms(latencies, 99),
         "diagnostics": probe.diagnostics,
     }
-    return write_report(results, bag_dir, live, truth, fps, args.live)
+    report_started = time.monotonic()
+    status = write_report(results, bag_dir, live, truth, fps, args.live)
+    print(f"demo: summary and figures {time.monotonic() - report_started:.0f} s", file=sys.stderr)
+    return status
 
 
 if __name__ == "__main__":

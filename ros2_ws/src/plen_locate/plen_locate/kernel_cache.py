@@ -44,19 +44,24 @@ _DEFINES_WARM_UP = re.compile(r"^def warm_up\(", re.MULTILINE)
 class KernelCounts:
     """How the kernels of some modules came to be ready: loaded from numba's cache or compiled.
 
-    ``loaded`` and ``compiled`` count (kernel, argument types) pairs; ``seconds`` is the wall time.
+    ``loaded`` and ``compiled`` count (kernel, argument types) pairs; ``seconds`` is the wall time,
+    ``cpu_s`` the CPU time of the process that did it (NaN where not measured): on a loaded machine
+    the wall time says more about the neighbours than about the kernels.
     """
 
     loaded: int
     compiled: int
     seconds: float
+    cpu_s: float = float("nan")
 
     def __add__(self, other: "KernelCounts") -> "KernelCounts":
-        return KernelCounts(self.loaded + other.loaded, self.compiled + other.compiled, self.seconds + other.seconds)
+        return KernelCounts(self.loaded + other.loaded, self.compiled + other.compiled, self.seconds + other.seconds,
+                            self.cpu_s + other.cpu_s)
 
     def describe(self) -> str:
-        """``"31 loaded from numba's cache, 0 compiled, 1.2 s"``."""
-        return f"{self.loaded} loaded from numba's cache, {self.compiled} compiled, {self.seconds:.1f} s"
+        """``"31 loaded from numba's cache, 0 compiled, 1.2 s"`` (and ``", 1.0 s CPU"`` where measured)."""
+        cpu = f", {self.cpu_s:.1f} s CPU" if self.cpu_s == self.cpu_s else ""
+        return f"{self.loaded} loaded from numba's cache, {self.compiled} compiled, {self.seconds:.1f} s{cpu}"
 
 
 def package_dirs(packages: Sequence[str] = PACKAGES) -> list[Path]:
@@ -165,12 +170,13 @@ def loaded_kernel_counts(packages: Sequence[str] = PACKAGES) -> tuple[int, int]:
 
 def warm_up_module(name: str) -> KernelCounts:
     """Import kernel module ``name``, run its ``warm_up()``; what it loaded and compiled."""
-    started = time.monotonic()
+    started, cpu_started = time.monotonic(), time.process_time()
     module = importlib.import_module(name)
     hits, misses = dispatcher_counts([module])
     module.warm_up()
     after_hits, after_misses = dispatcher_counts([module])
-    return KernelCounts(after_hits - hits, after_misses - misses, time.monotonic() - started)
+    return KernelCounts(after_hits - hits, after_misses - misses, time.monotonic() - started,
+                        time.process_time() - cpu_started)
 
 
 def warm_up_modules(names: Sequence[str], jobs: int = 1) -> dict[str, KernelCounts]:
@@ -186,30 +192,38 @@ def warm_up_modules(names: Sequence[str], jobs: int = 1) -> dict[str, KernelCoun
         return dict(zip(names, pool.map(warm_up_module, names)))
 
 
-def ensure_warm(stamp_file: Path | None, jobs: int, log=print, packages: Sequence[str] = PACKAGES) -> bool:
-    """Warm up every kernel module unless ``stamp_file`` holds the current sources' stamp; True if it ran.
+def ensure_warm(stamp_file: Path | None, jobs: int, log=print, packages: Sequence[str] = PACKAGES,
+                leave: Sequence[str] = ()) -> bool:
+    """Warm up every kernel module whose kernels are not cached for the current sources; True if any ran.
 
-    A stamp that differs (or none) first removes the cache files of every numba source of our
-    packages (see the module docstring); a kernel module without cache files (removed by hand,
-    another ``NUMBA_CACHE_DIR``) is warmed up too. The stamp is written after success.
+    ``stamp_file`` holds the stamp of the sources the cache was made for. A stamp that differs (or
+    none) first removes the cache files of every numba source of our packages (see the module
+    docstring) and warms up every module; with the same stamp, only the kernel modules without
+    cache files are (removed by hand, another ``NUMBA_CACHE_DIR``, left out before). Modules named
+    by a prefix in ``leave`` are left out now (``./plen demo`` leaves the kernels its graph never
+    loads to the next full set-up). The stamp is written after success.
     """
     files = _numba_files(packages)  # one read of the sources serves the stamp and the module list
     sources = [path for _, path, _ in files]
     stamp = sources_stamp(sources)
-    modules = _kernel_modules_of(files)
+    modules = [(name, path) for name, path in _kernel_modules_of(files)
+               if not any(name == prefix or name.startswith(prefix + ".") for prefix in leave)]
     previous = stamp_file.read_text().strip() if stamp_file is not None and stamp_file.is_file() else None
-    if previous == stamp and all(cache_files([path]) for _, path in modules):
-        return False
+    if previous == stamp:
+        modules = [(name, path) for name, path in modules if not cache_files([path])]
+        if not modules:
+            return False
     removed = purge_cache(sources) if previous != stamp else 0
-    log(f"compiling the numba kernels of {len(modules)} modules in {jobs} process(es)"
-        + (f" (removed {removed} cache files of changed sources)" if removed else ""))
+    log(f"compiling the numba kernels of {len(modules)} modules in {min(jobs, len(modules))} process(es)"
+        + (f" (removed {removed} cache files of changed sources)" if removed else "")
+        + (f"; left for later: {', '.join(leave)}" if leave else ""))
     started = time.monotonic()
     parts = warm_up_modules([name for name, _ in modules], jobs)
-    total = sum(parts.values(), KernelCounts(0, 0, 0.0))
-    slowest = ", ".join(f"{name} {counts.seconds:.0f} s"
+    total = sum(parts.values(), KernelCounts(0, 0, 0.0, 0.0))
+    slowest = ", ".join(f"{name} {counts.seconds:.0f} s ({counts.cpu_s:.0f} s CPU)"
                         for name, counts in sorted(parts.items(), key=lambda item: -item[1].seconds)[:3])
-    log(f"kernels ready: {KernelCounts(total.loaded, total.compiled, time.monotonic() - started).describe()} "
-        f"(slowest: {slowest})")
+    ready = KernelCounts(total.loaded, total.compiled, time.monotonic() - started, total.cpu_s)
+    log(f"kernels ready: {ready.describe()} (slowest: {slowest})")
     if stamp_file is not None:
         stamp_file.parent.mkdir(parents=True, exist_ok=True)
         stamp_file.write_text(stamp + "\n")
@@ -217,12 +231,15 @@ def ensure_warm(stamp_file: Path | None, jobs: int, log=print, packages: Sequenc
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m plen_locate.kernel_cache [--stamp FILE] [--jobs N]``; returns the exit status."""
+    """``python -m plen_locate.kernel_cache [--stamp FILE] [--jobs N] [--leave MODULE ...]``; the exit status."""
     parser = argparse.ArgumentParser(prog="python -m plen_locate.kernel_cache", description=__doc__.split("\n\n")[0])
     parser.add_argument("--stamp", type=Path, help="stamp file: skip when the kernel sources did not change")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="processes compiling (default: cores)")
+    parser.add_argument("--leave", action="append", default=[], metavar="MODULE",
+                        help="leave this kernel module (or package) for a later run (repeatable)")
     args = parser.parse_args(argv)
-    ensure_warm(args.stamp, max(1, args.jobs), log=lambda line: print(f"plen: {line}", file=sys.stderr))
+    ensure_warm(args.stamp, max(1, args.jobs), log=lambda line: print(f"plen: {line}", file=sys.stderr),
+                leave=args.leave)
     return 0
 
 

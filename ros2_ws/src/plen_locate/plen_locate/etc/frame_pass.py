@@ -310,9 +310,13 @@ class FramePass:
         self.last_background = self.background(frame) if self.background is not None else 0.0
         self.last_noise_threshold = noise_threshold = self.frame_noise_threshold(frame)
         windows = self.windows
+        # always a read-only view (no copy): etc_node's frames are read-only views on the received message,
+        # which numba types apart from writable arrays; one signature per dtype then serves both (#17.7)
+        pixels = np.ascontiguousarray(frame).view()
+        pixels.flags.writeable = False
         while True:
             x, y, mass, size, kept = self._centroids
-            n = frame_kernel(np.ascontiguousarray(frame), correction.gain_code, float(correction.gain_step),
+            n = frame_kernel(pixels, correction.gain_code, float(correction.gain_step),
                              correction.dark_level + self.last_background,
                              self.background_half_width_px, noise_threshold, self.peak_threshold,
                              self.peak_half_width_px, self.edge_px, filtered_out, self.corrected, self._peaks,
@@ -634,10 +638,9 @@ def warm_up() -> None:
     for image_dtype in (np.float32, np.float64):
         centroid_kernel(np.zeros(256, image_dtype), 16, one_i, one_i, one_f, one_f, dx, dx, np.ones((1, 2, 2)),
                         np.ones(1), 1, True, 5.0, np.zeros((5, 1, 1)), np.zeros((1, 1), np.bool_))
-    read_only = [np.zeros((16, 16), dtype) for dtype in (np.uint8, np.uint16)]
-    for raw in read_only:  # etc_node's frames: a read-only view on the received message, its own numba type
+    for dtype in (np.uint8, np.uint16, np.float32):  # `FramePass` passes every frame as a read-only view
+        raw = np.zeros((16, 16), dtype)
         raw.setflags(write=False)
-    for raw in [np.zeros((16, 16), dtype) for dtype in (np.uint8, np.uint16, np.float32)] + read_only:
         plane = np.zeros((16, 16), np.float32)
         frame_kernel(raw, np.zeros((16, 16), np.uint16), 1.0, 0.0, 3, 0.0, 0.05, 1, 4, np.empty_like(plane), plane,
                      np.empty((4, 2), np.int64), np.zeros(16, np.int64), np.full(16, -1, np.int64),
