@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     bag_dir = results / "recording"
     n_frames = None
     started = None
-    graph_started = time.monotonic()
+    graph_started, cpu_before_graph = time.monotonic(), children_cpu_s()  # ./plen's set-up ran in this process
     try:
         graph.start("plen_driver", "record", name="record", params=dict(
             output=str(bag_dir), topics=f"[{','.join(topics.RECORDED_BY_DEFAULT)}]", max_segment_mb=256.0))
@@ -333,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
         rclpy.try_shutdown()
     # the node processes' CPU time: on a shared machine their wall time says as much about the neighbours
     print(f"demo: the graph ran {time.monotonic() - graph_started:.0f} s (start-up to stop), "
-          f"{children_cpu_s():.0f} s CPU in its {len(graph.procs)} node processes", file=sys.stderr)
+          f"{children_cpu_s() - cpu_before_graph:.0f} s CPU in its {len(graph.procs)} node processes", file=sys.stderr)
     if n_frames is None:
         return 1
     from plen_driver.demo_report import write_report
