@@ -101,6 +101,16 @@ class RefocusLocator:
         self.last_timing_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_association: DepthAssociation | None = None
+        self.warm_up()
+
+    def warm_up(self) -> None:
+        """Load the numba kernel of the 2D centroids (compiled by ./plen setup) now, not on the first set.
+
+        The first numba kernel a process loads also pays numba's own start (its typing and lowering
+        registries): ~0.5 s CPU, 2 s on a loaded machine, that the first set would otherwise wait for.
+        """
+        side = 2 * self.edge_px + 1
+        self.window(np.zeros((side, side), np.float32), np.array([[self.edge_px, self.edge_px]], np.int64))
 
     # ---- inputs ---------------------------------------------------------------------------
     def check_inputs(self, focus, depth_maps) -> tuple[np.ndarray, np.ndarray, float]:
