@@ -59,3 +59,21 @@ def test_live_latency_counts_from_the_frames_publication_not_from_a_late_probe()
     half_rate = Probe(image_arrival={s: t0 + 2 * (t - t0) for s, t in published.items()},
                       tracks_arrival={s: t0 + 2 * (t - t0) + 0.05 for s, t in published.items()})
     assert max(abs(latency - 0.05) for latency in camera_to_tracks_s(half_rate, live_rate=0.5)) < 1e-6
+
+
+def test_demo_prepare_makes_the_recording_the_demo_then_finds_and_starts_no_node(tmp_path, monkeypatch):
+    # ./plen demo runs `demo --prepare ARGS` beside its build: the recording `demo ARGS` then uses, nothing more
+    import argparse
+    from dataclasses import fields
+
+    from plen_driver.demo import DemoConfig, ensure_recording
+
+    monkeypatch.setenv("PLEN_CACHE_DIR", str(tmp_path / "cache"))
+    out = subprocess.run([sys.executable, "-m", "plen_driver.demo", "--prepare", "--frames", "2", "--particles", "10",
+                          "-o", str(tmp_path / "results")], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (recording,) = (tmp_path / "cache").iterdir()
+    assert (recording / "recording.yaml").is_file() and (recording / "bag").is_dir()
+    assert not (tmp_path / "results").exists()  # no graph ran
+    options = {f.name: f.default for f in fields(DemoConfig)} | {"frames": 2, "particles": 10}
+    assert ensure_recording(argparse.Namespace(**options)) == recording  # found: not generated again

@@ -103,6 +103,23 @@ def test_a_left_module_is_compiled_by_the_next_run_alone(tmp_path):
     assert run() == "0 -"
 
 
+def test_a_set_up_stopped_midway_leaves_no_stamp(tmp_path, monkeypatch):
+    stamp = tmp_path / "stamp"
+    stamp.write_text("stamp of other sources\n")
+    _write_probe_package(tmp_path, 1)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+
+    def stopped(*_args):
+        raise KeyboardInterrupt  # a set-up stopped while compiling
+    monkeypatch.setattr(kernel_cache, "warm_up_modules", stopped)
+    try:
+        kernel_cache.ensure_warm(stamp, jobs=1, log=lambda line: None, packages=("kcprobe",))
+    except KeyboardInterrupt:
+        pass
+    assert not stamp.exists()  # the next set-up purges and compiles everything
+
+
 def test_cache_files_and_purge_touch_only_the_given_sources(tmp_path, monkeypatch):
     from numba.core.caching import _CacheLocator
 

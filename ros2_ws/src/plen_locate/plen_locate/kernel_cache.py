@@ -213,6 +213,10 @@ def ensure_warm(stamp_file: Path | None, jobs: int, log=print, packages: Sequenc
         modules = [(name, path) for name, path in modules if not cache_files([path])]
         if not modules:
             return False
+    if stamp_file is not None:
+        # no stamp until the new one is written: a set-up stopped midway (a module's kernels half cached, or the
+        # cache of sources changed back since) leaves none, so the next one purges and compiles everything
+        stamp_file.unlink(missing_ok=True)
     removed = purge_cache(sources) if previous != stamp else 0
     log(f"compiling the numba kernels of {len(modules)} modules in {min(jobs, len(modules))} process(es)"
         + (f" (removed {removed} cache files of changed sources)" if removed else "")
