@@ -272,6 +272,7 @@ class FamilyRow:
     """One camera at one background: calibration errors and end-to-end displacements."""
 
     camera: int
+    noise_seed: int
     background: float
     found: float
     targets: int
@@ -316,12 +317,14 @@ def fitted_against_true(locator: EtcLocator, fitted_model, truth, match_xy_mm: f
     return np.abs(d[:, 2]), np.hypot(d[:, 0], d[:, 1])
 
 
-def measure_camera(drawn, seed: int, args, options: FitOptions) -> list[FamilyRow]:
+def measure_camera(drawn, seed: int, args, options: FitOptions, noise_seed: int | None = None) -> list[FamilyRow]:
     """T_L, B_i and end-to-end errors of one camera at each background.
 
     One white (the camera's own `n_whites` averaged, no background) and the locators serve every background;
     each background gets its own target images (the same poses) and particle frames (the same
-    particles).
+    particles). ``noise_seed``: the target and particle frames' noise comes from its own stream (the white,
+    poses and particles stay the camera's), so that runs differ by the frames' noise alone; None: the
+    camera's stream throughout (the default run).
     """
     preset = get_preset(args.preset)
     spacing = SPACING_MM[args.preset]
@@ -338,6 +341,8 @@ def measure_camera(drawn, seed: int, args, options: FitOptions) -> list[FamilyRo
                                          rng.uniform(z_lo, z_hi - 0.2 * (z_hi - z_lo), args.particles)]),
                         preset.particle_diameters_mm[0]) for _ in range(args.frames)]
     match_xy_mm, match_z_mm = 0.01 * (x_hi - x_lo), 0.05 * (z_hi - z_lo)
+    if noise_seed is not None:
+        rng = np.random.default_rng([1000 + seed, int(noise_seed)])
     rows = []
     for background in args.backgrounds:
         start = time.perf_counter()
@@ -362,7 +367,8 @@ def measure_camera(drawn, seed: int, args, options: FitOptions) -> list[FamilyRo
             dz.append(z_error)
             dxy.append(xy_error)
         dz, dxy = np.concatenate(dz), np.concatenate(dxy)
-        rows.append(FamilyRow(seed, background, float(np.median(found)), len(result.targets), t_l,
+        rows.append(FamilyRow(seed, -1 if noise_seed is None else int(noise_seed), background,
+                              float(np.median(found)), len(result.targets), t_l,
                               tuple(float(x) for x in b), float(np.percentile(dz, 95)) if dz.size else np.nan,
                               float(np.percentile(dxy, 95)) if dxy.size else np.nan, int(dz.size),
                               time.perf_counter() - start))
@@ -378,15 +384,17 @@ def family_table(args, options: FitOptions) -> list[FamilyRow]:
           "particles per camera and background; each camera's own white (its n_whites averaged) without the "
           "background; 'found': the background each frame's estimate removed (the frames' dark offset minus the "
           "white's included), % of the white level")
-    print(f"{'cam':>4s}{'bg %':>6s}{'found %':>9s}{'used':>5s}{'T_L %':>9s}{'B0 %':>8s}{'B1 %':>8s}{'B2 %':>8s}"
-          f"{'|dZ|95 mm':>11s}{'|dXY|95 mm':>12s}{'n':>6s}{'s':>6s}  camera")
+    print(f"{'cam':>4s}{'ns':>3s}{'bg %':>6s}{'found %':>9s}{'used':>5s}{'T_L %':>9s}{'B0 %':>8s}{'B1 %':>8s}"
+          f"{'B2 %':>8s}{'|dZ|95 mm':>11s}{'|dXY|95 mm':>12s}{'n':>6s}{'s':>6s}  camera")
     rows = []
     for index in range(args.cameras):
         seed = args.first_seed + index
         drawn = draw_camera(seed, args.preset)
-        for row in measure_camera(drawn, seed, args, options):
+        for row in (row for noise_seed in (args.noise_seeds or [None])
+                    for row in measure_camera(drawn, seed, args, options, noise_seed)):
             rows.append(row)
-            print(f"{row.camera:>4d}{100 * row.background:>6.0f}{100 * row.found:>9.3f}{row.targets:>5d}"
+            noise = row.noise_seed if row.noise_seed >= 0 else "-"
+            print(f"{row.camera:>4d}{noise:>3}{100 * row.background:>6.0f}{100 * row.found:>9.3f}{row.targets:>5d}"
                   f"{row.t_l_pct:>+9.3f}{row.b_pct[0]:>+8.3f}{row.b_pct[1]:>+8.3f}{row.b_pct[2]:>+8.3f}"
                   f"{row.dz_p95_mm:>11.4f}{row.dxy_p95_mm:>12.5f}{row.compared:>6d}{row.seconds:>6.1f}  "
                   f"{drawn.describe() if row.background == args.backgrounds[0] else ''}", flush=True)
@@ -426,6 +434,9 @@ def main() -> None:
     family.add_argument("--particles", type=int, default=FAMILY_PARTICLES, help="particles per frame")
     family.add_argument("--backgrounds", type=float, nargs="+", default=list(FAMILY_BACKGROUNDS),
                         help="backgrounds the white lacks, fractions of the white level")
+    family.add_argument("--noise-seeds", type=int, nargs="+",
+                        help="repeat each camera with the frames' noise from each of these seeds (same white, poses "
+                             "and particles; default: one run, the camera's own random stream)")
     args = parser.parse_args()
     options = FitOptions(loss=args.loss)
     n_y, n_z = (10, 20) if args.quick else (20, 40)

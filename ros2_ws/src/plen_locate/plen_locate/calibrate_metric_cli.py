@@ -26,7 +26,7 @@ from plen_locate.metric_calibration.calibrate import calibrate_metric
 from plen_locate.metric_calibration.fit import INTRINSIC_NAMES, LOSSES, METHODS, RESIDUALS, FitOptions
 from plen_locate.metric_calibration.plots import plot_detected_vs_model, plot_residual_histograms
 from plen_locate.metric_calibration.targets import (
-    DOT_CENTROID_RADIUS_PX,
+    DOT_RIM_MARGIN_PX,
     IndexedTarget,
     TargetError,
     TargetPoints,
@@ -71,8 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "by ~0.1 %%)")
     parser.add_argument("--rim-margin-px", type=float,
                         help="views of a dot closer than this to the micro-image rim are not used for its "
-                             "virtual depth (default: the centroid window radius, "
-                             f"{DOT_CENTROID_RADIUS_PX} px; see metric_calibration.targets.dot_target_etc_config)")
+                             "virtual depth (default "
+                             f"{DOT_RIM_MARGIN_PX} px; see metric_calibration.targets.dot_target_etc_config)")
     parser.add_argument("--spacing-mm", type=float, required=True, help="dot spacing of the target (mm)")
     parser.add_argument("--focal-length-mm", type=float, required=True, help="main lens focal length f_L (mm)")
     parser.add_argument("-o", "--output", required=True,

@@ -320,9 +320,19 @@ def index_target(points: TargetPoints, min_dots: int = 12, tolerance: float = 0.
 # ---------------------------------------------------------------------------------------------
 # the locator of the dots
 # ---------------------------------------------------------------------------------------------
-#: Centroid window radius of the dot-target locator (px): a defocused dot image is 2-3 px in
-#: radius (f/2.4 type 0 near v = 3: 2.4 px), more than the particle locator's 2.5 px window holds.
-DOT_CENTROID_RADIUS_PX = 3.5
+#: Centroid window radius of the dot-target locator (px). A defocused dot image is a disc of 2-3.4 px
+#: radius (f/2.4 type 0 near v = 3: 2.4 px; family camera 4, type 0 focused at v = 2.09, at v = 3.4-4.2:
+#: 2.8-3.4 px) with an edge blur of ~0.5 px, more than the particle locator's 2.5 px window holds; the
+#: window must hold all of it: a window that cuts the disc's edge pulls the centroid towards where it
+#: started (the peak pixel, anywhere on the disc's flat top). A 3.3 px disc (edge sigma 0.5 px) started
+#: 1 px off: 0.26 px median error with a 3.5 px window, 0.004 px with 4.5 (tests/test_metric_calibration.py).
+#: On camera 4 (12 poses, 10 % background, noise-free frames, exact background): type-0 views' radial
+#: error std 0.089 -> 0.027 px, type-0 v error mean -0.23 -> -0.015 % (std 0.83 -> 0.34 %), B_0
+#: +0.31 -> +0.15 %; types 1 and 2 unchanged (#14.3)
+DOT_CENTROID_RADIUS_PX = 4.5
+#: views of a dot whose predicted position lies closer than this to the micro-image rim are not used
+#: (`dot_target_etc_config`; views between it and the window radius are weighed aperture-symmetrically)
+DOT_RIM_MARGIN_PX = 3.5
 #: the dot locator's band-pass threshold, in units of each frame's noise at the micro-image rims
 DOT_NOISE_THRESHOLD_SIGMAS = 3.0
 
@@ -330,11 +340,11 @@ DOT_NOISE_THRESHOLD_SIGMAS = 3.0
 def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None = None, **changes):
     """`EtcConfig` of the ETC locator for dot-target images: per-type estimates, no view near the rim.
 
-    A dot's virtual depth is triangulated only from the micro-images in which its centroid
-    window lies wholly inside the usable micro-image: the ETC's completion stage gathers the
+    A dot's virtual depth is triangulated only from the micro-images in which it lies well
+    inside the usable micro-image: the ETC's completion stage gathers the
     views at the positions predicted by each point, and ``completion_radius_px`` =
     ``usable_radius_px - rim_margin_px`` keeps only those whose prediction is at least
-    ``rim_margin_px`` (default: the centroid window radius) from the rim.  Why: a dot image cut
+    ``rim_margin_px`` (default `DOT_RIM_MARGIN_PX`, 3.5 px) from the rim.  Why: a dot image cut
     by the hard micro-image border has its centroid pulled towards the lens centre (0.4-1.1 px
     for the outer 20 % of the radius on the f/2.4 preset, even with the aperture-symmetric
     window), which biases v upwards, and B_i = (z' - B_L) / (v - 2) magnifies that
@@ -345,12 +355,13 @@ def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None =
     the same, with 0-1 px not (benchmarks/bench_metric_calibration.py, README).
 
     The other settings suit dots (few, big, bright, well apart): the larger centroid window
-    `DOT_CENTROID_RADIUS_PX` and no small "crowded" window (for big dot images its switch adds
-    scatter, there are no neighbours to avoid), a 13 x 13 px background box (a 7 x 7 box sits
-    inside a big dot image), images near the rim dropped unless their aperture-symmetric
-    window keeps 70 % of its mass, two views suffice for an estimate (near v = 2-3 a dot has
-    only 2-4 views per lens type, and few of them away from the rim), two completion rounds
-    (the second predicts from the rim-free solution), and no merge of the lens types.
+    `DOT_CENTROID_RADIUS_PX` (it must hold a whole defocused dot image, see there) and no small
+    "crowded" window (for big dot images its switch adds scatter, there are no neighbours to avoid),
+    a 13 x 13 px background box (a 7 x 7 box sits inside a big dot image), images near the rim
+    dropped unless their aperture-symmetric window keeps 70 % of its mass, two views suffice for an
+    estimate (near v = 2-3 a dot has only 2-4 views per lens type, and few of them away from the
+    rim), two completion rounds (the second predicts from the rim-free solution), and no merge of
+    the lens types.
 
     The band-pass zeroes values up to `DOT_NOISE_THRESHOLD_SIGMAS` times each frame's own noise
     (measured in the gaps between the micro-images, `plen_locate.etc.frame_pass.FramePass`),
@@ -369,7 +380,7 @@ def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None =
     usable_radius_px : float
         The micro-image radius (`MicroLensArray.radius_px`).
     rim_margin_px : float, optional
-        Distance from the rim within which views are not used (default: the centroid window radius).
+        Distance from the rim within which views are not used (default `DOT_RIM_MARGIN_PX`).
     **changes
         Further `EtcConfig` settings (override the above).
 
@@ -381,7 +392,7 @@ def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None =
     from plen_locate.etc import BestEstimate, EtcConfig
 
     window = float(changes.get("centroid_radius_px", DOT_CENTROID_RADIUS_PX))
-    margin = window if rim_margin_px is None else float(rim_margin_px)
+    margin = DOT_RIM_MARGIN_PX if rim_margin_px is None else float(rim_margin_px)
     radius = float(changes.get("usable_radius_px") or usable_radius_px)
     if not (np.isfinite(margin) and 0.0 <= margin < radius):
         raise ValueError(f"rim margin {margin} px must be in [0, {radius}) px (the usable micro-image radius)")
