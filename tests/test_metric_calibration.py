@@ -237,37 +237,6 @@ def test_dot_target_config_uses_only_views_away_from_the_rim():
     assert wide.centroid_radius_px == 5.0 and wide.completion_radius_px == pytest.approx(7.55)
     assert wide.min_views == 3
 
-
-def _blurred_disc(centre_xy, radius_px, edge_sigma_px, size=41, samples=5):
-    """A pixel-integrated disc of ``radius_px`` with a Gaussian edge (a defocused dot image), peak 1."""
-    from scipy.special import erf
-
-    y, x = np.mgrid[0:size, 0:size].astype(float)
-    image = np.zeros((size, size))
-    for ox in (np.arange(samples) + 0.5) / samples - 0.5:
-        for oy in (np.arange(samples) + 0.5) / samples - 0.5:
-            r = np.hypot(x + ox - centre_xy[0], y + oy - centre_xy[1])
-            image += 0.5 * (1.0 - erf((r - radius_px) / (np.sqrt(2.0) * edge_sigma_px)))
-    return (image / samples**2).astype(np.float32)
-
-
-def test_dot_window_holds_a_whole_defocused_dot_image():
-    """The dot locator's centroid of a defocused dot image (a 3.3 px disc, 0.5 px edge: family camera 4's
-    type 0 at v = 4) started up to 1 px off its centre (the peak pixel lies anywhere on the flat top) is
-    within 0.1 px, median 0.01 px, of the true centre; a 3.5 px window cuts the disc's edge and kept
-    0.26 px (median) of the start's offset, which biased v and B_0 (#14.3)."""
-    from plen_locate.etc.detection import CentroidWindow
-
-    config = dot_target_etc_config(11.7)
-    window = CentroidWindow(config.centroid_radius_px, config.centroid_refine_iterations)
-    rng = np.random.default_rng(3)
-    errors = []
-    for _ in range(60):
-        centre = 20.0 + rng.uniform(-0.5, 0.5, 2)
-        start = np.rint(centre).astype(int) + rng.integers(-1, 2, 2)
-        found = window(_blurred_disc(centre, 3.3, 0.5), start[None, :]).xy_px[0]
-        errors.append(np.hypot(*(found - centre)))
-    assert np.max(errors) < 0.1 and np.median(errors) < 0.01
     with pytest.raises(ValueError, match=r"rim margin 11.05 px must be in \[0, 11.05\) px"):
         dot_target_etc_config(11.05, 11.05)
 

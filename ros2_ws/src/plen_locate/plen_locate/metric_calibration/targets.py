@@ -320,18 +320,18 @@ def index_target(points: TargetPoints, min_dots: int = 12, tolerance: float = 0.
 # ---------------------------------------------------------------------------------------------
 # the locator of the dots
 # ---------------------------------------------------------------------------------------------
-#: Centroid window radius of the dot-target locator (px). A defocused dot image is a disc of 2-3.4 px
-#: radius (f/2.4 type 0 near v = 3: 2.4 px; family camera 4, type 0 focused at v = 2.09, at v = 3.4-4.2:
-#: 2.8-3.4 px) with an edge blur of ~0.5 px, more than the particle locator's 2.5 px window holds; the
-#: window must hold all of it: a window that cuts the disc's edge pulls the centroid towards where it
-#: started (the peak pixel, anywhere on the disc's flat top). A 3.3 px disc (edge sigma 0.5 px) started
-#: 1 px off: 0.26 px median error with a 3.5 px window, 0.004 px with 4.5 (tests/test_metric_calibration.py).
-#: On camera 4 (12 poses, 10 % background, noise-free frames, exact background): type-0 views' radial
-#: error std 0.089 -> 0.027 px, type-0 v error mean -0.23 -> -0.015 % (std 0.83 -> 0.34 %), B_0
-#: +0.31 -> +0.15 %; types 1 and 2 unchanged (#14.3)
-DOT_CENTROID_RADIUS_PX = 4.5
+#: Centroid window radius of the dot-target locator (px): a defocused dot image is 2-3 px in
+#: radius (f/2.4 type 0 near v = 3: 2.4 px), more than the particle locator's 2.5 px window holds.
+#: It does not hold every dot image: family camera 4's type 0 (focused at v = 2.09) sees the dots at
+#: v = 3.4-4.2 as discs of 2.8-3.4 px (edge ~0.5 px), which it cuts, and the cut centroid keeps part of
+#: the start's (peak pixel's) offset (a 3.3 px disc started 1 px off: 0.26 px median error; 4.5 px:
+#: 0.004 px). 4.5 px measured over the family (12 poses, 0/3/10 % background, the default run of
+#: bench_metric_calibration): camera 4's B_0 +0.54/+0.07/+0.72 -> +0.38/+0.23/+0.35 %, but camera 6's
+#: (ring-like spots; why is not measured) +0.21 ->
+#: +0.55 % at 0 %, family median max|B_i| 0.154 -> 0.193 %: not taken (#14.3)
+DOT_CENTROID_RADIUS_PX = 3.5
 #: views of a dot whose predicted position lies closer than this to the micro-image rim are not used
-#: (`dot_target_etc_config`; views between it and the window radius are weighed aperture-symmetrically)
+#: (`dot_target_etc_config`; the window radius until #14.3, the same 3.5 px)
 DOT_RIM_MARGIN_PX = 3.5
 #: the dot locator's band-pass threshold, in units of each frame's noise at the micro-image rims
 DOT_NOISE_THRESHOLD_SIGMAS = 3.0
@@ -355,7 +355,7 @@ def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None =
     the same, with 0-1 px not (benchmarks/bench_metric_calibration.py, README).
 
     The other settings suit dots (few, big, bright, well apart): the larger centroid window
-    `DOT_CENTROID_RADIUS_PX` (it must hold a whole defocused dot image, see there) and no small
+    `DOT_CENTROID_RADIUS_PX` (it should hold a whole defocused dot image, see there) and no small
     "crowded" window (for big dot images its switch adds scatter, there are no neighbours to avoid),
     a 13 x 13 px background box (a 7 x 7 box sits inside a big dot image), images near the rim
     dropped unless their aperture-symmetric window keeps 70 % of its mass, two views suffice for an
