@@ -261,11 +261,11 @@ FAMILY_BACKGROUNDS = (0.0, 0.03, 0.10)
 #: per camera and background. 12 poses: with 8 (cameras 0-6) max |B_i| reached 0.59 % (camera 2 at 3 %, common
 #: to the three types), with 12 every camera but 4 stays <= 0.43 %; camera 4's B_0 (+0.54 / +0.07 / +0.72 % at
 #: 0 / 3 / 10 %): type 0, focused at v = 2.09, sees the dots only at v = 3-4.5 (#14.3). With its frames' noise
-#: redrawn (--first-seed 4 --cameras 1 --noise-seeds 1 2 3, 9 rows) B_0 is +0.05..+0.68 %, mean +0.38 %: a
-#: bias of ~+0.2 % (the fit is unbiased: on the located dots' true points with zero-mean 0.5 % v noise, 12
-#: draws, B_0 +0.07 +- 0.06 %, sd 0.21 %) under a scatter of ~0.2 % (type 0's ~56 estimates scatter by
-#: 0.45-0.5 % in v). 8 cameras x 3 backgrounds took 21-25 min wall under load; the fit's CPU time grows ~1.5 x
-#: with 12 poses
+#: redrawn (--first-seed 4 --cameras 1 --noise-seeds 1 2 3, 9 rows) B_0 is +0.05..+0.68 %, mean +0.38 %; on
+#: noise-free frames with the exact background +0.31 %: a bias of ~+0.3 % from the located v (the fit is
+#: unbiased: on the located dots' true points with zero-mean 0.5 % v noise, 12 draws, B_0 +0.07 +- 0.06 %,
+#: sd 0.21 %) under a scatter of ~0.2 % (type 0's ~56 estimates scatter by 0.45-0.5 % in v). 8 cameras x 3
+#: backgrounds took 21-25 min wall under load; the fit's CPU time grows ~1.5 x with 12 poses
 FAMILY_POSES, FAMILY_FRAMES, FAMILY_PARTICLES = 12, 1, 600
 #: the bars of #14 (worst camera): T_L %, every B_i %, end-to-end |dZ| and |dXY| p95 (mm)
 BARS = {"T_L": 0.2, "B_i": 0.5, "dZ": 0.3, "dXY": 0.02}
