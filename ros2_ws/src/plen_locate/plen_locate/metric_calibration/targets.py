@@ -337,7 +337,8 @@ DOT_RIM_MARGIN_PX = 3.5
 #: is not better: it zeroes more of the dim edge of a blurred dot image, and (the likely cause; the trend is
 #: what was measured) where a pixel's signal is near the threshold its expected kept value grows with its
 #: noise, which the white correction raises towards the rim: the centroid moves outwards, v comes out low.
-#: Family camera 4, 10 % background, 12 poses, 4 noise draws: B_0 +0.16/+0.29/+0.55/+0.55 % at 3 sigma, +0.41/+0.92/+0.72/+0.71 % at 6 (#14.3)
+#: Family camera 4, 10 % background, 12 poses, 4 noise draws: B_0 +0.16/+0.29/+0.55/+0.55 % at 3 sigma,
+#: +0.41/+0.92/+0.72/+0.71 % at 6 (#14.3)
 DOT_NOISE_THRESHOLD_SIGMAS = 3.0
 
 
