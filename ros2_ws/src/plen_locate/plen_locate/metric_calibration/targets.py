@@ -327,8 +327,11 @@ def index_target(points: TargetPoints, min_dots: int = 12, tolerance: float = 0.
 #: the start's (peak pixel's) offset (a 3.3 px disc started 1 px off: 0.26 px median error; 4.5 px:
 #: 0.004 px). 4.5 px measured over the family (12 poses, 0/3/10 % background, the default run of
 #: bench_metric_calibration): camera 4's B_0 +0.54/+0.07/+0.72 -> +0.38/+0.23/+0.35 %, but camera 6's
-#: (ring-like spots; why is not measured) +0.21 ->
-#: +0.55 % at 0 %, family median max|B_i| 0.154 -> 0.193 %: not taken (#14.3)
+#: (ring-like spots) +0.21 ->
+#: +0.55 % at 0 %, family median max|B_i| 0.154 -> 0.193 %. With camera 6's frames' noise redrawn twice
+#: (--noise-seeds 1 2) its B_0 at 0 % is +0.26/+0.29 % (3.5 px) and +0.16/+0.29 % (4.5 px), and camera 4's
+#: over 9 rows (--noise-seeds 1 2 3) mean +0.38 % (worst 0.68) and +0.33 % (worst 0.63): the family
+#: evidence does not separate the two beyond the noise, so the default stays (#14.3)
 DOT_CENTROID_RADIUS_PX = 3.5
 #: views of a dot whose predicted position lies closer than this to the micro-image rim are not used
 #: (`dot_target_etc_config`; the window radius until #14.3, the same 3.5 px)
