@@ -12,6 +12,7 @@ from plen_locate.metric_calibration.plots import plot_detected_vs_model, plot_re
 from plen_locate.metric_calibration.start import estimate_start_model
 from plen_locate.metric_calibration.targets import (
     DOT_CENTROID_RADIUS_PX,
+    DOT_RIM_MARGIN_PX,
     TargetError,
     TargetPoints,
     dot_target_etc_config,
@@ -230,10 +231,12 @@ def test_fixed_parameters_and_coverage_warnings(tmp_path):
 def test_dot_target_config_uses_only_views_away_from_the_rim():
     config = dot_target_etc_config(11.05)
     assert config.best_estimate.value == "none" and config.centroid_radius_px == DOT_CENTROID_RADIUS_PX
-    assert config.completion and config.completion_radius_px == pytest.approx(11.05 - DOT_CENTROID_RADIUS_PX)
+    assert config.completion and config.completion_radius_px == pytest.approx(11.05 - DOT_RIM_MARGIN_PX)
     assert dot_target_etc_config(11.05, 2.0).completion_radius_px == pytest.approx(9.05)
-    wide = dot_target_etc_config(11.05, centroid_radius_px=4.0, min_views=3)
-    assert wide.completion_radius_px == pytest.approx(7.05) and wide.min_views == 3
+    wide = dot_target_etc_config(11.05, centroid_radius_px=5.0, min_views=3)
+    assert wide.centroid_radius_px == 5.0 and wide.completion_radius_px == pytest.approx(7.55)
+    assert wide.min_views == 3
+
     with pytest.raises(ValueError, match=r"rim margin 11.05 px must be in \[0, 11.05\) px"):
         dot_target_etc_config(11.05, 11.05)
 

@@ -322,19 +322,37 @@ def index_target(points: TargetPoints, min_dots: int = 12, tolerance: float = 0.
 # ---------------------------------------------------------------------------------------------
 #: Centroid window radius of the dot-target locator (px): a defocused dot image is 2-3 px in
 #: radius (f/2.4 type 0 near v = 3: 2.4 px), more than the particle locator's 2.5 px window holds.
+#: It does not hold every dot image: family camera 4's type 0 (focused at v = 2.09) sees the dots at
+#: v = 3.4-4.2 as discs of 2.8-3.4 px (edge ~0.5 px), which it cuts, and the cut centroid keeps part of
+#: the start's (peak pixel's) offset (a 3.3 px disc started 1 px off: 0.26 px median error; 4.5 px:
+#: 0.004 px). 4.5 px measured over the family (12 poses, 0/3/10 % background, the default run of
+#: bench_metric_calibration): camera 4's B_0 +0.54/+0.07/+0.72 -> +0.38/+0.23/+0.35 %, but camera 6's
+#: (ring-like spots) +0.21 ->
+#: +0.55 % at 0 %, family median max|B_i| 0.154 -> 0.193 %. With camera 6's frames' noise redrawn twice
+#: (--noise-seeds 1 2) its B_0 at 0 % is +0.26/+0.29 % (3.5 px) and +0.16/+0.29 % (4.5 px), and camera 4's
+#: over 9 rows (--noise-seeds 1 2 3) mean +0.38 % (worst 0.68) and +0.33 % (worst 0.63): the family
+#: evidence does not separate the two beyond the noise, so the default stays (#14.3)
 DOT_CENTROID_RADIUS_PX = 3.5
-#: the dot locator's band-pass threshold, in units of each frame's noise at the micro-image rims
+#: views of a dot whose predicted position lies closer than this to the micro-image rim are not used
+#: (`dot_target_etc_config`; the window radius until #14.3, the same 3.5 px)
+DOT_RIM_MARGIN_PX = 3.5
+#: the dot locator's band-pass threshold, in units of each frame's noise at the micro-image rims. Higher
+#: is not better: it zeroes more of the dim edge of a blurred dot image, and (the likely cause; the trend is
+#: what was measured) where a pixel's signal is near the threshold its expected kept value grows with its
+#: noise, which the white correction raises towards the rim: the centroid moves outwards, v comes out low.
+#: Family camera 4, 10 % background, 12 poses, 4 noise draws: B_0 +0.16/+0.29/+0.55/+0.55 % at 3 sigma,
+#: +0.41/+0.92/+0.72/+0.71 % at 6 (#14.3)
 DOT_NOISE_THRESHOLD_SIGMAS = 3.0
 
 
 def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None = None, **changes):
     """`EtcConfig` of the ETC locator for dot-target images: per-type estimates, no view near the rim.
 
-    A dot's virtual depth is triangulated only from the micro-images in which its centroid
-    window lies wholly inside the usable micro-image: the ETC's completion stage gathers the
+    A dot's virtual depth is triangulated only from the micro-images in which it lies well
+    inside the usable micro-image: the ETC's completion stage gathers the
     views at the positions predicted by each point, and ``completion_radius_px`` =
     ``usable_radius_px - rim_margin_px`` keeps only those whose prediction is at least
-    ``rim_margin_px`` (default: the centroid window radius) from the rim.  Why: a dot image cut
+    ``rim_margin_px`` (default `DOT_RIM_MARGIN_PX`, 3.5 px) from the rim.  Why: a dot image cut
     by the hard micro-image border has its centroid pulled towards the lens centre (0.4-1.1 px
     for the outer 20 % of the radius on the f/2.4 preset, even with the aperture-symmetric
     window), which biases v upwards, and B_i = (z' - B_L) / (v - 2) magnifies that
@@ -345,12 +363,13 @@ def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None =
     the same, with 0-1 px not (benchmarks/bench_metric_calibration.py, README).
 
     The other settings suit dots (few, big, bright, well apart): the larger centroid window
-    `DOT_CENTROID_RADIUS_PX` and no small "crowded" window (for big dot images its switch adds
-    scatter, there are no neighbours to avoid), a 13 x 13 px background box (a 7 x 7 box sits
-    inside a big dot image), images near the rim dropped unless their aperture-symmetric
-    window keeps 70 % of its mass, two views suffice for an estimate (near v = 2-3 a dot has
-    only 2-4 views per lens type, and few of them away from the rim), two completion rounds
-    (the second predicts from the rim-free solution), and no merge of the lens types.
+    `DOT_CENTROID_RADIUS_PX` (it should hold a whole defocused dot image, see there) and no small
+    "crowded" window (for big dot images its switch adds scatter, there are no neighbours to avoid),
+    a 13 x 13 px background box (a 7 x 7 box sits inside a big dot image), images near the rim
+    dropped unless their aperture-symmetric window keeps 70 % of its mass, two views suffice for an
+    estimate (near v = 2-3 a dot has only 2-4 views per lens type, and few of them away from the
+    rim), two completion rounds (the second predicts from the rim-free solution), and no merge of
+    the lens types.
 
     The band-pass zeroes values up to `DOT_NOISE_THRESHOLD_SIGMAS` times each frame's own noise
     (measured in the gaps between the micro-images, `plen_locate.etc.frame_pass.FramePass`),
@@ -369,7 +388,7 @@ def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None =
     usable_radius_px : float
         The micro-image radius (`MicroLensArray.radius_px`).
     rim_margin_px : float, optional
-        Distance from the rim within which views are not used (default: the centroid window radius).
+        Distance from the rim within which views are not used (default `DOT_RIM_MARGIN_PX`).
     **changes
         Further `EtcConfig` settings (override the above).
 
@@ -381,7 +400,7 @@ def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None =
     from plen_locate.etc import BestEstimate, EtcConfig
 
     window = float(changes.get("centroid_radius_px", DOT_CENTROID_RADIUS_PX))
-    margin = window if rim_margin_px is None else float(rim_margin_px)
+    margin = DOT_RIM_MARGIN_PX if rim_margin_px is None else float(rim_margin_px)
     radius = float(changes.get("usable_radius_px") or usable_radius_px)
     if not (np.isfinite(margin) and 0.0 <= margin < radius):
         raise ValueError(f"rim margin {margin} px must be in [0, {radius}) px (the usable micro-image radius)")
