@@ -6,7 +6,7 @@ import pytest
 
 from plen_driver.synth.targets import plan_target_poses, simulate_target_points
 from plen_locate.camera import MetricModel
-from plen_locate.metric_calibration.calibrate import calibrate_metric
+from plen_locate.metric_calibration.calibrate import _covariance, calibrate_metric
 from plen_locate.metric_calibration.fit import INTRINSIC_NAMES, FitOptions
 from plen_locate.metric_calibration.plots import plot_detected_vs_model, plot_residual_histograms
 from plen_locate.metric_calibration.start import estimate_start_model
@@ -285,3 +285,15 @@ def test_a_wrongly_indexed_target_is_left_out_with_a_warning():
     assert any(w.startswith("pose3: left out, its dots lie") for w in result.warnings)
     t_l, b = _relative_errors(result, preset.metric)
     assert abs(t_l) < 0.002 and np.all(np.abs(b) < 0.005), (t_l, b)
+
+
+def test_covariance_stays_finite_when_outliers_lie_beyond_the_cauchy_turning_point():
+    # a parameter seen mostly by outliers: their psi' < 0 had made A's diagonal negative (NaN errors)
+    rng = np.random.default_rng(0)
+    jacobian = rng.normal(size=(120, 3))
+    residual = rng.normal(scale=0.01, size=120)
+    outlier = np.arange(120) % 7 == 0
+    residual[outlier] += 0.05
+    jacobian[~outlier, 2] *= 0.01
+    covariance, sigma2 = _covariance(jacobian, residual, 117, "cauchy", np.full(3, 0.01))
+    assert np.all(np.isfinite(covariance)) and np.all(np.diag(covariance) > 0) and sigma2 > 0

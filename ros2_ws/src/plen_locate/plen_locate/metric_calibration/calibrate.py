@@ -87,7 +87,7 @@ def _covariance(jac: np.ndarray, residual: np.ndarray, dof: int, loss: str,
     in-plane and the depth residuals, whose scatter differs many times over, i.e.
     ``A^-1 (sum_c s_c^2 J_c^T J_c) A^-1`` with A = J^T J (one class: the textbook formula).
     Robust loss: Huber's M-estimator form of the same, with the influence psi = r rho' of each
-    residual for r and A = J^T diag(psi') J.
+    residual for r and A = J^T diag(max(psi', 0)) J.
     """
     r = residual.reshape(-1, 3)
     jac3 = jac.reshape(r.shape[0], 3, -1)
@@ -96,7 +96,10 @@ def _covariance(jac: np.ndarray, residual: np.ndarray, dof: int, loss: str,
     else:
         z = (r / scales) ** 2
         slope = _LOSS_SLOPE[loss](z)
-        psi, psi_slope = r * slope, slope + 2.0 * z * _LOSS_CURVATURE[loss](z)
+        # a redescending loss (cauchy) has psi' < 0 beyond its turning point: such a residual gets no
+        # curvature, as scipy's least_squares scales its Jacobian, else A can lose its positive
+        # diagonal and the errors come out NaN
+        psi, psi_slope = r * slope, np.maximum(slope + 2.0 * z * _LOSS_CURVATURE[loss](z), 0.0)
     inflate = r.size / max(dof, 1)
     a = np.einsum("nci,nc,ncj->ij", jac3, psi_slope, jac3)
     b = np.zeros_like(a)
