@@ -11,7 +11,7 @@ import pytest
 from etc_synthetic import small_setup
 from plen_locate.etc import EtcConfig, EtcLocator, TypeFit
 from plen_locate.etc.cross_type import JointOptics, cross_links, cross_triangles, joint_fit
-from plen_locate.etc.joint import complete_all_types, joint_estimates
+from plen_locate.etc.joint import complete_all_types, distinct_particles, joint_estimates
 from plen_locate.etc.lenses import LensGraph
 
 
@@ -146,3 +146,29 @@ def test_joint_locator_finds_rendered_particles():
     assert row["located"] >= 0.8 and row["ghosts"] <= 0.2
     assert row["x95_mm"] < 0.1 and row["y95_mm"] < 0.1 and row["z95_mm"] < 1.5
     assert set(np.unique(table["lens_type"])) == {255}
+
+
+def test_joint_estimates_of_one_particle_become_one():
+    # pairs 0.3 mm in-plane / 2.5 mm in depth apart (one particle, two depths: within 0.5 / 5 mm) and a
+    # third point 0.6 mm beside the first (another particle): the better supported of each pair stays
+    xyz = np.array([[0.0, 0.0, 300.0], [0.3, 0.0, 302.5], [0.6, 0.0, 300.0], [10.0, 10.0, 310.0],
+                    [10.0, 10.2, 306.0]])
+    support = np.array([0.5, 0.8, 0.9, 0.4, 0.4])
+    n_views = np.array([9, 4, 6, 5, 7])  # the tie in support goes to the most views
+    for compiled in (True, False):
+        keep = distinct_particles(xyz, support, n_views, 0.5, 5.0, compiled=compiled)
+        # 0-1 linked (0.3 mm, 2.5 mm: scaled 0.6^2 + 0.5^2 < 1), 1-2 linked (0.3 mm), so 0-1-2 is one set
+        np.testing.assert_array_equal(keep, [2, 4])
+    np.testing.assert_array_equal(distinct_particles(xyz, support, n_views, 0.0, 5.0), np.arange(5))
+
+
+def test_joint_ellipsoid_merge_equals_its_reference():
+    rng = np.random.default_rng(12)
+    xyz = rng.uniform([-30, -30, 280], [30, 30, 340], (3000, 3))
+    near = rng.choice(3000, 600, replace=False)
+    xyz = np.concatenate([xyz, xyz[near] + rng.normal(0, [0.2, 0.2, 2.0], (600, 3))])
+    support = rng.choice([0.4, 0.6, 0.8, 1.0], xyz.shape[0])
+    n_views = rng.integers(3, 9, xyz.shape[0])
+    compiled = distinct_particles(xyz, support, n_views, 0.5, 5.0)
+    np.testing.assert_array_equal(compiled, distinct_particles(xyz, support, n_views, 0.5, 5.0, compiled=False))
+    assert 2500 < compiled.size < 3300  # most near copies merged, the volume not one set

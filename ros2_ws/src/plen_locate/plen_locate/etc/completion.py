@@ -155,31 +155,42 @@ def distinct_points(xy_px: np.ndarray, virtual_depth: np.ndarray, lens_type: np.
     ``compiled=False``: the scipy formulation (k-d tree pairs, sparse connected components)
     the tests compare the compiled sweep (`distinct_points_kernel`) with.
     """
-    n = xy_px.shape[0]
+    xy_px = np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)
+    # scaled so that the tolerance ellipsoid is the unit ball
+    scaled = np.column_stack([xy_px / xy_tolerance_px, np.log(virtual_depth) / depth_tolerance])
+    return distinct_in_unit_ball(scaled, lens_type, n_views, compiled=compiled)
+
+
+def distinct_in_unit_ball(scaled: np.ndarray, kind: np.ndarray, priority: np.ndarray, *,
+                          compiled: bool = True) -> np.ndarray:
+    """Indices to keep of points (N, 3) scaled so that "one point" is the unit ball, per ``kind``.
+
+    Points of one ``kind`` at distance <= 1 are linked; of each connected set the one with the
+    largest integer ``priority`` stays (ties: the lowest index). Returns the kept indices,
+    ascending. ``compiled=False``: the scipy reference of `distinct_points_kernel`.
+    """
+    scaled = np.asarray(scaled, dtype=np.float64).reshape(-1, 3)
+    n = scaled.shape[0]
     if n < 2:
         return np.arange(n)
-    # scaled so that the tolerance ellipsoid is the unit ball
-    scaled_x = xy_px[:, 0] / xy_tolerance_px
-    scaled_y = xy_px[:, 1] / xy_tolerance_px
-    scaled_z = np.log(virtual_depth) / depth_tolerance
     if compiled:
         keep = np.empty(n, np.int64)
-        n_keep = distinct_points_kernel(np.ascontiguousarray(scaled_x), np.ascontiguousarray(scaled_y),
-                                        np.ascontiguousarray(scaled_z), np.ascontiguousarray(lens_type, dtype=np.int64),
-                                        np.ascontiguousarray(n_views, dtype=np.int64), keep)
+        n_keep = distinct_points_kernel(np.ascontiguousarray(scaled[:, 0]), np.ascontiguousarray(scaled[:, 1]),
+                                        np.ascontiguousarray(scaled[:, 2]), np.ascontiguousarray(kind, dtype=np.int64),
+                                        np.ascontiguousarray(priority, dtype=np.int64), keep)
         return keep[:n_keep]
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
     # types kept apart by a large offset
-    scaled = np.column_stack([scaled_x, scaled_y, scaled_z, lens_type * 1e6])
+    scaled = np.column_stack([scaled, np.asarray(kind) * 1e6])
     pairs = cKDTree(scaled).query_pairs(1.0, output_type="ndarray")
     if pairs.size == 0:
         return np.arange(n)
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     _, label = connected_components(graph, directed=False)
-    order = np.lexsort((-n_views, label))
+    order = np.lexsort((-np.asarray(priority), label))
     head = np.ones(n, dtype=bool)
     head[1:] = label[order][1:] != label[order][:-1]
     return np.sort(order[head])

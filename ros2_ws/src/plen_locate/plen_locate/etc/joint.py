@@ -3,7 +3,8 @@
 A triangle seed (`cross_type.cross_triangles`) predicts its point's micro-image in every lens of
 every type (each type with its own v for the seed's z', eq. 22); the particle images found there
 are its views, solved together by `cross_type.solve_joint`. Seeds that describe one particle end
-as one estimate (`completion.distinct_points`, most views).
+as one estimate (`completion.distinct_points`, most views). Estimates that still describe one particle in
+object space, within the same-particle ellipsoid, become one (`distinct_particles`, in `EtcLocator.merge`).
 """
 from __future__ import annotations
 
@@ -11,7 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plen_locate.etc.completion import Completion, _predicted_views, distinct_points, match_predictions_kernel
+from plen_locate.etc.completion import (
+    Completion,
+    _predicted_views,
+    distinct_in_unit_ball,
+    distinct_points,
+    match_predictions_kernel,
+)
 from plen_locate.etc.cross_type import (
     LINK_DEPTH_SLACK,
     JointOptics,
@@ -141,3 +148,29 @@ def joint_estimates(optics: JointOptics, image_xy_px: np.ndarray, image_mass: np
                            estimates.n_views, cfg.completion_tolerance_px, cfg.completion_tolerance_px / 10.0)
     estimates, xi_out = estimates.subset(keep), xi_out[keep]
     return JointResult(estimates, xi_out, len(seeds), int(keep.size))
+
+
+# ---- one estimate per particle --------------------------------------------------------------------
+def distinct_particles(xyz_mm: np.ndarray, support: np.ndarray, n_views: np.ndarray, xy_mm: float, z_mm: float,
+                       *, compiled: bool = True) -> np.ndarray:
+    """Indices of the joint estimates to keep: one per set within the same-particle ellipsoid.
+
+    Completion gathers a particle's views near the predictions of its seed's depth; where that
+    depth is off (defocused, sharp-edged spots: noisier centroids), the outer views miss their
+    predictions and seed a second estimate of the same particle from the rest, some mm away in
+    depth and within a few tenths of a mm in-plane (issue #15: on family camera 4, 99 % of the
+    joint fit's ghosts lay within 0.5 mm in-plane of a true particle, 83 % of those of one
+    another estimate had already matched). Estimates closer than ``xy_mm`` in-plane and
+    ``z_mm`` in depth (ellipsoid half-axes, `EtcConfig.merge_xy_mm` / ``merge_z_mm``, the
+    per-type merge's) are one particle; of each set the one with the highest support (found
+    over expected lenses of its best type; ties: the most views, then the lowest index) stays.
+    Returns the kept indices, ascending; a half-axis of 0 keeps all.
+    """
+    xyz_mm = np.asarray(xyz_mm, dtype=np.float64).reshape(-1, 3)
+    n = xyz_mm.shape[0]
+    if n < 2 or xy_mm <= 0 or z_mm <= 0:
+        return np.arange(n)
+    priority = np.empty(n, np.int64)
+    priority[np.lexsort((np.asarray(n_views), np.asarray(support)))] = np.arange(n)
+    scaled = xyz_mm / np.array([xy_mm, xy_mm, z_mm])
+    return distinct_in_unit_ball(scaled, np.zeros(n, np.int64), priority, compiled=compiled)

@@ -244,6 +244,9 @@ class EtcLocator:
     def merge(self, estimates: TypeEstimates) -> np.ndarray:
         """Thesis 3.5: one row per particle (see `plen_locate.particles`).
 
+        Joint estimates (`TypeFit.JOINT`) within the same-particle ellipsoid (``merge_xy_mm``,
+        ``merge_z_mm``) are one particle: the best supported stays (`joint.distinct_particles`).
+
         Estimates of one lens type that no other type confirms (clusters of one) are kept only
         when their support and residual pass the stricter ``unconfirmed_*`` limits: chance
         alignments of unrelated particle images are seldom consistent in two lens types. Bright
@@ -257,7 +260,12 @@ class EtcLocator:
         """
         cfg = self.config
         n = len(estimates)
-        if n == 0 or self.joint_optics is not None:  # joint estimates are one per particle already
+        if self.joint_optics is not None:  # one estimate per particle: those within the ellipsoid are one
+            keep = joint.distinct_particles(estimates.xyz_mm, estimates.support, estimates.n_views, cfg.merge_xy_mm,
+                                            cfg.merge_z_mm)
+            self.last_counts["duplicates_dropped"] = int(n - keep.size)
+            return _table(estimates, keep)
+        if n == 0:
             return _table(estimates, np.arange(n))
         if self.metric is not None:
             clusters = cluster_estimates(estimates.xyz_mm, estimates.lens_type, cfg.merge_xy_mm, cfg.merge_z_mm)
