@@ -36,6 +36,7 @@ etc_node:
     outlier_residual_px: 0.3
     completion: true
     completion_rounds: 1
+    joint_completion_rounds: 2
     completion_tolerance_px: 0.5
     completion_radius_px: 0.0
     min_support: 0.3

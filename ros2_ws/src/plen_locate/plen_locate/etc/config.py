@@ -126,6 +126,13 @@ class EtcConfig:
     completion: bool = setting(True, "Complete ETC groups with the images at their predicted positions in all "
                                "lenses of the type (plen_locate.etc.completion), then re-triangulate.")
     completion_rounds: int = setting(1, "Completion and re-triangulation passes.", minimum=1, maximum=5)
+    # the joint fit's seeds are triangles of adjacent lenses, a pitch apart: their depth is too coarse to predict the
+    # far lenses, whose views then seed second estimates; a second round predicts from the solved estimates. 2, 1000
+    # particles/frame, bench_etc_accuracy --cameras 8 --frames 1: joint located median / worst 0.883 / 0.697 ->
+    # 0.912 / 0.752, ghosts 0.023 / 0.111 -> 0.018 / 0.095 (3 rounds: cameras 0 and 4 as 2); per_type's
+    # completion_rounds 2 left it flat (cameras 0 and 4: located 0.810 -> 0.807, 0.712 -> 0.713)
+    joint_completion_rounds: int = setting(2, "Completion and re-triangulation passes of the joint fit "
+                                           "(type_fit joint).", minimum=1, maximum=5)
     completion_tolerance_px: float = setting(0.5, "Largest distance between a predicted and a found particle "
                                              "image.", minimum=0.01, maximum=5.0)
     completion_radius_px: float = setting(0.0, "Predictions farther from their lens centre are not used (0: usable "

@@ -106,7 +106,8 @@ def joint_estimates(optics: JointOptics, image_xy_px: np.ndarray, image_mass: np
     image_xy_px, image_mass, image_lens, image_cut : (K, 2), (K,), (K,) int64, (K,) bool
         The frame's particle images (`locator.ParticleImages`).
     config : EtcConfig
-        Uses the epipolar, robust, completion, min_views, min_support and border settings.
+        Uses the epipolar, robust, completion (``joint_completion_rounds`` rounds), min_views, min_support
+        and border settings.
     usable_radius_px : float
     runs : LensRuns, optional
     """
@@ -135,10 +136,10 @@ def joint_estimates(optics: JointOptics, image_xy_px: np.ndarray, image_mass: np
     radius = cfg.completion_radius_px or usable_radius_px
     support_radius = max(radius - cfg.particle_radius_px, 0.0)
     estimates, xi_out = solve_joint(optics, *images, np.zeros(0, np.int64), np.zeros(0, np.int64), 0, solve)
-    for round_index in range(cfg.completion_rounds):
+    for round_index in range(cfg.joint_completion_rounds):
         completion = complete_all_types(optics, xy, xi, image_xy_px, image_lens, radius,
                                         cfg.completion_tolerance_px, support_radius, runs)
-        last = round_index == cfg.completion_rounds - 1
+        last = round_index == cfg.joint_completion_rounds - 1
         estimates, xi_out = solve_joint(optics, *images, completion.image, completion.group, xy.shape[0], solve,
                                         counts=(completion.expected, completion.found),
                                         min_support=cfg.min_support if last else -np.inf)
