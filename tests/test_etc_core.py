@@ -226,7 +226,8 @@ def test_config_validation_names_the_setting():
 # ---- compiled kernels against the OpenCV / single-window formulations -----------------------
 def test_fused_frame_pass_equals_white_bandpass_and_peaks(setup, rendered):
     white, image, _ = rendered
-    locator = EtcLocator(setup.calibration, white, EtcConfig())
+    # the OpenCV steps' peaks, not moved to large spots' centres (tests/test_etc_large_spots.py)
+    locator = EtcLocator(setup.calibration, white, EtcConfig(large_spot_ratio=0.0))
     cfg = locator.config
     images = locator.particle_images(image)
     # with the frame's own background (`frame_pass.GapBackground`, here ~0: the white's light only)
@@ -280,7 +281,11 @@ def test_lens_row_runs_describe_the_lens_map_and_give_each_peak_its_lens(setup, 
     np.testing.assert_array_equal(runs.to_map(locator.width_px), locator.pixel_lens)
     assert runs.lens.size > 2 * locator.graph.n_lenses  # a run per disc and gap, not a run per row
     found = locator.frame_pass(image)
-    np.testing.assert_array_equal(found.lens, locator.pixel_lens[found.peaks_xy[:, 1], found.peaks_xy[:, 0]])
+    lens_at = locator.pixel_lens[found.peaks_xy[:, 1], found.peaks_xy[:, 0]]
+    # large spots' peaks moved onto one pixel (`large_spots`): one keeps its lens, the others have none
+    dropped = (found.lens < 0) & (lens_at >= 0)
+    assert dropped.sum() == locator.frame_pass.last_large_duplicates
+    np.testing.assert_array_equal(found.lens[~dropped], lens_at[~dropped])
     tiny = np.array([[-1, -1, 3, 3], [5, -1, -1, 7]])
     np.testing.assert_array_equal(LensRowRuns.of(tiny).to_map(4), tiny)
 

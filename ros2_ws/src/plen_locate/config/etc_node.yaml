@@ -18,6 +18,7 @@ etc_node:
     noise_threshold: 0.0
     noise_threshold_sigmas: 0.0
     peak_threshold: 0.05
+    large_spot_ratio: 2.0
     peak_half_width_px: 1
     centroid_radius_px: 2.5
     centroid_refine_iterations: 1

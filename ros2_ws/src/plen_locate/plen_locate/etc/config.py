@@ -89,6 +89,12 @@ class EtcConfig:
     # thesis 0.02 of full scale; 0.05 halves the ghosts on the synthetic R5 at no cost in located particles
     peak_threshold: float = setting(0.05, "Minimum band-passed peak of a particle image (fraction of the white "
                                     "level).", minimum=0.0, maximum=10.0)
+    # flat-topped spots (defocus discs, rings, near particles at v 2-3) are hollowed by the band-pass: their peak lies
+    # on the rim and their centroid is pulled (etc.large_spots). 2, 1000 particles/frame, bench_etc_accuracy
+    # --cameras 8 --frames 1: see the commit that set it (1.5 and 3 tried on cameras 0 and 4)
+    large_spot_ratio: float = setting(2.0, "A peak whose band-passed value is below this times a coarse detector's "
+                                      "response (5x5 minus 15x15 mean) within 2.5 px moves to that detector's maximum "
+                                      "(0: off; etc.large_spots).", minimum=0.0, maximum=20.0)
     peak_half_width_px: int = setting(1, "A peak is the brightest pixel of its (2h+1)^2 neighbourhood.",
                                       minimum=1, maximum=10)
     centroid_radius_px: float = setting(2.5, "r' of the circular centroid window, eq. (15)-(16).",

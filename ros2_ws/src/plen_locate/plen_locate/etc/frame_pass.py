@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from plen_locate.etc import large_spots
 from plen_locate.etc.detection import (
     WHITE_DARK_PERCENTILE,
     WHITE_REFERENCE_PERCENTILE,
@@ -151,9 +152,10 @@ class FramePeaks:
     Attributes
     ----------
     peaks_xy : (K, 2) int64 [x, y]
-        Peak pixels, by rows then columns.
+        Peak pixels, by rows then columns (a large spot's, moved to its centre, keeps its place).
     lens : (K,) int64
-        Lens (`LensGraph` index) owning each peak pixel, -1 for none (no centroid then).
+        Lens (`LensGraph` index) owning each peak pixel, -1 for none (no centroid then) and for
+        a large spot's peak moved onto another's.
     crowded : (K,) bool
         The second (smaller) window's centroid was taken (see `frame_kernel`).
     x_px, y_px, mass, size_px, kept_fraction : (K,) float64
@@ -207,6 +209,11 @@ class FramePass:
     background : GapBackground, optional
         Estimates each frame's own background, removed with the dark level (`last_background`,
         in the frame's pixel values); None: none removed.
+    large_spot_ratio : float
+        Peaks of spots too large for the band-pass (flat-topped, hollowed by it) move to the
+        centre of a coarser detector where their band-passed value is below this times its
+        response, and are centroided there (`plen_locate.etc.large_spots`; it needs the
+        white-corrected frame, kept for it); 0: off.
     noise_threshold_sigmas : float
         With ``background``: band-passed values are also zeroed at or below this many times the
         frame's noise floor (the gap pixels' spread, `GapBackground`) as the white correction
@@ -222,8 +229,14 @@ class FramePass:
                  windows: WindowSet, background_half_width_px: int, noise_threshold: float, peak_threshold: float,
                  peak_half_width_px: int, edge_px: int, aperture_radius_px: float = 0.0,
                  crowded_tolerance_px: float = 0.0, bit_depth: int = 0, keep_corrected: bool = False,
-                 background: GapBackground | None = None, noise_threshold_sigmas: float = 0.0):
+                 background: GapBackground | None = None, noise_threshold_sigmas: float = 0.0,
+                 large_spot_ratio: float = 0.0):
         self.white_unit = white_unit
+        self.large_spot_ratio = max(float(large_spot_ratio), 0.0)
+        self.pixel_lens = pixel_lens
+        #: peaks the last frame moved to a large spot's centre (`large_spots`), and duplicates so dropped
+        self.last_large_spots = 0
+        self.last_large_duplicates = 0
         self.background = background
         self.last_background = 0.0
         self.noise_threshold_sigmas = max(float(noise_threshold_sigmas), 0.0)
@@ -251,8 +264,10 @@ class FramePass:
         self._corrections: dict[float, WhiteCorrection] = {}
         # compile (or load the cached) kernels now, not on the first frame
         warm_up()
+        large_spots.warm_up()
         self._not_kept = np.zeros((0, 0), dtype=np.float32)
-        self.corrected = np.zeros(self.shape if keep_corrected else (0, 0), dtype=np.float32)
+        keep = keep_corrected or self.large_spot_ratio > 0
+        self.corrected = np.zeros(self.shape if keep else (0, 0), dtype=np.float32)
         self._allocate(1 << 16)
 
     @property
@@ -324,11 +339,33 @@ class FramePass:
             if n <= self._peaks.shape[0]:
                 break
             self._allocate(2 * n)
+        self._large_spots(correction, n, noise_threshold)
         # row 0 holds the chosen window's centroid (the small one where the peak is crowded)
         return FramePeaks(self._peaks[:n], self._lens[:n], self._crowded[:n], x[0, :n], y[0, :n], mass[0, :n],
                           size[0, :n], self._cut[0, :n], kept[0, :n],
                           filtered_out if filtered_out.size else None,
                           self.corrected if self.corrected.size else None)
+
+
+    def _large_spots(self, correction: WhiteCorrection, n: int, noise_threshold: float) -> None:
+        """`large_spots.recentre` of the frame's ``n`` peaks; peaks that land on one pixel: the first stays."""
+        self.last_large_spots = self.last_large_duplicates = 0
+        if self.large_spot_ratio <= 0 or n == 0:
+            return
+        peaks, lens = self._peaks[:n], self._lens[:n]
+        self.last_large_spots = moved = large_spots.recentre(
+            self.corrected, correction.gain_code, self.pixel_lens, peaks, lens, self.background_half_width_px,
+            noise_threshold, self.large_spot_ratio,
+            np.column_stack([self.centres_x, self.centres_y]), self.windows,
+            self.aperture_radius_px, self._centroids, self._cut, self._crowded)
+        if moved:
+            key = peaks[:, 1] * self.shape[1] + peaks[:, 0]
+            _, first = np.unique(key, return_index=True)
+            duplicate = np.ones(n, bool)
+            duplicate[first] = False
+            duplicate &= lens >= 0
+            lens[duplicate] = -1  # no centroid: left out of the particle images
+            self.last_large_duplicates = int(duplicate.sum())
 
 
 # ---- the compiled frame pass: one plain loop over the rows, no full-frame temporaries ------------

@@ -108,7 +108,7 @@ class EtcLocator:
             aperture_radius_px=self.usable_radius_px if symmetric else 0.0,
             crowded_tolerance_px=cfg.crowded_tolerance_px, bit_depth=cfg.bit_depth, keep_corrected=keep_corrected,
             background=GapBackground.between_lenses(white, self.graph, self.microlens.radius_px),
-            noise_threshold_sigmas=cfg.noise_threshold_sigmas)
+            noise_threshold_sigmas=cfg.noise_threshold_sigmas, large_spot_ratio=cfg.large_spot_ratio)
         centres = self.graph.pixel_owner(self.width_px, self.height_px, 0.5 * self.usable_radius_px) >= 0
         check_white_lattice(white, centres, self.pixel_lens < 0)
         self.levels = FrameLevels(white, cfg.bit_depth)

@@ -388,6 +388,7 @@ def dot_target_etc_config(usable_radius_px: float, rim_margin_px: float | None =
     settings = dict(best_estimate=BestEstimate.NONE, centroid_radius_px=window, crowded_radius_px=0.0,
                     background_half_width_px=6, noise_threshold_sigmas=DOT_NOISE_THRESHOLD_SIGMAS,
                     border_min_kept_fraction=0.7, min_views=2, completion=True,
-                    completion_rounds=2, completion_radius_px=radius - margin)
+                    completion_rounds=2, completion_radius_px=radius - margin,
+                    large_spot_ratio=0.0)  # (etc3, #15: the dots' 13 x 13 band-pass is not hollowing them)
     settings.update(changes)
     return EtcConfig(**settings)
