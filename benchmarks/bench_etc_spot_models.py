@@ -11,7 +11,9 @@ centre and its maximum (noise-free) and how far from the centre that maximum lie
 noisy trials the mean number of peaks and the share with a centroid within 0.5 px of the truth.
 A flat-topped spot (disc, ring) is hollowed by the 7x7 boxcar: its band-passed maximum moves to
 the inner rim and falls below the fixed threshold at rho ~2-2.5 px, where the Gaussian of the same
-second moment (twice the central value) is still found.
+second moment (twice the central value) is still found. The last column: the same share after the
+frame pass's large-spot step (`plen_locate.etc.large_spots`, ``large_spot_ratio``), which moves a
+rim peak to the centre of a coarse detector and centroids it there.
 """
 from __future__ import annotations
 
@@ -20,8 +22,8 @@ import argparse
 import numpy as np
 
 from plen_driver.synth.psf import PSF_MODELS, stamp_profile
-from plen_locate.etc import EtcConfig
-from plen_locate.etc.detection import CentroidWindow, bandpass, find_peaks
+from plen_locate.etc import EtcConfig, large_spots
+from plen_locate.etc.detection import CentroidWindow, WindowSet, bandpass, find_peaks
 
 SIZE_PX = 41
 SIGMA_PX = 0.6
@@ -47,17 +49,20 @@ def main(argv=None):
     cfg = EtcConfig()
     rng = np.random.default_rng(1)
     window = CentroidWindow(cfg.centroid_radius_px, cfg.centroid_refine_iterations)
+    windows = WindowSet.of((window,))
+    gain, owner = np.ones((SIZE_PX, SIZE_PX), np.uint16), np.zeros((SIZE_PX, SIZE_PX), np.int32)
     flux, noise = args.flux_e / args.white_e, args.noise_e / args.white_e
     centre = (20.3, 20.6)
     print(f"flux {args.flux_e:.0f} e-, white {args.white_e:.0f} e-, noise {args.noise_e:.0f} e-/px; "
           f"w {cfg.background_half_width_px}, threshold {cfg.peak_threshold}, r' {cfg.centroid_radius_px} px")
-    print(f"{'model':<13}{'rho px':>7}{'bp centre':>10}{'bp max':>8}{'max at px':>10}{'peaks':>7}{'found 0.5px':>12}")
+    print(f"{'model':<13}{'rho px':>7}{'bp centre':>10}{'bp max':>8}{'max at px':>10}{'peaks':>7}{'found 0.5px':>12}"
+          f"{'large-spot':>11}")
     for model in PSF_MODELS:
         for rho in RADII_PX:
             clean = spot(model, rho, centre, flux)
             filtered = bandpass(clean, cfg.background_half_width_px, 0.0)
             iy, ix = np.unravel_index(np.argmax(filtered), filtered.shape)
-            peaks, found = [], 0
+            peaks, found, recentred = [], 0, 0
             for _ in range(args.trials):
                 noisy = clean + rng.normal(0.0, noise, clean.shape).astype(np.float32)
                 band = bandpass(noisy, cfg.background_half_width_px, 0.0)
@@ -66,9 +71,16 @@ def main(argv=None):
                 if len(at):
                     xy = window(band, at).xy_px
                     found += np.hypot(xy[:, 0] - centre[0], xy[:, 1] - centre[1]).min() < 0.5
+                    values = np.zeros((5, 1, len(at)))
+                    values[0, 0], values[1, 0] = xy[:, 0], xy[:, 1]
+                    large_spots.recentre(noisy, gain, owner, at, np.zeros(len(at), np.int64),
+                                         cfg.background_half_width_px, 0.0, cfg.large_spot_ratio,
+                                         np.array([[SIZE_PX / 2, SIZE_PX / 2]]), windows, 0.0, values,
+                                         np.zeros((1, len(at)), bool), np.zeros(len(at), bool))
+                    recentred += np.hypot(values[0, 0] - centre[0], values[1, 0] - centre[1]).min() < 0.5
             print(f"{model:<13}{rho:>7.1f}{filtered[20:22, 20:22].max():>10.3f}{filtered.max():>8.3f}"
                   f"{np.hypot(ix - centre[0], iy - centre[1]):>10.2f}{np.mean(peaks):>7.2f}"
-                  f"{found / args.trials:>12.2f}")
+                  f"{found / args.trials:>12.2f}{recentred / args.trials:>11.2f}")
 
 
 if __name__ == "__main__":

@@ -19,8 +19,9 @@ Sharp spots, the most, are left as they are: their resolution in crowded micro-i
 band-pass's.
 
 `recentre_kernel` works from the white-corrected frame, only around the peaks (box sums of a
-~25 x 25 px patch; peaks that cannot pass, by the bound D <= the 9 x 9 sum / 25 (up to negative
-noise values), are skipped after ~130 additions); `recentre` is the entry point, ``compiled=False`` its numpy reference.
+~25 x 25 px patch; peaks that cannot pass, by the bound D <= the largest 5 x 5 mean over the
+disc, are skipped after ~300 additions); `recentre` is the entry point, ``compiled=False`` its
+numpy reference (no such shortcut: the bound is exact).
 """
 from __future__ import annotations
 
@@ -96,8 +97,11 @@ def recentre_kernel(corrected, gain, pixel_lens, peaks, lens, n, half_width_px, 
     step, r2, reach, counts, dx32, dy32, windows32, values, weights, coverage = _centroid_setup(dx, dy, windows,
                                                                                                local_side)
     margin = p + 1
+    reach_disc = REACH_CEIL_PX
+    n_rows = 2 * reach_disc + 1
+    n_columns = n_rows + 2 * INNER_HALF_PX
+    columns = np.empty((n_rows, n_columns))
     bp_area = (2 * bw + 1) ** 2
-    bound_h = INNER_HALF_PX + REACH_CEIL_PX  # the inner mean at q within the disc <= (9 x 9 sum) / 25
     moved = 0
     for k in range(n):
         lk = lens[k]
@@ -113,11 +117,27 @@ def recentre_kernel(corrected, gain, pixel_lens, peaks, lens, n, half_width_px, 
             for xx in range(x0 - bw, x0 + bw + 1):
                 total += corrected[yy, xx]
         v0 = corrected[y0, x0] - total / bp_area
-        bound = 0.0
-        for yy in range(y0 - bound_h, y0 + bound_h + 1):
-            for xx in range(x0 - bound_h, x0 + bound_h + 1):
-                bound += corrected[yy, xx]
-        bound /= (2 * INNER_HALF_PX + 1) ** 2
+        # D <= the inner mean (the outer one is taken >= 0): the largest inner mean over the disc bounds it;
+        # inner sums from column sums of (2 h + 1) rows, slid down the disc's rows
+        h = INNER_HALF_PX
+        for c in range(n_columns):
+            xx = x0 - reach_disc - h + c
+            total = 0.0
+            for yy in range(y0 - reach_disc - h, y0 - reach_disc + h + 1):
+                total += corrected[yy, xx]
+            columns[0, c] = total
+            for r in range(1, n_rows):
+                total += corrected[y0 - reach_disc + h + r, xx] - corrected[y0 - reach_disc - h - 1 + r, xx]
+                columns[r, c] = total
+        bound = -np.inf
+        for d in range(disc.shape[0]):
+            r = disc[d, 1] + reach_disc
+            c0 = disc[d, 0] + reach_disc
+            inner = 0.0
+            for c in range(c0, c0 + 2 * h + 1):
+                inner += columns[r, c]
+            bound = max(bound, inner)
+        bound /= (2 * h + 1) ** 2
         if not (v0 < ratio * bound and bound > COARSE_THRESHOLD):
             continue
         # prefix sums of the patch (float64)
@@ -216,10 +236,6 @@ def recentre(corrected: np.ndarray, gain: np.ndarray, pixel_lens: np.ndarray, pe
         if lens[k] < 0 or not (margin <= x0 < width - margin and margin <= y0 < height - margin):
             continue
         v0 = corrected[y0, x0] - box(x0, y0, bw) / (2 * bw + 1) ** 2
-        h = INNER_HALF_PX + REACH_CEIL_PX
-        bound = box(x0, y0, h) / (2 * INNER_HALF_PX + 1) ** 2
-        if not (v0 < ratio * bound and bound > COARSE_THRESHOLD):
-            continue
         best, best_value = None, 0.0
         for ox, oy in DISC_OFFSETS:
             qx, qy = x0 + ox, y0 + oy
