@@ -17,7 +17,7 @@ from etc_synthetic import particles_in_view, small_setup
 
 
 def test_read_only_frames_of_both_bit_depths_use_the_warmed_up_frame_kernel():
-    from plen_locate.etc import frame_pass
+    from plen_locate.etc import frame_pass, large_spots
     from plen_locate.etc.config import EtcConfig
     from plen_locate.etc.locator import EtcLocator
 
@@ -25,14 +25,18 @@ def test_read_only_frames_of_both_bit_depths_use_the_warmed_up_frame_kernel():
     rng = np.random.default_rng(5)
     white = setup.camera.render_white(rng)
     image = setup.camera.render(particles_in_view(setup, 5, rng), rng, frame_index=0).image
-    locator = EtcLocator(setup.calibration, white.astype(np.float32), EtcConfig())
+    # with the large-spot pass (#15) on, so that its kernel's signatures are checked too
+    locator = EtcLocator(setup.calibration, white.astype(np.float32), EtcConfig(large_spot_ratio=2.0))
     frame_pass.warm_up()
+    large_spots.warm_up()
     warmed = set(frame_pass.frame_kernel.signatures)
+    warmed_recentre = set(large_spots.recentre_kernel.signatures)
     for frame in (image.astype(np.uint8), image.astype(np.uint16) * 16):
         view = np.frombuffer(frame.tobytes(), frame.dtype).reshape(frame.shape)  # as etc_node receives it
         assert not view.flags.writeable
         locator.locate(view)
     assert set(frame_pass.frame_kernel.signatures) == warmed, set(frame_pass.frame_kernel.signatures) - warmed
+    assert set(large_spots.recentre_kernel.signatures) == warmed_recentre
 
 
 REFOCUS_FIRST_SET = """

@@ -18,6 +18,7 @@ etc_node:
     noise_threshold: 0.0
     noise_threshold_sigmas: 0.0
     peak_threshold: 0.05
+    large_spot_ratio: 0.0
     peak_half_width_px: 1
     centroid_radius_px: 2.5
     centroid_refine_iterations: 1
@@ -36,6 +37,7 @@ etc_node:
     outlier_residual_px: 0.3
     completion: true
     completion_rounds: 1
+    joint_completion_rounds: 2
     completion_tolerance_px: 0.5
     completion_radius_px: 0.0
     min_support: 0.3

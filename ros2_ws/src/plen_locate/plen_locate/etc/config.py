@@ -89,6 +89,16 @@ class EtcConfig:
     # thesis 0.02 of full scale; 0.05 halves the ghosts on the synthetic R5 at no cost in located particles
     peak_threshold: float = setting(0.05, "Minimum band-passed peak of a particle image (fraction of the white "
                                     "level).", minimum=0.0, maximum=10.0)
+    # flat-topped spots (defocus discs, rings, near particles at v 2-3) are hollowed by the band-pass: their peak lies
+    # on the rim and their centroid is pulled (etc.large_spots). 2, 1000 particles/frame, bench_etc_accuracy
+    # --cameras 8 --frames 1: see the commit that set it (1.5 and 3 tried on cameras 0 and 4)
+    # off by default: over 8 family cameras it lifts the joint fit's worst located fraction 0.752 -> 0.817 and
+    # cuts its worst ghosts 0.095 -> 0.050, but per_type only 0.712 -> 0.724 (median 0.820 -> 0.815) at
+    # ~1.6x the locator's CPU per frame (etc3, bench_etc_accuracy / bench_etc_speed)
+    large_spot_ratio: float = setting(0.0, "A peak whose band-passed value is below this times a coarse detector's "
+                                      "response (5x5 minus 15x15 mean) within 2.5 px moves to that detector's maximum "
+                                      "(0: off; etc.large_spots; 2 with type_fit joint: the worst camera's located "
+                                      "fraction up, ghosts halved, at ~1.6x the CPU).", minimum=0.0, maximum=20.0)
     peak_half_width_px: int = setting(1, "A peak is the brightest pixel of its (2h+1)^2 neighbourhood.",
                                       minimum=1, maximum=10)
     centroid_radius_px: float = setting(2.5, "r' of the circular centroid window, eq. (15)-(16).",
@@ -126,6 +136,13 @@ class EtcConfig:
     completion: bool = setting(True, "Complete ETC groups with the images at their predicted positions in all "
                                "lenses of the type (plen_locate.etc.completion), then re-triangulate.")
     completion_rounds: int = setting(1, "Completion and re-triangulation passes.", minimum=1, maximum=5)
+    # the joint fit's seeds are triangles of adjacent lenses, a pitch apart: their depth is too coarse to predict the
+    # far lenses, whose views then seed second estimates; a second round predicts from the solved estimates. 2, 1000
+    # particles/frame, bench_etc_accuracy --cameras 8 --frames 1: joint located median / worst 0.883 / 0.697 ->
+    # 0.912 / 0.752, ghosts 0.023 / 0.111 -> 0.018 / 0.095 (3 rounds: cameras 0 and 4 as 2); per_type's
+    # completion_rounds 2 left it flat (cameras 0 and 4: located 0.810 -> 0.807, 0.712 -> 0.713)
+    joint_completion_rounds: int = setting(2, "Completion and re-triangulation passes of the joint fit "
+                                           "(type_fit joint).", minimum=1, maximum=5)
     completion_tolerance_px: float = setting(0.5, "Largest distance between a predicted and a found particle "
                                              "image.", minimum=0.01, maximum=5.0)
     completion_radius_px: float = setting(0.0, "Predictions farther from their lens centre are not used (0: usable "

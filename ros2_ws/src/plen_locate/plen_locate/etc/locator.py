@@ -108,7 +108,7 @@ class EtcLocator:
             aperture_radius_px=self.usable_radius_px if symmetric else 0.0,
             crowded_tolerance_px=cfg.crowded_tolerance_px, bit_depth=cfg.bit_depth, keep_corrected=keep_corrected,
             background=GapBackground.between_lenses(white, self.graph, self.microlens.radius_px),
-            noise_threshold_sigmas=cfg.noise_threshold_sigmas)
+            noise_threshold_sigmas=cfg.noise_threshold_sigmas, large_spot_ratio=cfg.large_spot_ratio)
         centres = self.graph.pixel_owner(self.width_px, self.height_px, 0.5 * self.usable_radius_px) >= 0
         check_white_lattice(white, centres, self.pixel_lens < 0)
         self.levels = FrameLevels(white, cfg.bit_depth)
@@ -244,6 +244,9 @@ class EtcLocator:
     def merge(self, estimates: TypeEstimates) -> np.ndarray:
         """Thesis 3.5: one row per particle (see `plen_locate.particles`).
 
+        Joint estimates (`TypeFit.JOINT`) within the same-particle ellipsoid (``merge_xy_mm``,
+        ``merge_z_mm``) are one particle: the best supported stays (`joint.distinct_particles`).
+
         Estimates of one lens type that no other type confirms (clusters of one) are kept only
         when their support and residual pass the stricter ``unconfirmed_*`` limits: chance
         alignments of unrelated particle images are seldom consistent in two lens types. Bright
@@ -257,7 +260,12 @@ class EtcLocator:
         """
         cfg = self.config
         n = len(estimates)
-        if n == 0 or self.joint_optics is not None:  # joint estimates are one per particle already
+        if self.joint_optics is not None:  # one estimate per particle: those within the ellipsoid are one
+            keep = joint.distinct_particles(estimates.xyz_mm, estimates.support, estimates.n_views, cfg.merge_xy_mm,
+                                            cfg.merge_z_mm)
+            self.last_counts["duplicates_dropped"] = int(n - keep.size)
+            return _table(estimates, keep)
+        if n == 0:
             return _table(estimates, np.arange(n))
         if self.metric is not None:
             clusters = cluster_estimates(estimates.xyz_mm, estimates.lens_type, cfg.merge_xy_mm, cfg.merge_z_mm)
