@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from plen_track import kernels
+from plen_track import kernels, step_kernels
 from plen_track.initialisation import (
     FramePoints,
     field_estimate,
@@ -13,6 +13,7 @@ from plen_track.initialisation import (
 )
 from plen_track.kernels import PointGrid, k_nearest_kernel
 from plen_track.matching import z_weighted
+from plen_track.step_kernels import LinkBuffer, link_kernel
 from plen_track.track_store import TrackStore
 from plen_track.tracker import Tracker
 
@@ -152,36 +153,52 @@ def test_kinematics_compiled_matches_reference():
     assert (store.n_measured[:40] == 2).any() and np.abs(slow[2]).max() > 0
 
 
-def test_tracker_links_do_not_depend_on_the_kernels(monkeypatch):
-    """The whole tracker with every kernel replaced by its reference gives the same links."""
+def test_tracker_does_not_depend_on_the_kernels():
+    """The whole tracker with every step and kernel replaced by its reference (compiled=False) gives the
+    same links, states, track ids and kinematics, frame by frame (gaps and new tracks included)."""
     rng = np.random.default_rng(7)
     frames = _frames(rng, n=600, n_frames=10)
-    tracker = Tracker()
-    fast = [tracker.next_frame(xyz, f, f).links for f, xyz in enumerate(frames)]
-    import plen_track.initialisation as init
-    import plen_track.matching as matching
-    import plen_track.track_store as store
-    import plen_track.tracker as tracker_module
-
-    greedy = matching.greedy_one_to_one
-    for module in (init, tracker_module):
-        monkeypatch.setattr(module, "greedy_one_to_one", lambda *a, **k: greedy(*a, **k, compiled=False))
-
-    for module, name in ((init, "field_estimate"), (init, "neighbourhood_vote"), (init, "predicted_links")):
-        reference = getattr(module, name)
-        monkeypatch.setattr(module, name, lambda *a, _f=reference, **k: _f(*a, **k, compiled=False))
-    monkeypatch.setattr(tracker_module, "field_estimate", init.field_estimate)
-    monkeypatch.setattr(tracker_module, "neighbourhood_vote", init.neighbourhood_vote)
-    monkeypatch.setattr(tracker_module, "predicted_links", init.predicted_links)
-    fit, append = store.TrackStore.fit, store.TrackStore.append
-    monkeypatch.setattr(store.TrackStore, "fit", lambda self, *a, **k: fit(self, *a, **k, compiled=False))
-    monkeypatch.setattr(store.TrackStore, "append", lambda self, *a, **k: append(self, *a, **k, compiled=False))
-    tracker = Tracker()
-    slow = [tracker.next_frame(xyz, f, f).links for f, xyz in enumerate(frames)]
-    assert sum(len(links) for links in slow) > 3000
-    for a, b in zip(fast, slow):
+    frames[6] = frames[6][:200]                       # most tracks coast, some end
+    fast_tracker, slow_tracker = Tracker(), Tracker(compiled=False)
+    n_links = 0
+    for f, xyz in enumerate(frames):
+        fast, slow = fast_tracker.next_frame(xyz, f, f), slow_tracker.next_frame(xyz, f, f)
+        n_links += len(slow.links)
         for field in ("track_id", "from_frame", "from_particle", "to_particle", "method"):
-            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+            np.testing.assert_array_equal(getattr(fast.links, field), getattr(slow.links, field))
+        for field in ("particle_track_id", "track_id", "state", "n_frames", "first_stamp_ns"):
+            np.testing.assert_array_equal(getattr(fast, field), getattr(slow, field))
+        for field in ("position_mm", "velocity_mm_per_frame", "acceleration_mm_per_frame2"):
+            np.testing.assert_allclose(getattr(fast, field), getattr(slow, field), rtol=1e-9, atol=1e-9)
+        np.testing.assert_equal(fast.displacement_to_spacing, slow.displacement_to_spacing)
+    assert n_links > 3000
+    np.testing.assert_allclose(fast_tracker._prediction_radius, slow_tracker._prediction_radius, rtol=1e-9)
+
+
+def test_link_kernel_matches_reference():
+    rng = np.random.default_rng(13)
+    stores, buffers, owners = (TrackStore(history=4), TrackStore(history=4)), (LinkBuffer(50), LinkBuffer(50)), \
+        (np.full(50, -1), np.full(50, -1))
+    xyz, first = rng.normal(size=(50, 3)), rng.normal(size=(30, 3))
+    for store in stores:
+        store.add(30, 0)
+        store.append(np.arange(30), first, 4, np.arange(30))
+    particles = rng.permutation(50)
+    for part, method in ((slice(0, 12), np.int8(0)), (slice(12, 30), rng.integers(0, 4, 18).astype(np.int8))):
+        rows = rng.permutation(30)[: len(particles[part])]
+        store, links = stores[0], buffers[0]
+        link_kernel(store.hist_xyz, store.hist_frame, store.n_measured, store.last_frame, store.last_particle, rows,
+                    particles[part], xyz, 5, np.asarray(method).reshape(-1), owners[0], *links.columns())
+        store, links = stores[1], buffers[1]
+        links.add(rows, store.last_frame[rows], store.last_particle[rows], particles[part], method)
+        store.append(rows, xyz[particles[part]], 5, particles[part], compiled=False)
+        owners[1][particles[part]] = rows
+    _same(buffers[0].arrays(), buffers[1].arrays())
+    np.testing.assert_array_equal(owners[0], owners[1])
+    for name in TrackStore.FIELDS:
+        np.testing.assert_array_equal(getattr(stores[0], name), getattr(stores[1], name))
+    with pytest.raises(ValueError, match="links into a frame"):
+        buffers[1].add(np.arange(21), 0, np.arange(21), np.arange(21), 0)
 
 
 def test_mean_spacing_compiled_matches_reference():
@@ -195,8 +212,9 @@ def test_mean_spacing_compiled_matches_reference():
 
 def test_warm_up_compiles_every_kernel():
     kernels.warm_up()
-    compiled = [name for name in ("confirmations_kernel", "k_nearest_kernel", "candidates_kernel",
-                                  "affine_field_kernel", "polynomial_fit_kernel", "greedy_kernel",
-                                  "kinematics_kernel", "append_kernel")
-                if getattr(kernels, name).signatures]
-    assert len(compiled) == 8, compiled
+    names = [(kernels, name) for name in ("confirmations_kernel", "k_nearest_kernel", "candidates_kernel",
+                                          "affine_field_kernel", "polynomial_fit_kernel", "greedy_kernel",
+                                          "kinematics_kernel", "append_kernel")]
+    names += [(step_kernels, name) for name in ("link_kernel", "predict_kernel", "result_kernel")]
+    missing = [name for module, name in names if not getattr(module, name).signatures]
+    assert not missing, missing

@@ -219,7 +219,7 @@ def predicted_links(predicted_xyz: np.ndarray, radius_mm: np.ndarray, points_w: 
     ok[ok] = free[idx[ok]]
     rows = np.broadcast_to(np.arange(len(predicted_xyz))[:, None], dist.shape)[ok]
     cols, cost = idx[ok], dist[ok]
-    chosen = greedy_one_to_one(rows, cols, cost)
+    chosen = greedy_one_to_one(rows, cols, cost, compiled=compiled)
     return rows[chosen], cols[chosen]
 
 
@@ -288,5 +288,5 @@ def neighbourhood_vote(open_xyz: np.ndarray, prev_xyz: np.ndarray, prev_points: 
     step = z_weighted(displacement[confirmed], search_z_weight)
     length = np.sqrt(np.einsum("ij,ij->i", step, step))
     cost = -hits[confirmed] + length / (4.0 * search_mm) + residual[confirmed] / (4.0 * trust_mm)
-    chosen = confirmed[greedy_one_to_one(ci[confirmed], cj[confirmed], cost)]
+    chosen = confirmed[greedy_one_to_one(ci[confirmed], cj[confirmed], cost, compiled=compiled)]
     return ci[chosen], cj[chosen], hits[chosen]

@@ -47,7 +47,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from plen_locate.settings import check_settings, setting
-from plen_track.frame_result import FrameLinks, FrameResult, LinkMethod, TrackState, empty_links
+from plen_track.frame_result import FrameResult, LinkMethod, TrackState
 from plen_track.initialisation import (
     FramePoints,
     field_estimate,
@@ -56,6 +56,7 @@ from plen_track.initialisation import (
     predicted_links,
 )
 from plen_track.matching import greedy_one_to_one, quantile, z_weighted
+from plen_track.step_kernels import LinkBuffer, link_kernel, predict_kernel, result_kernel
 from plen_track.tables import RawTracks
 from plen_track.track_store import TrackStore
 
@@ -156,43 +157,6 @@ class TrackerConfig:
 _MIN_RESIDUALS = 20
 
 
-def _column(value, n: int, dtype) -> np.ndarray:
-    """``value`` (one number, or (n,)) as an (n,) array of ``dtype``."""
-    return np.full(n, value, dtype) if np.ndim(value) == 0 else np.asarray(value, dtype)
-
-
-class _FrameLinkLists:
-    """Links of one frame as they are made, step by step (joined into arrays once per step that reads them)."""
-
-    def __init__(self):
-        self._parts: list[tuple[np.ndarray, ...]] = []
-        self._joined: tuple[np.ndarray, ...] | None = None
-
-    def add(self, rows, from_frame, from_particle, to, method) -> None:
-        """Links of track ``rows`` from (``from_frame``, ``from_particle``) to particles ``to`` of this frame."""
-        n = len(rows)
-        self._parts.append((np.asarray(rows, np.int64), _column(from_frame, n, np.int64),
-                            np.asarray(from_particle, np.int64), np.asarray(to, np.int64), _column(method, n, np.int8)))
-        self._joined = None
-
-    def arrays(self) -> tuple[np.ndarray, ...]:
-        """(rows, from_frame, from_particle, to, method) of every link so far."""
-        if self._joined is None:
-            if not self._parts:
-                z = np.zeros(0, np.int64)
-                self._joined = (z, z, z, z, np.zeros(0, np.int8))
-            else:
-                self._joined = tuple(np.concatenate(column) for column in zip(*self._parts))
-        return self._joined
-
-    def frame_links(self, ids: np.ndarray) -> FrameLinks:
-        """The links as a FrameLinks, tracks named by their ``ids`` (per row)."""
-        if not self._parts:
-            return empty_links()
-        rows, from_frame, from_particle, to, method = self.arrays()
-        return FrameLinks(ids[rows], from_frame, from_particle, to, method)
-
-
 @dataclass
 class _Frame:
     """The frame being tracked: its particles and who owns them so far."""
@@ -202,8 +166,7 @@ class _Frame:
     points_w: FramePoints      # the z-weighted positions and their search structures
     points: FramePoints        # the positions and their search structures
     owner: np.ndarray          # (N,) track row of each particle, -1 while free
-    matched: np.ndarray        # (n,) bool per track row: measured in this frame
-    links: _FrameLinkLists
+    links: LinkBuffer          # (a track row is measured in this frame where its last_frame is this index)
     spacing_mm: float
 
 
@@ -216,10 +179,14 @@ class Tracker:
     config : TrackerConfig
     first_track_id : int
         Id of the first track it starts (a new segment of a live stream continues the ids of the last).
+    compiled : bool
+        Run the steps of `plen_track.step_kernels` (default); False: their readable references
+        (the same links and numbers, slower).
     """
 
-    def __init__(self, config: TrackerConfig | None = None, first_track_id: int = 0):
+    def __init__(self, config: TrackerConfig | None = None, first_track_id: int = 0, *, compiled: bool = True):
         self.config = config or TrackerConfig()
+        self.compiled = bool(compiled)
         self._store = TrackStore(self.config.fit_points_max)
         self._store.next_id = int(first_track_id)
         self._frame: int | None = None
@@ -290,25 +257,48 @@ class Tracker:
             raise ValueError(f"frame_index {frame} is not after the previous frame {self._frame}")
 
         points_w = FramePoints(z_weighted(xyz, self.config.z_weight))
-        now = _Frame(frame, xyz, points_w, FramePoints(xyz), np.full(len(xyz), -1, np.int64),
-                     np.zeros(self._store.n, bool),
-                     _FrameLinkLists(), mean_spacing_mm(xyz))
-        self._predict(now)
+        now = _Frame(frame, xyz, points_w, FramePoints(xyz), np.full(len(xyz), -1, np.int64), LinkBuffer(len(xyz)),
+                     mean_spacing_mm(xyz, compiled=self.compiled))
+        if self.compiled:
+            self._predict(now)
+        else:
+            self._predict_reference(now)
         self._initialise(now)
         result = self._result(now, int(stamp_ns))
         self._advance(now, result.state, int(stamp_ns))
         return result
 
     # ------------------------------------------------------------------ steps
-    def _link(self, now: _Frame, rows: np.ndarray, particles: np.ndarray, method: LinkMethod) -> None:
-        """Continue track ``rows`` with ``particles`` of this frame."""
+    def _link(self, now: _Frame, rows: np.ndarray, particles: np.ndarray, method) -> None:
+        """Continue track ``rows`` with ``particles`` of this frame (``method``: one LinkMethod, or one per
+        link): `plen_track.step_kernels.link_kernel`, or (``compiled=False``) the numpy reference."""
         st = self._store
+        if self.compiled:
+            link_kernel(st.hist_xyz, st.hist_frame, st.n_measured, st.last_frame, st.last_particle,
+                        np.asarray(rows, np.int64), np.asarray(particles, np.int64), now.xyz, now.index,
+                        np.asarray(method, np.int8).reshape(-1), now.owner, *now.links.columns())
+            return
         now.links.add(rows, st.last_frame[rows], st.last_particle[rows], particles, method)
-        st.append(rows, now.xyz[particles], now.index, particles)
+        st.append(rows, now.xyz[particles], now.index, particles, compiled=False)
         now.owner[particles] = rows
-        now.matched[rows] = True
 
     def _predict(self, now: _Frame) -> None:
+        """Step 1 as one kernel (`plen_track.step_kernels.predict_kernel`), the same links and radii as
+        `_predict_reference`."""
+        cfg, st = self.config, self._store
+        if st.n == 0 or len(now.xyz) == 0:
+            return
+        grid = now.points_w.grid(cfg.prediction_radius_mm)
+        radius = np.array(self._prediction_radius, np.float64)
+        predict_kernel(st.hist_xyz, st.hist_frame, st.n_measured, st.last_frame, st.last_particle, st.n, now.index,
+                       cfg.max_prediction_frames, cfg.min_frames_for_prediction, cfg.fit_order, cfg.prediction_points,
+                       cfg.predict_tentative, cfg.trust_radius_mm, cfg.z_weight, cfg.prediction_radius_residuals,
+                       cfg.prediction_radius_mm, _MIN_RESIDUALS, radius, now.xyz, 3, grid.sorted_xyz, grid.order,
+                       grid.lo, grid.cell, grid.dims, grid.cell_start, now.owner, *now.links.columns(),
+                       np.int8(LinkMethod.PREDICTION))
+        self._prediction_radius = [float(radius[0]), float(radius[1])]
+
+    def _predict_reference(self, now: _Frame) -> None:
         """Step 1 (eq. 30-31): tracks continued at their polynomial prediction, the established ones
         (>= min_frames_for_prediction points) first, then the tentative ones by their straight line
         (2-3 points, the four-frame estimate's idea: a start is confirmed by where it leads), or by
@@ -330,18 +320,17 @@ class Tracker:
         for group, (rows, order, points) in enumerate(groups):
             if rows.size == 0:
                 continue
-            predicted = st.fit(rows, now.index, order, points)[:, 0]
+            predicted = st.fit(rows, now.index, order, points, compiled=False)[:, 0]
             if group == 1:
                 three = np.nonzero(st.n_measured[rows] >= 3)[0]
                 if three.size:
-                    curve = st.fit(rows[three], now.index, 2, points)
+                    curve = st.fit(rows[three], now.index, 2, points, compiled=False)
                     bend = z_weighted(2.0 * curve[:, 2], cfg.z_weight)
                     bent = np.einsum("ij,ij->i", bend, bend) > (0.5 * cfg.trust_radius_mm) ** 2
                     predicted[three[bent]] = curve[bent, 0]
             # a tentative track's line is no better a predictor than an established track's polynomial
             radius = np.full(len(rows), min(self._prediction_radius[: group + 1]))
-            a, b = predicted_links(predicted, radius, now.points_w, now.owner < 0, cfg.z_weight, k=3,
-                                   grid_radius_mm=cfg.prediction_radius_mm)
+            a, b = predicted_links(predicted, radius, now.points_w, now.owner < 0, cfg.z_weight, k=3, compiled=False)
             self._link(now, rows[a], b, LinkMethod.PREDICTION)
             if a.size >= _MIN_RESIDUALS:
                 # the next frame's radius: a multiple of this one's typical residual, within
@@ -357,8 +346,8 @@ class Tracker:
         track not continued, or (``continue_failed_predictions``) on any track not continued."""
         cfg, st = self.config, self._store
         owner = self._prev_owner
-        tentative = st.n_measured[: len(now.matched)] < cfg.min_frames_for_prediction
-        open_owned = ~now.matched & (tentative | cfg.continue_failed_predictions)
+        tentative = st.n_measured[: st.n] < cfg.min_frames_for_prediction
+        open_owned = (st.last_frame[: st.n] != now.index) & (tentative | cfg.continue_failed_predictions)
         is_open = owner < 0
         is_open[~is_open] = open_owned[owner[~is_open]]
         return np.nonzero(is_open)[0]
@@ -386,13 +375,15 @@ class Tracker:
             ask = np.nonzero(~ever_supported)[0]
             est = field_estimate(prev[open_prev[ask]], prev[source_from], now.xyz[source_to] - prev[source_from],
                                  cfg.field_neighbours, cfg.field_min_neighbours, cfg.field_radius_spacings * spacing,
-                                 cfg.z_weight, cfg.trust_radius_mm, min(cfg.field_max_radius_mm, cfg.search_radius_mm))
+                                 cfg.z_weight, cfg.trust_radius_mm, min(cfg.field_max_radius_mm, cfg.search_radius_mm),
+                                 compiled=self.compiled)
             ever_supported[ask] |= est.supported
             ever_near[ask] |= est.near
             linked = np.zeros(len(open_prev), dtype=bool)
             sup = np.nonzero(est.supported)[0]
             a, b = predicted_links(prev[open_prev[ask[sup]]] + est.displacement_mm[sup], est.radius_mm[sup],
-                                   now.points_w, now.owner < 0, cfg.z_weight, grid_radius_mm=cfg.prediction_radius_mm)
+                                   now.points_w, now.owner < 0, cfg.z_weight, grid_radius_mm=cfg.prediction_radius_mm,
+                                   compiled=self.compiled)
             sup = ask[sup]
             self._join(now, open_prev[sup[a]], b, LinkMethod.FIELD)
             linked[sup[a]] = True
@@ -405,7 +396,8 @@ class Tracker:
                     prev[open_prev[cold]], prev, self._prev_points, open_prev[cold], now.xyz[free], now.points_w,
                     max(cfg.search_radius_mm, cfg.cold_search_spacings * spacing), 1.0,
                     max(cfg.neighbourhood_radius_mm, 2.0 * spacing), cfg.trust_radius_mm, cfg.z_weight,
-                    cfg.max_candidates, cfg.max_neighbours, max(cfg.cold_min_matches, cfg.min_neighbour_matches))
+                    cfg.max_candidates, cfg.max_neighbours, max(cfg.cold_min_matches, cfg.min_neighbour_matches),
+                    compiled=self.compiled)
                 self._join(now, open_prev[cold[c]], free[d], LinkMethod.NEIGHBOURHOOD)
                 linked[cold[c]] = True
             open_prev, ever_supported, ever_near = open_prev[~linked], ever_supported[~linked], ever_near[~linked]
@@ -443,14 +435,11 @@ class Tracker:
         if starts.size == 0:
             return
         rows = st.add(starts.size, self._prev_stamp)
-        now.matched = np.concatenate([now.matched, np.zeros(len(rows), dtype=bool)])
-        st.append(rows, self._prev_xyz[prev_particles[starts]], self._frame, prev_particles[starts])
+        # the first point, in the previous frame; then the link from it, as any other
+        st.append(rows, self._prev_xyz[prev_particles[starts]], self._frame, prev_particles[starts],
+                  compiled=self.compiled)
         self._prev_owner[prev_particles[starts]] = rows
-        now.links.add(rows, self._frame, prev_particles[starts], particles[starts],
-                      method if np.ndim(method) == 0 else method[starts])
-        st.append(rows, now.xyz[particles[starts]], now.index, particles[starts])
-        now.owner[particles[starts]] = rows
-        now.matched[rows] = True
+        self._link(now, rows, particles[starts], method if np.ndim(method) == 0 else method[starts])
 
     def _thesis_two_frame(self, open_prev: np.ndarray, now: _Frame,
                           free_new: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -463,7 +452,8 @@ class Tracker:
         a, b, _ = neighbourhood_vote(prev[open_prev], prev, self._prev_points, open_prev, xyz[free_new], now.points_w,
                                      cfg.search_radius_mm, cfg.z_weight, cfg.neighbourhood_radius_mm,
                                      cfg.trust_radius_mm, cfg.z_weight,
-                                     cfg.max_candidates, cfg.max_neighbours, cfg.min_neighbour_matches)
+                                     cfg.max_candidates, cfg.max_neighbours, cfg.min_neighbour_matches,
+                                     compiled=self.compiled)
         a_used = np.zeros(len(open_prev), dtype=bool)
         a_used[a] = True
         b_used = np.zeros(len(free_new), dtype=bool)
@@ -479,17 +469,37 @@ class Tracker:
             d, j = d.reshape(len(rest_a), k), j.reshape(len(rest_a), k)
             ok = np.isfinite(d)
             i = np.nonzero(ok)[0]
-            chosen = greedy_one_to_one(i, j[ok], d[ok])
+            chosen = greedy_one_to_one(i, j[ok], d[ok], compiled=self.compiled)
             na, nb = rest_a[i[chosen]], rest_b[j[ok][chosen]]
         method = np.r_[np.full(len(a), LinkMethod.NEIGHBOURHOOD, np.int8),
                        np.full(len(na), LinkMethod.NEAREST_NEIGHBOUR, np.int8)]
         return open_prev[np.r_[a, na]], free_new[np.r_[b, nb]], method
 
     def _result(self, now: _Frame, stamp_ns: int) -> FrameResult:
-        """Step 4: states and kinematics (rolling quadratic; a line for two-point tracks)."""
+        """Step 4: states and kinematics (rolling quadratic; a line for two-point tracks):
+        `plen_track.step_kernels.result_kernel`, or (``compiled=False``) `_result_reference`."""
+        if not self.compiled:
+            return self._result_reference(now, stamp_ns)
         cfg, st = self.config, self._store
         n = st.n
-        matched = now.matched
+        state = np.empty(n, np.uint8)
+        position, velocity, acceleration = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        particle_track_id = np.empty(len(now.owner), np.int64)
+        result_kernel(st.hist_xyz, st.hist_frame, st.n_measured, st.last_frame, st.ids, n, now.index,
+                      cfg.min_frames_for_prediction, cfg.max_prediction_frames, now.owner, state, position, velocity,
+                      acceleration, particle_track_id)
+        return FrameResult(
+            frame_index=now.index, stamp_ns=stamp_ns, links=now.links.frame_links(st.ids),
+            particle_track_id=particle_track_id, track_id=st.ids[:n].copy(), position_mm=position,
+            velocity_mm_per_frame=velocity, acceleration_mm_per_frame2=acceleration,
+            n_frames=st.n_measured[:n].copy(), first_stamp_ns=st.first_stamp[:n].copy(), state=state,
+            displacement_to_spacing=self._displacement_to_spacing(now))
+
+    def _result_reference(self, now: _Frame, stamp_ns: int) -> FrameResult:
+        """The readable reference of `_result` (numpy over the track rows)."""
+        cfg, st = self.config, self._store
+        n = st.n
+        matched = st.last_frame[:n] == now.index
         since = now.index - st.last_frame[:n]
         long_enough = st.n_measured[:n] >= cfg.min_frames_for_prediction
         state = np.where(long_enough, TrackState.PREDICTED, TrackState.TENTATIVE).astype(np.uint8)
@@ -498,7 +508,7 @@ class Tracker:
         state[~matched & ~coasting] = TrackState.ENDED
 
         t_eval = np.where(state == TrackState.ENDED, st.last_frame[:n] - now.index, 0).astype(np.float64)
-        position, velocity, acceleration = st.kinematics(now.index, t_eval)
+        position, velocity, acceleration = st.kinematics(now.index, t_eval, compiled=False)
         measured_now = matched | (state == TrackState.ENDED)
         position[measured_now] = st.last_xyz(np.nonzero(measured_now)[0])
 

@@ -1,0 +1,262 @@
+"""Whole steps of `plen_track.tracker.Tracker.next_frame` as compiled (numba) kernels: one call per
+step in place of dozens of small numpy calls (at 1000 particles a frame those calls, not the
+arithmetic, were half of the tracker's time).
+
+Each kernel sits beside the readable reference of its step, which ``Tracker(compiled=False)`` runs
+(tests/test_tracker_kernels.py compares the two, link for link and number for number):
+
+- `link_kernel`: a batch of links recorded (`LinkBuffer.add`), the tracks continued
+  (`plen_track.track_store.TrackStore.append`) and the particles owned (``Tracker._link``);
+- `predict_kernel`: step 1, the polynomial prediction of the established and the tentative
+  tracks, their candidates, the one-to-one choice and the next frame's prediction radii
+  (``Tracker._predict_reference``);
+- `result_kernel`: step 4's states and kinematics (``Tracker._result_reference``).
+
+Lengths mm, time in frames, like their callers.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from plen_track.frame_result import FrameLinks, TrackState, empty_links
+from plen_track.kernels import candidates_kernel, greedy_kernel, kinematics_kernel, polynomial_fit_kernel
+
+_PREDICTED = int(TrackState.PREDICTED)
+_TENTATIVE = int(TrackState.TENTATIVE)
+_COASTING = int(TrackState.COASTING)
+_ENDED = int(TrackState.ENDED)
+
+
+class LinkBuffer:
+    """Links into one frame as they are made, in preallocated columns: a particle of the frame gets
+    at most one link, so ``capacity`` (the frame's particles) bounds them.
+
+    Parameters
+    ----------
+    capacity : int
+        Most links (the number of particles of the frame).
+    """
+
+    def __init__(self, capacity: int):
+        self.rows = np.empty(capacity, np.int64)            # track row
+        self.from_frame = np.empty(capacity, np.int64)
+        self.from_particle = np.empty(capacity, np.int64)
+        self.to = np.empty(capacity, np.int64)              # particle of this frame
+        self.method = np.empty(capacity, np.int8)           # LinkMethod
+        self.count = np.zeros(1, np.int64)                  # links so far (an array: kernels update it)
+
+    def add(self, rows, from_frame, from_particle, to, method) -> None:
+        """Links of track ``rows`` (K,) from (``from_frame``, ``from_particle``) to particles ``to`` of this
+        frame; ``from_frame`` and ``method`` may be one value for all. The reference of `link_kernel`'s
+        recording."""
+        start = int(self.count[0])
+        end = start + len(rows)
+        if end > len(self.rows):
+            raise ValueError(f"LinkBuffer: {end} links into a frame of {len(self.rows)} particles")
+        self.rows[start:end] = rows
+        self.from_frame[start:end] = from_frame
+        self.from_particle[start:end] = from_particle
+        self.to[start:end] = to
+        self.method[start:end] = method
+        self.count[0] = end
+
+    def columns(self) -> tuple:
+        """The kernels' view: (rows, from_frame, from_particle, to, method, count)."""
+        return self.rows, self.from_frame, self.from_particle, self.to, self.method, self.count
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """(rows, from_frame, from_particle, to, method) of every link so far (views)."""
+        n = int(self.count[0])
+        return self.rows[:n], self.from_frame[:n], self.from_particle[:n], self.to[:n], self.method[:n]
+
+    def frame_links(self, ids: np.ndarray) -> FrameLinks:
+        """The links as a FrameLinks, tracks named by their ``ids`` (per row)."""
+        n = int(self.count[0])
+        if n == 0:
+            return empty_links()
+        rows, from_frame, from_particle, to, method = self.arrays()
+        return FrameLinks(ids[rows], from_frame.copy(), from_particle.copy(), to.copy(), method.copy())
+
+
+@njit(cache=True, nogil=True)
+def _link_one(hist_xyz, hist_frame, n_measured, last_frame, last_particle, row, particle, xyz, frame, method, owner,
+              link_rows, link_from_frame, link_from_particle, link_to, link_method, link_count):
+    """Record the link of track ``row`` (from its last measured point) to ``particle`` of ``frame``,
+    append the particle's position ``xyz[particle]`` to the track and make the track its owner."""
+    n = link_count[0]
+    if n >= link_rows.size:
+        raise ValueError("more links than particles in the frame")
+    link_rows[n] = row
+    link_from_frame[n] = last_frame[row]
+    link_from_particle[n] = last_particle[row]
+    link_to[n] = particle
+    link_method[n] = method
+    link_count[0] = n + 1
+    slot = n_measured[row] % hist_xyz.shape[1]
+    for d in range(3):
+        hist_xyz[row, slot, d] = xyz[particle, d]
+    hist_frame[row, slot] = frame
+    n_measured[row] += 1
+    last_frame[row] = frame
+    last_particle[row] = particle
+    owner[particle] = row
+
+
+@njit(cache=True, nogil=True)
+def link_kernel(hist_xyz, hist_frame, n_measured, last_frame, last_particle, rows, particles, xyz, frame, method,
+                owner, link_rows, link_from_frame, link_from_particle, link_to, link_method, link_count):
+    """Continue track ``rows`` (K,) with ``particles`` (K,) of ``frame`` (positions ``xyz`` (N, 3)):
+    links recorded in the `LinkBuffer` columns (``method`` (K,) or (1,) int8), points appended to
+    the `TrackStore` arrays, ``owner`` (N,) set."""
+    for i in range(rows.size):
+        _link_one(hist_xyz, hist_frame, n_measured, last_frame, last_particle, rows[i], particles[i], xyz, frame,
+                  method[i if method.size > 1 else 0], owner, link_rows, link_from_frame, link_from_particle, link_to,
+                  link_method, link_count)
+
+
+@njit(cache=True, nogil=True)
+def _median(values):
+    """``plen_track.matching.quantile(values, 0.5)``: numpy's linear interpolation (NaN for none)."""
+    n = values.size
+    if n == 0:
+        return np.nan
+    ordered = np.sort(values)
+    position = 0.5 * (n - 1)
+    lo = int(position)
+    fraction = position - lo
+    if fraction == 0.0:
+        return ordered[lo]
+    return ordered[lo] + fraction * (ordered[lo + 1] - ordered[lo])
+
+
+@njit(cache=True, nogil=True)
+def predict_kernel(hist_xyz, hist_frame, n_measured, last_frame, last_particle, n_rows, frame, max_prediction_frames,
+                   min_frames, fit_order, prediction_points, predict_tentative, trust_mm, z_weight, residual_factor,
+                   max_radius_mm, min_residuals, radius_groups, xyz, k, grid_xyz, grid_index, lo, cell, dims,
+                   cell_start, owner, link_rows, link_from_frame, link_from_particle, link_to, link_method,
+                   link_count, method):
+    """Step 1 of the tracker (eq. 30-31) over track rows ``0 .. n_rows - 1`` of the `TrackStore`
+    arrays into ``frame`` (positions ``xyz`` (N, 3), their z-weighted `PointGrid` ``grid_xyz`` ..
+    ``cell_start``): the established tracks (>= ``min_frames`` points) by their polynomial, then
+    (``predict_tentative``) the tentative ones (>= 2 points) by their line, or their parabola where
+    three points bend by more than half of ``trust_mm``; per group the ``k`` nearest free particles
+    within the group's radius (the smallest of ``radius_groups`` up to it), chosen one-to-one
+    closest first, linked with ``method`` (`link_kernel`'s bookkeeping); a group with at least
+    ``min_residuals`` links sets its entry of ``radius_groups`` (2,) for the next frame:
+    ``residual_factor`` times the median z-weighted residual, within [``trust_mm``,
+    ``max_radius_mm``]. Returns the number of links made."""
+    n_points = xyz.shape[0]
+    made = 0
+    if n_rows == 0 or n_points == 0:
+        return made
+    kk = min(k, n_points)
+    rows = np.empty(n_rows, np.int64)
+    free = np.empty(n_points, np.bool_)
+    for group in range(2 if predict_tentative else 1):
+        m = 0
+        for r in range(n_rows):
+            if frame - last_frame[r] > max_prediction_frames:
+                continue
+            established = n_measured[r] >= min_frames
+            if (group == 0 and established) or (group == 1 and not established and n_measured[r] >= 2):
+                rows[m] = r
+                m += 1
+        if m == 0:
+            continue
+        order = fit_order if group == 0 else 1
+        fit = np.empty((m, order + 1, 3))
+        polynomial_fit_kernel(hist_xyz, hist_frame, n_measured, rows[:m], frame, order, prediction_points, fit)
+        predicted = np.empty((m, 3))
+        for i in range(m):
+            for d in range(3):
+                predicted[i, d] = fit[i, 0, d]
+        if group == 1:
+            n_three = 0
+            three = np.empty(m, np.int64)
+            for i in range(m):
+                if n_measured[rows[i]] >= 3:
+                    three[n_three] = i
+                    n_three += 1
+            if n_three:
+                curve = np.empty((n_three, 3, 3))
+                polynomial_fit_kernel(hist_xyz, hist_frame, n_measured, rows[three[:n_three]], frame, 2,
+                                      prediction_points, curve)
+                limit = (0.5 * trust_mm) ** 2
+                for j in range(n_three):
+                    bx, by, bz = 2.0 * curve[j, 2, 0], 2.0 * curve[j, 2, 1], 2.0 * curve[j, 2, 2] * z_weight
+                    if bx * bx + by * by + bz * bz > limit:
+                        for d in range(3):
+                            predicted[three[j], d] = curve[j, 0, d]
+        radius = radius_groups[0]
+        for g in range(1, group + 1):
+            radius = min(radius, radius_groups[g])
+        query = predicted.copy()
+        for i in range(m):
+            query[i, 2] *= z_weight
+        for p in range(n_points):
+            free[p] = owner[p] < 0
+        cand_rows, cand_cols, cost = np.empty(m * kk, np.int64), np.empty(m * kk, np.int64), np.empty(m * kk)
+        n_cand = candidates_kernel(query, np.full(m, radius), kk, radius * radius, grid_xyz, grid_index, lo, cell,
+                                   dims, cell_start, free, cand_rows, cand_cols, cost)
+        if n_cand == 0:
+            continue
+        taken = np.zeros(n_cand, np.bool_)
+        greedy_kernel(cand_rows[:n_cand], cand_cols[:n_cand], cost[:n_cand], cand_rows[:n_cand].max() + 1,
+                      cand_cols[:n_cand].max() + 1, taken)
+        residual = np.empty(n_cand)
+        n_links = 0
+        for c in range(n_cand):
+            if not taken[c]:
+                continue
+            a, b = cand_rows[c], cand_cols[c]
+            _link_one(hist_xyz, hist_frame, n_measured, last_frame, last_particle, rows[a], b, xyz, frame, method,
+                      owner, link_rows, link_from_frame, link_from_particle, link_to, link_method, link_count)
+            dx = xyz[b, 0] - predicted[a, 0]
+            dy = xyz[b, 1] - predicted[a, 1]
+            dz = (xyz[b, 2] - predicted[a, 2]) * z_weight
+            residual[n_links] = math.sqrt(dx * dx + dy * dy + dz * dz)
+            n_links += 1
+        made += n_links
+        if n_links >= min_residuals:
+            # the next frame's radius: a multiple of this one's typical residual, within [r_q, r_p]
+            radius_groups[group] = min(max(residual_factor * _median(residual[:n_links]), trust_mm), max_radius_mm)
+    return made
+
+
+@njit(cache=True, nogil=True)
+def result_kernel(hist_xyz, hist_frame, n_measured, last_frame, ids, n_rows, frame, min_frames, max_prediction_frames,
+                  owner, state, position, velocity, acceleration, particle_track_id):
+    """Step 4 over track rows ``0 .. n_rows - 1``: ``state`` (n,) (TrackState), position, velocity and
+    acceleration (each (n, 3), zeros in), the latest measured position where the track was
+    measured in ``frame`` or ended, the kinematics at its last measured frame where it ended; and
+    ``particle_track_id`` (N,) from ``owner`` (N,) (-1: none)."""
+    history = hist_xyz.shape[1]
+    t_eval = np.zeros(n_rows)
+    for r in range(n_rows):
+        long_enough = n_measured[r] >= min_frames
+        matched = last_frame[r] == frame
+        s = _PREDICTED if long_enough else _TENTATIVE
+        if not matched:
+            s = _COASTING if long_enough and frame - last_frame[r] < max_prediction_frames else _ENDED
+        state[r] = s
+        if s == _ENDED:
+            t_eval[r] = float(last_frame[r] - frame)
+    kinematics_kernel(hist_xyz, hist_frame, n_measured, n_rows, frame, t_eval, position, velocity, acceleration)
+    for r in range(n_rows):
+        if last_frame[r] == frame or state[r] == _ENDED:
+            slot = (n_measured[r] - 1) % history
+            for d in range(3):
+                position[r, d] = hist_xyz[r, slot, d]
+    for p in range(owner.size):
+        particle_track_id[p] = ids[owner[p]] if owner[p] >= 0 else -1
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) this module's kernels: the tracker's warm-up run
+    (`plen_track.kernels.warm_up`) goes through every one of them."""
+    from plen_track.kernels import warm_up as track_a_few_frames
+
+    track_a_few_frames()
