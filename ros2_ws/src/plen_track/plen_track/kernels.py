@@ -205,54 +205,63 @@ def confirmations_kernel(open_xyz, free_xyz, prev_xyz, ci, cj, neighbour, usable
         residual[c] = _pairwise_sum(dist, kn) / max(count, 1)
 
 
-@njit(cache=True, nogil=True)
-def _fit_row(hist_xyz, hist_frame, n_measured, row, frame, order, max_points, coef, moments, rhs, normal):
+@njit(cache=True, nogil=True, inline="always")
+def _fit_row(hist_xyz, hist_frame, n_measured, row, frame, order, max_points, coef):
     """Least-squares polynomial of degree ``order`` (<= 2) of one track row into ``coef``
-    (order + 1, 3); returns False (``coef`` untouched) where it has fewer than order + 1 points."""
+    (order + 1, 3); returns False (``coef`` untouched) where it has fewer than order + 1 points.
+
+    The sums run in scalars (t is a whole number of frames, so the moments are exact) and the
+    normal equations are solved by Cramer's rule, term by term as written below."""
     history = hist_xyz.shape[1]
     n_coef = order + 1
     n_valid = min(n_measured[row], history, max_points)
     if n_valid < n_coef:
         return False
-    moments[:] = 0.0
-    rhs[:] = 0.0
+    m0 = m1 = m2 = m3 = m4 = 0.0                  # sums of t^0 .. t^4
+    s0x = s0y = s0z = s1x = s1y = s1z = s2x = s2y = s2z = 0.0    # sums of t^k x, t^k y, t^k z
+    newest = (n_measured[row] - 1) % history      # one division per row; the slots step back, wrapping
     for age in range(n_valid):
-        slot = (n_measured[row] - 1 - age) % history
+        slot = newest - age if newest >= age else newest - age + history
         t = float(hist_frame[row, slot] - frame)
-        power = 1.0
-        for k in range(2 * order + 1):
-            moments[k] += power
-            if k < n_coef:
-                for d in range(3):
-                    rhs[k, d] += power * hist_xyz[row, slot, d]
-            power *= t
-    for i in range(n_coef):
-        for j in range(n_coef):
-            normal[i, j] = moments[i + j]
+        t2 = t * t
+        t3 = t2 * t
+        x, y, z = hist_xyz[row, slot, 0], hist_xyz[row, slot, 1], hist_xyz[row, slot, 2]
+        m0 += 1.0
+        m1 += t
+        m2 += t2
+        m3 += t3
+        m4 += t3 * t
+        s0x += x
+        s0y += y
+        s0z += z
+        s1x += t * x
+        s1y += t * y
+        s1z += t * z
+        s2x += t2 * x
+        s2y += t2 * y
+        s2z += t2 * z
     if n_coef == 1:
-        for d in range(3):
-            coef[0, d] = rhs[0, d] / normal[0, 0]
+        coef[0, 0], coef[0, 1], coef[0, 2] = s0x / m0, s0y / m0, s0z / m0
     elif n_coef == 2:
-        det = normal[0, 0] * normal[1, 1] - normal[0, 1] * normal[1, 0]
-        for d in range(3):
-            coef[0, d] = (normal[1, 1] * rhs[0, d] - normal[0, 1] * rhs[1, d]) / det
-            coef[1, d] = (-normal[1, 0] * rhs[0, d] + normal[0, 0] * rhs[1, d]) / det
+        det = m0 * m2 - m1 * m1
+        coef[0, 0], coef[1, 0] = (m2 * s0x - m1 * s1x) / det, (-m1 * s0x + m0 * s1x) / det
+        coef[0, 1], coef[1, 1] = (m2 * s0y - m1 * s1y) / det, (-m1 * s0y + m0 * s1y) / det
+        coef[0, 2], coef[1, 2] = (m2 * s0z - m1 * s1z) / det, (-m1 * s0z + m0 * s1z) / det
     else:
-        a = normal
-        c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
-        c01 = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
-        c02 = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
-        c10 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
-        c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
-        c12 = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
-        c20 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
-        c21 = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
-        c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
-        det = a[0, 0] * c00 + a[0, 1] * c10 + a[0, 2] * c20
-        for d in range(3):
-            coef[0, d] = (c00 * rhs[0, d] + c01 * rhs[1, d] + c02 * rhs[2, d]) / det
-            coef[1, d] = (c10 * rhs[0, d] + c11 * rhs[1, d] + c12 * rhs[2, d]) / det
-            coef[2, d] = (c20 * rhs[0, d] + c21 * rhs[1, d] + c22 * rhs[2, d]) / det
+        # the cofactors of the symmetric normal matrix [[m0, m1, m2], [m1, m2, m3], [m2, m3, m4]]
+        c00, c01, c02 = m2 * m4 - m3 * m3, m2 * m3 - m1 * m4, m1 * m3 - m2 * m2
+        c10, c11, c12 = m3 * m2 - m1 * m4, m0 * m4 - m2 * m2, m2 * m1 - m0 * m3
+        c20, c21, c22 = m1 * m3 - m2 * m2, m1 * m2 - m0 * m3, m0 * m2 - m1 * m1
+        det = m0 * c00 + m1 * c10 + m2 * c20
+        coef[0, 0] = (c00 * s0x + c01 * s1x + c02 * s2x) / det
+        coef[1, 0] = (c10 * s0x + c11 * s1x + c12 * s2x) / det
+        coef[2, 0] = (c20 * s0x + c21 * s1x + c22 * s2x) / det
+        coef[0, 1] = (c00 * s0y + c01 * s1y + c02 * s2y) / det
+        coef[1, 1] = (c10 * s0y + c11 * s1y + c12 * s2y) / det
+        coef[2, 1] = (c20 * s0y + c21 * s1y + c22 * s2y) / det
+        coef[0, 2] = (c00 * s0z + c01 * s1z + c02 * s2z) / det
+        coef[1, 2] = (c10 * s0z + c11 * s1z + c12 * s2z) / det
+        coef[2, 2] = (c20 * s0z + c21 * s1z + c22 * s2z) / det
     return True
 
 
@@ -261,12 +270,8 @@ def polynomial_fit_kernel(hist_xyz, hist_frame, n_measured, rows, frame, order, 
     """Least-squares polynomial of degree ``order`` (<= 2) in t = frame index - ``frame`` through the
     newest ``max_points`` kept points of each track row; ``out`` (K, order + 1, 3), NaN where
     fewer than order + 1 points."""
-    moments = np.zeros(2 * order + 1)
-    rhs = np.zeros((order + 1, 3))
-    normal = np.zeros((order + 1, order + 1))
     for r in range(rows.size):
-        if not _fit_row(hist_xyz, hist_frame, n_measured, rows[r], frame, order, max_points, out[r], moments, rhs,
-                        normal):
+        if not _fit_row(hist_xyz, hist_frame, n_measured, rows[r], frame, order, max_points, out[r]):
             out[r] = np.nan
 
 
@@ -293,14 +298,10 @@ def kinematics_kernel(hist_xyz, hist_frame, n_measured, n_rows, frame, t_eval, p
     line of a two-point track, the quadratic through every kept point of a longer one
     (`plen_track.track_store.TrackStore.kinematics`)."""
     history = hist_xyz.shape[1]
-    moments = np.zeros(5)
-    rhs = np.zeros((3, 3))
-    normal = np.zeros((3, 3))
     coef = np.zeros((3, 3))
     for row in range(n_rows):
         order = 1 if n_measured[row] == 2 else 2
-        if n_measured[row] < 2 or not _fit_row(hist_xyz, hist_frame, n_measured, row, frame, order, history, coef,
-                                               moments, rhs, normal):
+        if n_measured[row] < 2 or not _fit_row(hist_xyz, hist_frame, n_measured, row, frame, order, history, coef):
             continue
         t = t_eval[row]
         for d in range(3):
