@@ -142,6 +142,17 @@ def test_append_compiled_matches_reference():
         np.testing.assert_array_equal(getattr(stores[0], name), getattr(stores[1], name))
 
 
+def test_compact_compiled_matches_reference():
+    rng = np.random.default_rng(14)
+    stores = tuple(_store_of_random_tracks(np.random.default_rng(6))[0] for _ in range(2))
+    keep = rng.random(40) < 0.6
+    fast, slow = stores[0].compact(keep), stores[1].compact(keep, compiled=False)
+    np.testing.assert_array_equal(fast, slow)
+    assert stores[0].n == stores[1].n == keep.sum()
+    for name in TrackStore.FIELDS:
+        np.testing.assert_array_equal(getattr(stores[0], name)[: keep.sum()], getattr(stores[1], name)[: keep.sum()])
+
+
 def test_kinematics_compiled_matches_reference():
     rng = np.random.default_rng(11)
     store, _ = _store_of_random_tracks(rng)
@@ -170,7 +181,7 @@ def test_tracker_does_not_depend_on_the_kernels():
             np.testing.assert_array_equal(getattr(fast, field), getattr(slow, field))
         for field in ("position_mm", "velocity_mm_per_frame", "acceleration_mm_per_frame2"):
             np.testing.assert_allclose(getattr(fast, field), getattr(slow, field), rtol=1e-9, atol=1e-9)
-        np.testing.assert_equal(fast.displacement_to_spacing, slow.displacement_to_spacing)
+        np.testing.assert_allclose(fast.displacement_to_spacing, slow.displacement_to_spacing, rtol=1e-12)
     assert n_links > 3000
     np.testing.assert_allclose(fast_tracker._prediction_radius, slow_tracker._prediction_radius, rtol=1e-9)
 
@@ -215,6 +226,8 @@ def test_warm_up_compiles_every_kernel():
     names = [(kernels, name) for name in ("confirmations_kernel", "k_nearest_kernel", "candidates_kernel",
                                           "affine_field_kernel", "polynomial_fit_kernel", "greedy_kernel",
                                           "kinematics_kernel", "append_kernel")]
-    names += [(step_kernels, name) for name in ("link_kernel", "predict_kernel", "result_kernel")]
+    names += [(kernels, "compact_kernel")]
+    names += [(step_kernels, name)
+              for name in ("link_kernel", "predict_kernel", "result_kernel", "step_quantile_kernel")]
     missing = [name for module, name in names if not getattr(module, name).signatures]
     assert not missing, missing

@@ -292,6 +292,27 @@ def append_kernel(hist_xyz, hist_frame, n_measured, last_frame, last_particle, r
 
 
 @njit(cache=True, nogil=True)
+def compact_kernel(keep, ids, hist_xyz, hist_frame, n_measured, last_frame, last_particle, first_stamp, remap):
+    """`plen_track.track_store.TrackStore.compact`: the rows where ``keep`` (n,) moved down in order,
+    in every per-track array; ``remap`` (n + 1,) (-1 in) gets old row -> new row. Returns the rows kept."""
+    n_keep = 0
+    for r in range(keep.size):
+        if not keep[r]:
+            continue
+        remap[r] = n_keep
+        if n_keep != r:
+            ids[n_keep] = ids[r]
+            hist_xyz[n_keep] = hist_xyz[r]
+            hist_frame[n_keep] = hist_frame[r]
+            n_measured[n_keep] = n_measured[r]
+            last_frame[n_keep] = last_frame[r]
+            last_particle[n_keep] = last_particle[r]
+            first_stamp[n_keep] = first_stamp[r]
+        n_keep += 1
+    return n_keep
+
+
+@njit(cache=True, nogil=True)
 def kinematics_kernel(hist_xyz, hist_frame, n_measured, n_rows, frame, t_eval, position, velocity, acceleration):
     """Position, velocity and acceleration (each (n_rows, 3), written where a track has >= 2 points)
     of track rows ``0 .. n_rows - 1`` at t = ``t_eval`` (frames after ``frame``): the least-squares
@@ -472,6 +493,36 @@ def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2
 
 
 @njit(cache=True, nogil=True)
+def _k_nearest_direct(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
+    """`_k_nearest` for a ball that meets few cells: every cell it meets, visited in grid order (the
+    z cells of a column are contiguous), the points strictly within sqrt(``ub2``) kept, k best."""
+    n_best = 0
+    reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12
+    x0, x1 = _cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0])
+    y0, y1 = _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1])
+    z0, z1 = _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2])
+    for cx in range(x0, x1 + 1):
+        for cy in range(y0, y1 + 1):
+            row = (cx * dims[1] + cy) * dims[2]
+            for s in range(cell_start[row + z0], cell_start[row + z1 + 1]):
+                dx = qx - grid_xyz[s, 0]
+                dy = qy - grid_xyz[s, 1]
+                dz = qz - grid_xyz[s, 2]
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 >= ub2 or (n_best == k and d2 >= best_d2[k - 1]):
+                    continue
+                slot = min(n_best, k - 1)       # insertion into the sorted k best
+                while slot > 0 and best_d2[slot - 1] > d2:
+                    best_d2[slot] = best_d2[slot - 1]
+                    best_s[slot] = best_s[slot - 1]
+                    slot -= 1
+                best_d2[slot] = d2
+                best_s[slot] = s
+                n_best = min(n_best + 1, k)
+    return n_best
+
+
+@njit(cache=True, nogil=True)
 def k_nearest_kernel(query, k, ub2, grid_xyz, grid_index, lo, cell, dims, cell_start, dist, idx):
     """``cKDTree.query(query, k, distance_upper_bound=sqrt(ub2))`` over the grid: ``dist``/``idx``
     (Q, k), nearest first, inf / the number of points where fewer are within the bound."""
@@ -499,9 +550,15 @@ def candidates_kernel(query, radius, k, ub2, grid_xyz, grid_index, lo, cell, dim
     best_d2 = np.empty(k)
     best_s = np.empty(k, np.int64)
     n_out = 0
+    # a ball no wider than a cell meets at most 2 x 2 x 2 cells: visit them directly, without rings
+    direct = 2.0 * math.sqrt(ub2) * (1.0 + 1e-9) + 2e-12 <= cell
     for i in range(query.shape[0]):
-        n_best = _k_nearest(query[i, 0], query[i, 1], query[i, 2], k, ub2, grid_xyz, lo, cell, dims, cell_start,
-                            best_d2, best_s)
+        if direct:
+            n_best = _k_nearest_direct(query[i, 0], query[i, 1], query[i, 2], k, ub2, grid_xyz, lo, cell, dims,
+                                       cell_start, best_d2, best_s)
+        else:
+            n_best = _k_nearest(query[i, 0], query[i, 1], query[i, 2], k, ub2, grid_xyz, lo, cell, dims, cell_start,
+                                best_d2, best_s)
         for b in range(n_best):
             d = math.sqrt(best_d2[b])
             if d <= radius[i] and free[grid_index[best_s[b]]]:

@@ -10,7 +10,9 @@ Each kernel sits beside the readable reference of its step, which ``Tracker(comp
 - `predict_kernel`: step 1, the polynomial prediction of the established and the tentative
   tracks, their candidates, the one-to-one choice and the next frame's prediction radii
   (``Tracker._predict_reference``);
-- `result_kernel`: step 4's states and kinematics (``Tracker._result_reference``).
+- `result_kernel`: step 4's states and kinematics (``Tracker._result_reference``);
+- `step_quantile_kernel`: the 95th percentile of the frame's link lengths
+  (``Tracker._displacement_to_spacing``, its reference with ``compiled=False``).
 
 Lengths mm, time in frames, like their callers.
 """
@@ -125,6 +127,35 @@ def _median(values):
         return np.nan
     ordered = np.sort(values)
     position = 0.5 * (n - 1)
+    lo = int(position)
+    fraction = position - lo
+    if fraction == 0.0:
+        return ordered[lo]
+    return ordered[lo] + fraction * (ordered[lo + 1] - ordered[lo])
+
+
+@njit(cache=True, nogil=True)
+def step_quantile_kernel(link_from_frame, link_from_particle, link_to, link_count, from_frame, xyz, prev_xyz, q,
+                         min_links):
+    """The ``q`` quantile (numpy's linear interpolation) of the lengths (mm, plain 3-D) of the links
+    so far from frame ``from_frame`` (particles of ``prev_xyz``) to this frame (``xyz``); NaN with
+    fewer than ``min_links`` such links (``Tracker._displacement_to_spacing``'s numerator)."""
+    n = link_count[0]
+    step = np.empty(n)
+    m = 0
+    for i in range(n):
+        if link_from_frame[i] != from_frame:
+            continue
+        a, b = link_from_particle[i], link_to[i]
+        dx = xyz[b, 0] - prev_xyz[a, 0]
+        dy = xyz[b, 1] - prev_xyz[a, 1]
+        dz = xyz[b, 2] - prev_xyz[a, 2]
+        step[m] = math.sqrt(dx * dx + dy * dy + dz * dz)
+        m += 1
+    if m < min_links:
+        return np.nan
+    ordered = np.sort(step[:m])
+    position = q * (m - 1)
     lo = int(position)
     fraction = position - lo
     if fraction == 0.0:

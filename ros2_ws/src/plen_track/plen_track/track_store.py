@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from plen_track.kernels import append_kernel, kinematics_kernel, polynomial_fit_kernel
+from plen_track.kernels import append_kernel, compact_kernel, kinematics_kernel, polynomial_fit_kernel
 from plen_track.polyfit import evaluate, fit_polynomials
 
 
@@ -120,11 +120,16 @@ class TrackStore:
                 acceleration[rows] = 2.0 * coeffs[:, 2]
         return position, velocity, acceleration
 
-    def compact(self, keep: np.ndarray) -> np.ndarray:
+    def compact(self, keep: np.ndarray, *, compiled: bool = True) -> np.ndarray:
         """Keep the rows where ``keep`` (n,) is true, in order; returns old row -> new row (-1 dropped),
-        with one extra entry -1 at the end so that ``remap[-1] == -1``."""
-        n_keep = int(keep.sum())
+        with one extra entry -1 at the end so that ``remap[-1] == -1``. ``compiled=False``: the numpy
+        copies below, the reference of `compact_kernel`."""
         remap = np.full(self.n + 1, -1, dtype=np.int64)
+        if compiled:
+            self.n = compact_kernel(np.asarray(keep, np.bool_), self.ids, self.hist_xyz, self.hist_frame,
+                                    self.n_measured, self.last_frame, self.last_particle, self.first_stamp, remap)
+            return remap
+        n_keep = int(keep.sum())
         remap[: self.n][keep] = np.arange(n_keep)
         for name in self.FIELDS:
             array = getattr(self, name)

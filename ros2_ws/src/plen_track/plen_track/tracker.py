@@ -56,7 +56,7 @@ from plen_track.initialisation import (
     predicted_links,
 )
 from plen_track.matching import greedy_one_to_one, quantile, z_weighted
-from plen_track.step_kernels import LinkBuffer, link_kernel, predict_kernel, result_kernel
+from plen_track.step_kernels import LinkBuffer, link_kernel, predict_kernel, result_kernel, step_quantile_kernel
 from plen_track.tables import RawTracks
 from plen_track.track_store import TrackStore
 
@@ -525,12 +525,20 @@ class Tracker:
     def _displacement_to_spacing(self, now: _Frame) -> float:
         """95th percentile of this frame's one-frame link displacements / the mean particle spacing;
         warns once when it passes ``config.warn_displacement_spacings``."""
-        prev_particle, particle = self._sources(now)
-        if particle.size < 10 or not (np.isfinite(now.spacing_mm) and now.spacing_mm > 0):
+        if not (np.isfinite(now.spacing_mm) and now.spacing_mm > 0):
             return float("nan")
-        delta = now.xyz[particle] - self._prev_xyz[prev_particle]
-        step = np.sqrt(np.einsum("ij,ij->i", delta, delta))
-        ratio = quantile(step, 0.95) / now.spacing_mm
+        if self.compiled:
+            step = step_quantile_kernel(*now.links.columns()[1:4], now.links.count, now.index - 1, now.xyz,
+                                        self._prev_xyz, 0.95, 10)
+            if not np.isfinite(step):
+                return float("nan")
+            ratio = float(step) / now.spacing_mm
+        else:
+            prev_particle, particle = self._sources(now)
+            if particle.size < 10:
+                return float("nan")
+            delta = now.xyz[particle] - self._prev_xyz[prev_particle]
+            ratio = quantile(np.sqrt(np.einsum("ij,ij->i", delta, delta)), 0.95) / now.spacing_mm
         self.max_displacement_to_spacing = max(self.max_displacement_to_spacing, ratio)
         if ratio > self.config.warn_displacement_spacings and not self._warned:
             self._warned = True
@@ -542,7 +550,7 @@ class Tracker:
 
     def _advance(self, now: _Frame, state: np.ndarray, stamp_ns: int) -> None:
         """Drop ended tracks; this frame becomes the previous one."""
-        remap = self._store.compact(state != TrackState.ENDED)
+        remap = self._store.compact(state != TrackState.ENDED, compiled=self.compiled)
         self._prev_owner = remap[now.owner]
         self._prev_xyz = now.xyz
         self._prev_points = now.points
