@@ -231,3 +231,13 @@ def test_warm_up_compiles_every_kernel():
               for name in ("link_kernel", "predict_kernel", "result_kernel", "step_quantile_kernel")]
     missing = [name for module, name in names if not getattr(module, name).signatures]
     assert not missing, missing
+    # what the warm-up compiled serves a real run: tracking (gaps, new and ended tracks) compiles nothing more
+    from numba.core.dispatcher import Dispatcher
+
+    dispatchers = [value for module in (kernels, step_kernels) for value in vars(module).values()
+                   if isinstance(value, Dispatcher)]
+    before = {id(d): set(d.signatures) for d in dispatchers}
+    tracker = Tracker()
+    for f, xyz in enumerate(_frames(np.random.default_rng(15), n=400, n_frames=8)):
+        tracker.next_frame(xyz[: 150 if f == 5 else None], f, f + (f > 6))
+    assert {id(d): set(d.signatures) for d in dispatchers} == before

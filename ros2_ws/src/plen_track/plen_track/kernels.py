@@ -13,7 +13,10 @@ of its step (``compiled=False`` there; tests/test_tracker_kernels.py compares th
 - `polynomial_fit_kernel`: the least-squares polynomials of `plen_track.track_store.TrackStore.fit`
   read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`);
 - `append_kernel`: `plen_track.track_store.TrackStore.append`'s writes into the ring buffer (the
-  reference: numpy fancy-index assignments).
+  reference: numpy fancy-index assignments);
+- `compact_kernel`: `plen_track.track_store.TrackStore.compact` (the reference: numpy copies).
+
+Whole steps built from these are in `plen_track.step_kernels`.
 
 Lengths mm, time in frames, like their callers.
 """
