@@ -437,6 +437,22 @@ def _gap(value, lo, cell, c):
     return gap * gap
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _offer(d2, s, k, ub2, best_d2, best_s, n_best):
+    """Insert grid point ``s`` at squared distance ``d2`` into the sorted k best (``best_d2``/``best_s``,
+    ``n_best`` of them) if it is strictly within ``ub2`` and nearer than the k-th; returns the new count."""
+    if d2 >= ub2 or (n_best == k and d2 >= best_d2[k - 1]):
+        return n_best
+    slot = min(n_best, k - 1)
+    while slot > 0 and best_d2[slot - 1] > d2:
+        best_d2[slot] = best_d2[slot - 1]
+        best_s[slot] = best_s[slot - 1]
+        slot -= 1
+    best_d2[slot] = d2
+    best_s[slot] = s
+    return min(n_best + 1, k)
+
+
 @njit(cache=True, nogil=True)
 def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
     """The ``k`` nearest grid points (positions in the sorted grid) strictly within sqrt(``ub2``) of
@@ -481,17 +497,7 @@ def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2
                         dx = qx - grid_xyz[s, 0]
                         dy = qy - grid_xyz[s, 1]
                         dz = qz - grid_xyz[s, 2]
-                        d2 = dx * dx + dy * dy + dz * dz
-                        if d2 >= ub2 or (n_best == k and d2 >= best_d2[k - 1]):
-                            continue
-                        slot = min(n_best, k - 1)       # insertion into the sorted k best
-                        while slot > 0 and best_d2[slot - 1] > d2:
-                            best_d2[slot] = best_d2[slot - 1]
-                            best_s[slot] = best_s[slot - 1]
-                            slot -= 1
-                        best_d2[slot] = d2
-                        best_s[slot] = s
-                        n_best = min(n_best + 1, k)
+                        n_best = _offer(dx * dx + dy * dy + dz * dz, s, k, ub2, best_d2, best_s, n_best)
     return n_best
 
 
@@ -511,17 +517,7 @@ def _k_nearest_direct(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, 
                 dx = qx - grid_xyz[s, 0]
                 dy = qy - grid_xyz[s, 1]
                 dz = qz - grid_xyz[s, 2]
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 >= ub2 or (n_best == k and d2 >= best_d2[k - 1]):
-                    continue
-                slot = min(n_best, k - 1)       # insertion into the sorted k best
-                while slot > 0 and best_d2[slot - 1] > d2:
-                    best_d2[slot] = best_d2[slot - 1]
-                    best_s[slot] = best_s[slot - 1]
-                    slot -= 1
-                best_d2[slot] = d2
-                best_s[slot] = s
-                n_best = min(n_best + 1, k)
+                n_best = _offer(dx * dx + dy * dy + dz * dz, s, k, ub2, best_d2, best_s, n_best)
     return n_best
 
 

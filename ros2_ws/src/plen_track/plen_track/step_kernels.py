@@ -120,13 +120,13 @@ def link_kernel(hist_xyz, hist_frame, n_measured, last_frame, last_particle, row
 
 
 @njit(cache=True, nogil=True)
-def _median(values):
-    """``plen_track.matching.quantile(values, 0.5)``: numpy's linear interpolation (NaN for none)."""
+def _quantile(values, q):
+    """``plen_track.matching.quantile(values, q)``: numpy's linear interpolation (NaN for none)."""
     n = values.size
     if n == 0:
         return np.nan
     ordered = np.sort(values)
-    position = 0.5 * (n - 1)
+    position = q * (n - 1)
     lo = int(position)
     fraction = position - lo
     if fraction == 0.0:
@@ -154,13 +154,7 @@ def step_quantile_kernel(link_from_frame, link_from_particle, link_to, link_coun
         m += 1
     if m < min_links:
         return np.nan
-    ordered = np.sort(step[:m])
-    position = q * (m - 1)
-    lo = int(position)
-    fraction = position - lo
-    if fraction == 0.0:
-        return ordered[lo]
-    return ordered[lo] + fraction * (ordered[lo + 1] - ordered[lo])
+    return _quantile(step[:m], q)
 
 
 @njit(cache=True, nogil=True)
@@ -253,7 +247,8 @@ def predict_kernel(hist_xyz, hist_frame, n_measured, last_frame, last_particle, 
         made += n_links
         if n_links >= min_residuals:
             # the next frame's radius: a multiple of this one's typical residual, within [r_q, r_p]
-            radius_groups[group] = min(max(residual_factor * _median(residual[:n_links]), trust_mm), max_radius_mm)
+            typical = _quantile(residual[:n_links], 0.5)
+            radius_groups[group] = min(max(residual_factor * typical, trust_mm), max_radius_mm)
     return made
 
 
