@@ -621,3 +621,10 @@ def warm_up() -> None:
     for frame in range(8):       # tracked particles and, each frame, new ones (open ends: the field, the vote)
         moved = start + frame * np.array([0.5, 0.2, 0.0]) + rng.normal(size=(60, 3)) * 0.01
         tracker.next_frame(np.r_[moved, rng.uniform(-10.0, 10.0, (20, 3))], frame, frame)
+    # the live tracker reaches these two only inside plen_track.step_kernels, whose cached code holds them:
+    # TrackStore's own compiled fit and kinematics (post-processing, tests) are warmed here
+    store = tracker._store
+    rows = np.arange(store.n, dtype=np.int64)
+    for order in (1, 2):
+        store.fit(rows, 7, order)
+    store.kinematics(7, np.zeros(store.n))
