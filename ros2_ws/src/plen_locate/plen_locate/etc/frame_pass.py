@@ -264,7 +264,8 @@ class FramePass:
         self._corrections: dict[float, WhiteCorrection] = {}
         # compile (or load the cached) kernels now, not on the first frame
         warm_up()
-        large_spots.warm_up()
+        if self.large_spot_ratio > 0:  # fixed for the pass's life: off, its kernel is never called
+            large_spots.warm_up()
         self._not_kept = np.zeros((0, 0), dtype=np.float32)
         keep = keep_corrected or self.large_spot_ratio > 0
         self.corrected = np.zeros(self.shape if keep else (0, 0), dtype=np.float32)
@@ -349,7 +350,6 @@ class FramePass:
                           size[0, :n], self._cut[0, :n], kept[0, :n],
                           filtered_out if filtered_out.size else None,
                           self.corrected if self.corrected.size else None)
-
 
     def _large_spots(self, correction: WhiteCorrection, n: int, noise_threshold: float) -> None:
         """`large_spots.recentre` of the frame's ``n`` peaks; peaks that land on one pixel: the first stays."""
