@@ -10,7 +10,7 @@ Each kernel sits beside the readable reference of its step, which ``Tracker(comp
 - `predict_kernel`: step 1, the polynomial prediction of the established and the tentative
   tracks, their candidates, the one-to-one choice and the next frame's prediction radii
   (``Tracker._predict_reference``);
-- `result_kernel`: step 4's states and kinematics (``Tracker._result_reference``);
+- `result_kernel`: step 4's states and kinematics (``Tracker._states_reference``);
 - `step_quantile_kernel`: the 95th percentile of the frame's link lengths
   (``Tracker._displacement_to_spacing``, its reference with ``compiled=False``).
 

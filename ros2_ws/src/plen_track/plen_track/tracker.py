@@ -477,9 +477,23 @@ class Tracker:
 
     def _result(self, now: _Frame, stamp_ns: int) -> FrameResult:
         """Step 4: states and kinematics (rolling quadratic; a line for two-point tracks):
-        `plen_track.step_kernels.result_kernel`, or (``compiled=False``) `_result_reference`."""
-        if not self.compiled:
-            return self._result_reference(now, stamp_ns)
+        `plen_track.step_kernels.result_kernel`, or (``compiled=False``) `_states_reference`."""
+        st = self._store
+        n = st.n
+        if self.compiled:
+            state, position, velocity, acceleration, particle_track_id = self._states(now)
+        else:
+            state, position, velocity, acceleration, particle_track_id = self._states_reference(now)
+        return FrameResult(
+            frame_index=now.index, stamp_ns=stamp_ns, links=now.links.frame_links(st.ids),
+            particle_track_id=particle_track_id, track_id=st.ids[:n].copy(), position_mm=position,
+            velocity_mm_per_frame=velocity, acceleration_mm_per_frame2=acceleration,
+            n_frames=st.n_measured[:n].copy(), first_stamp_ns=st.first_stamp[:n].copy(), state=state,
+            displacement_to_spacing=self._displacement_to_spacing(now))
+
+    def _states(self, now: _Frame) -> tuple[np.ndarray, ...]:
+        """State (n,), position, velocity, acceleration (n, 3) per track row and the track id of each
+        particle (-1: none), by `plen_track.step_kernels.result_kernel`."""
         cfg, st = self.config, self._store
         n = st.n
         state = np.empty(n, np.uint8)
@@ -488,15 +502,10 @@ class Tracker:
         result_kernel(st.hist_xyz, st.hist_frame, st.n_measured, st.last_frame, st.ids, n, now.index,
                       cfg.min_frames_for_prediction, cfg.max_prediction_frames, now.owner, state, position, velocity,
                       acceleration, particle_track_id)
-        return FrameResult(
-            frame_index=now.index, stamp_ns=stamp_ns, links=now.links.frame_links(st.ids),
-            particle_track_id=particle_track_id, track_id=st.ids[:n].copy(), position_mm=position,
-            velocity_mm_per_frame=velocity, acceleration_mm_per_frame2=acceleration,
-            n_frames=st.n_measured[:n].copy(), first_stamp_ns=st.first_stamp[:n].copy(), state=state,
-            displacement_to_spacing=self._displacement_to_spacing(now))
+        return state, position, velocity, acceleration, particle_track_id
 
-    def _result_reference(self, now: _Frame, stamp_ns: int) -> FrameResult:
-        """The readable reference of `_result` (numpy over the track rows)."""
+    def _states_reference(self, now: _Frame) -> tuple[np.ndarray, ...]:
+        """The readable reference of `_states` (numpy over the track rows)."""
         cfg, st = self.config, self._store
         n = st.n
         matched = st.last_frame[:n] == now.index
@@ -512,15 +521,9 @@ class Tracker:
         measured_now = matched | (state == TrackState.ENDED)
         position[measured_now] = st.last_xyz(np.nonzero(measured_now)[0])
 
-        ratio = self._displacement_to_spacing(now)
         owner = now.owner
         particle_track_id = np.where(owner >= 0, st.ids[:n][owner], -1) if n else np.full(len(owner), -1)
-        return FrameResult(
-            frame_index=now.index, stamp_ns=stamp_ns, links=now.links.frame_links(st.ids),
-            particle_track_id=particle_track_id, track_id=st.ids[:n].copy(), position_mm=position,
-            velocity_mm_per_frame=velocity, acceleration_mm_per_frame2=acceleration,
-            n_frames=st.n_measured[:n].copy(), first_stamp_ns=st.first_stamp[:n].copy(), state=state,
-            displacement_to_spacing=ratio)
+        return state, position, velocity, acceleration, particle_track_id
 
     def _displacement_to_spacing(self, now: _Frame) -> float:
         """95th percentile of this frame's one-frame link displacements / the mean particle spacing;
