@@ -92,6 +92,7 @@ from plen_driver.synth.fast_flows import (  # noqa: E402
 )
 from plen_driver.synth.flows import make_flow  # noqa: E402
 from plen_locate.presets import get_preset  # noqa: E402
+from plen_track.multiframe import MultiFrameConfig, multiframe_track_table  # noqa: E402
 from plen_track.postprocess import SMOOTHING_WINDOWS, PostprocessConfig, postprocess  # noqa: E402
 from plen_track.tables import RawTracks, segment_starts  # noqa: E402
 from plen_track.tracker import Tracker, TrackerConfig, track_table  # noqa: E402
@@ -274,7 +275,9 @@ def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, r
     tracker = Tracker(tracker_config)
     with warnings.catch_warnings(record=True) as warned:
         warnings.simplefilter("always")
+        c0 = time.process_time()
         raw = track_table(frame, meas, tracker_config, tracker=tracker)
+        live_table_s = time.process_time() - c0
     # speed: the live tracker alone, frame by frame, repeated (the machine is shared)
     bounds = np.searchsorted(frame, np.arange(n_frames + 1))
     per_frame = [meas[bounds[k]:bounds[k + 1]] for k in range(n_frames)]
@@ -297,6 +300,16 @@ def run_case(flow_name, n_particles, args, tracker_config, post_config, noise, r
     live = measure_tracks(raw, frame, gid, true_xyz, true_vel, true_acc, post_config, len(frame))
     row.update(live)
     row["live_ok"], row["live_links"] = live["ok"], live["links"]
+    row["live_table_s"] = live_table_s
+    if not args.no_offline:
+        # the offline chain's multi-frame tracking (plen_track.multiframe): forward and backward, reconciled
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            c0 = time.process_time()
+            mf_raw = multiframe_track_table(frame, meas, tracker_config, args.multiframe)
+            row["mf_table_s"] = time.process_time() - c0
+        mf = measure_tracks(mf_raw, frame, gid, true_xyz, true_vel, true_acc, post_config, len(frame))
+        row.update({f"mf_{key}": value for key, value in mf.items()})
 
     if not args.no_trackpy:
         import pandas as pd
@@ -359,6 +372,9 @@ def main(argv=None):
     parser.add_argument("--noise", choices=sorted(NOISE), default="locator")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--no-trackpy", action="store_true")
+    parser.add_argument("--no-offline", action="store_true",
+                        help="without the offline multi-frame chain's rows (plen_track.multiframe)")
+    parser.add_argument("--multiframe", default="", help="MultiFrameConfig overrides, e.g. lookahead_radius_mm=0.5")
     parser.add_argument("--dropout", type=float, default=0.0, help="fraction of detections missed at random")
     parser.add_argument("--timing-repeats", type=int, default=3)
     parser.add_argument("--z-outliers", type=float, default=0.0,
@@ -378,6 +394,7 @@ def main(argv=None):
         return cls(**out)
 
     tracker_config = overrides(args.tracker, TrackerConfig)
+    args.multiframe = overrides(args.multiframe, MultiFrameConfig)
     post_config = overrides(args.post, PostprocessConfig)
     noise = NOISE[args.noise]
     print(f"# {args.frames} frames ({args.fast_frames} for {', '.join(FAST_FLOWS)}, trackpy on their first "
@@ -396,6 +413,9 @@ def main(argv=None):
     nan3 = np.full(3, np.nan)
     by_bin, notes = [], []
     volume = np.asarray(get_preset("vortex").volume_mm, dtype=np.float64)
+    with warnings.catch_warnings():      # load the compiled kernels before anything is timed
+        warnings.simplefilter("ignore")
+        track_table(np.repeat(np.arange(3), 20), np.random.default_rng(0).uniform(0, 30, (60, 3)), tracker_config)
     for flow_name in args.flows.split(","):
         for n in (int(d) for d in args.densities.split(",")):
             # one stream per case: a row does not depend on which other rows ran
@@ -422,16 +442,46 @@ def main(argv=None):
             print(f"#   {r['stats']}", file=sys.stderr)
             by_bin.append(r)
     print("\n".join(notes))
+    if not args.no_offline:
+        offline_table(by_bin, args.multiframe)
     edges = DISPLACEMENT_BINS_MM
     names = [f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">{lo:g}" for lo, hi in zip(edges[:-1], edges[1:])]
-    print("\nTrue consecutive pairs linked, by true displacement (mm/frame): live tracker % / trackpy % (pairs)")
+    print("\nTrue consecutive pairs linked, by true displacement (mm/frame): live tracker % / offline multi-frame % / "
+          "trackpy % (pairs)")
     print("| flow | N | " + " | ".join(names) + " |")
     print("|" + "---|" * (len(names) + 2))
     for r in by_bin:
-        tp_found = r.get("tp_found", np.full(len(names), np.nan))
-        cells = [f"{100 * f:.1f} / {100 * t:.1f} ({c})" if c else "-" for f, t, c in
-                 zip(r["found"], tp_found, r["bin_total"])]
+        nan = np.full(len(names), np.nan)
+        tp_found, mf_found = r.get("tp_found", nan), r.get("mf_found", nan)
+        cells = [f"{100 * f:.1f} / {100 * m:.1f} / {100 * t:.1f} ({c})" if c else "-" for f, m, t, c in
+                 zip(r["found"], mf_found, tp_found, r["bin_total"])]
         print(f"| {r['flow']} | {r['N']} | " + " | ".join(cells) + " |")
+
+
+def offline_table(rows, multiframe):
+    """The offline chain's rows: the live tracker's one pass, the multi-frame chain and trackpy side by side.
+
+    Links ok before / after post-processing, yield, mean track length, velocity 95 % (adaptive window)
+    and the CPU seconds of the tracking step (one pass: `track_table`; multi-frame:
+    `multiframe_track_table`) per 1000 frames and per million particle-frames."""
+    print(f"\nOffline chain ({multiframe}): live = one forward pass (track_table), mf = multiframe_track_table, "
+          "tp = trackpy; post = after breaking/linkage/smoothing")
+    header = ("flow", "N", "ok live / mf / tp", "post ok live / mf / tp", "yield live / mf / tp",
+              "length live / mf / tp / GT", "mf v95 adaptive x/y/z", "cpu s per 1000 frames live / mf",
+              "cpu s per 1e6 particle-frames live / mf")
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for r in rows:
+        per_k = 1000.0 / r["frames"]
+        per_m = 1e6 / (r["n_per_frame"] * r["frames"])
+        cells = (r["flow"], r["N"],
+                 f"{100 * r['live_ok']:.2f} / {100 * r['mf_ok']:.2f} / {100 * r.get('tp_ok', np.nan):.2f}",
+                 f"{100 * r['post_ok']:.2f} / {100 * r['mf_post_ok']:.2f} / {100 * r.get('tp_post_ok', np.nan):.2f}",
+                 f"{100 * r['yield']:.1f} / {100 * r['mf_yield']:.1f} / {100 * r.get('tp_yield', np.nan):.1f}",
+                 f"{r['length']:.1f} / {r['mf_length']:.1f} / {r.get('tp_length', np.nan):.1f} / {r['gt_len']:.1f}",
+                 fmt4(r["mf_v95_adaptive"]), f"{r['live_table_s'] * per_k:.1f} / {r['mf_table_s'] * per_k:.1f}",
+                 f"{r['live_table_s'] * per_m:.1f} / {r['mf_table_s'] * per_m:.1f}")
+        print("| " + " | ".join(str(c) for c in cells) + " |")
 
 
 if __name__ == "__main__":
