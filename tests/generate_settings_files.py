@@ -35,6 +35,8 @@ OFFLINE_CONFIGS = [
     ("plen_locate.refocus.config", "RawDepthConfig", "`locate --method refocus-raw --raw-depth-set NAME=VALUE`"),
     ("plen_locate.refocus.config", "CorrelationEtcConfig",
      "`locate --method etc-correlation --correlation-set NAME=VALUE` (ETC settings from `--set`)"),
+    ("plen_track.multiframe", "MultiFrameConfig",
+     "`track --name-with-dashes VALUE`; `process --passes`, the others the defaults"),
     ("plen_track.postprocess", "PostprocessConfig", "`track --name-with-dashes VALUE`; `process` uses the defaults"),
     ("plen_driver.synth.recording", "RecordingConfig",
      "`simulate` (options `--particles`, `--frames`, `--format`, `--npz`; the others named after the setting)"),

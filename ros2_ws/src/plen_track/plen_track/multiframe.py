@@ -38,6 +38,7 @@ from scipy.spatial import cKDTree
 
 from plen_locate.settings import check_settings, setting
 from plen_track.matching import greedy_one_to_one, z_weighted
+from plen_track.polyfit import evaluate, fit_polynomials
 from plen_track.tables import RawTracks
 from plen_track.tracker import Tracker, TrackerConfig, track_table
 
@@ -53,9 +54,14 @@ class MultiFrameConfig:
                           "the links (four-frame estimate); forward: the streaming tracker's one pass.",
                           choices=PASSES)
     # about the prediction radius r_p: beyond it a look-ahead finds only chance neighbours
-    lookahead_radius_mm: float = setting(1.0, "Cap of the four-frame estimate's z-weighted distance from a "
-                                         "candidate's extrapolation to the nearest particle one frame on.",
-                                         minimum=0.0, exclusive_minimum=True, maximum=1e4)
+    lookahead_radius_mm: float = setting(1.0, "Cap of the four-frame estimate's z-weighted distances (a "
+                                         "candidate's extrapolation to its track's next point or to the nearest "
+                                         "particle one frame on).", minimum=0.0, exclusive_minimum=True, maximum=1e4)
+    # the agreed links are ~99.8 % correct (bench_tracker): their typical cost is what noise and curvature give
+    single_pass_cost_medians: float = setting(4.0, "A link only one pass made is kept where its four-frame estimate "
+                                              "(mean of both ways) is at most this many times the median estimate "
+                                              "of the links both passes made.", minimum=0.0, exclusive_minimum=True,
+                                              maximum=1000.0)
 
     def __post_init__(self):
         check_settings(self)
@@ -63,27 +69,34 @@ class MultiFrameConfig:
 
 @dataclass(frozen=True)
 class PassLinks:
-    """The links of one pass, in recorded time: detection ``earlier[k]`` and ``later[k]`` are
-    consecutive points of one track; ``before[k]`` is the track's point before ``earlier[k]`` and
-    ``after[k]`` its point after ``later[k]`` (-1: none). Detections are rows of the input table."""
+    """The links of one pass, in recorded time: detections ``earlier[k]`` and ``later[k]`` are
+    consecutive points of one track; ``before[k, j]`` is the track's point j + 1 places before
+    ``earlier[k]`` and ``after[k, j]`` the one j + 1 places after ``later[k]`` (-1: none).
+    Detections are rows of the input table."""
 
-    earlier: np.ndarray
-    later: np.ndarray
-    before: np.ndarray
-    after: np.ndarray
+    earlier: np.ndarray     # (K,)
+    later: np.ndarray       # (K,)
+    before: np.ndarray      # (K, C)
+    after: np.ndarray       # (K, C)
 
 
-def pass_links(raw: RawTracks) -> PassLinks:
-    """The links of a pass's tracks (``raw.frame`` in recorded time, ``raw.detection`` the rows)."""
+def pass_links(raw: RawTracks, context: int = 2) -> PassLinks:
+    """The links of a pass's tracks (``raw.frame`` in recorded time, ``raw.detection`` the rows),
+    with up to ``context`` points of the track on either side of each."""
     raw = raw.sorted()
     track, det = raw.track_id, raw.detection
     n = len(track)
     i = np.flatnonzero(track[1:] == track[:-1]) if n > 1 else np.zeros(0, np.int64)
-    has_before = (i >= 1) & (track[np.maximum(i - 1, 0)] == track[i])
-    has_after = (i + 2 < n) & (track[np.minimum(i + 2, n - 1)] == track[i])
-    before = np.where(has_before, det[np.maximum(i - 1, 0)], -1)
-    after = np.where(has_after, det[np.minimum(i + 2, n - 1)], -1)
-    return PassLinks(det[i], det[i + 1], before, after)
+
+    def along(offsets: np.ndarray) -> np.ndarray:
+        j = i[:, None] + offsets[None, :]
+        inside = (j >= 0) & (j < n)
+        j = np.clip(j, 0, max(n - 1, 0))
+        same = inside & (track[j] == track[i][:, None])
+        return np.where(same, det[j], -1)
+
+    steps = np.arange(1, context + 1)
+    return PassLinks(det[i], det[i + 1], along(-steps), along(1 + steps))
 
 
 def backward_track_table(frame: np.ndarray, xyz_mm: np.ndarray, config: TrackerConfig | None = None,
@@ -119,26 +132,35 @@ class _FrameIndex:
         return np.minimum(d, cap)
 
 
-def _extrapolated(t: np.ndarray, x: np.ndarray, t_new: np.ndarray, n_points: np.ndarray) -> np.ndarray:
-    """Lagrange polynomial through the first ``n_points`` (2 or 3, per row) of (t, x) (M, 3) and
-    (M, 3, 3), evaluated at ``t_new`` (M,): the line or the parabola a candidate continues on."""
-    t0, t1, t2 = t[:, 0], t[:, 1], t[:, 2]
-    s = t_new
-    line1 = (s - t0) / (t1 - t0)
-    lin = x[:, 0] + line1[:, None] * (x[:, 1] - x[:, 0])
-    three = n_points == 3
-    with np.errstate(divide="ignore", invalid="ignore"):
-        l0 = (s - t1) * (s - t2) / ((t0 - t1) * (t0 - t2))
-        l1 = (s - t0) * (s - t2) / ((t1 - t0) * (t1 - t2))
-        l2 = (s - t0) * (s - t1) / ((t2 - t0) * (t2 - t1))
-    quad = l0[:, None] * x[:, 0] + l1[:, None] * x[:, 1] + l2[:, None] * x[:, 2]
-    return np.where(three[:, None], quad, lin)
+def _history_prediction(frame: np.ndarray, xyz_w: np.ndarray, anchor: np.ndarray, history: np.ndarray,
+                        extra: np.ndarray, target_frame: np.ndarray) -> np.ndarray:
+    """Where a track's points predict it at ``target_frame`` (M,): the least-squares quadratic (a line
+    for two points) through ``anchor`` (M,), the valid (>= 0) detections of ``history`` (M, C) and
+    ``extra`` (M,), z-weighted, in frames from the anchor; NaN where there are fewer than two."""
+    pts = np.c_[anchor, extra, history]
+    valid = pts >= 0
+    idx = np.maximum(pts, 0)
+    t = (frame[idx] - frame[anchor][:, None]).astype(np.float64)
+    y = np.where(valid[..., None], xyz_w[idx], 0.0)
+    count = valid.sum(axis=1)
+    out = np.full((len(anchor), 3), np.nan)
+    for order, sel in ((2, count >= 3), (1, count == 2)):
+        rows = np.flatnonzero(sel)
+        if rows.size:
+            coeffs = fit_polynomials(t[rows], y[rows], valid[rows], order)
+            out[rows] = evaluate(coeffs, (target_frame[rows] - frame[anchor[rows]]).astype(np.float64))[0]
+    return out
 
 
-def four_frame_costs(frame: np.ndarray, xyz_w: np.ndarray, earlier: np.ndarray, later: np.ndarray,
-                     before: np.ndarray, after: np.ndarray, cap_mm: float,
-                     index: _FrameIndex | None = None, own_targets: bool = True) -> np.ndarray:
-    """The four-frame estimate of candidate links, each way (see the module docstring).
+def link_costs(frame: np.ndarray, xyz_w: np.ndarray, links: PassLinks, cap_mm: float,
+               index: _FrameIndex | None = None, lookahead: bool = True) -> np.ndarray:
+    """How well each candidate link continues its track's points, each way (module docstring).
+
+    Side 0 (forward): the polynomial through ``earlier`` and the points before it predicts the
+    frame of ``later``; the cost is the distance to ``later``. Where ``earlier`` has no point
+    before it, the four-frame estimate the other way: the polynomial through ``later``, the points
+    after it and ``earlier`` predicts the frame before ``earlier``, and the cost is the distance
+    to the nearest particle there (Ouellette et al. 2006's look-ahead). Side 1 mirrors side 0.
 
     Parameters
     ----------
@@ -146,45 +168,47 @@ def four_frame_costs(frame: np.ndarray, xyz_w: np.ndarray, earlier: np.ndarray, 
         Frame of every detection.
     xyz_w : (P, 3) float
         Z-weighted positions (mm; z times A_z) of every detection.
-    earlier, later, before, after : (K,) int
-        Detections of each candidate link and of its track's neighbours (-1: none).
+    links : PassLinks
+        The candidates (K links) with their tracks' points.
     cap_mm : float
         A distance's cap.
 
     Returns
     -------
     (K, 2) float
-        Forward and backward cost, z-weighted mm, 0 .. ``cap_mm``; NaN where the frame looked
-        into holds no particle (before the first frame, after the last).
+        Forward and backward cost, z-weighted mm, 0 .. ``cap_mm``; NaN where a search looks into
+        a frame without particles (before the first, after the last).
     """
     index = index or _FrameIndex(frame, xyz_w)
-    cost = np.full((len(earlier), 2), np.nan)
-    for side, forward in enumerate((True, False)):
-        # forward: points (before, earlier, later) -> `after`, or the frame after `later`; backward mirrored
-        near, far, extra, own = (later, earlier, before, after) if forward else (earlier, later, after, before)
-        has = extra >= 0
-        rows = np.where(has[:, None], np.stack([extra, far, near], 1), np.stack([far, near, near], 1))
-        t = frame[rows].astype(np.float64)
-        # the track's own next point where it has one (a third difference), else a search one frame on
-        if own_targets:
-            target = np.where(own >= 0, frame[np.maximum(own, 0)], frame[near] + (1 if forward else -1))
-        else:
-            own = np.full(len(own), -1)
-            target = frame[near] + (1 if forward else -1)
-        predicted = _extrapolated(t, xyz_w[rows], target.astype(np.float64), np.where(has, 3, 2))
-        mine = np.flatnonzero(own >= 0)
-        cost[mine, side] = np.minimum(np.linalg.norm(predicted[mine] - xyz_w[own[mine]], axis=1), cap_mm)
-        search = np.flatnonzero(own < 0)
-        for f in np.unique(target[search]):
-            pick = search[target[search] == f]
-            cost[pick, side] = index.nearest(int(f), predicted[pick], cap_mm)
+    n = len(links.earlier)
+    none = np.full(n, -1)
+    cost = np.full((n, 2), np.nan)
+    for side in (0, 1):
+        anchor, partner, history, other_history, step = (
+            (links.earlier, links.later, links.before, links.after, -1) if side == 0 else
+            (links.later, links.earlier, links.after, links.before, 1))
+        has = history[:, 0] >= 0
+        mine = np.flatnonzero(has)
+        predicted = _history_prediction(frame, xyz_w, anchor[mine], history[mine], none[mine], frame[partner[mine]])
+        cost[mine, side] = np.minimum(np.linalg.norm(predicted - xyz_w[partner[mine]], axis=1), cap_mm)
+        # no history this side: does the link, continued from the other side, find a particle one frame on?
+        look = np.flatnonzero(~has & lookahead)
+        target = frame[anchor[look]] + step
+        predicted = _history_prediction(frame, xyz_w, partner[look], other_history[look], anchor[look], target)
+        for f in np.unique(target):
+            pick = np.flatnonzero(target == f)
+            cost[look[pick], side] = index.nearest(int(f), predicted[pick], cap_mm)
     return cost
 
 
 def reconcile(frame: np.ndarray, xyz_mm: np.ndarray, passes: list[PassLinks], z_weight: float,
-              lookahead_radius_mm: float) -> tuple[np.ndarray, np.ndarray]:
+              lookahead_radius_mm: float, single_pass_cost_medians: float = np.inf,
+              lookahead: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """One global choice among the links of several passes: each detection keeps at most one successor
-    and one predecessor; links every pass made first, then the four-frame estimate decides.
+    and one predecessor; links every pass made first, then by `link_costs` (the mean of its sides).
+    A link that not every pass made is dropped where its cost exceeds ``single_pass_cost_medians``
+    times the median cost of the agreed links (what the flow's noise and curvature give a correct
+    link; from up to 20000 of them).
 
     Returns the chosen (earlier, later) detection pairs.
     """
@@ -193,24 +217,25 @@ def reconcile(frame: np.ndarray, xyz_mm: np.ndarray, passes: list[PassLinks], z_
     later = np.concatenate([p.later for p in passes])
     if earlier.size == 0:
         return earlier, later
-    key = earlier * n_rows + later
-    unique_key, first, votes = np.unique(key, return_index=True, return_counts=True)
+    _, first, votes = np.unique(earlier * n_rows + later, return_index=True, return_counts=True)
     before = np.concatenate([p.before for p in passes])[first]
     after = np.concatenate([p.after for p in passes])[first]
     earlier, later = earlier[first], later[first]
-    # only contested links need a score: a detection with two candidate successors or predecessors
-    successors = np.bincount(earlier, minlength=n_rows)[earlier]
-    predecessors = np.bincount(later, minlength=n_rows)[later]
-    contested = (successors > 1) | (predecessors > 1)
+    agreed = votes == len(passes)
+    agreed_rows = np.flatnonzero(agreed)
+    pick = np.r_[np.flatnonzero(~agreed), agreed_rows[:: max(1, len(agreed_rows) // 20000)]]
     cost = np.zeros(len(earlier))
-    pick = np.flatnonzero(contested)
-    if pick.size:
-        sides = four_frame_costs(frame, z_weighted(xyz_mm, z_weight), earlier[pick], later[pick], before[pick],
-                                 after[pick], lookahead_radius_mm)
-        cost[pick] = np.nanmean(np.where(np.isnan(sides).all(1, keepdims=True), lookahead_radius_mm, sides), 1)
+    xyz_w = z_weighted(xyz_mm, z_weight)
+    sides = link_costs(frame, xyz_w, PassLinks(earlier[pick], later[pick], before[pick], after[pick]),
+                       lookahead_radius_mm, lookahead=lookahead)
+    sides = np.where(np.isnan(sides).all(1, keepdims=True), lookahead_radius_mm, sides)
+    cost[pick] = np.nanmean(sides, axis=1)
+    typical = np.median(cost[pick[agreed[pick]]]) if agreed[pick].any() else lookahead_radius_mm
+    keep = agreed | (cost <= single_pass_cost_medians * typical)
     # agreement first (below any single pass's cost range), then the cheaper estimate
-    priority = cost - (votes == len(passes)) * (4.0 * lookahead_radius_mm)
-    chosen = greedy_one_to_one(earlier, later, priority)
+    priority = np.where(agreed, cost - 2.0 * lookahead_radius_mm, cost)
+    rows = np.flatnonzero(keep)
+    chosen = rows[greedy_one_to_one(earlier[rows], later[rows], priority[rows])]
     return earlier[chosen], later[chosen]
 
 
@@ -251,7 +276,7 @@ def multiframe_track_table(frame: np.ndarray, xyz_mm: np.ndarray, config: Tracke
         return forward
     backward = backward_track_table(frame, xyz_mm, config)
     earlier, later = reconcile(frame, xyz_mm, [pass_links(forward), pass_links(backward)], config.z_weight,
-                               multiframe.lookahead_radius_mm)
+                               multiframe.lookahead_radius_mm, multiframe.single_pass_cost_medians)
     label = chain_links(len(frame), earlier, later)
     on_track = np.flatnonzero(label >= 0)
     return RawTracks(label[on_track], frame[on_track], xyz_mm[on_track], on_track).sorted()

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from plen_locate import topics
+from plen_track.multiframe import PASSES, MultiFrameConfig
 from plen_track.plots import animate_tracks_3d
 from plen_track.report import FrameParticles, analyse, summary_lines, write_figures
 from plen_track.tracks_io import TrackFileError, read_particles_csv, write_tracks_csv
@@ -52,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate: stamps of image files, units of figures")
     parser.add_argument("--animation-frames", type=int, default=60,
                         help="most pictures in tracks_3d.gif, spread over the run (0: none; default %(default)s)")
+    parser.add_argument("--passes", choices=PASSES, default=MultiFrameConfig().passes,
+                        help="tracking passes: forward_backward (links of both reconciled, plen_track.multiframe) "
+                        "or forward (the live tracker's one pass); default %(default)s")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
 
@@ -90,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     if truth_path is not None:
         from plen_locate.ground_truth import read_ground_truth_csv
         truth = read_ground_truth_csv(truth_path)
-    results = analyse(particles, truth)
+    results = analyse(particles, truth, multiframe=MultiFrameConfig(passes=args.passes))
     write_tracks_csv(results.smoothed, args.output / "tracks.csv")
     figures = write_figures(results, args.output, args.fps, args.source.name)
     if args.animation_frames > 0:

@@ -1,7 +1,7 @@
 """The results of one run, scored against ground truth where there is one, as text and PNG.
 
 Shared by `demo` (live graph, read back from its recording) and `process` (offline chain): the
-particles of every frame go through the offline tracking chain (`track_table` + `postprocess`),
+particles of every frame go through the offline tracking chain (`multiframe_track_table` + `postprocess`),
 then the located particles, links and velocities are scored against the synthetic camera's
 ground truth, and the figures are drawn. No rclpy.
 """
@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from plen_locate.evaluation import LocationScore, locatable
+from plen_track.multiframe import MultiFrameConfig, multiframe_track_table
 from plen_track.plots import plot_track_views, plot_velocity_histograms
 from plen_track.postprocess import PostprocessConfig, postprocess
 from plen_track.tables import RawTracks, SmoothedTracks
-from plen_track.tracker import TrackerConfig, track_table
+from plen_track.tracker import TrackerConfig
 
 
 @dataclass
@@ -60,13 +61,15 @@ def truth_by_stamp(truth: dict[str, np.ndarray]) -> dict[int, np.ndarray]:
 
 def analyse(particles: FrameParticles, truth: dict[str, np.ndarray] | None = None,
             tracker: TrackerConfig | None = None, post: PostprocessConfig | None = None,
-            tolerance_xy_mm: float = 0.2, tolerance_z_mm: float = 2.0) -> RunResults:
-    """Track the particles offline and score the run against ``truth`` (optional).
+            tolerance_xy_mm: float = 0.2, tolerance_z_mm: float = 2.0,
+            multiframe: MultiFrameConfig | None = None) -> RunResults:
+    """Track the particles offline (``multiframe``: the passes, default forward and backward) and
+    score the run against ``truth`` (optional).
 
     Tolerances are the semi-axes of the matching ellipsoid (see plen_locate.evaluation).
     """
     n_frames = int(particles.frame.max()) + 1 if len(particles.frame) else 0
-    raw = track_table(particles.frame, particles.xyz_mm, tracker, particles.stamp_ns)
+    raw = multiframe_track_table(particles.frame, particles.xyz_mm, tracker, multiframe, particles.stamp_ns)
     smoothed, _ = postprocess(raw, post)
     results = RunResults(n_frames, len(particles.frame) / max(n_frames, 1), raw, smoothed)
     if truth is None:
