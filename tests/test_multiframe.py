@@ -117,3 +117,20 @@ def test_two_passes_link_more_and_more_correctly_than_one_on_a_dense_fast_flow()
     assert correct_two > correct_one * 1.01
     assert correct_two / total_two > correct_one / total_one
     assert correct_two / total_two >= 0.99
+
+
+def test_track_cli_selects_the_passes(tmp_path, capsys):
+    from plen_track.track_cli import main
+    from plen_track.tracks_io import read_tracks_csv
+
+    t, k, xyz = _two_parallel_particles(n_frames=10, gap_mm=2.0)
+    particles = tmp_path / "particles.csv"
+    particles.write_text("frame,x_mm,y_mm,z_mm\n" + "".join(f"{f},{x},{y},{z}\n" for f, (x, y, z) in zip(t, xyz)))
+    for passes in ("forward", "forward_backward"):
+        out = tmp_path / f"{passes}.csv"
+        assert main([str(particles), "-o", str(out), "--passes", passes]) == 0
+        assert f"({passes}," in capsys.readouterr().err
+        tracks = read_tracks_csv(out)
+        assert len(np.unique(tracks.track_id)) == 2 and len(tracks) == 20
+    assert main([str(particles), "-o", str(tmp_path / "x.csv"), "--passes", "sideways"]) == 2
+    assert "passes" in capsys.readouterr().err

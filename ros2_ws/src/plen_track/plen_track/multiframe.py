@@ -11,22 +11,29 @@ a link once made is never revisited. Offline the whole sequence is known, so
    detection, a wrong candidate nearer to its prediction) the backward pass reaches from the
    other side.
 2. **Reconciled links.** Every link (two detections consecutive on a track, the earlier first)
-   of either pass is a candidate. The links both passes made are kept. Where the passes disagree
-   (a detection with two different successors or predecessors) each candidate is scored by the
-   **four-frame estimate** of Ouellette et al. (2006, Exp. Fluids 40:301), both ways: the
-   quadratic through the candidate's two points and the point before the earlier one (on the
-   pass's own track; a line where there is none) predicts the frame after the later point, and
-   the distance (z-weighted, A_z) from that prediction to the nearest particle there, capped at
-   ``lookahead_radius_mm``, is the forward cost; the same from the later side, one frame before
-   the earlier point, is the backward cost. The link whose extrapolations find particles wins: a
-   wrong partner bends the path, and its extrapolation a frame on misses by about three times
-   the bend. The choice is one global greedy assignment over all frames
-   (`plen_track.matching.greedy_one_to_one`: each detection keeps at most one successor and one
-   predecessor, agreed links first, then by cost), and the chosen links are chained into tracks.
-   A link only one pass made and nobody contests is kept (the union: the yield rises).
+   of either pass is a candidate. The links both passes made are kept (~99.8 % correct on the
+   fast flows of bench_tracker). Every other one is scored by the **four-frame estimate** of
+   Ouellette et al. (2006, Exp. Fluids 40:301), both ways (`link_costs`): forward, the quadratic
+   through the earlier point and the two before it on the pass's own track predicts the later
+   point's frame, and the cost is the z-weighted (A_z) distance to the later point; where the
+   track has no point before, the look-ahead the other way: the quadratic through the later
+   point, the one after it and the earlier point predicts the frame before the earlier point,
+   and the cost is the distance to the nearest particle there. Backward mirrors it; each
+   distance is capped at ``lookahead_radius_mm``. A wrong partner bends the path, and its
+   extrapolation misses by about three times the bend.
+3. **One global choice** over all frames (`plen_track.matching.greedy_one_to_one`): each
+   detection keeps at most one successor and one predecessor, agreed links first, then the
+   cheaper; a link only one pass made is kept only where its cost (mean of both ways) is at most
+   ``single_pass_cost_medians`` times the median cost of the agreed links (what the flow's noise
+   and curvature give a correct link). The chosen links are chained into tracks.
+
+The remaining misses of the fast bins are physical: on the strong vortex ring at 4000 particles,
+the true pairs of 2.5-4 mm/frame that no pass links turn by 31 degrees per frame (median; 51 at
+the 90th percentile; the linked ones 5), so the true path's third difference (0.75 mm, z-weighted)
+is five times the noise of any polynomial extrapolation: the motion is undersampled there.
 
 Post-processing (breaking, linkage, smoothing, `plen_track.postprocess`) follows as for one pass.
-Lengths mm, time frames; the cost costs two tracker runs and a few numpy passes over the links.
+Lengths mm, time frames; it costs two tracker runs and a few numpy passes over the links.
 """
 from __future__ import annotations
 
