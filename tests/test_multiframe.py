@@ -18,6 +18,7 @@ from plen_track.multiframe import (
     multiframe_track_table,
     pass_links,
     reconcile,
+    with_chain_context,
 )
 from plen_track.tables import RawTracks
 from plen_track.tracker import track_table
@@ -85,6 +86,15 @@ def test_the_link_that_continues_its_track_wins_a_contest():
     lone = PassLinks(np.array([truth[3, 0]]), np.array([truth[4, 1]]), np.full((1, 2), -1), np.full((1, 2), -1))
     kept, _ = reconcile(t, xyz, [backward, lone], 0.05, 1.0, single_pass_cost_medians=4.0)
     assert truth[3, 0] in kept and len(kept) == len(backward.earlier)
+
+
+def test_chosen_chains_give_the_context_where_they_continue_a_candidate():
+    # chains 0 -> 1 -> 2 -> 3 and 10 -> 11; candidate 2 -> 3 carried a wrong context (7, 8) before it
+    links = PassLinks(np.array([2, 11]), np.array([3, 12]), np.array([[7, 8], [10, -1]]), np.array([[4, -1],
+                                                                                                 [-1, -1]]))
+    out = with_chain_context(links, np.array([0, 1, 2, 10]), np.array([1, 2, 3, 11]), 13)
+    assert out.before.tolist() == [[1, 0], [10, -1]]
+    assert out.after.tolist() == [[4, -1], [-1, -1]]        # 3 and 12 continue on no chain: the pass's own
 
 
 def test_forward_pass_alone_is_track_table():

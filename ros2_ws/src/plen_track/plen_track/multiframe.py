@@ -25,7 +25,9 @@ a link once made is never revisited. Offline the whole sequence is known, so
    detection keeps at most one successor and one predecessor, agreed links first, then the
    cheaper; a link only one pass made is kept only where its cost (mean of both ways) is at most
    ``single_pass_cost_medians`` times the median cost of the agreed links (what the flow's noise
-   and curvature give a correct link). The chosen links are chained into tracks.
+   and curvature give a correct link). The choice is made twice: the second time every
+   candidate's context is taken from the first choice's chains (`with_chain_context`), where a
+   pass's own track may hold that pass's wrong links. The chosen links are chained into tracks.
 
 The remaining misses of the fast bins are physical: on the strong vortex ring at 4000 particles,
 the true pairs of 2.5-4 mm/frame that no pass links turn by 31 degrees per frame (median; 51 at
@@ -246,6 +248,27 @@ def reconcile(frame: np.ndarray, xyz_mm: np.ndarray, passes: list[PassLinks], z_
     return earlier[chosen], later[chosen]
 
 
+def with_chain_context(links: PassLinks, earlier: np.ndarray, later: np.ndarray, n_rows: int) -> PassLinks:
+    """The same candidate links with their context taken from chosen (earlier, later) links where
+    those continue them: the points before ``links.earlier`` and after ``links.later`` on the
+    chosen chains (mostly links both passes agree on), else the pass's own track's."""
+    successor = np.full(n_rows, -1, np.int64)
+    predecessor = np.full(n_rows, -1, np.int64)
+    successor[earlier], predecessor[later] = later, earlier
+
+    def walk(start: np.ndarray, step: np.ndarray, depth: int) -> np.ndarray:
+        out = [step[start]]
+        for _ in range(depth - 1):
+            out.append(np.where(out[-1] >= 0, step[np.maximum(out[-1], 0)], -1))
+        return np.stack(out, 1)
+
+    depth = links.before.shape[1]
+    before, after = walk(links.earlier, predecessor, depth), walk(links.later, successor, depth)
+    before = np.where(before[:, :1] >= 0, before, links.before)
+    after = np.where(after[:, :1] >= 0, after, links.after)
+    return PassLinks(links.earlier, links.later, before, after)
+
+
 def chain_links(n_rows: int, earlier: np.ndarray, later: np.ndarray) -> np.ndarray:
     """Track label of every detection (-1: on no link) from one-to-one (earlier, later) links:
     the label of a chain is its first detection."""
@@ -282,8 +305,13 @@ def multiframe_track_table(frame: np.ndarray, xyz_mm: np.ndarray, config: Tracke
     if multiframe.passes == "forward" or len(frame) == 0:
         return forward
     backward = backward_track_table(frame, xyz_mm, config)
-    earlier, later = reconcile(frame, xyz_mm, [pass_links(forward), pass_links(backward)], config.z_weight,
-                               multiframe.lookahead_radius_mm, multiframe.single_pass_cost_medians)
+    passes = [pass_links(forward), pass_links(backward)]
+    earlier, later = reconcile(frame, xyz_mm, passes, config.z_weight, multiframe.lookahead_radius_mm,
+                               multiframe.single_pass_cost_medians)
+    # once more, each candidate scored against the chosen chains (a pass's own context may hold its wrong links)
+    passes = [with_chain_context(p, earlier, later, len(frame)) for p in passes]
+    earlier, later = reconcile(frame, xyz_mm, passes, config.z_weight, multiframe.lookahead_radius_mm,
+                               multiframe.single_pass_cost_medians)
     label = chain_links(len(frame), earlier, later)
     on_track = np.flatnonzero(label >= 0)
     return RawTracks(label[on_track], frame[on_track], xyz_mm[on_track], on_track).sorted()
