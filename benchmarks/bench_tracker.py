@@ -56,6 +56,11 @@ Measures (all against the flows' identities and exact velocities):
 - tp ...: the same measures of trackpy's tracks (its tracks of >= 2 points, on the frames it
   linked), through the same post-processing (breaking, linkage, smoothing) as the live
   tracker's, so that the columns compare the linkers and not the smoothing;
+- offline chain (its own table, and the middle number of the by-displacement table): the same
+  measures of `plen_track.multiframe.multiframe_track_table` (forward and backward passes
+  reconciled, the offline default; ``--multiframe NAME=VALUE`` overrides its settings,
+  ``--no-offline`` leaves it out) beside the one forward pass and trackpy, with the CPU seconds
+  (process_time) of each tracking step per 1000 frames and per million particle-frames;
 - d/s met: the largest displacement-to-spacing ratio the live tracker reported (95th percentile
   of a frame's link lengths / its mean particle spacing), "(warned)" where it warned that links
   beyond ``warn_displacement_spacings`` are unreliable;
