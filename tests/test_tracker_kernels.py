@@ -1,9 +1,12 @@
 """The tracker's compiled kernels (plen_track.kernels) against the readable references of their steps."""
+import copy
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
 from plen_track import kernels, step_kernels
+from plen_track.frame_result import LinkMethod
 from plen_track.initialisation import (
     FramePoints,
     field_estimate,
@@ -13,9 +16,9 @@ from plen_track.initialisation import (
 )
 from plen_track.kernels import PointGrid, k_nearest_kernel
 from plen_track.matching import z_weighted
-from plen_track.step_kernels import LinkBuffer, link_kernel
+from plen_track.step_kernels import LinkBuffer
 from plen_track.track_store import TrackStore
-from plen_track.tracker import Tracker
+from plen_track.tracker import Tracker, _Frame
 
 NOISE_MM = np.array([0.02, 0.02, 0.4])
 
@@ -127,21 +130,6 @@ def test_fit_compiled_matches_reference(order):
         assert np.isfinite(slow).any()
 
 
-def test_append_compiled_matches_reference():
-    rng = np.random.default_rng(12)
-    stores = (TrackStore(history=6), TrackStore(history=6))
-    for f in range(9):                       # wraps the ring buffer
-        for store in stores:
-            if f == 0:
-                store.add(40, 0)
-        rows = rng.permutation(40)[: rng.integers(1, 40)]
-        xyz, particles = rng.normal(size=(len(rows), 3)), rng.integers(0, 100, len(rows))
-        stores[0].append(rows, xyz, f, particles)
-        stores[1].append(rows, xyz, f, particles, compiled=False)
-    for name in TrackStore.FIELDS:
-        np.testing.assert_array_equal(getattr(stores[0], name), getattr(stores[1], name))
-
-
 def test_compact_compiled_matches_reference():
     rng = np.random.default_rng(14)
     stores = tuple(_store_of_random_tracks(np.random.default_rng(6))[0] for _ in range(2))
@@ -186,30 +174,40 @@ def test_tracker_does_not_depend_on_the_kernels():
     np.testing.assert_allclose(fast_tracker._prediction_radius, slow_tracker._prediction_radius, rtol=1e-9)
 
 
-def test_link_kernel_matches_reference():
+@pytest.mark.parametrize("per_link", [False, True])
+def test_join_kernel_matches_reference(per_link):
+    """Tracker._join compiled (join_kernel) and its numpy reference: the same links in the same order,
+    the same tracks continued and started (ids, first points, stamps) and particles owned, whether
+    one method serves all links or each has its own."""
     rng = np.random.default_rng(13)
-    stores, buffers, owners = (TrackStore(history=4), TrackStore(history=4)), (LinkBuffer(50), LinkBuffer(50)), \
-        (np.full(50, -1), np.full(50, -1))
-    xyz, first = rng.normal(size=(50, 3)), rng.normal(size=(30, 3))
-    for store in stores:
-        store.add(30, 0)
-        store.append(np.arange(30), first, 4, np.arange(30))
-    particles = rng.permutation(50)
-    for part, method in ((slice(0, 12), np.int8(0)), (slice(12, 30), rng.integers(0, 4, 18).astype(np.int8))):
-        rows = rng.permutation(30)[: len(particles[part])]
-        store, links = stores[0], buffers[0]
-        link_kernel(store.hist_xyz, store.hist_frame, store.n_measured, store.last_frame, store.last_particle, rows,
-                    particles[part], xyz, 5, np.asarray(method).reshape(-1), owners[0], *links.columns())
-        store, links = stores[1], buffers[1]
-        links.add(rows, store.last_frame[rows], store.last_particle[rows], particles[part], method)
-        store.append(rows, xyz[particles[part]], 5, particles[part], compiled=False)
-        owners[1][particles[part]] = rows
-    _same(buffers[0].arrays(), buffers[1].arrays())
-    np.testing.assert_array_equal(owners[0], owners[1])
+    frames = _frames(rng, n=120, n_frames=4)
+    slow = Tracker(compiled=False)
+    for f, xyz in enumerate(frames[:3]):
+        slow.next_frame(xyz, 10 * f, f)
+    fast = copy.deepcopy(slow)
+    fast.compiled = True
+    xyz = frames[3]
+    prev = rng.permutation(len(slow._prev_xyz))[:60]
+    owned = slow._prev_owner[prev] >= 0
+    assert owned.any() and (~owned).any()                   # both: tracks continued and tracks started
+    particles = rng.permutation(len(xyz))[:60]
+    method = rng.integers(0, 4, 60).astype(np.int8) if per_link else LinkMethod.FIELD
+    nows = []
+    for tracker in (fast, slow):
+        now = _Frame(3, xyz, FramePoints(z_weighted(xyz, 0.05)), FramePoints(xyz), np.full(len(xyz), -1, np.int64),
+                     LinkBuffer(len(xyz)), 5.0)
+        tracker._join(now, prev, particles, method)
+        nows.append(now)
+    _same(nows[0].links.arrays(), nows[1].links.arrays())
+    assert nows[1].links.count[0] == 60
+    np.testing.assert_array_equal(nows[0].owner, nows[1].owner)
+    np.testing.assert_array_equal(fast._prev_owner, slow._prev_owner)
+    assert fast._store.n == slow._store.n and fast._store.next_id == slow._store.next_id
     for name in TrackStore.FIELDS:
-        np.testing.assert_array_equal(getattr(stores[0], name), getattr(stores[1], name))
+        n = slow._store.n
+        np.testing.assert_array_equal(getattr(fast._store, name)[:n], getattr(slow._store, name)[:n])
     with pytest.raises(ValueError, match="links into a frame"):
-        buffers[1].add(np.arange(21), 0, np.arange(21), np.arange(21), 0)
+        LinkBuffer(20).add(np.arange(21), 0, np.arange(21), np.arange(21), 0)
 
 
 def test_mean_spacing_compiled_matches_reference():
@@ -225,10 +223,10 @@ def test_warm_up_compiles_every_kernel():
     kernels.warm_up()
     names = [(kernels, name) for name in ("confirmations_kernel", "k_nearest_kernel", "candidates_kernel",
                                           "affine_field_kernel", "polynomial_fit_kernel", "greedy_kernel",
-                                          "kinematics_kernel", "append_kernel")]
+                                          "kinematics_kernel")]
     names += [(kernels, "compact_kernel")]
     names += [(step_kernels, name)
-              for name in ("link_kernel", "predict_kernel", "result_kernel", "step_quantile_kernel")]
+              for name in ("join_kernel", "predict_kernel", "result_kernel", "step_quantile_kernel")]
     missing = [name for module, name in names if not getattr(module, name).signatures]
     assert not missing, missing
     # what the warm-up compiled serves a real run: tracking (gaps, new and ended tracks) compiles nothing more

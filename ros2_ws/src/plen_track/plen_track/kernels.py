@@ -12,8 +12,6 @@ of its step (``compiled=False`` there; tests/test_tracker_kernels.py compares th
   (the reference: the same choice in vectorised numpy rounds);
 - `polynomial_fit_kernel`: the least-squares polynomials of `plen_track.track_store.TrackStore.fit`
   read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`);
-- `append_kernel`: `plen_track.track_store.TrackStore.append`'s writes into the ring buffer (the
-  reference: numpy fancy-index assignments);
 - `compact_kernel`: `plen_track.track_store.TrackStore.compact` (the reference: numpy copies).
 
 Whole steps built from these are in `plen_track.step_kernels`.
@@ -276,22 +274,6 @@ def polynomial_fit_kernel(hist_xyz, hist_frame, n_measured, rows, frame, order, 
     for r in range(rows.size):
         if not _fit_row(hist_xyz, hist_frame, n_measured, rows[r], frame, order, max_points, out[r]):
             out[r] = np.nan
-
-
-@njit(cache=True, nogil=True)
-def append_kernel(hist_xyz, hist_frame, n_measured, last_frame, last_particle, rows, xyz, frame, particles):
-    """One measured point per track row into the ring buffer of `plen_track.track_store.TrackStore`
-    (its ``append``): position ``xyz`` (K, 3), ``frame``, particle index ``particles`` (K,)."""
-    history = hist_xyz.shape[1]
-    for i in range(rows.size):
-        r = rows[i]
-        slot = n_measured[r] % history
-        for d in range(3):
-            hist_xyz[r, slot, d] = xyz[i, d]
-        hist_frame[r, slot] = frame
-        n_measured[r] += 1
-        last_frame[r] = frame
-        last_particle[r] = particles[i]
 
 
 @njit(cache=True, nogil=True)

@@ -5,8 +5,10 @@ arithmetic, were half of the tracker's time).
 Each kernel sits beside the readable reference of its step, which ``Tracker(compiled=False)`` runs
 (tests/test_tracker_kernels.py compares the two, link for link and number for number):
 
-- `link_kernel`: a batch of links recorded (`LinkBuffer.add`), the tracks continued
-  (`plen_track.track_store.TrackStore.append`) and the particles owned (``Tracker._link``);
+- `join_kernel`: two-frame links, each extending its open end's track or starting one
+  (``Tracker._join``, its reference with ``compiled=False``); its bookkeeping per link (``_link_one``:
+  the link recorded as `LinkBuffer.add` does, the track continued as
+  `plen_track.track_store.TrackStore.append` does, the particle owned) is `predict_kernel`'s too;
 - `predict_kernel`: step 1, the polynomial prediction of the established and the tentative
   tracks, their candidates, the one-to-one choice and the next frame's prediction radii
   (``Tracker._predict_reference``);
@@ -52,7 +54,7 @@ class LinkBuffer:
 
     def add(self, rows, from_frame, from_particle, to, method) -> None:
         """Links of track ``rows`` (K,) from (``from_frame``, ``from_particle``) to particles ``to`` of this
-        frame; ``from_frame`` and ``method`` may be one value for all. The reference of `link_kernel`'s
+        frame; ``from_frame`` and ``method`` may be one value for all. The reference of ``_link_one``'s
         recording."""
         start = int(self.count[0])
         end = start + len(rows)
@@ -108,15 +110,48 @@ def _link_one(hist_xyz, hist_frame, n_measured, last_frame, last_particle, row, 
 
 
 @njit(cache=True, nogil=True)
-def link_kernel(hist_xyz, hist_frame, n_measured, last_frame, last_particle, rows, particles, xyz, frame, method,
-                owner, link_rows, link_from_frame, link_from_particle, link_to, link_method, link_count):
-    """Continue track ``rows`` (K,) with ``particles`` (K,) of ``frame`` (positions ``xyz`` (N, 3)):
-    links recorded in the `LinkBuffer` columns (``method`` (K,) or (1,) int8), points appended to
-    the `TrackStore` arrays, ``owner`` (N,) set."""
-    for i in range(rows.size):
-        _link_one(hist_xyz, hist_frame, n_measured, last_frame, last_particle, rows[i], particles[i], xyz, frame,
-                  method[i if method.size > 1 else 0], owner, link_rows, link_from_frame, link_from_particle, link_to,
+def join_kernel(prev_owner, prev_particles, particles, method, prev_xyz, prev_frame, prev_stamp, ids, hist_xyz,
+                hist_frame, n_measured, last_frame, last_particle, first_stamp, n_rows, next_id, xyz, frame, owner,
+                link_rows, link_from_frame, link_from_particle, link_to, link_method, link_count):
+    """``Tracker._join``: two-frame links from ``prev_particles`` (K,) of ``prev_frame`` (positions
+    ``prev_xyz``, their track rows ``prev_owner``, -1: none) to ``particles`` (K,) of ``frame``. Where the
+    previous particle has a track, it is continued (``_link_one``; with one ``method`` per link
+    (K,) int8, the links of each method in turn, smallest first); then each other pair starts a track:
+    row ``n_rows`` on (the arrays must have room for K more), id ``next_id`` on, first stamp
+    ``prev_stamp``, its first point the previous particle, then the link. Returns the tracks started."""
+    k = prev_particles.size
+    per_link = method.size > 1
+    lo = hi = method[0]
+    if per_link:
+        for i in range(k):
+            lo, hi = min(lo, method[i]), max(hi, method[i])
+    for m in range(lo, hi + 1):
+        for i in range(k):
+            row = prev_owner[prev_particles[i]]
+            if row < 0 or (per_link and method[i] != m):
+                continue
+            _link_one(hist_xyz, hist_frame, n_measured, last_frame, last_particle, row, particles[i], xyz, frame,
+                      m, owner, link_rows, link_from_frame, link_from_particle, link_to, link_method, link_count)
+    started = 0
+    for i in range(k):
+        p = prev_particles[i]
+        if prev_owner[p] >= 0:
+            continue
+        row = n_rows + started
+        ids[row] = next_id + started
+        first_stamp[row] = prev_stamp
+        for d in range(3):
+            hist_xyz[row, 0, d] = prev_xyz[p, d]
+        hist_frame[row, 0] = prev_frame
+        n_measured[row] = 1
+        last_frame[row] = prev_frame
+        last_particle[row] = p
+        prev_owner[p] = row
+        started += 1
+        _link_one(hist_xyz, hist_frame, n_measured, last_frame, last_particle, row, particles[i], xyz, frame,
+                  method[i] if per_link else method[0], owner, link_rows, link_from_frame, link_from_particle, link_to,
                   link_method, link_count)
+    return started
 
 
 @njit(cache=True, nogil=True)
@@ -169,7 +204,7 @@ def predict_kernel(hist_xyz, hist_frame, n_measured, last_frame, last_particle, 
     (``predict_tentative``) the tentative ones (>= 2 points) by their line, or their parabola where
     three points bend by more than half of ``trust_mm``; per group the ``k`` nearest free particles
     within the group's radius (the smallest of ``radius_groups`` up to it), chosen one-to-one
-    closest first, linked with ``method`` (`link_kernel`'s bookkeeping); a group with at least
+    closest first, linked with ``method`` (``_link_one``'s bookkeeping); a group with at least
     ``min_residuals`` links sets its entry of ``radius_groups`` (2,) for the next frame:
     ``residual_factor`` times the median z-weighted residual, within [``trust_mm``,
     ``max_radius_mm``]. Returns the number of links made."""

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from plen_track.kernels import append_kernel, compact_kernel, kinematics_kernel, polynomial_fit_kernel
+from plen_track.kernels import compact_kernel, kinematics_kernel, polynomial_fit_kernel
 from plen_track.polyfit import evaluate, fit_polynomials
 
 
@@ -31,6 +31,10 @@ class TrackStore:
         self.last_particle = np.zeros(capacity, np.int64)         # index in the last measured frame
         self.first_stamp = np.zeros(capacity, np.int64)           # ns
 
+    def reserve(self, extra: int) -> None:
+        """Make room for ``extra`` more rows (for kernels that add tracks in place)."""
+        self._grow(extra)
+
     def _grow(self, extra: int) -> None:
         need = self.n + extra
         cap = len(self.ids)
@@ -54,15 +58,9 @@ class TrackStore:
         self.n += count
         return rows
 
-    def append(self, rows: np.ndarray, xyz_mm: np.ndarray, frame: int, particles: np.ndarray, *,
-               compiled: bool = True) -> None:
+    def append(self, rows: np.ndarray, xyz_mm: np.ndarray, frame: int, particles: np.ndarray) -> None:
         """Add one measured point (xyz_mm (K, 3), particle index of ``frame``) to each track row (rows
-        distinct). ``compiled=False``: the numpy assignments below, the reference of `append_kernel`."""
-        if compiled:
-            append_kernel(self.hist_xyz, self.hist_frame, self.n_measured, self.last_frame, self.last_particle,
-                          np.asarray(rows, np.int64), np.asarray(xyz_mm, np.float64).reshape(-1, 3), int(frame),
-                          np.asarray(particles, np.int64))
-            return
+        distinct). The live tracker's compiled steps do this inside (`plen_track.step_kernels`)."""
         slot = self.n_measured[rows] % self.history
         self.hist_xyz[rows, slot] = xyz_mm
         self.hist_frame[rows, slot] = frame

@@ -56,7 +56,13 @@ from plen_track.initialisation import (
     predicted_links,
 )
 from plen_track.matching import greedy_one_to_one, quantile, z_weighted
-from plen_track.step_kernels import LinkBuffer, link_kernel, predict_kernel, result_kernel, step_quantile_kernel
+from plen_track.step_kernels import (
+    LinkBuffer,
+    join_kernel,
+    predict_kernel,
+    result_kernel,
+    step_quantile_kernel,
+)
 from plen_track.tables import RawTracks
 from plen_track.track_store import TrackStore
 
@@ -271,15 +277,11 @@ class Tracker:
     # ------------------------------------------------------------------ steps
     def _link(self, now: _Frame, rows: np.ndarray, particles: np.ndarray, method) -> None:
         """Continue track ``rows`` with ``particles`` of this frame (``method``: one LinkMethod, or one per
-        link): `plen_track.step_kernels.link_kernel`, or (``compiled=False``) the numpy reference."""
+        link): the numpy reference of the bookkeeping that `plen_track.step_kernels`' steps do inside
+        (``_link_one``)."""
         st = self._store
-        if self.compiled:
-            link_kernel(st.hist_xyz, st.hist_frame, st.n_measured, st.last_frame, st.last_particle,
-                        np.asarray(rows, np.int64), np.asarray(particles, np.int64), now.xyz, now.index,
-                        np.asarray(method, np.int8).reshape(-1), now.owner, *now.links.columns())
-            return
         now.links.add(rows, st.last_frame[rows], st.last_particle[rows], particles, method)
-        st.append(rows, now.xyz[particles], now.index, particles, compiled=False)
+        st.append(rows, now.xyz[particles], now.index, particles)
         now.owner[particles] = rows
 
     def _predict(self, now: _Frame) -> None:
@@ -419,10 +421,21 @@ class Tracker:
 
     def _join(self, now: _Frame, prev_particles: np.ndarray, particles: np.ndarray, method) -> None:
         """Two-frame links: extend the open end's track, or start a track (step 3, new tracks) with its
-        first point in the previous frame and its second in this one."""
+        first point in the previous frame and its second in this one: one compiled call
+        (`plen_track.step_kernels.join_kernel`), or (``compiled=False``) the numpy reference below."""
         if prev_particles.size == 0:
             return
         st = self._store
+        if self.compiled:
+            st.reserve(prev_particles.size)
+            started = join_kernel(self._prev_owner, np.asarray(prev_particles, np.int64),
+                                  np.asarray(particles, np.int64), np.asarray(method, np.int8).reshape(-1),
+                                  self._prev_xyz, self._frame, self._prev_stamp, st.ids, st.hist_xyz, st.hist_frame,
+                                  st.n_measured, st.last_frame, st.last_particle, st.first_stamp, st.n, st.next_id,
+                                  now.xyz, now.index, now.owner, *now.links.columns())
+            st.n += started
+            st.next_id += started
+            return
         owner = self._prev_owner[prev_particles]
         extend = owner >= 0
         if np.ndim(method) == 0:
@@ -436,8 +449,7 @@ class Tracker:
             return
         rows = st.add(starts.size, self._prev_stamp)
         # the first point, in the previous frame; then the link from it, as any other
-        st.append(rows, self._prev_xyz[prev_particles[starts]], self._frame, prev_particles[starts],
-                  compiled=self.compiled)
+        st.append(rows, self._prev_xyz[prev_particles[starts]], self._frame, prev_particles[starts])
         self._prev_owner[prev_particles[starts]] = rows
         self._link(now, rows, particles[starts], method if np.ndim(method) == 0 else method[starts])
 
