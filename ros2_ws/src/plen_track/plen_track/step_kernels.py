@@ -9,6 +9,8 @@ Each kernel sits beside the readable reference of its step, which ``Tracker(comp
   (``Tracker._join``, its reference with ``compiled=False``); its bookkeeping per link (``_link_one``:
   the link recorded as `LinkBuffer.add` does, the track continued as
   `plen_track.track_store.TrackStore.append` does, the particle owned) is `predict_kernel`'s too;
+- `field_round_kernel`: one round of step 2's field links (``Tracker._initialise``): the local
+  field at the open ends, their candidates around it, the one-to-one choice and `join_kernel`;
 - `predict_kernel`: step 1, the polynomial prediction of the established and the tentative
   tracks, their candidates, the one-to-one choice and the next frame's prediction radii
   (``Tracker._predict_reference``);
@@ -26,7 +28,16 @@ import numpy as np
 from numba import njit
 
 from plen_track.frame_result import FrameLinks, TrackState, empty_links
-from plen_track.kernels import candidates_kernel, greedy_kernel, kinematics_kernel, polynomial_fit_kernel
+from plen_track.kernels import (
+    _CELLS_PER_POINT,
+    _grid_kernel,
+    affine_field_kernel,
+    candidates_kernel,
+    greedy_kernel,
+    k_nearest_kernel,
+    kinematics_kernel,
+    polynomial_fit_kernel,
+)
 
 _PREDICTED = int(TrackState.PREDICTED)
 _TENTATIVE = int(TrackState.TENTATIVE)
@@ -152,6 +163,95 @@ def join_kernel(prev_owner, prev_particles, particles, method, prev_xyz, prev_fr
                   method[i] if per_link else method[0], owner, link_rows, link_from_frame, link_from_particle, link_to,
                   link_method, link_count)
     return started
+
+
+@njit(cache=True, nogil=True)
+def field_round_kernel(prev_xyz, open_prev, ask, xyz, frame, neighbours, min_neighbours, field_radius_mm, z_weight,
+                       min_search_mm, max_search_mm, k, grid_xyz, grid_index, lo, cell, dims, cell_start, prev_owner,
+                       prev_stamp, ids, hist_xyz, hist_frame, n_measured, last_frame, last_particle, first_stamp,
+                       n_rows, next_id, owner, link_rows, link_from_frame, link_from_particle, link_to, link_method,
+                       link_count, method, supported, near, linked):
+    """One round of field links of ``Tracker._initialise`` (its reference with ``compiled=False``):
+    `plen_track.initialisation.field_estimate` at the open ends ``open_prev[ask]`` (rows of
+    ``prev_xyz``, frame ``frame - 1``) from the links made into ``frame`` so far from the frame
+    before (the link columns), `plen_track.initialisation.predicted_links` of the supported ends
+    around their estimate to the free particles (``owner`` < 0) of ``xyz`` (the ``k`` nearest in the
+    z-weighted `PointGrid` ``grid_xyz`` .. ``cell_start``), and `join_kernel` of the chosen pairs
+    with ``method``. Writes ``supported`` and ``near`` (per ``ask``) and sets ``linked`` (per
+    ``open_prev``); returns the tracks started (the store needs room for ``ask.size`` more)."""
+    q = ask.size
+    n_links = link_count[0]
+    n_sources = 0
+    for i in range(n_links):
+        if link_from_frame[i] == frame - 1:
+            n_sources += 1
+    if q == 0 or n_sources < min_neighbours:
+        return 0
+    source = np.empty((n_sources, 3))
+    displacement = np.empty((n_sources, 3))
+    s = 0
+    for i in range(n_links):
+        if link_from_frame[i] == frame - 1:
+            a, b = link_from_particle[i], link_to[i]
+            for d in range(3):
+                source[s, d] = prev_xyz[a, d]
+                displacement[s, d] = xyz[b, d] - prev_xyz[a, d]
+            s += 1
+    query = np.empty((q, 3))
+    for i in range(q):
+        for d in range(3):
+            query[i, d] = prev_xyz[open_prev[ask[i]], d]
+    kn = min(neighbours, n_sources)
+    s_lo, s_cell, s_dims, s_start, s_order, s_sorted = _grid_kernel(source, field_radius_mm, 0.7, _CELLS_PER_POINT)
+    dist, idx = np.empty((q, kn)), np.empty((q, kn), np.int64)
+    k_nearest_kernel(query, kn, field_radius_mm ** 2, s_sorted, s_order, s_lo, s_cell, s_dims, s_start, dist, idx)
+    estimate, radius = np.zeros((q, 3)), np.zeros(q)
+    affine_field_kernel(query, source, displacement, dist, idx, min_neighbours, field_radius_mm, z_weight,
+                        min_search_mm, max_search_mm, estimate, radius, supported, near)
+    m = 0
+    for i in range(q):
+        if supported[i]:
+            m += 1
+    n_points = xyz.shape[0]
+    if m == 0 or n_points == 0:
+        return 0
+    sup = np.empty(m, np.int64)
+    predicted = np.empty((m, 3))
+    sup_radius = np.empty(m)
+    j = 0
+    for i in range(q):
+        if supported[i]:
+            sup[j] = i
+            for d in range(3):
+                predicted[j, d] = query[i, d] + estimate[i, d]
+            predicted[j, 2] *= z_weight
+            sup_radius[j] = radius[i]
+            j += 1
+    bound = sup_radius.max()
+    kk = min(k, n_points)
+    free = np.empty(n_points, np.bool_)
+    for p in range(n_points):
+        free[p] = owner[p] < 0
+    rows, cols, cost = np.empty(m * kk, np.int64), np.empty(m * kk, np.int64), np.empty(m * kk)
+    n_cand = candidates_kernel(predicted, sup_radius, kk, bound * bound, grid_xyz, grid_index, lo, cell, dims,
+                               cell_start, free, rows, cols, cost)
+    if n_cand == 0:
+        return 0
+    taken = np.zeros(n_cand, np.bool_)
+    n_taken = greedy_kernel(rows[:n_cand], cols[:n_cand], cost[:n_cand], rows[:n_cand].max() + 1,
+                            cols[:n_cand].max() + 1, taken)
+    ends, particles = np.empty(n_taken, np.int64), np.empty(n_taken, np.int64)
+    j = 0
+    for c in range(n_cand):
+        if taken[c]:
+            e = ask[sup[rows[c]]]
+            ends[j] = open_prev[e]
+            particles[j] = cols[c]
+            linked[e] = True
+            j += 1
+    return join_kernel(prev_owner, ends, particles, method, prev_xyz, frame - 1, prev_stamp, ids, hist_xyz,
+                       hist_frame, n_measured, last_frame, last_particle, first_stamp, n_rows, next_id, xyz, frame,
+                       owner, link_rows, link_from_frame, link_from_particle, link_to, link_method, link_count)
 
 
 @njit(cache=True, nogil=True)

@@ -58,6 +58,7 @@ from plen_track.initialisation import (
 from plen_track.matching import greedy_one_to_one, quantile, z_weighted
 from plen_track.step_kernels import (
     LinkBuffer,
+    field_round_kernel,
     join_kernel,
     predict_kernel,
     result_kernel,
@@ -372,23 +373,15 @@ class Tracker:
         for round_index in range(cfg.growth_rounds):
             if open_prev.size == 0 or not (now.owner < 0).any():
                 break
-            source_from, source_to = self._sources(now)
             # after the first round only the ends without support can gain it (from new links)
             ask = np.nonzero(~ever_supported)[0]
-            est = field_estimate(prev[open_prev[ask]], prev[source_from], now.xyz[source_to] - prev[source_from],
-                                 cfg.field_neighbours, cfg.field_min_neighbours, cfg.field_radius_spacings * spacing,
-                                 cfg.z_weight, cfg.trust_radius_mm, min(cfg.field_max_radius_mm, cfg.search_radius_mm),
-                                 compiled=self.compiled)
-            ever_supported[ask] |= est.supported
-            ever_near[ask] |= est.near
             linked = np.zeros(len(open_prev), dtype=bool)
-            sup = np.nonzero(est.supported)[0]
-            a, b = predicted_links(prev[open_prev[ask[sup]]] + est.displacement_mm[sup], est.radius_mm[sup],
-                                   now.points_w, now.owner < 0, cfg.z_weight, grid_radius_mm=cfg.prediction_radius_mm,
-                                   compiled=self.compiled)
-            sup = ask[sup]
-            self._join(now, open_prev[sup[a]], b, LinkMethod.FIELD)
-            linked[sup[a]] = True
+            if self.compiled:
+                supported, near = self._field_round(now, open_prev, ask, spacing, linked)
+            else:
+                supported, near = self._field_round_reference(now, open_prev, ask, spacing, linked)
+            ever_supported[ask] |= supported
+            ever_near[ask] |= near
             if round_index == 0:
                 # seeds where the field is no guide; the later rounds grow the field from them (the
                 # vote itself would find again what it found: its candidates only get taken)
@@ -411,6 +404,47 @@ class Tracker:
         if cold.size and free.size:
             a, b, method = self._thesis_two_frame(cold, now, free)
             self._join(now, a, b, method)
+
+    def _field_round(self, now: _Frame, open_prev: np.ndarray, ask: np.ndarray, spacing: float,
+                     linked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One round of field links as one compiled call (`plen_track.step_kernels.field_round_kernel`),
+        the same links as `_field_round_reference`."""
+        cfg, st = self.config, self._store
+        supported, near = np.zeros(len(ask), dtype=bool), np.zeros(len(ask), dtype=bool)
+        max_search = min(cfg.field_max_radius_mm, cfg.search_radius_mm)
+        grid = now.points_w.grid(max(max_search, cfg.prediction_radius_mm))
+        st.reserve(len(ask))
+        started = field_round_kernel(
+            self._prev_xyz, open_prev, ask, now.xyz, now.index, cfg.field_neighbours, cfg.field_min_neighbours,
+            cfg.field_radius_spacings * spacing, cfg.z_weight, cfg.trust_radius_mm, max_search, 4, grid.sorted_xyz,
+            grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, self._prev_owner, self._prev_stamp, st.ids,
+            st.hist_xyz, st.hist_frame, st.n_measured, st.last_frame, st.last_particle, st.first_stamp, st.n,
+            st.next_id, now.owner, *now.links.columns(), np.array([LinkMethod.FIELD], np.int8), supported, near,
+            linked)
+        st.n += started
+        st.next_id += started
+        return supported, near
+
+    def _field_round_reference(self, now: _Frame, open_prev: np.ndarray, ask: np.ndarray, spacing: float,
+                               linked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One round of field links: the displacement at the open ends ``open_prev[ask]`` from the links
+        into this frame so far (`plen_track.initialisation.field_estimate`), their partners around it
+        (`plen_track.initialisation.predicted_links`), the new links joined; sets ``linked`` (per
+        ``open_prev``) and returns ``supported`` and ``near`` (per ``ask``)."""
+        cfg, prev = self.config, self._prev_xyz
+        source_from, source_to = self._sources(now)
+        est = field_estimate(prev[open_prev[ask]], prev[source_from], now.xyz[source_to] - prev[source_from],
+                             cfg.field_neighbours, cfg.field_min_neighbours, cfg.field_radius_spacings * spacing,
+                             cfg.z_weight, cfg.trust_radius_mm, min(cfg.field_max_radius_mm, cfg.search_radius_mm),
+                             compiled=False)
+        sup = np.nonzero(est.supported)[0]
+        a, b = predicted_links(prev[open_prev[ask[sup]]] + est.displacement_mm[sup], est.radius_mm[sup],
+                               now.points_w, now.owner < 0, cfg.z_weight, grid_radius_mm=cfg.prediction_radius_mm,
+                               compiled=False)
+        sup = ask[sup]
+        self._join(now, open_prev[sup[a]], b, LinkMethod.FIELD)
+        linked[sup[a]] = True
+        return est.supported, est.near
 
     def _sources(self, now: _Frame) -> tuple[np.ndarray, np.ndarray]:
         """(previous-frame particle, this-frame particle) of every link into this frame so far from
