@@ -123,7 +123,7 @@ def _grid_kernel(xyz, radius, cell_radii, cells_per_point):
     return lo, cell, dims, cell_start, order, sorted_xyz
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _pairwise_sum(values, n):
     """numpy's summation order for ``n`` < 128 values (so that sums match the reference's)."""
     if n < 8:
@@ -144,7 +144,7 @@ def _pairwise_sum(values, n):
     return total
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _nearest_within(qx, qy, qz, ub2, grid_xyz, lo, cell, dims, cell_start):
     """Squared distance to the nearest grid point strictly within sqrt(``ub2``) of q (inf if none):
     every cell the ball meets, visited directly (the distance `_k_nearest` with k = 1 finds, without
@@ -317,7 +317,7 @@ def kinematics_kernel(hist_xyz, hist_frame, n_measured, n_rows, frame, t_eval, p
             acceleration[row, d] = 2.0 * c2
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _solve_4(a, b, x):
     """x (4, m) = a^-1 b by Gaussian elimination with partial pivoting (a, b are overwritten)."""
     n, m = 4, b.shape[1]
@@ -435,7 +435,7 @@ def _offer(d2, s, k, ub2, best_d2, best_s, n_best):
     return min(n_best + 1, k)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
     """The ``k`` nearest grid points (positions in the sorted grid) strictly within sqrt(``ub2``) of
     q, nearest first, into ``best_d2``/``best_s``; returns how many.
@@ -458,32 +458,39 @@ def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2
                  qz - (lo[2] + qcz * cell), lo[2] + (qcz + 1) * cell - qz)
     margin = max(margin, 0.0) * (1.0 - 1e-9)
     rings = max(qcx - x0, x1 - qcx, qcy - y0, y1 - qcy, qcz - z0, z1 - qcz)
+    worst = ub2                  # what a point must beat: the bound, then (k found) the k-th best
     for ring in range(rings + 1):
         if ring > 0:
             gap = (ring - 1) * cell + margin
-            if gap * gap >= ub2 or (n_best == k and gap * gap >= best_d2[k - 1]):
+            if gap * gap >= worst:
                 break
+        za, zb = max(z0, qcz - ring), min(z1, qcz + ring)
         for cx in range(max(x0, qcx - ring), min(x1, qcx + ring) + 1):
+            gap_x = _gap(qx, lo[0], cell, cx)
             for cy in range(max(y0, qcy - ring), min(y1, qcy + ring) + 1):
-                on_x_or_y = abs(cx - qcx) == ring or abs(cy - qcy) == ring
-                gap_xy = _gap(qx, lo[0], cell, cx) + _gap(qy, lo[1], cell, cy)
-                for cz in range(max(z0, qcz - ring), min(z1, qcz + ring) + 1):
-                    if not on_x_or_y and abs(cz - qcz) != ring:
+                # a cell whose box is no nearer than that holds no point that could count
+                gap_xy = gap_x + _gap(qy, lo[1], cell, cy)
+                if gap_xy >= worst:
+                    continue
+                row = (cx * dims[1] + cy) * dims[2]
+                # a column on the ring's sides is on the ring throughout; one inside only at its two ends
+                step = 1 if ring == 0 or abs(cx - qcx) == ring or abs(cy - qcy) == ring else 2 * ring
+                for cz in range(qcz - ring, qcz + ring + 1, step):
+                    if cz < za or cz > zb or gap_xy + _gap(qz, lo[2], cell, cz) >= worst:
                         continue
-                    # a cell whose box is no nearer than the bound holds no point that could count
-                    box2 = gap_xy + _gap(qz, lo[2], cell, cz)
-                    if box2 >= ub2 or (n_best == k and box2 >= best_d2[k - 1]):
-                        continue
-                    c = (cx * dims[1] + cy) * dims[2] + cz
-                    for s in range(cell_start[c], cell_start[c + 1]):
+                    for s in range(cell_start[row + cz], cell_start[row + cz + 1]):
                         dx = qx - grid_xyz[s, 0]
                         dy = qy - grid_xyz[s, 1]
                         dz = qz - grid_xyz[s, 2]
-                        n_best = _offer(dx * dx + dy * dy + dz * dz, s, k, ub2, best_d2, best_s, n_best)
+                        d2 = dx * dx + dy * dy + dz * dz
+                        if d2 < worst:
+                            n_best = _offer(d2, s, k, ub2, best_d2, best_s, n_best)
+                            if n_best == k:
+                                worst = best_d2[k - 1]
     return n_best
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _k_nearest_direct(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
     """`_k_nearest` for a ball that meets few cells: every cell it meets, visited in grid order (the
     z cells of a column are contiguous), the points strictly within sqrt(``ub2``) kept, k best."""
@@ -492,6 +499,7 @@ def _k_nearest_direct(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, 
     x0, x1 = _cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0])
     y0, y1 = _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1])
     z0, z1 = _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2])
+    worst = ub2                  # what a point must beat: the bound, then (k found) the k-th best
     for cx in range(x0, x1 + 1):
         for cy in range(y0, y1 + 1):
             row = (cx * dims[1] + cy) * dims[2]
@@ -499,7 +507,11 @@ def _k_nearest_direct(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, 
                 dx = qx - grid_xyz[s, 0]
                 dy = qy - grid_xyz[s, 1]
                 dz = qz - grid_xyz[s, 2]
-                n_best = _offer(dx * dx + dy * dy + dz * dz, s, k, ub2, best_d2, best_s, n_best)
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < worst:
+                    n_best = _offer(d2, s, k, ub2, best_d2, best_s, n_best)
+                    if n_best == k:
+                        worst = best_d2[k - 1]
     return n_best
 
 

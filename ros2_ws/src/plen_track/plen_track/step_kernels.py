@@ -96,7 +96,7 @@ class LinkBuffer:
         return FrameLinks(ids[rows], from_frame.copy(), from_particle.copy(), to.copy(), method.copy())
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _link_one(hist_xyz, hist_frame, n_measured, last_frame, last_particle, row, particle, xyz, frame, method, owner,
               link_rows, link_from_frame, link_from_particle, link_to, link_method, link_count):
     """Record the link of track ``row`` (from its last measured point) to ``particle`` of ``frame``,
