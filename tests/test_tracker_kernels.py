@@ -227,7 +227,7 @@ def test_warm_up_compiles_every_kernel():
     names += [(kernels, "compact_kernel")]
     names += [(step_kernels, name)
               for name in ("join_kernel", "field_round_kernel", "predict_kernel", "result_kernel",
-                           "step_quantile_kernel")]
+                           "step_quantile_kernel", "vote_round_kernel")]
     missing = [name for module, name in names if not getattr(module, name).signatures]
     assert not missing, missing
     # what the warm-up compiled serves a real run: tracking (gaps, new and ended tracks) compiles nothing more

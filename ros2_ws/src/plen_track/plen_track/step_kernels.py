@@ -11,6 +11,8 @@ Each kernel sits beside the readable reference of its step, which ``Tracker(comp
   `plen_track.track_store.TrackStore.append` does, the particle owned) is `predict_kernel`'s too;
 - `field_round_kernel`: one round of step 2's field links (``Tracker._initialise``): the local
   field at the open ends, their candidates around it, the one-to-one choice and `join_kernel`;
+- `vote_round_kernel`: the first round's neighbourhood vote (``Tracker._initialise``), with
+  `join_kernel`;
 - `predict_kernel`: step 1, the polynomial prediction of the established and the tentative
   tracks, their candidates, the one-to-one choice and the next frame's prediction radii
   (``Tracker._predict_reference``);
@@ -33,6 +35,7 @@ from plen_track.kernels import (
     _grid_kernel,
     affine_field_kernel,
     candidates_kernel,
+    confirmations_kernel,
     greedy_kernel,
     k_nearest_kernel,
     kinematics_kernel,
@@ -248,6 +251,112 @@ def field_round_kernel(prev_xyz, open_prev, ask, xyz, frame, neighbours, min_nei
             ends[j] = open_prev[e]
             particles[j] = cols[c]
             linked[e] = True
+            j += 1
+    return join_kernel(prev_owner, ends, particles, method, prev_xyz, frame - 1, prev_stamp, ids, hist_xyz,
+                       hist_frame, n_measured, last_frame, last_particle, first_stamp, n_rows, next_id, xyz, frame,
+                       owner, link_rows, link_from_frame, link_from_particle, link_to, link_method, link_count)
+
+
+@njit(cache=True, nogil=True)
+def vote_round_kernel(prev_xyz, open_prev, cold, xyz, search_mm, search_z_weight, neighbour_mm, trust_mm, z_weight,
+                      max_candidates, max_neighbours, min_matches, prev_grid_xyz, prev_grid_index, prev_lo, prev_cell,
+                      prev_dims, prev_start, grid_xyz, lo, cell, dims, cell_start, prev_owner, prev_stamp, ids,
+                      hist_xyz, hist_frame, n_measured, last_frame, last_particle, first_stamp, n_rows, next_id, frame,
+                      owner, link_rows, link_from_frame, link_from_particle, link_to, link_method, link_count, method,
+                      linked):
+    """The neighbourhood vote of ``Tracker._initialise``'s first round (its reference with
+    ``compiled=False``): `plen_track.initialisation.neighbourhood_vote` from the open ends
+    ``open_prev[cold]`` (rows of ``prev_xyz``; their neighbours from the plain `PointGrid` of the
+    previous frame ``prev_grid_xyz`` .. ``prev_start``) to the free particles (``owner`` < 0) of
+    ``xyz`` (confirmations in its z-weighted trust-radius grid ``grid_xyz`` .. ``cell_start``), and
+    `join_kernel` of the chosen pairs with ``method``. Sets ``linked`` (per ``open_prev``); returns
+    the tracks started (the store needs room for ``cold.size`` more)."""
+    a_n = cold.size
+    n_free = 0
+    for p in range(owner.size):
+        if owner[p] < 0:
+            n_free += 1
+    if a_n == 0 or n_free == 0:
+        return 0
+    free = np.empty(n_free, np.int64)
+    free_xyz, free_w = np.empty((n_free, 3)), np.empty((n_free, 3))
+    j = 0
+    for p in range(owner.size):
+        if owner[p] < 0:
+            free[j] = p
+            for d in range(3):
+                free_xyz[j, d] = xyz[p, d]
+                free_w[j, d] = xyz[p, d]
+            free_w[j, 2] *= search_z_weight
+            j += 1
+    open_index = np.empty(a_n, np.int64)
+    open_xyz, open_w = np.empty((a_n, 3)), np.empty((a_n, 3))
+    for i in range(a_n):
+        open_index[i] = open_prev[cold[i]]
+        for d in range(3):
+            open_xyz[i, d] = prev_xyz[open_index[i], d]
+            open_w[i, d] = prev_xyz[open_index[i], d]
+        open_w[i, 2] *= search_z_weight
+    # the candidates: the nearest free particles within the search radius
+    kc = min(max_candidates, n_free)
+    f_lo, f_cell, f_dims, f_start, f_order, f_sorted = _grid_kernel(free_w, search_mm, 0.7, _CELLS_PER_POINT)
+    cd, cj_all = np.empty((a_n, kc)), np.empty((a_n, kc), np.int64)
+    k_nearest_kernel(open_w, kc, search_mm ** 2, f_sorted, f_order, f_lo, f_cell, f_dims, f_start, cd, cj_all)
+    n_cand = 0
+    for i in range(a_n):
+        for c in range(kc):
+            if np.isfinite(cd[i, c]):
+                n_cand += 1
+    if n_cand == 0:
+        return 0
+    ci, cj = np.empty(n_cand, np.int64), np.empty(n_cand, np.int64)
+    c = 0
+    for i in range(a_n):
+        for m in range(kc):
+            if np.isfinite(cd[i, m]):
+                ci[c], cj[c] = i, cj_all[i, m]
+                c += 1
+    # each end's neighbours in the previous frame (itself excluded), carried by each candidate's displacement
+    kn = min(max_neighbours + 1, prev_xyz.shape[0])
+    nd, nk = np.empty((a_n, kn)), np.empty((a_n, kn), np.int64)
+    k_nearest_kernel(open_xyz, kn, neighbour_mm ** 2, prev_grid_xyz, prev_grid_index, prev_lo, prev_cell, prev_dims,
+                     prev_start, nd, nk)
+    usable = np.empty((a_n, kn), np.bool_)
+    for i in range(a_n):
+        for m in range(kn):
+            usable[i, m] = np.isfinite(nd[i, m]) and nk[i, m] != open_index[i]
+            if not usable[i, m]:
+                nk[i, m] = 0
+    hits, residual = np.zeros(n_cand, np.int64), np.zeros(n_cand)
+    confirmations_kernel(open_xyz, free_xyz, prev_xyz, ci, cj, nk, usable, z_weight, grid_xyz, lo, cell, dims,
+                         cell_start, trust_mm ** 2, min_matches, hits, residual)
+    # most confirmations first; among equals the shorter displacement, then the smaller residual
+    n_conf = 0
+    for c in range(n_cand):
+        if hits[c] >= min_matches:
+            n_conf += 1
+    if n_conf == 0:
+        return 0
+    rows, cols, cost = np.empty(n_conf, np.int64), np.empty(n_conf, np.int64), np.empty(n_conf)
+    m = 0
+    for c in range(n_cand):
+        if hits[c] >= min_matches:
+            dx = free_xyz[cj[c], 0] - open_xyz[ci[c], 0]
+            dy = free_xyz[cj[c], 1] - open_xyz[ci[c], 1]
+            dz = (free_xyz[cj[c], 2] - open_xyz[ci[c], 2]) * search_z_weight
+            length = math.sqrt(dx * dx + dy * dy + dz * dz)
+            rows[m], cols[m] = ci[c], cj[c]
+            cost[m] = float(-hits[c]) + length / (4.0 * search_mm) + residual[c] / (4.0 * trust_mm)
+            m += 1
+    taken = np.zeros(n_conf, np.bool_)
+    n_taken = greedy_kernel(rows, cols, cost, rows.max() + 1, cols.max() + 1, taken)
+    ends, particles = np.empty(n_taken, np.int64), np.empty(n_taken, np.int64)
+    j = 0
+    for m in range(n_conf):
+        if taken[m]:
+            ends[j] = open_index[rows[m]]
+            particles[j] = free[cols[m]]
+            linked[cold[rows[m]]] = True
             j += 1
     return join_kernel(prev_owner, ends, particles, method, prev_xyz, frame - 1, prev_stamp, ids, hist_xyz,
                        hist_frame, n_measured, last_frame, last_particle, first_stamp, n_rows, next_id, xyz, frame,

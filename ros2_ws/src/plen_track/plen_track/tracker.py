@@ -63,6 +63,7 @@ from plen_track.step_kernels import (
     predict_kernel,
     result_kernel,
     step_quantile_kernel,
+    vote_round_kernel,
 )
 from plen_track.tables import RawTracks
 from plen_track.track_store import TrackStore
@@ -386,15 +387,17 @@ class Tracker:
                 # seeds where the field is no guide; the later rounds grow the field from them (the
                 # vote itself would find again what it found: its candidates only get taken)
                 cold = np.nonzero(~ever_supported)[0]
-                free = np.nonzero(now.owner < 0)[0]
-                c, d, _ = neighbourhood_vote(
-                    prev[open_prev[cold]], prev, self._prev_points, open_prev[cold], now.xyz[free], now.points_w,
-                    max(cfg.search_radius_mm, cfg.cold_search_spacings * spacing), 1.0,
-                    max(cfg.neighbourhood_radius_mm, 2.0 * spacing), cfg.trust_radius_mm, cfg.z_weight,
-                    cfg.max_candidates, cfg.max_neighbours, max(cfg.cold_min_matches, cfg.min_neighbour_matches),
-                    compiled=self.compiled)
-                self._join(now, open_prev[cold[c]], free[d], LinkMethod.NEIGHBOURHOOD)
-                linked[cold[c]] = True
+                vote = (max(cfg.search_radius_mm, cfg.cold_search_spacings * spacing), 1.0,
+                        max(cfg.neighbourhood_radius_mm, 2.0 * spacing), cfg.trust_radius_mm, cfg.z_weight,
+                        cfg.max_candidates, cfg.max_neighbours, max(cfg.cold_min_matches, cfg.min_neighbour_matches))
+                if self.compiled:       # as below, in one call (plen_track.step_kernels.vote_round_kernel)
+                    self._vote_round(now, open_prev, cold, vote, linked)
+                else:
+                    free = np.nonzero(now.owner < 0)[0]
+                    c, d, _ = neighbourhood_vote(prev[open_prev[cold]], prev, self._prev_points, open_prev[cold],
+                                                 now.xyz[free], now.points_w, *vote, compiled=False)
+                    self._join(now, open_prev[cold[c]], free[d], LinkMethod.NEIGHBOURHOOD)
+                    linked[cold[c]] = True
             open_prev, ever_supported, ever_near = open_prev[~linked], ever_supported[~linked], ever_near[~linked]
             if not linked.any():      # nothing new to grow from
                 break
@@ -424,6 +427,23 @@ class Tracker:
         st.n += started
         st.next_id += started
         return supported, near
+
+    def _vote_round(self, now: _Frame, open_prev: np.ndarray, cold: np.ndarray, vote: tuple,
+                    linked: np.ndarray) -> None:
+        """The first round's vote from the open ends ``open_prev[cold]`` (``vote``: the search, its z
+        weight, the neighbourhood and trust radii, the z weight, the candidate and neighbour counts, the
+        confirmations needed), joined; sets ``linked``."""
+        st = self._store
+        prev_grid, grid = self._prev_points.grid(vote[2], cell_radii=0.7), now.points_w.grid(vote[3])
+        st.reserve(len(cold))
+        started = vote_round_kernel(
+            self._prev_xyz, open_prev, cold, now.xyz, *vote, prev_grid.sorted_xyz, prev_grid.order, prev_grid.lo,
+            prev_grid.cell, prev_grid.dims, prev_grid.cell_start, grid.sorted_xyz, grid.lo, grid.cell, grid.dims,
+            grid.cell_start, self._prev_owner, self._prev_stamp, st.ids, st.hist_xyz, st.hist_frame, st.n_measured,
+            st.last_frame, st.last_particle, st.first_stamp, st.n, st.next_id, now.index, now.owner,
+            *now.links.columns(), np.array([LinkMethod.NEIGHBOURHOOD], np.int8), linked)
+        st.n += started
+        st.next_id += started
 
     def _field_round_reference(self, now: _Frame, open_prev: np.ndarray, ask: np.ndarray, spacing: float,
                                linked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
