@@ -223,7 +223,7 @@ def test_warm_up_compiles_every_kernel():
     kernels.warm_up()
     names = [(kernels, name) for name in ("confirmations_kernel", "k_nearest_kernel", "candidates_kernel",
                                           "affine_field_kernel", "polynomial_fit_kernel", "greedy_kernel",
-                                          "kinematics_kernel")]
+                                          "kinematics_kernel", "spacing_median_kernel")]
     names += [(kernels, "compact_kernel")]
     names += [(step_kernels, name)
               for name in ("join_kernel", "field_round_kernel", "predict_kernel", "result_kernel",

@@ -33,6 +33,7 @@ from plen_track.kernels import (
     bounds_kernel,
     candidates_kernel,
     confirmations_kernel,
+    spacing_median_kernel,
 )
 from plen_track.matching import greedy_one_to_one, quantile, z_weighted
 
@@ -48,7 +49,7 @@ def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples
     (plain 3-D) divided by the Poisson factor 0.554; inf for fewer than two points.
 
     ``compiled=False``: a k-d tree query, the reference; compiled: a grid search
-    (`plen_track.kernels.k_nearest_kernel`) within the mean spacing of a uniform filling of the
+    (`plen_track.kernels.spacing_median_kernel`) within the mean spacing of a uniform filling of the
     bounding box. A point with no neighbour there is farther than every one found, so the median
     is exact while it falls on found ones; the k-d tree (``tree``, built if None) only otherwise.
     """
@@ -61,8 +62,7 @@ def mean_spacing_mm(xyz_mm: np.ndarray, tree: cKDTree | None = None, max_samples
         lo, hi = bounds_kernel(points)
         radius = float(np.cbrt(np.prod(hi - lo) / n))
         if radius > 0:
-            nearest = PointGrid(points, radius, cell_radii=1.0).k_nearest(sample, 2, radius)[0][:, 1]
-            median = quantile(nearest, 0.5)
+            median = spacing_median_kernel(points, -(-n // max_samples), radius)
             if np.isfinite(median):
                 return median / _POISSON_NN_FACTOR
     tree = tree if tree is not None else cKDTree(xyz_mm)

@@ -8,6 +8,8 @@ of its step (``compiled=False`` there; tests/test_tracker_kernels.py compares th
   `plen_track.initialisation.predicted_links` (the reference: a k-d tree query), over the grid;
 - `k_nearest_kernel`: the k nearest sources within a radius of `plen_track.initialisation.field_estimate`
   (the reference: a k-d tree of the sources per call);
+- `spacing_median_kernel`: the median nearest-neighbour distance of `plen_track.initialisation.mean_spacing_mm`
+  (the reference: a k-d tree query);
 - `greedy_kernel`: the sequential greedy one-to-one choice of `plen_track.matching.greedy_one_to_one`
   (the reference: the same choice in vectorised numpy rounds);
 - `polynomial_fit_kernel`: the least-squares polynomials of `plen_track.track_store.TrackStore.fit`
@@ -531,6 +533,38 @@ def k_nearest_kernel(query, k, ub2, grid_xyz, grid_index, lo, cell, dims, cell_s
             else:
                 dist[i, b] = np.inf
                 idx[i, b] = grid_xyz.shape[0]
+
+
+@njit(cache=True, nogil=True)
+def _quantile(values, q):
+    """``plen_track.matching.quantile(values, q)``: numpy's linear interpolation (NaN for none)."""
+    n = values.size
+    if n == 0:
+        return np.nan
+    ordered = np.sort(values)
+    position = q * (n - 1)
+    lo = int(position)
+    fraction = position - lo
+    if fraction == 0.0:
+        return ordered[lo]
+    return ordered[lo] + fraction * (ordered[lo + 1] - ordered[lo])
+
+
+@njit(cache=True, nogil=True)
+def spacing_median_kernel(xyz, step, radius):
+    """Median distance from every ``step``-th point of ``xyz`` (N, 3) to its nearest other point within
+    ``radius`` (inf where none; the distance `k_nearest_kernel` with k = 2 finds over a `PointGrid` of
+    cells of one ``radius``), for `plen_track.initialisation.mean_spacing_mm`."""
+    lo, cell, dims, cell_start, order, sorted_xyz = _grid_kernel(xyz, radius, 1.0, _CELLS_PER_POINT)
+    m = (xyz.shape[0] + step - 1) // step
+    nearest = np.empty(m)
+    best_d2, best_s = np.empty(2), np.empty(2, np.int64)
+    for i in range(m):
+        p = i * step
+        found = _k_nearest(xyz[p, 0], xyz[p, 1], xyz[p, 2], 2, radius ** 2, sorted_xyz, lo, cell, dims, cell_start,
+                           best_d2, best_s)
+        nearest[i] = math.sqrt(best_d2[1]) if found == 2 else np.inf
+    return _quantile(nearest, 0.5)
 
 
 @njit(cache=True, nogil=True)

@@ -33,6 +33,7 @@ from plen_track.frame_result import FrameLinks, TrackState, empty_links
 from plen_track.kernels import (
     _CELLS_PER_POINT,
     _grid_kernel,
+    _quantile,
     affine_field_kernel,
     candidates_kernel,
     confirmations_kernel,
@@ -361,21 +362,6 @@ def vote_round_kernel(prev_xyz, open_prev, cold, xyz, search_mm, search_z_weight
     return join_kernel(prev_owner, ends, particles, method, prev_xyz, frame - 1, prev_stamp, ids, hist_xyz,
                        hist_frame, n_measured, last_frame, last_particle, first_stamp, n_rows, next_id, xyz, frame,
                        owner, link_rows, link_from_frame, link_from_particle, link_to, link_method, link_count)
-
-
-@njit(cache=True, nogil=True)
-def _quantile(values, q):
-    """``plen_track.matching.quantile(values, q)``: numpy's linear interpolation (NaN for none)."""
-    n = values.size
-    if n == 0:
-        return np.nan
-    ordered = np.sort(values)
-    position = q * (n - 1)
-    lo = int(position)
-    fraction = position - lo
-    if fraction == 0.0:
-        return ordered[lo]
-    return ordered[lo] + fraction * (ordered[lo + 1] - ordered[lo])
 
 
 @njit(cache=True, nogil=True)
