@@ -47,8 +47,8 @@ NOISE_MM = (0.02, 0.02, 0.4)
 MISSING = 0.03
 #: the tracker's steps timed by --stages: (object path, attribute, label)
 STAGES = (("tracker.Tracker", "_predict", "predict"), ("tracker.Tracker", "_initialise", "initialise"),
-          ("tracker", "field_estimate", "  field estimate"), ("tracker", "neighbourhood_vote", "  vote"),
-          ("tracker.Tracker", "_join", "  join"), ("tracker.Tracker", "_result", "result"),
+          ("tracker.Tracker", "_field_round", "  field rounds"), ("tracker.Tracker", "_vote_round", "  vote"),
+          ("tracker.Tracker", "_thesis_two_frame", "  thesis two-frame"), ("tracker.Tracker", "_result", "result"),
           ("tracker.Tracker", "_advance", "advance"), ("tracker", "mean_spacing_mm", "spacing"))
 
 
