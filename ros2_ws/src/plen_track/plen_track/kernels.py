@@ -8,12 +8,12 @@ of its step (``compiled=False`` there; tests/test_tracker_kernels.py compares th
   `plen_track.initialisation.predicted_links` (the reference: a k-d tree query), over the grid;
 - `k_nearest_kernel`: the k nearest sources within a radius of `plen_track.initialisation.field_estimate`
   (the reference: a k-d tree of the sources per call);
+- `spacing_median_kernel`: the median nearest-neighbour distance of `plen_track.initialisation.mean_spacing_mm`
+  (the reference: a k-d tree query);
 - `greedy_kernel`: the sequential greedy one-to-one choice of `plen_track.matching.greedy_one_to_one`
   (the reference: the same choice in vectorised numpy rounds);
 - `polynomial_fit_kernel`: the least-squares polynomials of `plen_track.track_store.TrackStore.fit`
   read straight from the ring buffer (the reference: `plen_track.polyfit.fit_polynomials`);
-- `append_kernel`: `plen_track.track_store.TrackStore.append`'s writes into the ring buffer (the
-  reference: numpy fancy-index assignments);
 - `compact_kernel`: `plen_track.track_store.TrackStore.compact` (the reference: numpy copies).
 
 Whole steps built from these are in `plen_track.step_kernels`.
@@ -125,7 +125,7 @@ def _grid_kernel(xyz, radius, cell_radii, cells_per_point):
     return lo, cell, dims, cell_start, order, sorted_xyz
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _pairwise_sum(values, n):
     """numpy's summation order for ``n`` < 128 values (so that sums match the reference's)."""
     if n < 8:
@@ -146,7 +146,7 @@ def _pairwise_sum(values, n):
     return total
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _nearest_within(qx, qy, qz, ub2, grid_xyz, lo, cell, dims, cell_start):
     """Squared distance to the nearest grid point strictly within sqrt(``ub2``) of q (inf if none):
     every cell the ball meets, visited directly (the distance `_k_nearest` with k = 1 finds, without
@@ -279,22 +279,6 @@ def polynomial_fit_kernel(hist_xyz, hist_frame, n_measured, rows, frame, order, 
 
 
 @njit(cache=True, nogil=True)
-def append_kernel(hist_xyz, hist_frame, n_measured, last_frame, last_particle, rows, xyz, frame, particles):
-    """One measured point per track row into the ring buffer of `plen_track.track_store.TrackStore`
-    (its ``append``): position ``xyz`` (K, 3), ``frame``, particle index ``particles`` (K,)."""
-    history = hist_xyz.shape[1]
-    for i in range(rows.size):
-        r = rows[i]
-        slot = n_measured[r] % history
-        for d in range(3):
-            hist_xyz[r, slot, d] = xyz[i, d]
-        hist_frame[r, slot] = frame
-        n_measured[r] += 1
-        last_frame[r] = frame
-        last_particle[r] = particles[i]
-
-
-@njit(cache=True, nogil=True)
 def compact_kernel(keep, ids, hist_xyz, hist_frame, n_measured, last_frame, last_particle, first_stamp, remap):
     """`plen_track.track_store.TrackStore.compact`: the rows where ``keep`` (n,) moved down in order,
     in every per-track array; ``remap`` (n + 1,) (-1 in) gets old row -> new row. Returns the rows kept."""
@@ -335,7 +319,7 @@ def kinematics_kernel(hist_xyz, hist_frame, n_measured, n_rows, frame, t_eval, p
             acceleration[row, d] = 2.0 * c2
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _solve_4(a, b, x):
     """x (4, m) = a^-1 b by Gaussian elimination with partial pivoting (a, b are overwritten)."""
     n, m = 4, b.shape[1]
@@ -453,7 +437,7 @@ def _offer(d2, s, k, ub2, best_d2, best_s, n_best):
     return min(n_best + 1, k)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
     """The ``k`` nearest grid points (positions in the sorted grid) strictly within sqrt(``ub2``) of
     q, nearest first, into ``best_d2``/``best_s``; returns how many.
@@ -476,32 +460,39 @@ def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2
                  qz - (lo[2] + qcz * cell), lo[2] + (qcz + 1) * cell - qz)
     margin = max(margin, 0.0) * (1.0 - 1e-9)
     rings = max(qcx - x0, x1 - qcx, qcy - y0, y1 - qcy, qcz - z0, z1 - qcz)
+    worst = ub2                  # what a point must beat: the bound, then (k found) the k-th best
     for ring in range(rings + 1):
         if ring > 0:
             gap = (ring - 1) * cell + margin
-            if gap * gap >= ub2 or (n_best == k and gap * gap >= best_d2[k - 1]):
+            if gap * gap >= worst:
                 break
+        za, zb = max(z0, qcz - ring), min(z1, qcz + ring)
         for cx in range(max(x0, qcx - ring), min(x1, qcx + ring) + 1):
+            gap_x = _gap(qx, lo[0], cell, cx)
             for cy in range(max(y0, qcy - ring), min(y1, qcy + ring) + 1):
-                on_x_or_y = abs(cx - qcx) == ring or abs(cy - qcy) == ring
-                gap_xy = _gap(qx, lo[0], cell, cx) + _gap(qy, lo[1], cell, cy)
-                for cz in range(max(z0, qcz - ring), min(z1, qcz + ring) + 1):
-                    if not on_x_or_y and abs(cz - qcz) != ring:
+                # a cell whose box is no nearer than that holds no point that could count
+                gap_xy = gap_x + _gap(qy, lo[1], cell, cy)
+                if gap_xy >= worst:
+                    continue
+                row = (cx * dims[1] + cy) * dims[2]
+                # a column on the ring's sides is on the ring throughout; one inside only at its two ends
+                step = 1 if ring == 0 or abs(cx - qcx) == ring or abs(cy - qcy) == ring else 2 * ring
+                for cz in range(qcz - ring, qcz + ring + 1, step):
+                    if cz < za or cz > zb or gap_xy + _gap(qz, lo[2], cell, cz) >= worst:
                         continue
-                    # a cell whose box is no nearer than the bound holds no point that could count
-                    box2 = gap_xy + _gap(qz, lo[2], cell, cz)
-                    if box2 >= ub2 or (n_best == k and box2 >= best_d2[k - 1]):
-                        continue
-                    c = (cx * dims[1] + cy) * dims[2] + cz
-                    for s in range(cell_start[c], cell_start[c + 1]):
+                    for s in range(cell_start[row + cz], cell_start[row + cz + 1]):
                         dx = qx - grid_xyz[s, 0]
                         dy = qy - grid_xyz[s, 1]
                         dz = qz - grid_xyz[s, 2]
-                        n_best = _offer(dx * dx + dy * dy + dz * dz, s, k, ub2, best_d2, best_s, n_best)
+                        d2 = dx * dx + dy * dy + dz * dz
+                        if d2 < worst:
+                            n_best = _offer(d2, s, k, ub2, best_d2, best_s, n_best)
+                            if n_best == k:
+                                worst = best_d2[k - 1]
     return n_best
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _k_nearest_direct(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
     """`_k_nearest` for a ball that meets few cells: every cell it meets, visited in grid order (the
     z cells of a column are contiguous), the points strictly within sqrt(``ub2``) kept, k best."""
@@ -510,6 +501,7 @@ def _k_nearest_direct(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, 
     x0, x1 = _cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0])
     y0, y1 = _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1])
     z0, z1 = _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2])
+    worst = ub2                  # what a point must beat: the bound, then (k found) the k-th best
     for cx in range(x0, x1 + 1):
         for cy in range(y0, y1 + 1):
             row = (cx * dims[1] + cy) * dims[2]
@@ -517,7 +509,11 @@ def _k_nearest_direct(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, 
                 dx = qx - grid_xyz[s, 0]
                 dy = qy - grid_xyz[s, 1]
                 dz = qz - grid_xyz[s, 2]
-                n_best = _offer(dx * dx + dy * dy + dz * dz, s, k, ub2, best_d2, best_s, n_best)
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < worst:
+                    n_best = _offer(d2, s, k, ub2, best_d2, best_s, n_best)
+                    if n_best == k:
+                        worst = best_d2[k - 1]
     return n_best
 
 
@@ -537,6 +533,38 @@ def k_nearest_kernel(query, k, ub2, grid_xyz, grid_index, lo, cell, dims, cell_s
             else:
                 dist[i, b] = np.inf
                 idx[i, b] = grid_xyz.shape[0]
+
+
+@njit(cache=True, nogil=True)
+def _quantile(values, q):
+    """``plen_track.matching.quantile(values, q)``: numpy's linear interpolation (NaN for none)."""
+    n = values.size
+    if n == 0:
+        return np.nan
+    ordered = np.sort(values)
+    position = q * (n - 1)
+    lo = int(position)
+    fraction = position - lo
+    if fraction == 0.0:
+        return ordered[lo]
+    return ordered[lo] + fraction * (ordered[lo + 1] - ordered[lo])
+
+
+@njit(cache=True, nogil=True)
+def spacing_median_kernel(xyz, step, radius):
+    """Median distance from every ``step``-th point of ``xyz`` (N, 3) to its nearest other point within
+    ``radius`` (inf where none; the distance `k_nearest_kernel` with k = 2 finds over a `PointGrid` of
+    cells of one ``radius``), for `plen_track.initialisation.mean_spacing_mm`."""
+    lo, cell, dims, cell_start, order, sorted_xyz = _grid_kernel(xyz, radius, 1.0, _CELLS_PER_POINT)
+    m = (xyz.shape[0] + step - 1) // step
+    nearest = np.empty(m)
+    best_d2, best_s = np.empty(2), np.empty(2, np.int64)
+    for i in range(m):
+        p = i * step
+        found = _k_nearest(xyz[p, 0], xyz[p, 1], xyz[p, 2], 2, radius ** 2, sorted_xyz, lo, cell, dims, cell_start,
+                           best_d2, best_s)
+        nearest[i] = math.sqrt(best_d2[1]) if found == 2 else np.inf
+    return _quantile(nearest, 0.5)
 
 
 @njit(cache=True, nogil=True)

@@ -56,7 +56,15 @@ from plen_track.initialisation import (
     predicted_links,
 )
 from plen_track.matching import greedy_one_to_one, quantile, z_weighted
-from plen_track.step_kernels import LinkBuffer, link_kernel, predict_kernel, result_kernel, step_quantile_kernel
+from plen_track.step_kernels import (
+    LinkBuffer,
+    field_round_kernel,
+    join_kernel,
+    predict_kernel,
+    result_kernel,
+    step_quantile_kernel,
+    vote_round_kernel,
+)
 from plen_track.tables import RawTracks
 from plen_track.track_store import TrackStore
 
@@ -271,15 +279,11 @@ class Tracker:
     # ------------------------------------------------------------------ steps
     def _link(self, now: _Frame, rows: np.ndarray, particles: np.ndarray, method) -> None:
         """Continue track ``rows`` with ``particles`` of this frame (``method``: one LinkMethod, or one per
-        link): `plen_track.step_kernels.link_kernel`, or (``compiled=False``) the numpy reference."""
+        link): the numpy reference of the bookkeeping that `plen_track.step_kernels`' steps do inside
+        (``_link_one``)."""
         st = self._store
-        if self.compiled:
-            link_kernel(st.hist_xyz, st.hist_frame, st.n_measured, st.last_frame, st.last_particle,
-                        np.asarray(rows, np.int64), np.asarray(particles, np.int64), now.xyz, now.index,
-                        np.asarray(method, np.int8).reshape(-1), now.owner, *now.links.columns())
-            return
         now.links.add(rows, st.last_frame[rows], st.last_particle[rows], particles, method)
-        st.append(rows, now.xyz[particles], now.index, particles, compiled=False)
+        st.append(rows, now.xyz[particles], now.index, particles)
         now.owner[particles] = rows
 
     def _predict(self, now: _Frame) -> None:
@@ -370,36 +374,30 @@ class Tracker:
         for round_index in range(cfg.growth_rounds):
             if open_prev.size == 0 or not (now.owner < 0).any():
                 break
-            source_from, source_to = self._sources(now)
             # after the first round only the ends without support can gain it (from new links)
             ask = np.nonzero(~ever_supported)[0]
-            est = field_estimate(prev[open_prev[ask]], prev[source_from], now.xyz[source_to] - prev[source_from],
-                                 cfg.field_neighbours, cfg.field_min_neighbours, cfg.field_radius_spacings * spacing,
-                                 cfg.z_weight, cfg.trust_radius_mm, min(cfg.field_max_radius_mm, cfg.search_radius_mm),
-                                 compiled=self.compiled)
-            ever_supported[ask] |= est.supported
-            ever_near[ask] |= est.near
             linked = np.zeros(len(open_prev), dtype=bool)
-            sup = np.nonzero(est.supported)[0]
-            a, b = predicted_links(prev[open_prev[ask[sup]]] + est.displacement_mm[sup], est.radius_mm[sup],
-                                   now.points_w, now.owner < 0, cfg.z_weight, grid_radius_mm=cfg.prediction_radius_mm,
-                                   compiled=self.compiled)
-            sup = ask[sup]
-            self._join(now, open_prev[sup[a]], b, LinkMethod.FIELD)
-            linked[sup[a]] = True
+            if self.compiled:
+                supported, near = self._field_round(now, open_prev, ask, spacing, linked)
+            else:
+                supported, near = self._field_round_reference(now, open_prev, ask, spacing, linked)
+            ever_supported[ask] |= supported
+            ever_near[ask] |= near
             if round_index == 0:
                 # seeds where the field is no guide; the later rounds grow the field from them (the
                 # vote itself would find again what it found: its candidates only get taken)
                 cold = np.nonzero(~ever_supported)[0]
-                free = np.nonzero(now.owner < 0)[0]
-                c, d, _ = neighbourhood_vote(
-                    prev[open_prev[cold]], prev, self._prev_points, open_prev[cold], now.xyz[free], now.points_w,
-                    max(cfg.search_radius_mm, cfg.cold_search_spacings * spacing), 1.0,
-                    max(cfg.neighbourhood_radius_mm, 2.0 * spacing), cfg.trust_radius_mm, cfg.z_weight,
-                    cfg.max_candidates, cfg.max_neighbours, max(cfg.cold_min_matches, cfg.min_neighbour_matches),
-                    compiled=self.compiled)
-                self._join(now, open_prev[cold[c]], free[d], LinkMethod.NEIGHBOURHOOD)
-                linked[cold[c]] = True
+                vote = (max(cfg.search_radius_mm, cfg.cold_search_spacings * spacing), 1.0,
+                        max(cfg.neighbourhood_radius_mm, 2.0 * spacing), cfg.trust_radius_mm, cfg.z_weight,
+                        cfg.max_candidates, cfg.max_neighbours, max(cfg.cold_min_matches, cfg.min_neighbour_matches))
+                if self.compiled:       # as below, in one call (plen_track.step_kernels.vote_round_kernel)
+                    self._vote_round(now, open_prev, cold, vote, linked)
+                else:
+                    free = np.nonzero(now.owner < 0)[0]
+                    c, d, _ = neighbourhood_vote(prev[open_prev[cold]], prev, self._prev_points, open_prev[cold],
+                                                 now.xyz[free], now.points_w, *vote, compiled=False)
+                    self._join(now, open_prev[cold[c]], free[d], LinkMethod.NEIGHBOURHOOD)
+                    linked[cold[c]] = True
             open_prev, ever_supported, ever_near = open_prev[~linked], ever_supported[~linked], ever_near[~linked]
             if not linked.any():      # nothing new to grow from
                 break
@@ -410,6 +408,64 @@ class Tracker:
             a, b, method = self._thesis_two_frame(cold, now, free)
             self._join(now, a, b, method)
 
+    def _field_round(self, now: _Frame, open_prev: np.ndarray, ask: np.ndarray, spacing: float,
+                     linked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One round of field links as one compiled call (`plen_track.step_kernels.field_round_kernel`),
+        the same links as `_field_round_reference`."""
+        cfg, st = self.config, self._store
+        supported, near = np.zeros(len(ask), dtype=bool), np.zeros(len(ask), dtype=bool)
+        max_search = min(cfg.field_max_radius_mm, cfg.search_radius_mm)
+        grid = now.points_w.grid(max(max_search, cfg.prediction_radius_mm))
+        st.reserve(len(ask))
+        started = field_round_kernel(
+            self._prev_xyz, open_prev, ask, now.xyz, now.index, cfg.field_neighbours, cfg.field_min_neighbours,
+            cfg.field_radius_spacings * spacing, cfg.z_weight, cfg.trust_radius_mm, max_search, 4, grid.sorted_xyz,
+            grid.order, grid.lo, grid.cell, grid.dims, grid.cell_start, self._prev_owner, self._prev_stamp, st.ids,
+            st.hist_xyz, st.hist_frame, st.n_measured, st.last_frame, st.last_particle, st.first_stamp, st.n,
+            st.next_id, now.owner, *now.links.columns(), np.array([LinkMethod.FIELD], np.int8), supported, near,
+            linked)
+        st.n += started
+        st.next_id += started
+        return supported, near
+
+    def _vote_round(self, now: _Frame, open_prev: np.ndarray, cold: np.ndarray, vote: tuple,
+                    linked: np.ndarray) -> None:
+        """The first round's vote from the open ends ``open_prev[cold]`` (``vote``: the search, its z
+        weight, the neighbourhood and trust radii, the z weight, the candidate and neighbour counts, the
+        confirmations needed), joined; sets ``linked``."""
+        st = self._store
+        prev_grid, grid = self._prev_points.grid(vote[2], cell_radii=0.7), now.points_w.grid(vote[3])
+        st.reserve(len(cold))
+        started = vote_round_kernel(
+            self._prev_xyz, open_prev, cold, now.xyz, *vote, prev_grid.sorted_xyz, prev_grid.order, prev_grid.lo,
+            prev_grid.cell, prev_grid.dims, prev_grid.cell_start, grid.sorted_xyz, grid.lo, grid.cell, grid.dims,
+            grid.cell_start, self._prev_owner, self._prev_stamp, st.ids, st.hist_xyz, st.hist_frame, st.n_measured,
+            st.last_frame, st.last_particle, st.first_stamp, st.n, st.next_id, now.index, now.owner,
+            *now.links.columns(), np.array([LinkMethod.NEIGHBOURHOOD], np.int8), linked)
+        st.n += started
+        st.next_id += started
+
+    def _field_round_reference(self, now: _Frame, open_prev: np.ndarray, ask: np.ndarray, spacing: float,
+                               linked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One round of field links: the displacement at the open ends ``open_prev[ask]`` from the links
+        into this frame so far (`plen_track.initialisation.field_estimate`), their partners around it
+        (`plen_track.initialisation.predicted_links`), the new links joined; sets ``linked`` (per
+        ``open_prev``) and returns ``supported`` and ``near`` (per ``ask``)."""
+        cfg, prev = self.config, self._prev_xyz
+        source_from, source_to = self._sources(now)
+        est = field_estimate(prev[open_prev[ask]], prev[source_from], now.xyz[source_to] - prev[source_from],
+                             cfg.field_neighbours, cfg.field_min_neighbours, cfg.field_radius_spacings * spacing,
+                             cfg.z_weight, cfg.trust_radius_mm, min(cfg.field_max_radius_mm, cfg.search_radius_mm),
+                             compiled=False)
+        sup = np.nonzero(est.supported)[0]
+        a, b = predicted_links(prev[open_prev[ask[sup]]] + est.displacement_mm[sup], est.radius_mm[sup],
+                               now.points_w, now.owner < 0, cfg.z_weight, grid_radius_mm=cfg.prediction_radius_mm,
+                               compiled=False)
+        sup = ask[sup]
+        self._join(now, open_prev[sup[a]], b, LinkMethod.FIELD)
+        linked[sup[a]] = True
+        return est.supported, est.near
+
     def _sources(self, now: _Frame) -> tuple[np.ndarray, np.ndarray]:
         """(previous-frame particle, this-frame particle) of every link into this frame so far from
         the frame just before: the displacements that estimate the local field."""
@@ -419,10 +475,21 @@ class Tracker:
 
     def _join(self, now: _Frame, prev_particles: np.ndarray, particles: np.ndarray, method) -> None:
         """Two-frame links: extend the open end's track, or start a track (step 3, new tracks) with its
-        first point in the previous frame and its second in this one."""
+        first point in the previous frame and its second in this one: one compiled call
+        (`plen_track.step_kernels.join_kernel`), or (``compiled=False``) the numpy reference below."""
         if prev_particles.size == 0:
             return
         st = self._store
+        if self.compiled:
+            st.reserve(prev_particles.size)
+            started = join_kernel(self._prev_owner, np.asarray(prev_particles, np.int64),
+                                  np.asarray(particles, np.int64), np.asarray(method, np.int8).reshape(-1),
+                                  self._prev_xyz, self._frame, self._prev_stamp, st.ids, st.hist_xyz, st.hist_frame,
+                                  st.n_measured, st.last_frame, st.last_particle, st.first_stamp, st.n, st.next_id,
+                                  now.xyz, now.index, now.owner, *now.links.columns())
+            st.n += started
+            st.next_id += started
+            return
         owner = self._prev_owner[prev_particles]
         extend = owner >= 0
         if np.ndim(method) == 0:
@@ -436,8 +503,7 @@ class Tracker:
             return
         rows = st.add(starts.size, self._prev_stamp)
         # the first point, in the previous frame; then the link from it, as any other
-        st.append(rows, self._prev_xyz[prev_particles[starts]], self._frame, prev_particles[starts],
-                  compiled=self.compiled)
+        st.append(rows, self._prev_xyz[prev_particles[starts]], self._frame, prev_particles[starts])
         self._prev_owner[prev_particles[starts]] = rows
         self._link(now, rows, particles[starts], method if np.ndim(method) == 0 else method[starts])
 
