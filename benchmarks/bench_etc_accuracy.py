@@ -21,9 +21,13 @@ handling modes (the thesis's main error), the best-estimate rules and the lens-t
 errors by virtual depth.
 
 ``--cameras N`` (N > 0): the same scoring over the first N cameras of the family
-(`plen_driver.synth.family`, each with its true calibration, white and volume) for every
-`TypeFit`: a row per camera, then the median and the worst over the cameras, and the located
-fraction by virtual depth pooled over the cameras; "ms" is the median CPU time of `locate`.
+(`plen_driver.synth.family`, each with its true calibration, white and volume) for every method
+of ``--methods`` (`FAMILY_METHODS`: the ETC fits ``per_type`` / ``joint``, ``joint-ls2`` =
+joint with ``large_spot_ratio`` 2, ``etc-correlation``, ``refocus-raw``): a row per camera, then
+the median and the worst over the cameras, and per density and method the located fraction and
+95 % half-widths by virtual depth (median and worst over the cameras, per bin); "ms" is the
+median CPU time of ``locate``. ``--stages`` adds, for the ETC methods, where the particles are
+lost against ground truth (detection, grouping, depth, merge: `stage_losses`), per camera.
 ``--psf MODEL`` draws every camera with that spot model (all else as drawn).
 """
 from __future__ import annotations
@@ -37,7 +41,7 @@ from plen_driver.synth.psf import PSF_MODELS
 from plen_driver.synth.render import OpticsParams, SyntheticCamera
 from plen_driver.synth.truth import Particles
 from plen_locate.etc import BestEstimate, BorderMode, EtcConfig, EtcLocator, TypeFit
-from plen_locate.evaluation import LocationScore, locatable
+from plen_locate.evaluation import LocationScore, locatable, match_to_truth
 from plen_locate.presets import get_preset
 
 TOLERANCE_XY_MM = 0.5
@@ -120,23 +124,39 @@ def line(label, all_particles, seen, cpu_s):
 def by_depth(matchings):
     """Print located fraction and 95 % errors per bin of true virtual depth."""
     print(f"\n{'v (truth, type mean)':<22} {'truth':>6} {'located':>8} {'X95 mm':>7} {'Y95 mm':>7} {'Z95 mm':>7}")
-    for low, high in DEPTH_BINS:
-        n_truth = n_found = 0
-        errors = []
-        for matching, xyz, truth in matchings:
-            v = np.nanmean(truth.virtual_depth, axis=1)
-            in_bin = (v >= low) & (v < high)
-            n_truth += int(in_bin.sum())
-            found = in_bin[matching.truth]
-            n_found += int(found.sum())
-            errors.append(xyz[matching.detected[found]] - truth.xyz_mm[matching.truth[found]])
-        errors = np.concatenate(errors)
-        hw = np.percentile(np.abs(errors), 95, axis=0) if len(errors) else np.full(3, np.nan)
-        located = n_found / n_truth if n_truth else float("nan")
+    for (low, high), (n_truth, located, *hw) in zip(DEPTH_BINS, depth_rows(matchings)):
         print(f"{f'{low:.0f}-{high:.0f}':<22} {n_truth:>6d} {located:>8.3f} {hw[0]:>7.3f} {hw[1]:>7.3f} {hw[2]:>7.3f}")
 
 
 FAMILY_COLUMNS = ("located", "ghosts", "x95_mm", "y95_mm", "z95_mm", "ms")
+
+
+def _etc(**updates):
+    """Factory of an `EtcLocator` with ``updates`` to the default `EtcConfig`."""
+    return lambda calibration, white: EtcLocator(calibration, white, EtcConfig().with_updates(**updates))
+
+
+def _correlation(calibration, white):
+    """`CorrelationEtcLocator` with its defaults (the ETC detection, linked by cross-correlation)."""
+    from plen_locate.refocus.etc_correlation import CorrelationEtcLocator
+    return CorrelationEtcLocator(calibration, white)
+
+
+def _refocus_raw(calibration, white):
+    """`RawRefocusLocator` with its defaults (plen's own depth maps and total focus from the raw frame)."""
+    from plen_locate.refocus.raw_depth import RawRefocusLocator
+    return RawRefocusLocator(calibration, white)
+
+
+#: method name -> factory(calibration, white) of a locator with ``locate(image) -> table``
+FAMILY_METHODS = {
+    "per_type": _etc(type_fit=TypeFit.PER_TYPE),
+    "joint": _etc(type_fit=TypeFit.JOINT),
+    "joint-ls2": _etc(type_fit=TypeFit.JOINT, large_spot_ratio=2.0),
+    "per_type-ls2": _etc(type_fit=TypeFit.PER_TYPE, large_spot_ratio=2.0),
+    "etc-correlation": _correlation,
+    "refocus-raw": _refocus_raw,
+}
 
 
 def family_frames(drawn, n_particles, n_frames, seed):
@@ -147,45 +167,190 @@ def family_frames(drawn, n_particles, n_frames, seed):
                          frame_index=k) for k in range(n_frames)]
 
 
+def depth_rows(matchings):
+    """Per `DEPTH_BINS` bin of true (type-mean) virtual depth: (n truth, located fraction, X/Y/Z 95 % half-widths)."""
+    out = []
+    for low, high in DEPTH_BINS:
+        n_truth = n_found = 0
+        errors = [np.zeros((0, 3))]
+        for matching, xyz, truth in matchings:
+            v = np.nanmean(truth.virtual_depth, axis=1)
+            in_bin = (v >= low) & (v < high)
+            n_truth += int(in_bin.sum())
+            found = in_bin[matching.truth]
+            n_found += int(found.sum())
+            errors.append(xyz[matching.detected[found]] - truth.xyz_mm[matching.truth[found]])
+        errors = np.concatenate(errors)
+        hw = np.percentile(np.abs(errors), 95, axis=0) if len(errors) else np.full(3, np.nan)
+        out.append((n_truth, n_found / n_truth if n_truth else np.nan, *hw))
+    return out
+
+
+def print_depth_over_cameras(per_camera):
+    """Median and worst over cameras, per depth bin, of the located fraction and the 95 % half-widths.
+
+    ``per_camera``: one `depth_rows` list per camera. "worst" is taken per bin and column (lowest
+    located, largest error), so one row may mix cameras; "n" is the truth count summed over cameras.
+    """
+    table = np.array(per_camera, dtype=float)  # (camera, bin, column)
+    print(f"{'v (truth)':<10} {'n':>6} {'located med':>11} {'worst':>6} {'X95 med':>8} {'worst':>6} "
+          f"{'Y95 med':>8} {'worst':>6} {'Z95 med':>8} {'worst':>6}")
+    with np.errstate(all="ignore"):
+        for b, (low, high) in enumerate(DEPTH_BINS):
+            col = table[:, b, :]
+            med = np.nanmedian(col, axis=0)
+            located_worst = np.nanmin(col[:, 1])
+            err_worst = np.nanmax(col[:, 2:], axis=0)
+            label = f"{low:.0f}-{high:.0f}"
+            print(f"{label:<10} {int(np.nansum(col[:, 0])):>6d} {med[1]:>11.3f} {located_worst:>6.3f} "
+                  f"{med[2]:>8.3f} {err_worst[0]:>6.3f} {med[3]:>8.3f} {err_worst[1]:>6.3f} "
+                  f"{med[4]:>8.3f} {err_worst[2]:>6.3f}")
+
+
+#: depth half-axis, mm, of the loose match that asks "found in-plane, at whatever depth" (stage_losses)
+LOOSE_Z_MM = 20.0
+#: the stages of `stage_losses` also counted per bin of true virtual depth (its ``by_depth``)
+BIN_STAGES = ("seen", "det_type", "det_any", "est_xy", "est_ok", "located")
+STAGE_COLUMNS = ("seen", "det_type", "det_any", "est_xy", "est_ok", "m_depth", "m_drop", "m_close", "located", "ghosts",
+                 "ghost_xy")
+
+
+def stage_losses(locator, frames, matchings, spot_px=1.0):
+    """Where an ETC locator loses the true particles of ``frames`` (its last frame's internals, so one call per frame).
+
+    Fractions of ALL true particles: ``seen`` >= 3 micro-images of one lens type see the centre
+    (truth ``n_views``); ``det_type`` >= 3 of one type have a detected particle image within
+    ``spot_px`` of the noise-free spot centroid; ``det_any`` >= 3 such images over all types;
+    ``est_xy`` matched one to one by a pre-merge estimate (`EtcLocator.last_estimates`) within
+    the in-plane tolerance and `LOOSE_Z_MM` in depth; ``est_ok`` the same inside the scoring
+    ellipsoid (what a perfect merge could locate); ``located`` the final one-to-one match.
+    ``m_depth`` / ``m_drop``: particles of ``est_ok`` not located, with / without a ghost matched
+    to them in-plane (the merge kept a wrong depth / dropped or absorbed the estimate);
+    ``m_close`` those of ``m_drop`` with another true particle inside the merge's same-particle
+    ellipsoid (``merge_xy_mm``, ``merge_z_mm``): two particles the merge cannot tell apart.
+    ``ghosts``: unmatched / located particles; ``ghost_xy``: the share of those ghosts matched
+    one to one to a true particle in-plane within `LOOSE_Z_MM` (a depth error or a second
+    estimate, not a phantom). Re-locates every frame (the
+    locator keeps only its last frame's internals). ``by_depth``: (bins, 1 + len(BIN_STAGES))
+    array per `DEPTH_BINS` bin, the number of true particles then the `BIN_STAGES` fractions.
+    """
+    from scipy.spatial import cKDTree
+    sums = dict.fromkeys(STAGE_COLUMNS, 0.0)
+    n_truth = n_ghosts = 0
+    binned = np.zeros((len(DEPTH_BINS), 1 + len(BIN_STAGES)))
+    for (image, truth), (matching, _, _) in zip(frames, matchings):
+        table = locator.locate(image)
+        xyz = np.column_stack([table["x_mm"], table["y_mm"], table["z_mm"]])
+        n = len(truth)
+        n_truth += n
+        mi = truth.micro_images.select(truth.micro_images.inside)
+        spots = locator.last_images.xy_px
+        hit = np.zeros(len(mi), bool)
+        if len(spots) and len(mi):
+            d, _ = cKDTree(spots).query(mi.centroid_px, distance_upper_bound=spot_px)
+            hit = np.isfinite(d)
+        per_type = np.zeros((n, 3), np.int64)
+        np.add.at(per_type, (mi.particle_index[hit], mi.lens_type[hit].astype(np.int64)), 1)
+        sums["seen"] += int(locatable(truth.n_views).sum())
+        sums["det_type"] += int((per_type >= 3).any(1).sum())
+        sums["det_any"] += int((per_type.sum(1) >= 3).sum())
+        estimates = locator.last_estimates.xyz_mm
+        est_xy = _matched(estimates, truth.xyz_mm, LOOSE_Z_MM)
+        est_ok = _matched(estimates, truth.xyz_mm, TOLERANCE_Z_MM)
+        matched = np.zeros(n, bool)
+        matched[matching.truth] = True
+        ghost = np.setdiff1d(np.arange(len(xyz)), matching.detected)
+        ghost_near = _matched(xyz[ghost], truth.xyz_mm, LOOSE_Z_MM)
+        sums["est_xy"] += int(est_xy.sum())
+        sums["est_ok"] += int(est_ok.sum())
+        sums["m_depth"] += int((est_ok & ~matched & ghost_near).sum())
+        dropped = est_ok & ~matched & ~ghost_near
+        sums["m_drop"] += int(dropped.sum())
+        sums["m_close"] += int((dropped & _has_close_neighbour(truth.xyz_mm, locator.config)).sum())
+        sums["ghost_xy"] += int(ghost_near.sum())
+        sums["located"] += len(matching.truth)
+        n_ghosts += len(ghost)
+        flags = (locatable(truth.n_views), (per_type >= 3).any(1), per_type.sum(1) >= 3, est_xy, est_ok, matched)
+        v = np.nanmean(truth.virtual_depth, axis=1)
+        for b, (low, high) in enumerate(DEPTH_BINS):
+            in_bin = (v >= low) & (v < high)
+            binned[b] += [in_bin.sum()] + [(f & in_bin).sum() for f in flags]
+    located = sums["located"]
+    out = {c: sums[c] / n_truth for c in STAGE_COLUMNS[:9]}
+    out["ghosts"] = n_ghosts / max(n_ghosts + located, 1)
+    out["ghost_xy"] = sums["ghost_xy"] / n_ghosts if n_ghosts else float("nan")
+    with np.errstate(all="ignore"):
+        out["by_depth"] = np.column_stack([binned[:, 0], binned[:, 1:] / binned[:, :1]])
+    return out
+
+
+def _has_close_neighbour(truth_xyz_mm, config):
+    """Per true particle: another one inside the merge's same-particle ellipsoid (``merge_xy_mm``, ``merge_z_mm``)."""
+    from scipy.spatial import cKDTree
+    scaled = truth_xyz_mm / np.array([config.merge_xy_mm, config.merge_xy_mm, config.merge_z_mm])
+    counts = np.array([len(k) for k in cKDTree(scaled).query_ball_point(scaled, 1.0)])
+    return counts > 1
+
+
+def _matched(xyz_mm, truth_xyz_mm, tolerance_z_mm):
+    """Per true particle: matched one to one by a row of ``xyz_mm`` (in-plane tolerance, ``tolerance_z_mm`` deep)."""
+    out = np.zeros(len(truth_xyz_mm), bool)
+    out[match_to_truth(xyz_mm, truth_xyz_mm, TOLERANCE_XY_MM, tolerance_z_mm).truth] = True
+    return out
+
+
 def family_main(args):
-    """Every `TypeFit` over the first ``args.cameras`` cameras of the family: per camera, median, worst."""
+    """The chosen methods over the first ``args.cameras`` cameras of the family: per camera, median, worst."""
     from plen_driver.synth.family import camera_family, draw_camera
     from plen_locate.mla_calibration import average_white
 
-    fits = tuple(TypeFit)
-    rows = {}  # (density, fit) -> list of row dicts
-    depth_matchings = {fit: [] for fit in fits}
-    print(f"bench_etc_accuracy over the family: {args.cameras} camera(s), {args.frames} frame(s) per density, "
-          f"tolerance {TOLERANCE_XY_MM} mm / {TOLERANCE_Z_MM} mm")
-    print(f"{'camera':<8} {'density':>7} {'fit':<9} {'truth':>6} {'found':>6} {'located':>8} {'ghosts':>7} "
+    methods = tuple(args.methods)
+    rows = {}  # (density, method) -> list of row dicts, one per camera
+    depth = {}  # (density, method) -> list of depth_rows, one per camera
+    stages = {}  # (density, method) -> list of (camera seed, stage_losses)
+    print(f"bench_etc_accuracy over the family: {args.cameras} camera(s) from seed {args.first_camera}, "
+          f"{args.frames} frame(s) per density, tolerance {TOLERANCE_XY_MM} mm / {TOLERANCE_Z_MM} mm")
+    print(f"{'camera':<8} {'density':>7} {'method':<15} {'truth':>6} {'found':>6} {'located':>8} {'ghosts':>7} "
           f"{'X95 mm':>7} {'Y95 mm':>7} {'Z95 mm':>7} {'ms':>6}  camera")
     cameras = camera_family(args.cameras, first_seed=args.first_camera)
     if args.psf:  # one drawn property changed on every camera (the spot model; issue #15's probe)
         cameras = [draw_camera(drawn.seed, drawn.preset, psf=args.psf) for drawn in cameras]
     for drawn in cameras:
         white = average_white(drawn.render_white(np.random.default_rng([drawn.seed, 1])))
-        locators = {fit: EtcLocator(drawn.calibration, white, EtcConfig(type_fit=fit)) for fit in fits}
+        locators = {m: FAMILY_METHODS[m](drawn.calibration, white) for m in methods}
         for n in args.densities:
             frames = family_frames(drawn, n, args.frames, args.seed + n + 7919 * drawn.seed)
-            for fit in fits:
-                all_particles, _, matchings, cpu = score(locators[fit], frames)
+            for m in methods:
+                all_particles, _, matchings, cpu = score(locators[m], frames)
                 r = dict(all_particles.row(), ms=1e3 * cpu)
-                rows.setdefault((n, fit), []).append(r)
-                if n == 1000:
-                    depth_matchings[fit].extend(matchings)
-                print(f"{drawn.seed:<8d} {n:>7d} {fit.value:<9} {r['truth']:>6d} {r['detected']:>6d} "
+                rows.setdefault((n, m), []).append(r)
+                depth.setdefault((n, m), []).append(depth_rows(matchings))
+                print(f"{drawn.seed:<8d} {n:>7d} {m:<15} {r['truth']:>6d} {r['detected']:>6d} "
                       f"{r['located']:>8.3f} {r['ghosts']:>7.3f} {r['x95_mm']:>7.3f} {r['y95_mm']:>7.3f} "
                       f"{r['z95_mm']:>7.3f} {r['ms']:>6.0f}  {drawn.describe()}", flush=True)
-    print(f"\n{'density':>7} {'fit':<9} {'over':<7} " + " ".join(f"{c:>8}" for c in FAMILY_COLUMNS))
-    for (n, fit), values in rows.items():
+                if args.stages and isinstance(locators[m], EtcLocator):
+                    stages.setdefault((n, m), []).append((drawn.seed, stage_losses(locators[m], frames, matchings)))
+    print(f"\n{'density':>7} {'method':<15} {'over':<7} " + " ".join(f"{c:>8}" for c in FAMILY_COLUMNS))
+    for (n, m), values in rows.items():
         table = {c: np.array([float(v[c]) for v in values]) for c in FAMILY_COLUMNS}
         worst = {c: (table[c].min() if c == "located" else table[c].max()) for c in FAMILY_COLUMNS}
         for label, row in (("median", {c: np.median(table[c]) for c in FAMILY_COLUMNS}), ("worst", worst)):
-            print(f"{n:>7d} {fit.value:<9} {label:<7} " + " ".join(f"{row[c]:>8.3f}" for c in FAMILY_COLUMNS))
-    for fit in fits:
-        if depth_matchings[fit]:
-            print(f"\n1000 particles/frame, {fit.value}, pooled over the cameras:", end="")
-            by_depth(depth_matchings[fit])
+            print(f"{n:>7d} {m:<15} {label:<7} " + " ".join(f"{row[c]:>8.3f}" for c in FAMILY_COLUMNS))
+    for (n, m), per_camera in depth.items():
+        print(f"\n{n} particles/frame, {m}, by true virtual depth, over {len(per_camera)} camera(s):")
+        print_depth_over_cameras(per_camera)
+    for (n, m), per_camera in stages.items():
+        print(f"\n{n} particles/frame, {m}: stage losses against ground truth, fractions of all particles "
+              f"(see stage_losses):")
+        print(f"{'camera':<8} " + " ".join(f"{c:>8}" for c in STAGE_COLUMNS))
+        for seed, s in per_camera:
+            print(f"{seed:<8d} " + " ".join(f"{s[c]:>8.3f}" for c in STAGE_COLUMNS))
+        seed, worst = min(per_camera, key=lambda item: item[1]["located"])
+        print(f"worst camera ({seed}) by true virtual depth:")
+        print(f"{'v (truth)':<10} {'n':>6} " + " ".join(f"{c:>8}" for c in BIN_STAGES))
+        for (low, high), row in zip(DEPTH_BINS, worst["by_depth"]):
+            label = f"{low:.0f}-{high:.0f}"
+            print(f"{label:<10} {int(row[0]):>6d} " + " ".join(f"{x:>8.3f}" for x in row[1:]))
 
 
 def fits_main(args):
@@ -217,6 +382,10 @@ def main(argv=None):
     parser.add_argument("--cameras", type=int, default=0,
                         help="cameras of the family (plen_driver.synth.family) to run over; 0: the preset's camera")
     parser.add_argument("--first-camera", type=int, default=0, help="seed of the family's first camera")
+    parser.add_argument("--methods", nargs="+", choices=tuple(FAMILY_METHODS), default=["per_type", "joint"],
+                        help="with --cameras: the locators to score (joint-ls2: type_fit joint, large_spot_ratio 2)")
+    parser.add_argument("--stages", action="store_true",
+                        help="with --cameras: per camera, where each ETC method loses the particles (ground truth)")
     parser.add_argument("--psf", choices=PSF_MODELS, default=None,
                         help="with --cameras: every camera drawn with this spot model instead of its own")
     parser.add_argument("--fits-only", action="store_true",

@@ -27,6 +27,11 @@ particles imaged in >= 3 micro-images of one lens type; ghosts = unmatched / loc
 95 % half-widths of the errors of the matched particles. CPU = median process time per frame
 (OpenCV on one thread; numpy single-threaded for these element-wise operations).
 
+Over the camera family (each camera's true calibration, white and volume) the same scoring of
+``refocus-raw`` and ``etc-correlation`` is in ``bench_etc_accuracy.py --cameras 8 --methods
+refocus-raw etc-correlation`` (its `FAMILY_METHODS`; RxLive outputs are not drawn for family
+cameras).
+
 Speed: `RawDepthEstimator.estimate` per 2048 x 2048 frame, median CPU time over the frames,
 with its stages.
 """
