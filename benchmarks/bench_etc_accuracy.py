@@ -210,17 +210,20 @@ def print_depth_over_cameras(per_camera):
 #: depth half-axis, mm, of the loose match that asks "found in-plane, at whatever depth" (stage_losses)
 LOOSE_Z_MM = 20.0
 #: the stages of `stage_losses` also counted per bin of true virtual depth (its ``by_depth``)
-BIN_STAGES = ("seen", "det_type", "det_any", "est_xy", "est_ok", "located")
-STAGE_COLUMNS = ("seen", "det_type", "det_any", "est_xy", "est_ok", "m_depth", "m_drop", "m_close", "located", "ghosts",
-                 "ghost_xy")
+BIN_STAGES = ("seen", "det_type", "det_any", "det_fine", "est_xy", "est_ok", "located")
+STAGE_COLUMNS = ("seen", "det_type", "det_any", "det_fine", "est_xy", "est_ok", "m_depth", "m_drop", "m_close",
+                 "located", "ghosts", "ghost_xy")
 
 
-def stage_losses(locator, frames, matchings, spot_px=1.0):
+def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
     """Where an ETC locator loses the true particles of ``frames`` (its last frame's internals, so one call per frame).
 
     Fractions of ALL true particles: ``seen`` >= 3 micro-images of one lens type see the centre
     (truth ``n_views``); ``det_type`` >= 3 of one type have a detected particle image within
     ``spot_px`` of the noise-free spot centroid; ``det_any`` >= 3 such images over all types;
+    ``det_fine`` >= 3 images over all types detected within ``fine_px`` of the exact image of the
+    particle centre (truth ``x_px``, ``y_px``: what grouping and triangulation need, their
+    tolerances being 0.3-0.5 px);
     ``est_xy`` matched one to one by a pre-merge estimate (`EtcLocator.last_estimates`) within
     the in-plane tolerance and `LOOSE_Z_MM` in depth; ``est_ok`` the same inside the scoring
     ellipsoid (what a perfect merge could locate); ``located`` the final one-to-one match.
@@ -245,12 +248,15 @@ def stage_losses(locator, frames, matchings, spot_px=1.0):
         n_truth += n
         mi = truth.micro_images.select(truth.micro_images.inside)
         spots = locator.last_images.xy_px
-        hit = np.zeros(len(mi), bool)
+        hit = fine = np.zeros(len(mi), bool)
         if len(spots) and len(mi):
-            d, _ = cKDTree(spots).query(mi.centroid_px, distance_upper_bound=spot_px)
-            hit = np.isfinite(d)
+            tree = cKDTree(spots)
+            hit = np.isfinite(tree.query(mi.centroid_px, distance_upper_bound=spot_px)[0])
+            fine = np.isfinite(tree.query(np.column_stack([mi.x_px, mi.y_px]), distance_upper_bound=fine_px)[0])
         per_type = np.zeros((n, 3), np.int64)
         np.add.at(per_type, (mi.particle_index[hit], mi.lens_type[hit].astype(np.int64)), 1)
+        n_fine = np.bincount(mi.particle_index[fine], minlength=n)
+        sums["det_fine"] += int((n_fine >= 3).sum())
         sums["seen"] += int(locatable(truth.n_views).sum())
         sums["det_type"] += int((per_type >= 3).any(1).sum())
         sums["det_any"] += int((per_type.sum(1) >= 3).sum())
@@ -270,13 +276,14 @@ def stage_losses(locator, frames, matchings, spot_px=1.0):
         sums["ghost_xy"] += int(ghost_near.sum())
         sums["located"] += len(matching.truth)
         n_ghosts += len(ghost)
-        flags = (locatable(truth.n_views), (per_type >= 3).any(1), per_type.sum(1) >= 3, est_xy, est_ok, matched)
+        flags = (locatable(truth.n_views), (per_type >= 3).any(1), per_type.sum(1) >= 3, n_fine >= 3, est_xy, est_ok,
+                 matched)
         v = np.nanmean(truth.virtual_depth, axis=1)
         for b, (low, high) in enumerate(DEPTH_BINS):
             in_bin = (v >= low) & (v < high)
             binned[b] += [in_bin.sum()] + [(f & in_bin).sum() for f in flags]
     located = sums["located"]
-    out = {c: sums[c] / n_truth for c in STAGE_COLUMNS[:9]}
+    out = {c: sums[c] / n_truth for c in STAGE_COLUMNS[:10]}
     out["ghosts"] = n_ghosts / max(n_ghosts + located, 1)
     out["ghost_xy"] = sums["ghost_xy"] / n_ghosts if n_ghosts else float("nan")
     with np.errstate(all="ignore"):
