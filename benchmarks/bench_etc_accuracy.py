@@ -212,7 +212,7 @@ LOOSE_Z_MM = 20.0
 #: the stages of `stage_losses` also counted per bin of true virtual depth (its ``by_depth``)
 BIN_STAGES = ("seen", "det_type", "det_any", "det_fine", "est_xy", "est_ok", "located")
 STAGE_COLUMNS = ("seen", "det_type", "det_any", "det_fine", "est_xy", "est_ok", "m_depth", "m_drop", "m_close",
-                 "located", "ghosts", "ghost_xy")
+                 "located", "ghosts", "ghost_xy", "bias50", "bias95", "meas50", "meas95")
 
 
 def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
@@ -234,13 +234,18 @@ def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
     ``ghosts``: unmatched / located particles; ``ghost_xy``: the share of those ghosts matched
     one to one to a true particle in-plane within `LOOSE_Z_MM` (a depth error or a second
     estimate, not a phantom). Re-locates every frame (the
-    locator keeps only its last frame's internals). ``by_depth``: (bins, 1 + len(BIN_STAGES))
-    array per `DEPTH_BINS` bin, the number of true particles then the `BIN_STAGES` fractions.
+    locator keeps only its last frame's internals). Over the detected views (``det_any``'s) not
+    cut by the aperture (truth ``cut``), px, median and 95th percentile: ``bias50/95``
+    |noise-free centroid - exact image point| (the spot model's and vignetting's bias),
+    ``meas50/95`` |detected - noise-free centroid| (noise, window, neighbours). ``by_depth``:
+    (bins, 1 + len(BIN_STAGES)) array per `DEPTH_BINS` bin, the number of true particles then
+    the `BIN_STAGES` fractions.
     """
     from scipy.spatial import cKDTree
     sums = dict.fromkeys(STAGE_COLUMNS, 0.0)
     n_truth = n_ghosts = 0
     binned = np.zeros((len(DEPTH_BINS), 1 + len(BIN_STAGES)))
+    offsets = [np.zeros((0, 2))]
     for (image, truth), (matching, _, _) in zip(frames, matchings):
         table = locator.locate(image)
         xyz = np.column_stack([table["x_mm"], table["y_mm"], table["z_mm"]])
@@ -251,8 +256,12 @@ def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
         hit = fine = np.zeros(len(mi), bool)
         if len(spots) and len(mi):
             tree = cKDTree(spots)
-            hit = np.isfinite(tree.query(mi.centroid_px, distance_upper_bound=spot_px)[0])
-            fine = np.isfinite(tree.query(np.column_stack([mi.x_px, mi.y_px]), distance_upper_bound=fine_px)[0])
+            distance, nearest = tree.query(mi.centroid_px, distance_upper_bound=spot_px)
+            hit = np.isfinite(distance)
+            exact = np.column_stack([mi.x_px, mi.y_px])
+            whole = hit & ~mi.cut
+            offsets.append(np.column_stack([np.hypot(*(mi.centroid_px[whole] - exact[whole]).T), distance[whole]]))
+            fine = np.isfinite(tree.query(exact, distance_upper_bound=fine_px)[0])
         per_type = np.zeros((n, 3), np.int64)
         np.add.at(per_type, (mi.particle_index[hit], mi.lens_type[hit].astype(np.int64)), 1)
         n_fine = np.bincount(mi.particle_index[fine], minlength=n)
@@ -286,6 +295,9 @@ def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
     out = {c: sums[c] / n_truth for c in STAGE_COLUMNS[:10]}
     out["ghosts"] = n_ghosts / max(n_ghosts + located, 1)
     out["ghost_xy"] = sums["ghost_xy"] / n_ghosts if n_ghosts else float("nan")
+    offsets = np.concatenate(offsets)
+    quantiles = np.percentile(offsets, [50, 95], axis=0) if len(offsets) else np.full((2, 2), np.nan)
+    out.update(bias50=quantiles[0, 0], bias95=quantiles[1, 0], meas50=quantiles[0, 1], meas95=quantiles[1, 1])
     with np.errstate(all="ignore"):
         out["by_depth"] = np.column_stack([binned[:, 0], binned[:, 1:] / binned[:, :1]])
     return out
