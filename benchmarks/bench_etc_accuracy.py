@@ -27,7 +27,8 @@ joint with ``large_spot_ratio`` 2, ``etc-correlation``, ``refocus-raw``): a row 
 the median and the worst over the cameras, and per density and method the located fraction and
 95 % half-widths by virtual depth (median and worst over the cameras, per bin); "ms" is the
 median CPU time of ``locate``. ``--stages`` adds, for the ETC methods, where the particles are
-lost against ground truth (detection, grouping, depth, merge: `stage_losses`), per camera.
+lost against ground truth (detection, grouping, depth, merge: `stage_losses`), per camera, and
+for the others the split into in-plane and depth losses from the final table (`plane_losses`).
 ``--psf MODEL`` draws every camera with that spot model (all else as drawn).
 """
 from __future__ import annotations
@@ -303,6 +304,31 @@ def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
     return out
 
 
+def plane_losses(matchings):
+    """For any method, from its final table only: found in-plane at any depth, and located, as fractions of all.
+
+    ``found_xy``: true particles matched one to one within the in-plane tolerance and `LOOSE_Z_MM`
+    in depth (2D detection and association worked); ``located`` the scoring match (the depth too).
+    ``by_depth``: per `DEPTH_BINS` bin, [n true, found_xy, located].
+    """
+    n_truth = n_xy = n_located = 0
+    binned = np.zeros((len(DEPTH_BINS), 3))
+    for matching, xyz, truth in matchings:
+        found_xy = _matched(xyz, truth.xyz_mm, LOOSE_Z_MM)
+        located = np.zeros(len(truth), bool)
+        located[matching.truth] = True
+        n_truth += len(truth)
+        n_xy += int(found_xy.sum())
+        n_located += int(located.sum())
+        v = np.nanmean(truth.virtual_depth, axis=1)
+        for b, (low, high) in enumerate(DEPTH_BINS):
+            in_bin = (v >= low) & (v < high)
+            binned[b] += [in_bin.sum(), (found_xy & in_bin).sum(), (located & in_bin).sum()]
+    with np.errstate(all="ignore"):
+        by_depth = np.column_stack([binned[:, 0], binned[:, 1:] / binned[:, :1]])
+    return {"found_xy": n_xy / n_truth, "located": n_located / n_truth, "by_depth": by_depth}
+
+
 def _has_close_neighbour(truth_xyz_mm, config):
     """Per true particle: another one inside the merge's same-particle ellipsoid (``merge_xy_mm``, ``merge_z_mm``)."""
     from scipy.spatial import cKDTree
@@ -327,6 +353,7 @@ def family_main(args):
     rows = {}  # (density, method) -> list of row dicts, one per camera
     depth = {}  # (density, method) -> list of depth_rows, one per camera
     stages = {}  # (density, method) -> list of (camera seed, stage_losses)
+    planes = {}  # (density, method) -> list of (camera seed, plane_losses), methods without ETC internals
     print(f"bench_etc_accuracy over the family: {args.cameras} camera(s) from seed {args.first_camera}, "
           f"{args.frames} frame(s) per density, tolerance {TOLERANCE_XY_MM} mm / {TOLERANCE_Z_MM} mm")
     print(f"{'camera':<8} {'density':>7} {'method':<15} {'truth':>6} {'found':>6} {'located':>8} {'ghosts':>7} "
@@ -349,6 +376,8 @@ def family_main(args):
                       f"{r['z95_mm']:>7.3f} {r['ms']:>6.0f}  {drawn.describe()}", flush=True)
                 if args.stages and isinstance(locators[m], EtcLocator):
                     stages.setdefault((n, m), []).append((drawn.seed, stage_losses(locators[m], frames, matchings)))
+                elif args.stages:
+                    planes.setdefault((n, m), []).append((drawn.seed, plane_losses(matchings)))
     print(f"\n{'density':>7} {'method':<15} {'over':<7} " + " ".join(f"{c:>8}" for c in FAMILY_COLUMNS))
     for (n, m), values in rows.items():
         table = {c: np.array([float(v[c]) for v in values]) for c in FAMILY_COLUMNS}
@@ -364,12 +393,24 @@ def family_main(args):
         print(f"{'camera':<8} " + " ".join(f"{c:>8}" for c in STAGE_COLUMNS))
         for seed, s in per_camera:
             print(f"{seed:<8d} " + " ".join(f"{s[c]:>8.3f}" for c in STAGE_COLUMNS))
-        seed, worst = min(per_camera, key=lambda item: item[1]["located"])
-        print(f"worst camera ({seed}) by true virtual depth:")
-        print(f"{'v (truth)':<10} {'n':>6} " + " ".join(f"{c:>8}" for c in BIN_STAGES))
-        for (low, high), row in zip(DEPTH_BINS, worst["by_depth"]):
-            label = f"{low:.0f}-{high:.0f}"
-            print(f"{label:<10} {int(row[0]):>6d} " + " ".join(f"{x:>8.3f}" for x in row[1:]))
+        print_worst_by_depth(per_camera, BIN_STAGES)
+    for (n, m), per_camera in planes.items():
+        print(f"\n{n} particles/frame, {m}: found in-plane (any depth within {LOOSE_Z_MM:.0f} mm) and located, "
+              f"fractions of all particles (see plane_losses):")
+        print(f"{'camera':<8} {'found_xy':>8} {'located':>8}")
+        for seed, s in per_camera:
+            print(f"{seed:<8d} {s['found_xy']:>8.3f} {s['located']:>8.3f}")
+        print_worst_by_depth(per_camera, ("found_xy", "located"))
+
+
+def print_worst_by_depth(per_camera, columns):
+    """The ``by_depth`` table of the camera with the lowest located fraction: n, then ``columns``."""
+    seed, worst = min(per_camera, key=lambda item: item[1]["located"])
+    print(f"worst camera ({seed}) by true virtual depth:")
+    print(f"{'v (truth)':<10} {'n':>6} " + " ".join(f"{c:>8}" for c in columns))
+    for (low, high), row in zip(DEPTH_BINS, worst["by_depth"]):
+        label = f"{low:.0f}-{high:.0f}"
+        print(f"{label:<10} {int(row[0]):>6d} " + " ".join(f"{x:>8.3f}" for x in row[1:]))
 
 
 def fits_main(args):

@@ -14,6 +14,7 @@ from bench_etc_accuracy import (  # noqa: E402
     _has_close_neighbour,
     _matched,
     family_frames,
+    plane_losses,
     score,
     stage_losses,
 )
@@ -59,3 +60,7 @@ def test_stage_losses_account_for_the_located_particles_of_a_family_camera():
     assert losses["est_ok"] <= losses["est_xy"]
     assert losses["m_close"] <= losses["m_drop"]
     assert losses["located"] > 0.5
+    planes = plane_losses(matchings)
+    assert planes["located"] == scored.located_fraction
+    assert losses["located"] <= planes["found_xy"] <= 1.0
+    assert planes["by_depth"][:, 0].sum() == 150
