@@ -213,7 +213,7 @@ LOOSE_Z_MM = 20.0
 #: the stages of `stage_losses` also counted per bin of true virtual depth (its ``by_depth``)
 BIN_STAGES = ("seen", "det_type", "det_any", "det_fine", "est_xy", "est_ok", "located")
 STAGE_COLUMNS = ("seen", "det_type", "det_any", "det_fine", "est_xy", "est_ok", "m_depth", "m_drop", "m_close",
-                 "located", "ghosts", "ghost_xy", "bias50", "bias95", "meas50", "meas95")
+                 "located", "ghosts", "ghost_xy", "ghost_dup", "bias50", "bias95", "meas50", "meas95")
 
 
 def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
@@ -276,7 +276,10 @@ def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
         matched = np.zeros(n, bool)
         matched[matching.truth] = True
         ghost = np.setdiff1d(np.arange(len(xyz)), matching.detected)
-        ghost_near = _matched(xyz[ghost], truth.xyz_mm, LOOSE_Z_MM)
+        loose = match_to_truth(xyz[ghost], truth.xyz_mm, TOLERANCE_XY_MM, LOOSE_Z_MM)
+        ghost_near = np.zeros(n, bool)
+        ghost_near[loose.truth] = True
+        sums["ghost_dup"] += int(matched[loose.truth].sum())
         sums["est_xy"] += int(est_xy.sum())
         sums["est_ok"] += int(est_ok.sum())
         sums["m_depth"] += int((est_ok & ~matched & ghost_near).sum())
@@ -296,6 +299,7 @@ def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
     out = {c: sums[c] / n_truth for c in STAGE_COLUMNS[:10]}
     out["ghosts"] = n_ghosts / max(n_ghosts + located, 1)
     out["ghost_xy"] = sums["ghost_xy"] / n_ghosts if n_ghosts else float("nan")
+    out["ghost_dup"] = sums["ghost_dup"] / n_ghosts if n_ghosts else float("nan")
     offsets = np.concatenate(offsets)
     quantiles = np.percentile(offsets, [50, 95], axis=0) if len(offsets) else np.full((2, 2), np.nan)
     out.update(bias50=quantiles[0, 0], bias95=quantiles[1, 0], meas50=quantiles[0, 1], meas95=quantiles[1, 1])

@@ -51,7 +51,8 @@ def test_stage_losses_account_for_the_located_particles_of_a_family_camera():
     ghost_xy_defined = losses["ghosts"] > 0  # the share of ghosts near a true particle is NaN without ghosts
     assert np.isnan(losses["ghost_xy"]) != ghost_xy_defined
     fractions = STAGE_COLUMNS[:STAGE_COLUMNS.index("bias50")]
-    assert all(0.0 <= losses[c] <= 1.0 for c in fractions if c != "ghost_xy" or ghost_xy_defined)
+    assert not ghost_xy_defined or losses["ghost_dup"] <= losses["ghost_xy"]
+    assert all(0.0 <= losses[c] <= 1.0 for c in fractions if c not in ("ghost_xy", "ghost_dup") or ghost_xy_defined)
     assert 0.0 < losses["meas95"] <= 1.0  # detected within 1 px of the noise-free centroid, by definition
     assert 0.0 <= losses["bias50"] <= losses["bias95"] and losses["meas50"] <= losses["meas95"]
     assert losses["located"] == scored.located_fraction
