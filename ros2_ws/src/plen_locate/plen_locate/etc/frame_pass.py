@@ -531,6 +531,7 @@ def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshol
     flag_words = flags.view(np.uint64)
     column_max = np.empty(width, np.float32)
     around_max = np.empty(width, np.float32)
+    spare = np.empty(width, np.float32)
     threshold = np.float32(peak_threshold)
     capacity = peaks.shape[0]
     n_peaks = 0
@@ -593,7 +594,7 @@ def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshol
             _copy_row(target, filtered_out[y], width)
         yp = y - h
         if e <= yp < height - e:
-            n_peaks = _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, flags,
+            n_peaks = _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, spare, flags,
                                  flag_words, peaks, run_start_px, run_lens, row_first_run, out_lens, n_peaks)
         # rows up to y are final (all of them after the last): the peaks whose window they cover
         done_row = y if y < height - 1 else height + reach
@@ -614,8 +615,15 @@ def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshol
     return n_peaks
 
 
+@njit(cache=True, inline="always", fastmath=True)
+def _max3(a, b, c, out, n):
+    """``out[x] = max(a[x], b[x], c[x])`` for x < n (``out`` apart from the inputs: it vectorises)."""
+    for x in range(n):
+        out[x] = max(max(a[x], b[x]), c[x])
+
+
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, flags, flag_words, peaks,
+def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, spare, flags, flag_words, peaks,
                run_start_px, run_lens, row_first_run, out_lens, n_peaks):
     """`frame_kernel`'s peaks of row ``yp`` (rows ``yp - h .. yp + h`` of the ring ``band`` done): new count.
 
@@ -623,33 +631,45 @@ def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_m
     maximum over the rows first (per column), then over the columns, all without branches;
     only the few flagged pixels are visited one by one. Each peak's lens goes to ``out_lens``,
     from the row's runs of the lens map walked left to right with the peaks (sequential reads,
-    not a lookup per peak in the (H, W) map).
+    not a lookup per peak in the (H, W) map). The maxima fold three terms a pass, each pass
+    into a buffer apart from its inputs (``column_max``, ``around_max``, ``spare``): a loop that
+    updated its own buffer in place (``m[x] = max(m[x], row[x])``) did not vectorise and was
+    most of the pass's time; the last three columns are folded in the loop that flags.
     """
     span = width - 2 * e
     capacity = peaks.shape[0]
     low = e - h
     n = span + 2 * h
-    # views indexed by the loop variable alone (see `_bandpass_row`); float32 maxima first, one
-    # pass writes the flags (byte-wise read-modify-write passes measured slower)
-    first = band[(yp - h) % ring_rows][low:low + n]
-    second = band[(yp - h + 1) % ring_rows][low:low + n]
-    for x in range(n):
-        column_max[x] = max(first[x], second[x])
-    for yy in range(yp - h + 2, yp + h + 1):
-        row = band[yy % ring_rows][low:low + n]
-        for x in range(n):
-            column_max[x] = max(column_max[x], row[x])
-    left = column_max[0:span]
-    right = column_max[1:1 + span]
-    for x in range(span):
-        around_max[x] = max(left[x], right[x])
-    for i in range(2, 2 * h + 1):
-        around = column_max[i:i + span]
-        for x in range(span):
-            around_max[x] = max(around_max[x], around[x])
+    rows = 2 * h + 1  # odd, at least 3
+    # column maxima over rows yp - h .. yp + h: views indexed by the loop variable alone (see `_bandpass_row`)
+    _max3(band[(yp - h) % ring_rows][low:low + n], band[(yp - h + 1) % ring_rows][low:low + n],
+          band[(yp - h + 2) % ring_rows][low:low + n], column_max, n)
+    current = column_max
+    other = spare
+    done = 3
+    while done < rows:
+        _max3(current, band[(yp - h + done) % ring_rows][low:low + n],
+              band[(yp - h + done + 1) % ring_rows][low:low + n], other, n)
+        current, other = other, current
+        done += 2
+    # ... then over columns x .. x + 2h of those: all but the last two into `acc`
+    acc = current[0:span]
+    done = 1
+    if rows > 3:
+        _max3(current[0:span], current[1:1 + span], current[2:2 + span], around_max, span)
+        acc = around_max[0:span]
+        free = other[0:span]  # (the column maxima's spare buffer)
+        done = 3
+        while done < rows - 2:
+            _max3(acc, current[done:done + span], current[done + 1:done + 1 + span], free, span)
+            acc, free = free, acc
+            done += 2
+    last = current[rows - 2:rows - 2 + span]
+    final = current[rows - 1:rows - 1 + span]
     centre = band[yp % ring_rows][e:e + span]
     for x in range(span):
-        flags[x] = (centre[x] > threshold) & (centre[x] >= around_max[x])
+        value = centre[x]
+        flags[x] = (value > threshold) & (value >= max(max(acc[x], last[x]), final[x]))
     run = row_first_run[yp]
     last_run = row_first_run[yp + 1] - 1
     for word in range(flag_words.size):
