@@ -5,10 +5,11 @@
 One thread everywhere (OpenCV, BLAS, numba); the frame is the synthetic R5 of bench_etc_accuracy
 (macro_f2.4, 8 bit). The numba kernels are compiled (or loaded from their cache) when the
 locator is built, outside the timed calls. White correction, band-pass, peaks, lens
-assignment and centroids are one pass over the frame, printed as one stage. Each stage's wall
-time comes from `EtcLocator.last_timing_ms`; the CPU
-time of the whole call from `time.process_time` (less sensitive to other processes on a
-shared machine). Side by side: trackpy.locate on the same (white-corrected) frame, the 2D stage
+assignment and centroids are one pass over the frame, printed as one stage. Each stage's CPU
+time (`EtcLocator.last_cpu_ms`, the thread's) and wall time (`last_timing_ms`), medians over the
+runs; the CPU time of the whole call from `time.process_time`, and what it spent outside the
+stages (the frame's level and background checks). On a shared machine compare CPU times, in
+paired runs. Side by side: trackpy.locate on the same (white-corrected) frame, the 2D stage
 only (band-pass, peaks, centroids), with a feature size matching the ETC centroid window.
 """
 from __future__ import annotations
@@ -50,28 +51,34 @@ def main(argv=None):
     image, truth = camera.render(particles_in_view(camera, preset, args.particles, rng), rng)
     locator = EtcLocator(preset.calibration, white, EtcConfig())
     locator.locate(image)  # warm-up (allocations, caches)
-    stage_ms, wall_ms, cpu_ms = [], [], []
+    stage_ms, stage_cpu_ms, wall_ms, cpu_ms = [], [], [], []
     for _ in range(args.repeats):
         start_wall, start_cpu = time.perf_counter(), time.process_time()
         table = locator.locate(image)
         wall_ms.append(1e3 * (time.perf_counter() - start_wall))
         cpu_ms.append(1e3 * (time.process_time() - start_cpu))
         stage_ms.append([locator.last_timing_ms.get(s, 0.0) for s in STAGES])
+        stage_cpu_ms.append([locator.last_cpu_ms.get(s, 0.0) for s in STAGES])
+    outside_ms = np.median(np.array(cpu_ms) - np.sum(stage_cpu_ms, axis=1))
     stage_ms = np.median(np.array(stage_ms), axis=0)
+    stage_cpu_ms = np.median(np.array(stage_cpu_ms), axis=0)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"bench_etc_speed: {args.particles} particles, 2048x2048 mono8, one thread, {args.repeats} runs, "
           f"load average {load:.1f} on {os.cpu_count()} CPUs")
     print(f"counts: {locator.last_counts}")
-    rows = [(STAGE_LABELS.get(stage, stage), f"{ms:.1f}") for stage, ms in zip(STAGES, stage_ms)]
+    rows = [(STAGE_LABELS.get(stage, stage), f"{cpu:.1f}", f"{ms:.1f}")
+            for stage, cpu, ms in zip(STAGES, stage_cpu_ms, stage_ms)]
     two_d = sum(ms for stage, ms in zip(STAGES, stage_ms) if stage in TWO_D_STAGES)
-    rows += [("2D stages", f"{two_d:.1f}"),
-             ("total (wall)", f"{np.median(wall_ms):.1f} (min {np.min(wall_ms):.1f})"),
-             ("total (cpu)", f"{np.median(cpu_ms):.1f} (min {np.min(cpu_ms):.1f})"),
-             ("target", "20.0")]
-    width = max(len(label) for label, _ in rows)
-    print(f"{'stage':<{width}}  median ms")
-    for label, value in rows:
-        print(f"{label:<{width}}  {value:>9}")
+    two_d_cpu = sum(ms for stage, ms in zip(STAGES, stage_cpu_ms) if stage in TWO_D_STAGES)
+    rows += [("outside the stages (level, background checks)", f"{outside_ms:.1f}", ""),
+             ("2D stages", f"{two_d_cpu:.1f}", f"{two_d:.1f}"),
+             ("total", f"{np.median(cpu_ms):.1f} (min {np.min(cpu_ms):.1f})",
+              f"{np.median(wall_ms):.1f} (min {np.min(wall_ms):.1f})"),
+             ("target (#15; #17 item 5: 12.0)", "20.0", "")]
+    width = max(len(label) for label, *_ in rows)
+    print(f"{'stage':<{width}}  {'cpu ms':>17}  {'wall ms':>17}")
+    for label, cpu, wall in rows:
+        print(f"{label:<{width}}  {cpu:>17}  {wall:>17}")
     print(f"particles located: {len(table)} of {len(truth)}")
     if args.no_trackpy:
         return

@@ -120,6 +120,8 @@ class EtcLocator:
         self.joint_optics = (cross_type.JointOptics(self.graph, self.metric.mla_sensor_distance_mm)
                       if cfg.type_fit is TypeFit.JOINT and self.metric is not None else None)
         self.last_timing_ms: dict[str, float] = {}
+        #: the same stages' CPU time of the calling thread (`time.thread_time`), ms: less disturbed by other processes
+        self.last_cpu_ms: dict[str, float] = {}
         self.last_counts: dict[str, int] = {}
         self.last_images: ParticleImages | None = None
         self.last_estimates: TypeEstimates | None = None
@@ -139,7 +141,7 @@ class EtcLocator:
     def particle_images(self, frame: np.ndarray) -> ParticleImages:
         """2D stages: white correction, band-pass, peaks, lens assignment, centroids."""
         cfg = self.config
-        clock = _Clock(self.last_timing_ms)
+        clock = _Clock(self.last_timing_ms, self.last_cpu_ms)
         found = self.frame_pass(frame)
         clock.lap("frame")
         symmetric = cfg.border_mode is BorderMode.SYMMETRIC
@@ -162,7 +164,7 @@ class EtcLocator:
     def type_estimates(self, images: ParticleImages) -> TypeEstimates:
         """3D stages: epipolar links, ETC groups, eq. (18), robust triangulation, metric."""
         cfg = self.config
-        clock = _Clock(self.last_timing_ms, start=time.perf_counter())
+        clock = _Clock(self.last_timing_ms, self.last_cpu_ms)
         runs = lens_runs(images.lens, self.graph.n_lenses)
         if self.joint_optics is not None:
             return self._joint_estimates(images, runs, clock)
@@ -182,7 +184,7 @@ class EtcLocator:
                                             self.config, self.usable_radius_px, runs)
         estimates = result.estimates
         clock.lap("grouping")  # links, triangles, groups, joint fit and completion: one stage
-        self.last_timing_ms["triangulation"] = 0.0
+        self.last_timing_ms["triangulation"] = self.last_cpu_ms["triangulation"] = 0.0
         if len(estimates):
             v0 = self.joint_optics.virtual_depth(result.xi_mm, 0)
             x_mm, y_mm, z_mm = self.metric.image_to_object(estimates.xy_px[:, 0], estimates.xy_px[:, 1], v0, 0)
@@ -310,6 +312,7 @@ class EtcLocator:
             for one that cannot be a particle frame (noise, a white).
         """
         self.last_timing_ms = {}
+        self.last_cpu_ms = {}
         self.last_counts = {}
         frame = np.asarray(frame)
         self.last_level = self.levels.check(frame)
@@ -321,9 +324,9 @@ class EtcLocator:
         images = self.particle_images(frame)
         check_peak_density(self.last_counts["peaks"], self.graph.n_lenses)
         estimates = self.type_estimates(images)
-        start = time.perf_counter()
+        clock = _Clock(self.last_timing_ms, self.last_cpu_ms)
         table = self.merge(estimates)
-        self.last_timing_ms["merge"] = 1e3 * (time.perf_counter() - start)
+        clock.lap("merge")
         self.last_counts["particles"] = int(table.shape[0])
         self.last_images = images
         self.last_estimates = estimates
@@ -360,13 +363,16 @@ def _mean_table(estimates: TypeEstimates, clusters: Clusters) -> np.ndarray:
 
 
 class _Clock:
-    """Adds the seconds since the last lap to a stage's entry (ms)."""
+    """Adds the wall (``timing``) and thread CPU (``cpu``) time since the last lap to a stage's entries (ms)."""
 
-    def __init__(self, timing: dict[str, float], start: float | None = None):
+    def __init__(self, timing: dict[str, float], cpu: dict[str, float]):
         self.timing = timing
-        self.last = time.perf_counter() if start is None else start
+        self.cpu = cpu
+        self.last = time.perf_counter()
+        self.last_cpu = time.thread_time()
 
     def lap(self, stage: str) -> None:
-        now = time.perf_counter()
+        now, now_cpu = time.perf_counter(), time.thread_time()
         self.timing[stage] = self.timing.get(stage, 0.0) + 1e3 * (now - self.last)
-        self.last = now
+        self.cpu[stage] = self.cpu.get(stage, 0.0) + 1e3 * (now_cpu - self.last_cpu)
+        self.last, self.last_cpu = now, now_cpu
