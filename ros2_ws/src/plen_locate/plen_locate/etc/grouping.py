@@ -199,7 +199,8 @@ def epipolar_kernel(xy, lens, centres_x, centres_y, order, start, count, neighbo
     The images' offsets from their lens centre are gathered into lens order once. In
     direction k a lens's images meet only those of its neighbour lens n_k, and those meet no
     others in the opposite direction, so each (lens, neighbour) block is finished on its
-    own, in a few registers' worth of scratch: a branch-free pass over its candidate pairs
+    own, in a few registers' worth of scratch: the offsets across and along the baseline are
+    computed once per image and direction (not once per block it is in), a branch-free pass over its candidate pairs
     keeps each image's smallest L_e (most candidates fail the tolerance at random, which a
     branch mispredicts), a second links the mutual best. Where one image has several equally
     good mutual partners the last one in lens order wins (a lens's images in input order).
@@ -215,13 +216,18 @@ def epipolar_kernel(xy, lens, centres_x, centres_y, order, start, count, neighbo
     largest = 0
     for lens_p in range(n_lenses):
         largest = max(largest, count[lens_p])
-    t_p, a_p, t_q, a_q, best_p, best_q = np.empty((6, largest))  # one scratch row each, reused per lens pair
+    best_p, best_q = np.empty((2, largest))  # one scratch row each, reused per lens pair
+    across = np.empty(k_images)  # per direction, in lens order: the offset across the baseline (t), along it (a)
+    along_baseline = np.empty(k_images)
     for k in range(3):
         length = math.hypot(direction_x[k], direction_y[k])
         ex = direction_x[k] / length
         ey = direction_y[k] / length
         low = (1.0 - 1.0 / depth_min) * length - tolerance_px
         high = (1.0 - 1.0 / depth_max) * length + tolerance_px
+        for s in range(k_images):
+            across[s] = sorted_x[s] * ey - sorted_y[s] * ex
+            along_baseline[s] = sorted_x[s] * ex + sorted_y[s] * ey
         for lens_p in range(n_lenses):
             nb = neighbours[lens_p, k]
             if count[lens_p] == 0 or nb < 0 or count[nb] == 0:
@@ -229,12 +235,11 @@ def epipolar_kernel(xy, lens, centres_x, centres_y, order, start, count, neighbo
             n_p, p_first = count[lens_p], start[lens_p]
             n_q, q_first = count[nb], start[nb]
             # t: the offset across the baseline, a: along it
-            for c in range(n_p):
-                t_p[c] = sorted_x[p_first + c] * ey - sorted_y[p_first + c] * ex
-                a_p[c] = sorted_x[p_first + c] * ex + sorted_y[p_first + c] * ey
+            t_p = across[p_first:p_first + n_p]
+            a_p = along_baseline[p_first:p_first + n_p]
+            t_q = across[q_first:q_first + n_q]
+            a_q = along_baseline[q_first:q_first + n_q]
             for c in range(n_q):
-                t_q[c] = sorted_x[q_first + c] * ey - sorted_y[q_first + c] * ex
-                a_q[c] = sorted_x[q_first + c] * ex + sorted_y[q_first + c] * ey
                 best_q[c] = np.inf
             any_link = False
             for ci in range(n_p):
