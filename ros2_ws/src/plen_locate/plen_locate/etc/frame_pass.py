@@ -410,38 +410,21 @@ def _copy_row(source, target, n):
         target[x] = source[x]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath=True)
 def _pairs(source, target, half, n):
-    """``target[x] = source[x] + source[x + half]`` for x < n (separate arrays: it vectorises; no
-    fastmath: inlined, it would lend it to `_doubling_sums`, see there)."""
+    """``target[x] = source[x] + source[x + half]`` for x < n (separate arrays: it vectorises)."""
     shifted = source[half:half + n]  # see `_bandpass_row`: no ``x + half`` index in the loop
     for x in range(n):
         target[x] = source[x] + shifted[x]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _doubling_sums(p1, p2, p4, p8, p16, size):
-    """Sums of 2, 4, 8, 16 consecutive values of ``p1`` (those a run of ``size`` <= 31 needs).
-
-    Those of 2 and 4 in one pass (``p4[x] = p2[x] + p2[x + 2]`` from registers: a pass over the
-    row less); compiled without fastmath (nor any fastmath function inlined: its flags would
-    apply to the whole of this one), so that the four values are added as pairs of pairs, each
-    addition as written, the values the two passes gave (fastmath re-associated them, 1 ulp).
-    """
+    """Sums of 2, 4, 8, 16 consecutive values of ``p1`` (those a run of ``size`` <= 31 needs)."""
     width = p1.size
+    _pairs(p1, p2, 1, width - 1)
     if size >= 4:
-        first = p1[0:width - 3]
-        second = p1[1:width - 2]
-        third = p1[2:width - 1]
-        fourth = p1[3:width]
-        for x in range(width - 3):
-            pair = first[x] + second[x]
-            p2[x] = pair
-            p4[x] = pair + (third[x] + fourth[x])
-        for x in range(max(width - 3, 0), width - 1):
-            p2[x] = p1[x] + p1[x + 1]
-    else:
-        _pairs(p1, p2, 1, width - 1)
+        _pairs(p2, p4, 2, width - 3)
     if size >= 8:
         _pairs(p4, p8, 4, width - 7)
     if size >= 16:
