@@ -527,31 +527,33 @@ def _peak_centroids(flat, base, k, x0, y0, rel_x, rel_y, step, r2, counts, dx, d
             iterations = 2
         soft_edge = radius + np.float32(0.5)
         kept = one
+        second = zero
+        if iterations == 0:
+            for j in range(n):
+                second += weights[j] * r2[j]
         for _ in range(iterations):
+            # one loop per pass: the soft window's weights, their aperture-symmetric part, the sums
             full = zero
+            s = zero
+            sx = zero
+            sy = zero
+            second = zero
+            # mirror of each pixel through the current estimate, relative to the lens centre
+            mx = rx + np.float32(2.0) * ox
+            my = ry + np.float32(2.0) * oy
             for j in range(n):
                 ex = dx[j] - ox
                 ey = dy[j] - oy
                 weight = min(max(soft_edge - np.sqrt(ex * ex + ey * ey), zero), one) * values[j] * windows[w, 1, j]
-                weights[j] = weight
-                full += weight
-            if near:
-                # mirror of each pixel through the current estimate, relative to the lens centre
-                mx = rx + np.float32(2.0) * ox
-                my = ry + np.float32(2.0) * oy
-                for j in range(n):
+                if near:
+                    full += weight
                     ex = mx - dx[j]
                     ey = my - dy[j]
-                    mirror = min(max(rim - np.sqrt(ex * ex + ey * ey), zero), one)
-                    weights[j] *= min(mirror, coverage[j])
-            s = zero
-            sx = zero
-            sy = zero
-            for j in range(n):
-                weight = weights[j]
+                    weight *= min(min(max(rim - np.sqrt(ex * ex + ey * ey), zero), one), coverage[j])
                 s += weight
                 sx += weight * dx[j]
                 sy += weight * dy[j]
+                second += weight * r2[j]
             if near:
                 kept = s / (full if full > zero else one)
             safe = s if s > zero else one
@@ -559,9 +561,6 @@ def _peak_centroids(flat, base, k, x0, y0, rel_x, rel_y, step, r2, counts, dx, d
             oy = sy / safe
             mass = s
         safe = mass if mass > zero else one
-        second = zero
-        for j in range(n):
-            second += weights[j] * r2[j]
         spread = second / safe - (ox * ox + oy * oy)
         out_values[0, w, k] = x0 + np.float64(ox)
         out_values[1, w, k] = y0 + np.float64(oy)

@@ -422,24 +422,29 @@ def _pairs(source, target, half, n):
 
 @njit(cache=True, fastmath=True)
 def _doubling_sums(p1, p2, p4, p8, p16, size):
-    """Sums of 2, 4, 8, 16 consecutive values of ``p1`` (those a run of ``size`` <= 31 needs)."""
+    """Sums of 2, 4, 8, 16 consecutive values of ``p1``, those a run of ``size`` <= 31 takes from
+    arrays: none below 8 (`_bandpass_row` adds its runs of 2 and 4 from ``p1`` itself)."""
+    if size < 8:
+        return
     width = p1.size
     _pairs(p1, p2, 1, width - 1)
-    if size >= 4:
-        _pairs(p2, p4, 2, width - 3)
-    if size >= 8:
-        _pairs(p4, p8, 4, width - 7)
+    _pairs(p2, p4, 2, width - 3)
+    _pairs(p4, p8, 4, width - 7)
     if size >= 16:
         _pairs(p8, p16, 8, width - 15)
 
 
 @njit(cache=True, inline="always", fastmath=True)
-def _bandpass_row(corrected, vertical, p2, p4, p8, p16, size, w, scale, noise, target):
+def _bandpass_row(corrected, vertical, p8, p16, size, w, scale, noise, target):
     """``target[x] = corrected[x] - box mean`` (0 where not above ``noise``) for w <= x < width - w.
 
     The box sum of ``size`` columns is that of at most five runs of 1, 2, 4, 8, 16 columns (the
     bits of ``size``); each run's term enters with weight 1 or 0, so that one loop of fixed
     shape does it whatever the size (a loop per run re-read and re-wrote the row five times).
+    The runs of 1, 2 and 4 are summed here from ``vertical`` (the column sums), as pairs of
+    pairs (two passes over the row fewer than summing them into arrays first; fastmath may add
+    them in another order: the band-passed values can differ from the arrays' by 1 ulp); those
+    of 8 and 16 come from ``p8``, ``p16``.
     """
     inner = vertical.size - 2 * w
     o1 = 0
@@ -452,23 +457,31 @@ def _bandpass_row(corrected, vertical, p2, p4, p8, p16, size, w, scale, noise, t
     m4 = np.float32((size >> 2) & 1)
     m8 = np.float32((size >> 3) & 1)
     m16 = np.float32((size >> 4) & 1)
-    # an unused run may start past its array's end: read it at 0 (weight 0 anyway)
+    # an unused run may reach past its array's end: read it at 0, all its columns there (weight 0 anyway)
     o2 = o2 if m2 > 0 else 0
     o4 = o4 if m4 > 0 else 0
     o8 = o8 if m8 > 0 else 0
     o16 = o16 if m16 > 0 else 0
+    step2 = 1 if m2 > 0 else 0
+    step4 = 1 if m4 > 0 else 0
     zero = np.float32(0.0)
     # views indexed by the loop variable alone: an index ``x + offset`` may be negative for all
     # numba knows, and its wrap-around test keeps LLVM from vectorising the loop
     run1 = vertical[o1:o1 + inner]
-    run2 = p2[o2:o2 + inner]
-    run4 = p4[o4:o4 + inner]
+    run2a = vertical[o2:o2 + inner]
+    run2b = vertical[o2 + step2:o2 + step2 + inner]
+    run4a = vertical[o4:o4 + inner]
+    run4b = vertical[o4 + step4:o4 + step4 + inner]
+    run4c = vertical[o4 + 2 * step4:o4 + 2 * step4 + inner]
+    run4d = vertical[o4 + 3 * step4:o4 + 3 * step4 + inner]
     run8 = p8[o8:o8 + inner]
     run16 = p16[o16:o16 + inner]
     centre = corrected[w:w + inner]
     result = target[w:w + inner]
     for x in range(inner):
-        value = centre[x] - (m1 * run1[x] + m2 * run2[x] + m4 * run4[x] + m8 * run8[x] + m16 * run16[x]) * scale
+        run2 = run2a[x] + run2b[x]
+        run4 = (run4a[x] + run4b[x]) + (run4c[x] + run4d[x])
+        value = centre[x] - (m1 * run1[x] + m2 * run2 + m4 * run4 + m8 * run8[x] + m16 * run16[x]) * scale
         result[x] = value if value > noise else zero
 
 
@@ -582,7 +595,7 @@ def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshol
         c = corrected[y % ring]
         slot = y % ring_rows
         target = band[slot]
-        _bandpass_row(c, vertical, p2, p4, p8, p16, size, w, scale, noise, target)
+        _bandpass_row(c, vertical, p8, p16, size, w, scale, noise, target)
         for k in range(2 * w):
             x = k if k < w else width - 2 * w + k
             total = zero
