@@ -43,8 +43,9 @@ GAP_MARGIN_PX = 1.5
 GAP_WHITE_FRACTION = 0.02
 
 
-def _trimmed_mean(values: np.ndarray) -> float:
-    low, high = np.percentile(values, GAP_TRIM_PERCENTILES)
+def _trimmed_mean(values: np.ndarray, bounds: tuple[float, float] | None = None) -> float:
+    """Mean of ``values`` between their `GAP_TRIM_PERCENTILES` (``bounds``, where the caller has them)."""
+    low, high = np.percentile(values, GAP_TRIM_PERCENTILES) if bounds is None else bounds
     inside = values[(values >= low) & (values <= high)]
     return float(inside.mean()) if inside.size else float(np.median(values))
 
@@ -106,9 +107,10 @@ class GapBackground:
         if self.samples.size < MIN_GAP_SAMPLES:
             return 0.0
         values = np.asarray(frame).reshape(-1)[self.samples].astype(np.float64)
-        low, high = np.percentile(values, GAP_NOISE_PERCENTILES)
+        # both pairs of percentiles from one partition of the samples (two calls took 0.3 ms more a frame)
+        low, high, *trim = np.percentile(values, GAP_NOISE_PERCENTILES + GAP_TRIM_PERCENTILES)
         self.last_noise = float(np.std(values[(values >= low) & (values <= high)]))
-        return _trimmed_mean(values) - self.white_level
+        return _trimmed_mean(values, trim) - self.white_level
 
 
 @dataclass(frozen=True)
@@ -420,24 +422,29 @@ def _pairs(source, target, half, n):
 
 @njit(cache=True, fastmath=True)
 def _doubling_sums(p1, p2, p4, p8, p16, size):
-    """Sums of 2, 4, 8, 16 consecutive values of ``p1`` (those a run of ``size`` <= 31 needs)."""
+    """Sums of 2, 4, 8, 16 consecutive values of ``p1``, those a run of ``size`` <= 31 takes from
+    arrays: none below 8 (`_bandpass_row` adds its runs of 2 and 4 from ``p1`` itself)."""
+    if size < 8:
+        return
     width = p1.size
     _pairs(p1, p2, 1, width - 1)
-    if size >= 4:
-        _pairs(p2, p4, 2, width - 3)
-    if size >= 8:
-        _pairs(p4, p8, 4, width - 7)
+    _pairs(p2, p4, 2, width - 3)
+    _pairs(p4, p8, 4, width - 7)
     if size >= 16:
         _pairs(p8, p16, 8, width - 15)
 
 
 @njit(cache=True, inline="always", fastmath=True)
-def _bandpass_row(corrected, vertical, p2, p4, p8, p16, size, w, scale, noise, target):
+def _bandpass_row(corrected, vertical, p8, p16, size, w, scale, noise, target):
     """``target[x] = corrected[x] - box mean`` (0 where not above ``noise``) for w <= x < width - w.
 
     The box sum of ``size`` columns is that of at most five runs of 1, 2, 4, 8, 16 columns (the
     bits of ``size``); each run's term enters with weight 1 or 0, so that one loop of fixed
     shape does it whatever the size (a loop per run re-read and re-wrote the row five times).
+    The runs of 1, 2 and 4 are summed here from ``vertical`` (the column sums), as pairs of
+    pairs (two passes over the row fewer than summing them into arrays first; fastmath may add
+    them in another order: the band-passed values can differ from the arrays' by 1 ulp); those
+    of 8 and 16 come from ``p8``, ``p16``.
     """
     inner = vertical.size - 2 * w
     o1 = 0
@@ -450,23 +457,31 @@ def _bandpass_row(corrected, vertical, p2, p4, p8, p16, size, w, scale, noise, t
     m4 = np.float32((size >> 2) & 1)
     m8 = np.float32((size >> 3) & 1)
     m16 = np.float32((size >> 4) & 1)
-    # an unused run may start past its array's end: read it at 0 (weight 0 anyway)
+    # an unused run may reach past its array's end: read it at 0, all its columns there (weight 0 anyway)
     o2 = o2 if m2 > 0 else 0
     o4 = o4 if m4 > 0 else 0
     o8 = o8 if m8 > 0 else 0
     o16 = o16 if m16 > 0 else 0
+    step2 = 1 if m2 > 0 else 0
+    step4 = 1 if m4 > 0 else 0
     zero = np.float32(0.0)
     # views indexed by the loop variable alone: an index ``x + offset`` may be negative for all
     # numba knows, and its wrap-around test keeps LLVM from vectorising the loop
     run1 = vertical[o1:o1 + inner]
-    run2 = p2[o2:o2 + inner]
-    run4 = p4[o4:o4 + inner]
+    run2a = vertical[o2:o2 + inner]
+    run2b = vertical[o2 + step2:o2 + step2 + inner]
+    run4a = vertical[o4:o4 + inner]
+    run4b = vertical[o4 + step4:o4 + step4 + inner]
+    run4c = vertical[o4 + 2 * step4:o4 + 2 * step4 + inner]
+    run4d = vertical[o4 + 3 * step4:o4 + 3 * step4 + inner]
     run8 = p8[o8:o8 + inner]
     run16 = p16[o16:o16 + inner]
     centre = corrected[w:w + inner]
     result = target[w:w + inner]
     for x in range(inner):
-        value = centre[x] - (m1 * run1[x] + m2 * run2[x] + m4 * run4[x] + m8 * run8[x] + m16 * run16[x]) * scale
+        run2 = run2a[x] + run2b[x]
+        run4 = (run4a[x] + run4b[x]) + (run4c[x] + run4d[x])
+        value = centre[x] - (m1 * run1[x] + m2 * run2 + m4 * run4 + m8 * run8[x] + m16 * run16[x]) * scale
         result[x] = value if value > noise else zero
 
 
@@ -531,6 +546,7 @@ def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshol
     flag_words = flags.view(np.uint64)
     column_max = np.empty(width, np.float32)
     around_max = np.empty(width, np.float32)
+    spare = np.empty(width, np.float32)
     threshold = np.float32(peak_threshold)
     capacity = peaks.shape[0]
     n_peaks = 0
@@ -579,7 +595,7 @@ def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshol
         c = corrected[y % ring]
         slot = y % ring_rows
         target = band[slot]
-        _bandpass_row(c, vertical, p2, p4, p8, p16, size, w, scale, noise, target)
+        _bandpass_row(c, vertical, p8, p16, size, w, scale, noise, target)
         for k in range(2 * w):
             x = k if k < w else width - 2 * w + k
             total = zero
@@ -593,7 +609,7 @@ def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshol
             _copy_row(target, filtered_out[y], width)
         yp = y - h
         if e <= yp < height - e:
-            n_peaks = _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, flags,
+            n_peaks = _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, spare, flags,
                                  flag_words, peaks, run_start_px, run_lens, row_first_run, out_lens, n_peaks)
         # rows up to y are final (all of them after the last): the peaks whose window they cover
         done_row = y if y < height - 1 else height + reach
@@ -614,8 +630,15 @@ def frame_kernel(raw, gain, gain_step, dark_level, half_width_px, noise_threshol
     return n_peaks
 
 
+@njit(cache=True, inline="always", fastmath=True)
+def _max3(a, b, c, out, n):
+    """``out[x] = max(a[x], b[x], c[x])`` for x < n (``out`` apart from the inputs: it vectorises)."""
+    for x in range(n):
+        out[x] = max(max(a[x], b[x]), c[x])
+
+
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, flags, flag_words, peaks,
+def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_max, spare, flags, flag_words, peaks,
                run_start_px, run_lens, row_first_run, out_lens, n_peaks):
     """`frame_kernel`'s peaks of row ``yp`` (rows ``yp - h .. yp + h`` of the ring ``band`` done): new count.
 
@@ -623,33 +646,45 @@ def _row_peaks(band, ring_rows, width, yp, h, e, threshold, column_max, around_m
     maximum over the rows first (per column), then over the columns, all without branches;
     only the few flagged pixels are visited one by one. Each peak's lens goes to ``out_lens``,
     from the row's runs of the lens map walked left to right with the peaks (sequential reads,
-    not a lookup per peak in the (H, W) map).
+    not a lookup per peak in the (H, W) map). The maxima fold three terms a pass, each pass
+    into a buffer apart from its inputs (``column_max``, ``around_max``, ``spare``): a loop that
+    updated its own buffer in place (``m[x] = max(m[x], row[x])``) did not vectorise and was
+    most of the pass's time; the last three columns are folded in the loop that flags.
     """
     span = width - 2 * e
     capacity = peaks.shape[0]
     low = e - h
     n = span + 2 * h
-    # views indexed by the loop variable alone (see `_bandpass_row`); float32 maxima first, one
-    # pass writes the flags (byte-wise read-modify-write passes measured slower)
-    first = band[(yp - h) % ring_rows][low:low + n]
-    second = band[(yp - h + 1) % ring_rows][low:low + n]
-    for x in range(n):
-        column_max[x] = max(first[x], second[x])
-    for yy in range(yp - h + 2, yp + h + 1):
-        row = band[yy % ring_rows][low:low + n]
-        for x in range(n):
-            column_max[x] = max(column_max[x], row[x])
-    left = column_max[0:span]
-    right = column_max[1:1 + span]
-    for x in range(span):
-        around_max[x] = max(left[x], right[x])
-    for i in range(2, 2 * h + 1):
-        around = column_max[i:i + span]
-        for x in range(span):
-            around_max[x] = max(around_max[x], around[x])
+    rows = 2 * h + 1  # odd, at least 3
+    # column maxima over rows yp - h .. yp + h: views indexed by the loop variable alone (see `_bandpass_row`)
+    _max3(band[(yp - h) % ring_rows][low:low + n], band[(yp - h + 1) % ring_rows][low:low + n],
+          band[(yp - h + 2) % ring_rows][low:low + n], column_max, n)
+    current = column_max
+    other = spare
+    done = 3
+    while done < rows:
+        _max3(current, band[(yp - h + done) % ring_rows][low:low + n],
+              band[(yp - h + done + 1) % ring_rows][low:low + n], other, n)
+        current, other = other, current
+        done += 2
+    # ... then over columns x .. x + 2h of those: all but the last two into `acc`
+    acc = current[0:span]
+    done = 1
+    if rows > 3:
+        _max3(current[0:span], current[1:1 + span], current[2:2 + span], around_max, span)
+        acc = around_max[0:span]
+        free = other[0:span]  # (the column maxima's spare buffer)
+        done = 3
+        while done < rows - 2:
+            _max3(acc, current[done:done + span], current[done + 1:done + 1 + span], free, span)
+            acc, free = free, acc
+            done += 2
+    last = current[rows - 2:rows - 2 + span]
+    final = current[rows - 1:rows - 1 + span]
     centre = band[yp % ring_rows][e:e + span]
     for x in range(span):
-        flags[x] = (centre[x] > threshold) & (centre[x] >= around_max[x])
+        value = centre[x]
+        flags[x] = (value > threshold) & (value >= max(max(acc[x], last[x]), final[x]))
     run = row_first_run[yp]
     last_run = row_first_run[yp + 1] - 1
     for word in range(flag_words.size):
