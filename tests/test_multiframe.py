@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from plen_driver.synth.fast_flows import TurbulenceLikeFlow, observe
+from plen_track.matching import greedy_one_to_one, optimal_one_to_one
 from plen_track.multiframe import (
     MultiFrameConfig,
     PassLinks,
@@ -88,6 +89,44 @@ def test_the_link_that_continues_its_track_wins_a_contest():
     assert truth[3, 0] in kept and len(kept) == len(backward.earlier)
 
 
+def test_optimal_assignment_finds_the_lower_total_cost_where_greedy_does_not():
+    # a -> x is the cheapest pair, but taking it leaves b only y: greedy 1 + 3 = 4, optimal a -> y, b -> x: 2 + 1.5
+    rows, cols, cost = np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1]), np.array([1.0, 2.0, 1.5, 3.0])
+    greedy, optimal = greedy_one_to_one(rows, cols, cost), optimal_one_to_one(rows, cols, cost, 5.0)
+    assert greedy.tolist() == [0, 3] and optimal.tolist() == [1, 2]
+    assert cost[optimal].sum() < cost[greedy].sum()
+    # a pair dearer than leaving its ends unmatched is not made: at bound 1.8 only a -> x and b -> x are worth it
+    assert optimal_one_to_one(rows, cols, cost, 1.8).tolist() == [0]
+    # against brute force over every one-to-one subset of small seeded random graphs
+    rng = np.random.default_rng(5)
+    for _ in range(60):
+        k = int(rng.integers(1, 9))
+        rows, cols, cost, bound = rng.integers(0, 4, k), rng.integers(0, 4, k), rng.random(k) * 2, 1.0 + rng.random()
+        best = 0.0
+        for subset in range(1 << k):
+            s = [q for q in range(k) if subset >> q & 1]
+            if len(set(rows[s])) == len(s) == len(set(cols[s])):
+                best = max(best, float((bound - cost[s]).sum()))
+        got = optimal_one_to_one(rows, cols, cost, bound)
+        assert len(set(rows[got])) == len(got) == len(set(cols[got]))
+        assert np.isclose((bound - cost[got]).sum(), best)
+
+
+def test_optimal_reconciliation_keeps_agreed_links_and_fixes_the_contest():
+    t, k, xyz = _two_parallel_particles()
+    truth = np.arange(len(t)).reshape(-1, 2)
+    tracks = [np.r_[truth[:4, 0], truth[4:, 1]], np.r_[truth[:4, 1], truth[4:, 0]]], [truth[:, 0], truth[:, 1]]
+
+    def links(tracks):
+        track_id = np.concatenate([np.full(len(rows), i) for i, rows in enumerate(tracks)])
+        rows = np.concatenate(tracks)
+        return pass_links(RawTracks(track_id, t[rows], xyz[rows], rows))
+
+    earlier, later = reconcile(t, xyz, [links(p) for p in tracks], 0.05, 1.0, 4.0, assignment="optimal")
+    assert len(earlier) == 2 * 7 and (k[earlier] == k[later]).all()
+    assert len(set(earlier.tolist())) == len(earlier) and len(set(later.tolist())) == len(later)
+
+
 def test_chosen_chains_give_the_context_where_they_continue_a_candidate():
     # chains 0 -> 1 -> 2 -> 3 and 10 -> 11; candidate 2 -> 3 carried a wrong context (7, 8) before it
     links = PassLinks(np.array([2, 11]), np.array([3, 12]), np.array([[7, 8], [10, -1]]), np.array([[4, -1],
@@ -111,6 +150,8 @@ def test_bad_multiframe_settings_are_refused():
         MultiFrameConfig(passes="sideways")
     with pytest.raises(ValueError):
         MultiFrameConfig(lookahead_radius_mm=0.0)
+    with pytest.raises(ValueError):
+        MultiFrameConfig(assignment="best")
 
 
 def test_two_passes_link_more_and_more_correctly_than_one_on_a_dense_fast_flow():

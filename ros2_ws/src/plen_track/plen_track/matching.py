@@ -95,3 +95,50 @@ def greedy_one_to_one(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray, *, c
         used_c[c[take]] = True
         remaining = remaining[~(used_r[r] | used_c[c])]
     return np.sort(np.concatenate(accepted))
+
+
+def optimal_one_to_one(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray, unmatched_cost: float) -> np.ndarray:
+    """Choose pairs so that each row and each column is used at most once, at the least total cost.
+
+    The optimum of the problem `greedy_one_to_one` approximates: leaving a pair's row or column
+    unmatched is allowed and costs ``unmatched_cost`` per pair not made, so the choice minimises
+    ``sum(cost[chosen]) + unmatched_cost * (pairs that could have been made but were not)``, i.e.
+    maximises ``sum(unmatched_cost - cost[chosen])``; a pair dearer than ``unmatched_cost`` is
+    never chosen. Solved exactly by `scipy.sparse.csgraph.min_weight_full_bipartite_matching`
+    (LAPJVsp) on the sparse candidate graph with one dummy "no link" node per row and per column
+    (the standard reduction of a maximum-weight matching to a full one).
+
+    ``rows``, ``cols``, ``cost`` (finite) and the result (indices of the accepted pairs, ascending)
+    are those of `greedy_one_to_one`; ``unmatched_cost`` is what a pair not made costs (the bound
+    above which a pair is not worth making).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import min_weight_full_bipartite_matching
+
+    rows, cols, cost = (np.asarray(a, dtype=d) for a, d in ((rows, np.int64), (cols, np.int64), (cost, np.float64)))
+    useful = np.flatnonzero(cost < unmatched_cost)
+    if useful.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    # duplicate (row, col) pairs would be summed by the sparse matrix: keep the cheapest of each
+    order = useful[np.lexsort((cost[useful], cols[useful], rows[useful]))]
+    first = np.r_[True, (np.diff(rows[order]) != 0) | (np.diff(cols[order]) != 0)]
+    pair = order[first]
+    r_ids, r = np.unique(rows[pair], return_inverse=True)
+    c_ids, c = np.unique(cols[pair], return_inverse=True)
+    n_r, n_c = r_ids.size, c_ids.size
+    # weights shifted to be positive (sparse zeros are non-edges); a full matching has n_r + n_c
+    # edges whatever is chosen, so a common shift leaves the optimum unchanged
+    shift = 1.0 + float(unmatched_cost - cost[pair].min())
+    gain_cost = cost[pair] - unmatched_cost + shift          # a made pair, < shift
+    # [real pairs | row i unmatched] over [column j unmatched | dummy-dummy where (i, j) is a pair]
+    i = np.r_[r, np.arange(n_r), n_r + np.arange(n_c), n_r + c]
+    j = np.r_[c, n_c + np.arange(n_r), np.arange(n_c), n_c + r]
+    w = np.r_[gain_cost, np.full(n_r + n_c, shift), np.full(pair.size, shift)]
+    graph = coo_matrix((w, (i, j)), shape=(n_r + n_c, n_c + n_r)).tocsr()
+    match = min_weight_full_bipartite_matching(graph)[1]        # column of every row
+    real = np.flatnonzero(match[:n_r] < n_c)
+    chosen = np.zeros(n_r, bool)
+    chosen[real] = True
+    # the chosen pair of each matched row: the (r, c) entry of pair
+    hit = chosen[r] & (match[r] == c)
+    return np.sort(pair[hit])

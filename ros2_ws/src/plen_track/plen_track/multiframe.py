@@ -46,13 +46,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from plen_locate.settings import check_settings, setting
-from plen_track.matching import greedy_one_to_one, z_weighted
+from plen_track.matching import greedy_one_to_one, optimal_one_to_one, z_weighted
 from plen_track.polyfit import evaluate, fit_polynomials
 from plen_track.tables import RawTracks
 from plen_track.tracker import Tracker, TrackerConfig, track_table
 
 #: values of `MultiFrameConfig.passes`
 PASSES = ("forward_backward", "forward")
+#: values of `MultiFrameConfig.assignment`
+ASSIGNMENTS = ("greedy", "optimal")
 
 
 @dataclass(frozen=True)
@@ -71,6 +73,9 @@ class MultiFrameConfig:
                                               "(mean of both ways) is at most this many times the median estimate "
                                               "of the links both passes made.", minimum=0.0, exclusive_minimum=True,
                                               maximum=1000.0)
+    assignment: str = setting("greedy", "How the links not both passes made are chosen one-to-one: greedy: "
+                              "cheapest first; optimal: the least total cost, a link not made costing the "
+                              "single-pass bound (scipy min_weight_full_bipartite_matching).", choices=ASSIGNMENTS)
 
     def __post_init__(self):
         check_settings(self)
@@ -212,12 +217,15 @@ def link_costs(frame: np.ndarray, xyz_w: np.ndarray, links: PassLinks, cap_mm: f
 
 def reconcile(frame: np.ndarray, xyz_mm: np.ndarray, passes: list[PassLinks], z_weight: float,
               lookahead_radius_mm: float, single_pass_cost_medians: float = np.inf,
-              lookahead: bool = True) -> tuple[np.ndarray, np.ndarray]:
+              lookahead: bool = True, assignment: str = "greedy") -> tuple[np.ndarray, np.ndarray]:
     """One global choice among the links of several passes: each detection keeps at most one successor
     and one predecessor; links every pass made first, then by `link_costs` (the mean of its sides).
     A link that not every pass made is dropped where its cost exceeds ``single_pass_cost_medians``
     times the median cost of the agreed links (what the flow's noise and curvature give a correct
-    link; from up to 20000 of them).
+    link; from up to 20000 of them). ``assignment`` (`ASSIGNMENTS`) chooses among the rest: greedy,
+    cheapest first (`greedy_one_to_one`); optimal, the least total cost where a link not made costs
+    that bound (`optimal_one_to_one`), on the detections the agreed links leave free (agreed links
+    never conflict: each pass's tracks are one-to-one).
 
     Returns the chosen (earlier, later) detection pairs.
     """
@@ -240,7 +248,17 @@ def reconcile(frame: np.ndarray, xyz_mm: np.ndarray, passes: list[PassLinks], z_
     sides = np.where(np.isnan(sides).all(1, keepdims=True), lookahead_radius_mm, sides)
     cost[pick] = np.nanmean(sides, axis=1)
     typical = np.median(cost[pick[agreed[pick]]]) if agreed[pick].any() else lookahead_radius_mm
-    keep = agreed | (cost <= single_pass_cost_medians * typical)
+    bound = single_pass_cost_medians * typical
+    keep = agreed | (cost <= bound)
+    if assignment == "optimal":
+        free_e = np.ones(n_rows, bool)
+        free_l = np.ones(n_rows, bool)
+        free_e[earlier[agreed]], free_l[later[agreed]] = False, False
+        rows = np.flatnonzero(keep & ~agreed & free_e[earlier] & free_l[later])
+        # links at the bound are worth making (as greedy keeps them): no link costs a hair more
+        unmatched = min(bound, lookahead_radius_mm) * (1.0 + 1e-9) + 1e-12
+        chosen = np.r_[agreed_rows, rows[optimal_one_to_one(earlier[rows], later[rows], cost[rows], unmatched)]]
+        return earlier[chosen], later[chosen]
     # agreement first (below any single pass's cost range), then the cheaper estimate
     priority = np.where(agreed, cost - 2.0 * lookahead_radius_mm, cost)
     rows = np.flatnonzero(keep)
@@ -307,11 +325,11 @@ def multiframe_track_table(frame: np.ndarray, xyz_mm: np.ndarray, config: Tracke
     backward = backward_track_table(frame, xyz_mm, config)
     passes = [pass_links(forward), pass_links(backward)]
     earlier, later = reconcile(frame, xyz_mm, passes, config.z_weight, multiframe.lookahead_radius_mm,
-                               multiframe.single_pass_cost_medians)
+                               multiframe.single_pass_cost_medians, assignment=multiframe.assignment)
     # once more, each candidate scored against the chosen chains (a pass's own context may hold its wrong links)
     passes = [with_chain_context(p, earlier, later, len(frame)) for p in passes]
     earlier, later = reconcile(frame, xyz_mm, passes, config.z_weight, multiframe.lookahead_radius_mm,
-                               multiframe.single_pass_cost_medians)
+                               multiframe.single_pass_cost_medians, assignment=multiframe.assignment)
     label = chain_links(len(frame), earlier, later)
     on_track = np.flatnonzero(label >= 0)
     return RawTracks(label[on_track], frame[on_track], xyz_mm[on_track], on_track).sorted()
