@@ -28,6 +28,13 @@ a link once made is never revisited. Offline the whole sequence is known, so
    and curvature give a correct link). The choice is made twice: the second time every
    candidate's context is taken from the first choice's chains (`with_chain_context`), where a
    pass's own track may hold that pass's wrong links. The chosen links are chained into tracks.
+   ``assignment="optimal"`` replaces the greedy step by the least-total-cost choice
+   (`plen_track.matching.optimal_one_to_one`, a link not made costing the single-pass bound) on
+   the detections the agreed links leave free. On bench_tracker's strong ring and turbulence at
+   4000 particles it makes 62 / 73 more correct links (of 131493 / 145266; 99.20 -> 99.22 %,
+   99.57 -> 99.60 %), yield +0.1 / +0.2 %, at 1000 particles 2-3; its two reconcile calls cost
+   the same CPU within 10 % (0.56 / 0.59 s against 0.55 / 0.54 s): greedy loses almost nothing
+   and stays the default.
 
 The remaining misses of the fast bins are physical: on the strong vortex ring at 4000 particles,
 the true pairs of 2.5-4 mm/frame that no pass links turn by 31 degrees per frame (median; 51 at
