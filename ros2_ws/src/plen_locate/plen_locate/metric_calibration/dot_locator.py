@@ -6,8 +6,14 @@ import numpy as np
 from plen_locate.calibration import Calibration
 from plen_locate.camera import N_LENS_TYPES
 from plen_locate.etc import EtcConfig, EtcLocator, TypeEstimates
-from plen_locate.etc.completion import distinct_points
+from plen_locate.etc.completion import distinct_in_unit_ball, distinct_points
+from plen_locate.etc.locator import ParticleImages
+from plen_locate.metric_calibration.dot_centroid import dot_centroids, residual_background
 from plen_locate.metric_calibration.targets import dot_target_etc_config
+
+#: re-centred images of one lens closer than this are one dot image (the brightest stays), px: a flat-topped or
+#: ring-like spot can hold two peaks, whose windows converge on the one centre
+SAME_IMAGE_PX = 0.5
 
 
 class DotTargetLocator(EtcLocator):
@@ -29,6 +35,14 @@ class DotTargetLocator(EtcLocator):
     With every estimate seeding all types: 54-56 type-0 estimates (#14.3, benchmarks/
     bench_metric_calibration.py, README).
 
+    Each particle image's centroid is then measured again by `dot_centroid.dot_centroids`
+    (``recentre``, default on): a window re-centred on its own estimate until it settles, sized to
+    the spot, on the white-corrected frame without the band-pass's clip and threshold. The frame
+    pass's 3.5 px window on the thresholded band-pass cuts big blurred discs and keeps part of
+    the peak pixel's offset, and both pull outwards in the micro-image (v low, B_i high): on
+    ground truth (benchmarks/bench_dot_centroid.py) a 3.4 px defocus disc's radial error was
+    +0.07 px with the pass and +0.001 px re-centred.
+
     Parameters
     ----------
     calibration : plen_locate.calibration.Calibration
@@ -38,14 +52,46 @@ class DotTargetLocator(EtcLocator):
         Averaged white image of the same set-up, [row=y, col=x].
     config : EtcConfig, optional
         Default `dot_target_etc_config` for the lattice's micro-image radius.
+    recentre : bool
+        Measure every particle image again with `dot_centroids` (default); False: the frame
+        pass's centroids (the ETC locator's).
+
+    Attributes
+    ----------
+    last_counts : dict
+        The ETC locator's, and ``recentre_dropped`` (images whose re-centred window lost its
+        spot: no positive mass, or it moved farther than its radius) and ``recentre_merged``
+        (images that converged onto another of their lens).
     """
 
-    def __init__(self, calibration, white: np.ndarray, config: EtcConfig | None = None):
+    def __init__(self, calibration, white: np.ndarray, config: EtcConfig | None = None, recentre: bool = True):
         if calibration.microlens is None:
             raise ValueError("the dot-target locator needs a calibration with a microlens section")
         if config is None:
             config = dot_target_etc_config(calibration.microlens.radius_px)
-        super().__init__(Calibration(calibration.sensor, calibration.microlens), white, config)
+        self.recentre = bool(recentre)
+        super().__init__(Calibration(calibration.sensor, calibration.microlens), white, config,
+                         keep_corrected=self.recentre)
+
+    def particle_images(self, frame: np.ndarray) -> ParticleImages:
+        """`EtcLocator.particle_images`, each centroid re-centred by `dot_centroids` (with ``recentre``)."""
+        images = super().particle_images(frame)
+        if not self.recentre:
+            return images
+        centres = self.graph.centres_px[images.lens]
+        gain = self._correction(np.asarray(frame).dtype).gain
+        corrected = self.frame_pass.corrected
+        flat, raw = residual_background(corrected, gain, images.xy_px, centres, self.usable_radius_px)
+        corrected -= np.where(gain > 0, np.float32(flat) + np.float32(raw) * gain, np.float32(0.0))
+        self.last_residual_background = (flat, raw)
+        found = dot_centroids(corrected, images.xy_px, centres, self.usable_radius_px)
+        valid = np.flatnonzero(found.valid)
+        order = np.argsort(np.argsort(-found.mass[valid], kind="stable"))
+        scaled = np.column_stack([found.xy_px[valid] / SAME_IMAGE_PX, np.zeros(valid.size)])
+        rows = valid[distinct_in_unit_ball(scaled, images.lens[valid], valid.size - order)]
+        self.last_counts.update(recentre_dropped=int(images.lens.size - valid.size),
+                                recentre_merged=int(valid.size - rows.size), images=int(rows.size))
+        return ParticleImages(found.xy_px[rows], images.mass[rows], images.lens[rows], images.cut[rows])
 
     def _completion_seeds(self, seeds: TypeEstimates) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Each estimate as a seed of every lens type (its own type's kept where several coincide)."""
