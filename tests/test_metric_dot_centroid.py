@@ -6,7 +6,7 @@ import pytest
 
 from plen_driver.synth.psf import stamp_profile
 from plen_locate.etc.detection import CentroidWindow, bandpass
-from plen_locate.metric_calibration.dot_centroid import dot_centroids, residual_background
+from plen_locate.metric_calibration.dot_centroid import dot_centroids
 
 TILE_PX = 32
 RADIUS_PX = 11.1  # family camera 4's micro-image radius
@@ -93,26 +93,3 @@ def test_spots_near_the_rim_keep_the_aperture_symmetric_weights():
     found = dot_centroids(corrected, truth + 0.5, centres, RADIUS_PX)
     assert near.sum() > 10 and (found.kept_fraction[near] < 1.0).all()
     assert np.abs(_radial(found.xy_px, truth, centres)[near]).max() < 0.01
-
-
-def test_the_residual_background_is_fitted_in_its_two_shapes_and_removed():
-    # light vignetted like the white is flat once white-corrected; a uniform raw level left in the frame (an 8-bit
-    # frame's quantised dark level: 0.36 DN on noise-free family camera 4) is that level times the gain, a ramp
-    # rising towards each rim that a local flat background leaves: an outward pull
-    rng = np.random.default_rng(9)
-    corrected, truth, centres, _ = _spots("gaussian", 2.0, 144, rng, falloff=0.6)
-    side = int(np.ceil(np.sqrt(144)))
-    yy, xx = np.mgrid[:side * TILE_PX, :side * TILE_PX].astype(np.float64)
-    tile = (np.minimum(yy // TILE_PX, side - 1) * side + np.minimum(xx // TILE_PX, side - 1)).astype(np.int64)
-    r_lens = np.hypot(xx - centres[np.minimum(tile, 143), 0], yy - centres[np.minimum(tile, 143), 1])
-    white = np.clip(RADIUS_PX + 0.5 - r_lens, 0.0, 1.0) * (1.0 - 0.6 * np.minimum(r_lens / RADIUS_PX, 1.0) ** 4)
-    gain = np.where(white > 0.2, 1.0 / np.maximum(white, 1e-9), 0.0)
-    # 1 % of the spot's peak raw, 0.5 % flat (after the correction), and noise
-    frame = (corrected + np.where(gain > 0, 0.005 + 0.01 * gain, 0.0)
-             + 0.002 * gain * rng.standard_normal(gain.shape)).astype(np.float32)
-    flat, raw = residual_background(frame, gain, truth, centres, RADIUS_PX)
-    assert flat == pytest.approx(0.005, abs=5e-4) and raw == pytest.approx(0.01, abs=5e-4)
-    cleaned = frame - np.where(gain > 0, flat + raw * gain, 0.0).astype(np.float32)
-    offset = np.hypot(*(truth - centres).T) > 3.0
-    assert abs(np.mean(_radial(dot_centroids(cleaned, truth, centres, RADIUS_PX).xy_px, truth, centres))) < 0.001
-    assert np.mean(_radial(dot_centroids(frame, truth, centres, RADIUS_PX).xy_px, truth, centres)[offset]) > 0.008

@@ -1,6 +1,7 @@
 """Metric calibration from images of a planar dot target (thesis section 3.4, eq. 19-23).
 
 Modules, in pipeline order: `targets` (detections, grid indexing, the dot locator's settings),
+`dot_locator` (the ETC locator of dot-target images) and `dot_centroid` (its re-centred centroids),
 `start` (start values), `fit` (parameter vector and least-squares problem), `calibrate`
 (`calibrate_metric`: the staged robust fit), `report` (result, residuals, coverage warnings),
 `plots`.  Synthetic dot-target observations are in `plen_driver.synth.targets`.

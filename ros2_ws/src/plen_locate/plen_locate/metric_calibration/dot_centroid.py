@@ -16,10 +16,8 @@ For a dot seen far from a lens type's focus (a blurred, vignetted disc of 2.8-3.
 moving (`DOT_CENTROID_TOLERANCE_PX`), with fractional edge weights (a pixel counts by the share of
 its area inside the window's disc, approximated by a 1 px linear ramp), on the white-corrected
 frame itself, signed (no clip, no threshold: zero-mean noise adds scatter, not bias), less a local
-flat background (the mean of a ring just outside the window, inside the micro-image). What the
-local flat term cannot remove, a uniform raw level left in the frame (it becomes that level times
-the white correction's gain, a ramp towards each rim), `residual_background` fits once per frame.
-For a spot that
+flat background (the mean of a ring just outside the window, inside the micro-image: light
+vignetted like the white, e.g. a uniformly lit scene, is flat once white-corrected). For a spot that
 is symmetric about its image point the weighted region is then symmetric about the estimate at
 its fixed point, so the fixed point is the image point whatever the spot's size or profile; near
 the micro-image rim each pixel is also weighted by its mirror's share of the aperture
@@ -45,8 +43,6 @@ DOT_WINDOW_RMS_FACTOR = 1.5
 DOT_WINDOW_MARGIN_PX = 1.5
 #: the local background's ring: from the window's edge + inner to + outer (px)
 BACKGROUND_RING_PX = (1.0, 3.0)
-#: the ring around each spot on which `residual_background` fits the frame's residual background (px)
-RESIDUAL_RING_PX = (6.0, 9.0)
 #: fewest pixels fully inside the aperture in the ring for a local background (else 0)
 MIN_BACKGROUND_PIXELS = 8
 #: the aperture-symmetric rule weights pixels by their share of a disc this much inside the usable radius (px):
@@ -214,69 +210,3 @@ def _iterate(image, rows, xy, radius, ox, oy, centres, aperture, adaptive, local
                                DOT_WINDOW_MIN_RADIUS_PX, DOT_WINDOW_MAX_RADIUS_PX)
     active[rows] = (np.hypot(step_x, step_y) > tolerance_px) & good
 
-
-def residual_background(image: np.ndarray, gain: np.ndarray, xy_px: np.ndarray, lens_centres_px: np.ndarray,
-                        aperture_radius_px: float, ring_px: tuple[float, float] = RESIDUAL_RING_PX,
-                        clip_sigmas: float = 3.0) -> tuple[float, float]:
-    """The background left in a white-corrected frame, ``flat + raw x gain``, fitted around its spots.
-
-    Two terms because two kinds of light are left once the frame's gap background is removed:
-    light vignetted like the white (a uniformly lit scene) is flat after the white correction, a
-    uniform raw level (the gap estimate's error, an 8-bit frame's quantised dark level: 0.36 DN on
-    noise-free family camera 4) is that level times the gain, which rises towards each rim. A
-    centroid's local flat background removes the first; the second pulls centroids outwards (or
-    inwards, negative), and fitted per spot it was too noisy (family camera 4, 10 % background:
-    type 0's v scatter 0.30 -> 0.39 %), so it is fitted once per frame on the pixels of a ring
-    ``ring_px`` around every spot inside its micro-image (least squares, twice, the second without
-    residuals beyond ``clip_sigmas`` sigmas: other spots' light).
-
-    Parameters
-    ----------
-    image : (H, W) float array
-        White-corrected frame.
-    gain : (H, W) float array
-        The white correction's gain (0 outside the micro-images).
-    xy_px, lens_centres_px : (K, 2) float [x, y]
-        Spots and the centres of their lenses (px).
-    aperture_radius_px : float
-        Usable micro-image radius (px).
-
-    Returns
-    -------
-    flat : float
-        Image units.
-    raw : float
-        Image units per unit of gain (the raw frame's units).
-    """
-    image = np.asarray(image)
-    height, width = image.shape
-    xy = np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)
-    centres = np.asarray(lens_centres_px, dtype=np.float64).reshape(-1, 2)
-    reach = int(np.ceil(ring_px[1]))
-    offsets = np.arange(-reach, reach + 1)
-    oy, ox = (g.ravel() for g in np.meshgrid(offsets, offsets, indexing="ij"))
-    r = np.hypot(ox, oy)
-    on_ring = (r >= ring_px[0]) & (r <= ring_px[1])
-    ox, oy = ox[on_ring], oy[on_ring]
-    base = np.rint(xy).astype(np.int64)
-    px = base[:, :1] + ox[None, :]
-    py = base[:, 1:] + oy[None, :]
-    inside = (px >= 0) & (px < width) & (py >= 0) & (py < height)
-    px, py = np.clip(px, 0, width - 1), np.clip(py, 0, height - 1)
-    inside &= np.hypot(px - centres[:, :1], py - centres[:, 1:]) <= aperture_radius_px - RIM_INSET_PX
-    g = np.asarray(gain)[py, px][inside].astype(np.float64)
-    v = image[py, px][inside].astype(np.float64)
-    use = g > 0
-    g, v = g[use], v[use]
-    if g.size < 2 * MIN_BACKGROUND_PIXELS or np.std(g) <= 1e-3 * np.mean(g):
-        return (float(np.mean(v)) if v.size else 0.0), 0.0
-    keep = np.ones(g.size, dtype=bool)
-    for _ in range(2):
-        design = np.column_stack([np.ones(keep.sum()), g[keep]])
-        (flat, raw), *_ = np.linalg.lstsq(design, v[keep], rcond=None)
-        residual = v - flat - raw * g
-        # the noise grows with the gain: residuals in raw units. Their standard deviation, not a median-based
-        # sigma: in an 8-bit frame most ring pixels read the same value, their median absolute residual is 0
-        scaled = residual / g
-        keep = np.abs(scaled) <= clip_sigmas * max(float(np.std(scaled[keep])), 1e-12)
-    return float(flat), float(raw)

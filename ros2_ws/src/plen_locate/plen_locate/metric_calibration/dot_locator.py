@@ -8,7 +8,7 @@ from plen_locate.camera import N_LENS_TYPES
 from plen_locate.etc import EtcConfig, EtcLocator, TypeEstimates
 from plen_locate.etc.completion import distinct_in_unit_ball, distinct_points
 from plen_locate.etc.locator import ParticleImages
-from plen_locate.metric_calibration.dot_centroid import dot_centroids, residual_background
+from plen_locate.metric_calibration.dot_centroid import dot_centroids
 from plen_locate.metric_calibration.targets import dot_target_etc_config
 
 #: re-centred images of one lens closer than this are one dot image (the brightest stays), px: a flat-topped or
@@ -37,11 +37,11 @@ class DotTargetLocator(EtcLocator):
 
     Each particle image's centroid is then measured again by `dot_centroid.dot_centroids`
     (``recentre``, default on): a window re-centred on its own estimate until it settles, sized to
-    the spot, on the white-corrected frame without the band-pass's clip and threshold. The frame
-    pass's 3.5 px window on the thresholded band-pass cuts big blurred discs and keeps part of
-    the peak pixel's offset, and both pull outwards in the micro-image (v low, B_i high): on
-    ground truth (benchmarks/bench_dot_centroid.py) a 3.4 px defocus disc's radial error was
-    +0.07 px with the pass and +0.001 px re-centred.
+    the spot, on the white-corrected frame without the band-pass's clip and threshold, less a
+    local flat background. The frame pass's 3.5 px window on the thresholded band-pass cuts big
+    blurred discs and keeps part of the peak pixel's offset, and both pull outwards in the
+    micro-image (v low, B_i high): on ground truth (benchmarks/bench_dot_centroid.py) a 3.4 px
+    defocus disc's radial error was +0.07 px with the pass and +0.001 px re-centred.
 
     Parameters
     ----------
@@ -78,13 +78,8 @@ class DotTargetLocator(EtcLocator):
         images = super().particle_images(frame)
         if not self.recentre:
             return images
-        centres = self.graph.centres_px[images.lens]
-        gain = self._correction(np.asarray(frame).dtype).gain
-        corrected = self.frame_pass.corrected
-        flat, raw = residual_background(corrected, gain, images.xy_px, centres, self.usable_radius_px)
-        corrected -= np.where(gain > 0, np.float32(flat) + np.float32(raw) * gain, np.float32(0.0))
-        self.last_residual_background = (flat, raw)
-        found = dot_centroids(corrected, images.xy_px, centres, self.usable_radius_px)
+        found = dot_centroids(self.frame_pass.corrected, images.xy_px, self.graph.centres_px[images.lens],
+                              self.usable_radius_px)
         valid = np.flatnonzero(found.valid)
         order = np.argsort(np.argsort(-found.mass[valid], kind="stable"))
         scaled = np.column_stack([found.xy_px[valid] / SAME_IMAGE_PX, np.zeros(valid.size)])
