@@ -73,3 +73,18 @@ def test_a_type_far_from_its_focus_is_seeded_by_the_others():
     assert np.unique(nearest[matched]).size >= 0.75 * seen.size
     v_error = rows["virtual_depth"][matched] / target.truth.virtual_depth[seen[nearest[matched]], 0] - 1.0
     assert np.median(np.abs(v_error)) < 0.003
+    # each type-0 view's centroid against its true image point, along the lens centre -> point direction: the
+    # re-centred centroids (metric_calibration.dot_centroid) 0.022 px RMS, +0.005 px mean over 36 rim-free views;
+    # the frame pass's 3.5 px window (DotTargetLocator(recentre=False)) 0.075 px RMS: it cuts the 2.8-3.4 px discs
+    images = locator.last_images
+    true_xy = np.column_stack([micro.x_px, micro.y_px])
+    distance, view = cKDTree(true_xy).query(images.xy_px, distance_upper_bound=1.5)
+    same = np.isfinite(distance)
+    same[same] = np.hypot(*(locator.graph.centres_px[images.lens[same]] - micro.lens_centre_px[view[same]]).T) < 1.0
+    view = view[same]
+    outward = true_xy[view] - micro.lens_centre_px[view]
+    radius = np.hypot(*outward.T)
+    radial = np.sum((images.xy_px[same] - true_xy[view]) * outward / np.maximum(radius, 1e-9)[:, None], axis=1)
+    clean = (micro.lens_type[view] == 0) & ~micro.cut[view] & (radius <= locator.config.completion_radius_px)
+    assert clean.sum() >= 20
+    assert np.sqrt(np.mean(radial[clean] ** 2)) < 0.035 and abs(np.mean(radial[clean])) < 0.012

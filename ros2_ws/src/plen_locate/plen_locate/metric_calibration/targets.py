@@ -331,7 +331,10 @@ def index_target(points: TargetPoints, min_dots: int = 12, tolerance: float = 0.
 #: +0.55 % at 0 %, family median max|B_i| 0.154 -> 0.193 %. With camera 6's frames' noise redrawn twice
 #: (--noise-seeds 1 2) its B_0 at 0 % is +0.26/+0.29 % (3.5 px) and +0.16/+0.29 % (4.5 px), and camera 4's
 #: over 9 rows (--noise-seeds 1 2 3) mean +0.38 % (worst 0.68) and +0.33 % (worst 0.63): the family
-#: evidence does not separate the two beyond the noise, so the default stays (#14.3)
+#: evidence does not separate the two beyond the noise, so the default stays (#14.3). Since then the window only
+#: starts each dot image's centroid: `DotTargetLocator` measures it again, re-centred until it settles in a window
+#: sized to the spot (`metric_calibration.dot_centroid`), which removes the cut and the peak pixel's pull whatever
+#: the spot's size
 DOT_CENTROID_RADIUS_PX = 3.5
 #: views of a dot whose predicted position lies closer than this to the micro-image rim are not used
 #: (`dot_target_etc_config`; the window radius until #14.3, the same 3.5 px)
