@@ -78,8 +78,8 @@ class DotTargetLocator(EtcLocator):
         images = super().particle_images(frame)
         if not self.recentre:
             return images
-        found = dot_centroids(self.frame_pass.corrected, images.xy_px, self.graph.centres_px[images.lens],
-                              self.usable_radius_px)
+        corrected = self.gap_consistent_frame(np.asarray(frame).dtype)
+        found = dot_centroids(corrected, images.xy_px, self.graph.centres_px[images.lens], self.usable_radius_px)
         valid = np.flatnonzero(found.valid)
         order = np.argsort(np.argsort(-found.mass[valid], kind="stable"))
         scaled = np.column_stack([found.xy_px[valid] / SAME_IMAGE_PX, np.zeros(valid.size)])
@@ -87,6 +87,28 @@ class DotTargetLocator(EtcLocator):
         self.last_counts.update(recentre_dropped=int(images.lens.size - valid.size),
                                 recentre_merged=int(valid.size - rows.size), images=int(rows.size))
         return ParticleImages(found.xy_px[rows], images.mass[rows], images.lens[rows], images.cut[rows])
+
+    def gap_consistent_frame(self, dtype: np.dtype) -> np.ndarray:
+        """The last frame white-corrected (``frame_pass.corrected``, in place) less its gap level, not the white's dark.
+
+        The frame pass removes ``dark_level + (frame gaps - white gaps)``: the white's dark level
+        (`detection.WhiteCorrection`, the mean of its darkest pixels) plus the frame's own
+        background (`frame_pass.GapBackground`). Where the two estimates of the white's dark
+        disagree, the frame keeps their difference, a uniform raw level that the white correction
+        turns into a ramp rising towards each rim (the gain), which a dim dot image's centroid
+        follows: family camera 1 (dark level 19.129 DN, gap level 19.070 DN), 0 % background,
+        type 0 (cos4 vignetting, 48 % at the rim): the re-centred centroids' radial error -0.012 px,
+        the frame's corrected level 0.0003 of the white lower on a spot's rim side than on its
+        centre side. Here the difference is added back: the frame then loses its own gap level.
+        """
+        pass_ = self.frame_pass
+        corrected = pass_.corrected
+        if pass_.background is None or pass_.background.white_level == 0.0:
+            return corrected
+        gain = pass_.correction(dtype).gain
+        difference = np.float32(pass_.white_unit.dark_level - pass_.background.white_level)
+        corrected += difference * gain
+        return corrected
 
     def _completion_seeds(self, seeds: TypeEstimates) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Each estimate as a seed of every lens type (its own type's kept where several coincide)."""
