@@ -267,8 +267,11 @@ FAMILY_BACKGROUNDS = (0.0, 0.03, 0.10)
 #: sd 0.21 %) under a scatter of ~0.2 % (type 0's ~56 estimates scatter by 0.45-0.5 % in v). 8 cameras x 3
 #: backgrounds took 21-25 min wall under load; the fit's CPU time grows ~1.5 x with 12 poses
 #: With the dot images' centroids re-centred (metric_calibration.dot_centroid, #14.3) the default run's worst
-#: max |B_i| is 0.393 % (camera 1's B_0 at 0 %; was 0.718 %, camera 4's B_0 at 10 %), median 0.160 %; camera 4's
-#: B_0 -0.08/+0.17/+0.22 % at 0/3/10 %
+#: max |B_i| is 0.393 % (camera 1's B_0 at 0 %; was 0.718 %, camera 4's B_0 at 10 %), median 0.160 %; with the
+#: frame's own gap level removed for them (DotTargetLocator.gap_consistent_frame) 0.358 % (camera 3's B_0 at
+#: 10 %), median 0.116 %; camera 4's B_0 -0.05/+0.20/+0.25 % at 0/3/10 %, with its noise redrawn (--noise-seeds
+#: 1 2) -0.02/+0.22/+0.23 and -0.15/+0.33/+0.49 %: type 0 sees the dots only at v 3-4.5 (~60 estimates over 12
+#: poses), where its per-view centroids are unbiased on ground truth (radial -0.001 px) but B_0 scatters by ~0.2 %
 FAMILY_POSES, FAMILY_FRAMES, FAMILY_PARTICLES = 12, 1, 600
 #: the bars of #14 (worst camera): T_L %, every B_i %, end-to-end |dZ| and |dXY| p95 (mm)
 BARS = {"T_L": 0.2, "B_i": 0.5, "dZ": 0.3, "dXY": 0.02}
