@@ -230,7 +230,7 @@ def test_fused_frame_pass_equals_white_bandpass_and_peaks(setup, rendered):
     locator = EtcLocator(setup.calibration, white, EtcConfig(large_spot_ratio=0.0))
     cfg = locator.config
     images = locator.particle_images(image)
-    # with the frame's own background (`frame_pass.GapBackground`, here ~0: the white's light only)
+    # with the frame's own background (`background.GapBackground`, here ~0: the white's light only)
     corrected = locator._correction(image.dtype)(image, background=locator.frame_pass.last_background)
     filtered = bandpass(corrected, cfg.background_half_width_px, cfg.noise_threshold)
     expected = find_peaks(filtered, cfg.peak_threshold, cfg.peak_half_width_px, locator.edge_px)

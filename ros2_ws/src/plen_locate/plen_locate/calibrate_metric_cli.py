@@ -118,7 +118,7 @@ def locate_targets(locator, paths: list[Path], min_dots: int,
     """Locate and index every target image; the unusable ones are reported, not raised.
 
     ``backgrounds`` receives each located image's own background (light the white lacks, removed
-    before centroiding: `plen_locate.etc.frame_pass.GapBackground`) as a fraction of the white level.
+    before centroiding: `plen_locate.etc.background.GapBackground`) as a fraction of the white level.
     """
     from plen_locate.sources import read_image_file
 

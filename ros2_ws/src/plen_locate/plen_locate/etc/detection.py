@@ -146,7 +146,7 @@ class WhiteCorrection:
         """The white-corrected frame as float32 (H, W), into ``out`` when given (reused buffer).
 
         ``background``: the frame's own uniform background above the white's dark level, in its
-        pixel values (`frame_pass.GapBackground`), removed with the dark level.
+        pixel values (`background.GapBackground`), removed with the dark level.
         """
         if raw.shape != self.shape:
             raise ValueError(f"frame is {raw.shape[1]}x{raw.shape[0]} px, "

@@ -14,6 +14,7 @@ import numpy as np
 
 from plen_locate.etc import completion as completion_step
 from plen_locate.etc import cross_type, grouping, joint, lenses, merge, triangulation
+from plen_locate.etc.background import GapBackground
 from plen_locate.etc.completion import Completion, complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig, TypeFit
 from plen_locate.etc.consistency import (
@@ -24,7 +25,7 @@ from plen_locate.etc.consistency import (
     check_white_lattice,
 )
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
-from plen_locate.etc.frame_pass import FramePass, GapBackground
+from plen_locate.etc.frame_pass import FramePass
 from plen_locate.etc.grouping import EtcGroups, epipolar_links, etc_groups
 from plen_locate.etc.lenses import LensGraph, LensRuns, lens_runs, usable_images_kernel
 from plen_locate.etc.levels import FrameLevels, LevelCheck
@@ -130,7 +131,7 @@ class EtcLocator:
 
     @property
     def last_background_fraction(self) -> float:
-        """The last frame's own background (`frame_pass.GapBackground`), removed before centroiding, as a
+        """The last frame's own background (`background.GapBackground`), removed before centroiding, as a
         fraction of the white's bright level above its dark level."""
         return self.frame_pass.last_background_fraction
 

@@ -93,7 +93,7 @@ class DotTargetLocator(EtcLocator):
 
         The frame pass removes ``dark_level + (frame gaps - white gaps)``: the white's dark level
         (`detection.WhiteCorrection`, the mean of its darkest pixels) plus the frame's own
-        background (`frame_pass.GapBackground`). Where the two estimates of the white's dark
+        background (`background.GapBackground`). Where the two estimates of the white's dark
         disagree, the frame keeps their difference, a uniform raw level that the white correction
         turns into a ramp rising towards each rim (the gain), which a dim dot image's centroid
         follows: family camera 1 (dark level 19.129 DN, gap level 19.070 DN), 0 % background,

@@ -7,7 +7,7 @@ reference 27), restricted to what a particle field has: signal only at particle 
    centroids in the ETC's compiled pass (`plen_locate.etc.frame_pass.FramePass`): the particle
    images of the frame, each in its micro-image. The frame's own background (light the white
    lacks) is measured between the micro-images and removed first, as in the ETC
-   (`frame_pass.GapBackground`); the white-corrected frame that the correlation and the
+   (`background.GapBackground`); the white-corrected frame that the correlation and the
    rendering read is then free of it too.
 2. Depth by correlation (`correlation`): every particle image against the particle images of
    its six same-type neighbour lenses near its epipolar lines; masked normalised
@@ -33,9 +33,10 @@ import cv2
 import numpy as np
 
 from plen_locate.camera import N_LENS_TYPES
+from plen_locate.etc.background import GapBackground
 from plen_locate.etc.consistency import check_calibration_white
 from plen_locate.etc.detection import CentroidWindow, WhiteCorrection, WindowSet
-from plen_locate.etc.frame_pass import FramePass, GapBackground
+from plen_locate.etc.frame_pass import FramePass
 from plen_locate.etc.lenses import LensGraph
 from plen_locate.refocus.association import disc_offsets
 from plen_locate.refocus.config import RAW_REFOCUS_CONFIG, RawDepthConfig, RefocusConfig
