@@ -103,11 +103,14 @@ def test_a_locator_behind_a_live_source_skips_counts_and_the_tracker_bridges(nod
     assert tracker_values["bridged_frames"] == str(len(skipped)), tracker_values
     assert "skipped.gap_frames" not in tracker_values, tracker_values
 
-    # bounded latency: with one frame waiting, a frame waits for at most the one being located. Timed by the
-    # locator itself: this probe's own arrival times lag by up to ~0.5 s on a loaded machine (tracks came
-    # before their frames); a backlog of the 90 frames would wait tens of steps
+    # bounded latency: with one frame waiting, a frame waits for at most the one being located, plus the time
+    # the process is not scheduled. Timed by the locator itself: this probe's own arrival times lag by up to
+    # ~0.5 s on a loaded machine (tracks came before their frames). The failure this guards against, a queue
+    # of the n frames, makes the last of them wait about n steps (3.5 s at 42 ms); the bound allows a quarter
+    # of that for descheduling, since on a 2-core CI host running other tests beside this graph a frame waited
+    # 184 ms behind 42 ms steps (stop 23), over the 2 steps + 100 ms once asserted here
     waited_ms, step_ms = float(locator_values["waited_ms_max"]), float(locator_values["step_ms_max"])
-    assert 0 <= waited_ms <= 2 * step_ms + 100.0, locator_values
+    assert 0 <= waited_ms <= 2 * step_ms + max(100.0, n * step_ms / 4), locator_values
 
     nodes.stop(record)
     recorded = sum(1 for m in read_messages(record_dir) if m.topic == topics.IMAGE_RAW)
