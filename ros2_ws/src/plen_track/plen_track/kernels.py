@@ -147,14 +147,21 @@ def _pairwise_sum(values, n):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _ball_cells(qx, qy, qz, ub2, lo, cell, dims):
+    """The cell index range (x0, x1, y0, y1, z0, z1), inclusive and clipped to the grid, of every cell
+    the ball of radius sqrt(``ub2``) about q meets."""
+    reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12  # a relative margin so that rounding never hides a point
+    return (_cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0]),
+            _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1]),
+            _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2]))
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _nearest_within(qx, qy, qz, ub2, grid_xyz, lo, cell, dims, cell_start):
     """Squared distance to the nearest grid point strictly within sqrt(``ub2``) of q (inf if none):
     every cell the ball meets, visited directly (the distance `_k_nearest` with k = 1 finds, without
     its rings: for a radius of at most half a cell, `PointGrid`'s default, that is 2 x 2 x 2 cells)."""
-    reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12
-    x0, x1 = _cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0])
-    y0, y1 = _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1])
-    z0, z1 = _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2])
+    x0, x1, y0, y1, z0, z1 = _ball_cells(qx, qy, qz, ub2, lo, cell, dims)
     best = np.inf
     for cx in range(x0, x1 + 1):
         for cy in range(y0, y1 + 1):
@@ -438,6 +445,22 @@ def _offer(d2, s, k, ub2, best_d2, best_s, n_best):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _scan_points(qx, qy, qz, k, ub2, grid_xyz, start, end, worst, best_d2, best_s, n_best):
+    """Offer the sorted grid points ``start:end`` nearer to q than ``worst`` (squared) to the k best;
+    returns the new (n_best, worst): worst becomes the k-th best's squared distance once k are found."""
+    for s in range(start, end):
+        dx = qx - grid_xyz[s, 0]
+        dy = qy - grid_xyz[s, 1]
+        dz = qz - grid_xyz[s, 2]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 < worst:
+            n_best = _offer(d2, s, k, ub2, best_d2, best_s, n_best)
+            if n_best == k:
+                worst = best_d2[k - 1]
+    return n_best, worst
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2, best_s):
     """The ``k`` nearest grid points (positions in the sorted grid) strictly within sqrt(``ub2``) of
     q, nearest first, into ``best_d2``/``best_s``; returns how many.
@@ -447,11 +470,7 @@ def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2
     lie at least (R - 1) cells plus q's margin to its own cell's faces away; within a ring, a cell
     whose box is no nearer than the k-th best (or the bound) is passed over."""
     n_best = 0
-    # every cell the ball meets (a relative margin so that rounding never hides a point)
-    reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12
-    x0, x1 = _cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0])
-    y0, y1 = _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1])
-    z0, z1 = _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2])
+    x0, x1, y0, y1, z0, z1 = _ball_cells(qx, qy, qz, ub2, lo, cell, dims)
     qcx, qcy, qcz = _cell_index(qx, lo[0], cell, dims[0]), _cell_index(qy, lo[1], cell, dims[1]), \
         _cell_index(qz, lo[2], cell, dims[2])
     # q's distance to the faces of its (clipped) cell; negative outside the grid, where 0 still bounds
@@ -480,15 +499,8 @@ def _k_nearest(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, best_d2
                 for cz in range(qcz - ring, qcz + ring + 1, step):
                     if cz < za or cz > zb or gap_xy + _gap(qz, lo[2], cell, cz) >= worst:
                         continue
-                    for s in range(cell_start[row + cz], cell_start[row + cz + 1]):
-                        dx = qx - grid_xyz[s, 0]
-                        dy = qy - grid_xyz[s, 1]
-                        dz = qz - grid_xyz[s, 2]
-                        d2 = dx * dx + dy * dy + dz * dz
-                        if d2 < worst:
-                            n_best = _offer(d2, s, k, ub2, best_d2, best_s, n_best)
-                            if n_best == k:
-                                worst = best_d2[k - 1]
+                    n_best, worst = _scan_points(qx, qy, qz, k, ub2, grid_xyz, cell_start[row + cz],
+                                                 cell_start[row + cz + 1], worst, best_d2, best_s, n_best)
     return n_best
 
 
@@ -497,23 +509,13 @@ def _k_nearest_direct(qx, qy, qz, k, ub2, grid_xyz, lo, cell, dims, cell_start, 
     """`_k_nearest` for a ball that meets few cells: every cell it meets, visited in grid order (the
     z cells of a column are contiguous), the points strictly within sqrt(``ub2``) kept, k best."""
     n_best = 0
-    reach = math.sqrt(ub2) * (1.0 + 1e-9) + 1e-12
-    x0, x1 = _cell_index(qx - reach, lo[0], cell, dims[0]), _cell_index(qx + reach, lo[0], cell, dims[0])
-    y0, y1 = _cell_index(qy - reach, lo[1], cell, dims[1]), _cell_index(qy + reach, lo[1], cell, dims[1])
-    z0, z1 = _cell_index(qz - reach, lo[2], cell, dims[2]), _cell_index(qz + reach, lo[2], cell, dims[2])
+    x0, x1, y0, y1, z0, z1 = _ball_cells(qx, qy, qz, ub2, lo, cell, dims)
     worst = ub2                  # what a point must beat: the bound, then (k found) the k-th best
     for cx in range(x0, x1 + 1):
         for cy in range(y0, y1 + 1):
             row = (cx * dims[1] + cy) * dims[2]
-            for s in range(cell_start[row + z0], cell_start[row + z1 + 1]):
-                dx = qx - grid_xyz[s, 0]
-                dy = qy - grid_xyz[s, 1]
-                dz = qz - grid_xyz[s, 2]
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 < worst:
-                    n_best = _offer(d2, s, k, ub2, best_d2, best_s, n_best)
-                    if n_best == k:
-                        worst = best_d2[k - 1]
+            n_best, worst = _scan_points(qx, qy, qz, k, ub2, grid_xyz, cell_start[row + z0],
+                                         cell_start[row + z1 + 1], worst, best_d2, best_s, n_best)
     return n_best
 
 
