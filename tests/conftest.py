@@ -1,11 +1,14 @@
 """Shared fixtures: an isolated ROS graph per test, and node processes started like `ros2 run`."""
 from __future__ import annotations
 
+import fcntl
 import os
 import subprocess
 import sys
+import tempfile
 import time
 import zlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -31,14 +34,32 @@ def _next_domain() -> int:
     return 1 + (offset + _tests_started * _WORKERS + _WORKER) % (_DOMAINS // _WORKERS * _WORKERS)
 
 
+def _locked_domain():
+    """A domain (int) and the open lock file that holds it: the first from `_next_domain`'s turn that no
+    other test process on this machine holds. Another run's walk can reach the same domain while this
+    one's test is in it (seen with two checkouts tested at once: the other's tracks arrived here)."""
+    first = _next_domain()
+    for k in range(_DOMAINS):
+        domain = 1 + (first - 1 + k * _WORKERS) % _DOMAINS
+        lock = open(Path(tempfile.gettempdir()) / f"plen-test-ros-domain-{domain}.lock", "a")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.close()
+            continue
+        return domain, lock
+    raise RuntimeError(f"all {_DOMAINS} test ROS domains are held by other test processes on this machine")
+
+
 @pytest.fixture
-def ros_env(request, monkeypatch) -> dict[str, str]:
+def ros_env(request, monkeypatch) -> Iterator[dict[str, str]]:
     """Environment of an isolated ROS graph for this test (also applied to the test process)."""
-    domain = str(_next_domain())
-    monkeypatch.setenv("ROS_DOMAIN_ID", domain)
+    domain, lock = _locked_domain()
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     monkeypatch.setenv("PYTHONUNBUFFERED", "1")
-    return dict(os.environ)
+    yield dict(os.environ)
+    lock.close()  # after the fixtures that use it (nodes, rclpy_context) have stopped their processes
 
 
 @pytest.fixture
