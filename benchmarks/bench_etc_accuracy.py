@@ -28,7 +28,13 @@ the median and the worst over the cameras, and per density and method the locate
 95 % half-widths by virtual depth (median and worst over the cameras, per bin); "ms" is the
 median CPU time of ``locate``. ``--stages`` adds, for the ETC methods, where the particles are
 lost against ground truth (detection, grouping, depth, merge: `stage_losses`), per camera, and
-for the others the split into in-plane and depth losses from the final table (`plane_losses`).
+for the others the split into in-plane and depth losses from the final table (`plane_losses`);
+the centroid scatter is split into isolated and overlapped views (`isolated_views`), and
+``--noise-free`` measures it again on the same particles rendered without noise
+(`noise_free_scatter`: what is left is the window's and the neighbours' share). ``--ceiling``
+scores each ETC method again with every detected particle image moved onto its true spot's
+noise-free centroid (`CentroidCeiling`, rows ``+ceil``): what a perfect centroid of the same
+detections would give.
 ``--psf MODEL`` draws every camera with that spot model (all else as drawn).
 """
 from __future__ import annotations
@@ -213,7 +219,11 @@ LOOSE_Z_MM = 20.0
 #: the stages of `stage_losses` also counted per bin of true virtual depth (its ``by_depth``)
 BIN_STAGES = ("seen", "det_type", "det_any", "det_fine", "est_xy", "est_ok", "located")
 STAGE_COLUMNS = ("seen", "det_type", "det_any", "det_fine", "est_xy", "est_ok", "m_depth", "m_drop", "m_close",
-                 "located", "ghosts", "ghost_xy", "ghost_dup", "bias50", "bias95", "meas50", "meas95")
+                 "located", "ghosts", "ghost_xy", "ghost_dup", "bias50", "bias95", "meas50", "meas95", "iso", "iso95",
+                 "ovl95", "nf50", "nf95")
+#: a view is isolated when the nearest other lit spot of its micro-image is this far (px) beyond both spots' edges
+#: (edge: disc radius + 2 sigma; `isolated_views`)
+ISOLATED_GAP_PX = 1.0
 
 
 def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
@@ -238,7 +248,10 @@ def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
     locator keeps only its last frame's internals). Over the detected views (``det_any``'s) not
     cut by the aperture (truth ``cut``), px, median and 95th percentile: ``bias50/95``
     |noise-free centroid - exact image point| (the spot model's and vignetting's bias),
-    ``meas50/95`` |detected - noise-free centroid| (noise, window, neighbours). ``by_depth``:
+    ``meas50/95`` |detected - noise-free centroid| (noise, window, neighbours); ``iso`` the share of
+    those views that are isolated (`isolated_views`), ``iso95`` and ``ovl95`` the 95th percentile of
+    |detected - noise-free centroid| over the isolated and the overlapped ones; ``nf50/95`` are
+    left NaN here (`noise_free_scatter` fills them). ``by_depth``:
     (bins, 1 + len(BIN_STAGES)) array per `DEPTH_BINS` bin, the number of true particles then
     the `BIN_STAGES` fractions.
     """
@@ -246,7 +259,7 @@ def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
     sums = dict.fromkeys(STAGE_COLUMNS, 0.0)
     n_truth = n_ghosts = 0
     binned = np.zeros((len(DEPTH_BINS), 1 + len(BIN_STAGES)))
-    offsets = [np.zeros((0, 2))]
+    offsets = [np.zeros((0, 3))]
     for (image, truth), (matching, _, _) in zip(frames, matchings):
         table = locator.locate(image)
         xyz = np.column_stack([table["x_mm"], table["y_mm"], table["z_mm"]])
@@ -261,7 +274,9 @@ def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
             hit = np.isfinite(distance)
             exact = np.column_stack([mi.x_px, mi.y_px])
             whole = hit & ~mi.cut
-            offsets.append(np.column_stack([np.hypot(*(mi.centroid_px[whole] - exact[whole]).T), distance[whole]]))
+            alone = isolated_views(truth.micro_images)[truth.micro_images.inside][whole]
+            offsets.append(np.column_stack([np.hypot(*(mi.centroid_px[whole] - exact[whole]).T), distance[whole],
+                                            alone]))
             fine = np.isfinite(tree.query(exact, distance_upper_bound=fine_px)[0])
         per_type = np.zeros((n, 3), np.int64)
         np.add.at(per_type, (mi.particle_index[hit], mi.lens_type[hit].astype(np.int64)), 1)
@@ -303,9 +318,88 @@ def stage_losses(locator, frames, matchings, spot_px=1.0, fine_px=0.3):
     offsets = np.concatenate(offsets)
     quantiles = np.percentile(offsets, [50, 95], axis=0) if len(offsets) else np.full((2, 2), np.nan)
     out.update(bias50=quantiles[0, 0], bias95=quantiles[1, 0], meas50=quantiles[0, 1], meas95=quantiles[1, 1])
+    alone = offsets[:, 2] > 0
+    out["iso"] = float(alone.mean()) if len(offsets) else float("nan")
+    for column, views in (("iso95", alone), ("ovl95", ~alone)):
+        out[column] = float(np.percentile(offsets[views, 1], 95)) if views.any() else float("nan")
+    out["nf50"] = out["nf95"] = float("nan")
     with np.errstate(all="ignore"):
         out["by_depth"] = np.column_stack([binned[:, 0], binned[:, 1:] / binned[:, :1]])
     return out
+
+
+def isolated_views(micro_images):
+    """Per row of ``micro_images`` (`MicroImages`): no other lit spot of the same micro-image (lens) comes within
+    `ISOLATED_GAP_PX` of its edge (centre distance above both disc radii + 2 sigma + the gap)."""
+    from scipy.spatial import cKDTree
+    mi = micro_images
+    extent = mi.spot_radius_px + 2.0 * mi.spot_sigma_px
+    lit = np.isfinite(mi.centroid_px).all(axis=1) & (mi.flux_e > 0)
+    alone = np.ones(len(mi), bool)
+    rows = np.nonzero(lit)[0]
+    if rows.size < 2:
+        return alone
+    reach = 2.0 * float(extent[rows].max()) + ISOLATED_GAP_PX
+    pairs = cKDTree(mi.centroid_px[rows]).query_pairs(reach, output_type="ndarray")
+    i, j = rows[pairs[:, 0]], rows[pairs[:, 1]]
+    close = ((mi.lens_ij[i] == mi.lens_ij[j]).all(axis=1)
+             & (np.hypot(*(mi.centroid_px[i] - mi.centroid_px[j]).T) <= extent[i] + extent[j] + ISOLATED_GAP_PX))
+    alone[i[close]] = False
+    alone[j[close]] = False
+    return alone
+
+
+def noise_free_frames(drawn, frames):
+    """The particles of ``frames`` rendered again by ``drawn`` (a family camera) without shot or read noise."""
+    import dataclasses
+    quiet = dataclasses.replace(drawn, sensor=dataclasses.replace(drawn.sensor, shot_noise=False, read_noise_e=0.0))
+    return [quiet.render(Particles(truth.particle_id, truth.xyz_mm, truth.diameter_mm), np.random.default_rng(0),
+                         frame_index=truth.frame_index) for _, truth in frames]
+
+
+def noise_free_scatter(locator, drawn, frames, stages):
+    """``stages`` (`stage_losses`) with ``nf50/95``: |detected - noise-free centroid| of the same particles rendered
+    without noise (`noise_free_frames`): what remains is the window's and the neighbours' share, not noise's."""
+    quiet = noise_free_frames(drawn, frames)
+    _, _, matchings, _ = score(locator, quiet)
+    again = stage_losses(locator, quiet, matchings)
+    return dict(stages, nf50=again["meas50"], nf95=again["meas95"])
+
+
+class CentroidCeiling:
+    """An `EtcLocator` whose particle images are moved onto the noise-free centroid of the true spot nearest each
+    (within 1 px; the others stay): what a perfect centroid of the same detections would give (``--ceiling``).
+
+    ``frames``: the (image, truth) pairs it will be asked to locate (looked up by the image object).
+    """
+
+    def __init__(self, locator, frames):
+        self.locator = locator
+        self.config = locator.config
+        self._truth = {id(image): truth for image, truth in frames}
+        self._current = None
+        measured = locator.particle_images
+
+        def ceiling_images(frame):
+            from scipy.spatial import cKDTree
+
+            from plen_locate.etc.locator import ParticleImages
+            images = measured(frame)
+            mi = self._current.micro_images
+            spots = mi.centroid_px[np.isfinite(mi.centroid_px).all(axis=1)]
+            xy = images.xy_px.copy()
+            if len(xy) and len(spots):
+                distance, nearest = cKDTree(spots).query(xy, distance_upper_bound=1.0)
+                near = np.isfinite(distance)
+                xy[near] = spots[nearest[near]]
+            return ParticleImages(xy, images.mass, images.lens, images.cut)
+
+        locator.particle_images = ceiling_images
+
+    def locate(self, image):
+        """The locator's table of ``image`` (one of ``frames``) with its images on their true spot centroids."""
+        self._current = self._truth[id(image)]
+        return self.locator.locate(image)
 
 
 def plane_losses(matchings):
@@ -379,9 +473,21 @@ def family_main(args):
                       f"{r['located']:>8.3f} {r['ghosts']:>7.3f} {r['x95_mm']:>7.3f} {r['y95_mm']:>7.3f} "
                       f"{r['z95_mm']:>7.3f} {r['ms']:>6.0f}  {drawn.describe()}", flush=True)
                 if args.stages and isinstance(locators[m], EtcLocator):
-                    stages.setdefault((n, m), []).append((drawn.seed, stage_losses(locators[m], frames, matchings)))
+                    losses = stage_losses(locators[m], frames, matchings)
+                    if args.noise_free:
+                        losses = noise_free_scatter(locators[m], drawn, frames, losses)
+                    stages.setdefault((n, m), []).append((drawn.seed, losses))
                 elif args.stages:
                     planes.setdefault((n, m), []).append((drawn.seed, plane_losses(matchings)))
+                if args.ceiling and isinstance(locators[m], EtcLocator):
+                    ceiling = CentroidCeiling(FAMILY_METHODS[m](drawn.calibration, white), frames)
+                    all_particles, _, _, cpu = score(ceiling, frames)
+                    r = dict(all_particles.row(), ms=1e3 * cpu)
+                    rows.setdefault((n, f"{m}+ceil"), []).append(r)
+                    print(f"{drawn.seed:<8d} {n:>7d} {m + '+ceil':<15} {r['truth']:>6d} {r['detected']:>6d} "
+                          f"{r['located']:>8.3f} {r['ghosts']:>7.3f} {r['x95_mm']:>7.3f} {r['y95_mm']:>7.3f} "
+                          f"{r['z95_mm']:>7.3f} {r['ms']:>6.0f}  (images on their noise-free spot centroids)",
+                          flush=True)
     print(f"\n{'density':>7} {'method':<15} {'over':<7} " + " ".join(f"{c:>8}" for c in FAMILY_COLUMNS))
     for (n, m), values in rows.items():
         table = {c: np.array([float(v[c]) for v in values]) for c in FAMILY_COLUMNS}
@@ -450,6 +556,12 @@ def main(argv=None):
                         help="with --cameras: the locators to score (joint-ls2: type_fit joint, large_spot_ratio 2)")
     parser.add_argument("--stages", action="store_true",
                         help="with --cameras: per camera, where each ETC method loses the particles (ground truth)")
+    parser.add_argument("--noise-free", action="store_true",
+                        help="with --stages: also the centroid scatter on the same particles rendered without noise "
+                             "(nf50, nf95)")
+    parser.add_argument("--ceiling", action="store_true",
+                        help="with --cameras: each ETC method again with its particle images moved onto their true "
+                             "spots' noise-free centroids (rows '+ceil': what a perfect centroid would give)")
     parser.add_argument("--psf", choices=PSF_MODELS, default=None,
                         help="with --cameras: every camera drawn with this spot model instead of its own")
     parser.add_argument("--fits-only", action="store_true",

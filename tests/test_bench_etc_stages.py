@@ -10,14 +10,20 @@ from plen_locate.mla_calibration import average_white
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from bench_etc_accuracy import (  # noqa: E402
+    ISOLATED_GAP_PX,
     STAGE_COLUMNS,
+    CentroidCeiling,
     _has_close_neighbour,
     _matched,
     family_frames,
+    isolated_views,
+    noise_free_frames,
+    noise_free_scatter,
     plane_losses,
     score,
     stage_losses,
 )
+from plen_driver.synth.truth import MicroImages  # noqa: E402
 
 
 def test_close_neighbours_are_those_inside_the_merge_ellipsoid():
@@ -65,3 +71,56 @@ def test_stage_losses_account_for_the_located_particles_of_a_family_camera():
     assert planes["located"] == scored.located_fraction
     assert losses["located"] <= planes["found_xy"] <= 1.0
     assert planes["by_depth"][:, 0].sum() == 150
+
+
+def _spots(centres_px, lens_ij, radius_px, sigma_px=0.5):
+    """MicroImages of lit spots at ``centres_px`` in lenses ``lens_ij`` (the fields isolated_views reads)."""
+    n = len(centres_px)
+    centres = np.asarray(centres_px, float)
+    z = np.zeros(n)
+    return MicroImages(np.arange(n), np.arange(n), np.asarray(lens_ij, np.int64), np.zeros(n, np.int8),
+                       np.zeros((n, 2)), centres[:, 0], centres[:, 1], np.ones(n, bool), np.zeros(n, bool),
+                       np.ones(n), centres, np.ones(n), np.full(n, float(radius_px)), np.full(n, sigma_px), z)
+
+
+def test_isolated_views_are_those_whose_nearest_spot_of_the_same_lens_is_beyond_the_gap():
+    """Spots of radius 1 px + 2 x 0.5 px: two 4.9 px apart in one lens overlap within the 1 px gap, one 5.1 px
+    away does not; a spot of another lens at the same place never counts."""
+    edge = 2 * (1.0 + 2 * 0.5)
+    assert np.isclose(edge + ISOLATED_GAP_PX, 5.0)
+    spots = _spots([[10.0, 10.0], [14.9, 10.0], [40.0, 40.0], [45.1, 40.0], [10.0, 10.0]],
+                   [[0, 0], [0, 0], [1, 0], [1, 0], [2, 0]], radius_px=1.0)
+    assert isolated_views(spots).tolist() == [False, False, True, True, True]
+
+
+def test_noise_free_frames_render_the_same_particles_without_noise():
+    """The same truth, and an image that does not change between renders (no shot or read noise)."""
+    drawn = draw_camera(2)
+    frames = family_frames(drawn, 40, 1, seed=3)
+    first, second = noise_free_frames(drawn, frames), noise_free_frames(drawn, frames)
+    assert np.array_equal(first[0][1].xyz_mm, frames[0][1].xyz_mm)
+    assert np.array_equal(first[0][0], second[0][0])
+    assert not np.array_equal(first[0][0], frames[0][0])
+
+
+def test_the_centroid_ceiling_puts_the_images_on_their_true_spots_and_scores_no_worse():
+    """CentroidCeiling: exactly the particle images measured within 1 px of a true spot lie on noise-free spot
+    centroids, and the ceiling scores like the measured centroids or better (one particle here or there may go:
+    150 particles, per_type) on a small family frame; the noise-free scatter is filled in."""
+    drawn = draw_camera(2)
+    white = average_white(drawn.render_white(np.random.default_rng([drawn.seed, 1]), n=1))
+    frames = family_frames(drawn, 150, 1, seed=11)
+    measured = EtcLocator(drawn.calibration, white)
+    scored, _, matchings, _ = score(measured, frames)
+    ceiling = CentroidCeiling(EtcLocator(drawn.calibration, white), frames)
+    perfect, _, _, _ = score(ceiling, frames)
+    spots = frames[0][1].micro_images.centroid_px
+    spots = spots[np.isfinite(spots).all(axis=1)]
+    on_spot = (np.abs(ceiling.locator.last_images.xy_px[:, None, :] - spots[None]).max(axis=2) < 1e-9).any(axis=1)
+    near = (np.hypot(*(measured.last_images.xy_px[:, None, :] - spots[None]).transpose(2, 0, 1)) <= 1.0).any(axis=1)
+    assert np.array_equal(on_spot, near) and near.mean() > 0.8
+    assert perfect.located_fraction >= scored.located_fraction - 0.02
+    assert perfect.ghost_fraction <= scored.ghost_fraction + 0.02
+    losses = noise_free_scatter(measured, drawn, frames, stage_losses(measured, frames, matchings))
+    assert 0.0 < losses["nf50"] <= losses["nf95"] <= 1.0
+    assert 0.0 < losses["iso"] < 1.0 and losses["iso95"] <= losses["ovl95"]
