@@ -160,6 +160,7 @@ FAMILY_METHODS = {
     "per_type": _etc(type_fit=TypeFit.PER_TYPE),
     "joint": _etc(type_fit=TypeFit.JOINT),
     "joint-ls2": _etc(type_fit=TypeFit.JOINT, large_spot_ratio=2.0),
+    "joint-ls2-db": _etc(type_fit=TypeFit.JOINT, large_spot_ratio=2.0, deblend=True),
     "per_type-ls2": _etc(type_fit=TypeFit.PER_TYPE, large_spot_ratio=2.0),
     "etc-correlation": _correlation,
     "refocus-raw": _refocus_raw,

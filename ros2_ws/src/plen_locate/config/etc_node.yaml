@@ -38,6 +38,8 @@ etc_node:
     completion: true
     completion_rounds: 1
     joint_completion_rounds: 2
+    deblend: false
+    deblend_sigma_px: 0.8
     completion_tolerance_px: 0.5
     completion_radius_px: 0.0
     min_support: 0.3

@@ -143,6 +143,15 @@ class EtcConfig:
     # completion_rounds 2 left it flat (cameras 0 and 4: located 0.810 -> 0.807, 0.712 -> 0.713)
     joint_completion_rounds: int = setting(2, "Completion and re-triangulation passes of the joint fit "
                                            "(type_fit joint).", minimum=1, maximum=5)
+    # issue #15: overlapping particle images pull each other's centroids (etc.deblend: ground truth, not noise).
+    # Off: 1000 particles/frame, bench_etc_accuracy --cameras 8 --frames 1, joint-ls2 median / worst: ghosts
+    # 0.022 / 0.050 -> 0.014 / 0.038, Z95 0.783 / 1.585 -> 0.572 / 1.582 mm, located 0.910 / 0.817 -> 0.913 / 0.828,
+    # at ~1.8x the locator's CPU per frame (a second pass of the 3D stages)
+    deblend: bool = setting(False, "With type_fit joint: take each particle image's centroid again with the light of "
+                            "its micro-image shared among the spots the first pass's estimates predict there, then "
+                            "run the 3D stages again (plen_locate.etc.deblend; about doubles their CPU).")
+    deblend_sigma_px: float = setting(0.8, "Width of the Gaussian that shares a pixel's light among the spots of its "
+                                      "micro-image (deblend).", minimum=0.1, maximum=10.0)
     completion_tolerance_px: float = setting(0.5, "Largest distance between a predicted and a found particle "
                                              "image.", minimum=0.01, maximum=5.0)
     completion_radius_px: float = setting(0.0, "Predictions farther from their lens centre are not used (0: usable "

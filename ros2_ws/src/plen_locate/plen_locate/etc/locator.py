@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plen_locate.etc import completion as completion_step
-from plen_locate.etc import cross_type, grouping, joint, lenses, merge, triangulation
+from plen_locate.etc import cross_type, deblend, grouping, joint, lenses, merge, triangulation
 from plen_locate.etc.background import GapBackground
 from plen_locate.etc.completion import Completion, complete, distinct_points
 from plen_locate.etc.config import BestEstimate, BorderMode, EtcConfig, TypeFit
@@ -37,7 +37,7 @@ from plen_locate.particles import MERGED_LENS_TYPE, empty_particle_table
 #: compiled pass over the frame (`frame_pass.frame_kernel`: white correction, band-pass, peaks,
 #: lens of each peak, its centroids and the choice between the two centroid windows), "images"
 #: the micro-image checks of each centroid
-STAGES = ("frame", "images", "grouping", "triangulation", "merge")
+STAGES = ("frame", "images", "grouping", "triangulation", "deblend", "merge")
 
 
 @dataclass(frozen=True)
@@ -120,6 +120,11 @@ class EtcLocator:
         #: the joint fit across lens types (`TypeFit.JOINT`; it needs each type's B of a metric calibration)
         self.joint_optics = (cross_type.JointOptics(self.graph, self.metric.mla_sensor_distance_mm)
                       if cfg.type_fit is TypeFit.JOINT and self.metric is not None else None)
+        #: the band-passed frame for the deblended second pass (`EtcConfig.deblend`; None: not kept)
+        self._filtered = None
+        if cfg.deblend and self.joint_optics is not None:
+            deblend.warm_up()
+            self._filtered = np.zeros((self.height_px, self.width_px), np.float32)
         self.last_timing_ms: dict[str, float] = {}
         #: the same stages' CPU time of the calling thread (`time.thread_time`), ms: less disturbed by other processes
         self.last_cpu_ms: dict[str, float] = {}
@@ -143,7 +148,7 @@ class EtcLocator:
         """2D stages: white correction, band-pass, peaks, lens assignment, centroids."""
         cfg = self.config
         clock = _Clock(self.last_timing_ms, self.last_cpu_ms)
-        found = self.frame_pass(frame)
+        found = self.frame_pass(frame, filtered_out=self._filtered)
         clock.lap("frame")
         symmetric = cfg.border_mode is BorderMode.SYMMETRIC
         # peaks lie where the gain is positive, i.e. inside a micro-image: its lens owns the pixel;
@@ -191,7 +196,25 @@ class EtcLocator:
             x_mm, y_mm, z_mm = self.metric.image_to_object(estimates.xy_px[:, 0], estimates.xy_px[:, 1], v0, 0)
             estimates = estimates.with_metric(np.column_stack([x_mm, y_mm, z_mm]))
         self.last_counts.update(triangles=result.n_triangles, groups=result.n_distinct, estimates=len(estimates))
+        self._joint_xi_mm = result.xi_mm
         return estimates
+
+    def _deblend(self, images: ParticleImages, estimates: TypeEstimates) -> ParticleImages:
+        """`deblend.deblend` of the images with the spots that the distinct joint ``estimates`` predict."""
+        cfg = self.config
+        clock = _Clock(self.last_timing_ms, self.last_cpu_ms)
+        keep = joint.distinct_particles(estimates.xyz_mm, estimates.support, estimates.n_views, cfg.merge_xy_mm,
+                                        cfg.merge_z_mm)
+        spots, spot_lens = deblend.predicted_spots(self.joint_optics, estimates.xy_px[keep], self._joint_xi_mm[keep],
+                                                   self.usable_radius_px)
+        xy, moved, hidden = deblend.deblend(self._filtered, self.pixel_lens, images.xy_px, images.lens, spots,
+                                            spot_lens, self.graph.n_lenses, own_px=deblend.OWN_PX,
+                                            reach_px=deblend.REACH_PX, sigma_px=cfg.deblend_sigma_px,
+                                            radius_px=cfg.centroid_radius_px, iterations=deblend.ITERATIONS,
+                                            max_shift_px=deblend.MAX_SHIFT_PX)
+        self.last_counts.update(deblended=moved, hidden_spots=hidden)
+        clock.lap("deblend")
+        return ParticleImages(xy, images.mass, images.lens, images.cut)
 
     def _triangulate(self, images: ParticleImages, groups: EtcGroups, runs: LensRuns | None = None) -> TypeEstimates:
         cfg = self.config
@@ -325,6 +348,11 @@ class EtcLocator:
         images = self.particle_images(frame)
         check_peak_density(self.last_counts["peaks"], self.graph.n_lenses)
         estimates = self.type_estimates(images)
+        if self._filtered is not None and len(estimates):
+            images = self._deblend(images, estimates)
+            estimates = self.type_estimates(images)
+        else:
+            self.last_timing_ms["deblend"] = self.last_cpu_ms["deblend"] = 0.0
         clock = _Clock(self.last_timing_ms, self.last_cpu_ms)
         table = self.merge(estimates)
         clock.lap("merge")
