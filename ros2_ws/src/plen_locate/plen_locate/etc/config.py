@@ -146,7 +146,7 @@ class EtcConfig:
     # issue #15: overlapping particle images pull each other's centroids (etc.deblend: ground truth, not noise).
     # Off: 1000 particles/frame, bench_etc_accuracy --cameras 8 --frames 1, joint-ls2 median / worst: ghosts
     # 0.022 / 0.050 -> 0.014 / 0.038, Z95 0.783 / 1.585 -> 0.572 / 1.582 mm, located 0.910 / 0.817 -> 0.913 / 0.828,
-    # at ~1.8x the locator's CPU per frame (a second pass of the 3D stages)
+    # at ~2x the locator's CPU per frame (a second pass of the 3D stages; etc.deblend has the figures)
     deblend: bool = setting(False, "With type_fit joint: take each particle image's centroid again with the light of "
                             "its micro-image shared among the spots the first pass's estimates predict there, then "
                             "run the 3D stages again (plen_locate.etc.deblend; about doubles their CPU).")

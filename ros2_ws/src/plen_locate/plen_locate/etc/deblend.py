@@ -28,6 +28,13 @@ joint-ls2-db``), median / worst over the family, joint-ls2 -> with deblend: loca
 Y95 0.026 / 0.057 -> 0.018 / 0.055 mm, Z95 0.783 / 1.585 -> 0.572 / 1.582 mm; the worst camera
 (4, defocus discs) gains least (its hidden predictions are the least accurate). ``sigma_px``
 0.6 / 0.8 / 1.2 on cameras 0 and 4: Z95 0.481 / 0.461 / 0.655 and 1.568 / 1.582 / 1.634 mm.
+At 4000 particles per frame (same command, ``--densities 4000``, cameras 0-3 and 4-7 in two runs):
+located 0.685 / 0.483 -> 0.709 / 0.489, ghosts 0.049 / 0.133 -> 0.047 / 0.131, Z95 1.974 / 2.467 ->
+1.872 / 2.377 mm. CPU (thread time, family camera 7, 2048x2048, 1000 particles, 3 frames x 2 rounds
+alternating, load ~5): joint-ls2 146.5 ms per frame (frame pass 43.5, 3D stages 100.4), with
+deblend 295.4 ms (3D stages twice 205.4, deblend 40.5). A second deblend round (predictions from
+the deblended pass) on cameras 4 and 0: Z95 1.582 -> 1.424 and 0.461 -> 0.511 mm, ghosts 0.038 ->
+0.036 and 0.014 -> 0.018: not kept.
 With the true spot positions in place of the first pass's predictions (a ground-truth probe),
 camera 4 gave ghosts 0.029 and Z95 0.99 mm: better predictions are what would help there.
 
