@@ -368,7 +368,7 @@ class WindowSet:
 
 
 def centroids_in_windows(windows, image: np.ndarray, peaks_xy: np.ndarray, lens_centres_px: np.ndarray | None = None,
-                         aperture_radius_px: float | None = None) -> list[Centroids]:
+                         aperture_radius_px: float | None = None, *, compiled: bool = True) -> list[Centroids]:
     """`CentroidWindow` centroids of the same peaks in several windows, from one gather of pixels.
 
     Parameters
@@ -377,6 +377,9 @@ def centroids_in_windows(windows, image: np.ndarray, peaks_xy: np.ndarray, lens_
         With equal ``refine_iterations`` (each window's pixels are a subset of the largest's).
     image, peaks_xy, lens_centres_px, aperture_radius_px
         As for `CentroidWindow.__call__`.
+    compiled : bool
+        False: `centroids_reference` of each window (float64 numpy), the readable formulation
+        the tests compare `centroid_kernel` (float32, shared gather) with.
 
     Returns
     -------
@@ -404,6 +407,10 @@ def centroids_in_windows(windows, image: np.ndarray, peaks_xy: np.ndarray, lens_
         rel_y = np.ascontiguousarray(peaks_xy[:, 1] - centres[:, 1])
     else:
         rel_x = rel_y = np.zeros(n)
+    if not compiled:
+        rel_xy = np.column_stack([rel_x, rel_y])
+        return [centroids_reference(window, image, peaks_xy, rel_xy, float(aperture_radius_px) if aperture else None)
+                for window in shared.windows]
     values = np.empty((5, n_windows, n))
     cut = np.empty((n_windows, n), dtype=bool)
     centroid_kernel(np.ascontiguousarray(image).reshape(-1), width, np.ascontiguousarray(peaks_xy[:, 0]),
@@ -411,6 +418,75 @@ def centroids_in_windows(windows, image: np.ndarray, peaks_xy: np.ndarray, lens_
                     shared.radius_px, shared.refine_iterations, aperture,
                     float(aperture_radius_px) if aperture else 0.0, values, cut)
     return shared.centroids(values, cut)
+
+
+def centroids_reference(window: CentroidWindow, image: np.ndarray, peaks_xy: np.ndarray, rel_xy: np.ndarray,
+                        aperture_radius_px: float | None) -> Centroids:
+    """The readable reference of `centroid_kernel` for one window: the same method, float64, all peaks at once.
+
+    Parameters
+    ----------
+    window : CentroidWindow
+        Its own offsets (``dx, dy``, radius + 1 px with refinement) and hard weights.
+    image : (H, W) float
+        Band-passed frame, [row=y, col=x].
+    peaks_xy : (K, 2) int [x, y]
+        Peak pixels, at least ``window.reach_px`` inside the image.
+    rel_xy : (K, 2) float [x, y]
+        Peak pixel minus its lens centre, px (read only with an aperture).
+    aperture_radius_px : float or None
+        Usable micro-image radius of the aperture-symmetric weights; None: no aperture.
+
+    Returns
+    -------
+    Centroids
+        As `centroid_kernel` writes them: pass 0 is the hard window's intensity-weighted mean
+        about the peak pixel; each refine pass weighs the pixels by a soft edge (1 inside
+        ``radius``, falling to 0 over the next half pixel from the current estimate) and, for a
+        peak whose window may reach the aperture (lens distance + radius + 1.5 px beyond it;
+        then at least two passes), by the smaller of the pixel's own area inside the aperture
+        (radius + 0.5 px) and its mirror's through the estimate. ``size_px`` is the RMS radius
+        about the centroid in the last pass's weights; ``kept_fraction`` that pass's weighted
+        mass over its mass without the aperture weights.
+    """
+    peaks_xy = np.asarray(peaks_xy, dtype=np.int64).reshape(-1, 2)
+    dx, dy = window._dx[None, :], window._dy[None, :]  # (1, P): offsets of the window's pixels, px
+    rows, cols = peaks_xy[:, 1:2] + dy.astype(np.int64), peaks_xy[:, 0:1] + dx.astype(np.int64)
+    values = np.asarray(image, np.float64)[rows, cols]  # (K, P)
+    r2 = dx ** 2 + dy ** 2
+
+    def mean_offset(weights):
+        total = weights.sum(axis=1)
+        safe = np.where(total > 0, total, 1.0)
+        return total, (weights * dx).sum(axis=1) / safe, (weights * dy).sum(axis=1) / safe
+
+    hard = values * window.hard[None, :]
+    mass, ox, oy = mean_offset(hard)
+    second = (hard * r2).sum(axis=1)
+    kept = np.ones(len(values))
+    aperture = aperture_radius_px is not None
+    aperture_px = float(aperture_radius_px) if aperture else 0.0
+    rel_x, rel_y = (np.asarray(rel_xy, np.float64).T if aperture else np.zeros((2, len(values))))
+    distance = np.hypot(rel_x, rel_y) if aperture else np.zeros(len(values))
+    near = aperture & (distance + window.radius_px + 1.5 > aperture_px)
+    iterations = np.where(near, max(window.refine_iterations, 2), window.refine_iterations)
+    rim = aperture_px + 0.5
+    inside = np.clip(rim - np.hypot(rel_x[:, None] + dx, rel_y[:, None] + dy), 0.0, 1.0)  # own area in the aperture
+    for step in range(int(iterations.max(initial=0))):
+        soft = np.clip(window.radius_px + 0.5 - np.hypot(dx - ox[:, None], dy - oy[:, None]), 0.0, 1.0) * values
+        mirror = np.clip(rim - np.hypot(rel_x[:, None] + 2 * ox[:, None] - dx, rel_y[:, None] + 2 * oy[:, None] - dy),
+                         0.0, 1.0)
+        weights = np.where(near[:, None], soft * np.minimum(mirror, inside), soft)
+        total, new_x, new_y = mean_offset(weights)
+        now = step < iterations  # the peaks still refining
+        full = soft.sum(axis=1)
+        kept = np.where(now & near, total / np.where(full > 0, full, 1.0), kept)
+        mass, ox, oy = np.where(now, total, mass), np.where(now, new_x, ox), np.where(now, new_y, oy)
+        second = np.where(now, (weights * r2).sum(axis=1), second)
+    spread = second / np.where(mass > 0, mass, 1.0) - (ox ** 2 + oy ** 2)
+    xy = np.column_stack([peaks_xy[:, 0] + ox, peaks_xy[:, 1] + oy])
+    cut = aperture & (distance + window.radius_px > aperture_px)
+    return Centroids(xy, mass, np.sqrt(np.maximum(spread, 0.0)), cut, kept)
 
 
 # ---- compiled centroids (also run inside `frame_pass.frame_kernel`) ------------------------------

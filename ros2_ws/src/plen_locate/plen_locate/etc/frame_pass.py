@@ -21,7 +21,10 @@ from plen_locate.etc.detection import (
     WindowSet,
     _centroid_setup,
     _peak_centroids,
+    bandpass,
     centroid_kernel,
+    centroids_reference,
+    find_peaks,
     full_scale_of,
 )
 
@@ -222,11 +225,13 @@ class FramePass:
             correction = self._corrections[full_scale] = self.white_unit.scaled(full_scale)
         return correction
 
-    def __call__(self, frame: np.ndarray, filtered_out: np.ndarray | None = None) -> FramePeaks:
+    def __call__(self, frame: np.ndarray, filtered_out: np.ndarray | None = None, *,
+                 compiled: bool = True) -> FramePeaks:
         """Peaks and centroids of one frame ((H, W) uint8 / uint16 / float32 in [0, 1], [row=y, col=x]).
 
         ``filtered_out``: an (H, W) C-contiguous float32 array to receive the band-passed frame
-        (the pass itself keeps only a few rows of it at a time).
+        (the pass itself keeps only a few rows of it at a time). ``compiled=False``: the
+        readable reference of `frame_kernel` (`_reference_pass`), the tests' comparison.
         """
         frame = np.asarray(frame)
         if frame.shape != self.shape:
@@ -248,8 +253,12 @@ class FramePass:
         # which numba types apart from writable arrays; one signature per dtype then serves both (#17.7)
         pixels = np.ascontiguousarray(frame).view()
         pixels.flags.writeable = False
-        while True:
-            x, y, mass, size, kept = self._centroids
+        while not compiled:
+            n = self._reference_pass(pixels, correction, noise_threshold, filtered_out)
+            if n <= self._peaks.shape[0]:
+                break
+            self._allocate(n)
+        while compiled:
             n = frame_kernel(pixels, correction.gain_code, float(correction.gain_step),
                              correction.dark_level + self.last_background,
                              self.background_half_width_px, noise_threshold, self.peak_threshold,
@@ -262,12 +271,48 @@ class FramePass:
             if n <= self._peaks.shape[0]:
                 break
             self._allocate(2 * n)
+        x, y, mass, size, kept = self._centroids
         self._large_spots(correction, n, noise_threshold)
         # row 0 holds the chosen window's centroid (the small one where the peak is crowded)
         return FramePeaks(self._peaks[:n], self._lens[:n], self._crowded[:n], x[0, :n], y[0, :n], mass[0, :n],
                           size[0, :n], self._cut[0, :n], kept[0, :n],
                           filtered_out if filtered_out.size else None,
                           self.corrected if self.corrected.size else None)
+
+    def _reference_pass(self, frame: np.ndarray, correction: WhiteCorrection, noise_threshold: float,
+                        filtered_out: np.ndarray) -> int:
+        """`frame_kernel`'s work in its readable formulation: the OpenCV white correction, band-pass and
+        peaks (`detection`), the lens map, `detection.centroids_reference` and the crowded choice.
+
+        Writes the same buffers as the kernel while they have room; returns the number of peaks.
+        """
+        corrected = correction(frame, background=self.last_background)
+        filtered = bandpass(corrected, self.background_half_width_px, noise_threshold)
+        peaks = find_peaks(filtered, self.peak_threshold, self.peak_half_width_px,
+                           max(self.edge_px, self.peak_half_width_px))
+        n = len(peaks)
+        if n > self._peaks.shape[0]:
+            return n
+        if self.corrected.size:
+            self.corrected[...] = corrected
+        if filtered_out.size:
+            filtered_out[...] = filtered
+        lens = self.pixel_lens[peaks[:, 1], peaks[:, 0]].astype(np.int64)
+        self._peaks[:n], self._lens[:n], self._crowded[:n] = peaks, lens, False
+        owned = lens >= 0
+        rel_xy = peaks[owned] - np.column_stack([self.centres_x, self.centres_y])[lens[owned]]
+        aperture = self.aperture_radius_px if self.aperture_radius_px > 0 else None
+        found = [centroids_reference(window, filtered, peaks[owned], rel_xy, aperture)
+                 for window in self.windows.windows]
+        if self.crowded_tolerance_px > 0:  # the small window's centroid where it lies far from the large one's
+            crowded = np.hypot(*(found[1].xy_px - found[0].xy_px).T) > self.crowded_tolerance_px
+            self._crowded[np.flatnonzero(owned)] = crowded
+            found[0] = found[0].replace_rows(crowded, found[1])
+        for w, centroids in enumerate(found):
+            self._centroids[:, w, np.flatnonzero(owned)] = [*centroids.xy_px.T, centroids.mass, centroids.size_px,
+                                                            centroids.kept_fraction]
+            self._cut[w, np.flatnonzero(owned)] = centroids.cut
+        return n
 
     def _large_spots(self, correction: WhiteCorrection, n: int, noise_threshold: float) -> None:
         """`large_spots.recentre` of the frame's ``n`` peaks; peaks that land on one pixel: the first stays."""
