@@ -20,6 +20,8 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", 
     os.environ.setdefault(_variable, "1")
 
 import argparse  # noqa: E402
+import copy  # noqa: E402
+import dataclasses  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -43,6 +45,8 @@ def main(argv=None):
     parser.add_argument("--particles", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--no-trackpy", action="store_true")
+    parser.add_argument("--split", action="store_true",
+                        help="also split the frame pass: the same pass without its centroid windows, alternating")
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)
     camera, preset = camera_and_preset()
@@ -80,6 +84,8 @@ def main(argv=None):
     for label, cpu, wall in rows:
         print(f"{label:<{width}}  {cpu:>17}  {wall:>17}")
     print(f"particles located: {len(table)} of {len(truth)}")
+    if args.split:
+        print_split(locator.frame_pass, image, args.repeats)
     if args.no_trackpy:
         return
     import logging
@@ -103,6 +109,31 @@ def main(argv=None):
     print(f"{'locator':<34} {'median ms':>10} {'features':>9}")
     print(f"{'ETC 2D stages (white..centroids)':<34} {two_d:>10.1f} {locator.last_counts.get('images', 0):>9d}")
     print(f"{'trackpy.locate diameter=' + str(diameter):<34} {np.median(times):>10.1f} {n_found:>9d}")
+
+
+def print_split(frame_pass, image, repeats):
+    """The frame pass with and without its centroid windows, alternating (thread CPU ms, medians).
+
+    The pass without windows (a shallow copy whose `WindowSet` has no rows: `frame_kernel` then
+    takes peaks and their lenses only) is white correction, band-pass and peaks; the difference
+    is what the centroids cost inside the pass.
+    """
+    peaks_only = copy.copy(frame_pass)
+    windows = frame_pass.windows
+    peaks_only.windows = dataclasses.replace(windows, table=np.zeros((0,) + windows.table.shape[1:]),
+                                             radius_px=np.zeros(0))
+    peaks_only(image)  # warm-up
+    full_ms, pixels_ms = [], []
+    for _ in range(repeats):
+        for passes, times in ((frame_pass, full_ms), (peaks_only, pixels_ms)):
+            start = time.thread_time()
+            passes(image)
+            times.append(1e3 * (time.thread_time() - start))
+    full, pixels = np.median(full_ms), np.median(pixels_ms)
+    print(f"\nframe pass split ({repeats} alternating runs, thread CPU ms, medians):")
+    print(f"{'whole pass (FramePass call)':<44} {full:>8.1f}")
+    print(f"{'  white correction, band-pass, peaks, lenses':<44} {pixels:>8.1f}")
+    print(f"{'  centroids (the difference)':<44} {full - pixels:>8.1f}")
 
 
 if __name__ == "__main__":
