@@ -158,11 +158,13 @@ def probe_frames(node, probe: Probe) -> None:
     from sensor_msgs.msg import Image
 
     from plen_locate.common.qos import data_qos
+    from plen_locate.common.rcl_serialized import subscribe_serialized
 
-    def on_image(data: bytes) -> None:
+    def on_image(data: memoryview, _received_ns: int) -> None:
         probe.image_arrival.setdefault(header_stamp_ns(data), time.monotonic())
 
-    node.create_subscription(Image, topics.IMAGE_RAW, on_image, data_qos(50), raw=True)
+    # the probe is one more subscriber of every 4 MB frame: taken by rcl into a reused buffer, read only for its stamp
+    subscribe_serialized(node, Image, topics.IMAGE_RAW, data_qos(50), on_image)
 
 
 def spin_for(executor, seconds: float, until=lambda: False) -> bool:

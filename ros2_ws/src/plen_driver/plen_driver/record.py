@@ -16,6 +16,7 @@ from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.node_main import PlenNode, run_node
 from plen_locate.common.params import declare_parameters, validator
 from plen_locate.common.qos import data_qos
+from plen_locate.common.rcl_serialized import subscribe_serialized
 from plen_locate.settings import check_settings, setting, settings_of
 from plen_locate.topics import RECORDED_BY_DEFAULT
 
@@ -83,12 +84,13 @@ class RecordNode(PlenNode):
                 self.diagnostics.skip("unknown_type")
                 self._subscriptions_by_topic[topic] = None
                 continue
-            self._subscriptions_by_topic[topic] = self.create_subscription(
-                cls, topic, lambda data, topic=topic: self._write(topic, data), data_qos(self.config.qos_depth),
-                raw=True)
+            # taken by rcl into reused buffers: no new buffer per raw frame (`common.rcl_serialized`)
+            self._subscriptions_by_topic[topic] = subscribe_serialized(
+                self, cls, topic, data_qos(self.config.qos_depth),
+                lambda data, _received_ns, topic=topic: self._write(topic, data))
             self.get_logger().info(f"recording {topic} ({type_name})")
 
-    def _write(self, topic: str, data: bytes) -> None:
+    def _write(self, topic: str, data: bytes | memoryview) -> None:
         self.diagnostics.frame_in()
         self.writer.write(topic, self.get_clock().now().nanoseconds, data)
         self.message_counts[topic] += 1

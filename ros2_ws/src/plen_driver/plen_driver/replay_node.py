@@ -23,15 +23,24 @@ from dataclasses import dataclass
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 
+from plen_driver.mapped_bag import NotMapped, mapped_messages
 from plen_locate import topics
-from plen_locate.bags import BagError
+from plen_locate.bags import BagError, typestore
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.image_cdr import SerializedImage, image_cdr
 from plen_locate.common.node_main import PlenNode, Worker, run_node
 from plen_locate.common.params import declare_parameters, validator
 from plen_locate.common.qos import data_qos
+from plen_locate.common.rcl_serialized import publish_serialized
 from plen_locate.settings import check_settings, setting, settings_of
-from plen_locate.sources import SourceFrame, bag_frames, image_file_frames, is_bag, list_image_files
+from plen_locate.sources import (
+    SourceFrame,
+    bag_frames,
+    image_file_frames,
+    image_message_frame,
+    is_bag,
+    list_image_files,
+)
 
 NS_PER_S = 1_000_000_000
 
@@ -164,8 +173,22 @@ class ReplayNode(PlenNode):
         if self.config.mode == "refocus_set":
             return refocus_set_frames(source, self.config.fps, self.config.refocus_byte_order)
         if is_bag(source):
-            return bag_frames(source, self.config.bag_topic, serialized=True)  # republished as recorded
+            return self._bag_frames(source, self.config.bag_topic)
         return image_file_frames(list_image_files(source), self.config.fps)
+
+    def _bag_frames(self, source: str, topic: str):
+        """A bag's frames as recorded (serialized, republished as they are): views on the mapped file where it can.
+
+        `plen_driver.mapped_bag` reads uncompressed MCAP in place; any other bag is read with rosbags.
+        """
+        try:
+            messages = mapped_messages(source, [topic])
+        except NotMapped as reason:
+            self.get_logger().info(f"reading {source} with rosbags, not in place: {reason}")
+            return bag_frames(source, topic, serialized=True)
+        store = typestore()
+        return (image_message_frame(store, message, index, f"{source}:{topic}#{index}", serialized=True)
+                for index, message in enumerate(messages))
 
     def _timed_frames(self):
         """`_frames`, keeping the time each took to read (``_read_ms``) for the per-frame stage times."""
@@ -281,7 +304,8 @@ class ReplayNode(PlenNode):
         """One frame, or a refocus set's depth maps and then its focus image, all with one stamp.
 
         Published serialized (`plen_locate.common.image_cdr`: one copy of the pixels, none for a
-        bag's frame that keeps its header); returns the CPU ms spent serializing and publishing.
+        bag's frame that keeps its header) and handed to rcl in place
+        (`plen_locate.common.rcl_serialized`); returns the CPU ms spent serializing and publishing.
         """
         started = time.thread_time()
         messages = []
@@ -296,7 +320,7 @@ class ReplayNode(PlenNode):
             messages.append((self.publisher, image_cdr(pixels, stamp_ns, frame_id)))
         serialized = time.thread_time()
         for publisher, message in messages:
-            publisher.publish(message)
+            publish_serialized(publisher, message)  # rcl reads the buffer in place
         return 1e3 * (serialized - started), 1e3 * (time.thread_time() - serialized)
 
     def _wait_for_acks(self) -> None:

@@ -80,7 +80,7 @@ class SerializedImage:
 
     Attributes
     ----------
-    raw : bytes
+    raw : bytes or memoryview
         The whole serialized message (encapsulation header included).
     stamp_ns : int
         ``header.stamp`` in integer nanoseconds.
@@ -93,7 +93,7 @@ class SerializedImage:
         Where the pixel bytes lie in ``raw`` and how many there are.
     """
 
-    raw: bytes
+    raw: bytes | memoryview
     stamp_ns: int
     frame_id: str
     height: int
@@ -105,7 +105,7 @@ class SerializedImage:
     data_size: int
 
     @classmethod
-    def parse(cls, raw: bytes) -> "SerializedImage":
+    def parse(cls, raw: bytes | memoryview) -> "SerializedImage":
         """Read a serialized Image (plain CDR, either byte order); `CdrFormatError` when the bytes are not one."""
         try:
             if len(raw) < 4 or raw[0] != 0 or raw[1] not in (0, 1):
@@ -134,10 +134,10 @@ class SerializedImage:
         """The pixel bytes (a view on `raw`)."""
         return memoryview(self.raw)[self.data_offset:self.data_offset + self.data_size]
 
-    def with_header(self, stamp_ns: int, frame_id: str) -> bytes:
+    def with_header(self, stamp_ns: int, frame_id: str) -> bytes | memoryview:
         """The serialized message with another stamp and frame id (little-endian; `raw` itself when unchanged)."""
         if stamp_ns == self.stamp_ns and frame_id == self.frame_id and self.raw[1] == 1:
-            return self.raw if isinstance(self.raw, bytes) else bytes(self.raw)
+            return self.raw
         head = _header_bytes(stamp_ns, frame_id, self.height, self.width, self.encoding, self.is_bigendian,
                              self.step, self.data_size)
         return b"".join((head, self.data))

@@ -34,6 +34,7 @@ from plen_locate.common.live_input import WaitingFrames, take_waiting
 from plen_locate.common.node_main import PlenNode, process_age_s
 from plen_locate.common.params import ParamSpec, declare_parameters, misspelt_parameters, validator, with_guesses
 from plen_locate.common.qos import SKIPPED_FRAMES_DEPTH, data_qos
+from plen_locate.common.rcl_serialized import subscribe_serialized
 from plen_locate.common.stamps import stamp_to_ns
 from plen_locate.settings import setting
 
@@ -247,8 +248,9 @@ class LocatorNode(PlenNode):
         """Subscribe ``topic``; every frame of this node's shard goes to ``locate(frame, header, stamp_ns)``.
 
         ``read_frame(msg)`` gives the frame to queue and its header (with ``raw``, ``msg`` is the
-        serialized message); a message it refuses with an error carrying ``kind`` is counted
-        under ``skipped.<kind>``.
+        serialized message, a read-only view on a buffer that is reused once nothing refers to it:
+        a frame of another shard costs one copy, by rcl, and no allocation); a message it refuses
+        with an error carrying ``kind`` is counted under ``skipped.<kind>``.
 
         Every frame's stamp goes to `StageDiagnostics.stamp_in` (gaps: frames lost upstream) and
         each frame of the shard counts as ``frames_in``. With ``max_waiting_frames`` n > 0 the
@@ -259,20 +261,35 @@ class LocatorNode(PlenNode):
         self._waiting = WaitingFrames(max_waiting_frames)
         self._longest_wait_s = self._longest_step_s = 0.0  # live mode's bound: see `_locate_next`
         self._locate_frame, self._read_frame = locate, read_frame
-        subscription = self.create_subscription(msg_type, topic, self._on_frame, qos, raw=raw)
+        if raw:  # taken by rcl into reused buffers, ``msg`` a view on one (`common.rcl_serialized`)
+            self._serialized_input = subscribe_serialized(self, msg_type, topic, qos, self._on_frame)
+            subscription = self._serialized_input.subscription
+        else:
+            self._serialized_input = None
+            subscription = self.create_subscription(msg_type, topic, self._on_typed_frame, qos)
         self._frame_subscription = subscription
         # the frames still waiting after one was located: handled in the next turn of the executor
         self._more_waiting = self.create_guard_condition(self._take_and_locate)
         return subscription
 
-    def _on_frame(self, msg: Any, info: dict) -> None:  # two parameters: rclpy passes the MessageInfo too
-        self._receive(msg, info["received_timestamp"])
+    def _on_typed_frame(self, msg: Any, info: dict) -> None:  # two parameters: rclpy passes the MessageInfo too
+        self._on_frame(msg, info["received_timestamp"])
+
+    def _on_frame(self, msg: Any, received_ns: int) -> None:
+        self._receive(msg, received_ns)
         self._take_and_locate()
+
+    def _frames_waiting(self):
+        """(message, received ns) of every frame waiting in the subscription now, oldest first."""
+        if self._serialized_input is not None:
+            return self._serialized_input.take_all()
+        return ((msg, info["received_timestamp"]) for msg, info in take_waiting(self._frame_subscription,
+                                                                               with_info=True))
 
     def _take_and_locate(self) -> None:
         if self._waiting.max_waiting:
-            for waiting, info in take_waiting(self._frame_subscription, with_info=True):
-                self._receive(waiting, info["received_timestamp"])
+            for waiting, received_ns in self._frames_waiting():
+                self._receive(waiting, received_ns)
         self._locate_next()
 
     def _receive(self, msg: Any, received_ns: int) -> None:

@@ -7,9 +7,14 @@ only *request* a stop (`StopSignals`); the spin loop ends after the callback tha
 the node's `close` runs (threads joined, files closed, last diagnostics sent) while the context
 is still valid, and only then is the node destroyed and rclpy shut down. A second signal while
 a callback still runs interrupts it (KeyboardInterrupt), for a node stuck in a long step.
+
+`run_node` also keeps freed memory in the process (`reuse_freed_memory`): a node that moves 4 MB
+frames allocates and frees buffers of that size for every frame, and glibc's defaults hand such
+memory back to the kernel at once, so that every frame paid its page faults again.
 """
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import sys
@@ -27,6 +32,12 @@ from rclpy.signals import SignalHandlerOptions
 _INFRASTRUCTURE_TOPICS = ("/rosout", "/parameter_events")
 #: longest wait of the spin loop, s: how soon a stop request is noticed when nothing arrives
 _SPIN_TICK_S = 0.1
+#: glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+#: allocations up to this size come from the heap, not a fresh mmap: glibc's largest on 64-bit, above any frame
+_MMAP_THRESHOLD_B = 32 * 1024 * 1024
+#: free memory the heap keeps rather than returning it to the kernel (a few frames' worth of buffers)
+_TRIM_THRESHOLD_B = 256 * 1024 * 1024
 #: when this module was imported (`process_age_s` without /proc)
 _IMPORTED_MONOTONIC_S = time.monotonic()
 
@@ -40,6 +51,24 @@ def process_age_s() -> float:
         return max(0.0, uptime_s - start_ticks / os.sysconf("SC_CLK_TCK"))
     except (OSError, ValueError, IndexError):
         return time.monotonic() - _IMPORTED_MONOTONIC_S
+
+
+def reuse_freed_memory() -> bool:
+    """Make glibc's malloc keep freed memory for the next allocation; True where it could (glibc).
+
+    By default glibc serves an allocation of a few MB with a fresh mmap, or gives the top of its
+    heap back to the kernel once more than twice that is free; either way the next buffer of that
+    size is new memory, zeroed page by page by the kernel on first touch. rclpy allocates such a
+    buffer for every serialized frame it takes or publishes. Fixing both thresholds keeps buffers
+    up to `_MMAP_THRESHOLD_B` on the heap and up to `_TRIM_THRESHOLD_B` of freed memory in the
+    process (the resident size stays at its peak instead of following each frame).
+    """
+    try:
+        mallopt = ctypes.CDLL(None).mallopt  # the C library the process runs on
+    except (OSError, AttributeError):  # not glibc (macOS, Windows): nothing to tune
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return bool(mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_B)) and bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_B))
 
 
 class StopSignals:
@@ -93,6 +122,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> in
     docstring for the order of the clean-up).
     """
     global _running
+    reuse_freed_memory()
     rclpy.init(args=sys.argv if args is None else args, signal_handler_options=SignalHandlerOptions.NO)
     stop = _running = StopSignals().install()
     node = None
