@@ -6,7 +6,7 @@ from conftest import run_python_without_rclpy
 
 SRC = Path(__file__).resolve().parents[1] / "ros2_ws" / "src"
 # modules that are ROS nodes or ROS glue by design
-ROS_MODULES = {"record", "frame_sink", "monitor", "demo", "qos", "diagnostics", "node_main", "params",
+ROS_MODULES = {"record", "frame_sink", "monitor", "demo", "qos", "diagnostics", "node_main", "params", "rcl_serialized",
                "foxglove_bridge"}
 
 

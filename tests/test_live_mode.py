@@ -191,3 +191,23 @@ def test_waiting_frames_keep_the_newest_and_hand_out_the_rest_oldest_first():
     assert pushed == [[], [], [(0, 0)], [(1, 1)], [(2, 2)]] and [two.pop(), two.pop()] == [(3, 3), (4, 4)]
     every = WaitingFrames(0)
     assert all(every.add(k, k) == [] for k in range(50)) and len(every) == 50
+
+
+def test_latency_by_stage_splits_camera_to_tracks_from_the_recorders_receptions():
+    from plen_driver.demo_report import latency_by_stage
+    from plen_locate import topics
+
+    period_ns, t0 = 33_333_333, 50.0
+    published = {k * period_ns: t0 + k * period_ns / 1e9 for k in range(40)}
+    late = {5 * period_ns, 6 * period_ns}  # the recorder took two frames late (starved), not the locator
+    times = {topics.IMAGE_RAW: {s: t + (0.3 if s in late else 0.002) for s, t in published.items()},
+             topics.PARTICLES: {s: t + 0.040 for s, t in published.items()},
+             topics.TRACKS: {s: t + 0.046 for s, t in published.items() if s != 7 * period_ns}}  # 7: never tracked
+    stages = latency_by_stage(times, live_rate=1.0)
+    assert stages["camera_to_tracks"]["frames"] == 39
+    # the schedule is anchored at the least delayed reception: every latency is low by its 2 ms delivery
+    for name, ms in (("frame_delivery", 0.0), ("locating", 38.0), ("tracking", 6.0), ("camera_to_tracks", 44.0)):
+        assert abs(stages[name]["p50"] - ms) < 0.1, (name, stages[name])
+    assert abs(stages["frame_delivery"]["max"] - 298.0) < 0.1  # the two late receptions show where they happened
+    assert stages["locating"]["max"] - stages["locating"]["p50"] < 0.1  # ... and not as the locator's
+    assert abs(stages["camera_to_tracks"]["max"] - 44.0) < 0.1  # the schedule, not the late reception, is the start

@@ -191,12 +191,21 @@ def camera_to_tracks_s(probe: Probe, live_rate: float | None = None) -> list[flo
     out, so t0 is the earliest any frame could have gone out given every arrival (the least
     delayed arrival; the latencies are then low by at most that one frame's delivery time).
     """
-    arrivals = probe.image_arrival
+    published = publication_time(probe.image_arrival, live_rate)
+    return [t - published(s) for s, t in probe.tracks_arrival.items() if published(s) is not None]
+
+
+def publication_time(arrivals: dict[int, float], live_rate: float | None = None):
+    """stamp ns -> when replay published that frame (s, on the clock of ``arrivals``), None where unknown.
+
+    ``arrivals``: stamp -> when a subscriber got the frame. Flow-controlled (``live_rate`` None),
+    that arrival; live, the schedule of `camera_to_tracks_s` anchored at the least delayed arrival.
+    """
     if not live_rate or not arrivals:
-        return [probe.tracks_arrival[s] - arrivals[s] for s in probe.tracks_arrival if s in arrivals]
+        return arrivals.get
     first = min(arrivals)
     t0 = min(t - (s - first) / (live_rate * NS_PER_S) for s, t in arrivals.items())
-    return [t - (t0 + (s - first) / (live_rate * NS_PER_S)) for s, t in probe.tracks_arrival.items()]
+    return lambda stamp_ns: t0 + (stamp_ns - first) / (live_rate * NS_PER_S)
 
 
 def frames_replayed(probe: Probe) -> int:
@@ -335,7 +344,8 @@ def main(argv: list[str] | None = None) -> int:
         rclpy.try_shutdown()
     # the node processes' CPU time: on a shared machine their wall time says as much about the neighbours
     print(f"demo: the graph ran {time.monotonic() - graph_started:.0f} s (start-up to stop), "
-          f"{children_cpu_s() - cpu_before_graph:.0f} s CPU in its {len(graph.procs)} node processes", file=sys.stderr)
+          f"{children_cpu_s() - cpu_before_graph:.0f} s CPU in its {len(graph.procs)} node processes ("
+          + ", ".join(f"{name} {cpu:.1f} s" for name, cpu in graph.cpu_s.items()) + ")", file=sys.stderr)
     if n_frames is None:
         return 1
     from plen_driver.demo_report import write_report
@@ -357,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
         "diagnostics": probe.diagnostics,
     }
     report_started = time.monotonic()
-    status = write_report(results, bag_dir, live, truth, fps, args.live)
+    status = write_report(results, bag_dir, live, truth, fps, args.live, args.rate)
     print(f"demo: summary and figures {time.monotonic() - report_started:.0f} s", file=sys.stderr)
     return status
 

@@ -22,6 +22,16 @@ def executable(package: str, name: str) -> str:
     return str(path)
 
 
+def process_cpu_s(pid: int) -> float | None:
+    """CPU seconds (user + system) process ``pid`` has used so far (None where /proc does not say)."""
+    try:
+        # /proc/PID/stat fields 14 and 15 (utime, stime, clock ticks), counted after the ")" of the name
+        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def ros_arguments(name: str | None = None, params: dict | None = None) -> list[str]:
     """``--ros-args`` items: a node-name remap and ``-p key:=value`` per parameter."""
     out = ["-r", f"__node:={name}"] if name else []
@@ -39,6 +49,8 @@ class NodeProcesses:
         self.env = env
         self.log_dir = Path(log_dir)
         self.procs: list[tuple[str, subprocess.Popen, Path]] = []
+        #: label -> CPU seconds (user + system) of each process when `stop` was called
+        self.cpu_s: dict[str, float] = {}
 
     def start(self, package: str, exe: str, *args: str, name: str | None = None, params: dict | None = None,
               ros_args: tuple[str, ...] = ()) -> subprocess.Popen:
@@ -68,7 +80,13 @@ class NodeProcesses:
         raise KeyError(proc)
 
     def stop(self, proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
-        """SIGINT, as Ctrl-C would, then SIGKILL if it does not end in time; returns the exit code."""
+        """SIGINT, as Ctrl-C would, then SIGKILL if it does not end in time; returns the exit code.
+
+        The CPU time the process used up to then is kept in `cpu_s` (by label; Linux /proc only).
+        """
+        label = next((name for name, p, _ in self.procs if p is proc), None)
+        if label is not None and proc.poll() is None and (cpu := process_cpu_s(proc.pid)) is not None:
+            self.cpu_s[label] = cpu
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
             try:

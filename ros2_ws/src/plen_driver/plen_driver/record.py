@@ -1,6 +1,7 @@
 """record: writes chosen topics to a rosbag2 recording with rosbags (ros2 bag is not on PyPI).
 
-Messages are written as received (serialized CDR, log time = receive time in ns). The
+Messages are written as received (serialized CDR, log time = the middleware's receive time in ns,
+system clock: the recorder's own queueing does not shift it). The
 recording is split into segments of ``max_segment_mb`` or ``max_segment_s``; each closed segment
 is a complete bag, SIGINT/SIGTERM close the open one cleanly, and a kill -9 loses at most the
 open segment. Topics that do not exist yet are subscribed once they appear.
@@ -87,12 +88,13 @@ class RecordNode(PlenNode):
             # taken by rcl into reused buffers: no new buffer per raw frame (`common.rcl_serialized`)
             self._subscriptions_by_topic[topic] = subscribe_serialized(
                 self, cls, topic, data_qos(self.config.qos_depth),
-                lambda data, _received_ns, topic=topic: self._write(topic, data))
+                lambda data, received_ns, topic=topic: self._write(topic, data, received_ns))
             self.get_logger().info(f"recording {topic} ({type_name})")
 
-    def _write(self, topic: str, data: bytes | memoryview) -> None:
+    def _write(self, topic: str, data: bytes | memoryview, received_ns: int = 0) -> None:
+        """Write one message; its log time is when the middleware received it (else now), system clock ns."""
         self.diagnostics.frame_in()
-        self.writer.write(topic, self.get_clock().now().nanoseconds, data)
+        self.writer.write(topic, received_ns if received_ns > 0 else self.get_clock().now().nanoseconds, data)
         self.message_counts[topic] += 1
         self.diagnostics.frame_out(0.0)
         self.diagnostics.set(f"messages.{topic}", self.message_counts[topic])
