@@ -9,6 +9,7 @@ open segment. Topics that do not exist yet are subscribed once they appear.
 from __future__ import annotations
 
 import importlib
+import time
 from collections import Counter
 from dataclasses import dataclass
 
@@ -41,6 +42,8 @@ class RecordConfig:
 
 
 PARAMS = settings_of(RecordConfig)
+#: messages this large or larger (raw frames) have their write time reported (node_ms.write_large, CPU ms)
+LARGE_MESSAGE_BYTES = 1 << 20
 
 
 def message_class(type_name: str):
@@ -94,7 +97,10 @@ class RecordNode(PlenNode):
     def _write(self, topic: str, data: bytes | memoryview, received_ns: int = 0) -> None:
         """Write one message; its log time is when the middleware received it (else now), system clock ns."""
         self.diagnostics.frame_in()
+        started_cpu_s = time.thread_time()
         self.writer.write(topic, received_ns if received_ns > 0 else self.get_clock().now().nanoseconds, data)
+        if len(data) >= LARGE_MESSAGE_BYTES:  # the raw frames' cost (CPU ms), not the small messages'
+            self.diagnostics.stage_times({"write_large": 1e3 * (time.thread_time() - started_cpu_s)})
         self.message_counts[topic] += 1
         self.diagnostics.frame_out(0.0)
         self.diagnostics.set(f"messages.{topic}", self.message_counts[topic])
