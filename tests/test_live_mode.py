@@ -211,3 +211,24 @@ def test_latency_by_stage_splits_camera_to_tracks_from_the_recorders_receptions(
     assert abs(stages["frame_delivery"]["max"] - 298.0) < 0.1  # the two late receptions show where they happened
     assert stages["locating"]["max"] - stages["locating"]["p50"] < 0.1  # ... and not as the locator's
     assert abs(stages["camera_to_tracks"]["max"] - 44.0) < 0.1  # the schedule, not the late reception, is the start
+
+
+def test_the_demos_reorder_depth_keeps_sharded_clouds_in_order_and_holds_the_first_frame_least():
+    from plen_driver.demo import reorder_depth_frames
+    from plen_track.reorder import ReorderBuffer
+
+    period_ns = 33_333_333
+    for shards, arrival in ((2, [1, 0, 3, 2, 4, 5, 7, 6]), (3, [2, 1, 0, 3, 5, 4, 8, 6, 7])):
+        # each shard's clouds in stamp order (shard = frame mod shards); across shards any order
+        assert all([k for k in arrival if k % shards == s] == sorted(k for k in arrival if k % shards == s)
+                   for s in range(shards))
+        buffer = ReorderBuffer(reorder_depth_frames(shards), max_wait_s=10.0, frame_period_s=period_ns / 1e9)
+        released, pushes_until_first = [], None
+        for push, k in enumerate(arrival, start=1):
+            status, out = buffer.push(k * period_ns, k, now_s=0.0)
+            assert status == "ok"
+            released += [frame.item for frame in out]
+            if released and pushes_until_first is None:
+                pushes_until_first = push
+        assert released == sorted(arrival) and buffer.late_frames == 0
+        assert pushes_until_first == shards  # the first frame leaves once each shard has delivered one

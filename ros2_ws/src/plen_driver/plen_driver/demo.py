@@ -237,6 +237,17 @@ def live_queue_depth(args) -> int:
     return max(10, 4 * args.shards, math.ceil(args.fps * args.rate * LIVE_QUEUE_S) if args.live else 0)
 
 
+def reorder_depth_frames(shards: int) -> int:
+    """The tracker's reorder depth for ``shards`` locators: each publishes its shard's clouds in stamp order
+    (and skips by announcement), so a cloud arrives at most ``shards - 1`` frames ahead of an earlier one.
+
+    A deeper buffer only holds frames back: the first frame of a run waits until the buffer is
+    full (nothing can tell it no earlier frame is coming), ``depth`` frame periods on top of its
+    latency (133 ms at the tracker's default 4 and 30 frames/s; 33 ms with 2 shards here).
+    """
+    return max(0, shards - 1)
+
+
 def replay_params(args, source: Path) -> dict:
     """replay_node's parameters: flow-controlled by /plen/tracks, or (``--live``) at the recording's rate."""
     params = dict(source=str(source), stamps="source",  # the stamps ground_truth.csv has, also for image files
@@ -305,7 +316,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         graph.start("plen_driver", "record", name="record", params=dict(
             output=str(bag_dir), topics=f"[{','.join(topics.RECORDED_BY_DEFAULT)}]", max_segment_mb=256.0))
-        graph.start("plen_track", "tracker_node", name="tracker_node", params=dict(frame_period_s=1.0 / fps))
+        graph.start("plen_track", "tracker_node", name="tracker_node", params=dict(
+            frame_period_s=1.0 / fps, reorder_depth_frames=reorder_depth_frames(args.shards)))
         depth = live_queue_depth(args)
         for index in range(args.shards):
             graph.start("plen_locate", "etc_node", name=f"etc_node_{index}", params=dict(
