@@ -191,3 +191,44 @@ def test_waiting_frames_keep_the_newest_and_hand_out_the_rest_oldest_first():
     assert pushed == [[], [], [(0, 0)], [(1, 1)], [(2, 2)]] and [two.pop(), two.pop()] == [(3, 3), (4, 4)]
     every = WaitingFrames(0)
     assert all(every.add(k, k) == [] for k in range(50)) and len(every) == 50
+
+
+def test_latency_by_stage_splits_camera_to_tracks_from_the_recorders_receptions():
+    from plen_driver.demo_report import latency_by_stage
+    from plen_locate import topics
+
+    period_ns, t0 = 33_333_333, 50.0
+    published = {k * period_ns: t0 + k * period_ns / 1e9 for k in range(40)}
+    late = {5 * period_ns, 6 * period_ns}  # the recorder took two frames late (starved), not the locator
+    times = {topics.IMAGE_RAW: {s: t + (0.3 if s in late else 0.002) for s, t in published.items()},
+             topics.PARTICLES: {s: t + 0.040 for s, t in published.items()},
+             topics.TRACKS: {s: t + 0.046 for s, t in published.items() if s != 7 * period_ns}}  # 7: never tracked
+    stages = latency_by_stage(times, live_rate=1.0)
+    assert stages["camera_to_tracks"]["frames"] == 39
+    # the schedule is anchored at the least delayed reception: every latency is low by its 2 ms delivery
+    for name, ms in (("frame_delivery", 0.0), ("locating", 38.0), ("tracking", 6.0), ("camera_to_tracks", 44.0)):
+        assert abs(stages[name]["p50"] - ms) < 0.1, (name, stages[name])
+    assert abs(stages["frame_delivery"]["max"] - 298.0) < 0.1  # the two late receptions show where they happened
+    assert stages["locating"]["max"] - stages["locating"]["p50"] < 0.1  # ... and not as the locator's
+    assert abs(stages["camera_to_tracks"]["max"] - 44.0) < 0.1  # the schedule, not the late reception, is the start
+
+
+def test_the_demos_reorder_depth_keeps_sharded_clouds_in_order_and_holds_the_first_frame_least():
+    from plen_driver.demo import reorder_depth_frames
+    from plen_track.reorder import ReorderBuffer
+
+    period_ns = 33_333_333
+    for shards, arrival in ((2, [1, 0, 3, 2, 4, 5, 7, 6]), (3, [2, 1, 0, 3, 5, 4, 8, 6, 7])):
+        # each shard's clouds in stamp order (shard = frame mod shards); across shards any order
+        assert all([k for k in arrival if k % shards == s] == sorted(k for k in arrival if k % shards == s)
+                   for s in range(shards))
+        buffer = ReorderBuffer(reorder_depth_frames(shards), max_wait_s=10.0, frame_period_s=period_ns / 1e9)
+        released, pushes_until_first = [], None
+        for push, k in enumerate(arrival, start=1):
+            status, out = buffer.push(k * period_ns, k, now_s=0.0)
+            assert status == "ok"
+            released += [frame.item for frame in out]
+            if released and pushes_until_first is None:
+                pushes_until_first = push
+        assert released == sorted(arrival) and buffer.late_frames == 0
+        assert pushes_until_first == shards  # the first frame leaves once each shard has delivered one

@@ -158,11 +158,13 @@ def probe_frames(node, probe: Probe) -> None:
     from sensor_msgs.msg import Image
 
     from plen_locate.common.qos import data_qos
+    from plen_locate.common.rcl_serialized import subscribe_serialized
 
-    def on_image(data: bytes) -> None:
+    def on_image(data: memoryview, _received_ns: int) -> None:
         probe.image_arrival.setdefault(header_stamp_ns(data), time.monotonic())
 
-    node.create_subscription(Image, topics.IMAGE_RAW, on_image, data_qos(50), raw=True)
+    # the probe is one more subscriber of every 4 MB frame: taken by rcl into a reused buffer, read only for its stamp
+    subscribe_serialized(node, Image, topics.IMAGE_RAW, data_qos(50), on_image)
 
 
 def spin_for(executor, seconds: float, until=lambda: False) -> bool:
@@ -189,12 +191,21 @@ def camera_to_tracks_s(probe: Probe, live_rate: float | None = None) -> list[flo
     out, so t0 is the earliest any frame could have gone out given every arrival (the least
     delayed arrival; the latencies are then low by at most that one frame's delivery time).
     """
-    arrivals = probe.image_arrival
+    published = publication_time(probe.image_arrival, live_rate)
+    return [t - published(s) for s, t in probe.tracks_arrival.items() if published(s) is not None]
+
+
+def publication_time(arrivals: dict[int, float], live_rate: float | None = None):
+    """stamp ns -> when replay published that frame (s, on the clock of ``arrivals``), None where unknown.
+
+    ``arrivals``: stamp -> when a subscriber got the frame. Flow-controlled (``live_rate`` None),
+    that arrival; live, the schedule of `camera_to_tracks_s` anchored at the least delayed arrival.
+    """
     if not live_rate or not arrivals:
-        return [probe.tracks_arrival[s] - arrivals[s] for s in probe.tracks_arrival if s in arrivals]
+        return arrivals.get
     first = min(arrivals)
     t0 = min(t - (s - first) / (live_rate * NS_PER_S) for s, t in arrivals.items())
-    return [t - (t0 + (s - first) / (live_rate * NS_PER_S)) for s, t in probe.tracks_arrival.items()]
+    return lambda stamp_ns: t0 + (stamp_ns - first) / (live_rate * NS_PER_S)
 
 
 def frames_replayed(probe: Probe) -> int:
@@ -224,6 +235,17 @@ def frames_lost(probe: Probe) -> int:
 def live_queue_depth(args) -> int:
     """Depth of the frame queues of a live run (``LIVE_QUEUE_S`` of frames; at least 10, 4 per locator)."""
     return max(10, 4 * args.shards, math.ceil(args.fps * args.rate * LIVE_QUEUE_S) if args.live else 0)
+
+
+def reorder_depth_frames(shards: int) -> int:
+    """The tracker's reorder depth for ``shards`` locators: each publishes its shard's clouds in stamp order
+    (and skips by announcement), so a cloud arrives at most ``shards - 1`` frames ahead of an earlier one.
+
+    A deeper buffer only holds frames back: the first frame of a run waits until the buffer is
+    full (nothing can tell it no earlier frame is coming), ``depth`` frame periods on top of its
+    latency (133 ms at the tracker's default 4 and 30 frames/s; 33 ms with 2 shards here).
+    """
+    return max(0, shards - 1)
 
 
 def replay_params(args, source: Path) -> dict:
@@ -294,7 +316,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         graph.start("plen_driver", "record", name="record", params=dict(
             output=str(bag_dir), topics=f"[{','.join(topics.RECORDED_BY_DEFAULT)}]", max_segment_mb=256.0))
-        graph.start("plen_track", "tracker_node", name="tracker_node", params=dict(frame_period_s=1.0 / fps))
+        graph.start("plen_track", "tracker_node", name="tracker_node", params=dict(
+            frame_period_s=1.0 / fps, reorder_depth_frames=reorder_depth_frames(args.shards)))
         depth = live_queue_depth(args)
         for index in range(args.shards):
             graph.start("plen_locate", "etc_node", name=f"etc_node_{index}", params=dict(
@@ -333,7 +356,8 @@ def main(argv: list[str] | None = None) -> int:
         rclpy.try_shutdown()
     # the node processes' CPU time: on a shared machine their wall time says as much about the neighbours
     print(f"demo: the graph ran {time.monotonic() - graph_started:.0f} s (start-up to stop), "
-          f"{children_cpu_s() - cpu_before_graph:.0f} s CPU in its {len(graph.procs)} node processes", file=sys.stderr)
+          f"{children_cpu_s() - cpu_before_graph:.0f} s CPU in its {len(graph.procs)} node processes ("
+          + ", ".join(f"{name} {cpu:.1f} s" for name, cpu in graph.cpu_s.items()) + ")", file=sys.stderr)
     if n_frames is None:
         return 1
     from plen_driver.demo_report import write_report
@@ -355,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
         "diagnostics": probe.diagnostics,
     }
     report_started = time.monotonic()
-    status = write_report(results, bag_dir, live, truth, fps, args.live)
+    status = write_report(results, bag_dir, live, truth, fps, args.live, args.rate)
     print(f"demo: summary and figures {time.monotonic() - report_started:.0f} s", file=sys.stderr)
     return status
 

@@ -1,6 +1,7 @@
 """record: writes chosen topics to a rosbag2 recording with rosbags (ros2 bag is not on PyPI).
 
-Messages are written as received (serialized CDR, log time = receive time in ns). The
+Messages are written as received (serialized CDR, log time = the middleware's receive time in ns,
+system clock: the recorder's own queueing does not shift it). The
 recording is split into segments of ``max_segment_mb`` or ``max_segment_s``; each closed segment
 is a complete bag, SIGINT/SIGTERM close the open one cleanly, and a kill -9 loses at most the
 open segment. Topics that do not exist yet are subscribed once they appear.
@@ -8,6 +9,7 @@ open segment. Topics that do not exist yet are subscribed once they appear.
 from __future__ import annotations
 
 import importlib
+import time
 from collections import Counter
 from dataclasses import dataclass
 
@@ -16,6 +18,7 @@ from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.node_main import PlenNode, run_node
 from plen_locate.common.params import declare_parameters, validator
 from plen_locate.common.qos import data_qos
+from plen_locate.common.rcl_serialized import subscribe_serialized
 from plen_locate.settings import check_settings, setting, settings_of
 from plen_locate.topics import RECORDED_BY_DEFAULT
 
@@ -39,6 +42,8 @@ class RecordConfig:
 
 
 PARAMS = settings_of(RecordConfig)
+#: messages this large or larger (raw frames) have their write time reported (node_ms.write_large, CPU ms)
+LARGE_MESSAGE_BYTES = 1 << 20
 
 
 def message_class(type_name: str):
@@ -83,14 +88,19 @@ class RecordNode(PlenNode):
                 self.diagnostics.skip("unknown_type")
                 self._subscriptions_by_topic[topic] = None
                 continue
-            self._subscriptions_by_topic[topic] = self.create_subscription(
-                cls, topic, lambda data, topic=topic: self._write(topic, data), data_qos(self.config.qos_depth),
-                raw=True)
+            # taken by rcl into reused buffers: no new buffer per raw frame (`common.rcl_serialized`)
+            self._subscriptions_by_topic[topic] = subscribe_serialized(
+                self, cls, topic, data_qos(self.config.qos_depth),
+                lambda data, received_ns, topic=topic: self._write(topic, data, received_ns))
             self.get_logger().info(f"recording {topic} ({type_name})")
 
-    def _write(self, topic: str, data: bytes) -> None:
+    def _write(self, topic: str, data: bytes | memoryview, received_ns: int = 0) -> None:
+        """Write one message; its log time is when the middleware received it (else now), system clock ns."""
         self.diagnostics.frame_in()
-        self.writer.write(topic, self.get_clock().now().nanoseconds, data)
+        started_cpu_s = time.thread_time()
+        self.writer.write(topic, received_ns if received_ns > 0 else self.get_clock().now().nanoseconds, data)
+        if len(data) >= LARGE_MESSAGE_BYTES:  # the raw frames' cost (CPU ms), not the small messages'
+            self.diagnostics.stage_times({"write_large": 1e3 * (time.thread_time() - started_cpu_s)})
         self.message_counts[topic] += 1
         self.diagnostics.frame_out(0.0)
         self.diagnostics.set(f"messages.{topic}", self.message_counts[topic])
