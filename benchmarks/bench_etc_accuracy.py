@@ -36,6 +36,10 @@ scores each ETC method again with every detected particle image moved onto its t
 noise-free centroid (`CentroidCeiling`, rows ``+ceil``): what a perfect centroid of the same
 detections would give.
 ``--psf MODEL`` draws every camera with that spot model (all else as drawn).
+``--depth-uncertainty`` tests, for the joint methods, whether each estimate's own depth
+uncertainty (`joint.depth_sigma_mm`) predicts its true depth error and the merge's decisions
+(`depth_uncertainty`); ``joint-ls2-zs1`` / ``-zs2`` size the merge's depth axis from it
+(`EtcConfig.merge_z_sigmas` 1 / 2).
 """
 from __future__ import annotations
 
@@ -161,6 +165,8 @@ FAMILY_METHODS = {
     "joint": _etc(type_fit=TypeFit.JOINT),
     "joint-ls2": _etc(type_fit=TypeFit.JOINT, large_spot_ratio=2.0),
     "joint-ls2-db": _etc(type_fit=TypeFit.JOINT, large_spot_ratio=2.0, deblend=True),
+    "joint-ls2-zs1": _etc(type_fit=TypeFit.JOINT, large_spot_ratio=2.0, merge_z_sigmas=1.0),
+    "joint-ls2-zs2": _etc(type_fit=TypeFit.JOINT, large_spot_ratio=2.0, merge_z_sigmas=2.0),
     "per_type-ls2": _etc(type_fit=TypeFit.PER_TYPE, large_spot_ratio=2.0),
     "etc-correlation": _correlation,
     "refocus-raw": _refocus_raw,
@@ -428,6 +434,63 @@ def plane_losses(matchings):
     return {"found_xy": n_xy / n_truth, "located": n_located / n_truth, "by_depth": by_depth}
 
 
+#: `depth_uncertainty` columns: Spearman rank correlations with each pre-merge estimate's true |dz|, and AUCs
+DEPTH_SIGMA_COLUMNS = ("n_est", "rho_sig", "rho_res", "rho_nv", "rho_sup", "pairs", "same", "auc_dz", "auc_dzs",
+                       "keep_sup", "keep_sig")
+
+
+def depth_uncertainty(locator, frames):
+    """Does each joint estimate's own depth uncertainty (`joint.depth_sigma_mm`) predict its true depth error?
+
+    Per pre-merge estimate (`EtcLocator.last_estimates`, `EtcLocator.depth_sigma_mm`) the nearest
+    true particle in-plane is its particle; ``rho_*``: Spearman correlation of |z - z_true| with the
+    uncertainty, the RMS residual, 1 / sqrt(views) and 1 - support. Pairs of estimates within
+    ``merge_xy_mm`` in-plane and `LOOSE_Z_MM` in depth (``pairs``; ``same``: the share of one
+    particle): ``auc_dz`` / ``auc_dzs``, how well |dz| / (|dz| over the pair's combined
+    uncertainty) tells pairs of two particles (larger) from pairs of one: what the merge ellipsoid
+    decides. Pairs of one particle inside the merge ellipsoid, one within the scoring depth and the
+    other not: ``keep_sup`` / ``keep_sig``, the share where the higher support (the merge's rule) /
+    the lower uncertainty picks the right one. Re-locates every frame.
+    """
+    from scipy.spatial import cKDTree
+    from scipy.stats import mannwhitneyu, spearmanr
+
+    cfg = locator.config
+    per_estimate, pairs, decisive = [], [], []
+    for image, truth in frames:
+        locator.locate(image)
+        e = locator.last_estimates
+        sigma = locator.depth_sigma_mm(e)
+        if len(e) < 2:
+            continue
+        _, particle = cKDTree(truth.xyz_mm[:, :2]).query(e.xyz_mm[:, :2])
+        error = np.abs(e.xyz_mm[:, 2] - truth.xyz_mm[particle, 2])
+        per_estimate.append(np.column_stack([error, sigma, e.residual_px, 1 / np.sqrt(e.n_views), 1 - e.support]))
+        ij = cKDTree(e.xyz_mm / np.array([cfg.merge_xy_mm, cfg.merge_xy_mm, LOOSE_Z_MM])).query_pairs(
+            1.0, output_type="ndarray")
+        i, j = ij[:, 0], ij[:, 1]
+        dz = np.abs(e.xyz_mm[i, 2] - e.xyz_mm[j, 2])
+        same = particle[i] == particle[j]
+        pairs.append(np.column_stack([dz, dz / np.hypot(sigma[i], sigma[j]), same]))
+        one = same & (dz < cfg.merge_z_mm) & ((error[i] < TOLERANCE_Z_MM) != (error[j] < TOLERANCE_Z_MM))
+        i_right = error[i[one]] < error[j[one]]
+        by_support = np.lexsort((e.n_views, e.support))  # the merge's priority, ascending
+        rank = np.empty(len(e), np.int64)
+        rank[by_support] = np.arange(len(e))
+        decisive.append(np.column_stack([(rank[i[one]] > rank[j[one]]) == i_right,
+                                         (sigma[i[one]] < sigma[j[one]]) == i_right]))
+    est, pair, pick = np.concatenate(per_estimate), np.concatenate(pairs), np.concatenate(decisive)
+    out = {"n_est": len(est), "pairs": len(pair), "same": float(pair[:, 2].mean()) if len(pair) else np.nan}
+    for column, k in (("rho_sig", 1), ("rho_res", 2), ("rho_nv", 3), ("rho_sup", 4)):
+        out[column] = float(spearmanr(est[:, k], est[:, 0]).correlation)
+    two = pair[:, 2] == 0
+    for column, k in (("auc_dz", 0), ("auc_dzs", 1)):
+        auc = mannwhitneyu(pair[two, k], pair[~two, k]).statistic / max(two.sum() * (~two).sum(), 1)
+        out[column] = float(auc) if two.any() and (~two).any() else np.nan
+    out["keep_sup"], out["keep_sig"] = (pick.mean(0) if len(pick) else (np.nan, np.nan))
+    return out
+
+
 def _has_close_neighbour(truth_xyz_mm, config):
     """Per true particle: another one inside the merge's same-particle ellipsoid (``merge_xy_mm``, ``merge_z_mm``)."""
     from scipy.spatial import cKDTree
@@ -453,6 +516,7 @@ def family_main(args):
     depth = {}  # (density, method) -> list of depth_rows, one per camera
     stages = {}  # (density, method) -> list of (camera seed, stage_losses)
     planes = {}  # (density, method) -> list of (camera seed, plane_losses), methods without ETC internals
+    sigmas = {}  # (density, method) -> list of (camera seed, depth_uncertainty), joint ETC methods
     print(f"bench_etc_accuracy over the family: {args.cameras} camera(s) from seed {args.first_camera}, "
           f"{args.frames} frame(s) per density, tolerance {TOLERANCE_XY_MM} mm / {TOLERANCE_Z_MM} mm")
     print(f"{'camera':<8} {'density':>7} {'method':<15} {'truth':>6} {'found':>6} {'located':>8} {'ghosts':>7} "
@@ -480,6 +544,8 @@ def family_main(args):
                     stages.setdefault((n, m), []).append((drawn.seed, losses))
                 elif args.stages:
                     planes.setdefault((n, m), []).append((drawn.seed, plane_losses(matchings)))
+                if args.depth_uncertainty and getattr(locators[m], "joint_optics", None) is not None:
+                    sigmas.setdefault((n, m), []).append((drawn.seed, depth_uncertainty(locators[m], frames)))
                 if args.ceiling and isinstance(locators[m], EtcLocator):
                     ceiling = CentroidCeiling(FAMILY_METHODS[m](drawn.calibration, white), frames)
                     all_particles, _, _, cpu = score(ceiling, frames)
@@ -505,6 +571,13 @@ def family_main(args):
         for seed, s in per_camera:
             print(f"{seed:<8d} " + " ".join(f"{s[c]:>8.3f}" for c in STAGE_COLUMNS))
         print_worst_by_depth(per_camera, BIN_STAGES)
+    for (n, m), per_camera in sigmas.items():
+        print(f"\n{n} particles/frame, {m}: the estimates' own depth uncertainty against ground truth "
+              f"(see depth_uncertainty):")
+        print(f"{'camera':<8} " + " ".join(f"{c:>8}" for c in DEPTH_SIGMA_COLUMNS))
+        for seed, s in per_camera:
+            print(f"{seed:<8d} " + " ".join(f"{s[c]:>8.3f}" if isinstance(s[c], float) else f"{s[c]:>8d}"
+                                           for c in DEPTH_SIGMA_COLUMNS))
     for (n, m), per_camera in planes.items():
         print(f"\n{n} particles/frame, {m}: found in-plane (any depth within {LOOSE_Z_MM:.0f} mm) and located, "
               f"fractions of all particles (see plane_losses):")
@@ -563,6 +636,9 @@ def main(argv=None):
     parser.add_argument("--ceiling", action="store_true",
                         help="with --cameras: each ETC method again with its particle images moved onto their true "
                              "spots' noise-free centroids (rows '+ceil': what a perfect centroid would give)")
+    parser.add_argument("--depth-uncertainty", action="store_true",
+                        help="with --cameras: per camera, whether the joint estimates' own depth uncertainty "
+                             "predicts their true depth error and the merge's decisions (depth_uncertainty)")
     parser.add_argument("--psf", choices=PSF_MODELS, default=None,
                         help="with --cameras: every camera drawn with this spot model instead of its own")
     parser.add_argument("--fits-only", action="store_true",

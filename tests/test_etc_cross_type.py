@@ -11,7 +11,7 @@ import pytest
 from etc_synthetic import small_setup
 from plen_locate.etc import EtcConfig, EtcLocator, TypeFit
 from plen_locate.etc.cross_type import JointOptics, cross_links, cross_triangles, joint_fit
-from plen_locate.etc.joint import complete_all_types, distinct_particles, joint_estimates
+from plen_locate.etc.joint import complete_all_types, depth_sigma_mm, distinct_particles, joint_estimates
 from plen_locate.etc.lenses import LensGraph
 
 
@@ -146,6 +146,11 @@ def test_joint_locator_finds_rendered_particles():
     assert row["located"] >= 0.8 and row["ghosts"] <= 0.2
     assert row["x95_mm"] < 0.1 and row["y95_mm"] < 0.1 and row["z95_mm"] < 1.5
     assert set(np.unique(table["lens_type"])) == {255}
+    # merge_z_sigmas: each estimate's depth uncertainty; a pair's axis is at most merge_z_mm, so no fewer particles
+    sized = EtcLocator(setup.calibration, white, EtcConfig(type_fit=TypeFit.JOINT, merge_z_sigmas=2.0))
+    assert sized.locate(frame).shape[0] >= table.shape[0]
+    sigma = sized.depth_sigma_mm(sized.last_estimates)
+    assert sigma.shape == (len(sized.last_estimates),) and np.all(np.isfinite(sigma) & (sigma > 0))
 
 
 def test_joint_estimates_of_one_particle_become_one():
@@ -172,3 +177,26 @@ def test_joint_ellipsoid_merge_equals_its_reference():
     compiled = distinct_particles(xyz, support, n_views, 0.5, 5.0)
     np.testing.assert_array_equal(compiled, distinct_particles(xyz, support, n_views, 0.5, 5.0, compiled=False))
     assert 2500 < compiled.size < 3300  # most near copies merged, the volume not one set
+
+
+def test_joint_merge_sizes_each_pair_depth_axis_from_the_estimates_uncertainties():
+    # EtcConfig.merge_z_sigmas: two estimates 0.1 mm apart in-plane, 2 mm in depth
+    xyz = np.array([[0.0, 0.0, 300.0], [0.1, 0.0, 302.0], [10.0, 0.0, 300.0]])
+    support, n_views = np.array([0.9, 0.5, 0.7]), np.array([6, 6, 6])
+    sure = np.array([0.1, 0.1, 0.1])  # axis 2 x hypot(0.1, 0.1) = 0.28 mm: two particles
+    np.testing.assert_array_equal(distinct_particles(xyz, support, n_views, 0.5, 5.0, z_sigma_mm=sure, z_sigmas=2.0),
+                                  [0, 1, 2])
+    unsure = np.array([2.0, 2.0, 2.0])  # 5.7 mm, capped at merge_z_mm 5: one, the better supported stays
+    np.testing.assert_array_equal(distinct_particles(xyz, support, n_views, 0.5, 5.0, z_sigma_mm=unsure,
+                                                     z_sigmas=2.0), [0, 2])
+    # uncertainties that always reach the cap: the fixed ellipsoid's result
+    rng = np.random.default_rng(13)
+    xyz = rng.uniform([-10, -10, 280], [10, 10, 340], (500, 3))
+    xyz = np.concatenate([xyz, xyz[:200] + rng.normal(0, [0.2, 0.2, 2.0], (200, 3))])
+    support, n_views = rng.choice([0.4, 0.6, 0.8, 1.0], 700), rng.integers(3, 9, 700)
+    np.testing.assert_array_equal(distinct_particles(xyz, support, n_views, 0.5, 5.0, z_sigma_mm=np.full(700, 1e3),
+                                                     z_sigmas=1.0),
+                                  distinct_particles(xyz, support, n_views, 0.5, 5.0))
+    depth = depth_sigma_mm(np.array([0.0, 0.1, 0.1]), np.array([4, 4, 16]), np.array([4.0, 4.0, 4.0]),
+                           np.array([-8.0, 8.0, 8.0]))
+    np.testing.assert_allclose(depth, [0.01 * 4 * 8 / 2, 0.1 * 4 * 8 / 2, 0.1 * 4 * 8 / 4])  # residual floor 0.01 px

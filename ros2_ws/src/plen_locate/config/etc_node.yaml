@@ -51,6 +51,7 @@ etc_node:
     best_estimate: intensity
     merge_xy_mm: 0.5
     merge_z_mm: 5.0
+    merge_z_sigmas: 0.0
     merge_xy_px: 2.0
     merge_virtual_depth: 1.0
     unconfirmed_min_support: 0.4

@@ -177,6 +177,15 @@ class EtcConfig:
                                  "calibration).", minimum=0.0, maximum=100.0)
     merge_z_mm: float = setting(5.0, "Depth half-axis of the same-particle ellipsoid (with a metric calibration).",
                                 minimum=0.0, maximum=1000.0)
+    # issue #15 lever (b): with type_fit joint, each pair of estimates gets its own depth half-axis from the two
+    # estimates' depth uncertainties (joint.depth_sigma_mm), at most merge_z_mm. Off: the uncertainty predicts an
+    # estimate's true |dz| (Spearman 0.55 on family camera 4) but not which pairs are one particle (AUC of |dz| 0.88,
+    # of |dz| / uncertainty 0.86), so a smaller axis splits one particle's estimates into ghosts: joint-ls2, 1000
+    # particles/frame, 8 cameras, 1 frame, median / worst: located 0.910 / 0.817 -> 0.917 / 0.820 (2) or
+    # 0.931 / 0.833 (1), ghosts 0.022 / 0.050 -> 0.029 / 0.065 or 0.066 / 0.125 (bench_etc_accuracy --depth-uncertainty)
+    merge_z_sigmas: float = setting(0.0, "With type_fit joint: the depth half-axis of a pair of estimates is this "
+                                    "times their combined depth uncertainty (joint.depth_sigma_mm), at most merge_z_mm "
+                                    "(0: merge_z_mm for all).", minimum=0.0, maximum=100.0)
     merge_xy_px: float = setting(2.0, "In-plane half-axis of the same-particle ellipsoid (without a metric "
                                  "calibration).", minimum=0.0, maximum=100.0)
     merge_virtual_depth: float = setting(1.0, "Depth half-axis of the same-particle ellipsoid in virtual depth "

@@ -153,7 +153,8 @@ def joint_estimates(optics: JointOptics, image_xy_px: np.ndarray, image_mass: np
 
 # ---- one estimate per particle --------------------------------------------------------------------
 def distinct_particles(xyz_mm: np.ndarray, support: np.ndarray, n_views: np.ndarray, xy_mm: float, z_mm: float,
-                       *, compiled: bool = True) -> np.ndarray:
+                       *, compiled: bool = True, z_sigma_mm: np.ndarray | None = None,
+                       z_sigmas: float = 0.0) -> np.ndarray:
     """Indices of the joint estimates to keep: one per set within the same-particle ellipsoid.
 
     Completion gathers a particle's views near the predictions of its seed's depth; where that
@@ -166,6 +167,9 @@ def distinct_particles(xyz_mm: np.ndarray, support: np.ndarray, n_views: np.ndar
     per-type merge's) are one particle; of each set the one with the highest support (found
     over expected lenses of its best type; ties: the most views, then the lowest index) stays.
     Returns the kept indices, ascending; a half-axis of 0 keeps all.
+
+    With ``z_sigma_mm`` ((N,), `depth_sigma_mm`) and ``z_sigmas`` > 0 the depth half-axis of
+    each pair is its own: ``min(z_mm, z_sigmas * hypot(sigma_i, sigma_j))`` (`EtcConfig.merge_z_sigmas`).
     """
     xyz_mm = np.asarray(xyz_mm, dtype=np.float64).reshape(-1, 3)
     n = xyz_mm.shape[0]
@@ -174,4 +178,56 @@ def distinct_particles(xyz_mm: np.ndarray, support: np.ndarray, n_views: np.ndar
     priority = np.empty(n, np.int64)
     priority[np.lexsort((np.asarray(n_views), np.asarray(support)))] = np.arange(n)
     scaled = xyz_mm / np.array([xy_mm, xy_mm, z_mm])
-    return distinct_in_unit_ball(scaled, np.zeros(n, np.int64), priority, compiled=compiled)
+    if z_sigma_mm is None or z_sigmas <= 0:
+        return distinct_in_unit_ball(scaled, np.zeros(n, np.int64), priority, compiled=compiled)
+    return _distinct_per_pair_depth(xyz_mm, priority, xy_mm, z_mm, np.asarray(z_sigma_mm, dtype=np.float64),
+                                    float(z_sigmas))
+
+
+def _distinct_per_pair_depth(xyz_mm: np.ndarray, priority: np.ndarray, xy_mm: float, z_mm: float,
+                             z_sigma_mm: np.ndarray, z_sigmas: float) -> np.ndarray:
+    """`distinct_particles` with each pair's depth half-axis ``min(z_mm, z_sigmas * hypot(sigma_i, sigma_j))``.
+
+    Candidate pairs are those inside the widest ellipsoid (``xy_mm``, ``z_mm``, a k-d tree);
+    each is kept where it lies inside its own; connected sets keep their highest ``priority``.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = xyz_mm.shape[0]
+    scaled = xyz_mm / np.array([xy_mm, xy_mm, z_mm])
+    finite = np.flatnonzero(np.all(np.isfinite(scaled), axis=1))
+    pairs = finite[cKDTree(scaled[finite]).query_pairs(1.0, output_type="ndarray")].reshape(-1, 2)
+    i, j = pairs[:, 0], pairs[:, 1]
+    sigma = np.where(np.isfinite(z_sigma_mm), z_sigma_mm, np.inf)
+    z_pair_mm = np.minimum(z_mm, z_sigmas * np.hypot(sigma[i], sigma[j]))
+    in_plane = ((xyz_mm[i, :2] - xyz_mm[j, :2]) ** 2).sum(1) / xy_mm ** 2
+    inside = in_plane + ((xyz_mm[i, 2] - xyz_mm[j, 2]) / np.maximum(z_pair_mm, 1e-12)) ** 2 <= 1.0
+    graph = coo_matrix((np.ones(int(inside.sum())), (i[inside], j[inside])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    order = np.lexsort((np.arange(n), -priority, label))
+    head = np.ones(n, dtype=bool)
+    head[1:] = label[order][1:] != label[order][:-1]
+    return np.sort(order[head])
+
+
+def depth_sigma_mm(residual_px: np.ndarray, n_views: np.ndarray, virtual_depth: np.ndarray,
+                   dz_dv_mm: np.ndarray) -> np.ndarray:
+    """Each joint estimate's own depth uncertainty (mm, a scale: `EtcConfig.merge_z_sigmas` calibrates it).
+
+    A view at lens distance d shows the point d / v from its lens centre, d up to v R, so an
+    error e of a view's centroid moves v by about e v / R; n views average it down by sqrt(n);
+    object depth moves by dz/dv times that: ``sigma = max(residual, floor) v / sqrt(n) |dz/dv|``
+    (the micro-image radius R is the same for all estimates of a camera and left in the
+    calibration factor). Ground truth (``bench_etc_accuracy --cameras 8 --densities 1000 --frames 1
+    --methods joint-ls2 --depth-uncertainty``): Spearman 0.54-0.64 against each estimate's true
+    |dz|, better on every camera than the residual (0.31-0.52), 1 / sqrt(views) (0.31-0.49) or
+    the support (0.40-0.52) alone; but |dz| over the pair's combined uncertainty tells pairs of
+    two particles from pairs of one no better than |dz| itself (AUC 0.78-0.90 against
+    0.79-0.93), which is why `EtcConfig.merge_z_sigmas` is off.
+    """
+    from plen_locate.etc.merge import RESIDUAL_FLOOR_PX
+
+    residual = np.maximum(np.nan_to_num(np.asarray(residual_px, dtype=np.float64), nan=np.inf), RESIDUAL_FLOOR_PX)
+    return residual * np.asarray(virtual_depth) * np.abs(dz_dv_mm) / np.sqrt(np.maximum(n_views, 1))

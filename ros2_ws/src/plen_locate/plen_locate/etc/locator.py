@@ -199,12 +199,31 @@ class EtcLocator:
         self._joint_xi_mm = result.xi_mm
         return estimates
 
+    def depth_sigma_mm(self, estimates: TypeEstimates, xi_mm: np.ndarray | None = None) -> np.ndarray:
+        """`joint.depth_sigma_mm` of joint ``estimates`` (mm); dz/dv from the metric model.
+
+        ``xi_mm``: their z' - B_L; None: those of the last joint estimates (`last_estimates` after
+        `locate`). About 0.5 ms CPU per 1000 estimates (two metric maps), so only with ``merge_z_sigmas``.
+        """
+        xi_mm = self._joint_xi_mm if xi_mm is None else xi_mm
+        x, y = estimates.xy_px[:, 0], estimates.xy_px[:, 1]
+        v0 = self.joint_optics.virtual_depth(xi_mm, 0)
+        dv = 0.01
+        z_far, z_near = (self.metric.image_to_object(x, y, v0 + step, 0)[2] for step in (dv, -dv))
+        return joint.depth_sigma_mm(estimates.residual_px, estimates.n_views, v0, (z_far - z_near) / (2 * dv))
+
+    def _distinct_joint(self, estimates: TypeEstimates) -> np.ndarray:
+        """`joint.distinct_particles` of the joint ``estimates`` with the merge settings (and depth uncertainties)."""
+        cfg = self.config
+        sigma = self.depth_sigma_mm(estimates) if cfg.merge_z_sigmas > 0 else None
+        return joint.distinct_particles(estimates.xyz_mm, estimates.support, estimates.n_views, cfg.merge_xy_mm,
+                                        cfg.merge_z_mm, z_sigma_mm=sigma, z_sigmas=cfg.merge_z_sigmas)
+
     def _deblend(self, images: ParticleImages, estimates: TypeEstimates) -> ParticleImages:
         """`deblend.deblend` of the images with the spots that the distinct joint ``estimates`` predict."""
         cfg = self.config
         clock = _Clock(self.last_timing_ms, self.last_cpu_ms)
-        keep = joint.distinct_particles(estimates.xyz_mm, estimates.support, estimates.n_views, cfg.merge_xy_mm,
-                                        cfg.merge_z_mm)
+        keep = self._distinct_joint(estimates)
         spots, spot_lens = deblend.predicted_spots(self.joint_optics, estimates.xy_px[keep], self._joint_xi_mm[keep],
                                                    self.usable_radius_px)
         xy, moved, hidden = deblend.deblend(self._filtered, self.pixel_lens, images.xy_px, images.lens, spots,
@@ -287,8 +306,7 @@ class EtcLocator:
         cfg = self.config
         n = len(estimates)
         if self.joint_optics is not None:  # one estimate per particle: those within the ellipsoid are one
-            keep = joint.distinct_particles(estimates.xyz_mm, estimates.support, estimates.n_views, cfg.merge_xy_mm,
-                                            cfg.merge_z_mm)
+            keep = self._distinct_joint(estimates)
             self.last_counts["duplicates_dropped"] = int(n - keep.size)
             return _table(estimates, keep)
         if n == 0:
