@@ -435,8 +435,8 @@ def plane_losses(matchings):
 
 
 #: `depth_uncertainty` columns: Spearman rank correlations with each pre-merge estimate's true |dz|, and AUCs
-DEPTH_SIGMA_COLUMNS = ("n_est", "rho_sig", "rho_res", "rho_nv", "rho_sup", "pairs", "same", "auc_dz", "auc_dzs",
-                       "keep_sup", "keep_sig")
+DEPTH_SIGMA_COLUMNS = ("n_est", "rho_sig", "rho_res", "rho_nv", "rho_sup", "bad", "auc_bad", "drop5_bad", "pairs",
+                       "same", "auc_dz", "auc_dzs", "keep_sup", "keep_sig")
 
 
 def depth_uncertainty(locator, frames):
@@ -444,7 +444,10 @@ def depth_uncertainty(locator, frames):
 
     Per pre-merge estimate (`EtcLocator.last_estimates`, `EtcLocator.depth_sigma_mm`) the nearest
     true particle in-plane is its particle; ``rho_*``: Spearman correlation of |z - z_true| with the
-    uncertainty, the RMS residual, 1 / sqrt(views) and 1 - support. Pairs of estimates within
+    uncertainty, the RMS residual, 1 / sqrt(views) and 1 - support; ``bad``: the share of estimates
+    outside the scoring depth (`TOLERANCE_Z_MM`), ``auc_bad`` how well the uncertainty ranks them
+    above the rest, ``drop5_bad`` the share of bad ones among the 5 % most uncertain (what a
+    cut there would drop: a ghost filter). Pairs of estimates within
     ``merge_xy_mm`` in-plane and `LOOSE_Z_MM` in depth (``pairs``; ``same``: the share of one
     particle): ``auc_dz`` / ``auc_dzs``, how well |dz| / (|dz| over the pair's combined
     uncertainty) tells pairs of two particles (larger) from pairs of one: what the merge ellipsoid
@@ -487,6 +490,11 @@ def depth_uncertainty(locator, frames):
     for column, k in (("auc_dz", 0), ("auc_dzs", 1)):
         auc = mannwhitneyu(pair[two, k], pair[~two, k]).statistic / max(two.sum() * (~two).sum(), 1)
         out[column] = float(auc) if two.any() and (~two).any() else np.nan
+    bad = est[:, 0] > TOLERANCE_Z_MM
+    out["bad"] = float(bad.mean())
+    out["auc_bad"] = (float(mannwhitneyu(est[bad, 1], est[~bad, 1]).statistic / (bad.sum() * (~bad).sum()))
+                      if bad.any() and (~bad).any() else np.nan)
+    out["drop5_bad"] = float(bad[est[:, 1] > np.quantile(est[:, 1], 0.95)].mean())
     out["keep_sup"], out["keep_sig"] = (pick.mean(0) if len(pick) else (np.nan, np.nan))
     return out
 
