@@ -202,9 +202,37 @@ def test_track_array_cdr_equals_rclpy_serialisation(n_tracks, frame_id):
     assert deserialize_message(ours, TrackArray) == msg
     reference = serialize_message(msg)
     assert len(reference) == len(ours)
-    # equal except in alignment padding (rmw leaves it uninitialised)
-    same = np.frombuffer(reference, np.uint8) == np.frombuffer(ours, np.uint8)
-    assert same.mean() > 0.9
+    # equal except in alignment padding, which rmw leaves uninitialised (a share of equal bytes, asserted
+    # before, failed once at 9 tracks: 99 of its 965 bytes are padding); ours is zero there
+    padding = _track_array_padding(len(frame_id.encode()), n_tracks, len(ours))
+    reference_bytes, our_bytes = np.frombuffer(reference, np.uint8), np.frombuffer(ours, np.uint8)
+    assert np.array_equal(reference_bytes[~padding], our_bytes[~padding])
+    assert not our_bytes[padding].any()
+
+
+def _track_array_padding(frame_id_bytes: int, n_tracks: int, size: int) -> np.ndarray:
+    """Which bytes of a plen_msgs/TrackArray in XCDR1 are alignment padding (offsets after the 4-byte
+    encapsulation header; each primitive aligned to its size): the layout written out by hand."""
+    from plen_track.track_cdr import TRACK_CDR_DTYPE
+
+    padding = np.zeros(size, bool)
+    at = 4 + 4 + 4 + 4 + frame_id_bytes + 1     # encapsulation, stamp sec and nanosec, frame_id length and chars
+
+    def align(to: int) -> int:
+        gap = -(at - 4) % to
+        padding[at:at + gap] = True
+        return at + gap
+
+    at = align(8) + 8 + 4                       # frame_index (uint64), the tracks' count (uint32)
+    if n_tracks:
+        at = align(8)                           # each track starts with its uint64 id
+        covered = np.zeros(TRACK_CDR_DTYPE.itemsize, bool)
+        for field_dtype, offset in (f[:2] for f in TRACK_CDR_DTYPE.fields.values()):
+            covered[offset:offset + field_dtype.itemsize] = True
+        for k in range(n_tracks):
+            record = padding[at + k * covered.size:at + (k + 1) * covered.size]
+            record[:] = ~covered[:record.size]    # the last track ends at its state byte: no padding after it
+    return padding
 
 
 def test_reorder_buffer_starts_a_segment_when_stamps_jump_back_or_far_ahead():
