@@ -6,8 +6,7 @@
 ``source`` is a bag or image directory for replay_node, or ``camera`` for camera_node (then
 ``cti_path``). A camera, or a replay at ``rate`` > 0, does not wait for the graph: the locators
 then take the newest frame of their shard and skip (count, announce) older ones when they fall
-behind (etc_node ``max_waiting_frames`` 1), so latency stays bounded; the tracker holds clouds back for
-shards - 1 frames only (`plen_driver.demo.reorder_depth_frames`). ``topic_prefix:=/cam2``
+behind (etc_node ``max_waiting_frames`` 1), so latency stays bounded. ``topic_prefix:=/cam2``
 moves every topic of the graph from /plen to /cam2 (ROS remapping, `plen_locate.topics.remappings`),
 so a second camera's graph can run beside the first.
 Every node reads its defaults from its package's config/<node>.yaml, the same
@@ -21,7 +20,6 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from launch import LaunchDescription
-from plen_driver.demo import reorder_depth_frames
 from plen_locate import topics
 
 
@@ -57,9 +55,7 @@ def graph(context):
                                          "max_waiting_frames": 1 if live else 0}],
                             remappings=remap, additional_env=env))
     actions.append(Node(package="plen_track", executable="tracker_node", name="tracker_node",
-                        parameters=[config("plen_track", "tracker_node"),
-                                    {"reorder_depth_frames": reorder_depth_frames(shards)}],
-                        remappings=remap, additional_env=env))
+                        parameters=[config("plen_track", "tracker_node")], remappings=remap, additional_env=env))
     if arg("record"):
         actions.append(Node(package="plen_driver", executable="record", name="record",
                             parameters=[config("plen_driver", "record"), {"output": arg("record")}],
