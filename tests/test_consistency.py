@@ -1,8 +1,6 @@
 """Input that cannot be what it claims is refused by name (#19.2): noise frames, particle frames as whites."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -35,15 +33,22 @@ def test_noise_and_half_white_frames_are_refused_real_ones_are_not(scene):
     assert background.background_fraction(frames[500]) < 0.1 < 0.5 < background.background_fraction(half)
 
 
-def test_noise_frame_is_refused_cheaply(scene):
+def test_noise_frame_is_refused_before_the_frame_pass(scene, monkeypatch):
+    """The refusal is cheap because it comes before the compiled pass over the frame: that pass is never run."""
     _, rng, white, _, locator = scene
     noise = rng.integers(0, 256, white.shape).astype(np.uint8)
-    start = time.perf_counter()
-    for _ in range(5):
-        with pytest.raises(FrameRefused):
-            locator.locate(noise)
-    refused_s = (time.perf_counter() - start) / 5
-    assert refused_s < 0.05  # loose: the refusal is before the frame pass (~1 ms here)
+
+    class UnreachedFramePass:
+        """The locator's frame pass with its size and bit depth, failing when it is run."""
+        shape = locator.frame_pass.shape
+        bit_depth = locator.frame_pass.bit_depth
+
+        def __call__(self, *args, **kwargs):
+            raise AssertionError("the frame pass ran on a frame that was to be refused before it")
+
+    monkeypatch.setattr(locator, "frame_pass", UnreachedFramePass())
+    with pytest.raises(FrameRefused):
+        locator.locate(noise)
 
 
 def test_a_particle_frame_or_a_saturated_white_is_no_white(scene):
