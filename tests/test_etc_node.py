@@ -121,3 +121,28 @@ def test_bad_parameters_stop_the_node_with_a_message(nodes, tmp_path, bad):
     proc = nodes.start("plen_locate", "etc_node", ros_args=tuple(args))
     assert proc.wait(60) != 0
     assert bad[0] in nodes.log_of(proc)
+
+
+def test_etc_node_subscribes_its_frames_only_once_its_clouds_have_their_subscribers(nodes, rclpy_context, tmp_path):
+    """With wait_for_subscribers 2, no frame subscription exists until two cloud subscribers are matched."""
+    from sensor_msgs.msg import Image, PointCloud2
+
+    from plen_locate.common.qos import data_qos
+
+    setup = small_setup("macro_f2.4", size_px=512)
+    calibration, white = write_calibration_and_white(setup, tmp_path, np.random.default_rng(43))
+    proc = nodes.start("plen_locate", "etc_node", params=dict(
+        calibration_file=str(calibration), white_images=str(white), wait_for_subscribers=2))
+    node, executor = spinning_node(rclpy_context, "gate_probe")
+    frames = node.create_publisher(Image, "/plen/image_raw", data_qos(10))
+    first = collected(node, PointCloud2, "/plen/particles", data_qos(10))
+    # the node is up (its cloud publisher is seen), but with one cloud subscriber it takes no frames
+    assert spin_until(node, lambda: node.count_publishers("/plen/particles") >= 1, 30.0, executor), nodes.log_of(proc)
+    spin_until(node, lambda: False, 2.0, executor)
+    assert frames.get_subscription_count() == 0, nodes.log_of(proc)
+    assert "waiting for 2 subscriber(s) of /plen/particles" in nodes.log_of(proc)
+    second = collected(node, PointCloud2, "/plen/particles", data_qos(10))  # a second reader: 2 matched
+    assert spin_until(node, lambda: frames.get_subscription_count() >= 1, 30.0, executor), nodes.log_of(proc)
+    assert "ready: subscribed to /plen/image_raw" in nodes.log_of(proc)
+    assert proc.poll() is None and first == [] and second == [], nodes.log_of(proc)
+    node.destroy_node()

@@ -34,6 +34,7 @@ def graph(context):
     shards = int(arg("shards"))
     remap = topics.remappings(arg("topic_prefix"))
     live = arg("source") == "camera" or float(arg("rate")) > 0
+    recorders = 1 if arg("record") else 0  # a subscriber the first frames and clouds must reach too
     fastdds = os.path.join(get_package_share_directory("plen_driver"), "config", "fastdds_large_frames.xml")
     env = {"FASTDDS_DEFAULT_PROFILES_FILE": os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE", fastdds)}
     actions = []
@@ -45,14 +46,15 @@ def graph(context):
         actions.append(Node(package="plen_driver", executable="replay_node", name="replay_node",
                             parameters=[config("plen_driver", "replay_node"),
                                         {"source": arg("source"), "rate": float(arg("rate")),
-                                         "wait_for_subscribers": shards, "shutdown_when_done": False}],
+                                         "wait_for_subscribers": shards + recorders, "shutdown_when_done": False}],
                             remappings=remap, additional_env=env))
     for index in range(shards):
         actions.append(Node(package="plen_locate", executable="etc_node", name=f"etc_node_{index}",
                             parameters=[config("plen_locate", "etc_node"),
                                         {"calibration_file": arg("calibration"), "white_images": arg("white"),
                                          "shard_index": index, "shard_count": shards,
-                                         "max_waiting_frames": 1 if live else 0}],
+                                         "max_waiting_frames": 1 if live else 0,
+                                         "wait_for_subscribers": 1 + recorders}],  # the tracker (+ the recorder)
                             remappings=remap, additional_env=env))
     actions.append(Node(package="plen_track", executable="tracker_node", name="tracker_node",
                         parameters=[config("plen_track", "tracker_node")], remappings=remap, additional_env=env))

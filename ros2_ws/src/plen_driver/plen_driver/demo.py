@@ -42,6 +42,10 @@ LIVE_MAX_WAITING_FRAMES = 1
 #: seconds of frames (of every shard: each locator receives them all) the DDS queue in front of a live locator
 #: holds while it works: a step on a loaded machine, or its slow first frame, must not overflow it unseen
 LIVE_QUEUE_S = 1.0
+#: subscribers of the particle clouds: the tracker, the recorder and this process's probe. Each locator
+#: subscribes its frames only once all three are matched (etc_node wait_for_subscribers): on a loaded
+#: machine a locator's publisher matched the tracker only after its first 4 clouds had gone out
+CLOUD_SUBSCRIBERS = 3
 
 
 @dataclass(frozen=True)
@@ -323,12 +327,12 @@ def main(argv: list[str] | None = None) -> int:
             graph.start("plen_locate", "etc_node", name=f"etc_node_{index}", params=dict(
                 calibration_file=str(calibration), white_images=str(white), shard_index=index,
                 shard_count=args.shards, shard_period_s=1.0 / fps, qos_depth=depth,
-                max_waiting_frames=LIVE_MAX_WAITING_FRAMES if args.live else 0))
+                max_waiting_frames=LIVE_MAX_WAITING_FRAMES if args.live else 0, wait_for_subscribers=CLOUD_SUBSCRIBERS))
         # every process starts at once; replay's first frame waits for its shards + 2 subscribers: the
-        # locators (subscribed once their kernels are loaded), the recorder and this probe, which subscribes
-        # only when the tracker and the recorder listen for the first cloud
+        # locators (subscribed once their kernels are loaded and their clouds' subscribers are matched), the
+        # recorder and this probe, which subscribes only when the tracker and the recorder listen for the first cloud
         replay = graph.start("plen_driver", "replay_node", name="replay_node", params=replay_params(args, source))
-        spin_for(executor, 60.0, until=lambda: node.count_subscribers(topics.PARTICLES) >= 3)
+        spin_for(executor, 60.0, until=lambda: node.count_subscribers(topics.PARTICLES) >= CLOUD_SUBSCRIBERS)
         probe_frames(node, probe)
         started = time.monotonic()
         print(f"demo: running the graph on {source} ({args.shards} locator process(es)"

@@ -10,6 +10,7 @@ etc_node:
     qos_depth: 10
     expected_rate_hz: 0.0
     max_waiting_frames: 0
+    wait_for_subscribers: 0
     input_topic: /plen/image_raw
     white_images: ''
     bit_depth: 0

@@ -11,6 +11,7 @@ refocus_node:
     qos_depth: 10
     expected_rate_hz: 0.0
     max_waiting_frames: 0
+    wait_for_subscribers: 0
     focus_topic: /plen/refocus/focus
     depth_far_topic: /plen/refocus/depth_far
     depth_mid_topic: /plen/refocus/depth_mid

@@ -31,12 +31,15 @@ from plen_locate.calibration import load_calibration
 from plen_locate.common.clouds import particle_cloud
 from plen_locate.common.diagnostics import FrameClock, StageDiagnostics
 from plen_locate.common.live_input import WaitingFrames, take_waiting
-from plen_locate.common.node_main import PlenNode, process_age_s
+from plen_locate.common.node_main import PlenNode, process_age_s, ready_line
 from plen_locate.common.params import ParamSpec, declare_parameters, misspelt_parameters, validator, with_guesses
 from plen_locate.common.qos import SKIPPED_FRAMES_DEPTH, data_qos
 from plen_locate.common.rcl_serialized import subscribe_serialized
 from plen_locate.common.stamps import stamp_to_ns
 from plen_locate.settings import setting
+
+#: how often a node waiting for its subscribers (`LocatorNodeConfig.wait_for_subscribers`) looks again, s
+SUBSCRIBER_POLL_S = 0.02
 
 
 def shard_of(stamp_ns: int, shard_count: int, shard_period_s: float = 0.0) -> int:
@@ -78,6 +81,9 @@ class LocatorNodeConfig:
                                       "skipped (skipped.behind, announced on " + topics.SKIPPED_FRAMES + "), so "
                                       "latency stays bounded. 0 = locate every one (a replay that waits for the "
                                       "graph).", minimum=0, maximum=10000, read_only=True)
+    wait_for_subscribers: int = setting(0, "Subscribers of output_topic to be matched before the node subscribes its "
+                                        "input: clouds published before a subscriber is matched never reach it. "
+                                        "0 = subscribe at once.", minimum=0, maximum=1000, read_only=True)
 
     @classmethod
     def from_parameters(cls, values: Mapping[str, Any]) -> "LocatorNodeConfig":
@@ -151,7 +157,13 @@ class LocatorNode(PlenNode):
         self.publisher = self.create_publisher(PointCloud2, self.config.output_topic, qos)
         self.skipped_publisher = self.create_publisher(Header, topics.SKIPPED_FRAMES, data_qos(SKIPPED_FRAMES_DEPTH))
         self.frames_other_shard = 0
-        self.start_inputs(qos)
+        if self.config.wait_for_subscribers:
+            self._input_qos = qos
+            self._input_gate = self.create_timer(SUBSCRIBER_POLL_S, self._start_inputs_once_matched)
+            self.log_startup(f"waiting for {self.config.wait_for_subscribers} subscriber(s) of "
+                             f"{self.config.output_topic} before subscribing the input")
+        else:
+            self.start_inputs(qos)
         metric = "metric" if self.calibration.metric is not None else "no metric calibration: x, y, z are NaN"
         self.get_logger().info(f"locating {', '.join(self.config.input_topics)} -> {self.config.output_topic} "
                                f"(shard {self.config.shard_index}/{self.config.shard_count}, {metric}; kernels "
@@ -159,6 +171,14 @@ class LocatorNode(PlenNode):
         if self.kernels.compiled:
             self.get_logger().warning(f"{self.kernels.compiled} numba kernels were compiled at start-up, not loaded "
                                       "from the cache: run ./plen setup once to compile them ahead")
+
+    def _start_inputs_once_matched(self) -> None:
+        """Subscribe the input once `wait_for_subscribers` subscribers of the clouds are matched (timer)."""
+        if self.publisher.get_subscription_count() < self.config.wait_for_subscribers:
+            return
+        self.destroy_timer(self._input_gate)
+        self.start_inputs(self._input_qos)
+        self.get_logger().info(ready_line(self))
 
     def _make_first_locator(self) -> kernel_cache.KernelCounts:
         """Build `locator`; what its numba kernels cost (loaded from the cache or compiled)."""

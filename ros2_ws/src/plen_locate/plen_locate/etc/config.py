@@ -237,7 +237,8 @@ class EtcConfig:
 #: parameters of etc_node that are not EtcConfig settings (the node's own; etc_node checks the list at import),
 #: left out when an etc_node parameter file is read as ETC settings
 NODE_ONLY_PARAMETERS = ("calibration_file", "white_images", "input_topic", "output_topic", "shard_index",
-                        "shard_count", "shard_period_s", "qos_depth", "expected_rate_hz", "max_waiting_frames")
+                        "shard_count", "shard_period_s", "qos_depth", "expected_rate_hz", "max_waiting_frames",
+                        "wait_for_subscribers")
 
 
 def config_from_mapping(values: dict, source: str = "settings") -> EtcConfig:
