@@ -71,12 +71,17 @@ class StageCounter:
         return spin_until(self.node, predicate, timeout_s, self.executor)
 
 
+#: a locator takes frames only once the tracker and the counter are matched to its clouds: else, on a loaded
+#: machine, its first clouds can go out before its publisher has matched the tracker
+CLOUD_SUBSCRIBERS = ("-p", "wait_for_subscribers:=2")
+
+
 def start_graph(nodes, recording, repeat: int, counter: "StageCounter", timeout_s: float = 30.0, shards: int = 1):
     nodes.start("plen_track", "tracker_node", ros_args=("-p", f"frame_period_s:={1 / 30}"))
     locators = [nodes.start("plen_locate", "etc_node", ros_args=(
         "-r", f"__node:=etc_node_{i}", "-p", f"calibration_file:={recording / 'calibration.yaml'}",
         "-p", f"white_images:={recording / 'white.png'}", "-p", f"shard_index:={i}", "-p", f"shard_count:={shards}",
-        "-p", f"shard_period_s:={1 / 30}")) for i in range(shards)]
+        "-p", f"shard_period_s:={1 / 30}", *CLOUD_SUBSCRIBERS)) for i in range(shards)]
     # the counter must hear the first frame too
     assert counter.spin_until(lambda: counter.node.count_publishers(TRACKS) >= 1
                               and counter.node.count_publishers(PARTICLES) >= shards, 60)
@@ -114,7 +119,7 @@ def test_locator_and_tracker_restarts_are_survived_and_reported(nodes, recording
     time.sleep(1.0)
     recording_args = ("-p", f"calibration_file:={recording / 'calibration.yaml'}",
                       "-p", f"white_images:={recording / 'white.png'}")
-    nodes.start("plen_locate", "etc_node", ros_args=("-r", "__node:=etc_node_0", *recording_args))
+    nodes.start("plen_locate", "etc_node", ros_args=("-r", "__node:=etc_node_0", *recording_args, *CLOUD_SUBSCRIBERS))
     assert counter.spin_until(lambda: len(counter.tracks) >= before_restart + 30, 120), "no frames after the restart"
     # the tracker saw the stamps jump over the frames lost with the locator, and counts them
     assert counter.spin_until(
