@@ -131,6 +131,7 @@ def test_tracker_node_tracks_identities_and_skips_malformed_clouds(nodes, rclpy_
     ratio, worst = float(values["displacement_to_spacing"]), float(values["max_displacement_to_spacing"])
     assert 0.03 < ratio <= worst < 1.0, values
     assert float(values["node_ms.track"]) > 0.0, values
+    assert values.get("matched_cloud_publishers") == "1", values  # this test's one cloud publisher
     node.destroy_node()
 
 

@@ -157,6 +157,18 @@ def start_probe(probe: Probe):
     return node, executor
 
 
+def clouds_reach_the_tracker(node, probe: Probe, shards: int) -> bool:
+    """Whether the tracker's reader (its /diagnostics) and this probe's have matched the ``shards`` locators.
+
+    A locator's own matched count (etc_node ``wait_for_subscribers``) is the writer's side of discovery;
+    a reader matches the writer on its own, and clouds sent before it has are resent only once it has:
+    the first frames of a run, seconds late (seen: 250 ms in the tracking stage at the first frame).
+    """
+    tracker = probe.diagnostics.get("/tracker_node", {})
+    probe_reader = next(s for s in node.subscriptions if s.topic_name == topics.PARTICLES)
+    return int(tracker.get("matched_cloud_publishers", 0)) >= shards and probe_reader.get_publisher_count() >= shards
+
+
 def probe_frames(node, probe: Probe) -> None:
     """Subscribe ``node`` to /plen/image_raw, recording each frame's arrival in ``probe``."""
     from sensor_msgs.msg import Image
@@ -333,6 +345,9 @@ def main(argv: list[str] | None = None) -> int:
         # recorder and this probe, which subscribes only when the tracker and the recorder listen for the first cloud
         replay = graph.start("plen_driver", "replay_node", name="replay_node", params=replay_params(args, source))
         spin_for(executor, 60.0, until=lambda: node.count_subscribers(topics.PARTICLES) >= CLOUD_SUBSCRIBERS)
+        if not spin_for(executor, 60.0, until=lambda: clouds_reach_the_tracker(node, probe, args.shards)):
+            print("demo: the tracker and this probe have not matched every locator's clouds after 60 s; "
+                  "going on (the first frames may arrive late)", file=sys.stderr)
         probe_frames(node, probe)
         started = time.monotonic()
         print(f"demo: running the graph on {source} ({args.shards} locator process(es)"

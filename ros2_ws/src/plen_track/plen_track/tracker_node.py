@@ -230,6 +230,9 @@ class TrackerNode(PlenNode):
             self._hand_over(released)
 
     def _flush(self) -> None:
+        # the cloud publishers this node's reader has matched (its side of discovery, which the locators'
+        # own matched count does not show): a graph can wait for it before its first frame
+        self.diagnostics.set("matched_cloud_publishers", self.subscription.get_publisher_count())
         self._push_holes()
         self._hand_over(self.reorder.due(time.monotonic()))
 
