@@ -28,7 +28,7 @@ from plen_locate import topics
 from plen_locate.bags import BagError, typestore
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.image_cdr import SerializedImage, image_cdr
-from plen_locate.common.node_main import PlenNode, Worker, run_node
+from plen_locate.common.node_main import SUBSCRIBER_POLL_S, PlenNode, Worker, run_node
 from plen_locate.common.params import declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.common.rcl_serialized import publish_serialized
@@ -207,7 +207,7 @@ class ReplayNode(PlenNode):
             self.get_logger().info(f"waiting for {wanted} subscriber(s) on "
                                    f"{', '.join(p.topic_name for p in self._image_publishers())}")
         while not self.worker.stopping and min(p.get_subscription_count() for p in self._image_publishers()) < wanted:
-            time.sleep(0.02)
+            time.sleep(SUBSCRIBER_POLL_S)
         return not self.worker.stopping
 
     def _replay(self) -> None:

@@ -25,7 +25,7 @@ from plen_locate import topics
 from plen_locate.common.clouds import array_to_cloud
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.images import array_to_image
-from plen_locate.common.node_main import PlenNode, Worker, run_node
+from plen_locate.common.node_main import SUBSCRIBER_POLL_S, PlenNode, Worker, run_node
 from plen_locate.common.params import declare_parameters, validator
 from plen_locate.common.qos import data_qos
 from plen_locate.presets import PRESETS
@@ -118,7 +118,7 @@ class SimNode(PlenNode):
         try:
             wanted = self.config.wait_for_subscribers
             while not self.worker.stopping and self.image_publisher.get_subscription_count() < wanted:
-                time.sleep(0.02)
+                time.sleep(SUBSCRIBER_POLL_S)
             start_ns = self.get_clock().now().nanoseconds
             wall_start = time.monotonic()
             elapsed_ns = 0  # stamp offset of frame k: sum of the periods so far (fps may change)

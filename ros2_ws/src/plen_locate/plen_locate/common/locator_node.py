@@ -31,15 +31,12 @@ from plen_locate.calibration import load_calibration
 from plen_locate.common.clouds import particle_cloud
 from plen_locate.common.diagnostics import FrameClock, StageDiagnostics
 from plen_locate.common.live_input import WaitingFrames, take_waiting
-from plen_locate.common.node_main import PlenNode, process_age_s, ready_line
+from plen_locate.common.node_main import SUBSCRIBER_POLL_S, PlenNode, process_age_s, ready_line
 from plen_locate.common.params import ParamSpec, declare_parameters, misspelt_parameters, validator, with_guesses
 from plen_locate.common.qos import SKIPPED_FRAMES_DEPTH, data_qos
 from plen_locate.common.rcl_serialized import subscribe_serialized
 from plen_locate.common.stamps import stamp_to_ns
 from plen_locate.settings import setting
-
-#: how often a node waiting for its subscribers (`LocatorNodeConfig.wait_for_subscribers`) looks again, s
-SUBSCRIBER_POLL_S = 0.02
 
 
 def shard_of(stamp_ns: int, shard_count: int, shard_period_s: float = 0.0) -> int:

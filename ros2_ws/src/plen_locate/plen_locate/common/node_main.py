@@ -32,6 +32,8 @@ from rclpy.signals import SignalHandlerOptions
 _INFRASTRUCTURE_TOPICS = ("/rosout", "/parameter_events")
 #: longest wait of the spin loop, s: how soon a stop request is noticed when nothing arrives
 _SPIN_TICK_S = 0.1
+#: how often a node waiting for subscribers to be matched (a `wait_for_subscribers` parameter) looks again, s
+SUBSCRIBER_POLL_S = 0.02
 #: glibc mallopt parameters (malloc.h)
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 #: allocations up to this size come from the heap, not a fresh mmap: glibc's largest on 64-bit, above any frame
