@@ -108,7 +108,8 @@ def test_shards_split_frames_by_stamp():
     assert all(shard_of(s, 1) == 0 for s in stamps)
 
 
-@pytest.mark.parametrize("bad", [("shard_index", "3", "shard_count", "2"), ("virtual_depth_min", "20.0", None, None)])
+@pytest.mark.parametrize("bad", [("shard_index", "3", "shard_count", "2"), ("virtual_depth_min", "20.0", None, None),
+                                 ("wait_for_subscribers", "-1", None, None)])
 def test_bad_parameters_stop_the_node_with_a_message(nodes, tmp_path, bad):
     setup = small_setup("macro_f2.4", size_px=512)
     white = tmp_path / "white.png"

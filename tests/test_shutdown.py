@@ -153,6 +153,15 @@ def test_etc_node_stopped_mid_frame_exits_cleanly(nodes, rclpy_context, tmp_path
     node.destroy_node()
 
 
+def test_etc_node_waiting_for_its_subscribers_stops_cleanly_on_sigterm(nodes, tmp_path):
+    """A locator still waiting for its clouds' subscribers (wait_for_subscribers) ends cleanly too."""
+    _, _, calibration, white = locator_inputs(tmp_path)
+    proc = nodes.start("plen_locate", "etc_node", ros_args=(
+        "-p", f"calibration_file:={calibration}", "-p", f"white_images:={white}", "-p", "wait_for_subscribers:=3"))
+    wait_for_line(nodes, proc, "waiting for 3 subscriber(s) of /plen/particles")
+    assert "ready: subscribed to /plen/image_raw" not in assert_clean_stop(nodes, proc, signal.SIGTERM)
+
+
 def test_refocus_node_stops_cleanly_on_sigterm(nodes, rclpy_context, tmp_path):
     from sensor_msgs.msg import Image
 
