@@ -34,7 +34,9 @@ the centroid scatter is split into isolated and overlapped views (`isolated_view
 (`noise_free_scatter`: what is left is the window's and the neighbours' share). ``--ceiling``
 scores each ETC method again with every detected particle image moved onto its true spot's
 noise-free centroid (`CentroidCeiling`, rows ``+ceil``): what a perfect centroid of the same
-detections would give.
+detections would give; and moved onto the exact image of the particle centre (rows ``+exact``,
+with their own table by depth): what detection, grouping and the merge lose when every
+detected image's position is perfect.
 ``--psf MODEL`` draws every camera with that spot model (all else as drawn).
 ``--depth-uncertainty`` tests, for the joint methods, whether each estimate's own depth
 uncertainty (`joint.depth_sigma_mm`) predicts its true depth error and the merge's decisions
@@ -374,15 +376,24 @@ def noise_free_scatter(locator, drawn, frames, stages):
 
 
 class CentroidCeiling:
-    """An `EtcLocator` whose particle images are moved onto the noise-free centroid of the true spot nearest each
-    (within 1 px; the others stay): what a perfect centroid of the same detections would give (``--ceiling``).
+    """An `EtcLocator` whose particle images are moved onto the true spot nearest each (within 1 px of its noise-free
+    centroid; the others stay): what a perfect centroid of the same detections would give (``--ceiling``).
 
     ``frames``: the (image, truth) pairs it will be asked to locate (looked up by the image object).
+    ``target``: ``"centroid"``, the spot's noise-free intensity centroid (rows ``+ceil``: it keeps the
+    bias of the spot model, vignetting and the aperture cut), or ``"exact"``, the exact image of the
+    particle centre (truth ``x_px``, ``y_px``; rows ``+exact``: what is left is detection, grouping
+    and the merge, the 2D positions being perfect).
     """
 
-    def __init__(self, locator, frames):
+    TARGETS = ("centroid", "exact")
+
+    def __init__(self, locator, frames, target: str = "centroid"):
+        if target not in self.TARGETS:
+            raise ValueError(f"CentroidCeiling: target {target!r}, not one of {self.TARGETS}")
         self.locator = locator
         self.config = locator.config
+        self.target = target
         self._truth = {id(image): truth for image, truth in frames}
         self._current = None
         measured = locator.particle_images
@@ -393,20 +404,27 @@ class CentroidCeiling:
             from plen_locate.etc.locator import ParticleImages
             images = measured(frame)
             mi = self._current.micro_images
-            spots = mi.centroid_px[np.isfinite(mi.centroid_px).all(axis=1)]
+            lit = np.isfinite(mi.centroid_px).all(axis=1)
+            spots = mi.centroid_px[lit]
+            targets = spots if target == "centroid" else np.column_stack([mi.x_px, mi.y_px])[lit]
             xy = images.xy_px.copy()
             if len(xy) and len(spots):
                 distance, nearest = cKDTree(spots).query(xy, distance_upper_bound=1.0)
                 near = np.isfinite(distance)
-                xy[near] = spots[nearest[near]]
+                xy[near] = targets[nearest[near]]
             return ParticleImages(xy, images.mass, images.lens, images.cut)
 
         locator.particle_images = ceiling_images
 
     def locate(self, image):
-        """The locator's table of ``image`` (one of ``frames``) with its images on their true spot centroids."""
+        """The locator's table of ``image`` (one of ``frames``) with its images on their true spots."""
         self._current = self._truth[id(image)]
         return self.locator.locate(image)
+
+
+#: the ``--ceiling`` rows: (`CentroidCeiling` target, method suffix, what the row is)
+CEILINGS = (("centroid", "+ceil", "images on their noise-free spot centroids"),
+            ("exact", "+exact", "images on the exact images of the particle centres"))
 
 
 def plane_losses(matchings):
@@ -555,14 +573,15 @@ def family_main(args):
                 if args.depth_uncertainty and getattr(locators[m], "joint_optics", None) is not None:
                     sigmas.setdefault((n, m), []).append((drawn.seed, depth_uncertainty(locators[m], frames)))
                 if args.ceiling and isinstance(locators[m], EtcLocator):
-                    ceiling = CentroidCeiling(FAMILY_METHODS[m](drawn.calibration, white), frames)
-                    all_particles, _, _, cpu = score(ceiling, frames)
-                    r = dict(all_particles.row(), ms=1e3 * cpu)
-                    rows.setdefault((n, f"{m}+ceil"), []).append(r)
-                    print(f"{drawn.seed:<8d} {n:>7d} {m + '+ceil':<15} {r['truth']:>6d} {r['detected']:>6d} "
-                          f"{r['located']:>8.3f} {r['ghosts']:>7.3f} {r['x95_mm']:>7.3f} {r['y95_mm']:>7.3f} "
-                          f"{r['z95_mm']:>7.3f} {r['ms']:>6.0f}  (images on their noise-free spot centroids)",
-                          flush=True)
+                    for target, suffix, what in CEILINGS:
+                        ceiling = CentroidCeiling(FAMILY_METHODS[m](drawn.calibration, white), frames, target)
+                        all_particles, _, ceiling_matchings, cpu = score(ceiling, frames)
+                        r = dict(all_particles.row(), ms=1e3 * cpu)
+                        rows.setdefault((n, m + suffix), []).append(r)
+                        depth.setdefault((n, m + suffix), []).append(depth_rows(ceiling_matchings))
+                        print(f"{drawn.seed:<8d} {n:>7d} {m + suffix:<15} {r['truth']:>6d} {r['detected']:>6d} "
+                              f"{r['located']:>8.3f} {r['ghosts']:>7.3f} {r['x95_mm']:>7.3f} {r['y95_mm']:>7.3f} "
+                              f"{r['z95_mm']:>7.3f} {r['ms']:>6.0f}  ({what})", flush=True)
     print(f"\n{'density':>7} {'method':<15} {'over':<7} " + " ".join(f"{c:>8}" for c in FAMILY_COLUMNS))
     for (n, m), values in rows.items():
         table = {c: np.array([float(v[c]) for v in values]) for c in FAMILY_COLUMNS}

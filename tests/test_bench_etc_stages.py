@@ -3,9 +3,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from plen_driver.synth.family import draw_camera
-from plen_locate.etc import EtcConfig, EtcLocator
+from plen_locate.etc import EtcConfig, EtcLocator, TypeFit
 from plen_locate.mla_calibration import average_white
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -124,3 +125,30 @@ def test_the_centroid_ceiling_puts_the_images_on_their_true_spots_and_scores_no_
     losses = noise_free_scatter(measured, drawn, frames, stage_losses(measured, frames, matchings))
     assert 0.0 < losses["nf50"] <= losses["nf95"] <= 1.0
     assert 0.0 < losses["iso"] < 1.0 and losses["iso95"] <= losses["ovl95"]
+
+
+def test_the_exact_ceiling_puts_the_images_on_the_exact_points_and_locates_them_without_error():
+    """CentroidCeiling target exact: the images measured within 1 px of a true spot's centroid lie on the exact
+    images of their particle centres (truth x_px, y_px), and the particles the joint fit locates from them are
+    where the truth says (the calibration is the camera's own: every error left would be the locator's model);
+    an unknown target is refused by name."""
+    drawn = draw_camera(2)
+    white = average_white(drawn.render_white(np.random.default_rng([drawn.seed, 1]), n=1))
+    frames = family_frames(drawn, 150, 1, seed=11)
+    config = EtcConfig(type_fit=TypeFit.JOINT, large_spot_ratio=2.0)
+    measured = EtcLocator(drawn.calibration, white, config)
+    scored, _, _, _ = score(measured, frames)
+    ceiling = CentroidCeiling(EtcLocator(drawn.calibration, white, config), frames, "exact")
+    perfect, _, _, _ = score(ceiling, frames)
+    mi = frames[0][1].micro_images
+    lit = np.isfinite(mi.centroid_px).all(axis=1)
+    exact = np.column_stack([mi.x_px, mi.y_px])[lit]
+    spots = mi.centroid_px[lit]
+    on_exact = (np.abs(ceiling.locator.last_images.xy_px[:, None, :] - exact[None]).max(axis=2) < 1e-9).any(axis=1)
+    near = (np.hypot(*(measured.last_images.xy_px[:, None, :] - spots[None]).transpose(2, 0, 1)) <= 1.0).any(axis=1)
+    assert np.array_equal(on_exact, near) and near.mean() > 0.8
+    row = perfect.row()
+    assert perfect.located_fraction >= scored.located_fraction
+    assert row["x95_mm"] < 1e-3 and row["y95_mm"] < 1e-3 and row["z95_mm"] < 1e-2
+    with pytest.raises(ValueError, match="target 'noisy'"):
+        CentroidCeiling(measured, frames, "noisy")
