@@ -36,7 +36,8 @@ scores each ETC method again with every detected particle image moved onto its t
 noise-free centroid (`CentroidCeiling`, rows ``+ceil``): what a perfect centroid of the same
 detections would give; and moved onto the exact image of the particle centre (rows ``+exact``,
 with their own table by depth): what detection, grouping and the merge lose when every
-detected image's position is perfect.
+detected image's position is perfect; and from every true particle image at its exact position
+(`DetectionOracle`, rows ``+oracle``): the 3D stages' own ceiling.
 ``--psf MODEL`` draws every camera with that spot model (all else as drawn).
 ``--depth-uncertainty`` tests, for the joint methods, whether each estimate's own depth
 uncertainty (`joint.depth_sigma_mm`) predicts its true depth error and the merge's decisions
@@ -422,9 +423,45 @@ class CentroidCeiling:
         return self.locator.locate(image)
 
 
+class DetectionOracle:
+    """An `EtcLocator` whose particle images are the true ones, at the exact images of the particle centres: every
+    micro-image whose usable part holds the centre's image and at least ``min_visible`` of the spot's light
+    (rows ``+oracle``): the 3D stages' own ceiling, perfect detection and centroids, for ``--ceiling``.
+
+    ``frames`` as for `CentroidCeiling`; the images' mass is the spot's flux over 1e4 e (only its order matters
+    to the 3D stages), their ``cut`` the truth's.
+    """
+
+    def __init__(self, locator, frames, min_visible: float = 0.5):
+        self.locator = locator
+        self.config = locator.config
+        self._truth = {id(image): truth for image, truth in frames}
+        self._current = None
+        graph = locator.graph
+
+        def true_images(frame):
+            from plen_locate.etc.locator import ParticleImages
+            mi = self._current.micro_images
+            lens = graph.index_of(mi.lens_ij)
+            exact = np.column_stack([mi.x_px, mi.y_px])
+            from_centre = np.hypot(*(exact - graph.centres_px[np.maximum(lens, 0)]).T)
+            keep = (mi.inside & (lens >= 0) & (mi.visible_fraction >= min_visible)
+                    & (from_centre <= locator.usable_radius_px))
+            locator.last_counts["peaks"] = int(keep.sum())  # what `locate`'s density check reads
+            return ParticleImages(exact[keep], mi.flux_e[keep] / 1e4, lens[keep], mi.cut[keep])
+
+        locator.particle_images = true_images
+
+    def locate(self, image):
+        """The locator's table of ``image`` (one of ``frames``) from its true particle images."""
+        self._current = self._truth[id(image)]
+        return self.locator.locate(image)
+
+
 #: the ``--ceiling`` rows: (`CentroidCeiling` target, method suffix, what the row is)
 CEILINGS = (("centroid", "+ceil", "images on their noise-free spot centroids"),
-            ("exact", "+exact", "images on the exact images of the particle centres"))
+            ("exact", "+exact", "images on the exact images of the particle centres"),
+            ("oracle", "+oracle", "every true image, exact: the 3D stages' ceiling"))
 
 
 def plane_losses(matchings):
@@ -574,7 +611,9 @@ def family_main(args):
                     sigmas.setdefault((n, m), []).append((drawn.seed, depth_uncertainty(locators[m], frames)))
                 if args.ceiling and isinstance(locators[m], EtcLocator):
                     for target, suffix, what in CEILINGS:
-                        ceiling = CentroidCeiling(FAMILY_METHODS[m](drawn.calibration, white), frames, target)
+                        fresh = FAMILY_METHODS[m](drawn.calibration, white)
+                        ceiling = (DetectionOracle(fresh, frames) if target == "oracle"
+                                   else CentroidCeiling(fresh, frames, target))
                         all_particles, _, ceiling_matchings, cpu = score(ceiling, frames)
                         r = dict(all_particles.row(), ms=1e3 * cpu)
                         rows.setdefault((n, m + suffix), []).append(r)

@@ -14,6 +14,7 @@ from bench_etc_accuracy import (  # noqa: E402
     ISOLATED_GAP_PX,
     STAGE_COLUMNS,
     CentroidCeiling,
+    DetectionOracle,
     _has_close_neighbour,
     _matched,
     family_frames,
@@ -152,3 +153,27 @@ def test_the_exact_ceiling_puts_the_images_on_the_exact_points_and_locates_them_
     assert row["x95_mm"] < 1e-3 and row["y95_mm"] < 1e-3 and row["z95_mm"] < 1e-2
     with pytest.raises(ValueError, match="target 'noisy'"):
         CentroidCeiling(measured, frames, "noisy")
+
+
+def test_the_detection_oracle_gives_the_true_images_and_locates_at_least_what_the_exact_ceiling_does():
+    """DetectionOracle: its images are the truth's micro-images that see the particle centre inside the usable
+    aperture with half the spot's light, at their exact points and in their own lenses; it locates no fewer
+    particles than the exact ceiling of the measured detections, with no error."""
+    drawn = draw_camera(2)
+    white = average_white(drawn.render_white(np.random.default_rng([drawn.seed, 1]), n=1))
+    frames = family_frames(drawn, 150, 1, seed=11)
+    config = EtcConfig(type_fit=TypeFit.JOINT, large_spot_ratio=2.0)
+    oracle = DetectionOracle(EtcLocator(drawn.calibration, white, config), frames)
+    located, _, _, _ = score(oracle, frames)
+    exact, _, _, _ = score(CentroidCeiling(EtcLocator(drawn.calibration, white, config), frames, "exact"), frames)
+    mi = frames[0][1].micro_images
+    graph = oracle.locator.graph
+    images = oracle.locator.last_images
+    shown = mi.inside & (mi.visible_fraction >= 0.5) & (graph.index_of(mi.lens_ij) >= 0)
+    assert 0 < len(images.xy_px) <= shown.sum()
+    truth_points = {(round(x, 9), round(y, 9), int(lens)) for x, y, lens in
+                    zip(mi.x_px[shown], mi.y_px[shown], graph.index_of(mi.lens_ij)[shown])}
+    assert {(round(x, 9), round(y, 9), int(lens)) for (x, y), lens in zip(images.xy_px, images.lens)} <= truth_points
+    assert np.hypot(*(images.xy_px - graph.centres_px[images.lens]).T).max() <= oracle.locator.usable_radius_px
+    assert located.located_fraction >= exact.located_fraction
+    assert located.row()["z95_mm"] < 1e-2 and located.ghost_fraction == 0.0
