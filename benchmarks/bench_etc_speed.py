@@ -1,6 +1,7 @@
 """ETC locator speed: median ms per 2048 x 2048 frame at 1000 particles on one core, by stage.
 
-    eval "$(./plen env 2>/dev/null)"; python benchmarks/bench_etc_speed.py [--particles 1000] [--repeats 7]
+    eval "$(./plen env 2>/dev/null)"
+    python benchmarks/bench_etc_speed.py [--particles 1000] [--repeats 7] [--method joint-ls2]
 
 One thread everywhere (OpenCV, BLAS, numba); the frame is the synthetic R5 of bench_etc_accuracy
 (macro_f2.4, 8 bit). The numba kernels are compiled (or loaded from their cache) when the
@@ -11,6 +12,9 @@ runs; the CPU time of the whole call from `time.process_time`, and what it spent
 stages (the frame's level and background checks). On a shared machine compare CPU times, in
 paired runs. Side by side: trackpy.locate on the same (white-corrected) frame, the 2D stage
 only (band-pass, peaks, centroids), with a feature size matching the ETC centroid window.
+``--method``: the locator settings of `bench_etc_accuracy.FAMILY_METHODS` to time (default
+``per_type``, etc_node's defaults; ``joint-ls2`` is the one whose accuracy #15 reports: its
+"grouping" row is the whole joint stage, links to the last completion round).
 """
 from __future__ import annotations
 
@@ -30,10 +34,12 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_etc_accuracy import camera_and_preset, particles_in_view  # noqa: E402
-from plen_locate.etc import STAGES, EtcConfig, EtcLocator  # noqa: E402
+from bench_etc_accuracy import FAMILY_METHODS, camera_and_preset, particles_in_view  # noqa: E402
+from plen_locate.etc import STAGES  # noqa: E402
 
 TWO_D_STAGES = ("frame", "images")
+#: the `FAMILY_METHODS` that are ETC locators with per-stage times (not the refocus ones)
+ETC_METHODS = ("per_type", "per_type-ls2", "joint", "joint-ls2", "joint-ls2-db")
 #: what each stage of `EtcLocator.last_timing_ms` covers
 STAGE_LABELS = {"frame": "frame pass (white, band-pass, peaks, lens, centroids)",
                 "images": "micro-image checks of the centroids"}
@@ -45,6 +51,8 @@ def main(argv=None):
     parser.add_argument("--particles", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--no-trackpy", action="store_true")
+    parser.add_argument("--method", default="per_type", choices=ETC_METHODS,
+                        help="the locator settings (bench_etc_accuracy.FAMILY_METHODS) to time")
     parser.add_argument("--split", action="store_true",
                         help="also split the frame pass: the same pass without its centroid windows, alternating")
     args = parser.parse_args(argv)
@@ -53,7 +61,7 @@ def main(argv=None):
     rng = np.random.default_rng(7)
     white = camera.render_white(rng, level=0.7)
     image, truth = camera.render(particles_in_view(camera, preset, args.particles, rng), rng)
-    locator = EtcLocator(preset.calibration, white, EtcConfig())
+    locator = FAMILY_METHODS[args.method](preset.calibration, white)
     locator.locate(image)  # warm-up (allocations, caches)
     stage_ms, stage_cpu_ms, wall_ms, cpu_ms = [], [], [], []
     for _ in range(args.repeats):
@@ -67,8 +75,8 @@ def main(argv=None):
     stage_ms = np.median(np.array(stage_ms), axis=0)
     stage_cpu_ms = np.median(np.array(stage_cpu_ms), axis=0)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"bench_etc_speed: {args.particles} particles, 2048x2048 mono8, one thread, {args.repeats} runs, "
-          f"load average {load:.1f} on {os.cpu_count()} CPUs")
+    print(f"bench_etc_speed: {args.method}, {args.particles} particles, 2048x2048 mono8, one thread, "
+          f"{args.repeats} runs, load average {load:.1f} on {os.cpu_count()} CPUs")
     print(f"counts: {locator.last_counts}")
     rows = [(STAGE_LABELS.get(stage, stage), f"{cpu:.1f}", f"{ms:.1f}")
             for stage, cpu, ms in zip(STAGES, stage_cpu_ms, stage_ms)]
