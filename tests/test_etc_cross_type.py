@@ -200,3 +200,43 @@ def test_joint_merge_sizes_each_pair_depth_axis_from_the_estimates_uncertainties
     depth = depth_sigma_mm(np.array([0.0, 0.1, 0.1]), np.array([4, 4, 16]), np.array([4.0, 4.0, 4.0]),
                            np.array([-8.0, 8.0, 8.0]))
     np.testing.assert_allclose(depth, [0.01 * 4 * 8 / 2, 0.1 * 4 * 8 / 2, 0.1 * 4 * 8 / 4])  # residual floor 0.01 px
+
+
+def test_one_particles_triangle_seeds_are_completed_once(optics, monkeypatch):
+    """A particle seen by many lenses makes many triangle seeds, each three views a pitch apart and so noisy in point
+    and depth: those within joint_seed_tolerance_px / joint_seed_depth_tolerance are one, the best fitting is
+    completed. With 0.1 px centroid noise at v 3-8 the old tolerance (0.5 px, 0.05: that of the completion) left
+    several seeds per particle, all completed, and some ended as second estimates of one particle; the defaults
+    complete far fewer, and find every particle, about once."""
+    import plen_locate.etc.joint as joint
+
+    rng = np.random.default_rng(12)
+    points, xi = random_points(optics, 25, rng, v_range=(3.0, 8.0))
+    xy, lens, owner = exact_images(optics, points, xi, noise_px=0.1, seed=13)
+    k = xy.shape[0]
+    completed = []
+    real = joint.complete_all_types
+
+    def counting(optics_, seed_xy_px, *args, **kwargs):
+        completed.append(seed_xy_px.shape[0])
+        return real(optics_, seed_xy_px, *args, **kwargs)
+
+    monkeypatch.setattr(joint, "complete_all_types", counting)
+    first_round, found, duplicates, median_px = {}, {}, {}, {}
+    for label, updates in (("old", dict(joint_seed_tolerance_px=0.5, joint_seed_depth_tolerance=0.05)),
+                           ("default", {})):
+        completed.clear()
+        config = EtcConfig(type_fit=TypeFit.JOINT).with_updates(**updates)
+        estimates = joint_estimates(optics, xy, np.ones(k), lens, np.zeros(k, bool), config,
+                                    optics.graph.microlens.radius_px).estimates
+        first_round[label] = completed[0]
+        distance = np.hypot(*(estimates.xy_px[:, None, :] - points[None, :, :]).transpose(2, 0, 1))
+        nearest = distance.argmin(axis=1)
+        found[label] = np.unique(nearest).size
+        duplicates[label] = len(estimates) - found[label]  # estimates nearest a particle that has one already
+        median_px[label] = np.median(distance[np.arange(len(estimates)), nearest])
+    # here 235 seeds -> 43 estimates of the 25 particles, against 36 -> 26
+    assert first_round["default"] <= first_round["old"] / 3
+    assert found["default"] >= found["old"] >= 24
+    assert duplicates["default"] <= 2 < duplicates["old"]
+    assert median_px["default"] < 0.3

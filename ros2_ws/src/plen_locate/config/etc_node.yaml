@@ -39,6 +39,8 @@ etc_node:
     completion: true
     completion_rounds: 1
     joint_completion_rounds: 2
+    joint_seed_tolerance_px: 1.5
+    joint_seed_depth_tolerance: 0.15
     deblend: false
     deblend_sigma_px: 0.8
     completion_tolerance_px: 0.5

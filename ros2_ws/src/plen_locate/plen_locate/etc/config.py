@@ -143,6 +143,21 @@ class EtcConfig:
     # completion_rounds 2 left it flat (cameras 0 and 4: located 0.810 -> 0.807, 0.712 -> 0.713)
     joint_completion_rounds: int = setting(2, "Completion and re-triangulation passes of the joint fit "
                                            "(type_fit joint).", minimum=1, maximum=5)
+    # a seed is solved from three views a pitch apart: its point scatters by about v times its views' centroid noise
+    # and its depth by several per cent, so one particle's triangles left several seeds 0.5-3 px apart, each completed
+    # and solved, and the most views kept only afterwards; the best fitting seed per particle goes on instead. Was
+    # the completion tolerance (0.5 px, 0.05). bench_etc_accuracy --cameras 8 --frames 1, joint-ls2, median / worst,
+    # cameras 0-7 (the 8-15 held out, the same way): at 1000 located 0.910 / 0.817 -> 0.916 / 0.841 (0.873 / 0.844 ->
+    # 0.885 / 0.856), ghosts 0.022 / 0.050 -> 0.019 / 0.039 (0.020 / 0.027 -> 0.021 / 0.030), Z95 0.783 / 1.585 ->
+    # 0.659 / 1.638 mm (1.093 / 1.289 -> 0.993 / 1.195); at 4000 located 0.685 / 0.483 -> 0.713 / 0.516 (0.640 /
+    # 0.534 -> 0.671 / 0.570), ghosts 0.049 / 0.133 -> 0.056 / 0.130 (0.079 / 0.089 -> 0.080 / 0.092). 1.0 / 0.10,
+    # 1.0 / 0.15, 1.0 / 0.30 and 2.0 / 0.15 gave 0.916-0.919 / 0.831-0.841 at 1000 on cameras 0-7
+    joint_seed_tolerance_px: float = setting(1.5, "Triangle seeds of the joint fit closer than this in image space "
+                                             "(and joint_seed_depth_tolerance in depth) are one: the best fitting "
+                                             "one is completed (type_fit joint).", minimum=0.01, maximum=20.0)
+    joint_seed_depth_tolerance: float = setting(0.15, "Relative virtual-depth difference (of ln v) within which "
+                                                "triangle seeds are one (type_fit joint).", minimum=0.001,
+                                                maximum=2.0)
     # issue #15: overlapping particle images pull each other's centroids (etc.deblend: ground truth, not noise).
     # Off: 1000 particles/frame, bench_etc_accuracy --cameras 8 --frames 1, joint-ls2 median / worst: ghosts
     # 0.022 / 0.050 -> 0.014 / 0.038, Z95 0.783 / 1.585 -> 0.572 / 1.582 mm, located 0.910 / 0.817 -> 0.913 / 0.828,

@@ -106,8 +106,8 @@ def joint_estimates(optics: JointOptics, image_xy_px: np.ndarray, image_mass: np
     image_xy_px, image_mass, image_lens, image_cut : (K, 2), (K,), (K,) int64, (K,) bool
         The frame's particle images (`locator.ParticleImages`).
     config : EtcConfig
-        Uses the epipolar, robust, completion (``joint_completion_rounds`` rounds), min_views, min_support
-        and border settings.
+        Uses the epipolar, robust, seed (``joint_seed_*``), completion (``joint_completion_rounds``
+        rounds), min_views, min_support and border settings.
     usable_radius_px : float
     runs : LensRuns, optional
     """
@@ -126,12 +126,12 @@ def joint_estimates(optics: JointOptics, image_xy_px: np.ndarray, image_mass: np
     solve = JointSolveSettings(cut_weight, cfg.robust_iterations, cfg.robust_scale_px, cfg.outlier_residual_px,
                                cfg.min_views, xi_min, xi_max)
     images = (image_xy_px, image_mass, image_lens, image_cut)
-    # triangles of one particle: the best fitting one stays (the tolerance of `completion.distinct_points`)
+    # triangles of one particle: the best fitting one stays (`EtcConfig.joint_seed_tolerance_px`)
     priority = np.empty(len(seeds), np.int64)
     priority[np.argsort(seeds.rms_px, kind="stable")] = np.arange(len(seeds), 0, -1)
     depth = 2.0 + seeds.xi_mm / float(optics.mla_sensor_distance_mm.mean())
     keep = distinct_points(seeds.xy_px, depth, np.zeros(len(seeds), np.int64), priority,
-                           cfg.completion_tolerance_px, cfg.completion_tolerance_px / 10.0)
+                           cfg.joint_seed_tolerance_px, cfg.joint_seed_depth_tolerance)
     xy, xi = seeds.xy_px[keep], seeds.xi_mm[keep]
     radius = cfg.completion_radius_px or usable_radius_px
     support_radius = max(radius - cfg.particle_radius_px, 0.0)
