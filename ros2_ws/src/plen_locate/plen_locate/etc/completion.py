@@ -365,24 +365,32 @@ def distinct_points_kernel(x, y, z, kind, n_views, keep):
     member with the most ``n_views`` (ties: the lowest index) is written to ``keep`` ((N,)
     capacity), ascending; returns how many. A sweep over the points sorted by x visits only
     the pairs with ``|dx| <= 1``; the distance is ``(dx^2 + dy^2) + dz^2`` compared with 1, as
-    `scipy.spatial.cKDTree.query_pairs` computes it.
+    `scipy.spatial.cKDTree.query_pairs` computes it. The sweep reads copies of the coordinates in
+    that order (consecutive reads, not a gather per pair); the components, and so the result, do
+    not depend on the order the pairs are joined in.
     """
     n = x.size
     root = np.arange(n)
     order = np.argsort(x)
+    xs = x[order]
+    ys = y[order]
+    zs = z[order]
+    ks = kind[order]
     for a in range(n):
-        i = order[a]
+        xa = xs[a]
+        ya = ys[a]
+        za = zs[a]
+        ka = ks[a]
         for b in range(a + 1, n):
-            j = order[b]
-            dx = x[j] - x[i]
+            dx = xs[b] - xa
             if dx > 1.0:
                 break
-            if kind[j] != kind[i]:
+            if ks[b] != ka:
                 continue
-            dy = y[j] - y[i]
-            dz = z[j] - z[i]
+            dy = ys[b] - ya
+            dz = zs[b] - za
             if dx * dx + dy * dy + dz * dz <= 1.0:
-                union_min(root, i, j)
+                union_min(root, order[a], order[b])
     best = np.arange(n)
     for i in range(n):
         r = union_find_root(root, i)
