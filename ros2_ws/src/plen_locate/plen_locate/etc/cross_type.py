@@ -191,7 +191,7 @@ def cross_links_kernel(xy, lens, centres_x, centres_y, lens_scale, order, start,
 
     Each (lens, neighbour) block is finished on its own: a pass keeps each image's smallest
     residual, a second links the mutual best (ties: the last in lens order, as
-    `grouping.epipolar_kernel`).
+    `grouping.epipolar_kernel`), from the block's pair fits kept by the first.
     """
     n_lenses = start.size
     largest = 0
@@ -199,6 +199,8 @@ def cross_links_kernel(xy, lens, centres_x, centres_y, lens_scale, order, start,
         largest = max(largest, count[lens_p])
     best_p = np.empty(largest)
     best_q = np.empty(largest)
+    block_value = np.empty((largest, largest))
+    block_xi = np.empty((largest, largest))
     for k in range(N_FORWARD):
         for lens_p in range(n_lenses):
             nb = neighbours[lens_p, k]
@@ -218,6 +220,8 @@ def cross_links_kernel(xy, lens, centres_x, centres_y, lens_scale, order, start,
                     x, r = _pair_fit(xy[i, 0] - centres_x[lens_p], xy[i, 1] - centres_y[lens_p], sa,
                                      xy[q, 0] - centres_x[nb], xy[q, 1] - centres_y[nb], sb, cdx, cdy)
                     value = r if (r <= tolerance_px and x >= xi_min and x <= xi_max) else np.inf
+                    block_value[ci, cq] = value
+                    block_xi[ci, cq] = x
                     best = min(best, value)
                     best_q[cq] = min(best_q[cq], value)
                 best_p[ci] = best
@@ -227,9 +231,8 @@ def cross_links_kernel(xy, lens, centres_x, centres_y, lens_scale, order, start,
                 i = order[start[lens_p] + ci]
                 for cq in range(count[nb]):
                     q = order[start[nb] + cq]
-                    x, r = _pair_fit(xy[i, 0] - centres_x[lens_p], xy[i, 1] - centres_y[lens_p], sa,
-                                     xy[q, 0] - centres_x[nb], xy[q, 1] - centres_y[nb], sb, cdx, cdy)
-                    value = r if (r <= tolerance_px and x >= xi_min and x <= xi_max) else np.inf
+                    value = block_value[ci, cq]
+                    x = block_xi[ci, cq]
                     if value == best_p[ci] and value == best_q[cq]:
                         partner[i, k] = q
                         partner[q, k + N_FORWARD] = i
