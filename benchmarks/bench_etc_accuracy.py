@@ -376,11 +376,34 @@ def noise_free_scatter(locator, drawn, frames, stages):
     return dict(stages, nf50=again["meas50"], nf95=again["meas95"])
 
 
-class CentroidCeiling:
-    """An `EtcLocator` whose particle images are moved onto the true spot nearest each (within 1 px of its noise-free
-    centroid; the others stay): what a perfect centroid of the same detections would give (``--ceiling``).
+class TruthFedLocator:
+    """An `EtcLocator` whose particle images come from the truth of the frame being located (``--ceiling``).
 
-    ``frames``: the (image, truth) pairs it will be asked to locate (looked up by the image object).
+    ``frames``: the (image, truth) pairs it will be asked to locate (looked up by the image object);
+    subclasses give `images`, the particle images of a frame from its locator's measured ones and its truth.
+    """
+
+    def __init__(self, locator, frames):
+        self.locator = locator
+        self.config = locator.config
+        self._truth = {id(image): truth for image, truth in frames}
+        self._current = None
+        measured = locator.particle_images
+        locator.particle_images = lambda frame: self.images(measured, frame, self._current)
+
+    def images(self, measured, frame, truth):
+        raise NotImplementedError
+
+    def locate(self, image):
+        """The locator's table of ``image`` (one of ``frames``) from the particle images `images` gives."""
+        self._current = self._truth[id(image)]
+        return self.locator.locate(image)
+
+
+class CentroidCeiling(TruthFedLocator):
+    """Particle images moved onto the true spot nearest each (within 1 px of its noise-free centroid; the others
+    stay): what a perfect centroid of the same detections would give.
+
     ``target``: ``"centroid"``, the spot's noise-free intensity centroid (rows ``+ceil``: it keeps the
     bias of the spot model, vignetting and the aperture cut), or ``"exact"``, the exact image of the
     particle centre (truth ``x_px``, ``y_px``; rows ``+exact``: what is left is detection, grouping
@@ -392,70 +415,51 @@ class CentroidCeiling:
     def __init__(self, locator, frames, target: str = "centroid"):
         if target not in self.TARGETS:
             raise ValueError(f"CentroidCeiling: target {target!r}, not one of {self.TARGETS}")
-        self.locator = locator
-        self.config = locator.config
         self.target = target
-        self._truth = {id(image): truth for image, truth in frames}
-        self._current = None
-        measured = locator.particle_images
+        super().__init__(locator, frames)
 
-        def ceiling_images(frame):
-            from scipy.spatial import cKDTree
+    def images(self, measured, frame, truth):
+        from scipy.spatial import cKDTree
 
-            from plen_locate.etc.locator import ParticleImages
-            images = measured(frame)
-            mi = self._current.micro_images
-            lit = np.isfinite(mi.centroid_px).all(axis=1)
-            spots = mi.centroid_px[lit]
-            targets = spots if target == "centroid" else np.column_stack([mi.x_px, mi.y_px])[lit]
-            xy = images.xy_px.copy()
-            if len(xy) and len(spots):
-                distance, nearest = cKDTree(spots).query(xy, distance_upper_bound=1.0)
-                near = np.isfinite(distance)
-                xy[near] = targets[nearest[near]]
-            return ParticleImages(xy, images.mass, images.lens, images.cut)
-
-        locator.particle_images = ceiling_images
-
-    def locate(self, image):
-        """The locator's table of ``image`` (one of ``frames``) with its images on their true spots."""
-        self._current = self._truth[id(image)]
-        return self.locator.locate(image)
+        from plen_locate.etc.locator import ParticleImages
+        images = measured(frame)
+        mi = truth.micro_images
+        lit = np.isfinite(mi.centroid_px).all(axis=1)
+        spots = mi.centroid_px[lit]
+        targets = spots if self.target == "centroid" else np.column_stack([mi.x_px, mi.y_px])[lit]
+        xy = images.xy_px.copy()
+        if len(xy) and len(spots):
+            distance, nearest = cKDTree(spots).query(xy, distance_upper_bound=1.0)
+            near = np.isfinite(distance)
+            xy[near] = targets[nearest[near]]
+        return ParticleImages(xy, images.mass, images.lens, images.cut)
 
 
-class DetectionOracle:
-    """An `EtcLocator` whose particle images are the true ones, at the exact images of the particle centres: every
-    micro-image whose usable part holds the centre's image and at least ``min_visible`` of the spot's light
-    (rows ``+oracle``): the 3D stages' own ceiling, perfect detection and centroids, for ``--ceiling``.
+class DetectionOracle(TruthFedLocator):
+    """Particle images that are the true ones, at the exact images of the particle centres: every micro-image whose
+    usable part holds the centre's image and at least ``min_visible`` of the spot's light (rows ``+oracle``): the
+    3D stages' own ceiling, perfect detection and centroids.
 
-    ``frames`` as for `CentroidCeiling`; the images' mass is the spot's flux over 1e4 e (only its order matters
-    to the 3D stages), their ``cut`` the truth's.
+    The images' mass is the spot's flux over 1e4 e (only its order matters to the 3D stages), their ``cut`` the
+    truth's.
     """
 
     def __init__(self, locator, frames, min_visible: float = 0.5):
-        self.locator = locator
-        self.config = locator.config
-        self._truth = {id(image): truth for image, truth in frames}
-        self._current = None
+        self.min_visible = float(min_visible)
+        super().__init__(locator, frames)
+
+    def images(self, measured, frame, truth):
+        from plen_locate.etc.locator import ParticleImages
+        locator = self.locator
         graph = locator.graph
-
-        def true_images(frame):
-            from plen_locate.etc.locator import ParticleImages
-            mi = self._current.micro_images
-            lens = graph.index_of(mi.lens_ij)
-            exact = np.column_stack([mi.x_px, mi.y_px])
-            from_centre = np.hypot(*(exact - graph.centres_px[np.maximum(lens, 0)]).T)
-            keep = (mi.inside & (lens >= 0) & (mi.visible_fraction >= min_visible)
-                    & (from_centre <= locator.usable_radius_px))
-            locator.last_counts["peaks"] = int(keep.sum())  # what `locate`'s density check reads
-            return ParticleImages(exact[keep], mi.flux_e[keep] / 1e4, lens[keep], mi.cut[keep])
-
-        locator.particle_images = true_images
-
-    def locate(self, image):
-        """The locator's table of ``image`` (one of ``frames``) from its true particle images."""
-        self._current = self._truth[id(image)]
-        return self.locator.locate(image)
+        mi = truth.micro_images
+        lens = graph.index_of(mi.lens_ij)
+        exact = np.column_stack([mi.x_px, mi.y_px])
+        from_centre = np.hypot(*(exact - graph.centres_px[np.maximum(lens, 0)]).T)
+        keep = (mi.inside & (lens >= 0) & (mi.visible_fraction >= self.min_visible)
+                & (from_centre <= locator.usable_radius_px))
+        locator.last_counts["peaks"] = int(keep.sum())  # what `locate`'s density check reads
+        return ParticleImages(exact[keep], mi.flux_e[keep] / 1e4, lens[keep], mi.cut[keep])
 
 
 #: the ``--ceiling`` rows: (`CentroidCeiling` target, method suffix, what the row is)
