@@ -13,7 +13,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
-from plen_locate.bags import SegmentedBagWriter
+from plen_locate.bags import FRAME_CHUNK_BYTES, SegmentedBagWriter
 from plen_locate.common.diagnostics import StageDiagnostics
 from plen_locate.common.node_main import PlenNode, run_node
 from plen_locate.common.params import declare_parameters, validator
@@ -42,8 +42,6 @@ class RecordConfig:
 
 
 PARAMS = settings_of(RecordConfig)
-#: messages this large or larger (raw frames) have their write time reported (node_ms.write_large, CPU ms)
-LARGE_MESSAGE_BYTES = 1 << 20
 
 
 def message_class(type_name: str):
@@ -99,7 +97,7 @@ class RecordNode(PlenNode):
         self.diagnostics.frame_in()
         started_cpu_s = time.thread_time()
         self.writer.write(topic, received_ns if received_ns > 0 else self.get_clock().now().nanoseconds, data)
-        if len(data) >= LARGE_MESSAGE_BYTES:  # the raw frames' cost (CPU ms), not the small messages'
+        if len(data) >= FRAME_CHUNK_BYTES:  # the raw frames' cost (CPU ms), not the small messages'
             self.diagnostics.stage_times({"write_large": 1e3 * (time.thread_time() - started_cpu_s)})
         self.message_counts[topic] += 1
         self.diagnostics.frame_out(0.0)

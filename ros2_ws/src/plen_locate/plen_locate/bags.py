@@ -11,9 +11,14 @@ library (no summary needed) up to the first incomplete record: every complete ch
 survive. `read_messages` falls back to it, names the bag and says how much was lost; the
 ``recover`` executable (`plen_locate.recover_cli`) rewrites a readable bag from it. An open
 segment of a killed recorder (an .mcap without metadata.yaml) is read the same way.
+
+Every bag is written by `BagWriter`: rosbags' writer, whose MCAP storage writes each large
+message (a raw frame) as a chunk of its own straight from the caller's buffer
+(`FrameChunkMcapWriter`).
 """
 from __future__ import annotations
 
+import io
 import os
 import sys
 import time
@@ -23,11 +28,13 @@ from typing import Callable, Iterator, Sequence
 
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.interfaces import Connection
-from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2 import StoragePlugin, Writer, storage_mcap
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 STORAGE_PLUGINS = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+#: messages of at least this many bytes (raw frames) are written as a chunk of their own, from the caller's buffer
+FRAME_CHUNK_BYTES = 1 << 20
 PLEN_MSG_TYPES = ("FrameInfo", "Track", "TrackArray")  # Track before TrackArray: it is used there
 
 
@@ -228,6 +235,62 @@ def topic_types(path: str | os.PathLike) -> dict[str, str]:
         raise BagError(f"{bag}: cannot read bag: {error}") from error
 
 
+class FrameChunkMcapWriter(storage_mcap.McapWriter):
+    """rosbags' MCAP storage writer, writing each message of `FRAME_CHUNK_BYTES` or more as a chunk of its own.
+
+    rosbags builds every message record in a buffer, copies it into the chunk's buffer, that
+    into the chunk record's and that into the file: four copies of each 4 MB frame, ~3 ms of the
+    recorder's CPU per frame on the 2-core machine (#17). A large message's chunk here (the
+    MCAP spec's Chunk, MessageIndex and ChunkIndex records, uncompressed, no CRC: what rosbags
+    writes too) is a header followed by the caller's buffer, written to the file as it is. The
+    pending chunk of smaller messages (and schemas, channels) is closed first, so that the
+    chunks stay in the order their messages were written. Compressed storage is rosbags' own.
+    """
+
+    def write(self, connection: Connection, timestamp: int, data: bytes | memoryview) -> None:
+        size = memoryview(data).nbytes
+        if size < FRAME_CHUNK_BYTES or self.compression:
+            super().write(connection, timestamp, data)
+            return
+        if self.chunk.bio.tell():
+            if not self.chunk.msgs:  # schemas and channels alone: timed as the frame, so that they sort before it
+                self.chunk.message_start_time = self.chunk.message_end_time = timestamp
+            self.close_chunk()
+        self.message_start_time = min(timestamp, self.message_start_time)
+        self.message_end_time = max(timestamp, self.message_end_time)
+        self.channel_stats[connection.id] += 1
+        message_length = 2 + 4 + 8 + 8 + size  # channel id, sequence, log and publish time, data
+        records_length = 1 + 8 + message_length
+        head = io.BytesIO()
+        for value, width in ((timestamp, 8), (timestamp, 8), (records_length, 8), (0, 4)):
+            head.write(value.to_bytes(width, "little"))  # start, end, uncompressed size, CRC (0: none)
+        storage_mcap.write_string(head, self.compression)
+        head.write(records_length.to_bytes(8, "little"))
+        head.write(b"\x05" + message_length.to_bytes(8, "little") + connection.id.to_bytes(2, "little")
+                   + (0).to_bytes(4, "little") + timestamp.to_bytes(8, "little") + timestamp.to_bytes(8, "little"))
+        chunk_start = self.bio.tell()
+        self.bio.write(b"\x06" + (head.tell() + size).to_bytes(8, "little") + head.getbuffer())
+        self.bio.write(data)  # larger than the file's buffer: one write from the caller's memory
+        chunk_end = self.bio.tell()
+        index = io.BytesIO()
+        for value, width in ((connection.id, 2), (16, 4), (timestamp, 8), (0, 8)):
+            index.write(value.to_bytes(width, "little"))  # the message at offset 0 of the chunk's records
+        storage_mcap.write_record(self.bio, 0x07, index)
+        chunk_index = io.BytesIO()
+        for value, width in ((timestamp, 8), (timestamp, 8), (chunk_start, 8), (chunk_end - chunk_start, 8),
+                             (10, 4), (connection.id, 2), (chunk_end, 8), (self.bio.tell() - chunk_end, 8)):
+            chunk_index.write(value.to_bytes(width, "little"))
+        storage_mcap.write_string(chunk_index, self.compression)
+        chunk_index.write(records_length.to_bytes(8, "little") + records_length.to_bytes(8, "little"))
+        self.chunks.append(chunk_index)
+
+
+class BagWriter(Writer):
+    """rosbags' rosbag2 writer with `FrameChunkMcapWriter` as its MCAP storage: the writer of every plen bag."""
+
+    STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: FrameChunkMcapWriter}
+
+
 class SegmentedBagWriter:
     """Writes raw CDR messages into a recording split in segments by size or duration.
 
@@ -254,7 +317,7 @@ class SegmentedBagWriter:
         self.prefix = prefix
         self.store = typestore()
         self._topics: dict[str, str] = {}
-        self._writer: Writer | None = None
+        self._writer: BagWriter | None = None
         self._connections: dict[str, Connection] = {}
         self._segment_bytes = 0
         self._segment_start_ns: int | None = None
@@ -271,7 +334,7 @@ class SegmentedBagWriter:
 
     def _open_segment(self) -> None:
         path = self.directory / f"{self.prefix}_{self.segments_closed:04d}"
-        self._writer = Writer(path, version=9, storage_plugin=STORAGE_PLUGINS[self.storage])
+        self._writer = BagWriter(path, version=9, storage_plugin=STORAGE_PLUGINS[self.storage])
         self._writer.open()
         self._connections = {t: self._writer.add_connection(t, m, typestore=self.store)
                              for t, m in self._topics.items()}
@@ -324,7 +387,7 @@ def write_bag(path: str | os.PathLike, topics: dict[str, str], messages: Iterato
     """
     store = typestore()
     count = 0
-    writer = Writer(Path(path), version=9, storage_plugin=STORAGE_PLUGINS[storage])
+    writer = BagWriter(Path(path), version=9, storage_plugin=STORAGE_PLUGINS[storage])
     writer.open()
     try:
         connections = {t: writer.add_connection(t, m, typestore=store) for t, m in topics.items()}

@@ -16,7 +16,16 @@ import shutil
 import sys
 from pathlib import Path
 
-from plen_locate.bags import STORAGE_PLUGINS, BagError, McapSalvage, bag_paths, is_readable, mcap_files, typestore
+from plen_locate.bags import (
+    STORAGE_PLUGINS,
+    BagError,
+    BagWriter,
+    McapSalvage,
+    bag_paths,
+    is_readable,
+    mcap_files,
+    typestore,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,15 +43,13 @@ def recover_bag(source: Path, output: Path) -> str:
 
     Raises `BagError` when nothing in ``source`` is intact, FileExistsError when ``output`` exists.
     """
-    from rosbags.rosbag2 import Writer
-
     if output.exists():
         raise FileExistsError(f"{output} exists: give another --output")
     files = mcap_files(source)
     if not files:
         raise BagError(f"{source}: no .mcap file to recover")
     store = typestore()
-    writer = Writer(output, version=9, storage_plugin=STORAGE_PLUGINS["mcap"])
+    writer = BagWriter(output, version=9, storage_plugin=STORAGE_PLUGINS["mcap"])
     writer.open()
     lines, written = [], 0
     try:
