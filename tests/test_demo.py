@@ -43,22 +43,27 @@ def test_demo_tracks_every_frame_and_reports_first_track_s(ros_env, tmp_path):
     assert first_frame_age_s - 0.1 <= first_track_s < wall_s
 
 
-def test_live_latency_counts_from_the_frames_publication_not_from_a_late_probe():
+def test_live_latency_counts_from_replays_schedule_not_from_a_late_probe():
     from plen_driver.demo import Probe, camera_to_tracks_s
 
-    period_ns, t0 = 33_333_333, 100.0
-    # frames published every period from t0; the probe took frames 1-3 late (starved), tracks 0.05 s after
-    published = {k * period_ns: t0 + k * period_ns / 1e9 for k in range(5)}
-    probe = Probe(image_arrival={s: t + (0.4 if s in (period_ns, 2 * period_ns, 3 * period_ns) else 0.002)
-                                 for s, t in published.items()},
-                  tracks_arrival={s: t + 0.05 for s, t in published.items()})
+    period_ns, t0, stamp0 = 33_333_333, 100.0, 7 * 10**9
+    # replay's schedule: frame k due at t0 + k periods (its /diagnostics); tracks 0.05 s after each is due
+    schedule = {"/replay_node": {"schedule_origin_monotonic_ns": str(round(t0 * 1e9)),
+                                 "schedule_origin_stamp_ns": str(stamp0)}}
+    due = {stamp0 + k * period_ns: t0 + k * period_ns / 1e9 for k in range(5)}
+    # the probe took frames 1-3 late (starved): live, its arrivals are not the start
+    arrivals = {s: t + (0.4 if s - stamp0 in (period_ns, 2 * period_ns, 3 * period_ns) else 0.002)
+                for s, t in due.items()}
+    probe = Probe(image_arrival=arrivals, tracks_arrival={s: t + 0.05 for s, t in due.items()}, diagnostics=schedule)
     live = camera_to_tracks_s(probe, live_rate=1.0)
-    assert max(abs(latency - 0.05) for latency in live) < 0.003, live
+    assert len(live) == 5 and max(abs(latency - 0.05) for latency in live) < 1e-6, live
     flow_controlled = camera_to_tracks_s(probe)  # arrival at the probe: negative for the late-taken frames
     assert min(flow_controlled) < 0 < max(flow_controlled)
-    half_rate = Probe(image_arrival={s: t0 + 2 * (t - t0) for s, t in published.items()},
-                      tracks_arrival={s: t0 + 2 * (t - t0) + 0.05 for s, t in published.items()})
+    # a camera at half the recording's speed: the stamps' steps take twice as long
+    half_rate = Probe(tracks_arrival={s: t0 + 2 * (t - t0) + 0.05 for s, t in due.items()}, diagnostics=schedule)
     assert max(abs(latency - 0.05) for latency in camera_to_tracks_s(half_rate, live_rate=0.5)) < 1e-6
+    # without replay's schedule no latency is made up
+    assert camera_to_tracks_s(Probe(image_arrival=arrivals, tracks_arrival=probe.tracks_arrival), 1.0) == []
 
 
 def test_demo_prepare_makes_the_recording_the_demo_then_finds_and_starts_no_node(tmp_path, monkeypatch):

@@ -112,6 +112,15 @@ def test_a_locator_behind_a_live_source_skips_counts_and_the_tracker_bridges(nod
     waited_ms, step_ms = float(locator_values["waited_ms_max"]), float(locator_values["step_ms_max"])
     assert 0 <= waited_ms <= 2 * step_ms + max(100.0, n * step_ms / 4), locator_values
 
+    # replay's schedule (the demo's start of each frame's latency) is on the probe's clock: no frame arrives
+    # before it is due, and the least delayed arrives within a second (a clock or rate mixed up would be off
+    # by hours, or by a growing share of the 0.2 s run)
+    replay_values = diagnostics["/replay_node"]
+    origin_s = int(replay_values["schedule_origin_monotonic_ns"]) / 1e9
+    origin_stamp_ns = int(replay_values["schedule_origin_stamp_ns"])
+    delays_s = [arrived - (origin_s + (stamp - origin_stamp_ns) / 1e9) for stamp, arrived in images.items()]
+    assert 0 < min(delays_s) < 1.0, (min(delays_s), replay_values)
+
     nodes.stop(record)
     recorded = sum(1 for m in read_messages(record_dir) if m.topic == topics.IMAGE_RAW)
     assert recorded == n, nodes.log_of(record)  # the recording loses nothing

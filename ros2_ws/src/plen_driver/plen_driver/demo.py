@@ -169,8 +169,13 @@ def clouds_reach_the_tracker(node, probe: Probe, shards: int) -> bool:
     return int(tracker.get("matched_cloud_publishers", 0)) >= shards and probe_reader.get_publisher_count() >= shards
 
 
-def probe_frames(node, probe: Probe) -> None:
-    """Subscribe ``node`` to /plen/image_raw, recording each frame's arrival in ``probe``."""
+def probe_frames(node, probe: Probe):
+    """Subscribe ``node`` to /plen/image_raw, recording each frame's arrival in ``probe``; the subscription.
+
+    Replay's first frame waits for it (replay_node ``wait_for_subscribers``), which subscribes only when
+    the clouds' readers are matched (`clouds_reach_the_tracker`). Live it is dropped after the first
+    frame (`stop_probing_frames`).
+    """
     from sensor_msgs.msg import Image
 
     from plen_locate.common.qos import data_qos
@@ -180,7 +185,13 @@ def probe_frames(node, probe: Probe) -> None:
         probe.image_arrival.setdefault(header_stamp_ns(data), time.monotonic())
 
     # the probe is one more subscriber of every 4 MB frame: taken by rcl into a reused buffer, read only for its stamp
-    subscribe_serialized(node, Image, topics.IMAGE_RAW, data_qos(50), on_image)
+    return subscribe_serialized(node, Image, topics.IMAGE_RAW, data_qos(50), on_image)
+
+
+def stop_probing_frames(node, subscription) -> None:
+    """Drop the probe's /plen/image_raw subscription (live: the frames' publication is replay's schedule)."""
+    node.remove_waitable(subscription)
+    node.destroy_subscription(subscription.subscription)
 
 
 def spin_for(executor, seconds: float, until=lambda: False) -> bool:
@@ -201,21 +212,42 @@ def percentile_ms(values: list[float], q: float) -> float:
 def camera_to_tracks_s(probe: Probe, live_rate: float | None = None) -> list[float]:
     """Seconds from each tracked frame's publication to its tracks' arrival at the probe.
 
-    Flow-controlled, a frame's publication is taken as its arrival at the probe. Live, replay
-    publishes frame k at t0 + (stamp_k - stamp_0) / (``live_rate``) (stamps from the recording):
-    the probe, one more starved subscriber of 4 MB frames, may take a frame long after it went
-    out, so t0 is the earliest any frame could have gone out given every arrival (the least
-    delayed arrival; the latencies are then low by at most that one frame's delivery time).
+    Flow-controlled, a frame's publication is taken as its arrival at the probe. Live, the
+    frame is due when a camera would have taken it: replay's schedule (`replay_schedule`),
+    whether or not replay, on a loaded machine, sent it late; the probe then takes only the first
+    frame (`stop_probing_frames`: it would be one more subscriber of every 4 MB frame, loading
+    the graph it measures). Without replay's schedule, nothing (a line on stderr).
     """
-    published = publication_time(probe.image_arrival, live_rate)
+    published = replay_schedule(probe, live_rate) if live_rate else probe.image_arrival.get
+    if published is None:
+        print("demo: replay_node reported no schedule on /diagnostics: no camera-to-tracks latency", file=sys.stderr)
+        return []
     return [t - published(s) for s, t in probe.tracks_arrival.items() if published(s) is not None]
+
+
+def replay_schedule(probe: Probe, live_rate: float):
+    """stamp ns -> when replay_node had that frame due (s, time.monotonic), from its /diagnostics; None without.
+
+    Replay reports its pacing origin (``schedule_origin_monotonic_ns``, ``schedule_origin_stamp_ns``);
+    at ``live_rate`` x the recording's speed the frame of stamp s is due (s - origin stamp) / rate later.
+    CLOCK_MONOTONIC is one clock for the processes of a host: the demo runs replay on its own.
+    """
+    replay = probe.diagnostics.get("/replay_node", {})
+    try:
+        origin_s = int(replay["schedule_origin_monotonic_ns"]) / NS_PER_S
+        origin_stamp_ns = int(replay["schedule_origin_stamp_ns"])
+    except (KeyError, ValueError):
+        return None
+    return lambda stamp_ns: origin_s + (stamp_ns - origin_stamp_ns) / (live_rate * NS_PER_S)
 
 
 def publication_time(arrivals: dict[int, float], live_rate: float | None = None):
     """stamp ns -> when replay published that frame (s, on the clock of ``arrivals``), None where unknown.
 
     ``arrivals``: stamp -> when a subscriber got the frame. Flow-controlled (``live_rate`` None),
-    that arrival; live, the schedule of `camera_to_tracks_s` anchored at the least delayed arrival.
+    that arrival; live, the recording's stamps over ``live_rate`` anchored at the least delayed
+    arrival (`demo_report.latency_by_stage`: on the recorder's clock, the system clock, where
+    replay's schedule, `replay_schedule`, is on the monotonic one).
     """
     if not live_rate or not arrivals:
         return arrivals.get
@@ -227,8 +259,9 @@ def publication_time(arrivals: dict[int, float], live_rate: float | None = None)
 def frames_replayed(probe: Probe) -> int:
     """Frames replay_node published: its own count (/diagnostics), or the probe's if that saw more.
 
-    The probe is one more subscriber of the frames, as starved as any on a loaded machine: the
-    frames it missed were still published, and must be tracked or skipped like the others.
+    Flow-controlled, the probe is one more subscriber of the frames, as starved as any on a loaded
+    machine: the frames it missed were still published, and must be tracked or skipped like the
+    others. Live, the probe takes only the first frame: replay's count.
     """
     published = int(probe.diagnostics.get("/replay_node", {}).get("frames_out", 0))
     return max(published, len(probe.image_arrival))
@@ -348,20 +381,24 @@ def main(argv: list[str] | None = None) -> int:
         if not spin_for(executor, 60.0, until=lambda: clouds_reach_the_tracker(node, probe, args.shards)):
             print("demo: the tracker and this probe have not matched every locator's clouds after 60 s; "
                   "going on (the first frames may arrive late)", file=sys.stderr)
-        probe_frames(node, probe)
+        frames_probe = probe_frames(node, probe)
         started = time.monotonic()
         print(f"demo: running the graph on {source} ({args.shards} locator process(es)"
               f"{', live at ' + format(fps * args.rate, 'g') + ' frames/s' if args.live else ''}); logs in "
               f"{results / 'logs'}")
         last_report = 0.0
         while replay.poll() is None and time.monotonic() - started < args.timeout_s:
-            spin_for(executor, 0.5)
+            # live, the probe takes frames only until replay has begun (`camera_to_tracks_s`)
+            spin_for(executor, 0.5, until=lambda: args.live and frames_probe is not None and probe.image_arrival)
+            if args.live and frames_probe is not None and probe.image_arrival:
+                stop_probing_frames(node, frames_probe)
+                frames_probe = None
             for name, proc, log in graph.procs:
                 if proc is not replay and proc.poll() is not None:
                     raise RuntimeError(f"{name} stopped; see {log}")
             if time.monotonic() - last_report > 5:
                 last_report = time.monotonic()
-                print(f"demo: {len(probe.image_arrival)} frames replayed, {len(probe.tracks_arrival)} tracked, "
+                print(f"demo: {frames_replayed(probe)} frames replayed, {len(probe.tracks_arrival)} tracked, "
                       f"{len(probe.skipped_stamps)} skipped", flush=True)
         spin_for(executor, 0.5)  # replay's last diagnostics (frames_out)
         n_frames = frames_replayed(probe)

@@ -165,7 +165,7 @@ class ReplayNode(PlenNode):
         for name, value in changed.items():
             setattr(self.config, name, value)
         if "rate" in changed and self._last_paced is not None:
-            self._pacing_origin = self._last_paced  # a new speed from the frame last sent on, not from the start
+            self._set_pacing_origin(*self._last_paced)  # a new speed from the frame last sent on, not from the start
         return None
 
     def _frames(self):
@@ -267,7 +267,7 @@ class ReplayNode(PlenNode):
                     self._stamp_shift_ns = self.get_clock().now().nanoseconds - frame.stamp_ns
                 # one origin for every pass: the first frame of a pass is due one period after the
                 # last of the previous pass, as its stamp says
-                self._pacing_origin = (time.monotonic(), frame.stamp_ns + self._stamp_shift_ns)
+                self._set_pacing_origin(time.monotonic(), frame.stamp_ns + self._stamp_shift_ns)
             if last_stamp is not None and frame.stamp_ns > last_stamp:
                 period_ns = frame.stamp_ns - last_stamp
             last_stamp = frame.stamp_ns
@@ -325,6 +325,17 @@ class ReplayNode(PlenNode):
 
     def _wait_for_acks(self) -> None:
         self.worker.wait_for_acks(self._image_publishers())
+
+    def _set_pacing_origin(self, monotonic_s: float, stamp_ns: int) -> None:
+        """Frames are due from (``monotonic_s``, ``stamp_ns``) on; the schedule goes to /diagnostics.
+
+        ``schedule_origin_monotonic_ns`` (CLOCK_MONOTONIC, comparable between the processes of one
+        host) and ``schedule_origin_stamp_ns``: with ``rate`` > 0 the frame of stamp s is due at
+        origin + (s - origin stamp) / rate, whenever it actually goes out (the demo's latencies).
+        """
+        self._pacing_origin = (monotonic_s, stamp_ns)
+        self.diagnostics.set("schedule_origin_monotonic_ns", round(monotonic_s * NS_PER_S))
+        self.diagnostics.set("schedule_origin_stamp_ns", stamp_ns)
 
     def _pace(self, stamp_ns: int) -> None:
         """Wait until the frame of this (shifted) stamp is due; the origin is the replay's first frame."""
