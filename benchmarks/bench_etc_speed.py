@@ -9,8 +9,9 @@ locator is built, outside the timed calls. White correction, band-pass, peaks, l
 assignment and centroids are one pass over the frame, printed as one stage. Each stage's CPU
 time (`EtcLocator.last_cpu_ms`, the thread's) and wall time (`last_timing_ms`), medians over the
 runs; the CPU time of the whole call from `time.process_time`, and what it spent outside the
-stages (the frame's level and background checks). On a shared machine compare CPU times, in
-paired runs. Side by side: trackpy.locate on the same (white-corrected) frame, the 2D stage
+stages (the frame's level and background checks); apart, the CPU time of the locator's first
+frame (one-off work left there lands in a live node's first latencies). On a shared machine
+compare CPU times, in paired runs. Side by side: trackpy.locate on the same (white-corrected) frame, the 2D stage
 only (band-pass, peaks, centroids), with a feature size matching the ETC centroid window.
 ``--method``: the locator settings of `bench_etc_accuracy.FAMILY_METHODS` to time (default
 ``per_type``, etc_node's defaults; ``joint-ls2`` is the one whose accuracy #15 reports: its
@@ -62,7 +63,9 @@ def main(argv=None):
     white = camera.render_white(rng, level=0.7)
     image, truth = camera.render(particles_in_view(camera, preset, args.particles, rng), rng)
     locator = FAMILY_METHODS[args.method](preset.calibration, white)
-    locator.locate(image)  # warm-up (allocations, caches)
+    started_cpu = time.process_time()
+    locator.locate(image)  # warm-up (allocations, caches): a fresh locator's first frame, printed apart
+    first_cpu_ms = 1e3 * (time.process_time() - started_cpu)
     stage_ms, stage_cpu_ms, wall_ms, cpu_ms = [], [], [], []
     for _ in range(args.repeats):
         start_wall, start_cpu = time.perf_counter(), time.process_time()
@@ -86,7 +89,8 @@ def main(argv=None):
              ("2D stages", f"{two_d_cpu:.1f}", f"{two_d:.1f}"),
              ("total", f"{np.median(cpu_ms):.1f} (min {np.min(cpu_ms):.1f})",
               f"{np.median(wall_ms):.1f} (min {np.min(wall_ms):.1f})"),
-             ("target (#15; #17 item 5: 12.0)", "20.0", "")]
+             ("target (#15; #17 item 5: 12.0)", "20.0", ""),
+             ("first frame of the fresh locator (not in the medians)", f"{first_cpu_ms:.1f}", "")]
     width = max(len(label) for label, *_ in rows)
     print(f"{'stage':<{width}}  {'cpu ms':>17}  {'wall ms':>17}")
     for label, cpu, wall in rows:

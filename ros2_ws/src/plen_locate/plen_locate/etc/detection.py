@@ -94,7 +94,9 @@ class WhiteCorrection:
     Attributes
     ----------
     gain : (H, W) float32
-        ``gain_code * gain_step``, exactly (float32 product): the gain used.
+        ``gain_code * gain_step``, exactly (float32 product): the gain used. Made on first use
+        (as ``offset``): the compiled frame pass reads the codes, and the first frame of each
+        pixel type spent 19 ms making both (#17: the first frames' latency).
     gain_code : (H, W) uint16, gain_step : float32
         The gain as 16-bit codes (`GAIN_CODE_MAX` for the largest) and their step.
     offset : (H, W) float32
@@ -129,8 +131,20 @@ class WhiteCorrection:
 
     def _set_step(self, step: np.float32) -> None:
         self.gain_step = np.float32(step)
-        self.gain = self.gain_code.astype(np.float32) * self.gain_step
-        self.offset = (self.gain.astype(np.float64) * self.dark_level).astype(np.float32)
+        self._gain: np.ndarray | None = None
+        self._offset: np.ndarray | None = None
+
+    @property
+    def gain(self) -> np.ndarray:
+        if self._gain is None:
+            self._gain = self.gain_code.astype(np.float32) * self.gain_step
+        return self._gain
+
+    @property
+    def offset(self) -> np.ndarray:
+        if self._offset is None:
+            self._offset = (self.gain.astype(np.float64) * self.dark_level).astype(np.float32)
+        return self._offset
 
     def scaled(self, factor: float) -> "WhiteCorrection":
         """The same correction with gain and offset divided by ``factor`` (another full scale)."""
