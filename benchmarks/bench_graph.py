@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from plen_driver.demo import Probe, probe_frames, spin_for, start_probe
+from plen_driver.demo import Probe, frames_replayed, probe_frames, spin_for, start_probe, stop_probing_frames
 from plen_driver.processes import NodeProcesses
 
 TRACKS = "/plen/tracks"
@@ -129,7 +129,9 @@ def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_r
     """Replay ``recording`` through ``shards`` locators and the tracker; what the probe measured."""
     probe = Probe()
     node, executor = start_probe(probe)
-    probe_frames(node, probe)  # replay waits for this subscriber too (wait_for_subscribers)
+    # replay waits for this subscriber too (wait_for_subscribers); dropped after the first frame, so that the
+    # probe does not take every 4 MB frame from the graph it measures (frames in: replay's own count)
+    frames_probe = probe_frames(node, probe)
     graph = NodeProcesses(dict(os.environ), results / "logs")
     rss: dict[str, list[tuple[float, float]]] = {}
     try:
@@ -145,13 +147,17 @@ def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_r
         started = time.monotonic()
         next_sample = started
         while replay.poll() is None:
-            spin_for(executor, 0.2)
+            spin_for(executor, 0.2, until=lambda: frames_probe is not None and probe.image_arrival)
+            if frames_probe is not None and probe.image_arrival:
+                stop_probing_frames(node, frames_probe)
+                frames_probe = None
             if sample_rss and time.monotonic() >= next_sample:
                 next_sample += 1.0
                 for name, proc, _ in graph.procs:
                     if proc.poll() is None:
                         rss.setdefault(name, []).append((time.monotonic() - started, rss_mb(proc.pid)))
-        spin_for(executor, 5.0, until=lambda: len(probe.tracks_arrival) >= len(probe.image_arrival))
+        spin_for(executor, 1.0)  # replay's last /diagnostics (frames_out)
+        spin_for(executor, 5.0, until=lambda: len(probe.tracks_arrival) >= frames_replayed(probe))
     finally:
         graph.stop_all()
         node.destroy_node()
@@ -159,7 +165,7 @@ def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_r
         rclpy.try_shutdown()
     arrivals = sorted(probe.tracks_arrival.values())
     fps = (len(arrivals) - 1) / (arrivals[-1] - arrivals[0]) if len(arrivals) > 1 else float("nan")
-    return len(probe.image_arrival), len(probe.tracks_arrival), fps, rss, probe.diagnostics
+    return frames_replayed(probe), len(probe.tracks_arrival), fps, rss, probe.diagnostics
 
 
 def main() -> None:
