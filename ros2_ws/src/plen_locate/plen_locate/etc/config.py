@@ -171,6 +171,10 @@ class EtcConfig:
                                              "image.", minimum=0.01, maximum=5.0)
     completion_radius_px: float = setting(0.0, "Predictions farther from their lens centre are not used (0: usable "
                                           "radius).", minimum=0.0, maximum=100.0)
+    # a stronger ghost test, "a predicted view missing where the frame is dark", does not tell ghosts (issue #15):
+    # family cameras 0-3, joint-ls2, 1000 particles/frame, 55 ghosts among 3746 estimates: none has a missing view
+    # of its best lens type darker than 0.03 of the white level (nor has any true one); over all types such a view
+    # flags 7 ghosts and 1074 true particles. Ghosts are second estimates of real particles, their views on its light
     min_support: float = setting(0.3, "After completion, estimates found in less than this fraction of the lenses "
                                  "that should see them are dropped as ghosts (0: off).", minimum=0.0, maximum=1.0)
     border_mode: BorderMode = setting(BorderMode.SYMMETRIC, "Handling of particle images cut by the micro-image "

@@ -18,6 +18,14 @@ to q and its centroids are taken again there, in the same windows on the same ba
 Sharp spots, the most, are left as they are: their resolution in crowded micro-images is the
 band-pass's.
 
+What still fails (issue #15, family cameras 4 and 6, v 2-3, joint-ls2 at 1000 particles/frame): spots of
+radius 3.4-3.6 px leave 2-3 band-pass peaks each; those moved here land within ~1 px of the true spot
+centre, but their centroid on the hollowed band-pass then lies 1.8-1.9 px off. Tried and not kept (over
+family cameras 0-7, located median / worst 0.916 / 0.841 before): the moved spot placed by a parabola
+through D at q and its four neighbours (more views within 0.5 px at v 2-4, fewer at v >= 4; 0.911 / 0.827,
+worst ghosts 0.039 -> 0.058), `REACH_PX` 3.5 (0.915 / 0.840), and dropping the unmoved peaks within 3-4 px
+of a moved one in its lens (0.917 / 0.839, v 2-3 unchanged).
+
 `recentre_kernel` works from the white-corrected frame, only around the peaks (box sums of a
 ~25 x 25 px patch; peaks that cannot pass, by the bound D <= the largest 5 x 5 mean over the
 disc, are skipped after ~300 additions); `recentre` is the entry point, ``compiled=False`` its
