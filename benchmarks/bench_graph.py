@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from plen_driver.demo import Probe, frames_replayed, probe_frames, spin_for, start_probe, stop_probing_frames
+from plen_driver.demo import Probe, frames_replayed, probe_frames, spin_for, spin_until_first_frame, start_probe
 from plen_driver.processes import NodeProcesses
 
 TRACKS = "/plen/tracks"
@@ -147,10 +147,7 @@ def run_graph(recording: Path, shards: int, repeat: int, results: Path, sample_r
         started = time.monotonic()
         next_sample = started
         while replay.poll() is None:
-            spin_for(executor, 0.2, until=lambda: frames_probe is not None and probe.image_arrival)
-            if frames_probe is not None and probe.image_arrival:
-                stop_probing_frames(node, frames_probe)
-                frames_probe = None
+            frames_probe = spin_until_first_frame(executor, node, probe, frames_probe, 0.2)
             if sample_rss and time.monotonic() >= next_sample:
                 next_sample += 1.0
                 for name, proc, _ in graph.procs:

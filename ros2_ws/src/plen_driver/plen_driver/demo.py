@@ -174,7 +174,7 @@ def probe_frames(node, probe: Probe):
 
     Replay's first frame waits for it (replay_node ``wait_for_subscribers``), which subscribes only when
     the clouds' readers are matched (`clouds_reach_the_tracker`). Live it is dropped after the first
-    frame (`stop_probing_frames`).
+    frame (`spin_until_first_frame`).
     """
     from sensor_msgs.msg import Image
 
@@ -188,10 +188,22 @@ def probe_frames(node, probe: Probe):
     return subscribe_serialized(node, Image, topics.IMAGE_RAW, data_qos(50), on_image)
 
 
-def stop_probing_frames(node, subscription) -> None:
-    """Drop the probe's /plen/image_raw subscription (live: the frames' publication is replay's schedule)."""
+def spin_until_first_frame(executor, node, probe: Probe, subscription, seconds: float):
+    """`spin_for` ``seconds``, dropping the probe's frame subscription as soon as its first frame came.
+
+    ``subscription``: `probe_frames`' (None: nothing to drop, a plain spin). Returns it, or None once
+    dropped. The frames' publication is then replay's own (its schedule, its count): the probe would be
+    one more subscriber of every 4 MB frame, loading the graph it measures.
+    """
+    def first_frame() -> bool:
+        return subscription is not None and bool(probe.image_arrival)
+
+    spin_for(executor, seconds, until=first_frame)
+    if not first_frame():
+        return subscription
     node.remove_waitable(subscription)
     node.destroy_subscription(subscription.subscription)
+    return None
 
 
 def spin_for(executor, seconds: float, until=lambda: False) -> bool:
@@ -215,8 +227,7 @@ def camera_to_tracks_s(probe: Probe, live_rate: float | None = None) -> list[flo
     Flow-controlled, a frame's publication is taken as its arrival at the probe. Live, the
     frame is due when a camera would have taken it: replay's schedule (`replay_schedule`),
     whether or not replay, on a loaded machine, sent it late; the probe then takes only the first
-    frame (`stop_probing_frames`: it would be one more subscriber of every 4 MB frame, loading
-    the graph it measures). Without replay's schedule, nothing (a line on stderr).
+    frame (`spin_until_first_frame`). Without replay's schedule, nothing (a line on stderr).
     """
     published = replay_schedule(probe, live_rate) if live_rate else probe.image_arrival.get
     if published is None:
@@ -381,7 +392,9 @@ def main(argv: list[str] | None = None) -> int:
         if not spin_for(executor, 60.0, until=lambda: clouds_reach_the_tracker(node, probe, args.shards)):
             print("demo: the tracker and this probe have not matched every locator's clouds after 60 s; "
                   "going on (the first frames may arrive late)", file=sys.stderr)
-        frames_probe = probe_frames(node, probe)
+        frames = probe_frames(node, probe)
+        # flow-controlled, every frame's arrival at the probe is its publication: the subscription stays
+        to_drop = frames if args.live else None
         started = time.monotonic()
         print(f"demo: running the graph on {source} ({args.shards} locator process(es)"
               f"{', live at ' + format(fps * args.rate, 'g') + ' frames/s' if args.live else ''}); logs in "
@@ -389,10 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         last_report = 0.0
         while replay.poll() is None and time.monotonic() - started < args.timeout_s:
             # live, the probe takes frames only until replay has begun (`camera_to_tracks_s`)
-            spin_for(executor, 0.5, until=lambda: args.live and frames_probe is not None and probe.image_arrival)
-            if args.live and frames_probe is not None and probe.image_arrival:
-                stop_probing_frames(node, frames_probe)
-                frames_probe = None
+            to_drop = spin_until_first_frame(executor, node, probe, to_drop, 0.5)
             for name, proc, log in graph.procs:
                 if proc is not replay and proc.poll() is not None:
                     raise RuntimeError(f"{name} stopped; see {log}")
