@@ -573,6 +573,19 @@ def _matched(xyz_mm, truth_xyz_mm, tolerance_z_mm):
     return out
 
 
+def score_row(rows, depth, seed, n, label, locator, frames, note):
+    """Score ``locator`` on one camera's ``frames`` as method ``label``: its row (and its `depth_rows`) into
+    ``rows`` and ``depth`` under (``n``, ``label``), printed with ``note``; the matchings."""
+    all_particles, _, matchings, cpu = score(locator, frames)
+    r = dict(all_particles.row(), ms=1e3 * cpu)
+    rows.setdefault((n, label), []).append(r)
+    depth.setdefault((n, label), []).append(depth_rows(matchings))
+    print(f"{seed:<8d} {n:>7d} {label:<15} {r['truth']:>6d} {r['detected']:>6d} {r['located']:>8.3f} "
+          f"{r['ghosts']:>7.3f} {r['x95_mm']:>7.3f} {r['y95_mm']:>7.3f} {r['z95_mm']:>7.3f} {r['ms']:>6.0f}  {note}",
+          flush=True)
+    return matchings
+
+
 def family_main(args):
     """The chosen methods over the first ``args.cameras`` cameras of the family: per camera, median, worst."""
     from plen_driver.synth.family import camera_family, draw_camera
@@ -597,13 +610,7 @@ def family_main(args):
         for n in args.densities:
             frames = family_frames(drawn, n, args.frames, args.seed + n + 7919 * drawn.seed)
             for m in methods:
-                all_particles, _, matchings, cpu = score(locators[m], frames)
-                r = dict(all_particles.row(), ms=1e3 * cpu)
-                rows.setdefault((n, m), []).append(r)
-                depth.setdefault((n, m), []).append(depth_rows(matchings))
-                print(f"{drawn.seed:<8d} {n:>7d} {m:<15} {r['truth']:>6d} {r['detected']:>6d} "
-                      f"{r['located']:>8.3f} {r['ghosts']:>7.3f} {r['x95_mm']:>7.3f} {r['y95_mm']:>7.3f} "
-                      f"{r['z95_mm']:>7.3f} {r['ms']:>6.0f}  {drawn.describe()}", flush=True)
+                matchings = score_row(rows, depth, drawn.seed, n, m, locators[m], frames, drawn.describe())
                 if args.stages and isinstance(locators[m], EtcLocator):
                     losses = stage_losses(locators[m], frames, matchings)
                     if args.noise_free:
@@ -618,13 +625,7 @@ def family_main(args):
                         fresh = FAMILY_METHODS[m](drawn.calibration, white)
                         ceiling = (DetectionOracle(fresh, frames) if target == "oracle"
                                    else CentroidCeiling(fresh, frames, target))
-                        all_particles, _, ceiling_matchings, cpu = score(ceiling, frames)
-                        r = dict(all_particles.row(), ms=1e3 * cpu)
-                        rows.setdefault((n, m + suffix), []).append(r)
-                        depth.setdefault((n, m + suffix), []).append(depth_rows(ceiling_matchings))
-                        print(f"{drawn.seed:<8d} {n:>7d} {m + suffix:<15} {r['truth']:>6d} {r['detected']:>6d} "
-                              f"{r['located']:>8.3f} {r['ghosts']:>7.3f} {r['x95_mm']:>7.3f} {r['y95_mm']:>7.3f} "
-                              f"{r['z95_mm']:>7.3f} {r['ms']:>6.0f}  ({what})", flush=True)
+                        score_row(rows, depth, drawn.seed, n, m + suffix, ceiling, frames, f"({what})")
     print(f"\n{'density':>7} {'method':<15} {'over':<7} " + " ".join(f"{c:>8}" for c in FAMILY_COLUMNS))
     for (n, m), values in rows.items():
         table = {c: np.array([float(v[c]) for v in values]) for c in FAMILY_COLUMNS}

@@ -11,8 +11,9 @@ time (`EtcLocator.last_cpu_ms`, the thread's) and wall time (`last_timing_ms`), 
 runs; the CPU time of the whole call from `time.process_time`, and what it spent outside the
 stages (the frame's level and background checks); apart, the CPU time of the locator's first
 frame (one-off work left there lands in a live node's first latencies). On a shared machine
-compare CPU times, in paired runs. Side by side: trackpy.locate on the same (white-corrected) frame, the 2D stage
-only (band-pass, peaks, centroids), with a feature size matching the ETC centroid window.
+compare CPU times, in paired runs. Side by side: trackpy.locate on the same (white-corrected)
+frame, the 2D stage only (band-pass, peaks, centroids), with a feature size matching the ETC
+centroid window.
 ``--method``: the locator settings of `bench_etc_accuracy.FAMILY_METHODS` to time (default
 ``per_type``, etc_node's defaults; ``joint-ls2`` is the one whose accuracy #15 reports: its
 "grouping" row is the whole joint stage, links to the last completion round).
